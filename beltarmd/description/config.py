@@ -1,0 +1,204 @@
+"""The arm description (``config/beltarm.yaml``): its schema, loading and cross-checks.
+
+``load_config(path)`` returns an :class:`ArmConfig` or raises one :class:`ConfigError` that names the
+file, line, key path and what was expected. Sections are plain validated dicts (defaults filled in).
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..errors import ConfigError
+from .schema import (Bool, Checked, Context, Int, List, Map, Num, Str, Struct,
+                     load_yaml_with_lines)
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "beltarm.yaml"
+N_JOINTS = 4
+
+
+def _range_ok(v):
+    return None if v[0] < v[1] else f"expected [min, max] with min < max, got {v}"
+
+
+RANGE = Checked(List(Num(), length=2), _range_ok)
+VEC4 = List(Num(), length=N_JOINTS)
+VEC4_POS = List(Num(min=0.0, exclusive_min=True), length=N_JOINTS)
+VEC4_NONNEG = List(Num(min=0.0), length=N_JOINTS)
+ENDPOINT = Checked(Str(), lambda s: None if s.startswith(("tcp/", "tls/", "unixsock-stream/")) and
+                   not s.startswith("udp/") else f"expected a zenoh endpoint like 'tcp/127.0.0.1:7447', got {s!r}")
+
+ROBOT = Struct({
+    "urdf": Str(),
+    "payload_kg": (Num(min=0.0), 1.0),
+    "tool_frame": (Str(), "tool"),
+    "ee_inertia_scale": (Num(min=0.0, exclusive_min=True), 10.0),
+})
+
+TRANSMISSION = Struct({
+    "axes": Map(Str(), Str(choices=("pitch", "roll")), min_length=1),
+    "bodies": Map(Int(min=1), Struct({"name": (Str(), ""), "on_body": Int(min=0), "axis": Str()}), min_length=1),
+    "belts": List(Struct({"wheels": List(Int(min=0), length=2),
+                          "teeth": List(Num(min=0.0, exclusive_min=True), length=2),
+                          "carrier": Int(min=0)}), min_length=1),
+    "bevel_differentials": (List(Struct({
+        "carrier": Int(min=0), "inputs": List(Int(min=1), length=2), "cage": Int(min=1),
+        "output": Int(min=1), "teeth_input": (Num(min=0.0, exclusive_min=True), 1.0),
+        "teeth_output": (Num(min=0.0, exclusive_min=True), 1.0)})), list),
+    "motor_bodies": List(Int(min=1), min_length=1),
+    "joint_bodies": List(Int(min=1), min_length=1),
+    "teeth": (Map(Str(), Num(min=0.0, exclusive_min=True)), dict),
+})
+
+STAGE = Struct({
+    "kappa_N": Num(min=0.0, exclusive_min=True),
+    "free_length_m": Num(min=0.0, exclusive_min=True),
+    "r_in_m": (Num(min=0.0, exclusive_min=True), None),
+    "r_out_m": (Num(min=0.0, exclusive_min=True), None),
+})
+BELT_CHAIN = Struct({"motor_radius_m": Num(min=0.0, exclusive_min=True),
+                     "stages": List(STAGE, min_length=1)})
+
+MOTOR_TYPE = Struct({"p_range": RANGE, "v_range": RANGE, "kp_range": RANGE, "kd_range": RANGE,
+                     "t_range": RANGE})
+MOTOR = Struct({
+    "name": Str(),
+    "bus": Str(),
+    "can_id": Int(min=1, max=0x7FF),
+    "type": Str(),
+    "torque_limit_Nm": Num(min=0.0, exclusive_min=True),
+    "rotor_inertia_kgm2": (Num(min=0.0, exclusive_min=True), 1.2e-4),
+    "viscous_friction_Nms": (Num(min=0.0), 1.0e-3),
+})
+BUS = Struct({
+    "interface": Str(choices=("virtual", "socketcan")),
+    "channel": Str(),
+    "bitrate": Int(min=10_000, max=8_000_000),
+})
+
+CONTROL = Struct({
+    "rate_hz": (Num(min=1.0, max=10_000.0), 1000.0),
+    "joint_lower_rad": VEC4,
+    "joint_upper_rad": VEC4,
+    "max_velocity_rad_s": VEC4_POS,
+    "max_acceleration_rad_s2": VEC4_POS,
+    "max_jerk_rad_s3": VEC4_POS,
+    "hold_kp_Nm_rad": VEC4_NONNEG,
+    "hold_kd_Nms_rad": VEC4_NONNEG,
+    "damping_kd_Nms_rad": VEC4_NONNEG,
+    "trajectory_dir": (Str(), "trajectories"),
+})
+
+ZENOH = Struct({
+    "mode": (Str(choices=("peer", "client", "router")), "peer"),
+    "listen": (List(ENDPOINT), list),
+    "connect": (List(ENDPOINT), list),
+    "multicast_scouting": (Checked(Bool(), lambda v: "multicast scouting must stay off on this network"
+                                   if v else None), False),
+    "state_decimation": (Int(min=1, max=10_000), 1),
+})
+
+SCHEMA = Struct({
+    "arm_id": Checked(Str(), lambda s: None if s.replace("_", "").replace("-", "").isalnum()
+                      else f"expected letters, digits, '-' or '_' (it is a zenoh key part), got {s!r}"),
+    "robot": ROBOT,
+    "transmission": TRANSMISSION,
+    "belt_chains": List(BELT_CHAIN, length=N_JOINTS),
+    "motor_types": (Map(Str(), MOTOR_TYPE), dict),
+    "motors": List(MOTOR, length=N_JOINTS),
+    "buses": Map(Str(), BUS, min_length=1),
+    "control": CONTROL,
+    "zenoh": (ZENOH, lambda: ZENOH.check({}, ("zenoh",), Context("", {}))),
+})
+
+
+@dataclass
+class ArmConfig:
+    """A validated arm description. Sections are dicts as in the YAML, with defaults filled in."""
+
+    path: Path
+    data: dict
+    description_hash: str  # sha256 of the config and URDF texts: ties trajectory files to this arm
+
+    def __getitem__(self, key):
+        return self.data[key]
+
+    @property
+    def arm_id(self) -> str:
+        return self.data["arm_id"]
+
+    @property
+    def urdf_path(self) -> Path:
+        return (self.path.parent / self.data["robot"]["urdf"]).resolve()
+
+    @property
+    def trajectory_dir(self) -> Path:
+        return (self.path.parent / self.data["control"]["trajectory_dir"]).resolve()
+
+    @property
+    def torque_limits_Nm(self) -> list[float]:
+        return [m["torque_limit_Nm"] for m in self.data["motors"]]
+
+
+def _cross_check(data: dict, ctx: Context) -> None:
+    control = data["control"]
+    for i, (lo, hi) in enumerate(zip(control["joint_lower_rad"], control["joint_upper_rad"])):
+        if lo >= hi:
+            raise ctx.error(("control", "joint_upper_rad", i),
+                            f"expected upper limit > lower limit {lo}, got {hi}")
+    seen: dict[tuple, int] = {}
+    for i, motor in enumerate(data["motors"]):
+        if motor["bus"] not in data["buses"]:
+            raise ctx.error(("motors", i, "bus"), f"unknown bus {motor['bus']!r}; buses are {sorted(data['buses'])}")
+        if motor["type"] not in data["motor_types"]:
+            raise ctx.error(("motors", i, "type"),
+                            f"unknown motor type {motor['type']!r}; known: {sorted(data['motor_types'])}")
+        t_lo, t_hi = data["motor_types"][motor["type"]]["t_range"]
+        if motor["torque_limit_Nm"] > min(-t_lo, t_hi):
+            raise ctx.error(("motors", i, "torque_limit_Nm"),
+                            f"expected at most the protocol's torque range {min(-t_lo, t_hi)} Nm, "
+                            f"got {motor['torque_limit_Nm']}")
+        key = (motor["bus"], motor["can_id"])
+        if key in seen:
+            raise ctx.error(("motors", i, "can_id"),
+                            f"CAN id {motor['can_id']} on bus {motor['bus']!r} is already used by motors[{seen[key]}]")
+        seen[key] = i
+    names = [m["name"] for m in data["motors"]]
+    if len(set(names)) != len(names):
+        raise ctx.error(("motors",), f"motor names must be unique, got {names}")
+    for j, chain in enumerate(data["belt_chains"]):
+        for i, stage in enumerate(chain["stages"][1:], start=1):
+            if stage["r_in_m"] is None or stage["r_out_m"] is None:
+                raise ctx.error(("belt_chains", j, "stages", i),
+                                "stages after the first need r_in_m and r_out_m (the wheel between the belts)")
+
+
+def load_config(path: str | Path | None = None) -> ArmConfig:
+    """Load and validate an arm description; also checks its URDF and structure matrix."""
+    # Imported here: both build on the validated data (and the belt graph needs this module's errors).
+    from .belt_graph import BeltGraph
+    from .urdf import check_urdf
+
+    path = Path(path or DEFAULT_CONFIG).resolve()
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the arm description: {exc.strerror}") from None
+    data, ctx = load_yaml_with_lines(text, str(path))
+    data = SCHEMA.check(data if data is not None else {}, (), ctx)
+    builtin = {
+        "beltarm-6nm": {"p_range": [-12.5, 12.5], "v_range": [-65.0, 65.0], "kp_range": [0.0, 500.0],
+                        "kd_range": [0.0, 5.0], "t_range": [-8.0, 8.0]},
+        "ak80-6-v2": {"p_range": [-12.5, 12.5], "v_range": [-50.0, 50.0], "kp_range": [0.0, 500.0],
+                      "kd_range": [0.0, 5.0], "t_range": [-12.0, 12.0]},
+    }
+    data["motor_types"] = {**builtin, **data["motor_types"]}
+    _cross_check(data, ctx)
+    graph = BeltGraph.from_config(data["transmission"], ctx)
+    if len(graph.joint_bodies) != N_JOINTS or len(graph.motor_bodies) != N_JOINTS:
+        raise ctx.error(("transmission",), f"expected {N_JOINTS} motor_bodies and {N_JOINTS} joint_bodies")
+    graph.structure_matrix()  # raises a ConfigError naming the routing when S is singular
+    urdf_path = (path.parent / data["robot"]["urdf"]).resolve()
+    urdf_text = check_urdf(urdf_path, data["robot"]["tool_frame"])
+    digest = hashlib.sha256(text.encode() + b"\0" + urdf_text.encode()).hexdigest()
+    return ArmConfig(path=path, data=data, description_hash=digest)

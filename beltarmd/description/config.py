@@ -6,6 +6,7 @@ file, line, key path and what was expected. Sections are plain validated dicts (
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -98,6 +99,14 @@ ZENOH = Struct({
     "state_decimation": (Int(min=1, max=10_000), 1),
 })
 
+# MIT-protocol ranges of the built-in motor types (rad, rad/s, Nm/rad, Nms/rad, Nm); the YAML may add more.
+BUILTIN_MOTOR_TYPES = {
+    "beltarm-6nm": {"p_range": [-12.5, 12.5], "v_range": [-65.0, 65.0], "kp_range": [0.0, 500.0],
+                    "kd_range": [0.0, 5.0], "t_range": [-8.0, 8.0]},
+    "ak80-6-v2": {"p_range": [-12.5, 12.5], "v_range": [-50.0, 50.0], "kp_range": [0.0, 500.0],
+                  "kd_range": [0.0, 5.0], "t_range": [-12.0, 12.0]},
+}
+
 SCHEMA = Struct({
     "arm_id": Checked(Str(), lambda s: None if s.replace("_", "").replace("-", "").isalnum()
                       else f"expected letters, digits, '-' or '_' (it is a zenoh key part), got {s!r}"),
@@ -173,6 +182,17 @@ def _cross_check(data: dict, ctx: Context) -> None:
                                 "stages after the first need r_in_m and r_out_m (the wheel between the belts)")
 
 
+def description_hash(data: dict, urdf_text: str) -> str:
+    """sha256 over what the dynamics depend on: URDF, robot, transmission, belt chains, torque limits.
+
+    Trajectory files carry it; editing the daemon's control, zenoh or bus settings leaves it unchanged.
+    """
+    relevant = {key: data[key] for key in ("robot", "transmission", "belt_chains")}
+    relevant["torque_limits_Nm"] = [m["torque_limit_Nm"] for m in data["motors"]]
+    blob = json.dumps(relevant, sort_keys=True, default=str) + "\0" + urdf_text
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def load_config(path: str | Path | None = None) -> ArmConfig:
     """Load and validate an arm description; also checks its URDF and structure matrix."""
     # Imported here: both build on the validated data (and the belt graph needs this module's errors).
@@ -186,13 +206,7 @@ def load_config(path: str | Path | None = None) -> ArmConfig:
         raise ConfigError(f"{path}: cannot read the arm description: {exc.strerror}") from None
     data, ctx = load_yaml_with_lines(text, str(path))
     data = SCHEMA.check(data if data is not None else {}, (), ctx)
-    builtin = {
-        "beltarm-6nm": {"p_range": [-12.5, 12.5], "v_range": [-65.0, 65.0], "kp_range": [0.0, 500.0],
-                        "kd_range": [0.0, 5.0], "t_range": [-8.0, 8.0]},
-        "ak80-6-v2": {"p_range": [-12.5, 12.5], "v_range": [-50.0, 50.0], "kp_range": [0.0, 500.0],
-                      "kd_range": [0.0, 5.0], "t_range": [-12.0, 12.0]},
-    }
-    data["motor_types"] = {**builtin, **data["motor_types"]}
+    data["motor_types"] = {**BUILTIN_MOTOR_TYPES, **data["motor_types"]}
     _cross_check(data, ctx)
     graph = BeltGraph.from_config(data["transmission"], ctx)
     if len(graph.joint_bodies) != N_JOINTS or len(graph.motor_bodies) != N_JOINTS:
@@ -200,5 +214,5 @@ def load_config(path: str | Path | None = None) -> ArmConfig:
     graph.structure_matrix()  # raises a ConfigError naming the routing when S is singular
     urdf_path = (path.parent / data["robot"]["urdf"]).resolve()
     urdf_text = check_urdf(urdf_path, data["robot"]["tool_frame"])
-    digest = hashlib.sha256(text.encode() + b"\0" + urdf_text.encode()).hexdigest()
+    digest = description_hash(data, urdf_text)
     return ArmConfig(path=path, data=data, description_hash=digest)

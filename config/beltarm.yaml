@@ -78,7 +78,7 @@ belt_chains:
 
 # ---------------------------------------------------------------- motors and buses
 # MIT "mini cheetah" protocol; each type's ranges map the frame's integers linearly onto [min, max].
-# Built-in types: beltarm-6nm (the arm's own motor: p +-12.5 rad, v +-65 rad/s, kp 0..500, kd 0..5,
+# Built-in types: beltarm-6nm (the arm's own motor: p +-25 rad, v +-65 rad/s, kp 0..500, kd 0..5,
 # t +-8 Nm) and ak80-6-v2 (p +-12.5, v +-50, kp 0..500, kd 0..5, t +-12). Add others under motor_types:
 #   motor_types: {my-motor: {p_range: [..], v_range: [..], kp_range: [..], kd_range: [..], t_range: [..]}}
 motors:
@@ -95,17 +95,64 @@ control:
   rate_hz: 1000
   joint_lower_rad: [-3.3, -2.9, -2.4, -3.2]
   joint_upper_rad: [ 3.3,  2.9,  2.4,  3.2]
-  max_velocity_rad_s: [6.0, 8.0, 10.0, 10.0]
-  max_acceleration_rad_s2: [40.0, 60.0, 80.0, 80.0]
-  max_jerk_rad_s3: [800.0, 1200.0, 1600.0, 1600.0]
+  max_velocity_rad_s: [3.0, 4.0, 6.0, 8.0]          # ruckig moves (goto, approach); within the 6 Nm motors
+  max_acceleration_rad_s2: [10.0, 15.0, 30.0, 40.0]
+  max_jerk_rad_s3: [100.0, 150.0, 300.0, 400.0]
   hold_kp_Nm_rad: [300.0, 200.0, 40.0, 20.0]      # joint-space PD at the held pose
   hold_kd_Nms_rad: [6.0, 4.0, 0.8, 0.4]
   damping_kd_Nms_rad: [3.0, 2.0, 0.4, 0.2]          # FAULT: pure damping before DISABLED
   trajectory_dir: trajectories                     # relative to this file
+  # the daemon (beltarmd): torque filter zeta = argmin ||W(S^T zeta - tau)||^2 + eps||zeta||^2, |zeta| <= limit
+  filter_joint_weight: [1.0, 1.0, 1.0, 1.0]        # W (per joint torque error)
+  filter_regularization: 1.0e-6                    # eps
+  # torque_rate_limit_Nm_s: 2000.0                 # optional |d zeta/dt| bound per motor (Nm/s)
+  deflection_compensation: true                    # theta = S^-1 (mu - K_mu^-1 zeta): remove belt stretch
+  damping_time_s: 0.5                              # FAULT: damping this long, then motors off
+  realtime_priority: 80                            # SCHED_FIFO priority where permitted (0: don't ask)
+  cpu: -1                                          # core to pin the loop thread to (-1: the last core)
+  lock_memory: true                                # mlockall(MCL_CURRENT | MCL_FUTURE) where permitted
 
 zenoh:
   mode: peer
   listen: ["tcp/127.0.0.1:7447"]
   connect: []
   multicast_scouting: false
-  state_decimation: 1
+  state_decimation: 1               # publish beltarm/<arm_id>/state every Nth tick
+  query_timeout_s: 2.0              # clients (beltarmctl): how long to wait for a reply
+
+# ---------------------------------------------------------------- safety (the daemon's fault detection)
+safety:
+  missing_reply_ticks: 10           # FAULT when a motor has not replied for this many ticks ...
+  missing_reply_time_s: 0.02        # ... or for this long (s)
+  path_tolerance_rad: 0.3           # FAULT when MOVING/TRACKING and |theta - theta_ref| exceeds this
+  goal_tolerance_rad: 0.01          # a goto is reached when every joint is within this of the goal ...
+  goal_settle_time_s: 1.0           # ... at most this long after the move ends
+  overrun_streak_limit: 50          # FAULT after this many missed deadlines in a row
+  client_liveliness: hold           # hold | ignore: a commanding client's liveliness token vanishes
+  goal_rate_limit_hz: 50.0          # goto/run arriving faster than this are refused
+  max_motor_temperature_C: 80.0     # FAULT above this motor temperature
+
+# ---------------------------------------------------------------- CAN motor layer (beltarmd.io.can)
+can:
+  reply_can_id: 0               # motors reply to the master id, their own id in byte 0
+  load_warn_fraction: 0.7       # worst-case bus load (max bit stuffing) that warns ...
+  load_max_fraction: 1.0        # ... and that refuses to start (beltarmd check shows the figures)
+  bus_silent_after_s: 0.05      # no frame at all on a bus for this long: bus_state() says "silent"
+
+# ---------------------------------------------------------------- simulated motors + FMU plant (beltarm sim)
+sim:
+  # fmu: plant.fmu              # default: built from this description (beltarmd.plant.ensure_fmu)
+  initial_joint_angles_rad: [0.0, 0.0, 0.0, 0.0]
+  free_run_after_s: 0.1         # lock-step with the controller; no command for this long: real time (0: never)
+  temperature_C: 30.0
+  truth_decimation: 1           # beltarm/<arm_id>/sim/truth every N plant steps
+  faults:                       # all off; beltarm sim options and SimulatedArm.faults change them
+    drop_fraction: 0.0
+    delay_s: 0.0
+    silent_motors: []
+    corrupt_fraction: 0.0
+    out_of_range_fraction: 0.0
+    unknown_id_fraction: 0.0
+    bus_off: []
+    blocked_joint: null
+    seed: 0

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
-from .schema import (Bool, Checked, Context, Int, List, Map, Num, Str, Struct,
+from .schema import (Bool, Checked, Context, Int, List, Map, Num, Spec, Str, Struct,
                      load_yaml_with_lines)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "beltarm.yaml"
@@ -88,6 +88,15 @@ CONTROL = Struct({
     "hold_kd_Nms_rad": VEC4_NONNEG,
     "damping_kd_Nms_rad": VEC4_NONNEG,
     "trajectory_dir": (Str(), "trajectories"),
+    # the daemon (beltarmd.control, beltarmd.daemon); every key has a default
+    "damping_time_s": (Num(min=0.0), 0.5),                          # FAULT: damping before motors off
+    "deflection_compensation": (Bool(), True),                      # theta = S^-1 (mu - K_mu^-1 zeta)
+    "filter_joint_weight": (VEC4_POS, lambda: [1.0] * N_JOINTS),    # W of the torque filter
+    "filter_regularization": (Num(min=0.0), 1.0e-6),                # eps of the torque filter
+    "torque_rate_limit_Nm_s": (Num(min=0.0, exclusive_min=True), None),  # absent: no rate limit
+    "realtime_priority": (Int(min=0, max=99), 80),                  # SCHED_FIFO priority; 0: don't ask
+    "cpu": (Int(min=-1), -1),                                       # core to pin the loop to; -1: the last
+    "lock_memory": (Bool(), True),                                  # mlockall where permitted
 })
 
 ZENOH = Struct({
@@ -97,11 +106,66 @@ ZENOH = Struct({
     "multicast_scouting": (Checked(Bool(), lambda v: "multicast scouting must stay off on this network"
                                    if v else None), False),
     "state_decimation": (Int(min=1, max=10_000), 1),
+    "query_timeout_s": (Num(min=0.0, exclusive_min=True), 2.0),     # client side: wait for a reply
+})
+
+# the daemon's fault detection and goal policing (beltarmd.daemon); safe defaults, see the README
+SAFETY = Struct({
+    "missing_reply_ticks": (Int(min=1), 10),             # FAULT after this many ticks without a reply
+    "missing_reply_time_s": (Num(min=0.0, exclusive_min=True), 0.02),  # ... or this long
+    "path_tolerance_rad": (Num(min=0.0, exclusive_min=True), 0.3),     # FAULT if |theta - ref| exceeds it
+    "goal_tolerance_rad": (Num(min=0.0, exclusive_min=True), 0.01),    # a goto counts as reached within it
+    "goal_settle_time_s": (Num(min=0.0), 1.0),           # ... by this long after the move's end
+    "overrun_streak_limit": (Int(min=1), 50),            # FAULT after this many missed deadlines in a row
+    "client_liveliness": (Str(choices=("hold", "ignore")), "hold"),  # commanding client gone: stop, hold
+    "goal_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 50.0),  # goals (goto/run) faster are refused
+    "max_motor_temperature_C": (Num(), 80.0),
+})
+
+class _OrNull(Spec):
+    """``null`` (None) or a value of the inner spec."""
+
+    def __init__(self, inner: Spec):
+        self.inner = inner
+        self.description = f"null or {inner.description}"
+
+    def check(self, value, path, ctx):
+        return None if value is None else self.inner.check(value, path, ctx)
+
+
+# CAN motor layer (beltarmd.io.can): the master id replies go to, bus-load thresholds, bus watchdog.
+CAN = Struct({
+    "reply_can_id": (Int(min=0, max=0x7FF), 0),          # MIT replies are sent to the master id
+    "load_warn_fraction": (Num(min=0.0, exclusive_min=True), 0.7),   # worst-case load that warns
+    "load_max_fraction": (Num(min=0.0, exclusive_min=True), 1.0),    # worst-case load that refuses to start
+    "bus_silent_after_s": (Num(min=0.0, exclusive_min=True), 0.05),  # no frame for this long: bus "silent"
+})
+
+# Simulated motors (beltarmd.sim): fault injection; every fault is off by default.
+SIM_FAULTS = Struct({
+    "drop_fraction": (Num(min=0.0, max=1.0), 0.0),          # replies dropped at random
+    "delay_s": (Num(min=0.0, max=1.0), 0.0),                # every reply sent this much later
+    "silent_motors": (List(Int(min=0, max=N_JOINTS - 1)), list),   # motor indices that stop answering
+    "corrupt_fraction": (Num(min=0.0, max=1.0), 0.0),       # replies truncated or with a position jump
+    "out_of_range_fraction": (Num(min=0.0, max=1.0), 0.0),  # replies with the position at the range rim
+    "unknown_id_fraction": (Num(min=0.0, max=1.0), 0.0),    # replies carrying an id no motor has
+    "bus_off": (List(Str()), list),                         # bus names that are off
+    "blocked_joint": (_OrNull(Int(min=0, max=N_JOINTS - 1)), None),  # joint index held by the plant (FMU joint_blocked_i)
+    "seed": (Int(min=0), 0),                                # of the fault draws: runs are repeatable
+})
+SIM = Struct({
+    "fmu": (_OrNull(Str()), None),     # plant FMU (default: beltarmd.plant.ensure_fmu)
+    "initial_joint_angles_rad": (VEC4, lambda: [0.0] * N_JOINTS),
+    "free_run_after_s": (Num(min=0.0), 0.1),    # no command for this long: the plant runs in real time (0: never)
+    "temperature_C": (Num(min=-40.0, max=215.0), 30.0),     # reported by the simulated motors
+    "truth_decimation": (Int(min=1, max=10_000), 1),        # publish the truth every N plant steps
+    "faults": (SIM_FAULTS, lambda: SIM_FAULTS.check({}, ("sim", "faults"), Context("", {}))),
 })
 
 # MIT-protocol ranges of the built-in motor types (rad, rad/s, Nm/rad, Nms/rad, Nm); the YAML may add more.
 BUILTIN_MOTOR_TYPES = {
-    "beltarm-6nm": {"p_range": [-12.5, 12.5], "v_range": [-65.0, 65.0], "kp_range": [0.0, 500.0],
+    # p +-25 rad: motor 1 turns 6 theta_1, up to 19.8 rad within the joint limits (beltarmd check verifies)
+    "beltarm-6nm": {"p_range": [-25.0, 25.0], "v_range": [-65.0, 65.0], "kp_range": [0.0, 500.0],
                     "kd_range": [0.0, 5.0], "t_range": [-8.0, 8.0]},
     "ak80-6-v2": {"p_range": [-12.5, 12.5], "v_range": [-50.0, 50.0], "kp_range": [0.0, 500.0],
                   "kd_range": [0.0, 5.0], "t_range": [-12.0, 12.0]},
@@ -118,6 +182,9 @@ SCHEMA = Struct({
     "buses": Map(Str(), BUS, min_length=1),
     "control": CONTROL,
     "zenoh": (ZENOH, lambda: ZENOH.check({}, ("zenoh",), Context("", {}))),
+    "safety": (SAFETY, lambda: SAFETY.check({}, ("safety",), Context("", {}))),
+    "can": (CAN, lambda: CAN.check({}, ("can",), Context("", {}))),
+    "sim": (SIM, lambda: SIM.check({}, ("sim",), Context("", {}))),
 })
 
 

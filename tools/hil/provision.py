@@ -19,7 +19,9 @@ from pathlib import Path
 CACHE_DIR = Path(os.environ.get("BELTARM_HIL_CACHE",
                                 Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "beltarm-hil"))
 TOOLS_VENV = CACHE_DIR / "venv"
-HOST_PACKAGES = {"qemu-system-x86_64": "qemu-system-x86", "modprobe": "kmod", "depmod": "kmod"}
+# busybox-static: virtme-run builds its initramfs with a static busybox (Debian's kernel has virtio and 9p
+# as modules, so it needs one).
+HOST_PACKAGES = ("qemu-system-x86", "kmod", "busybox-static")
 
 
 class ProvisionError(RuntimeError):
@@ -39,6 +41,12 @@ def _which(name: str) -> str | None:
     return shutil.which(name) or shutil.which(name, path="/usr/sbin:/sbin:/usr/bin:/bin")
 
 
+def _dpkg_installed(package: str) -> bool:
+    proc = subprocess.run(["dpkg-query", "-W", "-f=${db:Status-Abbrev}", package], text=True,
+                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    return proc.returncode == 0 and proc.stdout.startswith("ii")
+
+
 def _log(message: str) -> None:
     print(f"hil-vcan: {message}", flush=True)
 
@@ -54,8 +62,8 @@ def _apt_update() -> None:
 
 
 def ensure_host_packages() -> None:
-    """apt-get install qemu-system-x86 and kmod when their programs are missing."""
-    missing = sorted({pkg for prog, pkg in HOST_PACKAGES.items() if _which(prog) is None})
+    """apt-get install qemu-system-x86, kmod and busybox-static where dpkg does not list them installed."""
+    missing = [pkg for pkg in HOST_PACKAGES if not _dpkg_installed(pkg)]
     if not missing:
         return
     if os.geteuid() != 0:

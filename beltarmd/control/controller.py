@@ -1,0 +1,385 @@
+"""One control tick without any I/O: joint state -> mode logic -> controller -> torque filter -> zeta.
+
+:class:`Controller` is what the daemon's loop calls once per tick (``step``) and what it hands the
+requests to (``handle``), both from the loop's own thread. It owns the mode machine, the move planner,
+the controllers of each mode and the torque filter, and keeps every per-tick quantity in preallocated
+arrays (attributes below), so the loop and the state publisher read them without copies.
+
+Per mode (tau = desired joint torques, Nm):
+  DISABLED  zeta = 0, motors off
+  HOLD      tau = g(theta) + Kp (theta_hold - theta) - Kd theta_dot
+  MOVING    tau = ID(theta_ref, theta_dot_ref, theta_ddot_ref) + Kp (theta_ref - theta) + Kd (...)
+            along a ruckig move; at its end HOLD at the goal
+  TRACKING  first a ruckig move to the trajectory's start state (as MOVING), then
+            u = u_ff[k] + K[k] (x_ref[k] - x) in the trajectory's space; at its end HOLD at its final pose
+  FAULT     tau = -D theta_dot for ``damping_time_s``, then zeta = 0, motors off, until reset
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import GoalError
+from ..model.arm import Arm
+from ..planning.library import Trajectory
+from .filter import TorqueFilter
+from .goals import Move, MovePlanner, validate_joint_goal
+from .modes import Mode, ModeMachine
+from .tracking import GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
+
+N = 4
+
+
+@dataclass
+class Goal:
+    """The latest goto/run: what was asked and how it went. ``state``: moving, approaching, tracking,
+    settling, reached, not_reached, done, aborted."""
+
+    id: int
+    kind: str                   # "goto" | "run"
+    target: list
+    state: str
+    client: str | None = None
+    name: str | None = None     # trajectory name for run
+    accepted_s: float = 0.0
+    first_motion_s: float | None = None   # controller time of the first tick that moved towards it
+    report: dict | None = None  # run: the tracking figures once over
+    reason: str | None = None   # not_reached / aborted: why
+
+
+@dataclass
+class RunRecord:
+    """Per-tick errors of a tracked trajectory (preallocated at acceptance)."""
+
+    tracker: TrajectoryTracker
+    error: np.ndarray           # (N+1, 4) rad, theta - theta_ref
+    ticks: int = 0
+    qp_active_ticks: int = 0
+    max_motor_torque_Nm: float = 0.0
+    truth: bool = True
+    extra: dict = field(default_factory=dict)
+
+
+class Controller:
+    def __init__(self, arm: Arm, truth=None):
+        """``truth(out) -> bool`` (optional) writes the simulator's true joint angles (rad) into ``out``;
+        run reports use it when it returns True, else the estimated joint angles."""
+        cfg = arm.config
+        control, safety = cfg["control"], cfg["safety"]
+        self.arm = arm
+        self.dt_s = 1.0 / control["rate_hz"]
+        self.safety = safety
+        self.truth = truth
+        self.modes = ModeMachine()
+        self.planner = MovePlanner(control)
+        self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
+        self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control["deflection_compensation"])
+        self.dynamics = GravityCompensation(arm.model)
+        self.pd = JointPD(control["hold_kp_Nm_rad"], control["hold_kd_Nms_rad"])
+        self.damping = np.asarray(control["damping_kd_Nms_rad"], dtype=float)
+        self.damping_time_s = control["damping_time_s"]
+        self.filter = TorqueFilter(arm.transmission.S, arm.torque_limits_Nm, control["filter_joint_weight"],
+                                   control["filter_regularization"], control["torque_rate_limit_Nm_s"], self.dt_s)
+        # state in (written by the loop) and out (read by the loop and the publisher)
+        self.mu, self.mu_dot, self.zeta_measured = np.zeros(N), np.zeros(N), np.zeros(N)
+        self.theta, self.theta_dot = np.zeros(N), np.zeros(N)
+        self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = np.zeros(N), np.zeros(N), np.zeros(N)
+        self.hold_angle = np.zeros(N)
+        self.tau_des = np.zeros(N)
+        self.zeta_cmd = np.zeros(N)
+        self.limit_active = False
+        self._work = np.zeros(N)
+        self._truth = np.zeros(N)
+        # what is going on
+        self.move: Move | None = None
+        self.move_start_s = 0.0
+        self.run: RunRecord | None = None
+        self.track_start_s: float | None = None
+        self.fault_start_s = 0.0
+        self.goal: Goal | None = None
+        self._goal_ids = 0
+        self._last_goal_s = -math.inf
+        self._settle_until_s = 0.0
+        self.shutting_down = False
+        self.now_s = 0.0
+
+    # ------------------------------------------------------------------ requests (loop thread)
+    @property
+    def mode(self) -> Mode:
+        return self.modes.mode
+
+    @property
+    def motors_on(self) -> bool:
+        """Whether the motors should be enabled (FAULT keeps them on while it damps)."""
+        if self.mode is Mode.FAULT:
+            return self.now_s - self.fault_start_s < self.damping_time_s
+        return self.modes.motors_enabled
+
+    def handle(self, name: str, args: dict) -> dict:
+        """Answer one request: a reply dict with ``ok`` and either the outcome or ``reason``."""
+        method = getattr(self, f"_request_{name}", None)
+        if method is None:
+            return {"ok": False, "reason": f"unknown request {name!r}"}
+        try:
+            return {"ok": True, **method(args or {})}
+        except GoalError as exc:
+            return {"ok": False, "reason": str(exc)}
+
+    def _request_enable(self, args):
+        was = self.mode
+        self.modes.apply("enable")
+        if was is Mode.DISABLED:
+            self._hold_here()
+            self.filter.reset(self.zeta_measured)
+        return {"mode": self.mode.name}
+
+    def _request_disable(self, args):
+        self._abort_goal("disabled")
+        self.modes.apply("disable")
+        self.move = None
+        self.run = None
+        return {"mode": self.mode.name}
+
+    def _request_estop(self, args):
+        self.fault(args.get("reason", "estop"))
+        return {"mode": self.mode.name}
+
+    def _request_reset(self, args):
+        if self.mode is Mode.FAULT and self.motors_on:
+            raise GoalError("still damping after the fault: reset again in a moment")
+        self.modes.apply("reset")
+        return {"mode": self.mode.name}
+
+    def _check_goal_rate(self):
+        if self.now_s - self._last_goal_s < 1.0 / self.safety["goal_rate_limit_hz"]:
+            raise GoalError(f"too many goals: at most {self.safety['goal_rate_limit_hz']:g} per second "
+                            f"(safety.goal_rate_limit_hz)")
+
+    def _request_goto(self, args):
+        self.modes.allowed("goto")                  # wrong state: refused before anything else
+        if self.shutting_down:
+            raise GoalError("the daemon is stopping")
+        self._check_goal_rate()
+        target = validate_joint_goal(args.get("joint_angle"), self.lower, self.upper)
+        move = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, target)
+        # accepted: from here on nothing can fail
+        self._abort_goal("replaced by a new goal")
+        self.modes.apply("goto")
+        self._start_move(move)
+        self.goal = self._new_goal("goto", target, "moving", args.get("client"))
+        return {"goal_id": self.goal.id, "duration_s": move.duration_s}
+
+    def _request_run(self, args):
+        self.modes.allowed("run")
+        if self.shutting_down:
+            raise GoalError("the daemon is stopping")
+        self._check_goal_rate()
+        trajectory: Trajectory = args["trajectory"]  # loaded and checked by the caller (file I/O is not for this thread)
+        start = validate_joint_goal(trajectory.joint_angle[0], self.lower, self.upper, "trajectory start")
+        out_of_limits = (trajectory.joint_angle < self.lower) | (trajectory.joint_angle > self.upper)
+        if out_of_limits.any():
+            k, i = np.argwhere(out_of_limits)[0]
+            raise GoalError(f"trajectory leaves joint {i + 1}'s limits at t = {trajectory.time[k]:.3f} s "
+                            f"({trajectory.joint_angle[k, i]:.4f} rad)")
+        if abs(trajectory.dt - self.dt_s) > 1e-9:
+            raise GoalError(f"trajectory step {trajectory.dt * 1e3:g} ms differs from the loop period "
+                            f"{self.dt_s * 1e3:g} ms")
+        approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, start,
+                                     trajectory.joint_velocity[0], what="approach to the trajectory start")
+        tracker = TrajectoryTracker(trajectory, self.arm.transmission,
+                                    use_feedforward=args.get("feedforward", True),
+                                    use_feedback=args.get("feedback", True))
+        record = RunRecord(tracker, np.zeros((trajectory.n_intervals + 1, N)))
+        self._abort_goal("replaced by a new goal")
+        self.modes.apply("run")
+        self._start_move(approach)
+        self.run = record
+        self.track_start_s = None
+        self.goal = self._new_goal("run", trajectory.joint_angle[-1].tolist(), "approaching", args.get("client"),
+                                   name=args.get("name"))
+        return {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}
+
+    def _request_stop(self, args):
+        """Safe stop: decelerate along a jerk-limited stop, then HOLD (the loop disables afterwards)."""
+        self.shutting_down = bool(args.get("shutdown", False))
+        if self.mode in (Mode.MOVING, Mode.TRACKING):
+            self._abort_goal(args.get("reason", "stopped"))
+            self.modes.apply("stop")
+            self.run = None
+            self._start_move(self.planner.plan_stop(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref))
+        return {"mode": self.mode.name}
+
+    def client_gone(self, client: str) -> None:
+        """The liveliness token of ``client`` vanished: stop its motion if the policy says so."""
+        if (self.safety["client_liveliness"] == "hold" and self.goal is not None and self.goal.client == client
+                and self.mode in (Mode.MOVING, Mode.TRACKING)):
+            self._request_stop({"reason": f"client {client} is gone (safety.client_liveliness: hold)"})
+
+    def fault(self, reason: str) -> None:
+        if self.mode is not Mode.FAULT:
+            self.fault_start_s = self.now_s
+        self._abort_goal(f"fault: {reason}")
+        self.modes.apply("fault" if reason != "estop" else "estop", reason)
+        self.move = None
+        self.run = None
+
+    # ------------------------------------------------------------------ helpers
+    def _new_goal(self, kind, target, state, client, name=None) -> Goal:
+        self._goal_ids += 1
+        self._last_goal_s = self.now_s
+        return Goal(self._goal_ids, kind, [float(v) for v in target], state, client, name, self.now_s)
+
+    def _abort_goal(self, reason: str) -> None:
+        g = self.goal
+        if g is not None and g.state in ("moving", "approaching", "tracking", "settling"):
+            g.state, g.reason = "aborted", reason
+
+    def _hold_here(self) -> None:
+        self.hold_angle[:] = self.theta
+        self.theta_ref[:] = self.theta
+        self.theta_dot_ref[:] = 0.0
+        self.theta_ddot_ref[:] = 0.0
+
+    def _hold_at(self, angle) -> None:
+        self.hold_angle[:] = angle
+        self.theta_ref[:] = angle
+        self.theta_dot_ref[:] = 0.0
+        self.theta_ddot_ref[:] = 0.0
+
+    def _start_move(self, move: Move) -> None:
+        self.move = move
+        self.move_start_s = self.now_s
+
+    # ------------------------------------------------------------------ the tick
+    def update_state(self, mu, mu_dot, zeta_measured) -> None:
+        """Motor state in (rad, rad/s, Nm) -> joint state (theta, theta_dot)."""
+        self.mu[:] = mu
+        self.mu_dot[:] = mu_dot
+        self.zeta_measured[:] = zeta_measured
+        self.estimator.update(self.mu, self.mu_dot, self.zeta_measured, self.theta, self.theta_dot)
+
+    def step(self, now_s: float) -> None:
+        """One tick at controller time ``now_s`` (s): computes ``zeta_cmd`` (Nm) from the current state."""
+        self.now_s = now_s
+        mode = self.mode
+        tau = self.tau_des
+        if mode is Mode.HOLD:
+            self.dynamics.gravity(self.theta, tau)
+            self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta, self.theta_dot, tau)
+            self._settle_check()
+        elif mode is Mode.MOVING or (mode is Mode.TRACKING and self.track_start_s is None):
+            self._step_move(now_s, tau)
+        elif mode is Mode.TRACKING:
+            self._step_track(now_s, tau)
+        elif mode is Mode.FAULT and self.motors_on:
+            np.multiply(self.damping, self.theta_dot, out=tau)
+            tau *= -1.0
+        else:                                        # DISABLED, or FAULT after damping
+            self.zeta_cmd[:] = 0.0
+            self.limit_active = False
+            return
+        if self.mode is Mode.FAULT and mode is not Mode.FAULT:   # a path fault in this tick: damp from now
+            np.multiply(self.damping, self.theta_dot, out=tau)
+            tau *= -1.0
+        self.limit_active = self.filter.apply(tau, self.zeta_cmd)
+        run = self.run
+        if run is not None and self.track_start_s is not None:
+            run.qp_active_ticks += self.limit_active
+            peak = float(np.abs(self.zeta_cmd).max())
+            if peak > run.max_motor_torque_Nm:
+                run.max_motor_torque_Nm = peak
+
+    def _step_move(self, now_s, tau) -> None:
+        over = self.move.sample(now_s - self.move_start_s, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref)
+        g = self.goal
+        if g is not None and g.first_motion_s is None:
+            g.first_motion_s = now_s
+        self.dynamics.inverse_dynamics(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, tau)
+        self.pd.add(self.theta_ref, self.theta_dot_ref, self.theta, self.theta_dot, tau)
+        if self._path_error_too_large():
+            return
+        if over:
+            if self.mode is Mode.TRACKING:           # at the trajectory's start state: track from this tick
+                self.track_start_s = now_s
+                if g is not None:
+                    g.state = "tracking"
+            else:
+                self._hold_at(self.move.target_rad)
+                self.move = None
+                self.modes.apply("finished")
+                if g is not None and g.state == "moving":
+                    g.state = "settling"
+                    self._settle_until_s = now_s + self.safety["goal_settle_time_s"]
+
+    def _step_track(self, now_s, tau) -> None:
+        run = self.run
+        tracker = run.tracker
+        over = tracker.torque(now_s - self.track_start_s, self.theta, self.theta_dot, tau)
+        k = tracker.index
+        x_ref = tracker.reference(k)
+        self.theta_ref[:] = x_ref[:N]
+        self.theta_dot_ref[:] = x_ref[N:]
+        if k < len(run.error) and run.ticks <= k:
+            measured = self.theta
+            if self.truth is not None and run.truth and self.truth(self._truth):
+                measured = self._truth
+            else:
+                run.truth = False
+            np.subtract(measured, self.theta_ref, out=run.error[k])
+            run.ticks = k + 1
+        if over:
+            self._finish_run(now_s, tau)
+        else:
+            self._path_error_too_large()
+
+    def _finish_run(self, now_s, tau) -> None:
+        run = self.run
+        traj = run.tracker.trajectory
+        e = run.error[:run.ticks]
+        norms = np.linalg.norm(e, axis=1)
+        report = {"rms_error_rad": float(np.sqrt(np.mean(norms ** 2))) if len(e) else float("nan"),
+                  "final_error_rad": float(norms[-1]) if len(e) else float("nan"),
+                  "max_error_rad": float(norms.max()) if len(e) else float("nan"),
+                  "max_motor_torque_Nm": run.max_motor_torque_Nm,
+                  "qp_active_ticks": run.qp_active_ticks,
+                  "duration_s": now_s - self.track_start_s,
+                  "truth": run.truth,
+                  "ticks": run.ticks}
+        if self.goal is not None:
+            self.goal.report = report
+            self.goal.state = "done"
+        self.run = None
+        self.move = None
+        self.track_start_s = None
+        self.modes.apply("finished")
+        self._hold_at(traj.joint_angle[-1])
+        # this tick already holds the final pose
+        self.dynamics.gravity(self.theta, tau)
+        self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta, self.theta_dot, tau)
+
+    def _path_error_too_large(self) -> bool:
+        np.subtract(self.theta, self.theta_ref, out=self._work)
+        np.abs(self._work, out=self._work)
+        worst = self._work.max()
+        if worst > self.safety["path_tolerance_rad"]:
+            i = int(self._work.argmax())
+            self.fault(f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
+                       f"(safety.path_tolerance_rad = {self.safety['path_tolerance_rad']})")
+            return True
+        return False
+
+    def _settle_check(self) -> None:
+        g = self.goal
+        if g is None or g.state != "settling":
+            return
+        np.subtract(self.theta, self.hold_angle, out=self._work)
+        np.abs(self._work, out=self._work)
+        if self._work.max() <= self.safety["goal_tolerance_rad"]:
+            g.state = "reached"
+        elif self.now_s > self._settle_until_s:
+            g.state = "not_reached"
+            g.reason = (f"joint {int(self._work.argmax()) + 1} is {self._work.max():.4f} rad from the goal "
+                        f"{self.safety['goal_settle_time_s']} s after the move (safety.goal_tolerance_rad = "
+                        f"{self.safety['goal_tolerance_rad']})")

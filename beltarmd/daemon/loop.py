@@ -1,0 +1,332 @@
+"""The real-time loop: one tick per period on absolute deadlines, measured.
+
+Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on CLOCK_MONOTONIC):
+
+1. sleep until t_k; jitter = wake-up time - t_k
+2. send the motor commands computed in the last tick (MIT protocol: each command draws a reply)
+3. collect the replies until all motors answered or t_k + ``reply_timeout``
+4. state in -> joint state, fault checks (missing replies, motor errors, temperatures, overruns)
+5. pending requests (goto, run, enable, ...) from the zenoh threads, then the controller: zeta
+   (compute time = state in -> commands ready)
+6. state published every ``zenoh.state_decimation`` ticks, WATCHDOG=1 at the systemd watchdog's pace
+
+A tick that ends after t_{k+1} is an overrun: the loop skips the missed deadlines (it never bunches
+ticks) and counts them. Where permitted the loop thread runs SCHED_FIFO, pinned to one core, with memory
+locked and a 1 ns timer slack; the garbage collector is frozen and disabled while it runs. Per tick
+nothing is allocated but small Python floats, OSQP's result and the zenoh payload.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import logging
+import os
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from ..control.controller import Controller
+from ..control.modes import Mode
+from ..io.zenoh_link import FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, StateEncoder
+
+log = logging.getLogger("beltarmd")
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+PR_SET_TIMERSLACK = 29
+HISTOGRAM_BINS = 5000          # 1 us bins up to 5 ms; longer samples land in the last bin (max is exact)
+
+
+class LatencyHistogram:
+    """Running percentiles of a duration in 1 us bins (O(1) per sample, no allocation)."""
+
+    def __init__(self, bins: int = HISTOGRAM_BINS):
+        self.counts = np.zeros(bins, dtype=np.int64)
+        self.n = 0
+        self.max_us = 0.0
+        self._last = bins - 1
+
+    def add(self, us: float) -> None:
+        i = int(us) if us > 0.0 else 0
+        self.counts[i if i < self._last else self._last] += 1
+        self.n += 1
+        if us > self.max_us:
+            self.max_us = us
+
+    def percentile(self, p: float) -> float:
+        """The p-th percentile (us, upper edge of its bin; the max if it falls in the overflow bin)."""
+        if self.n == 0:
+            return 0.0
+        cumulative = np.cumsum(self.counts)
+        i = int(np.searchsorted(cumulative, p / 100.0 * cumulative[-1]))
+        return self.max_us if i >= self._last else min(float(i + 1), self.max_us)
+
+    def reset(self) -> None:
+        self.counts[:] = 0
+        self.n = 0
+        self.max_us = 0.0
+
+
+class LoopStats:
+    def __init__(self, rate_hz: float):
+        self.rate_hz = rate_hz
+        self.ticks = 0
+        self.overruns = 0          # deadlines missed
+        self.overrun_streak = 0
+        self.jitter = LatencyHistogram()
+        self.compute = LatencyHistogram()
+        self.jitter_p99_us = 0.0   # refreshed once a second in the loop (for the state message)
+        self.compute_p99_us = 0.0
+        self.last_jitter_us = 0.0
+        self.last_compute_us = 0.0
+
+    def summary(self) -> dict:
+        """The ``loop`` block of ``status`` (percentiles computed now, in the caller's thread)."""
+        j, c = self.jitter, self.compute
+        return {"rate_hz": self.rate_hz, "ticks": self.ticks, "overruns": self.overruns,
+                "jitter_p50_us": j.percentile(50), "jitter_p99_us": j.percentile(99),
+                "jitter_p999_us": j.percentile(99.9), "jitter_max_us": j.max_us,
+                "compute_p50_us": c.percentile(50), "compute_p99_us": c.percentile(99),
+                "compute_p999_us": c.percentile(99.9), "compute_max_us": c.max_us}
+
+    def reset(self) -> None:
+        self.jitter.reset()
+        self.compute.reset()
+        self.overruns = 0
+
+
+def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
+    """SCHED_FIFO at ``priority``, the calling thread pinned to ``cpu`` (-1: the last), memory locked.
+
+    Each step is tried on its own; what the system refuses is logged and reported, never fatal.
+    """
+    granted = {"sched_fifo": False, "cpu": None, "mlock": False, "timer_slack_ns": None}
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            granted["sched_fifo"] = priority
+        except (PermissionError, OSError) as exc:
+            log.warning("SCHED_FIFO %d not permitted (%s): running with normal priority", priority, exc)
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        core = cpus[-1] if cpu < 0 else cpu
+        os.sched_setaffinity(0, {core})
+        granted["cpu"] = core
+    except (OSError, ValueError) as exc:
+        log.warning("cannot pin the loop to cpu %s (%s)", cpu, exc)
+    if lock_memory:
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            granted["mlock"] = True
+        else:
+            log.warning("mlockall not permitted (%s): memory may be paged", os.strerror(ctypes.get_errno()))
+    if libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+        granted["timer_slack_ns"] = 1
+    return granted
+
+
+class Request:
+    """A request from another thread, answered by the loop (or cancelled when it waited too long)."""
+
+    __slots__ = ("name", "args", "reply", "done", "lock", "cancelled")
+
+    def __init__(self, name, args):
+        self.name, self.args = name, args
+        self.reply = None
+        self.done = threading.Event()
+        self.lock = threading.Lock()
+        self.cancelled = False
+
+
+class ControlLoop:
+    """Runs ``controller`` against ``bus`` (a MotorBus) at ``rate_hz``; ``publish(bytes)`` gets the state."""
+
+    def __init__(self, controller: Controller, bus, rate_hz: float, reply_timeout_s: float = 5e-4,
+                 publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05):
+        self.controller = controller
+        self.bus = bus
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.reply_timeout_s = reply_timeout_s
+        self.publish = publish
+        self.decimation = state_decimation
+        self.notifier = notifier
+        self.stats = LoopStats(rate_hz)
+        self.encoder = StateEncoder()
+        self.requests: deque[Request] = deque()
+        self._stop = threading.Event()
+        self.stop_hold_s = stop_hold_s
+        self.realtime: dict = {}
+        safety = controller.safety
+        self._miss_ticks_limit = safety["missing_reply_ticks"]
+        self._miss_time_limit_s = safety["missing_reply_time_s"]
+        self._max_temperature = safety["max_motor_temperature_C"]
+        self._overrun_limit = safety["overrun_streak_limit"]
+        n = len(controller.zeta_cmd)
+        self._misses = np.zeros(n, dtype=np.int64)
+        self._last_fresh_s = np.zeros(n)
+        self._zeros = np.zeros(n)
+        self._motors_on = False
+        self._reply_missing = False
+        self.watchdog_every = 0
+        if notifier is not None and notifier.watchdog_interval_s:
+            self.watchdog_every = max(1, int(notifier.watchdog_interval_s / 2 * rate_hz))
+        self.stopped_cleanly = False
+        self._stop_phase, self._stop_t = None, 0.0
+        self._compute_us = 0.0
+
+    # ------------------------------------------------------------------ other threads
+    def post(self, name: str, args: dict | None = None, timeout_s: float = 1.0) -> dict:
+        """Hand a request to the loop and wait for its answer (called from zenoh's threads)."""
+        request = Request(name, args or {})
+        self.requests.append(request)
+        if request.done.wait(timeout_s):
+            return request.reply
+        with request.lock:
+            if request.reply is not None:
+                return request.reply
+            request.cancelled = True
+        return {"ok": False, "reason": f"the control loop did not answer within {timeout_s} s (not applied)"}
+
+    def request_stop(self) -> None:
+        """Safe stop: decelerate, hold, disable, then :meth:`run` returns (signal-handler safe)."""
+        self._stop.set()
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, realtime: dict | None = None, max_ticks: int | None = None) -> None:
+        """Tick until stopped (and safely stopped) or ``max_ticks``; ``realtime``: configure_realtime's kwargs."""
+        if realtime is not None:
+            self.realtime = configure_realtime(**realtime)
+            log.info("loop thread: %s", self.realtime)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        try:
+            self._run(max_ticks)
+        finally:
+            gc.enable()
+            gc.unfreeze()
+
+    def _run(self, max_ticks):
+        period = self.period_ns
+        stats = self.stats
+        deadline = time.monotonic_ns() + period
+        tick = 0
+        while max_ticks is None or tick < max_ticks:
+            remaining = deadline - time.monotonic_ns()
+            if remaining > 0:
+                time.sleep(remaining * 1e-9)
+            wake = time.monotonic_ns()
+            jitter_us = (wake - deadline) * 1e-3
+            self._tick(deadline, tick)
+            done = time.monotonic_ns()
+            compute_us = self._compute_us
+            stats.ticks += 1
+            stats.jitter.add(jitter_us)
+            stats.compute.add(compute_us)
+            stats.last_jitter_us, stats.last_compute_us = jitter_us, compute_us
+            if self.publish is not None and tick % self.decimation == 0:
+                self._publish(deadline, tick, jitter_us, compute_us)
+            if self.watchdog_every and tick % self.watchdog_every == 0:
+                self.notifier.watchdog()
+            if tick % 1000 == 999:
+                stats.jitter_p99_us = stats.jitter.percentile(99)
+                stats.compute_p99_us = stats.compute.percentile(99)
+            tick += 1
+            deadline += period
+            late = done - deadline
+            if late > 0:                    # missed the next deadline: skip to the one after now
+                missed = late // period + 1
+                stats.overruns += missed
+                stats.overrun_streak += 1
+                deadline += missed * period
+            else:
+                stats.overrun_streak = 0
+            if self._stop.is_set() and self._safe_stop_step(wake * 1e-9):
+                self.stopped_cleanly = True
+                return
+
+    def _tick(self, deadline_ns: int, tick: int) -> None:
+        c, bus = self.controller, self.bus
+        now_s = deadline_ns * 1e-9
+        # 2-3: commands out (computed last tick), replies in
+        want_on = c.motors_on
+        if want_on != self._motors_on:
+            (bus.enable if want_on else bus.disable)()
+            self._motors_on = want_on
+        elif want_on:
+            bus.send_commands(self._zeros, self._zeros, self._zeros, self._zeros, c.zeta_cmd)
+        else:
+            bus.send_commands(self._zeros, self._zeros, self._zeros, self._zeros, self._zeros)
+        state = bus.collect(now_s + self.reply_timeout_s)
+        t_in = time.monotonic_ns()
+        # 4: joint state and faults
+        c.update_state(state.position, state.velocity, state.torque)
+        self._check_faults(state, now_s)
+        # 5: requests, then the controller
+        while self.requests:
+            self._answer(self.requests.popleft())
+        c.step(now_s)
+        self._compute_us = (time.monotonic_ns() - t_in) * 1e-3
+
+    def _answer(self, request: Request) -> None:
+        with request.lock:
+            if request.cancelled:
+                return
+            try:
+                request.reply = self.controller.handle(request.name, request.args)
+            except Exception as exc:   # a bug must not kill the loop: refuse the request, keep control
+                log.exception("request %s failed", request.name)
+                request.reply = {"ok": False, "reason": f"internal error: {exc!r}"}
+        request.done.set()
+
+    def _check_faults(self, state, now_s: float) -> None:
+        c = self.controller
+        fresh = state.fresh
+        self._reply_missing = not fresh.all()
+        np.add(self._misses, 1, out=self._misses)
+        np.copyto(self._misses, 0, where=fresh)
+        np.copyto(self._last_fresh_s, now_s, where=fresh)
+        if c.mode is Mode.FAULT or not self._motors_on:
+            return
+        names = self.bus.names
+        if self._reply_missing:
+            worst = int(self._misses.argmax())
+            silent_s = now_s - self._last_fresh_s[worst]
+            if self._misses[worst] >= self._miss_ticks_limit or silent_s >= self._miss_time_limit_s:
+                c.fault(f"motor {names[worst]}: no reply for {int(self._misses[worst])} ticks "
+                        f"({silent_s * 1e3:.1f} ms; safety.missing_reply_ticks/_time_s)")
+                return
+        if state.error_code.max() > 0:
+            i = int(state.error_code.argmax())
+            c.fault(f"motor {names[i]} reports error code {int(state.error_code[i])}")
+        elif state.temperature.max() > self._max_temperature:   # nan compares False
+            i = int(np.nanargmax(state.temperature))
+            c.fault(f"motor {names[i]} at {state.temperature[i]:.0f} C "
+                    f"(safety.max_motor_temperature_C = {self._max_temperature})")
+        elif self.stats.overrun_streak >= self._overrun_limit:
+            c.fault(f"{self.stats.overrun_streak} deadlines missed in a row (safety.overrun_streak_limit)")
+
+    def _publish(self, deadline_ns, tick, jitter_us, compute_us) -> None:
+        c, stats = self.controller, self.stats
+        flags = ((FLAG_LIMIT_ACTIVE if c.limit_active else 0) | (FLAG_FAULT if c.modes.faults else 0)
+                 | (FLAG_MOTORS_ON if self._motors_on else 0) | (FLAG_REPLY_MISSING if self._reply_missing else 0))
+        goal_id = c.goal.id if c.goal is not None else 0
+        self.publish(self.encoder.encode(deadline_ns, tick, int(c.mode), flags, goal_id, c, stats.overruns,
+                                         jitter_us, compute_us, stats.jitter_p99_us, stats.compute_p99_us))
+
+    def _safe_stop_step(self, now_s: float) -> bool:
+        """SIGTERM: stop any motion (jerk-limited), hold ``stop_hold_s``, disable. True once the motors are off."""
+        c = self.controller
+        if self._stop_phase is None:
+            c.handle("stop", {"shutdown": True, "reason": "daemon stopping"})
+            self._stop_phase = "decelerate"
+        if self._stop_phase == "decelerate" and c.mode is not Mode.MOVING:
+            self._stop_phase, self._stop_t = "hold", now_s
+        if self._stop_phase == "hold" and (c.mode is not Mode.HOLD or now_s - self._stop_t >= self.stop_hold_s):
+            if c.mode in (Mode.HOLD, Mode.MOVING, Mode.TRACKING):
+                c.handle("disable", {})
+            self._stop_phase = "disable"
+        # done once the motors are off (a FAULT first finishes its damping)
+        return self._stop_phase == "disable" and not c.motors_on and not self._motors_on

@@ -1,0 +1,377 @@
+"""The daemon's side of the motor buses: commands out, replies in, on several CAN buses at once.
+
+One tick is ``send_commands(...)`` then ``collect(deadline)``:
+
+* ``send_commands`` first drains what arrived since the last deadline (late replies are counted, never
+  used), then encodes every motor's command into its preallocated ``can.Message`` and writes every command
+  on every bus. A full transmit queue (ENOBUFS) or a bus that is down skips that frame and counts it.
+* ``collect`` gathers the replies on all buses until each motor has answered or ``deadline``
+  (``time.monotonic()``) has passed. Every bus is drained before the deadline is judged, so a bus that stays
+  silent never hides replies already waiting on another. Replies are matched by the motor id in byte 0
+  (arbitration id ``can.reply_can_id``), timestamped, and checked: length 6 or 8, a known id, no field at
+  its range rim (a saturated value), and a plausible position (no jump faster than the type's velocity
+  range allows). What fails is counted in ``stats`` and not used.
+* Error frames are counted; one with the bus-off class (socketcan ``CAN_ERR_BUSOFF``), or a send failing
+  with ENETDOWN, marks that bus "bus-off" until a valid reply or a "restarted" error frame arrives. A bus
+  with no frame at all for ``can.bus_silent_after_s`` reads "silent".
+
+Positions, velocities and torques are in MOTOR space (rad, rad/s, Nm) as the motors' encoders report them.
+The motors are numbered in config order (``cfg["motors"]``).
+"""
+from __future__ import annotations
+
+import errno
+import select
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from .busload import check_bus_load
+from .mit import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO, MitCodec, reply_at_rim,
+                  reply_ints, TEMPERATURE_OFFSET_C)
+
+# socketcan error-frame classes (linux/can/error.h), in the arbitration id of an error frame
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+JUMP_MARGIN_QUANTA = 4   # position jumps are judged with this many encoder quanta of slack
+
+
+@dataclass
+class MotorState:
+    """The last tick's replies (preallocated; ``collect`` refills it in place and returns it)."""
+
+    position: np.ndarray     # rad (motor side, encoder frame)
+    velocity: np.ndarray     # rad/s
+    torque: np.ndarray       # Nm, as the motor reports it
+    fresh: np.ndarray        # bool: a valid reply arrived this tick (else the values are the last valid ones)
+    stamp: np.ndarray        # s, time.monotonic() when the reply was received (nan: never)
+    temperature: np.ndarray  # deg C (nan: unknown, e.g. 6-byte replies)
+    error_code: np.ndarray   # int: the motor's error code (0 ok, -1 unknown)
+
+    @classmethod
+    def empty(cls, n: int) -> "MotorState":
+        return cls(position=np.zeros(n), velocity=np.zeros(n), torque=np.zeros(n),
+                   fresh=np.zeros(n, dtype=bool), stamp=np.full(n, np.nan), temperature=np.full(n, np.nan),
+                   error_code=np.full(n, -1, dtype=np.int64))
+
+
+@dataclass
+class MotorBusStats:
+    """Counters since the MotorBus was opened. Arrays are per motor (config order), dicts per bus name."""
+
+    ticks: int = 0                                   # collect() calls
+    missing: np.ndarray = None                       # ticks without a valid reply by the deadline
+    late: np.ndarray = None                          # replies that came after their tick's deadline
+    duplicate: np.ndarray = None                     # a second reply in one tick (the later one is kept)
+    saturated: np.ndarray = None                     # commands with a field clipped to its range
+    rejected_range: np.ndarray = None                # replies with a field at its rim (value unknown)
+    rejected_implausible: np.ndarray = None          # replies whose position jumped faster than possible
+    rejected_length: dict = field(default_factory=dict)   # replies with a DLC other than 6 or 8
+    unknown_id: dict = field(default_factory=dict)   # frames with an id no motor on that bus has
+    error_frames: dict = field(default_factory=dict)
+    bus_off: dict = field(default_factory=dict)      # transitions into bus-off
+    enobufs: dict = field(default_factory=dict)      # frames not sent: transmit buffer full
+    send_errors: dict = field(default_factory=dict)  # frames not sent for another reason (bus down, ...)
+
+    @classmethod
+    def for_layout(cls, n_motors: int, bus_names) -> "MotorBusStats":
+        z = lambda: np.zeros(n_motors, dtype=np.int64)  # noqa: E731
+        d = lambda: {b: 0 for b in bus_names}  # noqa: E731
+        return cls(missing=z(), late=z(), duplicate=z(), saturated=z(), rejected_range=z(),
+                   rejected_implausible=z(), rejected_length=d(), unknown_id=d(), error_frames=d(),
+                   bus_off=d(), enobufs=d(), send_errors=d())
+
+    @property
+    def rejected(self) -> int:
+        """All replies rejected (bad length, out of range, implausible)."""
+        return int(self.rejected_range.sum() + self.rejected_implausible.sum() + sum(self.rejected_length.values()))
+
+    def as_dict(self) -> dict:
+        out = {}
+        for k, v in self.__dict__.items():
+            out[k] = v.tolist() if isinstance(v, np.ndarray) else (dict(v) if isinstance(v, dict) else v)
+        out["rejected"] = self.rejected
+        return out
+
+
+class _Link:
+    """One bus: its python-can Bus, its motors (index by CAN id) and its health."""
+
+    __slots__ = ("name", "bus", "motor_index", "indices", "fd", "off", "last_rx", "pending")
+
+    def __init__(self, name: str, bus: can.BusABC, motor_index: dict[int, int]):
+        self.name = name
+        self.bus = bus
+        self.motor_index = motor_index          # motor id (byte 0 of a reply) -> motor index
+        self.indices = tuple(motor_index.values())
+        try:
+            self.fd = bus.fileno()
+        except (NotImplementedError, AttributeError, OSError):
+            self.fd = -1
+        self.off = False
+        self.last_rx = time.monotonic()
+        self.pending = 0                        # replies still awaited this tick
+
+
+def open_buses(config, channels: dict[str, str] | None = None, interface: str | None = None) -> dict[str, can.BusABC]:
+    """One python-can Bus per ``cfg["buses"]`` entry (interface/channel/bitrate), optionally overridden."""
+    out = {}
+    try:
+        for name, b in config["buses"].items():
+            out[name] = can.Bus(interface=interface or b["interface"],
+                                channel=(channels or {}).get(name, b["channel"]), bitrate=b["bitrate"])
+    except (can.CanError, OSError, ValueError) as exc:
+        for bus in out.values():
+            bus.shutdown()
+        from ...errors import BeltarmError
+        raise BeltarmError(f"cannot open CAN bus {name!r} ({interface or b['interface']} "
+                           f"{(channels or {}).get(name, b['channel'])}): {exc}") from None
+    return out
+
+
+class MotorBus:
+    """The four motors on their buses (see the module docstring for one tick).
+
+    ``MotorBus(config, buses=None)``: opens one python-can Bus per ``cfg["buses"]`` entry unless ``buses``
+    (name -> Bus) is given; buses it opened it also closes. Refuses a layout whose worst-case bus load is
+    too high (:class:`~beltarmd.io.can.busload.BusLoadError`) unless ``check_load=False``; the warnings are
+    in ``.load_warnings``.
+    """
+
+    def __init__(self, config, buses: dict[str, can.BusABC] | None = None, *, check_load: bool = True):
+        self.config = config
+        self.load_warnings = check_bus_load(config) if check_load else []
+        motors = config["motors"]
+        self.n = len(motors)
+        self.names = [m["name"] for m in motors]
+        self.codecs = [MitCodec.from_config(config["motor_types"][m["type"]]) for m in motors]
+        self.reply_can_id = config["can"]["reply_can_id"]
+        self.silent_after_s = config["can"]["bus_silent_after_s"]
+        self._owns_buses = buses is None
+        if buses is None:
+            buses = open_buses(config)
+        missing = [m["bus"] for m in motors if m["bus"] not in buses]
+        if missing:
+            raise ValueError(f"no Bus given for {sorted(set(missing))}")
+        self._links: list[_Link] = []
+        self._link_of_motor: list[_Link] = [None] * self.n
+        for name in config["buses"]:
+            if name not in buses:
+                continue
+            index = {m["can_id"]: i for i, m in enumerate(motors) if m["bus"] == name}
+            link = _Link(name, buses[name], index)
+            self._links.append(link)
+            for i in index.values():
+                self._link_of_motor[i] = link
+        self._selectable = all(link.fd >= 0 for link in self._links)
+        # preallocated frames: one command message per motor, and the special frames
+        self._commands = [can.Message(arbitration_id=m["can_id"], is_extended_id=False, dlc=8,
+                                      data=bytearray(8)) for m in motors]
+        self._specials = {kind: [can.Message(arbitration_id=m["can_id"], is_extended_id=False, dlc=8,
+                                             data=bytearray(frame)) for m in motors]
+                          for kind, frame in (("enter", ENTER_MOTOR_MODE), ("exit", EXIT_MOTOR_MODE),
+                                              ("zero", SET_ZERO))}
+        self.state = MotorState.empty(self.n)
+        self.stats = MotorBusStats.for_layout(self.n, [link.name for link in self._links])
+        self._last_valid_p = np.full(self.n, np.nan)   # plausibility check of position jumps
+        self._last_valid_t = np.full(self.n, np.nan)
+        self._p_slack = [JUMP_MARGIN_QUANTA * c.p.quantum for c in self.codecs]
+        self._in_tick = False                          # between send_commands and collect
+        self._quiet_drain = False                      # replies to special frames are not "late"
+        self._wall_minus_mono = time.time() - time.monotonic()
+
+    # ------------------------------------------------------------------ special frames
+    def enable(self) -> None:
+        """Enter motor mode (FF..FC) on every motor. The motors answer; ``collect`` reads those replies."""
+        self._send_all(self._specials["enter"])
+
+    def disable(self) -> None:
+        """Exit motor mode (FF..FD): the motors apply no torque."""
+        self._send_all(self._specials["exit"])
+
+    def set_zero(self) -> None:
+        """Set zero (FF..FE): each encoder reads 0 at its present position."""
+        self._send_all(self._specials["zero"])
+        self._last_valid_p[:] = np.nan   # the positions jump by design
+
+    def _send_all(self, messages) -> None:
+        self._drain_all(count_late=not self._quiet_drain)
+        for link in self._links:
+            for i in link.indices:
+                self._send(link, messages[i])
+        self._quiet_drain = True
+
+    # ------------------------------------------------------------------ one tick
+    def send_commands(self, p_des, v_des, kp, kd, t_ff) -> None:
+        """Write every motor's command (arrays (4,), motor space: rad, rad/s, Nm/rad, Nms/rad, Nm).
+
+        Fields beyond a motor type's range are saturated and counted in ``stats.saturated``; a non-finite
+        value raises ValueError naming the motor (nothing is sent then).
+        """
+        self._drain_all(count_late=not self._quiet_drain)
+        self._quiet_drain = False
+        codecs, commands, saturated = self.codecs, self._commands, self.stats.saturated
+        for i in range(self.n):
+            try:
+                if codecs[i].encode_command(commands[i].data, p_des[i], v_des[i], kp[i], kd[i], t_ff[i]):
+                    saturated[i] += 1
+            except ValueError as exc:
+                raise ValueError(f"motor {self.names[i]}: {exc}") from None
+        for link in self._links:
+            for i in link.indices:
+                self._send(link, commands[i])
+        self._in_tick = True
+
+    def collect(self, deadline: float) -> MotorState:
+        """Gather the replies of this tick until all motors answered or ``deadline`` (time.monotonic())."""
+        state, links = self.state, self._links
+        state.fresh[:] = False
+        self._wall_minus_mono = time.time() - time.monotonic()
+        for link in links:
+            link.pending = len(link.indices)
+        waiting = self.n
+        while True:
+            for link in links:
+                if link.pending:
+                    waiting -= self._drain(link, False)
+            if waiting <= 0:
+                break
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            self._wait(remaining)
+        self._end_tick()
+        return state
+
+    def _end_tick(self) -> None:
+        state, stats = self.state, self.stats
+        stats.ticks += 1
+        for i in range(self.n):
+            if not state.fresh[i]:
+                stats.missing[i] += 1
+        self._in_tick = False
+
+    def _wait(self, timeout: float) -> None:
+        """Block until a frame may be waiting on a bus with replies pending, or ``timeout`` (s)."""
+        pending = [link for link in self._links if link.pending]
+        if self._selectable:
+            select.select([link.fd for link in pending], [], [], timeout)
+            return
+        # Buses without a file descriptor (python-can 'virtual'): block on one of them. Nothing is lost:
+        # the others are drained right after, and replies carry their own receive timestamps.
+        link = pending[0]
+        msg = link.bus.recv(timeout)
+        if msg is not None:
+            self._handle(link, msg, False)
+
+    # ------------------------------------------------------------------ frames in
+    def _drain_all(self, count_late: bool) -> None:
+        for link in self._links:
+            self._drain(link, count_late)
+
+    def _drain(self, link: _Link, late: bool) -> int:
+        """Handle every frame waiting on ``link``; returns how many replies were accepted."""
+        accepted = 0
+        recv = link.bus.recv
+        msg = recv(0.0)
+        while msg is not None:
+            accepted += self._handle(link, msg, late)
+            msg = recv(0.0)
+        return accepted
+
+    def _handle(self, link: _Link, msg: can.Message, late: bool) -> int:
+        """Check one received frame; store it when it is a valid reply this tick. Returns 1 if stored."""
+        link.last_rx = now = msg.timestamp - self._wall_minus_mono if msg.timestamp else time.monotonic()
+        if msg.is_error_frame:
+            self.stats.error_frames[link.name] += 1
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                self._mark_off(link)
+            elif msg.arbitration_id & CAN_ERR_RESTARTED:
+                link.off = False
+            return 0
+        data = msg.data
+        if msg.arbitration_id != self.reply_can_id or msg.is_extended_id or msg.is_remote_frame:
+            self.stats.unknown_id[link.name] += 1
+            return 0
+        if msg.dlc not in (6, 8) or len(data) < msg.dlc:
+            self.stats.rejected_length[link.name] += 1
+            return 0
+        i = link.motor_index.get(data[0])
+        if i is None:
+            self.stats.unknown_id[link.name] += 1
+            return 0
+        if late:
+            self.stats.late[i] += 1
+            return 0
+        p_i, v_i, t_i = reply_ints(data)
+        if reply_at_rim(p_i, v_i, t_i):
+            self.stats.rejected_range[i] += 1
+            return 0
+        codec = self.codecs[i]
+        p = codec.p.decode(p_i)
+        last_p = self._last_valid_p[i]
+        if last_p == last_p and abs(p - last_p) > codec.max_speed * (now - self._last_valid_t[i]) + self._p_slack[i]:
+            self.stats.rejected_implausible[i] += 1
+            return 0
+        state = self.state
+        first = not state.fresh[i]
+        if not first:
+            self.stats.duplicate[i] += 1
+        state.position[i] = p
+        state.velocity[i] = codec.v.decode(v_i)
+        state.torque[i] = codec.t.decode(t_i)
+        state.stamp[i] = now
+        if msg.dlc == 8:
+            state.temperature[i] = data[6] - TEMPERATURE_OFFSET_C
+            state.error_code[i] = data[7]
+        state.fresh[i] = True
+        self._last_valid_p[i] = p
+        self._last_valid_t[i] = now
+        link.off = False
+        if first and link.pending:
+            link.pending -= 1
+            return 1
+        return 0
+
+    def _mark_off(self, link: _Link) -> None:
+        if not link.off:
+            link.off = True
+            self.stats.bus_off[link.name] += 1
+
+    # ------------------------------------------------------------------ frames out
+    def _send(self, link: _Link, msg: can.Message) -> None:
+        try:
+            link.bus.send(msg, timeout=0.0)
+        except can.CanOperationError as exc:
+            code = getattr(exc, "error_code", None)
+            if code == errno.ENOBUFS or "buffer full" in str(exc).lower():
+                self.stats.enobufs[link.name] += 1
+            else:
+                self.stats.send_errors[link.name] += 1
+                if code in (errno.ENETDOWN, errno.ENETUNREACH):
+                    self._mark_off(link)
+
+    # ------------------------------------------------------------------ health and shutdown
+    def bus_state(self) -> dict[str, str]:
+        """Per bus: "ok", "bus-off" (error frame or link down), or "silent" (no frame for a while)."""
+        now = time.monotonic()
+        return {link.name: "bus-off" if link.off else
+                ("silent" if now - link.last_rx > self.silent_after_s else "ok") for link in self._links}
+
+    @property
+    def buses(self) -> dict[str, can.BusABC]:
+        return {link.name: link.bus for link in self._links}
+
+    def close(self) -> None:
+        if self._owns_buses:
+            for link in self._links:
+                link.bus.shutdown()
+        self._links = []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

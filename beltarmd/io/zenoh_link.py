@@ -1,0 +1,210 @@
+"""The daemon's zenoh interface: session configuration, key names, the state encoding, queryables.
+
+Keys (all under ``beltarm/<arm_id>``):
+
+=================  ===========  =================================================================
+key                kind         payload
+=================  ===========  =================================================================
+``state``          publication  :data:`STATE_DTYPE` (below), every ``zenoh.state_decimation`` ticks,
+                                encoding ``application/octet-stream;beltarm.state.v1``
+``alive``          liveliness   the daemon is up (token)
+``status``         queryable    reply: JSON (mode, joint/motor state, faults, loop figures, goal)
+``enable``         queryable    DISABLED -> HOLD
+``disable``        queryable    motors off
+``estop``          queryable    FAULT: damping, then motors off, latched until ``reset``
+``reset``          queryable    FAULT -> DISABLED
+``goto``           queryable    payload ``{"joint_angle": [4 rad], "client": id?}``
+``run``            queryable    payload ``{"trajectory": name or path, "client": id?}``
+``list``           queryable    reply: ``{"ok": true, "trajectories": [names]}``
+``client/<id>``    liveliness   tokens of clients (``safety.client_liveliness``)
+``sim/truth``      publication  the simulator's true state (``beltarmd.sim``), when simulated
+=================  ===========  =================================================================
+
+Query payloads and replies are JSON (``application/json``); every reply has ``"ok"`` and, when
+false, ``"reason"``.
+
+The state message is one packed little-endian record of 136 bytes (numpy dtype :data:`STATE_DTYPE`):
+
+==========  ======  ===========  ===============================================================
+offset      bytes   type         field
+==========  ======  ===========  ===============================================================
+0           8       uint64       ``stamp_ns``: CLOCK_MONOTONIC at the tick's start (ns)
+8           4       uint32       ``seq``: publication counter (consecutive; a jump is a lost message)
+12          4       uint32       ``tick``: loop tick number
+16          1       uint8        ``mode``: 0 DISABLED, 1 HOLD, 2 MOVING, 3 TRACKING, 4 FAULT
+17          1       uint8        ``flags``: bit 0 torque limit active, 1 fault latched, 2 motors on,
+                                 3 a motor reply missing this tick
+18          2       uint16       ``goal_id``: the latest accepted goto/run (0: none)
+20          16      4 x float32  ``joint_angle`` theta (rad)
+36          16      4 x float32  ``joint_velocity`` theta_dot (rad/s)
+52          16      4 x float32  ``motor_angle`` mu (rad)
+68          16      4 x float32  ``motor_velocity`` mu_dot (rad/s)
+84          16      4 x float32  ``motor_torque_cmd`` zeta sent (Nm)
+100         16      4 x float32  ``motor_torque`` zeta measured (Nm)
+116         4       uint32       ``overruns`` so far
+120         4       float32      ``jitter_us`` of this tick (wake-up after the deadline)
+124         4       float32      ``compute_us`` of the previous tick (state in -> commands out)
+128         4       float32      ``jitter_p99_us`` running
+132         4       float32      ``compute_p99_us`` running
+==========  ======  ===========  ===============================================================
+
+Decode with ``numpy.frombuffer(payload, STATE_DTYPE)[0]`` (or :func:`decode_state`).
+
+Multicast scouting is always off; endpoints are explicit (``tcp/127.0.0.1:PORT`` here).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import zenoh
+
+from ..errors import ConfigError
+
+KEY_PREFIX = "beltarm"
+COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
+QUERIES = ("status", "list") + COMMANDS
+
+STATE_SCHEMA = "beltarm.state.v1"
+STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(STATE_SCHEMA)
+JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
+
+STATE_DTYPE = np.dtype([
+    ("stamp_ns", "<u8"), ("seq", "<u4"), ("tick", "<u4"), ("mode", "u1"), ("flags", "u1"), ("goal_id", "<u2"),
+    ("joint_angle", "<f4", 4), ("joint_velocity", "<f4", 4), ("motor_angle", "<f4", 4),
+    ("motor_velocity", "<f4", 4), ("motor_torque_cmd", "<f4", 4), ("motor_torque", "<f4", 4),
+    ("overruns", "<u4"), ("jitter_us", "<f4"), ("compute_us", "<f4"),
+    ("jitter_p99_us", "<f4"), ("compute_p99_us", "<f4"),
+])
+assert STATE_DTYPE.itemsize == 136
+FLAG_LIMIT_ACTIVE, FLAG_FAULT, FLAG_MOTORS_ON, FLAG_REPLY_MISSING = 1, 2, 4, 8
+MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
+
+
+def key(arm_id: str, name: str) -> str:
+    """``beltarm/<arm_id>/<name>``."""
+    return f"{KEY_PREFIX}/{arm_id}/{name}"
+
+
+def session_config(zenoh_section: dict, mode: str | None = None, listen=None, connect=None,
+                   extra: dict | None = None) -> zenoh.Config:
+    """A zenoh.Config from the config's ``zenoh`` section; ``mode``/``listen``/``connect`` override it.
+
+    Multicast scouting is switched off whatever the arguments; ``extra`` maps further config paths
+    (e.g. ``"transport/link/tls"``) to JSON-able values.
+    """
+    if zenoh_section.get("multicast_scouting"):
+        raise ConfigError("zenoh.multicast_scouting: must stay false (loopback-only network)")
+    mode = mode or zenoh_section["mode"]
+    listen = list(zenoh_section["listen"] if listen is None else ([listen] if isinstance(listen, str) else listen))
+    connect = list(zenoh_section["connect"] if connect is None else
+                   ([connect] if isinstance(connect, str) else connect))
+    for ep in listen + connect:
+        if ep.startswith("udp/") or "multicast" in ep:
+            raise ConfigError(f"zenoh endpoint {ep!r}: only tcp/tls/unixsock-stream endpoints are allowed")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    for path, value in (extra or {}).items():
+        conf.insert_json5(path, json.dumps(value))
+    return conf
+
+
+def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
+    """zenoh.open with a user error naming the endpoints when it fails (e.g. the port is taken)."""
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"{what}: cannot open the zenoh session ({exc}); "
+                          f"endpoints: {conf.get_json('listen/endpoints')} / {conf.get_json('connect/endpoints')}") from None
+
+
+def decode_state(payload: bytes) -> dict:
+    """A state message as a dict of Python values (arrays as lists, ``mode`` as its name)."""
+    if len(payload) != STATE_DTYPE.itemsize:
+        raise ValueError(f"state message has {len(payload)} bytes, expected {STATE_DTYPE.itemsize} ({STATE_SCHEMA})")
+    rec = np.frombuffer(payload, STATE_DTYPE)[0]
+    out = {name: (rec[name].tolist() if STATE_DTYPE[name].shape else rec[name].item()) for name in STATE_DTYPE.names}
+    out["mode"] = MODE_NAMES[out["mode"]] if out["mode"] < len(MODE_NAMES) else str(out["mode"])
+    return out
+
+
+class StateEncoder:
+    """Fills one preallocated state record per tick (views into one buffer, no allocation but the bytes)."""
+
+    def __init__(self):
+        self.record = np.zeros(1, STATE_DTYPE)
+        r = self.record
+        self.joint_angle, self.joint_velocity = r["joint_angle"][0], r["joint_velocity"][0]
+        self.motor_angle, self.motor_velocity = r["motor_angle"][0], r["motor_velocity"][0]
+        self.motor_torque_cmd, self.motor_torque = r["motor_torque_cmd"][0], r["motor_torque"][0]
+        self.seq = 0
+
+    def encode(self, stamp_ns, tick, mode, flags, goal_id, controller, overruns, jitter_us, compute_us,
+               jitter_p99_us, compute_p99_us) -> bytes:
+        r = self.record[0]
+        self.seq += 1
+        r["stamp_ns"], r["seq"], r["tick"] = stamp_ns, self.seq, tick & 0xFFFFFFFF
+        r["mode"], r["flags"], r["goal_id"] = mode, flags, goal_id & 0xFFFF
+        np.copyto(self.joint_angle, controller.theta, casting="same_kind")
+        np.copyto(self.joint_velocity, controller.theta_dot, casting="same_kind")
+        np.copyto(self.motor_angle, controller.mu, casting="same_kind")
+        np.copyto(self.motor_velocity, controller.mu_dot, casting="same_kind")
+        np.copyto(self.motor_torque_cmd, controller.zeta_cmd, casting="same_kind")
+        np.copyto(self.motor_torque, controller.zeta_measured, casting="same_kind")
+        r["overruns"], r["jitter_us"], r["compute_us"] = overruns, jitter_us, compute_us
+        r["jitter_p99_us"], r["compute_p99_us"] = jitter_p99_us, compute_p99_us
+        return self.record.tobytes()
+
+
+class DaemonLink:
+    """The daemon's side: a session, the state publisher, the queryables and the liveliness token.
+
+    ``answer(name, args) -> dict`` is called in zenoh's threads for every query (its reply is sent as
+    JSON); ``client_gone(id)`` when a client's liveliness token disappears.
+    """
+
+    def __init__(self, config, answer, client_gone=None, listen=None, connect=None, extra=None):
+        self.arm_id = config.arm_id
+        self._answer = answer
+        self._client_gone = client_gone
+        conf = session_config(config["zenoh"], listen=listen, connect=connect, extra=extra)
+        self.session = open_session(conf, "beltarmd")
+        self.publisher = self.session.declare_publisher(key(self.arm_id, "state"), encoding=STATE_ENCODING,
+                                                        congestion_control=zenoh.CongestionControl.DROP)
+        self.queryables = [self.session.declare_queryable(key(self.arm_id, name), self._make_handler(name))
+                           for name in QUERIES]
+        self.clients = self.session.liveliness().declare_subscriber(key(self.arm_id, "client/*"), self._on_client)
+        self.token = self.session.liveliness().declare_token(key(self.arm_id, "alive"))
+
+    def _make_handler(self, name):
+        def handler(query):
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                args = json.loads(payload) if payload.strip() else {}
+                if not isinstance(args, dict):
+                    raise ValueError("the payload must be a JSON object")
+            except (ValueError, UnicodeDecodeError) as exc:
+                reply = {"ok": False, "reason": f"{name}: payload is not a JSON object ({exc})"}
+            else:
+                reply = self._answer(name, args)
+            query.reply(query.key_expr, json.dumps(reply), encoding=JSON_ENCODING)
+        return handler
+
+    def _on_client(self, sample):
+        if sample.kind == zenoh.SampleKind.DELETE and self._client_gone is not None:
+            self._client_gone(str(sample.key_expr).rsplit("/", 1)[-1])
+
+    def publish(self, payload: bytes) -> None:
+        self.publisher.put(payload)
+
+    def close(self) -> None:
+        """Withdraw the token first (clients see the daemon go), then everything else."""
+        for entity in [self.token, self.clients, *self.queryables, self.publisher]:
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                pass
+        self.session.close()

@@ -1,0 +1,56 @@
+"""Quadratic tracking cost of the trajectory problem (paper eq. 15, weights from §VI-B / PAPER-DATA.md).
+
+J = sum_k l(x_k, u_k) dt + l_f(x_N) with l = 1/2 (x - x_f)^T Q (x - x_f) + 1/2 u^T R u and
+l_f = 1/2 (x_N - x_f)^T Q_f (x_N - x_f): the running cost integrated over time plus the terminal cost
+(crocoddyl's convention, 1/2 included). Weights are diagonal; u is tau or zeta (Nm) by the space.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# The paper's weights per control space (PAPER-DATA.md, "The trajectory experiment").
+PAPER_WEIGHTS = {
+    "joint": {"Q": [0.1] * 8, "R": [0.1, 0.1, 0.1, 500.0],
+              "Qf": [6e4, 3e4, 2e4, 1e3, 1e4, 1e4, 1e4, 1e4]},
+    "actuation": {"Q": [0.1] * 8, "R": [10.0] * 4,
+                  "Qf": [3e5, 4e4, 3e4, 1e3, 1e4, 1e4, 1e4, 1e4]},
+}
+
+
+@dataclass
+class QuadraticCost:
+    x_goal: np.ndarray   # x_f = [theta_f, theta_dot_f] (8,)
+    Q: np.ndarray        # (8,) diagonal running state weight
+    R: np.ndarray        # (4,) diagonal running control weight
+    Qf: np.ndarray       # (8,) diagonal terminal weight
+    dt: float            # s: the running cost is l(x, u) dt
+
+    def __post_init__(self):
+        for name in ("x_goal", "Q", "R", "Qf"):
+            setattr(self, name, np.asarray(getattr(self, name), dtype=float))
+        if (self.R <= 0).any() or (self.Q < 0).any() or (self.Qf < 0).any():
+            raise ValueError("weights: R must be positive, Q and Qf non-negative")
+
+    @classmethod
+    def paper(cls, space: str, x_goal, dt: float) -> "QuadraticCost":
+        w = PAPER_WEIGHTS[space]
+        return cls(np.asarray(x_goal, float), w["Q"], w["R"], w["Qf"], dt)
+
+    def weights(self) -> dict:
+        return {"Q": self.Q.tolist(), "R": self.R.tolist(), "Qf": self.Qf.tolist()}
+
+    def total(self, xs: np.ndarray, us: np.ndarray) -> float:
+        """J of a trajectory xs (N+1, 8), us (N, 4)."""
+        e = xs - self.x_goal
+        running = 0.5 * self.dt * (np.einsum("ki,i,ki->", e[:-1], self.Q, e[:-1])
+                                   + np.einsum("ki,i,ki->", us, self.R, us))
+        return float(running + 0.5 * e[-1] @ (self.Qf * e[-1]))
+
+    def running_gradients(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(l_x dt (N, 8), l_u dt (N, 4)) at the knots k < N."""
+        return self.dt * (xs[:-1] - self.x_goal) * self.Q, self.dt * us * self.R
+
+    def terminal_gradient(self, x_n: np.ndarray) -> np.ndarray:
+        return self.Qf * (x_n - self.x_goal)

@@ -1,0 +1,249 @@
+"""iLQR (paper eq. 15, after Tassa et al. 2012/2014) with a box-constrained backward pass for motor torque limits.
+
+One iteration: linearise the RK4 step at every knot (batched, :func:`rk4_derivatives`), run the Riccati
+backward pass, then a forward pass with the new policy u = u_k + alpha k_k + K_k (x - x_k), halving alpha
+until the actual/expected cost reduction lies in (1e-4, 10). The solver stops when max |k| (Nm) falls below
+the step tolerance (converged) or at the iteration cap.
+
+Backward pass. With z = [du, dx, 1] and the next knot's value function as the 9x9 matrix
+V = [[V_xx, V_x], [V_x^T, .]], the stage's quadratic model is H = F^T V F + L (13x13), F = [[B, A, 0],
+[0, 0, 1]] and L the running cost's Hessian and gradient. The policy du = G [dx; 1] with G = [K | k] gives
+the new V = P^T H P, P = [G; I]. Regularisation is added in state space (Tassa: Q_uu + mu B^T B,
+Q_ux + mu B^T A) for the policy only; mu grows by ``reg_factor`` after a failed backward pass or line search.
+
+Motor torque limits |zeta_j| <= zeta_max: where the unconstrained step would leave the box, the knot solves
+the box QP in motor coordinates (zeta = motor_map u; in joint space this is the polytope |S^-T tau| <=
+zeta_max) with OSQP, then the exact solution on its active set; clamped motors get no feedback (Tassa 2014).
+The forward pass clips every control into the box, so the result satisfies the limits exactly.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from scipy.linalg import lapack
+
+from .cost import QuadraticCost
+from .dynamics import ArmDynamics
+from .integrator import rk4_derivatives, rollout
+
+NX, NU = 8, 4
+NZ = NU + NX + 1   # z = [du, dx, 1]
+
+
+@dataclass
+class ILQROptions:
+    max_iterations: int = 200
+    step_tolerance: float = 1e-3       # Nm: stop when max |feed-forward step k| is below
+    backtracking: float = 0.5          # alpha <- alpha * backtracking
+    max_backtracks: int = 12
+    accept_ratio: tuple = (1e-4, 10.0)  # accept when actual / expected reduction lies inside
+    reg_initial: float = 0.0
+    reg_min: float = 1e-6              # the first non-zero regularisation
+    reg_factor: float = 1000.0         # raise per failed backward pass (or line search), lower per success
+    reg_max: float = 1e10
+
+
+@dataclass
+class ILQRResult:
+    xs: np.ndarray            # (N+1, 8) states
+    us: np.ndarray            # (N, 4) controls (tau or zeta, Nm)
+    gains: np.ndarray         # (N, 4, 8) K of the last backward pass: u = us + K (x - xs)
+    cost: float
+    iterations: int
+    converged: bool
+    solve_s: float
+    history: list = field(default_factory=list)   # per iteration: cost, alpha, reg, max_step
+    timings_s: dict = field(default_factory=dict)  # derivatives / backward / forward totals
+
+
+class MotorBoxQP:
+    """min 1/2 w^T P w + q^T w  s.t.  lo <= w <= hi, for 4 variables, by OSQP on a Jacobi-scaled problem."""
+
+    def __init__(self, n: int = NU):
+        self.n = n
+        self.rows, self.cols = np.triu_indices(n)
+        order = np.lexsort((self.rows, self.cols))          # CSC: column-major upper triangle
+        self.rows, self.cols = self.rows[order], self.cols[order]
+        P = sp.csc_matrix((np.ones(len(self.rows)), (self.rows, self.cols)), shape=(n, n))
+        self.solver = osqp.OSQP()
+        self.solver.setup(P, np.zeros(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n),
+                          polish=False, verbose=False, eps_abs=1e-10, eps_rel=1e-10, max_iter=20000)
+
+    def solve(self, P: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        d = 1.0 / np.sqrt(np.diag(P))
+        Ps = P * np.outer(d, d)
+        self.solver.update(Px=Ps[self.rows, self.cols], q=q * d, l=lo / d, u=hi / d)
+        y = self.solver.solve().x
+        return np.clip(d * y, lo, hi)
+
+
+class ILQR:
+    """iLQR on RK4 steps of ``dyn`` with ``cost``; ``motor_limit`` (4,) Nm bounds |zeta| (None: no limits)."""
+
+    def __init__(self, dyn: ArmDynamics, cost: QuadraticCost, dt: float,
+                 motor_limit: np.ndarray | None = None, options: ILQROptions | None = None):
+        self.dyn, self.cost, self.dt = dyn, cost, dt
+        self.motor_limit = None if motor_limit is None else np.asarray(motor_limit, dtype=float)
+        self.options = options or ILQROptions()
+        self.motor_map = dyn.motor_map               # zeta = motor_map u
+        self.control_of_motor = np.linalg.inv(dyn.motor_map)   # u = control_of_motor zeta
+        self._qp = MotorBoxQP() if self.motor_limit is not None else None
+
+    # ------------------------------------------------------------------ the problem's pieces
+    def rollout(self, x0, u_ff, gains=None, x_ref=None):
+        return rollout(self.dyn, x0, u_ff, self.dt, gains, x_ref, self.motor_limit)
+
+    def _stage_models(self, xs, us):
+        """F (N, 9, 13) and L (N, 13, 13) of the backward pass at the nominal trajectory."""
+        n = len(us)
+        AB = rk4_derivatives(self.dyn, xs[:-1], us, self.dt)
+        F = np.zeros((n, NX + 1, NZ))
+        F[:, :NX, :NU] = AB[:, :, NX:]
+        F[:, :NX, NU:NU + NX] = AB[:, :, :NX]
+        F[:, NX, NZ - 1] = 1.0
+        lx, lu = self.cost.running_gradients(xs, us)
+        L = np.zeros((n, NZ, NZ))
+        idx_u, idx_x = np.arange(NU), np.arange(NU, NU + NX)
+        L[:, idx_u, idx_u] = self.cost.dt * self.cost.R
+        L[:, idx_x, idx_x] = self.cost.dt * self.cost.Q
+        L[:, :NU, -1] = L[:, -1, :NU] = lu
+        L[:, NU:NU + NX, -1] = L[:, -1, NU:NU + NX] = lx
+        return F, L
+
+    def _terminal_value(self, x_n):
+        V = np.zeros((NX + 1, NX + 1))
+        V[np.arange(NX), np.arange(NX)] = self.cost.Qf
+        V[:NX, NX] = V[NX, :NX] = self.cost.terminal_gradient(x_n)
+        return V
+
+    # ------------------------------------------------------------------ backward pass
+    def backward(self, F, L, x_n, us, reg):
+        """Policies G (N, 4, 9) = [K | k] and the stage models H (N, 13, 13); None if Q_uu is not PD."""
+        n = len(F)
+        G = np.empty((n, NU, NX + 1))
+        Hs = np.empty((n, NZ, NZ))
+        V = self._terminal_value(x_n)
+        P = np.zeros((NZ, NX + 1))
+        P[NU:] = np.eye(NX + 1)
+        FtF = np.einsum("nij,nik->njk", F[:, :NX], F[:, :NX]) * reg if reg > 0 else None
+        limit = self.motor_limit
+        if limit is not None:
+            z_nom = self.dyn.motor_torques(us)
+            bound = limit * (1.0 + 1e-12)
+            motor_map = None if np.array_equal(self.motor_map, np.eye(NU)) else self.motor_map
+        dposv = lapack.dposv
+        matmul = np.matmul
+        for k in range(n - 1, -1, -1):
+            Fk = F[k]
+            H = Hs[k]
+            matmul(Fk.T, V @ Fk, out=H)
+            H += L[k]
+            Hr = H if FtF is None else H + FtF[k]
+            _, X, info = dposv(Hr[:NU, :NU], Hr[:NU, NU:])
+            if info != 0:
+                return None
+            P[:NU] = -X
+            if limit is not None:
+                step = X[:, NX] if motor_map is None else motor_map @ X[:, NX]
+                if (np.abs(z_nom[k] - step) > bound).any():
+                    P[:NU] = self._box_policy(Hr, z_nom[k])
+            G[k] = P[:NU]
+            V = P.T @ (H @ P)
+        return G, Hs
+
+    def _box_policy(self, H, z_nom):
+        """G = [K | k] at a knot where the step would leave the motor torque box (Tassa 2014, in motor space)."""
+        T = self.control_of_motor                     # du = T dw, dw: motor torque step (Nm)
+        Qww = T.T @ H[:NU, :NU] @ T
+        Qwz = T.T @ H[:NU, NU:]                       # [Q_wx | q_w] (4, 9)
+        q_w = Qwz[:, NX]
+        lo, hi = -self.motor_limit - z_nom, self.motor_limit - z_nom
+        w = self._qp.solve(Qww, q_w, lo, hi)
+        grad = Qww @ w + q_w
+        tol = 1e-9 * (1.0 + self.motor_limit)
+        clamped = ((w <= lo + tol) & (grad > 0)) | ((w >= hi - tol) & (grad < 0))
+        free = ~clamped
+        Gw = np.zeros((NU, NX + 1))
+        Gw[clamped, NX] = np.where(w <= lo + tol, lo, hi)[clamped]
+        if free.any():
+            rhs = Qwz[free] + np.outer(Qww[np.ix_(free, clamped)] @ Gw[clamped, NX], np.eye(NX + 1)[NX])
+            sol = -np.linalg.solve(Qww[np.ix_(free, free)], rhs)
+            Gw[free, :NX] = sol[:, :NX]
+            exact = sol[:, NX]
+            inside = (exact >= lo[free] - tol[free]).all() and (exact <= hi[free] + tol[free]).all()
+            Gw[free, NX] = exact if inside else w[free]
+        return T @ Gw
+
+    # ------------------------------------------------------------------ the solver
+    def solve(self, x0: np.ndarray, us_init: np.ndarray, callback=None) -> ILQRResult:
+        """Optimise from the open-loop controls ``us_init`` (N, 4). ``callback(dict)`` gets each iteration."""
+        o = self.options
+        t_start = time.perf_counter()
+        timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
+        xs, us = self.rollout(x0, np.asarray(us_init, dtype=float))
+        J = self.cost.total(xs, us)
+        reg = o.reg_initial
+        history = []
+        converged = False
+        G = None
+        iteration = 0
+        while iteration < o.max_iterations:
+            iteration += 1
+            t0 = time.perf_counter()
+            F, L = self._stage_models(xs, us)
+            t1 = time.perf_counter()
+            timings["derivatives"] += t1 - t0
+            out = self.backward(F, L, xs[-1], us, reg)
+            timings["backward"] += time.perf_counter() - t1
+            if out is None:                           # Q_uu not positive definite
+                reg = max(o.reg_min, reg * o.reg_factor)
+                if reg > o.reg_max:
+                    break
+                continue
+            G, Hs = out
+            ks = G[:, :, NX]
+            max_step = float(np.abs(ks).max())
+            if max_step < o.step_tolerance:
+                converged = True
+                history.append({"iteration": iteration, "cost": J, "alpha": 0.0, "reg": reg, "max_step": max_step})
+                if callback:
+                    callback(history[-1])
+                break
+            d1 = float(np.einsum("ni,ni->", ks, Hs[:, :NU, -1]))
+            d2 = float(np.einsum("ni,nij,nj->", ks, Hs[:, :NU, :NU], ks))
+            t2 = time.perf_counter()
+            alpha, accepted = 1.0, False
+            for _ in range(o.max_backtracks + 1):
+                xs_new, us_new = self.rollout(x0, us + alpha * ks, G[:, :, :NX], xs)
+                J_new = self.cost.total(xs_new, us_new)
+                expected = -(alpha * d1 + 0.5 * alpha * alpha * d2)
+                if expected > 0:
+                    ratio = (J - J_new) / expected
+                    accepted = o.accept_ratio[0] < ratio < o.accept_ratio[1]
+                else:                                  # no predicted decrease: take any actual one
+                    accepted = J_new < J
+                if accepted and np.isfinite(J_new):
+                    break
+                accepted = False
+                alpha *= o.backtracking
+            timings["forward"] += time.perf_counter() - t2
+            if accepted:
+                xs, us, J = xs_new, us_new, J_new
+                reg = reg / o.reg_factor if reg / o.reg_factor >= o.reg_min else 0.0
+            else:
+                reg = max(o.reg_min, reg * o.reg_factor)
+            history.append({"iteration": iteration, "cost": J, "alpha": alpha if accepted else 0.0,
+                            "reg": reg, "max_step": max_step})
+            if callback:
+                callback(history[-1])
+            if reg > o.reg_max:
+                break
+        if G is None:   # no successful backward pass: no gains to give
+            G = np.zeros((len(us), NU, NX + 1))
+        return ILQRResult(xs=xs, us=us, gains=G[:, :, :NX].copy(), cost=J, iterations=iteration,
+                          converged=converged, solve_s=time.perf_counter() - t_start, history=history,
+                          timings_s=timings)

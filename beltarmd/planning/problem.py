@@ -1,0 +1,112 @@
+"""The trajectory task (paper §VI-B) and :func:`plan`, which solves it with iLQR into a :class:`Trajectory`.
+
+Initial guess: the naive bang-bang motion (case 1, :mod:`.naive`) with its RNEA torques, rolled out
+through the RK4 dynamics under the config's joint PD hold gains so that it is dynamically feasible; from
+there iLQR finds the lower-cost local minimum of the tasks tried (a gravity-holding start ends in a worse one).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..model.arm import Arm
+from .cost import QuadraticCost
+from .dynamics import ArmDynamics
+from .ilqr import ILQR, ILQROptions, ILQRResult
+from .integrator import rollout
+from .library import Trajectory
+from .naive import bang_bang
+
+
+@dataclass
+class Task:
+    """Move from q0 to qf (rad), at rest at both ends, in tf (s) with steps of dt (s)."""
+
+    q0: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.6 * np.pi, 0.0, 0.0]))
+    qf: np.ndarray = field(default_factory=lambda: np.array([-np.pi, -np.pi / 2, -np.pi / 2, 0.0]))
+    tf: float = 0.8
+    dt: float = 1e-3
+
+    def __post_init__(self):
+        self.q0 = np.asarray(self.q0, dtype=float)
+        self.qf = np.asarray(self.qf, dtype=float)
+        self.tf, self.dt = float(self.tf), float(self.dt)
+        if self.q0.shape != (4,) or self.qf.shape != (4,):
+            raise ValueError("q0 and qf need 4 joint angles (rad)")
+        if not (self.tf > 0 and self.dt > 0):
+            raise ValueError(f"tf and dt must be positive, got tf={self.tf}, dt={self.dt}")
+        n = self.tf / self.dt
+        if abs(n - round(n)) > 1e-6 * n or round(n) < 2:
+            raise ValueError(f"tf = {self.tf} s must be a whole number (>= 2) of steps dt = {self.dt} s")
+
+    @property
+    def n_intervals(self) -> int:
+        return int(round(self.tf / self.dt))
+
+    @property
+    def x0(self) -> np.ndarray:
+        return np.concatenate([self.q0, np.zeros(4)])
+
+    @property
+    def x_goal(self) -> np.ndarray:
+        return np.concatenate([self.qf, np.zeros(4)])
+
+    def as_dict(self) -> dict:
+        return {"q0": self.q0.tolist(), "qf": self.qf.tolist(), "tf": self.tf, "dt": self.dt}
+
+
+PAPER_TASK = Task()
+
+
+def initial_controls(arm: Arm, dyn: ArmDynamics, task: Task, motor_limit=None) -> np.ndarray:
+    """Open-loop controls (N, 4) of the naive motion tracked by the config's joint PD hold gains."""
+    naive = bang_bang(arm.model, task.q0, task.qf, task.tf, task.dt)
+    control = arm.config["control"]
+    pd = -np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])  # tau = tau_ref + pd (x - x_ref)
+    gain = pd if dyn.joint_control else arm.transmission.S_inv_T @ pd
+    x_ref = np.concatenate([naive.joint_angle, naive.joint_velocity], axis=1)
+    _, us = rollout(dyn, task.x0, dyn.controls_from_joint_torques(naive.joint_torque), task.dt,
+                    np.broadcast_to(gain, (task.n_intervals,) + gain.shape), x_ref, motor_limit)
+    return us
+
+
+def plan(arm: Arm, task: Task = PAPER_TASK, space: str = "actuation", torque_limits: bool = True,
+         cost: QuadraticCost | None = None, options: ILQROptions | None = None,
+         callback=None) -> tuple[Trajectory, ILQRResult]:
+    """Solve the task by iLQR in ``space``; with ``torque_limits`` every |zeta_j| <= the motor's limit (Nm)."""
+    dyn = ArmDynamics(arm, space)
+    cost = cost or QuadraticCost.paper(space, task.x_goal, task.dt)
+    limit = arm.torque_limits_Nm if torque_limits else None
+    solver = ILQR(dyn, cost, task.dt, limit, options)
+    result = solver.solve(task.x0, initial_controls(arm, dyn, task, limit), callback)
+    return to_trajectory(arm, dyn, task, cost, result, limit), result
+
+
+def to_trajectory(arm: Arm, dyn: ArmDynamics, task: Task, cost: QuadraticCost, result: ILQRResult,
+                  limit) -> Trajectory:
+    xs, us = result.xs, result.us
+    tau = dyn.joint_torques(us)
+    zeta = dyn.motor_torques(us)
+    meta = {
+        "task": task.as_dict(),
+        "space": dyn.space,
+        "weights": cost.weights(),
+        "cost": result.cost,
+        "cost_convention": "sum_k 1/2 (e^T Q e + u^T R u) dt + 1/2 e_N^T Qf e_N, e = x - x_f",
+        "iterations": result.iterations,
+        "converged": result.converged,
+        "solve_s": result.solve_s,
+        "final_error": float(np.abs(xs[-1] - task.x_goal).max()),
+        "torque_limits_Nm": None if limit is None else np.asarray(limit).tolist(),
+        "max_motor_torque_Nm": float(np.abs(zeta).max()),
+        "integrator": "rk4_zoh",
+        "payload_kg": arm.payload_kg,
+        "ee_inertia_scale": arm.ee_inertia_scale,
+        "description_hash": arm.config.description_hash,
+    }
+    time = np.arange(task.n_intervals + 1) * task.dt
+    # file convention: u = u_ff + feedback_gain (x_ref - x); the solver's K acts on (x - x_ref)
+    return Trajectory(time=time, joint_angle=xs[:, :4].copy(), joint_velocity=xs[:, 4:].copy(),
+                      joint_torque=tau, motor_torque=zeta, feedback_gain=-result.gains,
+                      gain_space=dyn.space, meta=meta)

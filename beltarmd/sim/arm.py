@@ -1,0 +1,426 @@
+"""Simulated motors on the configured CAN buses, with the plant FMU as their physics.
+
+Each simulated motor behaves like the MIT-protocol firmware: it decodes its commands, applies its
+impedance law ``zeta = kp (p_des - mu_enc) + kd (v_des - mu_dot) + t_ff`` saturated at its
+``torque_limit_Nm``, and answers every frame with its quantised encoder state. "Enter motor mode"
+(FF..FC) enables it, "exit" (FF..FD) disables it (no torque), "set zero" (FF..FE) makes the encoder read
+0 at the present angle (an offset; the plant is untouched).
+
+How plant time advances (lock-step with the controller's ticks)
+---------------------------------------------------------------
+* Plant time starts with the first command; until then it stands still (the arm waits at
+  ``initial_joint_angles``).
+* A motor answers a command at once, with the state at the present plant time t_k (as a real motor
+  answers within microseconds of the frame).
+* When every reachable motor (not on a bus that is off) has received its command of the tick, the tick
+  closes: each motor's law is evaluated on the state at t_k and held for one period (zero-order hold),
+  and the FMU steps to t_k + 1/rate_hz. If a motor receives a second command before the tick closed (a
+  command was lost), the tick closes first with the last command of the motors that missed theirs.
+* So a controller that writes every command, then collects, sees exactly one period of transport
+  delay, as on the hardware, and a lock-step co-simulation is deterministic: the replies of tick k
+  depend only on the commands of ticks < k (and on the seeded fault draws), never on thread timing.
+* When no command arrives for ``sim.free_run_after_s`` (the controller stopped or is disabled and
+  silent), the plant runs on in real time with the motors' last commands, as real firmware holds its
+  last setpoint; 0 turns this off (pure lock-step).
+
+The same code serves in-process (python-can ``virtual``: the daemon and the simulator share one process
+and the channel names of the config) and as a separate process on socketcan (``beltarm sim``). The
+simulator runs in one thread; its per-frame work is a few microseconds of Python, and the FMU step
+releases the GIL (ctypes), so it overlaps the controller's own work.
+"""
+from __future__ import annotations
+
+import logging
+import random
+import select
+import threading
+import time
+from collections import deque
+
+import can
+import numpy as np
+
+from ..io.can.mit import MitCodec, special_kind
+from ..io.can.motors import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, open_buses
+from .faults import Faults
+from .plant import FmuPlant, fmu_path_for
+from .truth import N_VALUES, SCHEMA, truth_key
+
+log = logging.getLogger(__name__)
+
+IDLE_WAIT_S = 0.05          # longest a wait lasts (so stop() and fault changes are seen)
+MULTI_BUS_POLL_S = 0.001    # without file descriptors (virtual), a wait on one bus lasts at most this
+
+
+class _SimLink:
+    __slots__ = ("name", "bus", "fd", "motor_of_id", "indices", "unused_id")
+
+    def __init__(self, name, bus, motor_of_id):
+        self.name = name
+        self.bus = bus
+        self.motor_of_id = motor_of_id           # CAN id -> motor index
+        self.indices = tuple(motor_of_id.values())
+        self.unused_id = next(k for k in range(1, 256) if k not in motor_of_id)
+        try:
+            self.fd = bus.fileno()
+        except (NotImplementedError, AttributeError, OSError):
+            self.fd = -1
+
+
+class SimulatedArm:
+    """The four simulated motors and the plant (see the module docstring for how time advances).
+
+    ``SimulatedArm(config, fmu_path=None, interface="virtual", channels=None, rate_hz=None,
+    initial_joint_angles=None)``: ``interface`` None uses each bus's configured interface; ``channels``
+    (a list in ``cfg["buses"]`` order, or a dict bus name -> channel) overrides the configured channels.
+    Keyword-only: ``buses`` (name -> python-can Bus, used instead of opening any), ``plant`` (an object
+    like :class:`~beltarmd.sim.plant.FmuPlant`), ``faults`` (a :class:`~beltarmd.sim.faults.Faults`;
+    default: the config's ``sim.faults``).
+    """
+
+    def __init__(self, config, fmu_path=None, interface: str | None = "virtual", channels=None,
+                 rate_hz: float | None = None, initial_joint_angles=None, *, buses=None, plant=None,
+                 faults: Faults | None = None):
+        self.config = config
+        self.rate_hz = float(rate_hz if rate_hz is not None else config["control"]["rate_hz"])
+        self.period = 1.0 / self.rate_hz
+        sim = config["sim"]
+        self.free_run_after_s = sim["free_run_after_s"]
+        self.temperature_C = sim["temperature_C"]
+        self.truth_decimation = sim["truth_decimation"]
+        self.faults = faults if faults is not None else Faults.from_config(config)
+        motors = config["motors"]
+        self.n = len(motors)
+        self.codecs = [MitCodec.from_config(config["motor_types"][m["type"]]) for m in motors]
+        self.can_ids = [m["can_id"] for m in motors]
+        self.torque_limits = [m["torque_limit_Nm"] for m in motors]
+        self.reply_can_id = config["can"]["reply_can_id"]
+        q0 = sim["initial_joint_angles_rad"] if initial_joint_angles is None else initial_joint_angles
+        self.plant = plant if plant is not None else FmuPlant(fmu_path_for(config, fmu_path), q0)
+        if isinstance(channels, (list, tuple)):
+            channels = dict(zip(config["buses"], channels))
+        self._owns_buses = buses is None
+        try:
+            if buses is None:
+                buses = open_buses(config, channels, interface)
+        except Exception:
+            if plant is None:
+                self.plant.close()
+            raise
+        self._links = [_SimLink(name, buses[name], {m["can_id"]: i for i, m in enumerate(motors)
+                                                      if m["bus"] == name})
+                       for name in config["buses"] if name in buses]
+        self._link_of_motor = [None] * self.n
+        for link in self._links:
+            for i in link.indices:
+                self._link_of_motor[i] = link
+        self._selectable = all(link.fd >= 0 for link in self._links)
+        # motor firmware state
+        self.enabled = [False] * self.n
+        self.encoder_offset = [0.0] * self.n     # rad: encoder = mu - offset
+        self._cmd = [[0.0] * 5 for _ in range(self.n)]   # p, v, kp, kd, t of the last command
+        self._got_cmd = [False] * self.n
+        self._zeta = [0.0] * self.n              # Nm applied during the present step
+        self._mu = self.plant.motor_angle.tolist()
+        self._dmu = self.plant.motor_velocity.tolist()
+        self._replies = [can.Message(arbitration_id=self.reply_can_id, is_extended_id=False, dlc=8,
+                                     data=bytearray(8)) for _ in range(self.n)]
+        self._rng = random.Random(self.faults.seed)
+        self._corrupt_toggle = False
+        self._delayed: deque = deque()
+        self._bus_off_seen: frozenset = frozenset()
+        self._blocked_seen = None
+        # plant time
+        self.steps = 0
+        self.free_run_steps = 0
+        self._started = False
+        self._last_cmd = 0.0
+        self._next_free = None
+        # truth, published and read under a lock
+        self._truth = np.zeros(N_VALUES)
+        self._truth_lock = threading.Lock()
+        self._publisher = None
+        self._queryable = None
+        self._record_truth()
+        self.counters = {k: 0 for k in ("frames", "commands", "special", "replies", "dropped", "delayed",
+                                        "corrupted", "out_of_range", "unknown_id", "silenced", "bus_off_discarded",
+                                        "ignored")}
+        self.error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        self._stopping = False
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> "SimulatedArm":
+        """Run the motors in a thread of their own."""
+        if self._thread is None:
+            self._stopping = False
+            self._thread = threading.Thread(target=self._run, name="beltarm-sim", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread, close the buses it opened and the plant."""
+        self._stopping = True
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        for entity in (self._publisher, self._queryable):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except Exception:  # the session may be closed already
+                    pass
+        self._publisher = self._queryable = None
+        if self._owns_buses:
+            for link in self._links:
+                link.bus.shutdown()
+            self._owns_buses = False
+        if self.plant is not None:
+            self.plant.close()
+            self.plant = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------------ truth
+    def truth(self) -> dict:
+        """The plant's true state now: joint_angle, joint_velocity, belt_torque, motor_angle,
+        motor_velocity, motor_torque (arrays (4,)) and time (s, plant time)."""
+        with self._truth_lock:
+            t = self._truth.copy()
+        return {"time": float(t[0]), "joint_angle": t[1:5], "joint_velocity": t[5:9], "belt_torque": t[9:13],
+                "motor_angle": t[13:17], "motor_velocity": t[17:21], "motor_torque": t[21:25]}
+
+    def publish_truth(self, session, key: str | None = None) -> str:
+        """Publish the truth on zenoh (default key ``beltarm/<arm_id>/sim/truth``, format in sim.truth)
+        every ``sim.truth_decimation`` plant steps. Returns the key."""
+        import zenoh
+        key = key or truth_key(self.config.arm_id)
+        self._publisher = session.declare_publisher(
+            key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA))
+        return key
+
+    def serve_faults(self, session, key: str | None = None) -> str:
+        """A zenoh queryable (default ``beltarm/<arm_id>/sim/faults``): a query's JSON object payload sets
+        faults (``{"silent_motors": [2]}``); every reply is the faults now, as JSON, or an error."""
+        import json
+
+        import zenoh
+        key = key or f"beltarm/{self.config.arm_id}/sim/faults"
+
+        def on_query(query):
+            try:
+                if query.payload is not None:
+                    text = query.payload.to_string()
+                    values = json.loads(text) if text.strip() else {}
+                    if not isinstance(values, dict):
+                        raise ValueError("expected a JSON object of fault fields")
+                    self.faults.update(**values)
+                query.reply(query.key_expr, json.dumps(self.faults.as_dict()),
+                            encoding=zenoh.Encoding.APPLICATION_JSON)
+            except (ValueError, TypeError) as exc:
+                query.reply_err(json.dumps({"error": str(exc)}))
+        self._queryable = session.declare_queryable(key, on_query)
+        return key
+
+    def _record_truth(self) -> None:
+        p, t = self.plant, self._truth
+        with self._truth_lock:
+            t[0] = p.time
+            t[1:5] = p.joint_angle
+            t[5:9] = p.joint_velocity
+            t[9:13] = p.belt_torque
+            t[13:17] = p.motor_angle
+            t[17:21] = p.motor_velocity
+            t[21:25] = self._zeta
+        if self._publisher is not None and self.steps % self.truth_decimation == 0:
+            self._publisher.put(t.tobytes())
+
+    # ------------------------------------------------------------------ the thread
+    def _run(self) -> None:
+        try:
+            while not self._stopping:
+                self._apply_fault_changes()
+                for link in self._links:
+                    self._drain(link)
+                self._wait(self._housekeeping(time.monotonic()))
+        except BaseException as exc:  # noqa: BLE001 - reported through .error and the log
+            self.error = exc
+            log.exception("simulated arm stopped")
+
+    def _housekeeping(self, now: float) -> float:
+        """Send due delayed replies, step the plant in free run; returns how long to wait at most (s)."""
+        timeout = IDLE_WAIT_S
+        delayed = self._delayed
+        while delayed and delayed[0][0] <= now:
+            _, link, msg = delayed.popleft()
+            self._send(link, msg)
+        if delayed:
+            timeout = min(timeout, delayed[0][0] - now)
+        if self.free_run_after_s > 0 and self._started:
+            idle = now - self._last_cmd
+            if idle >= self.free_run_after_s:
+                if self._next_free is None or now - self._next_free > 10 * self.period:
+                    self._next_free = now   # (re)start, or fell too far behind: do not catch up
+                while now >= self._next_free:
+                    self._close_tick()
+                    self.free_run_steps += 1
+                    self._next_free += self.period
+                timeout = min(timeout, self._next_free - now)
+            else:
+                self._next_free = None
+                timeout = min(timeout, self.free_run_after_s - idle)
+        return max(timeout, 0.0)
+
+    def _wait(self, timeout: float) -> None:
+        if timeout <= 0:
+            return
+        faults_off = self.faults.bus_off
+        live = [link for link in self._links if link.name not in faults_off]
+        if self._selectable:
+            select.select([link.fd for link in self._links], [], [], timeout)
+            return
+        if not live:
+            time.sleep(min(timeout, MULTI_BUS_POLL_S))
+            return
+        # no file descriptors (virtual): block on the bus whose commands the tick still awaits
+        link = next((lk for lk in live if any(not self._got_cmd[i] for i in lk.indices)), live[0])
+        if len(self._links) > 1:
+            timeout = min(timeout, MULTI_BUS_POLL_S)
+        msg = link.bus.recv(timeout)
+        if msg is not None:
+            self._on_frame(link, msg)
+
+    def _drain(self, link: _SimLink) -> None:
+        recv = link.bus.recv
+        msg = recv(0.0)
+        while msg is not None:
+            self._on_frame(link, msg)
+            msg = recv(0.0)
+
+    # ------------------------------------------------------------------ one frame in
+    def _on_frame(self, link: _SimLink, msg: can.Message) -> None:
+        self.counters["frames"] += 1
+        if link.name in self.faults.bus_off:
+            self.counters["bus_off_discarded"] += 1
+            return
+        i = link.motor_of_id.get(msg.arbitration_id)
+        if i is None or msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame or msg.dlc != 8:
+            self.counters["ignored"] += 1
+            return
+        data = msg.data
+        kind = special_kind(data) if data[0] == 0xFF else None
+        if kind is not None:
+            self.counters["special"] += 1
+            if kind == "enter":
+                self.enabled[i] = True
+            elif kind == "exit":
+                self.enabled[i] = False
+            else:
+                self.encoder_offset[i] = self._mu[i]
+            self._reply(i, link)
+            return
+        if self._got_cmd[i]:
+            self._close_tick()      # a second command: the previous tick is over, with what it got
+        self.counters["commands"] += 1
+        self._cmd[i][:] = self.codecs[i].decode_command(data)
+        self._got_cmd[i] = True
+        self._started = True
+        self._last_cmd = time.monotonic()
+        self._reply(i, link)
+        off = self.faults.bus_off
+        for j in range(self.n):
+            if not self._got_cmd[j] and self._link_of_motor[j].name not in off:
+                return
+        self._close_tick()
+
+    def _law(self, i: int) -> float:
+        """The motor's impedance law on the present state, saturated at its torque limit (Nm)."""
+        if not self.enabled[i]:
+            return 0.0
+        p, v, kp, kd, t = self._cmd[i]
+        zeta = kp * (p - (self._mu[i] - self.encoder_offset[i])) + kd * (v - self._dmu[i]) + t
+        limit = self.torque_limits[i]
+        return limit if zeta > limit else (-limit if zeta < -limit else zeta)
+
+    def _close_tick(self) -> None:
+        zeta = self._zeta
+        for i in range(self.n):
+            zeta[i] = self._law(i)
+            self._got_cmd[i] = False
+        self.plant.step(zeta, self.period)
+        self.steps += 1
+        self._mu = self.plant.motor_angle.tolist()
+        self._dmu = self.plant.motor_velocity.tolist()
+        self._record_truth()
+
+    # ------------------------------------------------------------------ one reply out
+    def _reply(self, i: int, link: _SimLink) -> None:
+        faults, counters, rng = self.faults, self.counters, self._rng
+        if i in faults.silent_motors:
+            counters["silenced"] += 1
+            return
+        if faults.drop_fraction and rng.random() < faults.drop_fraction:
+            counters["dropped"] += 1
+            return
+        msg = self._replies[i]
+        self.codecs[i].encode_reply(msg.data, self.can_ids[i], self._mu[i] - self.encoder_offset[i],
+                                    self._dmu[i], self._law(i), self.temperature_C, 0)
+        if faults.out_of_range_fraction and rng.random() < faults.out_of_range_fraction:
+            counters["out_of_range"] += 1
+            msg.data[1] = msg.data[2] = 0xFF          # position at the top of its range: saturated
+        if faults.unknown_id_fraction and rng.random() < faults.unknown_id_fraction:
+            counters["unknown_id"] += 1
+            msg.data[0] = link.unused_id
+        if faults.corrupt_fraction and rng.random() < faults.corrupt_fraction:
+            counters["corrupted"] += 1
+            self._corrupt_toggle = not self._corrupt_toggle
+            if self._corrupt_toggle:
+                msg = can.Message(arbitration_id=self.reply_can_id, is_extended_id=False, dlc=3,
+                                  data=bytes(msg.data[:3]))
+            else:
+                msg.data[1] ^= 0x80                   # half the position range: no motor jumps that far
+        if faults.delay_s > 0:
+            counters["delayed"] += 1
+            self._delayed.append((time.monotonic() + faults.delay_s, link, can.Message(
+                arbitration_id=msg.arbitration_id, is_extended_id=False, dlc=msg.dlc, data=bytes(msg.data))))
+            return
+        self._send(link, msg)
+
+    def _send(self, link: _SimLink, msg: can.Message) -> None:
+        if link.name in self.faults.bus_off:
+            return
+        try:
+            link.bus.send(msg, timeout=0.0)
+            self.counters["replies"] += 1
+        except can.CanError as exc:
+            log.debug("sim: reply on %s not sent: %s", link.name, exc)
+
+    # ------------------------------------------------------------------ faults changed at run time
+    def _apply_fault_changes(self) -> None:
+        faults = self.faults
+        off = frozenset(faults.bus_off)
+        if off != self._bus_off_seen:
+            for link in self._links:
+                was, now = link.name in self._bus_off_seen, link.name in off
+                if was != now:   # tell the other nodes, as their CAN controllers would
+                    frame = can.Message(arbitration_id=CAN_ERR_BUSOFF if now else CAN_ERR_RESTARTED,
+                                        is_error_frame=True, is_extended_id=False, dlc=8, data=bytes(8))
+                    try:
+                        link.bus.send(frame, timeout=0.0)
+                    except (can.CanError, ValueError) as exc:
+                        log.debug("sim: error frame on %s not sent: %s", link.name, exc)
+            self._bus_off_seen = off
+        if faults.blocked_joint != self._blocked_seen:
+            self.plant.set_joint_blocked(faults.blocked_joint)
+            self._blocked_seen = faults.blocked_joint
+        if faults.seed != getattr(self, "_seed_seen", faults.seed):
+            self._rng.seed(faults.seed)
+        self._seed_seen = faults.seed

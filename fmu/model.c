@@ -71,23 +71,29 @@ static void add_force_to_parent(const double R[3][3], const double p[3], const V
     }
 }
 
-/* out = R M R^T for the 3x3 block at (row, col) of I. */
-static void rotate_block(const double R[3][3], const Mat6 I, int row, int col, double out[3][3]) {
+/* out = R M R^T for the 3x3 block at (row, col) of I; symmetric blocks fill the lower triangle by copy. */
+static void rotate_block(const double R[3][3], const Mat6 I, int row, int col, int symmetric, double out[3][3]) {
     double MR[3][3];  /* M R^T */
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++)
             MR[i][j] = I[row + i][col] * R[j][0] + I[row + i][col + 1] * R[j][1] + I[row + i][col + 2] * R[j][2];
     for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) out[i][j] = R[i][0] * MR[0][j] + R[i][1] * MR[1][j] + R[i][2] * MR[2][j];
+        for (int j = symmetric ? i : 0; j < 3; j++)
+            out[i][j] = R[i][0] * MR[0][j] + R[i][1] * MR[1][j] + R[i][2] * MR[2][j];
+    if (symmetric) {
+        out[1][0] = out[0][1];
+        out[2][0] = out[0][2];
+        out[2][1] = out[1][2];
+    }
 }
 
 /* I_parent += X^T I X. With I = [A B; B^T C] rotated to A', B', C' (R . R^T):
  * [A' - B' px + px B'^T - px C' px, B' + px C'; (B' + px C')^T, C']. */
 static void add_inertia_to_parent(const double R[3][3], const double p[3], const Mat6 I, Mat6 out) {
     double A[3][3], B[3][3], C[3][3], pC[3][3], BpT[3][3];
-    rotate_block(R, I, 0, 0, A);
-    rotate_block(R, I, 0, 3, B);
-    rotate_block(R, I, 3, 3, C);
+    rotate_block(R, I, 0, 0, 1, A);
+    rotate_block(R, I, 0, 3, 0, B);
+    rotate_block(R, I, 3, 3, 1, C);
     /* pC = px C (column j: p x C_j); BpT = B' px^T ... computed as px B'^T via rows of B'. */
     for (int j = 0; j < 3; j++) {
         Vec3 col = {C[0][j], C[1][j], C[2][j]}, pc;
@@ -157,8 +163,12 @@ static void add_body_inertia(double m, const double c[3], const double Ic[3][3],
 /* Joint i's transform from its parent body: x_parent = R x_child + p, R = R_placement rot(axis, q). */
 static void joint_transform(int i, double q, double R[3][3], double p[3]) {
     double Rq[3][3];
-    axis_rotation(JOINT_AXIS[i], q, Rq);
-    mat3_mul(JOINT_ROTATION[i], Rq, R);
+    if (JOINT_ROTATION_IS_IDENTITY[i]) {
+        axis_rotation(JOINT_AXIS[i], q, R);
+    } else {
+        axis_rotation(JOINT_AXIS[i], q, Rq);
+        mat3_mul(JOINT_ROTATION[i], Rq, R);
+    }
     for (int k = 0; k < 3; k++) p[k] = JOINT_TRANSLATION[i][k];
 }
 
@@ -190,23 +200,27 @@ static void forward_dynamics(const Model *m, const double *theta, const double *
     }
     for (int i = N_JOINTS - 1; i >= 0; i--) {
         const double *s = JOINT_AXIS[i];
-        Mat6 Ia;
+        int parent = JOINT_PARENT[i];
+        double (*Ia)[6] = IA[i];  /* becomes the inertia passed on to the parent, in place */
         Vec6 pa, Ic;
-        memcpy(Ia, IA[i], sizeof(Mat6));
         if (!blocked[i]) {
-            for (int k = 0; k < 6; k++) U[i][k] = IA[i][k][0] * s[0] + IA[i][k][1] * s[1] + IA[i][k][2] * s[2];
+            for (int k = 0; k < 6; k++) U[i][k] = Ia[k][0] * s[0] + Ia[k][1] * s[1] + Ia[k][2] * s[2];
             D[i] = U[i][0] * s[0] + U[i][1] * s[1] + U[i][2] * s[2];
             u[i] = tau[i] - (pA[i][0] * s[0] + pA[i][1] * s[1] + pA[i][2] * s[2]);
-            double inv_D = 1.0 / D[i];
+        } else {
+            memset(U[i], 0, sizeof(Vec6));  /* welded: the whole articulated inertia passes on */
+        }
+        if (parent < 0) continue;
+        double inv_D = blocked[i] ? 0.0 : 1.0 / D[i];
+        if (!blocked[i]) {
             for (int r = 0; r < 6; r++) {
                 double Ur = U[i][r] * inv_D;
                 for (int k = 0; k < 6; k++) Ia[r][k] -= Ur * U[i][k];
             }
         }
-        int parent = JOINT_PARENT[i];
-        if (parent < 0) continue;
         mat6_vec(Ia, c[i], Ic);
-        for (int k = 0; k < 6; k++) pa[k] = pA[i][k] + Ic[k] + (blocked[i] ? 0.0 : U[i][k] * u[i] / D[i]);
+        double uD = blocked[i] ? 0.0 : u[i] * inv_D;
+        for (int k = 0; k < 6; k++) pa[k] = pA[i][k] + Ic[k] + U[i][k] * uD;
         add_inertia_to_parent(R[i], p[i], Ia, IA[parent]);
         add_force_to_parent(R[i], p[i], pa, pA[parent]);
     }
@@ -355,15 +369,24 @@ const char *model_initialize(Model *m, char *message, size_t size) {
         m->belt_damping[i] = 2.0 * m->p.belt_damping_ratio * sqrt(m->p.belt_stiffness[i] / s);
     }
 
-    /* The sub-step must resolve the motor-side belt modes, sqrt(K/J), and damping rates (D + b)/J. */
+    /* RK4 sub-step: at most internal_step, and short enough for the fastest eigenvalue, estimated as the
+     * larger of the motor-side roots J s^2 + (D + b) s + K = 0 and sqrt(trace(M(theta_0)^-1 K_theta)). */
+    double rate = 0.0, trace = 0.0;
     for (int i = 0; i < N_JOINTS; i++) {
-        double J = m->p.rotor_inertia[i];
-        double rate = sqrt(m->p.belt_stiffness[i] / J) + (m->belt_damping[i] + m->p.motor_viscous_friction[i]) / J;
-        if (rate * m->p.internal_step > RK4_STABLE_LAMBDA_H)
-            FAIL("internal_step = %g s is too long for motor %d (belt_stiffness %g Nm/rad, rotor_inertia %g kg m^2): "
-                 "expected at most %g s", m->p.internal_step, i + 1, m->p.belt_stiffness[i], J,
-                 RK4_STABLE_LAMBDA_H / rate);
+        double J = m->p.rotor_inertia[i], K = m->p.belt_stiffness[i];
+        double half = 0.5 * (m->belt_damping[i] + m->p.motor_viscous_friction[i]) / J;
+        double root = half * half > K / J ? half + sqrt(half * half - K / J) : sqrt(K / J);
+        if (root > rate) rate = root;
     }
+    for (int j = 0; j < N_JOINTS; j++)
+        for (int k = 0; k < N_JOINTS; k++) {
+            double K_theta = 0.0;  /* (S^T K_mu S)_kj */
+            for (int i = 0; i < N_JOINTS; i++)
+                K_theta += STRUCTURE_MATRIX[i][k] * m->p.belt_stiffness[i] * STRUCTURE_MATRIX[i][j];
+            trace += Minv[j][k] * K_theta;
+        }
+    if (sqrt(trace) > rate) rate = sqrt(trace);
+    m->substep = fmin(m->p.internal_step, RK4_STABLE_LAMBDA_H / rate);
 
     for (int i = 0; i < N_JOINTS; i++) {
         m->x[THETA + i] = m->p.initial_joint_angle[i];
@@ -394,7 +417,7 @@ int model_do_step(Model *m, double dt) {
     double saved[N_STATES];
     memcpy(saved, m->x, sizeof(saved));
     apply_brakes(m);
-    int n = (int)ceil(dt / m->p.internal_step - 1e-9);
+    int n = (int)ceil(dt / m->substep - 1e-9);
     if (n < 1) n = 1;
     double h = dt / n;
     for (int k = 0; k < n; k++) rk4_step(m, h);

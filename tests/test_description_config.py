@@ -108,3 +108,25 @@ def test_cli_reports_user_error_without_traceback(write_config):
 def test_missing_file():
     msg = _error(REPO / "config" / "does-not-exist.yaml")
     assert "cannot read" in msg
+
+
+def test_extends_overrides_a_base_config(tmp_path):
+    child = tmp_path / "vcan.yaml"
+    child.write_text(f"extends: {DEFAULT_CONFIG}\n"
+                     "buses:\n  can0: {interface: socketcan, channel: vcan0, bitrate: 1000000}\n"
+                     "  can1: {interface: socketcan, channel: vcan1, bitrate: 1000000}\n"
+                     "control: {rate_hz: 250}\n")
+    base, cfg = load_config(DEFAULT_CONFIG), load_config(child)
+    assert cfg["buses"]["can0"]["channel"] == "vcan0" and cfg["control"]["rate_hz"] == 250
+    assert cfg["control"]["hold_kp_Nm_rad"] == base["control"]["hold_kp_Nm_rad"]  # mappings merge
+    assert cfg.urdf_path == base.urdf_path  # paths stay relative to the file that names them
+    assert cfg.description_hash == base.description_hash
+    child.write_text(f"extends: {DEFAULT_CONFIG}\ncontrol: {{rate_hz: fast}}\n")
+    msg = _error(child)
+    assert "vcan.yaml:2" in msg and "control.rate_hz" in msg
+
+
+def test_extends_cycle_is_an_error(tmp_path):
+    (tmp_path / "a.yaml").write_text("extends: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("extends: a.yaml\n")
+    assert "cycle" in _error(tmp_path / "a.yaml")

@@ -13,6 +13,12 @@ Per mode (tau = desired joint torques, Nm):
   TRACKING  first a ruckig move to the trajectory's start state (as MOVING), then
             u = u_ff[k] + K[k] (x_ref[k] - x) in the trajectory's space; at its end HOLD at its final pose
   FAULT     tau = -D theta_dot for ``damping_time_s``, then zeta = 0, motors off, until reset
+
+Transport delay: a command computed in tick k is sent at tick k+1 (MIT motors answer each command,
+so a tick sends, collects, then computes). With ``control.command_delay_ticks`` = d the controller
+works at the time its command will act, t + d T: references are sampled there and the state is
+predicted there (theta + d T theta_dot), so a tracked trajectory is not followed d ticks late.
+Run reports compare the state measured at t (the simulator's truth when given) with the reference at t.
 """
 from __future__ import annotations
 
@@ -30,6 +36,7 @@ from .modes import Mode, ModeMachine
 from .tracking import GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
 
 N = 4
+FEEDBACK_CHOICES = ("pd", "ilqr", "none")   # run: the hold PD gains, the trajectory's iLQR gains, none
 
 
 @dataclass
@@ -59,23 +66,26 @@ class RunRecord:
     qp_active_ticks: int = 0
     max_motor_torque_Nm: float = 0.0
     truth: bool = True
+    gravity: bool = False       # PD-only baseline: add g(theta) (no feed-forward to carry gravity)
     extra: dict = field(default_factory=dict)
 
 
 class Controller:
-    def __init__(self, arm: Arm, truth=None):
-        """``truth(out) -> bool`` (optional) writes the simulator's true joint angles (rad) into ``out``;
-        run reports use it when it returns True, else the estimated joint angles."""
+    def __init__(self, arm: Arm):
         cfg = arm.config
         control, safety = cfg["control"], cfg["safety"]
         self.arm = arm
         self.dt_s = 1.0 / control["rate_hz"]
         self.safety = safety
-        self.truth = truth
+        self.lookahead_s = control["command_delay_ticks"] * self.dt_s
         self.modes = ModeMachine()
         self.planner = MovePlanner(control)
         self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
-        self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control["deflection_compensation"])
+        self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control["deflection_compensation"],
+                                             control["velocity_filter_hz"], self.dt_s)
+        self._S = np.ascontiguousarray(arm.transmission.S)
+        self.motor_damping = np.asarray(control["motor_damping_Nms_rad"], dtype=float)
+        self.tracking_feedback = control["tracking_feedback"]
         self.dynamics = GravityCompensation(arm.model)
         self.pd = JointPD(control["hold_kp_Nm_rad"], control["hold_kd_Nms_rad"])
         self.damping = np.asarray(control["damping_kd_Nms_rad"], dtype=float)
@@ -85,13 +95,18 @@ class Controller:
         # state in (written by the loop) and out (read by the loop and the publisher)
         self.mu, self.mu_dot, self.zeta_measured = np.zeros(N), np.zeros(N), np.zeros(N)
         self.theta, self.theta_dot = np.zeros(N), np.zeros(N)
+        self.theta_pred = np.zeros(N)               # theta predicted at the time the command acts
+        self.theta_true = np.zeros(N)               # the simulator's truth at this tick, when the loop has it
+        self.truth_valid = False
         self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = np.zeros(N), np.zeros(N), np.zeros(N)
         self.hold_angle = np.zeros(N)
         self.tau_des = np.zeros(N)
-        self.zeta_cmd = np.zeros(N)
+        self.zeta_cmd = np.zeros(N)                  # feed-forward torque of the motor command (Nm)
+        self.motor_kd = np.zeros(N)                  # kd of the motor command (Nms/rad) ...
+        self.motor_velocity_ref = np.zeros(N)        # ... about this motor velocity S theta_dot_ref (rad/s)
         self.limit_active = False
         self._work = np.zeros(N)
-        self._truth = np.zeros(N)
+        self._zero = np.zeros(N)
         # what is going on
         self.move: Move | None = None
         self.move_start_s = 0.0
@@ -133,6 +148,7 @@ class Controller:
         if was is Mode.DISABLED:
             self._hold_here()
             self.filter.reset(self.zeta_measured)
+            self.estimator.reset()
         return {"mode": self.mode.name}
 
     def _request_disable(self, args):
@@ -140,6 +156,7 @@ class Controller:
         self.modes.apply("disable")
         self.move = None
         self.run = None
+        self.track_start_s = None
         return {"mode": self.mode.name}
 
     def _request_estop(self, args):
@@ -188,10 +205,18 @@ class Controller:
                             f"{self.dt_s * 1e3:g} ms")
         approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, start,
                                      trajectory.joint_velocity[0], what="approach to the trajectory start")
+        feedback = args.get("feedback") or self.tracking_feedback
+        if feedback not in FEEDBACK_CHOICES:
+            raise GoalError(f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}")
+        gain = None if feedback == "ilqr" else (np.hstack([np.diag(self.pd.kp), np.diag(self.pd.kd)])
+                                                if feedback == "pd" else np.zeros((N, 2 * N)))
         tracker = TrajectoryTracker(trajectory, self.arm.transmission,
-                                    use_feedforward=args.get("feedforward", True),
-                                    use_feedback=args.get("feedback", True))
-        record = RunRecord(tracker, np.zeros((trajectory.n_intervals + 1, N)))
+                                    use_feedforward=bool(args.get("feedforward", True)), feedback_gain=gain,
+                                    correction=args.get("correction"))
+        record = RunRecord(tracker, np.zeros((trajectory.n_intervals + 1, N)),
+                           gravity=feedback == "pd" and not args.get("feedforward", True))
+        record.extra = {"feedforward": bool(args.get("feedforward", True)), "feedback": feedback,
+                        "feedforward_correction": args.get("correction") is not None}
         self._abort_goal("replaced by a new goal")
         self.modes.apply("run")
         self._start_move(approach)
@@ -208,6 +233,7 @@ class Controller:
             self._abort_goal(args.get("reason", "stopped"))
             self.modes.apply("stop")
             self.run = None
+            self.track_start_s = None
             self._start_move(self.planner.plan_stop(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref))
         return {"mode": self.mode.name}
 
@@ -224,6 +250,7 @@ class Controller:
         self.modes.apply("fault" if reason != "estop" else "estop", reason)
         self.move = None
         self.run = None
+        self.track_start_s = None
 
     # ------------------------------------------------------------------ helpers
     def _new_goal(self, kind, target, state, client, name=None) -> Goal:
@@ -253,37 +280,52 @@ class Controller:
         self.move_start_s = self.now_s
 
     # ------------------------------------------------------------------ the tick
-    def update_state(self, mu, mu_dot, zeta_measured) -> None:
-        """Motor state in (rad, rad/s, Nm) -> joint state (theta, theta_dot)."""
+    @property
+    def wants_truth(self) -> bool:
+        """True while a trajectory is tracked (the loop then fills ``theta_true`` and ``truth_valid``)."""
+        return self.run is not None
+
+    def update_state(self, now_s: float, mu, mu_dot, zeta_measured) -> None:
+        """The tick's time (s) and motor state (rad, rad/s, Nm) -> joint state (theta, theta_dot), its
+        prediction. Requests handled after this (and before ``step``) act from this tick on."""
+        self.now_s = now_s
         self.mu[:] = mu
         self.mu_dot[:] = mu_dot
         self.zeta_measured[:] = zeta_measured
         self.estimator.update(self.mu, self.mu_dot, self.zeta_measured, self.theta, self.theta_dot)
+        np.multiply(self.theta_dot, self.lookahead_s, out=self.theta_pred)
+        self.theta_pred += self.theta
 
-    def step(self, now_s: float) -> None:
-        """One tick at controller time ``now_s`` (s): computes ``zeta_cmd`` (Nm) from the current state."""
-        self.now_s = now_s
+    def step(self) -> None:
+        """One tick (at the time given to ``update_state``): ``zeta_cmd`` (Nm), to act at now + lookahead."""
+        t_act = self.now_s + self.lookahead_s
         mode = self.mode
         tau = self.tau_des
         if mode is Mode.HOLD:
-            self.dynamics.gravity(self.theta, tau)
-            self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta, self.theta_dot, tau)
+            self.dynamics.gravity(self.theta_pred, tau)
+            self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta_pred, self.theta_dot, tau)
             self._settle_check()
         elif mode is Mode.MOVING or (mode is Mode.TRACKING and self.track_start_s is None):
-            self._step_move(now_s, tau)
+            self._step_move(t_act, tau)
         elif mode is Mode.TRACKING:
-            self._step_track(now_s, tau)
+            self._step_track(t_act, tau)
         elif mode is Mode.FAULT and self.motors_on:
             np.multiply(self.damping, self.theta_dot, out=tau)
             tau *= -1.0
         else:                                        # DISABLED, or FAULT after damping
             self.zeta_cmd[:] = 0.0
+            self.motor_kd[:] = 0.0
             self.limit_active = False
             return
         if self.mode is Mode.FAULT and mode is not Mode.FAULT:   # a path fault in this tick: damp from now
             np.multiply(self.damping, self.theta_dot, out=tau)
             tau *= -1.0
         self.limit_active = self.filter.apply(tau, self.zeta_cmd)
+        if self.mode is Mode.FAULT:                  # damping only: the motors' kd about standstill
+            self.motor_velocity_ref[:] = 0.0
+        else:
+            np.dot(self._S, self.theta_dot_ref, out=self.motor_velocity_ref)
+        self.motor_kd[:] = self.motor_damping
         run = self.run
         if run is not None and self.track_start_s is not None:
             run.qp_active_ticks += self.limit_active
@@ -291,50 +333,66 @@ class Controller:
             if peak > run.max_motor_torque_Nm:
                 run.max_motor_torque_Nm = peak
 
-    def _step_move(self, now_s, tau) -> None:
-        over = self.move.sample(now_s - self.move_start_s, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref)
+    def _step_move(self, t_act, tau) -> None:
+        move = self.move
+        over = move.sample(t_act - self.move_start_s, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref)
         g = self.goal
         if g is not None and g.first_motion_s is None:
-            g.first_motion_s = now_s
+            g.first_motion_s = self.now_s + self.dt_s     # this command goes out at the next deadline
+        if over and self.mode is Mode.TRACKING:      # at the trajectory's start state: track from its end
+            self.track_start_s = self.move_start_s + move.duration_s
+            self.move = None
+            if g is not None:
+                g.state = "tracking"
+            self._step_track(t_act, tau)
+            return
         self.dynamics.inverse_dynamics(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, tau)
-        self.pd.add(self.theta_ref, self.theta_dot_ref, self.theta, self.theta_dot, tau)
+        self.pd.add(self.theta_ref, self.theta_dot_ref, self.theta_pred, self.theta_dot, tau)
         if self._path_error_too_large():
             return
         if over:
-            if self.mode is Mode.TRACKING:           # at the trajectory's start state: track from this tick
-                self.track_start_s = now_s
-                if g is not None:
-                    g.state = "tracking"
-            else:
-                self._hold_at(self.move.target_rad)
-                self.move = None
-                self.modes.apply("finished")
-                if g is not None and g.state == "moving":
-                    g.state = "settling"
-                    self._settle_until_s = now_s + self.safety["goal_settle_time_s"]
+            self._hold_at(move.target_rad)
+            self.move = None
+            self.modes.apply("finished")
+            if g is not None and g.state == "moving":
+                g.state = "settling"
+                self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
 
-    def _step_track(self, now_s, tau) -> None:
+    def _step_track(self, t_act, tau) -> None:
         run = self.run
         tracker = run.tracker
-        over = tracker.torque(now_s - self.track_start_s, self.theta, self.theta_dot, tau)
-        k = tracker.index
-        x_ref = tracker.reference(k)
+        # the state measured now against the reference now (for the report) ...
+        t_now = self.now_s - self.track_start_s
+        if t_now >= -1e-9:
+            k = tracker.interval(t_now)
+            if k >= run.ticks:
+                measured = self.theta
+                if run.truth and self.truth_valid:
+                    measured = self.theta_true
+                else:
+                    run.truth = False
+                np.subtract(measured, tracker.reference(k)[:N], out=run.error[k])
+                run.ticks = k + 1
+        # ... and the command for when it acts
+        over = tracker.torque(t_act - self.track_start_s, self.theta_pred, self.theta_dot, tau)
+        if run.gravity and not over:
+            self.dynamics.gravity(self.theta_pred, self._work)
+            tau += self._work
+        x_ref = tracker.reference(tracker.index)
         self.theta_ref[:] = x_ref[:N]
         self.theta_dot_ref[:] = x_ref[N:]
-        if k < len(run.error) and run.ticks <= k:
-            measured = self.theta
-            if self.truth is not None and run.truth and self.truth(self._truth):
-                measured = self._truth
-            else:
-                run.truth = False
-            np.subtract(measured, self.theta_ref, out=run.error[k])
-            run.ticks = k + 1
-        if over:
-            self._finish_run(now_s, tau)
+        if over and run.ticks > tracker.n_intervals:   # the final state is measured: report, hold
+            self._finish_run(tau)
+        elif over:                                      # the last command is out: hold the final pose
+            self._hold_pose_torque(tracker.trajectory.joint_angle[-1], tau)
         else:
             self._path_error_too_large()
 
-    def _finish_run(self, now_s, tau) -> None:
+    def _hold_pose_torque(self, angle, tau) -> None:
+        self.dynamics.gravity(self.theta_pred, tau)
+        self.pd.add(angle, self._zero, self.theta_pred, self.theta_dot, tau)
+
+    def _finish_run(self, tau) -> None:
         run = self.run
         traj = run.tracker.trajectory
         e = run.error[:run.ticks]
@@ -344,9 +402,9 @@ class Controller:
                   "max_error_rad": float(norms.max()) if len(e) else float("nan"),
                   "max_motor_torque_Nm": run.max_motor_torque_Nm,
                   "qp_active_ticks": run.qp_active_ticks,
-                  "duration_s": now_s - self.track_start_s,
+                  "duration_s": traj.duration_s,
                   "truth": run.truth,
-                  "ticks": run.ticks}
+                  "ticks": run.ticks, **run.extra}
         if self.goal is not None:
             self.goal.report = report
             self.goal.state = "done"
@@ -355,12 +413,10 @@ class Controller:
         self.track_start_s = None
         self.modes.apply("finished")
         self._hold_at(traj.joint_angle[-1])
-        # this tick already holds the final pose
-        self.dynamics.gravity(self.theta, tau)
-        self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta, self.theta_dot, tau)
+        self._hold_pose_torque(self.hold_angle, tau)     # this tick already holds the final pose
 
     def _path_error_too_large(self) -> bool:
-        np.subtract(self.theta, self.theta_ref, out=self._work)
+        np.subtract(self.theta_pred, self.theta_ref, out=self._work)
         np.abs(self._work, out=self._work)
         worst = self._work.max()
         if worst > self.safety["path_tolerance_rad"]:

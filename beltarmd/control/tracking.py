@@ -11,6 +11,8 @@ All of them preallocate their work arrays; per tick they only write into existin
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
@@ -18,22 +20,41 @@ from ..planning.library import Trajectory
 
 
 class JointStateEstimator:
-    """Joint angles/velocities from motor angles/velocities (and motor torques for the deflection)."""
+    """Joint angles/velocities from motor angles/velocities (and motor torques for the deflection).
 
-    def __init__(self, transmission, K_mu=None, deflection_compensation: bool = False):
+    ``velocity_filter_hz`` > 0 low-passes theta_dot (first order, at ``dt_s``): the motor encoders also
+    see the light rotors ringing on the belts, which a delayed loop must not feed back.
+    """
+
+    def __init__(self, transmission, K_mu=None, deflection_compensation: bool = False,
+                 velocity_filter_hz: float = 0.0, dt_s: float = 1e-3):
         self.S_inv = np.ascontiguousarray(transmission.S_inv)
         self.compliance = None if not deflection_compensation else 1.0 / np.asarray(K_mu, dtype=float)
+        self.alpha = 1.0 - math.exp(-2.0 * math.pi * velocity_filter_hz * dt_s) if velocity_filter_hz > 0 else 1.0
         self._mu = np.zeros(len(self.S_inv))
+        self._raw = np.zeros(len(self.S_inv))
+        self._primed = False
+
+    def reset(self) -> None:
+        """Start the velocity filter afresh at the next update (e.g. after the motors were off)."""
+        self._primed = False
 
     def update(self, mu, mu_dot, zeta, theta_out, theta_dot_out) -> None:
-        """mu (rad), mu_dot (rad/s), zeta (Nm, measured) -> theta_out (rad), theta_dot_out (rad/s)."""
+        """mu (rad), mu_dot (rad/s), zeta (Nm, measured) -> theta_out (rad), theta_dot_out (rad/s, filtered)."""
         if self.compliance is None:
             np.dot(self.S_inv, mu, out=theta_out)
         else:
             np.multiply(self.compliance, zeta, out=self._mu)
             np.subtract(mu, self._mu, out=self._mu)
             np.dot(self.S_inv, self._mu, out=theta_out)
-        np.dot(self.S_inv, mu_dot, out=theta_dot_out)
+        if not self._primed or self.alpha >= 1.0:
+            np.dot(self.S_inv, mu_dot, out=theta_dot_out)
+            self._primed = True
+            return
+        np.dot(self.S_inv, mu_dot, out=self._raw)      # theta_dot += alpha (raw - theta_dot)
+        self._raw -= theta_dot_out
+        self._raw *= self.alpha
+        theta_dot_out += self._raw
 
 
 class GravityCompensation:
@@ -70,11 +91,12 @@ class JointPD:
 class TrajectoryTracker:
     """u = u_ff[k] + K[k] (x_ref[k] - x) for the interval k that contains t, mapped to joint torques.
 
-    ``use_feedforward`` / ``use_feedback`` switch the two terms off for baselines.
+    Baselines: ``use_feedforward=False`` drops u_ff; ``feedback_gain`` replaces the iLQR gains, either by
+    one joint-space gain (4, 8) for every interval (e.g. PD: [diag(kp), diag(kd)]) or by 0 (none).
     """
 
     def __init__(self, trajectory: Trajectory, transmission, use_feedforward: bool = True,
-                 use_feedback: bool = True):
+                 feedback_gain=None, correction=None):
         self.trajectory = trajectory
         self.dt_s = trajectory.dt
         self.n_intervals = trajectory.n_intervals
@@ -82,10 +104,18 @@ class TrajectoryTracker:
         self.actuation = trajectory.gain_space == "actuation"
         self._S_T = np.ascontiguousarray(transmission.S_T)
         self._state = np.ascontiguousarray(trajectory.state)                 # (N+1, 8)
-        self._u_ff = np.ascontiguousarray(trajectory.feedforward) if use_feedforward \
-            else np.zeros((self.n_intervals, 4))
-        self._gain = np.ascontiguousarray(trajectory.feedback_gain) if use_feedback \
-            else np.zeros_like(trajectory.feedback_gain)
+        u_ff = np.ascontiguousarray(trajectory.feedforward)
+        if feedback_gain is None:
+            gain = np.ascontiguousarray(trajectory.feedback_gain)
+        else:   # a joint-space gain: express u_ff in joint space too
+            if self.actuation:
+                u_ff = np.ascontiguousarray(trajectory.joint_torque)
+                self.actuation = False
+            gain = np.ascontiguousarray(np.broadcast_to(feedback_gain, trajectory.feedback_gain.shape))
+        if correction is not None and use_feedforward:   # joint torques (N, 4), see feedforward_correction
+            u_ff = u_ff + (correction @ transmission.S_inv if self.actuation else correction)
+        self._u_ff = u_ff if use_feedforward else np.zeros((self.n_intervals, 4))
+        self._gain = gain
         self._dx = np.zeros(8)
         self._u = np.zeros(4)
         self.index = 0
@@ -122,3 +152,27 @@ class TrajectoryTracker:
         else:
             tau_out[:] = self._u
         return False
+
+
+def feedforward_correction(trajectory: Trajectory, physical: pin.Model, planned: pin.Model, transmission,
+                           rotor_inertia_kgm2, viscous_friction_Nms) -> np.ndarray:
+    """Joint torques (N, 4) to add to a trajectory's feed-forward for the arm it runs on (Nm).
+
+    The planner's model differs from the physical arm on purpose (end-effector inertia scaled for
+    conditioning, paper §VI-B) and leaves out the motors' rotors: per interval, with the reference's mean
+    state and its constant acceleration a = (theta_dot[k+1] - theta_dot[k]) / dt,
+    tau_corr = ID_physical(theta, theta_dot, a) - ID_planned(theta, theta_dot, a)
+               + S^T (J_rotor (S a) + b_motor (S theta_dot)).
+    Without it the reference is not the motion the feed-forward produces, and feedback has to make up
+    the difference (tools/bench_tracking.py shows both).
+    """
+    q = 0.5 * (trajectory.joint_angle[:-1] + trajectory.joint_angle[1:])
+    v = 0.5 * (trajectory.joint_velocity[:-1] + trajectory.joint_velocity[1:])
+    a = np.diff(trajectory.joint_velocity, axis=0) / trajectory.dt
+    dp, dl = physical.createData(), planned.createData()
+    out = np.empty_like(a)
+    for k in range(len(a)):
+        out[k] = pin.rnea(physical, dp, q[k], v[k], a[k]) - pin.rnea(planned, dl, q[k], v[k], a[k])
+    S = transmission.S
+    out += ((a @ S.T) * np.asarray(rotor_inertia_kgm2) + (v @ S.T) * np.asarray(viscous_friction_Nms)) @ S
+    return out

@@ -22,6 +22,7 @@ import ctypes.util
 import gc
 import logging
 import os
+import sys
 import threading
 import time
 from collections import deque
@@ -36,6 +37,7 @@ log = logging.getLogger("beltarmd")
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 PR_SET_TIMERSLACK = 29
+GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simulator thread delay a tick
 HISTOGRAM_BINS = 5000          # 1 us bins up to 5 ms; longer samples land in the last bin (max is exact)
 
 
@@ -144,8 +146,11 @@ class ControlLoop:
     """Runs ``controller`` against ``bus`` (a MotorBus) at ``rate_hz``; ``publish(bytes)`` gets the state."""
 
     def __init__(self, controller: Controller, bus, rate_hz: float, reply_timeout_s: float = 5e-4,
-                 publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05):
+                 publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
+                 truth=None):
+        """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional)."""
         self.controller = controller
+        self.truth = truth
         self.bus = bus
         self.period_ns = int(round(1e9 / rate_hz))
         self.reply_timeout_s = reply_timeout_s
@@ -175,6 +180,7 @@ class ControlLoop:
         self.stopped_cleanly = False
         self._stop_phase, self._stop_t = None, 0.0
         self._compute_us = 0.0
+        self.on_first_tick = None      # called once after the first tick (READY=1)
 
     # ------------------------------------------------------------------ other threads
     def post(self, name: str, args: dict | None = None, timeout_s: float = 1.0) -> dict:
@@ -202,9 +208,12 @@ class ControlLoop:
         gc.collect()
         gc.freeze()
         gc.disable()
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)   # another thread holding the GIL yields it sooner
         try:
             self._run(max_ticks)
         finally:
+            sys.setswitchinterval(switch_interval)
             gc.enable()
             gc.unfreeze()
 
@@ -228,6 +237,8 @@ class ControlLoop:
             stats.last_jitter_us, stats.last_compute_us = jitter_us, compute_us
             if self.publish is not None and tick % self.decimation == 0:
                 self._publish(deadline, tick, jitter_us, compute_us)
+            if tick == 0 and self.on_first_tick is not None:
+                self.on_first_tick()
             if self.watchdog_every and tick % self.watchdog_every == 0:
                 self.notifier.watchdog()
             if tick % 1000 == 999:
@@ -250,24 +261,26 @@ class ControlLoop:
     def _tick(self, deadline_ns: int, tick: int) -> None:
         c, bus = self.controller, self.bus
         now_s = deadline_ns * 1e-9
-        # 2-3: commands out (computed last tick), replies in
+        # 2-3: commands out (computed last tick), replies in. The truth before the commands: in lock-step
+        # the simulator has finished the last step and not begun the next, so it is the state at t_k.
+        c.truth_valid = self.truth(c.theta_true) if self.truth is not None and c.wants_truth else False
         want_on = c.motors_on
         if want_on != self._motors_on:
             (bus.enable if want_on else bus.disable)()
             self._motors_on = want_on
         elif want_on:
-            bus.send_commands(self._zeros, self._zeros, self._zeros, self._zeros, c.zeta_cmd)
+            bus.send_commands(self._zeros, c.motor_velocity_ref, self._zeros, c.motor_kd, c.zeta_cmd)
         else:
             bus.send_commands(self._zeros, self._zeros, self._zeros, self._zeros, self._zeros)
         state = bus.collect(now_s + self.reply_timeout_s)
         t_in = time.monotonic_ns()
         # 4: joint state and faults
-        c.update_state(state.position, state.velocity, state.torque)
+        c.update_state(now_s, state.position, state.velocity, state.torque)
         self._check_faults(state, now_s)
         # 5: requests, then the controller
         while self.requests:
             self._answer(self.requests.popleft())
-        c.step(now_s)
+        c.step()
         self._compute_us = (time.monotonic_ns() - t_in) * 1e-3
 
     def _answer(self, request: Request) -> None:
@@ -294,7 +307,8 @@ class ControlLoop:
         if self._reply_missing:
             worst = int(self._misses.argmax())
             silent_s = now_s - self._last_fresh_s[worst]
-            if self._misses[worst] >= self._miss_ticks_limit or silent_s >= self._miss_time_limit_s:
+            # both: a stall of the whole process (one long tick) is not a motor gone silent
+            if self._misses[worst] >= self._miss_ticks_limit and silent_s >= self._miss_time_limit_s:
                 c.fault(f"motor {names[worst]}: no reply for {int(self._misses[worst])} ticks "
                         f"({silent_s * 1e3:.1f} ms; safety.missing_reply_ticks/_time_s)")
                 return

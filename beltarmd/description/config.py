@@ -97,6 +97,12 @@ CONTROL = Struct({
     "realtime_priority": (Int(min=0, max=99), 80),                  # SCHED_FIFO priority; 0: don't ask
     "cpu": (Int(min=-1), -1),                                       # core to pin the loop to; -1: the last
     "lock_memory": (Bool(), True),                                  # mlockall where permitted
+    "reply_timeout_s": (Num(min=0.0), 5.0e-4),                      # wait for motor replies after sending
+    "command_delay_ticks": (Int(min=0, max=10), 1),                 # transport delay the controller predicts
+    "velocity_filter_hz": (Num(min=0.0), 50.0),                     # low-pass on theta_dot (0: off)
+    "motor_damping_Nms_rad": (VEC4_NONNEG, lambda: [0.1] * N_JOINTS),  # MIT kd about S theta_dot_ref
+    "tracking_feedback": (Str(choices=("pd", "ilqr", "none")), "pd"),  # TRACKING: u_ff + which feedback
+    "feedforward_correction": (Bool(), True),       # TRACKING: correct u_ff for the planner's model
 })
 
 ZENOH = Struct({
@@ -112,7 +118,7 @@ ZENOH = Struct({
 # the daemon's fault detection and goal policing (beltarmd.daemon); safe defaults, see the README
 SAFETY = Struct({
     "missing_reply_ticks": (Int(min=1), 10),             # FAULT after this many ticks without a reply
-    "missing_reply_time_s": (Num(min=0.0, exclusive_min=True), 0.02),  # ... or this long
+    "missing_reply_time_s": (Num(min=0.0, exclusive_min=True), 0.02),  # ... spanning at least this long
     "path_tolerance_rad": (Num(min=0.0, exclusive_min=True), 0.3),     # FAULT if |theta - ref| exceeds it
     "goal_tolerance_rad": (Num(min=0.0, exclusive_min=True), 0.01),    # a goto counts as reached within it
     "goal_settle_time_s": (Num(min=0.0), 1.0),           # ... by this long after the move's end
@@ -254,10 +260,49 @@ def description_hash(data: dict, urdf_text: str) -> str:
 
     Trajectory files carry it; editing the daemon's control, zenoh or bus settings leaves it unchanged.
     """
-    relevant = {key: data[key] for key in ("robot", "transmission", "belt_chains")}
+    relevant = {key: data[key] for key in ("transmission", "belt_chains")}
+    relevant["robot"] = {k: v for k, v in data["robot"].items() if k != "urdf"}  # its text counts, not its path
     relevant["torque_limits_Nm"] = [m["torque_limit_Nm"] for m in data["motors"]]
     blob = json.dumps(relevant, sort_keys=True, default=str) + "\0" + urdf_text
     return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _deep_merge(base: dict, override: dict) -> dict:
+    out = dict(base)
+    for key, value in override.items():
+        out[key] = _deep_merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) \
+            else value
+    return out
+
+
+def _read_layers(path: Path, seen: tuple = ()) -> tuple[dict, Context]:
+    """Read a config file; ``extends: OTHER.yaml`` makes it a set of overrides of OTHER (mappings merge,
+    lists and values replace). Paths inside (robot.urdf, control.trajectory_dir) stay relative to the
+    file that names them."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the arm description: {exc.strerror}") from None
+    data, ctx = load_yaml_with_lines(text, str(path))
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ctx.error((), f"expected a mapping of sections, got {type(data).__name__}")
+    for section, key in (("robot", "urdf"), ("control", "trajectory_dir")):
+        value = data.get(section, {}).get(key) if isinstance(data.get(section), dict) else None
+        if isinstance(value, str):
+            data[section][key] = str((path.parent / value).resolve())
+    lines = {k: (str(path), v) for k, v in ctx.lines.items()}
+    if "extends" in data:
+        base_name = data.pop("extends")
+        if not isinstance(base_name, str):
+            raise ctx.error(("extends",), f"expected the path of the config this one overrides, got {base_name!r}")
+        base_path = (path.parent / base_name).resolve()
+        if base_path in seen + (path,):
+            raise ctx.error(("extends",), f"{base_path} extends itself (a cycle of extends)")
+        base, base_ctx = _read_layers(base_path, seen + (path,))
+        data = _deep_merge(base, data)
+        lines = {**base_ctx.lines, **lines}
+    return data, Context(str(path), lines)
 
 
 def load_config(path: str | Path | None = None) -> ArmConfig:
@@ -267,12 +312,8 @@ def load_config(path: str | Path | None = None) -> ArmConfig:
     from .urdf import check_urdf
 
     path = Path(path or DEFAULT_CONFIG).resolve()
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the arm description: {exc.strerror}") from None
-    data, ctx = load_yaml_with_lines(text, str(path))
-    data = SCHEMA.check(data if data is not None else {}, (), ctx)
+    data, ctx = _read_layers(path)
+    data = SCHEMA.check(data, (), ctx)
     data["motor_types"] = {**BUILTIN_MOTOR_TYPES, **data["motor_types"]}
     _cross_check(data, ctx)
     graph = BeltGraph.from_config(data["transmission"], ctx)

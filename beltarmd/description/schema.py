@@ -26,16 +26,18 @@ def format_path(path: Path) -> str:
 class Context:
     """Where we are: the file, and the YAML line of every key path (from ``yaml.compose``)."""
 
-    def __init__(self, filename: str, lines: dict[Path, int]):
+    def __init__(self, filename: str, lines: dict[Path, int | tuple[str, int]]):
         self.filename = filename
-        self.lines = lines
+        self.lines = lines  # path -> line, or (file, line) for keys that came from another file
 
     def error(self, path: Path, message: str) -> ConfigError:
         probe = tuple(path)
         while probe and probe not in self.lines:
             probe = probe[:-1]
-        line = self.lines.get(probe)
-        where = f"{self.filename}:{line}" if line else self.filename
+        filename, line = self.filename, self.lines.get(probe)
+        if isinstance(line, tuple):
+            filename, line = line
+        where = f"{filename}:{line}" if line else filename
         return ConfigError(f"{where}: {format_path(path)}: {message}")
 
 

@@ -179,12 +179,15 @@ class ILQR:
         return T @ Gw
 
     # ------------------------------------------------------------------ the solver
-    def solve(self, x0: np.ndarray, us_init: np.ndarray, callback=None) -> ILQRResult:
-        """Optimise from the open-loop controls ``us_init`` (N, 4). ``callback(dict)`` gets each iteration."""
+    def solve(self, x0: np.ndarray, us_init: np.ndarray, callback=None,
+              gains_init: np.ndarray | None = None, xs_init: np.ndarray | None = None) -> ILQRResult:
+        """Optimise from the controls ``us_init`` (N, 4), rolled out open loop or, with ``gains_init``
+        (N, 4, 8) and ``xs_init`` (N+1, 8), under u = us_init + gains_init (x - xs_init).
+        ``callback(dict)`` gets each iteration's record."""
         o = self.options
         t_start = time.perf_counter()
         timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
-        xs, us = self.rollout(x0, np.asarray(us_init, dtype=float))
+        xs, us = self.rollout(x0, np.asarray(us_init, dtype=float), gains_init, xs_init)
         J = self.cost.total(xs, us)
         reg = o.reg_initial
         history = []

@@ -1,8 +1,11 @@
 """The trajectory task (paper §VI-B) and :func:`plan`, which solves it with iLQR into a :class:`Trajectory`.
 
 Initial guess: the naive bang-bang motion (case 1, :mod:`.naive`) with its RNEA torques, rolled out
-through the RK4 dynamics under the config's joint PD hold gains so that it is dynamically feasible; from
-there iLQR finds the lower-cost local minimum of the tasks tried (a gravity-holding start ends in a worse one).
+through the RK4 dynamics under a joint PD law so that it is dynamically feasible; from there iLQR finds
+a lower-cost local minimum than from a gravity-holding start. With torque limits on, the problem is first
+solved without them; only if that optimum exceeds a limit does a second, box-constrained solve start
+from it (a continuation: starting the box-constrained solver from the clipped naive torques converges
+far more slowly).
 """
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import BeltarmError
 from ..model.arm import Arm
 from .cost import QuadraticCost
 from .dynamics import ArmDynamics
@@ -33,12 +37,14 @@ class Task:
         self.qf = np.asarray(self.qf, dtype=float)
         self.tf, self.dt = float(self.tf), float(self.dt)
         if self.q0.shape != (4,) or self.qf.shape != (4,):
-            raise ValueError("q0 and qf need 4 joint angles (rad)")
+            raise BeltarmError(f"task: q0 and qf need 4 joint angles (rad), got {self.q0.shape} and {self.qf.shape}")
+        if not (np.isfinite(self.q0).all() and np.isfinite(self.qf).all()):
+            raise BeltarmError("task: q0 and qf must be finite")
         if not (self.tf > 0 and self.dt > 0):
-            raise ValueError(f"tf and dt must be positive, got tf={self.tf}, dt={self.dt}")
+            raise BeltarmError(f"task: tf and dt must be positive, got tf={self.tf} s, dt={self.dt} s")
         n = self.tf / self.dt
         if abs(n - round(n)) > 1e-6 * n or round(n) < 2:
-            raise ValueError(f"tf = {self.tf} s must be a whole number (>= 2) of steps dt = {self.dt} s")
+            raise BeltarmError(f"task: tf = {self.tf} s must be a whole number (>= 2) of steps dt = {self.dt} s")
 
     @property
     def n_intervals(self) -> int:
@@ -75,12 +81,33 @@ def plan(arm: Arm, task: Task = PAPER_TASK, space: str = "actuation", torque_lim
          cost: QuadraticCost | None = None, options: ILQROptions | None = None,
          callback=None) -> tuple[Trajectory, ILQRResult]:
     """Solve the task by iLQR in ``space``; with ``torque_limits`` every |zeta_j| <= the motor's limit (Nm)."""
+    for name, q in (("q0", task.q0), ("qf", task.qf)):
+        outside = (q < arm.joint_lower_rad) | (q > arm.joint_upper_rad)
+        if outside.any():
+            j = int(np.argmax(outside))
+            raise BeltarmError(f"task: {name}[{j}] = {q[j]:.4g} rad is outside the joint range "
+                               f"[{arm.joint_lower_rad[j]}, {arm.joint_upper_rad[j]}] rad (control.joint_*_rad)")
     dyn = ArmDynamics(arm, space)
     cost = cost or QuadraticCost.paper(space, task.x_goal, task.dt)
     limit = arm.torque_limits_Nm if torque_limits else None
-    solver = ILQR(dyn, cost, task.dt, limit, options)
-    result = solver.solve(task.x0, initial_controls(arm, dyn, task, limit), callback)
+    result = solve_task(dyn, cost, task, initial_controls(arm, dyn, task), limit, options, callback)
     return to_trajectory(arm, dyn, task, cost, result, limit), result
+
+
+def solve_task(dyn: ArmDynamics, cost: QuadraticCost, task: Task, us_init: np.ndarray, limit=None,
+               options: ILQROptions | None = None, callback=None) -> ILQRResult:
+    """iLQR from ``us_init``; with motor torque ``limit`` (4,) Nm, the continuation described above."""
+    result = ILQR(dyn, cost, task.dt, None, options).solve(task.x0, us_init, callback)
+    if limit is None or (np.abs(dyn.motor_torques(result.us)) <= limit).all():
+        return result
+    # from the unconstrained optimum, clipped by a rollout under its own feedback
+    free = result
+    result = ILQR(dyn, cost, task.dt, limit, options).solve(task.x0, free.us, callback, free.gains, free.xs)
+    result.iterations += free.iterations
+    result.solve_s += free.solve_s
+    result.history = free.history + result.history
+    result.timings_s = {k: v + free.timings_s[k] for k, v in result.timings_s.items()}
+    return result
 
 
 def to_trajectory(arm: Arm, dyn: ArmDynamics, task: Task, cost: QuadraticCost, result: ILQRResult,

@@ -28,7 +28,11 @@ def _names(prefix: str) -> list[str]:
 
 
 class PlantError(BeltarmError):
-    """An FMI call of the plant failed; the message is what the FMU logged."""
+    """An FMI call of the plant failed; the message is what the FMU logged, ``status`` the FMI status."""
+
+    def __init__(self, message: str, status: int | None = None):
+        super().__init__(message)
+        self.status = status
 
 
 class PlantFMU:
@@ -40,7 +44,14 @@ class PlantFMU:
 
     def __init__(self, path: str | Path, parameters: dict | None = None, instance_name: str = "plant"):
         self.path = Path(path)
-        self.description = read_model_description(str(self.path))
+        if not self.path.is_file():
+            raise BeltarmError(f"{self.path}: no such FMU (build one with `beltarm fmu build`)")
+        try:
+            self.description = read_model_description(str(self.path))
+        except Exception as exc:  # fmpy raises plain Exceptions for bad archives and XML
+            raise BeltarmError(f"{self.path}: not a readable FMU ({exc})") from None
+        if self.description.coSimulation is None:
+            raise BeltarmError(f"{self.path}: not a Co-Simulation FMU")
         self.variables = {v.name: v for v in self.description.modelVariables}
         self.messages: list[tuple[int, str]] = []
         self._dir = extract(str(self.path))
@@ -72,11 +83,12 @@ class PlantFMU:
         self.messages.append((status, message.decode(errors="replace")))
 
     def _call(self, function, *args, **kwargs):
+        seen = len(self.messages)
         try:
             return function(*args, **kwargs)
         except Exception as exc:  # fmpy raises FMICallException (or Exception from instantiate)
-            logged = "; ".join(text for _, text in self.messages[-3:]) or str(exc)
-            raise PlantError(f"{self.path.name}: {logged}") from None
+            logged = "; ".join(text for _, text in self.messages[seen:]) or str(exc)
+            raise PlantError(f"{self.path.name}: {logged}", getattr(exc, "status", None)) from None
 
     # ------------------------------------------------------------------ variables by name
     def refs(self, names: list[str]) -> list[int]:
@@ -123,8 +135,12 @@ class PlantFMU:
                 self.fmu.terminate()
             except Exception:
                 pass
-            self.fmu.freeInstance()
+            self.fmu.freeInstance()  # also unloads the library
             self._open = False
+            self.fmu.dll = None
+        elif self.fmu.dll is not None:
+            self.fmu.freeLibrary()
+            self.fmu.dll = None
         shutil.rmtree(self._dir, ignore_errors=True)
 
     def __enter__(self):

@@ -15,6 +15,7 @@ KINDS = {
     "output": ("output", "continuous", "calculated"),
     "fixed": ("parameter", "fixed", "exact"),
     "tunable": ("parameter", "tunable", "exact"),
+    "calculated": ("calculatedParameter", "fixed", "calculated"),
 }
 
 
@@ -22,7 +23,7 @@ KINDS = {
 class Variable:
     name: str
     field: str           # C member of Model, e.g. "p.belt_stiffness[1]"
-    kind: str            # input | output | fixed | tunable
+    kind: str            # input | output | fixed | tunable | calculated
     unit: str | None
     description: str
     start: float | bool | None = None
@@ -76,6 +77,8 @@ def plant_variables(defaults: dict) -> list[Variable]:
                     "joint velocity at the start (mu_dot = S theta_dot), joint", [0.0] * N_JOINTS)
     v.append(Variable("internal_step", "p.internal_step", "fixed", "s",
                       "largest RK4 sub-step inside a communication step", d["internal_step"]))
+    v.append(Variable("rk4_substep", "substep", "calculated", "s",
+                      "the RK4 sub-step limit used: internal_step, or shorter where the belt modes need it"))
     v.append(Variable("motors_locked", "p.motors_locked", "tunable", None,
                       "motor brakes: the motors are held at their angles, the belts alone carry the arm",
                       False, "Boolean"))

@@ -13,9 +13,13 @@ How plant time advances (lock-step with the controller's ticks)
 * A motor answers a command at once, with the state at the present plant time t_k (as a real motor
   answers within microseconds of the frame).
 * When every reachable motor (not on a bus that is off) has received its command of the tick, the tick
-  closes: each motor's law is evaluated on the state at t_k and held for one period (zero-order hold),
-  and the FMU steps to t_k + 1/rate_hz. If a motor receives a second command before the tick closed (a
+  closes: the FMU steps to t_k + 1/rate_hz, each motor's law evaluated on the present state and held
+  (zero-order hold) over sub-steps short enough for the commanded gains (one for modest gains: kd h / J and
+  h sqrt(kp / J) stay <= 0.5 with J the rotor inertia), as the firmware runs its law far faster than
+  the bus. If a motor receives a second command before the tick closed (a
   command was lost), the tick closes first with the last command of the motors that missed theirs.
+* Frames are handled in the order they were sent, across buses (by their receive timestamps), so a
+  simulator that falls behind still closes tick k before it sees a command of tick k+1.
 * So a controller that writes every command, then collects, sees exactly one period of transport
   delay, as on the hardware, and a lock-step co-simulation is deterministic: the replies of tick k
   depend only on the commands of ticks < k (and on the seeded fault draws), never on thread timing.
@@ -31,6 +35,7 @@ releases the GIL (ctypes), so it overlaps the controller's own work.
 from __future__ import annotations
 
 import logging
+import math
 import random
 import select
 import threading
@@ -50,6 +55,11 @@ log = logging.getLogger(__name__)
 
 IDLE_WAIT_S = 0.05          # longest a wait lasts (so stop() and fault changes are seen)
 MULTI_BUS_POLL_S = 0.001    # without file descriptors (virtual), a wait on one bus lasts at most this
+MAX_SUBSTEPS = 100          # of the motors' law within one control period
+
+
+def _sent_at(entry) -> float:
+    return entry[0]
 
 
 class _SimLink:
@@ -120,12 +130,16 @@ class SimulatedArm:
         self.encoder_offset = [0.0] * self.n     # rad: encoder = mu - offset
         self._cmd = [[0.0] * 5 for _ in range(self.n)]   # p, v, kp, kd, t of the last command
         self._got_cmd = [False] * self.n
-        self._zeta = [0.0] * self.n              # Nm applied during the present step
+        self._zeta = [0.0] * self.n              # Nm applied during the present (sub-)step
+        self._applied = [0.0] * self.n           # Nm, the mean over the last tick (the truth reports it)
+        self.rotor_inertia = [m["rotor_inertia_kgm2"] for m in motors]
+        self.substeps = 1                        # law evaluations in the last tick
         self._mu = self.plant.motor_angle.tolist()
         self._dmu = self.plant.motor_velocity.tolist()
         self._replies = [can.Message(arbitration_id=self.reply_can_id, is_extended_id=False, dlc=8,
                                      data=bytearray(8)) for _ in range(self.n)]
         self._rng = random.Random(self.faults.seed)
+        self._seed_seen = self.faults.seed
         self._corrupt_toggle = False
         self._delayed: deque = deque()
         self._bus_off_seen: frozenset = frozenset()
@@ -239,18 +253,32 @@ class SimulatedArm:
             t[9:13] = p.belt_torque
             t[13:17] = p.motor_angle
             t[17:21] = p.motor_velocity
-            t[21:25] = self._zeta
+            t[21:25] = self._applied
         if self._publisher is not None and self.steps % self.truth_decimation == 0:
             self._publisher.put(t.tobytes())
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
+        frames: list = []
         try:
             while not self._stopping:
                 self._apply_fault_changes()
                 for link in self._links:
-                    self._drain(link)
-                self._wait(self._housekeeping(time.monotonic()))
+                    recv = link.bus.recv
+                    msg = recv(0.0)
+                    while msg is not None:
+                        frames.append((msg.timestamp, link, msg))
+                        msg = recv(0.0)
+                if frames:
+                    # in the order they were sent, across buses: tick k's commands before tick k+1's
+                    if len(frames) > 1:
+                        frames.sort(key=_sent_at)
+                    for _, link, msg in frames:
+                        self._on_frame(link, msg)
+                    frames.clear()
+                got = self._wait(self._housekeeping(time.monotonic()))
+                if got is not None:
+                    frames.append((got[1].timestamp, got[0], got[1]))
         except BaseException as exc:  # noqa: BLE001 - reported through .error and the log
             self.error = exc
             log.exception("simulated arm stopped")
@@ -279,31 +307,24 @@ class SimulatedArm:
                 timeout = min(timeout, self.free_run_after_s - idle)
         return max(timeout, 0.0)
 
-    def _wait(self, timeout: float) -> None:
+    def _wait(self, timeout: float):
+        """Block until a frame may be waiting, at most ``timeout`` s; returns (link, frame) if one was read."""
         if timeout <= 0:
-            return
-        faults_off = self.faults.bus_off
-        live = [link for link in self._links if link.name not in faults_off]
+            return None
         if self._selectable:
             select.select([link.fd for link in self._links], [], [], timeout)
-            return
+            return None
+        faults_off = self.faults.bus_off
+        live = [link for link in self._links if link.name not in faults_off]
         if not live:
             time.sleep(min(timeout, MULTI_BUS_POLL_S))
-            return
+            return None
         # no file descriptors (virtual): block on the bus whose commands the tick still awaits
         link = next((lk for lk in live if any(not self._got_cmd[i] for i in lk.indices)), live[0])
         if len(self._links) > 1:
             timeout = min(timeout, MULTI_BUS_POLL_S)
         msg = link.bus.recv(timeout)
-        if msg is not None:
-            self._on_frame(link, msg)
-
-    def _drain(self, link: _SimLink) -> None:
-        recv = link.bus.recv
-        msg = recv(0.0)
-        while msg is not None:
-            self._on_frame(link, msg)
-            msg = recv(0.0)
+        return None if msg is None else (link, msg)
 
     # ------------------------------------------------------------------ one frame in
     def _on_frame(self, link: _SimLink, msg: can.Message) -> None:
@@ -350,15 +371,34 @@ class SimulatedArm:
         limit = self.torque_limits[i]
         return limit if zeta > limit else (-limit if zeta < -limit else zeta)
 
-    def _close_tick(self) -> None:
-        zeta = self._zeta
+    def _substeps(self) -> int:
+        """Sub-steps of the law this tick: firmware runs its law at tens of kHz, so the zero-order hold
+        must stay well inside the stability of the rotor under the commanded gains
+        (kd h / J <= 0.5 and h sqrt(kp / J) <= 0.5 for the sub-step h)."""
+        need = 1.0
         for i in range(self.n):
-            zeta[i] = self._law(i)
+            if self.enabled[i]:
+                _, _, kp, kd, _ = self._cmd[i]
+                J = self.rotor_inertia[i]
+                need = max(need, 2.0 * kd * self.period / J, 2.0 * self.period * math.sqrt(kp / J))
+        return min(MAX_SUBSTEPS, math.ceil(need - 1e-9))
+
+    def _close_tick(self) -> None:
+        zeta, applied, plant = self._zeta, self._applied, self.plant
+        n_sub = self._substeps()
+        h = self.period / n_sub
+        for i in range(self.n):
+            applied[i] = 0.0
             self._got_cmd[i] = False
-        self.plant.step(zeta, self.period)
+        for _ in range(n_sub):
+            for i in range(self.n):
+                zeta[i] = self._law(i)
+                applied[i] += zeta[i] / n_sub
+            plant.step(zeta, h)
+            self._mu = plant.motor_angle.tolist()
+            self._dmu = plant.motor_velocity.tolist()
+        self.substeps = n_sub
         self.steps += 1
-        self._mu = self.plant.motor_angle.tolist()
-        self._dmu = self.plant.motor_velocity.tolist()
         self._record_truth()
 
     # ------------------------------------------------------------------ one reply out
@@ -421,6 +461,6 @@ class SimulatedArm:
         if faults.blocked_joint != self._blocked_seen:
             self.plant.set_joint_blocked(faults.blocked_joint)
             self._blocked_seen = faults.blocked_joint
-        if faults.seed != getattr(self, "_seed_seen", faults.seed):
+        if faults.seed != self._seed_seen:
             self._rng.seed(faults.seed)
-        self._seed_seen = faults.seed
+            self._seed_seen = faults.seed

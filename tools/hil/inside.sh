@@ -17,6 +17,11 @@ cd "$REPO" || exit 1
     done
     ip -br link
 } >"$SHARED/setup.log" 2>&1
+# fmpy and tempfile unpack into $TMPDIR; fall back to the shared folder if the guest's /tmp is read-only
+if ! touch /tmp/.hil-probe 2>/dev/null; then
+    mkdir -p "$SHARED/tmp" && export TMPDIR="$SHARED/tmp"
+    echo "guest /tmp read-only: TMPDIR=$TMPDIR" >>"$SHARED/setup.log"
+fi
 cat "$SHARED/setup.log"
 echo "hil: guest ready at $(cut -d' ' -f1 /proc/uptime) s uptime"
 "$REPO/.venv/bin/python" "$SCENARIO" "$@"

@@ -82,6 +82,19 @@ def choose_scenario(args: argparse.Namespace) -> tuple[Path, str]:
     return FULL, "HIL vcan"
 
 
+def prepare_full() -> None:
+    """Host-side preparation of the full scenario: the vcan config is current, the plant FMU is built.
+
+    The guest sees the repository read-only, so the FMU (build/fmu/) must exist before the VM starts.
+    """
+    import vcan_config
+    if vcan_config.is_stale():
+        raise provision.ProvisionError(f"{vcan_config.TARGET.relative_to(REPO)} is stale (config/beltarm.yaml "
+                                       f"changed): run .venv/bin/python tools/hil/vcan_config.py")
+    from beltarmd.plant import ensure_fmu
+    print(f"hil-vcan: plant FMU {ensure_fmu(vcan_config.TARGET).relative_to(REPO)}", flush=True)
+
+
 def boot(virtme: Path, kernel: str, shared: Path, run_id: str, scenario: Path, scenario_args: list[str],
          args: argparse.Namespace, timeout_s: float) -> dict:
     """Run the scenario in a VM; stream the guest's lines. Returns timings and how virtme-run ended."""
@@ -129,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     scenario, label = choose_scenario(args)
     try:
         kernel, virtme = provision.provision()
+        if scenario == FULL:
+            prepare_full()
     except provision.ProvisionError as exc:
         print(f"hil-vcan: setup failed: {exc}", file=sys.stderr)
         print(f"{label}: setup failed: FAILED")

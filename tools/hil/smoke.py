@@ -23,7 +23,7 @@ import can
 import numpy as np
 
 from verdict import StepFailed, Verdict
-from wire import drop_frames
+from wire import check_links, drop_frames
 
 REQUEST_ID = 0x010   # + bus index
 REPLY_ID = 0x110     # + bus index
@@ -31,21 +31,6 @@ STOP_ID = 0x7FF
 FRAME = struct.Struct("<IB3x")  # sequence number, bus index, padding: 8 bytes like a motor frame
 IDLE_EXIT_S = 60.0   # an echo process that hears nothing this long exits by itself
 FAULT_REQUESTS = 10  # requests sent while the replies are dropped on the wire, and as many after
-
-
-def check_links(channels: list[str], shared: Path) -> dict:
-    """Each channel is a CAN device (ARPHRD_CAN = 280) that is up."""
-    figures = {}
-    for ch in channels:
-        net = Path("/sys/class/net") / ch
-        if not net.exists():
-            raise StepFailed(f"{ch} does not exist; setup log:\n{(shared / 'setup.log').read_text()}")
-        kind = (net / "type").read_text().strip()
-        flags = int((net / "flags").read_text(), 16)
-        if kind != "280" or not flags & 1:  # IFF_UP
-            raise StepFailed(f"{ch}: type {kind} (want 280, CAN), flags {flags:#x} (want IFF_UP)")
-        figures[ch] = "can, up"
-    return figures
 
 
 def echo(channel: str, index: int, ready, result) -> None:

@@ -9,13 +9,22 @@ itself, past any filter.
 A MIT-protocol reply goes to the master id with the motor's id in data byte 0, so "motor 3 stops
 answering" is ``drop_frames("vcan1", can_id=0, first_byte=3)``. A ``struct can_frame`` starts with the
 32-bit ``can_id`` in host (little-endian) order; the data start at byte 8.
+
+``check_links`` verifies the buses inside.sh brought up before a scenario uses them.
 """
 from __future__ import annotations
 
 import subprocess
 from contextlib import contextmanager
+from pathlib import Path
+
+from verdict import StepFailed
 
 DATA_OFFSET = 8  # offsetof(struct can_frame, data)
+
+
+class LinkError(StepFailed):
+    """A bus is missing or not a CAN device that is up."""
 
 
 def _tc(*args: str) -> None:
@@ -51,3 +60,18 @@ def drop_frames(channel: str, can_id: int, first_byte: int | None = None):
         yield lambda: _dropped(channel)
     finally:
         _tc("qdisc", "del", "dev", channel, "root")
+
+
+def check_links(channels: list[str], shared: Path) -> dict:
+    """Each channel is a CAN device (ARPHRD_CAN = 280) that is up."""
+    figures = {}
+    for ch in channels:
+        net = Path("/sys/class/net") / ch
+        if not net.exists():
+            raise LinkError(f"{ch} does not exist; setup log:\n{(shared / 'setup.log').read_text()}")
+        kind = (net / "type").read_text().strip()
+        flags = int((net / "flags").read_text(), 16)
+        if kind != "280" or not flags & 1:  # IFF_UP
+            raise LinkError(f"{ch}: type {kind} (want 280, CAN), flags {flags:#x} (want IFF_UP)")
+        figures[ch] = "can, up"
+    return figures

@@ -124,8 +124,9 @@ class MitCodec:
         kp_i, s2 = self.kp.encode(kp)
         kd_i, s3 = self.kd.encode(kd)
         t_i, s4 = self.t.encode(t)
-        if p_i == P_MAX_INT and v_i == U12_MAX and kp_i == U12_MAX and kd_i == U12_MAX and (t_i >> 8) == 0xF:
-            kd_i -= 1  # the frame would read as a special frame (FF..FC/FD/FE/FF): one kd quantum less
+        if (p_i == P_MAX_INT and v_i == U12_MAX and kp_i == U12_MAX and kd_i == U12_MAX
+                and 0xFFC <= t_i <= 0xFFE):
+            kd_i -= 1  # the frame would read as a special frame (FF..FC/FD/FE): one kd quantum less
         out[0] = p_i >> 8
         out[1] = p_i & 0xFF
         out[2] = v_i >> 4

@@ -11,6 +11,9 @@ One tick is ``send_commands(...)`` then ``collect(deadline)``:
   (arbitration id ``can.reply_can_id``), timestamped, and checked: length 6 or 8, a known id, no field at
   its range rim (a saturated value), and a plausible position (no jump faster than the type's velocity
   range allows). What fails is counted in ``stats`` and not used.
+* The MIT protocol carries no sequence number: a reply belongs to the tick in whose collection window it
+  arrives. One that arrives between a deadline and the next ``send_commands`` is late (counted, not used);
+  one delayed by more than a whole period cannot be told from a prompt reply of a later tick.
 * Error frames are counted; one with the bus-off class (socketcan ``CAN_ERR_BUSOFF``), or a send failing
   with ENETDOWN, marks that bus "bus-off" until a valid reply or a "restarted" error frame arrives. A bus
   with no frame at all for ``can.bus_silent_after_s`` reads "silent".
@@ -231,12 +234,13 @@ class MotorBus:
         self._wall_minus_mono = time.time() - time.monotonic()
         for link in links:
             link.pending = len(link.indices)
-        waiting = self.n
         while True:
+            waiting = 0
             for link in links:
                 if link.pending:
-                    waiting -= self._drain(link, False)
-            if waiting <= 0:
+                    self._drain(link, False)
+                    waiting += link.pending
+            if not waiting:
                 break
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -271,18 +275,16 @@ class MotorBus:
         for link in self._links:
             self._drain(link, count_late)
 
-    def _drain(self, link: _Link, late: bool) -> int:
-        """Handle every frame waiting on ``link``; returns how many replies were accepted."""
-        accepted = 0
+    def _drain(self, link: _Link, late: bool) -> None:
+        """Handle every frame waiting on ``link``."""
         recv = link.bus.recv
         msg = recv(0.0)
         while msg is not None:
-            accepted += self._handle(link, msg, late)
+            self._handle(link, msg, late)
             msg = recv(0.0)
-        return accepted
 
-    def _handle(self, link: _Link, msg: can.Message, late: bool) -> int:
-        """Check one received frame; store it when it is a valid reply this tick. Returns 1 if stored."""
+    def _handle(self, link: _Link, msg: can.Message, late: bool) -> None:
+        """Check one received frame; store it when it is a valid reply of this tick."""
         link.last_rx = now = msg.timestamp - self._wall_minus_mono if msg.timestamp else time.monotonic()
         if msg.is_error_frame:
             self.stats.error_frames[link.name] += 1
@@ -290,31 +292,31 @@ class MotorBus:
                 self._mark_off(link)
             elif msg.arbitration_id & CAN_ERR_RESTARTED:
                 link.off = False
-            return 0
+            return
         data = msg.data
         if msg.arbitration_id != self.reply_can_id or msg.is_extended_id or msg.is_remote_frame:
             self.stats.unknown_id[link.name] += 1
-            return 0
+            return
         if msg.dlc not in (6, 8) or len(data) < msg.dlc:
             self.stats.rejected_length[link.name] += 1
-            return 0
+            return
         i = link.motor_index.get(data[0])
         if i is None:
             self.stats.unknown_id[link.name] += 1
-            return 0
-        if late:
-            self.stats.late[i] += 1
-            return 0
+            return
         p_i, v_i, t_i = reply_ints(data)
         if reply_at_rim(p_i, v_i, t_i):
             self.stats.rejected_range[i] += 1
-            return 0
+            return
         codec = self.codecs[i]
         p = codec.p.decode(p_i)
         last_p = self._last_valid_p[i]
         if last_p == last_p and abs(p - last_p) > codec.max_speed * (now - self._last_valid_t[i]) + self._p_slack[i]:
             self.stats.rejected_implausible[i] += 1
-            return 0
+            return
+        if late:                        # valid, but after its tick's deadline
+            self.stats.late[i] += 1
+            return
         state = self.state
         first = not state.fresh[i]
         if not first:
@@ -332,8 +334,6 @@ class MotorBus:
         link.off = False
         if first and link.pending:
             link.pending -= 1
-            return 1
-        return 0
 
     def _mark_off(self, link: _Link) -> None:
         if not link.off:

@@ -1,0 +1,200 @@
+"""``beltarmctl``: command a running beltarmd over zenoh.
+
+    beltarmctl [--connect EP] [--arm ID] status [--json]
+    beltarmctl enable | disable | estop | reset | list
+    beltarmctl goto Q1 Q2 Q3 Q4 [--wait] [--timeout S]
+    beltarmctl run FILE_OR_NAME [--wait] [--timeout S] [--json]
+    beltarmctl watch [--seconds S] [--json]
+
+Exit status: 0 done; 1 refused, not reached or timed out; 2 bad input or no daemon answering.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from ..client import DEFAULT_ENDPOINT, Client
+from .common import print_json, user_errors
+
+STATUS_LOOP_KEYS = ("rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us",
+                    "compute_p99_us")
+RUN_KEYS = ("rms_error_rad", "final_error_rad", "max_motor_torque_Nm", "qp_active_ticks", "duration_s", "truth")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--connect", metavar="EP", default=argparse.SUPPRESS,
+                        help=f"zenoh endpoint of the daemon (default {DEFAULT_ENDPOINT})")
+    common.add_argument("--arm", metavar="ID", default=argparse.SUPPRESS, help="arm id (default arm1)")
+    common.add_argument("--query-timeout", type=float, metavar="S", default=argparse.SUPPRESS,
+                        help="seconds to wait for a reply (default 2)")
+    p = argparse.ArgumentParser(prog="beltarmctl", description="command a running beltarmd over zenoh",
+                                parents=[common])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    s = sub.add_parser("status", parents=[common], help="mode, state, faults, loop figures")
+    s.add_argument("--json", action="store_true")
+    for name, text in (("enable", "DISABLED -> HOLD"), ("disable", "motors off"),
+                       ("estop", "FAULT: damp, then motors off (reset to clear)"), ("reset", "FAULT -> DISABLED"),
+                       ("list", "the daemon's trajectory library")):
+        sub.add_parser(name, parents=[common], help=text).add_argument("--json", action="store_true")
+    g = sub.add_parser("goto", parents=[common], help="jerk-limited move to joint angles (rad)")
+    g.add_argument("joint_angle", nargs=4, metavar="Q", help="joint angle (rad)")
+    g.add_argument("--wait", action="store_true", help="wait until reached (exit 1 if not)")
+    g.add_argument("--timeout", type=float, metavar="S", help="with --wait: give up after S seconds")
+    g.add_argument("--json", action="store_true")
+    r = sub.add_parser("run", parents=[common], help="track a trajectory of the library (name) or a file")
+    r.add_argument("trajectory", metavar="FILE_OR_NAME")
+    r.add_argument("--wait", action="store_true", help="wait for the end and print the tracking figures")
+    r.add_argument("--timeout", type=float, metavar="S")
+    r.add_argument("--json", action="store_true")
+    r.add_argument("--feedback", choices=("pd", "ilqr", "none"),
+                   help="feedback law (default: the daemon's control.tracking_feedback)")
+    r.add_argument("--no-feedforward", action="store_true", help="drop u_ff (a baseline)")
+    w = sub.add_parser("watch", parents=[common], help="stream the state")
+    w.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    w.add_argument("--json", action="store_true", help="JSON lines; with --seconds the last line is a summary")
+    w.add_argument("--print-rate", type=float, default=10.0, metavar="HZ",
+                   help="print at most this many states per second (all are counted; default 10, 0: none)")
+    return p
+
+
+def _joints(values) -> str:
+    return " ".join(f"{v:+.4f}" for v in values)
+
+
+def _print_reply(args, reply: dict) -> int:
+    if args.json:
+        print_json(reply)
+    elif reply.get("ok"):
+        print("ok" + "".join(f" {k}={v}" for k, v in reply.items() if k != "ok" and not isinstance(v, (list, dict))))
+    else:
+        print(f"refused: {reply.get('reason')}", file=sys.stderr)
+    return 0 if reply.get("ok") else 1
+
+
+def cmd_status(client: Client, args) -> int:
+    s = client.status()
+    if args.json:
+        print_json({"mode": s["mode"], "joint_angle": s["joint_angle"], "joint_velocity": s["joint_velocity"],
+                    "motor_angle": s["motor_angle"], "motor_torque": s["motor_torque"], "faults": s["faults"],
+                    "loop": s["loop"], "goal": s["goal"], "motors_on": s["motors_on"], "bus": s["bus"],
+                    "motor_torque_cmd": s["motor_torque_cmd"], "realtime": s["realtime"],
+                    "filter": s["filter"], "simulated": s["simulated"]})
+        return 0
+    loop = s["loop"]
+    print(f"arm {s['arm_id']}: {s['mode']}  motors {'on' if s['motors_on'] else 'off'}"
+          f"{'  (simulated)' if s['simulated'] else ''}")
+    print(f"  joint angle    (rad)   {_joints(s['joint_angle'])}")
+    print(f"  joint velocity (rad/s) {_joints(s['joint_velocity'])}")
+    print(f"  motor angle    (rad)   {_joints(s['motor_angle'])}")
+    print(f"  motor torque   (Nm)    {_joints(s['motor_torque'])}")
+    print(f"  faults: {'; '.join(s['faults']) or 'none'}   buses: {s['bus']}")
+    if s["goal"]:
+        g = s["goal"]
+        print(f"  goal {g['id']} ({g['kind']}{' ' + g['name'] if g.get('name') else ''}): {g['state']}"
+              f"{' - ' + g['reason'] if g.get('reason') else ''}")
+    print(f"  loop {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns; jitter p99 "
+          f"{loop['jitter_p99_us']:.0f} us max {loop['jitter_max_us']:.0f} us; compute p50 {loop['compute_p50_us']:.0f}"
+          f" us p99 {loop['compute_p99_us']:.0f} us")
+    return 0
+
+
+def cmd_goto(client: Client, args) -> int:
+    try:
+        q = [float(v) for v in args.joint_angle]
+    except ValueError:
+        print(f"error: joint angles must be numbers (rad), got {args.joint_angle}", file=sys.stderr)
+        return 2
+    reply = client.goto(q, wait=args.wait, timeout_s=args.timeout)
+    if not args.wait or "state" not in reply:
+        return _print_reply(args, reply)
+    reached = reply["state"] == "reached" and not reply["timed_out"]
+    if args.json:
+        print_json(reply)
+    elif reached:
+        print(f"reached goal {reply['id']}: {_joints(reply['target'])}")
+    else:
+        why = "timed out" if reply["timed_out"] else reply["state"]
+        print(f"goal {reply['id']} not reached ({why}){': ' + reply['reason'] if reply.get('reason') else ''}",
+              file=sys.stderr)
+    return 0 if reached else 1
+
+
+def cmd_run(client: Client, args) -> int:
+    reply = client.run(args.trajectory, wait=args.wait, timeout_s=args.timeout, feedback=args.feedback,
+                       feedforward=not args.no_feedforward)
+    if not args.wait or "state" not in reply:
+        return _print_reply(args, reply)
+    report = reply.get("report")
+    done = reply["state"] == "done" and report is not None and not reply["timed_out"]
+    if not done:
+        why = "timed out" if reply["timed_out"] else reply["state"]
+        print(f"run {reply['id']} did not finish ({why}){': ' + reply['reason'] if reply.get('reason') else ''}",
+              file=sys.stderr)
+        if args.json:
+            print_json({"state": reply["state"], "reason": reply.get("reason"), "timed_out": reply["timed_out"]})
+        return 1
+    if args.json:
+        print_json({k: report[k] for k in RUN_KEYS} | {k: v for k, v in report.items() if k not in RUN_KEYS})
+    else:
+        print(f"run {reply['id']} ({reply.get('name')}): rms error {report['rms_error_rad'] * 1e3:.2f} mrad, final "
+              f"{report['final_error_rad'] * 1e3:.2f} mrad, max |zeta| {report['max_motor_torque_Nm']:.2f} Nm, "
+              f"limit active {report['qp_active_ticks']} ticks, {report['duration_s']:.3f} s "
+              f"({'simulator truth' if report['truth'] else 'estimated joint angles'})")
+    return 0
+
+
+def cmd_watch(client: Client, args) -> int:
+    count, gaps, last_seq, first_t, last_print = 0, 0, None, None, 0.0
+    min_interval = 1.0 / args.print_rate if args.print_rate > 0 else None
+    start = time.monotonic()
+    try:
+        for state in client.states(args.seconds):
+            now = time.monotonic()
+            if first_t is None:
+                first_t = now
+            count += 1
+            if last_seq is not None and state["seq"] != last_seq + 1:
+                gaps += 1
+            last_seq = state["seq"]
+            if min_interval is not None and now - last_print >= min_interval:
+                last_print = now
+                if args.json:
+                    print_json(state)
+                else:
+                    print(f"{state['seq']:>8} {state['mode']:<8} theta {_joints(state['joint_angle'])}  "
+                          f"zeta {_joints(state['motor_torque_cmd'])}", flush=True)
+    except KeyboardInterrupt:
+        pass
+    elapsed = (args.seconds if args.seconds else time.monotonic() - start)
+    summary = {"messages": count, "rate_hz": count / elapsed if elapsed > 0 else 0.0, "gaps": gaps}
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"{count} messages, {summary['rate_hz']:.1f} Hz, {gaps} gaps")
+    return 0 if count else 1
+
+
+@user_errors
+def main(argv=None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    with Client(getattr(args, "connect", DEFAULT_ENDPOINT), getattr(args, "arm", "arm1"),
+                timeout_s=getattr(args, "query_timeout", 2.0)) as client:
+        if args.command == "status":
+            return cmd_status(client, args)
+        if args.command == "goto":
+            return cmd_goto(client, args)
+        if args.command == "run":
+            return cmd_run(client, args)
+        if args.command == "watch":
+            return cmd_watch(client, args)
+        reply = client.request(args.command)
+        if args.command == "list" and reply.get("ok") and not args.json:
+            print("\n".join(reply["trajectories"]) or f"(no trajectories in {reply.get('directory')})")
+            return 0
+        return _print_reply(args, reply)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""A Python client of beltarmd over zenoh (used by ``beltarmctl``; usable from user code)::
+
+    from beltarmd.client import Client
+    with Client("tcp/127.0.0.1:7447") as arm:
+        arm.enable()
+        arm.goto([0.3, 0.5, 0.0, 0.0], wait=True)      # -> the goal's final record ("reached", ...)
+        done = arm.run("paper_actuation", wait=True)   # -> the run report (rms_error_rad, ...)
+        for state in arm.states(seconds=1.0): ...      # decoded state messages
+
+Every request returns the daemon's reply dict (``ok``, and ``reason`` when refused). No daemon
+answering raises :class:`ClientError`. The client opens a zenoh session in client mode (no listening,
+multicast scouting off) and declares the liveliness token ``beltarm/<arm_id>/client/<client_id>``, so
+the daemon can stop a motion whose client went away (``safety.client_liveliness``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import secrets
+import socket
+import time
+from pathlib import Path
+
+from .errors import BeltarmError
+from .io.zenoh_link import JSON_ENCODING, decode_state, key, open_session, session_config
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
+
+
+class ClientError(BeltarmError):
+    """No daemon answered, or its answer was not understood."""
+
+
+class Client:
+    def __init__(self, connect: str | list[str] | None = DEFAULT_ENDPOINT, arm_id: str = "arm1",
+                 timeout_s: float = 2.0, client_id: str | None = None, liveliness: bool = True,
+                 zenoh_section: dict | None = None):
+        self.arm_id = arm_id
+        self.timeout_s = timeout_s
+        self.client_id = client_id or f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
+        section = zenoh_section or {"mode": "client", "listen": [], "connect": [], "multicast_scouting": False}
+        connect = [connect] if isinstance(connect, str) else list(connect or section["connect"] or [DEFAULT_ENDPOINT])
+        self.endpoints = connect
+        self.session = open_session(session_config(section, mode="client", listen=[], connect=connect),
+                                    "beltarmctl")
+        self._token = (self.session.liveliness().declare_token(key(arm_id, f"client/{self.client_id}"))
+                       if liveliness else None)
+
+    # ------------------------------------------------------------------ requests
+    def request(self, name: str, timeout_s: float | None = None, **args) -> dict:
+        """Query ``beltarm/<arm_id>/<name>`` with ``args`` as JSON; the reply dict."""
+        timeout = timeout_s or self.timeout_s
+        replies = self.session.get(key(self.arm_id, name), payload=json.dumps(args), encoding=JSON_ENCODING,
+                                   timeout=timeout)
+        for reply in replies:
+            if reply.ok is None:
+                raise ClientError(f"{name}: the daemon answered with an error: {reply.err.payload.to_string()}")
+            try:
+                return json.loads(reply.ok.payload.to_string())
+            except ValueError as exc:
+                raise ClientError(f"{name}: reply is not JSON ({exc})") from None
+        raise ClientError(f"no beltarmd answered {key(self.arm_id, name)} within {timeout:g} s "
+                          f"(connected to {', '.join(self.endpoints)}; is the daemon running, is the arm id right?)")
+
+    def status(self) -> dict:
+        return self.request("status")
+
+    def enable(self) -> dict:
+        return self.request("enable")
+
+    def disable(self) -> dict:
+        return self.request("disable")
+
+    def estop(self) -> dict:
+        return self.request("estop")
+
+    def reset(self) -> dict:
+        return self.request("reset")
+
+    def list(self) -> dict:
+        return self.request("list")
+
+    def goto(self, joint_angle, wait: bool = False, timeout_s: float | None = None) -> dict:
+        """Move to ``joint_angle`` (4 rad). With ``wait``: the goal record once reached/not_reached/aborted
+        (``timed_out``: True if ``timeout_s`` passed first)."""
+        reply = self.request("goto", joint_angle=[float(v) for v in joint_angle], client=self.client_id)
+        if not wait or not reply.get("ok"):
+            return reply
+        return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0)
+
+    def run(self, trajectory: str | Path, wait: bool = False, timeout_s: float | None = None,
+            feedback: str | None = None, feedforward: bool = True) -> dict:
+        """Track a library trajectory (name) or file (a path the daemon can read). ``feedback``: "pd",
+        "ilqr" or "none" (default: the daemon's ``control.tracking_feedback``); ``feedforward=False``
+        drops u_ff (baselines)."""
+        p = Path(trajectory)
+        which = str(p.resolve()) if p.suffix == ".npz" and p.exists() else str(trajectory)
+        extra = {"feedback": feedback} if feedback else {}
+        reply = self.request("run", trajectory=which, client=self.client_id, feedforward=feedforward, **extra)
+        if not wait or not reply.get("ok"):
+            return reply
+        return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0)
+
+    def wait_goal(self, goal_id: int, timeout_s: float, poll_s: float = 0.02) -> dict:
+        """Poll ``status`` until goal ``goal_id`` is over; its record (with ``timed_out``)."""
+        end = time.monotonic() + timeout_s
+        goal = None
+        while True:
+            goal = self.status().get("goal")
+            if goal is None or goal["id"] != goal_id:
+                return {"id": goal_id, "state": "aborted", "reason": "replaced by another goal", "timed_out": False}
+            if goal["state"] in FINAL_GOAL_STATES:
+                return {**goal, "timed_out": False}
+            if time.monotonic() > end:
+                return {**goal, "timed_out": True}
+            time.sleep(poll_s)
+
+    # ------------------------------------------------------------------ state
+    def subscribe_state(self, callback):
+        """``callback(payload_bytes)`` for every state message (zenoh's thread); returns the subscriber."""
+        return self.session.declare_subscriber(key(self.arm_id, "state"),
+                                               lambda sample: callback(sample.payload.to_bytes()))
+
+    def states(self, seconds: float | None = None):
+        """Decoded state messages (dicts, see ``beltarmd.io.zenoh_link``) for ``seconds`` (None: forever)."""
+        inbox: queue.SimpleQueue = queue.SimpleQueue()
+        sub = self.subscribe_state(inbox.put)
+        end = None if seconds is None else time.monotonic() + seconds
+        try:
+            while end is None or time.monotonic() < end:
+                try:
+                    payload = inbox.get(timeout=0.1 if end is None else max(0.0, min(0.1, end - time.monotonic())))
+                except queue.Empty:
+                    continue
+                yield decode_state(payload)
+        finally:
+            sub.undeclare()
+
+    # ------------------------------------------------------------------ life cycle
+    def close(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        self.session.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

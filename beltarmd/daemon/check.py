@@ -1,0 +1,113 @@
+"""``beltarmd check [--config FILE] [--json] [--print-config]``: validate a configuration without starting.
+
+Checks: the description loads (schema, belt graph, URDF); every bus's worst-case load fits
+(``beltarmd.io.can.busload``: refused above ``can.load_max_fraction``, warned above
+``can.load_warn_fraction``); each motor type's position and velocity ranges cover what the motor reaches
+within the joint limits and velocity limits (mu = S theta), else its replies would saturate.
+
+``--json`` prints ``{"config": path, "arm_id": ..., "rate_hz": ..., "buses": [{"name", "bitrate",
+"frames_per_tick", "load", "load_nominal", "motors"}], "motors": [{"name", "bus", "can_id", "type",
+"reach_rad", "p_range", "reach_rad_s", "v_range"}], "warnings": [...], "errors": [...], "ok": bool}``
+(``load``: the worst-case fraction). ``--print-config`` prints the effective configuration (defaults filled
+in) as YAML. Exit status: 0 ok (warnings allowed), 1 refused, 2 the configuration does not load.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+import yaml
+
+from ..errors import BeltarmError
+
+
+def motor_reach(config) -> tuple[np.ndarray, np.ndarray]:
+    """Largest |motor angle| (rad) and |motor velocity| (rad/s) within the joint and velocity limits."""
+    from ..description.belt_graph import BeltGraph
+
+    S = BeltGraph.from_config(config["transmission"]).structure_matrix()   # as load_arm builds it
+    lo = np.asarray(config["control"]["joint_lower_rad"])
+    hi = np.asarray(config["control"]["joint_upper_rad"])
+    reach_p = np.maximum(np.maximum(S, 0) @ hi + np.minimum(S, 0) @ lo,
+                         -(np.minimum(S, 0) @ hi + np.maximum(S, 0) @ lo))
+    reach_v = np.abs(S) @ np.asarray(config["control"]["max_velocity_rad_s"])
+    return reach_p, reach_v
+
+
+def check_config(config) -> dict:
+    """The report of ``beltarmd check`` for a loaded config (see the module docstring)."""
+    from ..io.can.busload import BusLoadError, bus_loads, check_bus_load
+
+    report = {"config": str(config.path), "arm_id": config.arm_id, "rate_hz": config["control"]["rate_hz"],
+              "buses": [], "motors": [], "warnings": [], "errors": []}
+    for b in bus_loads(config):
+        report["buses"].append({"name": b.name, "bitrate": b.bitrate, "frames_per_tick": b.frames_per_tick,
+                                "load": b.load, "load_nominal": b.load_nominal, "motors": list(b.motors)})
+    try:
+        report["warnings"] += check_bus_load(config)
+    except BusLoadError as exc:
+        report["errors"].append(str(exc))
+    reach_p, reach_v = motor_reach(config)
+    for i, m in enumerate(config["motors"]):
+        t = config["motor_types"][m["type"]]
+        report["motors"].append({"name": m["name"], "bus": m["bus"], "can_id": m["can_id"], "type": m["type"],
+                                 "reach_rad": float(reach_p[i]), "p_range": list(t["p_range"]),
+                                 "reach_rad_s": float(reach_v[i]), "v_range": list(t["v_range"])})
+        if reach_p[i] > min(-t["p_range"][0], t["p_range"][1]):
+            report["errors"].append(
+                f"motor {m['name']} ({m['type']}) turns up to {reach_p[i]:.2f} rad within the joint limits, beyond "
+                f"its position range {t['p_range']}: its replies would saturate. Remedy: a motor type with a wider "
+                f"p_range (motor_types), or narrower control.joint_lower_rad/joint_upper_rad")
+        if reach_v[i] > min(-t["v_range"][0], t["v_range"][1]):
+            report["warnings"].append(
+                f"motor {m['name']} may turn at up to {reach_v[i]:.1f} rad/s at control.max_velocity_rad_s, "
+                f"beyond its velocity range {t['v_range']}")
+    report["ok"] = not report["errors"]
+    return report
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="beltarmd check", description="validate a configuration without starting")
+    p.add_argument("--config", help="arm description YAML (default: config/beltarm.yaml)")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON line")
+    p.add_argument("--print-config", action="store_true", help="print the effective configuration as YAML")
+    return p
+
+
+def main(argv=None) -> int:
+    """Entry point of ``beltarmd check``; returns the exit status (0 ok, 1 refused, 2 does not load)."""
+    from ..description.config import load_config
+
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    try:
+        config = load_config(args.config)
+    except BeltarmError as exc:
+        if args.json:
+            print(json.dumps({"config": args.config, "ok": False, "errors": [str(exc)], "warnings": [],
+                              "buses": [], "motors": []}))
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    report = check_config(config)
+    if args.print_config:
+        print(yaml.safe_dump(config.data, sort_keys=False, default_flow_style=None), end="")
+    if args.json:
+        print(json.dumps(report))
+    elif not args.print_config:
+        print(f"{report['config']}: arm {report['arm_id']}, {report['rate_hz']:g} Hz")
+        for b in report["buses"]:
+            print(f"  bus {b['name']}: {b['bitrate'] / 1e6:g} Mbit/s, {', '.join(b['motors']) or 'no motors'}, "
+                  f"{b['frames_per_tick']} frames per tick, load {100 * b['load_nominal']:.1f} % "
+                  f"(worst case {100 * b['load']:.1f} %)")
+    for w in report["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
+    for e in report["errors"]:
+        print(f"error: {e}", file=sys.stderr)
+    if not args.json and not args.print_config:
+        print("ok" if report["ok"] else "refused")
+    return 0 if report["ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

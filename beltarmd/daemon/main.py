@@ -1,0 +1,212 @@
+"""``beltarmd``: the controller daemon. ``beltarmd check ...`` validates a configuration instead.
+
+``beltarmd`` with no arguments runs the embedded default: the simulated arm (simulated motors + the
+plant FMU, ``beltarmd.sim``) on python-can ``virtual`` buses in this process, the 1 kHz loop, and zenoh
+listening on ``tcp/127.0.0.1:7447``. ``--config FILE`` another description, ``--listen EP`` /
+``--connect EP`` other endpoints, ``--sim off`` drives real motors (buses as configured).
+
+SIGTERM / SIGINT: safe stop (a jerk-limited stop, hold, motors off), then exit 0. Under systemd
+(``config/beltarmd.service``, Type=notify) it sends READY=1 once the loop runs, WATCHDOG=1 at the loop's
+pace and STOPPING=1 when it stops (``beltarmd.daemon.notify``).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+from ..errors import BeltarmError, TrajectoryFileError
+
+log = logging.getLogger("beltarmd")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="beltarmd", description=__doc__.split("\n\n")[0],
+                                epilog="`beltarmd check --help`: validate a configuration without starting.")
+    p.add_argument("--config", help="arm description YAML (default: config/beltarm.yaml)")
+    p.add_argument("--listen", action="append", metavar="EP",
+                   help="zenoh endpoint to listen on (repeatable; default: the config's zenoh.listen)")
+    p.add_argument("--connect", action="append", metavar="EP", help="zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--sim", choices=("auto", "on", "off"), default="auto",
+                   help="run the simulated arm in this process (auto: when every bus is 'virtual')")
+    p.add_argument("--fmu", help="plant FMU for the simulated arm (default: built from the description)")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="do not ask for SCHED_FIFO, pinning or locked memory")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+class SimTruth:
+    """The in-process simulator's true joint angles, as the loop's ``truth(out) -> bool``."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def __call__(self, out) -> bool:
+        out[:] = self.sim.truth()["joint_angle"]
+        return True
+
+
+def _realtime_thread(name: str, priority: int) -> None:
+    """SCHED_FIFO for the thread called ``name`` (the simulated motors are the hardware: they must answer
+    in time, and a preempted thread holding the GIL would stall the loop). Logged, never fatal."""
+    import os
+    import threading
+    for thread in threading.enumerate():
+        if thread.name == name and thread.native_id is not None and priority > 0:
+            try:
+                os.sched_setscheduler(thread.native_id, os.SCHED_FIFO, os.sched_param(priority))
+            except OSError as exc:
+                log.warning("SCHED_FIFO for thread %s not permitted (%s)", name, exc)
+
+
+class Daemon:
+    """Everything ``beltarmd`` runs, wired together; :meth:`run` blocks until a safe stop."""
+
+    def __init__(self, config, sim: bool, fmu=None, listen=None, connect=None, realtime: bool = True):
+        from ..control.controller import Controller
+        from ..io.can.motors import MotorBus
+        from ..io.zenoh_link import DaemonLink
+        from ..model.arm import load_arm
+        from ..planning.library import TrajectoryLibrary
+        from .loop import ControlLoop
+        from .notify import Notifier
+
+        self.config = config
+        control = config["control"]
+        self.realtime = ({"priority": control["realtime_priority"], "cpu": control["cpu"],
+                          "lock_memory": control["lock_memory"]} if realtime else None)
+        self.notifier = Notifier()
+        self.library = TrajectoryLibrary(config=config)
+        self.sim = None
+        self.bus = None
+        self.link = None
+        self._planning_models = {}
+        try:
+            if sim:
+                from ..sim.arm import SimulatedArm
+                self.sim = SimulatedArm(config, fmu_path=fmu, interface="virtual").start()
+                if self.realtime is not None:
+                    _realtime_thread("beltarm-sim", self.realtime["priority"] - 1)
+            self.bus = MotorBus(config)
+            for warning in self.bus.load_warnings:
+                log.warning("%s", warning)
+            self.arm = load_arm(config)               # the physical arm (no planning inertia scaling)
+            self.controller = Controller(self.arm)
+            self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
+                                    state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
+                                    truth=SimTruth(self.sim) if self.sim is not None else None)
+            self.link = DaemonLink(config, self.answer, self.client_gone, listen=listen, connect=connect)
+            self.loop.publish = self.link.publish
+            if self.sim is not None:
+                self.sim.publish_truth(self.link.session)
+                self.sim.serve_faults(self.link.session)
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ zenoh threads
+    def answer(self, name: str, args: dict) -> dict:
+        if name == "status":
+            return self.status()
+        if name == "list":
+            return {"ok": True, "trajectories": self.library.names(), "directory": str(self.library.directory)}
+        if name == "run":
+            which = args.get("trajectory")
+            if not isinstance(which, str) or not which:
+                return {"ok": False, "reason": "run: payload needs {\"trajectory\": name or path}"}
+            try:
+                trajectory = self.library.load(which)
+            except TrajectoryFileError as exc:
+                return {"ok": False, "reason": str(exc)}
+            args = {**args, "trajectory": trajectory, "name": which,
+                    "correction": self.feedforward_correction(trajectory)}
+        return self.loop.post(name, args)
+
+    def feedforward_correction(self, trajectory):
+        """``control.feedforward_correction``: the joint torques the trajectory's planning model lacks
+        (computed here, in zenoh's thread: about 2 ms for 800 intervals, too long for a tick)."""
+        if not self.config["control"]["feedforward_correction"]:
+            return None
+        from ..control.tracking import feedforward_correction
+        from ..model.arm import load_arm
+        scale = float(trajectory.meta.get("ee_inertia_scale", 1.0))
+        planned = self._planning_models.get(scale)
+        if planned is None:
+            planned = self._planning_models[scale] = load_arm(self.config, ee_inertia_scale=scale).model
+        motors = self.config["motors"]
+        return feedforward_correction(trajectory, self.arm.model, planned, self.arm.transmission,
+                                      [m["rotor_inertia_kgm2"] for m in motors],
+                                      [m["viscous_friction_Nms"] for m in motors])
+
+    def client_gone(self, client: str) -> None:
+        self.loop.post("client_gone", {"client": client}, timeout_s=0.5)
+
+    def status(self) -> dict:
+        c, loop = self.controller, self.loop
+        goal = asdict(c.goal) if c.goal is not None else None
+        return {"ok": True, "arm_id": self.config.arm_id, "mode": c.mode.name, "motors_on": c.motors_on,
+                "joint_angle": c.theta.tolist(), "joint_velocity": c.theta_dot.tolist(),
+                "motor_angle": c.mu.tolist(), "motor_velocity": c.mu_dot.tolist(),
+                "motor_torque": c.zeta_measured.tolist(), "motor_torque_cmd": c.zeta_cmd.tolist(),
+                "reference_joint_angle": c.theta_ref.tolist(),
+                "faults": list(c.modes.faults), "goal": goal, "loop": loop.stats.summary(),
+                "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
+                           "failed_solves": c.filter.failed_solves},
+                "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
+                "realtime": loop.realtime, "simulated": self.sim is not None}
+
+    # ------------------------------------------------------------------ life cycle
+    def run(self) -> int:
+        def on_signal(signum, frame):
+            self.notifier.stopping(f"stopping on {signal.Signals(signum).name}")
+            self.loop.request_stop()
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        rate = self.config["control"]["rate_hz"]
+        self.loop.on_first_tick = lambda: self.notifier.ready(f"arm {self.config.arm_id} at {rate:g} Hz")
+        log.info("beltarmd: arm %s, %g Hz, %s", self.config.arm_id, rate,
+                 "simulated arm" if self.sim is not None else "motors on CAN")
+        self.loop.run(realtime=self.realtime)
+        log.info("beltarmd: stopped (%s)", "safe stop" if self.loop.stopped_cleanly else "loop ended")
+        return 0
+
+    def close(self) -> None:
+        for what, close in (("zenoh", getattr(self.link, "close", None)), ("CAN", getattr(self.bus, "close", None)),
+                            ("simulator", getattr(self.sim, "stop", None))):
+            if close is not None:
+                try:
+                    close()
+                except Exception as exc:   # closing must go on with the rest
+                    log.warning("closing %s: %s", what, exc)
+        self.notifier.close()
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "check":
+        from .check import main as check_main
+        return check_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        from ..description.config import load_config
+        config = load_config(args.config)
+        sim = args.sim == "on" or (args.sim == "auto" and
+                                   all(b["interface"] == "virtual" for b in config["buses"].values()))
+        daemon = Daemon(config, sim, fmu=args.fmu, listen=args.listen, connect=args.connect,
+                        realtime=not args.no_realtime)
+    except BeltarmError as exc:
+        print(f"beltarmd: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return daemon.run()
+    finally:
+        daemon.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -71,13 +71,13 @@ class MotorBoxQP:
         P = sp.csc_matrix((np.ones(len(self.rows)), (self.rows, self.cols)), shape=(n, n))
         self.solver = osqp.OSQP()
         self.solver.setup(P, np.zeros(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n),
-                          polish=False, verbose=False, eps_abs=1e-10, eps_rel=1e-10, max_iter=20000)
+                          polishing=False, verbose=False, eps_abs=1e-10, eps_rel=1e-10, max_iter=20000)
 
     def solve(self, P: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         d = 1.0 / np.sqrt(np.diag(P))
         Ps = P * np.outer(d, d)
         self.solver.update(Px=Ps[self.rows, self.cols], q=q * d, l=lo / d, u=hi / d)
-        y = self.solver.solve().x
+        y = self.solver.solve(raise_error=False).x
         return np.clip(d * y, lo, hi)
 
 

@@ -115,6 +115,9 @@ def to_trajectory(arm: Arm, dyn: ArmDynamics, task: Task, cost: QuadraticCost, r
     xs, us = result.xs, result.us
     tau = dyn.joint_torques(us)
     zeta = dyn.motor_torques(us)
+    if limit is not None:   # the solver clipped in motor space; remove the rounding of S^-T tau
+        assert (np.abs(zeta) <= np.asarray(limit) + 1e-9).all()
+        zeta = np.clip(zeta, -np.asarray(limit), np.asarray(limit))
     meta = {
         "task": task.as_dict(),
         "space": dyn.space,

@@ -22,8 +22,9 @@ import socket
 import time
 from pathlib import Path
 
-from .errors import BeltarmError
+from .errors import BeltarmError, ConfigError
 from .io.zenoh_link import JSON_ENCODING, decode_state, key, open_session, session_config
+from .io.zenoh_security import check_endpoints, tls_link
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
@@ -36,15 +37,23 @@ class ClientError(BeltarmError):
 class Client:
     def __init__(self, connect: str | list[str] | None = DEFAULT_ENDPOINT, arm_id: str = "arm1",
                  timeout_s: float = 2.0, client_id: str | None = None, liveliness: bool = True,
-                 zenoh_section: dict | None = None):
+                 zenoh_section: dict | None = None, tls: tuple[str, str, str] | None = None):
+        """``tls``: (root CA certificate, certificate, private key) paths for mutual TLS (``tls/...``
+        endpoints; ``beltarmd.io.zenoh_security``)."""
         self.arm_id = arm_id
         self.timeout_s = timeout_s
         self.client_id = client_id or f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
         section = zenoh_section or {"mode": "client", "listen": [], "connect": [], "multicast_scouting": False}
         connect = [connect] if isinstance(connect, str) else list(connect or section["connect"] or [DEFAULT_ENDPOINT])
         self.endpoints = connect
-        self.session = open_session(session_config(section, mode="client", listen=[], connect=connect),
-                                    "beltarmctl")
+        check_endpoints(connect, tls is not None, "beltarmctl")
+        extra = {"transport/link/tls": tls_link(*tls)} if tls is not None else None
+        try:
+            self.session = open_session(session_config(section, mode="client", listen=[], connect=connect,
+                                                       extra=extra), "beltarmctl")
+        except ConfigError as exc:   # client mode: opening fails when no daemon listens there
+            raise ClientError(f"cannot reach a beltarmd at {', '.join(connect)} (is it running, listening "
+                              f"there?): {exc}") from None
         self._token = (self.session.liveliness().declare_token(key(arm_id, f"client/{self.client_id}"))
                        if liveliness else None)
 

@@ -97,13 +97,13 @@ buses:
 # ---------------------------------------------------------------- control
 control:
   rate_hz: 100  # lowered for emulation (tools/hil-vcan)
-  joint_lower_rad: [-3.3, -2.9, -2.4, -3.2]
-  joint_upper_rad: [ 3.3,  2.9,  2.4,  3.2]
+  joint_lower_rad: [-3.3, -3.0, -2.4, -3.2]       # joint 2 swings to -2.90 rad in the paper's trajectory
+  joint_upper_rad: [ 3.3,  3.0,  2.4,  3.2]
   max_velocity_rad_s: [3.0, 4.0, 6.0, 8.0]          # ruckig moves (goto, approach); within the 6 Nm motors
   max_acceleration_rad_s2: [10.0, 15.0, 30.0, 40.0]
   max_jerk_rad_s3: [100.0, 150.0, 300.0, 400.0]
   hold_kp_Nm_rad: [300.0, 200.0, 40.0, 20.0]      # joint-space PD at the held pose
-  hold_kd_Nms_rad: [6.0, 4.0, 0.8, 0.4]
+  hold_kd_Nms_rad: [2.0, 1.2, 0.25, 0.12]
   damping_kd_Nms_rad: [3.0, 2.0, 0.4, 0.2]          # FAULT: pure damping before DISABLED
   trajectory_dir: trajectories                     # relative to this file
   # the daemon (beltarmd): torque filter zeta = argmin ||W(S^T zeta - tau)||^2 + eps||zeta||^2, |zeta| <= limit
@@ -118,6 +118,13 @@ control:
   reply_timeout_s: 0.005  # the simulator answers in ms under emulation
   command_delay_ticks: 1                           # a command computed in tick k acts from tick k+1:
                                                    # references are taken 1 tick ahead, the state predicted
+  velocity_filter_hz: 100.0                        # first-order low-pass on theta_dot: keeps the delayed loop
+                                                   # off the rotor/belt modes (0: off)
+  motor_damping_Nms_rad: [0.1, 0.1, 0.1, 0.1]      # the motors' own kd (MIT), about mu_dot_ref = S theta_dot_ref:
+                                                   # collocated, undelayed damping of the light rotors on the belts
+  tracking_feedback: pd                            # TRACKING: u = u_ff + K (x_ref - x) with K = the hold PD gains
+                                                   # (pd), the trajectory's iLQR gains (ilqr) or none; see README
+  feedforward_correction: true                     # TRACKING: add ID_physical - ID_planned + rotor torques to u_ff
 
 zenoh:
   mode: peer
@@ -129,8 +136,8 @@ zenoh:
 
 # ---------------------------------------------------------------- safety (the daemon's fault detection)
 safety:
-  missing_reply_ticks: 10           # FAULT when a motor has not replied for this many ticks ...
-  missing_reply_time_s: 0.02        # ... or for this long (s)
+  missing_reply_ticks: 10           # FAULT when a motor has not replied for this many ticks in a row ...
+  missing_reply_time_s: 0.02        # ... spanning at least this long (s): one stalled tick is not a silent motor
   path_tolerance_rad: 0.3           # FAULT when MOVING/TRACKING and |theta - theta_ref| exceeds this
   goal_tolerance_rad: 0.01          # a goto is reached when every joint is within this of the goal ...
   goal_settle_time_s: 1.0           # ... at most this long after the move ends
@@ -163,3 +170,17 @@ sim:
     bus_off: []
     blocked_joint: null
     seed: 0
+
+# ---------------------------------------------------------------- security (who may move the arm)
+# Off by default: the daemon listens on loopback only (zenoh.listen). For a real deployment give every
+# party a certificate signed by one CA, switch the endpoints to tls/HOST:PORT and list who may do what
+# (by certificate common name); see beltarmd.io.zenoh_security. Relative paths: from this file.
+security:
+  tls:
+    root_ca_certificate: null     # CA that signed every certificate (PEM); all three set = mutual TLS
+    certificate: null             # this daemon's certificate (PEM)
+    private_key: null             # ... and its key
+  access_control:
+    enabled: false                # zenoh ACL, default deny: needs tls
+    operators: []                 # certificate CNs that may command (enable, goto, run, reset, ...)
+    viewers: []                   # CNs that may only read (state, status, list, alive) and estop

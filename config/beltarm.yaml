@@ -166,3 +166,17 @@ sim:
     bus_off: []
     blocked_joint: null
     seed: 0
+
+# ---------------------------------------------------------------- security (who may move the arm)
+# Off by default: the daemon listens on loopback only (zenoh.listen). For a real deployment give every
+# party a certificate signed by one CA, switch the endpoints to tls/HOST:PORT and list who may do what
+# (by certificate common name); see beltarmd.io.zenoh_security. Relative paths: from this file.
+security:
+  tls:
+    root_ca_certificate: null     # CA that signed every certificate (PEM); all three set = mutual TLS
+    certificate: null             # this daemon's certificate (PEM)
+    private_key: null             # ... and its key
+  access_control:
+    enabled: false                # zenoh ACL, default deny: needs tls
+    operators: []                 # certificate CNs that may command (enable, goto, run, reset, ...)
+    viewers: []                   # CNs that may only read (state, status, list, alive) and estop

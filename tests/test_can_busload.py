@@ -100,3 +100,11 @@ def test_print_config_is_the_effective_config(config, capsys):
     printed = yaml.safe_load(capsys.readouterr().out)
     assert printed == config.data
     assert printed["sim"]["faults"]["drop_fraction"] == 0.0 and printed["can"]["reply_can_id"] == 0
+
+
+def test_check_refuses_sim_faults_on_an_unknown_bus(write_config, capsys):
+    def edit(data):
+        data["sim"]["faults"]["bus_off"] = ["can9"]
+    assert check.main(["--config", str(write_config(edit)), "--json"]) == 1
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert any("can9" in e for e in report["errors"])

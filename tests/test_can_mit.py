@@ -133,3 +133,14 @@ def test_codecs_follow_the_config_types(config):
     assert len(codecs) == 4
     for codec, motor in zip(codecs, config["motors"]):
         assert list(codec.ranges.p_range) == config["motor_types"][motor["type"]]["p_range"]
+
+
+def test_firmware_truncation_of_replies():
+    # the firmware's float_to_uint truncates: 0 rad/s is code 2047 (-half a quantum), 0 rad code 32767
+    out = bytearray(8)
+    AK.encode_reply(out, 1, 0.0, 0.0, 0.0, truncate=True)
+    assert mit.reply_ints(out) == (32767, 2047, 2047)
+    for x in (0.0, 1.234, -7.7, 12.49):
+        AK.encode_reply(out, 1, x, 0.0, 0.0, truncate=True)
+        p = AK.decode_reply(out)[1]
+        assert -AK.p.quantum < p - x <= 1e-12          # within one quantum, never above

@@ -210,3 +210,17 @@ def test_special_frames_to_every_motor(config, rig):
     answer_all(config, peers, codecs, [5.0] * 4)   # after zeroing a position jump is expected
     assert mb.collect(time.monotonic() + 1.0).fresh.all()
     assert mb.stats.rejected_implausible.sum() == 0
+
+
+def test_link_down_on_send_marks_bus_off(config, rig):
+    mb, peers, codecs = rig
+
+    class DownBus(_FullBus):
+        def send(self, msg, timeout=None):
+            raise can.CanOperationError("Failed to transmit: Network is down", errno.ENETDOWN)
+
+    mb2 = MotorBus(config, {"can0": mb.buses["can0"], "can1": DownBus(mb.buses["can1"])})
+    mb2.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+    assert mb2.stats.send_errors == {"can0": 0, "can1": 2} and mb2.stats.enobufs == {"can0": 0, "can1": 0}
+    assert mb2.bus_state()["can1"] == "bus-off" and mb2.stats.bus_off["can1"] == 1
+    mb2.close()

@@ -63,9 +63,10 @@ def test_motor_pd_holds_a_pose_against_gravity_for_2_s(config, arm):
     settled = np.abs(errors[int(0.5 * rate):]).max(axis=0)
     assert (settled <= 1.1 * bound + 2e-5).all(), f"error {settled} rad, quantisation bound {bound} rad"
     assert np.abs(errors).max() < 5e-3
-    # one tick of motion plus half a quantum separates a reply from the truth after the step
+    # a reply is the plant's motor angle truncated as the firmware does (up to one quantum below), at
+    # most one tick old (the residual motion in a tick is a few urad)
     q_p = codecs[0].p.quantum
-    assert np.abs(estimate_errors[int(0.5 * rate):]).max() < q_p
+    assert np.abs(estimate_errors[int(0.5 * rate):]).max() < q_p + 2e-5
 
 
 def test_lock_step_is_deterministic(config, arm):

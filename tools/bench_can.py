@@ -118,6 +118,7 @@ def bench_with_sim(config, ticks: int) -> dict:
         gc.enable()
     stats = mb.stats
     plant_steps = sim.steps
+    sim_busy_us = sim.busy_s / max(1, sim.steps) * 1e6
     truth = sim.truth()
     mb.disable()
     mb.close()
@@ -126,18 +127,21 @@ def bench_with_sim(config, ticks: int) -> dict:
         bus.shutdown()
     return {"tick": figures(tick_s), "missing": int(stats.missing.sum()), "late": int(stats.late.sum()),
             "replies_in_time_fraction": 1.0 - stats.missing.sum() / (4 * ticks), "plant_steps": plant_steps,
+            "sim_work_per_tick_us": sim_busy_us,
             "joint_error_rad": np.abs(truth["joint_angle"] - q).tolist()}
 
 
 def quantisation(config) -> dict:
+    """One quantum per field and motor: commands round (error <= half of it), replies are truncated as
+    the firmware does (error < one); and what a reply's position quantum is in joint angles (theta = S^-1 mu)."""
     arm = load_arm(config)
     S_inv = arm.transmission.S_inv
     out = {}
-    for i, m in enumerate(config["motors"]):
-        c = MitCodec.from_config(config["motor_types"][m["type"]])
-        out[m["name"]] = {k: v / 2 for k, v in c.quanta().items()}   # half a quantum: the round-trip error
-    half_p = np.array([out[m["name"]]["position"] for m in config["motors"]])
-    out["joint_angle_rad"] = (np.abs(S_inv) @ half_p).tolist()        # worst case theta = S^-1 mu
+    for m in config["motors"]:
+        out[m["name"]] = MitCodec.from_config(config["motor_types"][m["type"]]).quanta()
+    q_p = np.array([out[m["name"]]["position"] for m in config["motors"]])
+    out["joint_angle_per_reply_quantum_rad"] = (np.abs(S_inv) @ q_p).tolist()      # worst case
+    out["joint_angle_per_command_half_quantum_rad"] = (np.abs(S_inv) @ (q_p / 2)).tolist()
     return out
 
 
@@ -153,7 +157,7 @@ def main(argv=None) -> int:
         "motorbus_alone": bench_motorbus_alone(config, args.ticks),
         "with_simulated_arm": bench_with_sim(config, args.ticks),
         "bus_loads": [b.as_dict() for b in bus_loads(config)],
-        "quantisation_half": quantisation(config),
+        "quantisation": quantisation(config),
     }
     if args.json:
         print(json.dumps(result))
@@ -169,14 +173,20 @@ def main(argv=None) -> int:
     s = result["with_simulated_arm"]
     print(f"  replies in time {100 * s['replies_in_time_fraction']:.2f} % (missing {s['missing']}, late {s['late']}), "
           f"plant steps {s['plant_steps']}, joint error {max(s['joint_error_rad']) * 1e3:.3f} mrad")
+    print(f"  the simulated motors' own work (4 frames in, 4 replies out, the FMU step): "
+          f"{s['sim_work_per_tick_us']:.1f} us per tick (mean)")
     for b in result["bus_loads"]:
         print(f"bus {b['name']}: {b['frames_per_tick']} frames per tick at {b['rate_hz']:g} Hz, "
               f"{b['bitrate'] / 1e6:g} Mbit/s: load {100 * b['load_nominal']:.1f} % .. {100 * b['load']:.1f} % worst case")
-    q = result["quantisation_half"]
+    q = result["quantisation"]
     m1 = q[config["motors"][0]["name"]]
-    print(f"quantisation (half a quantum, {config['motors'][0]['type']}): position {m1['position']:.3g} rad, "
+    print(f"quantum ({config['motors'][0]['type']}): position {m1['position']:.3g} rad, "
           f"velocity {m1['velocity']:.3g} rad/s, kp {m1['kp']:.3g} Nm/rad, kd {m1['kd']:.3g} Nms/rad, "
-          f"torque {m1['torque']:.3g} Nm; joint angles (S^-1) {np.round(np.array(q['joint_angle_rad']) * 1e3, 4)} mrad")
+          f"torque {m1['torque']:.3g} Nm; commands round (error <= 1/2 quantum), replies truncate like the "
+          f"firmware (< 1 quantum)")
+    print("  in joint angles (S^-1, worst case): reply quantum "
+          f"{np.round(np.array(q['joint_angle_per_reply_quantum_rad']) * 1e3, 4)} mrad, command half quantum "
+          f"{np.round(np.array(q['joint_angle_per_command_half_quantum_rad']) * 1e3, 4)} mrad")
     return 0
 
 

@@ -1,6 +1,6 @@
 """``beltarmctl``: command a running beltarmd over zenoh.
 
-    beltarmctl [--connect EP] [--arm ID] status [--json]
+    beltarmctl [--connect EP] [--arm ID] [--tls-ca PEM --tls-cert PEM --tls-key PEM] status [--json]
     beltarmctl enable | disable | estop | reset | list
     beltarmctl goto Q1 Q2 Q3 Q4 [--wait] [--timeout S]
     beltarmctl run FILE_OR_NAME [--wait] [--timeout S] [--json]
@@ -29,6 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--arm", metavar="ID", default=argparse.SUPPRESS, help="arm id (default arm1)")
     common.add_argument("--query-timeout", type=float, metavar="S", default=argparse.SUPPRESS,
                         help="seconds to wait for a reply (default 2)")
+    for opt, what in (("--tls-ca", "root CA certificate"), ("--tls-cert", "this client's certificate"),
+                      ("--tls-key", "this client's private key")):
+        common.add_argument(opt, metavar="PEM", default=argparse.SUPPRESS,
+                            help=f"mutual TLS (tls/... endpoints): the {what}; give all three")
     p = argparse.ArgumentParser(prog="beltarmctl", description="command a running beltarmd over zenoh",
                                 parents=[common])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -179,8 +183,12 @@ def cmd_watch(client: Client, args) -> int:
 @user_errors
 def main(argv=None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    tls = [getattr(args, name, None) for name in ("tls_ca", "tls_cert", "tls_key")]
+    if any(tls) and not all(tls):
+        print("error: mutual TLS needs all of --tls-ca, --tls-cert and --tls-key", file=sys.stderr)
+        return 2
     with Client(getattr(args, "connect", DEFAULT_ENDPOINT), getattr(args, "arm", "arm1"),
-                timeout_s=getattr(args, "query_timeout", 2.0)) as client:
+                timeout_s=getattr(args, "query_timeout", 2.0), tls=tuple(tls) if all(tls) else None) as client:
         if args.command == "status":
             return cmd_status(client, args)
         if args.command == "goto":

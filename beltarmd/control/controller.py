@@ -50,8 +50,8 @@ class Goal:
     state: str
     client: str | None = None
     name: str | None = None     # trajectory name for run
-    accepted_s: float = 0.0
-    first_motion_s: float | None = None   # controller time of the first tick that moved towards it
+    accepted_s: float = 0.0               # CLOCK_MONOTONIC (s) of the tick that accepted it
+    first_motion_s: float | None = None   # CLOCK_MONOTONIC (s) when its first command went out
     report: dict | None = None  # run: the tracking figures once over
     reason: str | None = None   # not_reached / aborted: why
 
@@ -86,6 +86,9 @@ class Controller:
         self._S = np.ascontiguousarray(arm.transmission.S)
         self.motor_damping = np.asarray(control["motor_damping_Nms_rad"], dtype=float)
         self.tracking_feedback = control["tracking_feedback"]
+        self._motor_names = [m["name"] for m in cfg["motors"]]
+        self._motor_types = [m["type"] for m in cfg["motors"]]
+        self._motor_ranges = [cfg["motor_types"][t] for t in self._motor_types]
         self.dynamics = GravityCompensation(arm.model)
         self.pd = JointPD(control["hold_kp_Nm_rad"], control["hold_kd_Nms_rad"])
         self.damping = np.asarray(control["damping_kd_Nms_rad"], dtype=float)
@@ -118,7 +121,8 @@ class Controller:
         self._last_goal_s = -math.inf
         self._settle_until_s = 0.0
         self.shutting_down = False
-        self.now_s = 0.0
+        self.now_s = 0.0                             # controller time (s): one period per tick
+        self.wall_s = None                           # CLOCK_MONOTONIC of the tick's deadline (s), from the loop
 
     # ------------------------------------------------------------------ requests (loop thread)
     @property
@@ -200,6 +204,7 @@ class Controller:
             k, i = np.argwhere(out_of_limits)[0]
             raise GoalError(f"trajectory leaves joint {i + 1}'s limits at t = {trajectory.time[k]:.3f} s "
                             f"({trajectory.joint_angle[k, i]:.4f} rad)")
+        self._check_motor_ranges(trajectory)
         if abs(trajectory.dt - self.dt_s) > 1e-9:
             raise GoalError(f"trajectory step {trajectory.dt * 1e3:g} ms differs from the loop period "
                             f"{self.dt_s * 1e3:g} ms")
@@ -225,6 +230,19 @@ class Controller:
         self.goal = self._new_goal("run", trajectory.joint_angle[-1].tolist(), "approaching", args.get("client"),
                                    name=args.get("name"))
         return {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}
+
+    def _check_motor_ranges(self, trajectory: Trajectory) -> None:
+        """The motors' protocol ranges (MIT p/v fields) must cover the trajectory in motor space: beyond
+        them a reply is saturated and the state unknown."""
+        S_T = self.arm.transmission.S_T
+        for name, values, key in (("angle", trajectory.joint_angle @ S_T, "p_range"),
+                                  ("velocity", trajectory.joint_velocity @ S_T, "v_range")):
+            for j, lo, hi in ((j, *self._motor_ranges[j][key]) for j in range(N)):
+                worst = values[:, j].min() if -values[:, j].min() > values[:, j].max() else values[:, j].max()
+                if not lo < worst < hi:
+                    raise GoalError(f"trajectory needs motor {self._motor_names[j]} at {worst:.1f} "
+                                    f"{'rad' if key == 'p_range' else 'rad/s'} ({name}), beyond its protocol "
+                                    f"range [{lo:g}, {hi:g}] (motor_types.{self._motor_types[j]}.{key})")
 
     def _request_stop(self, args):
         """Safe stop: decelerate along a jerk-limited stop, then HOLD (the loop disables afterwards)."""
@@ -256,12 +274,15 @@ class Controller:
     def _new_goal(self, kind, target, state, client, name=None) -> Goal:
         self._goal_ids += 1
         self._last_goal_s = self.now_s
-        return Goal(self._goal_ids, kind, [float(v) for v in target], state, client, name, self.now_s)
+        return Goal(self._goal_ids, kind, [float(v) for v in target], state, client, name, self._wall())
 
     def _abort_goal(self, reason: str) -> None:
         g = self.goal
         if g is not None and g.state in ("moving", "approaching", "tracking", "settling"):
             g.state, g.reason = "aborted", reason
+
+    def _wall(self) -> float:
+        return self.now_s if self.wall_s is None else self.wall_s
 
     def _hold_here(self) -> None:
         self.hold_angle[:] = self.theta
@@ -338,7 +359,7 @@ class Controller:
         over = move.sample(t_act - self.move_start_s, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref)
         g = self.goal
         if g is not None and g.first_motion_s is None:
-            g.first_motion_s = self.now_s + self.dt_s     # this command goes out at the next deadline
+            g.first_motion_s = self._wall() + self.dt_s   # this command goes out at the next deadline
         if over and self.mode is Mode.TRACKING:      # at the trajectory's start state: track from its end
             self.track_start_s = self.move_start_s + move.duration_s
             self.move = None

@@ -3,7 +3,8 @@
 Checks: the description loads (schema, belt graph, URDF); every bus's worst-case load fits
 (``beltarmd.io.can.busload``: refused above ``can.load_max_fraction``, warned above
 ``can.load_warn_fraction``); each motor type's position and velocity ranges cover what the motor reaches
-within the joint limits and velocity limits (mu = S theta), else its replies would saturate.
+within the joint limits and velocity limits (mu = S theta), else its replies would saturate; the
+simulator's fault settings name configured buses.
 
 ``--json`` prints ``{"config": path, "arm_id": ..., "rate_hz": ..., "buses": [{"name", "bitrate",
 "frames_per_tick", "load", "load_nominal", "motors"}], "motors": [{"name", "bus", "can_id", "type",
@@ -64,6 +65,9 @@ def check_config(config) -> dict:
             report["warnings"].append(
                 f"motor {m['name']} may turn at up to {reach_v[i]:.1f} rad/s at control.max_velocity_rad_s, "
                 f"beyond its velocity range {t['v_range']}")
+    unknown = sorted(set(config["sim"]["faults"]["bus_off"]) - set(config["buses"]))
+    if unknown:
+        report["errors"].append(f"sim.faults.bus_off: unknown bus(es) {unknown}; buses are {list(config['buses'])}")
     report["ok"] = not report["errors"]
     return report
 

@@ -11,7 +11,8 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on CLOC
 6. state published every ``zenoh.state_decimation`` ticks, WATCHDOG=1 at the systemd watchdog's pace
 
 A tick that ends after t_{k+1} is an overrun: the loop skips the missed deadlines (it never bunches
-ticks) and counts them. Where permitted the loop thread runs SCHED_FIFO, pinned to one core, with memory
+ticks) and counts them. The controller's own clock advances one period per tick executed, so a missed
+deadline delays references by a period rather than making them jump. Where permitted the loop thread runs SCHED_FIFO, pinned to one core, with memory
 locked and a 1 ns timer slack; the garbage collector is frozen and disabled while it runs. Per tick
 nothing is allocated but small Python floats, OSQP's result and the zenoh payload.
 """
@@ -180,6 +181,7 @@ class ControlLoop:
         self.stopped_cleanly = False
         self._stop_phase, self._stop_t = None, 0.0
         self._compute_us = 0.0
+        self._t0_s = 0.0
         self.on_first_tick = None      # called once after the first tick (READY=1)
 
     # ------------------------------------------------------------------ other threads
@@ -221,6 +223,7 @@ class ControlLoop:
         period = self.period_ns
         stats = self.stats
         deadline = time.monotonic_ns() + period
+        self._t0_s = deadline * 1e-9
         tick = 0
         while max_ticks is None or tick < max_ticks:
             remaining = deadline - time.monotonic_ns()
@@ -254,13 +257,17 @@ class ControlLoop:
                 deadline += missed * period
             else:
                 stats.overrun_streak = 0
-            if self._stop.is_set() and self._safe_stop_step(wake * 1e-9):
+            if self._stop.is_set() and self._safe_stop_step(self.controller.now_s):
                 self.stopped_cleanly = True
                 return
 
     def _tick(self, deadline_ns: int, tick: int) -> None:
         c, bus = self.controller, self.bus
         now_s = deadline_ns * 1e-9
+        # The controller's clock counts ticks, not wall time: a missed deadline delays the reference
+        # by a period instead of making it jump (and a lock-step simulator only steps per tick).
+        c.wall_s = now_s
+        control_s = self._t0_s + tick * self.period_ns * 1e-9
         # 2-3: commands out (computed last tick), replies in. The truth before the commands: in lock-step
         # the simulator has finished the last step and not begun the next, so it is the state at t_k.
         c.truth_valid = self.truth(c.theta_true) if self.truth is not None and c.wants_truth else False
@@ -275,7 +282,7 @@ class ControlLoop:
         state = bus.collect(now_s + self.reply_timeout_s)
         t_in = time.monotonic_ns()
         # 4: joint state and faults
-        c.update_state(now_s, state.position, state.velocity, state.torque)
+        c.update_state(control_s, state.position, state.velocity, state.torque)
         self._check_faults(state, now_s)
         # 5: requests, then the controller
         while self.requests:

@@ -157,6 +157,7 @@ class Daemon:
                 "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
                            "failed_solves": c.filter.failed_solves},
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
+                "bus_stats": self.bus.stats.as_dict(),
                 "realtime": loop.realtime, "simulated": self.sim is not None}
 
     # ------------------------------------------------------------------ life cycle

@@ -20,7 +20,7 @@ class Notifier:
         self.watchdog_interval_s = 0.0
         usec, pid = env.get("WATCHDOG_USEC", ""), env.get("WATCHDOG_PID", "")
         if usec.isdigit() and int(usec) > 0 and (not pid or pid == str(os.getpid())):
-            self.watchdog_interval_s = int(usec) * 1e-6
+            self.watchdog_interval_s = int(usec) / 1e6
         self._sock = None
         if self.address:
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)

@@ -139,6 +139,25 @@ class _OrNull(Spec):
         return None if value is None else self.inner.check(value, path, ctx)
 
 
+# Who may move the arm (beltarmd.io.zenoh_security): mutual TLS and zenoh access control, both off by
+# default (the daemon then listens on loopback only). Relative paths are relative to the config file.
+_TLS_KEYS = ("root_ca_certificate", "certificate", "private_key")
+SECURITY_TLS = Checked(Struct({k: (_OrNull(Str()), None) for k in _TLS_KEYS}),
+                       lambda t: None if all(t[k] for k in _TLS_KEYS) or not any(t[k] for k in _TLS_KEYS)
+                       else f"expected all of {list(_TLS_KEYS)} (mutual TLS) or none, got {t}")
+SECURITY_ACCESS = Struct({
+    "enabled": (Bool(), False),                  # zenoh ACL by certificate common name (needs tls)
+    "operators": (List(Str()), list),            # CNs that may command (enable, goto, run, ...)
+    "viewers": (List(Str()), list),              # CNs that may read state/status and estop
+})
+SECURITY = Checked(Struct({
+    "tls": (SECURITY_TLS, lambda: {k: None for k in _TLS_KEYS}),
+    "access_control": (SECURITY_ACCESS, lambda: SECURITY_ACCESS.check({}, ("security", "access_control"),
+                                                                       Context("", {}))),
+}), lambda s: "access_control.enabled needs tls (clients are told apart by their certificate's common name)"
+    if s["access_control"]["enabled"] and not s["tls"]["certificate"] else None)
+
+
 # CAN motor layer (beltarmd.io.can): the master id replies go to, bus-load thresholds, bus watchdog.
 CAN = Struct({
     "reply_can_id": (Int(min=0, max=0x7FF), 0),          # MIT replies are sent to the master id
@@ -191,6 +210,7 @@ SCHEMA = Struct({
     "safety": (SAFETY, lambda: SAFETY.check({}, ("safety",), Context("", {}))),
     "can": (CAN, lambda: CAN.check({}, ("can",), Context("", {}))),
     "sim": (SIM, lambda: SIM.check({}, ("sim",), Context("", {}))),
+    "security": (SECURITY, lambda: SECURITY.check({}, ("security",), Context("", {}))),
 })
 
 

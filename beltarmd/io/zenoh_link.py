@@ -60,6 +60,7 @@ import numpy as np
 import zenoh
 
 from ..errors import ConfigError
+from .zenoh_security import daemon_session_extra
 
 KEY_PREFIX = "beltarm"
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
@@ -171,6 +172,9 @@ class DaemonLink:
         self._answer = answer
         self._client_gone = client_gone
         conf = session_config(config["zenoh"], listen=listen, connect=connect, extra=extra)
+        endpoints = [json.loads(conf.get_json(f"{kind}/endpoints")) for kind in ("listen", "connect")]
+        for path, value in daemon_session_extra(config, *endpoints).items():   # security: TLS, ACL
+            conf.insert_json5(path, json.dumps(value))
         self.session = open_session(conf, "beltarmd")
         self.publisher = self.session.declare_publisher(key(self.arm_id, "state"), encoding=STATE_ENCODING,
                                                         congestion_control=zenoh.CongestionControl.DROP)

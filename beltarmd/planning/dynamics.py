@@ -64,16 +64,15 @@ class ArmDynamics:
 
         Returns (a (M,4), a_x (M,4,8) = [da/dq, da/dv], a_tau (M,4,4) = M^-1): one Pinocchio call per point.
         """
-        m = len(q)
-        a = np.empty((m, self.nq))
-        a_x = np.empty((m, self.nq, self.nx))
-        a_tau = np.empty((m, self.nq, self.nq))
-        model, data, nq = self.model, self.data, self.nq
+        m, nq = len(q), self.nq
+        a = np.empty((m, nq))
+        a_q = np.empty((m, nq, nq))
+        a_v = np.empty((m, nq, nq))
+        a_tau = np.empty((m, nq, nq))
+        model, data = self.model, self.data
         derivatives = pin.computeABADerivatives
-        for i in range(m):
-            da_dq, da_dv, minv = derivatives(model, data, q[i], v[i], tau[i])
-            a[i] = data.ddq
-            a_x[i, :, :nq] = da_dq
-            a_x[i, :, nq:] = da_dv
-            a_tau[i] = minv
-        return a, a_x, a_tau
+        ddq = data.ddq        # a view of Pinocchio's buffer, refreshed by every call
+        for i, (qi, vi, ti) in enumerate(zip(q, v, tau)):
+            a_q[i], a_v[i], a_tau[i] = derivatives(model, data, qi, vi, ti)
+            a[i] = ddq
+        return a, np.concatenate([a_q, a_v], axis=2), a_tau

@@ -94,8 +94,18 @@ class ILQR:
         self._qp = MotorBoxQP() if self.motor_limit is not None else None
 
     # ------------------------------------------------------------------ the problem's pieces
-    def rollout(self, x0, u_ff, gains=None, x_ref=None):
-        return rollout(self.dyn, x0, u_ff, self.dt, gains, x_ref, self.motor_limit)
+    def rollout(self, x0, u_ff, gains=None, x_ref=None, H=None):
+        """Forward pass; with the stage models H, a control outside the box is projected onto it in the
+        metric of Q_uu (the feasible control the quadratic model prefers), else clipped per motor."""
+        project = None
+        if H is not None and self.motor_limit is not None:
+            T, limit = self.control_of_motor, self.motor_limit
+
+            def project(k, u):
+                Qww = T.T @ H[k, :NU, :NU] @ T
+                w = self._qp.solve(Qww, -Qww @ (self.motor_map @ u), -limit, limit)
+                return T @ w
+        return rollout(self.dyn, x0, u_ff, self.dt, gains, x_ref, self.motor_limit, project)
 
     def _stage_models(self, xs, us):
         """F (N, 9, 13) and L (N, 13, 13) of the backward pass at the nominal trajectory."""
@@ -221,7 +231,7 @@ class ILQR:
             t2 = time.perf_counter()
             alpha, accepted = 1.0, False
             for _ in range(o.max_backtracks + 1):
-                xs_new, us_new = self.rollout(x0, us + alpha * ks, G[:, :, :NX], xs)
+                xs_new, us_new = self.rollout(x0, us + alpha * ks, G[:, :, :NX], xs, Hs)
                 J_new = self.cost.total(xs_new, us_new)
                 expected = -(alpha * d1 + 0.5 * alpha * alpha * d2)
                 if expected > 0:

@@ -32,12 +32,13 @@ def rk4_step(dyn: ArmDynamics, x: np.ndarray, u: np.ndarray, h: float) -> np.nda
 
 def rollout(dyn: ArmDynamics, x0: np.ndarray, u_ff: np.ndarray, h: float,
             gain: np.ndarray | None = None, x_ref: np.ndarray | None = None,
-            motor_limit: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            motor_limit: np.ndarray | None = None, project=None) -> tuple[np.ndarray, np.ndarray]:
     """Simulate N = len(u_ff) steps from x0 under u_k = u_ff[k] + gain[k] @ (x_k - x_ref[k]) (the
     iLQR forward pass, gain = the solver's K) or, without ``gain``, open loop u_k = u_ff[k].
 
-    With ``motor_limit`` (4,) Nm, each control is projected so that |motor_map u| <= motor_limit
-    (clipped in motor space). Returns (xs (N+1, 8), us (N, 4)) with the controls actually applied.
+    With ``motor_limit`` (4,) Nm, each control that leaves the box |motor_map u| <= motor_limit is
+    replaced by ``project(k, u)`` or, without ``project``, clipped in motor space.
+    Returns (xs (N+1, 8), us (N, 4)) with the controls actually applied.
     """
     n = len(u_ff)
     nq = dyn.nq
@@ -49,24 +50,22 @@ def rollout(dyn: ArmDynamics, x0: np.ndarray, u_ff: np.ndarray, h: float,
     motor_map = dyn.motor_map
     motor_inv = np.linalg.inv(motor_map)
     h2, h6 = 0.5 * h, h / 6.0
-    feedback = gain is not None
     limit = motor_limit is not None
     actuation_limit = limit and not dyn.joint_control   # motor_map = I: clip u itself
-    lo = None if motor_limit is None else -np.asarray(motor_limit, float)
     hi = None if motor_limit is None else np.asarray(motor_limit, float)
-    for k in range(n):
+    lo = None if motor_limit is None else -hi
+    if gain is None:
+        gain = np.zeros((n, dyn.nu, dyn.nx))
+        offset = u_ff
+    else:   # u_k = offset_k + gain_k x_k: the reference part batched
+        offset = u_ff - np.einsum("kij,kj->ki", gain, x_ref[:n])
+    for k, (u0, K) in enumerate(zip(offset, gain)):
         x = xs[k]
-        if feedback:
-            u = u_ff[k] + gain[k] @ (x - x_ref[k])
-        else:
-            u = u_ff[k]
+        u = u0 + K @ x
         if limit:
-            if actuation_limit:
-                u = np.minimum(np.maximum(u, lo), hi)
-            else:
-                z = motor_map @ u
-                if (z > hi).any() or (z < lo).any():
-                    u = motor_inv @ np.minimum(np.maximum(z, lo), hi)
+            z = u if actuation_limit else motor_map @ u
+            if (np.abs(z) > hi).any():
+                u = motor_inv @ np.minimum(np.maximum(z, lo), hi) if project is None else project(k, u)
         us[k] = u
         tau = u if control_map is None else control_map @ u
         q = x[:nq]
@@ -79,8 +78,8 @@ def rollout(dyn: ArmDynamics, x0: np.ndarray, u_ff: np.ndarray, h: float,
         v4 = v + h * a3
         a4 = aba(model, data, q + h * v3, v4, tau)
         xn = xs[k + 1]
-        xn[:nq] = q + h6 * (v + 2.0 * (v2 + v3) + v4)
-        xn[nq:] = v + h6 * (a1 + 2.0 * (a2 + a3) + a4)
+        xn[:nq] = q + h6 * (v + v4 + 2.0 * (v2 + v3))
+        xn[nq:] = v + h6 * (a1 + a4 + 2.0 * (a2 + a3))
     return xs, us
 
 

@@ -29,8 +29,9 @@ How plant time advances (lock-step with the controller's ticks)
 
 The same code serves in-process (python-can ``virtual``: the daemon and the simulator share one process
 and the channel names of the config) and as a separate process on socketcan (``beltarm sim``). The
-simulator runs in one thread; its per-frame work is a few microseconds of Python, and the FMU step
-releases the GIL (ctypes), so it overlaps the controller's own work.
+simulator runs in one thread; its work is about 90 us per tick of four motors on ``virtual`` (most of
+it python-can's copy of each frame sent; ``tools/bench_can.py`` measures it), and the FMU step releases the
+GIL (ctypes), so it overlaps the controller's own work.
 """
 from __future__ import annotations
 
@@ -117,6 +118,11 @@ class SimulatedArm:
             if plant is None:
                 self.plant.close()
             raise
+        missing = sorted({m["bus"] for m in motors} - set(buses))
+        if missing:
+            if plant is None:
+                self.plant.close()
+            raise ValueError(f"no Bus given for {missing}")
         self._links = [_SimLink(name, buses[name], {m["can_id"]: i for i, m in enumerate(motors)
                                                       if m["bus"] == name})
                        for name in config["buses"] if name in buses]
@@ -159,6 +165,7 @@ class SimulatedArm:
         self.counters = {k: 0 for k in ("frames", "commands", "special", "replies", "dropped", "delayed",
                                         "corrupted", "out_of_range", "unknown_id", "silenced", "bus_off_discarded",
                                         "ignored")}
+        self.busy_s = 0.0                        # CPU s of this thread handling frames and stepping the plant
         self.error: BaseException | None = None
         self._thread: threading.Thread | None = None
         self._stopping = False
@@ -270,12 +277,14 @@ class SimulatedArm:
                         frames.append((msg.timestamp, link, msg))
                         msg = recv(0.0)
                 if frames:
+                    busy_from = time.thread_time()
                     # in the order they were sent, across buses: tick k's commands before tick k+1's
                     if len(frames) > 1:
                         frames.sort(key=_sent_at)
                     for _, link, msg in frames:
                         self._on_frame(link, msg)
                     frames.clear()
+                    self.busy_s += time.thread_time() - busy_from
                 got = self._wait(self._housekeeping(time.monotonic()))
                 if got is not None:
                     frames.append((got[1].timestamp, got[0], got[1]))
@@ -412,7 +421,7 @@ class SimulatedArm:
             return
         msg = self._replies[i]
         self.codecs[i].encode_reply(msg.data, self.can_ids[i], self._mu[i] - self.encoder_offset[i],
-                                    self._dmu[i], self._law(i), self.temperature_C, 0)
+                                    self._dmu[i], self._law(i), self.temperature_C, 0, truncate=True)
         if faults.out_of_range_fraction and rng.random() < faults.out_of_range_fraction:
             counters["out_of_range"] += 1
             msg.data[1] = msg.data[2] = 0xFF          # position at the top of its range: saturated

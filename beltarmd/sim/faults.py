@@ -64,6 +64,8 @@ class Faults:
                     raise ValueError(f"silent_motors: expected motor indices 0..{N_MOTORS - 1}, got {sorted(value)}")
             if name == "bus_off":
                 value = {value} if isinstance(value, str) else set(value)
+            if name == "seed" and not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+                raise ValueError(f"seed: expected an integer >= 0, got {value!r}")
             if name == "blocked_joint" and value is not None and value not in range(N_MOTORS):
                 raise ValueError(f"blocked_joint: expected a joint index 0..{N_MOTORS - 1} or None, got {value!r}")
             setattr(self, name, value)

@@ -15,7 +15,10 @@ Special frames: ``FF FF FF FF FF FF FF FC`` enter motor mode, ``... FD`` exit mo
 ``... FE`` set the current position as zero.
 
 Quantisation: ``u = round((x - min) (2^bits - 1) / (max - min))`` and back ``x = min + u (max - min) /
-(2^bits - 1)``, so a round trip errs by at most half a quantum ``(max - min) / (2^bits - 1) / 2``. Values
+(2^bits - 1)``, so a round trip errs by at most half a quantum ``(max - min) / (2^bits - 1) / 2``. The
+motors' firmware truncates instead (one quantum at most); the simulated motors do as the firmware. Zero is
+no code point (the codes split the range into an odd number of steps): a motor at rest reads half a
+quantum off. Values
 outside ``[min, max]`` are saturated to the rim and *counted* (the encoders return how many fields
 saturated), never wrapped; non-finite values raise ``ValueError``. In a reply, a field at either rim means
 the motor's value was saturated (its true value is unknown): :func:`reply_at_rim` tells.
@@ -78,15 +81,17 @@ class _Field:
     def quantum(self) -> float:
         return self.to_float
 
-    def encode(self, x: float) -> tuple[int, bool]:
-        """(integer, saturated). Raises ValueError on NaN or infinity."""
+    def encode(self, x: float, truncate: bool = False) -> tuple[int, bool]:
+        """(integer, saturated): rounded, or truncated as the motors' firmware does. Raises ValueError on
+        NaN or infinity."""
         if not math.isfinite(x):
             raise ValueError(f"{self.name}: expected a finite number, got {x}")
         if x <= self.lo:
             return 0, x < self.lo
         if x >= self.hi:
             return self.max_int, x > self.hi
-        return round((x - self.lo) * self.to_int), False
+        u = (x - self.lo) * self.to_int
+        return (int(u) if truncate else round(u)), False
 
     def decode(self, u: int) -> float:
         return self.lo + u * self.to_float
@@ -149,11 +154,14 @@ class MitCodec:
 
     # ------------------------------------------------------------------ replies (motor -> master)
     def encode_reply(self, out: bytearray, motor_id: int, p: float, v: float, t: float,
-                     temperature_C: float = 25.0, error_code: int = 0) -> int:
-        """Write the 8-byte reply into ``out``; returns how many of p, v, t were saturated."""
-        p_i, s0 = self.p.encode(p)
-        v_i, s1 = self.v.encode(v)
-        t_i, s2 = self.t.encode(t)
+                     temperature_C: float = 25.0, error_code: int = 0, truncate: bool = False) -> int:
+        """Write the 8-byte reply into ``out``; returns how many of p, v, t were saturated.
+
+        ``truncate``: quantise as the motors' firmware does (``(int)`` in its float_to_uint: an error of
+        up to one quantum, e.g. 0 rad/s reads -0.0159 rad/s on +-65 rad/s); the simulator uses it."""
+        p_i, s0 = self.p.encode(p, truncate)
+        v_i, s1 = self.v.encode(v, truncate)
+        t_i, s2 = self.t.encode(t, truncate)
         out[0] = motor_id & 0xFF
         out[1] = p_i >> 8
         out[2] = p_i & 0xFF

@@ -99,6 +99,10 @@ class MotorBusStats:
         return out
 
 
+def _floats(values):
+    return values.tolist() if isinstance(values, np.ndarray) else values
+
+
 class _Link:
     """One bus: its python-can Bus, its motors (index by CAN id) and its health."""
 
@@ -119,7 +123,10 @@ class _Link:
 
 
 def open_buses(config, channels: dict[str, str] | None = None, interface: str | None = None) -> dict[str, can.BusABC]:
-    """One python-can Bus per ``cfg["buses"]`` entry (interface/channel/bitrate), optionally overridden."""
+    """One python-can Bus per ``cfg["buses"]`` entry (interface/channel/bitrate), optionally overridden.
+
+    On socketcan the bitrate is the interface's (``ip link set can0 type can bitrate 1000000``); the
+    configured one is what the bus-load check counts with."""
     out = {}
     try:
         for name, b in config["buses"].items():
@@ -159,15 +166,12 @@ class MotorBus:
         if missing:
             raise ValueError(f"no Bus given for {sorted(set(missing))}")
         self._links: list[_Link] = []
-        self._link_of_motor: list[_Link] = [None] * self.n
         for name in config["buses"]:
             if name not in buses:
                 continue
             index = {m["can_id"]: i for i, m in enumerate(motors) if m["bus"] == name}
             link = _Link(name, buses[name], index)
             self._links.append(link)
-            for i in index.values():
-                self._link_of_motor[i] = link
         self._selectable = all(link.fd >= 0 for link in self._links)
         # preallocated frames: one command message per motor, and the special frames
         self._commands = [can.Message(arbitration_id=m["can_id"], is_extended_id=False, dlc=8,
@@ -181,7 +185,6 @@ class MotorBus:
         self._last_valid_p = np.full(self.n, np.nan)   # plausibility check of position jumps
         self._last_valid_t = np.full(self.n, np.nan)
         self._p_slack = [JUMP_MARGIN_QUANTA * c.p.quantum for c in self.codecs]
-        self._in_tick = False                          # between send_commands and collect
         self._quiet_drain = False                      # replies to special frames are not "late"
         self._wall_minus_mono = time.time() - time.monotonic()
 
@@ -216,6 +219,8 @@ class MotorBus:
         self._drain_all(count_late=not self._quiet_drain)
         self._quiet_drain = False
         codecs, commands, saturated = self.codecs, self._commands, self.stats.saturated
+        # plain floats: fewer objects than indexing numpy arrays element by element
+        p_des, v_des, kp, kd, t_ff = (_floats(a) for a in (p_des, v_des, kp, kd, t_ff))
         for i in range(self.n):
             try:
                 if codecs[i].encode_command(commands[i].data, p_des[i], v_des[i], kp[i], kd[i], t_ff[i]):
@@ -225,7 +230,6 @@ class MotorBus:
         for link in self._links:
             for i in link.indices:
                 self._send(link, commands[i])
-        self._in_tick = True
 
     def collect(self, deadline: float) -> MotorState:
         """Gather the replies of this tick until all motors answered or ``deadline`` (time.monotonic())."""
@@ -255,7 +259,6 @@ class MotorBus:
         for i in range(self.n):
             if not state.fresh[i]:
                 stats.missing[i] += 1
-        self._in_tick = False
 
     def _wait(self, timeout: float) -> None:
         """Block until a frame may be waiting on a bus with replies pending, or ``timeout`` (s)."""

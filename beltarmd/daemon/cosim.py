@@ -1,0 +1,237 @@
+"""Lock-step co-simulation: the daemon's control loop, tick by tick, against the plant FMU (``beltarm cosim``).
+
+What runs is what ``beltarmd`` runs, with the CAN codec in the path: :class:`~beltarmd.daemon.loop.ControlLoop`
+ticks (motor commands encoded into MIT frames on python-can ``virtual`` buses, the replies decoded and
+checked, joint state, fault checks, requests, :class:`~beltarmd.control.controller.Controller` with its
+OSQP torque filter) against :class:`~beltarmd.sim.SimulatedArm` (the motors' firmware law and the plant
+FMU) on the same buses. Only the clock differs: a tick starts as soon as the previous one is done instead
+of at its deadline, and the simulator never runs freely (``sim.free_run_after_s`` = 0), so the plant
+steps exactly once per tick in which commands went out, and the run is deterministic and runs as fast
+as the machine allows (real-time factor = simulated time / wall time).
+
+The scenario is a daemon session: ``enable`` (HOLD at the plant's start pose, by default the trajectory's
+start), ``settle_s`` of HOLD, ``run`` the trajectory (ruckig approach to its start state, then tracking),
+``tail_s`` of HOLD at its end, ``disable``. The requests go through the loop's own request queue, so they
+are answered inside a tick exactly where the daemon answers zenoh's requests.
+"""
+from __future__ import annotations
+
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..control.modes import Mode
+from ..control.tracking import feedforward_correction
+from ..errors import BeltarmError
+from ..io.can.motors import MotorBus, open_buses
+from ..model.arm import load_arm
+from ..planning.library import Trajectory
+from .loop import ControlLoop, Request
+
+REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
+
+
+@dataclass
+class CosimLog:
+    """Per tick (K ticks): controller time and the quantities the plot and the report use."""
+
+    time: np.ndarray               # (K,) s, controller time of the tick
+    mode: np.ndarray               # (K,) Mode values
+    joint_angle: np.ndarray        # (K, 4) rad, the controller's estimate theta
+    joint_angle_ref: np.ndarray    # (K, 4) rad, the reference theta_ref (planned)
+    joint_angle_true: np.ndarray   # (K, 4) rad, the plant's truth at the tick
+    motor_velocity: np.ndarray     # (K, 4) rad/s, measured mu_dot
+    motor_torque_cmd: np.ndarray   # (K, 4) Nm, zeta commanded
+    motor_torque: np.ndarray       # (K, 4) Nm, zeta measured (the motors' replies)
+    limit_active: np.ndarray       # (K,) bool, the torque filter had a limit active
+    compute_us: np.ndarray         # (K,) us, state in -> commands out
+
+    @classmethod
+    def empty(cls, ticks: int) -> "CosimLog":
+        z4 = lambda: np.zeros((ticks, 4))  # noqa: E731
+        return cls(np.zeros(ticks), np.zeros(ticks, dtype=np.uint8), z4(), z4(), z4(), z4(), z4(), z4(),
+                   np.zeros(ticks, dtype=bool), np.zeros(ticks))
+
+    def truncated(self, ticks: int) -> "CosimLog":
+        return CosimLog(**{k: v[:ticks] for k, v in self.__dict__.items()})
+
+
+@dataclass
+class CosimResult:
+    report: dict                   # the controller's run report (errors against the plant's truth)
+    log: CosimLog
+    ticks: int
+    simulated_s: float
+    wall_s: float
+    qp_active_ticks_total: int     # the filter's count over the whole session (HOLD and approach included)
+    qp_failed_solves: int
+    faults: list = field(default_factory=list)
+    goal_state: str = ""
+    goal_reason: str | None = None
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.simulated_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def summary(self) -> dict:
+        """The figures ``beltarm cosim --json`` prints."""
+        log = self.log
+        track = log.mode == Mode.TRACKING
+        return {**self.report, "goal_state": self.goal_state, "goal_reason": self.goal_reason,
+                "faults": self.faults, "ticks": self.ticks, "simulated_s": self.simulated_s,
+                "wall_s": self.wall_s, "real_time_factor": self.real_time_factor,
+                "qp_active_ticks_session": self.qp_active_ticks_total, "qp_failed_solves": self.qp_failed_solves,
+                "tracking_ticks": int(track.sum()),
+                "max_motor_torque_session_Nm": float(np.abs(log.motor_torque_cmd).max()) if self.ticks else 0.0,
+                "compute_p50_us": float(np.percentile(log.compute_us, 50)) if self.ticks else 0.0,
+                "compute_p99_us": float(np.percentile(log.compute_us, 99)) if self.ticks else 0.0}
+
+
+class LockStepLoop(ControlLoop):
+    """The daemon's loop without deadlines: :meth:`tick` runs one tick now (same ``_tick`` as the daemon)."""
+
+    def __init__(self, controller, bus, rate_hz, publish=None, truth=None):
+        super().__init__(controller, bus, rate_hz, reply_timeout_s=REPLY_TIMEOUT_S, publish=publish, truth=truth)
+        self._t0_s = time.monotonic()
+        self.tick_count = 0
+        self.last_compute_us = 0.0
+
+    def request(self, name: str, args: dict | None = None) -> Request:
+        """Queue a request; it is answered in the next tick, where the daemon answers zenoh's."""
+        request = Request(name, args or {})
+        self.requests.append(request)
+        return request
+
+    def tick(self) -> None:
+        now_ns = time.monotonic_ns()
+        k = self.tick_count
+        self._tick(now_ns, k)
+        self.last_compute_us = self._compute_us
+        self.stats.ticks += 1
+        self.stats.compute.add(self._compute_us)
+        if self.publish is not None and k % self.decimation == 0:
+            self._publish(now_ns, k, 0.0, self._compute_us)
+        self.tick_count += 1
+
+
+class _SimTruth:
+    """The loop's ``truth(out)``: the simulated plant's joint angles at this tick (waits for its step)."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def wait_step(self, timeout_s: float = REPLY_TIMEOUT_S) -> None:
+        """Lock-step: wait until every command received has been stepped (the plant is at this tick)."""
+        sim, end = self.sim, time.monotonic() + timeout_s
+        while sim.counters["commands"] > sim.n * sim.steps:
+            if time.monotonic() > end:
+                raise BeltarmError("co-simulation: the simulated arm stopped stepping the plant")
+            time.sleep(0)
+
+    def __call__(self, out) -> bool:
+        self.wait_step()
+        out[:] = self.sim.truth()["joint_angle"]
+        return True
+
+
+def correction_for(config, arm, trajectory: Trajectory):
+    """``control.feedforward_correction`` for ``trajectory`` as the daemon computes it (None when off)."""
+    if not config["control"]["feedforward_correction"]:
+        return None
+    planned = load_arm(config, ee_inertia_scale=float(trajectory.meta.get("ee_inertia_scale", 1.0))).model
+    motors = config["motors"]
+    return feedforward_correction(trajectory, arm.model, planned, arm.transmission,
+                                  [m["rotor_inertia_kgm2"] for m in motors],
+                                  [m["viscous_friction_Nms"] for m in motors])
+
+
+def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_path=None, seconds=None,
+               settle_s: float = 0.2, tail_s: float = 0.2, start_at_trajectory: bool = True,
+               recorder=None) -> CosimResult:
+    """Run the scenario of the module docstring; ``seconds`` caps the simulated time (s).
+
+    ``recorder`` (a :class:`~beltarmd.daemon.recorder.Recorder`) records the state messages, requests and
+    the plant's truth as the daemon would.
+    """
+    from ..sim import SimulatedArm
+
+    rate = config["control"]["rate_hz"]
+    dt = 1.0 / rate
+    q0 = trajectory.joint_angle[0] if start_at_trajectory else config["sim"]["initial_joint_angles_rad"]
+    planned_s = settle_s + trajectory.duration_s + tail_s + 10.0   # + the approach, bounded below
+    max_ticks = int(round((seconds if seconds is not None else planned_s) * rate))
+    channels = {bus: f"cosim-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
+    arm = load_arm(config)
+    correction = correction_for(config, arm, trajectory)
+    sim = SimulatedArm(config, fmu_path=fmu_path, interface="virtual", channels=channels,
+                       initial_joint_angles=list(map(float, q0)))
+    sim.free_run_after_s = 0.0
+    buses = open_buses(config, channels, "virtual")
+    try:
+        from ..control.controller import Controller
+        bus = MotorBus(config, buses)
+        controller = Controller(arm)
+        truth = _SimTruth(sim)
+        loop = LockStepLoop(controller, bus, rate, publish=recorder.state if recorder else None, truth=truth)
+        sim.start()
+        log = CosimLog.empty(max_ticks)
+        enable = _ask(loop, recorder, "enable", {})
+        run = None                                  # the run request, once sent
+        stop_at = max_ticks                         # the tick after which the session ends
+        settle_ticks, tail_ticks = int(round(settle_s * rate)), int(round(tail_s * rate))
+        started = time.perf_counter()
+        k = 0
+        while k < stop_at:
+            truth.wait_step()                       # the plant is at this tick's time: its truth now
+            log.joint_angle_true[k] = sim.truth()["joint_angle"]
+            loop.tick()
+            _log_tick(log, k, k * dt, controller, loop)
+            k += 1
+            if sim.error is not None:
+                raise BeltarmError(f"co-simulation: the simulated arm failed: {sim.error}")
+            if run is None and k >= settle_ticks:
+                if not enable.reply["ok"]:
+                    raise BeltarmError(f"co-simulation: enable refused: {enable.reply['reason']}")
+                run = _ask(loop, recorder, "run", {"trajectory": trajectory, "name": name,
+                                                   "correction": correction})
+            elif run is not None and run.reply is not None and stop_at == max_ticks:
+                if not run.reply["ok"]:
+                    raise BeltarmError(f"co-simulation: run refused: {run.reply['reason']}")
+                goal = controller.goal
+                if controller.mode is Mode.FAULT or goal.state in ("done", "aborted"):
+                    stop_at = min(max_ticks, k + tail_ticks)
+        wall = time.perf_counter() - started
+        _ask(loop, recorder, "disable", {})
+        loop.tick()
+        goal = controller.goal
+        report = dict(goal.report) if goal is not None and goal.report else {}
+        return CosimResult(report=report, log=log.truncated(k), ticks=k, simulated_s=k * dt, wall_s=wall,
+                           qp_active_ticks_total=controller.filter.active_ticks,
+                           qp_failed_solves=controller.filter.failed_solves, faults=list(controller.modes.faults),
+                           goal_state=goal.state if goal is not None else "", goal_reason=goal.reason if goal else None)
+    finally:
+        sim.stop()
+        for b in buses.values():
+            b.shutdown()
+
+
+def _ask(loop: LockStepLoop, recorder, name: str, args: dict) -> Request:
+    """Queue a request for the next tick (and record it, as the daemon records zenoh's requests)."""
+    request = loop.request(name, args)
+    if recorder is not None:
+        recorder.request_sent(name, args, request)
+    return request
+
+
+def _log_tick(log: CosimLog, k: int, t: float, c, loop: LockStepLoop) -> None:
+    log.time[k] = t
+    log.mode[k] = int(c.mode)
+    log.joint_angle[k] = c.theta
+    log.joint_angle_ref[k] = c.theta_ref
+    log.motor_velocity[k] = c.mu_dot
+    log.motor_torque_cmd[k] = c.zeta_cmd
+    log.motor_torque[k] = c.zeta_measured
+    log.limit_active[k] = c.limit_active
+    log.compute_us[k] = loop.last_compute_us

@@ -1,0 +1,93 @@
+"""The control loop against a rigid-arm bus double: timing figures, requests, faults, safe stop."""
+import threading
+
+import numpy as np
+import pytest
+
+from beltarmd.control.controller import Controller
+from beltarmd.control.modes import Mode
+from beltarmd.daemon.loop import ControlLoop, LatencyHistogram
+from beltarmd.io.zenoh_link import decode_state
+from daemon_fakes import RigidArmBus
+
+
+def test_histogram_percentiles_match_numpy():
+    rng = np.random.default_rng(0)
+    samples = rng.gamma(2.0, 20.0, 20000)
+    h = LatencyHistogram()
+    for s in samples:
+        h.add(float(s))
+    for p in (50, 99, 99.9):   # the sample of that rank lies in the 1 us bin whose upper edge is returned
+        exact = np.percentile(samples, p, method="inverted_cdf")
+        assert h.percentile(p) - 1.0 <= exact <= h.percentile(p)
+    assert h.max_us == samples.max() and h.n == len(samples)
+    h.add(1e6)                                   # beyond the last bin: the max is exact
+    assert h.percentile(100) == 1e6
+
+
+@pytest.fixture
+def loop(arm):
+    controller = Controller(arm)
+    bus = RigidArmBus(arm)
+    published = []
+    lp = ControlLoop(controller, bus, rate_hz=1000.0, publish=published.append, state_decimation=10)
+    lp.published = published
+    return lp
+
+
+def run_in_thread(loop, max_ticks):
+    t = threading.Thread(target=loop.run, kwargs={"max_ticks": max_ticks})
+    t.start()
+    return t
+
+
+def test_enable_goto_reached_and_state_published(loop):
+    t = run_in_thread(loop, 1500)
+    assert loop.post("goto", {"joint_angle": [0.2, 0, 0, 0]}, timeout_s=1.0)["reason"].startswith("the arm is DISABLED")
+    assert loop.post("enable")["mode"] == "HOLD"
+    bad = loop.post("goto", {"joint_angle": [0.2, float("nan"), 0, 0]})
+    assert not bad["ok"] and "joint 2 is nan" in bad["reason"]
+    assert loop.controller.mode is Mode.HOLD                      # refused: nothing applied
+    reply = loop.post("goto", {"joint_angle": [0.3, -0.4, 0.5, 0.2]})
+    assert reply["ok"] and reply["duration_s"] > 0
+    t.join(10)
+    c = loop.controller
+    assert c.goal.state == "reached", c.goal
+    np.testing.assert_allclose(loop.bus.q, [0.3, -0.4, 0.5, 0.2], atol=0.01)
+    assert loop.stats.ticks == 1500 and loop.stats.jitter.n == 1500
+    assert loop.bus.frames["enable"] == 1
+    assert len(loop.published) == 150                           # decimation 10
+    first, last = decode_state(loop.published[0]), decode_state(loop.published[-1])
+    assert last["seq"] - first["seq"] == 149 and last["mode"] == "HOLD"
+    np.testing.assert_allclose(last["joint_angle"], loop.bus.q, atol=0.01)
+
+
+def test_silent_motor_faults_then_damps_and_disables(loop):
+    t = run_in_thread(loop, 900)
+    loop.post("enable")
+    loop.bus.silent = {2}
+    t.join(10)
+    c = loop.controller
+    assert c.mode is Mode.FAULT and "motor m3: no reply" in c.modes.faults[0]
+    assert not c.motors_on and loop.bus.frames["disable"] == 1     # damping over: motors off
+
+
+def test_safe_stop_decelerates_holds_and_disables(loop):
+    t = run_in_thread(loop, 5000)
+    loop.post("enable")
+    loop.post("goto", {"joint_angle": [1.0, 0.0, 0.0, 0.0]})
+    threading.Event().wait(0.15)                 # mid-move
+    loop.request_stop()
+    t.join(5)
+    assert loop.stopped_cleanly and loop.stats.ticks < 5000
+    c = loop.controller
+    assert c.mode is Mode.DISABLED and loop.bus.frames["disable"] == 1
+    assert c.goal.state == "aborted"
+    assert np.all(np.abs(loop.bus.v) < 0.5)       # it was brought to rest before the motors went off
+
+
+def test_request_to_a_stopped_loop_times_out_and_is_never_applied(loop):
+    reply = loop.post("enable", timeout_s=0.05)
+    assert not reply["ok"] and "did not answer" in reply["reason"]
+    run_in_thread(loop, 20).join(5)
+    assert loop.controller.mode is Mode.DISABLED    # the cancelled request was dropped

@@ -1,0 +1,112 @@
+"""The zenoh interface: session config, the state encoding, queries and liveliness between a DaemonLink
+and the Client (a stand-in answers; no control loop)."""
+import json
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from beltarmd.client import Client, ClientError
+from beltarmd.errors import ConfigError
+from beltarmd.io.zenoh_link import (STATE_DTYPE, STATE_ENCODING, DaemonLink, StateEncoder, decode_state,
+                                    session_config)
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def test_session_config_keeps_multicast_off_and_endpoints_explicit(config):
+    conf = session_config(config["zenoh"], listen=["tcp/127.0.0.1:7999"])
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(conf.get_json("mode")) == "peer"
+    with pytest.raises(ConfigError, match="only tcp"):
+        session_config(config["zenoh"], connect=["udp/224.0.0.224:7446"])
+    with pytest.raises(ConfigError, match="multicast"):
+        session_config({**config["zenoh"], "multicast_scouting": True})
+
+
+class _State:
+    theta = np.array([0.1, -0.2, 0.3, -0.4])
+    theta_dot = np.array([1.0, 2.0, 3.0, 4.0])
+    mu = np.array([0.6, -0.8, -0.2, 0.6])
+    mu_dot = np.zeros(4)
+    zeta_cmd = np.array([6.0, -6.0, 0.5, 0.0])
+    zeta_measured = np.array([5.9, -5.9, 0.5, 0.0])
+
+
+def test_state_encoding_round_trip():
+    enc = StateEncoder()
+    payload = enc.encode(123456789, 42, 2, 0b101, 7, _State, 3, 12.5, 40.0, 30.0, 90.0)
+    assert len(payload) == STATE_DTYPE.itemsize == 136
+    s = decode_state(payload)
+    assert s["stamp_ns"] == 123456789 and s["seq"] == 1 and s["tick"] == 42 and s["mode"] == "MOVING"
+    assert s["flags"] == 5 and s["goal_id"] == 7 and s["overruns"] == 3
+    np.testing.assert_allclose(s["joint_angle"], _State.theta, rtol=1e-6)
+    np.testing.assert_allclose(s["motor_torque_cmd"], _State.zeta_cmd, rtol=1e-6)
+    assert s["jitter_us"] == 12.5 and s["compute_p99_us"] == 90.0
+    assert decode_state(enc.encode(0, 43, 1, 0, 0, _State, 0, 0, 0, 0, 0))["seq"] == 2
+    with pytest.raises(ValueError, match="136"):
+        decode_state(payload[:-1])
+    assert str(STATE_ENCODING) == "application/octet-stream;beltarm.state.v1"
+
+
+def test_queries_state_and_client_liveliness(config):
+    endpoint = free_endpoint()
+    asked, gone = [], []
+
+    def answer(name, args):
+        asked.append((name, args))
+        return {"ok": name != "goto", "reason": "test refuses goto"} if name == "goto" else {"ok": True, "mode": "HOLD"}
+
+    link = DaemonLink(config, answer, gone.append, listen=[endpoint])
+    try:
+        client = Client(endpoint, arm_id=config.arm_id, timeout_s=2.0, client_id="tester")
+        assert client.status() == {"ok": True, "mode": "HOLD"}
+        reply = client.goto([0.1, 0.2, 0.3, 0.4])
+        assert reply == {"ok": False, "reason": "test refuses goto"}
+        assert asked[-1] == ("goto", {"joint_angle": [0.1, 0.2, 0.3, 0.4], "client": "tester"})
+        got = []
+        sub = client.subscribe_state(got.append)
+        time.sleep(0.3)
+        enc = StateEncoder()
+        for k in range(50):
+            link.publish(enc.encode(k, k, 1, 0, 0, _State, 0, 0, 0, 0, 0))
+        deadline = time.monotonic() + 2
+        while len(got) < 50 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert [decode_state(p)["seq"] for p in got] == list(range(1, 51))
+        sub.undeclare()
+        client.close()                                  # its liveliness token goes: the daemon hears it
+        deadline = time.monotonic() + 2
+        while not gone and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert gone == ["tester"]
+    finally:
+        link.close()
+
+
+def test_bad_payload_is_refused_with_a_reason(config):
+    endpoint = free_endpoint()
+    link = DaemonLink(config, lambda n, a: {"ok": True}, listen=[endpoint])
+    try:
+        client = Client(endpoint, arm_id=config.arm_id, liveliness=False)
+        replies = list(client.session.get(f"beltarm/{config.arm_id}/goto", payload=b"[1, 2]", timeout=2))
+        assert json.loads(replies[0].ok.payload.to_string())["reason"].startswith("goto: payload is not a JSON object")
+        client.close()
+    finally:
+        link.close()
+
+
+def test_no_daemon_is_a_clear_error():
+    client = Client(free_endpoint(), timeout_s=0.3, liveliness=False)
+    try:
+        with pytest.raises(ClientError, match="no beltarmd answered beltarm/arm1/status"):
+            client.status()
+    finally:
+        client.close()

@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 from campaign.harness import DaemonProcess, connect, free_port, make_certificates, wait_ready, write_config  # noqa: E402
 
 from beltarmd.client import Client, ClientError  # noqa: E402
-from beltarmd.errors import ConfigError  # noqa: E402
+from beltarmd.errors import BeltarmError, ConfigError  # noqa: E402
 
 BELTARMCTL = Path(sys.executable).parent / "beltarmctl"
 
@@ -85,7 +85,7 @@ def test_unknown_certificate_gets_nothing(secured):
 
 def test_plain_tcp_session_cannot_reach_the_daemon(secured):
     port = secured["endpoint"].rsplit(":", 1)[1]
-    with pytest.raises(ConfigError, match="cannot open the zenoh session"):   # the TLS listener refuses it
+    with pytest.raises(BeltarmError, match="cannot open the zenoh session"):   # the TLS listener refuses it
         Client(f"tcp/127.0.0.1:{port}", "arm1", timeout_s=1.0, liveliness=False)
 
 

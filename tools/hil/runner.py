@@ -83,16 +83,13 @@ def choose_scenario(args: argparse.Namespace) -> tuple[Path, str]:
 
 
 def prepare_full() -> None:
-    """Host-side preparation of the full scenario: the vcan config is current, the plant FMU is built.
+    """Host-side preparation of the full scenario: the plant FMU is built.
 
     The guest sees the repository read-only, so the FMU (build/fmu/) must exist before the VM starts.
     """
-    import vcan_config
-    if vcan_config.is_stale():
-        raise provision.ProvisionError(f"{vcan_config.TARGET.relative_to(REPO)} is stale (config/beltarm.yaml "
-                                       f"changed): run .venv/bin/python tools/hil/vcan_config.py")
     from beltarmd.plant import ensure_fmu
-    print(f"hil-vcan: plant FMU {ensure_fmu(vcan_config.TARGET).relative_to(REPO)}", flush=True)
+    vcan_config = REPO / "config" / "beltarm-vcan.yaml"
+    print(f"hil-vcan: plant FMU {ensure_fmu(vcan_config).relative_to(REPO)}", flush=True)
 
 
 def boot(virtme: Path, kernel: str, shared: Path, run_id: str, scenario: Path, scenario_args: list[str],

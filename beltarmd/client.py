@@ -100,14 +100,15 @@ class Client:
         return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0)
 
     def run(self, trajectory: str | Path, wait: bool = False, timeout_s: float | None = None,
-            feedback: str | None = None, feedforward: bool = True) -> dict:
+            feedback: str | None = None, feedforward: bool | None = None) -> dict:
         """Track a library trajectory (name) or file (a path the daemon can read). ``feedback``: "pd",
         "ilqr" or "none" (default: the daemon's ``control.tracking_feedback``); ``feedforward=False``
-        drops u_ff (baselines)."""
+        drops u_ff (baselines; default: ``control.tracking_feedforward``)."""
         p = Path(trajectory)
         which = str(p.resolve()) if p.suffix == ".npz" and p.exists() else str(trajectory)
-        extra = {"feedback": feedback} if feedback else {}
-        reply = self.request("run", trajectory=which, client=self.client_id, feedforward=feedforward, **extra)
+        extra = ({"feedback": feedback} if feedback else {}) | ({} if feedforward is None else
+                                                                 {"feedforward": bool(feedforward)})
+        reply = self.request("run", trajectory=which, client=self.client_id, **extra)
         if not wait or not reply.get("ok"):
             return reply
         return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0)

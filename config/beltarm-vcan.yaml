@@ -1,12 +1,17 @@
 # The arm on SocketCAN vcan0/vcan1 (the VM of tools/hil-vcan): config/beltarm.yaml with its buses
-# moved and, for emulation, the control rate lowered (Python runs several times slower under TCG).
+# moved and, for emulation, the control loop slowed down (Python runs 20-30 times slower under TCG).
 # For the real arm the same override with channel can0/can1 (after
 #   ip link set can0 type can bitrate 1000000 && ip link set can0 up   (and can1))
-# and without the control lines is the whole change; nothing else differs.
+# and without the control lines is the whole change (config/beltarm-socketcan.yaml); nothing else differs.
 extends: beltarm.yaml
 buses:
   can0: {interface: socketcan, channel: vcan0, bitrate: 1000000}
   can1: {interface: socketcan, channel: vcan1, bitrate: 1000000}
 control:
-  rate_hz: 100              # lowered for emulation (tools/hil-vcan)
-  reply_timeout_s: 0.005    # the simulator answers in ms under emulation
+  rate_hz: 50               # lowered for emulation: the guest's daemon + simulator keep 20 ms ticks
+  reply_timeout_s: 0.008    # the simulator answers in ms under emulation
+  lock_memory: false        # mlockall faults in every mapped page over the VM's 9p root: 30 s there
+  # The arm's hold gains need >= 500 Hz (at 100 and 250 Hz they oscillate: measured with the simulated
+  # arm, natively); at 50 Hz these lower ones hold and reach goals within the goal tolerance.
+  hold_kp_Nm_rad: [15.0, 10.0, 2.0, 1.0]
+  hold_kd_Nms_rad: [0.15, 0.1, 0.02, 0.01]

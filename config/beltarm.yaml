@@ -78,7 +78,7 @@ belt_chains:
 
 # ---------------------------------------------------------------- motors and buses
 # MIT "mini cheetah" protocol; each type's ranges map the frame's integers linearly onto [min, max].
-# Built-in types: beltarm-6nm (the arm's own motor: p +-25 rad, v +-65 rad/s, kp 0..500, kd 0..5,
+# Built-in types: beltarm-6nm (the arm's own motor: p +-25 rad, v +-200 rad/s: the paper trajectory drives m2 at 135 rad/s, kp 0..500, kd 0..5,
 # t +-8 Nm) and ak80-6-v2 (p +-12.5, v +-50, kp 0..500, kd 0..5, t +-12). Add others under motor_types:
 #   motor_types: {my-motor: {p_range: [..], v_range: [..], kp_range: [..], kd_range: [..], t_range: [..]}}
 motors:
@@ -98,7 +98,7 @@ control:
   max_velocity_rad_s: [3.0, 4.0, 6.0, 8.0]          # ruckig moves (goto, approach); within the 6 Nm motors
   max_acceleration_rad_s2: [10.0, 15.0, 30.0, 40.0]
   max_jerk_rad_s3: [100.0, 150.0, 300.0, 400.0]
-  hold_kp_Nm_rad: [300.0, 200.0, 40.0, 20.0]      # joint-space PD at the held pose
+  hold_kp_Nm_rad: [450.0, 300.0, 60.0, 30.0]      # joint-space PD at the held pose
   hold_kd_Nms_rad: [2.0, 1.2, 0.25, 0.12]
   damping_kd_Nms_rad: [3.0, 2.0, 0.4, 0.2]          # FAULT: pure damping before DISABLED
   trajectory_dir: trajectories                     # relative to this file
@@ -114,13 +114,14 @@ control:
   reply_timeout_s: 5.0e-4                          # per tick: wait this long for the motors' replies
   command_delay_ticks: 1                           # a command computed in tick k acts from tick k+1:
                                                    # references are taken 1 tick ahead, the state predicted
-  velocity_filter_hz: 100.0                        # first-order low-pass on theta_dot: keeps the delayed loop
+  velocity_filter_hz: 250.0                        # first-order low-pass on theta_dot: keeps the delayed loop
                                                    # off the rotor/belt modes (0: off)
-  motor_damping_Nms_rad: [0.1, 0.1, 0.1, 0.1]      # the motors' own kd (MIT), about mu_dot_ref = S theta_dot_ref:
+  motor_damping_Nms_rad: [0.2, 0.2, 0.2, 0.2]      # the motors' own kd (MIT), about mu_dot_ref = S theta_dot_ref:
                                                    # collocated, undelayed damping of the light rotors on the belts
   tracking_feedback: pd                            # TRACKING: u = u_ff + K (x_ref - x) with K = the hold PD gains
                                                    # (pd), the trajectory's iLQR gains (ilqr) or none; see README
   feedforward_correction: true                     # TRACKING: add ID_physical - ID_planned + rotor torques to u_ff
+  tracking_feedforward: true                       # TRACKING: use the trajectory's u_ff (false: PD-only baseline)
 
 zenoh:
   mode: peer
@@ -134,12 +135,17 @@ zenoh:
 safety:
   missing_reply_ticks: 10           # FAULT when a motor has not replied for this many ticks in a row ...
   missing_reply_time_s: 0.02        # ... spanning at least this long (s): one stalled tick is not a silent motor
-  path_tolerance_rad: 0.3           # FAULT when MOVING/TRACKING and |theta - theta_ref| exceeds this
+  max_reply_loss_fraction: 0.2      # FAULT when a motor's replies (missing, late, corrupt, out of range) are lost
+  reply_loss_window_s: 1.0          # ... more often than this within a window this long; below, each tick that
+                                    #     used a motor's last value is flagged in the state ("reply missing")
+  path_tolerance_rad: 0.3           # MOVING/TRACKING and |theta - theta_ref| exceeds this: the goal is aborted ...
+  path_tolerance_action: hold       # ... and the arm holds where it is (hold), or faults (fault: damping, off)
   goal_tolerance_rad: 0.01          # a goto is reached when every joint is within this of the goal ...
   goal_settle_time_s: 1.0           # ... at most this long after the move ends
   overrun_streak_limit: 50          # FAULT after this many missed deadlines in a row
   client_liveliness: hold           # hold | ignore: a commanding client's liveliness token vanishes
   goal_rate_limit_hz: 50.0          # goto/run arriving faster than this are refused
+  query_rate_limit_hz: 1000.0       # zenoh queries (all but estop) beyond this rate are refused unparsed
   max_motor_temperature_C: 80.0     # FAULT above this motor temperature
 
 # ---------------------------------------------------------------- CAN motor layer (beltarmd.io.can)

@@ -27,6 +27,7 @@ class RigidArmBus:
 
         class Stats:
             missing = np.zeros(4, dtype=np.int64)
+            bus_off = {"fake": 0}      # transitions into bus-off, per bus (as MotorBusStats)
         self.stats = Stats()
 
     def _reply(self):

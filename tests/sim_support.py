@@ -21,6 +21,7 @@ class Rig:
         self.config = config
         channels = {name: f"sim-{name}-{uuid.uuid4().hex[:8]}" for name in config["buses"]}
         self.sim = SimulatedArm(config, channels=channels, initial_joint_angles=list(q0), **sim_kwargs)
+        self.sim.free_run_after_s = 0.0   # pure lock-step: a loaded machine must not let the plant run ahead
         self.buses = open_buses(config, channels, "virtual")
         self.mb = MotorBus(config, self.buses)
         self.sim.start()

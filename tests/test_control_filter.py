@@ -81,3 +81,13 @@ def test_rate_limit_bounds_the_change_per_tick(transmission):
     np.testing.assert_allclose(history[0], expected, atol=2e-3)
     assert np.isclose(np.abs(history[0]).max(), 1.0)
     np.testing.assert_allclose(history[-1], [5.0, -5.0, 3.0, 0.0], atol=1e-4)
+
+
+def test_public_api_path_gives_the_same_answer(transmission):
+    """The filter calls OSQP's extension object directly when it can; the wrapper's path agrees."""
+    fast, plain = TorqueFilter(transmission.S, 6.0), TorqueFilter(transmission.S, 6.0)
+    plain._core = None
+    tau = transmission.joint_torques(np.array([9.0, -2.0, 1.0, 0.5]))
+    a, b = np.zeros(4), np.zeros(4)
+    assert fast.apply(tau, a) == plain.apply(tau, b)
+    np.testing.assert_allclose(a, b, atol=1e-9)

@@ -91,3 +91,19 @@ def test_request_to_a_stopped_loop_times_out_and_is_never_applied(loop):
     assert not reply["ok"] and "did not answer" in reply["reason"]
     run_in_thread(loop, 20).join(5)
     assert loop.controller.mode is Mode.DISABLED    # the cancelled request was dropped
+
+
+def test_a_vanished_client_stops_its_motion_and_goals_are_rate_limited(loop):
+    t = run_in_thread(loop, 1500)
+    loop.post("enable")
+    assert loop.post("goto", {"joint_angle": [1.0, 0.0, 0.0, 0.0], "client": "c1"})["ok"]
+    too_soon = loop.post("goto", {"joint_angle": [0.5, 0.0, 0.0, 0.0], "client": "c1"})
+    assert not too_soon["ok"] and "too many goals" in too_soon["reason"]
+    threading.Event().wait(0.1)
+    loop.post("client_gone", {"client": "someone else"})
+    assert loop.controller.goal.state == "moving"
+    loop.post("client_gone", {"client": "c1"})
+    c = loop.controller
+    assert c.goal.state == "aborted" and "client c1 is gone" in c.goal.reason
+    t.join(10)
+    assert c.mode is Mode.HOLD and abs(loop.bus.q[0] - 1.0) > 0.1    # stopped on the way, holding there

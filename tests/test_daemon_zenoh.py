@@ -103,10 +103,15 @@ def test_bad_payload_is_refused_with_a_reason(config):
         link.close()
 
 
-def test_no_daemon_is_a_clear_error():
-    client = Client(free_endpoint(), timeout_s=0.3, liveliness=False)
+def test_no_daemon_is_a_clear_error(config):
+    with pytest.raises(ClientError, match="cannot reach a beltarmd at tcp/127.0.0.1"):
+        Client(free_endpoint(), timeout_s=0.3, liveliness=False)
+    endpoint = free_endpoint()                        # a zenoh peer, but no daemon for this arm
+    link = DaemonLink(config, lambda n, a: {"ok": True}, listen=[endpoint])
     try:
-        with pytest.raises(ClientError, match="no beltarmd answered beltarm/arm1/status"):
+        client = Client(endpoint, arm_id="arm2", timeout_s=0.3, liveliness=False)
+        with pytest.raises(ClientError, match="no beltarmd answered beltarm/arm2/status"):
             client.status()
-    finally:
         client.close()
+    finally:
+        link.close()

@@ -5,7 +5,7 @@ from conftest import DEFAULT_CONFIG, REPO
 
 def test_bus_override_configs_change_only_buses_and_rate():
     base = load_config(DEFAULT_CONFIG)
-    for name, channels, rate in (("beltarm-vcan.yaml", ["vcan0", "vcan1"], 100.0),
+    for name, channels, rate in (("beltarm-vcan.yaml", ["vcan0", "vcan1"], 50.0),
                                  ("beltarm-socketcan.yaml", ["can0", "can1"], base["control"]["rate_hz"])):
         cfg = load_config(REPO / "config" / name)
         assert cfg.description_hash == base.description_hash  # same arm: the trajectory library applies
@@ -15,4 +15,5 @@ def test_bus_override_configs_change_only_buses_and_rate():
         for section in set(base.data) - {"buses", "control"}:
             assert cfg[section] == base[section], section
         changed = {k for k in base["control"] if base["control"][k] != cfg["control"][k]}
-        assert changed <= {"rate_hz", "reply_timeout_s"}
+        # emulation only (the VM): a slower loop, its gains, no mlockall over 9p
+        assert changed <= {"rate_hz", "reply_timeout_s", "lock_memory", "hold_kp_Nm_rad", "hold_kd_Nms_rad"}

@@ -77,4 +77,5 @@ def test_compare_table_orderings_and_plot(tmp_path):
     # actuation-space iLQR: the least motor loss, at a higher motor peak than joint-space iLQR
     assert act["motor"]["loss_J"] < joint["motor"]["loss_J"]
     assert act["motor"]["peak_W"] > joint["motor"]["peak_W"]
-    assert np.isfinite([c[s][k] for c in cases.values() for s in ("joint", "motor") for k in ("peak_W", "loss_J")]).all()
+    figures = [c[s][k] for c in cases.values() for s in ("joint", "motor") for k in ("peak_W", "loss_J")]
+    assert np.isfinite(figures).all()

@@ -49,7 +49,7 @@ def test_feedback_gains_reject_a_start_error(paper_plans, planning_arm, space):
     closed_loop, _ = rollout(dyn, x0, traj.feedforward, PAPER_TASK.dt, -traj.feedback_gain, traj.state)
     err_open = np.abs(open_loop[-1] - PAPER_TASK.x_goal).max()
     err_closed = np.abs(closed_loop[-1] - PAPER_TASK.x_goal).max()
-    assert err_closed < 0.02 < err_open
+    assert err_closed < 2e-3 and err_open > 0.1
 
 
 @pytest.mark.parametrize("space", ["joint", "actuation"])

@@ -10,12 +10,13 @@ from sim_support import KD, KP, ZEROS, Rig, gravity_hold
 POSE = np.array([0.5, 0.6, 0.3, 0.2])   # rad: out of the hanging rest pose, so gravity loads every motor
 
 
-def quantisation_bound(arm, codecs, q, kp):
+def quantisation_bound(arm, codecs, q, kp, kd):
     """Largest static joint error (rad) that the quantised set point and feed-forward torque allow.
 
     Motor PD in series with the belt is the stiffness K_s = kp K_mu / (kp + K_mu) per motor; at rest
     delta_theta = (S^T K_s S + dg/dtheta)^-1 S^T K_s (delta_p + delta_t / kp), with |delta_p|, |delta_t| at
-    most half a quantum each, independently per motor.
+    most half a quantum each, independently per motor; v_des = 0 is no code point either, so the motor's
+    kd adds a torque of up to kd times half a velocity quantum.
     """
     S, K_mu = arm.transmission.S, arm.K_mu
     data = arm.model.createData()
@@ -26,7 +27,7 @@ def quantisation_bound(arm, codecs, q, kp):
     K_s = np.diag(kp * K_mu / (kp + K_mu))
     A = np.linalg.solve(S.T @ K_s @ S + G, S.T @ K_s)
     q_p = np.array([c.p.quantum for c in codecs])
-    q_t = np.array([c.t.quantum for c in codecs])
+    q_t = np.array([c.t.quantum for c in codecs]) + kd * np.array([c.v.quantum for c in codecs])
     return np.abs(A) @ (q_p / 2) + np.abs(A / kp) @ (q_t / 2)
 
 
@@ -36,7 +37,7 @@ def test_motor_pd_holds_a_pose_against_gravity_for_2_s(config, arm):
     assert np.abs(zeta_ff).min() > 0.1          # gravity really loads the motors at this pose
     codecs = [MitCodec.from_config(config["motor_types"][m["type"]]) for m in config["motors"]]
     kp_sent = np.array([c.kp.decode(round(k * c.kp.to_int)) for c, k in zip(codecs, KP)])
-    bound = quantisation_bound(arm, codecs, POSE, kp_sent)
+    bound = quantisation_bound(arm, codecs, POSE, kp_sent, KD)
     rig = Rig(config, POSE)
     try:
         assert rig.enable().fresh.all()
@@ -104,7 +105,9 @@ def test_stiff_motor_damping_is_sub_stepped(config, arm):
         truth = rig.sim.truth()
         J = min(m["rotor_inertia_kgm2"] for m in config["motors"])
         assert rig.sim.substeps >= 2 * 1.0 * 1e-3 / J - 1
-        assert np.abs(truth["joint_angle"] - POSE).max() < 2e-3
+        # v_des = 0 is no code point: kd times half a velocity quantum (0.049 rad/s on +-200 rad/s) is a
+        # torque bias the motor PD holds against, a few mrad at joint 3 with kd = 1
+        assert np.abs(truth["joint_angle"] - POSE).max() < 5e-3
         assert np.abs(state.velocity).max() < 0.1
     finally:
         rig.close()

@@ -127,7 +127,7 @@ def cmd_goto(client: Client, args) -> int:
 
 def cmd_run(client: Client, args) -> int:
     reply = client.run(args.trajectory, wait=args.wait, timeout_s=args.timeout, feedback=args.feedback,
-                       feedforward=not args.no_feedforward)
+                       feedforward=False if args.no_feedforward else None)
     if not args.wait or "state" not in reply:
         return _print_reply(args, reply)
     report = reply.get("report")

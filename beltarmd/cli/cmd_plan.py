@@ -48,8 +48,9 @@ def run(args) -> int:
     task = Task(args.q0, args.qf, args.tf, args.dt)
 
     def progress(h):
+        phase = f"  ({h['phase']})" if "phase" in h else ""
         print(f"iter {h['iteration']:3d}  cost {h['cost']:.6g}  alpha {h['alpha']:.4g}  reg {h['reg']:.1e}  "
-              f"max|k| {h['max_step']:.3g}", file=sys.stderr, flush=True)
+              f"max|k| {h['max_step']:.3g}{phase}", file=sys.stderr, flush=True)
 
     traj, result = plan(arm, task, args.space, args.torque_limits == "on",
                         options=ILQROptions(max_iterations=args.max_iterations),

@@ -50,6 +50,7 @@ class Goal:
     state: str
     client: str | None = None
     name: str | None = None     # trajectory name for run
+    received_s: float | None = None       # CLOCK_MONOTONIC (s) when the daemon got the request
     accepted_s: float = 0.0               # CLOCK_MONOTONIC (s) of the tick that accepted it
     first_motion_s: float | None = None   # CLOCK_MONOTONIC (s) when its first command went out
     report: dict | None = None  # run: the tracking figures once over
@@ -86,6 +87,7 @@ class Controller:
         self._S = np.ascontiguousarray(arm.transmission.S)
         self.motor_damping = np.asarray(control["motor_damping_Nms_rad"], dtype=float)
         self.tracking_feedback = control["tracking_feedback"]
+        self.tracking_feedforward = control["tracking_feedforward"]
         self._motor_names = [m["name"] for m in cfg["motors"]]
         self._motor_types = [m["type"] for m in cfg["motors"]]
         self._motor_ranges = [cfg["motor_types"][t] for t in self._motor_types]
@@ -101,6 +103,7 @@ class Controller:
         self.theta_pred = np.zeros(N)               # theta predicted at the time the command acts
         self.theta_true = np.zeros(N)               # the simulator's truth at this tick, when the loop has it
         self.truth_valid = False
+        self.state_fresh = True                     # every motor replied this tick (set by the loop)
         self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = np.zeros(N), np.zeros(N), np.zeros(N)
         self.hold_angle = np.zeros(N)
         self.tau_des = np.zeros(N)
@@ -189,8 +192,21 @@ class Controller:
         self._abort_goal("replaced by a new goal")
         self.modes.apply("goto")
         self._start_move(move)
-        self.goal = self._new_goal("goto", target, "moving", args.get("client"))
+        self.goal = self._new_goal("goto", target, "moving", args.get("client"), received_s=args.get("received_s"))
         return {"goal_id": self.goal.id, "duration_s": move.duration_s}
+
+    def cannot_run(self, feedback) -> str | None:
+        """Why a run would be refused whatever its trajectory (wrong mode, goal rate, feedback), or None.
+        A cheap pre-check for other threads (loading a trajectory and its feed-forward correction take
+        milliseconds); ``_request_run`` decides."""
+        try:
+            self.modes.allowed("run")
+            self._check_goal_rate()
+        except GoalError as exc:
+            return str(exc)
+        if feedback is not None and feedback not in FEEDBACK_CHOICES:
+            return f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}"
+        return None
 
     def _request_run(self, args):
         self.modes.allowed("run")
@@ -211,23 +227,25 @@ class Controller:
         approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, start,
                                      trajectory.joint_velocity[0], what="approach to the trajectory start")
         feedback = args.get("feedback") or self.tracking_feedback
+        feedforward = bool(args.get("feedforward", self.tracking_feedforward))
         if feedback not in FEEDBACK_CHOICES:
             raise GoalError(f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}")
         gain = None if feedback == "ilqr" else (np.hstack([np.diag(self.pd.kp), np.diag(self.pd.kd)])
                                                 if feedback == "pd" else np.zeros((N, 2 * N)))
         tracker = TrajectoryTracker(trajectory, self.arm.transmission,
-                                    use_feedforward=bool(args.get("feedforward", True)), feedback_gain=gain,
+                                    use_feedforward=feedforward, feedback_gain=gain,
                                     correction=args.get("correction"))
         record = RunRecord(tracker, np.zeros((trajectory.n_intervals + 1, N)),
-                           gravity=feedback == "pd" and not args.get("feedforward", True))
-        record.extra = {"feedforward": bool(args.get("feedforward", True)), "feedback": feedback,
-                        "feedforward_correction": args.get("correction") is not None}
+                           gravity=feedback == "pd" and not feedforward)
+        record.extra = {"feedforward": feedforward, "feedback": feedback,
+                        "feedforward_correction": feedforward and args.get("correction") is not None}
         self._abort_goal("replaced by a new goal")
         self.modes.apply("run")
         self._start_move(approach)
         self.run = record
         self.track_start_s = None
         self.goal = self._new_goal("run", trajectory.joint_angle[-1].tolist(), "approaching", args.get("client"),
+                                   received_s=args.get("received_s"),
                                    name=args.get("name"))
         return {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}
 
@@ -261,6 +279,11 @@ class Controller:
                 and self.mode in (Mode.MOVING, Mode.TRACKING)):
             self._request_stop({"reason": f"client {client} is gone (safety.client_liveliness: hold)"})
 
+    def _request_client_gone(self, args):
+        """From the daemon's liveliness subscriber (not a zenoh query)."""
+        self.client_gone(str(args.get("client")))
+        return {"mode": self.mode.name}
+
     def fault(self, reason: str) -> None:
         if self.mode is not Mode.FAULT:
             self.fault_start_s = self.now_s
@@ -271,10 +294,10 @@ class Controller:
         self.track_start_s = None
 
     # ------------------------------------------------------------------ helpers
-    def _new_goal(self, kind, target, state, client, name=None) -> Goal:
+    def _new_goal(self, kind, target, state, client, name=None, received_s=None) -> Goal:
         self._goal_ids += 1
         self._last_goal_s = self.now_s
-        return Goal(self._goal_ids, kind, [float(v) for v in target], state, client, name, self._wall())
+        return Goal(self._goal_ids, kind, [float(v) for v in target], state, client, name, received_s, self._wall())
 
     def _abort_goal(self, reason: str) -> None:
         g = self.goal
@@ -331,16 +354,14 @@ class Controller:
         elif mode is Mode.TRACKING:
             self._step_track(t_act, tau)
         elif mode is Mode.FAULT and self.motors_on:
-            np.multiply(self.damping, self.theta_dot, out=tau)
-            tau *= -1.0
+            self._fault_damping(tau)
         else:                                        # DISABLED, or FAULT after damping
             self.zeta_cmd[:] = 0.0
             self.motor_kd[:] = 0.0
             self.limit_active = False
             return
         if self.mode is Mode.FAULT and mode is not Mode.FAULT:   # a path fault in this tick: damp from now
-            np.multiply(self.damping, self.theta_dot, out=tau)
-            tau *= -1.0
+            self._fault_damping(tau)
         self.limit_active = self.filter.apply(tau, self.zeta_cmd)
         if self.mode is Mode.FAULT:                  # damping only: the motors' kd about standstill
             self.motor_velocity_ref[:] = 0.0
@@ -353,6 +374,16 @@ class Controller:
             peak = float(np.abs(self.zeta_cmd).max())
             if peak > run.max_motor_torque_Nm:
                 run.max_motor_torque_Nm = peak
+
+    def _fault_damping(self, tau) -> None:
+        """FAULT: tau = -D theta_dot while every motor's reply is fresh. With one missing, theta_dot is
+        stale (a silent motor's last velocity would be damped for ever and drive the arm): tau = 0, and
+        the motors' own kd about standstill (MIT, from their encoders) damps alone."""
+        if self.state_fresh:
+            np.multiply(self.damping, self.theta_dot, out=tau)
+            tau *= -1.0
+        else:
+            tau[:] = 0.0
 
     def _step_move(self, t_act, tau) -> None:
         move = self.move
@@ -369,7 +400,7 @@ class Controller:
             return
         self.dynamics.inverse_dynamics(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, tau)
         self.pd.add(self.theta_ref, self.theta_dot_ref, self.theta_pred, self.theta_dot, tau)
-        if self._path_error_too_large():
+        if self._path_error_too_large(tau):
             return
         if over:
             self._hold_at(move.target_rad)
@@ -407,7 +438,7 @@ class Controller:
         elif over:                                      # the last command is out: hold the final pose
             self._hold_pose_torque(tracker.trajectory.joint_angle[-1], tau)
         else:
-            self._path_error_too_large()
+            self._path_error_too_large(tau)
 
     def _hold_pose_torque(self, angle, tau) -> None:
         self.dynamics.gravity(self.theta_pred, tau)
@@ -436,14 +467,27 @@ class Controller:
         self._hold_at(traj.joint_angle[-1])
         self._hold_pose_torque(self.hold_angle, tau)     # this tick already holds the final pose
 
-    def _path_error_too_large(self) -> bool:
+    def _path_error_too_large(self, tau) -> bool:
+        """Path tolerance (``safety.path_tolerance_rad``): beyond it the goal is aborted and, by
+        ``safety.path_tolerance_action``, the arm holds where it is (``tau`` becomes the hold torque) or
+        faults (damping, then off). True when that happened."""
         np.subtract(self.theta_pred, self.theta_ref, out=self._work)
         np.abs(self._work, out=self._work)
         worst = self._work.max()
         if worst > self.safety["path_tolerance_rad"]:
             i = int(self._work.argmax())
-            self.fault(f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
-                       f"(safety.path_tolerance_rad = {self.safety['path_tolerance_rad']})")
+            reason = (f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
+                      f"(safety.path_tolerance_rad = {self.safety['path_tolerance_rad']})")
+            if self.safety["path_tolerance_action"] == "fault":
+                self.fault(reason)
+                return True
+            self._abort_goal(reason)
+            self.modes.apply("finished")             # MOVING/TRACKING -> HOLD, here
+            self.move = None
+            self.run = None
+            self.track_start_s = None
+            self._hold_here()
+            self._hold_pose_torque(self.hold_angle, tau)
             return True
         return False
 

@@ -48,6 +48,11 @@ class TorqueFilter:
         self._solver.setup(sparse.csc_matrix(np.triu(hessian)), self._q, sparse.identity(n, format="csc"),
                            self._lower, self._upper, polishing=False, warm_starting=True, verbose=False,
                            eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter)
+        # OSQP's Python wrapper rebuilds a results namespace on every solve (about 10 us, more than the
+        # solve itself): per tick the extension's solver object is called directly when it is there.
+        self._core = getattr(self._solver, "_solver", None)
+        if not all(hasattr(self._core, a) for a in ("update_data_vec", "solve", "solution", "info")):
+            self._core = None
         self.ticks = 0           # calls of apply()
         self.active_ticks = 0    # calls where a bound was active
         self.failed_solves = 0   # OSQP did not report "solved" (the clipped iterate was used)
@@ -62,19 +67,24 @@ class TorqueFilter:
         np.dot(self._S_W2, tau_des, out=self._q)
         self._q *= -2.0
         lower, upper = self._lower, self._upper
-        if self.rate_step is None:
-            self._solver.update(q=self._q)
-        else:
+        if self.rate_step is not None:
             np.subtract(self._previous, self.rate_step, out=lower)
             np.maximum(lower, -self.zeta_max, out=lower)
             np.add(self._previous, self.rate_step, out=upper)
             np.minimum(upper, self.zeta_max, out=upper)
-            self._solver.update(q=self._q, l=lower, u=upper)
-        result = self._solver.solve(raise_error=False)
-        if result.info.status_val != 1:   # 1 = OSQP_SOLVED
+        new_l, new_u = (None, None) if self.rate_step is None else (lower, upper)
+        if self._core is not None:
+            self._core.update_data_vec(q=self._q, l=new_l, u=new_u)
+            self._core.solve()
+            info, x = self._core.info, self._core.solution.x
+        else:
+            self._solver.update(q=self._q, l=new_l, u=new_u)
+            result = self._solver.solve(raise_error=False)
+            info, x = result.info, result.x
+        if info.status_val != 1:   # 1 = OSQP_SOLVED
             self.failed_solves += 1
-        self.last_iterations = result.info.iter
-        np.clip(result.x, lower, upper, out=out)
+        self.last_iterations = info.iter
+        np.clip(x, lower, upper, out=out)
         if not np.all(np.isfinite(out)):  # a failed solve may return NaN: fall back to the clipped exact map
             np.clip(np.nan_to_num(out), lower, upper, out=out)
         self._previous[:] = out

@@ -21,10 +21,14 @@ N_JOINTS = 4
 
 def validate_joint_goal(goal, lower_rad, upper_rad, what: str = "goal") -> np.ndarray:
     """``goal`` as a float array (4,) (rad), or GoalError: wrong length, not numbers, NaN/inf, outside limits."""
+    # a list of numbers only: a string ("0000") or a mapping would iterate into angles, a bool is no angle
+    if not isinstance(goal, (list, tuple, np.ndarray)) or not all(
+            isinstance(v, (int, float, np.number)) and not isinstance(v, (bool, np.bool_)) for v in goal):
+        raise GoalError(f"{what} must be {N_JOINTS} joint angles in rad, got {str(goal)[:80]!r}")
     try:
         values = [float(v) for v in goal]
-    except (TypeError, ValueError):
-        raise GoalError(f"{what} must be {N_JOINTS} joint angles in rad, got {goal!r}") from None
+    except OverflowError:
+        raise GoalError(f"{what}: a joint angle is too large for a float, got {str(goal)[:80]!r}") from None
     if len(values) != N_JOINTS:
         raise GoalError(f"{what} must have {N_JOINTS} joint angles (rad), got {len(values)}")
     q = np.array(values)

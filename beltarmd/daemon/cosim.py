@@ -7,7 +7,9 @@ OSQP torque filter) against :class:`~beltarmd.sim.SimulatedArm` (the motors' fir
 FMU) on the same buses. Only the clock differs: a tick starts as soon as the previous one is done instead
 of at its deadline, and the simulator never runs freely (``sim.free_run_after_s`` = 0), so the plant
 steps exactly once per tick in which commands went out, and the run is deterministic and runs as fast
-as the machine allows (real-time factor = simulated time / wall time).
+as the machine allows (real-time factor = simulated time / wall time). The replies reach the motor layer
+stamped with the simulated clock (its plausibility check judges position jumps over physical time), and
+the state messages carry simulated-time stamps.
 
 The scenario is a daemon session: ``enable`` (HOLD at the plant's start pose, by default the trajectory's
 start), ``settle_s`` of HOLD, ``run`` the trajectory (ruckig approach to its start state, then tracking),
@@ -28,6 +30,7 @@ from ..errors import BeltarmError
 from ..io.can.motors import MotorBus, open_buses
 from ..model.arm import load_arm
 from ..planning.library import Trajectory
+from ..sim.truth import FIELDS as TRUTH_FIELDS
 from .loop import ControlLoop, Request
 
 REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
@@ -40,22 +43,23 @@ class CosimLog:
     time: np.ndarray               # (K,) s, controller time of the tick
     mode: np.ndarray               # (K,) Mode values
     joint_angle: np.ndarray        # (K, 4) rad, the controller's estimate theta
-    joint_angle_ref: np.ndarray    # (K, 4) rad, the reference theta_ref (planned)
+    joint_angle_ref: np.ndarray    # (K, 4) rad, the reference theta_ref (planned) at time + reference_lead_s
     joint_angle_true: np.ndarray   # (K, 4) rad, the plant's truth at the tick
     motor_velocity: np.ndarray     # (K, 4) rad/s, measured mu_dot
     motor_torque_cmd: np.ndarray   # (K, 4) Nm, zeta commanded
     motor_torque: np.ndarray       # (K, 4) Nm, zeta measured (the motors' replies)
     limit_active: np.ndarray       # (K,) bool, the torque filter had a limit active
     compute_us: np.ndarray         # (K,) us, state in -> commands out
+    reference_lead_s: float = 0.0  # the controller samples its reference where its command acts: t + d T
 
     @classmethod
-    def empty(cls, ticks: int) -> "CosimLog":
+    def empty(cls, ticks: int, reference_lead_s: float) -> "CosimLog":
         z4 = lambda: np.zeros((ticks, 4))  # noqa: E731
         return cls(np.zeros(ticks), np.zeros(ticks, dtype=np.uint8), z4(), z4(), z4(), z4(), z4(), z4(),
-                   np.zeros(ticks, dtype=bool), np.zeros(ticks))
+                   np.zeros(ticks, dtype=bool), np.zeros(ticks), reference_lead_s)
 
     def truncated(self, ticks: int) -> "CosimLog":
-        return CosimLog(**{k: v[:ticks] for k, v in self.__dict__.items()})
+        return CosimLog(**{k: v[:ticks] if isinstance(v, np.ndarray) else v for k, v in self.__dict__.items()})
 
 
 @dataclass
@@ -80,7 +84,7 @@ class CosimResult:
         log = self.log
         track = log.mode == Mode.TRACKING
         return {**self.report, "goal_state": self.goal_state, "goal_reason": self.goal_reason,
-                "faults": self.faults, "ticks": self.ticks, "simulated_s": self.simulated_s,
+                "faults": self.faults, "session_ticks": self.ticks, "simulated_s": self.simulated_s,
                 "wall_s": self.wall_s, "real_time_factor": self.real_time_factor,
                 "qp_active_ticks_session": self.qp_active_ticks_total, "qp_failed_solves": self.qp_failed_solves,
                 "tracking_ticks": int(track.sum()),
@@ -94,9 +98,19 @@ class LockStepLoop(ControlLoop):
 
     def __init__(self, controller, bus, rate_hz, publish=None, truth=None):
         super().__init__(controller, bus, rate_hz, reply_timeout_s=REPLY_TIMEOUT_S, publish=publish, truth=truth)
-        self._t0_s = time.monotonic()
+        self._t0_ns = time.monotonic_ns()
+        self._t0_s = self._t0_ns * 1e-9
         self.tick_count = 0
         self.last_compute_us = 0.0
+
+    @property
+    def simulated_now_s(self) -> float:
+        """The present tick's time (CLOCK_MONOTONIC s): the start plus one period per tick."""
+        return self._t0_s + self.tick_count * self.period_ns * 1e-9
+
+    @property
+    def simulated_now_ns(self) -> int:
+        return self._t0_ns + self.tick_count * self.period_ns
 
     def request(self, name: str, args: dict | None = None) -> Request:
         """Queue a request; it is answered in the next tick, where the daemon answers zenoh's."""
@@ -105,15 +119,45 @@ class LockStepLoop(ControlLoop):
         return request
 
     def tick(self) -> None:
-        now_ns = time.monotonic_ns()
         k = self.tick_count
-        self._tick(now_ns, k)
+        stamp_ns = self.simulated_now_ns             # the state's stamp: simulated time
+        self._tick(time.monotonic_ns(), k)           # the reply deadline: wall time
         self.last_compute_us = self._compute_us
         self.stats.ticks += 1
         self.stats.compute.add(self._compute_us)
         if self.publish is not None and k % self.decimation == 0:
-            self._publish(now_ns, k, 0.0, self._compute_us)
+            self._publish(stamp_ns, k, 0.0, self._compute_us)
         self.tick_count += 1
+
+
+class _SimulatedClockBus:
+    """A python-can bus whose received frames are stamped with the co-simulation's clock.
+
+    The motor layer judges replies in physical time (a position may not jump faster than the motor
+    type's velocity range allows between two receive stamps); in a lock-step run physical time is the
+    tick count, not the machine's clock, which runs faster or slower. Stamps are python-can's (s since
+    the epoch): the clock's monotonic seconds shifted as ``MotorBus`` shifts them back.
+    """
+
+    def __init__(self, bus, clock_s):
+        self.bus = bus
+        self.clock_s = clock_s                      # () -> simulated time, CLOCK_MONOTONIC seconds
+        self.channel_info = f"{bus.channel_info} (co-simulation clock)"
+
+    def send(self, msg, timeout=None):
+        self.bus.send(msg, timeout)
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            msg.timestamp = self.clock_s() + (time.time() - time.monotonic())
+        return msg
+
+    def fileno(self):
+        raise NotImplementedError("python-can virtual buses have no file descriptor")
+
+    def shutdown(self):
+        self.bus.shutdown()
 
 
 class _SimTruth:
@@ -149,19 +193,22 @@ def correction_for(config, arm, trajectory: Trajectory):
 
 def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_path=None, seconds=None,
                settle_s: float = 0.2, tail_s: float = 0.2, start_at_trajectory: bool = True,
-               recorder=None) -> CosimResult:
-    """Run the scenario of the module docstring; ``seconds`` caps the simulated time (s).
+               feedback: str | None = None, record=None) -> CosimResult:
+    """Run the scenario of the module docstring; ``seconds`` caps the simulated time (s); ``feedback``
+    ("pd", "ilqr", "none") replaces the config's ``control.tracking_feedback`` for this run.
 
-    ``recorder`` (a :class:`~beltarmd.daemon.recorder.Recorder`) records the state messages, requests and
-    the plant's truth as the daemon would.
+    ``record`` (FILE.mcap): record the state messages, requests, goals, modes and the plant's truth as the
+    daemon does (:class:`~beltarmd.daemon.recorder.Recorder`), stamped in simulated time.
     """
+    from ..control.controller import Controller
     from ..sim import SimulatedArm
+    from .recorder import Recorder
 
     rate = config["control"]["rate_hz"]
     dt = 1.0 / rate
     q0 = trajectory.joint_angle[0] if start_at_trajectory else config["sim"]["initial_joint_angles_rad"]
-    planned_s = settle_s + trajectory.duration_s + tail_s + 10.0   # + the approach, bounded below
-    max_ticks = int(round((seconds if seconds is not None else planned_s) * rate))
+    longest_s = settle_s + trajectory.duration_s + tail_s + 10.0   # 10 s: more than any approach takes
+    max_ticks = int(round((seconds if seconds is not None else longest_s) * rate))
     channels = {bus: f"cosim-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
     arm = load_arm(config)
     correction = correction_for(config, arm, trajectory)
@@ -169,60 +216,92 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
                        initial_joint_angles=list(map(float, q0)))
     sim.free_run_after_s = 0.0
     buses = open_buses(config, channels, "virtual")
+    recorder = None
     try:
-        from ..control.controller import Controller
-        bus = MotorBus(config, buses)
         controller = Controller(arm)
         truth = _SimTruth(sim)
-        loop = LockStepLoop(controller, bus, rate, publish=recorder.state if recorder else None, truth=truth)
+        clock = {}
+        bus = MotorBus(config, {bus_name: _SimulatedClockBus(b, lambda: clock["loop"].simulated_now_s)
+                                for bus_name, b in buses.items()})
+        recorder = Recorder(config, controller, source="cosim") if record is not None else None
+        loop = clock["loop"] = LockStepLoop(controller, bus, rate, publish=recorder.state if recorder else None,
+                                            truth=truth)
+        if recorder is not None:
+            recorder.start(record)
         sim.start()
-        log = CosimLog.empty(max_ticks)
-        enable = _ask(loop, recorder, "enable", {})
+        log = CosimLog.empty(max_ticks, controller.lookahead_s)
+        requests = []                               # (name, args to record, Request) until answered
+        enable = _ask(loop, requests, "enable", {})
         run = None                                  # the run request, once sent
+        run_over = False
         stop_at = max_ticks                         # the tick after which the session ends
         settle_ticks, tail_ticks = int(round(settle_s * rate)), int(round(tail_s * rate))
         started = time.perf_counter()
         k = 0
         while k < stop_at:
             truth.wait_step()                       # the plant is at this tick's time: its truth now
-            log.joint_angle_true[k] = sim.truth()["joint_angle"]
+            plant = sim.truth()
+            log.joint_angle_true[k] = plant["joint_angle"]
+            stamp_ns = loop.simulated_now_ns
             loop.tick()
             _log_tick(log, k, k * dt, controller, loop)
+            if recorder is not None:
+                recorder.truth(_truth_payload(plant), stamp_ns)
+                _record_answered(requests, recorder, stamp_ns)
             k += 1
             if sim.error is not None:
                 raise BeltarmError(f"co-simulation: the simulated arm failed: {sim.error}")
             if run is None and k >= settle_ticks:
                 if not enable.reply["ok"]:
                     raise BeltarmError(f"co-simulation: enable refused: {enable.reply['reason']}")
-                run = _ask(loop, recorder, "run", {"trajectory": trajectory, "name": name,
-                                                   "correction": correction})
-            elif run is not None and run.reply is not None and stop_at == max_ticks:
+                run = _ask(loop, requests, "run", {"trajectory": trajectory, "name": name,
+                                                   "correction": correction, "feedback": feedback},
+                           recorded={"trajectory": name, "feedback": feedback})
+            elif run is not None and run.reply is not None and not run_over:
                 if not run.reply["ok"]:
                     raise BeltarmError(f"co-simulation: run refused: {run.reply['reason']}")
-                goal = controller.goal
-                if controller.mode is Mode.FAULT or goal.state in ("done", "aborted"):
+                if controller.mode is Mode.FAULT or controller.goal.state in ("done", "aborted"):
+                    run_over = True
                     stop_at = min(max_ticks, k + tail_ticks)
         wall = time.perf_counter() - started
-        _ask(loop, recorder, "disable", {})
+        goal = controller.goal                      # as the session left it (the disable aborts an unfinished run)
+        goal_state, goal_reason = (goal.state, goal.reason) if goal is not None else ("", None)
+        _ask(loop, requests, "disable", {})
+        stamp_ns = loop.simulated_now_ns
         loop.tick()
-        goal = controller.goal
+        if recorder is not None:
+            _record_answered(requests, recorder, stamp_ns)
         report = dict(goal.report) if goal is not None and goal.report else {}
         return CosimResult(report=report, log=log.truncated(k), ticks=k, simulated_s=k * dt, wall_s=wall,
                            qp_active_ticks_total=controller.filter.active_ticks,
                            qp_failed_solves=controller.filter.failed_solves, faults=list(controller.modes.faults),
-                           goal_state=goal.state if goal is not None else "", goal_reason=goal.reason if goal else None)
+                           goal_state=goal_state, goal_reason=goal_reason)
     finally:
+        if recorder is not None:
+            recorder.close()
         sim.stop()
         for b in buses.values():
             b.shutdown()
 
 
-def _ask(loop: LockStepLoop, recorder, name: str, args: dict) -> Request:
-    """Queue a request for the next tick (and record it, as the daemon records zenoh's requests)."""
+def _ask(loop: LockStepLoop, requests: list, name: str, args: dict, recorded: dict | None = None) -> Request:
+    """Queue a request for the next tick; ``recorded``: its args as a recording shows them (JSON-able)."""
     request = loop.request(name, args)
-    if recorder is not None:
-        recorder.request_sent(name, args, request)
+    requests.append((name, args if recorded is None else recorded, request))
     return request
+
+
+def _record_answered(requests: list, recorder, stamp_ns: int) -> None:
+    """Record the requests answered in this tick, as the daemon records zenoh's requests."""
+    for item in [r for r in requests if r[2].done.is_set()]:
+        name, args, request = item
+        recorder.request(name, args, request.reply, stamp_ns)
+        requests.remove(item)
+
+
+def _truth_payload(plant: dict) -> bytes:
+    """``SimulatedArm.truth()`` in the format it publishes on zenoh (``beltarmd.sim.truth``)."""
+    return np.concatenate([[plant["time"]], *(plant[name] for name, n in TRUTH_FIELDS if n > 1)]).tobytes()
 
 
 def _log_tick(log: CosimLog, k: int, t: float, c, loop: LockStepLoop) -> None:

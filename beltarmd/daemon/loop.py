@@ -171,6 +171,12 @@ class ControlLoop:
         self._overrun_limit = safety["overrun_streak_limit"]
         n = len(controller.zeta_cmd)
         self._misses = np.zeros(n, dtype=np.int64)
+        # reply loss policy: FAULT when a motor missed more than this fraction of a window's ticks
+        self._loss_limit = safety["max_reply_loss_fraction"]
+        self._loss_window = max(1, int(round(safety["reply_loss_window_s"] * rate_hz)))
+        self._window_ticks = 0
+        self._window_missed = np.zeros(n, dtype=np.int64)
+        self._bus_off_seen = 0          # bus-off transitions already judged
         self._last_fresh_s = np.zeros(n)
         self._zeros = np.zeros(n)
         self._motors_on = False
@@ -270,7 +276,11 @@ class ControlLoop:
         control_s = self._t0_s + tick * self.period_ns * 1e-9
         # 2-3: commands out (computed last tick), replies in. The truth before the commands: in lock-step
         # the simulator has finished the last step and not begun the next, so it is the state at t_k.
-        c.truth_valid = self.truth(c.theta_true) if self.truth is not None and c.wants_truth else False
+        # Requests are answered after the state is in; only those already here now, so that one which
+        # starts a run finds this tick's truth read.
+        n_requests = len(self.requests)
+        c.truth_valid = (self.truth(c.theta_true) if self.truth is not None and (c.wants_truth or n_requests)
+                         else False)
         want_on = c.motors_on
         if want_on != self._motors_on:
             (bus.enable if want_on else bus.disable)()
@@ -279,13 +289,15 @@ class ControlLoop:
             bus.send_commands(self._zeros, c.motor_velocity_ref, self._zeros, c.motor_kd, c.zeta_cmd)
         else:
             bus.send_commands(self._zeros, self._zeros, self._zeros, self._zeros, self._zeros)
-        state = bus.collect(now_s + self.reply_timeout_s)
+        # replies are due reply_timeout after the commands actually went out (a late tick still waits)
+        state = bus.collect(time.monotonic() + self.reply_timeout_s)
         t_in = time.monotonic_ns()
         # 4: joint state and faults
         c.update_state(control_s, state.position, state.velocity, state.torque)
         self._check_faults(state, now_s)
+        c.state_fresh = not self._reply_missing
         # 5: requests, then the controller
-        while self.requests:
+        for _ in range(n_requests):
             self._answer(self.requests.popleft())
         c.step()
         self._compute_us = (time.monotonic_ns() - t_in) * 1e-3
@@ -309,15 +321,37 @@ class ControlLoop:
         np.copyto(self._misses, 0, where=fresh)
         np.copyto(self._last_fresh_s, now_s, where=fresh)
         if c.mode is Mode.FAULT or not self._motors_on:
+            if self._window_ticks:
+                self._window_ticks = 0
+                self._window_missed[:] = 0
             return
         names = self.bus.names
+        self._window_ticks += 1
         if self._reply_missing:
+            np.add(self._window_missed, 1, out=self._window_missed)
+            np.subtract(self._window_missed, fresh, out=self._window_missed)
+            off = sum(self.bus.stats.bus_off.values())
+            if off != self._bus_off_seen:          # an error frame said bus-off (or a send found it down)
+                self._bus_off_seen = off
+                down = [name for name, st in self.bus.bus_state().items() if st == "bus-off"]
+                if down:
+                    c.fault(f"bus {', '.join(down)}: bus-off")
+                    return
             worst = int(self._misses.argmax())
             silent_s = now_s - self._last_fresh_s[worst]
             # both: a stall of the whole process (one long tick) is not a motor gone silent
             if self._misses[worst] >= self._miss_ticks_limit and silent_s >= self._miss_time_limit_s:
                 c.fault(f"motor {names[worst]}: no reply for {int(self._misses[worst])} ticks "
                         f"({silent_s * 1e3:.1f} ms; safety.missing_reply_ticks/_time_s)")
+                return
+        if self._window_ticks >= self._loss_window:
+            worst = int(self._window_missed.argmax())
+            lost = self._window_missed[worst] / self._window_ticks
+            self._window_ticks = 0
+            self._window_missed[:] = 0
+            if lost > self._loss_limit:    # stale data, even flagged, must not become the normal case
+                c.fault(f"motor {names[worst]}: {lost:.1%} of its replies lost in the last "
+                        f"{self._loss_window} ticks (safety.max_reply_loss_fraction = {self._loss_limit})")
                 return
         if state.error_code.max() > 0:
             i = int(state.error_code.argmax())

@@ -15,6 +15,7 @@ import argparse
 import logging
 import signal
 import sys
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -33,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sim", choices=("auto", "on", "off"), default="auto",
                    help="run the simulated arm in this process (auto: when every bus is 'virtual')")
     p.add_argument("--fmu", help="plant FMU for the simulated arm (default: built from the description)")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="record the run to MCAP (start/stop at run time: the zenoh query `record`)")
     p.add_argument("--no-realtime", action="store_true",
                    help="do not ask for SCHED_FIFO, pinning or locked memory")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -50,23 +53,32 @@ class SimTruth:
         return True
 
 
-def _realtime_thread(name: str, priority: int) -> None:
-    """SCHED_FIFO for the thread called ``name`` (the simulated motors are the hardware: they must answer
-    in time, and a preempted thread holding the GIL would stall the loop). Logged, never fatal."""
+def _realtime_threads(priority: int, names: dict[str, int]) -> None:
+    """SCHED_FIFO for this process's other threads: ``names`` (thread name -> priority) at theirs, every
+    other thread (zenoh's, which run the Python callbacks) at ``priority``.
+
+    All of them take the GIL: one preempted by an unrelated process while holding it would stall the
+    loop (priority inversion), and the simulated motors are the hardware, which must answer in time.
+    Logged where not permitted, never fatal.
+    """
     import os
     import threading
-    for thread in threading.enumerate():
-        if thread.name == name and thread.native_id is not None and priority > 0:
-            try:
-                os.sched_setscheduler(thread.native_id, os.SCHED_FIFO, os.sched_param(priority))
-            except OSError as exc:
-                log.warning("SCHED_FIFO for thread %s not permitted (%s)", name, exc)
+    by_tid = {t.native_id: names.get(t.name, priority) for t in threading.enumerate() if t.native_id}
+    for tid in map(int, os.listdir("/proc/self/task")):
+        if tid == threading.get_native_id():
+            continue                                  # the loop's thread is configured by the loop
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(by_tid.get(tid, priority)))
+        except OSError as exc:
+            log.warning("SCHED_FIFO for thread %d not permitted (%s)", tid, exc)
+            return
 
 
 class Daemon:
     """Everything ``beltarmd`` runs, wired together; :meth:`run` blocks until a safe stop."""
 
-    def __init__(self, config, sim: bool, fmu=None, listen=None, connect=None, realtime: bool = True):
+    def __init__(self, config, sim: bool, fmu=None, listen=None, connect=None, realtime: bool = True,
+                 record=None):
         from ..control.controller import Controller
         from ..io.can.motors import MotorBus
         from ..io.zenoh_link import DaemonLink
@@ -74,6 +86,7 @@ class Daemon:
         from ..planning.library import TrajectoryLibrary
         from .loop import ControlLoop
         from .notify import Notifier
+        from .recorder import Recorder
 
         self.config = config
         control = config["control"]
@@ -84,13 +97,12 @@ class Daemon:
         self.sim = None
         self.bus = None
         self.link = None
+        self.recorder = None
         self._planning_models = {}
         try:
             if sim:
                 from ..sim.arm import SimulatedArm
                 self.sim = SimulatedArm(config, fmu_path=fmu, interface="virtual").start()
-                if self.realtime is not None:
-                    _realtime_thread("beltarm-sim", self.realtime["priority"] - 1)
             self.bus = MotorBus(config)
             for warning in self.bus.load_warnings:
                 log.warning("%s", warning)
@@ -99,17 +111,26 @@ class Daemon:
             self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
                                     truth=SimTruth(self.sim) if self.sim is not None else None)
-            self.link = DaemonLink(config, self.answer, self.client_gone, listen=listen, connect=connect)
-            self.loop.publish = self.link.publish
+            self.recorder = Recorder(config, self.controller)
+            self.link = DaemonLink(config, self.recorder.observe(self.answer), self.client_gone, listen=listen,
+                                   connect=connect)
+            self.loop.publish = self.recorder.tee(self.link.publish)
+            self.recorder.serve(self.link.session)
+            if record:
+                self.recorder.start(record)
             if self.sim is not None:
                 self.sim.publish_truth(self.link.session)
                 self.sim.serve_faults(self.link.session)
+            if self.realtime is not None and self.realtime["priority"] > 1:
+                p = self.realtime["priority"]
+                _realtime_threads(max(1, p - 10), {"beltarm-sim": p - 1})
         except BaseException:
             self.close()
             raise
 
     # ------------------------------------------------------------------ zenoh threads
     def answer(self, name: str, args: dict) -> dict:
+        args = {**args, "received_s": time.monotonic()}      # for the goal's latency figures
         if name == "status":
             return self.status()
         if name == "list":
@@ -118,6 +139,9 @@ class Daemon:
             which = args.get("trajectory")
             if not isinstance(which, str) or not which:
                 return {"ok": False, "reason": "run: payload needs {\"trajectory\": name or path}"}
+            refused = self.controller.cannot_run(args.get("feedback"))   # before the costly part (the loop
+            if refused:                                                   # checks again when it accepts)
+                return {"ok": False, "reason": refused}
             try:
                 trajectory = self.library.load(which)
             except TrajectoryFileError as exc:
@@ -157,7 +181,7 @@ class Daemon:
                 "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
                            "failed_solves": c.filter.failed_solves},
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
-                "bus_stats": self.bus.stats.as_dict(),
+                "bus_stats": self.bus.stats.as_dict(), "queries_refused": self.link.admission.refused,
                 "realtime": loop.realtime, "simulated": self.sim is not None}
 
     # ------------------------------------------------------------------ life cycle
@@ -176,7 +200,8 @@ class Daemon:
         return 0
 
     def close(self) -> None:
-        for what, close in (("zenoh", getattr(self.link, "close", None)), ("CAN", getattr(self.bus, "close", None)),
+        for what, close in (("recorder", getattr(self.recorder, "close", None)),
+                            ("zenoh", getattr(self.link, "close", None)), ("CAN", getattr(self.bus, "close", None)),
                             ("simulator", getattr(self.sim, "stop", None))):
             if close is not None:
                 try:
@@ -199,7 +224,7 @@ def main(argv=None) -> int:
         sim = args.sim == "on" or (args.sim == "auto" and
                                    all(b["interface"] == "virtual" for b in config["buses"].values()))
         daemon = Daemon(config, sim, fmu=args.fmu, listen=args.listen, connect=args.connect,
-                        realtime=not args.no_realtime)
+                        realtime=not args.no_realtime, record=args.record)
     except BeltarmError as exc:
         print(f"beltarmd: error: {exc}", file=sys.stderr)
         return 2

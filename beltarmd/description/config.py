@@ -103,6 +103,7 @@ CONTROL = Struct({
     "motor_damping_Nms_rad": (VEC4_NONNEG, lambda: [0.1] * N_JOINTS),  # MIT kd about S theta_dot_ref
     "tracking_feedback": (Str(choices=("pd", "ilqr", "none")), "pd"),  # TRACKING: u_ff + which feedback
     "feedforward_correction": (Bool(), True),       # TRACKING: correct u_ff for the planner's model
+    "tracking_feedforward": (Bool(), True),         # TRACKING: use u_ff (off: a PD-only baseline)
 })
 
 ZENOH = Struct({
@@ -119,12 +120,16 @@ ZENOH = Struct({
 SAFETY = Struct({
     "missing_reply_ticks": (Int(min=1), 10),             # FAULT after this many ticks without a reply
     "missing_reply_time_s": (Num(min=0.0, exclusive_min=True), 0.02),  # ... spanning at least this long
-    "path_tolerance_rad": (Num(min=0.0, exclusive_min=True), 0.3),     # FAULT if |theta - ref| exceeds it
+    "max_reply_loss_fraction": (Num(min=0.0, max=1.0), 0.2),   # FAULT when a motor loses more replies ...
+    "reply_loss_window_s": (Num(min=0.0, exclusive_min=True), 1.0),  # ... within a window this long
+    "path_tolerance_rad": (Num(min=0.0, exclusive_min=True), 0.3),     # abort if |theta - ref| exceeds it ...
+    "path_tolerance_action": (Str(choices=("hold", "fault")), "hold"),  # ... and HOLD there, or FAULT
     "goal_tolerance_rad": (Num(min=0.0, exclusive_min=True), 0.01),    # a goto counts as reached within it
     "goal_settle_time_s": (Num(min=0.0), 1.0),           # ... by this long after the move's end
     "overrun_streak_limit": (Int(min=1), 50),            # FAULT after this many missed deadlines in a row
     "client_liveliness": (Str(choices=("hold", "ignore")), "hold"),  # commanding client gone: stop, hold
     "goal_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 50.0),  # goals (goto/run) faster are refused
+    "query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 1000.0),  # queries (all but estop) beyond: refused
     "max_motor_temperature_C": (Num(), 80.0),
 })
 
@@ -190,7 +195,7 @@ SIM = Struct({
 # MIT-protocol ranges of the built-in motor types (rad, rad/s, Nm/rad, Nms/rad, Nm); the YAML may add more.
 BUILTIN_MOTOR_TYPES = {
     # p +-25 rad: motor 1 turns 6 theta_1, up to 19.8 rad within the joint limits (beltarmd check verifies)
-    "beltarm-6nm": {"p_range": [-25.0, 25.0], "v_range": [-65.0, 65.0], "kp_range": [0.0, 500.0],
+    "beltarm-6nm": {"p_range": [-25.0, 25.0], "v_range": [-200.0, 200.0], "kp_range": [0.0, 500.0],
                     "kd_range": [0.0, 5.0], "t_range": [-8.0, 8.0]},
     "ak80-6-v2": {"p_range": [-12.5, 12.5], "v_range": [-50.0, 50.0], "kp_range": [0.0, 500.0],
                   "kd_range": [0.0, 5.0], "t_range": [-12.0, 12.0]},

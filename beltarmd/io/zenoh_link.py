@@ -21,7 +21,9 @@ key                kind         payload
 =================  ===========  =================================================================
 
 Query payloads and replies are JSON (``application/json``); every reply has ``"ok"`` and, when
-false, ``"reason"``.
+false, ``"reason"``. A payload may carry only the fields listed (and ``"client"``); an unknown field or a
+wrong type is refused (:data:`PAYLOAD_FIELDS`). Queries beyond ``safety.query_rate_limit_hz`` are refused
+unparsed ("too many requests"); ``estop`` is never refused, whatever its payload.
 
 The state message is one packed little-endian record of 136 bytes (numpy dtype :data:`STATE_DTYPE`):
 
@@ -55,12 +57,17 @@ Multicast scouting is always off; endpoints are explicit (``tcp/127.0.0.1:PORT``
 from __future__ import annotations
 
 import json
+import logging
+import threading
+import time
 
 import numpy as np
 import zenoh
 
 from ..errors import ConfigError
 from .zenoh_security import daemon_session_extra
+
+log = logging.getLogger("beltarmd")
 
 KEY_PREFIX = "beltarm"
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
@@ -80,6 +87,26 @@ STATE_DTYPE = np.dtype([
 assert STATE_DTYPE.itemsize == 136
 FLAG_LIMIT_ACTIVE, FLAG_FAULT, FLAG_MOTORS_ON, FLAG_REPLY_MISSING = 1, 2, 4, 8
 MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
+
+
+# What each query's JSON object may carry (field: type); "client" (the caller's id) is allowed everywhere.
+# Anything else is refused with a reason before it reaches the loop: a field the daemon would ignore
+# (say a goto "duration_s") must not look accepted.
+PAYLOAD_FIELDS = {"status": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
+                  "goto": {"joint_angle": list},
+                  "run": {"trajectory": str, "feedback": str, "feedforward": bool}}
+
+
+def payload_problem(name: str, args: dict) -> str | None:
+    """Why the payload ``args`` of query ``name`` is refused (unknown field, wrong type), or None."""
+    fields = {"client": str, **PAYLOAD_FIELDS[name]}
+    unknown = sorted(str(k) for k in args if k not in fields)
+    if unknown:
+        return f"{name}: unknown field(s) {unknown}; the payload may have {sorted(fields)}"
+    for field, kind in fields.items():
+        if field in args and not isinstance(args[field], kind):
+            return f"{name}: {field!r} must be a {kind.__name__}, got {type(args[field]).__name__}"
+    return None
 
 
 def key(arm_id: str, name: str) -> str:
@@ -160,6 +187,32 @@ class StateEncoder:
         return self.record.tobytes()
 
 
+class QueryAdmission:
+    """A token bucket over all queries but estop (``safety.query_rate_limit_hz``, bursts of a tenth of a
+    second): every query runs Python in a zenoh thread and takes the GIL from the loop, so a flood
+    beyond the rate is answered with one prepared refusal, unparsed. ``refused`` counts them."""
+
+    def __init__(self, rate_hz: float):
+        self.rate_hz = float(rate_hz)
+        self.burst = max(1.0, self.rate_hz * 0.1)
+        self._tokens, self._last = self.burst, time.monotonic()
+        self._lock = threading.Lock()
+        self.refused = 0
+        self.refusal = json.dumps({"ok": False, "reason": f"too many requests: at most {self.rate_hz:g} per "
+                                   f"second (safety.query_rate_limit_hz); not applied"})
+
+    def admit(self) -> bool:
+        with self._lock:
+            now = time.monotonic()
+            self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate_hz)
+            self._last = now
+            if self._tokens >= 1.0:
+                self._tokens -= 1.0
+                return True
+            self.refused += 1
+            return False
+
+
 class DaemonLink:
     """The daemon's side: a session, the state publisher, the queryables and the liveliness token.
 
@@ -171,6 +224,7 @@ class DaemonLink:
         self.arm_id = config.arm_id
         self._answer = answer
         self._client_gone = client_gone
+        self.admission = QueryAdmission(config["safety"]["query_rate_limit_hz"])
         conf = session_config(config["zenoh"], listen=listen, connect=connect, extra=extra)
         endpoints = [json.loads(conf.get_json(f"{kind}/endpoints")) for kind in ("listen", "connect")]
         for path, value in daemon_session_extra(config, *endpoints).items():   # security: TLS, ACL
@@ -185,16 +239,30 @@ class DaemonLink:
 
     def _make_handler(self, name):
         def handler(query):
+            if name != "estop" and not self.admission.admit():   # a flood is refused before any parsing
+                query.reply(query.key_expr, self.admission.refusal, encoding=JSON_ENCODING)
+                return
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 args = json.loads(payload) if payload.strip() else {}
                 if not isinstance(args, dict):
                     raise ValueError("the payload must be a JSON object")
-            except (ValueError, UnicodeDecodeError) as exc:
-                reply = {"ok": False, "reason": f"{name}: payload is not a JSON object ({exc})"}
+            except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+                args, problem = {}, f"{name}: payload is not a JSON object ({exc})"
             else:
-                reply = self._answer(name, args)
-            query.reply(query.key_expr, json.dumps(reply), encoding=JSON_ENCODING)
+                problem = payload_problem(name, args)
+            try:
+                if problem is None:
+                    reply = self._answer(name, args)
+                elif name == "estop":      # stopping is never refused: a bad payload is ignored
+                    reply = {**self._answer("estop", {}), "payload_ignored": problem}
+                else:
+                    reply = {"ok": False, "reason": problem}
+                text = json.dumps(reply)
+            except Exception as exc:       # nothing may escape into zenoh's thread: the query gets a reason
+                log.exception("query %s failed", name)
+                text = json.dumps({"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"})
+            query.reply(query.key_expr, text, encoding=JSON_ENCODING)
         return handler
 
     def _on_client(self, sample):

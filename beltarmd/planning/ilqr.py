@@ -14,7 +14,9 @@ Q_ux + mu B^T A) for the policy only; mu grows by ``reg_factor`` after a failed 
 Motor torque limits |zeta_j| <= zeta_max: where the unconstrained step would leave the box, the knot solves
 the box QP in motor coordinates (zeta = motor_map u; in joint space this is the polytope |S^-T tau| <=
 zeta_max) with OSQP, then the exact solution on its active set; clamped motors get no feedback (Tassa 2014).
-The forward pass clips every control into the box, so the result satisfies the limits exactly.
+In the forward pass a control that leaves the box is projected onto it in the metric of the knot's Q_uu
+(a per-motor clip would break couplings the cost imposes, e.g. zeta_3 = zeta_4 under joint space's large
+R_44, and stall the line search), so every control of the result satisfies the limits exactly.
 """
 from __future__ import annotations
 
@@ -45,6 +47,7 @@ class ILQROptions:
     reg_min: float = 1e-6              # the first non-zero regularisation
     reg_factor: float = 1000.0         # raise per failed backward pass (or line search), lower per success
     reg_max: float = 1e10
+    max_extrapolation: float = 8.0     # longest step tried beyond alpha = 1 (1: plain backtracking)
 
 
 @dataclass
@@ -71,7 +74,7 @@ class MotorBoxQP:
         P = sp.csc_matrix((np.ones(len(self.rows)), (self.rows, self.cols)), shape=(n, n))
         self.solver = osqp.OSQP()
         self.solver.setup(P, np.zeros(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n),
-                          polishing=False, verbose=False, eps_abs=1e-10, eps_rel=1e-10, max_iter=20000)
+                          polishing=False, verbose=False, eps_abs=1e-8, eps_rel=1e-8, max_iter=4000)
 
     def solve(self, P: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         d = 1.0 / np.sqrt(np.diag(P))
@@ -204,6 +207,7 @@ class ILQR:
         converged = False
         G = None
         iteration = 0
+        extrapolation_cap = 2.0
         while iteration < o.max_iterations:
             iteration += 1
             t0 = time.perf_counter()
@@ -243,6 +247,22 @@ class ILQR:
                     break
                 accepted = False
                 alpha *= o.backtracking
+            if accepted and alpha == 1.0 and o.max_extrapolation > 1.0:
+                # Gauss-Newton overestimates the curvature along slow directions (the dynamics' second
+                # derivatives are left out): fit J(alpha) ~ J + d1 alpha + b alpha^2 / 2 through J(1) and,
+                # if its minimum lies beyond 1, try that longer step once.
+                # The fit holds near alpha = 1 only: the step tried is capped, the cap doubled after a
+                # success and halved (down to 2) after a failure.
+                b = 2.0 * (J_new - J - d1)
+                if b > 0 and -d1 / b > 1.5:
+                    alpha_fit = min(-d1 / b, extrapolation_cap)
+                    xs_fit, us_fit = self.rollout(x0, us + alpha_fit * ks, G[:, :, :NX], xs, Hs)
+                    J_fit = self.cost.total(xs_fit, us_fit)
+                    if J_fit < J_new:
+                        xs_new, us_new, J_new, alpha = xs_fit, us_fit, J_fit, alpha_fit
+                        extrapolation_cap = min(2.0 * extrapolation_cap, o.max_extrapolation)
+                    else:
+                        extrapolation_cap = max(0.5 * extrapolation_cap, 2.0)
             timings["forward"] += time.perf_counter() - t2
             if accepted:
                 xs, us, J = xs_new, us_new, J_new

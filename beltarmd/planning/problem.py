@@ -1,15 +1,15 @@
 """The trajectory task (paper §VI-B) and :func:`plan`, which solves it with iLQR into a :class:`Trajectory`.
 
 Initial guess: the naive bang-bang motion (case 1, :mod:`.naive`) with its RNEA torques, rolled out
-through the RK4 dynamics under a joint PD law so that it is dynamically feasible; from there iLQR finds
-a lower-cost local minimum than from a gravity-holding start. With torque limits on, the problem is first
-solved without them; only if that optimum exceeds a limit does a second, box-constrained solve start
-from it (a continuation: starting the box-constrained solver from the clipped naive torques converges
-far more slowly).
+through the RK4 dynamics under a joint PD law (the config's control.hold_kp/kd) to make it feasible;
+from there iLQR finds a lower-cost local minimum than from a gravity-holding start. With torque limits
+on, the problem is first solved without them; only if that optimum exceeds a limit does a second,
+box-constrained solve start from it (a continuation: starting the box-constrained solver from the
+clipped naive torques converges far more slowly). One iteration cap counts both solves.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -69,7 +69,8 @@ def initial_controls(arm: Arm, dyn: ArmDynamics, task: Task, motor_limit=None) -
     """Open-loop controls (N, 4) of the naive motion tracked by the config's joint PD hold gains."""
     naive = bang_bang(arm.model, task.q0, task.qf, task.tf, task.dt)
     control = arm.config["control"]
-    pd = -np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])  # tau = tau_ref + pd (x - x_ref)
+    # tau = tau_ref + pd (x - x_ref)
+    pd = -np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
     gain = pd if dyn.joint_control else arm.transmission.S_inv_T @ pd
     x_ref = np.concatenate([naive.joint_angle, naive.joint_velocity], axis=1)
     _, us = rollout(dyn, task.x0, dyn.controls_from_joint_torques(naive.joint_torque), task.dt,
@@ -102,7 +103,16 @@ def solve_task(dyn: ArmDynamics, cost: QuadraticCost, task: Task, us_init: np.nd
         return result
     # from the unconstrained optimum, clipped by a rollout under its own feedback
     free = result
-    result = ILQR(dyn, cost, task.dt, limit, options).solve(task.x0, free.us, callback, free.gains, free.xs)
+
+    def numbered(record):   # the iterations of both solves counted on
+        record["iteration"] += free.iterations
+        record["phase"] = "torque limits"
+        if callback:
+            callback(record)
+
+    options = options or ILQROptions()
+    rest = replace(options, max_iterations=max(options.max_iterations - free.iterations, 1))  # one cap for both
+    result = ILQR(dyn, cost, task.dt, limit, rest).solve(task.x0, free.us, numbered, free.gains, free.xs)
     result.iterations += free.iterations
     result.solve_s += free.solve_s
     result.history = free.history + result.history

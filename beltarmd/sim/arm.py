@@ -230,7 +230,8 @@ class SimulatedArm:
 
     def serve_faults(self, session, key: str | None = None) -> str:
         """A zenoh queryable (default ``beltarm/<arm_id>/sim/faults``): a query's JSON object payload sets
-        faults (``{"silent_motors": [2]}``); every reply is the faults now, as JSON, or an error."""
+        faults (``{"silent_motors": [2]}``); every reply is the faults now, as JSON (with ``counters``: what was
+        injected so far), or an error."""
         import json
 
         import zenoh
@@ -244,7 +245,7 @@ class SimulatedArm:
                     if not isinstance(values, dict):
                         raise ValueError("expected a JSON object of fault fields")
                     self.faults.update(**values)
-                query.reply(query.key_expr, json.dumps(self.faults.as_dict()),
+                query.reply(query.key_expr, json.dumps({**self.faults.as_dict(), "counters": dict(self.counters)}),
                             encoding=zenoh.Encoding.APPLICATION_JSON)
             except (ValueError, TypeError) as exc:
                 query.reply_err(json.dumps({"error": str(exc)}))

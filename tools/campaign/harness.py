@@ -201,6 +201,7 @@ class Rig:
                                     log_path=self.workdir / f"{name}-{arm_id}.log")
         self.client = None
         self.log = None
+        self._config = None
         try:
             self.client = connect(self.endpoint, arm_id, self.daemon, timeout_s=3.0, client_id="campaign")
             self.ready = wait_ready(self.client, self.daemon)
@@ -208,6 +209,13 @@ class Rig:
         except BaseException:
             self.close()
             raise
+
+    def config(self):
+        """The daemon's validated description (``load_config`` of the file it was started with)."""
+        if self._config is None:
+            from beltarmd.description.config import load_config
+            self._config = load_config(self.config_path)
+        return self._config
 
     # ------------------------------------------------------------------ the simulator's faults
     def faults(self, **values) -> dict:

@@ -1,11 +1,13 @@
 """Full scenario inside the VM: the daemon and the simulated motors as two processes on real SocketCAN.
 
-    beltarm sim --config config/beltarm-vcan.yaml --interface socketcan --channels vcan0 vcan1
+    beltarm sim --config config/beltarm-vcan.yaml --interface socketcan --channels vcan0 vcan1 --zenoh
     beltarmd --config config/beltarm-vcan.yaml
 
-Both use the default two-bus layout (motors 1-2 on can0 = vcan0, 3-4 on can1 = vcan1). Through zenoh, with
-``beltarmctl`` as a user would, the scenario enables the arm, moves it to a goal, tracks a library
-trajectory, then makes one motor stop answering by dropping its replies on the wire (tools/hil/wire.py),
+Both use the default two-bus layout (motors 1-2 on can0 = vcan0, 3-4 on can1 = vcan1). Through zenoh the
+scenario checks ``beltarmctl status --json`` once (the command-line contract), then, with the client that
+beltarmctl is built on (``beltarmd.client.Client``, in this process: each Python start costs 10-20 s under
+emulation), enables the arm, moves it to a goal, tracks a library trajectory (the first one the daemon
+accepts), then makes one motor stop answering by dropping its replies on the wire (tools/hil/wire.py),
 checks the safe stop (FAULT in time, motors off after the damping), resets, enables again and disables;
 last the daemon gets SIGTERM. Beside the commands it subscribes to ``beltarm/<arm>/state`` and judges the
 loop from it: ticks, the measured rate, the share of ticks with every reply in time, the fault timing.
@@ -26,12 +28,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
+from beltarmd.client import Client, ClientError
 from beltarmd.description.config import load_config
-from beltarmd.io.zenoh_link import (FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODE_NAMES, STATE_DTYPE, key,
-                                    open_session, session_config)
-from beltarmd.planning.library import TrajectoryLibrary
+from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODE_NAMES, STATE_DTYPE
 from verdict import StepFailed, Verdict
 from wire import check_links, drop_frames
 
@@ -42,6 +42,9 @@ MODE = {name: i for i, name in enumerate(MODE_NAMES)}
 START_TIMEOUT_S = 120.0   # Python start-up of two processes under emulation
 CTL_TIMEOUT_S = 90.0      # one beltarmctl call, its own start-up included
 STOP_TIMEOUT_S = 10.0     # SIGTERM to exit; natively the daemon's contract is 2 s
+QUERY_TIMEOUT_S = 10.0    # a reply to a query: the daemon answers slower under emulation
+STATUS_KEYS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_torque", "faults", "loop")
+LOOP_KEYS = ("rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us", "compute_p99_us")
 
 
 def parse_args() -> argparse.Namespace:
@@ -49,7 +52,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="default: config/beltarm-vcan.yaml")
     p.add_argument("--goal", type=float, nargs=4, default=[0.4, -0.3, 0.3, 0.5], metavar="Q",
                    help="goto target, joint angles in rad (default 0.4 -0.3 0.3 0.5)")
-    p.add_argument("--trajectory", help="library trajectory to track (default: the library's first)")
+    p.add_argument("--trajectory", help="library trajectory to track (default: the first of the library, "
+                                        "in the daemon's list, that the daemon accepts)")
     p.add_argument("--fault-motor", default="m3", help="the motor whose replies are dropped (default m3)")
     p.add_argument("--max-rms-mrad", type=float, default=20.0, help="tracking rms bound (default 20 mrad)")
     p.add_argument("--max-final-mrad", type=float, default=10.0, help="tracking final error bound (10 mrad)")
@@ -61,13 +65,12 @@ def parse_args() -> argparse.Namespace:
 class StateLog:
     """Every state message of the run, as received (decoded in bulk with STATE_DTYPE when asked)."""
 
-    def __init__(self, session: zenoh.Session, arm_id: str):
+    def __init__(self, client: Client):
         self._payloads: list[bytes] = []
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(key(arm_id, "state"), self._on_sample)
+        self._sub = client.subscribe_state(self._on_payload)
 
-    def _on_sample(self, sample) -> None:
-        payload = sample.payload.to_bytes()
+    def _on_payload(self, payload: bytes) -> None:
         if len(payload) == STATE_DTYPE.itemsize:
             with self._lock:
                 self._payloads.append(payload)
@@ -105,6 +108,11 @@ class StateLog:
         self._sub.undeclare()
 
 
+def _brief(value, limit: int = 300) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def describe(record) -> str:
     mode = MODE_NAMES[record["mode"]] if record["mode"] < len(MODE_NAMES) else record["mode"]
     return (f"tick {record['tick']} mode {mode} flags {record['flags']:#x} "
@@ -115,14 +123,15 @@ class Scenario:
     def __init__(self, args: argparse.Namespace, verdict: Verdict, shared: Path):
         self.args, self.verdict, self.shared = args, verdict, shared
         self.procs: dict[str, subprocess.Popen] = {}
-        self.session = None
+        self.client: Client | None = None
         self.states: StateLog | None = None
         self.figures: dict = {}
 
     # ------------------------------------------------------------------ helpers
     def ctl(self, *args: str, timeout_s: float = CTL_TIMEOUT_S) -> tuple[int, str]:
         """Run beltarmctl against the daemon; (exit status, stdout). Output goes to ctl.log too."""
-        cmd = [str(BIN / "beltarmctl"), "--connect", self.endpoint, "--arm", self.cfg.arm_id, *args]
+        cmd = [str(BIN / "beltarmctl"), "--connect", self.endpoint, "--arm", self.cfg.arm_id,
+               "--query-timeout", str(QUERY_TIMEOUT_S), *args]
         t0 = time.monotonic()
         try:
             proc = subprocess.run(cmd, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -135,18 +144,20 @@ class Scenario:
         print(f"hil: beltarmctl {' '.join(args)} -> {proc.returncode} ({time.monotonic() - t0:.1f} s)", flush=True)
         return proc.returncode, proc.stdout + ("\n" + proc.stderr.strip() if proc.stderr.strip() else "")
 
-    def ctl_ok(self, *args: str, timeout_s: float = CTL_TIMEOUT_S) -> str:
-        rc, out = self.ctl(*args, timeout_s=timeout_s)
-        if rc != 0:
-            raise StepFailed(f"beltarmctl {' '.join(args)} exited {rc}: {out.strip()[-400:]}")
-        return out
+    def command(self, name: str, *args, **kwargs) -> dict:
+        """A client request (enable, goto, ...); StepFailed when refused or unanswered."""
+        t0 = time.monotonic()
+        try:
+            reply = getattr(self.client, name)(*args, **kwargs)
+        except ClientError as exc:
+            raise StepFailed(f"{name}: {exc}") from None
+        print(f"hil: {name} -> {_brief(reply)} ({time.monotonic() - t0:.1f} s)", flush=True)
+        if not reply.get("ok", True) or reply.get("timed_out") or reply.get("state") in ("not_reached", "aborted"):
+            raise StepFailed(f"{name} {_brief(args)}: {_brief(reply)}")
+        return reply
 
     def status(self) -> dict:
-        """The daemon's ``status`` queryable, asked directly (no process start-up)."""
-        for reply in self.session.get(key(self.cfg.arm_id, "status"), timeout=5.0):
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-        raise StepFailed("the daemon did not answer the status query within 5 s")
+        return self.command("status")
 
     def mode_is(self, name: str):
         return lambda r: r["mode"] == MODE[name]
@@ -177,9 +188,8 @@ class Scenario:
                 "endpoint": self.endpoint, "arm_id": self.cfg.arm_id}
 
     def step_start(self) -> dict:
-        conf = session_config(self.cfg["zenoh"], mode="peer", listen=[], connect=[self.endpoint])
         sim_cmd = [str(BIN / "beltarm"), "sim", "--config", str(self.args.config), "--interface", "socketcan",
-                   "--channels", *[b["channel"] for b in self.cfg["buses"].values()]]
+                   "--channels", *[b["channel"] for b in self.cfg["buses"].values()], "--zenoh"]
         daemon_cmd = [str(BIN / "beltarmd"), "--config", str(self.args.config)]
         t0 = time.monotonic()
         for name, cmd in (("sim", sim_cmd), ("daemon", daemon_cmd)):  # both start up at once
@@ -187,11 +197,19 @@ class Scenario:
             log.write(f"$ {' '.join(cmd)}\n")
             log.flush()
             self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-        self.session = open_session(conf, "hil scenario")
-        self.states = StateLog(self.session, self.cfg.arm_id)
         deadline = t0 + START_TIMEOUT_S
-        while self.states.last() is None:
+        while self.client is None:  # client mode: opening fails until the daemon listens
             self.alive("sim")
+            self.alive("daemon")
+            try:
+                self.client = Client(self.endpoint, arm_id=self.cfg.arm_id, timeout_s=QUERY_TIMEOUT_S)
+            except ClientError:
+                if time.monotonic() > deadline:
+                    raise StepFailed(f"the daemon did not listen on {self.endpoint} within "
+                                     f"{START_TIMEOUT_S:.0f} s") from None
+                time.sleep(1.0)
+        self.states = StateLog(self.client)
+        while self.states.last() is None:
             self.alive("daemon")
             if time.monotonic() > deadline:
                 raise StepFailed(f"no state message from the daemon within {START_TIMEOUT_S:.0f} s")
@@ -201,15 +219,28 @@ class Scenario:
         return {"startup_s": round(time.monotonic() - t0, 1), "mode": status.get("mode"),
                 "first_state": describe(first)}
 
+    def step_cli_status(self) -> dict:
+        """``beltarmctl status --json`` as documented: one JSON object with the contract's keys."""
+        rc, out = self.ctl("status", "--json")
+        try:
+            status = json.loads(out.strip().splitlines()[0])
+        except (ValueError, IndexError):
+            raise StepFailed(f"beltarmctl status --json exited {rc}, printed no JSON: {out.strip()[-300:]}") from None
+        missing = [k for k in STATUS_KEYS if k not in status] + \
+                  [f"loop.{k}" for k in LOOP_KEYS if k not in status.get("loop", {})]
+        if rc != 0 or missing:
+            raise StepFailed(f"beltarmctl status --json exited {rc}, keys missing: {missing}")
+        return {"mode": status["mode"], "loop": status["loop"]}
+
     def step_enable(self) -> dict:
-        self.ctl_ok("enable")
+        self.command("enable")
         record = self.states.wait_for("mode HOLD", self.mode_is("HOLD"), 10.0)
         return {"state": describe(record)}
 
     def step_goto(self) -> dict:
         goal = np.array(self.args.goal)
         t0 = time.monotonic()
-        self.ctl_ok("goto", *[f"{q:g}" for q in goal], "--wait", "--timeout", "60")
+        self.command("goto", goal.tolist(), wait=True, timeout_s=60.0)
         move_s = time.monotonic() - t0
         settled = self.states.wait_for("mode HOLD after the move", self.mode_is("HOLD"), 5.0)
         time.sleep(0.3)
@@ -224,15 +255,24 @@ class Scenario:
                 "per_joint_mrad": np.round(error * 1e3, 2).tolist(), "goto_wait_s": round(move_s, 1)}
 
     def step_run(self) -> dict:
-        names = TrajectoryLibrary(config=self.cfg).names()
-        name = self.args.trajectory or (names[0] if names else None)
-        if name is None:
-            raise StepFailed(f"the trajectory library {self.cfg.trajectory_dir} is empty")
-        out = self.ctl_ok("run", name, "--wait", "--json", "--timeout", "120", timeout_s=180.0)
-        try:
-            result = json.loads(out.strip().splitlines()[-1])
-        except (ValueError, IndexError):
-            raise StepFailed(f"run --wait --json: the last line is not JSON: {out.strip()[-300:]}") from None
+        names = [self.args.trajectory] if self.args.trajectory else self.command("list")["trajectories"]
+        if not names:
+            raise StepFailed("the daemon's trajectory library is empty")
+        refused = {}
+        for name in names:  # the first one the daemon accepts
+            try:
+                reply = self.client.run(name, wait=True, timeout_s=120.0)
+            except ClientError as exc:
+                raise StepFailed(f"run {name}: {exc}") from None
+            print(f"hil: run {name} -> {_brief(reply)}", flush=True)
+            if reply.get("ok", True):
+                break
+            refused[name] = reply.get("reason")
+        else:
+            raise StepFailed(f"the daemon refused every trajectory of its library: {refused}")
+        if reply.get("state") != "done" or not reply.get("report"):
+            raise StepFailed(f"run {name}: {_brief(reply)}")
+        result = reply["report"]
         rms, final = result["rms_error_rad"] * 1e3, result["final_error_rad"] * 1e3
         self.figures["rms_mrad"] = rms
         limit = max(self.cfg.torque_limits_Nm)
@@ -245,7 +285,7 @@ class Scenario:
             problems.append(f"max motor torque {result['max_motor_torque_Nm']:.2f} Nm > {limit} Nm")
         if problems:
             raise StepFailed(f"{name}: " + "; ".join(problems))
-        return {"trajectory": name, **result}
+        return {"trajectory": name, "refused": refused, **result}
 
     def step_fault(self) -> dict:
         motor, safety = self.fault_motor, self.cfg["safety"]
@@ -269,7 +309,8 @@ class Scenario:
         self.figures["fault_detect_ms"], self.figures["fault_off_ms"] = detect_ms, off_ms
         self.t_fault = t_fault
         status = self.status()
-        detect_limit_ms = (min(safety["missing_reply_ticks"] * period_s, safety["missing_reply_time_s"])
+        # FAULT once a motor missed missing_reply_ticks in a row spanning missing_reply_time_s
+        detect_limit_ms = (max(safety["missing_reply_ticks"] * period_s, safety["missing_reply_time_s"])
                            + 3 * period_s) * 1e3
         off_limit_ms = detect_limit_ms + (self.cfg["control"]["damping_time_s"] + 3 * period_s) * 1e3
         figures = {"motor": motor["name"], "channel": channel, "dropped_frames": n_dropped,
@@ -292,15 +333,15 @@ class Scenario:
         return figures
 
     def step_recover(self) -> dict:
-        self.ctl_ok("reset")
+        self.command("reset")
         self.states.wait_for("mode DISABLED after reset", self.mode_is("DISABLED"), 10.0)
-        self.ctl_ok("enable")
+        self.command("enable")
         hold = self.states.wait_for("mode HOLD after the re-enable", self.mode_is("HOLD"), 10.0)
         time.sleep(1.0)  # the silenced motor answers again: no new fault
         since = self.states.records(since_ns=int(hold["stamp_ns"]))
         if (since["mode"] == MODE["FAULT"]).any():
             raise StepFailed(f"FAULT again after the re-enable: {self.status().get('faults')}")
-        self.ctl_ok("disable")
+        self.command("disable")
         disabled = self.states.wait_for("mode DISABLED, motors off",
                                         lambda r: r["mode"] == MODE["DISABLED"] and not r["flags"] & FLAG_MOTORS_ON,
                                         10.0)
@@ -353,8 +394,8 @@ class Scenario:
     def cleanup(self) -> None:
         if self.states is not None:
             self.states.close()
-        if self.session is not None:
-            self.session.close()
+        if self.client is not None:
+            self.client.close()
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.kill()
@@ -380,16 +421,18 @@ def main() -> int:
     shared = Path(os.environ["HIL_SHARED"])
     channels = os.environ.get("HIL_CHANNELS", "vcan0 vcan1").split()
     sc = Scenario(args, verdict, shared)
-    # Later steps need the earlier ones: stop at the first failure, but always stop the processes.
+    # A failed blocking step ends the sequence (what follows needs it); the processes are always stopped.
+    blocking = {"vcan links", "config", "daemon and simulator up", "enable"}
     steps = [("vcan links", lambda: check_links(channels, shared)), ("config", sc.step_config),
-             ("daemon and simulator up", sc.step_start), ("enable", sc.step_enable),
+             ("daemon and simulator up", sc.step_start), ("beltarmctl status --json", sc.step_cli_status),
+             ("enable", sc.step_enable),
              ("goto", sc.step_goto), ("track trajectory", sc.step_run),
              ("fault: motor stops answering", sc.step_fault), ("reset, enable, disable", sc.step_recover)]
     try:
         for name, run in steps:
             with verdict.step(name) as fig:
                 fig.update(run())
-            if not verdict.ok:
+            if name in blocking and not verdict.data["steps"][-1]["ok"]:
                 break
         if sc.states is not None:
             with verdict.step("loop figures") as fig:

@@ -158,7 +158,7 @@ class MitCodec:
         """Write the 8-byte reply into ``out``; returns how many of p, v, t were saturated.
 
         ``truncate``: quantise as the motors' firmware does (``(int)`` in its float_to_uint: an error of
-        up to one quantum, e.g. 0 rad/s reads -0.0159 rad/s on +-65 rad/s); the simulator uses it."""
+        up to one quantum, e.g. 0 rad/s reads -0.049 rad/s on +-200 rad/s); the simulator uses it."""
         p_i, s0 = self.p.encode(p, truncate)
         v_i, s1 = self.v.encode(v, truncate)
         t_i, s2 = self.t.encode(t, truncate)

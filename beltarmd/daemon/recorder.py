@@ -1,0 +1,455 @@
+"""Recorded runs: the daemon's state, requests, goals, mode changes and faults in an MCAP file.
+
+MCAP (https://mcap.dev, the ``mcap`` package) is the robotics log format Foxglove and similar viewers
+open. Every channel carries JSON messages (message encoding ``json``) described by a JSON Schema
+(schema encoding ``jsonschema``), so a viewer plots any field without knowing beltarmd:
+
+==========================  =======================  ==================================================
+topic                       schema                   one message per
+==========================  =======================  ==================================================
+``/beltarm/<arm>/state``    ``beltarm.state.v1``     published state message (the fields of
+                                                     ``beltarmd.io.zenoh_link.STATE_DTYPE``) plus
+                                                     ``mode_name`` and ``reference_joint_angle`` (rad,
+                                                     the controller's theta_ref, valid
+                                                     ``reference_lead_s`` after ``stamp_ns``)
+``/beltarm/<arm>/truth``    ``beltarm.sim.truth.v1``  plant step of the simulated arm (``beltarmd.sim.truth``)
+``/beltarm/<arm>/request``  ``beltarm.request``      request that changes something (enable, goto,
+                                                     run, estop, ...) with the daemon's reply
+``/beltarm/<arm>/goal``     ``beltarm.goal``         change of the latest goal (accepted, reached,
+                                                     done with its run report, aborted ...)
+``/beltarm/<arm>/mode``     ``beltarm.mode``         mode change (seen in the state stream)
+``/beltarm/<arm>/fault``    ``beltarm.fault``        fault latched, with its reason
+==========================  =======================  ==================================================
+
+Log times are wall-clock ns (CLOCK_MONOTONIC stamps shifted by the offset at the recording's start); the
+messages keep their monotonic ``stamp_ns``. A metadata record ``beltarm`` holds the arm id, description
+hash, rate, structure matrix, torque limits, ``reference_lead_s`` and ``source`` ("beltarmd", or
+"cosim": a lock-step run of ``beltarm cosim``, stamped in simulated time) as JSON strings.
+
+Off the 1 kHz path: the loop thread only stores the state bytes it publishes anyway and copies the
+reference into a preallocated ring (:meth:`Recorder.state`); a writer thread turns them into JSON and
+writes them every ``FLUSH_INTERVAL_S``. If the writer falls more than the ring behind, the oldest states
+are dropped and counted (``dropped``), never the loop delayed.
+
+In the daemon: ``beltarmd --record FILE.mcap``, or at run time the zenoh query ``beltarm/<arm>/record``
+with ``{"action": "start", "path": "FILE.mcap"}``, ``{"action": "stop"}`` or ``{}`` (status). Read a file
+back with :func:`read_recording`.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from ..errors import BeltarmError
+from ..io.zenoh_link import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA, key
+from ..sim.truth import FIELDS as TRUTH_FIELDS
+from ..sim.truth import SCHEMA as TRUTH_SCHEMA
+from ..sim.truth import decode_truth, truth_key
+
+log = logging.getLogger("beltarmd")
+
+FLUSH_INTERVAL_S = 0.02
+RING_SECONDS = 4.0                  # states the ring holds, in seconds of the loop's rate
+N = 4
+
+# ---------------------------------------------------------------------- schemas
+_UNITS = {"stamp_ns": "CLOCK_MONOTONIC at the tick's start (ns)", "seq": "publication counter",
+          "tick": "loop tick number", "mode": "0 DISABLED, 1 HOLD, 2 MOVING, 3 TRACKING, 4 FAULT",
+          "flags": "bit 0 torque limit active, 1 fault latched, 2 motors on, 3 a motor reply missing",
+          "goal_id": "latest accepted goto/run (0: none)", "joint_angle": "theta (rad)",
+          "joint_velocity": "theta_dot (rad/s)", "motor_angle": "mu (rad)", "motor_velocity": "mu_dot (rad/s)",
+          "motor_torque_cmd": "zeta sent (Nm)", "motor_torque": "zeta measured (Nm)", "overruns": "so far",
+          "jitter_us": "wake-up after the deadline (us)", "compute_us": "previous tick, state in -> commands out (us)",
+          "jitter_p99_us": "running p99 (us)", "compute_p99_us": "running p99 (us)"}
+
+
+def _vector(description: str) -> dict:
+    return {"type": "array", "items": {"type": "number"}, "minItems": N, "maxItems": N, "description": description}
+
+
+def _state_schema() -> dict:
+    props = {}
+    for name in STATE_DTYPE.names:
+        dtype = STATE_DTYPE[name]
+        if dtype.shape:
+            props[name] = _vector(_UNITS[name])
+        else:
+            props[name] = {"type": "integer" if dtype.base.kind in "ui" else "number", "description": _UNITS[name]}
+    props["mode_name"] = {"type": "string", "enum": list(MODE_NAMES)}
+    props["reference_joint_angle"] = _vector("theta_ref (rad), the reference at stamp + reference_lead_s")
+    return {"title": STATE_SCHEMA, "type": "object", "properties": props}
+
+
+def _truth_schema() -> dict:
+    props = {"stamp_ns": {"type": "integer", "description": "CLOCK_MONOTONIC when recorded (ns)"},
+             "time": {"type": "number", "description": "plant time (s)"}}
+    units = {"joint_angle": "rad", "joint_velocity": "rad/s", "belt_torque": "Nm", "motor_angle": "rad",
+             "motor_velocity": "rad/s", "motor_torque": "Nm, applied"}
+    props.update({name: _vector(units[name]) for name, n in TRUTH_FIELDS if n == N})
+    return {"title": TRUTH_SCHEMA, "type": "object", "properties": props}
+
+
+_OBJECT = {"type": "object"}
+SCHEMAS = {
+    "state": (STATE_SCHEMA, _state_schema()),
+    "truth": (TRUTH_SCHEMA, _truth_schema()),
+    "request": ("beltarm.request", {"title": "beltarm.request", "type": "object", "properties": {
+        "stamp_ns": {"type": "integer"}, "name": {"type": "string"}, "args": _OBJECT, "reply": _OBJECT}}),
+    "goal": ("beltarm.goal", {"title": "beltarm.goal", "type": "object", "properties": {
+        "stamp_ns": {"type": "integer"}, "id": {"type": "integer"}, "kind": {"type": "string"},
+        "state": {"type": "string"}, "target": _vector("joint angles (rad)"), "name": {"type": ["string", "null"]},
+        "report": {"type": ["object", "null"]}, "reason": {"type": ["string", "null"]}}}),
+    "mode": ("beltarm.mode", {"title": "beltarm.mode", "type": "object", "properties": {
+        "stamp_ns": {"type": "integer"}, "mode": {"type": "string"}, "previous": {"type": ["string", "null"]}}}),
+    "fault": ("beltarm.fault", {"title": "beltarm.fault", "type": "object", "properties": {
+        "stamp_ns": {"type": "integer"}, "reason": {"type": "string"}, "mode": {"type": "string"}}}),
+}
+
+
+class Recorder:
+    """Records the daemon's run to MCAP between :meth:`start` and :meth:`stop` (see the module docstring).
+
+    ``controller`` (optional): the reference angles, goals and fault reasons come from it. ``source``
+    says what ran (metadata): "beltarmd" (real-time loop) or "cosim" (lock-step, simulated time, no jitter).
+    """
+
+    def __init__(self, config, controller=None, source: str = "beltarmd"):
+        self.config = config
+        self.source = source
+        self.arm_id = config.arm_id
+        self.controller = controller
+        control = config["control"]
+        capacity = 1
+        while capacity < RING_SECONDS * control["rate_hz"]:
+            capacity *= 2
+        self._mask = capacity - 1
+        self._payloads: list = [None] * capacity
+        self._reference = np.full((capacity, N), np.nan)
+        self._reference_rows = list(self._reference)        # views: the loop copies into them
+        self._theta_ref = controller.theta_ref if controller is not None else None
+        self._head = 0                                       # states stored (loop thread)
+        self._tail = 0                                       # states written (writer thread)
+        self._truth: deque = deque()
+        self._events: deque = deque()
+        self._lock = threading.Lock()                        # start/stop
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._writer: Writer | None = None
+        self.recording = False
+        self.path: Path | None = None
+        self.messages = 0
+        self.dropped = 0
+        self._offset_ns = 0
+        self._session = None
+        self._queryable = None
+        self._subscriber = None
+
+    # ------------------------------------------------------------------ hooks (the daemon's threads)
+    def state(self, payload: bytes) -> None:
+        """The loop thread, each published state: keep the bytes and the reference (nothing allocated)."""
+        if not self.recording:
+            return
+        head = self._head
+        slot = head & self._mask
+        self._payloads[slot] = payload
+        if self._theta_ref is not None:
+            np.copyto(self._reference_rows[slot], self._theta_ref)
+        self._head = head + 1
+
+    def tee(self, publish):
+        """``publish`` (the state publisher) that also records what it publishes."""
+        def publish_and_record(payload: bytes) -> None:
+            publish(payload)
+            self.state(payload)
+        return publish_and_record
+
+    def truth(self, payload: bytes, stamp_ns: int | None = None) -> None:
+        """A truth message of the simulated arm (``beltarmd.sim.truth`` format), stamped now by default."""
+        if self.recording:
+            self._truth.append((time.monotonic_ns() if stamp_ns is None else stamp_ns, payload))
+
+    def request(self, name: str, args: dict, reply: dict | None, stamp_ns: int | None = None) -> None:
+        """A request and the daemon's reply (JSON-able values only)."""
+        if self.recording:
+            self._event("request", {"name": name, "args": args, "reply": reply}, stamp_ns)
+
+    def observe(self, answer):
+        """``answer(name, args) -> reply`` (the daemon's request handler) that also records the requests."""
+        def answer_and_record(name: str, args: dict) -> dict:
+            received_ns = time.monotonic_ns()
+            reply = answer(name, args)
+            if name not in ("status", "list"):
+                self.request(name, args, reply, received_ns)
+            return reply
+        return answer_and_record
+
+    def serve(self, session) -> str:
+        """On the daemon's zenoh session: the ``record`` queryable; while recording, a subscriber to the
+        simulator's truth (``beltarm/<arm>/sim/truth``, when a simulator publishes it). Returns the key."""
+        import zenoh
+
+        record_key = key(self.arm_id, "record")
+
+        def on_query(query):
+            try:
+                text = query.payload.to_string() if query.payload is not None else ""
+                args = json.loads(text) if text.strip() else {}
+                if not isinstance(args, dict):
+                    raise ValueError("the payload must be a JSON object")
+                reply = self.command(args)
+            except ValueError as exc:
+                reply = {"ok": False, "reason": f"record: payload is not a JSON object ({exc})"}
+            query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+
+        self._session = session
+        self._queryable = session.declare_queryable(record_key, on_query)
+        if self.recording:
+            self._subscribe_truth()
+        return record_key
+
+    def _subscribe_truth(self) -> None:
+        self._subscriber = self._session.declare_subscriber(
+            truth_key(self.arm_id), lambda sample: self.truth(sample.payload.to_bytes()))
+
+    def _unsubscribe_truth(self) -> None:
+        if self._subscriber is not None:
+            try:
+                self._subscriber.undeclare()
+            except Exception:   # the session may be closed already
+                pass
+            self._subscriber = None
+
+    def command(self, args: dict) -> dict:
+        """The ``record`` query: ``{"action": "start", "path": FILE}``, ``{"action": "stop"}``, ``{}``."""
+        action = args.get("action", "status")
+        try:
+            if action == "start":
+                path = args.get("path")
+                if not isinstance(path, str) or not path:
+                    raise BeltarmError("record start: payload needs {\"path\": \"FILE.mcap\"}")
+                self.start(path)
+            elif action == "stop":
+                if not self.recording:
+                    raise BeltarmError("record stop: not recording")
+                self.stop()
+            elif action != "status":
+                raise BeltarmError(f"record: action must be start, stop or status, got {action!r}")
+        except BeltarmError as exc:
+            return {"ok": False, "reason": str(exc)}
+        return {"ok": True, **self.status()}
+
+    def status(self) -> dict:
+        return {"recording": self.recording, "path": str(self.path) if self.path else None,
+                "messages": self.messages, "dropped": self.dropped}
+
+    # ------------------------------------------------------------------ start / stop
+    def start(self, path) -> Path:
+        """Open ``path`` (.mcap) and record from now on."""
+        path = Path(path)
+        if path.suffix != ".mcap":
+            raise BeltarmError(f"{path}: recordings end in .mcap")
+        with self._lock:
+            if self.recording:
+                raise BeltarmError(f"already recording to {self.path}: stop first")
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                stream = open(path, "wb")
+            except OSError as exc:
+                raise BeltarmError(f"{path}: cannot write the recording ({exc.strerror})") from None
+            writer = Writer(stream)
+            writer.start(profile="", library="beltarmd")
+            self._channels = {}
+            for topic, (schema_name, schema) in SCHEMAS.items():
+                schema_id = writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
+                self._channels[topic] = writer.register_channel(f"/beltarm/{self.arm_id}/{topic}", "json", schema_id)
+            writer.add_metadata("beltarm", {k: json.dumps(v) for k, v in self._meta().items()})
+            self._writer, self._stream, self.path = writer, stream, path
+            self.messages = self.dropped = 0
+            self._offset_ns = time.time_ns() - time.monotonic_ns()
+            self._tail = self._head
+            self._truth.clear()
+            self._events.clear()
+            self._last_mode = None
+            self._last_goal = None
+            self._faults_seen = len(self.controller.modes.faults) if self.controller is not None else 0
+            self._last_stamp = time.monotonic_ns()
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._write_loop, name="beltarm-recorder", daemon=True)
+            self._thread.start()
+            self.recording = True
+            if self._session is not None:
+                self._subscribe_truth()
+        log.info("recording to %s", path)
+        return path
+
+    def stop(self) -> dict:
+        """Write what is left, close the file; the recorder's status."""
+        with self._lock:
+            if not self.recording:
+                return self.status()
+            self.recording = False
+            self._unsubscribe_truth()
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
+            self._writer.finish()
+            self._stream.close()
+            self._writer = None
+        log.info("recorded %d messages to %s (%d states dropped)", self.messages, self.path, self.dropped)
+        return self.status()
+
+    def close(self) -> None:
+        """Stop recording and withdraw the zenoh entities."""
+        self.stop()
+        if self._queryable is not None:
+            try:
+                self._queryable.undeclare()
+            except Exception:   # the session may be closed already
+                pass
+        self._queryable = self._session = None
+
+    def _meta(self) -> dict:
+        from ..model.arm import load_arm
+        c = self.controller
+        arm = c.arm if c is not None else load_arm(self.config)
+        return {"source": self.source, "arm_id": self.arm_id, "description_hash": self.config.description_hash,
+                "rate_hz": self.config["control"]["rate_hz"],
+                "state_decimation": self.config["zenoh"]["state_decimation"],
+                "structure_matrix": arm.transmission.S.tolist(), "torque_limits_Nm": list(arm.torque_limits_Nm),
+                "reference_lead_s": c.lookahead_s if c is not None else 0.0,
+                "motors": [m["name"] for m in self.config["motors"]]}
+
+    # ------------------------------------------------------------------ the writer thread
+    def _event(self, topic: str, message: dict, stamp_ns: int | None = None) -> None:
+        self._events.append((topic, time.monotonic_ns() if stamp_ns is None else stamp_ns, message))
+
+    def _write_loop(self) -> None:
+        try:
+            while not self._stop.wait(FLUSH_INTERVAL_S):
+                self._drain()
+            self._drain()
+        except Exception:   # a broken recording must not take the daemon down
+            log.exception("the recorder stopped writing %s", self.path)
+
+    def _drain(self) -> None:
+        self._write_states()
+        self._watch_controller()
+        while self._truth:
+            stamp, payload = self._truth.popleft()
+            truth = decode_truth(payload)
+            self._write("truth", stamp, {"stamp_ns": stamp, **{k: v.tolist() if hasattr(v, "tolist") else v
+                                                               for k, v in truth.items()}})
+        while self._events:
+            topic, stamp, message = self._events.popleft()
+            self._write(topic, stamp, {"stamp_ns": stamp, **message})
+
+    def _write_states(self) -> None:
+        head, tail = self._head, self._tail
+        capacity = self._mask + 1
+        if head - tail > capacity:                  # fell behind by more than the ring: lose the oldest
+            self.dropped += head - tail - capacity
+            tail = head - capacity
+        if head == tail:
+            return
+        slots = [k & self._mask for k in range(tail, head)]
+        records = np.frombuffer(b"".join(self._payloads[s] for s in slots), STATE_DTYPE)
+        reference = self._reference[slots].tolist()
+        if self._head - tail > capacity:            # the loop overwrote slots while we read them
+            lost = self._head - tail - capacity
+            self.dropped += lost
+            records, reference = records[lost:], reference[lost:]
+        self._tail = head
+        columns = {name: records[name].tolist() for name in STATE_DTYPE.names}
+        for k in range(len(records)):
+            message = {name: columns[name][k] for name in STATE_DTYPE.names}
+            mode = message["mode"]
+            message["mode_name"] = MODE_NAMES[mode] if mode < len(MODE_NAMES) else str(mode)
+            message["reference_joint_angle"] = reference[k]
+            stamp = message["stamp_ns"]
+            if mode != self._last_mode:
+                self._write("mode", stamp, {"stamp_ns": stamp, "mode": message["mode_name"],
+                                            "previous": MODE_NAMES[self._last_mode] if self._last_mode is not None
+                                            else None})
+                self._last_mode = mode
+            self._write("state", stamp, message, sequence=message["seq"])
+            self._last_stamp = stamp
+
+    def _watch_controller(self) -> None:
+        """Goals and faults as the controller has them now (stamped with the latest state)."""
+        c = self.controller
+        if c is None:
+            return
+        goal = c.goal
+        if goal is not None and (goal.id, goal.state) != self._last_goal:
+            self._last_goal = (goal.id, goal.state)
+            self._write("goal", self._last_stamp, {"stamp_ns": self._last_stamp, **asdict(goal)})
+        faults = c.modes.faults
+        if len(faults) < self._faults_seen:          # reset cleared them
+            self._faults_seen = 0
+        for reason in faults[self._faults_seen:]:
+            self._write("fault", self._last_stamp, {"stamp_ns": self._last_stamp, "reason": reason,
+                                                    "mode": c.mode.name})
+        self._faults_seen = len(faults)
+
+    def _write(self, topic: str, stamp_ns: int, message: dict, sequence: int = 0) -> None:
+        log_time = stamp_ns + self._offset_ns
+        self._writer.add_message(self._channels[topic], log_time=log_time, publish_time=log_time,
+                                 data=json.dumps(message).encode(), sequence=sequence)
+        self.messages += 1
+
+
+# ---------------------------------------------------------------------- reading back
+@dataclass
+class Recording:
+    """A recording read back: ``meta`` (the ``beltarm`` metadata), ``state`` and ``truth`` as dicts of
+    arrays (None when absent), the other channels' messages per topic name (request, goal, mode, fault)."""
+
+    meta: dict
+    state: dict | None
+    truth: dict | None
+    events: dict = field(default_factory=dict)
+    topics: dict = field(default_factory=dict)     # full topic -> (schema name, message encoding)
+
+
+def read_recording(path) -> Recording:
+    """Read a recording with mcap's reader (the JSON channels of :class:`Recorder`)."""
+    path = Path(path)
+    columns: dict[str, list[dict]] = {}
+    topics = {}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            meta = {}
+            for record in reader.iter_metadata():
+                if record.name == "beltarm":
+                    meta = {k: json.loads(v) for k, v in record.metadata.items()}
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                topics[channel.topic] = (schema.name if schema else "", channel.message_encoding)
+                if channel.message_encoding != "json":
+                    continue
+                columns.setdefault(channel.topic.rsplit("/", 1)[-1], []).append(json.loads(message.data))
+    except FileNotFoundError:
+        raise BeltarmError(f"{path}: no such recording") from None
+    except Exception as exc:  # mcap raises its own errors for truncated or foreign files
+        raise BeltarmError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {exc})") from None
+
+    def arrays(messages):
+        if not messages:
+            return None
+        return {name: np.array([m[name] for m in messages]) for name in messages[0]
+                if not isinstance(messages[0][name], (str, dict)) and messages[0][name] is not None}
+
+    state = arrays(columns.pop("state", []))
+    if state is not None:
+        state["mode_name"] = np.array([MODE_NAMES[m] if m < len(MODE_NAMES) else str(m) for m in state["mode"]])
+    truth = arrays(columns.pop("truth", []))
+    return Recording(meta=meta, state=state, truth=truth, events=columns, topics=topics)

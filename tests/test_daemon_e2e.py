@@ -1,0 +1,202 @@
+"""beltarmd end to end on the embedded default (simulated arm + FMU plant on python-can virtual buses),
+driven through zenoh by the Python client and beltarmctl; systemd notification on a socket of our own."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from beltarmd.client import Client
+from beltarmd.control.goals import MovePlanner
+from beltarmd.planning.library import Trajectory, save_trajectory
+
+VENV_BIN = Path(sys.executable).parent
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def small_trajectory(arm, path, q0, qf):
+    """A jerk-limited move as a joint-space trajectory file: inverse-dynamics feed-forward, PD gains."""
+    move = MovePlanner(arm.config["control"]).plan(q0, np.zeros(4), np.zeros(4), qf)
+    dt = 1e-3
+    n = int(np.ceil(move.duration_s / dt)) + 50
+    q, v, a = np.zeros((n + 1, 4)), np.zeros((n + 1, 4)), np.zeros((n + 1, 4))
+    for k in range(n + 1):
+        move.sample(k * dt, q[k], v[k], a[k])
+    data = arm.model.createData()
+    tau = np.array([pin.rnea(arm.model, data, q[k], v[k], a[k]) for k in range(n)])
+    control = arm.config["control"]
+    gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
+    traj = Trajectory(time=np.arange(n + 1) * dt, joint_angle=q, joint_velocity=v, joint_torque=tau,
+                      motor_torque=arm.transmission.motor_torques(tau), feedback_gain=np.broadcast_to(gain, (n, 4, 8)),
+                      gain_space="joint", meta={"description_hash": arm.config.description_hash,
+                                                "ee_inertia_scale": 1.0})
+    return save_trajectory(path, traj)
+
+
+class Daemon:
+    """beltarmd in a subprocess; a thread drains the notify socket (as systemd does: the datagram queue is short)."""
+
+    def __init__(self, tmp_path):
+        self.endpoint = free_endpoint()
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock_path = str(tmp_path / "notify.sock")
+        self.sock.bind(self.sock_path)
+        self.sock.settimeout(0.1)
+        env = {**os.environ, "NOTIFY_SOCKET": self.sock_path, "WATCHDOG_USEC": "200000"}
+        self.proc = subprocess.Popen([str(VENV_BIN / "beltarmd"), "--listen", self.endpoint],
+                                     env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.messages = []          # (time.monotonic(), datagram)
+        self._reading = True
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        while self._reading:
+            try:
+                datagram = self.sock.recv(4096).decode()
+                self.messages.append((time.monotonic(), datagram))
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+
+    def wait_for(self, text, timeout_s, since=0.0):
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            for t, msg in list(self.messages):
+                if t >= since and text in msg:
+                    return t
+            time.sleep(0.02)
+        raise AssertionError(f"no {text} within {timeout_s} s; last: {self.messages[-3:]}; "
+                             f"others: {[m for m in self.messages if 'WATCHDOG' not in m[1]]}, since {since}")
+
+    def ctl(self, *args):
+        return subprocess.run([str(VENV_BIN / "beltarmctl"), "--connect", self.endpoint, *args],
+                              capture_output=True, text=True, timeout=30)
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self._reading = False
+        self._reader.join(1)
+        self.sock.close()
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    d = Daemon(tmp_path_factory.mktemp("beltarmd"))
+    try:
+        d.wait_for("READY=1", 60)
+        yield d
+    finally:
+        d.kill()
+
+
+@pytest.fixture(scope="module")
+def client(daemon):
+    with Client(daemon.endpoint, timeout_s=3.0) as c:
+        yield c
+
+
+def test_refusals_before_enable_and_bad_goals(daemon, client):
+    assert client.status()["mode"] == "DISABLED"
+    r = client.goto([0.1, 0.0, 0.0, 0.0])
+    assert not r["ok"] and "DISABLED: enable it first" in r["reason"]
+    assert client.enable() == {"ok": True, "mode": "HOLD"}
+    for goal, words in (([0.1, 0.0, 0.0], "must have 4 joint angles"),
+                        ([0.1, float("nan"), 0.0, 0.0], "joint 2 is nan"),
+                        ([0.0, 0.0, 0.0, 4.0], "joint 4 = 4.0000 rad is outside")):
+        r = client.request("goto", joint_angle=goal)
+        assert not r["ok"] and words in r["reason"], r
+    r = client.run("no_such_trajectory")
+    assert not r["ok"] and "no such trajectory" in r["reason"]
+    assert client.status()["mode"] == "HOLD" and client.status()["goal"] is None   # nothing half-applied
+
+
+def test_goto_reaches_and_cli_status(daemon, client):
+    if client.status()["mode"] == "DISABLED":
+        client.enable()
+    goal = [0.3, -0.4, 0.5, 0.2]
+    t_put = time.monotonic()
+    done = client.goto(goal, wait=True, timeout_s=10)
+    assert done["state"] == "reached" and not done["timed_out"], done
+    # the put -> first-moving-tick latency (both CLOCK_MONOTONIC on this machine)
+    assert 0.0 < done["first_motion_s"] - t_put < 0.05
+    s = json.loads(daemon.ctl("status", "--json").stdout)
+    assert s["mode"] == "HOLD"
+    np.testing.assert_allclose(s["joint_angle"], goal, atol=0.01)
+    assert set(s) >= {"mode", "joint_angle", "joint_velocity", "motor_angle", "motor_torque", "faults", "loop"}
+    assert set(s["loop"]) >= {"rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us",
+                              "compute_p99_us"}
+    assert s["loop"]["rate_hz"] == 1000.0 and s["loop"]["ticks"] > 500
+    refused = daemon.ctl("goto", "0", "0", "0", "9")
+    assert refused.returncode == 1 and "outside its limits" in refused.stderr
+
+
+def test_run_a_trajectory_file_reports_truth(daemon, client, arm, tmp_path):
+    if client.status()["mode"] == "DISABLED":
+        client.enable()
+    here = np.array(client.status()["joint_angle"])
+    path = small_trajectory(arm, tmp_path / "small.npz", np.round(here, 2), [0.0, 0.3, -0.3, 0.0])
+    out = daemon.ctl("run", str(path), "--wait", "--json", "--timeout", "15")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(report) >= {"rms_error_rad", "final_error_rad", "max_motor_torque_Nm", "qp_active_ticks",
+                           "duration_s", "truth"}
+    assert report["truth"] is True and report["rms_error_rad"] < 0.01 and report["max_motor_torque_Nm"] <= 6.0, report
+    assert client.status()["mode"] == "HOLD"
+
+
+def test_watch_streams_state_at_the_loop_rate(daemon):
+    out = daemon.ctl("watch", "--seconds", "1", "--json", "--print-rate", "0")
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(summary) == {"messages", "rate_hz", "gaps"}
+    assert summary["rate_hz"] > 500 and summary["gaps"] <= 2
+
+
+def test_estop_latches_until_reset(daemon, client):
+    if client.status()["mode"] == "DISABLED":
+        client.enable()
+    assert client.estop()["mode"] == "FAULT"
+    s = client.status()
+    assert s["mode"] == "FAULT" and s["faults"] == ["estop"]
+    r = client.goto([0.0, 0.0, 0.0, 0.0])
+    assert not r["ok"] and "FAULT" in r["reason"]
+    time.sleep(0.6)                                          # damping_time_s, then motors off
+    assert client.status()["motors_on"] is False
+    assert client.reset()["mode"] == "DISABLED"
+    assert client.status()["faults"] == []
+
+
+def test_watchdog_then_sigterm_stops_safely_within_2s(daemon, client):
+    t = time.monotonic()
+    daemon.wait_for("WATCHDOG=1", 1, since=t)
+    pings = [m for m in daemon.messages if m[1] == "WATCHDOG=1"]
+    # every WATCHDOG_USEC / 2 = 0.1 s; systemd would kill after 0.2 s without one (the gaps measured
+    # here include this process's own delays in reading them)
+    assert len(pings) > 10 and max(np.diff([m[0] for m in pings])) < 0.25
+    if client.status()["mode"] == "DISABLED":
+        client.enable()
+    assert client.goto([1.0, 0.5, 0.0, 0.0])["ok"]
+    time.sleep(0.2)                                          # moving
+    t0 = time.monotonic()
+    daemon.proc.send_signal(signal.SIGTERM)
+    assert daemon.proc.wait(timeout=5) == 0
+    assert time.monotonic() - t0 < 2.0
+    daemon.wait_for("STOPPING=1", 1, since=t0)
+    log = daemon.proc.stdout.read()
+    assert "stopped (safe stop)" in log, log

@@ -1,0 +1,693 @@
+"""The campaign's scenarios: each drives the daemon (through zenoh, as any client would), injects a fault in
+the simulator at run time and judges what the daemon did from its replies, ``status`` and the state
+messages it published (every tick). Each returns ``(held, detail)``: the pass criterion and what was measured.
+
+Scenarios share one daemon (``Campaign.rig``) and bring it back to HOLD between them; those that end the
+daemon (signals) start their own.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .harness import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODES, REPO, Rig, jitter_figures
+
+SCENARIOS: list = []
+TRAJECTORY = "hop"                     # planned once per campaign (beltarm plan), see Campaign.trajectory_dir
+HOME = [0.0, 0.0, 0.0, 0.0]
+FAR = [0.8, 0.8, 1.0, 3.0]            # a goto that lasts about 0.6 s (joint 1 at 3 rad/s, 10 rad/s^2)
+JITTER_P99_GOAL_US = 50.0
+
+
+def scenario(name: str, ci: bool = False):
+    """Register ``fn(campaign) -> (held, detail)``; ``ci``: part of the short subset run in the test suite."""
+    def register(fn):
+        SCENARIOS.append((name, fn, ci))
+        return fn
+    return register
+
+
+class Campaign:
+    """The shared daemon, its work directory and what the scenarios need to know about the arm."""
+
+    def __init__(self, workdir: Path):
+        self.workdir = Path(workdir)
+        self.trajectory_dir = self.workdir / "trajectories"
+        self._rig = None
+        self.rigs: list[Rig] = []
+
+    def plan_trajectory(self) -> None:
+        """A short iLQR trajectory (0.6 s, home to a pose) for the tracking scenarios."""
+        path = self.trajectory_dir / f"{TRAJECTORY}.npz"
+        if path.exists():
+            return
+        self.trajectory_dir.mkdir(parents=True, exist_ok=True)
+        subprocess.run([str(Path(sys.executable).parent / "beltarm"), "plan", "--q0", "0", "0", "0", "0",
+                        "--qf", "0.5", "0.4", "0.3", "0.2", "--tf", "0.6", "--max-iterations", "60",
+                        "--output", str(path), "--quiet"], check=True, capture_output=True, cwd=REPO)
+
+    @property
+    def rig(self) -> Rig:
+        if self._rig is None or not self._rig.daemon.alive():
+            self.plan_trajectory()
+            self._rig = self.new_rig("shared")
+        return self._rig
+
+    def new_rig(self, name: str, overrides: dict | None = None) -> Rig:
+        """A daemon of its own. Its loop is pinned to core 0 (``control.cpu``): other beltarmd instances on
+        this shared machine take the default, the last core, and two real-time loops on one core would
+        starve each other."""
+        self.plan_trajectory()
+        overrides = {**(overrides or {}), "control": {"cpu": 0, **(overrides or {}).get("control", {})}}
+        rig = Rig(self.workdir, overrides=overrides, trajectory_dir=self.trajectory_dir, name=name)
+        self.rigs.append(rig)
+        return rig
+
+    def close(self) -> None:
+        for rig in self.rigs:
+            if rig.daemon.alive() or rig.daemon.returncode is None:
+                rig.close()
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def _home(rig: Rig) -> None:
+    rig.recover()
+    g = rig.client.goto(HOME, wait=True, timeout_s=10)
+    if g.get("state") != "reached":
+        raise RuntimeError(f"could not go home before the scenario: {g}")
+    time.sleep(0.1)          # past the goal rate limit (a goto home from home is over at once)
+
+
+def _counters(rig: Rig) -> dict:
+    return rig.faults()["counters"]
+
+
+def _delta(after: dict, before: dict) -> dict:
+    return {k: after[k] - before[k] for k in after}
+
+
+def _bus_delta(after: dict, before: dict) -> dict:
+    """Differences of the bus statistics (per-motor lists summed, per-bus dicts summed)."""
+    out = {}
+    for k, v in after.items():
+        if isinstance(v, list):
+            out[k] = int(sum(v) - sum(before[k]))
+        elif isinstance(v, dict):
+            out[k] = int(sum(v.values()) - sum(before[k].values()))
+        elif isinstance(v, (int, float)):
+            out[k] = v - before[k]
+    return out
+
+
+def _fault_watch(records: np.ndarray, answering=slice(None)) -> dict:
+    """The first FAULT in ``records`` and the stretch of ticks with a reply missing just before it; speeds
+    of the motors in ``answering`` (rad/s, measured: a silent motor's is stale)."""
+    fault = np.flatnonzero(records["mode"] == MODES["FAULT"])
+    if len(fault) == 0:
+        return {"fault": False}
+    f = int(fault[0])
+    missing = (records["flags"] & FLAG_REPLY_MISSING) != 0
+    s = f
+    while s > 0 and missing[s - 1]:
+        s -= 1
+    last_ok = max(s - 1, 0)
+    stamps = records["stamp_ns"].astype(np.int64)
+    after = records[f:]
+    damping = after[(after["mode"] == MODES["FAULT"]) & ((after["flags"] & FLAG_MOTORS_ON) != 0)]
+    return {"fault": True, "index": f, "latency_ms": (stamps[f] - stamps[last_ok]) * 1e-6,
+            "damping_ticks": int(len(damping)),
+            "speed_at_fault": float(np.abs(records["motor_velocity"][f][answering]).max()),
+            "speed_after_damping": (float(np.abs(damping["motor_velocity"][-1][answering]).max()) if len(damping)
+                                    else math.nan),
+            "speed_max_damping": (float(np.abs(damping["motor_velocity"][:, answering]).max()) if len(damping)
+                                  else math.nan),
+            "motors_off_after": bool(len(after) and not after["flags"][-1] & FLAG_MOTORS_ON),
+            "torque_while_damping": float(np.abs(damping["motor_torque_cmd"]).max()) if len(damping) else 0.0}
+
+
+def _watchdog_limit_ms(rig: Rig) -> float:
+    s = rig.config()["safety"]
+    return max(s["missing_reply_ticks"] / rig.config()["control"]["rate_hz"], s["missing_reply_time_s"]) * 1e3
+
+
+def _flowing(records: np.ndarray, seconds: float) -> tuple[bool, str]:
+    """State kept flowing: messages for >= 90 % of the ticks and few sequence gaps."""
+    if len(records) < 2:
+        return False, "no state messages"
+    gaps = int((np.diff(records["seq"].astype(np.int64)) != 1).sum())
+    span_s = (int(records["stamp_ns"][-1]) - int(records["stamp_ns"][0])) * 1e-9
+    rate = (len(records) - 1) / span_s
+    return rate >= 900 and gaps <= 5, f"state {rate:.0f} msg/s over {span_s:.2f} s, {gaps} gaps"
+
+
+def _states(goals) -> list:
+    """The final states of goal records, with the reason of those that did not end well."""
+    return [g.get("state") if g.get("state") in ("reached", "done") else f"{g.get('state')}: {g.get('reason')}"
+            for g in goals]
+
+
+def _run(rig: Rig, timeout_s=10.0) -> dict:
+    return rig.client.run(TRAJECTORY, wait=True, timeout_s=timeout_s)
+
+
+# ---------------------------------------------------------------------------------------------- 1, 2: reply loss
+@scenario("loss_1pct_tracking", ci=True)
+def loss_1pct(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    base = _run(rig)
+    _home(rig)
+    counters, bus = _counters(rig), rig.status()["bus_stats"]
+    rig.faults(drop_fraction=0.01)
+    lossy = _run(rig)
+    rig.faults(drop_fraction=0.0)
+    dropped = _delta(_counters(rig), counters)["dropped"]
+    missing = _bus_delta(rig.status()["bus_stats"], bus)["missing"]
+    s = rig.status()
+    if base.get("state") != "done" or lossy.get("state") != "done":
+        return False, (f"run not done: baseline {base.get('state')} {base.get('reason')}, 1 % loss "
+                       f"{lossy.get('state')} {lossy.get('reason')}")
+    b, r = base["report"], lossy["report"]
+    bound_rms = max(5e-3, 1.5 * b["rms_error_rad"])
+    held = (r["rms_error_rad"] <= bound_rms and r["final_error_rad"] <= b["final_error_rad"] + 1e-3
+            and s["mode"] == "HOLD" and dropped > 0 and missing >= dropped)
+    return held, (f"rms {r['rms_error_rad'] * 1e3:.2f} mrad (no loss {b['rms_error_rad'] * 1e3:.2f}, bound "
+                  f"{bound_rms * 1e3:.1f}), final {r['final_error_rad'] * 1e3:.2f} mrad (no loss "
+                  f"{b['final_error_rad'] * 1e3:.2f}); {dropped} replies dropped, {missing} missing counted; {s['mode']}")
+
+
+@scenario("loss_10pct_policy")
+def loss_10pct(c: Campaign):
+    """10 % loss: with the default policy (safety.max_reply_loss_fraction above 10 %) the run goes on with
+    every stale tick flagged in the state; a daemon configured stricter (5 %) faults."""
+    expected = 1 - 0.9 ** 4                       # ticks with at least one of 4 replies lost
+    rig = c.rig
+    limit = rig.config()["safety"]["max_reply_loss_fraction"]
+    _home(rig)
+    m = rig.log.mark()
+    rig.faults(drop_fraction=0.10)
+    run = _run(rig)
+    rig.faults(drop_fraction=0.0)
+    rec = rig.log.array(m)
+    flagged = float(((rec["flags"] & FLAG_REPLY_MISSING) != 0).mean()) if len(rec) else 0.0
+    report = run.get("report") or {}
+    go_on = (run.get("state") == "done" if limit > 0.1 else run.get("state") == "aborted") and flagged >= 0.8 * expected
+    strict = c.new_rig("strict-loss", {"safety": {"max_reply_loss_fraction": 0.05}})
+    try:
+        _home(strict)
+        strict.faults(drop_fraction=0.10)
+        t0 = time.monotonic()
+        strict.request("run", trajectory=TRAJECTORY, client=strict.client.client_id)
+        s = strict.wait_mode("FAULT", timeout_s=3.0)
+        dt = time.monotonic() - t0
+    finally:
+        strict.close()
+    reason = s["faults"][-1] if s["faults"] else ""
+    faults = s["mode"] == "FAULT" and "max_reply_loss_fraction" in reason
+    return go_on and faults, (
+        f"default policy (FAULT above {limit:.0%} per window): run {_states([run])}, rms "
+        f"{report.get('rms_error_rad', math.nan) * 1e3:.2f} mrad, {flagged:.0%} of the ticks flagged 'reply missing' "
+        f"(expected >= {expected:.0%}); max_reply_loss_fraction 0.05: {s['mode']} after {dt:.2f} s: '{reason}'")
+
+
+# ---------------------------------------------------------------------------------------------- 3-5: silence, bus-off
+@scenario("silence_burst_50ms_one_bus", ci=True)
+def silence_burst(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    bus = "can0"
+    motors = [i for i, m in enumerate(rig.config()["motors"]) if m["bus"] == bus]
+    m = rig.log.mark()
+    t0 = time.monotonic()
+    rig.faults(silent_motors=motors)
+    time.sleep(0.05)
+    rig.faults(silent_motors=[])
+    time.sleep(rig.config()["control"]["damping_time_s"] + 0.3)
+    rec = rig.log.array(m)
+    w = _fault_watch(rec)
+    limit = _watchdog_limit_ms(rig)
+    flowing, flow = _flowing(rec, time.monotonic() - t0)
+    if not w["fault"]:
+        return False, f"no FAULT ({flow})"
+    expected_damping = rig.config()["control"]["damping_time_s"] * 1e3
+    held = (limit - 1.0 <= w["latency_ms"] <= limit + 10.0 and w["damping_ticks"] >= 0.9 * expected_damping
+            and w["motors_off_after"] and flowing)
+    return held, (f"motors {motors} on {bus} silent 50 ms: FAULT {w['latency_ms']:.1f} ms after their last reply "
+                  f"(watchdog {limit:.0f} ms), damping {w['damping_ticks']} ticks, then motors off; {flow}")
+
+
+@scenario("motor_silent_for_good", ci=True)
+def motor_silent(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    m = rig.log.mark()
+    t0 = time.monotonic()
+    rig.request("goto", joint_angle=FAR, client=rig.client.client_id)
+    time.sleep(0.25)                              # mid-motion
+    rig.faults(silent_motors=[2])
+    time.sleep(rig.config()["control"]["damping_time_s"] + 0.3)
+    s = rig.status()
+    rec = rig.log.array(m)
+    w = _fault_watch(rec, answering=[0, 1, 3])
+    limit = _watchdog_limit_ms(rig)
+    flowing, flow = _flowing(rec, time.monotonic() - t0)
+    rig.clear_faults()
+    if not w["fault"]:
+        return False, f"no FAULT: {s['mode']} ({flow})"
+    expected_damping = rig.config()["control"]["damping_time_s"] * 1e3
+    held = (limit - 1.0 <= w["latency_ms"] <= limit + 10.0 and "m3" in s["faults"][0]
+            and w["damping_ticks"] >= 0.9 * expected_damping and w["speed_at_fault"] > 1.0
+            and w["speed_max_damping"] <= 1.2 * w["speed_at_fault"]         # braked, never driven ...
+            and w["speed_after_damping"] < 0.75 * w["speed_at_fault"]       # ... though gravity pulls it down
+            and w["motors_off_after"] and flowing)
+    return held, (f"motor m3 silent mid-move: FAULT {w['latency_ms']:.1f} ms after its last reply (watchdog "
+                  f"{limit:.0f} ms): '{s['faults'][0]}'; the others damped {w['damping_ticks']} ticks "
+                  f"(by the motors' kd: the state is stale), their speed {w['speed_at_fault']:.1f} rad/s at the fault, "
+                  f"at most {w['speed_max_damping']:.1f}, {w['speed_after_damping']:.1f} at the end (falling, damped), "
+                  f"then off; {flow}")
+
+
+@scenario("bus_off_and_reset", ci=True)
+def bus_off(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    m = rig.log.mark()
+    rig.faults(bus_off=["can1"])
+    s = rig.wait_mode("FAULT", timeout_s=2.0)
+    w = _fault_watch(rig.log.array(m))
+    detected = s["bus"].get("can1") == "bus-off"
+    reason = s["faults"][-1] if s["faults"] else ""
+    time.sleep(rig.config()["control"]["damping_time_s"] + 0.1)
+    rig.request("reset")
+    enable_off = rig.request("enable")           # the bus is still off: enabling must not stick
+    time.sleep(0.1)
+    still_off = rig.status()
+    rig.faults(bus_off=[])
+    end = time.monotonic() + 2.0
+    while rig.status()["bus"].get("can1") != "ok" and time.monotonic() < end:
+        time.sleep(0.02)
+    time.sleep(rig.config()["control"]["damping_time_s"] + 0.1)
+    reset = rig.request("reset")
+    enable = rig.request("enable")
+    goal = rig.client.goto([0.1, 0.1, 0.0, 0.0], wait=True, timeout_s=10)
+    held = (s["mode"] == "FAULT" and "bus-off" in reason and detected and still_off["mode"] == "FAULT"
+            and reset.get("ok") and enable.get("ok") and goal.get("state") == "reached")
+    return held, (f"FAULT {w.get('latency_ms', float('nan')):.1f} ms after the last good tick: '{reason}', bus "
+                  f"state {s['bus']}; enable while off -> {enable_off.get('mode')} then {still_off['mode']}; "
+                  f"bus back: reset {reset.get('mode')}, enable {enable.get('mode')}, goto {goal.get('state')}")
+
+
+# ---------------------------------------------------------------------------------------------- 6, 7: bad replies
+@scenario("corrupt_and_out_of_range_replies", ci=True)
+def corrupt_replies(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    counters, bus = _counters(rig), rig.status()["bus_stats"]
+    m = rig.log.mark()
+    rig.faults(corrupt_fraction=0.01, out_of_range_fraction=0.01)
+    goals = [rig.client.goto(q, wait=True, timeout_s=10) for q in (FAR, HOME)]
+    rig.faults(corrupt_fraction=0.0, out_of_range_fraction=0.0)
+    time.sleep(0.05)
+    injected = _delta(_counters(rig), counters)
+    d = _bus_delta(rig.status()["bus_stats"], bus)
+    rec = rig.log.array(m)
+    mu = rec["motor_angle"].astype(float)
+    jump = float(np.abs(np.diff(mu, axis=0)).max()) if len(mu) > 1 else 0.0
+    rim = float(np.abs(mu).max())
+    bad = injected["corrupted"] + injected["out_of_range"]
+    rejected = d["rejected_range"] + d["rejected_implausible"] + d["rejected_length"]
+    s = rig.status()
+    # a corrupted position used would jump by half the range (25 rad), an out-of-range one sit at the rim
+    held = (bad > 0 and 0.9 * bad <= rejected <= bad and jump < 1.0 and rim < 20.0
+            and all(g.get("state") == "reached" for g in goals) and s["mode"] == "HOLD")
+    return held, (f"{injected['corrupted']} corrupted + {injected['out_of_range']} out-of-range replies injected, "
+                  f"{rejected} rejected (length {d['rejected_length']}, range {d['rejected_range']}, implausible "
+                  f"{d['rejected_implausible']}); largest motor-angle step between state messages {jump * 1e3:.0f} mrad, "
+                  f"largest |mu| {rim:.2f} rad (the rim is 25): none used; goals {_states(goals)}")
+
+
+@scenario("unknown_can_ids", ci=True)
+def unknown_ids(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    counters, bus = _counters(rig), rig.status()["bus_stats"]
+    rig.faults(unknown_id_fraction=0.02)
+    goals = [rig.client.goto(q, wait=True, timeout_s=10) for q in (FAR, HOME)]
+    rig.faults(unknown_id_fraction=0.0)
+    time.sleep(0.05)
+    injected = _delta(_counters(rig), counters)["unknown_id"]
+    counted = _bus_delta(rig.status()["bus_stats"], bus)["unknown_id"]
+    s = rig.status()
+    held = (injected > 0 and counted == injected and all(g.get("state") == "reached" for g in goals)
+            and s["mode"] == "HOLD")
+    return held, (f"{injected} replies with unknown ids injected, {counted} counted as unknown_id and ignored; "
+                  f"goals {_states(goals)}, {s['mode']}")
+
+
+# ---------------------------------------------------------------------------------------------- 8, 9: bad input
+def _bad_trajectories(c: Campaign) -> dict:
+    """Trajectory files made from the good one: absurd time steps and durations, a NaN, a reversed clock."""
+    import dataclasses
+
+    from beltarmd.planning.library import load_trajectory
+    good = load_trajectory(c.trajectory_dir / f"{TRAJECTORY}.npz")
+    out_dir = c.workdir / "bad-trajectories"
+    out_dir.mkdir(exist_ok=True)
+    made = {}
+
+    def variant(name, **changes):   # written with numpy directly: save_trajectory would refuse them
+        path = out_dir / f"{name}.npz"
+        np.savez(path, **{k: np.asarray(v, dtype=float) for k, v in
+                          {**{f.name: getattr(good, f.name) for f in dataclasses.fields(good)
+                              if f.name not in ("gain_space", "meta")}, **changes}.items()},
+                 gain_space=np.array(good.gain_space), meta=np.array(json.dumps(good.meta)))
+        made[name] = str(path)
+    variant("hour_long_steps", time=good.time * 6000.0)            # 1 h for 600 steps: dt 6 s
+    variant("microsecond", time=good.time * 1e-3)                  # 0.6 ms in all
+    variant("reversed_clock", time=good.time[::-1].copy())
+    nan = good.joint_angle.copy()
+    nan[100, 1] = np.nan
+    variant("nan_angle", joint_angle=nan)
+    far = good.joint_angle.copy()
+    far[300:, 0] = 3.5                                            # beyond joint 1's limit of 3.3 rad
+    variant("outside_limits", joint_angle=far)
+    return made
+
+
+@scenario("invalid_goals_refused", ci=True)
+def invalid_goals(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    before = rig.status()
+    goal_id = before["goal"]["id"] if before["goal"] else 0
+    m = rig.log.mark()
+    cases = {
+        "nan": {"joint_angle": [float("nan"), 0, 0, 0]}, "inf": {"joint_angle": [0, float("inf"), 0, 0]},
+        "-inf": {"joint_angle": [0, 0, float("-inf"), 0]}, "three": {"joint_angle": [0.1, 0.1, 0.1]},
+        "five": {"joint_angle": [0.1] * 5}, "empty": {"joint_angle": []}, "missing": {},
+        "outside_limits": {"joint_angle": [0, 3.1, 0, 0]}, "far_outside": {"joint_angle": [1e6, 0, 0, 0]},
+        "huge_int": {"joint_angle": [10 ** 400, 0, 0, 0]}, "string": {"joint_angle": "0000"},
+        "strings": {"joint_angle": ["0.1", "0", "0", "0"]}, "bools": {"joint_angle": [True, False, False, False]},
+        "mapping": {"joint_angle": {"a": 1, "b": 2, "c": 3, "d": 4}}, "nested": {"joint_angle": [[0.1], 0, 0, 0]},
+        "null": {"joint_angle": None}, "duration_field": {"joint_angle": [0.1, 0.1, 0, 0], "duration_s": -1},
+        "absurd_duration": {"joint_angle": [0.1, 0.1, 0, 0], "duration_s": 1e9},
+    }
+    results = {}
+    for name, args in cases.items():
+        results[f"goto:{name}"] = rig.request("goto", **args)
+    for name, path in _bad_trajectories(c).items():
+        results[f"run:{name}"] = rig.request("run", trajectory=path)
+    for name, args in {"no_such": {"trajectory": "no-such-trajectory"}, "not_npz": {"trajectory": "/etc/hostname"},
+                       "number": {"trajectory": 7}, "feedback": {"trajectory": TRAJECTORY, "feedback": "bang-bang"},
+                       "feedforward_str": {"trajectory": TRAJECTORY, "feedforward": "no"}}.items():
+        results[f"run:{name}"] = rig.request("run", **args)
+    time.sleep(0.1)
+    after = rig.status()
+    rec = rig.log.array(m)
+    accepted = [k for k, r in results.items() if r.get("ok") or not r.get("reason")]
+    moved = float(np.abs(np.asarray(after["joint_angle"]) - np.asarray(before["joint_angle"])).max())
+    modes = sorted({int(x) for x in rec["mode"]})
+    new_goal = (after["goal"]["id"] if after["goal"] else 0) != goal_id
+    held = not accepted and not new_goal and moved < 2e-3 and modes == [MODES["HOLD"]]
+    sample = "; ".join(f"{k}: {results[k]['reason'][:60]}" for k in ("goto:nan", "goto:string", "run:hour_long_steps"))
+    return held, (f"{len(results)} bad goals, {len(results) - len(accepted)} refused with a reason"
+                  f"{' (accepted: ' + str(accepted) + ')' if accepted else ''}; no new goal, the arm moved "
+                  f"{moved * 1e3:.2f} mrad, modes seen {[k for k, v in MODES.items() if v in modes]}. e.g. {sample}")
+
+
+@scenario("fuzzed_payloads")
+def fuzzed_payloads(c: Campaign, examples: int = 10_000):
+    from .fuzz import fuzz_daemon
+    rig = c.rig
+    _home(rig)
+    out = fuzz_daemon(rig, examples)
+    timing = _timing_ok(out["jitter_fuzz"], out["jitter_quiet"])
+    held = (out["cases"] >= examples and not out["failures"] and out["mode_after"] == "HOLD"
+            and not out["new_goal"] and out["daemon_alive"] and not out["tracebacks"] and timing)
+    fails = f"; failures e.g. {out['failures'][:2]}" if out["failures"] else ""
+    return held, (f"{out['cases']} malformed payloads ({out['distinct']} distinct) on {len(out['keys']) - 1} keys "
+                  f"in {out['seconds']:.1f} s, "
+                  f"each answered with a reason ({out['refused_unparsed']} of them 'too many requests'), "
+                  f"{out['estop_cases']} on estop: stopped anyway, payload ignored; {out['mode_after']} throughout"
+                  f"{' ' + str(out['faults']) if out['faults'] else ''}; jitter p99 "
+                  f"{out['jitter_fuzz']['p99_us']:.0f} us while fuzzed vs {out['jitter_quiet']['p99_us']:.0f} us "
+                  f"quiet, {out['overruns']} overruns in {out['ticks']} ticks; "
+                  f"{out['tracebacks']} tracebacks in the daemon's log{fails}")
+
+
+# ---------------------------------------------------------------------------------------------- 10: flood
+def _timing_ok(loaded: dict, quiet: dict) -> bool:
+    """Jitter p99 within the goal (50 us); where this machine's quiet loop is already beyond it (a shared,
+    loaded machine), at most twice the quiet p99 measured just before."""
+    if loaded["p99_us"] <= JITTER_P99_GOAL_US:
+        return True
+    return quiet["p99_us"] > JITTER_P99_GOAL_US and loaded["p99_us"] <= 2.0 * quiet["p99_us"]
+
+
+FLOOD_SENDER = textwrap.dedent("""
+    import json, sys, threading, time
+    from beltarmd.client import Client
+    from beltarmd.io.zenoh_link import JSON_ENCODING, key
+    endpoint, arm, n, rate = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+    c = Client(endpoint, arm, client_id=f"flood-{sys.argv[5]}", liveliness=False)
+    counts = {"ok": 0, "too many goals": 0, "too many requests": 0, "other": 0, "error": 0}
+    lock = threading.Lock()
+    def on_reply(reply):
+        if reply.ok is None:
+            kind = "error"
+        else:
+            r = json.loads(reply.ok.payload.to_string())
+            why = r.get("reason", "")
+            kind = "ok" if r.get("ok") else next((k for k in ("too many goals", "too many requests") if k in why), "other")
+        with lock:
+            counts[kind] += 1
+    k = key(arm, "goto")
+    payloads = [json.dumps({"joint_angle": [0.05 * (i % 2), 0.05 * (i % 2), 0.0, 0.0]}) for i in range(2)]
+    t0 = time.monotonic()
+    for i in range(n):
+        c.session.get(k, handler=on_reply, payload=payloads[i % 2], encoding=JSON_ENCODING, timeout=5.0)
+        ahead = t0 + (i + 1) / rate - time.monotonic()
+        if ahead > 0:
+            time.sleep(ahead)
+    sent_s = time.monotonic() - t0
+    end = time.monotonic() + 6.0
+    while sum(counts.values()) < n and time.monotonic() < end:
+        time.sleep(0.02)
+    print(json.dumps({"sent_s": sent_s, **counts}), flush=True)
+    c.close()
+""")
+
+
+@scenario("goal_flood_10k_per_s")
+def goal_flood(c: Campaign, goals: int = 10_000, rate_hz: float = 10_000.0, senders: int = 2):
+    """Two sender processes aim at 10 000 goals/s together (this machine's Python may not get there: the
+    rate reached is reported). Every goal must be answered: accepted, or refused by the goal rate limit
+    (safety.goal_rate_limit_hz) or unparsed by the query rate limit (safety.query_rate_limit_hz)."""
+    rig = c.rig
+    _home(rig)
+    m = rig.log.mark()
+    time.sleep(1.0)
+    quiet = jitter_figures(rig.log.array(m))
+    s0 = rig.status()
+    m = rig.log.mark()
+    procs = [subprocess.Popen([sys.executable, "-c", FLOOD_SENDER, rig.endpoint, rig.arm_id, str(goals // senders),
+                               str(rate_hz / senders), str(i)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+             for i in range(senders)]
+    outs = []
+    for p in procs:
+        out, _ = p.communicate(timeout=120)
+        outs.append(json.loads(out.strip().splitlines()[-1]))
+    flood = jitter_figures(rig.log.array(m))
+    s = rig.status()
+    total = {k: sum(o[k] for o in outs) for k in ("ok", "too many goals", "too many requests", "other", "error")}
+    sent_s = max(o["sent_s"] for o in outs)
+    answered = total["ok"] + total["too many goals"] + total["too many requests"]
+    timing = _timing_ok(flood, quiet)
+    held = (answered == goals and total["ok"] >= 1 and timing and s["mode"] in ("HOLD", "MOVING")
+            and not s["faults"])
+    return held, (f"{goals} goals from {senders} processes in {sent_s:.2f} s ({goals / sent_s:.0f}/s reached): "
+                  f"{total['ok']} accepted, {total['too many goals']} 'too many goals', {total['too many requests']} "
+                  f"'too many requests', {total['other']} other, {goals - answered - total['other']} unanswered; "
+                  f"jitter p99 {flood['p99_us']:.0f} us (max {flood['max_us']:.0f}) during the flood vs "
+                  f"{quiet['p99_us']:.0f} us quiet (goal {JITTER_P99_GOAL_US:.0f} us), "
+                  f"{s['loop']['overruns'] - s0['loop']['overruns']} overruns; {s['mode']}")
+
+
+# ---------------------------------------------------------------------------------------------- 11: client vanishes
+VANISHING_CLIENT = textwrap.dedent("""
+    import sys, time
+    from beltarmd.client import Client
+    c = Client(sys.argv[1], sys.argv[2], client_id="vanishing")
+    print(c.goto([float(v) for v in sys.argv[3:7]]), flush=True)
+    time.sleep(60)
+""")
+
+
+@scenario("client_vanishes_mid_motion", ci=True)
+def client_vanishes(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    if rig.config()["safety"]["client_liveliness"] != "hold":
+        return False, "safety.client_liveliness is not 'hold'"
+    proc = subprocess.Popen([sys.executable, "-c", VANISHING_CLIENT, rig.endpoint, rig.arm_id,
+                             *map(str, FAR)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        reply = proc.stdout.readline()
+        time.sleep(0.2)
+        mode_before = rig.status()["mode"]
+        m = rig.log.mark()
+        t_kill = time.monotonic_ns()
+        proc.kill()                                # SIGKILL: no goodbye, the liveliness token just vanishes
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    s = rig.wait_mode("HOLD", timeout_s=3.0)
+    time.sleep(0.1)
+    s = rig.status()
+    rec = rig.log.array(m)
+    speed = np.abs(rec["joint_velocity"]).max(axis=1)
+    stopped = np.flatnonzero((speed < 0.02) & (rec["stamp_ns"].astype(np.int64) > t_kill))
+    stop_ms = (int(rec["stamp_ns"][stopped[0]]) - t_kill) * 1e-6 if len(stopped) else math.nan
+    goal = s["goal"] or {}
+    short = float(np.abs(np.asarray(s["joint_angle"]) - np.asarray(FAR)).max())
+    held = (mode_before == "MOVING" and s["mode"] == "HOLD" and goal.get("state") == "aborted"
+            and "gone" in (goal.get("reason") or "") and short > 0.1 and not s["faults"])
+    return held, (f"goto from a client killed mid-move ({reply.strip()[:40]}...): goal {goal.get('state')} "
+                  f"('{goal.get('reason')}'), at rest {stop_ms:.0f} ms after the kill, {short:.2f} rad short of the "
+                  f"target, {s['mode']}")
+
+
+# ---------------------------------------------------------------------------------------------- 12: signals
+def _signal_mid_motion(c: Campaign, sig) -> tuple[bool, str]:
+    rig = c.new_rig(f"signal-{sig.name}")
+    try:
+        rig.request("enable")
+        m = rig.log.mark()
+        rig.request("goto", joint_angle=FAR)
+        time.sleep(0.3)
+        moving = rig.status()
+        t0 = time.monotonic()
+        rig.daemon.proc.send_signal(sig)
+        try:
+            rig.daemon.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            pass
+        exit_s = time.monotonic() - t0
+        time.sleep(0.1)
+        rec = rig.log.array(m)
+    finally:
+        code = rig.close()
+    last = rec[-1] if len(rec) else None
+    on = (rec["flags"] & FLAG_MOTORS_ON) != 0
+    off_at = int(np.flatnonzero(on)[-1]) + 1 if on.any() else 0
+    speed_at_off = float(np.abs(rec["joint_velocity"][max(off_at - 1, 0)]).max()) if len(rec) else math.nan
+    held = (moving["mode"] == "MOVING" and code == 0 and exit_s <= 2.0 and last is not None
+            and last["mode"] == MODES["DISABLED"] and not last["flags"] & FLAG_MOTORS_ON and speed_at_off < 0.05)
+    mode_name = [k for k, v in MODES.items() if last is not None and v == last["mode"]]
+    return held, (f"{sig.name} while MOVING at {np.abs(moving['joint_velocity']).max():.2f} rad/s: exit {code} after "
+                  f"{exit_s:.2f} s; motors off at {speed_at_off:.3f} rad/s, last state {mode_name}, motors "
+                  f"{'on' if last is not None and last['flags'] & FLAG_MOTORS_ON else 'off'}")
+
+
+@scenario("sigterm_mid_motion", ci=True)
+def sigterm(c: Campaign):
+    return _signal_mid_motion(c, signal.SIGTERM)
+
+
+@scenario("sigint_mid_motion")
+def sigint(c: Campaign):
+    return _signal_mid_motion(c, signal.SIGINT)
+
+
+# ---------------------------------------------------------------------------------------------- 13: CPU contention
+BUSY = "import os, sys\nos.sched_setaffinity(0, {int(sys.argv[1])})\nwhile True: pass\n"
+RT_HOG = textwrap.dedent("""
+    import os, sys, time
+    os.sched_setaffinity(0, {int(sys.argv[1])})
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(sys.argv[2])))
+    end = time.monotonic() + float(sys.argv[3])
+    while time.monotonic() < end:                  # 3 ms busy, 0.3 ms idle: every tick of a 1 kHz loop is late
+        t = time.monotonic() + 0.003
+        while time.monotonic() < t: pass
+        time.sleep(0.0003)
+""")
+
+
+@scenario("cpu_contention")
+def cpu_contention(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    s0 = rig.status()
+    loop_cpu = s0["realtime"].get("cpu")
+    cpus = sorted(os.sched_getaffinity(0))
+    other = next((x for x in cpus if x != loop_cpu), cpus[0])
+    # a: a busy process on the other core during two moves: the loop keeps control, overruns are counted
+    m = rig.log.mark()
+    busy = subprocess.Popen([sys.executable, "-c", BUSY, str(other)])
+    try:
+        goals = [rig.client.goto(q, wait=True, timeout_s=10) for q in (FAR, HOME)]
+    finally:
+        busy.kill()
+        busy.wait()
+    rec = rig.log.array(m)
+    s1 = rig.status()
+    busy_j = jitter_figures(rec)
+    overruns_a = s1["loop"]["overruns"] - s0["loop"]["overruns"]
+    published = int(rec["overruns"][-1]) - int(rec["overruns"][0]) if len(rec) else -1
+    part_a = all(g.get("state") == "reached" for g in goals) and s1["mode"] == "HOLD" and overruns_a >= published >= 0
+    # b: a real-time hog on the loop's own core: a streak of overruns faults
+    limit = rig.config()["safety"]["overrun_streak_limit"]
+    prio = (s0["realtime"].get("sched_fifo") or 0) + 5
+    if loop_cpu is None or not s0["realtime"].get("sched_fifo"):
+        return False, "the loop runs without SCHED_FIFO/pinning here: the overrun streak cannot be provoked"
+    hog = subprocess.Popen([sys.executable, "-c", RT_HOG, str(loop_cpu), str(min(prio, 99)), "1.5"])
+    try:
+        s2 = rig.wait_mode("FAULT", timeout_s=2.0)
+    finally:
+        hog.kill()
+        hog.wait()
+    reason = s2["faults"][-1] if s2["faults"] else ""
+    part_b = s2["mode"] == "FAULT" and "deadlines missed in a row" in reason
+    rig.recover()
+    return part_a and part_b, (f"busy process on cpu {other} (loop on cpu {loop_cpu}): goals "
+                               f"{[g.get('state') for g in goals]}, {overruns_a} overruns counted (jitter p99 "
+                               f"{busy_j.get('p99_us', 0):.0f} us); real-time hog on cpu {loop_cpu}: {s2['mode']} "
+                               f"'{reason}' (safety.overrun_streak_limit = {limit})")
+
+
+# ---------------------------------------------------------------------------------------------- 14: blocked joint
+@scenario("blocked_joint_path_tolerance", ci=True)
+def blocked_joint(c: Campaign):
+    rig = c.rig
+    _home(rig)
+    safety = rig.config()["safety"]
+    rig.faults(blocked_joint=1)
+    m = rig.log.mark()
+    g = rig.client.goto([0.0, 1.2, 0.0, 0.0], wait=True, timeout_s=10)
+    end = time.monotonic() + 2.0
+    while True:                                   # HOLD settles where the arm was stopped
+        time.sleep(0.1)
+        s = rig.status()
+        if float(np.abs(s["joint_velocity"]).max()) < 0.05 or time.monotonic() > end:
+            break
+    rec = rig.log.array(m)
+    rig.faults(blocked_joint=None)
+    after = rig.client.goto(HOME, wait=True, timeout_s=10)
+    reason = g.get("reason") or ""
+    held = (g.get("state") == "aborted" and "path error" in reason and s["mode"] == "HOLD" and not s["faults"]
+            and MODES["FAULT"] not in set(rec["mode"].tolist()) and float(np.abs(s["joint_velocity"]).max()) < 0.05
+            and after.get("state") == "reached")
+    modes = [k for k, v in MODES.items() if v in set(rec["mode"].tolist())]
+    return held, (f"joint 2 blocked, goto joint 2 = 1.2 rad: goal {g.get('state')} ('{reason}'); then {s['mode']} "
+                  f"(action: {safety['path_tolerance_action']}) at {float(np.abs(s['joint_velocity']).max()):.3f} "
+                  f"rad/s, modes seen {modes}, faults {s['faults']}; unblocked: goto {after.get('state')}")

@@ -78,3 +78,11 @@ def test_stop_comes_to_rest(planner):
     assert move.sample(move.duration_s, p, v, a)
     np.testing.assert_allclose(v, 0.0, atol=1e-9)
     assert move.duration_s < 1.0
+
+
+def test_an_arm_outside_a_limit_may_move_back_in_but_not_further_out(planner, control):
+    lower, upper = limits(control)
+    outside = np.array([upper[0] + 0.2, 0.0, 0.0, 0.0])
+    planner.plan(outside, np.zeros(4), np.zeros(4), np.array([0.5, 0.0, 0.0, 0.0]))
+    with pytest.raises(GoalError, match="joint 1"):     # moving out faster first, then back: beyond where it was
+        planner.plan(outside, np.array([2.0, 0.0, 0.0, 0.0]), np.zeros(4), np.array([0.5, 0.0, 0.0, 0.0]))

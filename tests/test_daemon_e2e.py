@@ -161,6 +161,20 @@ def test_run_a_trajectory_file_reports_truth(daemon, client, arm, tmp_path):
     assert client.status()["mode"] == "HOLD"
 
 
+def test_run_the_papers_trajectory_from_the_library(daemon, client):
+    """paper_actuation on the compliant plant (issue 6's goal: rms <= 5 mrad, final <= 2 mrad, |zeta| <= 6 Nm;
+    asserted with slack for a loaded machine; tools/bench_tracking.py prints the figures)."""
+    assert "paper_actuation" in client.list()["trajectories"]
+    if client.status()["mode"] == "DISABLED":
+        client.enable()
+    done = client.run("paper_actuation", wait=True, timeout_s=20)
+    assert done["state"] == "done", done
+    report = done["report"]
+    assert report["truth"] and report["feedback"] == "pd"
+    assert report["rms_error_rad"] < 0.01 and report["final_error_rad"] < 0.01, report
+    assert report["max_motor_torque_Nm"] <= 6.0
+
+
 def test_watch_streams_state_at_the_loop_rate(daemon):
     out = daemon.ctl("watch", "--seconds", "1", "--json", "--print-rate", "0")
     summary = json.loads(out.stdout.strip().splitlines()[-1])
@@ -171,6 +185,7 @@ def test_watch_streams_state_at_the_loop_rate(daemon):
 def test_estop_latches_until_reset(daemon, client):
     if client.status()["mode"] == "DISABLED":
         client.enable()
+    assert client.goto([0.0, 0.2, 0.0, 0.0], wait=True, timeout_s=10)["state"] == "reached"  # near hanging
     assert client.estop()["mode"] == "FAULT"
     s = client.status()
     assert s["mode"] == "FAULT" and s["faults"] == ["estop"]
@@ -191,7 +206,8 @@ def test_watchdog_then_sigterm_stops_safely_within_2s(daemon, client):
     assert len(pings) > 10 and max(np.diff([m[0] for m in pings])) < 0.25
     if client.status()["mode"] == "DISABLED":
         client.enable()
-    assert client.goto([1.0, 0.5, 0.0, 0.0])["ok"]
+    reply = client.goto([1.0, 0.5, 0.0, 0.0])
+    assert reply["ok"], reply
     time.sleep(0.2)                                          # moving
     t0 = time.monotonic()
     daemon.proc.send_signal(signal.SIGTERM)

@@ -15,9 +15,12 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
-from campaign.harness import DaemonProcess, connect, free_port, make_certificates, wait_ready, write_config  # noqa: E402
+from campaign.harness import (DaemonProcess, connect, free_port, make_certificates, wait_ready,  # noqa: E402
+                              write_config)
 
 from beltarmd.client import ClientError  # noqa: E402
+from beltarmd.description.config import load_config  # noqa: E402
+from beltarmd.plant import ensure_fmu  # noqa: E402
 from beltarmd.io.zenoh_link import session_config  # noqa: E402
 from beltarmd.io.zenoh_security import fleet_access_control, tls_link  # noqa: E402
 
@@ -43,6 +46,7 @@ def fleet(tmp_path_factory):
                 "security": {"tls": {"root_ca_certificate": certs["ca"], "certificate": cert, "private_key": key},
                              # behind the router the daemon's neighbour is the router: it checks the callers
                              "access_control": {"enabled": True, "operators": ["router"]}}})
+            ensure_fmu(load_config(config))       # built once here, not by two daemons at the same time
             daemons[arm] = DaemonProcess(config, log_path=d / f"{arm}.log")
         for name in ("op-left", "op-right", "viewer"):
             for arm in ARMS:

@@ -74,12 +74,14 @@ def test_box_qp_matches_a_bounded_least_squares_solution():
         P = A @ A.T * 10 ** rng.uniform(-3, 3) + 1e-3 * np.eye(4)
         q = rng.normal(size=4) * 10 ** rng.uniform(-2, 2)
         lo, hi = -rng.uniform(0, 2, 4), rng.uniform(0, 2, 4)
-        w = qp.solve(P, q, lo, hi)
+        w, clamped = qp.solve(P, q, lo, hi)
         L = np.linalg.cholesky(P)
         ref = lsq_linear(L.T, -np.linalg.solve(L, q), bounds=(lo, hi), method="bvls").x
         f = lambda x: 0.5 * x @ P @ x + q @ x  # noqa: E731
         assert (w >= lo).all() and (w <= hi).all()
-        assert f(w) <= f(ref) + 1e-6 * (1 + abs(f(ref)))
+        assert f(w) <= f(ref) + 1e-9 * (1 + abs(f(ref)))
+        np.testing.assert_allclose(w, ref, atol=1e-6)
+        assert ((w[clamped] == lo[clamped]) | (w[clamped] == hi[clamped])).all()
 
 
 def test_goal_outside_the_joint_range_is_a_user_error(planning_arm):

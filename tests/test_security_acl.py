@@ -14,7 +14,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
-from campaign.harness import DaemonProcess, connect, free_port, make_certificates, wait_ready, write_config  # noqa: E402
+from campaign.harness import (DaemonProcess, connect, free_port, make_certificates, wait_ready,  # noqa: E402
+                              write_config)
 
 from beltarmd.client import Client, ClientError  # noqa: E402
 from beltarmd.errors import BeltarmError, ConfigError  # noqa: E402

@@ -224,12 +224,12 @@ class Controller:
         if abs(trajectory.dt - self.dt_s) > 1e-9:
             raise GoalError(f"trajectory step {trajectory.dt * 1e3:g} ms differs from the loop period "
                             f"{self.dt_s * 1e3:g} ms")
-        approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, start,
-                                     trajectory.joint_velocity[0], what="approach to the trajectory start")
         feedback = args.get("feedback") or self.tracking_feedback
         feedforward = bool(args.get("feedforward", self.tracking_feedforward))
         if feedback not in FEEDBACK_CHOICES:
             raise GoalError(f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}")
+        approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, start,
+                                     trajectory.joint_velocity[0], what="approach to the trajectory start")
         gain = None if feedback == "ilqr" else (np.hstack([np.diag(self.pd.kp), np.diag(self.pd.kd)])
                                                 if feedback == "pd" else np.zeros((N, 2 * N)))
         tracker = TrajectoryTracker(trajectory, self.arm.transmission,

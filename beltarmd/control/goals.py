@@ -102,9 +102,12 @@ class MovePlanner:
             raise GoalError(f"{what}: no jerk-limited move found ({result.name})")
         move = Move(trajectory, target)
         low, high = move.position_extrema()
+        # An arm that stands outside a limit (it fell there with the motors off) may move back in, not out.
+        lower = np.minimum(self.lower, position)
+        upper = np.maximum(self.upper, position)
         for i in range(N_JOINTS):
-            if low[i] < self.lower[i] or high[i] > self.upper[i]:
-                bad = low[i] if low[i] < self.lower[i] else high[i]
+            if low[i] < lower[i] - 1e-9 or high[i] > upper[i] + 1e-9:
+                bad = low[i] if low[i] < lower[i] - 1e-9 else high[i]
                 raise GoalError(f"{what}: the move would take joint {i + 1} to {bad:.4f} rad on the way, "
                                 f"outside its limits [{self.lower[i]:.4f}, {self.upper[i]:.4f}] rad")
         return move

@@ -170,7 +170,8 @@ class ControlLoop:
         self._max_temperature = safety["max_motor_temperature_C"]
         self._overrun_limit = safety["overrun_streak_limit"]
         n = len(controller.zeta_cmd)
-        self._misses = np.zeros(n, dtype=np.int64)
+        self._misses = np.zeros(n, dtype=np.int64)     # ticks since each motor's last valid reply
+        self._mu = np.zeros(n)
         # reply loss policy: FAULT when a motor missed more than this fraction of a window's ticks
         self._loss_limit = safety["max_reply_loss_fraction"]
         self._loss_window = max(1, int(round(safety["reply_loss_window_s"] * rate_hz)))
@@ -181,9 +182,10 @@ class ControlLoop:
         self._zeros = np.zeros(n)
         self._motors_on = False
         self._reply_missing = False
-        self.watchdog_every = 0
-        if notifier is not None and notifier.watchdog_interval_s:
-            self.watchdog_every = max(1, int(notifier.watchdog_interval_s / 2 * rate_hz))
+        # WATCHDOG=1 every half of systemd's interval, by the clock (a tick that overran still counts)
+        self.watchdog_every_ns = (int(notifier.watchdog_interval_s / 2 * 1e9)
+                                  if notifier is not None and notifier.watchdog_interval_s else 0)
+        self._next_watchdog_ns = 0
         self.stopped_cleanly = False
         self._stop_phase, self._stop_t = None, 0.0
         self._compute_us = 0.0
@@ -248,8 +250,9 @@ class ControlLoop:
                 self._publish(deadline, tick, jitter_us, compute_us)
             if tick == 0 and self.on_first_tick is not None:
                 self.on_first_tick()
-            if self.watchdog_every and tick % self.watchdog_every == 0:
+            if self.watchdog_every_ns and done >= self._next_watchdog_ns:
                 self.notifier.watchdog()
+                self._next_watchdog_ns = done + self.watchdog_every_ns
             if tick % 1000 == 999:
                 stats.jitter_p99_us = stats.jitter.percentile(99)
                 stats.compute_p99_us = stats.compute.percentile(99)
@@ -292,8 +295,16 @@ class ControlLoop:
         # replies are due reply_timeout after the commands actually went out (a late tick still waits)
         state = bus.collect(time.monotonic() + self.reply_timeout_s)
         t_in = time.monotonic_ns()
-        # 4: joint state and faults
-        c.update_state(control_s, state.position, state.velocity, state.torque)
+        # 4: joint state and faults. A motor whose reply is missing keeps its last valid state, moved on
+        # by its velocity for the ticks since (the controller must not see it stop).
+        fresh = state.fresh
+        np.add(self._misses, 1, out=self._misses)
+        np.copyto(self._misses, 0, where=fresh)
+        np.copyto(self._last_fresh_s, now_s, where=fresh)
+        np.multiply(state.velocity, self._misses, out=self._mu)
+        self._mu *= self.period_ns * 1e-9
+        self._mu += state.position
+        c.update_state(control_s, self._mu, state.velocity, state.torque)
         self._check_faults(state, now_s)
         c.state_fresh = not self._reply_missing
         # 5: requests, then the controller
@@ -316,10 +327,7 @@ class ControlLoop:
     def _check_faults(self, state, now_s: float) -> None:
         c = self.controller
         fresh = state.fresh
-        self._reply_missing = not fresh.all()
-        np.add(self._misses, 1, out=self._misses)
-        np.copyto(self._misses, 0, where=fresh)
-        np.copyto(self._last_fresh_s, now_s, where=fresh)
+        self._reply_missing = not fresh.all()          # (self._misses was counted in _tick)
         if c.mode is Mode.FAULT or not self._motors_on:
             if self._window_ticks:
                 self._window_ticks = 0

@@ -64,7 +64,8 @@ class ILQRResult:
 
 
 class MotorBoxQP:
-    """min 1/2 w^T P w + q^T w  s.t.  lo <= w <= hi, for 4 variables, by OSQP on a Jacobi-scaled problem."""
+    """min 1/2 w^T P w + q^T w  s.t.  lo <= w <= hi, for 4 variables: OSQP on the Jacobi-scaled problem
+    finds the active set, then the free variables are solved exactly with the clamped ones fixed."""
 
     def __init__(self, n: int = NU):
         self.n = n
@@ -74,14 +75,25 @@ class MotorBoxQP:
         P = sp.csc_matrix((np.ones(len(self.rows)), (self.rows, self.cols)), shape=(n, n))
         self.solver = osqp.OSQP()
         self.solver.setup(P, np.zeros(n), sp.identity(n, format="csc"), -np.ones(n), np.ones(n),
-                          polishing=False, verbose=False, eps_abs=1e-8, eps_rel=1e-8, max_iter=4000)
+                          polishing=False, verbose=False, eps_abs=1e-9, eps_rel=1e-9, max_iter=10000)
 
-    def solve(self, P: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    def solve(self, P: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+        """(w, clamped): the minimiser and the mask of variables held at a bound by the gradient."""
         d = 1.0 / np.sqrt(np.diag(P))
         Ps = P * np.outer(d, d)
         self.solver.update(Px=Ps[self.rows, self.cols], q=q * d, l=lo / d, u=hi / d)
-        y = self.solver.solve(raise_error=False).x
-        return np.clip(d * y, lo, hi)
+        w = np.clip(d * self.solver.solve(raise_error=False).x, lo, hi)
+        grad = P @ w + q
+        tol = 1e-7 * (1.0 + hi - lo)
+        at_lo, at_hi = (w <= lo + tol) & (grad > 0), (w >= hi - tol) & (grad < 0)
+        clamped = at_lo | at_hi
+        free = ~clamped
+        exact = np.where(at_lo, lo, hi)
+        if free.any():
+            exact[free] = -np.linalg.solve(P[np.ix_(free, free)], q[free] + P[np.ix_(free, clamped)] @ exact[clamped])
+            if ((exact[free] < lo[free] - tol[free]) | (exact[free] > hi[free] + tol[free])).any():
+                return w, clamped            # the active set was not the optimum's: keep OSQP's answer
+        return np.clip(exact, lo, hi), clamped
 
 
 class ILQR:
@@ -106,7 +118,7 @@ class ILQR:
 
             def project(k, u):
                 Qww = T.T @ H[k, :NU, :NU] @ T
-                w = self._qp.solve(Qww, -Qww @ (self.motor_map @ u), -limit, limit)
+                w, _ = self._qp.solve(Qww, -Qww @ (self.motor_map @ u), -limit, limit)
                 return T @ w
         return rollout(self.dyn, x0, u_ff, self.dt, gains, x_ref, self.motor_limit, project)
 
@@ -175,20 +187,12 @@ class ILQR:
         Qwz = T.T @ H[:NU, NU:]                       # [Q_wx | q_w] (4, 9)
         q_w = Qwz[:, NX]
         lo, hi = -self.motor_limit - z_nom, self.motor_limit - z_nom
-        w = self._qp.solve(Qww, q_w, lo, hi)
-        grad = Qww @ w + q_w
-        tol = 1e-9 * (1.0 + self.motor_limit)
-        clamped = ((w <= lo + tol) & (grad > 0)) | ((w >= hi - tol) & (grad < 0))
+        w, clamped = self._qp.solve(Qww, q_w, lo, hi)
         free = ~clamped
         Gw = np.zeros((NU, NX + 1))
-        Gw[clamped, NX] = np.where(w <= lo + tol, lo, hi)[clamped]
-        if free.any():
-            rhs = Qwz[free] + np.outer(Qww[np.ix_(free, clamped)] @ Gw[clamped, NX], np.eye(NX + 1)[NX])
-            sol = -np.linalg.solve(Qww[np.ix_(free, free)], rhs)
-            Gw[free, :NX] = sol[:, :NX]
-            exact = sol[:, NX]
-            inside = (exact >= lo[free] - tol[free]).all() and (exact <= hi[free] + tol[free]).all()
-            Gw[free, NX] = exact if inside else w[free]
+        Gw[:, NX] = w
+        if free.any():   # feedback on the free motors only
+            Gw[free, :NX] = -np.linalg.solve(Qww[np.ix_(free, free)], Qwz[free, :NX])
         return T @ Gw
 
     # ------------------------------------------------------------------ the solver

@@ -19,7 +19,8 @@ from beltarmd.io.zenoh_link import JSON_ENCODING, PAYLOAD_FIELDS, QUERIES, key
 from .harness import jitter_figures
 
 _SCALARS = st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=12)
-JSON_VALUES = st.one_of(_SCALARS, st.lists(_SCALARS, max_size=5), st.dictionaries(st.text(max_size=8), _SCALARS, max_size=3),
+JSON_VALUES = st.one_of(_SCALARS, st.lists(_SCALARS, max_size=5),
+                        st.dictionaries(st.text(max_size=8), _SCALARS, max_size=3),
                         st.lists(st.lists(_SCALARS, max_size=3), max_size=3))     # nesting, one level more
 
 
@@ -42,8 +43,9 @@ def malformed(name: str, lower, upper) -> st.SearchStrategy:
         JSON_VALUES.filter(lambda v: not isinstance(v, dict)).map(_dumps),
         st.dictionaries(st.text(min_size=1, max_size=12).filter(lambda k: k not in fields), JSON_VALUES,
                         min_size=1, max_size=3).map(_dumps),
-        st.sampled_from(sorted(fields)).flatmap(
-            lambda f: JSON_VALUES.filter(lambda v, f=f: not isinstance(v, fields[f])).map(lambda v, f=f: _dumps({f: v}))),
+        st.sampled_from(sorted(fields)).flatmap(            # a known field of the wrong type
+            lambda f: JSON_VALUES.filter(lambda v, f=f: not isinstance(v, fields[f]))
+            .map(lambda v, f=f: _dumps({f: v}))),
     ]
     if name == "goto":
         number = st.floats(allow_nan=True, allow_infinity=True)
@@ -84,7 +86,8 @@ def generate(keys, strategies, n: int, batch: int = 1) -> list[tuple[str, bytes]
     return out[:n] if len(out) >= n else out
 
 
-def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200) -> dict:
+def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200, block: int = 500,
+                pause_s: float = 0.8) -> dict:
     """Send ``examples`` malformed payloads over every key but estop (the arm in HOLD), then
     ``estop_examples`` to estop; the figures and the failures (a reply missing, accepted or without reason).
     The payloads are drawn first, so the daemon is timed under the queries alone."""
@@ -99,9 +102,6 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200) -> dict:
     failures, refused_unparsed = [], 0
     tracebacks_before = rig.daemon.output().count("Traceback")
     goal_before = (rig.status().get("goal") or {}).get("id")
-    m = rig.log.mark()
-    time.sleep(2.0)
-    quiet = jitter_figures(rig.log.array(m))
     status0 = rig.status()
 
     def check(name, payload, reply, estop=False):
@@ -114,14 +114,31 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200) -> dict:
                 or "internal error" in reply["reason"]:
             failures.append((name, payload[:60], str(reply)[:200]))
 
+    # blocks of payloads with quiet pauses between them: the loop's timing while fuzzed is compared with
+    # its timing in the pauses, interleaved, so a change in the machine's background load hits both alike
     m = rig.log.mark()
-    t0 = time.monotonic()
-    for name, payload in cases:
-        reply = _ask(session, key(rig.arm_id, name), payload)
-        refused_unparsed += bool(reply and "too many requests" in str(reply.get("reason")))
-        check(name, payload, reply)
-    seconds = time.monotonic() - t0
-    fuzzed = jitter_figures(rig.log.array(m))
+    fuzz_spans, quiet_spans, seconds = [], [], 0.0
+    time.sleep(pause_s)
+    for start in range(0, len(cases), block):
+        t0 = time.monotonic_ns()
+        for name, payload in cases[start:start + block]:
+            reply = _ask(session, key(rig.arm_id, name), payload)
+            refused_unparsed += bool(reply and "too many requests" in str(reply.get("reason")))
+            check(name, payload, reply)
+        t1 = time.monotonic_ns()
+        time.sleep(pause_s)
+        fuzz_spans.append((t0, t1))
+        quiet_spans.append((t1 + int(0.1e9), time.monotonic_ns()))    # the last replies settle first
+        seconds += (t1 - t0) * 1e-9
+    rec = rig.log.array(m)
+    stamps = rec["stamp_ns"].astype(np.int64)
+
+    def within(spans):
+        keep = np.zeros(len(rec), dtype=bool)
+        for a, b in spans:
+            keep |= (stamps >= a) & (stamps < b)
+        return rec[keep]
+    fuzzed, quiet = jitter_figures(within(fuzz_spans)), jitter_figures(within(quiet_spans))
     status = rig.status()
     for name, payload in stops:
         check("estop", payload, _ask(session, key(rig.arm_id, "estop"), payload), estop=True)
@@ -130,7 +147,8 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200) -> dict:
         failures.append(("estop", "", f"mode {estop_mode} after malformed estops"))
     rig.recover()
     ticks = status["loop"]["ticks"] - status0["loop"]["ticks"]
-    return {"cases": len(cases), "distinct": distinct, "estop_cases": len(stops), "keys": keys + ["estop"], "seconds": seconds,
+    return {"cases": len(cases), "distinct": distinct, "estop_cases": len(stops), "keys": keys + ["estop"],
+            "seconds": seconds,
             "failures": failures, "refused_unparsed": refused_unparsed, "mode_after": status["mode"],
             "faults": status["faults"], "new_goal": (status.get("goal") or {}).get("id") != goal_before,
             "daemon_alive": rig.daemon.alive(),

@@ -122,10 +122,11 @@ class DaemonProcess:
         return self.returncode
 
 
-def connect(endpoint: str, arm_id: str, daemon: DaemonProcess | None = None, timeout_s: float = 60.0,
+def connect(endpoint: str, arm_id: str, daemon: DaemonProcess | None = None, wait_s: float = 60.0,
             **kwargs) -> Client:
-    """A Client of the daemon at ``endpoint``, retried while the daemon starts (client mode needs a peer)."""
-    end = time.monotonic() + timeout_s
+    """A Client (``kwargs``) of the daemon at ``endpoint``, retried for up to ``wait_s`` while the daemon
+    starts (a client-mode session needs its peer to be there)."""
+    end = time.monotonic() + wait_s
     while True:
         if daemon is not None and not daemon.alive():
             raise RuntimeError(f"beltarmd exited ({daemon.proc.returncode}):\n{daemon.output()[-3000:]}")
@@ -277,9 +278,11 @@ class Rig:
 
 
 def jitter_figures(records: np.ndarray) -> dict:
-    """Jitter percentiles (us) of the ticks in ``records`` (state messages, decimation 1)."""
+    """Jitter percentiles (us) of the ticks in ``records`` (state messages, decimation 1), compute p99."""
     j = records["jitter_us"].astype(float)
     if len(j) == 0:
-        return {"n": 0}
+        return {"n": 0, "p50_us": float("nan"), "p99_us": float("nan"), "p999_us": float("nan"),
+                "max_us": float("nan"), "compute_p99_us": float("nan")}
     return {"n": int(len(j)), "p50_us": float(np.percentile(j, 50)), "p99_us": float(np.percentile(j, 99)),
-            "p999_us": float(np.percentile(j, 99.9)), "max_us": float(j.max())}
+            "p999_us": float(np.percentile(j, 99.9)), "max_us": float(j.max()),
+            "compute_p99_us": float(np.percentile(records["compute_us"].astype(float), 99))}

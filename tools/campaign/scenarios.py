@@ -182,7 +182,8 @@ def loss_1pct(c: Campaign):
             and s["mode"] == "HOLD" and dropped > 0 and missing >= dropped)
     return held, (f"rms {r['rms_error_rad'] * 1e3:.2f} mrad (no loss {b['rms_error_rad'] * 1e3:.2f}, bound "
                   f"{bound_rms * 1e3:.1f}), final {r['final_error_rad'] * 1e3:.2f} mrad (no loss "
-                  f"{b['final_error_rad'] * 1e3:.2f}); {dropped} replies dropped, {missing} missing counted; {s['mode']}")
+                  f"{b['final_error_rad'] * 1e3:.2f}); {dropped} replies dropped, {missing} missing counted; "
+                  f"{s['mode']}")
 
 
 @scenario("loss_10pct_policy")
@@ -327,11 +328,15 @@ def corrupt_replies(c: Campaign):
     rejected = d["rejected_range"] + d["rejected_implausible"] + d["rejected_length"]
     s = rig.status()
     # a corrupted position used would jump by half the range (25 rad), an out-of-range one sit at the rim
-    held = (bad > 0 and 0.9 * bad <= rejected <= bad and jump < 1.0 and rim < 20.0
+    # every bad reply rejected (a reply both out of range and corrupted counts twice but is rejected once);
+    # a few valid replies may be rejected too (the plausibility check judges against the last accepted one)
+    held = (bad > 0 and 0.95 * bad <= rejected <= 1.2 * bad + 2 and jump < 1.0 and rim < 20.0
             and all(g.get("state") == "reached" for g in goals) and s["mode"] == "HOLD")
     return held, (f"{injected['corrupted']} corrupted + {injected['out_of_range']} out-of-range replies injected, "
-                  f"{rejected} rejected (length {d['rejected_length']}, range {d['rejected_range']}, implausible "
-                  f"{d['rejected_implausible']}); largest motor-angle step between state messages {jump * 1e3:.0f} mrad, "
+                  f"{rejected} rejected{f' ({rejected - bad} valid ones among them)' if rejected > bad else ''} "
+                  f"(length {d['rejected_length']}, range {d['rejected_range']}, implausible "
+                  f"{d['rejected_implausible']}); largest motor-angle step between state messages {jump * 1e3:.0f} "
+                  f"mrad, "
                   f"largest |mu| {rim:.2f} rad (the rim is 25): none used; goals {_states(goals)}")
 
 
@@ -439,8 +444,10 @@ def fuzzed_payloads(c: Campaign, examples: int = 10_000):
                   f"each answered with a reason ({out['refused_unparsed']} of them 'too many requests'), "
                   f"{out['estop_cases']} on estop: stopped anyway, payload ignored; {out['mode_after']} throughout"
                   f"{' ' + str(out['faults']) if out['faults'] else ''}; jitter p99 "
-                  f"{out['jitter_fuzz']['p99_us']:.0f} us while fuzzed vs {out['jitter_quiet']['p99_us']:.0f} us "
-                  f"quiet, {out['overruns']} overruns in {out['ticks']} ticks; "
+                  f"{out['jitter_fuzz']['p99_us']:.0f} us while fuzzed vs {out['jitter_quiet']['p99_us']:.0f} us in "
+                  f"the pauses between (compute p99 {out['jitter_fuzz']['compute_p99_us']:.0f} vs "
+                  f"{out['jitter_quiet']['compute_p99_us']:.0f} us), {out['overruns']} overruns in {out['ticks']} "
+                  f"ticks; "
                   f"{out['tracebacks']} tracebacks in the daemon's log{fails}")
 
 
@@ -467,7 +474,8 @@ FLOOD_SENDER = textwrap.dedent("""
         else:
             r = json.loads(reply.ok.payload.to_string())
             why = r.get("reason", "")
-            kind = "ok" if r.get("ok") else next((k for k in ("too many goals", "too many requests") if k in why), "other")
+            kind = "ok" if r.get("ok") else next((k for k in ("too many goals", "too many requests")
+                                                  if k in why), "other")
         with lock:
             counts[kind] += 1
     k = key(arm, "goto")
@@ -591,10 +599,12 @@ def _signal_mid_motion(c: Campaign, sig) -> tuple[bool, str]:
     on = (rec["flags"] & FLAG_MOTORS_ON) != 0
     off_at = int(np.flatnonzero(on)[-1]) + 1 if on.any() else 0
     speed_at_off = float(np.abs(rec["joint_velocity"][max(off_at - 1, 0)]).max()) if len(rec) else math.nan
+    speed = float(np.abs(moving["joint_velocity"]).max())
     held = (moving["mode"] == "MOVING" and code == 0 and exit_s <= 2.0 and last is not None
-            and last["mode"] == MODES["DISABLED"] and not last["flags"] & FLAG_MOTORS_ON and speed_at_off < 0.05)
+            and last["mode"] == MODES["DISABLED"] and not last["flags"] & FLAG_MOTORS_ON
+            and speed_at_off < 0.02 * max(speed, 1.0))        # stopped (within 2 %) before the motors went off
     mode_name = [k for k, v in MODES.items() if last is not None and v == last["mode"]]
-    return held, (f"{sig.name} while MOVING at {np.abs(moving['joint_velocity']).max():.2f} rad/s: exit {code} after "
+    return held, (f"{sig.name} while MOVING at {speed:.2f} rad/s: exit {code} after "
                   f"{exit_s:.2f} s; motors off at {speed_at_off:.3f} rad/s, last state {mode_name}, motors "
                   f"{'on' if last is not None and last['flags'] & FLAG_MOTORS_ON else 'off'}")
 

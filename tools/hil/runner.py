@@ -15,6 +15,7 @@ The guest's console goes to SHARED/console.log; the shared folder is kept when t
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 import secrets
@@ -30,11 +31,13 @@ from pathlib import Path
 
 import provision
 import verdict as verdict_file
+from beltarmd.errors import BeltarmError
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 SMOKE = HERE / "smoke.py"
 FULL = HERE / "scenario.py"
+VCAN_CONFIG = REPO / "config" / "beltarm-vcan.yaml"
 DAEMON_FILES = (REPO / "beltarmd" / "daemon" / "main.py", REPO / "beltarmd" / "cli" / "beltarmctl.py")
 KERNEL_LINE = re.compile(r"^\[\s*\d+\.\d+\]")  # "[    1.234567] ..." printk lines
 
@@ -82,14 +85,17 @@ def choose_scenario(args: argparse.Namespace) -> tuple[Path, str]:
     return FULL, "HIL vcan"
 
 
-def prepare_full() -> None:
-    """Host-side preparation of the full scenario: the plant FMU is built.
+def prepare_full(shared: Path) -> None:
+    """Host-side preparation of the full scenario: the plant FMU is built, the effective config written.
 
-    The guest sees the repository read-only, so the FMU (build/fmu/) must exist before the VM starts.
+    The guest sees the repository read-only, so the FMU (build/fmu/) must exist before the VM starts; the
+    config goes as JSON into the shared folder so that the scenario needs no Pinocchio to read it.
     """
+    from beltarmd.description.config import load_config
     from beltarmd.plant import ensure_fmu
-    vcan_config = REPO / "config" / "beltarm-vcan.yaml"
-    print(f"hil-vcan: plant FMU {ensure_fmu(vcan_config).relative_to(REPO)}", flush=True)
+    config = load_config(VCAN_CONFIG)
+    print(f"hil-vcan: plant FMU {ensure_fmu(config).relative_to(REPO)}", flush=True)
+    (shared / "config.json").write_text(json.dumps({"path": str(config.path), "data": config.data}, default=str))
 
 
 def boot(virtme: Path, kernel: str, shared: Path, run_id: str, scenario: Path, scenario_args: list[str],
@@ -137,11 +143,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     start = time.monotonic()
     scenario, label = choose_scenario(args)
+    shared = Path(tempfile.mkdtemp(prefix="hil-vcan-"))
     try:
         kernel, virtme = provision.provision()
         if scenario == FULL:
-            prepare_full()
-    except provision.ProvisionError as exc:
+            prepare_full(shared)
+    except (provision.ProvisionError, BeltarmError) as exc:
+        shutil.rmtree(shared, ignore_errors=True)
         print(f"hil-vcan: setup failed: {exc}", file=sys.stderr)
         print(f"{label}: setup failed: FAILED")
         return 1
@@ -149,7 +157,6 @@ def main(argv: list[str] | None = None) -> int:
     shown = scenario.relative_to(REPO) if scenario.is_relative_to(REPO) else scenario
     print(f"hil-vcan: kernel {kernel}, {virtme}; setup {provision_s:.1f} s; scenario {shown}", flush=True)
 
-    shared = Path(tempfile.mkdtemp(prefix="hil-vcan-"))
     run_id = secrets.token_hex(8)
     timing = boot(virtme, kernel, shared, run_id, scenario, args.scenario_args, args,
                   timeout_s=max(10.0, args.budget - (time.monotonic() - start)))

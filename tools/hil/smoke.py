@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import can
-import numpy as np
 
 from verdict import StepFailed, Verdict
 from wire import check_links, drop_frames
@@ -31,6 +30,12 @@ STOP_ID = 0x7FF
 FRAME = struct.Struct("<IB3x")  # sequence number, bus index, padding: 8 bytes like a motor frame
 IDLE_EXIT_S = 60.0   # an echo process that hears nothing this long exits by itself
 FAULT_REQUESTS = 10  # requests sent while the replies are dropped on the wire, and as many after
+REPLY_TIMEOUT_S = 5.0  # a reply later than this is lost (a starved emulator can stall for a second)
+
+
+def percentile(sorted_values: list[float], p: float) -> float:
+    """Nearest-rank percentile (numpy stays out: importing it takes tens of seconds under emulation)."""
+    return sorted_values[min(len(sorted_values) - 1, max(0, round(p / 100 * len(sorted_values)) - 1))]
 
 
 def echo(channel: str, index: int, ready, result) -> None:
@@ -56,7 +61,7 @@ def round_trips(channel: str, other: str, index: int, n: int) -> dict:
     bus = can.Bus(interface="socketcan", channel=channel,
                   can_filters=[{"can_id": REPLY_ID + index, "can_mask": 0x7FF}])
     listener = can.Bus(interface="socketcan", channel=other)
-    rtt_ns = np.empty(n, dtype=np.int64)
+    rtt_ns: list[int] = []  # of the answered requests
     lost = wrong = 0
     try:
         for seq in range(n):
@@ -64,23 +69,28 @@ def round_trips(channel: str, other: str, index: int, n: int) -> dict:
                                   is_extended_id=False)
             t0 = time.perf_counter_ns()
             bus.send(request)
-            reply = bus.recv(timeout=1.0)
-            rtt_ns[seq] = time.perf_counter_ns() - t0
-            if reply is None:
-                lost += 1
-            elif FRAME.unpack(reply.data) != (seq, index) or reply.dlc != 8:
-                wrong += 1
+            while True:  # until this request's reply; a late reply to a lost one is skipped, not matched
+                remaining_s = REPLY_TIMEOUT_S - (time.perf_counter_ns() - t0) / 1e9
+                reply = bus.recv(timeout=max(remaining_s, 0.0))
+                if reply is None:
+                    lost += 1
+                    break
+                got = FRAME.unpack(reply.data) if reply.dlc == 8 else None
+                if got == (seq, index):
+                    rtt_ns.append(time.perf_counter_ns() - t0)
+                    break
+                if got is None or got[1] != index or got[0] > seq:
+                    wrong += 1
         cross_talk = 0
         while listener.recv(timeout=0.05) is not None:
             cross_talk += 1
     finally:
         bus.shutdown()
         listener.shutdown()
-    us = rtt_ns / 1e3
+    us = sorted(t / 1e3 for t in rtt_ns) or [float("nan")]
     figures = {"round_trips": n, "lost": lost, "wrong": wrong, "cross_talk_frames": cross_talk,
-               "rtt_p50_us": round(float(np.percentile(us, 50)), 1),
-               "rtt_p99_us": round(float(np.percentile(us, 99)), 1),
-               "rtt_max_us": round(float(us.max()), 1), "total_s": round(float(rtt_ns.sum()) / 1e9, 3)}
+               "rtt_p50_us": round(percentile(us, 50), 1), "rtt_p99_us": round(percentile(us, 99), 1),
+               "rtt_max_us": round(us[-1], 1), "total_s": round(sum(rtt_ns) / 1e9, 3)}
     print(f"hil: {channel}: {n} round trips in {figures['total_s']} s, rtt p50 {figures['rtt_p50_us']} us, "
           f"p99 {figures['rtt_p99_us']} us, max {figures['rtt_max_us']} us; lost {lost}, wrong {wrong}, "
           f"cross-talk on {other} {cross_talk}", flush=True)

@@ -1,0 +1,327 @@
+"""The checks of the full HIL scenario (tools/hil/scenario.py): commands through zenoh, judged on the state.
+
+Every check returns its figures or raises StepFailed naming what did not hold. Timings come from the
+daemon's state messages (``stamp_ns`` is its CLOCK_MONOTONIC at the tick, the same clock as this
+process's ``time.monotonic_ns()`` inside the one VM).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from beltarmd.client import Client, ClientError
+from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODE_NAMES, STATE_DTYPE
+from verdict import StepFailed
+from wire import drop_frames
+
+REPO = Path(__file__).resolve().parents[2]
+BELTARMCTL = REPO / ".venv" / "bin" / "beltarmctl"
+MODE = {name: i for i, name in enumerate(MODE_NAMES)}
+START_TIMEOUT_S = 150.0   # Python start-up of the daemon and the simulator under emulation
+CTL_TIMEOUT_S = 120.0     # one beltarmctl call, its own start-up included
+QUERY_TIMEOUT_S = 10.0    # a reply to a query: the daemon answers slower under emulation
+STATUS_KEYS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_torque", "faults", "loop")
+LOOP_KEYS = ("rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us", "compute_p99_us")
+
+
+def brief(value, limit: int = 300) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def describe(record) -> str:
+    mode = MODE_NAMES[record["mode"]] if record["mode"] < len(MODE_NAMES) else record["mode"]
+    return (f"tick {record['tick']} mode {mode} flags {record['flags']:#x} "
+            f"theta {np.round(record['joint_angle'].astype(float), 3).tolist()}")
+
+
+def mode_is(name: str):
+    return lambda record: record["mode"] == MODE[name]
+
+
+class StateLog:
+    """Every state message of the run, as received (decoded in bulk with STATE_DTYPE when asked)."""
+
+    def __init__(self, client: Client):
+        self._payloads: list[bytes] = []
+        self._lock = threading.Lock()
+        self._sub = client.subscribe_state(self._on_payload)
+
+    def _on_payload(self, payload: bytes) -> None:  # zenoh's thread: keep it short
+        if len(payload) == STATE_DTYPE.itemsize:
+            with self._lock:
+                self._payloads.append(payload)
+
+    def records(self, since_ns: int = 0) -> np.ndarray:
+        with self._lock:
+            blob = b"".join(self._payloads)
+        rec = np.frombuffer(blob, STATE_DTYPE)
+        return rec[rec["stamp_ns"] >= since_ns]
+
+    def last(self):
+        with self._lock:
+            payload = self._payloads[-1] if self._payloads else None
+        return None if payload is None else np.frombuffer(payload, STATE_DTYPE)[0]
+
+    def wait_for(self, what: str, predicate, timeout_s: float):
+        """The first record received from now on for which predicate(record) holds."""
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            seen = len(self._payloads)
+        while time.monotonic() < deadline:
+            with self._lock:
+                fresh = self._payloads[seen:]
+            seen += len(fresh)
+            for payload in fresh:
+                record = np.frombuffer(payload, STATE_DTYPE)[0]
+                if predicate(record):
+                    return record
+            time.sleep(0.02)
+        last = self.last()
+        raise StepFailed(f"no state message with {what} within {timeout_s:.0f} s (last: "
+                         f"{'none' if last is None else describe(last)})")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class ArmChecks:
+    def __init__(self, args, cfg: dict, shared: Path, check_alive):
+        self.args, self.cfg, self.shared, self.check_alive = args, cfg, shared, check_alive
+        self.arm_id = cfg["arm_id"]
+        self.endpoint = cfg["zenoh"]["listen"][0]
+        self.rate_hz = float(cfg["control"]["rate_hz"])
+        self.torque_limit_Nm = max(m["torque_limit_Nm"] for m in cfg["motors"])
+        self.fault_motor = next(m for m in cfg["motors"] if m["name"] == args.fault_motor)
+        self.client: Client | None = None
+        self.states: StateLog | None = None
+        self.t_fault_ns: int | None = None
+        self.figures: dict = {}
+
+    # ------------------------------------------------------------------ helpers
+    def command(self, name: str, *args, **kwargs) -> dict:
+        """A client request (enable, goto, ...); StepFailed when refused, unanswered or not reached."""
+        t0 = time.monotonic()
+        try:
+            reply = getattr(self.client, name)(*args, **kwargs)
+        except ClientError as exc:
+            raise StepFailed(f"{name}: {exc}") from None
+        print(f"hil: {name} -> {brief(reply)} ({time.monotonic() - t0:.1f} s)", flush=True)
+        if not reply.get("ok", True) or reply.get("timed_out") or reply.get("state") in ("not_reached", "aborted"):
+            raise StepFailed(f"{name} {brief(args)}: {brief(reply)}")
+        return reply
+
+    def close(self) -> None:
+        if self.states is not None:
+            self.states.close()
+        if self.client is not None:
+            self.client.close()
+
+    # ------------------------------------------------------------------ checks
+    def connect(self) -> dict:
+        """The daemon listens, answers status and publishes state."""
+        t0 = time.monotonic()
+        deadline = t0 + START_TIMEOUT_S
+        while self.client is None:  # client mode: opening fails until the daemon listens
+            self.check_alive()
+            try:
+                self.client = Client(self.endpoint, arm_id=self.arm_id, timeout_s=QUERY_TIMEOUT_S)
+            except ClientError:
+                if time.monotonic() > deadline:
+                    raise StepFailed(f"the daemon did not listen on {self.endpoint} within "
+                                     f"{START_TIMEOUT_S:.0f} s") from None
+                time.sleep(1.0)
+        self.states = StateLog(self.client)
+        while self.states.last() is None:
+            self.check_alive()
+            if time.monotonic() > deadline:
+                raise StepFailed(f"no state message from the daemon within {START_TIMEOUT_S:.0f} s")
+            time.sleep(0.2)
+        status = self.command("status")
+        return {"waited_s": round(time.monotonic() - t0, 1), "mode": status.get("mode"),
+                "first_state": describe(self.states.last())}
+
+    def enable(self) -> dict:
+        self.command("enable")
+        return {"state": describe(self.states.wait_for("mode HOLD", mode_is("HOLD"), 10.0))}
+
+    def goto(self) -> dict:
+        goal = np.array(self.args.goal)
+        t0 = time.monotonic()
+        self.command("goto", goal.tolist(), wait=True, timeout_s=60.0)
+        waited_s = time.monotonic() - t0
+        settled = self.states.wait_for("mode HOLD after the move", mode_is("HOLD"), 5.0)
+        time.sleep(0.5)
+        recent = self.states.records(since_ns=int(settled["stamp_ns"]))[-10:]
+        error = np.abs(recent["joint_angle"].astype(float).mean(axis=0) - goal)
+        self.figures["goal_error_mrad"] = float(error.max() * 1e3)
+        tolerance = self.cfg["safety"]["goal_tolerance_rad"]
+        if error.max() > tolerance:
+            raise StepFailed(f"joint error at the goal {np.round(error * 1e3, 2).tolist()} mrad, "
+                             f"over safety.goal_tolerance_rad = {tolerance}")
+        return {"goal_rad": goal.tolist(), "goal_error_mrad": round(self.figures["goal_error_mrad"], 2),
+                "per_joint_mrad": np.round(error * 1e3, 2).tolist(), "goto_wait_s": round(waited_s, 1)}
+
+    def track(self) -> dict:
+        names = [self.args.trajectory] if self.args.trajectory else self.command("list")["trajectories"]
+        if not names:
+            raise StepFailed("the daemon's trajectory library is empty")
+        refused = {}
+        for name in names:  # the first one the daemon accepts
+            try:
+                reply = self.client.run(name, wait=True, timeout_s=120.0)
+            except ClientError as exc:
+                raise StepFailed(f"run {name}: {exc}") from None
+            print(f"hil: run {name} -> {brief(reply)}", flush=True)
+            if reply.get("ok", True):
+                break
+            refused[name] = reply.get("reason")
+        else:
+            raise StepFailed(f"the daemon refused every trajectory of its library: {refused}")
+        if reply.get("state") != "done" or not reply.get("report"):
+            raise StepFailed(f"run {name}: {brief(reply)}")
+        report = reply["report"]
+        rms, final = report["rms_error_rad"] * 1e3, report["final_error_rad"] * 1e3
+        self.figures["rms_mrad"] = rms
+        problems = []
+        if rms > self.args.max_rms_mrad:
+            problems.append(f"rms error {rms:.1f} mrad > {self.args.max_rms_mrad}")
+        if final > self.args.max_final_mrad:
+            problems.append(f"final error {final:.1f} mrad > {self.args.max_final_mrad}")
+        if report["max_motor_torque_Nm"] > self.torque_limit_Nm + 1e-9:
+            problems.append(f"max motor torque {report['max_motor_torque_Nm']:.2f} Nm > {self.torque_limit_Nm} Nm")
+        if problems:
+            raise StepFailed(f"{name}: " + "; ".join(problems))
+        return {"trajectory": name, "refused": refused, **report}
+
+    def fault(self) -> dict:
+        """Drop one motor's replies on the wire: FAULT in time, damping within the limits, motors off."""
+        motor, safety, control = self.fault_motor, self.cfg["safety"], self.cfg["control"]
+        channel = self.cfg["buses"][motor["bus"]]["channel"]
+        period_s = 1.0 / self.rate_hz
+        self.states.wait_for("mode HOLD before the fault", mode_is("HOLD"), 10.0)
+        with drop_frames(channel, can_id=self.cfg["can"]["reply_can_id"], first_byte=motor["can_id"]) as dropped:
+            self.t_fault_ns = t_fault = time.monotonic_ns()  # the filter is in place once tc has returned
+            print(f"hil: replies of {motor['name']} (id {motor['can_id']}) dropped on {channel}", flush=True)
+            self.states.wait_for("FAULT and the motors off",
+                                 lambda r: r["mode"] == MODE["FAULT"] and not r["flags"] & FLAG_MOTORS_ON,
+                                 control["damping_time_s"] + 20.0)
+            n_dropped = dropped()
+        after = self.states.records(since_ns=t_fault)
+        in_fault = after[after["mode"] == MODE["FAULT"]]
+        off = in_fault[(in_fault["flags"] & FLAG_MOTORS_ON) == 0]
+        damping = in_fault[(in_fault["flags"] & FLAG_MOTORS_ON) != 0]
+        detect_ms = (int(in_fault["stamp_ns"][0]) - t_fault) / 1e6
+        off_ms = (int(off["stamp_ns"][0]) - t_fault) / 1e6
+        max_cmd = float(np.abs(damping["motor_torque_cmd"]).max()) if len(damping) else 0.0
+        self.figures["fault_detect_ms"], self.figures["fault_off_ms"] = detect_ms, off_ms
+        status = self.command("status")
+        # FAULT once the motor missed missing_reply_ticks in a row spanning missing_reply_time_s
+        detect_limit_ms = (max(safety["missing_reply_ticks"] * period_s, safety["missing_reply_time_s"])
+                           + 3 * period_s) * 1e3
+        off_limit_ms = detect_limit_ms + (control["damping_time_s"] + 3 * period_s) * 1e3
+        figures = {"motor": motor["name"], "channel": channel, "dropped_frames": n_dropped,
+                   "fault_detect_ms": round(detect_ms, 1), "detect_limit_ms": round(detect_limit_ms, 1),
+                   "motors_off_ms": round(off_ms, 1), "off_limit_ms": round(off_limit_ms, 1),
+                   "damping_ticks": int(len(damping)), "damping_max_cmd_Nm": round(max_cmd, 3),
+                   "faults": status.get("faults"), "mode_after": status.get("mode")}
+        problems = []
+        if n_dropped == 0:
+            problems.append("tc dropped no frame: the motor's replies were not silenced")
+        if detect_ms > detect_limit_ms:
+            problems.append(f"FAULT {detect_ms:.1f} ms after the replies stopped (limit {detect_limit_ms:.0f} ms)")
+        if off_ms > off_limit_ms:
+            problems.append(f"motors off {off_ms:.1f} ms after the fault (limit {off_limit_ms:.0f} ms)")
+        if max_cmd > self.torque_limit_Nm + 1e-9:
+            problems.append(f"damping commanded {max_cmd:.2f} Nm, over the torque limit")
+        if motor["name"] not in json.dumps(status.get("faults")):
+            problems.append(f"the daemon's faults {status.get('faults')} do not name {motor['name']}")
+        if (self.states.records(since_ns=int(off["stamp_ns"][0]))["flags"] & FLAG_MOTORS_ON).any():
+            problems.append("the motors came back on before a reset")
+        if problems:
+            raise StepFailed("; ".join(problems) + f" ({figures})")
+        return figures
+
+    def recover(self) -> dict:
+        """The motor answers again: reset, enable (no new fault), disable (motors off)."""
+        self.command("reset")
+        self.states.wait_for("mode DISABLED after reset", mode_is("DISABLED"), 10.0)
+        self.command("enable")
+        hold = self.states.wait_for("mode HOLD after the re-enable", mode_is("HOLD"), 10.0)
+        time.sleep(1.0)
+        since = self.states.records(since_ns=int(hold["stamp_ns"]))
+        if (since["mode"] == MODE["FAULT"]).any():
+            raise StepFailed(f"FAULT again after the re-enable: {self.command('status').get('faults')}")
+        self.command("disable")
+        disabled = self.states.wait_for("mode DISABLED, motors off",
+                                        lambda r: r["mode"] == MODE["DISABLED"] and not r["flags"] & FLAG_MOTORS_ON,
+                                        10.0)
+        return {"held_ticks": int(len(since)), "final": describe(disabled)}
+
+    def cli_status(self) -> dict:
+        """``beltarmctl status --json``, the command-line contract: one JSON object with its keys."""
+        cmd = [str(BELTARMCTL), "--connect", self.endpoint, "--arm", self.arm_id,
+               "--query-timeout", str(QUERY_TIMEOUT_S), "status", "--json"]
+        t0 = time.monotonic()
+        try:
+            proc = subprocess.run(cmd, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  timeout=CTL_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            raise StepFailed(f"beltarmctl status --json did not return within {CTL_TIMEOUT_S:.0f} s") from None
+        (self.shared / "ctl.log").write_text(f"$ {' '.join(cmd)}\n-> {proc.returncode}\n{proc.stdout}{proc.stderr}")
+        try:
+            status = json.loads(proc.stdout.strip().splitlines()[-1])
+        except (ValueError, IndexError):
+            raise StepFailed(f"beltarmctl status --json exited {proc.returncode}, printed no JSON: "
+                             f"{(proc.stdout + proc.stderr).strip()[-300:]}") from None
+        missing = [k for k in STATUS_KEYS if k not in status] + \
+                  [f"loop.{k}" for k in LOOP_KEYS if k not in status.get("loop", {})]
+        if proc.returncode != 0 or missing:
+            raise StepFailed(f"beltarmctl status --json exited {proc.returncode}, keys missing: {missing}")
+        return {"seconds": round(time.monotonic() - t0, 1), "mode": status["mode"], "loop": status["loop"]}
+
+    def loop_figures(self) -> dict:
+        """From every state message: ticks, rate, replies in time (motors on, before the fault)."""
+        rec = self.states.records()
+        on = rec[(rec["flags"] & FLAG_MOTORS_ON) != 0]
+        normal = on[on["stamp_ns"] < self.t_fault_ns] if self.t_fault_ns is not None else on
+        if len(normal) < 2:
+            raise StepFailed(f"only {len(normal)} state messages with the motors on")
+        in_time = 100.0 * float(np.mean((normal["flags"] & FLAG_REPLY_MISSING) == 0))
+        span_s = (int(rec["stamp_ns"][-1]) - int(rec["stamp_ns"][0])) / 1e9
+        ticks = int(rec["tick"][-1]) - int(rec["tick"][0]) + 1
+        measured_hz = (ticks - 1) / span_s if span_s > 0 else 0.0
+        gaps = int(np.count_nonzero(np.diff(rec["seq"].astype(np.int64)) != 1))
+        self.figures.update(ticks=ticks, measured_hz=measured_hz, in_time=in_time)
+        figures = {"ticks": ticks, "state_messages": int(len(rec)), "seq_gaps": gaps,
+                   "measured_rate_hz": round(measured_hz, 2), "configured_rate_hz": self.rate_hz,
+                   "ticks_motors_on_before_fault": int(len(normal)), "replies_in_time_pct": round(in_time, 3),
+                   "overruns": int(rec["overruns"][-1]), "jitter_p99_us": float(rec["jitter_p99_us"][-1]),
+                   "compute_p99_us": float(rec["compute_p99_us"][-1]),
+                   "jitter_max_us": float(rec["jitter_us"].max()), "compute_max_us": float(rec["compute_us"].max())}
+        problems = []
+        if in_time < self.args.min_in_time:
+            problems.append(f"every reply in time on {in_time:.2f} % of the ticks (want >= {self.args.min_in_time})")
+        if abs(measured_hz - self.rate_hz) > 0.02 * self.rate_hz:
+            problems.append(f"measured {measured_hz:.1f} Hz, configured {self.rate_hz:g} Hz")
+        if problems:
+            raise StepFailed("; ".join(problems) + f" ({figures})")
+        return figures
+
+    def summary(self) -> str:
+        f = self.figures
+        parts = [f"{len(self.cfg['buses'])} buses"]
+        if "ticks" in f:
+            parts.append(f"{f['ticks']} ticks at {f['measured_hz']:.0f} Hz, replies in time {f['in_time']:.2f} %")
+        if "goal_error_mrad" in f:
+            parts.append(f"goal error {f['goal_error_mrad']:.1f} mrad")
+        if "rms_mrad" in f:
+            parts.append(f"tracking rms {f['rms_mrad']:.1f} mrad")
+        if "fault_detect_ms" in f:
+            parts.append(f"fault stop {f['fault_detect_ms']:.0f} ms (motors off {f['fault_off_ms']:.0f} ms)")
+        return ", ".join(parts)

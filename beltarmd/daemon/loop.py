@@ -39,6 +39,7 @@ log = logging.getLogger("beltarmd")
 MCL_CURRENT, MCL_FUTURE = 1, 2
 PR_SET_TIMERSLACK = 29
 GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simulator thread delay a tick
+GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
 HISTOGRAM_BINS = 5000          # 1 us bins up to 5 ms; longer samples land in the last bin (max is exact)
 
 
@@ -84,6 +85,7 @@ class LoopStats:
         self.compute_p99_us = 0.0
         self.last_jitter_us = 0.0
         self.last_compute_us = 0.0
+        self.gc_max_us = 0.0       # longest of the once-a-second young-generation collections
 
     def summary(self) -> dict:
         """The ``loop`` block of ``status`` (percentiles computed now, in the caller's thread)."""
@@ -92,7 +94,7 @@ class LoopStats:
                 "jitter_p50_us": j.percentile(50), "jitter_p99_us": j.percentile(99),
                 "jitter_p999_us": j.percentile(99.9), "jitter_max_us": j.max_us,
                 "compute_p50_us": c.percentile(50), "compute_p99_us": c.percentile(99),
-                "compute_p999_us": c.percentile(99.9), "compute_max_us": c.max_us}
+                "compute_p999_us": c.percentile(99.9), "compute_max_us": c.max_us, "gc_max_us": self.gc_max_us}
 
     def reset(self) -> None:
         self.jitter.reset()
@@ -256,6 +258,12 @@ class ControlLoop:
             if tick % 1000 == 999:
                 stats.jitter_p99_us = stats.jitter.percentile(99)
                 stats.compute_p99_us = stats.compute.percentile(99)
+                # The collector is off in the loop; once a second, with time to spare before the next
+                # deadline, the young generations are collected here (cycles must not pile up for days).
+                if deadline + period - time.monotonic_ns() > GC_SLACK_NS:
+                    t_gc = time.monotonic_ns()
+                    gc.collect(1)
+                    stats.gc_max_us = max(stats.gc_max_us, (time.monotonic_ns() - t_gc) * 1e-3)
             tick += 1
             deadline += period
             late = done - deadline

@@ -86,16 +86,29 @@ def choose_scenario(args: argparse.Namespace) -> tuple[Path, str]:
 
 
 def prepare_full(shared: Path) -> None:
-    """Host-side preparation of the full scenario: the plant FMU is built, the effective config written.
+    """Host-side preparation of the full scenario: FMU built, effective config written, trajectory planned.
 
     The guest sees the repository read-only, so the FMU (build/fmu/) must exist before the VM starts; the
-    config goes as JSON into the shared folder so that the scenario needs no Pinocchio to read it.
+    config goes as JSON into the shared folder so that the scenario needs no Pinocchio to read it. The
+    daemon tracks only trajectories planned at its loop period, and the library's are at 1 ms, so a
+    trajectory at the VM's period is planned here (``beltarm plan``, a second natively).
     """
+    import scenario
     from beltarmd.description.config import load_config
     from beltarmd.plant import ensure_fmu
     config = load_config(VCAN_CONFIG)
     print(f"hil-vcan: plant FMU {ensure_fmu(config).relative_to(REPO)}", flush=True)
-    (shared / "config.json").write_text(json.dumps({"path": str(config.path), "data": config.data}, default=str))
+    (shared / scenario.CONFIG_JSON).write_text(json.dumps({"path": str(config.path), "data": config.data},
+                                                          default=str))
+    dt = 1.0 / config["control"]["rate_hz"]
+    cmd = [str(REPO / ".venv" / "bin" / "beltarm"), "plan", "--config", str(VCAN_CONFIG), "--quiet", "--json",
+           "--q0", *map(str, scenario.GOAL_RAD), "--qf", *map(str, scenario.TRAJECTORY_END_RAD),
+           "--tf", str(scenario.TRAJECTORY_S), "--dt", f"{dt:g}", "--output", str(shared / scenario.TRAJECTORY_NPZ)]
+    proc = subprocess.run(cmd, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        raise provision.ProvisionError(f"planning the HIL trajectory failed: {' '.join(cmd)}\n{proc.stdout[-800:]}")
+    print(f"hil-vcan: trajectory {scenario.TRAJECTORY_NPZ} planned at dt {dt:g} s: "
+          f"{proc.stdout.strip().splitlines()[-1]}", flush=True)
 
 
 def boot(virtme: Path, kernel: str, shared: Path, run_id: str, scenario: Path, scenario_args: list[str],

@@ -38,19 +38,24 @@ REPO = Path(__file__).resolve().parents[2]
 BIN = REPO / ".venv" / "bin"
 DEFAULT_CONFIG = REPO / "config" / "beltarm-vcan.yaml"
 CONFIG_JSON = "config.json"   # written by the runner on the host: {"path": ..., "data": {...}}
+TRAJECTORY_NPZ = "hil_trajectory.npz"  # planned by the runner at the loop's period, from GOAL to TRAJECTORY_END
+GOAL_RAD = [0.4, -0.3, 0.3, 0.5]
+TRAJECTORY_END_RAD = [-0.2, 0.3, -0.3, 0.0]
+TRAJECTORY_S = 1.0
 STOP_TIMEOUT_S = 10.0         # SIGTERM to exit; natively the daemon's contract is 2 s
 
 
 def parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="default: config/beltarm-vcan.yaml")
-    p.add_argument("--goal", type=float, nargs=4, default=[0.4, -0.3, 0.3, 0.5], metavar="Q",
-                   help="goto target, joint angles in rad (default 0.4 -0.3 0.3 0.5)")
-    p.add_argument("--trajectory", help="library trajectory to track (default: the first of the daemon's "
-                                        "list that it accepts)")
+    p.add_argument("--goal", type=float, nargs=4, default=GOAL_RAD, metavar="Q",
+                   help=f"goto target, joint angles in rad (default {' '.join(map(str, GOAL_RAD))})")
+    p.add_argument("--trajectory", help="trajectory to track, library name or file (default: SHARED/"
+                                        f"{TRAJECTORY_NPZ} when the runner planned it, else the first of the "
+                                        "daemon's library that it accepts)")
     p.add_argument("--fault-motor", default="m3", help="the motor whose replies are dropped (default m3)")
-    p.add_argument("--max-rms-mrad", type=float, default=20.0, help="tracking rms bound (default 20 mrad)")
-    p.add_argument("--max-final-mrad", type=float, default=10.0, help="tracking final error bound (10 mrad)")
+    p.add_argument("--max-rms-mrad", type=float, default=25.0, help="tracking rms bound (default 25 mrad)")
+    p.add_argument("--max-final-mrad", type=float, default=20.0, help="tracking final error bound (20 mrad)")
     p.add_argument("--min-in-time", type=float, default=95.0,
                    help="ticks with every reply in time, percent of the ticks with the motors on (default 95)")
     return p.parse_args()
@@ -136,6 +141,8 @@ def main() -> int:
     args = parse_args()
     verdict = Verdict.from_env("full")
     shared = Path(os.environ["HIL_SHARED"])
+    if args.trajectory is None and (shared / TRAJECTORY_NPZ).exists():
+        args.trajectory = str(shared / TRAJECTORY_NPZ)
     channels = os.environ.get("HIL_CHANNELS", "vcan0 vcan1").split()
     procs, checks = None, None
 

@@ -185,7 +185,8 @@ def test_watch_streams_state_at_the_loop_rate(daemon):
 def test_estop_latches_until_reset(daemon, client):
     if client.status()["mode"] == "DISABLED":
         client.enable()
-    assert client.goto([0.0, 0.2, 0.0, 0.0], wait=True, timeout_s=10)["state"] == "reached"  # near hanging
+    done = client.goto([0.0, 0.2, 0.0, 0.0], wait=True, timeout_s=10)        # near hanging, then estop
+    assert done.get("state") == "reached", (done, client.status()["faults"])
     assert client.estop()["mode"] == "FAULT"
     s = client.status()
     assert s["mode"] == "FAULT" and s["faults"] == ["estop"]

@@ -174,6 +174,10 @@ def run_no_sim(seconds: float) -> dict:
     loop = ControlLoop(Controller(arm), RigidArmBus(arm), control["rate_hz"], publish=lambda payload: None)
 
     def client_side():
+        try:   # like the daemon's other threads: one preempted while holding the GIL would stall the loop
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, control["realtime_priority"] - 10)))
+        except OSError:
+            pass
         loop.post("enable")
         end, k = time.monotonic() + seconds, 0
         while time.monotonic() < end:

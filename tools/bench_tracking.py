@@ -66,12 +66,13 @@ def main(argv=None) -> int:
                       "max_error_mrad": r.get("max_error_rad", float("nan")) * 1e3,
                       "max_motor_torque_Nm": r.get("max_motor_torque_Nm", float("nan")),
                       "qp_active_ticks": r.get("qp_active_ticks"), "truth": r.get("truth"),
-                      "goal_state": result.goal_state, "faults": result.faults}
+                      "goal_state": result.goal_state, "reason": result.goal_reason, "faults": result.faults}
         if not args.json:
             row = rows[name]
             print(f"{name:<12} rms {row['rms_error_mrad']:7.2f} mrad  final {row['final_error_mrad']:7.2f} mrad  "
                   f"max {row['max_error_mrad']:7.2f} mrad  max|zeta| {row['max_motor_torque_Nm']:5.2f} Nm  "
                   f"limit active {row['qp_active_ticks']} ticks  {row['goal_state']}"
+                  f"{' (' + row['reason'] + ')' if row['reason'] else ''}"
                   f"{'  faults: ' + '; '.join(row['faults']) if row['faults'] else ''}", flush=True)
     if args.json:
         print(json.dumps({"trajectory": args.trajectory, "config": str(config.path), "cases": rows}))

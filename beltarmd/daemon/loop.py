@@ -39,6 +39,7 @@ log = logging.getLogger("beltarmd")
 MCL_CURRENT, MCL_FUTURE = 1, 2
 PR_SET_TIMERSLACK = 29
 GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simulator thread delay a tick
+EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by its velocity, this long at most
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
 HISTOGRAM_BINS = 5000          # 1 us bins up to 5 ms; longer samples land in the last bin (max is exact)
 
@@ -304,12 +305,14 @@ class ControlLoop:
         state = bus.collect(time.monotonic() + self.reply_timeout_s)
         t_in = time.monotonic_ns()
         # 4: joint state and faults. A motor whose reply is missing keeps its last valid state, moved on
-        # by its velocity for the ticks since (the controller must not see it stop).
+        # by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must not look like
+        # a stop; a silent motor must not look like it runs away).
         fresh = state.fresh
         np.add(self._misses, 1, out=self._misses)
         np.copyto(self._misses, 0, where=fresh)
         np.copyto(self._last_fresh_s, now_s, where=fresh)
-        np.multiply(state.velocity, self._misses, out=self._mu)
+        np.minimum(self._misses, EXTRAPOLATE_TICKS, out=self._mu)
+        self._mu *= state.velocity
         self._mu *= self.period_ns * 1e-9
         self._mu += state.position
         c.update_state(control_s, self._mu, state.velocity, state.torque)

@@ -8,8 +8,8 @@ the client that beltarmctl is built on (``beltarmd.client.Client``, in this proc
 costs 10-60 s under emulation), the scenario enables the arm, moves it to a goal, tracks a library
 trajectory (the first one the daemon accepts), then makes one motor stop answering by dropping its
 replies on the wire (tools/hil/wire.py), checks the safe stop (FAULT in time, motors off after the
-damping), resets, enables again and disables; it checks ``beltarmctl status --json`` (the command-line
-contract) and last sends the daemon SIGTERM. Beside the commands it records ``beltarm/<arm>/state`` and
+damping), resets, enables again and disables (with ``--cli`` it also checks ``beltarmctl status --json``,
+the command-line contract) and last sends the daemon SIGTERM. Beside the commands it records ``beltarm/<arm>/state`` and
 judges the loop from it: ticks, the measured rate, the share of ticks with every reply in time, the
 fault timing (tools/hil/scenario_checks.py).
 
@@ -56,6 +56,8 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--fault-motor", default="m3", help="the motor whose replies are dropped (default m3)")
     p.add_argument("--max-rms-mrad", type=float, default=25.0, help="tracking rms bound (default 25 mrad)")
     p.add_argument("--max-final-mrad", type=float, default=20.0, help="tracking final error bound (20 mrad)")
+    p.add_argument("--cli", action="store_true",
+                   help="also check beltarmctl status --json (one more Python start: 20-80 s under emulation)")
     p.add_argument("--min-in-time", type=float, default=95.0,
                    help="ticks with every reply in time, percent of the ticks with the motors on (default 95)")
     return p.parse_args()
@@ -174,7 +176,8 @@ def main() -> int:
             step("fault: motor stops answering", checks.fault)
             step("reset, enable, disable", checks.recover)
         if checks is not None and checks.client is not None:
-            step("beltarmctl status --json", checks.cli_status)
+            if args.cli:
+                step("beltarmctl status --json", checks.cli_status)
             step("loop figures", checks.loop_figures)
         if procs is not None and procs.procs:
             step("SIGTERM", procs.stop)

@@ -116,6 +116,21 @@ class ArmChecks:
             raise StepFailed(f"{name} {brief(args)}: {brief(reply)}")
         return reply
 
+    def ensure_hold(self) -> None:
+        """Back to HOLD after an earlier step failed (reset a FAULT, enable), so each check runs on its own."""
+        mode = self.command("status")["mode"]
+        if mode == "HOLD":
+            return
+        print(f"hil: arm in {mode}, back to HOLD for the next check", flush=True)
+        if mode in ("MOVING", "TRACKING"):  # a motion still going: it ends in HOLD
+            self.states.wait_for("mode HOLD", mode_is("HOLD"), 30.0)
+            return
+        if mode == "FAULT":
+            self.command("reset")
+            self.states.wait_for("mode DISABLED after reset", mode_is("DISABLED"), 10.0)
+        self.command("enable")
+        self.states.wait_for("mode HOLD", mode_is("HOLD"), 10.0)
+
     def close(self) -> None:
         if self.states is not None:
             self.states.close()
@@ -168,6 +183,7 @@ class ArmChecks:
                 "per_joint_mrad": np.round(error * 1e3, 2).tolist(), "goto_wait_s": round(waited_s, 1)}
 
     def track(self) -> dict:
+        self.ensure_hold()
         names = [self.args.trajectory] if self.args.trajectory else self.command("list")["trajectories"]
         if not names:
             raise StepFailed("the daemon's trajectory library is empty")
@@ -204,7 +220,7 @@ class ArmChecks:
         motor, safety, control = self.fault_motor, self.cfg["safety"], self.cfg["control"]
         channel = self.cfg["buses"][motor["bus"]]["channel"]
         period_s = 1.0 / self.rate_hz
-        self.states.wait_for("mode HOLD before the fault", mode_is("HOLD"), 10.0)
+        self.ensure_hold()
         with drop_frames(channel, can_id=self.cfg["can"]["reply_can_id"], first_byte=motor["can_id"]) as dropped:
             self.t_fault_ns = t_fault = time.monotonic_ns()  # the filter is in place once tc has returned
             print(f"hil: replies of {motor['name']} (id {motor['can_id']}) dropped on {channel}", flush=True)

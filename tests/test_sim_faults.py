@@ -115,8 +115,10 @@ def test_silent_motor(held):
 def test_corrupted_replies_are_rejected(held):
     rig, hold = held
     rig.sim.faults.corrupt_fraction = 1.0
+    # ticks of about the loop's period: the plausibility bound is v_max times the time since the last good
+    # reply (200 rad/s x 20 ms = 4 rad < the half-range jump); the daemon faults long before it grows further
     for _ in range(10):
-        rig.tick(*hold, deadline_s=0.02)
+        rig.tick(*hold, deadline_s=0.002)
     s = rig.mb.stats
     assert rig.sim.counters["corrupted"] == 40
     assert sum(s.rejected_length.values()) == 20      # truncated ...

@@ -125,7 +125,9 @@ class ArmChecks:
         if mode in ("MOVING", "TRACKING"):  # a motion still going: it ends in HOLD
             self.states.wait_for("mode HOLD", mode_is("HOLD"), 30.0)
             return
-        if mode == "FAULT":
+        if mode == "FAULT":  # reset only once the damping is over and the motors are off
+            self.states.wait_for("the motors off", lambda r: not r["flags"] & FLAG_MOTORS_ON,
+                                 self.cfg["control"]["damping_time_s"] + 10.0)
             self.command("reset")
             self.states.wait_for("mode DISABLED after reset", mode_is("DISABLED"), 10.0)
         self.command("enable")

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..control.modes import Mode
-from ..control.tracking import feedforward_correction
+from ..control.tracking import trajectory_correction
 from ..errors import BeltarmError
 from ..io.can.motors import MotorBus, open_buses
 from ..model.arm import load_arm
@@ -180,17 +180,6 @@ class _SimTruth:
         return True
 
 
-def correction_for(config, arm, trajectory: Trajectory):
-    """``control.feedforward_correction`` for ``trajectory`` as the daemon computes it (None when off)."""
-    if not config["control"]["feedforward_correction"]:
-        return None
-    planned = load_arm(config, ee_inertia_scale=float(trajectory.meta.get("ee_inertia_scale", 1.0))).model
-    motors = config["motors"]
-    return feedforward_correction(trajectory, arm.model, planned, arm.transmission,
-                                  [m["rotor_inertia_kgm2"] for m in motors],
-                                  [m["viscous_friction_Nms"] for m in motors])
-
-
 def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_path=None, seconds=None,
                settle_s: float = 0.2, tail_s: float = 0.2, start_at_trajectory: bool = True,
                feedback: str | None = None, record=None) -> CosimResult:
@@ -211,7 +200,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     max_ticks = int(round((seconds if seconds is not None else longest_s) * rate))
     channels = {bus: f"cosim-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
     arm = load_arm(config)
-    correction = correction_for(config, arm, trajectory)
+    correction = trajectory_correction(config, arm, trajectory)
     sim = SimulatedArm(config, fmu_path=fmu_path, interface="virtual", channels=channels,
                        initial_joint_angles=list(map(float, q0)))
     sim.free_run_after_s = 0.0

@@ -130,6 +130,7 @@ class Daemon:
 
     # ------------------------------------------------------------------ zenoh threads
     def answer(self, name: str, args: dict) -> dict:
+        from ..control.tracking import trajectory_correction
         args = {**args, "received_s": time.monotonic()}      # for the goal's latency figures
         if name == "status":
             return self.status()
@@ -147,24 +148,9 @@ class Daemon:
             except TrajectoryFileError as exc:
                 return {"ok": False, "reason": str(exc)}
             args = {**args, "trajectory": trajectory, "name": which,
-                    "correction": self.feedforward_correction(trajectory)}
+                    "correction": trajectory_correction(self.config, self.arm, trajectory,
+                                                      self._planning_models)}
         return self.loop.post(name, args)
-
-    def feedforward_correction(self, trajectory):
-        """``control.feedforward_correction``: the joint torques the trajectory's planning model lacks
-        (computed here, in zenoh's thread: about 2 ms for 800 intervals, too long for a tick)."""
-        if not self.config["control"]["feedforward_correction"]:
-            return None
-        from ..control.tracking import feedforward_correction
-        from ..model.arm import load_arm
-        scale = float(trajectory.meta.get("ee_inertia_scale", 1.0))
-        planned = self._planning_models.get(scale)
-        if planned is None:
-            planned = self._planning_models[scale] = load_arm(self.config, ee_inertia_scale=scale).model
-        motors = self.config["motors"]
-        return feedforward_correction(trajectory, self.arm.model, planned, self.arm.transmission,
-                                      [m["rotor_inertia_kgm2"] for m in motors],
-                                      [m["viscous_friction_Nms"] for m in motors])
 
     def client_gone(self, client: str) -> None:
         self.loop.post("client_gone", {"client": client}, timeout_s=0.5)

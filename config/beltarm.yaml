@@ -154,6 +154,7 @@ can:
   load_warn_fraction: 0.7       # worst-case bus load (max bit stuffing) that warns ...
   load_max_fraction: 1.0        # ... and that refuses to start (beltarmd check shows the figures)
   bus_silent_after_s: 0.05      # no frame at all on a bus for this long: bus_state() says "silent"
+  replies_truncated: true       # the firmware truncates reply values (up to one quantum low): decode at the centre
 
 # ---------------------------------------------------------------- simulated motors + FMU plant (beltarm sim)
 sim:

@@ -169,6 +169,7 @@ CAN = Struct({
     "load_warn_fraction": (Num(min=0.0, exclusive_min=True), 0.7),   # worst-case load that warns
     "load_max_fraction": (Num(min=0.0, exclusive_min=True), 1.0),    # worst-case load that refuses to start
     "bus_silent_after_s": (Num(min=0.0, exclusive_min=True), 0.05),  # no frame for this long: bus "silent"
+    "replies_truncated": (Bool(), True),   # the firmware truncates reply values: decode at the quantum's centre
 })
 
 # Simulated motors (beltarmd.sim): fault injection; every fault is off by default.

@@ -98,8 +98,8 @@ class ArmProcesses:
         priority = cfg["control"]["realtime_priority"]
         realtime = ["chrt", "--fifo", str(max(1, priority - 10))] if priority > 0 else []
         self.commands = {
-            "sim": [*realtime, str(BIN / "beltarm"), "sim", "--config", str(config_path), "--interface", "socketcan",
-                    "--channels", *channels, "--zenoh"],
+            "sim": [*realtime, str(BIN / "beltarm"), "sim", "--config", str(config_path),
+                    "--interface", "socketcan", "--channels", *channels, "--zenoh"],
             "daemon": [str(BIN / "beltarmd"), "--config", str(config_path)],
         }
         self.shared = shared

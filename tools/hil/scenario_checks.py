@@ -134,8 +134,10 @@ class ArmChecks:
         self.states.wait_for("mode HOLD", mode_is("HOLD"), 10.0)
 
     def close(self) -> None:
+        """Keep every state message for a look afterwards (SHARED/states.npy, STATE_DTYPE records)."""
         if self.states is not None:
             self.states.close()
+            np.save(self.shared / "states.npy", self.states.records())
         if self.client is not None:
             self.client.close()
 
@@ -226,6 +228,10 @@ class ArmChecks:
         with drop_frames(channel, can_id=self.cfg["can"]["reply_can_id"], first_byte=motor["can_id"]) as dropped:
             self.t_fault_ns = t_fault = time.monotonic_ns()  # the filter is in place once tc has returned
             print(f"hil: replies of {motor['name']} (id {motor['can_id']}) dropped on {channel}", flush=True)
+            before = self.states.last()
+            if before["mode"] != MODE["HOLD"]:  # tc takes a second or two here: the arm may have faulted
+                raise StepFailed(f"the arm left HOLD before {motor['name']}'s replies were dropped "
+                                 f"({describe(before)}; faults {self.command('status').get('faults')})")
             self.states.wait_for("FAULT and the motors off",
                                  lambda r: r["mode"] == MODE["FAULT"] and not r["flags"] & FLAG_MOTORS_ON,
                                  control["damping_time_s"] + 20.0)
@@ -237,6 +243,7 @@ class ArmChecks:
         detect_ms = (int(in_fault["stamp_ns"][0]) - t_fault) / 1e6
         off_ms = (int(off["stamp_ns"][0]) - t_fault) / 1e6
         max_cmd = float(np.abs(damping["motor_torque_cmd"]).max()) if len(damping) else 0.0
+        damping_s = (off_ms - detect_ms) / 1e3
         self.figures["fault_detect_ms"], self.figures["fault_off_ms"] = detect_ms, off_ms
         status = self.command("status")
         # FAULT once the motor missed missing_reply_ticks in a row spanning missing_reply_time_s
@@ -246,7 +253,8 @@ class ArmChecks:
         figures = {"motor": motor["name"], "channel": channel, "dropped_frames": n_dropped,
                    "fault_detect_ms": round(detect_ms, 1), "detect_limit_ms": round(detect_limit_ms, 1),
                    "motors_off_ms": round(off_ms, 1), "off_limit_ms": round(off_limit_ms, 1),
-                   "damping_ticks": int(len(damping)), "damping_max_cmd_Nm": round(max_cmd, 3),
+                   "damping_ticks": int(len(damping)), "damping_s": round(damping_s, 3),
+                   "damping_max_cmd_Nm": round(max_cmd, 3),
                    "faults": status.get("faults"), "mode_after": status.get("mode")}
         problems = []
         if n_dropped == 0:
@@ -255,6 +263,9 @@ class ArmChecks:
             problems.append(f"FAULT {detect_ms:.1f} ms after the replies stopped (limit {detect_limit_ms:.0f} ms)")
         if off_ms > off_limit_ms:
             problems.append(f"motors off {off_ms:.1f} ms after the fault (limit {off_limit_ms:.0f} ms)")
+        if damping_s < control["damping_time_s"] - 2 * period_s:
+            problems.append(f"motors off {damping_s * 1e3:.0f} ms after the FAULT, before the "
+                            f"{control['damping_time_s'] * 1e3:.0f} ms of damping (control.damping_time_s)")
         if max_cmd > self.torque_limit_Nm + 1e-9:
             problems.append(f"damping commanded {max_cmd:.2f} Nm, over the torque limit")
         if motor["name"] not in json.dumps(status.get("faults")):

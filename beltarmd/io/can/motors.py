@@ -185,6 +185,9 @@ class MotorBus:
         self._last_valid_p = np.full(self.n, np.nan)   # plausibility check of position jumps
         self._last_valid_t = np.full(self.n, np.nan)
         self._p_slack = [JUMP_MARGIN_QUANTA * c.p.quantum for c in self.codecs]
+        # the motors' firmware truncates (reads up to one quantum low): half a quantum centres the reading
+        half = 0.5 if config["can"]["replies_truncated"] else 0.0
+        self._reply_offset = [(half * c.p.quantum, half * c.v.quantum, half * c.t.quantum) for c in self.codecs]
         self._quiet_drain = False                      # replies to special frames are not "late"
         self._wall_minus_mono = time.time() - time.monotonic()
 
@@ -312,7 +315,8 @@ class MotorBus:
             self.stats.rejected_range[i] += 1
             return
         codec = self.codecs[i]
-        p = codec.p.decode(p_i)
+        dp, dv, dt = self._reply_offset[i]
+        p = codec.p.decode(p_i) + dp
         last_p = self._last_valid_p[i]
         if last_p == last_p and abs(p - last_p) > codec.max_speed * (now - self._last_valid_t[i]) + self._p_slack[i]:
             self.stats.rejected_implausible[i] += 1
@@ -325,8 +329,8 @@ class MotorBus:
         if not first:
             self.stats.duplicate[i] += 1
         state.position[i] = p
-        state.velocity[i] = codec.v.decode(v_i)
-        state.torque[i] = codec.t.decode(t_i)
+        state.velocity[i] = codec.v.decode(v_i) + dv
+        state.torque[i] = codec.t.decode(t_i) + dt
         state.stamp[i] = now
         if msg.dlc == 8:
             state.temperature[i] = data[6] - TEMPERATURE_OFFSET_C

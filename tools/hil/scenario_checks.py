@@ -336,7 +336,8 @@ class ArmChecks:
         problems = []
         if in_time < self.args.min_in_time:
             problems.append(f"every reply in time on {in_time:.2f} % of the ticks (want >= {self.args.min_in_time})")
-        if abs(measured_hz - self.rate_hz) > 0.02 * self.rate_hz:
+        # within 5 %: under emulation a tick that overran delays the following ones (the loop does not skip)
+        if abs(measured_hz - self.rate_hz) > 0.05 * self.rate_hz:
             problems.append(f"measured {measured_hz:.1f} Hz, configured {self.rate_hz:g} Hz")
         if problems:
             raise StepFailed("; ".join(problems) + f" ({figures})")

@@ -24,8 +24,8 @@ def _line_of(text: str, needle: str) -> int | None:
     return None
 
 
-def check_urdf(path: Path, tool_frame: str = "tool") -> str:
-    """Validate the URDF; return its text. Raises ConfigError naming file, line and problem."""
+def _checked(path: Path, tool_frame: str) -> tuple[str, pin.Model]:
+    """All checks of the URDF; its text and Pinocchio's model of it."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -56,33 +56,34 @@ def check_urdf(path: Path, tool_frame: str = "tool") -> str:
             raise ConfigError(f"{path}:{line}: revolute joints must form one serial chain in file order: "
                               f"expected parent {a!r}, got {b!r}")
     for link in root.findall("link"):
-        inertial = link.find("inertial")
-        if inertial is None and link.get("name") not in (tool_frame,):
+        if link.find("inertial") is None:
             continue
-        if inertial is not None:
-            mass = inertial.find("mass")
-            try:
-                m = float(mass.get("value")) if mass is not None else float("nan")
-            except (TypeError, ValueError):
-                m = float("nan")
-            if not np.isfinite(m) or m < 0:
-                line = _line_of(text, f'<link name="{link.get("name")}"')
-                raise ConfigError(f"{path}:{line}: link {link.get('name')!r}: expected a mass >= 0 kg")
-    names = {link.get("name") for link in root.findall("link")}
-    if tool_frame not in names:
+        mass = link.find("inertial/mass")
+        try:
+            m = float(mass.get("value")) if mass is not None else float("nan")
+        except (TypeError, ValueError):
+            m = float("nan")
+        if not np.isfinite(m) or m < 0:
+            line = _line_of(text, f'<link name="{link.get("name")}"')
+            raise ConfigError(f"{path}:{line}: link {link.get('name')!r}: expected a mass >= 0 kg")
+    if tool_frame not in {link.get("name") for link in root.findall("link")}:
         raise ConfigError(f"{path}: the tool frame {tool_frame!r} (robot.tool_frame) is not a link of the URDF")
     try:
-        pin.buildModelFromXML(text)
+        model = pin.buildModelFromXML(text)
     except Exception as exc:  # Pinocchio's own parser has the last word
         raise ConfigError(f"{path}: Pinocchio cannot build a model from this URDF: {exc}") from None
-    return text
+    return text, model
+
+
+def check_urdf(path: Path, tool_frame: str = "tool") -> str:
+    """Validate the URDF; return its text. Raises ConfigError naming file, line and problem."""
+    return _checked(path, tool_frame)[0]
 
 
 def build_model(urdf_path: Path, payload_kg: float = 0.0, tool_frame: str = "tool",
                 ee_inertia_scale: float = 1.0) -> pin.Model:
     """The 4-DOF Pinocchio model: payload at the tool frame, last body's rotational inertia scaled."""
-    text = check_urdf(urdf_path, tool_frame)
-    model = pin.buildModelFromXML(text)
+    _, model = _checked(urdf_path, tool_frame)
     if model.nq != N_JOINTS or model.nv != N_JOINTS:
         raise ConfigError(f"{urdf_path}: expected nq = nv = {N_JOINTS}, got nq = {model.nq}, nv = {model.nv} "
                           "(continuous joints have nq = 2: use revolute)")

@@ -145,7 +145,7 @@ safety:
   overrun_streak_limit: 50          # FAULT after this many missed deadlines in a row
   client_liveliness: hold           # hold | ignore: a commanding client's liveliness token vanishes
   goal_rate_limit_hz: 50.0          # goto/run arriving faster than this are refused
-  query_rate_limit_hz: 1000.0       # zenoh queries (all but estop) beyond this rate are refused unparsed
+  query_rate_limit_hz: 200.0        # well-formed queries (all but estop) beyond this rate are not forwarded to the loop
   max_motor_temperature_C: 80.0     # FAULT above this motor temperature
 
 # ---------------------------------------------------------------- CAN motor layer (beltarmd.io.can)

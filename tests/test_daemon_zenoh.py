@@ -60,9 +60,9 @@ def test_queries_state_and_client_liveliness(config):
     endpoint = free_endpoint()
     asked, gone = [], []
 
-    def answer(name, args):
+    def answer(name, args, respond):
         asked.append((name, args))
-        return {"ok": name != "goto", "reason": "test refuses goto"} if name == "goto" else {"ok": True, "mode": "HOLD"}
+        respond({"ok": False, "reason": "test refuses goto"} if name == "goto" else {"ok": True, "mode": "HOLD"})
 
     link = DaemonLink(config, answer, gone.append, listen=[endpoint])
     try:
@@ -93,7 +93,7 @@ def test_queries_state_and_client_liveliness(config):
 
 def test_bad_payload_is_refused_with_a_reason(config):
     endpoint = free_endpoint()
-    link = DaemonLink(config, lambda n, a: {"ok": True}, listen=[endpoint])
+    link = DaemonLink(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
     try:
         client = Client(endpoint, arm_id=config.arm_id, liveliness=False)
         replies = list(client.session.get(f"beltarm/{config.arm_id}/goto", payload=b"[1, 2]", timeout=2))
@@ -107,7 +107,7 @@ def test_no_daemon_is_a_clear_error(config):
     with pytest.raises(ClientError, match="cannot reach a beltarmd at tcp/127.0.0.1"):
         Client(free_endpoint(), timeout_s=0.3, liveliness=False)
     endpoint = free_endpoint()                        # a zenoh peer, but no daemon for this arm
-    link = DaemonLink(config, lambda n, a: {"ok": True}, listen=[endpoint])
+    link = DaemonLink(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
     try:
         client = Client(endpoint, arm_id="arm2", timeout_s=0.3, liveliness=False)
         with pytest.raises(ClientError, match="no beltarmd answered beltarm/arm2/status"):

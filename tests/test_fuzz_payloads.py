@@ -29,6 +29,9 @@ class FakeQuery:
     def reply(self, key_expr, text, encoding=None):
         self.replies.append(json.loads(text))
 
+    def drop(self):
+        self.dropped = True
+
 
 @pytest.fixture
 def handlers(arm):
@@ -37,7 +40,7 @@ def handlers(arm):
     assert controller.mode is Mode.HOLD
     link = DaemonLink.__new__(DaemonLink)          # the handlers without a session
     link.admission = QueryAdmission(1e9)
-    link._answer = lambda name, args: controller.handle(name, args)
+    link._answer = lambda name, args, respond: respond(controller.handle(name, args))
     return controller, {name: link._make_handler(name) for name in QUERIES}
 
 

@@ -55,7 +55,7 @@ class SimTruth:
 
 def _realtime_threads(priority: int, names: dict[str, int]) -> None:
     """SCHED_FIFO for this process's other threads: ``names`` (thread name -> priority) at theirs, every
-    other thread (zenoh's, which run the Python callbacks) at ``priority``.
+    other thread (the link reader, whose request threads inherit it) at ``priority``.
 
     All of them take the GIL: one preempted by an unrelated process while holding it would stall the
     loop (priority inversion), and the simulated motors are the hardware, which must answer in time.
@@ -75,15 +75,19 @@ def _realtime_threads(priority: int, names: dict[str, int]) -> None:
 
 
 class Daemon:
-    """Everything ``beltarmd`` runs, wired together; :meth:`run` blocks until a safe stop."""
+    """Everything ``beltarmd`` runs, wired together; :meth:`run` blocks until a safe stop.
+
+    Two processes: this one (the loop, CAN, the simulated arm) and the link process (the zenoh session,
+    ``beltarmd.daemon.link``), which forwards only the queries that passed admission.
+    """
 
     def __init__(self, config, sim: bool, fmu=None, listen=None, connect=None, realtime: bool = True,
                  record=None):
         from ..control.controller import Controller
         from ..io.can.motors import MotorBus
-        from ..io.zenoh_link import DaemonLink
         from ..model.arm import load_arm
         from ..planning.library import TrajectoryLibrary
+        from .link import LinkProcess
         from .loop import ControlLoop
         from .notify import Notifier
         from .recorder import Recorder
@@ -96,9 +100,10 @@ class Daemon:
         self.library = TrajectoryLibrary(config=config)
         self.sim = None
         self.bus = None
-        self.link = None
         self.recorder = None
         self._planning_models = {}
+        # first: it starts while the rest is built (imports take seconds under emulation)
+        self.link = LinkProcess(config, listen=listen, connect=connect, simulated=sim)
         try:
             if sim:
                 from ..sim.arm import SimulatedArm
@@ -112,15 +117,13 @@ class Daemon:
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
                                     truth=SimTruth(self.sim) if self.sim is not None else None)
             self.recorder = Recorder(config, self.controller)
-            self.link = DaemonLink(config, self.recorder.observe(self.answer), self.client_gone, listen=listen,
-                                   connect=connect)
-            self.loop.publish = self.recorder.tee(self.link.publish)
-            self.recorder.serve(self.link.session)
+            self.loop.publish = self.recorder.tee(self.link.publish_state)
+            if self.sim is not None:
+                self.sim.truth_sink = self._truth
             if record:
                 self.recorder.start(record)
-            if self.sim is not None:
-                self.sim.publish_truth(self.link.session)
-                self.sim.serve_faults(self.link.session)
+            self.link.wait_ready()
+            self.link.serve(self.recorder.observe(self.answer), self.client_gone, self.link_lost)
             if self.realtime is not None and self.realtime["priority"] > 1:
                 p = self.realtime["priority"]
                 _realtime_threads(max(1, p - 10), {"beltarm-sim": p - 1})
@@ -128,14 +131,24 @@ class Daemon:
             self.close()
             raise
 
-    # ------------------------------------------------------------------ zenoh threads
+    # ------------------------------------------------------------------ the link process's queries
     def answer(self, name: str, args: dict) -> dict:
+        """A query forwarded by the link process (in one of its request threads)."""
         from ..control.tracking import trajectory_correction
-        args = {**args, "received_s": time.monotonic()}      # for the goal's latency figures
+        from .link import ReplyError
         if name == "status":
             return self.status()
         if name == "list":
             return {"ok": True, "trajectories": self.library.names(), "directory": str(self.library.directory)}
+        if name == "record":
+            return self.recorder.command(args)
+        if name == "sim/faults":
+            if self.sim is None:
+                raise ReplyError("sim/faults: this daemon drives real motors")
+            try:
+                return self.sim.set_faults({k: v for k, v in args.items() if k != "received_s"})
+            except (ValueError, TypeError) as exc:
+                raise ReplyError(str(exc)) from None
         if name == "run":
             which = args.get("trajectory")
             if not isinstance(which, str) or not which:
@@ -155,6 +168,17 @@ class Daemon:
     def client_gone(self, client: str) -> None:
         self.loop.post("client_gone", {"client": client}, timeout_s=0.5)
 
+    def link_lost(self, exit_code) -> None:
+        """The link process ended unasked: nobody can stop the arm remotely, so it is stopped here."""
+        reason = f"the zenoh link process ended (exit code {exit_code}): no remote stop possible"
+        reply = self.loop.post("estop", {"reason": reason}, timeout_s=0.5)
+        log.error("%s: arm stopped (%s)", reason, reply.get("mode", reply.get("reason")))
+
+    def _truth(self, payload: bytes) -> None:
+        """The simulator's thread, each truth step: to zenoh (through the link process) and the recording."""
+        self.link.publish_truth(payload)
+        self.recorder.truth(payload)
+
     def status(self) -> dict:
         c, loop = self.controller, self.loop
         goal = asdict(c.goal) if c.goal is not None else None
@@ -167,7 +191,7 @@ class Daemon:
                 "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
                            "failed_solves": c.filter.failed_solves},
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
-                "bus_stats": self.bus.stats.as_dict(), "queries_refused": self.link.admission.refused,
+                "bus_stats": self.bus.stats.as_dict(), "link_messages_dropped": self.link.dropped,
                 "realtime": loop.realtime, "simulated": self.sim is not None}
 
     # ------------------------------------------------------------------ life cycle

@@ -50,10 +50,10 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from ..errors import BeltarmError
-from ..io.zenoh_link import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA, key
+from ..io.zenoh_link import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA
 from ..sim.truth import FIELDS as TRUTH_FIELDS
 from ..sim.truth import SCHEMA as TRUTH_SCHEMA
-from ..sim.truth import decode_truth, truth_key
+from ..sim.truth import decode_truth
 
 log = logging.getLogger("beltarmd")
 
@@ -149,9 +149,6 @@ class Recorder:
         self.messages = 0
         self.dropped = 0
         self._offset_ns = 0
-        self._session = None
-        self._queryable = None
-        self._subscriber = None
 
     # ------------------------------------------------------------------ hooks (the daemon's threads)
     def state(self, payload: bytes) -> None:
@@ -187,46 +184,10 @@ class Recorder:
         def answer_and_record(name: str, args: dict) -> dict:
             received_ns = time.monotonic_ns()
             reply = answer(name, args)
-            if name not in ("status", "list"):
+            if name not in ("status", "list", "record"):
                 self.request(name, args, reply, received_ns)
             return reply
         return answer_and_record
-
-    def serve(self, session) -> str:
-        """On the daemon's zenoh session: the ``record`` queryable; while recording, a subscriber to the
-        simulator's truth (``beltarm/<arm>/sim/truth``, when a simulator publishes it). Returns the key."""
-        import zenoh
-
-        record_key = key(self.arm_id, "record")
-
-        def on_query(query):
-            try:
-                text = query.payload.to_string() if query.payload is not None else ""
-                args = json.loads(text) if text.strip() else {}
-                if not isinstance(args, dict):
-                    raise ValueError("the payload must be a JSON object")
-                reply = self.command(args)
-            except ValueError as exc:
-                reply = {"ok": False, "reason": f"record: payload is not a JSON object ({exc})"}
-            query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
-
-        self._session = session
-        self._queryable = session.declare_queryable(record_key, on_query)
-        if self.recording:
-            self._subscribe_truth()
-        return record_key
-
-    def _subscribe_truth(self) -> None:
-        self._subscriber = self._session.declare_subscriber(
-            truth_key(self.arm_id), lambda sample: self.truth(sample.payload.to_bytes()))
-
-    def _unsubscribe_truth(self) -> None:
-        if self._subscriber is not None:
-            try:
-                self._subscriber.undeclare()
-            except Exception:   # the session may be closed already
-                pass
-            self._subscriber = None
 
     def command(self, args: dict) -> dict:
         """The ``record`` query: ``{"action": "start", "path": FILE}``, ``{"action": "stop"}``, ``{}``."""
@@ -286,8 +247,6 @@ class Recorder:
             self._thread = threading.Thread(target=self._write_loop, name="beltarm-recorder", daemon=True)
             self._thread.start()
             self.recording = True
-            if self._session is not None:
-                self._subscribe_truth()
         log.info("recording to %s", path)
         return path
 
@@ -297,7 +256,6 @@ class Recorder:
             if not self.recording:
                 return self.status()
             self.recording = False
-            self._unsubscribe_truth()
             self._stop.set()
             self._thread.join()
             self._thread = None
@@ -308,14 +266,8 @@ class Recorder:
         return self.status()
 
     def close(self) -> None:
-        """Stop recording and withdraw the zenoh entities."""
+        """Stop recording (the file is complete)."""
         self.stop()
-        if self._queryable is not None:
-            try:
-                self._queryable.undeclare()
-            except Exception:   # the session may be closed already
-                pass
-        self._queryable = self._session = None
 
     def _meta(self) -> dict:
         from ..model.arm import load_arm

@@ -129,7 +129,7 @@ SAFETY = Struct({
     "overrun_streak_limit": (Int(min=1), 50),            # FAULT after this many missed deadlines in a row
     "client_liveliness": (Str(choices=("hold", "ignore")), "hold"),  # commanding client gone: stop, hold
     "goal_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 50.0),  # goals (goto/run) faster are refused
-    "query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 1000.0),  # queries (all but estop) beyond: refused
+    "query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 200.0),  # queries (all but estop) beyond: refused
     "max_motor_temperature_C": (Num(), 80.0),
 })
 

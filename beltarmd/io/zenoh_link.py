@@ -16,14 +16,15 @@ key                kind         payload
 ``goto``           queryable    payload ``{"joint_angle": [4 rad], "client": id?}``
 ``run``            queryable    payload ``{"trajectory": name or path, "client": id?}``
 ``list``           queryable    reply: ``{"ok": true, "trajectories": [names]}``
+``record``         queryable    ``{"action": "start", "path": FILE.mcap}``, ``{"action": "stop"}``, ``{}``
 ``client/<id>``    liveliness   tokens of clients (``safety.client_liveliness``)
 ``sim/truth``      publication  the simulator's true state (``beltarmd.sim``), when simulated
 =================  ===========  =================================================================
 
 Query payloads and replies are JSON (``application/json``); every reply has ``"ok"`` and, when
 false, ``"reason"``. A payload may carry only the fields listed (and ``"client"``); an unknown field or a
-wrong type is refused (:data:`PAYLOAD_FIELDS`). Queries beyond ``safety.query_rate_limit_hz`` are refused
-unparsed ("too many requests"); ``estop`` is never refused, whatever its payload.
+wrong type is refused (:data:`PAYLOAD_FIELDS`). Well-formed queries beyond ``safety.query_rate_limit_hz`` are
+refused ("too many requests"), not applied; ``estop`` is never refused, whatever its payload.
 
 The state message is one packed little-endian record of 136 bytes (numpy dtype :data:`STATE_DTYPE`):
 
@@ -71,7 +72,7 @@ log = logging.getLogger("beltarmd")
 
 KEY_PREFIX = "beltarm"
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
-QUERIES = ("status", "list") + COMMANDS
+QUERIES = ("status", "list") + COMMANDS + ("record",)
 
 STATE_SCHEMA = "beltarm.state.v1"
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(STATE_SCHEMA)
@@ -94,7 +95,8 @@ MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
 # (say a goto "duration_s") must not look accepted.
 PAYLOAD_FIELDS = {"status": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
                   "goto": {"joint_angle": list},
-                  "run": {"trajectory": str, "feedback": str, "feedforward": bool}}
+                  "run": {"trajectory": str, "feedback": str, "feedforward": bool},
+                  "record": {"action": str, "path": str}}
 
 
 def payload_problem(name: str, args: dict) -> str | None:
@@ -188,9 +190,9 @@ class StateEncoder:
 
 
 class QueryAdmission:
-    """A token bucket over all queries but estop (``safety.query_rate_limit_hz``, bursts of a tenth of a
-    second): every query runs Python in a zenoh thread and takes the GIL from the loop, so a flood
-    beyond the rate is answered with one prepared refusal, unparsed. ``refused`` counts them."""
+    """A token bucket over the well-formed queries but estop (``safety.query_rate_limit_hz``, bursts of a
+    tenth of a second): each one admitted reaches the control loop's process (``beltarmd.daemon.link``),
+    so a flood beyond the rate is answered with one prepared refusal. ``refused`` counts them."""
 
     def __init__(self, rate_hz: float):
         self.rate_hz = float(rate_hz)
@@ -214,10 +216,11 @@ class QueryAdmission:
 
 
 class DaemonLink:
-    """The daemon's side: a session, the state publisher, the queryables and the liveliness token.
+    """The daemon's zenoh side: a session, the state publisher, the queryables and the liveliness token.
 
-    ``answer(name, args) -> dict`` is called in zenoh's threads for every query (its reply is sent as
-    JSON); ``client_gone(id)`` when a client's liveliness token disappears.
+    ``answer(name, args, respond)`` is called in zenoh's threads for every query that passed admission and
+    the payload checks; it calls ``respond(reply)`` once, then or later from any thread (the reply is
+    sent as JSON and the query finalized). ``client_gone(id)`` when a client's liveliness token disappears.
     """
 
     def __init__(self, config, answer, client_gone=None, listen=None, connect=None, extra=None):
@@ -237,11 +240,24 @@ class DaemonLink:
         self.clients = self.session.liveliness().declare_subscriber(key(self.arm_id, "client/*"), self._on_client)
         self.token = self.session.liveliness().declare_token(key(self.arm_id, "alive"))
 
+    @staticmethod
+    def _responder(query, name):
+        """``respond(reply)``: ``reply`` (a dict, or JSON text) to ``query``, which is then finalized."""
+        def respond(reply) -> None:
+            try:
+                text = reply if isinstance(reply, str) else json.dumps(reply)
+            except (TypeError, ValueError) as exc:
+                log.error("query %s: reply not JSON-able (%s)", name, exc)
+                text = json.dumps({"ok": False, "reason": f"{name}: internal error ({exc!r})"})
+            try:
+                query.reply(query.key_expr, text, encoding=JSON_ENCODING)
+            finally:
+                query.drop()
+        return respond
+
     def _make_handler(self, name):
         def handler(query):
-            if name != "estop" and not self.admission.admit():   # a flood is refused before any parsing
-                query.reply(query.key_expr, self.admission.refusal, encoding=JSON_ENCODING)
-                return
+            respond = self._responder(query, name)
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
                 args = json.loads(payload) if payload.strip() else {}
@@ -252,17 +268,17 @@ class DaemonLink:
             else:
                 problem = payload_problem(name, args)
             try:
-                if problem is None:
-                    reply = self._answer(name, args)
+                if problem is None and name != "estop" and not self.admission.admit():
+                    respond(self.admission.refusal)                # a flood: not forwarded
+                elif problem is None:
+                    self._answer(name, args, respond)
                 elif name == "estop":      # stopping is never refused: a bad payload is ignored
-                    reply = {**self._answer("estop", {}), "payload_ignored": problem}
+                    self._answer("estop", {}, lambda reply: respond({**reply, "payload_ignored": problem}))
                 else:
-                    reply = {"ok": False, "reason": problem}
-                text = json.dumps(reply)
+                    respond({"ok": False, "reason": problem})
             except Exception as exc:       # nothing may escape into zenoh's thread: the query gets a reason
                 log.exception("query %s failed", name)
-                text = json.dumps({"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"})
-            query.reply(query.key_expr, text, encoding=JSON_ENCODING)
+                respond({"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"})
         return handler
 
     def _on_client(self, sample):

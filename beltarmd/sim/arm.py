@@ -161,6 +161,7 @@ class SimulatedArm:
         self._truth_lock = threading.Lock()
         self._publisher = None
         self._queryable = None
+        self.truth_sink = None                   # callable(bytes): each truth record (publish_truth sets it)
         self._record_truth()
         self.counters = {k: 0 for k in ("frames", "commands", "special", "replies", "dropped", "delayed",
                                         "corrupted", "out_of_range", "unknown_id", "silenced", "bus_off_discarded",
@@ -191,7 +192,7 @@ class SimulatedArm:
                     entity.undeclare()
                 except Exception:  # the session may be closed already
                     pass
-        self._publisher = self._queryable = None
+        self._publisher = self._queryable = self.truth_sink = None
         if self._owns_buses:
             for link in self._links:
                 link.bus.shutdown()
@@ -226,7 +227,17 @@ class SimulatedArm:
         key = key or truth_key(self.config.arm_id)
         self._publisher = session.declare_publisher(
             key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA))
+        self.truth_sink = self._publisher.put
         return key
+
+    def set_faults(self, values: dict) -> dict:
+        """Set fault fields (``{"silent_motors": [2]}``; ValueError/TypeError naming what is wrong); returns
+        the faults now with ``counters``, what was injected so far."""
+        if not isinstance(values, dict):
+            raise ValueError("expected a JSON object of fault fields")
+        if values:
+            self.faults.update(**values)
+        return {**self.faults.as_dict(), "counters": dict(self.counters)}
 
     def serve_faults(self, session, key: str | None = None) -> str:
         """A zenoh queryable (default ``beltarm/<arm_id>/sim/faults``): a query's JSON object payload sets
@@ -239,14 +250,9 @@ class SimulatedArm:
 
         def on_query(query):
             try:
-                if query.payload is not None:
-                    text = query.payload.to_string()
-                    values = json.loads(text) if text.strip() else {}
-                    if not isinstance(values, dict):
-                        raise ValueError("expected a JSON object of fault fields")
-                    self.faults.update(**values)
-                query.reply(query.key_expr, json.dumps({**self.faults.as_dict(), "counters": dict(self.counters)}),
-                            encoding=zenoh.Encoding.APPLICATION_JSON)
+                text = query.payload.to_string() if query.payload is not None else ""
+                reply = self.set_faults(json.loads(text) if text.strip() else {})
+                query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
             except (ValueError, TypeError) as exc:
                 query.reply_err(json.dumps({"error": str(exc)}))
         self._queryable = session.declare_queryable(key, on_query)
@@ -262,8 +268,8 @@ class SimulatedArm:
             t[13:17] = p.motor_angle
             t[17:21] = p.motor_velocity
             t[21:25] = self._applied
-        if self._publisher is not None and self.steps % self.truth_decimation == 0:
-            self._publisher.put(t.tobytes())
+        if self.truth_sink is not None and self.steps % self.truth_decimation == 0:
+            self.truth_sink(t.tobytes())
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:

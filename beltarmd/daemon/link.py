@@ -1,0 +1,364 @@
+"""The daemon's zenoh side in a process of its own: the *link process*.
+
+Why a process: every zenoh query runs Python in a zenoh thread, and in the loop's process that Python
+takes the GIL from the 1 kHz loop. Measured with the queryables in the loop's process (fault campaign,
+2-core machine): 10 000 fuzzed payloads raised the loop's jitter p99 from 78 to 226 us and its compute
+p99 from 252 to 882 us; a flood of goals from 78 to 181 us. In its own process the link's Python has its
+own interpreter; the loop's process sees only the queries that passed admission (rate limit, JSON object,
+known fields of the right types), a datagram each.
+
+``beltarmd`` (the *control process*: loop, CAN, simulated arm) starts ``python -m beltarmd.daemon.link``
+and shares one AF_UNIX SOCK_SEQPACKET socket pair with it. Every message is one datagram; its first byte
+says what it is:
+
+=====  ======================================================  ==================  =======================
+tag    body                                                    direction           when
+=====  ======================================================  ==================  =======================
+``!``  JSON ``{"ready": true}`` or ``{"error": "..."}``        link -> control     once, session open
+``S``  the state record (136 bytes, ``zenoh_link.STATE_DTYPE``) control -> link     each published tick
+``T``  the simulator's truth record (``beltarmd.sim.truth``)    control -> link     each truth step
+``Q``  JSON ``{"id", "name", "args", "received_s"}``            link -> control     an admitted query
+``R``  JSON ``{"id", "reply", "err"}``                          control -> link     its answer
+=====  ======================================================  ==================  =======================
+
+``S`` and ``T`` are sent without blocking: when the link process falls behind they are dropped and
+counted (the state publisher drops under congestion anyway), the loop never waits. A ``Q`` with id 0
+(a client's liveliness token gone) gets no ``R``.
+
+The link process ignores SIGINT and SIGTERM (the control process stops the arm first) and ends when the
+socket closes. When it ends unasked the control process estops the arm: nobody could stop it remotely.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import pickle
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+from ..errors import BeltarmError, ConfigError
+
+log = logging.getLogger("beltarmd")
+
+MAX_MESSAGE = 1 << 20          # bytes; also the sockets' send buffers (a status reply is ~3 kB)
+STARTUP_TIMEOUT_S = 120.0      # the link process imports zenoh and numpy: seconds under emulation (HIL VM)
+REPLY_TIMEOUT_S = 10.0         # a query the control process did not answer in this time is answered 'unknown'
+EXPIRE_EVERY_S = 0.5           # link process: unanswered queries are looked for this often
+SLOW_QUERIES = ("run", "record")  # control process: answered in a pool (a run's preparation takes ~0.1 s), the
+REQUEST_WORKERS = 2               # others by the reader itself (a tick at most: estop never waits behind a run)
+
+
+class ReplyError(BeltarmError):
+    """Raised by the control process's ``answer`` for a zenoh error reply (``query.reply_err``)."""
+
+
+class Receiver:
+    """Datagrams from ``sock`` into one preallocated buffer (``sock.recv(MAX_MESSAGE)`` would allocate
+    MAX_MESSAGE bytes per message, and under ``mlockall`` fault them all in): ``next()`` -> (tag, body
+    bytes), (b"", b"") at the end."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.buffer = bytearray(MAX_MESSAGE)
+        self.view = memoryview(self.buffer)
+
+    def next(self) -> tuple[bytes | None, bytes]:
+        """(tag, body); (None, b"") when the socket's timeout passed with nothing; (b"", b"") at the end."""
+        try:
+            n = self.sock.recv_into(self.buffer)
+        except TimeoutError:
+            return None, b""
+        except OSError:
+            n = 0
+        if n == 0:
+            return b"", b""
+        return bytes(self.view[:1]), bytes(self.view[1:n])
+
+
+def _socket_pair() -> tuple[socket.socket, socket.socket]:
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    for s in (a, b):
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, MAX_MESSAGE)
+    return a, b
+
+
+# ---------------------------------------------------------------------------------------- control process
+class LinkProcess:
+    """The control process's handle on the link process: starts it, streams state and truth to it,
+    answers the queries it forwards (:meth:`serve`), stops it (:meth:`close`)."""
+
+    def __init__(self, config, listen=None, connect=None, simulated: bool = False):
+        self.sock, child = _socket_pair()
+        spec = {"config": config, "listen": listen, "connect": connect, "simulated": simulated,
+                "log_level": logging.getLogger().getEffectiveLevel()}
+        self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.link", str(child.fileno())],
+                                     pass_fds=[child.fileno()], stdin=subprocess.PIPE)
+        child.close()
+        self.proc.stdin.write(pickle.dumps(spec))
+        self.proc.stdin.close()
+        self.dropped = 0               # state/truth messages the link process was too far behind for
+        self._closing = False
+        self._reader: threading.Thread | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._send_lock = threading.Lock()
+
+    def wait_ready(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
+        """Block until the link process opened its session; its reason as a ConfigError when it could not."""
+        self.sock.settimeout(timeout_s)
+        try:
+            data = self.sock.recv(MAX_MESSAGE)
+        except socket.timeout:
+            data = None
+        finally:
+            self.sock.settimeout(None)
+        if data is None or not data.startswith(b"!"):
+            self.close()
+            raise ConfigError(f"the zenoh link process did not start within {timeout_s:g} s"
+                              f" (exit code {self.proc.poll()})")
+        message = json.loads(data[1:])
+        if "error" in message:
+            self.close()
+            raise ConfigError(message["error"])
+
+    # ------------------------------------------------------------------ streams (loop and simulator threads)
+    def publish_state(self, payload: bytes) -> None:
+        """The loop's state record; never blocks."""
+        try:
+            self.sock.sendmsg((b"S", payload), (), socket.MSG_DONTWAIT)
+        except OSError:                 # full (link behind) or gone: the state is dropped, counted
+            self.dropped += 1
+
+    def publish_truth(self, payload: bytes) -> None:
+        try:
+            self.sock.sendmsg((b"T", payload), (), socket.MSG_DONTWAIT)
+        except OSError:
+            self.dropped += 1
+
+    # ------------------------------------------------------------------ queries
+    def serve(self, answer, client_gone, lost) -> None:
+        """Answer forwarded queries: ``answer(name, args) -> dict`` (may raise :class:`ReplyError`) in the
+        reader thread (:data:`SLOW_QUERIES` in a pool), ``client_gone(id)``; ``lost(exit_code)`` once if the link process ends unasked."""
+        self._answer, self._client_gone, self._lost = answer, client_gone, lost
+        self._pool = ThreadPoolExecutor(REQUEST_WORKERS, thread_name_prefix="beltarm-request")
+        self._reader = threading.Thread(target=self._read, name="beltarm-link", daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        receiver = Receiver(self.sock)
+        while True:
+            tag, body = receiver.next()
+            if not tag:
+                break
+            if tag != b"Q":
+                log.warning("link process: unexpected message %r (ignored)", tag + body[:16])
+                continue
+            message = json.loads(body)
+            if message["id"] == 0:
+                self._client_gone(message["args"]["client"])
+            elif message["name"] in SLOW_QUERIES:
+                self._pool.submit(self._handle, message)
+            else:                       # answered here, in order: one thread handing over the GIL, not two
+                self._handle(message)
+        if not self._closing:
+            self._lost(self.proc.wait())
+
+    def _handle(self, message: dict) -> None:
+        name, args = message["name"], {**message["args"], "received_s": message["received_s"]}
+        err = False
+        try:
+            reply = self._answer(name, args)
+        except ReplyError as exc:
+            reply, err = {"error": str(exc)}, True
+        except Exception as exc:        # nothing may escape: the query gets a reason
+            log.exception("query %s failed", name)
+            reply = {"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"}
+        data = b"R" + json.dumps({"id": message["id"], "reply": reply, "err": err}).encode()
+        try:
+            with self._send_lock:
+                self.sock.send(data)
+        except OSError:
+            pass                        # the link process is gone: nobody is waiting
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Close the socket (the link process withdraws its liveliness token and ends) and wait for it."""
+        self._closing = True
+        try:
+            self.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self.sock.close()
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            log.warning("the zenoh link process did not end within %g s: killed", timeout_s)
+            self.proc.kill()
+            self.proc.wait()
+        if self._reader is not None:
+            self._reader.join(timeout_s)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------------------- link process
+class Forwarder:
+    """The link process's ``answer``: each admitted query becomes a ``Q`` datagram, and its ``R`` (read by
+    the link process's main thread) is the reply. Nothing waits in zenoh's threads: a query is answered
+    when its ``R`` comes, or as unknown after ``REPLY_TIMEOUT_S`` (:meth:`expire`)."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self._lock = threading.Lock()
+        self._next_id = 0
+        self._pending: dict[int, tuple] = {}     # id -> (done(reply, err), name, deadline)
+        self.admission = None                    # the DaemonLink's, for the status reply
+
+    def _send(self, message: dict) -> None:
+        data = b"Q" + json.dumps(message).encode()
+        with self._lock:
+            self.sock.send(data)
+
+    def forward(self, name: str, args: dict, done) -> None:
+        """Send the query; ``done(reply: dict, err: bool)`` once, from the link process's main thread."""
+        with self._lock:
+            self._next_id += 1
+            request_id = self._next_id
+            self._pending[request_id] = (done, name, time.monotonic() + REPLY_TIMEOUT_S)
+        try:
+            self._send({"id": request_id, "name": name, "args": args, "received_s": time.monotonic()})
+        except OSError as exc:
+            with self._lock:
+                self._pending.pop(request_id, None)
+            done({"ok": False, "reason": f"{name}: the control process is gone ({exc.strerror}); not applied"}, False)
+
+    def answer(self, name: str, args: dict, respond) -> None:
+        """``DaemonLink``'s ``answer``: forwarded; ``status`` replies get the link's own counters."""
+        def done(reply: dict, err: bool) -> None:
+            if name == "status" and self.admission is not None and reply.get("ok"):
+                reply["queries_refused"] = self.admission.refused
+            respond(reply)
+        self.forward(name, args, done)
+
+    def client_gone(self, client: str) -> None:
+        try:
+            self._send({"id": 0, "name": "client_gone", "args": {"client": client}, "received_s": time.monotonic()})
+        except OSError:
+            pass
+
+    def replied(self, message: dict) -> None:
+        with self._lock:
+            pending = self._pending.pop(message["id"], None)
+        if pending is not None:              # None: answered as timed out already
+            pending[0](message["reply"], message["err"])
+
+    def expire(self) -> None:
+        """Answer the queries the control process left unanswered for ``REPLY_TIMEOUT_S``."""
+        now = time.monotonic()
+        with self._lock:
+            late = [(i, p) for i, p in self._pending.items() if p[2] < now]
+            for i, _ in late:
+                del self._pending[i]
+        for _, (done, name, _) in late:
+            done({"ok": False, "reason": f"{name}: the control process did not answer within "
+                                         f"{REPLY_TIMEOUT_S:g} s; whether it was applied is unknown"}, False)
+
+
+def _sim_faults_handler(forwarder: Forwarder):
+    """``sim/faults``: the simulator's fault hooks (a JSON object of fault fields), errors as error replies."""
+    import zenoh
+
+    def on_query(query):
+        def done(reply: dict, err: bool) -> None:
+            try:
+                if err:
+                    query.reply_err(json.dumps(reply))
+                else:
+                    query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+            finally:
+                query.drop()
+        try:
+            text = query.payload.to_string() if query.payload is not None else ""
+            values = json.loads(text) if text.strip() else {}
+            if not isinstance(values, dict):
+                raise ValueError("expected a JSON object of fault fields")
+        except ValueError as exc:
+            done({"error": str(exc)}, True)
+            return
+        forwarder.forward("sim/faults", values, done)
+    return on_query
+
+
+def _send_quietly(sock: socket.socket, data: bytes) -> bool:
+    try:
+        sock.send(data)
+        return True
+    except OSError:
+        return False
+
+
+def main(argv=None) -> int:
+    """``python -m beltarmd.daemon.link FD``: the spec (pickled) on stdin, the socket pair's end as FD."""
+    import zenoh
+
+    from ..io.zenoh_link import DaemonLink, key
+    from ..sim.truth import SCHEMA as TRUTH_SCHEMA
+    from ..sim.truth import truth_key
+
+    argv = sys.argv[1:] if argv is None else argv
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process stops the arm first
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sock = socket.socket(fileno=int(argv[0]))
+    spec = pickle.load(sys.stdin.buffer)
+    logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-link %(levelname)s %(message)s")
+    config = spec["config"]
+    forwarder = Forwarder(sock)
+    try:
+        link = DaemonLink(config, forwarder.answer, forwarder.client_gone, listen=spec["listen"],
+                          connect=spec["connect"])
+    except BeltarmError as exc:
+        _send_quietly(sock, b"!" + json.dumps({"error": str(exc)}).encode())
+        return 2
+    forwarder.admission = link.admission
+    truth = faults = None
+    if spec["simulated"]:
+        truth = link.session.declare_publisher(
+            truth_key(config.arm_id), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(TRUTH_SCHEMA))
+        faults = link.session.declare_queryable(key(config.arm_id, "sim/faults"), _sim_faults_handler(forwarder))
+    try:
+        if not _send_quietly(sock, b"!" + json.dumps({"ready": True}).encode()):
+            return 0                                        # the control process ended while this started
+        receiver = Receiver(sock)
+        sock.settimeout(EXPIRE_EVERY_S)
+        next_expire = time.monotonic() + EXPIRE_EVERY_S
+        while True:
+            tag, body = receiver.next()
+            if time.monotonic() >= next_expire:
+                forwarder.expire()
+                next_expire = time.monotonic() + EXPIRE_EVERY_S
+            if tag is None:
+                continue
+            if not tag:
+                break                                       # the control process closed: end
+            if tag == b"S":
+                link.publish(body)
+            elif tag == b"T" and truth is not None:
+                truth.put(body)
+            elif tag == b"R":
+                forwarder.replied(json.loads(body))
+    finally:
+        for entity in (faults, truth):
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except zenoh.ZError:
+                    pass
+        link.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

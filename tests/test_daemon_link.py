@@ -1,0 +1,83 @@
+"""The daemon's two processes: the control process runs no zenoh, the link process forwards admitted
+queries over a socket pair and answers late ones; losing the link process stops the arm."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+from test_record_daemon import BELTARMD, connect, free_endpoint
+
+from beltarmd.daemon import link as link_module
+from beltarmd.daemon.link import Forwarder, Receiver
+
+ZENOH_THREADS = ("rx-0", "tx-0", "acc-0")       # names of zenoh's runtime threads (Linux comm)
+
+
+def _thread_names(pid: int) -> set[str]:
+    names = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            names.add((task / "comm").read_text().strip())
+        except OSError:
+            pass
+    return names
+
+
+def _children(pid: int) -> list[int]:
+    out = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return [int(p) for p in out.split()]
+
+
+def test_forwarder_answers_replies_and_expires_the_unanswered(monkeypatch):
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    forwarder, receiver = Forwarder(ours), Receiver(theirs)
+    done = []
+    forwarder.forward("goto", {"joint_angle": [0, 0, 0, 0]}, lambda reply, err: done.append(("goto", reply, err)))
+    forwarder.forward("status", {}, lambda reply, err: done.append(("status", reply, err)))
+    tag, body = receiver.next()
+    first = json.loads(body)
+    assert tag == b"Q" and first["name"] == "goto" and first["args"] == {"joint_angle": [0, 0, 0, 0]}
+    forwarder.replied({"id": first["id"], "reply": {"ok": True}, "err": False})
+    assert done == [("goto", {"ok": True}, False)]
+    monkeypatch.setattr(link_module, "REPLY_TIMEOUT_S", 0.0)
+    forwarder.forward("enable", {}, lambda reply, err: done.append(("enable", reply, err)))
+    time.sleep(0.01)
+    forwarder.expire()                       # status (10 s left) stays; enable (no time) is answered
+    assert [d[0] for d in done] == ["goto", "enable"]
+    assert done[1][1]["ok"] is False and "did not answer" in done[1][1]["reason"]
+    forwarder.replied({"id": 3, "reply": {"ok": True}, "err": False})      # too late: ignored
+    assert len(done) == 2
+    ours.close()
+    assert receiver.next()[0] == b"Q" and receiver.next()[0] == b"Q" and receiver.next() == (b"", b"")
+
+
+def test_control_process_has_no_zenoh_and_a_lost_link_stops_the_arm(tmp_path):
+    endpoint = free_endpoint()
+    log = tmp_path / "beltarmd.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=out,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        client = connect(endpoint, proc)
+        assert client.enable()["ok"]
+        (link_pid,) = _children(proc.pid)
+        assert not _thread_names(proc.pid) & set(ZENOH_THREADS), _thread_names(proc.pid)
+        assert _thread_names(link_pid) & set(ZENOH_THREADS), _thread_names(link_pid)
+        client.close()
+        os.kill(link_pid, signal.SIGKILL)
+        end = time.monotonic() + 10
+        while "arm stopped" not in log.read_text():
+            assert time.monotonic() < end and proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        text = log.read_text()
+        assert "zenoh link process ended (exit code -9)" in text and "FAULT" in text, text
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0, log.read_text()
+        assert "Traceback" not in log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import pickle
 import signal
 import socket
@@ -92,13 +93,20 @@ class LinkProcess:
     """The control process's handle on the link process: starts it, streams state and truth to it,
     answers the queries it forwards (:meth:`serve`), stops it (:meth:`close`)."""
 
-    def __init__(self, config, listen=None, connect=None, simulated: bool = False):
+    def __init__(self, config, listen=None, connect=None, simulated: bool = False, loop_cpu: int | None = None):
+        """``loop_cpu``: the loop's core, which the link process then keeps off (where there is another)."""
         self.sock, child = _socket_pair()
         spec = {"config": config, "listen": listen, "connect": connect, "simulated": simulated,
                 "log_level": logging.getLogger().getEffectiveLevel()}
         self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.link", str(child.fileno())],
                                      pass_fds=[child.fileno()], stdin=subprocess.PIPE)
         child.close()
+        others = os.sched_getaffinity(0) - {loop_cpu}
+        if loop_cpu is not None and others:
+            try:            # before the link process starts a thread: they all inherit it
+                os.sched_setaffinity(self.proc.pid, others)
+            except OSError as exc:
+                log.warning("cannot keep the link process off cpu %d (%s)", loop_cpu, exc)
         self.proc.stdin.write(pickle.dumps(spec))
         self.proc.stdin.close()
         self.dropped = 0               # state/truth messages the link process was too far behind for
@@ -302,17 +310,18 @@ def _send_quietly(sock: socket.socket, data: bytes) -> bool:
 
 def main(argv=None) -> int:
     """``python -m beltarmd.daemon.link FD``: the spec (pickled) on stdin, the socket pair's end as FD."""
+    argv = sys.argv[1:] if argv is None else argv
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process stops the arm first
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sock = socket.socket(fileno=int(argv[0]))
+    spec = pickle.load(sys.stdin.buffer)              # first: the control process set the CPU affinity by then
+
     import zenoh
 
     from ..io.zenoh_link import DaemonLink, key
     from ..sim.truth import SCHEMA as TRUTH_SCHEMA
     from ..sim.truth import truth_key
 
-    argv = sys.argv[1:] if argv is None else argv
-    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process stops the arm first
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    sock = socket.socket(fileno=int(argv[0]))
-    spec = pickle.load(sys.stdin.buffer)
     logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-link %(levelname)s %(message)s")
     config = spec["config"]
     forwarder = Forwarder(sock)

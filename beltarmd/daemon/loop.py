@@ -103,6 +103,11 @@ class LoopStats:
         self.overruns = 0
 
 
+def loop_core(cpu: int) -> int:
+    """The core ``control.cpu`` names: itself, or for -1 the last this process may use."""
+    return sorted(os.sched_getaffinity(0))[-1] if cpu < 0 else cpu
+
+
 def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
     """SCHED_FIFO at ``priority``, the calling thread pinned to ``cpu`` (-1: the last), memory locked.
 
@@ -117,8 +122,7 @@ def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
         except (PermissionError, OSError) as exc:
             log.warning("SCHED_FIFO %d not permitted (%s): running with normal priority", priority, exc)
     try:
-        cpus = sorted(os.sched_getaffinity(0))
-        core = cpus[-1] if cpu < 0 else cpu
+        core = loop_core(cpu)
         os.sched_setaffinity(0, {core})
         granted["cpu"] = core
     except (OSError, ValueError) as exc:

@@ -88,7 +88,7 @@ class Daemon:
         from ..model.arm import load_arm
         from ..planning.library import TrajectoryLibrary
         from .link import LinkProcess
-        from .loop import ControlLoop
+        from .loop import ControlLoop, loop_core
         from .notify import Notifier
         from .recorder import Recorder
 
@@ -103,7 +103,8 @@ class Daemon:
         self.recorder = None
         self._planning_models = {}
         # first: it starts while the rest is built (imports take seconds under emulation)
-        self.link = LinkProcess(config, listen=listen, connect=connect, simulated=sim)
+        self.link = LinkProcess(config, listen=listen, connect=connect, simulated=sim,
+                                loop_cpu=loop_core(control["cpu"]) if realtime else None)
         try:
             if sim:
                 from ..sim.arm import SimulatedArm

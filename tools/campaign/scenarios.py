@@ -451,6 +451,16 @@ def fuzzed_payloads(c: Campaign, examples: int = 10_000):
                   f"{out['tracebacks']} tracebacks in the daemon's log{fails}")
 
 
+def _off_the_loop_core(pid: int, rig: Rig) -> None:
+    """Keep a client process (started just now, no threads yet) off the loop's core: on the arm's computer
+    the loop has its core to itself (isolcpus) and clients run elsewhere; on this 2-core machine a
+    client flooding from the loop's own core measures the kernel's scheduler, not the daemon."""
+    loop_cpu = rig.status()["realtime"].get("cpu")
+    others = os.sched_getaffinity(0) - {loop_cpu}
+    if loop_cpu is not None and others:
+        os.sched_setaffinity(pid, others)
+
+
 # ---------------------------------------------------------------------------------------------- 10: flood
 def _timing_ok(loaded: dict, quiet: dict) -> bool:
     """Jitter p99 within the goal (50 us); where this machine's quiet loop is already beyond it (a shared,
@@ -510,6 +520,8 @@ def goal_flood(c: Campaign, goals: int = 10_000, rate_hz: float = 10_000.0, send
     procs = [subprocess.Popen([sys.executable, "-c", FLOOD_SENDER, rig.endpoint, rig.arm_id, str(goals // senders),
                                str(rate_hz / senders), str(i)], stdout=subprocess.PIPE, text=True, cwd=REPO)
              for i in range(senders)]
+    for p in procs:
+        _off_the_loop_core(p.pid, rig)
     outs = []
     for p in procs:
         out, _ = p.communicate(timeout=120)

@@ -15,7 +15,3 @@ control:
   # arm, natively); at 50 Hz these lower ones hold and reach goals within the goal tolerance.
   hold_kp_Nm_rad: [15.0, 10.0, 2.0, 1.0]
   hold_kd_Nms_rad: [0.15, 0.1, 0.02, 0.01]
-  # The motors' own kd: the simulated firmware evaluates its law on sub-steps with kd h / J <= 0.5, so
-  # kd 0.2 costs 67 FMU sub-steps per 20 ms tick (about 20 ms in the guest: replies came late); 0.02
-  # needs 7 and still holds and tracks at 50 Hz (natively: beltarm cosim, rms 12 mrad).
-  motor_damping_Nms_rad: [0.02, 0.02, 0.02, 0.02]

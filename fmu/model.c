@@ -15,6 +15,7 @@
 
 /* RK4 is stable for |lambda h| < 2.78 on the imaginary and real axes; keep a margin. */
 #define RK4_STABLE_LAMBDA_H 2.5
+#define MAX_SUBSTEPS 10000  /* per communication step: kd = 5 Nm s/rad on a 1e-4 kg m^2 rotor needs ~20 per ms */
 
 typedef double Vec3[3];
 typedef double Vec6[6];
@@ -275,7 +276,15 @@ static double saturate(double value, double limit) {
     return value > limit ? limit : (value < -limit ? -limit : value);
 }
 
-static void derivatives(const Model *m, const double *x, double *xdot) {
+/* The motors' impedance law at state x, saturated (Nm). */
+static double motor_law(const Model *m, const double *x, int i) {
+    double zeta = m->motor_torque[i] + m->motor_stiffness[i] * (m->motor_position_setpoint[i] - x[MU + i])
+                + m->motor_damping[i] * (m->motor_velocity_setpoint[i] - x[MU_DOT + i]);
+    return saturate(zeta, m->p.motor_torque_limit[i]);
+}
+
+/* xdot at x; zeta: the motors' torques there (Nm). */
+static void derivatives(const Model *m, const double *x, double *xdot, double *zeta) {
     double beta[N_JOINTS], tau[N_JOINTS];
     belt_torques(m, x, beta);
     for (int j = 0; j < N_JOINTS; j++) {  /* tau = S^T beta - joint friction */
@@ -288,11 +297,11 @@ static void derivatives(const Model *m, const double *x, double *xdot) {
     for (int i = 0; i < N_JOINTS; i++) {
         xdot[THETA + i] = x[THETA_DOT + i];
         xdot[MU + i] = x[MU_DOT + i];
+        zeta[i] = motor_law(m, x, i);
         if (m->p.motors_locked) {
             xdot[MU_DOT + i] = 0.0;
         } else {
-            double zeta = saturate(m->motor_torque[i], m->p.motor_torque_limit[i]);
-            xdot[MU_DOT + i] = (zeta - m->p.motor_viscous_friction[i] * x[MU_DOT + i] - beta[i])
+            xdot[MU_DOT + i] = (zeta[i] - m->p.motor_viscous_friction[i] * x[MU_DOT + i] - beta[i])
                              / m->p.rotor_inertia[i];
         }
     }
@@ -329,6 +338,9 @@ static const char *check_scalar(double v, const char *name, double min, int stri
 const char *model_check_parameters(const Model *m, char *message, size_t size) {
     const Parameters *p = &m->p;
     const char *e;
+    /* the motors' gains are inputs, checked before every step like the tunable parameters */
+    if ((e = check_vector(m->motor_stiffness, "motor_stiffness", 0.0, 0, "Nm/rad", message, size))) return e;
+    if ((e = check_vector(m->motor_damping, "motor_damping", 0.0, 0, "Nm s/rad", message, size))) return e;
     if ((e = check_scalar(p->payload_mass, "payload_mass", 0.0, 0, "kg", message, size))) return e;
     if ((e = check_vector(p->belt_stiffness, "belt_stiffness", 0.0, 1, "Nm/rad", message, size))) return e;
     if ((e = check_scalar(p->belt_damping_ratio, "belt_damping_ratio", 0.0, 0, "", message, size))) return e;
@@ -401,26 +413,45 @@ const char *model_initialize(Model *m, char *message, size_t size) {
 
 /* ------------------------------------------------------------------ integration */
 
-static void rk4_step(Model *m, double h) {
+/* One RK4 step of h; adds the motors' torques, RK4-weighted, times weight to zeta_sum. */
+static void rk4_step(Model *m, double h, double weight, double *zeta_sum) {
     double k1[N_STATES], k2[N_STATES], k3[N_STATES], k4[N_STATES], x[N_STATES];
-    derivatives(m, m->x, k1);
+    double z1[N_JOINTS], z2[N_JOINTS], z3[N_JOINTS], z4[N_JOINTS];
+    derivatives(m, m->x, k1, z1);
     for (int k = 0; k < N_STATES; k++) x[k] = m->x[k] + 0.5 * h * k1[k];
-    derivatives(m, x, k2);
+    derivatives(m, x, k2, z2);
     for (int k = 0; k < N_STATES; k++) x[k] = m->x[k] + 0.5 * h * k2[k];
-    derivatives(m, x, k3);
+    derivatives(m, x, k3, z3);
     for (int k = 0; k < N_STATES; k++) x[k] = m->x[k] + h * k3[k];
-    derivatives(m, x, k4);
+    derivatives(m, x, k4, z4);
     for (int k = 0; k < N_STATES; k++) m->x[k] += h / 6.0 * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k]);
+    for (int i = 0; i < N_JOINTS; i++) zeta_sum[i] += weight / 6.0 * (z1[i] + 2.0 * z2[i] + 2.0 * z3[i] + z4[i]);
+}
+
+/* The RK4 sub-step the motors' gains allow: the roots of J s^2 + (D + b + kd) s + (K + kp) = 0 (the
+ * rotor on its belt under the law), as for the belts alone in model_initialize. */
+static double law_substep(const Model *m) {
+    double rate = 0.0;
+    for (int i = 0; i < N_JOINTS; i++) {
+        double kp = m->motor_stiffness[i], kd = m->motor_damping[i];
+        if (kp <= 0.0 && kd <= 0.0) continue;
+        double J = m->p.rotor_inertia[i], K = m->p.belt_stiffness[i] + kp;
+        double half = 0.5 * (m->belt_damping[i] + m->p.motor_viscous_friction[i] + kd) / J;
+        double root = half * half > K / J ? half + sqrt(half * half - K / J) : sqrt(K / J);
+        if (root > rate) rate = root;
+    }
+    return rate > 0.0 ? RK4_STABLE_LAMBDA_H / rate : m->substep;
 }
 
 int model_do_step(Model *m, double dt) {
-    double saved[N_STATES];
+    double saved[N_STATES], zeta_sum[N_JOINTS] = {0};
     memcpy(saved, m->x, sizeof(saved));
     apply_brakes(m);
-    int n = (int)ceil(dt / m->substep - 1e-9);
+    int n = (int)ceil(dt / fmin(m->substep, law_substep(m)) - 1e-9);
     if (n < 1) n = 1;
+    if (n > MAX_SUBSTEPS) n = MAX_SUBSTEPS;
     double h = dt / n;
-    for (int k = 0; k < n; k++) rk4_step(m, h);
+    for (int k = 0; k < n; k++) rk4_step(m, h, 1.0 / n, zeta_sum);
     for (int k = 0; k < N_STATES; k++) {
         if (!isfinite(m->x[k])) {
             memcpy(m->x, saved, sizeof(saved));
@@ -429,6 +460,8 @@ int model_do_step(Model *m, double dt) {
     }
     m->time += dt;
     model_update_outputs(m);
+    for (int i = 0; i < N_JOINTS; i++) m->y.motor_torque_applied[i] = m->p.motors_locked ? 0.0 : zeta_sum[i];
+    m->y.substeps = n;
     return 0;
 }
 

@@ -15,9 +15,10 @@ from beltarmd.errors import BeltarmError
 from beltarmd.plant import build, build_fmu, ensure_fmu
 
 N = range(1, 5)
-INPUTS = [f"motor_torque_{i}" for i in N]
-OUTPUTS = ([f"{g}_{i}" for g in ("motor_angle", "motor_velocity", "joint_angle", "joint_velocity", "belt_torque")
-            for i in N] + ["total_energy"])
+INPUTS = [f"{g}_{i}" for g in ("motor_torque", "motor_position_setpoint", "motor_velocity_setpoint",
+                                "motor_stiffness", "motor_damping") for i in N]
+OUTPUTS = ([f"{g}_{i}" for g in ("motor_angle", "motor_velocity", "joint_angle", "joint_velocity", "belt_torque",
+                                 "motor_torque_applied") for i in N] + ["total_energy", "substeps"])
 PARAMETERS = (["payload_mass", "belt_damping_ratio", "gravity", "motors_locked"]
               + [f"{g}_{i}" for g in ("belt_stiffness", "rotor_inertia", "motor_viscous_friction",
                                       "motor_torque_limit", "joint_viscous_friction", "joint_coulomb_friction",

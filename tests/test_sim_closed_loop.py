@@ -92,8 +92,9 @@ def test_lock_step_is_deterministic(config, arm):
 
 
 def test_stiff_motor_damping_is_sub_stepped(config, arm):
-    # kd = 1 Nms/rad on a 1.2e-4 kg m^2 rotor: kd dt / J = 8.3 per 1 ms period - a zero-order hold over the
-    # whole period would diverge; the simulated firmware evaluates its law on shorter sub-steps
+    # kd = 1 Nms/rad on a 1.2e-4 kg m^2 rotor: kd dt / J = 8.3 per 1 ms period - one RK4 step (or a
+    # zero-order hold) over the whole period would diverge; the plant FMU evaluates the motors' law in every
+    # RK4 stage and shortens its sub-step to the gains (h kd / J <= 2.5)
     mu_des, zeta_ff = gravity_hold(arm, POSE)
     kd = np.full(4, 1.0)
     rig = Rig(config, POSE)
@@ -104,7 +105,7 @@ def test_stiff_motor_damping_is_sub_stepped(config, arm):
         rig.wait_steps()
         truth = rig.sim.truth()
         J = min(m["rotor_inertia_kgm2"] for m in config["motors"])
-        assert rig.sim.substeps >= 2 * 1.0 * 1e-3 / J - 1
+        assert rig.sim.substeps >= 1.0 / J * 1e-3 / 2.5
         # v_des = 0 is no code point: kd times half a velocity quantum (0.049 rad/s on +-200 rad/s) is a
         # torque bias the motor PD holds against, a few mrad at joint 3 with kd = 1
         assert np.abs(truth["joint_angle"] - POSE).max() < 5e-3

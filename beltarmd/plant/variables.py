@@ -41,7 +41,8 @@ def plant_variables(defaults: dict) -> list[Variable]:
     """All variables, with parameter and input start values from ``defaults`` (see build.plant_defaults)."""
     d = defaults
     v: list[Variable] = []
-    v += _per_joint("motor_torque", "motor_torque", "input", "N.m", "commanded motor torque zeta", [0.0] * N_JOINTS)
+    v += _per_joint("motor_torque", "motor_torque", "input", "N.m",
+                    "commanded motor torque zeta (t_ff of the motor's law), motor", [0.0] * N_JOINTS)
     v += _per_joint("motor_angle", "y.motor_angle", "output", "rad", "motor angle mu")
     v += _per_joint("motor_velocity", "y.motor_velocity", "output", "rad/s", "motor velocity")
     v += _per_joint("joint_angle", "y.joint_angle", "output", "rad", "joint angle theta")
@@ -79,6 +80,19 @@ def plant_variables(defaults: dict) -> list[Variable]:
                       "largest RK4 sub-step inside a communication step", d["internal_step"]))
     v.append(Variable("rk4_substep", "substep", "calculated", "s",
                       "the RK4 sub-step limit used: internal_step, or shorter where the belt modes need it"))
+    v += _per_joint("motor_position_setpoint", "motor_position_setpoint", "input", "rad",
+                    "p_des of the law zeta = motor_torque + kp (p_des - mu) + kd (v_des - mu_dot), motor",
+                    [0.0] * N_JOINTS)
+    v += _per_joint("motor_velocity_setpoint", "motor_velocity_setpoint", "input", "rad/s",
+                    "v_des of the motor's law, motor", [0.0] * N_JOINTS)
+    v += _per_joint("motor_stiffness", "motor_stiffness", "input", "N.m/rad",
+                    "kp (>= 0) of the motor's law, evaluated continuously; 0: torque input only, motor",
+                    [0.0] * N_JOINTS)
+    v += _per_joint("motor_damping", "motor_damping", "input", "N.m.s/rad",
+                    "kd (>= 0) of the motor's law; the RK4 sub-step shortens for it, motor", [0.0] * N_JOINTS)
+    v += _per_joint("motor_torque_applied", "y.motor_torque_applied", "output", "N.m",
+                    "the motor's torque after saturation, mean over the last step, motor")
+    v.append(Variable("substeps", "y.substeps", "output", "1", "RK4 sub-steps of the last step"))
     v.append(Variable("motors_locked", "p.motors_locked", "tunable", None,
                       "motor brakes: the motors are held at their angles, the belts alone carry the arm",
                       False, "Boolean"))

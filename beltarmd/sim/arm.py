@@ -13,10 +13,10 @@ How plant time advances (lock-step with the controller's ticks)
 * A motor answers a command at once, with the state at the present plant time t_k (as a real motor
   answers within microseconds of the frame).
 * When every reachable motor (not on a bus that is off) has received its command of the tick, the tick
-  closes: the FMU steps to t_k + 1/rate_hz, each motor's law evaluated on the present state and held
-  (zero-order hold) over sub-steps short enough for the commanded gains (one for modest gains: kd h / J and
-  h sqrt(kp / J) stay <= 0.5 with J the rotor inertia), as the firmware runs its law far faster than
-  the bus. If a motor receives a second command before the tick closed (a
+  closes: the FMU steps to t_k + 1/rate_hz with each motor's command as the FMU's motor law inputs
+  (kp, kd, p_des, v_des, t_ff), which it evaluates continuously with RK4 sub-steps short enough for the
+  gains, as the firmware runs its law far faster than the bus. A reply's torque is that law on the
+  state the reply reports. If a motor receives a second command before the tick closed (a
   command was lost), the tick closes first with the last command of the motors that missed theirs.
 * Frames are handled in the order they were sent, across buses (by their receive timestamps), so a
   simulator that falls behind still closes tick k before it sees a command of tick k+1.
@@ -36,7 +36,6 @@ GIL (ctypes), so it overlaps the controller's own work.
 from __future__ import annotations
 
 import logging
-import math
 import random
 import select
 import threading
@@ -56,7 +55,6 @@ log = logging.getLogger(__name__)
 
 IDLE_WAIT_S = 0.05          # longest a wait lasts (so stop() and fault changes are seen)
 MULTI_BUS_POLL_S = 0.001    # without file descriptors (virtual), a wait on one bus lasts at most this
-MAX_SUBSTEPS = 100          # of the motors' law within one control period
 
 
 def _sent_at(entry) -> float:
@@ -136,10 +134,8 @@ class SimulatedArm:
         self.encoder_offset = [0.0] * self.n     # rad: encoder = mu - offset
         self._cmd = [[0.0] * 5 for _ in range(self.n)]   # p, v, kp, kd, t of the last command
         self._got_cmd = [False] * self.n
-        self._zeta = [0.0] * self.n              # Nm applied during the present (sub-)step
         self._applied = [0.0] * self.n           # Nm, the mean over the last tick (the truth reports it)
-        self.rotor_inertia = [m["rotor_inertia_kgm2"] for m in motors]
-        self.substeps = 1                        # law evaluations in the last tick
+        self.substeps = 1                        # the plant's RK4 sub-steps in the last tick
         self._mu = self.plant.motor_angle.tolist()
         self._dmu = self.plant.motor_velocity.tolist()
         self._replies = [can.Message(arbitration_id=self.reply_can_id, is_extended_id=False, dlc=8,
@@ -387,33 +383,23 @@ class SimulatedArm:
         limit = self.torque_limits[i]
         return limit if zeta > limit else (-limit if zeta < -limit else zeta)
 
-    def _substeps(self) -> int:
-        """Sub-steps of the law this tick: firmware runs its law at tens of kHz, so the zero-order hold
-        must stay well inside the stability of the rotor under the commanded gains
-        (kd h / J <= 0.5 and h sqrt(kp / J) <= 0.5 for the sub-step h)."""
-        need = 1.0
-        for i in range(self.n):
-            if self.enabled[i]:
-                _, _, kp, kd, _ = self._cmd[i]
-                J = self.rotor_inertia[i]
-                need = max(need, 2.0 * kd * self.period / J, 2.0 * self.period * math.sqrt(kp / J))
-        return min(MAX_SUBSTEPS, math.ceil(need - 1e-9))
-
     def _close_tick(self) -> None:
-        zeta, applied, plant = self._zeta, self._applied, self.plant
-        n_sub = self._substeps()
-        h = self.period / n_sub
+        """Step the plant one period with each motor's last command as its law (the FMU evaluates it
+        continuously, sub-stepping for the gains: the firmware's law runs far faster than the bus)."""
+        law, plant = self.plant.law, self.plant
         for i in range(self.n):
-            applied[i] = 0.0
             self._got_cmd[i] = False
-        for _ in range(n_sub):
-            for i in range(self.n):
-                zeta[i] = self._law(i)
-                applied[i] += zeta[i] / n_sub
-            plant.step(zeta, h)
-            self._mu = plant.motor_angle.tolist()
-            self._dmu = plant.motor_velocity.tolist()
-        self.substeps = n_sub
+            if self.enabled[i]:
+                p, v, kp, kd, t = self._cmd[i]
+                # the firmware's law is about the encoder angle mu - offset: p_des in the plant's angle
+                law[0, i], law[1, i], law[2, i], law[3, i], law[4, i] = t, p + self.encoder_offset[i], v, kp, kd
+            else:
+                law[:, i] = 0.0
+        plant.step(self.period)
+        self._mu = plant.motor_angle.tolist()
+        self._dmu = plant.motor_velocity.tolist()
+        self._applied = plant.motor_torque_applied.tolist()
+        self.substeps = int(plant.substeps[0])
         self.steps += 1
         self._record_truth()
 

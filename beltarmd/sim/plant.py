@@ -16,7 +16,8 @@ from fmpy.fmi2 import fmi2Real, fmi2True, fmi2ValueReference
 from ..plant.runner import PlantFMU
 
 N_JOINTS = 4
-OUTPUTS = ("motor_angle", "motor_velocity", "joint_angle", "joint_velocity", "belt_torque")
+OUTPUTS = ("motor_angle", "motor_velocity", "joint_angle", "joint_velocity", "belt_torque", "motor_torque_applied")
+LAW_INPUTS = ("motor_torque", "motor_position_setpoint", "motor_velocity_setpoint", "motor_stiffness", "motor_damping")
 
 
 def _names(prefix: str) -> list[str]:
@@ -26,8 +27,11 @@ def _names(prefix: str) -> list[str]:
 class FmuPlant:
     """The plant FMU behind the simulated motors.
 
+    ``law`` (a (5, 4) view on the input buffer): each motor's impedance law for the next ``step``, rows
+    t_ff (Nm), p_des (rad, plant motor angle), v_des (rad/s), kp (Nm/rad), kd (Nm s/rad); all zero: no torque.
     Attributes after each ``step`` (views, shape (4,)): ``motor_angle`` (rad), ``motor_velocity`` (rad/s),
-    ``joint_angle`` (rad), ``joint_velocity`` (rad/s), ``belt_torque`` (Nm); ``time`` (s).
+    ``joint_angle`` (rad), ``joint_velocity`` (rad/s), ``belt_torque`` (Nm), ``motor_torque_applied`` (Nm,
+    mean over the step); ``substeps`` (shape (1,): RK4 sub-steps of the step); ``time`` (s).
     """
 
     def __init__(self, fmu_path: str | Path, initial_joint_angles=None, parameters: dict | None = None):
@@ -38,26 +42,26 @@ class FmuPlant:
         fmu = self._plant.fmu
         self._component = fmu.component
         self._set_real, self._get_real, self._do_step = fmu.fmi2SetReal, fmu.fmi2GetReal, fmu.fmi2DoStep
-        in_refs = self._plant.refs(_names("motor_torque"))
-        out_refs = self._plant.refs([n for prefix in OUTPUTS for n in _names(prefix)])
-        self._in_vr = (fmi2ValueReference * N_JOINTS)(*in_refs)
-        self._in = (fmi2Real * N_JOINTS)()
+        in_refs = self._plant.refs([n for prefix in LAW_INPUTS for n in _names(prefix)])
+        out_refs = self._plant.refs([n for prefix in OUTPUTS for n in _names(prefix)] + ["substeps"])
+        self._in_vr = (fmi2ValueReference * len(in_refs))(*in_refs)
+        self._in = (fmi2Real * len(in_refs))()
+        self._n_in = len(in_refs)
+        self.law = np.ctypeslib.as_array(self._in).reshape(len(LAW_INPUTS), N_JOINTS)
         self._out_vr = (fmi2ValueReference * len(out_refs))(*out_refs)
         self._out = (fmi2Real * len(out_refs))()
         self._n_out = len(out_refs)
         out = np.ctypeslib.as_array(self._out)
         for k, name in enumerate(OUTPUTS):
             setattr(self, name, out[k * N_JOINTS:(k + 1) * N_JOINTS])
+        self.substeps = out[len(OUTPUTS) * N_JOINTS:]
         self._blocked_refs = self._plant.refs(_names("joint_blocked"))
         self.time = 0.0
         self._get_real(self._component, self._out_vr, self._n_out, self._out)
 
-    def step(self, motor_torques, dt: float) -> None:
-        """Apply ``motor_torques`` (Nm, 4 floats) for ``dt`` seconds (the FMU saturates them at its limit)."""
-        buf = self._in
-        for i in range(N_JOINTS):
-            buf[i] = motor_torques[i]
-        self._set_real(self._component, self._in_vr, N_JOINTS, buf)
+    def step(self, dt: float) -> None:
+        """Advance ``dt`` seconds with the motors' laws in ``law`` (the FMU saturates at the torque limits)."""
+        self._set_real(self._component, self._in_vr, self._n_in, self._in)
         self._do_step(self._component, self.time, dt, fmi2True)
         self.time += dt
         self._get_real(self._component, self._out_vr, self._n_out, self._out)

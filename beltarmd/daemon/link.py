@@ -4,8 +4,9 @@ Why a process: every zenoh query runs Python in a zenoh thread, and in the loop'
 takes the GIL from the 1 kHz loop. Measured with the queryables in the loop's process (fault campaign,
 2-core machine): 10 000 fuzzed payloads raised the loop's jitter p99 from 78 to 226 us and its compute
 p99 from 252 to 882 us; a flood of goals from 78 to 181 us. In its own process the link's Python has its
-own interpreter; the loop's process sees only the queries that passed admission (rate limit, JSON object,
-known fields of the right types), a datagram each.
+own interpreter; the loop's process sees only the queries that passed admission (JSON object, known fields
+of the right types, ``safety.query_rate_limit_hz``), a datagram each: then 154 vs 107 us (fuzzed) and
+140 vs 123 us (flood). The link process keeps off the loop's core (``LinkProcess(loop_cpu=...)``).
 
 ``beltarmd`` (the *control process*: loop, CAN, simulated arm) starts ``python -m beltarmd.daemon.link``
 and shares one AF_UNIX SOCK_SEQPACKET socket pair with it. Every message is one datagram; its first byte

@@ -99,7 +99,7 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200, block: i
     cases = generate(keys, strategies, examples)
     distinct = len(set(cases))
     stops = generate(["estop"], strategies, estop_examples)
-    failures, refused_unparsed = [], 0
+    failures, refused_rate_limit = [], 0
     tracebacks_before = rig.daemon.output().count("Traceback")
     goal_before = (rig.status().get("goal") or {}).get("id")
     status0 = rig.status()
@@ -123,7 +123,7 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200, block: i
         t0 = time.monotonic_ns()
         for name, payload in cases[start:start + block]:
             reply = _ask(session, key(rig.arm_id, name), payload)
-            refused_unparsed += bool(reply and "too many requests" in str(reply.get("reason")))
+            refused_rate_limit += bool(reply and "too many requests" in str(reply.get("reason")))
             check(name, payload, reply)
         t1 = time.monotonic_ns()
         time.sleep(pause_s)
@@ -149,7 +149,7 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200, block: i
     ticks = status["loop"]["ticks"] - status0["loop"]["ticks"]
     return {"cases": len(cases), "distinct": distinct, "estop_cases": len(stops), "keys": keys + ["estop"],
             "seconds": seconds,
-            "failures": failures, "refused_unparsed": refused_unparsed, "mode_after": status["mode"],
+            "failures": failures, "refused_rate_limit": refused_rate_limit, "mode_after": status["mode"],
             "faults": status["faults"], "new_goal": (status.get("goal") or {}).get("id") != goal_before,
             "daemon_alive": rig.daemon.alive(),
             "tracebacks": rig.daemon.output().count("Traceback") - tracebacks_before,

@@ -441,7 +441,7 @@ def fuzzed_payloads(c: Campaign, examples: int = 10_000):
     fails = f"; failures e.g. {out['failures'][:2]}" if out["failures"] else ""
     return held, (f"{out['cases']} malformed payloads ({out['distinct']} distinct) on {len(out['keys']) - 1} keys "
                   f"in {out['seconds']:.1f} s, "
-                  f"each answered with a reason ({out['refused_unparsed']} of them 'too many requests'), "
+                  f"each answered with a reason ({out['refused_rate_limit']} of them 'too many requests'), "
                   f"{out['estop_cases']} on estop: stopped anyway, payload ignored; {out['mode_after']} throughout"
                   f"{' ' + str(out['faults']) if out['faults'] else ''}; jitter p99 "
                   f"{out['jitter_fuzz']['p99_us']:.0f} us while fuzzed vs {out['jitter_quiet']['p99_us']:.0f} us in "
@@ -509,7 +509,8 @@ FLOOD_SENDER = textwrap.dedent("""
 def goal_flood(c: Campaign, goals: int = 10_000, rate_hz: float = 10_000.0, senders: int = 2):
     """Two sender processes aim at 10 000 goals/s together (this machine's Python may not get there: the
     rate reached is reported). Every goal must be answered: accepted, or refused by the goal rate limit
-    (safety.goal_rate_limit_hz) or unparsed by the query rate limit (safety.query_rate_limit_hz)."""
+    (safety.goal_rate_limit_hz) or by the query rate limit of the link process (safety.query_rate_limit_hz).
+    The senders run off the loop's core (:func:`_off_the_loop_core`)."""
     rig = c.rig
     _home(rig)
     m = rig.log.mark()

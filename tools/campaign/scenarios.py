@@ -419,14 +419,20 @@ def invalid_goals(c: Campaign):
     after = rig.status()
     rec = rig.log.array(m)
     accepted = [k for k, r in results.items() if r.get("ok") or not r.get("reason")]
+    # nothing moves: the reference stays where HOLD put it; the arm itself may still settle there (within
+    # the goal tolerance: the goto home before counts as reached inside it)
     moved = float(np.abs(np.asarray(after["joint_angle"]) - np.asarray(before["joint_angle"])).max())
+    ref_moved = float(np.abs(np.asarray(after["reference_joint_angle"])
+                             - np.asarray(before["reference_joint_angle"])).max())
     modes = sorted({int(x) for x in rec["mode"]})
     new_goal = (after["goal"]["id"] if after["goal"] else 0) != goal_id
-    held = not accepted and not new_goal and moved < 2e-3 and modes == [MODES["HOLD"]]
+    held = (not accepted and not new_goal and ref_moved < 1e-9 and moved < rig.config()["safety"]["goal_tolerance_rad"]
+            and modes == [MODES["HOLD"]])
     sample = "; ".join(f"{k}: {results[k]['reason'][:60]}" for k in ("goto:nan", "goto:string", "run:hour_long_steps"))
     return held, (f"{len(results)} bad goals, {len(results) - len(accepted)} refused with a reason"
-                  f"{' (accepted: ' + str(accepted) + ')' if accepted else ''}; no new goal, the arm moved "
-                  f"{moved * 1e3:.2f} mrad, modes seen {[k for k, v in MODES.items() if v in modes]}. e.g. {sample}")
+                  f"{' (accepted: ' + str(accepted) + ')' if accepted else ''}; "
+                  f"{'a new goal' if new_goal else 'no new goal'}, the reference moved {ref_moved * 1e3:.3f} mrad, "
+                  f"the arm {moved * 1e3:.2f} mrad (settling in HOLD), modes seen {[k for k, v in MODES.items() if v in modes]}. e.g. {sample}")
 
 
 @scenario("fuzzed_payloads")

@@ -166,13 +166,16 @@ class LinkProcess:
             if tag != b"Q":
                 log.warning("link process: unexpected message %r (ignored)", tag + body[:16])
                 continue
-            message = json.loads(body)
-            if message["id"] == 0:
-                self._client_gone(message["args"]["client"])
-            elif message["name"] in SLOW_QUERIES:
-                self._pool.submit(self._handle, message)
-            else:                       # answered here, in order: one thread handing over the GIL, not two
-                self._handle(message)
+            try:
+                message = json.loads(body)
+                if message["id"] == 0:
+                    self._client_gone(message["args"]["client"])
+                elif message["name"] in SLOW_QUERIES:
+                    self._pool.submit(self._handle, message)
+                else:                   # answered here, in order: one thread handing over the GIL, not two
+                    self._handle(message)
+            except Exception:           # the reader must outlive any one message
+                log.exception("link process: message %r not handled", body[:80])
         if not self._closing:
             self._lost(self.proc.wait())
 

@@ -136,22 +136,24 @@ class LinkProcess:
 
     # ------------------------------------------------------------------ streams (loop and simulator threads)
     def publish_state(self, payload: bytes) -> None:
-        """The loop's state record; never blocks."""
-        try:
-            self.sock.sendmsg((b"S", payload), (), socket.MSG_DONTWAIT)
-        except OSError:                 # full (link behind) or gone: the state is dropped, counted
-            self.dropped += 1
+        """The loop's state record (never blocks)."""
+        self._stream(b"S", payload)
 
     def publish_truth(self, payload: bytes) -> None:
+        """The simulator's truth record (never blocks)."""
+        self._stream(b"T", payload)
+
+    def _stream(self, tag: bytes, payload: bytes) -> None:
         try:
-            self.sock.sendmsg((b"T", payload), (), socket.MSG_DONTWAIT)
-        except OSError:
+            self.sock.sendmsg((tag, payload), (), socket.MSG_DONTWAIT)
+        except OSError:                 # full (link behind) or gone: dropped, counted
             self.dropped += 1
 
     # ------------------------------------------------------------------ queries
     def serve(self, answer, client_gone, lost) -> None:
         """Answer forwarded queries: ``answer(name, args) -> dict`` (may raise :class:`ReplyError`) in the
-        reader thread (:data:`SLOW_QUERIES` in a pool), ``client_gone(id)``; ``lost(exit_code)`` once if the link process ends unasked."""
+        reader thread (:data:`SLOW_QUERIES` in a pool), ``client_gone(id)``; ``lost(exit_code)`` once if
+        the link process ends unasked."""
         self._answer, self._client_gone, self._lost = answer, client_gone, lost
         self._pool = ThreadPoolExecutor(REQUEST_WORKERS, thread_name_prefix="beltarm-request")
         self._reader = threading.Thread(target=self._read, name="beltarm-link", daemon=True)

@@ -67,7 +67,7 @@ class RigidArmBus:
         zeta = kp * (np.asarray(p_des) - mu) + kd * (np.asarray(v_des) - mu_dot) + t_ff if self.enabled else np.zeros(4)
         self._step(np.clip(zeta, -self.limit, self.limit))
 
-    def collect(self, deadline):
+    def collect(self, deadline, expect=None):
         return self.state
 
     def bus_state(self):

@@ -224,3 +224,18 @@ def test_link_down_on_send_marks_bus_off(config, rig):
     assert mb2.stats.send_errors == {"can0": 0, "can1": 2} and mb2.stats.enobufs == {"can0": 0, "can1": 0}
     assert mb2.bus_state()["can1"] == "bus-off" and mb2.stats.bus_off["can1"] == 1
     mb2.close()
+
+
+def test_collect_waits_only_for_the_expected_motors(config, rig):
+    mb, peers, codecs = rig
+    mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+    answer_all(config, peers, codecs, [0.1] * 4, skip={0})    # motor 0 silent, not expected
+    t0 = time.monotonic()
+    state = mb.collect(t0 + 0.5, expect=[False, True, True, True])
+    assert time.monotonic() - t0 < 0.25                         # did not wait for motor 0's deadline
+    assert state.fresh.tolist() == [False, True, True, True]
+    mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+    answer_all(config, peers, codecs, [0.1] * 4)                 # motor 0 back: its reply is still taken
+    time.sleep(0.01)
+    state = mb.collect(time.monotonic() + 0.5, expect=[False, True, True, True])
+    assert state.fresh.all()

@@ -178,6 +178,7 @@ class ControlLoop:
         self._overrun_limit = safety["overrun_streak_limit"]
         n = len(controller.zeta_cmd)
         self._misses = np.zeros(n, dtype=np.int64)     # ticks since each motor's last valid reply
+        self._expect = np.ones(n, dtype=bool)          # motors collect waits for (all but in FAULT)
         self._mu = np.zeros(n)
         # reply loss policy: FAULT when a motor missed more than this fraction of a window's ticks
         self._loss_limit = safety["max_reply_loss_fraction"]
@@ -305,8 +306,14 @@ class ControlLoop:
             bus.send_commands(self._zeros, c.motor_velocity_ref, self._zeros, c.motor_kd, c.zeta_cmd)
         else:
             bus.send_commands(self._zeros, self._zeros, self._zeros, self._zeros, self._zeros)
-        # replies are due reply_timeout after the commands actually went out (a late tick still waits)
-        state = bus.collect(time.monotonic() + self.reply_timeout_s)
+        # replies are due reply_timeout after the commands actually went out (a late tick still waits). In
+        # FAULT the loop no longer waits for motors past the watchdog (their silence is why it faulted):
+        # the others' damping keeps its period.
+        expect = None
+        if c.mode is Mode.FAULT:
+            np.less(self._misses, self._miss_ticks_limit, out=self._expect)
+            expect = self._expect
+        state = bus.collect(time.monotonic() + self.reply_timeout_s, expect)
         t_in = time.monotonic_ns()
         # 4: joint state and faults. A motor whose reply is missing keeps its last valid state, moved on
         # by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must not look like

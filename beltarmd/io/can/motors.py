@@ -5,8 +5,8 @@ One tick is ``send_commands(...)`` then ``collect(deadline)``:
 * ``send_commands`` first drains what arrived since the last deadline (late replies are counted, never
   used), then encodes every motor's command into its preallocated ``can.Message`` and writes every command
   on every bus. A full transmit queue (ENOBUFS) or a bus that is down skips that frame and counts it.
-* ``collect`` gathers the replies on all buses until each motor has answered or ``deadline``
-  (``time.monotonic()``) has passed. Every bus is drained before the deadline is judged, so a bus that stays
+* ``collect`` gathers the replies on all buses until each motor has answered (each one in ``expect``, when
+  given) or ``deadline`` (``time.monotonic()``) has passed. Every bus is drained before the deadline is judged, so a bus that stays
   silent never hides replies already waiting on another. Replies are matched by the motor id in byte 0
   (arbitration id ``can.reply_can_id``), timestamped, and checked: length 6 or 8, a known id, no field at
   its range rim (a saturated value), and a plausible position (no jump faster than the type's velocity
@@ -156,6 +156,7 @@ class MotorBus:
         motors = config["motors"]
         self.n = len(motors)
         self.names = [m["name"] for m in motors]
+        self._expect = None                       # collect's motors to wait for (None: all)
         self.codecs = [MitCodec.from_config(config["motor_types"][m["type"]]) for m in motors]
         self.reply_can_id = config["can"]["reply_can_id"]
         self.silent_after_s = config["can"]["bus_silent_after_s"]
@@ -234,13 +235,17 @@ class MotorBus:
             for i in link.indices:
                 self._send(link, commands[i])
 
-    def collect(self, deadline: float) -> MotorState:
-        """Gather the replies of this tick until all motors answered or ``deadline`` (time.monotonic())."""
+    def collect(self, deadline: float, expect=None) -> MotorState:
+        """Gather the replies of this tick until all motors answered or ``deadline`` (time.monotonic()).
+
+        ``expect`` (bool per motor, optional): wait only for these; a reply of another motor that is there
+        is still taken (the daemon stops waiting for motors gone silent once their fault latched)."""
         state, links = self.state, self._links
         state.fresh[:] = False
         self._wall_minus_mono = time.time() - time.monotonic()
+        self._expect = expect
         for link in links:
-            link.pending = len(link.indices)
+            link.pending = len(link.indices) if expect is None else sum(bool(expect[i]) for i in link.indices)
         while True:
             waiting = 0
             for link in links:
@@ -339,7 +344,7 @@ class MotorBus:
         self._last_valid_p[i] = p
         self._last_valid_t[i] = now
         link.off = False
-        if first and link.pending:
+        if first and link.pending and (self._expect is None or self._expect[i]):
             link.pending -= 1
 
     def _mark_off(self, link: _Link) -> None:

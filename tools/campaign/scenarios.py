@@ -272,7 +272,7 @@ def motor_silent(c: Campaign):
             and w["motors_off_after"] and flowing)
     return held, (f"motor m3 silent mid-move: FAULT {w['latency_ms']:.1f} ms after its last reply (watchdog "
                   f"{limit:.0f} ms): '{s['faults'][0]}'; the others damped {w['damping_ticks']} ticks "
-                  f"(by the motors' kd: the state is stale), their speed {w['speed_at_fault']:.1f} rad/s at the fault, "
+                  f"(by the motors' kd), their speed {w['speed_at_fault']:.1f} rad/s at the fault, "
                   f"at most {w['speed_max_damping']:.1f}, {w['speed_after_damping']:.1f} at the end (falling, damped), "
                   f"then off; {flow}")
 

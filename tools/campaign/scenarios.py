@@ -124,6 +124,7 @@ def _fault_watch(records: np.ndarray, answering=slice(None)) -> dict:
     after = records[f:]
     damping = after[(after["mode"] == MODES["FAULT"]) & ((after["flags"] & FLAG_MOTORS_ON) != 0)]
     return {"fault": True, "index": f, "latency_ms": (stamps[f] - stamps[last_ok]) * 1e-6,
+            "last_ok": last_ok, "missing_before": f - s,
             "damping_ticks": int(len(damping)),
             "speed_at_fault": float(np.abs(records["motor_velocity"][f][answering]).max()),
             "speed_after_damping": (float(np.abs(damping["motor_velocity"][-1][answering]).max()) if len(damping)
@@ -134,9 +135,19 @@ def _fault_watch(records: np.ndarray, answering=slice(None)) -> dict:
             "torque_while_damping": float(np.abs(damping["motor_torque_cmd"]).max()) if len(damping) else 0.0}
 
 
-def _watchdog_limit_ms(rig: Rig) -> float:
+def _watchdog_limit_ms(rig: Rig, records: np.ndarray, watch: dict) -> tuple[float, str]:
+    """The watchdog's limit after the last reply before ``watch``'s FAULT, and how it is made up: the later
+    of ``missing_reply_time_s`` and the ``missing_reply_ticks``-th tick without the reply, as the loop ran
+    them (the state records' stamps: a loop that overran ran fewer ticks per ms than its rate)."""
     s = rig.config()["safety"]
-    return max(s["missing_reply_ticks"] / rig.config()["control"]["rate_hz"], s["missing_reply_time_s"]) * 1e3
+    n, time_ms = s["missing_reply_ticks"], s["missing_reply_time_s"] * 1e3
+    stamps = records["stamp_ns"].astype(np.int64)
+    first_missing, last_ok = watch["index"] - watch["missing_before"], watch["last_ok"]
+    nth = first_missing + n - 1
+    ticks_ms = (stamps[nth] - stamps[last_ok]) * 1e-6 if nth < len(stamps) else math.inf
+    limit = max(time_ms, ticks_ms)
+    how = f"{time_ms:.0f} ms" if time_ms >= ticks_ms else f"{n} ticks, which took {ticks_ms:.0f} ms here"
+    return limit, how
 
 
 def _flowing(records: np.ndarray, seconds: float) -> tuple[bool, str]:
@@ -235,15 +246,15 @@ def silence_burst(c: Campaign):
     time.sleep(rig.config()["control"]["damping_time_s"] + 0.3)
     rec = rig.log.array(m)
     w = _fault_watch(rec)
-    limit = _watchdog_limit_ms(rig)
     flowing, flow = _flowing(rec, time.monotonic() - t0)
     if not w["fault"]:
         return False, f"no FAULT ({flow})"
+    limit, how = _watchdog_limit_ms(rig, rec, w)
     expected_damping = rig.config()["control"]["damping_time_s"] * 1e3
     held = (limit - 1.0 <= w["latency_ms"] <= limit + 10.0 and w["damping_ticks"] >= 0.9 * expected_damping
             and w["motors_off_after"] and flowing)
     return held, (f"motors {motors} on {bus} silent 50 ms: FAULT {w['latency_ms']:.1f} ms after their last reply "
-                  f"(watchdog {limit:.0f} ms), damping {w['damping_ticks']} ticks, then motors off; {flow}")
+                  f"(watchdog: {how}), damping {w['damping_ticks']} ticks, then motors off; {flow}")
 
 
 @scenario("motor_silent_for_good", ci=True)
@@ -259,19 +270,19 @@ def motor_silent(c: Campaign):
     s = rig.status()
     rec = rig.log.array(m)
     w = _fault_watch(rec, answering=[0, 1, 3])
-    limit = _watchdog_limit_ms(rig)
     flowing, flow = _flowing(rec, time.monotonic() - t0)
     rig.clear_faults()
     if not w["fault"]:
         return False, f"no FAULT: {s['mode']} ({flow})"
+    limit, how = _watchdog_limit_ms(rig, rec, w)
     expected_damping = rig.config()["control"]["damping_time_s"] * 1e3
     held = (limit - 1.0 <= w["latency_ms"] <= limit + 10.0 and "m3" in s["faults"][0]
             and w["damping_ticks"] >= 0.9 * expected_damping and w["speed_at_fault"] > 1.0
             and w["speed_max_damping"] <= 1.2 * w["speed_at_fault"]         # braked, never driven ...
             and w["speed_after_damping"] < 0.75 * w["speed_at_fault"]       # ... though gravity pulls it down
             and w["motors_off_after"] and flowing)
-    return held, (f"motor m3 silent mid-move: FAULT {w['latency_ms']:.1f} ms after its last reply (watchdog "
-                  f"{limit:.0f} ms): '{s['faults'][0]}'; the others damped {w['damping_ticks']} ticks "
+    return held, (f"motor m3 silent mid-move: FAULT {w['latency_ms']:.1f} ms after its last reply (watchdog: "
+                  f"{how}): '{s['faults'][0]}'; the others damped {w['damping_ticks']} ticks "
                   f"(by the motors' kd), their speed {w['speed_at_fault']:.1f} rad/s at the fault, "
                   f"at most {w['speed_max_damping']:.1f}, {w['speed_after_damping']:.1f} at the end (falling, damped), "
                   f"then off; {flow}")

@@ -361,6 +361,14 @@ const char *model_check_parameters(const Model *m, char *message, size_t size) {
     return NULL;
 }
 
+/* The fastest root (1/s) of motor i on its belt, J s^2 + (D_mu + b + kd) s + (K_mu + kp) = 0, with the
+ * other end held: the rotor's mode, which bounds the stable RK4 sub-step. */
+static double motor_root(const Model *m, int i, double kp, double kd) {
+    double J = m->p.rotor_inertia[i], K = m->p.belt_stiffness[i] + kp;
+    double half = 0.5 * (m->belt_damping[i] + m->p.motor_viscous_friction[i] + kd) / J;
+    return half * half > K / J ? half + sqrt(half * half - K / J) : sqrt(K / J);
+}
+
 const char *model_initialize(Model *m, char *message, size_t size) {
     const char *e = model_check_parameters(m, message, size);
     if (e) return e;
@@ -384,12 +392,7 @@ const char *model_initialize(Model *m, char *message, size_t size) {
     /* RK4 sub-step: at most internal_step, and short enough for the fastest eigenvalue, estimated as the
      * larger of the motor-side roots J s^2 + (D + b) s + K = 0 and sqrt(trace(M(theta_0)^-1 K_theta)). */
     double rate = 0.0, trace = 0.0;
-    for (int i = 0; i < N_JOINTS; i++) {
-        double J = m->p.rotor_inertia[i], K = m->p.belt_stiffness[i];
-        double half = 0.5 * (m->belt_damping[i] + m->p.motor_viscous_friction[i]) / J;
-        double root = half * half > K / J ? half + sqrt(half * half - K / J) : sqrt(K / J);
-        if (root > rate) rate = root;
-    }
+    for (int i = 0; i < N_JOINTS; i++) rate = fmax(rate, motor_root(m, i, 0.0, 0.0));
     for (int j = 0; j < N_JOINTS; j++)
         for (int k = 0; k < N_JOINTS; k++) {
             double K_theta = 0.0;  /* (S^T K_mu S)_kj */
@@ -428,18 +431,12 @@ static void rk4_step(Model *m, double h, double weight, double *zeta_sum) {
     for (int i = 0; i < N_JOINTS; i++) zeta_sum[i] += weight / 6.0 * (z1[i] + 2.0 * z2[i] + 2.0 * z3[i] + z4[i]);
 }
 
-/* The RK4 sub-step the motors' gains allow: the roots of J s^2 + (D + b + kd) s + (K + kp) = 0 (the
- * rotor on its belt under the law), as for the belts alone in model_initialize. */
+/* The RK4 sub-step the motors' gains allow (motor_root with kp, kd); the initial one without gains. */
 static double law_substep(const Model *m) {
     double rate = 0.0;
-    for (int i = 0; i < N_JOINTS; i++) {
-        double kp = m->motor_stiffness[i], kd = m->motor_damping[i];
-        if (kp <= 0.0 && kd <= 0.0) continue;
-        double J = m->p.rotor_inertia[i], K = m->p.belt_stiffness[i] + kp;
-        double half = 0.5 * (m->belt_damping[i] + m->p.motor_viscous_friction[i] + kd) / J;
-        double root = half * half > K / J ? half + sqrt(half * half - K / J) : sqrt(K / J);
-        if (root > rate) rate = root;
-    }
+    for (int i = 0; i < N_JOINTS; i++)
+        if (m->motor_stiffness[i] > 0.0 || m->motor_damping[i] > 0.0)
+            rate = fmax(rate, motor_root(m, i, m->motor_stiffness[i], m->motor_damping[i]));
     return rate > 0.0 ? RK4_STABLE_LAMBDA_H / rate : m->substep;
 }
 

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import pickle
 import signal
 import socket
@@ -96,18 +95,17 @@ class LinkProcess:
 
     def __init__(self, config, listen=None, connect=None, simulated: bool = False, loop_cpu: int | None = None):
         """``loop_cpu``: the loop's core, which the link process then keeps off (where there is another)."""
+        from .loop import keep_off_core      # here: the link process itself must not import the loop
         self.sock, child = _socket_pair()
         spec = {"config": config, "listen": listen, "connect": connect, "simulated": simulated,
                 "log_level": logging.getLogger().getEffectiveLevel()}
         self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.link", str(child.fileno())],
                                      pass_fds=[child.fileno()], stdin=subprocess.PIPE)
         child.close()
-        others = os.sched_getaffinity(0) - {loop_cpu}
-        if loop_cpu is not None and others:
-            try:            # before the link process starts a thread: they all inherit it
-                os.sched_setaffinity(self.proc.pid, others)
-            except OSError as exc:
-                log.warning("cannot keep the link process off cpu %d (%s)", loop_cpu, exc)
+        try:                # before the link process starts a thread (it waits for the spec below)
+            keep_off_core(self.proc.pid, loop_cpu)
+        except OSError as exc:
+            log.warning("cannot keep the link process off cpu %s (%s)", loop_cpu, exc)
         self.proc.stdin.write(pickle.dumps(spec))
         self.proc.stdin.close()
         self.dropped = 0               # state/truth messages the link process was too far behind for
@@ -151,7 +149,8 @@ class LinkProcess:
 
     # ------------------------------------------------------------------ queries
     def serve(self, answer, client_gone, lost) -> None:
-        """Answer forwarded queries: ``answer(name, args) -> dict`` (may raise :class:`ReplyError`) in the
+        """Answer forwarded queries: ``answer(name, args, received_s) -> dict`` (``received_s``: CLOCK_MONOTONIC
+        when the link process took the query; may raise :class:`ReplyError`) in the
         reader thread (:data:`SLOW_QUERIES` in a pool), ``client_gone(id)``; ``lost(exit_code)`` once if
         the link process ends unasked."""
         self._answer, self._client_gone, self._lost = answer, client_gone, lost
@@ -182,10 +181,10 @@ class LinkProcess:
             self._lost(self.proc.wait())
 
     def _handle(self, message: dict) -> None:
-        name, args = message["name"], {**message["args"], "received_s": message["received_s"]}
+        name = message["name"]
         err = False
         try:
-            reply = self._answer(name, args)
+            reply = self._answer(name, message["args"], message["received_s"])
         except ReplyError as exc:
             reply, err = {"error": str(exc)}, True
         except Exception as exc:        # nothing may escape: the query gets a reason

@@ -108,6 +108,16 @@ def loop_core(cpu: int) -> int:
     return sorted(os.sched_getaffinity(0))[-1] if cpu < 0 else cpu
 
 
+def keep_off_core(pid: int, core: int | None) -> bool:
+    """Let process ``pid`` (best started just now: the threads it starts inherit this) run on every core
+    but ``core``, the loop's; False where there is no other core (or ``core`` is None)."""
+    others = os.sched_getaffinity(0) - {core}
+    if core is None or not others:
+        return False
+    os.sched_setaffinity(pid, others)
+    return True
+
+
 def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
     """SCHED_FIFO at ``priority``, the calling thread pinned to ``cpu`` (-1: the last), memory locked.
 

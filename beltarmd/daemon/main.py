@@ -133,8 +133,9 @@ class Daemon:
             raise
 
     # ------------------------------------------------------------------ the link process's queries
-    def answer(self, name: str, args: dict) -> dict:
-        """A query forwarded by the link process (in one of its request threads)."""
+    def answer(self, name: str, args: dict, received_s: float) -> dict:
+        """A query forwarded by the link process (in one of its request threads), received at ``received_s``
+        (CLOCK_MONOTONIC, for the goal's latency figures)."""
         from ..control.tracking import trajectory_correction
         from .link import ReplyError
         if name == "status":
@@ -147,7 +148,7 @@ class Daemon:
             if self.sim is None:
                 raise ReplyError("sim/faults: this daemon drives real motors")
             try:
-                return self.sim.set_faults({k: v for k, v in args.items() if k != "received_s"})
+                return self.sim.set_faults(args)
             except (ValueError, TypeError) as exc:
                 raise ReplyError(str(exc)) from None
         if name == "run":
@@ -164,7 +165,7 @@ class Daemon:
             args = {**args, "trajectory": trajectory, "name": which,
                     "correction": trajectory_correction(self.config, self.arm, trajectory,
                                                       self._planning_models)}
-        return self.loop.post(name, args)
+        return self.loop.post(name, {**args, "received_s": received_s})
 
     def client_gone(self, client: str) -> None:
         self.loop.post("client_gone", {"client": client}, timeout_s=0.5)

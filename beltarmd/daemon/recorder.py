@@ -180,12 +180,12 @@ class Recorder:
             self._event("request", {"name": name, "args": args, "reply": reply}, stamp_ns)
 
     def observe(self, answer):
-        """``answer(name, args) -> reply`` (the daemon's request handler) that also records the requests."""
-        def answer_and_record(name: str, args: dict) -> dict:
-            received_ns = time.monotonic_ns()
-            reply = answer(name, args)
+        """``answer(name, args, received_s) -> reply`` (the daemon's request handler) that also records the
+        requests, stamped when they were received."""
+        def answer_and_record(name: str, args: dict, received_s: float) -> dict:
+            reply = answer(name, args, received_s)
             if name not in ("status", "list", "record"):
-                self.request(name, args, reply, received_ns)
+                self.request(name, args, reply, int(received_s * 1e9))
             return reply
         return answer_and_record
 

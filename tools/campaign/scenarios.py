@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from beltarmd.daemon.loop import keep_off_core
+
 from .harness import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODES, REPO, Rig, jitter_figures
 
 SCENARIOS: list = []
@@ -472,10 +474,7 @@ def _off_the_loop_core(pid: int, rig: Rig) -> None:
     """Keep a client process (started just now, no threads yet) off the loop's core: on the arm's computer
     the loop has its core to itself (isolcpus) and clients run elsewhere; on this 2-core machine a
     client flooding from the loop's own core measures the kernel's scheduler, not the daemon."""
-    loop_cpu = rig.status()["realtime"].get("cpu")
-    others = os.sched_getaffinity(0) - {loop_cpu}
-    if loop_cpu is not None and others:
-        os.sched_setaffinity(pid, others)
+    keep_off_core(pid, rig.status()["realtime"].get("cpu"))
 
 
 # ---------------------------------------------------------------------------------------------- 10: flood

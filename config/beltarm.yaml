@@ -47,7 +47,7 @@ transmission:
     - {carrier: 8, inputs: [11, 12], cage: 13, output: 14, teeth_input: 20, teeth_output: 20}
   motor_bodies: [1, 2, 3, 4]      # mu_j is the bearing angle of these bodies
   joint_bodies: [6, 8, 13, 14]    # theta_i is the bearing angle of these bodies
-  # Teeth of the gear stages as published (PAPER-DATA.md), for eq. (4)-(5): g from teeth.
+  # Teeth of the gear stages as published (docs/paper-data.md), for eq. (4)-(5): g from teeth.
   teeth: {n1: 16, n2: 16, n3: 24, n4: 24, n5_in: 48, n5_out: 24, n6: 48, n7_in: 48, n7_out: 28,
           n8: 42, n9_in: 24, n9_out: 20, n10_in: 24, n10_out: 20, n11: 20, n12: 20}
 
@@ -57,7 +57,7 @@ transmission:
 # CHOSEN values (lengths and radii are not published): HTD-5M belts (5 mm pitch, r = n p / 2 pi);
 # kappa = the paper's 335.5 and 196.75 read as kN per unit strain (N); the first free length picked from
 # the geometry and the last one solved so that K_mu = diag(476.3, 264.35, 106.5, 106.5) Nm/rad, which
-# is what the paper's K_theta^build implies (PAPER-DATA.md).
+# is what the paper's K_theta^build implies (docs/paper-data.md).
 belt_chains:
   - motor_radius_m: 0.0127324     # 16 teeth
     stages:

@@ -1,4 +1,4 @@
-"""Quadratic tracking cost of the trajectory problem (paper eq. 15, weights from §VI-B / PAPER-DATA.md).
+"""Quadratic tracking cost of the trajectory problem (paper eq. 15, weights from §VI-B / docs/paper-data.md).
 
 J = sum_k l(x_k, u_k) dt + l_f(x_N) with l = 1/2 (x - x_f)^T Q (x - x_f) + 1/2 u^T R u and
 l_f = 1/2 (x_N - x_f)^T Q_f (x_N - x_f): the running cost integrated over time plus the terminal cost
@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# The paper's weights per control space (PAPER-DATA.md, "The trajectory experiment").
+# The paper's weights per control space (docs/paper-data.md, "The trajectory experiment").
 PAPER_WEIGHTS = {
     "joint": {"Q": [0.1] * 8, "R": [0.1, 0.1, 0.1, 500.0],
               "Qf": [6e4, 3e4, 2e4, 1e3, 1e4, 1e4, 1e4, 1e4]},

@@ -112,6 +112,9 @@ control:
   cpu: -1                                          # core to pin the loop thread to (-1: the last core)
   lock_memory: true                                # mlockall(MCL_CURRENT | MCL_FUTURE) where permitted
   reply_timeout_s: 5.0e-4                          # per tick: wait this long for the motors' replies
+  spin_us: 250.0                                   # wake-up: sleep until this long before each deadline, then spin
+                                                   # on the clock (a VM wakes from sleep p99 ~250 us late; 0: plain
+                                                   # sleep, for a real-time kernel that wakes in time)
   command_delay_ticks: 1                           # a command computed in tick k acts from tick k+1:
                                                    # references are taken 1 tick ahead, the state predicted
   velocity_filter_hz: 250.0                        # first-order low-pass on theta_dot: keeps the delayed loop

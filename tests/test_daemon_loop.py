@@ -6,7 +6,8 @@ import pytest
 
 from beltarmd.control.controller import Controller
 from beltarmd.control.modes import Mode
-from beltarmd.daemon.loop import ControlLoop, LatencyHistogram
+from beltarmd.daemon.loop import ControlLoop
+from beltarmd.daemon.realtime import LatencyHistogram
 from beltarmd.io.zenoh_link import decode_state
 from daemon_fakes import RigidArmBus
 

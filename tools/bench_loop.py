@@ -171,7 +171,8 @@ def run_no_sim(seconds: float) -> dict:
     config = load_config()
     arm = load_arm(config)
     control = config["control"]
-    loop = ControlLoop(Controller(arm), RigidArmBus(arm), control["rate_hz"], publish=lambda payload: None)
+    loop = ControlLoop(Controller(arm), RigidArmBus(arm), control["rate_hz"], publish=lambda payload: None,
+                       spin_us=control["spin_us"])
 
     def client_side():
         try:   # like the daemon's other threads: one preempted while holding the GIL would stall the loop

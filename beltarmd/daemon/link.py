@@ -95,7 +95,7 @@ class LinkProcess:
 
     def __init__(self, config, listen=None, connect=None, simulated: bool = False, loop_cpu: int | None = None):
         """``loop_cpu``: the loop's core, which the link process then keeps off (where there is another)."""
-        from .loop import keep_off_core      # here: the link process itself must not import the loop
+        from .realtime import keep_off_core  # not the loop: the link process must not import it
         self.sock, child = _socket_pair()
         spec = {"config": config, "listen": listen, "connect": connect, "simulated": simulated,
                 "log_level": logging.getLogger().getEffectiveLevel()}

@@ -2,7 +2,7 @@
 
 Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on CLOCK_MONOTONIC):
 
-1. sleep until t_k; jitter = wake-up time - t_k
+1. sleep until ``control.spin_us`` before t_k, spin on the clock until t_k; jitter = wake-up time - t_k
 2. send the motor commands computed in the last tick (MIT protocol: each command draws a reply)
 3. collect the replies until all motors answered or t_k + ``reply_timeout``
 4. state in -> joint state, fault checks (missing replies, motor errors, temperatures, overruns)
@@ -18,11 +18,8 @@ nothing is allocated but small Python floats, OSQP's result and the zenoh payloa
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import gc
 import logging
-import os
 import sys
 import threading
 import time
@@ -33,45 +30,13 @@ import numpy as np
 from ..control.controller import Controller
 from ..control.modes import Mode
 from ..io.zenoh_link import FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, StateEncoder
+from .realtime import LatencyHistogram, configure_realtime, wait_until
 
 log = logging.getLogger("beltarmd")
 
-MCL_CURRENT, MCL_FUTURE = 1, 2
-PR_SET_TIMERSLACK = 29
 GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simulator thread delay a tick
 EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by its velocity, this long at most
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
-HISTOGRAM_BINS = 5000          # 1 us bins up to 5 ms; longer samples land in the last bin (max is exact)
-
-
-class LatencyHistogram:
-    """Running percentiles of a duration in 1 us bins (O(1) per sample, no allocation)."""
-
-    def __init__(self, bins: int = HISTOGRAM_BINS):
-        self.counts = np.zeros(bins, dtype=np.int64)
-        self.n = 0
-        self.max_us = 0.0
-        self._last = bins - 1
-
-    def add(self, us: float) -> None:
-        i = int(us) if us > 0.0 else 0
-        self.counts[i if i < self._last else self._last] += 1
-        self.n += 1
-        if us > self.max_us:
-            self.max_us = us
-
-    def percentile(self, p: float) -> float:
-        """The p-th percentile (us, upper edge of its bin; the max if it falls in the overflow bin)."""
-        if self.n == 0:
-            return 0.0
-        cumulative = np.cumsum(self.counts)
-        i = int(np.searchsorted(cumulative, p / 100.0 * cumulative[-1]))
-        return self.max_us if i >= self._last else min(float(i + 1), self.max_us)
-
-    def reset(self) -> None:
-        self.counts[:] = 0
-        self.n = 0
-        self.max_us = 0.0
 
 
 class LoopStats:
@@ -103,50 +68,6 @@ class LoopStats:
         self.overruns = 0
 
 
-def loop_core(cpu: int) -> int:
-    """The core ``control.cpu`` names: itself, or for -1 the last this process may use."""
-    return sorted(os.sched_getaffinity(0))[-1] if cpu < 0 else cpu
-
-
-def keep_off_core(pid: int, core: int | None) -> bool:
-    """Let process ``pid`` (best started just now: the threads it starts inherit this) run on every core
-    but ``core``, the loop's; False where there is no other core (or ``core`` is None)."""
-    others = os.sched_getaffinity(0) - {core}
-    if core is None or not others:
-        return False
-    os.sched_setaffinity(pid, others)
-    return True
-
-
-def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
-    """SCHED_FIFO at ``priority``, the calling thread pinned to ``cpu`` (-1: the last), memory locked.
-
-    Each step is tried on its own; what the system refuses is logged and reported, never fatal.
-    """
-    granted = {"sched_fifo": False, "cpu": None, "mlock": False, "timer_slack_ns": None}
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    if priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            granted["sched_fifo"] = priority
-        except (PermissionError, OSError) as exc:
-            log.warning("SCHED_FIFO %d not permitted (%s): running with normal priority", priority, exc)
-    try:
-        core = loop_core(cpu)
-        os.sched_setaffinity(0, {core})
-        granted["cpu"] = core
-    except (OSError, ValueError) as exc:
-        log.warning("cannot pin the loop to cpu %s (%s)", cpu, exc)
-    if lock_memory:
-        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-            granted["mlock"] = True
-        else:
-            log.warning("mlockall not permitted (%s): memory may be paged", os.strerror(ctypes.get_errno()))
-    if libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
-        granted["timer_slack_ns"] = 1
-    return granted
-
-
 class Request:
     """A request from another thread, answered by the loop (or cancelled when it waited too long)."""
 
@@ -165,12 +86,13 @@ class ControlLoop:
 
     def __init__(self, controller: Controller, bus, rate_hz: float, reply_timeout_s: float = 5e-4,
                  publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
-                 truth=None):
+                 truth=None, spin_us: float = 0.0):
         """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional)."""
         self.controller = controller
         self.truth = truth
         self.bus = bus
         self.period_ns = int(round(1e9 / rate_hz))
+        self.spin_ns = int(round(spin_us * 1e3))   # sleep-then-spin wake-up (realtime.wait_until)
         self.reply_timeout_s = reply_timeout_s
         self.publish = publish
         self.decimation = state_decimation
@@ -246,16 +168,13 @@ class ControlLoop:
             gc.unfreeze()
 
     def _run(self, max_ticks):
-        period = self.period_ns
+        period, spin_ns = self.period_ns, self.spin_ns
         stats = self.stats
         deadline = time.monotonic_ns() + period
         self._t0_s = deadline * 1e-9
         tick = 0
         while max_ticks is None or tick < max_ticks:
-            remaining = deadline - time.monotonic_ns()
-            if remaining > 0:
-                time.sleep(remaining * 1e-9)
-            wake = time.monotonic_ns()
+            wake = wait_until(deadline, spin_ns)
             jitter_us = (wake - deadline) * 1e-3
             self._tick(deadline, tick)
             done = time.monotonic_ns()

@@ -88,7 +88,8 @@ class Daemon:
         from ..model.arm import load_arm
         from ..planning.library import TrajectoryLibrary
         from .link import LinkProcess
-        from .loop import ControlLoop, loop_core
+        from .loop import ControlLoop
+        from .realtime import loop_core
         from .notify import Notifier
         from .recorder import Recorder
 
@@ -116,7 +117,8 @@ class Daemon:
             self.controller = Controller(self.arm)
             self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
-                                    truth=SimTruth(self.sim) if self.sim is not None else None)
+                                    truth=SimTruth(self.sim) if self.sim is not None else None,
+                                    spin_us=control["spin_us"])
             self.recorder = Recorder(config, self.controller)
             self.loop.publish = self.recorder.tee(self.link.publish_state)
             if self.sim is not None:

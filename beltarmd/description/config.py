@@ -98,6 +98,7 @@ CONTROL = Struct({
     "cpu": (Int(min=-1), -1),                                       # core to pin the loop to; -1: the last
     "lock_memory": (Bool(), True),                                  # mlockall where permitted
     "reply_timeout_s": (Num(min=0.0), 5.0e-4),                      # wait for motor replies after sending
+    "spin_us": (Num(min=0.0, max=10_000.0), 250.0),                 # wake-up: sleep to this before the deadline, spin
     "command_delay_ticks": (Int(min=0, max=10), 1),                 # transport delay the controller predicts
     "velocity_filter_hz": (Num(min=0.0), 50.0),                     # low-pass on theta_dot (0: off)
     "motor_damping_Nms_rad": (VEC4_NONNEG, lambda: [0.1] * N_JOINTS),  # MIT kd about S theta_dot_ref

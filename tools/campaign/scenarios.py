@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from beltarmd.daemon.loop import keep_off_core
+from beltarmd.daemon.realtime import keep_off_core
 
 from .harness import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODES, REPO, Rig, jitter_figures
 

@@ -1,0 +1,116 @@
+"""The real-time OS set-up of a thread and the clock it waits on (no control code: the link process and the
+fault campaign import this without the loop).
+
+- :func:`configure_realtime`: SCHED_FIFO, pinned to one core, memory locked, 1 ns timer slack; each step
+  tried on its own, what the system refuses logged and reported, never fatal.
+- :func:`loop_core` / :func:`keep_off_core`: the loop's core, and another process kept off it.
+- :func:`wait_until`: sleep-then-spin wake-up at an absolute CLOCK_MONOTONIC deadline. Waking from a sleep
+  is itself slow on a VM (a bare Python loop at SCHED_FIFO 80 woke p50 52-57 us / p99 253-268 us late on
+  the 2-vCPU development VM, where cyclictest woke p99 76 us): the thread sleeps until ``spin_ns`` before
+  the deadline and spins on the clock for the rest (``control.spin_us``; 0 = plain sleep, the choice
+  where the kernel is real-time and wakes in time on its own). The spin burns the loop's core, which is
+  dedicated to it anyway.
+- :class:`LatencyHistogram`: running percentiles of a duration in 1 us bins (O(1), nothing allocated).
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import os
+import time
+
+import numpy as np
+
+log = logging.getLogger("beltarmd")
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+PR_SET_TIMERSLACK = 29
+HISTOGRAM_BINS = 5000          # 1 us bins up to 5 ms; longer samples land in the last bin (max is exact)
+
+
+def loop_core(cpu: int) -> int:
+    """The core ``control.cpu`` names: itself, or for -1 the last this process may use."""
+    return sorted(os.sched_getaffinity(0))[-1] if cpu < 0 else cpu
+
+
+def keep_off_core(pid: int, core: int | None) -> bool:
+    """Let process ``pid`` (best started just now: the threads it starts inherit this) run on every core
+    but ``core``, the loop's; False where there is no other core (or ``core`` is None)."""
+    others = os.sched_getaffinity(0) - {core}
+    if core is None or not others:
+        return False
+    os.sched_setaffinity(pid, others)
+    return True
+
+
+def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
+    """SCHED_FIFO at ``priority``, the calling thread pinned to ``cpu`` (-1: the last), memory locked.
+
+    Each step is tried on its own; what the system refuses is logged and reported, never fatal.
+    """
+    granted = {"sched_fifo": False, "cpu": None, "mlock": False, "timer_slack_ns": None}
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            granted["sched_fifo"] = priority
+        except (PermissionError, OSError) as exc:
+            log.warning("SCHED_FIFO %d not permitted (%s): running with normal priority", priority, exc)
+    try:
+        core = loop_core(cpu)
+        os.sched_setaffinity(0, {core})
+        granted["cpu"] = core
+    except (OSError, ValueError) as exc:
+        log.warning("cannot pin the loop to cpu %s (%s)", cpu, exc)
+    if lock_memory:
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            granted["mlock"] = True
+        else:
+            log.warning("mlockall not permitted (%s): memory may be paged", os.strerror(ctypes.get_errno()))
+    if libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+        granted["timer_slack_ns"] = 1
+    return granted
+
+
+def wait_until(deadline_ns: int, spin_ns: int) -> int:
+    """Return at CLOCK_MONOTONIC ``deadline_ns`` or just after it: sleep until ``spin_ns`` before it, then
+    spin on the clock (``spin_ns`` = 0: sleep all the way). Returns the wake-up time (ns)."""
+    monotonic_ns = time.monotonic_ns
+    remaining = deadline_ns - spin_ns - monotonic_ns()
+    if remaining > 0:
+        time.sleep(remaining * 1e-9)
+    now = monotonic_ns()
+    while now < deadline_ns:
+        now = monotonic_ns()
+    return now
+
+
+class LatencyHistogram:
+    """Running percentiles of a duration in 1 us bins (O(1) per sample, no allocation)."""
+
+    def __init__(self, bins: int = HISTOGRAM_BINS):
+        self.counts = np.zeros(bins, dtype=np.int64)
+        self.n = 0
+        self.max_us = 0.0
+        self._last = bins - 1
+
+    def add(self, us: float) -> None:
+        i = int(us) if us > 0.0 else 0
+        self.counts[i if i < self._last else self._last] += 1
+        self.n += 1
+        if us > self.max_us:
+            self.max_us = us
+
+    def percentile(self, p: float) -> float:
+        """The p-th percentile (us, upper edge of its bin; the max if it falls in the overflow bin)."""
+        if self.n == 0:
+            return 0.0
+        cumulative = np.cumsum(self.counts)
+        i = int(np.searchsorted(cumulative, p / 100.0 * cumulative[-1]))
+        return self.max_us if i >= self._last else min(float(i + 1), self.max_us)
+
+    def reset(self) -> None:
+        self.counts[:] = 0
+        self.n = 0
+        self.max_us = 0.0

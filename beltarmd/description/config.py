@@ -134,6 +134,16 @@ SAFETY = Struct({
     "max_motor_temperature_C": (Num(), 80.0),
 })
 
+# Planned goals (beltarmd.planning.profiles, the planner process): goto profiles energy/time
+PLANNING = Struct({
+    "default_profile": (Str(choices=("smooth", "energy", "time")), "smooth"),   # a goto without profile
+    "knot_s": (Num(min=0.0, exclusive_min=True, max=0.05), 0.01),   # iLQR knot spacing (s), the tick samples 1 ms
+    "time_budget_s": (Num(min=0.0, exclusive_min=True), 0.5),   # planning longer than this: budget_fallback
+    "budget_fallback": (Str(choices=("smooth", "refuse")), "smooth"),   # ... the smooth move, or refuse the goal
+    "time_margin": (Num(min=0.0, max=0.5), 0.1),   # time profile: this fraction of each motor's torque kept free
+})
+
+
 class _OrNull(Spec):
     """``null`` (None) or a value of the inner spec."""
 
@@ -218,6 +228,7 @@ SCHEMA = Struct({
     "can": (CAN, lambda: CAN.check({}, ("can",), Context("", {}))),
     "sim": (SIM, lambda: SIM.check({}, ("sim",), Context("", {}))),
     "security": (SECURITY, lambda: SECURITY.check({}, ("security",), Context("", {}))),
+    "planning": (PLANNING, lambda: PLANNING.check({}, ("planning",), Context("", {}))),
 })
 
 

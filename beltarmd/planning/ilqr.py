@@ -48,6 +48,7 @@ class ILQROptions:
     reg_factor: float = 1000.0         # raise per failed backward pass (or line search), lower per success
     reg_max: float = 1e10
     max_extrapolation: float = 8.0     # longest step tried beyond alpha = 1 (1: plain backtracking)
+    time_budget_s: float | None = None  # stop (not converged) once a solve has run this long (s)
 
 
 @dataclass
@@ -212,7 +213,10 @@ class ILQR:
         G = None
         iteration = 0
         extrapolation_cap = 2.0
+        deadline = None if o.time_budget_s is None else t_start + o.time_budget_s
         while iteration < o.max_iterations:
+            if deadline is not None and time.perf_counter() >= deadline:
+                break
             iteration += 1
             t0 = time.perf_counter()
             F, L = self._stage_models(xs, us)

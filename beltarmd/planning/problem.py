@@ -96,9 +96,10 @@ def plan(arm: Arm, task: Task = PAPER_TASK, space: str = "actuation", torque_lim
 
 
 def solve_task(dyn: ArmDynamics, cost: QuadraticCost, task: Task, us_init: np.ndarray, limit=None,
-               options: ILQROptions | None = None, callback=None) -> ILQRResult:
-    """iLQR from ``us_init``; with motor torque ``limit`` (4,) Nm, the continuation described above."""
-    result = ILQR(dyn, cost, task.dt, None, options).solve(task.x0, us_init, callback)
+               options: ILQROptions | None = None, callback=None, gains_init=None, xs_init=None) -> ILQRResult:
+    """iLQR from ``us_init`` (rolled out under ``gains_init`` about ``xs_init`` when given); with motor
+    torque ``limit`` (4,) Nm, the continuation described above. ``options.time_budget_s`` counts both solves."""
+    result = ILQR(dyn, cost, task.dt, None, options).solve(task.x0, us_init, callback, gains_init, xs_init)
     if limit is None or (np.abs(dyn.motor_torques(result.us)) <= limit).all():
         return result
     # from the unconstrained optimum, clipped by a rollout under its own feedback
@@ -111,7 +112,9 @@ def solve_task(dyn: ArmDynamics, cost: QuadraticCost, task: Task, us_init: np.nd
             callback(record)
 
     options = options or ILQROptions()
-    rest = replace(options, max_iterations=max(options.max_iterations - free.iterations, 1))  # one cap for both
+    rest = replace(options, max_iterations=max(options.max_iterations - free.iterations, 1),  # one cap for both
+                   time_budget_s=None if options.time_budget_s is None else
+                   max(options.time_budget_s - free.solve_s, 0.0))
     result = ILQR(dyn, cost, task.dt, limit, rest).solve(task.x0, free.us, numbered, free.gains, free.xs)
     result.iterations += free.iterations
     result.solve_s += free.solve_s

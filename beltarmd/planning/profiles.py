@@ -1,0 +1,293 @@
+"""Motion profiles of a goal (issue 14): ``smooth`` (the loop's ruckig move), ``energy`` and ``time``.
+
+``energy``: the paper's actuation-space iLQR (eq. 15, :mod:`.problem`'s weights, |zeta_j| <= the motor's
+limit) from rest at q0 to rest at qf in a given duration (default: the smooth move's, rounded up to a
+knot), solved on coarse knots (``planning.knot_s``, 10 ms: N = 80 for 0.8 s instead of 800).
+
+``time``: the shortest duration for which a torque-limited motion exists, by a search on t_f. The upper
+end is closed-form: along the quintic (minimum-jerk) path q(s) = q0 + (qf - q0) p(s), s = t / T, the
+motor torques are zeta(s, T) = S^-T [(M(q) q'' + C(q, q') q') / T^2 + g(q)], affine in w = 1 / T^2, so
+the largest w with |zeta_j| <= (1 - planning.time_margin) zeta_max_j at every sample (and |S q' / T|
+within the motors' protocol velocity ranges) gives the quintic's shortest duration T_q exactly. iLQR
+with the box (the margin kept) then plans at T_q and, while the budget lasts, bisects below it: a
+duration is feasible when the box-constrained solve reaches the goal (within ``GOAL_TOLERANCE``).
+
+Warm start (both profiles): the quintic at the chosen duration, its inverse-dynamics motor torques held
+over each knot interval and rolled out under the hold PD gains (mapped to motor torques) about the
+quintic. Measured against :func:`.problem.initial_controls` (the bang-bang start of ``beltarm plan``):
+see docs/design.md.
+
+Budget: every solve stops at ``planning.time_budget_s`` (wall time since the goal reached the planner);
+a plan that did not reach the goal by then is a fallback (``planning.budget_fallback``: the smooth move,
+or a refusal), and :class:`Plan` says which happened.
+
+The plan handed to the loop is a 1 ms trajectory file (:class:`.library.Trajectory`, the loop's period):
+feed-forward motor torques and iLQR gains held over each knot interval (zero-order hold: exactly what the
+coarse solve assumed), the reference state between knots by cubic Hermite interpolation of the knots'
+angles and velocities (so the reference velocity is the angle's derivative). The loop tracks it like any
+trajectory file (``run``): u = u_ff + K (x_ref - x).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import GoalError
+from ..model.arm import Arm
+from .cost import QuadraticCost
+from .dynamics import ArmDynamics
+from .ilqr import ILQROptions
+from .integrator import rollout
+from .library import Trajectory
+from .power import power_analysis
+from .problem import Task, solve_task
+
+PROFILES = ("smooth", "energy", "time")
+GOAL_TOLERANCE = (5e-3, 5e-2)      # rad, rad/s: a plan's final state this close to the goal reached it
+PATH_SAMPLES = 101                 # quintic samples for the closed-form shortest duration
+GOAL_OPTIONS = ILQROptions(max_iterations=60, step_tolerance=2e-2)   # goals: Nm of the last step, looser
+SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
+
+
+@dataclass
+class Plan:
+    """The planner's answer: ``trajectory`` (1 ms, None for a smooth move or a refusal) and its figures."""
+
+    profile: str                         # the profile asked for
+    used: str                            # what the arm will do: "energy" | "time" | "smooth" | "refused"
+    trajectory: Trajectory | None
+    duration_s: float
+    planning_s: float                    # goal at the planner -> plan ready
+    motor_loss_J: float | None = None    # predicted (planning model): -sum_j int min(zeta_j mu_dot_j, 0) dt
+    peak_motor_power_W: float | None = None
+    max_motor_torque_Nm: float | None = None
+    iterations: int = 0
+    fallback: str | None = None          # None, or why it fell back / was refused
+    extra: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        """The figures for replies and ``status`` (JSON-able)."""
+        out = {"profile": self.profile, "used": self.used, "planned_duration_s": self.duration_s,
+               "planning_ms": 1e3 * self.planning_s, "predicted_motor_loss_J": self.motor_loss_J,
+               "predicted_peak_motor_power_W": self.peak_motor_power_W,
+               "max_motor_torque_Nm": self.max_motor_torque_Nm, "iterations": self.iterations,
+               "fallback": self.fallback}
+        out.update(self.extra)
+        return out
+
+
+def quintic(q0, qf, s):
+    """Minimum-jerk path at s in [0, 1] (M,): q (M, 4) and its s-derivatives q', q''."""
+    s = np.asarray(s, float)[:, None]
+    d = np.asarray(qf, float) - np.asarray(q0, float)
+    p = s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
+    dp = 30.0 * s ** 2 * (1.0 - s) ** 2
+    ddp = 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s)
+    return q0 + d * p, d * dp, d * ddp
+
+
+def hermite(t_knots, q, v, t):
+    """Cubic Hermite interpolation of angles q (K+1, 4) with derivatives v at uniform t_knots, at t (M,)."""
+    h = t_knots[1] - t_knots[0]
+    k = np.minimum((t / h + 1e-9).astype(int), len(t_knots) - 2)
+    s = ((t - t_knots[k]) / h)[:, None]
+    q0, q1, v0, v1 = q[k], q[k + 1], v[k] * h, v[k + 1] * h
+    s2, s3 = s * s, s * s * s
+    pos = (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * v0 + (-2 * s3 + 3 * s2) * q1 + (s3 - s2) * v1
+    vel = ((6 * s2 - 6 * s) * q0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * q1 + (3 * s2 - 2 * s) * v1) / h
+    return pos, vel
+
+
+class GoalPlanner:
+    """Plans goals on ``arm`` (the planning model: the config's ee_inertia_scale) for the daemon's config.
+
+    Free functions of the problem (:mod:`.problem`, :mod:`.ilqr`) do the work; this holds what every goal
+    shares (the dynamics, Pinocchio data, the smooth move's planner) and the config's planning keys.
+    """
+
+    def __init__(self, arm: Arm, physical: Arm | None = None):
+        from ..control.goals import MovePlanner
+        cfg = arm.config
+        self.arm, self.physical = arm, physical
+        self.planning = cfg["planning"]
+        control = cfg["control"]
+        self.tick_s = 1.0 / control["rate_hz"]
+        self.knot_s = self._knot(self.planning["knot_s"])
+        self.dyn = ArmDynamics(arm, "actuation")
+        self.data = arm.model.createData()
+        self.S, self.S_T, self.S_inv_T = (arm.transmission.S, arm.transmission.S_T, arm.transmission.S_inv_T)
+        self.limit = arm.torque_limits_Nm
+        types = cfg["motor_types"]
+        ranges = np.array([types[m["type"]]["v_range"] for m in cfg["motors"]], float)
+        self.velocity_range = np.minimum(-ranges[:, 0], ranges[:, 1])   # rad/s, symmetric
+        self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
+        self.smooth = MovePlanner(control)
+        self.hold_gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
+        self._correction_models = {}
+
+    def _knot(self, knot_s: float) -> float:
+        r = max(1, int(round(knot_s / self.tick_s)))
+        return r * self.tick_s
+
+    # ------------------------------------------------------------------ pieces
+    def smooth_duration(self, q0, qf) -> float:
+        """The ruckig move's duration from rest at q0 to rest at qf (s)."""
+        z = np.zeros(4)
+        return self.smooth.plan(np.asarray(q0, float), z, z, np.asarray(qf, float)).duration_s
+
+    def round_up(self, duration_s: float) -> float:
+        """``duration_s`` up to a whole number (>= 2) of knots."""
+        return max(2, math.ceil(duration_s / self.knot_s - 1e-9)) * self.knot_s
+
+    def quintic_shortest_duration(self, q0, qf, torque_fraction: float = 1.0) -> float:
+        """T_q: the quintic's shortest duration with |zeta| <= torque_fraction * limit and the velocity
+        ranges (closed form, module docstring). GoalError if gravity alone needs more than the limit."""
+        s = np.linspace(0.0, 1.0, PATH_SAMPLES)
+        q, dq, ddq = quintic(q0, qf, s)
+        model, data = self.arm.model, self.data
+        a = np.empty_like(q)
+        b = np.empty_like(q)
+        for i in range(len(s)):
+            b[i] = pin.computeGeneralizedGravity(model, data, q[i])
+            a[i] = pin.rnea(model, data, q[i], dq[i], ddq[i]) - b[i]
+        A, B = a @ self.S_inv_T.T, b @ self.S_inv_T.T           # zeta = A w + B (motor torques, Nm)
+        L = torque_fraction * self.limit
+        if (np.abs(B) > L).any():
+            raise GoalError("the motors cannot hold the arm against gravity along the path within "
+                            f"{torque_fraction:.0%} of their torque limits")
+        moving = np.abs(A) > 1e-12
+        w_max = np.min(np.where(moving, (L - np.sign(A) * B) / np.where(moving, np.abs(A), 1.0), np.inf))
+        t_torque = 1.0 / math.sqrt(w_max) if np.isfinite(w_max) and w_max > 0 else 0.0
+        t_velocity = float(np.max(np.abs(dq @ self.S_T) / self.velocity_range))
+        return max(t_torque, t_velocity, 2 * self.knot_s)
+
+    def warm_start(self, task: Task) -> np.ndarray:
+        """Controls (N, 4): the quintic's inverse dynamics at task.tf, as motor torques held over each knot
+        interval (module docstring), rolled out open loop by the solver."""
+        n = task.n_intervals
+        s = np.arange(n + 1) / n
+        T = task.tf
+        mid = 0.5 * (s[:-1] + s[1:])
+        qm, dqm, ddqm = quintic(task.q0, task.qf, mid)
+        model, data = self.arm.model, self.data
+        tau = np.array([pin.rnea(model, data, qm[k], dqm[k] / T, ddqm[k] / T ** 2) for k in range(n)])
+        zeta = tau @ self.S_inv_T.T          # not clipped: the first solve is unconstrained (problem.py)
+        return zeta
+
+    # ------------------------------------------------------------------ the solves
+    def _solve(self, q0, qf, tf, limit, deadline):
+        task = Task(q0, qf, tf, self.knot_s)
+        cost = QuadraticCost.paper("actuation", task.x_goal, task.dt)
+        budget = max(deadline - time.perf_counter(), 0.0)
+        result = solve_task(self.dyn, cost, task, self.warm_start(task), limit,
+                            replace(GOAL_OPTIONS, time_budget_s=budget))
+        error = np.abs(result.xs[-1] - task.x_goal)
+        reached = bool((error[:4] <= GOAL_TOLERANCE[0]).all() and (error[4:] <= GOAL_TOLERANCE[1]).all())
+        inside = bool((np.abs(self.dyn.motor_torques(result.us)) <= limit + 1e-9).all())
+        fast = np.abs(result.xs[:, 4:] @ self.S_T) >= self.velocity_range
+        q = result.xs[:, :4]
+        within = bool(((q >= self.lower) & (q <= self.upper)).all())
+        return task, cost, result, reached and inside and within and not fast.any()
+
+    def plan(self, q0, qf, profile: str, duration_s: float | None = None, started_s: float | None = None) -> Plan:
+        """Plan the goal q0 -> qf (rad, from and to rest) with ``profile``; ``started_s``
+        (time.perf_counter) is when the goal reached the planner (the budget counts from there)."""
+        t0 = time.perf_counter() if started_s is None else started_s
+        deadline = t0 + self.planning["time_budget_s"]
+        q0, qf = np.asarray(q0, float), np.asarray(qf, float)
+        if profile not in PROFILES:
+            raise GoalError(f"goto: profile must be one of {PROFILES}, got {profile!r}")
+        if duration_s is not None and not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s)
+                                           and duration_s > 0):
+            raise GoalError(f"goto: duration must be a positive number of seconds, got {duration_s!r}")
+        if profile == "smooth":
+            return Plan(profile, "smooth", None, self.smooth_duration(q0, qf), time.perf_counter() - t0)
+        if profile == "time" and duration_s is not None:
+            raise GoalError("goto: the time profile finds its own duration (no --duration)")
+        if profile == "energy":
+            tf = self.round_up(duration_s if duration_s is not None else self.smooth_duration(q0, qf))
+            task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
+            iterations = result.iterations
+            extra = {}
+        else:
+            fraction = 1.0 - self.planning["time_margin"]
+            limit = fraction * self.limit
+            t_q = self.round_up(self.quintic_shortest_duration(q0, qf, fraction))
+            task, cost, result, ok = self._solve(q0, qf, t_q, limit, deadline)
+            iterations = result.iterations
+            tried = [(t_q, ok)]
+            if ok:            # bisect below T_q while the budget lasts: [lo infeasible?, hi feasible]
+                lo, hi = 0.5 * t_q, t_q
+                for _ in range(SEARCH_STEPS):
+                    t_try = self.round_up(0.5 * (lo + hi))
+                    if t_try >= hi or time.perf_counter() >= deadline:
+                        break
+                    attempt = self._solve(q0, qf, t_try, limit, deadline)
+                    iterations += attempt[2].iterations
+                    tried.append((t_try, attempt[3]))
+                    if attempt[3]:
+                        hi = t_try
+                        task, cost, result, ok = attempt
+                    else:
+                        lo = t_try
+            extra = {"quintic_duration_s": t_q, "durations_tried_s": [[t, f] for t, f in tried]}
+        elapsed = time.perf_counter() - t0
+        if not ok:
+            why = (f"no {profile} plan reaching the goal within the planning budget "
+                   f"({self.planning['time_budget_s'] * 1e3:g} ms, planning.time_budget_s)")
+            if self.planning["budget_fallback"] == "refuse":
+                return Plan(profile, "refused", None, 0.0, elapsed, iterations=iterations, fallback=why, extra=extra)
+            return Plan(profile, "smooth", None, self.smooth_duration(q0, qf), elapsed, iterations=iterations,
+                        fallback=why + "; moving smoothly instead (planning.budget_fallback: smooth)", extra=extra)
+        traj = self.to_trajectory(task, cost, result)
+        power = power_analysis(self.arm.transmission, traj.time, traj.joint_velocity, traj.joint_torque)
+        return Plan(profile, profile, traj, traj.duration_s, time.perf_counter() - t0,
+                    motor_loss_J=power.motor.loss_J, peak_motor_power_W=power.motor.peak_W,
+                    max_motor_torque_Nm=float(np.abs(traj.motor_torque).max()), iterations=iterations,
+                    extra={**extra, "converged": result.converged, "cost": result.cost})
+
+    # ------------------------------------------------------------------ the loop's format
+    def to_trajectory(self, task: Task, cost: QuadraticCost, result) -> Trajectory:
+        """The coarse solution as a trajectory on the loop's period (module docstring: the interpolation)."""
+        r = int(round(task.dt / self.tick_s))
+        n = task.n_intervals * r
+        xs = result.xs.copy()
+        xs[-1] = task.x_goal                      # end exactly at the goal (the loop then holds there)
+        t_knots = np.arange(task.n_intervals + 1) * task.dt
+        t = np.arange(n + 1) * self.tick_s
+        q, v = hermite(t_knots, xs[:, :4], xs[:, 4:], t)
+        zeta = np.repeat(result.us, r, axis=0)
+        gains = np.repeat(-result.gains, r, axis=0)          # file convention: u = u_ff + K (x_ref - x)
+        meta = {"task": {**task.as_dict(), "dt": self.tick_s}, "knot_s": task.dt, "space": "actuation",
+                "weights": cost.weights(), "cost": result.cost, "iterations": result.iterations,
+                "converged": result.converged, "torque_limits_Nm": self.limit.tolist(),
+                "max_motor_torque_Nm": float(np.abs(zeta).max()), "integrator": "rk4_zoh",
+                "interpolation": "zoh u_ff and K, cubic Hermite x_ref", "payload_kg": self.arm.payload_kg,
+                "ee_inertia_scale": self.arm.ee_inertia_scale,
+                "description_hash": self.arm.config.description_hash}
+        return Trajectory(time=t, joint_angle=q, joint_velocity=v, joint_torque=zeta @ self.S,
+                          motor_torque=zeta, feedback_gain=gains, gain_space="actuation", meta=meta)
+
+    def correction(self, plan: Plan):
+        """``control.feedforward_correction`` of a plan's trajectory for the physical arm, computed on the
+        knots and held (None when the config turns it off)."""
+        from ..control.tracking import trajectory_correction
+        traj = plan.trajectory
+        if traj is None or self.physical is None:
+            return None
+        r = int(round(traj.meta["knot_s"] / self.tick_s))
+        coarse = Trajectory(time=traj.time[::r], joint_angle=traj.joint_angle[::r],
+                            joint_velocity=traj.joint_velocity[::r], joint_torque=traj.joint_torque[::r],
+                            motor_torque=traj.motor_torque[::r], feedback_gain=traj.feedback_gain[::r],
+                            gain_space=traj.gain_space, meta=traj.meta)
+        c = trajectory_correction(self.arm.config, self.physical, coarse, self._correction_models)
+        return None if c is None else np.repeat(c, r, axis=0)
+
+
+def resimulate(dyn: ArmDynamics, traj: Trajectory, limit=None) -> tuple[np.ndarray, np.ndarray]:
+    """Roll a trajectory's law u = u_ff + K (x_ref - x) out on ``dyn`` at its own step: (xs, us)."""
+    return rollout(dyn, traj.state[0], traj.feedforward, traj.dt, -traj.feedback_gain, traj.state, limit)

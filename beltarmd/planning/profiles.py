@@ -18,7 +18,7 @@ quintic. Measured against :func:`.problem.initial_controls` (the bang-bang start
 see docs/design.md.
 
 Budget: every solve stops at ``planning.time_budget_s`` (wall time since the goal reached the planner);
-a plan that did not reach the goal by then is a fallback (``planning.budget_fallback``: the smooth move,
+a plan not ready by then (reaching the goal within the limits) is a fallback (``planning.budget_fallback``: the smooth move,
 or a refusal), and :class:`Plan` says which happened.
 
 The plan handed to the loop is a 1 ms trajectory file (:class:`.library.Trajectory`, the loop's period):
@@ -109,11 +109,13 @@ class GoalPlanner:
     shares (the dynamics, Pinocchio data, the smooth move's planner) and the config's planning keys.
     """
 
-    def __init__(self, arm: Arm, physical: Arm | None = None):
+    def __init__(self, arm: Arm, physical: Arm | None = None, planning: dict | None = None):
+        """``physical``: the arm as built (for the feed-forward correction); ``planning`` overrides keys of
+        the config's ``planning`` section."""
         from ..control.goals import MovePlanner
         cfg = arm.config
         self.arm, self.physical = arm, physical
-        self.planning = cfg["planning"]
+        self.planning = {**cfg["planning"], **(planning or {})}
         control = cfg["control"]
         self.tick_s = 1.0 / control["rate_hz"]
         self.knot_s = self._knot(self.planning["knot_s"])
@@ -235,15 +237,15 @@ class GoalPlanner:
                     else:
                         lo = t_try
             extra = {"quintic_duration_s": t_q, "durations_tried_s": [[t, f] for t, f in tried]}
+        traj = self.to_trajectory(task, cost, result) if ok else None
         elapsed = time.perf_counter() - t0
-        if not ok:
+        if not ok or elapsed > self.planning["time_budget_s"]:
             why = (f"no {profile} plan reaching the goal within the planning budget "
                    f"({self.planning['time_budget_s'] * 1e3:g} ms, planning.time_budget_s)")
             if self.planning["budget_fallback"] == "refuse":
                 return Plan(profile, "refused", None, 0.0, elapsed, iterations=iterations, fallback=why, extra=extra)
             return Plan(profile, "smooth", None, self.smooth_duration(q0, qf), elapsed, iterations=iterations,
                         fallback=why + "; moving smoothly instead (planning.budget_fallback: smooth)", extra=extra)
-        traj = self.to_trajectory(task, cost, result)
         power = power_analysis(self.arm.transmission, traj.time, traj.joint_velocity, traj.joint_torque)
         return Plan(profile, profile, traj, traj.duration_s, time.perf_counter() - t0,
                     motor_loss_J=power.motor.loss_J, peak_motor_power_W=power.motor.peak_W,
@@ -260,6 +262,7 @@ class GoalPlanner:
         t_knots = np.arange(task.n_intervals + 1) * task.dt
         t = np.arange(n + 1) * self.tick_s
         q, v = hermite(t_knots, xs[:, :4], xs[:, 4:], t)
+        q[-1], v[-1] = task.qf, 0.0               # exactly (the interpolation's rounding aside)
         zeta = np.repeat(result.us, r, axis=0)
         gains = np.repeat(-result.gains, r, axis=0)          # file convention: u = u_ff + K (x_ref - x)
         meta = {"task": {**task.as_dict(), "dt": self.tick_s}, "knot_s": task.dt, "space": "actuation",
@@ -286,6 +289,13 @@ class GoalPlanner:
                             gain_space=traj.gain_space, meta=traj.meta)
         c = trajectory_correction(self.arm.config, self.physical, coarse, self._correction_models)
         return None if c is None else np.repeat(c, r, axis=0)
+
+
+def goal_planner(config, planning: dict | None = None) -> GoalPlanner:
+    """The planner of ``config``'s arm: planned on the config's ee_inertia_scale, corrected for the physical arm."""
+    from ..model.arm import load_arm
+    return GoalPlanner(load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"]), load_arm(config),
+                       planning)
 
 
 def resimulate(dyn: ArmDynamics, traj: Trajectory, limit=None) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,95 @@
+"""Goal profiles (beltarmd.planning.profiles): limits held, goals reached, fallback on the budget, the
+time profile shorter than the smooth move, the paper's task as an energy goal."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from beltarmd.errors import GoalError
+from beltarmd.planning.cost import QuadraticCost
+from beltarmd.planning.library import load_trajectory
+from beltarmd.planning.problem import PAPER_TASK
+from beltarmd.planning.profiles import GoalPlanner, goal_planner, resimulate
+
+REPO_TRAJECTORIES = __import__("pathlib").Path(__file__).resolve().parents[1] / "config" / "trajectories"
+Q0 = np.array([0.2, 0.5, -0.3, 0.1])
+QF = np.array([-0.6, 1.2, 0.4, -0.5])
+
+
+@pytest.fixture(scope="module")
+def planner(config):
+    return goal_planner(config, {"time_budget_s": 30.0})   # generous: these tests judge plans, not speed
+
+
+@pytest.fixture(scope="module")
+def plans(planner):
+    return {p: planner.plan(Q0, QF, p) for p in ("smooth", "energy", "time")}
+
+
+def _check_contract(planner: GoalPlanner, plan, torque_limit):
+    traj = plan.trajectory
+    assert traj is not None and plan.fallback is None
+    assert abs(traj.dt - planner.tick_s) < 1e-12                        # the loop's period
+    assert np.abs(traj.motor_torque).max() <= torque_limit + 1e-9          # |zeta_j| <= limit, every tick
+    np.testing.assert_allclose(traj.joint_torque, traj.motor_torque @ planner.S)   # tau = S^T zeta
+    motor_velocity = traj.joint_velocity @ planner.S_T
+    assert (np.abs(motor_velocity) < planner.velocity_range).all()        # the protocol's velocity range
+    assert (traj.joint_angle >= planner.lower).all() and (traj.joint_angle <= planner.upper).all()
+    np.testing.assert_allclose(traj.joint_angle[-1], QF, atol=1e-12)      # ends at the goal, at rest
+    assert np.abs(traj.joint_velocity[-1]).max() == 0.0
+    # the law the loop runs (u_ff + K (x_ref - x), 1 ms) on the planning model lands within the tolerance
+    xs, _ = resimulate(planner.dyn, traj, planner.limit)
+    assert np.abs(xs[-1, :4] - QF).max() < 0.01
+    assert plan.motor_loss_J >= 0 and plan.peak_motor_power_W > 0
+
+
+def test_energy_plan_holds_the_limits_and_reaches_the_goal(planner, plans):
+    plan = plans["energy"]
+    assert plan.used == "energy"
+    _check_contract(planner, plan, 6.0)
+    assert plan.duration_s == pytest.approx(planner.round_up(planner.smooth_duration(Q0, QF)))
+
+
+def test_time_plan_is_shorter_than_the_smooth_move_within_the_margin(planner, plans):
+    plan = plans["time"]
+    assert plan.used == "time"
+    _check_contract(planner, plan, 6.0 * (1 - planner.planning["time_margin"]))
+    assert plan.duration_s < 0.8 * plans["smooth"].duration_s
+    assert plan.duration_s <= plan.extra["quintic_duration_s"]
+    # every duration the search kept was feasible, and nothing shorter that it tried was
+    tried = plan.extra["durations_tried_s"]
+    assert all(t >= plan.duration_s - 1e-9 for t, ok in tried if ok)
+
+
+def test_smooth_plan_is_the_ruckig_move(plans, planner):
+    plan = plans["smooth"]
+    assert plan.used == "smooth" and plan.trajectory is None
+    assert plan.duration_s == pytest.approx(planner.smooth_duration(Q0, QF))
+
+
+@pytest.mark.parametrize("fallback, used", [("smooth", "smooth"), ("refuse", "refused")])
+def test_budget_fallback(config, fallback, used):
+    planner = goal_planner(config, {"time_budget_s": 1e-6, "budget_fallback": fallback})
+    plan = planner.plan(Q0, QF, "energy")
+    assert plan.used == used and plan.trajectory is None
+    assert "planning.time_budget_s" in plan.fallback
+    assert plan.summary()["fallback"] == plan.fallback
+
+
+def test_bad_profile_and_duration_refused(planner):
+    with pytest.raises(GoalError, match="profile"):
+        planner.plan(Q0, QF, "fastest")
+    with pytest.raises(GoalError, match="duration"):
+        planner.plan(Q0, QF, "energy", -1.0)
+    with pytest.raises(GoalError, match="duration"):
+        planner.plan(Q0, QF, "time", 1.0)
+
+
+def test_paper_task_as_an_energy_goal_costs_within_2_percent_of_the_offline_solution(planner):
+    offline = load_trajectory(REPO_TRAJECTORIES / "paper_actuation.npz")
+    plan = planner.plan(PAPER_TASK.q0, PAPER_TASK.qf, "energy", 0.8)
+    assert plan.used == "energy" and plan.duration_s == pytest.approx(0.8)
+    # judged at the offline solution's own step: the 1 ms law rolled out, the paper's weights
+    xs, us = resimulate(planner.dyn, plan.trajectory, planner.limit)
+    cost = QuadraticCost.paper("actuation", PAPER_TASK.x_goal, PAPER_TASK.dt).total(xs, us)
+    assert cost <= 1.02 * offline.meta["cost"]

@@ -7,8 +7,11 @@
         done = arm.run("paper_actuation", wait=True)   # -> the run report (rms_error_rad, ...)
         for state in arm.states(seconds=1.0): ...      # decoded state messages
 
-Every request returns the daemon's reply dict (``ok``, and ``reason`` when refused). No daemon
-answering raises :class:`ClientError`. The client opens a zenoh session in client mode (no listening,
+Every request returns the daemon's reply dict; a refused command (``{"ok": false, "reason": ...}``)
+raises :class:`Refused` carrying the daemon's ``reason`` (``Client(..., raise_refused=False)`` returns
+the refusal instead; :meth:`Client.request` always returns the reply). No daemon answering raises
+:class:`ClientError`. With ``wait=True`` a goal's final record is returned whatever its ``state``
+("reached", "not_reached", "done", "aborted"): check it. The client opens a zenoh session in client mode (no listening,
 multicast scouting off) and declares the liveliness token ``beltarm/<arm_id>/client/<client_id>``, so
 the daemon can stop a motion whose client went away (``safety.client_liveliness``).
 """
@@ -34,12 +37,24 @@ class ClientError(BeltarmError):
     """No daemon answered, or its answer was not understood."""
 
 
+class Refused(BeltarmError):
+    """The daemon refused a command; ``reason`` is its reason, ``reply`` its whole reply."""
+
+    def __init__(self, request: str, reply: dict):
+        self.request, self.reply = request, reply
+        self.reason = str(reply.get("reason") or "no reason given")
+        super().__init__(f"{request} refused: {self.reason}")
+
+
 class Client:
     def __init__(self, connect: str | list[str] | None = DEFAULT_ENDPOINT, arm_id: str = "arm1",
                  timeout_s: float = 2.0, client_id: str | None = None, liveliness: bool = True,
-                 zenoh_section: dict | None = None, tls: tuple[str, str, str] | None = None):
+                 zenoh_section: dict | None = None, tls: tuple[str, str, str] | None = None,
+                 raise_refused: bool = True):
         """``tls``: (root CA certificate, certificate, private key) paths for mutual TLS (``tls/...``
-        endpoints; ``beltarmd.io.zenoh_security``)."""
+        endpoints; ``beltarmd.io.zenoh_security``). ``raise_refused``: a refused command raises
+        :class:`Refused` (False: returns the refusal)."""
+        self.raise_refused = raise_refused
         self.arm_id = arm_id
         self.timeout_s = timeout_s
         self.client_id = client_id or f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(3)}"
@@ -52,8 +67,9 @@ class Client:
             self.session = open_session(session_config(section, mode="client", listen=[], connect=connect,
                                                        extra=extra), "beltarmctl")
         except ConfigError as exc:   # client mode: opening fails when no daemon listens there
+            detail = "" if "Unable to connect" in str(exc) else f": {exc}"
             raise ClientError(f"cannot reach a beltarmd at {', '.join(connect)} (is it running, listening "
-                              f"there?): {exc}") from None
+                              f"there?){detail}") from None
         self._token = (self.session.liveliness().declare_token(key(arm_id, f"client/{self.client_id}"))
                        if liveliness else None)
 
@@ -73,28 +89,35 @@ class Client:
         raise ClientError(f"no beltarmd answered {key(self.arm_id, name)} within {timeout:g} s "
                           f"(connected to {', '.join(self.endpoints)}; is the daemon running, is the arm id right?)")
 
+    def command(self, name: str, **args) -> dict:
+        """:meth:`request`, with a refusal raised as :class:`Refused` (unless ``raise_refused`` is off)."""
+        reply = self.request(name, **args)
+        if self.raise_refused and reply.get("ok") is False:
+            raise Refused(name, reply)
+        return reply
+
     def status(self) -> dict:
-        return self.request("status")
+        return self.command("status")
 
     def enable(self) -> dict:
-        return self.request("enable")
+        return self.command("enable")
 
     def disable(self) -> dict:
-        return self.request("disable")
+        return self.command("disable")
 
     def estop(self) -> dict:
-        return self.request("estop")
+        return self.command("estop")
 
     def reset(self) -> dict:
-        return self.request("reset")
+        return self.command("reset")
 
     def list(self) -> dict:
-        return self.request("list")
+        return self.command("list")
 
     def goto(self, joint_angle, wait: bool = False, timeout_s: float | None = None) -> dict:
         """Move to ``joint_angle`` (4 rad). With ``wait``: the goal record once reached/not_reached/aborted
         (``timed_out``: True if ``timeout_s`` passed first)."""
-        reply = self.request("goto", joint_angle=[float(v) for v in joint_angle], client=self.client_id)
+        reply = self.command("goto", joint_angle=[float(v) for v in joint_angle], client=self.client_id)
         if not wait or not reply.get("ok"):
             return reply
         return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0)
@@ -108,7 +131,7 @@ class Client:
         which = str(p.resolve()) if p.suffix == ".npz" and p.exists() else str(trajectory)
         extra = ({"feedback": feedback} if feedback else {}) | ({} if feedforward is None else
                                                                  {"feedforward": bool(feedforward)})
-        reply = self.request("run", trajectory=which, client=self.client_id, **extra)
+        reply = self.command("run", trajectory=which, client=self.client_id, **extra)
         if not wait or not reply.get("ok"):
             return reply
         return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0)

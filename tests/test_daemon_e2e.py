@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from beltarmd.client import Client
+from beltarmd.client import Client, Refused
 from beltarmd.control.goals import MovePlanner
 from beltarmd.planning.library import Trajectory, save_trajectory
 
@@ -108,7 +108,7 @@ def daemon(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def client(daemon):
-    with Client(daemon.endpoint, timeout_s=3.0) as c:
+    with Client(daemon.endpoint, timeout_s=3.0, raise_refused=False) as c:
         yield c
 
 
@@ -139,7 +139,10 @@ def test_goto_reaches_and_cli_status(daemon, client):
     s = json.loads(daemon.ctl("status", "--json").stdout)
     assert s["mode"] == "HOLD"
     np.testing.assert_allclose(s["joint_angle"], goal, atol=0.01)
-    assert set(s) >= {"mode", "joint_angle", "joint_velocity", "motor_angle", "motor_torque", "faults", "loop"}
+    # every key the README documents for `status`
+    assert set(s) >= {"mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
+                      "motor_torque_cmd", "faults", "goal", "loop", "bus", "filter", "realtime", "queries_refused",
+                      "link_messages_dropped"}
     assert set(s["loop"]) >= {"rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us",
                               "compute_p99_us"}
     assert s["loop"]["rate_hz"] == 1000.0 and s["loop"]["ticks"] > 500
@@ -192,6 +195,11 @@ def test_estop_latches_until_reset(daemon, client):
     assert s["mode"] == "FAULT" and s["faults"] == ["estop"]
     r = client.goto([0.0, 0.0, 0.0, 0.0])
     assert not r["ok"] and "FAULT" in r["reason"]
+    with Client(daemon.endpoint, timeout_s=3.0) as raising:  # the default: a refusal raises, with the reason
+        with pytest.raises(Refused, match="enable refused: the arm is in FAULT: reset it first") as refused:
+            raising.enable()
+        assert refused.value.reason == "the arm is in FAULT: reset it first" and refused.value.reply["ok"] is False
+        assert raising.status()["mode"] == "FAULT"
     time.sleep(0.6)                                          # damping_time_s, then motors off
     assert client.status()["motors_on"] is False
     assert client.reset()["mode"] == "DISABLED"
@@ -219,3 +227,10 @@ def test_watchdog_then_sigterm_stops_safely_within_2s(daemon, client):
     daemon.wait_for("STOPPING=1", 1, since=t0)
     log = daemon.proc.stdout.read()
     assert "stopped (safe stop)" in log, log
+    # what the daemon said, one line each: where it listens, ready, mode changes, the estop, the refused
+    # enable, refused goals, the goal aborted by the stop
+    for words in (f"listening on {daemon.endpoint}", "ready: arm arm1", "mode DISABLED -> HOLD (enable)",
+                  "estop: requested by a client (HOLD -> FAULT)", "refused enable: the arm is in FAULT",
+                  "refused goto: the arm is DISABLED", "goal aborted: goal", "stopping on SIGTERM"):
+        assert sum(words in line for line in log.splitlines()) >= 1, (words, log)
+    assert "Traceback" not in log, log

@@ -66,7 +66,7 @@ def test_queries_state_and_client_liveliness(config):
 
     link = DaemonLink(config, answer, gone.append, listen=[endpoint])
     try:
-        client = Client(endpoint, arm_id=config.arm_id, timeout_s=2.0, client_id="tester")
+        client = Client(endpoint, arm_id=config.arm_id, timeout_s=2.0, client_id="tester", raise_refused=False)
         assert client.status() == {"ok": True, "mode": "HOLD"}
         reply = client.goto([0.1, 0.2, 0.3, 0.4])
         assert reply == {"ok": False, "reason": "test refuses goto"}
@@ -95,7 +95,7 @@ def test_bad_payload_is_refused_with_a_reason(config):
     endpoint = free_endpoint()
     link = DaemonLink(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
     try:
-        client = Client(endpoint, arm_id=config.arm_id, liveliness=False)
+        client = Client(endpoint, arm_id=config.arm_id, liveliness=False, raise_refused=False)
         replies = list(client.session.get(f"beltarm/{config.arm_id}/goto", payload=b"[1, 2]", timeout=2))
         assert json.loads(replies[0].ok.payload.to_string())["reason"].startswith("goto: payload is not a JSON object")
         client.close()
@@ -109,7 +109,7 @@ def test_no_daemon_is_a_clear_error(config):
     endpoint = free_endpoint()                        # a zenoh peer, but no daemon for this arm
     link = DaemonLink(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
     try:
-        client = Client(endpoint, arm_id="arm2", timeout_s=0.3, liveliness=False)
+        client = Client(endpoint, arm_id="arm2", timeout_s=0.3, liveliness=False, raise_refused=False)
         with pytest.raises(ClientError, match="no beltarmd answered beltarm/arm2/status"):
             client.status()
         client.close()

@@ -31,7 +31,7 @@ def connect(endpoint: str, proc, timeout_s: float = 30.0) -> Client:
     while True:
         assert proc.poll() is None, proc.stdout.read()
         try:
-            client = Client(endpoint, timeout_s=2.0)
+            client = Client(endpoint, timeout_s=2.0, raise_refused=False)
             while client.status()["loop"]["ticks"] < 10:       # the loop runs (and publishes)
                 assert time.monotonic() < end, "the loop never ticked"
                 time.sleep(0.02)

@@ -86,7 +86,7 @@ def test_unknown_certificate_gets_nothing(secured):
 
 def test_plain_tcp_session_cannot_reach_the_daemon(secured):
     port = secured["endpoint"].rsplit(":", 1)[1]
-    with pytest.raises(BeltarmError, match="cannot open the zenoh session"):   # the TLS listener refuses it
+    with pytest.raises(BeltarmError, match="cannot reach a beltarmd"):   # the TLS listener refuses it
         Client(f"tcp/127.0.0.1:{port}", "arm1", timeout_s=1.0, liveliness=False)
 
 

@@ -93,7 +93,7 @@ def run_subprocess(seconds: float, goal_every: float) -> dict:
         client = None
         for _ in range(200):                      # until it answers
             try:
-                client = Client(endpoint, timeout_s=1.0)
+                client = Client(endpoint, timeout_s=1.0, raise_refused=False)
                 client.status()
                 break
             except Exception:
@@ -137,7 +137,7 @@ def run_profile(seconds: float, goal_every: float) -> None:
 
     def client_side():
         time.sleep(0.5)
-        with Client(endpoint) as client:
+        with Client(endpoint, raise_refused=False) as client:
             figures.update(drive(client, seconds, goal_every))
             figures["loop"] = client.status()["loop"]
         daemon.loop.request_stop()

@@ -80,11 +80,7 @@ def _print_reply(args, reply: dict) -> int:
 def cmd_status(client: Client, args) -> int:
     s = client.status()
     if args.json:
-        print_json({"mode": s["mode"], "joint_angle": s["joint_angle"], "joint_velocity": s["joint_velocity"],
-                    "motor_angle": s["motor_angle"], "motor_torque": s["motor_torque"], "faults": s["faults"],
-                    "loop": s["loop"], "goal": s["goal"], "motors_on": s["motors_on"], "bus": s["bus"],
-                    "motor_torque_cmd": s["motor_torque_cmd"], "realtime": s["realtime"],
-                    "filter": s["filter"], "simulated": s["simulated"]})
+        print_json({k: v for k, v in s.items() if k != "ok"})     # every key the daemon gives (README)
         return 0
     loop = s["loop"]
     print(f"arm {s['arm_id']}: {s['mode']}  motors {'on' if s['motors_on'] else 'off'}"
@@ -188,7 +184,8 @@ def main(argv=None) -> int:
         print("error: mutual TLS needs all of --tls-ca, --tls-cert and --tls-key", file=sys.stderr)
         return 2
     with Client(getattr(args, "connect", DEFAULT_ENDPOINT), getattr(args, "arm", "arm1"),
-                timeout_s=getattr(args, "query_timeout", 2.0), tls=tuple(tls) if all(tls) else None) as client:
+                timeout_s=getattr(args, "query_timeout", 2.0), tls=tuple(tls) if all(tls) else None,
+                raise_refused=False) as client:
         if args.command == "status":
             return cmd_status(client, args)
         if args.command == "goto":

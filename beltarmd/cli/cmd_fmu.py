@@ -35,7 +35,8 @@ def run(args) -> int:
 def run_build(args) -> int:
     from ..plant import build_fmu
 
-    path = build_fmu(args.config, urdf=args.urdf, payload_kg=args.payload, output=args.output)
+    path = build_fmu(args.config, urdf=args.urdf, payload_kg=args.payload, output=args.output,
+                     tool_frame=args.tool_frame)
     if args.json:
         print_json({"fmu": str(path), "bytes": path.stat().st_size})
     else:

@@ -18,7 +18,7 @@ def add_parser(p):
 def run(args) -> int:
     if args.samples < 1:
         raise BeltarmError(f"--samples: expected a positive integer, got {args.samples}")
-    arm = load_arm(args.config, urdf=args.urdf, payload_kg=args.payload)
+    arm = load_arm(args.config, urdf=args.urdf, payload_kg=args.payload, tool_frame=args.tool_frame)
     result = modal_analysis(arm, samples=args.samples, seed=args.seed)
     if args.plot:
         plot_modes(result, args.plot)

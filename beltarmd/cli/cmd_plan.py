@@ -23,7 +23,7 @@ def add_planning_options(p) -> None:
 def load_planning_arm(args):
     cfg = load_config(args.config)
     scale = cfg["robot"]["ee_inertia_scale"] if args.ee_inertia_scale is None else args.ee_inertia_scale
-    return load_arm(cfg, args.urdf, args.payload, ee_inertia_scale=scale)
+    return load_arm(cfg, args.urdf, args.payload, ee_inertia_scale=scale, tool_frame=args.tool_frame)
 
 
 def add_parser(p):

@@ -303,6 +303,7 @@ class Controller:
         g = self.goal
         if g is not None and g.state in ("moving", "approaching", "tracking", "settling"):
             g.state, g.reason = "aborted", reason
+            self.modes.note("goal_aborted", f"goal {g.id} ({g.kind}): {reason}")
 
     def _wall(self) -> float:
         return self.now_s if self.wall_s is None else self.wall_s

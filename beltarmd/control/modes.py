@@ -60,6 +60,9 @@ class ModeMachine:
     def __init__(self):
         self.mode = Mode.DISABLED
         self.faults: list[str] = []
+        # the daemon's event log (beltarmd.daemon.events): must not block, it runs in the loop's tick
+        self.on_change = None          # (old, new, request, reason) on a mode change, an estop or a fault
+        self.on_note = None            # (kind, text): "goal_aborted"
 
     def allowed(self, request: str) -> Mode:
         """The mode ``request`` would lead to, or GoalError with the reason it is refused (nothing changes)."""
@@ -77,8 +80,15 @@ class ModeMachine:
             self.faults.append(reason or request)
         elif request == "reset":
             self.faults.clear()
-        self.mode = new
+        old, self.mode = self.mode, new
+        if self.on_change is not None and (new is not old or request in ("estop", "fault")):
+            self.on_change(old, new, request, reason)
         return new
+
+    def note(self, kind: str, text: str) -> None:
+        """An event for the daemon's log that is not a mode change (a goal aborted)."""
+        if self.on_note is not None:
+            self.on_note(kind, text)
 
     @property
     def motors_enabled(self) -> bool:

@@ -10,7 +10,7 @@ simulator's fault settings name configured buses.
 "frames_per_tick", "load", "load_nominal", "motors"}], "motors": [{"name", "bus", "can_id", "type",
 "reach_rad", "p_range", "reach_rad_s", "v_range"}], "warnings": [...], "errors": [...], "ok": bool}``
 (``load``: the worst-case fraction). ``--print-config`` prints the effective configuration (defaults filled
-in) as YAML. Exit status: 0 ok (warnings allowed), 1 refused, 2 the configuration does not load.
+in, paths absolute, absent optional values left out) as YAML that loads back as the same description. Exit status: 0 ok (warnings allowed), 1 refused, 2 the configuration does not load.
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ import sys
 import numpy as np
 import yaml
 
+from ..cli.common import closed_pipe_quiet
 from ..errors import BeltarmError
 
 
@@ -80,6 +81,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _without_absent(value):
+    """The data without the keys whose value is None (absent: the loader fills them in again)."""
+    if isinstance(value, dict):
+        return {k: _without_absent(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_without_absent(v) for v in value]
+    return value
+
+
+def effective_config_yaml(config) -> str:
+    """The effective configuration (defaults filled in, paths absolute) as YAML that loads back to the
+    same description; absent optional values are left out rather than written as null."""
+    return yaml.safe_dump(_without_absent(config.data), sort_keys=False, default_flow_style=None)
+
+
+@closed_pipe_quiet
 def main(argv=None) -> int:
     """Entry point of ``beltarmd check``; returns the exit status (0 ok, 1 refused, 2 does not load)."""
     from ..description.config import load_config
@@ -95,7 +112,7 @@ def main(argv=None) -> int:
         return 2
     report = check_config(config)
     if args.print_config:
-        print(yaml.safe_dump(config.data, sort_keys=False, default_flow_style=None), end="")
+        print(effective_config_yaml(config), end="")
     if args.json:
         print(json.dumps(report))
     elif not args.print_config:

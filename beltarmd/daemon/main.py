@@ -74,6 +74,14 @@ def _realtime_threads(priority: int, names: dict[str, int]) -> None:
             return
 
 
+def _endpoints_line(config, listen, connect) -> str:
+    z = config["zenoh"]
+    listen, connect = listen or z["listen"], connect or z["connect"]
+    where = [f"listening on {', '.join(listen)}"] if listen else []
+    where += [f"connecting to {', '.join(connect)}"] if connect else []
+    return f"zenoh ({z['mode']}): {'; '.join(where) or 'no endpoints'}; keys beltarm/{config.arm_id}/..."
+
+
 class Daemon:
     """Everything ``beltarmd`` runs, wired together; :meth:`run` blocks until a safe stop.
 
@@ -87,6 +95,7 @@ class Daemon:
         from ..io.can.motors import MotorBus
         from ..model.arm import load_arm
         from ..planning.library import TrajectoryLibrary
+        from .events import EventLog
         from .link import LinkProcess
         from .loop import ControlLoop
         from .realtime import loop_core
@@ -103,6 +112,7 @@ class Daemon:
         self.bus = None
         self.recorder = None
         self._planning_models = {}
+        self.events = EventLog()
         # first: it starts while the rest is built (imports take seconds under emulation)
         self.link = LinkProcess(config, listen=listen, connect=connect, simulated=sim,
                                 loop_cpu=loop_core(control["cpu"]) if realtime else None)
@@ -115,6 +125,8 @@ class Daemon:
                 log.warning("%s", warning)
             self.arm = load_arm(config)               # the physical arm (no planning inertia scaling)
             self.controller = Controller(self.arm)
+            self.controller.modes.on_change = self.events.on_mode_change
+            self.controller.modes.on_note = self.events.on_note
             self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
                                     truth=SimTruth(self.sim) if self.sim is not None else None,
@@ -126,7 +138,10 @@ class Daemon:
             if record:
                 self.recorder.start(record)
             self.link.wait_ready()
-            self.link.serve(self.recorder.observe(self.answer), self.client_gone, self.link_lost)
+            log.info("%s", _endpoints_line(config, listen, connect))
+            self.events.start()
+            self.link.serve(self.events.observe(self.recorder.observe(self.answer)), self.client_gone,
+                            self.link_lost)
             if self.realtime is not None and self.realtime["priority"] > 1:
                 p = self.realtime["priority"]
                 _realtime_threads(max(1, p - 10), {"beltarm-sim": p - 1})
@@ -202,19 +217,25 @@ class Daemon:
     def run(self) -> int:
         def on_signal(signum, frame):
             self.notifier.stopping(f"stopping on {signal.Signals(signum).name}")
+            self.events.post("info", f"stopping on {signal.Signals(signum).name}: safe stop")
             self.loop.request_stop()
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
         rate = self.config["control"]["rate_hz"]
-        self.loop.on_first_tick = lambda: self.notifier.ready(f"arm {self.config.arm_id} at {rate:g} Hz")
+        def first_tick():
+            self.notifier.ready(f"arm {self.config.arm_id} at {rate:g} Hz")
+            self.events.post("ready", f"arm {self.config.arm_id}, loop at {rate:g} Hz")
+        self.loop.on_first_tick = first_tick
         log.info("beltarmd: arm %s, %g Hz, %s", self.config.arm_id, rate,
                  "simulated arm" if self.sim is not None else "motors on CAN")
         self.loop.run(realtime=self.realtime)
+        self.events.stop()
         log.info("beltarmd: stopped (%s)", "safe stop" if self.loop.stopped_cleanly else "loop ended")
         return 0
 
     def close(self) -> None:
-        for what, close in (("recorder", getattr(self.recorder, "close", None)),
+        for what, close in (("event log", getattr(self.events, "stop", None)),
+                            ("recorder", getattr(self.recorder, "close", None)),
                             ("zenoh", getattr(self.link, "close", None)), ("CAN", getattr(self.bus, "close", None)),
                             ("simulator", getattr(self.sim, "stop", None))):
             if close is not None:

@@ -212,6 +212,10 @@ class Checked(Spec):
 
 def load_yaml_with_lines(text: str, filename: str) -> tuple[Any, Context]:
     """Parse YAML; return the data and a Context that knows the line of every key path."""
+    if text.lstrip().startswith("<"):
+        raise ConfigError(f"{filename}: this is XML (a URDF?), not a YAML arm description; the description "
+                          f"(like config/beltarm.yaml) names its URDF under robot.urdf, and the beltarm "
+                          f"commands take --urdf FILE to replace it")
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)

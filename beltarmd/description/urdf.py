@@ -24,8 +24,11 @@ def _line_of(text: str, needle: str) -> int | None:
     return None
 
 
-def _checked(path: Path, tool_frame: str) -> tuple[str, pin.Model]:
-    """All checks of the URDF; its text and Pinocchio's model of it."""
+TOOL_FRAME_HINT = "name another link with --tool-frame NAME (robot.tool_frame); with no payload none is needed"
+
+
+def _checked(path: Path, tool_frame: str | None) -> tuple[str, pin.Model]:
+    """All checks of the URDF (the tool frame's only when one is named); its text and Pinocchio's model."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -66,8 +69,8 @@ def _checked(path: Path, tool_frame: str) -> tuple[str, pin.Model]:
         if not np.isfinite(m) or m < 0:
             line = _line_of(text, f'<link name="{link.get("name")}"')
             raise ConfigError(f"{path}:{line}: link {link.get('name')!r}: expected a mass >= 0 kg")
-    if tool_frame not in {link.get("name") for link in root.findall("link")}:
-        raise ConfigError(f"{path}: the tool frame {tool_frame!r} (robot.tool_frame) is not a link of the URDF")
+    if tool_frame is not None and tool_frame not in {link.get("name") for link in root.findall("link")}:
+        raise ConfigError(f"{path}: the tool frame {tool_frame!r} is not a link of the URDF: {TOOL_FRAME_HINT}")
     try:
         model = pin.buildModelFromXML(text)
     except Exception as exc:  # Pinocchio's own parser has the last word
@@ -75,14 +78,25 @@ def _checked(path: Path, tool_frame: str) -> tuple[str, pin.Model]:
     return text, model
 
 
-def check_urdf(path: Path, tool_frame: str = "tool") -> str:
+def urdf_has_link(path: Path, name: str) -> bool:
+    """Whether the URDF at ``path`` has a link ``name`` (False when it cannot be read: checked later)."""
+    try:
+        return any(link.get("name") == name for link in ET.parse(path).getroot().findall("link"))
+    except (OSError, ET.ParseError):
+        return False
+
+
+def check_urdf(path: Path, tool_frame: str | None = "tool") -> str:
     """Validate the URDF; return its text. Raises ConfigError naming file, line and problem."""
     return _checked(path, tool_frame)[0]
 
 
-def build_model(urdf_path: Path, payload_kg: float = 0.0, tool_frame: str = "tool",
+def build_model(urdf_path: Path, payload_kg: float = 0.0, tool_frame: str | None = "tool",
                 ee_inertia_scale: float = 1.0) -> pin.Model:
-    """The 4-DOF Pinocchio model: payload at the tool frame, last body's rotational inertia scaled."""
+    """The 4-DOF Pinocchio model: payload at the tool frame, last body's rotational inertia scaled.
+    ``tool_frame`` None: the URDF need not have one (then no payload can be placed)."""
+    if payload_kg > 0.0 and tool_frame is None:
+        raise ConfigError(f"{urdf_path}: a payload of {payload_kg:g} kg needs a tool frame: {TOOL_FRAME_HINT}")
     _, model = _checked(urdf_path, tool_frame)
     if model.nq != N_JOINTS or model.nv != N_JOINTS:
         raise ConfigError(f"{urdf_path}: expected nq = nv = {N_JOINTS}, got nq = {model.nq}, nv = {model.nv} "

@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import threading
 import time
 
@@ -142,13 +143,28 @@ def session_config(zenoh_section: dict, mode: str | None = None, listen=None, co
     return conf
 
 
+_RUST_SOURCE = re.compile(r"\s*at /\S+\.rs:\d+\.?")
+_OS_ERROR = re.compile(r"(?:\[\S+: )?([^\[\]]*?) \(os error \d+\)\]?")
+
+
+def zenoh_error_text(exc) -> str:
+    """A zenoh error as one line for a user: without the Rust source paths zenoh appends, and an OS
+    error named in the words of its message ("Address already in use")."""
+    text = _RUST_SOURCE.sub("", str(exc)).strip()
+    m = _OS_ERROR.search(text)
+    if m:
+        text = text[:m.start()].rstrip(": ") + ": " + m.group(1).lower()
+    return text.replace("!", "").strip()
+
+
 def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
-    """zenoh.open with a user error naming the endpoints when it fails (e.g. the port is taken)."""
+    """zenoh.open with a one-line user error naming the endpoints when it fails (e.g. the port is taken)."""
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
-        raise ConfigError(f"{what}: cannot open the zenoh session ({exc}); "
-                          f"endpoints: {conf.get_json('listen/endpoints')} / {conf.get_json('connect/endpoints')}") from None
+        text = zenoh_error_text(exc)
+        hint = " (another beltarmd listening there?)" if "in use" in text else ""
+        raise ConfigError(f"{what}: cannot open the zenoh session: {text}{hint}") from None
 
 
 def decode_state(payload: bytes) -> dict:
@@ -232,7 +248,7 @@ class DaemonLink:
         endpoints = [json.loads(conf.get_json(f"{kind}/endpoints")) for kind in ("listen", "connect")]
         for path, value in daemon_session_extra(config, *endpoints).items():   # security: TLS, ACL
             conf.insert_json5(path, json.dumps(value))
-        self.session = open_session(conf, "beltarmd")
+        self.session = open_session(conf, "zenoh")
         self.publisher = self.session.declare_publisher(key(self.arm_id, "state"), encoding=STATE_ENCODING,
                                                         congestion_control=zenoh.CongestionControl.DROP)
         self.queryables = [self.session.declare_queryable(key(self.arm_id, name), self._make_handler(name))

@@ -13,7 +13,7 @@ import pinocchio as pin
 
 from ..description.belt_graph import BeltGraph
 from ..description.config import ArmConfig, load_config
-from ..description.urdf import build_model
+from ..description.urdf import build_model, urdf_has_link
 from .stiffness import actuation_stiffness, joint_stiffness
 from .transmission import Transmission
 
@@ -26,6 +26,7 @@ class Arm:
     K_mu: np.ndarray                 # actuation-space stiffness diagonal (Nm/rad)
     payload_kg: float
     ee_inertia_scale: float
+    tool_frame: str | None = "tool"  # a frame of the model, or None (another URDF without one, no payload)
 
     @property
     def structure_matrix(self) -> np.ndarray:
@@ -50,15 +51,21 @@ class Arm:
 
 
 def load_arm(config: str | Path | ArmConfig | None = None, urdf: str | Path | None = None,
-             payload_kg: float | None = None, ee_inertia_scale: float = 1.0) -> Arm:
-    """Load the arm: ``urdf`` replaces the config's URDF, ``payload_kg`` its payload (0 adds none).
+             payload_kg: float | None = None, ee_inertia_scale: float = 1.0, tool_frame: str | None = None) -> Arm:
+    """Load the arm: ``urdf`` replaces the config's URDF, ``payload_kg`` its payload (0 adds none),
+    ``tool_frame`` the config's tool frame (``robot.tool_frame``). Another URDF without the tool frame
+    loads when no payload is placed and no frame named (the arm's ``tool_frame`` is then None).
 
     ``ee_inertia_scale`` defaults to 1 (the physical arm); planning passes the config's factor.
     """
     cfg = config if isinstance(config, ArmConfig) else load_config(config)
     robot = cfg["robot"]
     payload = robot["payload_kg"] if payload_kg is None else float(payload_kg)
-    model = build_model(Path(urdf) if urdf else cfg.urdf_path, payload, robot["tool_frame"], ee_inertia_scale)
+    frame = tool_frame or robot["tool_frame"]
+    if urdf and payload <= 0.0 and tool_frame is None and not urdf_has_link(Path(urdf), frame):
+        frame = None
+    model = build_model(Path(urdf) if urdf else cfg.urdf_path, payload, frame, ee_inertia_scale)
     graph = BeltGraph.from_config(cfg["transmission"])
     transmission = Transmission(graph.structure_matrix())
-    return Arm(cfg, model, transmission, actuation_stiffness(cfg["belt_chains"]), payload, ee_inertia_scale)
+    return Arm(cfg, model, transmission, actuation_stiffness(cfg["belt_chains"]), payload, ee_inertia_scale,
+               frame)

@@ -131,7 +131,7 @@ def connect(endpoint: str, arm_id: str, daemon: DaemonProcess | None = None, wai
         if daemon is not None and not daemon.alive():
             raise RuntimeError(f"beltarmd exited ({daemon.proc.returncode}):\n{daemon.output()[-3000:]}")
         try:
-            return Client(endpoint, arm_id, **kwargs)
+            return Client(endpoint, arm_id, **{"raise_refused": False, **kwargs})   # scenarios judge refusals
         except Exception:
             if time.monotonic() > end:
                 raise

@@ -491,7 +491,8 @@ FLOOD_SENDER = textwrap.dedent("""
     from beltarmd.client import Client
     from beltarmd.io.zenoh_link import JSON_ENCODING, key
     endpoint, arm, n, rate = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
-    c = Client(endpoint, arm, client_id=f"flood-{sys.argv[5]}", liveliness=False)
+    c = Client(endpoint, arm, client_id=f"flood-{sys.argv[5]}", liveliness=False,
+               raise_refused=False)
     counts = {"ok": 0, "too many goals": 0, "too many requests": 0, "other": 0, "error": 0}
     lock = threading.Lock()
     def on_reply(reply):
@@ -563,7 +564,7 @@ def goal_flood(c: Campaign, goals: int = 10_000, rate_hz: float = 10_000.0, send
 VANISHING_CLIENT = textwrap.dedent("""
     import sys, time
     from beltarmd.client import Client
-    c = Client(sys.argv[1], sys.argv[2], client_id="vanishing")
+    c = Client(sys.argv[1], sys.argv[2], client_id="vanishing", raise_refused=False)
     print(c.goto([float(v) for v in sys.argv[3:7]]), flush=True)
     time.sleep(60)
 """)

@@ -149,7 +149,8 @@ class ArmChecks:
         while self.client is None:  # client mode: opening fails until the daemon listens
             self.check_alive()
             try:
-                self.client = Client(self.endpoint, arm_id=self.arm_id, timeout_s=QUERY_TIMEOUT_S)
+                self.client = Client(self.endpoint, arm_id=self.arm_id, timeout_s=QUERY_TIMEOUT_S,
+                                     raise_refused=False)
             except ClientError:
                 if time.monotonic() > deadline:
                     raise StepFailed(f"the daemon did not listen on {self.endpoint} within "

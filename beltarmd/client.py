@@ -114,10 +114,14 @@ class Client:
     def list(self) -> dict:
         return self.command("list")
 
-    def goto(self, joint_angle, wait: bool = False, timeout_s: float | None = None) -> dict:
-        """Move to ``joint_angle`` (4 rad). With ``wait``: the goal record once reached/not_reached/aborted
-        (``timed_out``: True if ``timeout_s`` passed first)."""
-        reply = self.command("goto", joint_angle=[float(v) for v in joint_angle], client=self.client_id)
+    def goto(self, joint_angle, wait: bool = False, timeout_s: float | None = None,
+             profile: str | None = None, duration_s: float | None = None) -> dict:
+        """Move to ``joint_angle`` (4 rad). ``profile``: "smooth" (ruckig), "energy" or "time" (planned;
+        default: the daemon's ``planning.default_profile``); ``duration_s``: smooth/energy only. The reply's
+        ``plan`` has the planned duration, predicted motor loss and peak power, planning time, fallback.
+        With ``wait``: the goal record once over (``timed_out``: True if ``timeout_s`` passed first)."""
+        extra = ({"profile": profile} if profile else {}) | ({} if duration_s is None else {"duration": float(duration_s)})
+        reply = self.command("goto", joint_angle=[float(v) for v in joint_angle], client=self.client_id, **extra)
         if not wait or not reply.get("ok"):
             return reply
         return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0)

@@ -49,14 +49,14 @@ def small_trajectory(arm, path, q0, qf):
 class Daemon:
     """beltarmd in a subprocess; a thread drains the notify socket (as systemd does: the datagram queue is short)."""
 
-    def __init__(self, tmp_path):
+    def __init__(self, tmp_path, args=()):
         self.endpoint = free_endpoint()
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock_path = str(tmp_path / "notify.sock")
         self.sock.bind(self.sock_path)
         self.sock.settimeout(0.1)
         env = {**os.environ, "NOTIFY_SOCKET": self.sock_path, "WATCHDOG_USEC": "200000"}
-        self.proc = subprocess.Popen([str(VENV_BIN / "beltarmd"), "--listen", self.endpoint],
+        self.proc = subprocess.Popen([str(VENV_BIN / "beltarmd"), "--listen", self.endpoint, *args],
                                      env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.messages = []          # (time.monotonic(), datagram)
         self._reading = True

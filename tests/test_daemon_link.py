@@ -63,7 +63,8 @@ def test_control_process_has_no_zenoh_and_a_lost_link_stops_the_arm(tmp_path):
     try:
         client = connect(endpoint, proc)
         assert client.enable()["ok"]
-        (link_pid,) = _children(proc.pid)
+        (link_pid,) = [p for p in _children(proc.pid)             # the planner process is the other child
+                       if b"beltarmd.daemon.link" in open(f"/proc/{p}/cmdline", "rb").read()]
         assert not _thread_names(proc.pid) & set(ZENOH_THREADS), _thread_names(proc.pid)
         assert _thread_names(link_pid) & set(ZENOH_THREADS), _thread_names(link_pid)
         client.close()

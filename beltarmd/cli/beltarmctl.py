@@ -2,7 +2,7 @@
 
     beltarmctl [--connect EP] [--arm ID] [--tls-ca PEM --tls-cert PEM --tls-key PEM] status [--json]
     beltarmctl enable | disable | estop | reset | list
-    beltarmctl goto Q1 Q2 Q3 Q4 [--wait] [--timeout S]
+    beltarmctl goto Q1 Q2 Q3 Q4 [--profile smooth|energy|time] [--duration S] [--wait] [--timeout S]
     beltarmctl run FILE_OR_NAME [--wait] [--timeout S] [--json]
     beltarmctl watch [--seconds S] [--json]
 
@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--wait", action="store_true", help="wait until reached (exit 1 if not)")
     g.add_argument("--timeout", type=float, metavar="S", help="with --wait: give up after S seconds")
     g.add_argument("--json", action="store_true")
+    g.add_argument("--profile", choices=("smooth", "energy", "time"),
+                   help="smooth (ruckig), energy or time (planned; default: the daemon's planning.default_profile)")
+    g.add_argument("--duration", type=float, metavar="S", help="smooth/energy: the move's duration (s)")
     r = sub.add_parser("run", parents=[common], help="track a trajectory of the library (name) or a file")
     r.add_argument("trajectory", metavar="FILE_OR_NAME")
     r.add_argument("--wait", action="store_true", help="wait for the end and print the tracking figures")
@@ -100,13 +103,24 @@ def cmd_status(client: Client, args) -> int:
     return 0
 
 
+def _print_plan(plan: dict) -> None:
+    loss = plan.get("predicted_motor_loss_J")
+    print(f"plan: {plan['profile']} -> {plan['used']}, {plan['planned_duration_s']:.3f} s, planned in "
+          f"{plan['planning_ms']:.0f} ms" + ("" if loss is None else f", predicted motor loss {loss:.2f} J, peak "
+                                             f"motor power {plan['predicted_peak_motor_power_W']:.0f} W")
+          + (f"; fallback: {plan['fallback']}" if plan.get("fallback") else ""), file=sys.stderr)
+
+
 def cmd_goto(client: Client, args) -> int:
     try:
         q = [float(v) for v in args.joint_angle]
     except ValueError:
         print(f"error: joint angles must be numbers (rad), got {args.joint_angle}", file=sys.stderr)
         return 2
-    reply = client.goto(q, wait=args.wait, timeout_s=args.timeout)
+    reply = client.goto(q, wait=args.wait, timeout_s=args.timeout, profile=args.profile, duration_s=args.duration)
+    plan = reply.get("plan")
+    if plan and not args.json:
+        _print_plan(plan)
     if not args.wait or "state" not in reply:
         return _print_reply(args, reply)
     reached = reply["state"] == "reached" and not reply["timed_out"]

@@ -55,6 +55,7 @@ class Goal:
     first_motion_s: float | None = None   # CLOCK_MONOTONIC (s) when its first command went out
     report: dict | None = None  # run: the tracking figures once over
     reason: str | None = None   # not_reached / aborted: why
+    plan: dict | None = None    # goto with a planned profile: the planner's figures (profiles.Plan.summary)
 
 
 @dataclass
@@ -187,13 +188,26 @@ class Controller:
             raise GoalError("the daemon is stopping")
         self._check_goal_rate()
         target = validate_joint_goal(args.get("joint_angle"), self.lower, self.upper)
-        move = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, target)
+        move = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, target,
+                                 minimum_duration_s=args.get("duration_s"))
         # accepted: from here on nothing can fail
         self._abort_goal("replaced by a new goal")
         self.modes.apply("goto")
         self._start_move(move)
         self.goal = self._new_goal("goto", target, "moving", args.get("client"), received_s=args.get("received_s"))
+        self.goal.plan = args.get("plan")
         return {"goal_id": self.goal.id, "duration_s": move.duration_s}
+
+    def planned_goal_start(self) -> np.ndarray:
+        """Where a planned goto starts, at rest: the held pose, or the target of the move under way (the
+        approach finishes it); GoalError when a goto would be refused now. Read by a request thread
+        before planning (``_request_run`` checks again when the plan arrives)."""
+        self.modes.allowed("goto")
+        if self.shutting_down:
+            raise GoalError("the daemon is stopping")
+        self._check_goal_rate()
+        move = self.move
+        return (move.target_rad if self.mode is Mode.MOVING and move is not None else self.hold_angle).copy()
 
     def cannot_run(self, feedback) -> str | None:
         """Why a run would be refused whatever its trajectory (wrong mode, goal rate, feedback), or None.
@@ -244,9 +258,10 @@ class Controller:
         self._start_move(approach)
         self.run = record
         self.track_start_s = None
-        self.goal = self._new_goal("run", trajectory.joint_angle[-1].tolist(), "approaching", args.get("client"),
-                                   received_s=args.get("received_s"),
+        self.goal = self._new_goal(args.get("kind", "run"), trajectory.joint_angle[-1].tolist(), "approaching",
+                                   args.get("client"), received_s=args.get("received_s"),
                                    name=args.get("name"))
+        self.goal.plan = args.get("plan")        # a planned goto: tracked as a run (beltarmd.daemon.planner)
         return {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}
 
     def _check_motor_ranges(self, trajectory: Trajectory) -> None:
@@ -461,6 +476,9 @@ class Controller:
         if self.goal is not None:
             self.goal.report = report
             self.goal.state = "done"
+            if self.goal.kind == "goto":             # a planned goto: reached as a goto is (HOLD settles it)
+                self.goal.state = "settling"
+                self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
         self.run = None
         self.move = None
         self.track_start_s = None

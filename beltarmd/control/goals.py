@@ -75,8 +75,10 @@ class MovePlanner:
         self._input.max_acceleration = list(control["max_acceleration_rad_s2"])
         self._input.max_jerk = list(control["max_jerk_rad_s3"])
 
-    def plan(self, position, velocity, acceleration, target, target_velocity=None, what: str = "goal") -> Move:
-        """A move from the current reference state to ``target`` (rad), at rest unless ``target_velocity``.
+    def plan(self, position, velocity, acceleration, target, target_velocity=None, what: str = "goal",
+             minimum_duration_s: float | None = None) -> Move:
+        """A move from the current reference state to ``target`` (rad), at rest unless ``target_velocity``,
+        lasting at least ``minimum_duration_s`` (ruckig's minimum_duration) when given.
 
         ``target`` must already be validated (:func:`validate_joint_goal`); raises GoalError when
         ruckig finds no trajectory or when the planned move leaves the joint limits on the way.
@@ -96,8 +98,10 @@ class MovePlanner:
         inp.target_position = list(target)
         inp.target_velocity = list(target_velocity)
         inp.target_acceleration = [0.0] * N_JOINTS
+        inp.minimum_duration = None if minimum_duration_s is None else float(minimum_duration_s)
         trajectory = ruckig.Trajectory(N_JOINTS)
         result = self._otg.calculate(inp, trajectory)
+        inp.minimum_duration = None
         if result not in (ruckig.Result.Working, ruckig.Result.Finished):
             raise GoalError(f"{what}: no jerk-limited move found ({result.name})")
         move = Move(trajectory, target)

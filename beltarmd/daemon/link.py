@@ -113,6 +113,7 @@ class LinkProcess:
         self._reader: threading.Thread | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._send_lock = threading.Lock()
+        self._default_profile = config["planning"]["default_profile"]
 
     def wait_ready(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
         """Block until the link process opened its session; its reason as a ConfigError when it could not."""
@@ -171,7 +172,7 @@ class LinkProcess:
                 message = json.loads(body)
                 if message["id"] == 0:
                     self._client_gone(message["args"]["client"])
-                elif message["name"] in SLOW_QUERIES:
+                elif message["name"] in SLOW_QUERIES or self._planned(message):
                     self._pool.submit(self._handle, message)
                 else:                   # answered here, in order: one thread handing over the GIL, not two
                     self._handle(message)
@@ -179,6 +180,12 @@ class LinkProcess:
                 log.exception("link process: message %r not handled", body[:80])
         if not self._closing:
             self._lost(self.proc.wait())
+
+    def _planned(self, message: dict) -> bool:
+        """A goto that waits for the planner process (beltarmd.daemon.planner): answered in the pool too."""
+        if message["name"] != "goto":
+            return False
+        return (message["args"].get("profile") or self._default_profile) != "smooth"
 
     def _handle(self, message: dict) -> None:
         name = message["name"]

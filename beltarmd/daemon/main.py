@@ -19,7 +19,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from ..errors import BeltarmError, TrajectoryFileError
+from ..errors import BeltarmError, GoalError, TrajectoryFileError
 
 log = logging.getLogger("beltarmd")
 
@@ -97,6 +97,7 @@ class Daemon:
         from ..planning.library import TrajectoryLibrary
         from .events import EventLog
         from .link import LinkProcess
+        from .planner import PlannerProcess
         from .loop import ControlLoop
         from .realtime import loop_core
         from .notify import Notifier
@@ -116,6 +117,7 @@ class Daemon:
         # first: it starts while the rest is built (imports take seconds under emulation)
         self.link = LinkProcess(config, listen=listen, connect=connect, simulated=sim,
                                 loop_cpu=loop_core(control["cpu"]) if realtime else None)
+        self.planner = PlannerProcess(config, loop_cpu=loop_core(control["cpu"]) if realtime else None)
         try:
             if sim:
                 from ..sim.arm import SimulatedArm
@@ -138,6 +140,7 @@ class Daemon:
             if record:
                 self.recorder.start(record)
             self.link.wait_ready()
+            self.planner.wait_ready()
             log.info("%s", _endpoints_line(config, listen, connect))
             self.events.start()
             self.link.serve(self.events.observe(self.recorder.observe(self.answer)), self.client_gone,
@@ -168,6 +171,8 @@ class Daemon:
                 return self.sim.set_faults(args)
             except (ValueError, TypeError) as exc:
                 raise ReplyError(str(exc)) from None
+        if name == "goto":
+            return self._goto(args, received_s)
         if name == "run":
             which = args.get("trajectory")
             if not isinstance(which, str) or not which:
@@ -183,6 +188,40 @@ class Daemon:
                     "correction": trajectory_correction(self.config, self.arm, trajectory,
                                                       self._planning_models)}
         return self.loop.post(name, {**args, "received_s": received_s})
+
+    def _goto(self, args: dict, received_s: float) -> dict:
+        """A goto by its ``profile`` (default ``planning.default_profile``): smooth to the loop at once,
+        energy/time planned in the planner process first (beltarmd.daemon.planner), then tracked."""
+        from ..control.goals import validate_joint_goal
+        from ..planning.profiles import PROFILES
+        profile = args.get("profile") or self.config["planning"]["default_profile"]
+        duration = args.get("duration")
+        if profile not in PROFILES:
+            return {"ok": False, "reason": f"goto: profile must be one of {list(PROFILES)}, got {profile!r}"}
+        if duration is not None and not (isinstance(duration, (int, float)) and not isinstance(duration, bool)
+                                         and 0 < duration < 1e3):
+            return {"ok": False, "reason": f"goto: duration must be a number of seconds in (0, 1000), got {duration!r}"}
+        if profile == "time" and duration is not None:
+            return {"ok": False, "reason": "goto: the time profile finds its own duration (no duration)"}
+        goal = {"joint_angle": args.get("joint_angle"), "client": args.get("client"), "received_s": received_s}
+        if profile == "smooth":
+            return self.loop.post("goto", {**goal, "duration_s": duration})
+        c = self.controller
+        try:
+            target = validate_joint_goal(args.get("joint_angle"), c.lower, c.upper)
+            planned = self.planner.plan(c.planned_goal_start(), target, profile, duration, received_s)
+        except GoalError as exc:
+            return {"ok": False, "reason": str(exc)}
+        summary = planned["summary"]
+        if summary["used"] == "refused":
+            return {"ok": False, "reason": summary["fallback"], "plan": summary}
+        if planned["trajectory"] is None:         # the budget's fallback: the smooth move
+            reply = self.loop.post("goto", {**goal, "plan": summary})
+        else:
+            reply = self.loop.post("run", {**goal, "trajectory": planned["trajectory"], "kind": "goto",
+                                           "correction": planned["correction"], "plan": summary,
+                                           "name": f"goto {profile}"})
+        return {**reply, "plan": summary} if reply.get("ok") else reply
 
     def client_gone(self, client: str) -> None:
         self.loop.post("client_gone", {"client": client}, timeout_s=0.5)
@@ -236,6 +275,7 @@ class Daemon:
     def close(self) -> None:
         for what, close in (("event log", getattr(self.events, "stop", None)),
                             ("recorder", getattr(self.recorder, "close", None)),
+                            ("planner", getattr(getattr(self, "planner", None), "close", None)),
                             ("zenoh", getattr(self.link, "close", None)), ("CAN", getattr(self.bus, "close", None)),
                             ("simulator", getattr(self.sim, "stop", None))):
             if close is not None:

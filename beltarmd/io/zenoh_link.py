@@ -13,7 +13,7 @@ key                kind         payload
 ``disable``        queryable    motors off
 ``estop``          queryable    FAULT: damping, then motors off, latched until ``reset``
 ``reset``          queryable    FAULT -> DISABLED
-``goto``           queryable    payload ``{"joint_angle": [4 rad], "client": id?}``
+``goto``           queryable    payload ``{"joint_angle": [4 rad], "profile": "smooth"|"energy"|"time"?, "duration": s?, "client": id?}``
 ``run``            queryable    payload ``{"trajectory": name or path, "client": id?}``
 ``list``           queryable    reply: ``{"ok": true, "trajectories": [names]}``
 ``record``         queryable    ``{"action": "start", "path": FILE.mcap}``, ``{"action": "stop"}``, ``{}``
@@ -95,7 +95,7 @@ MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
 # Anything else is refused with a reason before it reaches the loop: a field the daemon would ignore
 # (say a goto "duration_s") must not look accepted.
 PAYLOAD_FIELDS = {"status": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
-                  "goto": {"joint_angle": list},
+                  "goto": {"joint_angle": list, "profile": str, "duration": (int, float)},
                   "run": {"trajectory": str, "feedback": str, "feedforward": bool},
                   "record": {"action": str, "path": str}}
 
@@ -108,7 +108,8 @@ def payload_problem(name: str, args: dict) -> str | None:
         return f"{name}: unknown field(s) {unknown}; the payload may have {sorted(fields)}"
     for field, kind in fields.items():
         if field in args and not isinstance(args[field], kind):
-            return f"{name}: {field!r} must be a {kind.__name__}, got {type(args[field]).__name__}"
+            what = kind.__name__ if isinstance(kind, type) else "number"
+            return f"{name}: {field!r} must be a {what}, got {type(args[field]).__name__}"
     return None
 
 

@@ -213,39 +213,44 @@ class GoalPlanner:
         if profile == "energy":
             tf = self.round_up(duration_s if duration_s is not None else self.smooth_duration(q0, qf))
             task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
+            ready_s = time.perf_counter()
             iterations = result.iterations
             extra = {}
         else:
             fraction = 1.0 - self.planning["time_margin"]
             limit = fraction * self.limit
             t_q = self.round_up(self.quintic_shortest_duration(q0, qf, fraction))
+            t_solve = time.perf_counter()
             task, cost, result, ok = self._solve(q0, qf, t_q, limit, deadline)
+            ready_s = time.perf_counter()
+            solve_s = ready_s - t_solve
             iterations = result.iterations
             tried = [(t_q, ok)]
-            if ok:            # bisect below T_q while the budget lasts: [lo infeasible?, hi feasible]
+            if ok:            # bisect below T_q while the budget lasts for another solve like the first
                 lo, hi = 0.5 * t_q, t_q
                 for _ in range(SEARCH_STEPS):
                     t_try = self.round_up(0.5 * (lo + hi))
-                    if t_try >= hi or time.perf_counter() >= deadline:
+                    if t_try >= hi or deadline - time.perf_counter() < solve_s:
                         break
                     attempt = self._solve(q0, qf, t_try, limit, deadline)
                     iterations += attempt[2].iterations
                     tried.append((t_try, attempt[3]))
-                    if attempt[3]:
+                    if attempt[3] and time.perf_counter() <= deadline:
                         hi = t_try
                         task, cost, result, ok = attempt
+                        ready_s = time.perf_counter()
                     else:
                         lo = t_try
             extra = {"quintic_duration_s": t_q, "durations_tried_s": [[t, f] for t, f in tried]}
-        traj = self.to_trajectory(task, cost, result) if ok else None
         elapsed = time.perf_counter() - t0
-        if not ok or elapsed > self.planning["time_budget_s"]:
+        if not ok or ready_s > deadline:
             why = (f"no {profile} plan reaching the goal within the planning budget "
                    f"({self.planning['time_budget_s'] * 1e3:g} ms, planning.time_budget_s)")
             if self.planning["budget_fallback"] == "refuse":
                 return Plan(profile, "refused", None, 0.0, elapsed, iterations=iterations, fallback=why, extra=extra)
             return Plan(profile, "smooth", None, self.smooth_duration(q0, qf), elapsed, iterations=iterations,
                         fallback=why + "; moving smoothly instead (planning.budget_fallback: smooth)", extra=extra)
+        traj = self.to_trajectory(task, cost, result)
         power = power_analysis(self.arm.transmission, traj.time, traj.joint_velocity, traj.joint_torque)
         return Plan(profile, profile, traj, traj.duration_s, time.perf_counter() - t0,
                     motor_loss_J=power.motor.loss_J, peak_motor_power_W=power.motor.peak_W,

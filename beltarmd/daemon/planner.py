@@ -1,0 +1,168 @@
+"""The *planner process*: goals with a planned profile (``energy``, ``time``) are planned here.
+
+Why a process: a plan is 10-200 ms of Python (iLQR, :mod:`beltarmd.planning.profiles`); in the control
+process that Python would take the GIL from the 1 kHz loop. Like the link process (``link.py``) it runs
+off the loop's core, started by the control process as ``python -m beltarmd.daemon.planner FD``.
+
+The hops (issue 14): link process -> control process (the query, as every query: admission, order with
+the other requests) -> planner -> control process -> loop. The control process's request thread asks the
+controller where the plan starts (the held pose, or the target of the move under way) and whether a goal
+is allowed now, sends the request, and sleeps in ``recv`` (in C) until the plan comes; the loop then gets
+a finished 1 ms trajectory to track exactly like a ``run`` (its acceptance is the only Python the plan
+costs the control process). The channel is a SOCK_STREAM socket pair framed by
+:class:`multiprocessing.connection.Connection` (a 2 s plan at 1 ms is ~1 MB: beyond one datagram).
+
+Messages (pickled): control -> planner ``{"q0", "qf", "profile", "duration_s", "received_s"}``;
+planner -> control ``{"summary": Plan.summary(), "arrays": {trajectory fields} | None, "meta",
+"correction": (N, 4) | None}`` or ``{"error": reason}``; first, once, ``{"ready": True}`` or
+``{"error": ...}``. One request at a time (a lock): a goal that arrives while another plans waits for
+it; the older one is then answered as replaced (the rules of today's goals: the newest goal wins).
+"""
+from __future__ import annotations
+
+import logging
+import pickle
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Connection
+
+from ..errors import BeltarmError, ConfigError, GoalError
+
+log = logging.getLogger("beltarmd")
+
+STARTUP_TIMEOUT_S = 120.0       # imports (numpy, pinocchio) and one warm-up plan: seconds under emulation
+REPLY_MARGIN_S = 5.0            # a plan not back within the budget + this: the planner is stuck (refused)
+
+
+class PlannerProcess:
+    """The control process's handle on the planner process."""
+
+    def __init__(self, config, loop_cpu: int | None = None):
+        from .realtime import keep_off_core
+        parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.planner", str(child.fileno())],
+                                     pass_fds=[child.fileno()], stdin=subprocess.PIPE)
+        child.close()
+        try:
+            keep_off_core(self.proc.pid, loop_cpu)
+        except OSError as exc:
+            log.warning("cannot keep the planner process off cpu %s (%s)", loop_cpu, exc)
+        self.proc.stdin.write(pickle.dumps({"config": config,
+                                            "log_level": logging.getLogger().getEffectiveLevel()}))
+        self.proc.stdin.close()
+        self.conn = Connection(parent.detach())
+        self.budget_s = config["planning"]["time_budget_s"]
+        self._lock = threading.Lock()
+        self._generation = 0
+        self._generation_lock = threading.Lock()
+        self.ready = False
+
+    def wait_ready(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
+        if not self.conn.poll(timeout_s):
+            self.close()
+            raise ConfigError(f"the planner process did not start within {timeout_s:g} s (exit code {self.proc.poll()})")
+        try:
+            message = pickle.loads(self.conn.recv_bytes())
+        except (EOFError, OSError):
+            message = {"error": f"the planner process ended at start (exit code {self.proc.wait()})"}
+        if "error" in message:
+            self.close()
+            raise ConfigError(message["error"])
+        self.ready = True
+
+    def plan(self, q0, qf, profile: str, duration_s, received_s: float) -> dict:
+        """The planner's answer (``summary``, ``trajectory`` or None, ``correction``); GoalError when it
+        failed, is gone, or a newer goal arrived while this one waited or planned."""
+        from ..planning.library import Trajectory
+        with self._generation_lock:
+            self._generation += 1
+            mine = self._generation
+        request = {"q0": list(map(float, q0)), "qf": list(map(float, qf)), "profile": profile,
+                   "duration_s": duration_s, "received_s": received_s}
+        with self._lock:
+            if mine != self._generation:
+                raise GoalError("replaced by a newer goal while waiting for the planner")
+            try:
+                self.conn.send_bytes(pickle.dumps(request))
+                if not self.conn.poll(self.budget_s + REPLY_MARGIN_S):
+                    raise GoalError("the planner did not answer in time; goal refused")
+                reply = pickle.loads(self.conn.recv_bytes())
+            except (EOFError, OSError) as exc:
+                raise GoalError(f"the planner process is gone ({exc!r}); planned profiles are unavailable") from None
+        if "error" in reply:
+            raise GoalError(reply["error"])
+        if mine != self._generation:
+            raise GoalError("replaced by a newer goal while planning")
+        arrays = reply.pop("arrays")
+        reply["trajectory"] = None if arrays is None else Trajectory(**arrays, gain_space="actuation",
+                                                                      meta=reply.pop("meta"))
+        return reply
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            log.warning("the planner process did not end within %g s: killed", timeout_s)
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _answer(planner, request: dict) -> dict:
+    # the budget counts from the goal's receipt (CLOCK_MONOTONIC is the same clock in every process)
+    started = time.perf_counter() - max(0.0, time.monotonic() - float(request["received_s"]))
+    try:
+        plan = planner.plan(request["q0"], request["qf"], request["profile"], request["duration_s"], started)
+        correction = planner.correction(plan)
+    except GoalError as exc:
+        return {"error": str(exc)}
+    traj = plan.trajectory
+    arrays = None if traj is None else {k: getattr(traj, k) for k in (
+        "time", "joint_angle", "joint_velocity", "joint_torque", "motor_torque", "feedback_gain")}
+    summary = plan.summary()
+    summary["planning_ms"] = 1e3 * (time.perf_counter() - started)   # correction and all, since receipt
+    return {"summary": summary, "arrays": arrays, "meta": None if traj is None else traj.meta,
+            "correction": correction}
+
+
+def main(argv=None) -> int:
+    """``python -m beltarmd.daemon.planner FD``: the spec (pickled) on stdin, the socket pair's end as FD."""
+    argv = sys.argv[1:] if argv is None else argv
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process ends it by closing the socket
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    conn = Connection(int(argv[0]))
+    spec = pickle.load(sys.stdin.buffer)
+    logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-planner %(levelname)s %(message)s")
+    try:
+        from ..planning.profiles import goal_planner
+        planner = goal_planner(spec["config"])
+        planner.plan(planner.lower * 0.0, planner.lower * 0.0 + 0.1, "energy")   # warm-up: caches, first calls
+    except BeltarmError as exc:
+        conn.send_bytes(pickle.dumps({"error": f"planner: {exc}"}))
+        return 2
+    conn.send_bytes(pickle.dumps({"ready": True}))
+    while True:
+        try:
+            request = pickle.loads(conn.recv_bytes())
+        except (EOFError, OSError):
+            return 0                                  # the control process closed: end
+        try:
+            reply = _answer(planner, request)
+        except Exception as exc:                      # nothing may end the planner: the goal gets a reason
+            log.exception("planning failed")
+            reply = {"error": f"planner: internal error ({exc!r}); goal refused"}
+        try:
+            conn.send_bytes(pickle.dumps(reply))
+        except OSError:
+            return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

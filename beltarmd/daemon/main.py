@@ -193,7 +193,7 @@ class Daemon:
         """A goto by its ``profile`` (default ``planning.default_profile``): smooth to the loop at once,
         energy/time planned in the planner process first (beltarmd.daemon.planner), then tracked."""
         from ..control.goals import validate_joint_goal
-        from ..planning.profiles import PROFILES
+        from ..planning import PROFILES                 # not .profiles: scipy's import would stall the loop
         profile = args.get("profile") or self.config["planning"]["default_profile"]
         duration = args.get("duration")
         if profile not in PROFILES:

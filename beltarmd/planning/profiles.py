@@ -38,6 +38,7 @@ import pinocchio as pin
 
 from ..errors import GoalError
 from ..model.arm import Arm
+from . import PROFILES
 from .cost import QuadraticCost
 from .dynamics import ArmDynamics
 from .ilqr import ILQROptions
@@ -46,7 +47,6 @@ from .library import Trajectory
 from .power import power_analysis
 from .problem import Task, solve_task
 
-PROFILES = ("smooth", "energy", "time")
 GOAL_TOLERANCE = (5e-3, 5e-2)      # rad, rad/s: a plan's final state this close to the goal reached it
 PATH_SAMPLES = 101                 # quintic samples for the closed-form shortest duration
 GOAL_OPTIONS = ILQROptions(max_iterations=60, step_tolerance=2e-2)   # goals: Nm of the last step, looser

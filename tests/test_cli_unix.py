@@ -112,3 +112,13 @@ def test_daemon_on_a_taken_port_says_so_in_one_line():
     assert out.returncode == 2
     lines = [line for line in out.stderr.splitlines() if "error" in line]
     assert len(lines) == 1 and "address already in use" in lines[0] and ".rs" not in lines[0], out.stderr
+
+
+def test_cosim_exit_status_says_whether_the_run_did_what_was_asked():
+    from beltarmd.cli.cmd_cosim import completed
+    done = {"faults": [], "goal_state": "done"}
+    assert completed(done, None)
+    assert not completed({"faults": [], "goal_state": "aborted"}, None)          # e.g. path tolerance
+    assert not completed({"faults": ["fault: motor m3: no reply"], "goal_state": "done"}, None)
+    assert not completed({"faults": [], "goal_state": "tracking"}, None)         # never finished
+    assert completed({"faults": [], "goal_state": "tracking"}, 0.3)              # --seconds 0.3: as asked

@@ -28,6 +28,7 @@ def add_parser(p):
     p.add_argument("--plot", metavar="PNG", help="plot the run (as `beltarm plot`)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the run as the daemon does (`beltarm plot` reads it)")
     p.add_argument("--json", action="store_true", help="print the figures as one JSON line")
+    p.epilog = "Exit status: 0 the run did what was asked, 1 it aborted or faulted, 2 bad input."
 
 
 def run(args) -> int:
@@ -49,7 +50,15 @@ def run(args) -> int:
         print_json(summary)
     else:
         _print_summary(args.trajectory, summary)
-    return 0
+    return 0 if completed(summary, args.seconds) else 1
+
+
+def completed(summary: dict, seconds: float | None) -> bool:
+    """Whether the run did what was asked: the trajectory done without a fault (with ``--seconds``, no
+    abort and no fault within them)."""
+    if summary["faults"] or summary["goal_state"] in ("aborted", "not_reached"):
+        return False
+    return summary["goal_state"] == "done" or seconds is not None
 
 
 def _print_summary(name: str, s: dict) -> None:

@@ -6,7 +6,7 @@ import pinocchio as pin
 import pytest
 import scipy.linalg
 
-from beltarmd.model.modes import generalized_modes, mass_matrices, modal_analysis
+from beltarmd.model.modes import decoupled_modes, generalized_modes, mass_matrices, modal_analysis, plot_modes
 from beltarmd.model.stiffness import actuation_stiffness, chain_longitudinal_stiffness, joint_stiffness
 
 K_THETA_BUILD = np.array([[17623, 1402, 213, 0], [1402, 5566, 213, 0], [213, 213, 213, 0], [0, 0, 0, 213]])
@@ -61,6 +61,19 @@ def test_joint_4_is_decoupled_and_near_73_hz(arm):
     assert pure.sum(axis=1).tolist() == [1] * 200
     f4 = result.frequencies_hz[pure]
     assert np.ptp(f4) < 1e-6 and f4[0] == pytest.approx(73.4, abs=0.1)
+
+
+def test_the_fig5_plot_names_joint_4s_own_mode(arm, tmp_path):
+    """The decoupled mode is one point in joint 4's panel: found, and labelled on the plot (issue 16)."""
+    result = modal_analysis(arm, samples=200, seed=5)
+    found = decoupled_modes(result)
+    assert list(found) == [3]
+    frequency, involvement, numbers = found[3]
+    assert frequency == pytest.approx(73.4, abs=0.1) and involvement == pytest.approx(1.0)
+    assert set(numbers) <= {3, 4}
+    path = tmp_path / "fig5.png"
+    plot_modes(result, path)
+    assert path.stat().st_size > 10_000
 
 
 def test_payload_lowers_the_lowest_mode(config):

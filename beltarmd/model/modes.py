@@ -63,25 +63,55 @@ def modal_analysis(arm: Arm, samples: int = 5000, seed: int = 0, poses: np.ndarr
     return ModalResult(poses, omega / (2 * np.pi), involvement, time.perf_counter() - start)
 
 
+def decoupled_modes(result: ModalResult) -> dict[int, tuple[float, float, list[int]]]:
+    """Joints with a mode of their own that no pose changes: {joint index: (frequency Hz, involvement,
+    the mode numbers it takes in frequency order)}. A joint has one when, at every pose, exactly one mode
+    moves it mostly (involvement > 0.5) and those samples share one frequency and involvement."""
+    out = {}
+    for joint in range(result.involvement.shape[2]):
+        own = result.involvement[:, :, joint] > 0.5
+        if not (own.sum(axis=1) == 1).all():
+            continue
+        f, inv = result.frequencies_hz[own], result.involvement[:, :, joint][own]
+        if np.ptp(f) <= 1e-3 * float(f.mean()) and np.ptp(inv) <= 1e-3:
+            out[joint] = (float(f.mean()), float(inv.mean()), sorted({int(m) + 1 for m in np.nonzero(own)[1]}))
+    return out
+
+
+INVOLVEMENT_CAPTION = ("Involvement of joint i in a mode: |v_i| of the mode's unit eigenvector v at a sampled pose "
+                       "(1: the mode moves joint i alone, 0: not at all).")
+
+
 def plot_modes(result: ModalResult, path) -> None:
-    """Fig. 5 style: frequency (Hz) against involvement, one panel per joint, all modes overlaid."""
+    """Fig. 5 style: frequency (Hz) against involvement, one panel per joint, all modes overlaid. A mode
+    whose frequency does not change with the pose (joint 4's decoupled mode on the paper's arm) collapses
+    to one point; it is drawn large and labelled with its frequency so that it does not read as missing."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     n = result.frequencies_hz.shape[1]
-    fig, axes = plt.subplots(n, 1, figsize=(7, 2.0 * n), sharex=True)
+    fig, axes = plt.subplots(n, 1, figsize=(7, 2.0 * n + 0.6), sharex=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    decoupled = decoupled_modes(result)
     for joint, ax in enumerate(axes):
         for mode in range(n):
             ax.scatter(result.frequencies_hz[:, mode], result.involvement[:, mode, joint], s=2,
                        color=colors[mode % len(colors)], alpha=0.5, label=f"mode {mode + 1}")
+        if joint in decoupled:
+            fx, fy, numbers = decoupled[joint]
+            ax.scatter([fx], [fy], s=110, facecolor="none", edgecolor="k", lw=1.4, zorder=3)
+            ax.annotate(f"joint {joint + 1}'s own mode: {fx:.1f} Hz at every pose, involvement {fy:.2f}\n"
+                        f"(decoupled in mass and stiffness; mode {' or '.join(map(str, numbers))} "
+                        f"by frequency order)", (fx, fy), xytext=(-14, -34), textcoords="offset points",
+                        ha="right", fontsize=8, arrowprops={"arrowstyle": "-", "lw": 0.6})
         ax.set_ylabel(f"joint {joint + 1}\ninvolvement")
-        ax.set_ylim(0, 1.05)
+        ax.set_ylim(0, 1.1)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", markerscale=4, fontsize=7, ncol=n)
     axes[-1].set_xlabel("eigenfrequency (Hz)")
     axes[0].set_title(f"Eigenmodes over {len(result.poses)} random poses")
-    fig.tight_layout()
+    fig.text(0.5, 0.005, INVOLVEMENT_CAPTION, ha="center", va="bottom", fontsize=7.5, wrap=True)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -65,7 +65,8 @@ def run_simulate(args) -> int:
     if args.json:
         print_json(report)
         return 0
-    kind = f"trajectory {args.trajectory}" if args.trajectory else "rest state"
+    kind = f"trajectory {args.trajectory} (open loop: its motor torques, no feedback)" if args.trajectory \
+        else "rest state"
     print(f"{kind}: {report['seconds']:.3f} s in {report['steps']} steps ({result.wall_s:.3f} s wall)")
     for name, values in result.final.items():
         print(f"  {name:15s} {np.array2string(np.atleast_1d(values), precision=5, suppress_small=True)}")

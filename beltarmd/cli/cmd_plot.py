@@ -19,6 +19,7 @@ from ..model.transmission import Transmission
 from ..planning.power import power_analysis
 
 JOINT_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+PLOT_POINTS = 2000        # a line of more samples is drawn as each bucket's min and max (the page is ~700 px wide)
 FOLLOWING = (Mode.HOLD, Mode.MOVING, Mode.TRACKING)     # modes in which the controller has a reference
 
 
@@ -127,6 +128,31 @@ def run_from_recording(path: Path) -> RunData:
 
 
 # ---------------------------------------------------------------------- the page
+def envelope(t: np.ndarray, y: np.ndarray, points: int = PLOT_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """(t, y) thinned to about ``points`` samples: each of ``points // 2`` buckets by its minimum and
+    maximum in time order, so that peaks and spikes stay visible (no averaging). An all-NaN bucket stays
+    NaN (a gap in the line)."""
+    n = len(t)
+    if n <= points:
+        return t, y
+    size = -(-n // (points // 2))                      # samples per bucket
+    buckets = -(-n // size)
+    padded = np.full(buckets * size, np.nan)
+    padded[:n] = y
+    block = padded.reshape(buckets, size)
+    nan = np.isnan(block)
+    lo = np.where(nan, np.inf, block).argmin(axis=1)
+    hi = np.where(nan, -np.inf, block).argmax(axis=1)
+    start = np.arange(buckets) * size
+    idx = np.column_stack([start + np.minimum(lo, hi), start + np.maximum(lo, hi)]).ravel()
+    idx = np.minimum(idx, n - 1)
+    return t[idx], y[idx]
+
+
+def _plot(ax, t, y, **kwargs):
+    ax.plot(*envelope(np.asarray(t), np.asarray(y)), **kwargs)
+
+
 def plot_run(data: RunData, path) -> Path:
     """Write the PNG; returns its path."""
     import matplotlib
@@ -161,16 +187,16 @@ def plot_run(data: RunData, path) -> Path:
 def _angles(ax, d: RunData) -> None:
     for i, color in enumerate(JOINT_COLORS):
         if d.joint_angle_ref is not None:
-            ax.plot(d.reference_time, d.joint_angle_ref[:, i], color=color, lw=2.4, alpha=0.35,
+            _plot(ax, d.reference_time, d.joint_angle_ref[:, i], color=color, lw=2.4, alpha=0.35,
                     label=f"θ{i + 1} planned")
         if d.joint_angle is not None:
-            ax.plot(d.time, d.joint_angle[:, i], color=color, lw=1.0, label=f"θ{i + 1} measured")
+            _plot(ax, d.time, d.joint_angle[:, i], color=color, lw=1.0, label=f"θ{i + 1} measured")
         if d.joint_angle_true is not None:
-            ax.plot(d.truth_time, d.joint_angle_true[:, i], color="k", lw=0.7, ls=":",
+            _plot(ax, d.truth_time, d.joint_angle_true[:, i], color="k", lw=0.7, ls=":",
                     label="true" if i == 0 else None)
     ax.set_title("joint angles: planned (wide), measured (thin), true (dotted)")
     ax.set_ylabel("θ (rad)")
-    ax.legend(fontsize=7, ncol=3, loc="best")
+    ax.legend(fontsize=7, ncol=3, loc="upper right")
 
 
 @dataclass
@@ -211,21 +237,21 @@ def _errors(ax, d: RunData) -> None:
         ax.set_title("tracking error")
         return
     for i, color in enumerate(JOINT_COLORS):
-        ax.plot(e.time, e.error_rad[:, i] * 1e3, color=color, lw=1.0, label=f"joint {i + 1}")
+        _plot(ax, e.time, e.error_rad[:, i] * 1e3, color=color, lw=1.0, label=f"joint {i + 1}")
     what = e.what
     if e.tracking is not None and e.tracking.any():
         norm = np.linalg.norm(e.error_rad[e.tracking], axis=1)
         what += f"; in TRACKING rms {np.sqrt(np.mean(norm ** 2)) * 1e3:.2f}, max {norm.max() * 1e3:.2f} mrad"
     ax.set_title(f"tracking error: {what}", fontsize=9)
     ax.set_ylabel("mrad")
-    ax.legend(fontsize=7, ncol=4)
+    ax.legend(fontsize=7, ncol=4, loc="upper right")
 
 
 def _torques(ax, d: RunData) -> None:
     for j, color in enumerate(JOINT_COLORS):
-        ax.plot(d.time, d.motor_torque_cmd[:, j], color=color, lw=1.0, label=f"ζ{j + 1} commanded")
+        _plot(ax, d.time, d.motor_torque_cmd[:, j], color=color, lw=1.0, label=f"ζ{j + 1} commanded")
         if d.motor_torque is not None:
-            ax.plot(d.time, d.motor_torque[:, j], color=color, lw=0.6, ls="--", alpha=0.8)
+            _plot(ax, d.time, d.motor_torque[:, j], color=color, lw=0.6, ls="--", alpha=0.8)
     for j, limit in enumerate(np.unique(d.torque_limits_Nm)):
         ax.axhline(limit, color="k", lw=0.8, ls="-.", label="limit ±" + f"{limit:g} Nm" if j == 0 else None)
         ax.axhline(-limit, color="k", lw=0.8, ls="-.")
@@ -233,7 +259,7 @@ def _torques(ax, d: RunData) -> None:
     ax.set_title(f"motor torques (commanded solid{', measured dashed' if d.motor_torque is not None else ''}); "
                  f"peak |ζ| {peak:.2f} Nm", fontsize=9)
     ax.set_ylabel("ζ (Nm)")
-    ax.legend(fontsize=7, ncol=3)
+    ax.legend(fontsize=7, ncol=3, loc="upper right")
 
 
 def _power(ax, d: RunData) -> None:
@@ -243,13 +269,14 @@ def _power(ax, d: RunData) -> None:
                        transmission.joint_torques(zeta[:-1]))
     for j, color in enumerate(JOINT_COLORS):
         p = a.motor.power_W[:, j]
-        ax.plot(a.time, p, color=color, lw=1.0, label=f"motor {j + 1}")
-        ax.fill_between(a.time, p, 0.0, where=p < 0, color=color, alpha=0.3, lw=0)
+        tp, pp = envelope(a.time, p)
+        ax.plot(tp, pp, color=color, lw=1.0, label=f"motor {j + 1}")
+        ax.fill_between(tp, pp, 0.0, where=pp < 0, color=color, alpha=0.3, lw=0)
     ax.axhline(0.0, color="k", lw=0.6)
     ax.set_title(f"motor power ζ_j μ̇_j, negative shaded (peak {a.motor.peak_W:.1f} W, "
                  f"loss {a.motor.loss_J:.2f} J)", fontsize=9)
     ax.set_ylabel("P (W)")
-    ax.legend(fontsize=7, ncol=4)
+    ax.legend(fontsize=7, ncol=4, loc="upper right")
 
 
 def _histogram(ax, values_us, title: str, empty: str) -> None:

@@ -384,11 +384,17 @@ def read_recording(path) -> Recording:
             for record in reader.iter_metadata():
                 if record.name == "beltarm":
                     meta = {k: json.loads(v) for k, v in record.metadata.items()}
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
+            raw: dict[str, list] = {}
+            # in file order (mcap's log-time order merges through a heap: most of the reading time), then
+            # each channel sorted by log time (already nearly sorted: linear for Python's sort)
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
                 topics[channel.topic] = (schema.name if schema else "", channel.message_encoding)
                 if channel.message_encoding != "json":
                     continue
-                columns.setdefault(channel.topic.rsplit("/", 1)[-1], []).append(json.loads(message.data))
+                raw.setdefault(channel.topic.rsplit("/", 1)[-1], []).append((message.log_time, message.data))
+            for topic, messages in raw.items():
+                messages.sort(key=lambda m: m[0])
+                columns[topic] = json.loads(b"[" + b",".join(m[1] for m in messages) + b"]")
     except FileNotFoundError:
         raise BeltarmError(f"{path}: no such recording") from None
     except Exception as exc:  # mcap raises its own errors for truncated or foreign files

@@ -20,6 +20,11 @@ REST_STEP_S = 1e-3
 OUTPUT_GROUPS = ("joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "belt_torque")
 
 
+OPEN_LOOP_TITLE = "OPEN LOOP: the plan's motor torques replayed on the plant FMU, no feedback"
+OPEN_LOOP_NOTE = ("Without feedback the compliant plant drifts from the plan (the planner's model is rigid, with "
+                  "the end-effector inertia raised tenfold, and has no rotors); closed loop: `beltarm cosim`.")
+
+
 @dataclass
 class Replay:
     time: np.ndarray                  # (K+1,) s
@@ -116,6 +121,9 @@ def plot_replay(result: Replay, path) -> None:
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, ncol=4)
-    fig.tight_layout()
+    fig.suptitle(OPEN_LOOP_TITLE if error is not None else "the plant FMU at rest (no input)", fontsize=10)
+    if error is not None:
+        fig.text(0.5, 0.005, OPEN_LOOP_NOTE, ha="center", va="bottom", fontsize=7.5, wrap=True)
+    fig.tight_layout(rect=(0, 0.035 if error is not None else 0, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -93,3 +93,13 @@ def test_paper_task_as_an_energy_goal_costs_within_2_percent_of_the_offline_solu
     xs, us = resimulate(planner.dyn, plan.trajectory, planner.limit)
     cost = QuadraticCost.paper("actuation", PAPER_TASK.x_goal, PAPER_TASK.dt).total(xs, us)
     assert cost <= 1.02 * offline.meta["cost"]
+
+
+def test_plans_keep_the_joint_ranges_where_the_free_optimum_leaves_them(planner):
+    # the energy optimum of this goal swings joint 3 0.7 rad past its range without the range penalty
+    a, b = np.array([-1.43, 0.72, 1.81, -1.03]), np.array([-0.2, 1.88, 0.2, -0.4])
+    for profile in ("energy", "time"):
+        plan = planner.plan(a, b, profile)
+        assert plan.used == profile, plan.fallback
+        q = plan.trajectory.joint_angle
+        assert (q >= planner.lower).all() and (q <= planner.upper).all()

@@ -26,12 +26,23 @@ class QuadraticCost:
     R: np.ndarray        # (4,) diagonal running control weight
     Qf: np.ndarray       # (8,) diagonal terminal weight
     dt: float            # s: the running cost is l(x, u) dt
+    # optional joint range (rad, (4,) each) kept by a one-sided quadratic penalty on the running states,
+    # 1/2 limit_weight (theta - clip(theta, lower, upper))^2: zero inside, Gauss-Newton exact outside
+    joint_lower: np.ndarray | None = None
+    joint_upper: np.ndarray | None = None
+    limit_weight: float = 0.0
 
     def __post_init__(self):
         for name in ("x_goal", "Q", "R", "Qf"):
             setattr(self, name, np.asarray(getattr(self, name), dtype=float))
         if (self.R <= 0).any() or (self.Q < 0).any() or (self.Qf < 0).any():
             raise ValueError("weights: R must be positive, Q and Qf non-negative")
+        self._limits = self.limit_weight > 0 and self.joint_lower is not None and self.joint_upper is not None
+
+    def _excess(self, xs: np.ndarray) -> np.ndarray:
+        """theta - clip(theta, lower, upper) at the running knots (N, 4): 0 inside the range."""
+        q = xs[:-1, :4]
+        return q - np.clip(q, self.joint_lower, self.joint_upper)
 
     @classmethod
     def paper(cls, space: str, x_goal, dt: float) -> "QuadraticCost":
@@ -46,11 +57,23 @@ class QuadraticCost:
         e = xs - self.x_goal
         running = 0.5 * self.dt * (np.einsum("ki,i,ki->", e[:-1], self.Q, e[:-1])
                                    + np.einsum("ki,i,ki->", us, self.R, us))
+        if self._limits:
+            running += 0.5 * self.dt * self.limit_weight * float(np.square(self._excess(xs)).sum())
         return float(running + 0.5 * e[-1] @ (self.Qf * e[-1]))
 
     def running_gradients(self, xs: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(l_x dt (N, 8), l_u dt (N, 4)) at the knots k < N."""
-        return self.dt * (xs[:-1] - self.x_goal) * self.Q, self.dt * us * self.R
+        lx = self.dt * (xs[:-1] - self.x_goal) * self.Q
+        if self._limits:
+            lx[:, :4] += self.dt * self.limit_weight * self._excess(xs)
+        return lx, self.dt * us * self.R
+
+    def running_state_curvature(self, xs: np.ndarray) -> np.ndarray:
+        """Diagonal of l_xx dt (N, 8) at the knots k < N."""
+        out = np.broadcast_to(self.dt * self.Q, (len(xs) - 1, len(self.Q))).copy()
+        if self._limits:
+            out[:, :4] += self.dt * self.limit_weight * (self._excess(xs) != 0)
+        return out
 
     def terminal_gradient(self, x_n: np.ndarray) -> np.ndarray:
         return self.Qf * (x_n - self.x_goal)

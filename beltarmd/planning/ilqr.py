@@ -135,7 +135,7 @@ class ILQR:
         L = np.zeros((n, NZ, NZ))
         idx_u, idx_x = np.arange(NU), np.arange(NU, NU + NX)
         L[:, idx_u, idx_u] = self.cost.dt * self.cost.R
-        L[:, idx_x, idx_x] = self.cost.dt * self.cost.Q
+        L[:, idx_x, idx_x] = self.cost.running_state_curvature(xs)
         L[:, :NU, -1] = L[:, -1, :NU] = lu
         L[:, NU:NU + NX, -1] = L[:, -1, NU:NU + NX] = lx
         return F, L

@@ -50,6 +50,8 @@ from .problem import Task, solve_task
 GOAL_TOLERANCE = (5e-3, 5e-2)      # rad, rad/s: a plan's final state this close to the goal reached it
 PATH_SAMPLES = 101                 # quintic samples for the closed-form shortest duration
 GOAL_OPTIONS = ILQROptions(max_iterations=60, step_tolerance=2e-2)   # goals: Nm of the last step, looser
+LIMIT_MARGIN_RAD = 0.02            # the joint ranges' penalty starts this far inside them ...
+LIMIT_WEIGHT = 1e5                 # ... with this weight (Nm^2 s / rad^2 per s of running cost)
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
 
 
@@ -184,6 +186,8 @@ class GoalPlanner:
     def _solve(self, q0, qf, tf, limit, deadline):
         task = Task(q0, qf, tf, self.knot_s)
         cost = QuadraticCost.paper("actuation", task.x_goal, task.dt)
+        cost = replace(cost, joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
+                       limit_weight=LIMIT_WEIGHT)
         budget = max(deadline - time.perf_counter(), 0.0)
         result = solve_task(self.dyn, cost, task, self.warm_start(task), limit,
                             replace(GOAL_OPTIONS, time_budget_s=budget))

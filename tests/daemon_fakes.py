@@ -67,6 +67,10 @@ class RigidArmBus:
         zeta = kp * (np.asarray(p_des) - mu) + kd * (np.asarray(v_des) - mu_dot) + t_ff if self.enabled else np.zeros(4)
         self._step(np.clip(zeta, -self.limit, self.limit))
 
+    def send_command(self, command):
+        """The (5, 4) MIT command block of the tick record: p_des, v_des, kp, kd, t_ff rows."""
+        self.send_commands(*command)
+
     def collect(self, deadline, expect=None):
         return self.state
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.record import TickRecord
 from beltarmd.control.tracking import JointStateEstimator, TrajectoryTracker, feedforward_correction
 from beltarmd.model.arm import load_arm
 from beltarmd.planning.library import Trajectory
@@ -62,7 +63,8 @@ def test_deflection_compensation_removes_the_belt_stretch(arm):
 
 def test_run_refusals_name_the_problem(arm):
     c = Controller(arm)
-    c.update_state(0.0, np.zeros(4), np.zeros(4), np.zeros(4))
+    rec = TickRecord()
+    c.step(rec, rec)                                   # the arm at rest at 0
     c.handle("enable", {})
     traj = make_trajectory(arm)
     traj.joint_angle[10, 1] = 3.5

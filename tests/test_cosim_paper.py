@@ -77,7 +77,7 @@ def test_cosim_tracks_the_paper_trajectory(paper_trajectory, fast_motor_config, 
 
 def test_cosim_is_deterministic(paper_trajectory, fast_motor_config):
     """Lock-step: the same run twice gives the same motor commands, whatever the machine's timing."""
-    from beltarmd.daemon.cosim import cosimulate
+    from beltarmd.plant.cosim import cosimulate
     from beltarmd.description.config import load_config
     from beltarmd.planning.library import load_trajectory
 

@@ -10,8 +10,8 @@ import pytest
 
 from beltarmd.client import Client, ClientError
 from beltarmd.errors import ConfigError
-from beltarmd.io.zenoh_link import (STATE_DTYPE, STATE_ENCODING, DaemonLink, StateEncoder, decode_state,
-                                    session_config)
+from beltarmd.control.record import TickRecord
+from beltarmd.io.zenoh_link import STATE_DTYPE, STATE_ENCODING, DaemonLink, decode_state, session_config
 
 
 def free_endpoint() -> str:
@@ -31,29 +31,29 @@ def test_session_config_keeps_multicast_off_and_endpoints_explicit(config):
         session_config({**config["zenoh"], "multicast_scouting": True})
 
 
-class _State:
-    theta = np.array([0.1, -0.2, 0.3, -0.4])
-    theta_dot = np.array([1.0, 2.0, 3.0, 4.0])
-    mu = np.array([0.6, -0.8, -0.2, 0.6])
-    mu_dot = np.zeros(4)
-    zeta_cmd = np.array([6.0, -6.0, 0.5, 0.0])
-    zeta_measured = np.array([5.9, -5.9, 0.5, 0.0])
+def state_record(stamp_ns=0, seq=1, tick=0, mode=1) -> TickRecord:
+    rec = TickRecord()
+    rec.stamp_ns[0], rec.seq[0], rec.tick[0], rec.mode[0] = stamp_ns, seq, tick, mode
+    rec.joint_angle[:] = [0.1, -0.2, 0.3, -0.4]
+    rec.motor_torque_cmd[:] = [6.0, -6.0, 0.5, 0.0]
+    return rec
 
 
-def test_state_encoding_round_trip():
-    enc = StateEncoder()
-    payload = enc.encode(123456789, 42, 2, 0b101, 7, _State, 3, 12.5, 40.0, 30.0, 90.0)
-    assert len(payload) == STATE_DTYPE.itemsize == 136
+def test_state_message_is_the_tick_record():
+    rec = state_record(123456789, 1, 42, 2)
+    rec.flags[0], rec.goal_id[0], rec.overruns[0] = 0b101, 7, 3
+    rec.jitter_us[0], rec.compute_p99_us[0] = 12.5, 90.0
+    payload = rec.tobytes()
+    assert len(payload) == STATE_DTYPE.itemsize == 608
     s = decode_state(payload)
     assert s["stamp_ns"] == 123456789 and s["seq"] == 1 and s["tick"] == 42 and s["mode"] == "MOVING"
     assert s["flags"] == 5 and s["goal_id"] == 7 and s["overruns"] == 3
-    np.testing.assert_allclose(s["joint_angle"], _State.theta, rtol=1e-6)
-    np.testing.assert_allclose(s["motor_torque_cmd"], _State.zeta_cmd, rtol=1e-6)
+    assert s["joint_angle"] == [0.1, -0.2, 0.3, -0.4]            # float64: exactly what the controller had
+    assert s["motor_torque_cmd"] == [6.0, -6.0, 0.5, 0.0]
     assert s["jitter_us"] == 12.5 and s["compute_p99_us"] == 90.0
-    assert decode_state(enc.encode(0, 43, 1, 0, 0, _State, 0, 0, 0, 0, 0))["seq"] == 2
-    with pytest.raises(ValueError, match="136"):
+    with pytest.raises(ValueError, match="608"):
         decode_state(payload[:-1])
-    assert str(STATE_ENCODING) == "application/octet-stream;beltarm.state.v1"
+    assert str(STATE_ENCODING) == "application/octet-stream;beltarm.state.v2"
 
 
 def test_queries_state_and_client_liveliness(config):
@@ -74,9 +74,8 @@ def test_queries_state_and_client_liveliness(config):
         got = []
         sub = client.subscribe_state(got.append)
         time.sleep(0.3)
-        enc = StateEncoder()
         for k in range(50):
-            link.publish(enc.encode(k, k, 1, 0, 0, _State, 0, 0, 0, 0, 0))
+            link.publish(state_record(k, k + 1, k).tobytes())
         deadline = time.monotonic() + 2
         while len(got) < 50 and time.monotonic() < deadline:
             time.sleep(0.01)

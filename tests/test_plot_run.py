@@ -13,7 +13,7 @@ from beltarmd.cli.cmd_plot import RunData, reference_error, run_from_recording
 from beltarmd.control.controller import Controller
 from beltarmd.control.modes import Mode
 from beltarmd.daemon.recorder import Recorder
-from beltarmd.io.zenoh_link import StateEncoder
+from beltarmd.control.record import TickRecord
 from beltarmd.planning.library import Trajectory, save_trajectory
 from conftest import REPO
 
@@ -54,7 +54,7 @@ def test_plot_a_trajectory_file(small_trajectory, tmp_path):
 
 def test_plot_a_recording_default_output_name(arm, config, tmp_path):
     """A recording of a HOLD that ends in a FAULT: the PNG lands beside the file, the data read back."""
-    controller, encoder = Controller(arm), StateEncoder()
+    controller, r = Controller(arm), TickRecord()
     rec = Recorder(config, controller)
     path = tmp_path / "hold.mcap"
     rec.start(path)
@@ -63,12 +63,14 @@ def test_plot_a_recording_default_output_name(arm, config, tmp_path):
     for k in range(200):
         if k == 150:
             controller.fault("test fault")
-        controller.theta[:] = 0.01 * np.sin(k / 20.0)
-        controller.mu_dot[:] = 2.0 * np.cos(k / 20.0)
-        controller.zeta_cmd[:] = [1.0, -2.0, 0.5, 7.0 if k == 100 else 0.1]
-        controller.zeta_measured[:] = controller.zeta_cmd
-        rec.state(encoder.encode(t0 + k * 1_000_000, k, int(controller.mode), 4, 0, controller, 0,
-                                 3.0 + k % 5, 50.0, 5.0, 60.0))
+        r.joint_angle[:] = 0.01 * np.sin(k / 20.0)
+        r.motor_velocity[:] = 2.0 * np.cos(k / 20.0)
+        r.motor_torque_cmd[:] = [1.0, -2.0, 0.5, 7.0 if k == 100 else 0.1]
+        r.motor_torque[:] = r.motor_torque_cmd
+        r.stamp_ns[0], r.tick[0], r.mode[0], r.flags[0] = t0 + k * 1_000_000, k, controller.mode, 4
+        r.seq[0] += 1
+        r.jitter_us[0], r.compute_us[0], r.jitter_p99_us[0], r.compute_p99_us[0] = 3.0 + k % 5, 50.0, 5.0, 60.0
+        rec.state(r.tobytes())
     rec.stop()
     proc = beltarm("plot", path)
     assert proc.returncode == 0, proc.stderr

@@ -15,7 +15,8 @@ from beltarmd.control.modes import Mode
 from beltarmd.daemon import recorder as recorder_module
 from beltarmd.daemon.recorder import SCHEMAS, Recorder, read_recording
 from beltarmd.errors import BeltarmError
-from beltarmd.io.zenoh_link import STATE_DTYPE, StateEncoder
+from beltarmd.control.record import TickRecord
+from beltarmd.io.zenoh_link import STATE_DTYPE
 
 JSON_TYPES = {"integer": int, "number": (int, float), "string": str, "array": list, "object": dict,
               "null": type(None)}
@@ -38,17 +39,20 @@ def conforms(message: dict, schema: dict) -> list[str]:
     return problems
 
 
-def feed(recorder, controller, encoder, n, t0_ns, first_tick=0):
+def feed(recorder, controller, rec, n, t0_ns, first_tick=0):
+    """``n`` tick records as the loop publishes them (the controller's mode, made-up angles and timings)."""
     for k in range(first_tick, first_tick + n):
-        controller.theta_ref[:] = [0.001 * k, -0.002 * k, 0.5, -0.5]
-        controller.theta[:] = controller.theta_ref + 1e-4
-        recorder.state(encoder.encode(t0_ns + k * 1_000_000, k, int(controller.mode), 4, 0, controller, 0,
-                                      1.5, 20.0 + k % 7, 3.0, 40.0))
+        rec.reference_joint_angle[:] = [0.001 * k, -0.002 * k, 0.5, -0.5]
+        rec.joint_angle[:] = rec.reference_joint_angle + 1e-4
+        rec.stamp_ns[0], rec.tick[0], rec.mode[0], rec.flags[0] = t0_ns + k * 1_000_000, k, controller.mode, 4
+        rec.seq[0] += 1
+        rec.jitter_us[0], rec.compute_us[0], rec.jitter_p99_us[0], rec.compute_p99_us[0] = 1.5, 20.0 + k % 7, 3.0, 40.0
+        recorder.state(rec.tobytes())
 
 
 def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
     controller = Controller(arm)
-    encoder = StateEncoder()
+    encoder = TickRecord()
     rec = Recorder(config, controller)
     path = tmp_path / "run.mcap"
     rec.start(path)
@@ -111,7 +115,7 @@ def test_a_recorder_behind_drops_the_oldest_states(arm, config, tmp_path, monkey
     rec = Recorder(config, controller)
     capacity = rec._mask + 1
     rec.start(tmp_path / "behind.mcap")
-    feed(rec, controller, StateEncoder(), capacity + 100, time.monotonic_ns())
+    feed(rec, controller, TickRecord(), capacity + 100, time.monotonic_ns())
     assert rec.stop()["dropped"] == 100
     s = read_recording(tmp_path / "behind.mcap").state
     np.testing.assert_array_equal(s["seq"], np.arange(101, capacity + 101))   # the newest kept, in order

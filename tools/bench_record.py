@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """What recording costs: the loop thread's share per state (``Recorder.state``: store the bytes, copy the
-reference) and the writer thread's per message (JSON + MCAP), against the state encoder the loop runs anyway.
+the record's bytes) and the writer thread's per message (JSON + MCAP), against the tick record's ``tobytes``
+that the loop runs anyway to publish.
 
     .venv/bin/python tools/bench_record.py
 """
@@ -14,10 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.record import TickRecord
 from beltarmd.daemon import recorder as recorder_module
 from beltarmd.daemon.recorder import Recorder
 from beltarmd.description.config import load_config
-from beltarmd.io.zenoh_link import StateEncoder
 from beltarmd.model.arm import load_arm
 
 
@@ -30,7 +31,7 @@ def main() -> None:
     argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args()
     config = load_config()
     controller = Controller(load_arm(config))
-    encoder = StateEncoder()
+    record = TickRecord()
     n = 4096                                       # within the ring (4 s at 1 kHz): the writer is held back
     recorder_module.FLUSH_INTERVAL_S = 3600.0      # the writer waits: the loop's share alone, then the writer's
     with tempfile.TemporaryDirectory() as tmp:
@@ -40,7 +41,8 @@ def main() -> None:
         rec.start(path)
         for k in range(n):
             t0 = time.perf_counter_ns()
-            payload = encoder.encode(k * 1_000_000, k, 1, 4, 0, controller, 0, 1.0, 50.0, 5.0, 60.0)
+            record.stamp_ns[0], record.tick[0], record.seq[0] = k * 1_000_000, k, k + 1
+            payload = record.tobytes()
             t1 = time.perf_counter_ns()
             rec.state(payload)
             t2 = time.perf_counter_ns()
@@ -49,7 +51,7 @@ def main() -> None:
         rec.stop()                                 # the writer drains all n states now
         writer_s = time.perf_counter() - t0
         size = path.stat().st_size
-    print(f"loop thread, StateEncoder.encode (runs anyway): {percentiles(encode_ns)}")
+    print(f"loop thread, TickRecord.tobytes (runs anyway): {percentiles(encode_ns)}")
     print(f"loop thread, Recorder.state (the recording's share): {percentiles(state_ns)}")
     print(f"writer thread: {n} states in {writer_s * 1e3:.1f} ms = {writer_s / n * 1e6:.1f} us per state "
           f"({writer_s / n * 1e3 * 100:.1f} % of one core at 1 kHz); file {size / n:.0f} bytes per state (zstd)")

@@ -2,7 +2,7 @@
 
     .venv/bin/python tools/bench_tracking.py [--config FILE] [--trajectory NAME_OR_FILE] [--json]
 
-Each case is one lock-step co-simulation (``beltarmd.daemon.cosim``: the daemon's loop, CAN codec, the
+Each case is one lock-step co-simulation (``beltarmd.plant.cosim``: the daemon's loop, CAN codec, the
 simulated motors and the plant FMU with its belts; deterministic, errors against the plant's true joint
 angles):
 
@@ -29,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from beltarmd.daemon.cosim import cosimulate  # noqa: E402
+from beltarmd.plant.cosim import cosimulate  # noqa: E402
 from beltarmd.description.config import ArmConfig, load_config  # noqa: E402
 from beltarmd.planning.library import TrajectoryLibrary  # noqa: E402
 

@@ -97,7 +97,8 @@ def cmd_status(client: Client, args) -> int:
         g = s["goal"]
         print(f"  goal {g['id']} ({g['kind']}{' ' + g['name'] if g.get('name') else ''}): {g['state']}"
               f"{' - ' + g['reason'] if g.get('reason') else ''}")
-    print(f"  loop {loop['rate_hz']:g} Hz, {loop['ticks']} ticks, {loop['overruns']} overruns; jitter p99 "
+    executed = f" ({loop['tick_rate_hz']:.0f} Hz executed)" if loop.get("tick_rate_hz") else ""
+    print(f"  loop {loop['rate_hz']:g} Hz{executed}, {loop['ticks']} ticks, {loop['overruns']} overruns; jitter p99 "
           f"{loop['jitter_p99_us']:.0f} us max {loop['jitter_max_us']:.0f} us; compute p50 {loop['compute_p50_us']:.0f}"
           f" us p99 {loop['compute_p99_us']:.0f} us")
     return 0

@@ -1,6 +1,6 @@
 """beltarm cosim: the full controller, tick by tick, against the plant FMU, as fast as the machine allows.
 
-The daemon's own loop and controller with the CAN codec in the path (``beltarmd.daemon.cosim``), in lock-step
+The daemon's own loop and controller with the CAN codec in the path (``beltarmd.plant.cosim``), in lock-step
 with the simulated motors and the FMU: enable, hold, run the trajectory (approach + tracking), hold, disable.
 Reports the tracking error against the plant's truth, motor torques, QP activity (ticks with a torque
 limit active) and the real-time factor (simulated time / wall time). For tuning gains offline (edit the
@@ -32,7 +32,7 @@ def add_parser(p):
 
 
 def run(args) -> int:
-    from ..daemon.cosim import cosimulate
+    from ..plant.cosim import cosimulate
     from ..description.config import load_config
     from ..planning.library import TrajectoryLibrary
 

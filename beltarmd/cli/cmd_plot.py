@@ -90,7 +90,7 @@ def run_from_trajectory(path: Path, config_path=None) -> RunData:
 
 
 def run_from_cosim(result, config, title: str = "beltarm cosim") -> RunData:
-    """A :class:`~beltarmd.daemon.cosim.CosimResult` (its per-tick log)."""
+    """A :class:`~beltarmd.plant.cosim.CosimResult` (its per-tick log)."""
     from ..model.arm import load_arm
 
     log = result.log

@@ -1,9 +1,13 @@
 """One control tick without any I/O: joint state -> mode logic -> controller -> torque filter -> zeta.
 
-:class:`Controller` is what the daemon's loop calls once per tick (``step``) and what it hands the
-requests to (``handle``), both from the loop's own thread. It owns the mode machine, the move planner,
-the controllers of each mode and the torque filter, and keeps every per-tick quantity in preallocated
-arrays (attributes below), so the loop and the state publisher read them without copies.
+:class:`Controller` is what the daemon's loop calls once per tick and what it hands the requests to, both
+from the loop's own thread. One input and one output (ruckig's discipline): ``step(inp, out)`` reads the
+tick's measured state from the tick record ``inp`` (:class:`~beltarmd.control.record.TickRecord`: motor
+state, freshness, the simulator's truth, the tick's time) and writes everything it decides into ``out``
+(joint state, reference, desired joint torques, the full MIT command of every motor, mode, goal id,
+flags); ``inp`` and ``out`` may be the same record. Nothing else goes in or out per tick. The controller
+keeps its own state between ticks (mode machine, move, run, reference, estimate) in private preallocated
+arrays laid out like the record's output rows, which it hands over with one block copy.
 
 Per mode (tau = desired joint torques, Nm):
   DISABLED  zeta = 0, motors off
@@ -33,9 +37,11 @@ from ..planning.library import Trajectory
 from .filter import TorqueFilter
 from .goals import Move, MovePlanner, validate_joint_goal
 from .modes import Mode, ModeMachine
+from .record import (CONTROLLER_FLAGS, FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_REPLY_MISSING, FLAG_TRUTH,
+                     N_MOTORS, OUTPUT_ROWS, TickRecord)
 from .tracking import GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
 
-N = 4
+N = N_MOTORS
 FEEDBACK_CHOICES = ("pd", "ilqr", "none")   # run: the hold PD gains, the trajectory's iLQR gains, none
 
 
@@ -98,19 +104,16 @@ class Controller:
         self.damping_time_s = control["damping_time_s"]
         self.filter = TorqueFilter(arm.transmission.S, arm.torque_limits_Nm, control["filter_joint_weight"],
                                    control["filter_regularization"], control["torque_rate_limit_Nm_s"], self.dt_s)
-        # state in (written by the loop) and out (read by the loop and the publisher)
-        self.mu, self.mu_dot, self.zeta_measured = np.zeros(N), np.zeros(N), np.zeros(N)
-        self.theta, self.theta_dot = np.zeros(N), np.zeros(N)
-        self.theta_pred = np.zeros(N)               # theta predicted at the time the command acts
-        self.theta_true = np.zeros(N)               # the simulator's truth at this tick, when the loop has it
+        # the controller's own state, as the record's output rows (handed over with one block copy)
+        self._out = np.zeros((len(OUTPUT_ROWS), N))
+        (self.theta, self.theta_dot, self.theta_pred, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
+         self.tau_des, self.motor_angle_cmd, self.motor_velocity_ref, self.motor_kp, self.motor_kd,
+         self.zeta_cmd) = self._out               # views (the MIT command: p_des, v_des, kp, kd, t_ff)
+        # the tick's input (views into the record given to step; valid during step and the requests it answers)
+        self.mu, self.mu_dot, self.zeta_measured, self.theta_true = (np.zeros(N) for _ in range(4))
         self.truth_valid = False
-        self.state_fresh = True                     # every motor replied this tick (set by the loop)
-        self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref = np.zeros(N), np.zeros(N), np.zeros(N)
+        self.state_fresh = True                     # every motor replied this tick
         self.hold_angle = np.zeros(N)
-        self.tau_des = np.zeros(N)
-        self.zeta_cmd = np.zeros(N)                  # feed-forward torque of the motor command (Nm)
-        self.motor_kd = np.zeros(N)                  # kd of the motor command (Nms/rad) ...
-        self.motor_velocity_ref = np.zeros(N)        # ... about this motor velocity S theta_dot_ref (rad/s)
         self.limit_active = False
         self._work = np.zeros(N)
         self._zero = np.zeros(N)
@@ -342,22 +345,39 @@ class Controller:
     # ------------------------------------------------------------------ the tick
     @property
     def wants_truth(self) -> bool:
-        """True while a trajectory is tracked (the loop then fills ``theta_true`` and ``truth_valid``)."""
+        """True while a trajectory is tracked (the loop then fills the record's truth and FLAG_TRUTH)."""
         return self.run is not None
 
-    def update_state(self, now_s: float, mu, mu_dot, zeta_measured) -> None:
-        """The tick's time (s) and motor state (rad, rad/s, Nm) -> joint state (theta, theta_dot), its
-        prediction. Requests handled after this (and before ``step``) act from this tick on."""
-        self.now_s = now_s
-        self.mu[:] = mu
-        self.mu_dot[:] = mu_dot
-        self.zeta_measured[:] = zeta_measured
+    def step(self, inp: TickRecord, out: TickRecord, between=None) -> None:
+        """One tick: the measured state of ``inp`` in, the command (to act at its time + lookahead) and the
+        rest of the controller's outputs into ``out``.
+
+        ``between()`` (optional) is called once the tick's joint state is estimated and before the control
+        law: the loop answers its queued requests there (they see this tick's state and act from this
+        tick on) and latches the faults it found."""
+        flags = int(inp.flags[0])
+        self.now_s = float(inp.time_s[0])
+        stamp_ns = int(inp.stamp_ns[0])
+        self.wall_s = stamp_ns * 1e-9 if stamp_ns else None
+        self.mu, self.mu_dot, self.zeta_measured = inp.motor_angle, inp.motor_velocity, inp.motor_torque
+        self.theta_true = inp.joint_angle_true
+        self.truth_valid = bool(flags & FLAG_TRUTH)
+        self.state_fresh = not flags & FLAG_REPLY_MISSING
         self.estimator.update(self.mu, self.mu_dot, self.zeta_measured, self.theta, self.theta_dot)
         np.multiply(self.theta_dot, self.lookahead_s, out=self.theta_pred)
         self.theta_pred += self.theta
+        if between is not None:
+            between()
+        self._control()
+        np.copyto(out.outputs, self._out)
+        mode = self.modes.mode
+        out.mode[0] = mode
+        out.goal_id[0] = self.goal.id & 0xFFFF if self.goal is not None else 0
+        out.flags[0] = ((int(out.flags[0]) & ~CONTROLLER_FLAGS) | (FLAG_LIMIT_ACTIVE if self.limit_active else 0)
+                        | (FLAG_FAULT if self.modes.faults else 0) | (FLAG_ENABLE if self.motors_on else 0))
 
-    def step(self) -> None:
-        """One tick (at the time given to ``update_state``): ``zeta_cmd`` (Nm), to act at now + lookahead."""
+    def _control(self) -> None:
+        """The mode's law -> tau_des -> torque filter -> the MIT command (built here, nowhere else)."""
         t_act = self.now_s + self.lookahead_s
         mode = self.mode
         tau = self.tau_des
@@ -371,14 +391,14 @@ class Controller:
             self._step_track(t_act, tau)
         elif mode is Mode.FAULT and self.motors_on:
             self._fault_damping(tau)
-        else:                                        # DISABLED, or FAULT after damping
-            self.zeta_cmd[:] = 0.0
-            self.motor_kd[:] = 0.0
-            self.limit_active = False
+        else:                                        # DISABLED, or FAULT after damping: motors off
+            tau[:] = 0.0
+            self._command_off()
             return
         if self.mode is Mode.FAULT and mode is not Mode.FAULT:   # a path fault in this tick: damp from now
             self._fault_damping(tau)
         self.limit_active = self.filter.apply(tau, self.zeta_cmd)
+        # the MIT command: p_des = kp = 0 (rows stay zero), kd about v_des = S theta_dot_ref, t_ff = zeta
         if self.mode is Mode.FAULT:                  # damping only: the motors' kd about standstill
             self.motor_velocity_ref[:] = 0.0
         else:
@@ -390,6 +410,12 @@ class Controller:
             peak = float(np.abs(self.zeta_cmd).max())
             if peak > run.max_motor_torque_Nm:
                 run.max_motor_torque_Nm = peak
+
+    def _command_off(self) -> None:
+        self.zeta_cmd[:] = 0.0
+        self.motor_kd[:] = 0.0
+        self.motor_velocity_ref[:] = 0.0
+        self.limit_active = False
 
     def _fault_damping(self, tau) -> None:
         """FAULT: tau = -D theta_dot while every motor's reply is fresh. With one missing, theta_dot is

@@ -16,7 +16,7 @@ says what it is:
 tag    body                                                    direction           when
 =====  ======================================================  ==================  =======================
 ``!``  JSON ``{"ready": true}`` or ``{"error": "..."}``        link -> control     once, session open
-``S``  the state record (136 bytes, ``zenoh_link.STATE_DTYPE``) control -> link     each published tick
+``S``  the tick record (608 bytes, ``zenoh_link.STATE_DTYPE``) control -> link     each published tick
 ``T``  the simulator's truth record (``beltarmd.sim.truth``)    control -> link     each truth step
 ``Q``  JSON ``{"id", "name", "args", "received_s"}``            link -> control     an admitted query
 ``R``  JSON ``{"id", "reply", "err"}``                          control -> link     its answer

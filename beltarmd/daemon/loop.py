@@ -1,23 +1,28 @@
-"""The real-time loop: one tick per period on absolute deadlines, measured.
+"""The control loop: one tick per period on absolute deadlines, measured, on one tick record.
 
-Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on CLOCK_MONOTONIC):
+Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the loop's clock):
 
-1. sleep until ``control.spin_us`` before t_k, spin on the clock until t_k; jitter = wake-up time - t_k
-2. send the motor commands computed in the last tick (MIT protocol: each command draws a reply)
-3. collect the replies until all motors answered or t_k + ``reply_timeout``
-4. state in -> joint state, fault checks (missing replies, motor errors, temperatures, overruns)
-5. pending requests (goto, run, enable, ...) from the zenoh threads, then the controller: zeta
+1. wait for t_k (:class:`RealTimeClock`: sleep until ``control.spin_us`` before it, spin on the clock the
+   rest; :class:`LockStepClock`: at once, time jumps to t_k); jitter = wake-up time - t_k
+2. send the MIT command the controller wrote into the record last tick (each command draws a reply),
+   or enable/disable the motors when the controller's wish (FLAG_ENABLE) changed
+3. collect the replies until all motors answered or ``reply_timeout_s`` after the send
+4. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
+5. ``Controller.step(record, record)``: joint state; then (``between``) the latched fault, the requests
+   queued from other threads and the safe-stop sequence; then the control law and the MIT command
    (compute time = state in -> commands ready)
-6. state published every ``zenoh.state_decimation`` ticks, WATCHDOG=1 at the systemd watchdog's pace
+6. timings into the record; the record's bytes published every ``zenoh.state_decimation`` ticks;
+   WATCHDOG=1 at the systemd watchdog's pace
 
 A tick that ends after t_{k+1} is an overrun: the loop skips the missed deadlines (it never bunches
 ticks) and counts them. The controller's own clock advances one period per tick executed, so a missed
-deadline delays references by a period rather than making them jump. Where permitted the loop thread runs SCHED_FIFO, pinned to one core, with memory
-locked and a 1 ns timer slack; the garbage collector is frozen and disabled while it runs. Per tick
-nothing is allocated but small Python floats, OSQP's result and the zenoh payload.
+deadline delays references by a period rather than making them jump. Where permitted the loop thread
+runs SCHED_FIFO, pinned, memory locked (``beltarmd.daemon.realtime``); the garbage collector is frozen and
+disabled while it runs. ``beltarm cosim`` runs this same loop with a :class:`LockStepClock`.
 """
 from __future__ import annotations
 
+import enum
 import gc
 import logging
 import sys
@@ -29,7 +34,8 @@ import numpy as np
 
 from ..control.controller import Controller
 from ..control.modes import Mode
-from ..io.zenoh_link import FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, StateEncoder
+from ..control.record import FLAG_ENABLE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH, TickRecord
+from .faults import FaultMonitor
 from .realtime import LatencyHistogram, configure_realtime, wait_until
 
 log = logging.getLogger("beltarmd")
@@ -37,6 +43,7 @@ log = logging.getLogger("beltarmd")
 GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simulator thread delay a tick
 EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by its velocity, this long at most
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
+LOOP_FLAGS = FLAG_MOTORS_ON | FLAG_REPLY_MISSING | FLAG_TRUTH
 
 
 class LoopStats:
@@ -52,11 +59,14 @@ class LoopStats:
         self.last_jitter_us = 0.0
         self.last_compute_us = 0.0
         self.gc_max_us = 0.0       # longest of the once-a-second young-generation collections
+        self.tick_rate_hz = 0.0    # ticks executed per second, over the last second
+        self._rate_ticks, self._rate_ns = 0, 0
 
     def summary(self) -> dict:
         """The ``loop`` block of ``status`` (percentiles computed now, in the caller's thread)."""
         j, c = self.jitter, self.compute
-        return {"rate_hz": self.rate_hz, "ticks": self.ticks, "overruns": self.overruns,
+        return {"rate_hz": self.rate_hz, "tick_rate_hz": self.tick_rate_hz, "ticks": self.ticks,
+                "overruns": self.overruns,
                 "jitter_p50_us": j.percentile(50), "jitter_p99_us": j.percentile(99),
                 "jitter_p999_us": j.percentile(99.9), "jitter_max_us": j.max_us,
                 "compute_p50_us": c.percentile(50), "compute_p99_us": c.percentile(99),
@@ -66,6 +76,68 @@ class LoopStats:
         self.jitter.reset()
         self.compute.reset()
         self.overruns = 0
+
+
+class RealTimeClock:
+    """CLOCK_MONOTONIC; waits by sleep-then-spin (``spin_us`` before each deadline, 0: sleep only)."""
+
+    def __init__(self, spin_us: float = 0.0):
+        self.spin_ns = int(round(spin_us * 1e3))
+        self.now_ns = time.monotonic_ns
+
+    def wait_until(self, deadline_ns: int) -> int:
+        return wait_until(deadline_ns, self.spin_ns)
+
+
+class LockStepClock:
+    """Simulated time: each wait returns at once with the clock at the deadline (no jitter, no overrun);
+    starts at CLOCK_MONOTONIC now so that stamps look like the daemon's."""
+
+    def __init__(self, start_ns: int | None = None):
+        self.t_ns = time.monotonic_ns() if start_ns is None else int(start_ns)
+
+    def now_ns(self) -> int:
+        return self.t_ns
+
+    def now_s(self) -> float:
+        return self.t_ns * 1e-9
+
+    def wait_until(self, deadline_ns: int) -> int:
+        if deadline_ns > self.t_ns:
+            self.t_ns = deadline_ns
+        return self.t_ns
+
+
+class StopPhase(enum.Enum):
+    RUNNING = 0       # no stop asked
+    DECELERATE = 1    # a jerk-limited stop of any motion
+    HOLD = 2          # holding for ``stop_hold_s``
+    DISABLE = 3       # motors off asked; done once they are
+
+
+class SafeStop:
+    """SIGTERM's sequence, one step per tick: :meth:`step` returns the request for the controller (or None)."""
+
+    def __init__(self, hold_s: float):
+        self.hold_s = hold_s
+        self.phase = StopPhase.RUNNING
+        self._t_s = 0.0
+
+    def step(self, mode: Mode, now_s: float):
+        if self.phase is StopPhase.RUNNING:
+            self.phase = StopPhase.DECELERATE
+            return "stop", {"shutdown": True, "reason": "daemon stopping"}
+        if self.phase is StopPhase.DECELERATE and mode is not Mode.MOVING:
+            self.phase, self._t_s = StopPhase.HOLD, now_s
+        if self.phase is StopPhase.HOLD and (mode is not Mode.HOLD or now_s - self._t_s >= self.hold_s):
+            self.phase = StopPhase.DISABLE
+            if mode in (Mode.HOLD, Mode.MOVING, Mode.TRACKING):
+                return "disable", {}
+        return None
+
+    def done(self, motors_on: bool) -> bool:
+        """Stopped once the motors are off (a FAULT first finishes its damping)."""
+        return self.phase is StopPhase.DISABLE and not motors_on
 
 
 class Request:
@@ -82,61 +154,51 @@ class Request:
 
 
 class ControlLoop:
-    """Runs ``controller`` against ``bus`` (a MotorBus) at ``rate_hz``; ``publish(bytes)`` gets the state."""
+    """Runs ``controller`` against ``bus`` (a MotorBus) at ``rate_hz``; ``publish(bytes)`` gets the state
+    (the tick record's bytes). ``clock``: :class:`RealTimeClock` (default, ``spin_us``) or :class:`LockStepClock`."""
 
     def __init__(self, controller: Controller, bus, rate_hz: float, reply_timeout_s: float = 5e-4,
                  publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
-                 truth=None, spin_us: float = 0.0):
+                 truth=None, spin_us: float = 0.0, clock=None):
         """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional)."""
         self.controller = controller
         self.truth = truth
         self.bus = bus
+        self.clock = clock if clock is not None else RealTimeClock(spin_us)
         self.period_ns = int(round(1e9 / rate_hz))
-        self.spin_ns = int(round(spin_us * 1e3))   # sleep-then-spin wake-up (realtime.wait_until)
         self.reply_timeout_s = reply_timeout_s
         self.publish = publish
         self.decimation = state_decimation
         self.notifier = notifier
         self.stats = LoopStats(rate_hz)
-        self.encoder = StateEncoder()
+        self.record = TickRecord()
+        self.faults = FaultMonitor(controller.safety, rate_hz, bus)
+        self.safe_stop = SafeStop(stop_hold_s)
         self.requests: deque[Request] = deque()
         self._stop = threading.Event()
-        self.stop_hold_s = stop_hold_s
         self.realtime: dict = {}
-        safety = controller.safety
-        self._miss_ticks_limit = safety["missing_reply_ticks"]
-        self._miss_time_limit_s = safety["missing_reply_time_s"]
-        self._max_temperature = safety["max_motor_temperature_C"]
-        self._overrun_limit = safety["overrun_streak_limit"]
-        n = len(controller.zeta_cmd)
-        self._misses = np.zeros(n, dtype=np.int64)     # ticks since each motor's last valid reply
+        n = len(self.record.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors collect waits for (all but in FAULT)
-        self._mu = np.zeros(n)
-        # reply loss policy: FAULT when a motor missed more than this fraction of a window's ticks
-        self._loss_limit = safety["max_reply_loss_fraction"]
-        self._loss_window = max(1, int(round(safety["reply_loss_window_s"] * rate_hz)))
-        self._window_ticks = 0
-        self._window_missed = np.zeros(n, dtype=np.int64)
-        self._bus_off_seen = 0          # bus-off transitions already judged
-        self._last_fresh_s = np.zeros(n)
-        self._zeros = np.zeros(n)
+        self._mu_step = np.zeros(n)
+        self._command = tuple(self.record.command)     # (p_des, v_des, kp, kd, t_ff) row views
         self._motors_on = False
-        self._reply_missing = False
         # WATCHDOG=1 every half of systemd's interval, by the clock (a tick that overran still counts)
         self.watchdog_every_ns = (int(notifier.watchdog_interval_s / 2 * 1e9)
                                   if notifier is not None and notifier.watchdog_interval_s else 0)
         self._next_watchdog_ns = 0
         self.stopped_cleanly = False
-        self._stop_phase, self._stop_t = None, 0.0
-        self._compute_us = 0.0
+        self._fault_reason = None
+        self._n_requests = 0
+        self._between = self._between_tick
         self._t0_s = 0.0
+        self._deadline = None
+        self.tick_count = 0
         self.on_first_tick = None      # called once after the first tick (READY=1)
 
     # ------------------------------------------------------------------ other threads
     def post(self, name: str, args: dict | None = None, timeout_s: float = 1.0) -> dict:
-        """Hand a request to the loop and wait for its answer (called from zenoh's threads)."""
-        request = Request(name, args or {})
-        self.requests.append(request)
+        """Hand a request to the loop and wait for its answer (called from other threads)."""
+        request = self.request(name, args)
         if request.done.wait(timeout_s):
             return request.reply
         with request.lock:
@@ -144,6 +206,12 @@ class ControlLoop:
                 return request.reply
             request.cancelled = True
         return {"ok": False, "reason": f"the control loop did not answer within {timeout_s} s (not applied)"}
+
+    def request(self, name: str, args: dict | None = None) -> Request:
+        """Queue a request without waiting; it is answered in the next tick (``.done``, ``.reply``)."""
+        request = Request(name, args or {})
+        self.requests.append(request)
+        return request
 
     def request_stop(self) -> None:
         """Safe stop: decelerate, hold, disable, then :meth:`run` returns (signal-handler safe)."""
@@ -161,108 +229,141 @@ class ControlLoop:
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)   # another thread holding the GIL yields it sooner
         try:
-            self._run(max_ticks)
+            while max_ticks is None or self.tick_count < max_ticks:
+                if self.tick():
+                    return
         finally:
             sys.setswitchinterval(switch_interval)
             gc.enable()
             gc.unfreeze()
 
-    def _run(self, max_ticks):
-        period, spin_ns = self.period_ns, self.spin_ns
-        stats = self.stats
-        deadline = time.monotonic_ns() + period
-        self._t0_s = deadline * 1e-9
-        tick = 0
-        while max_ticks is None or tick < max_ticks:
-            wake = wait_until(deadline, spin_ns)
-            jitter_us = (wake - deadline) * 1e-3
-            self._tick(deadline, tick)
-            done = time.monotonic_ns()
-            compute_us = self._compute_us
-            stats.ticks += 1
-            stats.jitter.add(jitter_us)
-            stats.compute.add(compute_us)
-            stats.last_jitter_us, stats.last_compute_us = jitter_us, compute_us
-            if self.publish is not None and tick % self.decimation == 0:
-                self._publish(deadline, tick, jitter_us, compute_us)
-            if tick == 0 and self.on_first_tick is not None:
-                self.on_first_tick()
-            if self.watchdog_every_ns and done >= self._next_watchdog_ns:
-                self.notifier.watchdog()
-                self._next_watchdog_ns = done + self.watchdog_every_ns
-            if tick % 1000 == 999:
-                stats.jitter_p99_us = stats.jitter.percentile(99)
-                stats.compute_p99_us = stats.compute.percentile(99)
-                # The collector is off in the loop; once a second, with time to spare before the next
-                # deadline, the young generations are collected here (cycles must not pile up for days).
-                if deadline + period - time.monotonic_ns() > GC_SLACK_NS:
-                    t_gc = time.monotonic_ns()
-                    gc.collect(1)
-                    stats.gc_max_us = max(stats.gc_max_us, (time.monotonic_ns() - t_gc) * 1e-3)
-            tick += 1
-            deadline += period
-            late = done - deadline
-            if late > 0:                    # missed the next deadline: skip to the one after now
-                missed = late // period + 1
-                stats.overruns += missed
-                stats.overrun_streak += 1
-                deadline += missed * period
-            else:
-                stats.overrun_streak = 0
-            if self._stop.is_set() and self._safe_stop_step(self.controller.now_s):
-                self.stopped_cleanly = True
-                return
+    def tick(self) -> bool:
+        """One tick at the next deadline (waits for it by the clock); True once safely stopped."""
+        clock, period, stats, rec = self.clock, self.period_ns, self.stats, self.record
+        tick = self.tick_count
+        if self._deadline is None:
+            self._deadline = clock.now_ns() + period
+            self._t0_s = self._deadline * 1e-9
+            stats._rate_ns = self._deadline
+        deadline = self._deadline
+        wake = clock.wait_until(deadline)
+        jitter_us = (wake - deadline) * 1e-3
+        compute_us = self._tick(deadline, tick)
+        done = clock.now_ns()
+        stats.ticks += 1
+        stats.jitter.add(jitter_us)
+        stats.compute.add(compute_us)
+        stats.last_jitter_us, stats.last_compute_us = jitter_us, compute_us
+        rec.jitter_us[0] = jitter_us
+        rec.compute_us[0] = compute_us
+        rec.overruns[0] = stats.overruns
+        if self.publish is not None and tick % self.decimation == 0:
+            rec.seq[0] += 1
+            self.publish(rec.tobytes())
+        if tick == 0 and self.on_first_tick is not None:
+            self.on_first_tick()
+        if self.watchdog_every_ns and done >= self._next_watchdog_ns:
+            self.notifier.watchdog()
+            self._next_watchdog_ns = done + self.watchdog_every_ns
+        if done - stats._rate_ns >= 1_000_000_000:
+            self._once_a_second(deadline, done)
+        self.tick_count = tick + 1
+        deadline += period
+        late = done - deadline
+        if late > 0:                    # missed the next deadline: skip to the one after now
+            missed = late // period + 1
+            stats.overruns += missed
+            stats.overrun_streak += 1
+            deadline += missed * period
+        else:
+            stats.overrun_streak = 0
+        rec.overrun_streak[0] = stats.overrun_streak
+        self._deadline = deadline
+        if self._stop.is_set() and self.safe_stop.done(bool(rec.flags[0] & FLAG_ENABLE) or self._motors_on):
+            self.stopped_cleanly = True
+            return True
+        return False
 
-    def _tick(self, deadline_ns: int, tick: int) -> None:
-        c, bus = self.controller, self.bus
+    def _once_a_second(self, deadline: int, done: int) -> None:
+        stats, rec = self.stats, self.record
+        stats.tick_rate_hz = (stats.ticks - stats._rate_ticks) * 1e9 / (done - stats._rate_ns)
+        stats._rate_ticks, stats._rate_ns = stats.ticks, done
+        stats.jitter_p99_us = stats.jitter.percentile(99)
+        stats.compute_p99_us = stats.compute.percentile(99)
+        rec.jitter_p99_us[0], rec.compute_p99_us[0] = stats.jitter_p99_us, stats.compute_p99_us
+        rec.tick_rate_hz[0] = stats.tick_rate_hz
+        # The collector is off in the loop; once a second, with time to spare before the next deadline,
+        # the young generations are collected here (cycles must not pile up for days).
+        if deadline + self.period_ns - self.clock.now_ns() > GC_SLACK_NS:
+            t_gc = time.monotonic_ns()
+            gc.collect(1)
+            stats.gc_max_us = max(stats.gc_max_us, (time.monotonic_ns() - t_gc) * 1e-3)
+
+    def _tick(self, deadline_ns: int, tick: int) -> float:
+        """Phases 2-5 of the module docstring; returns the compute time (us)."""
+        c, bus, rec = self.controller, self.bus, self.record
         now_s = deadline_ns * 1e-9
+        rec.stamp_ns[0] = deadline_ns
+        rec.tick[0] = tick & 0xFFFFFFFF
         # The controller's clock counts ticks, not wall time: a missed deadline delays the reference
         # by a period instead of making it jump (and a lock-step simulator only steps per tick).
-        c.wall_s = now_s
-        control_s = self._t0_s + tick * self.period_ns * 1e-9
+        rec.time_s[0] = self._t0_s + tick * self.period_ns * 1e-9
         # 2-3: commands out (computed last tick), replies in. The truth before the commands: in lock-step
         # the simulator has finished the last step and not begun the next, so it is the state at t_k.
         # Requests are answered after the state is in; only those already here now, so that one which
         # starts a run finds this tick's truth read.
-        n_requests = len(self.requests)
-        c.truth_valid = (self.truth(c.theta_true) if self.truth is not None and (c.wants_truth or n_requests)
-                         else False)
-        want_on = c.motors_on
+        self._n_requests = n_requests = len(self.requests)
+        truth = (self.truth(rec.joint_angle_true) if self.truth is not None and (c.wants_truth or n_requests)
+                 else False)
+        want_on = bool(rec.flags[0] & FLAG_ENABLE)
         if want_on != self._motors_on:
             (bus.enable if want_on else bus.disable)()
             self._motors_on = want_on
-        elif want_on:
-            bus.send_commands(self._zeros, c.motor_velocity_ref, self._zeros, c.motor_kd, c.zeta_cmd)
         else:
-            bus.send_commands(self._zeros, self._zeros, self._zeros, self._zeros, self._zeros)
+            bus.send_commands(*self._command)      # zeros while the motors are off (a reply is still due)
         # replies are due reply_timeout after the commands actually went out (a late tick still waits). In
         # FAULT the loop no longer waits for motors past the watchdog (their silence is why it faulted):
         # the others' damping keeps its period.
         expect = None
-        if c.mode is Mode.FAULT:
-            np.less(self._misses, self._miss_ticks_limit, out=self._expect)
+        if rec.mode[0] == Mode.FAULT:
+            np.less(self.faults.misses, self.faults.miss_ticks_limit, out=self._expect)
             expect = self._expect
         state = bus.collect(time.monotonic() + self.reply_timeout_s, expect)
         t_in = time.monotonic_ns()
-        # 4: joint state and faults. A motor whose reply is missing keeps its last valid state, moved on
-        # by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must not look like
-        # a stop; a silent motor must not look like it runs away).
+        # 4: the replies into the record. A motor whose reply is missing keeps its last valid state, moved
+        # on by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must not look
+        # like a stop; a silent motor must not look like it runs away).
         fresh = state.fresh
-        np.add(self._misses, 1, out=self._misses)
-        np.copyto(self._misses, 0, where=fresh)
-        np.copyto(self._last_fresh_s, now_s, where=fresh)
-        np.minimum(self._misses, EXTRAPOLATE_TICKS, out=self._mu)
-        self._mu *= state.velocity
-        self._mu *= self.period_ns * 1e-9
-        self._mu += state.position
-        c.update_state(control_s, self._mu, state.velocity, state.torque)
-        self._check_faults(state, now_s)
-        c.state_fresh = not self._reply_missing
-        # 5: requests, then the controller
-        for _ in range(n_requests):
+        np.copyto(rec.motor_fresh, fresh)
+        np.copyto(rec.motor_error, state.error_code, casting="unsafe")
+        np.copyto(rec.motor_temperature, state.temperature, casting="same_kind")
+        missing = not fresh.all()
+        rec.flags[0] = ((int(rec.flags[0]) & ~LOOP_FLAGS) | (FLAG_MOTORS_ON if self._motors_on else 0)
+                        | (FLAG_REPLY_MISSING if missing else 0) | (FLAG_TRUTH if truth else 0))
+        self._fault_reason = self.faults.check(rec, now_s)
+        mu_step = self._mu_step
+        np.minimum(self.faults.misses, EXTRAPOLATE_TICKS, out=mu_step)
+        mu_step *= state.velocity
+        mu_step *= self.period_ns * 1e-9
+        np.add(state.position, mu_step, out=rec.motor_angle)
+        np.copyto(rec.motor_velocity, state.velocity)
+        np.copyto(rec.motor_torque, state.torque)
+        # 5: the controller (faults, requests and the safe stop in between)
+        c.step(rec, rec, self._between if (self._fault_reason is not None or n_requests or self._stop.is_set())
+               else None)
+        return (time.monotonic_ns() - t_in) * 1e-3
+
+    def _between_tick(self) -> None:
+        """In the controller's step, once the tick's state is in: the fault found, the requests, the safe stop."""
+        c = self.controller
+        if self._fault_reason is not None:
+            c.fault(self._fault_reason)
+        for _ in range(self._n_requests):
             self._answer(self.requests.popleft())
-        c.step()
-        self._compute_us = (time.monotonic_ns() - t_in) * 1e-3
+        if self._stop.is_set():
+            request = self.safe_stop.step(c.mode, c.now_s)
+            if request is not None:
+                c.handle(*request)
 
     def _answer(self, request: Request) -> None:
         with request.lock:
@@ -274,73 +375,3 @@ class ControlLoop:
                 log.exception("request %s failed", request.name)
                 request.reply = {"ok": False, "reason": f"internal error: {exc!r}"}
         request.done.set()
-
-    def _check_faults(self, state, now_s: float) -> None:
-        c = self.controller
-        fresh = state.fresh
-        self._reply_missing = not fresh.all()          # (self._misses was counted in _tick)
-        if c.mode is Mode.FAULT or not self._motors_on:
-            if self._window_ticks:
-                self._window_ticks = 0
-                self._window_missed[:] = 0
-            return
-        names = self.bus.names
-        self._window_ticks += 1
-        if self._reply_missing:
-            np.add(self._window_missed, 1, out=self._window_missed)
-            np.subtract(self._window_missed, fresh, out=self._window_missed)
-            off = sum(self.bus.stats.bus_off.values())
-            if off != self._bus_off_seen:          # an error frame said bus-off (or a send found it down)
-                self._bus_off_seen = off
-                down = [name for name, st in self.bus.bus_state().items() if st == "bus-off"]
-                if down:
-                    c.fault(f"bus {', '.join(down)}: bus-off")
-                    return
-            worst = int(self._misses.argmax())
-            silent_s = now_s - self._last_fresh_s[worst]
-            # both: a stall of the whole process (one long tick) is not a motor gone silent
-            if self._misses[worst] >= self._miss_ticks_limit and silent_s >= self._miss_time_limit_s:
-                c.fault(f"motor {names[worst]}: no reply for {int(self._misses[worst])} ticks "
-                        f"({silent_s * 1e3:.1f} ms; safety.missing_reply_ticks/_time_s)")
-                return
-        if self._window_ticks >= self._loss_window:
-            worst = int(self._window_missed.argmax())
-            lost = self._window_missed[worst] / self._window_ticks
-            self._window_ticks = 0
-            self._window_missed[:] = 0
-            if lost > self._loss_limit:    # stale data, even flagged, must not become the normal case
-                c.fault(f"motor {names[worst]}: {lost:.1%} of its replies lost in the last "
-                        f"{self._loss_window} ticks (safety.max_reply_loss_fraction = {self._loss_limit})")
-                return
-        if state.error_code.max() > 0:
-            i = int(state.error_code.argmax())
-            c.fault(f"motor {names[i]} reports error code {int(state.error_code[i])}")
-        elif state.temperature.max() > self._max_temperature:   # nan compares False
-            i = int(np.nanargmax(state.temperature))
-            c.fault(f"motor {names[i]} at {state.temperature[i]:.0f} C "
-                    f"(safety.max_motor_temperature_C = {self._max_temperature})")
-        elif self.stats.overrun_streak >= self._overrun_limit:
-            c.fault(f"{self.stats.overrun_streak} deadlines missed in a row (safety.overrun_streak_limit)")
-
-    def _publish(self, deadline_ns, tick, jitter_us, compute_us) -> None:
-        c, stats = self.controller, self.stats
-        flags = ((FLAG_LIMIT_ACTIVE if c.limit_active else 0) | (FLAG_FAULT if c.modes.faults else 0)
-                 | (FLAG_MOTORS_ON if self._motors_on else 0) | (FLAG_REPLY_MISSING if self._reply_missing else 0))
-        goal_id = c.goal.id if c.goal is not None else 0
-        self.publish(self.encoder.encode(deadline_ns, tick, int(c.mode), flags, goal_id, c, stats.overruns,
-                                         jitter_us, compute_us, stats.jitter_p99_us, stats.compute_p99_us))
-
-    def _safe_stop_step(self, now_s: float) -> bool:
-        """SIGTERM: stop any motion (jerk-limited), hold ``stop_hold_s``, disable. True once the motors are off."""
-        c = self.controller
-        if self._stop_phase is None:
-            c.handle("stop", {"shutdown": True, "reason": "daemon stopping"})
-            self._stop_phase = "decelerate"
-        if self._stop_phase == "decelerate" and c.mode is not Mode.MOVING:
-            self._stop_phase, self._stop_t = "hold", now_s
-        if self._stop_phase == "hold" and (c.mode is not Mode.HOLD or now_s - self._stop_t >= self.stop_hold_s):
-            if c.mode in (Mode.HOLD, Mode.MOVING, Mode.TRACKING):
-                c.handle("disable", {})
-            self._stop_phase = "disable"
-        # done once the motors are off (a FAULT first finishes its damping)
-        return self._stop_phase == "disable" and not c.motors_on and not self._motors_on

@@ -240,11 +240,11 @@ class Daemon:
     def status(self) -> dict:
         c, loop = self.controller, self.loop
         goal = asdict(c.goal) if c.goal is not None else None
+        rec = loop.record.snapshot()                  # the last tick's record, as the state stream has it
         return {"ok": True, "arm_id": self.config.arm_id, "mode": c.mode.name, "motors_on": c.motors_on,
-                "joint_angle": c.theta.tolist(), "joint_velocity": c.theta_dot.tolist(),
-                "motor_angle": c.mu.tolist(), "motor_velocity": c.mu_dot.tolist(),
-                "motor_torque": c.zeta_measured.tolist(), "motor_torque_cmd": c.zeta_cmd.tolist(),
-                "reference_joint_angle": c.theta_ref.tolist(),
+                **{name: rec[name].tolist() for name in (
+                    "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
+                    "motor_torque_cmd", "reference_joint_angle")},
                 "faults": list(c.modes.faults), "goal": goal, "loop": loop.stats.summary(),
                 "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
                            "failed_solves": c.filter.failed_solves},

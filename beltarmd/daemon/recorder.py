@@ -7,11 +7,11 @@ open. Every channel carries JSON messages (message encoding ``json``) described 
 ==========================  =======================  ==================================================
 topic                       schema                   one message per
 ==========================  =======================  ==================================================
-``/beltarm/<arm>/state``    ``beltarm.state.v1``     published state message (the fields of
-                                                     ``beltarmd.io.zenoh_link.STATE_DTYPE``) plus
-                                                     ``mode_name`` and ``reference_joint_angle`` (rad,
-                                                     the controller's theta_ref, valid
-                                                     ``reference_lead_s`` after ``stamp_ns``)
+``/beltarm/<arm>/state``    ``beltarm.state.v2``     published state message (the fields of the tick
+                                                     record, ``beltarmd.io.zenoh_link.STATE_DTYPE``,
+                                                     among them ``reference_joint_angle``: theta_ref,
+                                                     valid ``reference_lead_s`` after ``stamp_ns``)
+                                                     plus ``mode_name``
 ``/beltarm/<arm>/truth``    ``beltarm.sim.truth.v1``  plant step of the simulated arm (``beltarmd.sim.truth``)
 ``/beltarm/<arm>/request``  ``beltarm.request``      request that changes something (enable, goto,
                                                      run, estop, ...) with the daemon's reply
@@ -26,8 +26,8 @@ messages keep their monotonic ``stamp_ns``. A metadata record ``beltarm`` holds 
 hash, rate, structure matrix, torque limits, ``reference_lead_s`` and ``source`` ("beltarmd", or
 "cosim": a lock-step run of ``beltarm cosim``, stamped in simulated time) as JSON strings.
 
-Off the 1 kHz path: the loop thread only stores the state bytes it publishes anyway and copies the
-reference into a preallocated ring (:meth:`Recorder.state`); a writer thread turns them into JSON and
+Off the 1 kHz path: the loop thread only stores the state bytes it publishes anyway in a preallocated
+ring (:meth:`Recorder.state`); a writer thread turns them into JSON and
 writes them every ``FLUSH_INTERVAL_S``. If the writer falls more than the ring behind, the oldest states
 are dropped and counted (``dropped``), never the loop delayed.
 
@@ -49,6 +49,7 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from ..control.record import FIELD_DOC
 from ..errors import BeltarmError
 from ..io.zenoh_link import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA
 from ..sim.truth import FIELDS as TRUTH_FIELDS
@@ -62,14 +63,7 @@ RING_SECONDS = 4.0                  # states the ring holds, in seconds of the l
 N = 4
 
 # ---------------------------------------------------------------------- schemas
-_UNITS = {"stamp_ns": "CLOCK_MONOTONIC at the tick's start (ns)", "seq": "publication counter",
-          "tick": "loop tick number", "mode": "0 DISABLED, 1 HOLD, 2 MOVING, 3 TRACKING, 4 FAULT",
-          "flags": "bit 0 torque limit active, 1 fault latched, 2 motors on, 3 a motor reply missing",
-          "goal_id": "latest accepted goto/run (0: none)", "joint_angle": "theta (rad)",
-          "joint_velocity": "theta_dot (rad/s)", "motor_angle": "mu (rad)", "motor_velocity": "mu_dot (rad/s)",
-          "motor_torque_cmd": "zeta sent (Nm)", "motor_torque": "zeta measured (Nm)", "overruns": "so far",
-          "jitter_us": "wake-up after the deadline (us)", "compute_us": "previous tick, state in -> commands out (us)",
-          "jitter_p99_us": "running p99 (us)", "compute_p99_us": "running p99 (us)"}
+_UNITS = FIELD_DOC
 
 
 def _vector(description: str) -> dict:
@@ -85,7 +79,6 @@ def _state_schema() -> dict:
         else:
             props[name] = {"type": "integer" if dtype.base.kind in "ui" else "number", "description": _UNITS[name]}
     props["mode_name"] = {"type": "string", "enum": list(MODE_NAMES)}
-    props["reference_joint_angle"] = _vector("theta_ref (rad), the reference at stamp + reference_lead_s")
     return {"title": STATE_SCHEMA, "type": "object", "properties": props}
 
 
@@ -133,9 +126,6 @@ class Recorder:
             capacity *= 2
         self._mask = capacity - 1
         self._payloads: list = [None] * capacity
-        self._reference = np.full((capacity, N), np.nan)
-        self._reference_rows = list(self._reference)        # views: the loop copies into them
-        self._theta_ref = controller.theta_ref if controller is not None else None
         self._head = 0                                       # states stored (loop thread)
         self._tail = 0                                       # states written (writer thread)
         self._truth: deque = deque()
@@ -152,14 +142,11 @@ class Recorder:
 
     # ------------------------------------------------------------------ hooks (the daemon's threads)
     def state(self, payload: bytes) -> None:
-        """The loop thread, each published state: keep the bytes and the reference (nothing allocated)."""
+        """The loop thread, each published state (the tick record's bytes): keep them (nothing allocated)."""
         if not self.recording:
             return
         head = self._head
-        slot = head & self._mask
-        self._payloads[slot] = payload
-        if self._theta_ref is not None:
-            np.copyto(self._reference_rows[slot], self._theta_ref)
+        self._payloads[head & self._mask] = payload
         self._head = head + 1
 
     def tee(self, publish):
@@ -314,18 +301,16 @@ class Recorder:
             return
         slots = [k & self._mask for k in range(tail, head)]
         records = np.frombuffer(b"".join(self._payloads[s] for s in slots), STATE_DTYPE)
-        reference = self._reference[slots].tolist()
         if self._head - tail > capacity:            # the loop overwrote slots while we read them
             lost = self._head - tail - capacity
             self.dropped += lost
-            records, reference = records[lost:], reference[lost:]
+            records = records[lost:]
         self._tail = head
         columns = {name: records[name].tolist() for name in STATE_DTYPE.names}
         for k in range(len(records)):
             message = {name: columns[name][k] for name in STATE_DTYPE.names}
             mode = message["mode"]
             message["mode_name"] = MODE_NAMES[mode] if mode < len(MODE_NAMES) else str(mode)
-            message["reference_joint_angle"] = reference[k]
             stamp = message["stamp_ns"]
             if mode != self._last_mode:
                 self._write("mode", stamp, {"stamp_ns": stamp, "mode": message["mode_name"],

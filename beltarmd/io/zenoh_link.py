@@ -6,7 +6,7 @@ Keys (all under ``beltarm/<arm_id>``):
 key                kind         payload
 =================  ===========  =================================================================
 ``state``          publication  :data:`STATE_DTYPE` (below), every ``zenoh.state_decimation`` ticks,
-                                encoding ``application/octet-stream;beltarm.state.v1``
+                                encoding ``application/octet-stream;beltarm.state.v2``
 ``alive``          liveliness   the daemon is up (token)
 ``status``         queryable    reply: JSON (mode, joint/motor state, faults, loop figures, goal)
 ``enable``         queryable    DISABLED -> HOLD
@@ -26,30 +26,48 @@ false, ``"reason"``. A payload may carry only the fields listed (and ``"client"`
 wrong type is refused (:data:`PAYLOAD_FIELDS`). Well-formed queries beyond ``safety.query_rate_limit_hz`` are
 refused ("too many requests"), not applied; ``estop`` is never refused, whatever its payload.
 
-The state message is one packed little-endian record of 136 bytes (numpy dtype :data:`STATE_DTYPE`):
+The state message is the loop's tick record (``beltarmd.control.record``), one packed little-endian record
+of 608 bytes (numpy dtype :data:`STATE_DTYPE` = ``TICK_DTYPE``): what the motors said, the joint state, the
+reference, the MIT command sent, flags and the loop's timings, exactly as the controller saw and wrote them:
 
-==========  ======  ===========  ===============================================================
-offset      bytes   type         field
-==========  ======  ===========  ===============================================================
-0           8       uint64       ``stamp_ns``: CLOCK_MONOTONIC at the tick's start (ns)
-8           4       uint32       ``seq``: publication counter (consecutive; a jump is a lost message)
-12          4       uint32       ``tick``: loop tick number
-16          1       uint8        ``mode``: 0 DISABLED, 1 HOLD, 2 MOVING, 3 TRACKING, 4 FAULT
-17          1       uint8        ``flags``: bit 0 torque limit active, 1 fault latched, 2 motors on,
-                                 3 a motor reply missing this tick
-18          2       uint16       ``goal_id``: the latest accepted goto/run (0: none)
-20          16      4 x float32  ``joint_angle`` theta (rad)
-36          16      4 x float32  ``joint_velocity`` theta_dot (rad/s)
-52          16      4 x float32  ``motor_angle`` mu (rad)
-68          16      4 x float32  ``motor_velocity`` mu_dot (rad/s)
-84          16      4 x float32  ``motor_torque_cmd`` zeta sent (Nm)
-100         16      4 x float32  ``motor_torque`` zeta measured (Nm)
-116         4       uint32       ``overruns`` so far
-120         4       float32      ``jitter_us`` of this tick (wake-up after the deadline)
-124         4       float32      ``compute_us`` of the previous tick (state in -> commands out)
-128         4       float32      ``jitter_p99_us`` running
-132         4       float32      ``compute_p99_us`` running
-==========  ======  ===========  ===============================================================
+======  =====  ===========  ================================================================================================================================================
+offset  bytes  type         field
+======  =====  ===========  ================================================================================================================================================
+0       8      uint64       ``stamp_ns``: CLOCK_MONOTONIC of the tick's deadline (ns)
+8       4      uint32       ``seq``: publication counter (a jump: a lost message)
+12      4      uint32       ``tick``: loop tick number
+16      1      uint8        ``mode``: 0 DISABLED, 1 HOLD, 2 MOVING, 3 TRACKING, 4 FAULT
+17      1      uint8        ``flags``: bit 0 torque limit active, 1 fault latched, 2 motors on, 3 a motor reply missing, 4 truth valid, 5 the controller wants the motors on
+18      2      uint16       ``goal_id``: latest accepted goto/run (0: none)
+20      4      4 x uint8    ``motor_fresh``: 1 where the motor replied this tick
+24      4      4 x int8     ``motor_error``: error code of the motor's last reply (-1: unknown)
+28      4      uint32       ``overruns``: deadlines missed so far
+32      8      float64      ``time_s``: controller time (s): one period per tick executed
+40      32     4 x float64  ``motor_angle``: mu (rad), a missing reply extrapolated
+72      32     4 x float64  ``motor_velocity``: mu_dot (rad/s)
+104     32     4 x float64  ``motor_torque``: zeta measured (Nm)
+136     32     4 x float64  ``joint_angle_true``: the simulator's theta (rad) when flag 4
+168     32     4 x float64  ``joint_angle``: theta (rad)
+200     32     4 x float64  ``joint_velocity``: theta_dot (rad/s)
+232     32     4 x float64  ``joint_angle_pred``: theta predicted where the command acts (rad)
+264     32     4 x float64  ``reference_joint_angle``: theta_ref (rad), the reference at time_s + the lookahead
+296     32     4 x float64  ``reference_joint_velocity``: theta_dot_ref (rad/s)
+328     32     4 x float64  ``reference_joint_acceleration``: theta_ddot_ref (rad/s^2)
+360     32     4 x float64  ``joint_torque_cmd``: tau desired before the torque filter (Nm)
+392     32     4 x float64  ``motor_angle_cmd``: MIT p_des (rad)
+424     32     4 x float64  ``motor_velocity_cmd``: MIT v_des (rad/s)
+456     32     4 x float64  ``motor_kp``: MIT kp (Nm/rad)
+488     32     4 x float64  ``motor_kd``: MIT kd (Nms/rad)
+520     32     4 x float64  ``motor_torque_cmd``: MIT t_ff: zeta commanded (Nm)
+552     16     4 x float32  ``motor_temperature``: C (nan: not reported)
+568     16     4 x float32  ``motor_voltage``: V (nan: not reported)
+584     4      float32      ``jitter_us``: wake-up after the deadline (us)
+588     4      float32      ``compute_us``: state in -> commands ready, this tick (us)
+592     4      float32      ``jitter_p99_us``: running p99 (us)
+596     4      float32      ``compute_p99_us``: running p99 (us)
+600     4      float32      ``tick_rate_hz``: ticks executed per second, over the last second
+604     4      uint32       ``overrun_streak``: deadlines missed in a row
+======  =====  ===========  ================================================================================================================================================
 
 Decode with ``numpy.frombuffer(payload, STATE_DTYPE)[0]`` (or :func:`decode_state`).
 
@@ -66,6 +84,8 @@ import time
 import numpy as np
 import zenoh
 
+from ..control.record import (FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON,  # noqa: F401
+                              FLAG_REPLY_MISSING, FLAG_TRUTH, TICK_DTYPE)
 from ..errors import ConfigError
 from .zenoh_security import daemon_session_extra
 
@@ -75,19 +95,11 @@ KEY_PREFIX = "beltarm"
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
 QUERIES = ("status", "list") + COMMANDS + ("record",)
 
-STATE_SCHEMA = "beltarm.state.v1"
+STATE_SCHEMA = "beltarm.state.v2"
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(STATE_SCHEMA)
 JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
 
-STATE_DTYPE = np.dtype([
-    ("stamp_ns", "<u8"), ("seq", "<u4"), ("tick", "<u4"), ("mode", "u1"), ("flags", "u1"), ("goal_id", "<u2"),
-    ("joint_angle", "<f4", 4), ("joint_velocity", "<f4", 4), ("motor_angle", "<f4", 4),
-    ("motor_velocity", "<f4", 4), ("motor_torque_cmd", "<f4", 4), ("motor_torque", "<f4", 4),
-    ("overruns", "<u4"), ("jitter_us", "<f4"), ("compute_us", "<f4"),
-    ("jitter_p99_us", "<f4"), ("compute_p99_us", "<f4"),
-])
-assert STATE_DTYPE.itemsize == 136
-FLAG_LIMIT_ACTIVE, FLAG_FAULT, FLAG_MOTORS_ON, FLAG_REPLY_MISSING = 1, 2, 4, 8
+STATE_DTYPE = TICK_DTYPE      # the state message is the tick record's bytes
 MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
 
 
@@ -176,34 +188,6 @@ def decode_state(payload: bytes) -> dict:
     out = {name: (rec[name].tolist() if STATE_DTYPE[name].shape else rec[name].item()) for name in STATE_DTYPE.names}
     out["mode"] = MODE_NAMES[out["mode"]] if out["mode"] < len(MODE_NAMES) else str(out["mode"])
     return out
-
-
-class StateEncoder:
-    """Fills one preallocated state record per tick (views into one buffer, no allocation but the bytes)."""
-
-    def __init__(self):
-        self.record = np.zeros(1, STATE_DTYPE)
-        r = self.record
-        self.joint_angle, self.joint_velocity = r["joint_angle"][0], r["joint_velocity"][0]
-        self.motor_angle, self.motor_velocity = r["motor_angle"][0], r["motor_velocity"][0]
-        self.motor_torque_cmd, self.motor_torque = r["motor_torque_cmd"][0], r["motor_torque"][0]
-        self.seq = 0
-
-    def encode(self, stamp_ns, tick, mode, flags, goal_id, controller, overruns, jitter_us, compute_us,
-               jitter_p99_us, compute_p99_us) -> bytes:
-        r = self.record[0]
-        self.seq += 1
-        r["stamp_ns"], r["seq"], r["tick"] = stamp_ns, self.seq, tick & 0xFFFFFFFF
-        r["mode"], r["flags"], r["goal_id"] = mode, flags, goal_id & 0xFFFF
-        np.copyto(self.joint_angle, controller.theta, casting="same_kind")
-        np.copyto(self.joint_velocity, controller.theta_dot, casting="same_kind")
-        np.copyto(self.motor_angle, controller.mu, casting="same_kind")
-        np.copyto(self.motor_velocity, controller.mu_dot, casting="same_kind")
-        np.copyto(self.motor_torque_cmd, controller.zeta_cmd, casting="same_kind")
-        np.copyto(self.motor_torque, controller.zeta_measured, casting="same_kind")
-        r["overruns"], r["jitter_us"], r["compute_us"] = overruns, jitter_us, compute_us
-        r["jitter_p99_us"], r["compute_p99_us"] = jitter_p99_us, compute_p99_us
-        return self.record.tobytes()
 
 
 class QueryAdmission:

@@ -1,11 +1,11 @@
 """Lock-step co-simulation: the daemon's control loop, tick by tick, against the plant FMU (``beltarm cosim``).
 
-What runs is what ``beltarmd`` runs, with the CAN codec in the path: :class:`~beltarmd.daemon.loop.ControlLoop`
-ticks (motor commands encoded into MIT frames on python-can ``virtual`` buses, the replies decoded and
+What runs is what ``beltarmd`` runs, with the CAN codec in the path: the same
+:class:`~beltarmd.daemon.loop.ControlLoop` ticks (motor commands encoded into MIT frames on python-can ``virtual`` buses, the replies decoded and
 checked, joint state, fault checks, requests, :class:`~beltarmd.control.controller.Controller` with its
 OSQP torque filter) against :class:`~beltarmd.sim.SimulatedArm` (the motors' firmware law and the plant
-FMU) on the same buses. Only the clock differs: a tick starts as soon as the previous one is done instead
-of at its deadline, and the simulator never runs freely (``sim.free_run_after_s`` = 0), so the plant
+FMU) on the same buses. Only the clock differs (:class:`~beltarmd.daemon.loop.LockStepClock`): a tick
+starts as soon as the previous one is done instead of at its deadline, and the simulator never runs freely (``sim.free_run_after_s`` = 0), so the plant
 steps exactly once per tick in which commands went out, and the run is deterministic and runs as fast
 as the machine allows (real-time factor = simulated time / wall time). The replies reach the motor layer
 stamped with the simulated clock (its plausibility check judges position jumps over physical time), and
@@ -25,13 +25,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..control.modes import Mode
+from ..control.record import FLAG_LIMIT_ACTIVE, TickRecord
 from ..control.tracking import trajectory_correction
+from ..daemon.loop import ControlLoop, LockStepClock, Request
 from ..errors import BeltarmError
 from ..io.can.motors import MotorBus, open_buses
 from ..model.arm import load_arm
 from ..planning.library import Trajectory
 from ..sim.truth import FIELDS as TRUTH_FIELDS
-from .loop import ControlLoop, Request
 
 REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
 
@@ -91,43 +92,6 @@ class CosimResult:
                 "max_motor_torque_session_Nm": float(np.abs(log.motor_torque_cmd).max()) if self.ticks else 0.0,
                 "compute_p50_us": float(np.percentile(log.compute_us, 50)) if self.ticks else 0.0,
                 "compute_p99_us": float(np.percentile(log.compute_us, 99)) if self.ticks else 0.0}
-
-
-class LockStepLoop(ControlLoop):
-    """The daemon's loop without deadlines: :meth:`tick` runs one tick now (same ``_tick`` as the daemon)."""
-
-    def __init__(self, controller, bus, rate_hz, publish=None, truth=None):
-        super().__init__(controller, bus, rate_hz, reply_timeout_s=REPLY_TIMEOUT_S, publish=publish, truth=truth)
-        self._t0_ns = time.monotonic_ns()
-        self._t0_s = self._t0_ns * 1e-9
-        self.tick_count = 0
-        self.last_compute_us = 0.0
-
-    @property
-    def simulated_now_s(self) -> float:
-        """The present tick's time (CLOCK_MONOTONIC s): the start plus one period per tick."""
-        return self._t0_s + self.tick_count * self.period_ns * 1e-9
-
-    @property
-    def simulated_now_ns(self) -> int:
-        return self._t0_ns + self.tick_count * self.period_ns
-
-    def request(self, name: str, args: dict | None = None) -> Request:
-        """Queue a request; it is answered in the next tick, where the daemon answers zenoh's."""
-        request = Request(name, args or {})
-        self.requests.append(request)
-        return request
-
-    def tick(self) -> None:
-        k = self.tick_count
-        stamp_ns = self.simulated_now_ns             # the state's stamp: simulated time
-        self._tick(time.monotonic_ns(), k)           # the reply deadline: wall time
-        self.last_compute_us = self._compute_us
-        self.stats.ticks += 1
-        self.stats.compute.add(self._compute_us)
-        if self.publish is not None and k % self.decimation == 0:
-            self._publish(stamp_ns, k, 0.0, self._compute_us)
-        self.tick_count += 1
 
 
 class _SimulatedClockBus:
@@ -190,8 +154,8 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     daemon does (:class:`~beltarmd.daemon.recorder.Recorder`), stamped in simulated time.
     """
     from ..control.controller import Controller
+    from ..daemon.recorder import Recorder
     from ..sim import SimulatedArm
-    from .recorder import Recorder
 
     rate = config["control"]["rate_hz"]
     dt = 1.0 / rate
@@ -209,12 +173,11 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     try:
         controller = Controller(arm)
         truth = _SimTruth(sim)
-        clock = {}
-        bus = MotorBus(config, {bus_name: _SimulatedClockBus(b, lambda: clock["loop"].simulated_now_s)
-                                for bus_name, b in buses.items()})
+        clock = LockStepClock()
+        bus = MotorBus(config, {bus_name: _SimulatedClockBus(b, clock.now_s) for bus_name, b in buses.items()})
         recorder = Recorder(config, controller, source="cosim") if record is not None else None
-        loop = clock["loop"] = LockStepLoop(controller, bus, rate, publish=recorder.state if recorder else None,
-                                            truth=truth)
+        loop = ControlLoop(controller, bus, rate, reply_timeout_s=REPLY_TIMEOUT_S,
+                           publish=recorder.state if recorder else None, truth=truth, clock=clock)
         if recorder is not None:
             recorder.start(record)
         sim.start()
@@ -231,9 +194,9 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
             truth.wait_step()                       # the plant is at this tick's time: its truth now
             plant = sim.truth()
             log.joint_angle_true[k] = plant["joint_angle"]
-            stamp_ns = loop.simulated_now_ns
             loop.tick()
-            _log_tick(log, k, k * dt, controller, loop)
+            stamp_ns = int(loop.record.stamp_ns[0])
+            _log_tick(log, k, k * dt, loop.record)
             if recorder is not None:
                 recorder.truth(_truth_payload(plant), stamp_ns)
                 _record_answered(requests, recorder, stamp_ns)
@@ -256,8 +219,8 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         goal = controller.goal                      # as the session left it (the disable aborts an unfinished run)
         goal_state, goal_reason = (goal.state, goal.reason) if goal is not None else ("", None)
         _ask(loop, requests, "disable", {})
-        stamp_ns = loop.simulated_now_ns
         loop.tick()
+        stamp_ns = int(loop.record.stamp_ns[0])
         if recorder is not None:
             _record_answered(requests, recorder, stamp_ns)
         report = dict(goal.report) if goal is not None and goal.report else {}
@@ -273,7 +236,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
             b.shutdown()
 
 
-def _ask(loop: LockStepLoop, requests: list, name: str, args: dict, recorded: dict | None = None) -> Request:
+def _ask(loop: ControlLoop, requests: list, name: str, args: dict, recorded: dict | None = None) -> Request:
     """Queue a request for the next tick; ``recorded``: its args as a recording shows them (JSON-able)."""
     request = loop.request(name, args)
     requests.append((name, args if recorded is None else recorded, request))
@@ -293,13 +256,14 @@ def _truth_payload(plant: dict) -> bytes:
     return np.concatenate([[plant["time"]], *(plant[name] for name, n in TRUTH_FIELDS if n > 1)]).tobytes()
 
 
-def _log_tick(log: CosimLog, k: int, t: float, c, loop: LockStepLoop) -> None:
+def _log_tick(log: CosimLog, k: int, t: float, rec: TickRecord) -> None:
+    """Tick ``k`` (controller time ``t``) from the loop's tick record."""
     log.time[k] = t
-    log.mode[k] = int(c.mode)
-    log.joint_angle[k] = c.theta
-    log.joint_angle_ref[k] = c.theta_ref
-    log.motor_velocity[k] = c.mu_dot
-    log.motor_torque_cmd[k] = c.zeta_cmd
-    log.motor_torque[k] = c.zeta_measured
-    log.limit_active[k] = c.limit_active
-    log.compute_us[k] = loop.last_compute_us
+    log.mode[k] = rec.mode[0]
+    log.joint_angle[k] = rec.joint_angle
+    log.joint_angle_ref[k] = rec.reference_joint_angle
+    log.motor_velocity[k] = rec.motor_velocity
+    log.motor_torque_cmd[k] = rec.motor_torque_cmd
+    log.motor_torque[k] = rec.motor_torque
+    log.limit_active[k] = bool(rec.flags[0] & FLAG_LIMIT_ACTIVE)
+    log.compute_us[k] = rec.compute_us[0]

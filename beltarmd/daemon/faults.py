@@ -1,0 +1,94 @@
+"""The loop's fault detection: :meth:`FaultMonitor.check` judges one tick record, returns why to fault or None.
+
+What it judges (``safety`` section), with the motors on and no fault latched:
+
+- a motor silent for ``missing_reply_ticks`` ticks spanning ``missing_reply_time_s`` (both: a stall of the
+  whole process, one long tick, is not a motor gone silent);
+- more than ``max_reply_loss_fraction`` of a motor's replies lost in a window of ``reply_loss_window_s``
+  (stale data, even flagged, must not become the normal case);
+- a bus gone bus-off (an error frame said so, or a send found the link down);
+- a motor reporting an error code, or hotter than ``max_motor_temperature_C``;
+- ``overrun_streak_limit`` deadlines missed in a row.
+
+It also counts each motor's ticks since its last valid reply (``misses``), which the loop uses to
+extrapolate a missing motor angle and, in FAULT, to stop waiting for motors gone silent. Nothing is
+allocated per tick unless a fault is found (its reason string).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..control.modes import Mode
+from ..control.record import FLAG_MOTORS_ON, TickRecord
+
+
+class FaultMonitor:
+    """``FaultMonitor(safety, rate_hz, bus)``: ``bus`` gives the motor names, its bus-off count and state."""
+
+    def __init__(self, safety: dict, rate_hz: float, bus):
+        self.bus = bus
+        self.names = list(bus.names)
+        n = len(self.names)
+        self.miss_ticks_limit = safety["missing_reply_ticks"]
+        self.miss_time_limit_s = safety["missing_reply_time_s"]
+        self.max_temperature_C = safety["max_motor_temperature_C"]
+        self.overrun_limit = safety["overrun_streak_limit"]
+        self.loss_limit = safety["max_reply_loss_fraction"]
+        self.loss_window = max(1, int(round(safety["reply_loss_window_s"] * rate_hz)))
+        self.misses = np.zeros(n, dtype=np.int64)       # ticks since each motor's last valid reply
+        self.last_fresh_s = np.zeros(n)
+        self._fresh = np.zeros(n, dtype=bool)
+        self._window_ticks = 0
+        self._window_missed = np.zeros(n, dtype=np.int64)
+        self._bus_off_seen = 0                          # bus-off transitions already judged
+
+    def check(self, record: TickRecord, now_s: float) -> str | None:
+        """This tick's verdict from ``record`` (motor_fresh, motor_error, motor_temperature, mode, flags,
+        overrun_streak) at ``now_s`` (s, the tick's deadline): the reason to fault, or None."""
+        fresh = self._fresh
+        np.not_equal(record.motor_fresh, 0, out=fresh)
+        misses = self.misses
+        np.add(misses, 1, out=misses)
+        np.copyto(misses, 0, where=fresh)
+        np.copyto(self.last_fresh_s, now_s, where=fresh)
+        if record.mode[0] == Mode.FAULT or not record.flags[0] & FLAG_MOTORS_ON:
+            if self._window_ticks:
+                self._window_ticks = 0
+                self._window_missed[:] = 0
+            return None
+        self._window_ticks += 1
+        if not fresh.all():
+            np.add(self._window_missed, 1, out=self._window_missed)
+            np.subtract(self._window_missed, fresh, out=self._window_missed)
+            off = sum(self.bus.stats.bus_off.values())
+            if off != self._bus_off_seen:          # an error frame said bus-off (or a send found it down)
+                self._bus_off_seen = off
+                down = [name for name, st in self.bus.bus_state().items() if st == "bus-off"]
+                if down:
+                    return f"bus {', '.join(down)}: bus-off"
+            worst = int(misses.argmax())
+            silent_s = now_s - self.last_fresh_s[worst]
+            if misses[worst] >= self.miss_ticks_limit and silent_s >= self.miss_time_limit_s:
+                return (f"motor {self.names[worst]}: no reply for {int(misses[worst])} ticks "
+                        f"({silent_s * 1e3:.1f} ms; safety.missing_reply_ticks/_time_s)")
+        if self._window_ticks >= self.loss_window:
+            worst = int(self._window_missed.argmax())
+            lost = self._window_missed[worst] / self._window_ticks
+            self._window_ticks = 0
+            self._window_missed[:] = 0
+            if lost > self.loss_limit:
+                return (f"motor {self.names[worst]}: {lost:.1%} of its replies lost in the last "
+                        f"{self.loss_window} ticks (safety.max_reply_loss_fraction = {self.loss_limit})")
+        error = record.motor_error
+        if error.max() > 0:
+            i = int(error.argmax())
+            return f"motor {self.names[i]} reports error code {int(error[i])}"
+        temperature = record.motor_temperature
+        if temperature.max() > self.max_temperature_C:      # nan compares False
+            i = int(np.nanargmax(temperature))
+            return (f"motor {self.names[i]} at {temperature[i]:.0f} C "
+                    f"(safety.max_motor_temperature_C = {self.max_temperature_C})")
+        streak = int(record.overrun_streak[0])
+        if streak >= self.overrun_limit:
+            return f"{streak} deadlines missed in a row (safety.overrun_streak_limit)"
+        return None

@@ -1,0 +1,104 @@
+"""FaultMonitor.check(record, now): each reason, and silence while the motors are off or a fault is latched."""
+import numpy as np
+import pytest
+
+from beltarmd.control.modes import Mode
+from beltarmd.control.record import FLAG_MOTORS_ON, TickRecord
+from beltarmd.daemon.faults import FaultMonitor
+
+
+class Bus:
+    names = ["m1", "m2", "m3", "m4"]
+
+    def __init__(self):
+        class Stats:
+            bus_off = {"can0": 0, "can1": 0}
+        self.stats = Stats()
+        self.state = {"can0": "ok", "can1": "ok"}
+
+    def bus_state(self):
+        return dict(self.state)
+
+
+@pytest.fixture
+def monitor(config):
+    return FaultMonitor(config["safety"], 1000.0, Bus())
+
+
+def on_record():
+    rec = TickRecord()
+    rec.motor_fresh[:] = 1
+    rec.mode[0] = Mode.HOLD
+    rec.flags[0] = FLAG_MOTORS_ON
+    rec.motor_error[:] = 0
+    rec.motor_temperature[:] = 30.0
+    return rec
+
+
+def run(monitor, rec, ticks, t0=0.0):
+    reasons = [monitor.check(rec, t0 + k * 1e-3) for k in range(ticks)]
+    return [(k, r) for k, r in enumerate(reasons) if r is not None]
+
+
+def test_all_well_no_reason(monitor):
+    assert run(monitor, on_record(), 3000) == []
+
+
+def test_a_silent_motor_after_the_ticks_and_the_time(config, monitor):
+    rec = on_record()
+    rec.motor_fresh[2] = 0
+    found = run(monitor, rec, 50)
+    limit = config["safety"]["missing_reply_ticks"]
+    spans = int(np.ceil(config["safety"]["missing_reply_time_s"] / 1e-3))
+    k, reason = found[0]
+    assert k + 1 == max(limit, spans + 1) and reason.startswith("motor m3: no reply for")
+    np.testing.assert_array_equal(monitor.misses, [0, 0, 50, 0])
+
+
+def test_a_stall_of_the_process_is_not_a_silent_motor(config, monitor):
+    rec = on_record()
+    rec.motor_fresh[1] = 0          # missing ticks enough, but all within a fraction of the time
+    assert [r for r in (monitor.check(rec, 1e-6 * k) for k in range(30)) if r] == []
+
+
+def test_lossy_motor_faults_at_the_end_of_the_window(config, monitor):
+    rec = on_record()
+    window = int(config["safety"]["reply_loss_window_s"] * 1000)
+    reasons = []
+    for k in range(window):
+        rec.motor_fresh[3] = 0 if k % 2 else 1      # half lost, never silent long
+        reasons.append(monitor.check(rec, k * 1e-3))
+    assert reasons[-1] is not None and "motor m4: 50.0% of its replies lost" in reasons[-1]
+    assert all(r is None for r in reasons[:-1])
+
+
+def test_error_code_temperature_overrun_streak(config, monitor):
+    rec = on_record()
+    rec.motor_error[1] = 7
+    assert monitor.check(rec, 0.0) == "motor m2 reports error code 7"
+    rec.motor_error[1] = 0
+    rec.motor_temperature[3] = config["safety"]["max_motor_temperature_C"] + 5
+    assert monitor.check(rec, 0.001).startswith("motor m4 at ")
+    rec.motor_temperature[3] = np.nan                 # unknown is no fault
+    rec.overrun_streak[0] = config["safety"]["overrun_streak_limit"]
+    assert "deadlines missed in a row" in monitor.check(rec, 0.002)
+
+
+def test_bus_off_names_the_bus(monitor):
+    rec = on_record()
+    rec.motor_fresh[:2] = 0
+    monitor.bus.stats.bus_off["can0"] = 1
+    monitor.bus.state["can0"] = "bus-off"
+    assert monitor.check(rec, 0.0) == "bus can0: bus-off"
+
+
+def test_nothing_judged_with_motors_off_or_in_fault(monitor):
+    rec = on_record()
+    rec.motor_fresh[:] = 0
+    rec.motor_error[:] = 3
+    rec.flags[0] = 0                                  # motors off
+    assert run(monitor, rec, 100) == []
+    rec.flags[0] = FLAG_MOTORS_ON
+    rec.mode[0] = Mode.FAULT
+    assert run(monitor, rec, 100, 0.1) == []
+    assert monitor.misses.min() == 200                # still counted (the loop stops waiting for them)

@@ -14,6 +14,7 @@ COMMANDS = {
     "modes": ("cmd_modes", "modal analysis over random poses (Fig. 5)"),
     "plan": ("cmd_plan", "iLQR trajectory in joint or actuation space"),
     "compare": ("cmd_compare", "the three cases of Fig. 6: power and losses"),
+    "belt-gains": ("cmd_belt_gains", "belt-aware TVLQR gains (compliant model, one-tick delay) into trajectory files"),
     "fmu": ("cmd_fmu", "build or simulate the plant FMU"),
     "sim": ("cmd_sim", "simulated motors on CAN with the FMU plant"),
     "cosim": ("cmd_cosim", "lock-step co-simulation of the controller against the FMU"),

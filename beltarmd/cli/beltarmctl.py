@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--wait", action="store_true", help="wait for the end and print the tracking figures")
     r.add_argument("--timeout", type=float, metavar="S")
     r.add_argument("--json", action="store_true")
-    r.add_argument("--feedback", choices=("pd", "ilqr", "none"),
+    r.add_argument("--feedback", choices=("pd", "ilqr", "none", "belt_lqr"),
                    help="feedback law (default: the daemon's control.tracking_feedback)")
     r.add_argument("--no-feedforward", action="store_true", help="drop u_ff (a baseline)")
     w = sub.add_parser("watch", parents=[common], help="stream the state")

@@ -20,7 +20,7 @@ def add_parser(p):
                    help=f"trajectory file, or a name in the config's library (default: {DEFAULT_TRAJECTORY})")
     p.add_argument("--seconds", type=float, metavar="S",
                    help="stop after this much simulated time (default: when the run is over and held)")
-    p.add_argument("--feedback", choices=("pd", "ilqr", "none"),
+    p.add_argument("--feedback", choices=("pd", "ilqr", "none", "belt_lqr"),
                    help="tracking feedback (default: the config's control.tracking_feedback)")
     p.add_argument("--fmu", metavar="FILE", help="plant FMU (default: built from the config)")
     p.add_argument("--start", choices=("trajectory", "config"), default="trajectory",
@@ -66,6 +66,8 @@ def _print_summary(name: str, s: dict) -> None:
         print(f"{name}: tracking error vs the plant's truth rms {s['rms_error_rad'] * 1e3:.2f} mrad, "
               f"final {s['final_error_rad'] * 1e3:.2f} mrad, max {s['max_error_rad'] * 1e3:.2f} mrad "
               f"({s['ticks']} ticks, feedback {s['feedback']})")
+        print(f"residual vibration {s['residual_vibration_rad'] * 1e3:.3f} mrad (peak deviation from the goal "
+              f"0.1-0.5 s after the end)")
         print(f"motor torques: max |zeta| {s['max_motor_torque_Nm']:.3f} Nm while tracking, "
               f"{s['max_motor_torque_session_Nm']:.3f} Nm in the session")
     else:

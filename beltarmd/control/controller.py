@@ -39,10 +39,11 @@ from .goals import Move, MovePlanner, validate_joint_goal
 from .modes import Mode, ModeMachine
 from .record import (CONTROLLER_FLAGS, FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_REPLY_MISSING, FLAG_TRUTH,
                      N_MOTORS, OUTPUT_ROWS, TickRecord)
-from .tracking import GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
+from .tracking import BeltStateFeedback, GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
 
 N = N_MOTORS
-FEEDBACK_CHOICES = ("pd", "ilqr", "none")   # run: the hold PD gains, the trajectory's iLQR gains, none
+FEEDBACK_CHOICES = ("pd", "ilqr", "none", "belt_lqr")   # run: the hold PD gains, the trajectory's iLQR gains,
+# none, or the trajectory's belt-aware TVLQR gains with their observer (tracking.BeltStateFeedback)
 
 
 @dataclass
@@ -114,6 +115,7 @@ class Controller:
         self.truth_valid = False
         self.state_fresh = True                     # every motor replied this tick
         self.hold_angle = np.zeros(N)
+        self.hold_regulator = None                  # a finished belt_lqr run holds its goal with its own regulator
         self.limit_active = False
         self._work = np.zeros(N)
         self._zero = np.zeros(N)
@@ -165,6 +167,7 @@ class Controller:
     def _request_disable(self, args):
         self._abort_goal("disabled")
         self.modes.apply("disable")
+        self.hold_regulator = None
         self.move = None
         self.run = None
         self.track_start_s = None
@@ -247,15 +250,27 @@ class Controller:
             raise GoalError(f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}")
         approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, start,
                                      trajectory.joint_velocity[0], what="approach to the trajectory start")
+        note = None
+        if feedback == "belt_lqr" and (trajectory.belt is None or not feedforward):   # fall back, and say so
+            note = ("belt_lqr needs the trajectory file's belt-aware gains (belt_*; add them with "
+                    "`beltarm belt-gains NAME`): tracking with pd" if trajectory.belt is None
+                    else "belt_lqr includes its feed-forward: with feedforward off, tracking with pd")
+            feedback = "pd"
+        if feedback == "belt_lqr":
+            tracker = BeltStateFeedback(trajectory, self.arm.transmission)
+            tracker.bind(self.mu, self.mu_dot, self.zeta_cmd, self.theta, self.theta_dot)   # zeta_cmd: going out now
         gain = None if feedback == "ilqr" else (np.hstack([np.diag(self.pd.kp), np.diag(self.pd.kd)])
                                                 if feedback == "pd" else np.zeros((N, 2 * N)))
-        tracker = TrajectoryTracker(trajectory, self.arm.transmission,
-                                    use_feedforward=feedforward, feedback_gain=gain,
-                                    correction=args.get("correction"))
+        if feedback != "belt_lqr":
+            tracker = TrajectoryTracker(trajectory, self.arm.transmission,
+                                        use_feedforward=feedforward, feedback_gain=gain,
+                                        correction=args.get("correction"))
         record = RunRecord(tracker, np.zeros((trajectory.n_intervals + 1, N)),
                            gravity=feedback == "pd" and not feedforward)
         record.extra = {"feedforward": feedforward, "feedback": feedback,
                         "feedforward_correction": feedforward and args.get("correction") is not None}
+        if note:
+            record.extra["feedback_note"] = note
         self._abort_goal("replaced by a new goal")
         self.modes.apply("run")
         self._start_move(approach)
@@ -265,7 +280,10 @@ class Controller:
                                    args.get("client"), received_s=args.get("received_s"),
                                    name=args.get("name"))
         self.goal.plan = args.get("plan")        # a planned goto: tracked as a run (beltarmd.daemon.planner)
-        return {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}
+        reply = {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}
+        if note:
+            reply["feedback_note"] = note
+        return reply
 
     def _check_motor_ranges(self, trajectory: Trajectory) -> None:
         """The motors' protocol ranges (MIT p/v fields) must cover the trajectory in motor space: beyond
@@ -307,6 +325,7 @@ class Controller:
             self.fault_start_s = self.now_s
         self._abort_goal(f"fault: {reason}")
         self.modes.apply("fault" if reason != "estop" else "estop", reason)
+        self.hold_regulator = None
         self.move = None
         self.run = None
         self.track_start_s = None
@@ -327,6 +346,7 @@ class Controller:
         return self.now_s if self.wall_s is None else self.wall_s
 
     def _hold_here(self) -> None:
+        self.hold_regulator = None
         self.hold_angle[:] = self.theta
         self.theta_ref[:] = self.theta
         self.theta_dot_ref[:] = 0.0
@@ -339,6 +359,7 @@ class Controller:
         self.theta_ddot_ref[:] = 0.0
 
     def _start_move(self, move: Move) -> None:
+        self.hold_regulator = None
         self.move = move
         self.move_start_s = self.now_s
 
@@ -382,8 +403,11 @@ class Controller:
         mode = self.mode
         tau = self.tau_des
         if mode is Mode.HOLD:
-            self.dynamics.gravity(self.theta_pred, tau)
-            self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta_pred, self.theta_dot, tau)
+            if self.hold_regulator is not None:
+                self.hold_regulator.hold(tau)
+            else:
+                self.dynamics.gravity(self.theta_pred, tau)
+                self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta_pred, self.theta_dot, tau)
             self._settle_check()
         elif mode is Mode.MOVING or (mode is Mode.TRACKING and self.track_start_s is None):
             self._step_move(t_act, tau)
@@ -472,6 +496,8 @@ class Controller:
         if run.gravity and not over:
             self.dynamics.gravity(self.theta_pred, self._work)
             tau += self._work
+        if over and getattr(tracker, "holds_goal", False):
+            self.hold_regulator = tracker
         x_ref = tracker.reference(tracker.index)
         self.theta_ref[:] = x_ref[:N]
         self.theta_dot_ref[:] = x_ref[N:]
@@ -483,6 +509,9 @@ class Controller:
             self._path_error_too_large(tau)
 
     def _hold_pose_torque(self, angle, tau) -> None:
+        if self.hold_regulator is not None:          # the run's goal, held by its belt-aware regulator
+            self.hold_regulator.hold(tau)
+            return
         self.dynamics.gravity(self.theta_pred, tau)
         self.pd.add(angle, self._zero, self.theta_pred, self.theta_dot, tau)
 

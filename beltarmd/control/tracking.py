@@ -195,3 +195,105 @@ def trajectory_correction(config, arm, trajectory: Trajectory, planning_models: 
     return feedforward_correction(trajectory, arm.model, cache[scale], arm.transmission,
                                   [m["rotor_inertia_kgm2"] for m in motors],
                                   [m["viscous_friction_Nms"] for m in motors])
+
+
+class BeltStateFeedback:
+    """TRACKING with the belt-aware gains of a trajectory file (``--feedback belt_lqr``, :mod:`~beltarmd.
+    planning.belt_lqr`): u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z) with z the augmented state
+    [theta, theta_dot, mu, mu_dot, pending command] of the tick that computes interval k's command. Row N
+    of the belt arrays is the regulator at the goal (infinite-horizon LQR and Kalman gains about the arm at
+    rest there): from the tick that computes interval N on, ``hold`` keeps the goal with it (the controller's
+    HOLD uses it until the next goal), so the belts are not handed over to the PD hold mid-swing.
+
+    What is measured and what is estimated, per tick (all into preallocated arrays):
+    - mu, mu_dot: the motors' replies; the pending command: the torque the controller sends this tick
+      (known exactly: ``zeta_cmd`` before the tick overwrites it);
+    - theta, theta_dot and the belts' state: a time-varying Kalman filter on the deviation from the
+      nominal: predict dx = belt_transition[k] dz_prev (the linearised compliant model over one period
+      with the pending command), correct with belt_observer_gain[k] times the [mu, mu_dot] innovation.
+      Its first tick starts from the estimator's theta (S^-1 mu with the belt deflection K_mu^-1 zeta
+      removed) and theta_dot (S^-1 mu_dot, low-passed).
+    Per tick: three matrix-vector products (16x20, 16x8, 4x20) and a few vector operations, no allocation.
+    """
+
+    holds_goal = True
+
+    def __init__(self, trajectory: Trajectory, transmission):
+        belt = trajectory.belt
+        if belt is None:
+            raise ValueError("trajectory has no belt-aware gains")
+        self.trajectory = trajectory
+        self.dt_s = trajectory.dt
+        self.n_intervals = trajectory.n_intervals
+        self.duration_s = trajectory.duration_s
+        self._S_T = np.ascontiguousarray(transmission.S_T)
+        self._state = np.ascontiguousarray(trajectory.state)            # the plan (reference, report)
+        self._z_nom = np.ascontiguousarray(belt["belt_state"])          # (N+1, 20)
+        self._u_nom = np.ascontiguousarray(belt["belt_command"])
+        self._gain = np.ascontiguousarray(belt["belt_gain"])
+        self._T = np.ascontiguousarray(belt["belt_transition"])
+        self._L = np.ascontiguousarray(belt["belt_observer_gain"])
+        self._z = np.zeros(20)           # the present tick's estimate (absolute)
+        self._dz = np.zeros(20)
+        self._dx = np.zeros(16)
+        self._innovation = np.zeros(8)
+        self._correction = np.zeros(16)
+        self._u = np.zeros(4)
+        self._row = -1                   # the row used last (-1: none yet)
+        self.index = 0
+        self.theta = self.theta_dot = None
+        self.mu = self.mu_dot = self.pending = None
+
+    def bind(self, mu, mu_dot, pending, theta=None, theta_dot=None) -> None:
+        """The arrays the controller refreshes each tick: measured mu (rad), mu_dot (rad/s), the command
+        going out this tick (Nm, the pending one), and (for ``hold``) the estimator's theta, theta_dot."""
+        self.mu, self.mu_dot, self.pending = mu, mu_dot, pending
+        self.theta, self.theta_dot = theta, theta_dot
+
+    start_angle = TrajectoryTracker.start_angle
+    start_velocity = TrajectoryTracker.start_velocity
+    interval = TrajectoryTracker.interval
+    reference = TrajectoryTracker.reference
+
+    def torque(self, t_s: float, theta, theta_dot, tau_out) -> bool:
+        """Joint torques tau = S^T u for the interval holding t (s) (the command's time); True once past
+        the end (then nothing is written: ``hold`` gives the command). ``theta``, ``theta_dot``: the
+        estimator's joint state (the observer's start)."""
+        k = self.interval(t_s)
+        self.index = k
+        if k >= self.n_intervals:
+            return True
+        self._command(k, theta, theta_dot, tau_out)
+        return False
+
+    def hold(self, tau_out) -> None:
+        """The goal's regulator (row N): joint torques tau = S^T u into ``tau_out``."""
+        self._command(self.n_intervals, self.theta, self.theta_dot, tau_out)
+
+    def _command(self, row: int, theta, theta_dot, tau_out) -> None:
+        z_nom = self._z_nom[row]
+        z, dz, dx = self._z, self._dz, self._dx
+        last = self._row
+        if last < 0 or not (row == last + 1 or row == last == self.n_intervals):   # start (or a gap): from the estimator
+            dx[0:4] = theta
+            dx[4:8] = theta_dot
+            dx[8:12] = self.mu
+            dx[12:16] = self.mu_dot
+            dx -= z_nom[:16]
+        else:
+            # the previous estimate against the nominal this row's transition starts from
+            np.subtract(z, self._z_nom[row - 1 if row < self.n_intervals else row], out=dz)
+            np.dot(self._T[row], dz, out=dx)                          # predict
+            inn = self._innovation
+            np.subtract(self.mu, z_nom[8:12], out=inn[0:4])
+            np.subtract(self.mu_dot, z_nom[12:16], out=inn[4:8])
+            inn -= dx[8:16]
+            np.dot(self._L[row], inn, out=self._correction)           # correct
+            dx += self._correction
+        dz[:16] = dx
+        np.subtract(self.pending, z_nom[16:20], out=dz[16:20])
+        np.add(dz, z_nom, out=z)
+        np.dot(self._gain[row], dz, out=self._u)                      # u = u_nom - G dz
+        np.subtract(self._u_nom[row], self._u, out=self._u)
+        np.dot(self._S_T, self._u, out=tau_out)
+        self._row = row

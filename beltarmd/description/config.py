@@ -102,7 +102,7 @@ CONTROL = Struct({
     "command_delay_ticks": (Int(min=0, max=10), 1),                 # transport delay the controller predicts
     "velocity_filter_hz": (Num(min=0.0), 50.0),                     # low-pass on theta_dot (0: off)
     "motor_damping_Nms_rad": (VEC4_NONNEG, lambda: [0.1] * N_JOINTS),  # MIT kd about S theta_dot_ref
-    "tracking_feedback": (Str(choices=("pd", "ilqr", "none")), "pd"),  # TRACKING: u_ff + which feedback
+    "tracking_feedback": (Str(choices=("pd", "ilqr", "none", "belt_lqr")), "pd"),  # TRACKING: u_ff + which feedback
     "feedforward_correction": (Bool(), True),       # TRACKING: correct u_ff for the planner's model
     "tracking_feedforward": (Bool(), True),         # TRACKING: use u_ff (off: a PD-only baseline)
 })

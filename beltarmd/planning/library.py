@@ -17,6 +17,20 @@ key                       shape        meaning
                                        torque limits, converged, description_hash
 ========================  ===========  ==============================================================
 
+Optional: the belt-aware tracking data (``beltarm belt-gains``, :mod:`.belt_lqr`; ``meta.belt`` says how
+they were made). Index k < N is the command of interval k, computed in tick k-1 from the augmented state
+z = [theta, theta_dot, mu, mu_dot, pending command] (20) there; row N is the regulator that holds the goal
+afterwards (infinite-horizon gains at rest there). A file has all of them or none; files without them load
+as before (``Trajectory.belt`` is None; ``--feedback belt_lqr`` then tracks with pd and says so).
+
+========================  ===========  ==============================================================
+``belt_state``            (N+1, 20)     nominal z at tick k-1 (rad, rad/s, rad, rad/s, Nm)
+``belt_command``          (N+1, 4)     nominal motor torque command of interval k (Nm)
+``belt_gain``             (N+1,4,20)  u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z)
+``belt_transition``       (N+1,16,20)  observer: dx at tick k-1 = belt_transition[k] dz at tick k-2
+``belt_observer_gain``    (N+1,16,8)   Kalman gain at tick k-1 on the [mu, mu_dot] innovation
+========================  ===========  ==============================================================
+
 Loading checks keys, shapes, finiteness, the time step and that ``meta.description_hash`` equals the
 arm description's (``ArmConfig.description_hash``); any problem raises :class:`TrajectoryFileError`
 naming the file and the field.
@@ -37,6 +51,10 @@ N_JOINTS = 4
 GAIN_SPACES = ("joint", "actuation")
 ARRAY_KEYS = ("time", "joint_angle", "joint_velocity", "joint_torque", "motor_torque", "feedback_gain")
 KEYS = ARRAY_KEYS + ("gain_space", "meta")
+N_BELT_STATE = 5 * N_JOINTS       # theta, theta_dot, mu, mu_dot, pending command
+BELT_SHAPES = {"belt_state": (N_BELT_STATE,), "belt_command": (N_JOINTS,), "belt_gain": (N_JOINTS, N_BELT_STATE),
+               "belt_transition": (4 * N_JOINTS, N_BELT_STATE), "belt_observer_gain": (4 * N_JOINTS, 2 * N_JOINTS)}
+BELT_KEYS = tuple(BELT_SHAPES)
 TIME_STEP_RTOL = 1e-6  # allowed relative spread of the time steps
 
 
@@ -50,6 +68,7 @@ class Trajectory:
     feedback_gain: np.ndarray    # (N, 4, 8): u = u_ff + K (x_ref - x)
     gain_space: str              # "joint" | "actuation"
     meta: dict = field(default_factory=dict)
+    belt: dict | None = None     # the optional belt_* arrays (BELT_KEYS), None when the file has none
 
     @property
     def n_intervals(self) -> int:
@@ -81,9 +100,12 @@ def save_trajectory(path: str | Path, traj: Trajectory) -> Path:
     if path.suffix != ".npz":
         raise TrajectoryFileError(f"{path}: trajectory files end in .npz")
     _check(path, {k: getattr(traj, k) for k in ARRAY_KEYS}, traj.gain_space)
+    belt = {} if traj.belt is None else {k: np.asarray(v, dtype=float) for k, v in traj.belt.items()}
+    if belt:
+        _check_belt(path, belt, traj.n_intervals)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as f:
-        np.savez(f, **{k: np.asarray(getattr(traj, k), dtype=float) for k in ARRAY_KEYS},
+        np.savez(f, **{k: np.asarray(getattr(traj, k), dtype=float) for k in ARRAY_KEYS}, **belt,
                  gain_space=np.array(traj.gain_space), meta=np.array(json.dumps(traj.meta, sort_keys=True)))
     return path
 
@@ -97,6 +119,7 @@ def load_trajectory(path: str | Path, config: ArmConfig | None = None) -> Trajec
             if missing:
                 raise TrajectoryFileError(f"{path}: missing field(s) {missing} (a trajectory file has {list(KEYS)})")
             arrays = {k: npz[k] for k in ARRAY_KEYS}
+            belt = {k: npz[k] for k in BELT_KEYS if k in npz.files}
             gain_space = str(npz["gain_space"])
             meta_text = str(npz["meta"])
     except TrajectoryFileError:
@@ -116,6 +139,8 @@ def load_trajectory(path: str | Path, config: ArmConfig | None = None) -> Trajec
     if not isinstance(meta, dict):
         raise TrajectoryFileError(f"{path}: field 'meta' must be a JSON object")
     _check(path, arrays, gain_space)
+    if belt:
+        _check_belt(path, belt, len(arrays["time"]) - 1)
     if config is not None:
         digest = meta.get("description_hash")
         if digest != config.description_hash:
@@ -123,7 +148,26 @@ def load_trajectory(path: str | Path, config: ArmConfig | None = None) -> Trajec
                 f"{path}: field 'meta.description_hash' is {str(digest)[:12]}..., but the arm description "
                 f"{config.path} hashes to {config.description_hash[:12]}...: planned for another arm "
                 f"(or the description changed since); re-plan with `beltarm plan`")
-    return Trajectory(**arrays, gain_space=gain_space, meta=meta)
+    return Trajectory(**arrays, gain_space=gain_space, meta=meta, belt=belt or None)
+
+
+def _check_belt(path: Path, belt: dict, n: int) -> None:
+    missing = [k for k in BELT_KEYS if k not in belt]
+    if missing:
+        raise TrajectoryFileError(f"{path}: has belt-aware gains but lacks {missing} (all of {list(BELT_KEYS)} "
+                                  f"or none)")
+    for key, tail in BELT_SHAPES.items():
+        a = np.asarray(belt[key])
+        if a.dtype.kind not in "fi":
+            raise TrajectoryFileError(f"{path}: field '{key}' must be numeric, got dtype {a.dtype}")
+        if a.shape != (n + 1, *tail):
+            raise TrajectoryFileError(f"{path}: field '{key}' must have shape {(n + 1, *tail)} (N = {n}), "
+                                      f"got {a.shape}")
+        bad = ~np.isfinite(a.astype(float))
+        if bad.any():
+            raise TrajectoryFileError(f"{path}: field '{key}' has {int(bad.sum())} non-finite value(s), "
+                                      f"first at index {np.argwhere(bad)[0].tolist()}")
+        belt[key] = a.astype(float)
 
 
 def _check(path: Path, a: dict, gain_space: str) -> None:

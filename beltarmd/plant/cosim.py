@@ -35,6 +35,7 @@ from ..planning.library import Trajectory
 from ..sim.truth import FIELDS as TRUTH_FIELDS
 
 REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
+RESIDUAL_WINDOW_S = (0.1, 0.5)   # residual vibration: peak |theta_true - theta_goal| this long after the end
 
 
 @dataclass
@@ -75,6 +76,7 @@ class CosimResult:
     faults: list = field(default_factory=list)
     goal_state: str = ""
     goal_reason: str | None = None
+    goal_angle: np.ndarray | None = None   # (4,) rad, the trajectory's final pose
 
     @property
     def real_time_factor(self) -> float:
@@ -91,7 +93,22 @@ class CosimResult:
                 "tracking_ticks": int(track.sum()),
                 "max_motor_torque_session_Nm": float(np.abs(log.motor_torque_cmd).max()) if self.ticks else 0.0,
                 "compute_p50_us": float(np.percentile(log.compute_us, 50)) if self.ticks else 0.0,
-                "compute_p99_us": float(np.percentile(log.compute_us, 99)) if self.ticks else 0.0}
+                "compute_p99_us": float(np.percentile(log.compute_us, 99)) if self.ticks else 0.0,
+                **self.residual_vibration()}
+
+    def residual_vibration(self) -> dict:
+        """Peak Euclidean deviation (rad) of the plant's true joint angles from the goal, from 0.1 s to 0.5 s
+        after the trajectory's end (RESIDUAL_WINDOW_S); NaN when the run did not end or the tail is shorter."""
+        log, rate = self.log, 1.0 / (self.log.time[1] - self.log.time[0]) if self.ticks > 1 else 1.0
+        tracking = np.flatnonzero(self.log.mode == Mode.TRACKING)
+        if self.goal_state != "done" or not len(tracking) or self.goal_angle is None:
+            return {"residual_vibration_rad": float("nan")}
+        end = tracking[-1] + 1                        # the tick at t_N (its state ended the run)
+        lo, hi = (end + int(round(w * rate)) for w in RESIDUAL_WINDOW_S)
+        if hi >= self.ticks:
+            return {"residual_vibration_rad": float("nan")}
+        deviation = np.linalg.norm(log.joint_angle_true[lo:hi + 1] - self.goal_angle, axis=1)
+        return {"residual_vibration_rad": float(deviation.max())}
 
 
 class _SimulatedClockBus:
@@ -145,7 +162,7 @@ class _SimTruth:
 
 
 def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_path=None, seconds=None,
-               settle_s: float = 0.2, tail_s: float = 0.2, start_at_trajectory: bool = True,
+               settle_s: float = 0.2, tail_s: float = 0.6, start_at_trajectory: bool = True,
                feedback: str | None = None, record=None) -> CosimResult:
     """Run the scenario of the module docstring; ``seconds`` caps the simulated time (s); ``feedback``
     ("pd", "ilqr", "none") replaces the config's ``control.tracking_feedback`` for this run.
@@ -227,7 +244,8 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         return CosimResult(report=report, log=log.truncated(k), ticks=k, simulated_s=k * dt, wall_s=wall,
                            qp_active_ticks_total=controller.filter.active_ticks,
                            qp_failed_solves=controller.filter.failed_solves, faults=list(controller.modes.faults),
-                           goal_state=goal_state, goal_reason=goal_reason)
+                           goal_state=goal_state, goal_reason=goal_reason,
+                           goal_angle=np.array(trajectory.joint_angle[-1], float))
     finally:
         if recorder is not None:
             recorder.close()

@@ -1,0 +1,271 @@
+"""Belt-aware tracking: iLQR on the compliant arm with the one-tick delay, its TVLQR gains and a Kalman observer.
+
+The solver of the three parts (crocoddyl's split): the dynamics are :mod:`.compliant_dynamics`, the
+discrete delayed model and its linearisation :mod:`.delayed`; here the problem and its solution.
+
+Given a planned (rigid-model) trajectory, :func:`plan_belt_tracking` finds the compliant model's nominal
+motion that follows it, and the feedback about that motion:
+
+* the horizon is the trajectory's ticks j = -1 .. N-1 (the tick before the start computes interval 0's
+  command), i.e. N+1 decisions w_j = the command of interval j+1, from z_{-1} = the arm at rest at the start
+  (belts stretched for gravity, the pending command the holding torque);
+* cost: sum_j 1/2 (z_j - z_ref,j)^T Q (z_j - z_ref,j) + 1/2 (w_j - w_ref,j)^T R (w_j - w_ref,j) + terminal
+  1/2 e^T Q_f e, with z_ref the plan's theta, theta_dot (the belts' mu, mu_dot follow freely, weighted
+  only through the belt *stretch rate* mu_dot - S theta_dot, which damps the belts' ringing), w_ref the
+  plan's motor torques + the model correction, and a terminal cost that asks for rest at the goal with the
+  belts still (no residual vibration after the end);
+* iLQR iterations (linearise, Riccati backward pass, forward rollout with line search) on the nonlinear
+  delayed model; the last backward pass's K_j are the time-varying LQR gains about the nominal (TVLQR);
+* a time-varying Kalman filter (forward Riccati on the same linearisation) with the motors' measurements
+  y = [mu, mu_dot] (quantised encoders) estimates the joint side (theta, theta_dot) and the belt state; the
+  pending command is known exactly.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from ..model.arm import Arm
+from .compliant_dynamics import MU, MU_DOT, NQ, NU, NX, THETA, THETA_DOT, CompliantDynamics, CompliantParameters
+from .delayed import NZ, linearise, rollout
+from .library import Trajectory
+
+NY = 2 * NQ          # measured: mu, mu_dot
+
+
+@dataclass
+class BeltWeights:
+    theta: float = 2e5              # per rad^2 (each tick)
+    theta_dot: float = 5.0          # per (rad/s)^2
+    stretch_rate: float = 1.0       # (mu_dot - S theta_dot)^2, per (rad/s)^2
+    command: float = 1.0            # (w - w_ref)^2 per Nm^2
+    terminal_theta: float = 2e7
+    terminal_theta_dot: float = 1e4
+    terminal_stretch_rate: float = 1e3
+    # Kalman filter: process noise (per tick) and measurement noise (standard deviations)
+    accel_noise_rad_s: float = 2e-3          # joint-velocity change per tick left unexplained (rad/s)
+    rotor_noise_rad_s: float = 2e-2          # motor-velocity change per tick left unexplained (rad/s)
+    angle_noise_rad: float = 5e-4            # encoder (MIT 16 bit over 50 rad: 0.76 mrad quantum)
+    velocity_noise_rad_s: float = 0.5        # velocity field: 12 bit over 400 rad/s (0.1 rad/s quantum), and at rest
+    #                                          it reads half a quantum off (zero is no code point): a bias, trusted little
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class BeltPlan:
+    """The belt-aware tracking data of a trajectory (N intervals); index k < N = the command of interval k,
+    computed in tick k-1 from the state there; row N = the regulator at the goal (steady state)."""
+
+    state: np.ndarray            # (N+1, 20) nominal z at tick k-1: [theta, theta_dot, mu, mu_dot, pending]
+    command: np.ndarray          # (N+1, 4) nominal command of interval k (Nm, MIT torque field)
+    gain: np.ndarray             # (N+1, 4, 20) u_k = command[k] + gain[k] (state[k] - z)
+    transition: np.ndarray       # (N+1, 16, 20) dx at tick k-1 = transition[k] dz at tick k-2 (k >= 1)
+    observer_gain: np.ndarray    # (N+1, 16, 8) Kalman gain at tick k-1 on [mu, mu_dot] innovations
+    final_state: np.ndarray      # (16,) nominal x at t_N
+    meta: dict = field(default_factory=dict)
+
+
+def _cost_matrices(dyn: CompliantDynamics, w: BeltWeights):
+    S = dyn.S
+    rate = np.zeros((NQ, NZ))        # mu_dot - S theta_dot
+    rate[:, MU_DOT] = np.eye(NQ)
+    rate[:, THETA_DOT] = -S
+
+    def build(q_theta, q_theta_dot, q_rate):
+        Q = np.zeros((NZ, NZ))
+        Q[THETA, THETA] = q_theta * np.eye(NQ)
+        Q[THETA_DOT, THETA_DOT] += q_theta_dot * np.eye(NQ)
+        Q += q_rate * rate.T @ rate
+        return Q
+
+    return (build(w.theta, w.theta_dot, w.stretch_rate),
+            build(w.terminal_theta, w.terminal_theta_dot, w.terminal_stretch_rate),
+            w.command * np.eye(NU))
+
+
+def backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref, reg: float = 0.0):
+    """Riccati recursion with the cost's linear terms: (K (n, 4, 20), k (n, 4), expected (d1, d2))."""
+    n = len(A)
+    K = np.empty((n, NU, NZ))
+    kff = np.empty((n, NU))
+    Vx = Qf @ (zs[n] - z_ref[n])
+    Vxx = Qf.copy()
+    d1 = d2 = 0.0
+    for j in range(n - 1, -1, -1):
+        Aj, Bj = A[j], B[j]
+        lx = Q @ (zs[j] - z_ref[j])
+        lu = R @ (ws[j] - w_ref[j])
+        VA = Vxx @ Aj
+        Qx = lx + Aj.T @ Vx
+        Qu = lu + Bj.T @ Vx
+        Qxx = Q + Aj.T @ VA
+        Quu = R + Bj.T @ Vxx @ Bj
+        Qux = Bj.T @ VA
+        Quu_r = Quu + reg * np.eye(NU)
+        K[j] = -np.linalg.solve(Quu_r, Qux)
+        kff[j] = -np.linalg.solve(Quu_r, Qu)
+        d1 += kff[j] @ Qu
+        d2 += kff[j] @ Quu @ kff[j]
+        Vx = Qx + K[j].T @ Quu @ kff[j] + K[j].T @ Qu + Qux.T @ kff[j]
+        Vxx = Qxx + K[j].T @ Quu @ K[j] + K[j].T @ Qux + Qux.T @ K[j]
+        Vxx = 0.5 * (Vxx + Vxx.T)
+    return K, kff, (d1, d2)
+
+
+def total_cost(Q, R, Qf, zs, ws, z_ref, w_ref) -> float:
+    e, u = zs - z_ref, ws - w_ref
+    return float(0.5 * (np.einsum("ki,ij,kj->", e[:-1], Q, e[:-1]) + np.einsum("ki,ij,kj->", u, R, u))
+                 + 0.5 * e[-1] @ Qf @ e[-1])
+
+
+def _noise(weights: BeltWeights, h: float):
+    """(C, W, V): the measurement map y = C z and the process / measurement noise covariances."""
+    C = np.zeros((NY, NZ))
+    C[:NQ, MU] = np.eye(NQ)
+    C[NQ:, MU_DOT] = np.eye(NQ)
+    W = np.zeros((NZ, NZ))
+    W[THETA_DOT, THETA_DOT] = weights.accel_noise_rad_s ** 2 * np.eye(NQ)
+    W[THETA, THETA] = (0.5 * h * weights.accel_noise_rad_s) ** 2 * np.eye(NQ)
+    W[MU_DOT, MU_DOT] = weights.rotor_noise_rad_s ** 2 * np.eye(NQ)
+    W[MU, MU] = (0.5 * h * weights.rotor_noise_rad_s) ** 2 * np.eye(NQ)
+    V = np.diag([weights.angle_noise_rad ** 2] * NQ + [weights.velocity_noise_rad_s ** 2] * NQ)
+    return C, W, V
+
+
+def steady_state_gains(A, B, Q, R, weights: BeltWeights, h: float):
+    """Infinite-horizon LQR (K, P) and Kalman gain L (16, 8) of the time-invariant (A, B): the goal's regulator."""
+    X = NX      # the pending command is a pure delay (A's last rows are 0): solve on all 20 states
+    P = solve_discrete_are(A, B, Q, R)
+    K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    C, W, V = _noise(weights, h)
+    W = W + 1e-12 * np.eye(NZ)
+    Pk = solve_discrete_are(A.T, C.T, W, V)          # a priori covariance
+    L = np.linalg.solve(C @ Pk @ C.T + V, C @ Pk).T
+    return K, P, L[:X]
+
+
+def kalman_gains(A, weights: BeltWeights, h: float):
+    """Time-varying Kalman gains L_j (n, 16, 8) for y = [mu, mu_dot] along the transitions A (n, 20, 20)."""
+    n = len(A)
+    C, W, V = _noise(weights, h)
+    P = np.zeros((NZ, NZ))              # the start: at rest, known (the first tick initialises from y)
+    P[THETA, THETA] = (1e-3) ** 2 * np.eye(NQ)
+    P[THETA_DOT, THETA_DOT] = (1e-2) ** 2 * np.eye(NQ)
+    P[MU, MU] = (1e-3) ** 2 * np.eye(NQ)
+    P[MU_DOT, MU_DOT] = (1e-1) ** 2 * np.eye(NQ)
+    L = np.zeros((n, NX, NY))
+    for j in range(n):
+        if j > 0:
+            P = A[j - 1] @ P @ A[j - 1].T + W
+        S_in = C @ P @ C.T + V
+        Lj = np.linalg.solve(S_in, C @ P).T          # (20, 8)
+        L[j] = Lj[:NX]
+        P = (np.eye(NZ) - Lj @ C) @ P
+        P = 0.5 * (P + P.T)
+    return L
+
+
+def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray | None = None,
+                       weights: BeltWeights | None = None, iterations: int = 6, K_mu_scale: float = 1.0,
+                       log=None) -> BeltPlan:
+    """The compliant nominal, TVLQR gains and Kalman gains for ``trajectory`` on ``arm`` (the physical arm:
+    ee_inertia_scale 1). ``correction`` (N, 4) joint torques: the feed-forward correction the daemon adds."""
+    t_start = time.perf_counter()
+    w8 = weights or BeltWeights()
+    h = trajectory.dt
+    n = trajectory.n_intervals
+    q0 = trajectory.joint_angle[0]
+    dyn = CompliantDynamics(arm, CompliantParameters.of_arm(arm, q0, K_mu_scale))
+    S, S_inv = dyn.S, arm.transmission.S_inv
+    x_start, u_start = dyn.equilibrium(q0)
+    x_goal, u_goal = dyn.equilibrium(trajectory.joint_angle[-1])
+
+    # the plan's commands of intervals 0..N-1, then the goal's holding torque (interval N)
+    tau = trajectory.joint_torque + (0.0 if correction is None else correction)
+    w_ref = np.vstack([tau @ S_inv, u_goal])                         # zeta = S^-T tau  (N+1, 4)
+    # the reference at ticks -1 .. N: the plan's joint motion (at rest before the start)
+    theta = np.vstack([q0, trajectory.joint_angle])
+    theta_dot = np.vstack([np.zeros(NQ), trajectory.joint_velocity])
+    z_ref = np.zeros((n + 2, NZ))
+    z_ref[:, THETA], z_ref[:, THETA_DOT] = theta, theta_dot
+    z_ref[:, MU_DOT] = theta_dot @ S.T
+    z_ref[:, MU] = theta @ S.T
+    z_ref[0, NX:] = u_start
+    z_ref[1:, NX:] = w_ref
+    # velocity setpoints the controller sends with the pending command of tick j (interval j-1)
+    v_des = np.vstack([np.zeros(NQ), trajectory.joint_velocity[:n] @ S.T])
+    z0 = np.concatenate([x_start, u_start])
+    Q, Qf, R = _cost_matrices(dyn, w8)
+    # the goal's regulator (steady state at rest there); its cost-to-go ends the finite horizon
+    z_goal = np.concatenate([x_goal, u_goal])
+    A_goal, B_goal = linearise(dyn, z_goal[None], np.zeros((1, NQ)), h)
+    K_goal, P_goal, L_goal = steady_state_gains(A_goal[0], B_goal[0], Q, R, w8, h)
+    Qf = Qf + P_goal
+
+    # first nominal: the plan's commands under TVLQR gains about the reference itself
+    A, B = linearise(dyn, z_ref[:-1], v_des, h)
+    K, _, _ = backward_pass(A, B, Q, R, Qf, z_ref, w_ref, z_ref, w_ref)
+    zs, ws = rollout(dyn, z0, w_ref, v_des, h, -K, z_ref[:-1])
+    J = total_cost(Q, R, Qf, zs, ws, z_ref, w_ref)
+    history = [J]
+    reg = 0.0
+    for it in range(iterations):
+        A, B = linearise(dyn, zs[:-1], v_des, h)
+        K, kff, (d1, d2) = backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref, reg)
+        alpha, accepted = 1.0, False
+        for _ in range(8):
+            zn, wn = rollout(dyn, z0, ws + alpha * kff, v_des, h, -K, zs[:-1])
+            Jn = total_cost(Q, R, Qf, zn, wn, z_ref, w_ref)
+            if np.isfinite(Jn) and Jn < J:
+                accepted = True
+                break
+            alpha *= 0.5
+        if log:
+            log(f"belt iLQR {it + 1}: cost {J:.6g} -> {Jn:.6g} (alpha {alpha:g})")
+        if not accepted:
+            break
+        improvement = (J - Jn) / max(J, 1e-12)
+        zs, ws, J = zn, wn, Jn
+        history.append(J)
+        if improvement < 1e-4:
+            break
+    # the gains about the final nominal
+    A, B = linearise(dyn, zs[:-1], v_des, h)
+    K, _, _ = backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref)
+    L = kalman_gains(A, w8, h)
+    transition = np.zeros((n + 1, NX, NZ))
+    transition[1:n] = A[:n - 1, :NX]          # dx at tick k-1 from dz at tick k-2
+    transition[n] = A_goal[0, :NX]
+    e = zs[1:, THETA] - z_ref[1:, THETA]
+    meta = {"weights": w8.as_dict(), "iterations": len(history) - 1, "cost": J, "cost_history": history,
+            "K_mu_scale": K_mu_scale, "solve_s": time.perf_counter() - t_start,
+            "nominal_rms_error_rad": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
+            "nominal_final_error_rad": float(np.linalg.norm(e[-1])),
+            "max_command_Nm": float(np.abs(ws[:n]).max()),
+            "model": "compliant (theta, theta_dot, mu, mu_dot) + pending command, RK4 x4 per tick",
+            "belt_damping_Nms_rad": dyn.p.belt_damping.tolist()}
+    return BeltPlan(state=np.vstack([zs[:n], z_goal]), command=np.vstack([ws[:n], u_goal]),
+                    gain=np.concatenate([-K[:n], -K_goal[None]]), transition=transition,
+                    observer_gain=np.concatenate([L[:n], L_goal[None]]), final_state=zs[n, :NX].copy(), meta=meta)
+
+
+def with_belt_gains(config, trajectory: Trajectory, weights: BeltWeights | None = None, log=None) -> Trajectory:
+    """``trajectory`` with its belt-aware tracking data (``Trajectory.belt``, ``meta.belt``) for the arm of
+    ``config``, planned about the feed-forward the daemon sends (the config's model correction included)."""
+    from dataclasses import replace
+
+    from ..control.tracking import trajectory_correction
+    from ..model.arm import load_arm
+
+    arm = load_arm(config)
+    plan = plan_belt_tracking(arm, trajectory, trajectory_correction(config, arm, trajectory), weights, log=log)
+    belt = {"belt_state": plan.state, "belt_command": plan.command, "belt_gain": plan.gain,
+            "belt_transition": plan.transition, "belt_observer_gain": plan.observer_gain}
+    meta = dict(trajectory.meta)
+    meta["belt"] = {**plan.meta, "feedforward_correction": bool(config["control"]["feedforward_correction"])}
+    return replace(trajectory, belt=belt, meta=meta)

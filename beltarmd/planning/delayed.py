@@ -1,0 +1,69 @@
+"""The compliant arm in discrete time with the one-tick command delay, and its linearisation.
+
+Timing (the MIT exchange, ``control.command_delay_ticks`` = 1): the controller's tick j measures the state
+x_j at t_j and computes the command of interval j+1 ([t_{j+1}, t_{j+2}]); the command acting over interval
+j is the one computed in tick j-1, the *pending* command p_j, known exactly to the controller (it sent it).
+The augmented state z_j = [x_j, p_j] (20,) then evolves under the tick's decision w_j (= p_{j+1}):
+
+    z_{j+1} = [F(x_j, p_j; v_des_j), w_j]
+
+with F one period of the continuous dynamics (:mod:`.compliant_dynamics`) under the zero-order-held
+command p_j and velocity setpoint v_des_j (RK4 with ``SUBSTEPS`` sub-steps: the rotors on the belts ring
+at ~2000 rad/s, beyond what one 1 ms RK4 step resolves). The linearisation about a nominal (z_j, w_j) is
+exact for the zero-order hold of the linearised continuous model: [A_d B_d] from expm([[f_x f_u], [0 0]] h).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+
+from .compliant_dynamics import NU, NX, CompliantDynamics
+
+NZ = NX + NU          # augmented state: x (16) + pending command (4)
+SUBSTEPS = 4          # RK4 sub-steps per period: lambda h = 0.5 for the rotors' 2000 rad/s
+
+
+def step(dyn: CompliantDynamics, x: np.ndarray, u: np.ndarray, v_des: np.ndarray, h: float,
+         substeps: int = SUBSTEPS) -> np.ndarray:
+    """x after one period h (s) under the held command u (Nm) and motor velocity setpoint v_des (rad/s)."""
+    f = dyn.derivative
+    s = h / substeps
+    for _ in range(substeps):
+        k1 = f(x, u, v_des)
+        k2 = f(x + 0.5 * s * k1, u, v_des)
+        k3 = f(x + 0.5 * s * k2, u, v_des)
+        k4 = f(x + s * k3, u, v_des)
+        x = x + (s / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    return x
+
+
+def rollout(dyn: CompliantDynamics, z0: np.ndarray, w_ff: np.ndarray, v_des: np.ndarray, h: float,
+            gain: np.ndarray | None = None, z_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Simulate len(w_ff) ticks from z0 under w_j = w_ff[j] + gain[j] (z_ref[j] - z_j) (open loop without
+    ``gain``). Returns (zs (N+1, 20), ws (N, 4))."""
+    n = len(w_ff)
+    zs = np.empty((n + 1, NZ))
+    ws = np.empty((n, NU))
+    zs[0] = z0
+    for j in range(n):
+        z = zs[j]
+        w = w_ff[j] if gain is None else w_ff[j] + gain[j] @ (z_ref[j] - z)
+        ws[j] = w
+        zs[j + 1, :NX] = step(dyn, z[:NX], z[NX:], v_des[j], h)
+        zs[j + 1, NX:] = w
+    return zs, ws
+
+
+def linearise(dyn: CompliantDynamics, zs: np.ndarray, v_des: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(A (N, 20, 20), B (N, 20, 4)) of z_{j+1} = A_j z_j + B_j w_j about the nominal zs (N, 20)."""
+    n = len(zs)
+    A = np.zeros((n, NZ, NZ))
+    B = np.zeros((n, NZ, NU))
+    B[:, NX:, :] = np.eye(NU)
+    M = np.zeros((NZ, NZ))
+    for j in range(n):
+        fx, fu = dyn.jacobians(zs[j, :NX], zs[j, NX:], v_des[j])
+        M[:NX, :NX] = fx
+        M[:NX, NX:] = fu
+        A[j, :NX] = expm(M * h)[:NX]
+    return A, B

@@ -212,8 +212,11 @@ class BeltStateFeedback:
       nominal: predict dx = belt_transition[k] dz_prev (the linearised compliant model over one period
       with the pending command), correct with belt_observer_gain[k] times the [mu, mu_dot] innovation.
       Its first tick starts from the estimator's theta (S^-1 mu with the belt deflection K_mu^-1 zeta
-      removed) and theta_dot (S^-1 mu_dot, low-passed).
-    Per tick: three matrix-vector products (16x20, 16x8, 4x20) and a few vector operations, no allocation.
+      removed) and theta_dot (S^-1 mu_dot, low-passed);
+    - d: a torque disturbance per motor (what the model does not know: another payload, friction),
+      estimated by the same filter as a random walk acting beside the pending command; the command
+      subtracts it (u = belt_command - G dz - d): integral action, offset-free at rest.
+    Per tick: three matrix-vector products (16x20, 20x8, 4x20) and a few vector operations, no allocation.
     """
 
     holds_goal = True
@@ -237,18 +240,23 @@ class BeltStateFeedback:
         self._dz = np.zeros(20)
         self._dx = np.zeros(16)
         self._innovation = np.zeros(8)
-        self._correction = np.zeros(16)
+        self._correction = np.zeros(20)
+        self._d = np.zeros(4)            # the estimated torque disturbance (Nm)
         self._u = np.zeros(4)
         self._row = -1                   # the row used last (-1: none yet)
         self.index = 0
         self.theta = self.theta_dot = None
         self.mu = self.mu_dot = self.pending = None
+        self.fresh = None
 
-    def bind(self, mu, mu_dot, pending, theta=None, theta_dot=None) -> None:
+    def bind(self, mu, mu_dot, pending, theta=None, theta_dot=None, fresh=None) -> None:
         """The arrays the controller refreshes each tick: measured mu (rad), mu_dot (rad/s), the command
-        going out this tick (Nm, the pending one), and (for ``hold``) the estimator's theta, theta_dot."""
+        going out this tick (Nm, the pending one), and (for ``hold``) the estimator's theta, theta_dot;
+        ``fresh()``: whether every motor replied this tick (without: always). A tick without fresh
+        replies only predicts (a motor's last value is not a measurement of now)."""
         self.mu, self.mu_dot, self.pending = mu, mu_dot, pending
         self.theta, self.theta_dot = theta, theta_dot
+        self.fresh = fresh
 
     start_angle = TrajectoryTracker.start_angle
     start_velocity = TrajectoryTracker.start_velocity
@@ -274,26 +282,33 @@ class BeltStateFeedback:
         z_nom = self._z_nom[row]
         z, dz, dx = self._z, self._dz, self._dx
         last = self._row
-        if last < 0 or not (row == last + 1 or row == last == self.n_intervals):   # start (or a gap): from the estimator
+        continuing = last >= 0 and (row == last + 1 or row == last == self.n_intervals)
+        if not continuing:                          # the first tick (or after a gap): from the estimator
             dx[0:4] = theta
             dx[4:8] = theta_dot
             dx[8:12] = self.mu
             dx[12:16] = self.mu_dot
             dx -= z_nom[:16]
+            self._d[:] = 0.0
         else:
             # the previous estimate against the nominal this row's transition starts from
             np.subtract(z, self._z_nom[row - 1 if row < self.n_intervals else row], out=dz)
+            dz[16:20] += self._d                                      # the torque acting: p + d
             np.dot(self._T[row], dz, out=dx)                          # predict
-            inn = self._innovation
-            np.subtract(self.mu, z_nom[8:12], out=inn[0:4])
-            np.subtract(self.mu_dot, z_nom[12:16], out=inn[4:8])
-            inn -= dx[8:16]
-            np.dot(self._L[row], inn, out=self._correction)           # correct
-            dx += self._correction
+            if self.fresh is None or self.fresh():                   # correct (not with a motor's stale reply)
+                inn = self._innovation
+                np.subtract(self.mu, z_nom[8:12], out=inn[0:4])
+                np.subtract(self.mu_dot, z_nom[12:16], out=inn[4:8])
+                inn -= dx[8:16]
+                corr = self._correction
+                np.dot(self._L[row], inn, out=corr)
+                dx += corr[:16]
+                self._d += corr[16:20]
         dz[:16] = dx
         np.subtract(self.pending, z_nom[16:20], out=dz[16:20])
         np.add(dz, z_nom, out=z)
-        np.dot(self._gain[row], dz, out=self._u)                      # u = u_nom - G dz
+        np.dot(self._gain[row], dz, out=self._u)                      # u = u_nom - G dz - d
+        self._u += self._d
         np.subtract(self._u_nom[row], self._u, out=self._u)
         np.dot(self._S_T, self._u, out=tau_out)
         self._row = row

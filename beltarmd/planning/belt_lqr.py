@@ -17,7 +17,9 @@ motion that follows it, and the feedback about that motion:
 * iLQR iterations (linearise, Riccati backward pass, forward rollout with line search) on the nonlinear
   delayed model; the last backward pass's K_j are the time-varying LQR gains about the nominal (TVLQR);
 * a time-varying Kalman filter (forward Riccati on the same linearisation) with the motors' measurements
-  y = [mu, mu_dot] (quantised encoders) estimates the joint side (theta, theta_dot) and the belt state; the
+  y = [mu, mu_dot] (quantised encoders) estimates the joint side (theta, theta_dot), the belt state and a
+  torque disturbance d per motor (a random walk acting beside the pending command: what the model does not
+  know, e.g. another payload; the command subtracts it, which gives the regulator integral action); the
   pending command is known exactly.
 """
 from __future__ import annotations
@@ -45,10 +47,13 @@ class BeltWeights:
     terminal_theta: float = 2e7
     terminal_theta_dot: float = 1e4
     terminal_stretch_rate: float = 1e3
+    terminal_stretch: float = 1e5   # (mu - S theta - the goal's static stretch)^2 at t_N, per rad^2
     # Kalman filter: process noise (per tick) and measurement noise (standard deviations)
     accel_noise_rad_s: float = 2e-3          # joint-velocity change per tick left unexplained (rad/s)
     rotor_noise_rad_s: float = 2e-2          # motor-velocity change per tick left unexplained (rad/s)
     angle_noise_rad: float = 5e-4            # encoder (MIT 16 bit over 50 rad: 0.76 mrad quantum)
+    disturbance_noise_Nm: float = 2e-3       # random walk per tick of the motors' torque disturbance d
+    hold_noise_scale: float = 0.3            # the goal's observer: process noise scaled (the arm at rest)
     velocity_noise_rad_s: float = 0.5        # velocity field: 12 bit over 400 rad/s (0.1 rad/s quantum), and at rest
     #                                          it reads half a quantum off (zero is no code point): a bias, trusted little
 
@@ -65,7 +70,7 @@ class BeltPlan:
     command: np.ndarray          # (N+1, 4) nominal command of interval k (Nm, MIT torque field)
     gain: np.ndarray             # (N+1, 4, 20) u_k = command[k] + gain[k] (state[k] - z)
     transition: np.ndarray       # (N+1, 16, 20) dx at tick k-1 = transition[k] dz at tick k-2 (k >= 1)
-    observer_gain: np.ndarray    # (N+1, 16, 8) Kalman gain at tick k-1 on [mu, mu_dot] innovations
+    observer_gain: np.ndarray    # (N+1, 20, 8) Kalman gain of [x, d] at tick k-1 on [mu, mu_dot] innovations
     final_state: np.ndarray      # (16,) nominal x at t_N
     meta: dict = field(default_factory=dict)
 
@@ -76,15 +81,19 @@ def _cost_matrices(dyn: CompliantDynamics, w: BeltWeights):
     rate[:, MU_DOT] = np.eye(NQ)
     rate[:, THETA_DOT] = -S
 
-    def build(q_theta, q_theta_dot, q_rate):
+    stretch = np.zeros((NQ, NZ))     # mu - S theta
+    stretch[:, MU] = np.eye(NQ)
+    stretch[:, THETA] = -S
+
+    def build(q_theta, q_theta_dot, q_rate, q_stretch=0.0):
         Q = np.zeros((NZ, NZ))
         Q[THETA, THETA] = q_theta * np.eye(NQ)
         Q[THETA_DOT, THETA_DOT] += q_theta_dot * np.eye(NQ)
-        Q += q_rate * rate.T @ rate
+        Q += q_rate * rate.T @ rate + q_stretch * stretch.T @ stretch
         return Q
 
     return (build(w.theta, w.theta_dot, w.stretch_rate),
-            build(w.terminal_theta, w.terminal_theta_dot, w.terminal_stretch_rate),
+            build(w.terminal_theta, w.terminal_theta_dot, w.terminal_stretch_rate, w.terminal_stretch),
             w.command * np.eye(NU))
 
 
@@ -123,12 +132,24 @@ def total_cost(Q, R, Qf, zs, ws, z_ref, w_ref) -> float:
                  + 0.5 * e[-1] @ Qf @ e[-1])
 
 
+NS = NX + NU         # the observer's state s = [x, d]: d a torque disturbance beside the pending command
+
+
+def observer_transition(A: np.ndarray) -> np.ndarray:
+    """F (20, 20) of s = [x, d] from the augmented model's A (20, 20): x+ = A_x x + A_p (p + d), d+ = d."""
+    F = np.zeros((NS, NS))
+    F[:NX] = A[:NX]
+    F[NX:, NX:] = np.eye(NU)
+    return F
+
+
 def _noise(weights: BeltWeights, h: float):
-    """(C, W, V): the measurement map y = C z and the process / measurement noise covariances."""
-    C = np.zeros((NY, NZ))
+    """(C, W, V) of the observer: y = C s and the process / measurement noise covariances."""
+    C = np.zeros((NY, NS))
     C[:NQ, MU] = np.eye(NQ)
     C[NQ:, MU_DOT] = np.eye(NQ)
-    W = np.zeros((NZ, NZ))
+    W = np.zeros((NS, NS))
+    W[NX:, NX:] = weights.disturbance_noise_Nm ** 2 * np.eye(NU)
     W[THETA_DOT, THETA_DOT] = weights.accel_noise_rad_s ** 2 * np.eye(NQ)
     W[THETA, THETA] = (0.5 * h * weights.accel_noise_rad_s) ** 2 * np.eye(NQ)
     W[MU_DOT, MU_DOT] = weights.rotor_noise_rad_s ** 2 * np.eye(NQ)
@@ -138,34 +159,35 @@ def _noise(weights: BeltWeights, h: float):
 
 
 def steady_state_gains(A, B, Q, R, weights: BeltWeights, h: float):
-    """Infinite-horizon LQR (K, P) and Kalman gain L (16, 8) of the time-invariant (A, B): the goal's regulator."""
-    X = NX      # the pending command is a pure delay (A's last rows are 0): solve on all 20 states
+    """Infinite-horizon LQR (K, P) and Kalman gain L (20, 8) of the time-invariant (A, B): the goal's regulator."""
     P = solve_discrete_are(A, B, Q, R)
     K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     C, W, V = _noise(weights, h)
-    W = W + 1e-12 * np.eye(NZ)
-    Pk = solve_discrete_are(A.T, C.T, W, V)          # a priori covariance
+    W = W * weights.hold_noise_scale ** 2
+    F = observer_transition(A)
+    Pk = solve_discrete_are(F.T, C.T, W + 1e-14 * np.eye(NS), V)          # a priori covariance
     L = np.linalg.solve(C @ Pk @ C.T + V, C @ Pk).T
-    return K, P, L[:X]
+    return K, P, L
 
 
 def kalman_gains(A, weights: BeltWeights, h: float):
-    """Time-varying Kalman gains L_j (n, 16, 8) for y = [mu, mu_dot] along the transitions A (n, 20, 20)."""
+    """Time-varying Kalman gains L_j (n, 20, 8) of s = [x, d] for y = [mu, mu_dot] along the transitions A."""
     n = len(A)
     C, W, V = _noise(weights, h)
-    P = np.zeros((NZ, NZ))              # the start: at rest, known (the first tick initialises from y)
+    P = np.zeros((NS, NS))              # the start: at rest, known (the first tick initialises from y)
     P[THETA, THETA] = (1e-3) ** 2 * np.eye(NQ)
     P[THETA_DOT, THETA_DOT] = (1e-2) ** 2 * np.eye(NQ)
     P[MU, MU] = (1e-3) ** 2 * np.eye(NQ)
     P[MU_DOT, MU_DOT] = (1e-1) ** 2 * np.eye(NQ)
-    L = np.zeros((n, NX, NY))
+    P[NX:, NX:] = (0.05) ** 2 * np.eye(NU)
+    L = np.zeros((n, NS, NY))
     for j in range(n):
         if j > 0:
-            P = A[j - 1] @ P @ A[j - 1].T + W
-        S_in = C @ P @ C.T + V
-        Lj = np.linalg.solve(S_in, C @ P).T          # (20, 8)
-        L[j] = Lj[:NX]
-        P = (np.eye(NZ) - Lj @ C) @ P
+            F = observer_transition(A[j - 1])
+            P = F @ P @ F.T + W
+        Lj = np.linalg.solve(C @ P @ C.T + V, C @ P).T          # (20, 8)
+        L[j] = Lj
+        P = (np.eye(NS) - Lj @ C) @ P
         P = 0.5 * (P + P.T)
     return L
 
@@ -195,6 +217,7 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
     z_ref[:, THETA], z_ref[:, THETA_DOT] = theta, theta_dot
     z_ref[:, MU_DOT] = theta_dot @ S.T
     z_ref[:, MU] = theta @ S.T
+    z_ref[-1, MU] = x_goal[MU]              # at t_N: the goal's static stretch (terminal_stretch)
     z_ref[0, NX:] = u_start
     z_ref[1:, NX:] = w_ref
     # velocity setpoints the controller sends with the pending command of tick j (interval j-1)

@@ -29,6 +29,7 @@ NQ = 4
 NX = 4 * NQ          # theta, theta_dot, mu, mu_dot
 NU = NQ
 THETA, THETA_DOT, MU, MU_DOT = (slice(i * NQ, (i + 1) * NQ) for i in range(4))
+_UPPER = np.triu(np.ones((NQ, NQ), dtype=bool))
 
 
 @dataclass
@@ -101,7 +102,7 @@ class CompliantDynamics:
         p, S, S_T = self.p, self.S, self.S_T
         tau = self.joint_torques(x)
         a_q, a_v, Minv = pin.computeABADerivatives(self.model, self.data, x[THETA], x[THETA_DOT], tau)
-        Minv = np.triu(Minv) + np.triu(Minv, 1).T
+        Minv = np.where(_UPPER, Minv, Minv.T)       # Pinocchio fills the upper triangle
         KS, DS = p.K_mu[:, None] * S, p.belt_damping[:, None] * S      # dbeta/dtheta = -KS, /dtheta_dot = -DS
         A = np.zeros((NX, NX))
         A[THETA, THETA_DOT] = np.eye(NQ)

@@ -57,13 +57,11 @@ def rollout(dyn: CompliantDynamics, z0: np.ndarray, w_ff: np.ndarray, v_des: np.
 def linearise(dyn: CompliantDynamics, zs: np.ndarray, v_des: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """(A (N, 20, 20), B (N, 20, 4)) of z_{j+1} = A_j z_j + B_j w_j about the nominal zs (N, 20)."""
     n = len(zs)
+    M = np.zeros((n, NZ, NZ))
+    for j in range(n):
+        M[j, :NX, :NX], M[j, :NX, NX:] = dyn.jacobians(zs[j, :NX], zs[j, NX:], v_des[j])
     A = np.zeros((n, NZ, NZ))
+    A[:, :NX] = expm(M * h)[:, :NX]          # one batched call
     B = np.zeros((n, NZ, NU))
     B[:, NX:, :] = np.eye(NU)
-    M = np.zeros((NZ, NZ))
-    for j in range(n):
-        fx, fu = dyn.jacobians(zs[j, :NX], zs[j, NX:], v_des[j])
-        M[:NX, :NX] = fx
-        M[:NX, NX:] = fu
-        A[j, :NX] = expm(M * h)[:NX]
     return A, B

@@ -53,7 +53,7 @@ ARRAY_KEYS = ("time", "joint_angle", "joint_velocity", "joint_torque", "motor_to
 KEYS = ARRAY_KEYS + ("gain_space", "meta")
 N_BELT_STATE = 5 * N_JOINTS       # theta, theta_dot, mu, mu_dot, pending command
 BELT_SHAPES = {"belt_state": (N_BELT_STATE,), "belt_command": (N_JOINTS,), "belt_gain": (N_JOINTS, N_BELT_STATE),
-               "belt_transition": (4 * N_JOINTS, N_BELT_STATE), "belt_observer_gain": (4 * N_JOINTS, 2 * N_JOINTS)}
+               "belt_transition": (4 * N_JOINTS, N_BELT_STATE), "belt_observer_gain": (5 * N_JOINTS, 2 * N_JOINTS)}
 BELT_KEYS = tuple(BELT_SHAPES)
 TIME_STEP_RTOL = 1e-6  # allowed relative spread of the time steps
 

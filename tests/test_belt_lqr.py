@@ -1,0 +1,204 @@
+"""Belt-aware tracking (issue 15): the compliant model with the one-tick command delay, the TVLQR and
+observer gains in trajectory files, the fallback without them, and the lock-step figures."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+
+from beltarmd.control.controller import Controller
+from beltarmd.errors import TrajectoryFileError
+from beltarmd.planning.belt_lqr import with_belt_gains
+from beltarmd.planning.compliant_dynamics import MU, NX, THETA, CompliantDynamics, CompliantParameters
+from beltarmd.planning.delayed import NZ, linearise, rollout, step
+from beltarmd.planning.library import BELT_KEYS, TrajectoryLibrary, load_trajectory, save_trajectory
+
+H = 1e-3
+
+
+@pytest.fixture(scope="module")
+def paper(config):
+    return TrajectoryLibrary(config=config).load("paper_actuation")
+
+
+def head(traj, n):
+    """The first n intervals of a trajectory (its gains dropped)."""
+    return replace(traj, time=traj.time[:n + 1], joint_angle=traj.joint_angle[:n + 1],
+                   joint_velocity=traj.joint_velocity[:n + 1], joint_torque=traj.joint_torque[:n],
+                   motor_torque=traj.motor_torque[:n], feedback_gain=traj.feedback_gain[:n], belt=None)
+
+
+@pytest.fixture(scope="module")
+def dyn(arm, paper):
+    return CompliantDynamics(arm, CompliantParameters.of_arm(arm, paper.joint_angle[0]))
+
+
+def test_model_holds_its_equilibrium_and_matches_the_plant_fmu(arm, config, dyn, paper):
+    """At rest with the belts stretched for gravity nothing moves; and a torque step from there moves the
+    model as the plant FMU moves under the same motor law (its own RK4, its own derivation of D_mu)."""
+    from beltarmd.plant import ensure_fmu
+    from beltarmd.sim.plant import FmuPlant
+
+    q0 = paper.joint_angle[0]
+    x_eq, u_eq = dyn.equilibrium(q0)
+    np.testing.assert_allclose(step(dyn, x_eq, u_eq, np.zeros(4), H), x_eq, atol=1e-9)
+    plant = FmuPlant(ensure_fmu(config), initial_joint_angles=q0)
+    try:
+        x = np.concatenate([q0, np.zeros(4), arm.transmission.motor_angles(q0), np.zeros(4)])  # relaxed belts
+        u = np.array([0.5, -0.3, 0.2, 0.1])
+        kd = dyn.p.motor_kd
+        plant.law[:] = 0.0
+        plant.law[0], plant.law[4] = u, kd           # t_ff, kd (v_des = 0)
+        for _ in range(30):
+            x = step(dyn, x, u, np.zeros(4), H)
+            plant.step(H)
+        np.testing.assert_allclose(plant.joint_angle, x[THETA], atol=2e-7)
+        np.testing.assert_allclose(plant.motor_angle, x[MU], atol=2e-7)
+    finally:
+        plant.close()
+
+
+def test_the_command_acts_one_tick_later(dyn, paper):
+    """z_{j+1} = [F(x_j, p_j), w_j]: a step in the tick-0 decision shows in the arm's state first at tick 2,
+    exactly as the plant stepped with the command one period late; the linearisation predicts it."""
+    x_eq, u_eq = dyn.equilibrium(paper.joint_angle[0])
+    z0 = np.concatenate([x_eq, u_eq])
+    n, v = 6, np.zeros((6, 4))
+    hold = np.tile(u_eq, (n, 1))
+    kick = hold.copy()
+    kick[0] += [0.05, 0.0, 0.0, 0.0]                 # decided in tick 0: acts over interval 1
+    zs0, _ = rollout(dyn, z0, hold, v, H)
+    zs1, _ = rollout(dyn, z0, kick, v, H)
+    np.testing.assert_allclose(zs1[1, :NX], zs0[1, :NX], atol=1e-12)     # x_1: not yet
+    np.testing.assert_allclose(zs1[1, NX:], kick[0])                      # ... but pending
+    assert np.abs(zs1[2, :NX] - zs0[2, :NX]).max() > 1e-6                # x_2: acted over [t_1, t_2]
+    # the plant with the delay written out: x_{j+1} = F(x_j, command of tick j-1)
+    x, applied = x_eq.copy(), [u_eq] + list(kick)
+    for j in range(n):
+        x = step(dyn, x, applied[j], np.zeros(4), H)
+        np.testing.assert_allclose(zs1[j + 1, :NX], x, atol=1e-12)
+    A, B = linearise(dyn, zs0[:-1], v, H)
+    dz = np.zeros(NZ)
+    for j in range(n):
+        dz = A[j] @ dz + B[j] @ (kick[j] - hold[j])
+    # exact zero-order hold of the linearised model vs RK4 x4 per tick: within a percent of the response
+    np.testing.assert_allclose(dz, zs1[-1] - zs0[-1], atol=1e-2 * np.abs(zs1[-1] - zs0[-1]).max())
+
+
+def test_gains_in_the_file_and_back(config, paper, tmp_path):
+    short = head(paper, 60)
+    traj = with_belt_gains(config, short)
+    n = short.n_intervals
+    shapes = {k: traj.belt[k].shape for k in BELT_KEYS}
+    assert shapes == {"belt_state": (n + 1, 20), "belt_command": (n + 1, 4), "belt_gain": (n + 1, 4, 20),
+                      "belt_transition": (n + 1, 16, 20), "belt_observer_gain": (n + 1, 20, 8)}
+    assert traj.meta["belt"]["iterations"] >= 1
+    path = save_trajectory(tmp_path / "short.npz", traj)
+    back = load_trajectory(path, config)
+    for k in BELT_KEYS:
+        np.testing.assert_array_equal(back.belt[k], traj.belt[k])
+    # a file without them (every file before them) loads as before
+    old = load_trajectory(save_trajectory(tmp_path / "old.npz", short), config)
+    assert old.belt is None
+    # all or none, with the right shapes
+    broken = dict(traj.belt)
+    del broken["belt_gain"]
+    with pytest.raises(TrajectoryFileError, match="lacks \\['belt_gain'\\]"):
+        save_trajectory(tmp_path / "bad.npz", replace(traj, belt=broken))
+    wrong = dict(traj.belt, belt_gain=traj.belt["belt_gain"][:, :, :16])
+    with pytest.raises(TrajectoryFileError, match="'belt_gain' must have shape"):
+        save_trajectory(tmp_path / "bad.npz", replace(traj, belt=wrong))
+
+
+def _running_controller(arm, traj):
+    c = Controller(arm)
+    mu = arm.transmission.motor_angles(traj.joint_angle[0])
+    c.update_state(0.0, mu, np.zeros(4), np.zeros(4))
+    c.handle("enable", {})
+    return c
+
+
+def test_a_file_without_belt_gains_falls_back_to_pd_and_says_so(arm, paper):
+    traj = head(paper, 40)
+    c = _running_controller(arm, traj)
+    reply = c.handle("run", {"trajectory": traj, "feedback": "belt_lqr"})
+    assert reply["ok"] and "tracking with pd" in reply["feedback_note"]
+    assert c.run.extra["feedback"] == "pd" and "belt-gains" in c.run.extra["feedback_note"]
+
+
+def test_the_feedback_tick_allocates_nothing_and_uses_the_pending_command(arm, config, paper):
+    import tracemalloc
+
+    from beltarmd.control.tracking import BeltStateFeedback
+
+    traj = with_belt_gains(config, head(paper, 30))
+    fb = BeltStateFeedback(traj, arm.transmission)
+    mu, mu_dot, pending = np.zeros(4), np.zeros(4), np.zeros(4)
+    theta, theta_dot = np.zeros(4), np.zeros(4)
+    fb.bind(mu, mu_dot, pending, theta, theta_dot)
+    z = traj.belt["belt_state"]
+    tau = np.zeros(4)
+
+    def tick(k):
+        mu[:], mu_dot[:], pending[:] = z[k, 8:12], z[k, 12:16], z[k, 16:20]
+        theta[:], theta_dot[:] = z[k, 0:4], z[k, 4:8]
+        return fb.torque(k * H + 1e-7, theta, theta_dot, tau)
+
+    for k in range(5):                                 # on the nominal: the nominal command
+        assert not tick(k)
+        np.testing.assert_allclose(tau, arm.transmission.joint_torques(traj.belt["belt_command"][k]), atol=1e-6)
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for k in range(5, 25):
+        tick(k)
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, "filename") if "tracking.py" in str(s.traceback))
+    assert grown <= 0
+    # another pending command changes the command by the gain's pending columns
+    tick(25)
+    u_nominal = tau.copy()
+    fb._row = 24                                        # same tick again, pending +0.1 Nm on motor 1
+    mu[:], mu_dot[:], pending[:] = z[25, 8:12], z[25, 12:16], z[25, 16:20] + [0.1, 0, 0, 0]
+    fb._z[:] = z[24]
+    fb._d[:] = 0.0
+    fb.torque(25 * H + 1e-7, theta, theta_dot, tau)
+    expected = u_nominal - arm.transmission.joint_torques(traj.belt["belt_gain"][25][:, 16] * 0.1)
+    np.testing.assert_allclose(tau, expected, atol=1e-6)
+
+
+def beltarm(*args):
+    return subprocess.run([sys.executable, "-m", "beltarmd.cli.beltarm", *map(str, args)], capture_output=True,
+                          text=True, cwd=REPO)
+
+
+def test_lockstep_figures_beat_pd(config, paper, tmp_path):
+    """`beltarm cosim --feedback belt_lqr --json` on the paper trajectory against the plant's truth: the issue's
+    targets, and better than feed-forward + PD on every figure."""
+    path = save_trajectory(tmp_path / "paper_belt.npz", with_belt_gains(config, paper))
+    figures = {}
+    for feedback in ("belt_lqr", "pd"):
+        proc = beltarm("cosim", "--trajectory", path, "--feedback", feedback, "--json")
+        assert proc.returncode == 0, proc.stderr
+        figures[feedback] = s = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert s["goal_state"] == "done" and s["faults"] == [] and s["truth"] is True
+    belt, pd = figures["belt_lqr"], figures["pd"]
+    assert belt["feedback"] == "belt_lqr"
+    assert belt["rms_error_rad"] <= 0.7e-3 and belt["final_error_rad"] <= 0.5e-3
+    assert belt["max_motor_torque_Nm"] <= 6.0
+    assert belt["residual_vibration_rad"] <= 0.4e-3          # target 0.2 mrad: the encoder's quantum is 0.76
+    for key in ("rms_error_rad", "final_error_rad", "max_error_rad", "residual_vibration_rad"):
+        assert belt[key] < pd[key], key
+
+
+def test_cosim_exits_nonzero_when_the_run_aborts(config, paper):
+    """The rigid iLQR gains on the compliant plant abort the paper trajectory on the path tolerance."""
+    proc = beltarm("cosim", "--trajectory", "paper_actuation", "--feedback", "ilqr", "--json")
+    s = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert s["goal_state"] == "aborted" and proc.returncode == 1

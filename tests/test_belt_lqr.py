@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ import pytest
 from conftest import REPO
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.record import TickRecord
 from beltarmd.errors import TrajectoryFileError
 from beltarmd.planning.belt_lqr import with_belt_gains
 from beltarmd.planning.compliant_dynamics import MU, NX, THETA, CompliantDynamics, CompliantParameters
@@ -118,8 +120,9 @@ def test_gains_in_the_file_and_back(config, paper, tmp_path):
 
 def _running_controller(arm, traj):
     c = Controller(arm)
-    mu = arm.transmission.motor_angles(traj.joint_angle[0])
-    c.update_state(0.0, mu, np.zeros(4), np.zeros(4))
+    rec = TickRecord()
+    rec.motor_angle[:] = arm.transmission.motor_angles(traj.joint_angle[0])
+    c.step(rec, rec)
     c.handle("enable", {})
     return c
 
@@ -139,9 +142,10 @@ def test_the_feedback_tick_allocates_nothing_and_uses_the_pending_command(arm, c
 
     traj = with_belt_gains(config, head(paper, 30))
     fb = BeltStateFeedback(traj, arm.transmission)
-    mu, mu_dot, pending = np.zeros(4), np.zeros(4), np.zeros(4)
-    theta, theta_dot = np.zeros(4), np.zeros(4)
-    fb.bind(mu, mu_dot, pending, theta, theta_dot)
+    src = SimpleNamespace(mu=np.zeros(4), mu_dot=np.zeros(4), zeta_cmd=np.zeros(4), theta=np.zeros(4),
+                          theta_dot=np.zeros(4), state_fresh=True)
+    mu, mu_dot, pending, theta, theta_dot = src.mu, src.mu_dot, src.zeta_cmd, src.theta, src.theta_dot
+    fb.bind(src)
     z = traj.belt["belt_state"]
     tau = np.zeros(4)
 

@@ -258,8 +258,7 @@ class Controller:
             feedback = "pd"
         if feedback == "belt_lqr":
             tracker = BeltStateFeedback(trajectory, self.arm.transmission)
-            tracker.bind(self.mu, self.mu_dot, self.zeta_cmd, self.theta, self.theta_dot,   # zeta_cmd: going out now
-                         fresh=lambda: self.state_fresh)
+            tracker.bind(self)      # mu, mu_dot, zeta_cmd (the command going out), theta, state_fresh per tick
         gain = None if feedback == "ilqr" else (np.hstack([np.diag(self.pd.kp), np.diag(self.pd.kd)])
                                                 if feedback == "pd" else np.zeros((N, 2 * N)))
         if feedback != "belt_lqr":

@@ -245,18 +245,15 @@ class BeltStateFeedback:
         self._u = np.zeros(4)
         self._row = -1                   # the row used last (-1: none yet)
         self.index = 0
-        self.theta = self.theta_dot = None
-        self.mu = self.mu_dot = self.pending = None
-        self.fresh = None
+        self.source = None
 
-    def bind(self, mu, mu_dot, pending, theta=None, theta_dot=None, fresh=None) -> None:
-        """The arrays the controller refreshes each tick: measured mu (rad), mu_dot (rad/s), the command
-        going out this tick (Nm, the pending one), and (for ``hold``) the estimator's theta, theta_dot;
-        ``fresh()``: whether every motor replied this tick (without: always). A tick without fresh
-        replies only predicts (a motor's last value is not a measurement of now)."""
-        self.mu, self.mu_dot, self.pending = mu, mu_dot, pending
-        self.theta, self.theta_dot = theta, theta_dot
-        self.fresh = fresh
+    def bind(self, state) -> None:
+        """Where the tick's inputs are read, each tick: ``state.mu`` (rad) and ``state.mu_dot`` (rad/s)
+        measured, ``state.zeta_cmd`` the command going out this tick (Nm, the pending one; read before the
+        tick overwrites it), ``state.theta`` / ``state.theta_dot`` the estimator's joint state (for ``hold``)
+        and ``state.state_fresh`` whether every motor replied (a tick without fresh replies only predicts:
+        a motor's last value is not a measurement of now). The controller passes itself."""
+        self.source = state
 
     start_angle = TrajectoryTracker.start_angle
     start_velocity = TrajectoryTracker.start_velocity
@@ -276,18 +273,20 @@ class BeltStateFeedback:
 
     def hold(self, tau_out) -> None:
         """The goal's regulator (row N): joint torques tau = S^T u into ``tau_out``."""
-        self._command(self.n_intervals, self.theta, self.theta_dot, tau_out)
+        self._command(self.n_intervals, self.source.theta, self.source.theta_dot, tau_out)
 
     def _command(self, row: int, theta, theta_dot, tau_out) -> None:
         z_nom = self._z_nom[row]
         z, dz, dx = self._z, self._dz, self._dx
+        src = self.source
+        mu, mu_dot = src.mu, src.mu_dot
         last = self._row
         continuing = last >= 0 and (row == last + 1 or row == last == self.n_intervals)
         if not continuing:                          # the first tick (or after a gap): from the estimator
             dx[0:4] = theta
             dx[4:8] = theta_dot
-            dx[8:12] = self.mu
-            dx[12:16] = self.mu_dot
+            dx[8:12] = mu
+            dx[12:16] = mu_dot
             dx -= z_nom[:16]
             self._d[:] = 0.0
         else:
@@ -295,17 +294,17 @@ class BeltStateFeedback:
             np.subtract(z, self._z_nom[row - 1 if row < self.n_intervals else row], out=dz)
             dz[16:20] += self._d                                      # the torque acting: p + d
             np.dot(self._T[row], dz, out=dx)                          # predict
-            if self.fresh is None or self.fresh():                   # correct (not with a motor's stale reply)
+            if src.state_fresh:                                      # correct (not with a motor's stale reply)
                 inn = self._innovation
-                np.subtract(self.mu, z_nom[8:12], out=inn[0:4])
-                np.subtract(self.mu_dot, z_nom[12:16], out=inn[4:8])
+                np.subtract(mu, z_nom[8:12], out=inn[0:4])
+                np.subtract(mu_dot, z_nom[12:16], out=inn[4:8])
                 inn -= dx[8:16]
                 corr = self._correction
                 np.dot(self._L[row], inn, out=corr)
                 dx += corr[:16]
                 self._d += corr[16:20]
         dz[:16] = dx
-        np.subtract(self.pending, z_nom[16:20], out=dz[16:20])
+        np.subtract(src.zeta_cmd, z_nom[16:20], out=dz[16:20])
         np.add(dz, z_nom, out=z)
         np.dot(self._gain[row], dz, out=self._u)                      # u = u_nom - G dz - d
         self._u += self._d

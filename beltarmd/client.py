@@ -114,14 +114,20 @@ class Client:
     def list(self) -> dict:
         return self.command("list")
 
-    def goto(self, joint_angle, wait: bool = False, timeout_s: float | None = None,
-             profile: str | None = None, duration_s: float | None = None) -> dict:
+    def goto(self, joint_angle=None, wait: bool = False, timeout_s: float | None = None,
+             profile: str | None = None, duration_s: float | None = None, tool=None) -> dict:
         """Move to ``joint_angle`` (4 rad). ``profile``: "smooth" (ruckig), "energy" or "time" (planned;
         default: the daemon's ``planning.default_profile``); ``duration_s``: smooth/energy only. The reply's
         ``plan`` has the planned duration, predicted motor loss and peak power, planning time, fallback.
+        ``tool`` = (x m, z m, pitch rad, roll rad) instead of ``joint_angle``: the tool frame's pose in the
+        arm's plane, solved by inverse kinematics within the joint ranges (refused with the reason if none).
         With ``wait``: the goal record once over (``timed_out``: True if ``timeout_s`` passed first)."""
         extra = ({"profile": profile} if profile else {}) | ({} if duration_s is None else {"duration": float(duration_s)})
-        reply = self.command("goto", joint_angle=[float(v) for v in joint_angle], client=self.client_id, **extra)
+        if tool is not None:
+            extra["tool"] = [float(v) for v in tool]
+        else:
+            extra["joint_angle"] = [float(v) for v in joint_angle]
+        reply = self.command("goto", client=self.client_id, **extra)
         if not wait or not reply.get("ok"):
             return reply
         return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0)

@@ -86,3 +86,21 @@ def test_bad_profiles_and_durations_are_refused(client):
         assert not r["ok"] and words in r["reason"], (fields, r)
     r = client.goto([0.0, 0.0, 0.0, 4.0], profile="energy")
     assert not r["ok"] and "outside its limits" in r["reason"]
+
+
+def test_tool_goals_through_the_daemon(client, daemon, arm):
+    from beltarmd.model.kinematics import ToolKinematics
+    kin = ToolKinematics(arm)
+    q = np.array([0.5, -0.6, 0.4, 0.3])
+    pose = kin.tool_pose(q)
+    reply = client.goto(tool=pose, profile="energy")
+    assert reply["ok"] and reply["plan"]["used"] == "energy", reply
+    np.testing.assert_allclose(kin.tool_pose(reply["plan"]["joint_angle"]), pose, atol=1e-5)
+    done = client.wait_goal(reply["goal_id"], reply["duration_s"] + 10)
+    assert done["state"] == "reached", done
+    r = client.goto(tool=[1.0, 0.0, 0.0, 0.0])                     # smooth: solved in the planner too
+    assert not r["ok"] and "beyond the arm's reach" in r["reason"]
+    out = daemon.ctl("goto", "--tool", "0", "0.5", "0", "0", "--profile", "smooth")
+    assert out.returncode == 1 and "within the joint ranges" in out.stderr, out
+    out = daemon.ctl("goto", "--tool", *map(str, kin.tool_pose(np.zeros(4))), "--wait")
+    assert out.returncode == 0, out

@@ -2,7 +2,7 @@
 
     beltarmctl [--connect EP] [--arm ID] [--tls-ca PEM --tls-cert PEM --tls-key PEM] status [--json]
     beltarmctl enable | disable | estop | reset | list
-    beltarmctl goto Q1 Q2 Q3 Q4 [--profile smooth|energy|time] [--duration S] [--wait] [--timeout S]
+    beltarmctl goto Q1 Q2 Q3 Q4 | --tool X Z PITCH ROLL [--profile smooth|energy|time] [--duration S] [--wait]
     beltarmctl run FILE_OR_NAME [--wait] [--timeout S] [--json]
     beltarmctl watch [--seconds S] [--json]
 
@@ -43,7 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
                        ("list", "the daemon's trajectory library")):
         sub.add_parser(name, parents=[common], help=text).add_argument("--json", action="store_true")
     g = sub.add_parser("goto", parents=[common], help="jerk-limited move to joint angles (rad)")
-    g.add_argument("joint_angle", nargs=4, metavar="Q", help="joint angle (rad)")
+    g.add_argument("joint_angle", nargs="*", metavar="Q", help="4 joint angles (rad)")
+    g.add_argument("--tool", nargs=4, metavar=("X", "Z", "PITCH", "ROLL"),
+                   help="instead of joint angles: the tool's position in the arm's plane (m), pitch and roll (rad)")
     g.add_argument("--wait", action="store_true", help="wait until reached (exit 1 if not)")
     g.add_argument("--timeout", type=float, metavar="S", help="with --wait: give up after S seconds")
     g.add_argument("--json", action="store_true")
@@ -113,12 +115,17 @@ def _print_plan(plan: dict) -> None:
 
 
 def cmd_goto(client: Client, args) -> int:
-    try:
-        q = [float(v) for v in args.joint_angle]
-    except ValueError:
-        print(f"error: joint angles must be numbers (rad), got {args.joint_angle}", file=sys.stderr)
+    if bool(args.tool) == bool(args.joint_angle) or (args.joint_angle and len(args.joint_angle) != 4):
+        print("error: give 4 joint angles Q1 Q2 Q3 Q4 (rad) or --tool X Z PITCH ROLL", file=sys.stderr)
         return 2
-    reply = client.goto(q, wait=args.wait, timeout_s=args.timeout, profile=args.profile, duration_s=args.duration)
+    try:
+        q = [float(v) for v in args.joint_angle] if args.joint_angle else None
+        tool = [float(v) for v in args.tool] if args.tool else None
+    except ValueError:
+        print(f"error: joint angles and tool poses must be numbers, got {args.joint_angle or args.tool}", file=sys.stderr)
+        return 2
+    reply = client.goto(q, wait=args.wait, timeout_s=args.timeout, profile=args.profile, duration_s=args.duration,
+                        tool=tool)
     plan = reply.get("plan")
     if plan and not args.json:
         _print_plan(plan)

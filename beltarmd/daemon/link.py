@@ -185,7 +185,8 @@ class LinkProcess:
         """A goto that waits for the planner process (beltarmd.daemon.planner): answered in the pool too."""
         if message["name"] != "goto":
             return False
-        return (message["args"].get("profile") or self._default_profile) != "smooth"
+        args = message["args"]
+        return "tool" in args or (args.get("profile") or self._default_profile) != "smooth"
 
     def _handle(self, message: dict) -> None:
         name = message["name"]

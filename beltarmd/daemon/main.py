@@ -203,20 +203,24 @@ class Daemon:
             return {"ok": False, "reason": f"goto: duration must be a number of seconds in (0, 1000), got {duration!r}"}
         if profile == "time" and duration is not None:
             return {"ok": False, "reason": "goto: the time profile finds its own duration (no duration)"}
+        tool = args.get("tool")
+        if (tool is None) == (args.get("joint_angle") is None):
+            return {"ok": False, "reason": "goto: give either joint_angle (4 rad) or tool (x, z, pitch, roll)"}
         goal = {"joint_angle": args.get("joint_angle"), "client": args.get("client"), "received_s": received_s}
-        if profile == "smooth":
+        if profile == "smooth" and tool is None:
             return self.loop.post("goto", {**goal, "duration_s": duration})
         c = self.controller
-        try:
-            target = validate_joint_goal(args.get("joint_angle"), c.lower, c.upper)
-            planned = self.planner.plan(c.planned_goal_start(), target, profile, duration, received_s)
+        try:                                          # tool goals: inverse kinematics in the planner too
+            target = None if tool is not None else validate_joint_goal(args.get("joint_angle"), c.lower, c.upper)
+            planned = self.planner.plan(c.planned_goal_start(), target, profile, duration, received_s, tool)
         except GoalError as exc:
             return {"ok": False, "reason": str(exc)}
         summary = planned["summary"]
+        goal["joint_angle"] = summary["joint_angle"]
         if summary["used"] == "refused":
             return {"ok": False, "reason": summary["fallback"], "plan": summary}
-        if planned["trajectory"] is None:         # the budget's fallback: the smooth move
-            reply = self.loop.post("goto", {**goal, "plan": summary})
+        if planned["trajectory"] is None:         # smooth (a tool goal), or the budget's fallback
+            reply = self.loop.post("goto", {**goal, "plan": summary, "duration_s": duration})
         else:
             reply = self.loop.post("run", {**goal, "trajectory": planned["trajectory"], "kind": "goto",
                                            "correction": planned["correction"], "plan": summary,

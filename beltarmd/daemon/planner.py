@@ -12,7 +12,8 @@ a finished 1 ms trajectory to track exactly like a ``run`` (its acceptance is th
 costs the control process). The channel is a SOCK_STREAM socket pair framed by
 :class:`multiprocessing.connection.Connection` (a 2 s plan at 1 ms is ~1 MB: beyond one datagram).
 
-Messages (pickled): control -> planner ``{"q0", "qf", "profile", "duration_s", "received_s"}``;
+Messages (pickled): control -> planner ``{"q0", "qf", "profile", "duration_s", "received_s", "tool"}``
+(``tool``: (x, z, pitch, roll), solved here by inverse kinematics, ``beltarmd.model.kinematics``);
 planner -> control ``{"summary": Plan.summary(), "arrays": {trajectory fields} | None, "meta",
 "correction": (N, 4) | None}`` or ``{"error": reason}``; first, once, ``{"ready": True}`` or
 ``{"error": ...}``. One request at a time (a lock): a goal that arrives while another plans waits for
@@ -74,15 +75,15 @@ class PlannerProcess:
             raise ConfigError(message["error"])
         self.ready = True
 
-    def plan(self, q0, qf, profile: str, duration_s, received_s: float) -> dict:
+    def plan(self, q0, qf, profile: str, duration_s, received_s: float, tool=None) -> dict:
         """The planner's answer (``summary``, ``trajectory`` or None, ``correction``); GoalError when it
         failed, is gone, or a newer goal arrived while this one waited or planned."""
         from ..planning.library import Trajectory
         with self._generation_lock:
             self._generation += 1
             mine = self._generation
-        request = {"q0": list(map(float, q0)), "qf": list(map(float, qf)), "profile": profile,
-                   "duration_s": duration_s, "received_s": received_s}
+        request = {"q0": list(map(float, q0)), "qf": None if qf is None else list(map(float, qf)),
+                   "profile": profile, "duration_s": duration_s, "received_s": received_s, "tool": tool}
         with self._lock:
             if mine != self._generation:
                 raise GoalError("replaced by a newer goal while waiting for the planner")
@@ -115,11 +116,14 @@ class PlannerProcess:
             self.proc.wait()
 
 
-def _answer(planner, request: dict) -> dict:
+def _answer(planner, kinematics, request: dict) -> dict:
     # the budget counts from the goal's receipt (CLOCK_MONOTONIC is the same clock in every process)
     started = time.perf_counter() - max(0.0, time.monotonic() - float(request["received_s"]))
     try:
-        plan = planner.plan(request["q0"], request["qf"], request["profile"], request["duration_s"], started)
+        qf = request["qf"]
+        if request.get("tool") is not None:           # a tool goal: joint angles first
+            qf = kinematics.inverse_kinematics(request["tool"], request["q0"])
+        plan = planner.plan(request["q0"], qf, request["profile"], request["duration_s"], started)
         correction = planner.correction(plan)
     except GoalError as exc:
         return {"error": str(exc)}
@@ -127,6 +131,7 @@ def _answer(planner, request: dict) -> dict:
     arrays = None if traj is None else {k: getattr(traj, k) for k in (
         "time", "joint_angle", "joint_velocity", "joint_torque", "motor_torque", "feedback_gain")}
     summary = plan.summary()
+    summary["joint_angle"] = [float(v) for v in qf]
     summary["planning_ms"] = 1e3 * (time.perf_counter() - started)   # correction and all, since receipt
     return {"summary": summary, "arrays": arrays, "meta": None if traj is None else traj.meta,
             "correction": correction}
@@ -143,6 +148,8 @@ def main(argv=None) -> int:
     try:
         from ..planning.profiles import goal_planner
         planner = goal_planner(spec["config"])
+        from ..model.kinematics import ToolKinematics
+        kinematics = ToolKinematics(planner.physical)
         planner.plan(planner.lower * 0.0, planner.lower * 0.0 + 0.1, "energy")   # warm-up: caches, first calls
     except BeltarmError as exc:
         conn.send_bytes(pickle.dumps({"error": f"planner: {exc}"}))
@@ -154,7 +161,7 @@ def main(argv=None) -> int:
         except (EOFError, OSError):
             return 0                                  # the control process closed: end
         try:
-            reply = _answer(planner, request)
+            reply = _answer(planner, kinematics, request)
         except Exception as exc:                      # nothing may end the planner: the goal gets a reason
             log.exception("planning failed")
             reply = {"error": f"planner: internal error ({exc!r}); goal refused"}

@@ -13,7 +13,7 @@ key                kind         payload
 ``disable``        queryable    motors off
 ``estop``          queryable    FAULT: damping, then motors off, latched until ``reset``
 ``reset``          queryable    FAULT -> DISABLED
-``goto``           queryable    payload ``{"joint_angle": [4 rad], "profile": "smooth"|"energy"|"time"?, "duration": s?, "client": id?}``
+``goto``           queryable    payload ``{"joint_angle": [4 rad] | "tool": [x m, z m, pitch, roll], "profile"?, "duration": s?, "client": id?}``
 ``run``            queryable    payload ``{"trajectory": name or path, "client": id?}``
 ``list``           queryable    reply: ``{"ok": true, "trajectories": [names]}``
 ``record``         queryable    ``{"action": "start", "path": FILE.mcap}``, ``{"action": "stop"}``, ``{}``
@@ -107,7 +107,7 @@ MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
 # Anything else is refused with a reason before it reaches the loop: a field the daemon would ignore
 # (say a goto "duration_s") must not look accepted.
 PAYLOAD_FIELDS = {"status": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
-                  "goto": {"joint_angle": list, "profile": str, "duration": (int, float)},
+                  "goto": {"joint_angle": list, "tool": list, "profile": str, "duration": (int, float)},
                   "run": {"trajectory": str, "feedback": str, "feedforward": bool},
                   "record": {"action": str, "path": str}}
 

@@ -52,6 +52,7 @@ PATH_SAMPLES = 101                 # quintic samples for the closed-form shortes
 GOAL_OPTIONS = ILQROptions(max_iterations=60, step_tolerance=2e-2)   # goals: Nm of the last step, looser
 LIMIT_MARGIN_RAD = 0.02            # the joint ranges' penalty starts this far inside them ...
 LIMIT_WEIGHT = 1e5                 # ... with this weight (Nm^2 s / rad^2 per s of running cost)
+SEARCH_FRACTION = 0.6              # time profile: bisection steps start only within this share of the budget
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
 
 
@@ -230,11 +231,12 @@ class GoalPlanner:
             solve_s = ready_s - t_solve
             iterations = result.iterations
             tried = [(t_q, ok)]
-            if ok:            # bisect below T_q while the budget lasts for another solve like the first
+            search_end = t0 + SEARCH_FRACTION * self.planning["time_budget_s"]
+            if ok:            # bisect below T_q while the search's share of the budget lasts for another solve
                 lo, hi = 0.5 * t_q, t_q
                 for _ in range(SEARCH_STEPS):
                     t_try = self.round_up(0.5 * (lo + hi))
-                    if t_try >= hi or deadline - time.perf_counter() < solve_s:
+                    if t_try >= hi or search_end - time.perf_counter() < solve_s:
                         break
                     attempt = self._solve(q0, qf, t_try, limit, deadline)
                     iterations += attempt[2].iterations

@@ -28,6 +28,8 @@ TRAJECTORY = "hop"                     # planned once per campaign (beltarm plan
 HOME = [0.0, 0.0, 0.0, 0.0]
 FAR = [0.8, 0.8, 1.0, 3.0]            # a goto that lasts about 0.6 s (joint 1 at 3 rad/s, 10 rad/s^2)
 JITTER_P99_GOAL_US = 50.0
+SAFE_STOP_S = 2.0                      # SIGTERM/SIGINT: stopped and motors off within this (the loop's stamps)
+EXIT_HANG_S = 30.0                     # ... and the process gone within this (a hang, not a timing bound)
 
 
 def scenario(name: str, ci: bool = False):
@@ -617,7 +619,7 @@ def _signal_mid_motion(c: Campaign, sig) -> tuple[bool, str]:
         t0 = time.monotonic()
         rig.daemon.proc.send_signal(sig)
         try:
-            rig.daemon.proc.wait(5.0)
+            rig.daemon.proc.wait(EXIT_HANG_S)
         except subprocess.TimeoutExpired:
             pass
         exit_s = time.monotonic() - t0
@@ -630,13 +632,19 @@ def _signal_mid_motion(c: Campaign, sig) -> tuple[bool, str]:
     off_at = int(np.flatnonzero(on)[-1]) + 1 if on.any() else 0
     speed_at_off = float(np.abs(rec["joint_velocity"][max(off_at - 1, 0)]).max()) if len(rec) else math.nan
     speed = float(np.abs(moving["joint_velocity"]).max())
-    held = (moving["mode"] == "MOVING" and code == 0 and exit_s <= 2.0 and last is not None
-            and last["mode"] == MODES["DISABLED"] and not last["flags"] & FLAG_MOTORS_ON
+    # the safe stop is the loop's (real time): the motors off within SAFE_STOP_S of the signal, on the state
+    # stamps (CLOCK_MONOTONIC, as t0). The process's exit after it (closing zenoh in the link process, which
+    # runs at normal priority) is not real time: on a busy machine it takes seconds, so it is only checked
+    # to happen (exit 0, no hang) and reported.
+    off_s = ((int(rec["stamp_ns"][min(off_at, len(rec) - 1)]) * 1e-9 - t0) if len(rec) and off_at < len(rec)
+             else math.inf)
+    held = (moving["mode"] == "MOVING" and code == 0 and exit_s < EXIT_HANG_S and off_s <= SAFE_STOP_S
+            and last is not None and last["mode"] == MODES["DISABLED"] and not last["flags"] & FLAG_MOTORS_ON
             and speed_at_off < 0.02 * max(speed, 1.0))        # stopped (within 2 %) before the motors went off
     mode_name = [k for k, v in MODES.items() if last is not None and v == last["mode"]]
-    return held, (f"{sig.name} while MOVING at {speed:.2f} rad/s: exit {code} after "
-                  f"{exit_s:.2f} s; motors off at {speed_at_off:.3f} rad/s, last state {mode_name}, motors "
-                  f"{'on' if last is not None and last['flags'] & FLAG_MOTORS_ON else 'off'}")
+    return held, (f"{sig.name} while MOVING at {speed:.2f} rad/s: motors off {off_s:.2f} s after the signal "
+                  f"(bound {SAFE_STOP_S:g} s) at {speed_at_off:.3f} rad/s, last state {mode_name}; exit {code} "
+                  f"after {exit_s:.2f} s (not real time: judged only not to hang, {EXIT_HANG_S:g} s)")
 
 
 @scenario("sigterm_mid_motion", ci=True)

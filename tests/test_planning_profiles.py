@@ -103,3 +103,16 @@ def test_plans_keep_the_joint_ranges_where_the_free_optimum_leaves_them(planner)
         assert plan.used == profile, plan.fallback
         q = plan.trajectory.joint_angle
         assert (q >= planner.lower).all() and (q <= planner.upper).all()
+
+
+def test_an_earlier_nearby_goal_warm_starts_the_solve(config):
+    planner = goal_planner(config, {"time_budget_s": 30.0})
+    first = planner.plan(Q0, QF, "energy", 0.8)
+    assert first.extra["warm_start"] == "quintic"
+    again = planner.plan(Q0, QF + 0.1, "energy", 0.8)              # 0.1 rad away: within WARM_RADIUS_RAD
+    cold = goal_planner(config, {"time_budget_s": 30.0}).plan(Q0, QF + 0.1, "energy", 0.8)
+    assert again.extra["warm_start"] == "previous" and cold.extra["warm_start"] == "quintic"
+    assert again.iterations < cold.iterations
+    assert again.extra["cost"] == pytest.approx(cold.extra["cost"], rel=5e-3)
+    far = planner.plan(Q0, -QF, "energy", 0.8)
+    assert far.extra["warm_start"] == "quintic"

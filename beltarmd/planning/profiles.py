@@ -13,9 +13,9 @@ with the box (the margin kept) then plans at T_q and, while the budget lasts, bi
 duration is feasible when the box-constrained solve reaches the goal (within ``GOAL_TOLERANCE``).
 
 Warm start (both profiles): the quintic at the chosen duration, its inverse-dynamics motor torques held
-over each knot interval and rolled out under the hold PD gains (mapped to motor torques) about the
-quintic. Measured against :func:`.problem.initial_controls` (the bang-bang start of ``beltarm plan``):
-see docs/design.md.
+over each knot interval, rolled out open loop; or, when an earlier goal with as many knots had both end
+points within ``WARM_RADIUS_RAD``, that goal's solution shifted by the difference of the two quintics'
+torques (the goals of a pick cycle repeat). docs/design.md has the measurements.
 
 Budget: every solve stops at ``planning.time_budget_s`` (wall time since the goal reached the planner);
 a plan not ready by then (reaching the goal within the limits) is a fallback (``planning.budget_fallback``: the smooth move,
@@ -52,6 +52,8 @@ PATH_SAMPLES = 101                 # quintic samples for the closed-form shortes
 GOAL_OPTIONS = ILQROptions(max_iterations=60, step_tolerance=2e-2)   # goals: Nm of the last step, looser
 LIMIT_MARGIN_RAD = 0.02            # the joint ranges' penalty starts this far inside them ...
 LIMIT_WEIGHT = 1e5                 # ... with this weight (Nm^2 s / rad^2 per s of running cost)
+WARM_RADIUS_RAD = 0.3             # an earlier goal this close (both ends, every joint) warm-starts a solve
+MEMORY_SIZE = 64                   # solutions remembered per knot count and torque box
 SEARCH_FRACTION = 0.6              # time profile: bisection steps start only within this share of the budget
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
 
@@ -133,6 +135,8 @@ class GoalPlanner:
         self.smooth = MovePlanner(control)
         self.hold_gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
         self._correction_models = {}
+        self._memory = {}          # (knots, box) -> [(end points (8,), quintic controls, ILQRResult)]
+        self.last_warm = None
 
     def _knot(self, knot_s: float) -> float:
         r = max(1, int(round(knot_s / self.tick_s)))
@@ -189,16 +193,44 @@ class GoalPlanner:
         cost = QuadraticCost.paper("actuation", task.x_goal, task.dt)
         cost = replace(cost, joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
                        limit_weight=LIMIT_WEIGHT)
-        budget = max(deadline - time.perf_counter(), 0.0)
-        result = solve_task(self.dyn, cost, task, self.warm_start(task), limit,
-                            replace(GOAL_OPTIONS, time_budget_s=budget))
+        quintic = self.warm_start(task)
+        us_init, self.last_warm = self._remembered(task, limit, quintic)
+        options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0))
+        us_init, gains_init, xs_init = us_init      # gains: the earlier solution's, about its shifted states
+        result = solve_task(self.dyn, cost, task, us_init, limit, options, gains_init=gains_init, xs_init=xs_init)
         error = np.abs(result.xs[-1] - task.x_goal)
         reached = bool((error[:4] <= GOAL_TOLERANCE[0]).all() and (error[4:] <= GOAL_TOLERANCE[1]).all())
         inside = bool((np.abs(self.dyn.motor_torques(result.us)) <= limit + 1e-9).all())
         fast = np.abs(result.xs[:, 4:] @ self.S_T) >= self.velocity_range
         q = result.xs[:, :4]
         within = bool(((q >= self.lower) & (q <= self.upper)).all())
-        return task, cost, result, reached and inside and within and not fast.any()
+        ok = reached and inside and within and not fast.any()
+        if ok:
+            self._remember(task, limit, quintic, result)
+        return task, cost, result, ok
+
+    # ------------------------------------------------------------------ warm starts from earlier goals
+    def _remembered(self, task: Task, limit, quintic):
+        """(controls, "previous" | "quintic"): the nearest earlier solution with as many knots and the same
+        box, shifted by the difference of the two quintics' torques, if its end points are within
+        ``WARM_RADIUS_RAD`` of these (a pick cycle repeats its goals); else the quintic."""
+        entries = self._memory.get((task.n_intervals, tuple(np.round(limit, 9))), [])
+        ends = np.concatenate([task.q0, task.qf])
+        best = min(entries, key=lambda e: float(np.abs(e[0] - ends).max()), default=None)
+        if best is None or np.abs(best[0] - ends).max() > WARM_RADIUS_RAD:
+            return (quintic, None, None), "quintic"
+        _, quintic_then, result = best
+        shift = self._quintic_states(task) - self._quintic_states(Task(best[0][:4], best[0][4:], task.tf, task.dt))
+        return (result.us + (quintic - quintic_then), result.gains, result.xs + shift), "previous"
+
+    def _quintic_states(self, task: Task) -> np.ndarray:
+        q, dq, _ = quintic(task.q0, task.qf, np.arange(task.n_intervals + 1) / task.n_intervals)
+        return np.concatenate([q, dq / task.tf], axis=1)
+
+    def _remember(self, task: Task, limit, quintic, result) -> None:
+        entries = self._memory.setdefault((task.n_intervals, tuple(np.round(limit, 9))), [])
+        entries.append((np.concatenate([task.q0, task.qf]), quintic, result))
+        del entries[:-MEMORY_SIZE]
 
     def plan(self, q0, qf, profile: str, duration_s: float | None = None, started_s: float | None = None) -> Plan:
         """Plan the goal q0 -> qf (rad, from and to rest) with ``profile``; ``started_s``
@@ -220,7 +252,7 @@ class GoalPlanner:
             task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
             ready_s = time.perf_counter()
             iterations = result.iterations
-            extra = {}
+            extra = {"warm_start": self.last_warm}
         else:
             fraction = 1.0 - self.planning["time_margin"]
             limit = fraction * self.limit
@@ -247,7 +279,8 @@ class GoalPlanner:
                         ready_s = time.perf_counter()
                     else:
                         lo = t_try
-            extra = {"quintic_duration_s": t_q, "durations_tried_s": [[t, f] for t, f in tried]}
+            extra = {"quintic_duration_s": t_q, "durations_tried_s": [[t, f] for t, f in tried],
+                     "warm_start": self.last_warm}
         elapsed = time.perf_counter() - t0
         if not ok or ready_s > deadline:
             why = (f"no {profile} plan reaching the goal within the planning budget "

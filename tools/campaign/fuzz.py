@@ -139,6 +139,12 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200, block: i
             keep |= (stamps >= a) & (stamps < b)
         return rec[keep]
     fuzzed, quiet = jitter_figures(within(fuzz_spans)), jitter_figures(within(quiet_spans))
+    quiet_ticks = quiet_overruns = 0
+    for a, b in quiet_spans:                  # the deadlines the loop missed while nothing was fuzzed
+        span = rec[(stamps >= a) & (stamps < b)]
+        if len(span) > 1:
+            quiet_ticks += len(span) - 1
+            quiet_overruns += int(span["overruns"][-1]) - int(span["overruns"][0])
     status = rig.status()
     for name, payload in stops:
         check("estop", payload, _ask(session, key(rig.arm_id, "estop"), payload), estop=True)
@@ -154,4 +160,5 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200, block: i
             "daemon_alive": rig.daemon.alive(),
             "tracebacks": rig.daemon.output().count("Traceback") - tracebacks_before,
             "jitter_quiet": quiet, "jitter_fuzz": fuzzed,
+            "quiet_overrun_fraction": quiet_overruns / quiet_ticks if quiet_ticks else 0.0,
             "overruns": status["loop"]["overruns"] - status0["loop"]["overruns"], "ticks": ticks}

@@ -18,7 +18,9 @@ goto). Per move:
 
 Ratios are against the smooth move between the same poses (the energy profile's duration is the smooth
 move's rounded up to a knot, so that is the smooth move of the same duration). ``--json`` ends with one
-line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}} (issue 14).
+line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}, "faults": n} (issue 14;
+``faults``: how often the arm was found in FAULT between moves and reset, e.g. deadlines missed on a busy
+machine; the rows of such moves count as ``failed``).
 Timing figures depend on the machine's load: say what else ran.
 """
 from __future__ import annotations
@@ -165,13 +167,19 @@ def main(argv=None) -> int:
                     raise SystemExit("bench_goals: the daemon did not start")
                 time.sleep(1.0)
         rec = Recorder(client, config.arm_id)
+        faults = []
         client.enable()
         for i, (a, b) in enumerate(goal_pairs(config, args.pairs, args.seed)):
             for name in PROFILES:
-                back = client.goto(a.tolist(), profile="smooth", wait=True, timeout_s=20)
-                if back.get("state") != "reached":
-                    client.reset(), client.enable()
-                    client.goto(a.tolist(), profile="smooth", wait=True, timeout_s=20)
+                for _ in range(3):                    # to rest at a; after a fault (a busy machine): reset first
+                    mode = client.status()["mode"]
+                    if mode == "FAULT":
+                        faults.append(client.status()["faults"][-1:])
+                        client.reset()
+                    if mode in ("FAULT", "DISABLED"):
+                        client.enable()
+                    if client.goto(a.tolist(), profile="smooth", wait=True, timeout_s=20).get("state") == "reached":
+                        break
                 time.sleep(0.05)
                 rec.clear()
                 reply = client.goto(b.tolist(), profile=name)
@@ -179,11 +187,11 @@ def main(argv=None) -> int:
                 row = {"pair": i, "fallback": bool(plan.get("fallback")) or not reply.get("ok"),
                        "duration_s": plan.get("planned_duration_s", reply.get("duration_s", np.nan)),
                        "plan_ms": np.nan, "rms_mrad": np.nan, "loss_J": np.nan, "peak_W": np.nan,
-                       "max_motor_torque_Nm": np.nan, "state": "refused"}
+                       "max_motor_torque_Nm": np.nan, "state": "refused", "reason": reply.get("reason")}
                 if reply.get("ok"):
                     goal = client.wait_goal(reply["goal_id"], reply["duration_s"] + 10)
                     time.sleep(0.15)
-                    row["state"] = goal["state"]
+                    row["state"], row["reason"] = goal["state"], goal.get("reason")
                     if goal.get("first_motion_s") and goal.get("received_s"):
                         row["plan_ms"] = 1e3 * (goal["first_motion_s"] - goal["received_s"])
                         row.update(move_figures(rec, goal, row["duration_s"], a, b, planner))
@@ -192,8 +200,10 @@ def main(argv=None) -> int:
                     print(f"pair {i:3d} {name:6s} {row['state']:11s} plan {row['plan_ms']:7.1f} ms  "
                           f"T {row['duration_s']:.3f} s  loss {row['loss_J']:7.2f} J  peak {row['peak_W']:6.0f} W  "
                           f"rms {row['rms_mrad']:6.2f} mrad  |zeta| {row['max_motor_torque_Nm']:.2f} Nm"
-                          f"{'  FALLBACK' if row['fallback'] else ''}", flush=True)
+                          f"{'  FALLBACK' if row['fallback'] else ''}"
+                          f"{'  ' + str(row['reason']) if row['state'] != 'reached' else ''}", flush=True)
         summary = summarise(rows, args.pairs)
+        summary["faults"] = len(faults)
     finally:
         daemon.terminate()
         try:

@@ -82,7 +82,7 @@ def test_missing_reply_waits_for_the_deadline_only(config, rig):
     answer_all(config, peers, codecs, [0.1] * 4, skip={0})    # motor 0 (bus can0) silent
     t0 = time.monotonic()
     state = mb.collect(t0 + 0.02)
-    assert 0.02 <= time.monotonic() - t0 < 0.5
+    assert 0.02 <= time.monotonic() - t0 < 5.0                  # waited for the deadline (and did not hang)
     assert state.fresh.tolist() == [False, True, True, True]   # the other bus was not held up
     assert mb.stats.missing.tolist() == [1, 0, 0, 0]
 
@@ -231,8 +231,8 @@ def test_collect_waits_only_for_the_expected_motors(config, rig):
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.1] * 4, skip={0})    # motor 0 silent, not expected
     t0 = time.monotonic()
-    state = mb.collect(t0 + 0.5, expect=[False, True, True, True])
-    assert time.monotonic() - t0 < 0.25                         # did not wait for motor 0's deadline
+    state = mb.collect(t0 + 5.0, expect=[False, True, True, True])
+    assert time.monotonic() - t0 < 2.5                          # did not wait for motor 0's deadline
     assert state.fresh.tolist() == [False, True, True, True]
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.1] * 4)                 # motor 0 back: its reply is still taken

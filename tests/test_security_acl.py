@@ -72,7 +72,9 @@ def test_operator_commands_and_viewer_estop_latches(secured):
     refused = operator.goto([0.0, 0.0, 0.0, 0.0])            # a later goal cannot override the estop
     assert not refused["ok"] and "FAULT" in refused["reason"]
     assert not operator.enable()["ok"]
-    time.sleep(0.6)                                          # damping_time_s, then reset clears it
+    end = time.monotonic() + 10.0                            # damping_time_s of the loop's ticks (waited for:
+    while operator.status()["motors_on"] and time.monotonic() < end:    # a busy machine's loop runs late)
+        time.sleep(0.05)
     assert operator.reset()["ok"] and operator.status()["mode"] == "DISABLED"
 
 

@@ -60,7 +60,9 @@ def test_plant_time_waits_for_the_controller_then_free_runs(config):
         assert rig.sim.steps == 0                      # no command yet: plant time stands still
         rig.sim.free_run_after_s = 0.02
         rig.tick()
-        time.sleep(0.25)                               # the controller went quiet: real time
+        end = time.monotonic() + 10.0                  # the controller went quiet: real time (waited for, a
+        while rig.sim.free_run_steps <= 100 and time.monotonic() < end:   # busy machine steps it later)
+            time.sleep(0.02)
         assert rig.sim.free_run_steps > 100 and rig.sim.steps == rig.sim.free_run_steps + 1
         rig.sim.free_run_after_s = 0                   # pure lock-step: nothing moves without commands
         rig.tick()

@@ -91,3 +91,33 @@ def test_public_api_path_gives_the_same_answer(transmission):
     a, b = np.zeros(4), np.zeros(4)
     assert fast.apply(tau, a) == plain.apply(tau, b)
     np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_closed_form_matches_osqp_when_no_bound_is_active_and_osqp_takes_over_when_one_is(transmission):
+    S = transmission.S
+    w = np.array([1.0, 2.0, 0.5, 1.5])
+    closed = TorqueFilter(S, 6.0, joint_weight=w, regularization=1e-4, rate_limit_Nm_s=2000.0)
+    solver = TorqueFilter(S, 6.0, joint_weight=w, regularization=1e-4, rate_limit_Nm_s=2000.0)
+    rng = np.random.default_rng(7)
+    a, b = np.zeros(4), np.zeros(4)
+    zeta = np.zeros(4)
+    inside = osqp_used = 0
+    for _ in range(200):
+        zeta = np.clip(zeta + rng.normal(0.0, 1.0, 4), -8.0, 8.0)   # sometimes beyond a limit or the rate
+        tau = transmission.joint_torques(zeta)
+        active = closed.apply(tau, a)
+        solver.ticks += 1
+        solver._lower[:] = np.maximum(solver._previous - solver.rate_step, -6.0)
+        solver._upper[:] = np.minimum(solver._previous + solver.rate_step, 6.0)
+        active_osqp = solver._solve(tau, b)            # OSQP on the same problem, always
+        np.testing.assert_allclose(a, b, atol=1e-4)
+        assert active == active_osqp
+        if closed.last_iterations == 0:
+            inside += 1
+            assert not active
+        else:
+            osqp_used += 1
+        solver._previous[:] = a                        # both continue from the same answer
+        closed._previous[:] = a
+    assert inside > 20 and osqp_used > 20              # both paths were exercised
+    assert 0 < closed.active_ticks <= osqp_used       # OSQP near a bound may find it inactive after all

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from beltarmd.control.modes import Mode
-from beltarmd.control.record import FLAG_MOTORS_ON, TickRecord
+from beltarmd.control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
 from beltarmd.daemon.faults import FaultMonitor
 
 
@@ -35,8 +35,14 @@ def on_record():
     return rec
 
 
+def check(monitor, rec, now_s):
+    """As the loop calls it: FLAG_REPLY_MISSING set where a motor's reply is missing."""
+    rec.flags[0] = (int(rec.flags[0]) & ~FLAG_REPLY_MISSING) | (0 if rec.motor_fresh.all() else FLAG_REPLY_MISSING)
+    return monitor.check(rec, now_s)
+
+
 def run(monitor, rec, ticks, t0=0.0):
-    reasons = [monitor.check(rec, t0 + k * 1e-3) for k in range(ticks)]
+    reasons = [check(monitor, rec, t0 + k * 1e-3) for k in range(ticks)]
     return [(k, r) for k, r in enumerate(reasons) if r is not None]
 
 
@@ -58,7 +64,7 @@ def test_a_silent_motor_after_the_ticks_and_the_time(config, monitor):
 def test_a_stall_of_the_process_is_not_a_silent_motor(config, monitor):
     rec = on_record()
     rec.motor_fresh[1] = 0          # missing ticks enough, but all within a fraction of the time
-    assert [r for r in (monitor.check(rec, 1e-6 * k) for k in range(30)) if r] == []
+    assert [r for r in (check(monitor, rec, 1e-6 * k) for k in range(30)) if r] == []
 
 
 def test_lossy_motor_faults_at_the_end_of_the_window(config, monitor):
@@ -67,7 +73,7 @@ def test_lossy_motor_faults_at_the_end_of_the_window(config, monitor):
     reasons = []
     for k in range(window):
         rec.motor_fresh[3] = 0 if k % 2 else 1      # half lost, never silent long
-        reasons.append(monitor.check(rec, k * 1e-3))
+        reasons.append(check(monitor, rec, k * 1e-3))
     assert reasons[-1] is not None and "motor m4: 50.0% of its replies lost" in reasons[-1]
     assert all(r is None for r in reasons[:-1])
 
@@ -75,13 +81,13 @@ def test_lossy_motor_faults_at_the_end_of_the_window(config, monitor):
 def test_error_code_temperature_overrun_streak(config, monitor):
     rec = on_record()
     rec.motor_error[1] = 7
-    assert monitor.check(rec, 0.0) == "motor m2 reports error code 7"
+    assert check(monitor, rec, 0.0) == "motor m2 reports error code 7"
     rec.motor_error[1] = 0
     rec.motor_temperature[3] = config["safety"]["max_motor_temperature_C"] + 5
-    assert monitor.check(rec, 0.001).startswith("motor m4 at ")
+    assert check(monitor, rec, 0.001).startswith("motor m4 at ")
     rec.motor_temperature[3] = np.nan                 # unknown is no fault
     rec.overrun_streak[0] = config["safety"]["overrun_streak_limit"]
-    assert "deadlines missed in a row" in monitor.check(rec, 0.002)
+    assert "deadlines missed in a row" in check(monitor, rec, 0.002)
 
 
 def test_bus_off_names_the_bus(monitor):
@@ -89,7 +95,7 @@ def test_bus_off_names_the_bus(monitor):
     rec.motor_fresh[:2] = 0
     monitor.bus.stats.bus_off["can0"] = 1
     monitor.bus.state["can0"] = "bus-off"
-    assert monitor.check(rec, 0.0) == "bus can0: bus-off"
+    assert check(monitor, rec, 0.0) == "bus can0: bus-off"
 
 
 def test_nothing_judged_with_motors_off_or_in_fault(monitor):
@@ -98,7 +104,7 @@ def test_nothing_judged_with_motors_off_or_in_fault(monitor):
     rec.motor_error[:] = 3
     rec.flags[0] = 0                                  # motors off
     assert run(monitor, rec, 100) == []
-    rec.flags[0] = FLAG_MOTORS_ON
+    rec.flags[0] |= FLAG_MOTORS_ON
     rec.mode[0] = Mode.FAULT
     assert run(monitor, rec, 100, 0.1) == []
     assert monitor.misses.min() == 200                # still counted (the loop stops waiting for them)

@@ -42,6 +42,9 @@ from .record import (CONTROLLER_FLAGS, FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIV
 from .tracking import BeltStateFeedback, GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
 
 N = N_MOTORS
+# the modes as module constants: on Python 3.11 an enum member's attribute lookup (HOLD) costs
+# microseconds, several times per tick
+DISABLED, HOLD, MOVING, TRACKING, FAULT = Mode.DISABLED, Mode.HOLD, Mode.MOVING, Mode.TRACKING, Mode.FAULT
 FEEDBACK_CHOICES = ("pd", "ilqr", "none", "belt_lqr")   # run: the hold PD gains, the trajectory's iLQR gains,
 # none, or the trajectory's belt-aware TVLQR gains with their observer (tracking.BeltStateFeedback)
 
@@ -141,7 +144,7 @@ class Controller:
     @property
     def motors_on(self) -> bool:
         """Whether the motors should be enabled (FAULT keeps them on while it damps)."""
-        if self.mode is Mode.FAULT:
+        if self.mode is FAULT:
             return self.now_s - self.fault_start_s < self.damping_time_s
         return self.modes.motors_enabled
 
@@ -158,7 +161,7 @@ class Controller:
     def _request_enable(self, args):
         was = self.mode
         self.modes.apply("enable")
-        if was is Mode.DISABLED:
+        if was is DISABLED:
             self._hold_here()
             self.filter.reset(self.zeta_measured)
             self.estimator.reset()
@@ -178,7 +181,7 @@ class Controller:
         return {"mode": self.mode.name}
 
     def _request_reset(self, args):
-        if self.mode is Mode.FAULT and self.motors_on:
+        if self.mode is FAULT and self.motors_on:
             raise GoalError("still damping after the fault: reset again in a moment")
         self.modes.apply("reset")
         return {"mode": self.mode.name}
@@ -213,7 +216,7 @@ class Controller:
             raise GoalError("the daemon is stopping")
         self._check_goal_rate()
         move = self.move
-        return (move.target_rad if self.mode is Mode.MOVING and move is not None else self.hold_angle).copy()
+        return (move.target_rad if self.mode is MOVING and move is not None else self.hold_angle).copy()
 
     def cannot_run(self, feedback) -> str | None:
         """Why a run would be refused whatever its trajectory (wrong mode, goal rate, feedback), or None.
@@ -301,7 +304,7 @@ class Controller:
     def _request_stop(self, args):
         """Safe stop: decelerate along a jerk-limited stop, then HOLD (the loop disables afterwards)."""
         self.shutting_down = bool(args.get("shutdown", False))
-        if self.mode in (Mode.MOVING, Mode.TRACKING):
+        if self.mode in (MOVING, TRACKING):
             self._abort_goal(args.get("reason", "stopped"))
             self.modes.apply("stop")
             self.run = None
@@ -312,7 +315,7 @@ class Controller:
     def client_gone(self, client: str) -> None:
         """The liveliness token of ``client`` vanished: stop its motion if the policy says so."""
         if (self.safety["client_liveliness"] == "hold" and self.goal is not None and self.goal.client == client
-                and self.mode in (Mode.MOVING, Mode.TRACKING)):
+                and self.mode in (MOVING, TRACKING)):
             self._request_stop({"reason": f"client {client} is gone (safety.client_liveliness: hold)"})
 
     def _request_client_gone(self, args):
@@ -321,7 +324,7 @@ class Controller:
         return {"mode": self.mode.name}
 
     def fault(self, reason: str) -> None:
-        if self.mode is not Mode.FAULT:
+        if self.mode is not FAULT:
             self.fault_start_s = self.now_s
         self._abort_goal(f"fault: {reason}")
         self.modes.apply("fault" if reason != "estop" else "estop", reason)
@@ -402,28 +405,28 @@ class Controller:
         t_act = self.now_s + self.lookahead_s
         mode = self.mode
         tau = self.tau_des
-        if mode is Mode.HOLD:
+        if mode is HOLD:
             if self.hold_regulator is not None:
                 self.hold_regulator.hold(tau)
             else:
                 self.dynamics.gravity(self.theta_pred, tau)
                 self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta_pred, self.theta_dot, tau)
             self._settle_check()
-        elif mode is Mode.MOVING or (mode is Mode.TRACKING and self.track_start_s is None):
+        elif mode is MOVING or (mode is TRACKING and self.track_start_s is None):
             self._step_move(t_act, tau)
-        elif mode is Mode.TRACKING:
+        elif mode is TRACKING:
             self._step_track(t_act, tau)
-        elif mode is Mode.FAULT and self.motors_on:
+        elif mode is FAULT and self.motors_on:
             self._fault_damping(tau)
         else:                                        # DISABLED, or FAULT after damping: motors off
             tau[:] = 0.0
             self._command_off()
             return
-        if self.mode is Mode.FAULT and mode is not Mode.FAULT:   # a path fault in this tick: damp from now
+        if self.mode is FAULT and mode is not FAULT:   # a path fault in this tick: damp from now
             self._fault_damping(tau)
         self.limit_active = self.filter.apply(tau, self.zeta_cmd)
         # the MIT command: p_des = kp = 0 (rows stay zero), kd about v_des = S theta_dot_ref, t_ff = zeta
-        if self.mode is Mode.FAULT:                  # damping only: the motors' kd about standstill
+        if self.mode is FAULT:                  # damping only: the motors' kd about standstill
             self.motor_velocity_ref[:] = 0.0
         else:
             np.dot(self._S, self.theta_dot_ref, out=self.motor_velocity_ref)
@@ -457,7 +460,7 @@ class Controller:
         g = self.goal
         if g is not None and g.first_motion_s is None:
             g.first_motion_s = self._wall() + self.dt_s   # this command goes out at the next deadline
-        if over and self.mode is Mode.TRACKING:      # at the trajectory's start state: track from its end
+        if over and self.mode is TRACKING:      # at the trajectory's start state: track from its end
             self.track_start_s = self.move_start_s + move.duration_s
             self.move = None
             if g is not None:

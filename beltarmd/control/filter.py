@@ -5,10 +5,15 @@
            and, optionally, |zeta - zeta_prev| <= rate_max * dt  (a torque-rate limit, Nm/s)
 
 With tau = S^T zeta (paper eq. 6) and no active limit the answer is zeta = S^-T tau_des (up to eps);
-when a limit is active the remaining motors give the joint torques that W weighs most. OSQP solves
-it: the Hessian 2 (S W^2 S^T + eps I) and the constraint matrix I are set up once, each tick only
-changes q = -2 S W^2 tau_des (and the bounds with a rate limit), warm-started from the last answer,
-polishing off. The answer is clipped onto the bounds so a limit holds exactly, not to OSQP's tolerance.
+when a limit is active the remaining motors give the joint torques that W weighs most.
+
+Closed form first: the unconstrained minimiser is zeta* = (S W^2 S^T + eps I)^-1 S W^2 tau_des = M tau_des
+(M computed once). The QP is convex, so when zeta* lies strictly inside the bounds (by more than
+``ACTIVE_TOL_NM``) it *is* the QP's solution: one 4 x 4 product, no solver (the paper's trajectory activates
+no bound). Otherwise OSQP solves it: the Hessian 2 (S W^2 S^T + eps I) and the constraint matrix I are set
+up once, each tick only changes q = -2 S W^2 tau_des (and the bounds with a rate limit), warm-started from
+the last answer, polishing off. Its answer is clipped onto the bounds so a limit holds exactly, not to
+OSQP's tolerance.
 """
 from __future__ import annotations
 
@@ -39,11 +44,16 @@ class TorqueFilter:
         # tau = S^T zeta, so ||W(S^T zeta - tau)||^2 = zeta^T S W^2 S^T zeta - 2 tau^T W^2 S^T zeta + c.
         self._S_W2 = S * w2                          # S W^2 (n, n): q = -2 S W^2 tau
         hessian = 2.0 * (self._S_W2 @ S.T + self.regularization * np.eye(n))
+        # the unconstrained minimiser zeta* = M tau (closed form, used whenever no bound is active)
+        self._M = np.ascontiguousarray(np.linalg.solve(0.5 * hessian, self._S_W2))
+        self._lower_fixed = -self.zeta_max        # the bounds without a rate limit (never written)
         self._q = np.zeros(n)
         self._lower = -self.zeta_max.copy()
         self._upper = self.zeta_max.copy()
         self._previous = np.zeros(n)                 # last output, for the rate limit
         self._slack = np.zeros(n)
+        self._margins = np.zeros(2 * n)              # upper - zeta, zeta - lower: one reduction per tick
+        self._to_upper, self._to_lower = self._margins[:n], self._margins[n:]
         self._solver = osqp.OSQP()
         self._solver.setup(sparse.csc_matrix(np.triu(hessian)), self._q, sparse.identity(n, format="csc"),
                            self._lower, self._upper, polishing=False, warm_starting=True, verbose=False,
@@ -64,14 +74,28 @@ class TorqueFilter:
 
     def apply(self, tau_des, out) -> bool:
         """zeta (Nm, written to ``out``) for the desired joint torques ``tau_des`` (Nm). True if a limit was active."""
-        np.dot(self._S_W2, tau_des, out=self._q)
-        self._q *= -2.0
+        self.ticks += 1
         lower, upper = self._lower, self._upper
         if self.rate_step is not None:
             np.subtract(self._previous, self.rate_step, out=lower)
-            np.maximum(lower, -self.zeta_max, out=lower)
+            np.maximum(lower, self._lower_fixed, out=lower)
             np.add(self._previous, self.rate_step, out=upper)
             np.minimum(upper, self.zeta_max, out=upper)
+        np.dot(self._M, tau_des, out=out)                  # the unconstrained minimiser
+        np.subtract(upper, out, out=self._to_upper)
+        np.subtract(out, lower, out=self._to_lower)
+        if self._margins.min() > ACTIVE_TOL_NM:            # strictly inside: the QP's solution (NaN: not)
+            self.last_iterations = 0
+            if self.rate_step is not None:
+                np.copyto(self._previous, out)
+            return False
+        return self._solve(tau_des, out)
+
+    def _solve(self, tau_des, out) -> bool:
+        """OSQP, for a tick where the unconstrained minimiser leaves the bounds."""
+        np.dot(self._S_W2, tau_des, out=self._q)
+        self._q *= -2.0
+        lower, upper = self._lower, self._upper
         new_l, new_u = (None, None) if self.rate_step is None else (lower, upper)
         if self._core is not None:
             self._core.update_data_vec(q=self._q, l=new_l, u=new_u)
@@ -84,11 +108,11 @@ class TorqueFilter:
         if info.status_val != 1:   # 1 = OSQP_SOLVED
             self.failed_solves += 1
         self.last_iterations = info.iter
-        np.clip(x, lower, upper, out=out)
+        np.minimum(x, upper, out=out)                      # clipped onto the bounds (np.clip kept memory)
+        np.maximum(out, lower, out=out)
         if not np.all(np.isfinite(out)):  # a failed solve may return NaN: fall back to the clipped exact map
             np.clip(np.nan_to_num(out), lower, upper, out=out)
         self._previous[:] = out
-        self.ticks += 1
         np.subtract(upper, out, out=self._slack)
         active = self._slack.min() <= ACTIVE_TOL_NM
         np.subtract(out, lower, out=self._slack)

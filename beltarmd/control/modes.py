@@ -26,6 +26,7 @@ class Mode(IntEnum):
 
 
 D, H, M, T, F = Mode.DISABLED, Mode.HOLD, Mode.MOVING, Mode.TRACKING, Mode.FAULT
+_MOTORS_ON = frozenset((H, M, T))
 
 # request -> {mode it is allowed in: mode it leads to}
 TRANSITIONS: dict[str, dict[Mode, Mode]] = {
@@ -93,4 +94,4 @@ class ModeMachine:
     @property
     def motors_enabled(self) -> bool:
         """Motors produce torque in HOLD, MOVING, TRACKING (FAULT damps first; the controller disables)."""
-        return self.mode in (Mode.HOLD, Mode.MOVING, Mode.TRACKING)
+        return self.mode in _MOTORS_ON   # module constants: an enum attribute costs a lookup per tick

@@ -19,7 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..control.modes import Mode
-from ..control.record import FLAG_MOTORS_ON, TickRecord
+from ..control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
+
+FAULT = int(Mode.FAULT)
 
 
 class FaultMonitor:
@@ -41,23 +43,33 @@ class FaultMonitor:
         self._window_ticks = 0
         self._window_missed = np.zeros(n, dtype=np.int64)
         self._bus_off_seen = 0                          # bus-off transitions already judged
+        self._counting = False                          # a motor missed a reply since all last replied
 
     def check(self, record: TickRecord, now_s: float) -> str | None:
         """This tick's verdict from ``record`` (motor_fresh, motor_error, motor_temperature, mode, flags,
         overrun_streak) at ``now_s`` (s, the tick's deadline): the reason to fault, or None."""
-        fresh = self._fresh
-        np.not_equal(record.motor_fresh, 0, out=fresh)
+        flags = int(record.flags[0])
         misses = self.misses
-        np.add(misses, 1, out=misses)
-        np.copyto(misses, 0, where=fresh)
-        np.copyto(self.last_fresh_s, now_s, where=fresh)
-        if record.mode[0] == Mode.FAULT or not record.flags[0] & FLAG_MOTORS_ON:
+        missing = bool(flags & FLAG_REPLY_MISSING)
+        if missing:
+            fresh = self._fresh
+            np.not_equal(record.motor_fresh, 0, out=fresh)
+            np.add(misses, 1, out=misses)
+            np.copyto(misses, 0, where=fresh)
+            np.copyto(self.last_fresh_s, now_s, where=fresh)
+            self._counting = True
+        else:                                           # the common case: everyone replied
+            if self._counting:
+                misses.fill(0)
+                self._counting = False
+            self.last_fresh_s.fill(now_s)
+        if record.mode[0] == FAULT or not flags & FLAG_MOTORS_ON:
             if self._window_ticks:
                 self._window_ticks = 0
                 self._window_missed[:] = 0
             return None
         self._window_ticks += 1
-        if not fresh.all():
+        if missing:
             np.add(self._window_missed, 1, out=self._window_missed)
             np.subtract(self._window_missed, fresh, out=self._window_missed)
             off = sum(self.bus.stats.bus_off.values())
@@ -80,7 +92,7 @@ class FaultMonitor:
                 return (f"motor {self.names[worst]}: {lost:.1%} of its replies lost in the last "
                         f"{self.loss_window} ticks (safety.max_reply_loss_fraction = {self.loss_limit})")
         error = record.motor_error
-        if error.max() > 0:
+        if error.any() and error.max() > 0:
             i = int(error.argmax())
             return f"motor {self.names[i]} reports error code {int(error[i])}"
         temperature = record.motor_temperature

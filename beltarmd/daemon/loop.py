@@ -44,6 +44,7 @@ GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simul
 EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by its velocity, this long at most
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
 LOOP_FLAGS = FLAG_MOTORS_ON | FLAG_REPLY_MISSING | FLAG_TRUTH
+FAULT = int(Mode.FAULT)          # a module constant: an enum attribute lookup costs microseconds per tick
 
 
 class LoopStats:
@@ -180,6 +181,7 @@ class ControlLoop:
         n = len(self.record.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors collect waits for (all but in FAULT)
         self._mu_step = np.zeros(n)
+        self._all_fresh = False                        # rec.motor_fresh is all ones
         self._command = tuple(self.record.command)     # (p_des, v_des, kp, kd, t_ff) row views
         self._motors_on = False
         # WATCHDOG=1 every half of systemd's interval, by the clock (a tick that overran still counts)
@@ -288,8 +290,8 @@ class ControlLoop:
         stats, rec = self.stats, self.record
         stats.tick_rate_hz = (stats.ticks - stats._rate_ticks) * 1e9 / (done - stats._rate_ns)
         stats._rate_ticks, stats._rate_ns = stats.ticks, done
-        stats.jitter_p99_us = stats.jitter.percentile(99)
-        stats.compute_p99_us = stats.compute.percentile(99)
+        stats.jitter_p99_us = stats.jitter.percentile(99, stats.jitter.work)
+        stats.compute_p99_us = stats.compute.percentile(99, stats.compute.work)
         rec.jitter_p99_us[0], rec.compute_p99_us[0] = stats.jitter_p99_us, stats.compute_p99_us
         rec.tick_rate_hz[0] = stats.tick_rate_hz
         # The collector is off in the loop; once a second, with time to spare before the next deadline,
@@ -315,7 +317,8 @@ class ControlLoop:
         self._n_requests = n_requests = len(self.requests)
         truth = (self.truth(rec.joint_angle_true) if self.truth is not None and (c.wants_truth or n_requests)
                  else False)
-        want_on = bool(rec.flags[0] & FLAG_ENABLE)
+        flags = int(rec.flags[0])
+        want_on = bool(flags & FLAG_ENABLE)
         if want_on != self._motors_on:
             (bus.enable if want_on else bus.disable)()
             self._motors_on = want_on
@@ -325,7 +328,7 @@ class ControlLoop:
         # FAULT the loop no longer waits for motors past the watchdog (their silence is why it faulted):
         # the others' damping keeps its period.
         expect = None
-        if rec.mode[0] == Mode.FAULT:
+        if rec.mode[0] == FAULT:
             np.less(self.faults.misses, self.faults.miss_ticks_limit, out=self._expect)
             expect = self._expect
         state = bus.collect(time.monotonic() + self.reply_timeout_s, expect)
@@ -334,20 +337,27 @@ class ControlLoop:
         # on by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must not look
         # like a stop; a silent motor must not look like it runs away).
         fresh = state.fresh
-        np.copyto(rec.motor_fresh, fresh)
+        missing = not fresh.all()
+        rec.flags[0] = ((flags & ~LOOP_FLAGS) | (FLAG_MOTORS_ON if self._motors_on else 0)
+                        | (FLAG_REPLY_MISSING if missing else 0) | (FLAG_TRUTH if truth else 0))
         np.copyto(rec.motor_error, state.error_code, casting="unsafe")
         np.copyto(rec.motor_temperature, state.temperature, casting="same_kind")
-        missing = not fresh.all()
-        rec.flags[0] = ((int(rec.flags[0]) & ~LOOP_FLAGS) | (FLAG_MOTORS_ON if self._motors_on else 0)
-                        | (FLAG_REPLY_MISSING if missing else 0) | (FLAG_TRUTH if truth else 0))
-        self._fault_reason = self.faults.check(rec, now_s)
-        mu_step = self._mu_step
-        np.minimum(self.faults.misses, EXTRAPOLATE_TICKS, out=mu_step)
-        mu_step *= state.velocity
-        mu_step *= self.period_ns * 1e-9
-        np.add(state.position, mu_step, out=rec.motor_angle)
         np.copyto(rec.motor_velocity, state.velocity)
         np.copyto(rec.motor_torque, state.torque)
+        if missing:
+            np.copyto(rec.motor_fresh, fresh)
+        elif self._all_fresh is False:
+            rec.motor_fresh.fill(1)
+        self._all_fresh = not missing
+        self._fault_reason = self.faults.check(rec, now_s)
+        if missing:
+            mu_step = self._mu_step
+            np.minimum(self.faults.misses, EXTRAPOLATE_TICKS, out=mu_step)
+            mu_step *= state.velocity
+            mu_step *= self.period_ns * 1e-9
+            np.add(state.position, mu_step, out=rec.motor_angle)
+        else:
+            np.copyto(rec.motor_angle, state.position)
         # 5: the controller (faults, requests and the safe stop in between)
         c.step(rec, rec, self._between if (self._fault_reason is not None or n_requests or self._stop.is_set())
                else None)

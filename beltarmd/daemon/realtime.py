@@ -91,6 +91,7 @@ class LatencyHistogram:
 
     def __init__(self, bins: int = HISTOGRAM_BINS):
         self.counts = np.zeros(bins, dtype=np.int64)
+        self.work = np.zeros(bins, dtype=np.int64)   # the loop's percentile sums (it asks once a second)
         self.n = 0
         self.max_us = 0.0
         self._last = bins - 1
@@ -102,11 +103,13 @@ class LatencyHistogram:
         if us > self.max_us:
             self.max_us = us
 
-    def percentile(self, p: float) -> float:
-        """The p-th percentile (us, upper edge of its bin; the max if it falls in the overflow bin)."""
+    def percentile(self, p: float, work: np.ndarray | None = None) -> float:
+        """The p-th percentile (us, upper edge of its bin; the max if it falls in the overflow bin).
+        ``work``: an int64 array of the bins' size for the sums (the loop passes ``self.work``: nothing
+        allocated); other threads leave it out."""
         if self.n == 0:
             return 0.0
-        cumulative = np.cumsum(self.counts)
+        cumulative = np.cumsum(self.counts, out=work)
         i = int(np.searchsorted(cumulative, p / 100.0 * cumulative[-1]))
         return self.max_us if i >= self._last else min(float(i + 1), self.max_us)
 

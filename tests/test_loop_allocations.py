@@ -1,0 +1,79 @@
+"""The 1 kHz path keeps no memory per tick: thousands of ticks of the real loop and controller (HOLD and a
+ruckig move) against a bus double that itself allocates nothing leave the allocated block count and
+tracemalloc's traced memory where they were (a tick's transient Python floats come and go)."""
+import sys
+import tracemalloc
+
+import numpy as np
+
+from beltarmd.control.controller import Controller
+from beltarmd.daemon.loop import ControlLoop, LockStepClock
+from beltarmd.io.can.motors import MotorState
+
+
+class StillBus:
+    """Every motor answers every command with the same preallocated state (the arm at rest at 0)."""
+
+    def __init__(self, n=4):
+        self.names = [f"m{i + 1}" for i in range(n)]
+        self.state = MotorState.empty(n)
+        self.state.fresh[:] = True
+        self.state.error_code[:] = 0
+        self.state.temperature[:] = 30.0
+
+        class Stats:
+            bus_off = {"can0": 0}
+        self.stats = Stats()
+        self.sent = 0
+
+    def enable(self):
+        pass
+
+    def disable(self):
+        pass
+
+    def send_commands(self, p_des, v_des, kp, kd, t_ff):
+        self.sent += 1
+
+    def collect(self, deadline, expect=None):
+        return self.state
+
+    def bus_state(self):
+        return {"can0": "ok"}
+
+
+def blocks_and_memory(loop, ticks, warm=200):
+    for _ in range(warm):                      # warm: first-use caches, ruckig's buffers
+        loop.tick()
+    tracemalloc.start()
+    try:
+        before_blocks = sys.getallocatedblocks()
+        before, _ = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        for _ in range(ticks):
+            loop.tick()
+        after, peak = tracemalloc.get_traced_memory()
+        after_blocks = sys.getallocatedblocks()
+    finally:
+        tracemalloc.stop()
+    return after_blocks - before_blocks, after - before, peak - before
+
+
+def test_hold_and_a_move_keep_no_memory_per_tick(arm):
+    published = []
+    loop = ControlLoop(Controller(arm), StillBus(), 1000.0, clock=LockStepClock(),
+                       publish=lambda payload: published.__setitem__(slice(None), [payload]))
+    loop.request("enable")
+    grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 3000)
+    assert loop.controller.mode.name == "HOLD"
+    # nothing kept: well under one block per tick over 3000 ticks
+    assert grown_blocks < 30 and grown_bytes < 4096, (grown_blocks, grown_bytes)
+    assert peak_bytes < 64 * 1024, peak_bytes            # transient objects only, freed within the tick
+    # the bus double's arm stays at 0: a move within the path tolerance (safety.path_tolerance_rad)
+    loop.request("goto", {"joint_angle": [0.25, -0.2, 0.2, 0.1]})
+    loop.tick()
+    assert loop.controller.mode.name == "MOVING"
+    grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 150, warm=20)
+    assert loop.controller.mode.name == "MOVING"
+    assert grown_blocks < 30 and grown_bytes < 4096, (grown_blocks, grown_bytes)
+    assert np.isfinite(loop.record.motor_torque_cmd).all() and len(published) == 1

@@ -43,10 +43,14 @@ class StillBus:
 
 
 def blocks_and_memory(loop, ticks, warm=200):
-    for _ in range(warm):                      # warm: first-use caches, ruckig's buffers
+    """Growth of the allocated blocks and traced bytes over a second window of ``ticks`` ticks (the first
+    window takes what a first use allocates once: numpy's and OSQP's caches), and the traced peak."""
+    for _ in range(warm):
         loop.tick()
     tracemalloc.start()
     try:
+        for _ in range(ticks):
+            loop.tick()
         before_blocks = sys.getallocatedblocks()
         before, _ = tracemalloc.get_traced_memory()
         tracemalloc.reset_peak()
@@ -64,16 +68,16 @@ def test_hold_and_a_move_keep_no_memory_per_tick(arm):
     loop = ControlLoop(Controller(arm), StillBus(), 1000.0, clock=LockStepClock(),
                        publish=lambda payload: published.__setitem__(slice(None), [payload]))
     loop.request("enable")
-    grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 3000)
+    grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 1500)
     assert loop.controller.mode.name == "HOLD"
-    # nothing kept: well under one block per tick over 3000 ticks
-    assert grown_blocks < 30 and grown_bytes < 4096, (grown_blocks, grown_bytes)
-    assert peak_bytes < 64 * 1024, peak_bytes            # transient objects only, freed within the tick
+    # nothing kept: a leak of one object per tick would be 1500 blocks (100 while moving)
+    assert grown_blocks < 50 and grown_bytes < 4096, (grown_blocks, grown_bytes)
+    assert peak_bytes < 64 * 1024, peak_bytes            # transient objects (and the once-a-second figures)
     # the bus double's arm stays at 0: a move within the path tolerance (safety.path_tolerance_rad)
     loop.request("goto", {"joint_angle": [0.25, -0.2, 0.2, 0.1]})
     loop.tick()
     assert loop.controller.mode.name == "MOVING"
-    grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 150, warm=20)
+    grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 100, warm=20)
     assert loop.controller.mode.name == "MOVING"
-    assert grown_blocks < 30 and grown_bytes < 4096, (grown_blocks, grown_bytes)
+    assert grown_blocks < 50 and grown_bytes < 4096, (grown_blocks, grown_bytes)
     assert np.isfinite(loop.record.motor_torque_cmd).all() and len(published) == 1

@@ -57,7 +57,7 @@ def daemon(tmp_path):
             client.close()
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=10)
+        proc.communicate(timeout=30)
 
 
 def wait_mode(client: Client, mode: str, timeout_s: float = 3.0) -> None:
@@ -74,7 +74,9 @@ def test_record_from_start_then_stop_and_start_over_zenoh(daemon, tmp_path):
     assert status["ok"] and status["recording"] is True and status["path"] == str(first)
     assert client.enable()["ok"]
     wait_mode(client, "HOLD")
-    time.sleep(0.2)
+    end = time.monotonic() + 10.0                     # some 100 states recorded (however fast the loop runs)
+    while client.request("record")["messages"] < 200 and time.monotonic() < end:
+        time.sleep(0.05)
     stopped = client.request("record", action="stop")
     assert stopped["ok"] and stopped["recording"] is False and stopped["messages"] > 100
     assert client.request("record", action="stop")["reason"] == "record stop: not recording"
@@ -83,9 +85,12 @@ def test_record_from_start_then_stop_and_start_over_zenoh(daemon, tmp_path):
     refused = client.request("record", action="start", path=str(tmp_path / "third.mcap"))
     assert refused["ok"] is False and "already recording" in refused["reason"]
     assert client.estop()["ok"]
-    time.sleep(0.3)
+    wait_mode(client, "FAULT")
+    end = time.monotonic() + 10.0                     # the estop's fault written by the recorder's thread
+    while client.request("record")["messages"] < 50 and time.monotonic() < end:
+        time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)                  # the daemon finishes the open recording as it stops
-    out, _ = proc.communicate(timeout=10)
+    out, _ = proc.communicate(timeout=30)            # the exit is not real time (closing zenoh): no hang
     assert proc.returncode == 0, out
     assert not (tmp_path / "third.mcap").exists()
 

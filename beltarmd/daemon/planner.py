@@ -154,7 +154,10 @@ def main(argv=None) -> int:
     except BeltarmError as exc:
         conn.send_bytes(pickle.dumps({"error": f"planner: {exc}"}))
         return 2
-    conn.send_bytes(pickle.dumps({"ready": True}))
+    try:
+        conn.send_bytes(pickle.dumps({"ready": True}))
+    except OSError:
+        return 0                                      # the control process ended while this started
     while True:
         try:
             request = pickle.loads(conn.recv_bytes())

@@ -192,6 +192,18 @@ def test_watch_streams_state_at_the_loop_rate(daemon, client):
     assert summary["gaps"] <= 2 and summary["rate_hz"] >= 0.5 * executed_hz > 0, (summary, executed_hz)
 
 
+def test_a_closed_pipe_ends_watch_quietly(daemon):
+    """`beltarmctl watch --json | head -3`: the reader goes away, watch ends without a traceback."""
+    proc = subprocess.Popen([str(VENV_BIN / "beltarmctl"), "--connect", daemon.endpoint, "watch", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    lines = [proc.stdout.readline() for _ in range(3)]
+    proc.stdout.close()                                   # as head does after its lines
+    code = proc.wait(timeout=30)
+    err = proc.stderr.read().decode()
+    assert all(json.loads(line)["seq"] > 0 for line in lines)
+    assert code == 141 and err == "", (code, err)
+
+
 def test_estop_latches_until_reset(daemon, client):
     if client.status()["mode"] == "DISABLED":
         client.enable()

@@ -36,7 +36,7 @@ from ..control.controller import Controller
 from ..control.modes import Mode
 from ..control.record import FLAG_ENABLE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH, TickRecord
 from .faults import FaultMonitor
-from .realtime import LatencyHistogram, configure_realtime, wait_until
+from .realtime import LatencyHistogram, RealTimeClock, configure_realtime
 
 log = logging.getLogger("beltarmd")
 
@@ -61,6 +61,8 @@ class LoopStats:
         self.last_compute_us = 0.0
         self.gc_max_us = 0.0       # longest of the once-a-second young-generation collections
         self.tick_rate_hz = 0.0    # ticks executed per second, over the last second
+        self.reply = LatencyHistogram()   # last reply of a tick after its commands were sent (us)
+        self.spin_s = 0.0          # the loop's clock: time spent spinning before deadlines (refreshed 1/s)
         self._rate_ticks, self._rate_ns = 0, 0
 
     def summary(self) -> dict:
@@ -71,23 +73,15 @@ class LoopStats:
                 "jitter_p50_us": j.percentile(50), "jitter_p99_us": j.percentile(99),
                 "jitter_p999_us": j.percentile(99.9), "jitter_max_us": j.max_us,
                 "compute_p50_us": c.percentile(50), "compute_p99_us": c.percentile(99),
-                "compute_p999_us": c.percentile(99.9), "compute_max_us": c.max_us, "gc_max_us": self.gc_max_us}
+                "compute_p999_us": c.percentile(99.9), "compute_max_us": c.max_us, "gc_max_us": self.gc_max_us,
+                "reply_p50_us": self.reply.percentile(50), "reply_p99_us": self.reply.percentile(99),
+                "reply_p999_us": self.reply.percentile(99.9), "reply_max_us": self.reply.max_us,
+                "spin_s": self.spin_s}
 
     def reset(self) -> None:
         self.jitter.reset()
         self.compute.reset()
         self.overruns = 0
-
-
-class RealTimeClock:
-    """CLOCK_MONOTONIC; waits by sleep-then-spin (``spin_us`` before each deadline, 0: sleep only)."""
-
-    def __init__(self, spin_us: float = 0.0):
-        self.spin_ns = int(round(spin_us * 1e3))
-        self.now_ns = time.monotonic_ns
-
-    def wait_until(self, deadline_ns: int) -> int:
-        return wait_until(deadline_ns, self.spin_ns)
 
 
 class LockStepClock:
@@ -102,6 +96,8 @@ class LockStepClock:
 
     def now_s(self) -> float:
         return self.t_ns * 1e-9
+
+    spun_ns = 0
 
     def wait_until(self, deadline_ns: int) -> int:
         if deadline_ns > self.t_ns:
@@ -182,6 +178,7 @@ class ControlLoop:
         self._expect = np.ones(n, dtype=bool)          # motors collect waits for (all but in FAULT)
         self._mu_step = np.zeros(n)
         self._all_fresh = False                        # rec.motor_fresh is all ones
+        self._sent_s = 0.0                             # time.monotonic() when this tick's commands went out
         self._command = tuple(self.record.command)     # (p_des, v_des, kp, kd, t_ff) row views
         self._motors_on = False
         # WATCHDOG=1 every half of systemd's interval, by the clock (a tick that overran still counts)
@@ -252,6 +249,10 @@ class ControlLoop:
         jitter_us = (wake - deadline) * 1e-3
         compute_us = self._tick(deadline, tick)
         done = clock.now_ns()
+        if not rec.flags[0] & FLAG_REPLY_MISSING:      # the tick's last reply, after the send (us)
+            reply_us = (self.bus.state.stamp.max() - self._sent_s) * 1e6
+            if reply_us == reply_us:                    # (nan: a bus double without stamps)
+                stats.reply.add(reply_us)
         stats.ticks += 1
         stats.jitter.add(jitter_us)
         stats.compute.add(compute_us)
@@ -290,6 +291,7 @@ class ControlLoop:
         stats, rec = self.stats, self.record
         stats.tick_rate_hz = (stats.ticks - stats._rate_ticks) * 1e9 / (done - stats._rate_ns)
         stats._rate_ticks, stats._rate_ns = stats.ticks, done
+        stats.spin_s = self.clock.spun_ns * 1e-9
         stats.jitter_p99_us = stats.jitter.percentile(99, stats.jitter.work)
         stats.compute_p99_us = stats.compute.percentile(99, stats.compute.work)
         rec.jitter_p99_us[0], rec.compute_p99_us[0] = stats.jitter_p99_us, stats.compute_p99_us
@@ -324,6 +326,7 @@ class ControlLoop:
             self._motors_on = want_on
         else:
             bus.send_commands(*self._command)      # zeros while the motors are off (a reply is still due)
+        self._sent_s = time.monotonic()
         # replies are due reply_timeout after the commands actually went out (a late tick still waits). In
         # FAULT the loop no longer waits for motors past the watchdog (their silence is why it faulted):
         # the others' damping keeps its period.

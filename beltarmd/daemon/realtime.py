@@ -4,7 +4,7 @@ fault campaign import this without the loop).
 - :func:`configure_realtime`: SCHED_FIFO, pinned to one core, memory locked, 1 ns timer slack; each step
   tried on its own, what the system refuses logged and reported, never fatal.
 - :func:`loop_core` / :func:`keep_off_core`: the loop's core, and another process kept off it.
-- :func:`wait_until`: sleep-then-spin wake-up at an absolute CLOCK_MONOTONIC deadline. Waking from a sleep
+- :class:`RealTimeClock`: sleep-then-spin wake-up at an absolute CLOCK_MONOTONIC deadline. Waking from a sleep
   is itself slow on a VM (a bare Python loop at SCHED_FIFO 80 woke p50 52-57 us / p99 253-268 us late on
   the 2-vCPU development VM, where cyclictest woke p99 76 us): the thread sleeps until ``spin_ns`` before
   the deadline and spins on the clock for the rest (``control.spin_us``; 0 = plain sleep, the choice
@@ -73,17 +73,27 @@ def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
     return granted
 
 
-def wait_until(deadline_ns: int, spin_ns: int) -> int:
-    """Return at CLOCK_MONOTONIC ``deadline_ns`` or just after it: sleep until ``spin_ns`` before it, then
-    spin on the clock (``spin_ns`` = 0: sleep all the way). Returns the wake-up time (ns)."""
-    monotonic_ns = time.monotonic_ns
-    remaining = deadline_ns - spin_ns - monotonic_ns()
-    if remaining > 0:
-        time.sleep(remaining * 1e-9)
-    now = monotonic_ns()
-    while now < deadline_ns:
-        now = monotonic_ns()
-    return now
+class RealTimeClock:
+    """CLOCK_MONOTONIC, waited on by sleep-then-spin: :meth:`wait_until` sleeps until ``spin_us`` before the
+    deadline, then spins on the clock (``spin_us`` = 0: sleeps all the way). ``spun_ns``: the time spent
+    spinning so far (CPU time that is no work: the benchmark subtracts it from the loop thread's CPU)."""
+
+    def __init__(self, spin_us: float = 0.0):
+        self.spin_ns = int(round(spin_us * 1e3))
+        self.now_ns = time.monotonic_ns
+        self.spun_ns = 0
+
+    def wait_until(self, deadline_ns: int) -> int:
+        """Return at ``deadline_ns`` or just after it; the wake-up time (ns)."""
+        monotonic_ns = time.monotonic_ns
+        remaining = deadline_ns - self.spin_ns - monotonic_ns()
+        if remaining > 0:
+            time.sleep(remaining * 1e-9)
+        start = now = monotonic_ns()
+        while now < deadline_ns:
+            now = monotonic_ns()
+        self.spun_ns += now - start
+        return now
 
 
 class LatencyHistogram:

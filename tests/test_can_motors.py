@@ -239,3 +239,27 @@ def test_collect_waits_only_for_the_expected_motors(config, rig):
     time.sleep(0.01)
     state = mb.collect(time.monotonic() + 0.5, expect=[False, True, True, True])
     assert state.fresh.all()
+
+
+def test_send_command_from_the_record_block_is_send_commands(config):
+    """The loop's path: the tick record's (5, 4) MIT command block, all motors in one pass."""
+    from beltarmd.control.record import TickRecord
+    rec = TickRecord()
+    rec.motor_angle_cmd[:] = [0.1, -0.2, 0.3, 0.0]
+    rec.motor_velocity_cmd[:] = [1.0, 0.0, -1.0, 2.0]
+    rec.motor_kp[:] = 5.0
+    rec.motor_kd[:] = 0.2
+    rec.motor_torque_cmd[:] = [0.5, -0.5, 1.0, 0.0]
+    frames = []
+    for send in ("block", "rows"):
+        buses = {name: can.Bus(interface="virtual", channel=f"rec-{send}-{name}") for name in config["buses"]}
+        mb = MotorBus(config, buses)
+        if send == "block":
+            mb.send_command(rec.command)
+        else:
+            mb.send_commands(*rec.command)
+        frames.append([bytes(m.data) for m in mb._commands])
+        mb.close()
+        for bus in buses.values():
+            bus.shutdown()
+    assert frames[0] == frames[1] and any(f != bytes(8) for f in frames[0])

@@ -32,7 +32,7 @@ class StillBus:
     def disable(self):
         pass
 
-    def send_commands(self, p_des, v_des, kp, kd, t_ff):
+    def send_command(self, command):
         self.sent += 1
 
     def collect(self, deadline, expect=None):

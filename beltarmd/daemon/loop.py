@@ -4,7 +4,8 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
 
 1. wait for t_k (:class:`RealTimeClock`: sleep until ``control.spin_us`` before it, spin on the clock the
    rest; :class:`LockStepClock`: at once, time jumps to t_k); jitter = wake-up time - t_k
-2. send the MIT command the controller wrote into the record last tick (each command draws a reply),
+2. send the MIT command the controller wrote into the record last tick (``MotorBus.send_command``: all
+   motors encoded in one pass from the record's command block; each command draws a reply),
    or enable/disable the motors when the controller's wish (FLAG_ENABLE) changed
 3. collect the replies until all motors answered or ``reply_timeout_s`` after the send
 4. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
@@ -179,7 +180,6 @@ class ControlLoop:
         self._mu_step = np.zeros(n)
         self._all_fresh = False                        # rec.motor_fresh is all ones
         self._sent_s = 0.0                             # time.monotonic() when this tick's commands went out
-        self._command = tuple(self.record.command)     # (p_des, v_des, kp, kd, t_ff) row views
         self._motors_on = False
         # WATCHDOG=1 every half of systemd's interval, by the clock (a tick that overran still counts)
         self.watchdog_every_ns = (int(notifier.watchdog_interval_s / 2 * 1e9)
@@ -325,7 +325,7 @@ class ControlLoop:
             (bus.enable if want_on else bus.disable)()
             self._motors_on = want_on
         else:
-            bus.send_commands(*self._command)      # zeros while the motors are off (a reply is still due)
+            bus.send_command(rec.command)          # zeros while the motors are off (a reply is still due)
         self._sent_s = time.monotonic()
         # replies are due reply_timeout after the commands actually went out (a late tick still waits). In
         # FAULT the loop no longer waits for motors past the watchdog (their silence is why it faulted):

@@ -220,11 +220,18 @@ class MotorBus:
         Fields beyond a motor type's range are saturated and counted in ``stats.saturated``; a non-finite
         value raises ValueError naming the motor (nothing is sent then).
         """
+        self._encode_and_send(tuple(_floats(a) for a in (p_des, v_des, kp, kd, t_ff)))
+
+    def send_command(self, command) -> None:
+        """:meth:`send_commands` from the tick record's MIT command block (``TickRecord.command``, (5, n):
+        p_des, v_des, kp, kd, t_ff rows), every motor encoded in one pass over one ``tolist``."""
+        self._encode_and_send(command.tolist())
+
+    def _encode_and_send(self, rows) -> None:
         self._drain_all(count_late=not self._quiet_drain)
         self._quiet_drain = False
         codecs, commands, saturated = self.codecs, self._commands, self.stats.saturated
-        # plain floats: fewer objects than indexing numpy arrays element by element
-        p_des, v_des, kp, kd, t_ff = (_floats(a) for a in (p_des, v_des, kp, kd, t_ff))
+        p_des, v_des, kp, kd, t_ff = rows   # plain floats: fewer objects than indexing numpy arrays
         for i in range(self.n):
             try:
                 if codecs[i].encode_command(commands[i].data, p_des[i], v_des[i], kp[i], kd[i], t_ff[i]):

@@ -21,6 +21,8 @@ from ..planning.power import power_analysis
 JOINT_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 PLOT_POINTS = 2000        # a line of more samples is drawn as each bucket's min and max (the page is ~700 px wide)
 FOLLOWING = (Mode.HOLD, Mode.MOVING, Mode.TRACKING)     # modes in which the controller has a reference
+RECORDING_FIELDS = ("stamp_ns", "time", "mode", "reference_joint_angle", "joint_angle", "motor_torque_cmd",
+                    "motor_torque", "motor_velocity", "jitter_us", "compute_us")   # what the page draws
 
 
 @dataclass
@@ -107,7 +109,7 @@ def run_from_recording(path: Path) -> RunData:
     """A recording (``beltarmd.daemon.recorder``): its state, reference and truth channels."""
     from ..daemon.recorder import read_recording
 
-    rec = read_recording(path)
+    rec = read_recording(path, fields=RECORDING_FIELDS)
     state = rec.state
     if state is None or len(state["stamp_ns"]) < 2:
         raise BeltarmError(f"{path}: fewer than two state messages: nothing to plot")

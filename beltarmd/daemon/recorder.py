@@ -357,8 +357,9 @@ class Recording:
     topics: dict = field(default_factory=dict)     # full topic -> (schema name, message encoding)
 
 
-def read_recording(path) -> Recording:
-    """Read a recording with mcap's reader (the JSON channels of :class:`Recorder`)."""
+def read_recording(path, fields=None) -> Recording:
+    """Read a recording with mcap's reader (the JSON channels of :class:`Recorder`). ``fields``: the state
+    and truth fields to turn into arrays (default: all; a plot needs a few of the tick record's many)."""
     path = Path(path)
     columns: dict[str, list[dict]] = {}
     topics = {}
@@ -389,7 +390,8 @@ def read_recording(path) -> Recording:
         if not messages:
             return None
         return {name: np.array([m[name] for m in messages]) for name in messages[0]
-                if not isinstance(messages[0][name], (str, dict)) and messages[0][name] is not None}
+                if not isinstance(messages[0][name], (str, dict)) and messages[0][name] is not None
+                and (fields is None or name in fields)}
 
     state = arrays(columns.pop("state", []))
     if state is not None:

@@ -113,6 +113,11 @@ class Controller:
         (self.theta, self.theta_dot, self.theta_pred, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
          self.tau_des, self.motor_angle_cmd, self.motor_velocity_ref, self.motor_kp, self.motor_kd,
          self.zeta_cmd) = self._out               # views (the MIT command: p_des, v_des, kp, kd, t_ff)
+        self._reference_rows = self._out[3:6]       # theta_ref, theta_dot_ref, theta_ddot_ref: ruckig's output
+        assert OUTPUT_ROWS[3:6] == ("reference_joint_angle", "reference_joint_velocity", "reference_joint_acceleration")
+        # read per tick: attributes, not dict look-ups
+        self._path_tolerance_rad = safety["path_tolerance_rad"]
+        self._goal_tolerance_rad = safety["goal_tolerance_rad"]
         # the tick's input (views into the record given to step; valid during step and the requests it answers)
         self.mu, self.mu_dot, self.zeta_measured, self.theta_true = (np.zeros(N) for _ in range(4))
         self.truth_valid = False
@@ -456,7 +461,7 @@ class Controller:
 
     def _step_move(self, t_act, tau) -> None:
         move = self.move
-        over = move.sample(t_act - self.move_start_s, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref)
+        over = move.sample_into(t_act - self.move_start_s, self._reference_rows)   # theta_ref, _dot, _ddot
         g = self.goal
         if g is not None and g.first_motion_s is None:
             g.first_motion_s = self._wall() + self.dt_s   # this command goes out at the next deadline
@@ -551,7 +556,7 @@ class Controller:
         np.subtract(self.theta_pred, self.theta_ref, out=self._work)
         np.abs(self._work, out=self._work)
         worst = self._work.max()
-        if worst > self.safety["path_tolerance_rad"]:
+        if worst > self._path_tolerance_rad:
             i = int(self._work.argmax())
             reason = (f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
                       f"(safety.path_tolerance_rad = {self.safety['path_tolerance_rad']})")
@@ -574,7 +579,7 @@ class Controller:
             return
         np.subtract(self.theta, self.hold_angle, out=self._work)
         np.abs(self._work, out=self._work)
-        if self._work.max() <= self.safety["goal_tolerance_rad"]:
+        if self._work.max() <= self._goal_tolerance_rad:
             g.state = "reached"
         elif self.now_s > self._settle_until_s:
             g.state = "not_reached"

@@ -57,6 +57,12 @@ class Move:
         acceleration[:] = a
         return t_s >= self.duration_s
 
+    def sample_into(self, t_s: float, reference) -> bool:
+        """:meth:`sample` into the rows of one (3, 4) array (position, velocity, acceleration): ruckig's
+        three lists converted in one assignment; True once the move is over."""
+        reference[...] = self._trajectory.at_time(min(t_s, self.duration_s))
+        return t_s >= self.duration_s
+
     def position_extrema(self) -> tuple[np.ndarray, np.ndarray]:
         ext = self._trajectory.position_extrema
         return np.array([e.min for e in ext]), np.array([e.max for e in ext])

@@ -99,6 +99,10 @@ class MotorBusStats:
         return out
 
 
+WALL_OFFSET_EVERY = 1000   # collects between two readings of time.time() - time.monotonic() (a clock step
+                           # shows in the plausibility check's stamps for at most that long)
+
+
 def _floats(values):
     return values.tolist() if isinstance(values, np.ndarray) else values
 
@@ -191,6 +195,7 @@ class MotorBus:
         self._reply_offset = [(half * c.p.quantum, half * c.v.quantum, half * c.t.quantum) for c in self.codecs]
         self._quiet_drain = False                      # replies to special frames are not "late"
         self._wall_minus_mono = time.time() - time.monotonic()
+        self._offset_due = 0                           # collects until the offset is taken again
 
     # ------------------------------------------------------------------ special frames
     def enable(self) -> None:
@@ -249,7 +254,10 @@ class MotorBus:
         is still taken (the daemon stops waiting for motors gone silent once their fault latched)."""
         state, links = self.state, self._links
         state.fresh[:] = False
-        self._wall_minus_mono = time.time() - time.monotonic()
+        self._offset_due -= 1
+        if self._offset_due <= 0:       # python-can stamps in wall time: its offset, once every 1000 ticks
+            self._wall_minus_mono = time.time() - time.monotonic()
+            self._offset_due = WALL_OFFSET_EVERY
         self._expect = expect
         for link in links:
             link.pending = len(link.indices) if expect is None else sum(bool(expect[i]) for i in link.indices)

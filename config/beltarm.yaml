@@ -121,8 +121,9 @@ control:
                                                    # off the rotor/belt modes (0: off)
   motor_damping_Nms_rad: [0.2, 0.2, 0.2, 0.2]      # the motors' own kd (MIT), about mu_dot_ref = S theta_dot_ref:
                                                    # collocated, undelayed damping of the light rotors on the belts
-  tracking_feedback: pd                            # TRACKING: u = u_ff + K (x_ref - x) with K = the hold PD gains
-                                                   # (pd), the trajectory's iLQR gains (ilqr) or none; see README
+  tracking_feedback: belt_lqr                      # TRACKING: the file's belt-aware TVLQR gains + observer (belt_lqr;
+                                                   # a file without them: pd), u_ff + K (x_ref - x) with K = the
+                                                   # hold PD gains (pd), the file's rigid iLQR gains (ilqr), or none
   feedforward_correction: true                     # TRACKING: add ID_physical - ID_planned + rotor torques to u_ff
   tracking_feedforward: true                       # TRACKING: use the trajectory's u_ff (false: PD-only baseline)
 

@@ -206,3 +206,48 @@ def test_cosim_exits_nonzero_when_the_run_aborts(config, paper):
     proc = beltarm("cosim", "--trajectory", "paper_actuation", "--feedback", "ilqr", "--json")
     s = json.loads(proc.stdout.strip().splitlines()[-1])
     assert s["goal_state"] == "aborted" and proc.returncode == 1
+
+
+def test_the_fast_trajectory_is_within_the_motors_ranges_and_has_belt_gains(arm, config):
+    """fast_actuation_0p5s (the hard case) was refused at 221 rad/s on motor 2; replanned with the velocity
+    penalty it stays inside the +-200 rad/s field and the controller accepts it."""
+    from beltarmd.planning.velocity_limits import motor_velocity_ranges
+
+    fast = TrajectoryLibrary(config=config).load("fast_actuation_0p5s")
+    assert fast.duration_s == pytest.approx(0.5) and fast.belt is not None
+    mu_dot = np.abs(fast.joint_velocity @ arm.transmission.S_T).max(axis=0)
+    assert (mu_dot < motor_velocity_ranges(arm)).all(), mu_dot
+    c = _running_controller(arm, fast)
+    reply = c.handle("run", {"trajectory": fast, "feedback": "belt_lqr"})
+    assert reply["ok"], reply
+    assert "feedback_note" not in reply and c.run.extra["feedback"] == "belt_lqr"
+
+
+def test_velocity_penalty_gradient_and_hessian(arm):
+    from beltarmd.planning.velocity_limits import VelocityLimitedCost
+
+    rng = np.random.default_rng(1)
+    n = 5
+    xs = rng.normal(size=(n + 1, 8)) * np.r_[np.full(4, 3.5), np.full(4, 60.0)]
+    us = rng.normal(size=(n, 4))
+    cost = VelocityLimitedCost(np.zeros(8), [0.1] * 8, [10.0] * 4, [1.0] * 8, 1e-3, S=arm.transmission.S,
+                               v_soft=np.full(4, 100.0), lower=arm.joint_lower_rad + 0.05,
+                               upper=arm.joint_upper_rad - 0.05)
+    assert (cost._excess(xs[:-1]) != 0).any() and (cost._joint_excess(xs[:-1]) != 0).any()
+    lx, _ = cost.running_gradients(xs, us)
+    eps = 1e-3                                        # the penalties are piecewise quadratic: central differences exact
+    for k, i in [(0, 0), (1, 5), (3, 7), (2, 2)]:
+        d = np.zeros_like(xs)
+        d[k, i] = eps
+        numeric = (cost.total(xs + d, us) - cost.total(xs - d, us)) / (2 * eps)
+        assert numeric == pytest.approx(lx[k, i], rel=1e-4, abs=1e-8)
+    H = cost.state_hessians(xs, us)
+    assert H.shape == (n, 8, 8) and np.allclose(H, H.transpose(0, 2, 1))
+
+
+def test_lockstep_fast_trajectory_figures(config):
+    proc = beltarm("cosim", "--trajectory", "fast_actuation_0p5s", "--feedback", "belt_lqr", "--json")
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert s["goal_state"] == "done" and s["feedback"] == "belt_lqr"
+    assert s["rms_error_rad"] <= 3e-3 and s["final_error_rad"] <= 1e-3 and s["max_motor_torque_Nm"] <= 6.0

@@ -175,7 +175,7 @@ def test_run_the_papers_trajectory_from_the_library(daemon, client):
     done = client.run("paper_actuation", wait=True, timeout_s=20)
     assert done["state"] == "done", done
     report = done["report"]
-    assert report["truth"] and report["feedback"] == "pd"
+    assert report["truth"] and report["feedback"] == "belt_lqr"     # the config's default, the file has its gains
     assert report["rms_error_rad"] < 0.01 and report["final_error_rad"] < 0.01, report
     assert report["max_motor_torque_Nm"] <= 6.0
 

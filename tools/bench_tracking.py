@@ -1,6 +1,7 @@
 """Tracking a library trajectory on the compliant plant: the daemon's law beside its baselines.
 
-    .venv/bin/python tools/bench_tracking.py [--config FILE] [--trajectory NAME_OR_FILE] [--json]
+    .venv/bin/python tools/bench_tracking.py [--config FILE] [--trajectory NAME_OR_FILE[,NAME...]]
+        [--cases ff+belt_lqr,ff+pd,...] [--robustness] [--daemon] [--json]
 
 Each case is one lock-step co-simulation (``beltarmd.plant.cosim``: the daemon's loop, CAN codec, the
 simulated motors and the plant FMU with its belts; deterministic, errors against the plant's true joint
@@ -9,37 +10,62 @@ angles):
 =================  ===========================================================================
 case               TRACKING law
 =================  ===========================================================================
-``ff+pd``          u_ff (+ model correction) + the hold PD gains   (the default law)
-``ff+ilqr``        u_ff (+ model correction) + the trajectory's iLQR gains
+``ff+belt_lqr``    the file's belt-aware TVLQR gains + Kalman observer about its compliant nominal
+                   (``beltarm belt-gains``; a file without them falls back to ff+pd)
+``ff+pd``          u_ff (+ model correction) + the hold PD gains
+``ff+ilqr``        u_ff (+ model correction) + the trajectory's (rigid) iLQR gains
 ``ff-only``        u_ff (+ model correction), no feedback
 ``ff-only-raw``    the file's u_ff alone (no model correction, no feedback)
 ``pd-only``        the hold PD gains + gravity compensation, no u_ff
 =================  ===========================================================================
 
-Goal (issue 6): rms <= 5 mrad, final <= 2 mrad, every |zeta| <= 6 Nm. Errors are Euclidean norms over
-the four joints (rms over the trajectory's 801 samples; final at t_f).
+Columns: rms, final and max of the Euclidean joint error (mrad) over the trajectory's samples; the
+residual vibration (peak deviation from the goal 0.1-0.5 s after the end, mrad); max |zeta| (Nm);
+the motors' energy: positive mechanical work sum max(zeta mu_dot, 0) dt and sum zeta^2 dt (the copper
+loss up to the motor constant) over the tracked samples.
+
+``--robustness``: the plant FMU rebuilt with K_mu x 0.8 and x 1.2 and with 0.8 and 1.2 kg payload
+(``beltarm fmu build --config OVERRIDE.yaml``, into build/fmu/robustness/) while the controller keeps the
+nominal model; each perturbed plant runs the cases given (default ff+belt_lqr, ff+pd).
+
+``--daemon``: the same trajectories through the real-time daemon (``beltarmd``, the embedded default:
+simulated motors + FMU, real-time loop) instead of lock-step: enable, ``run --feedback``, wait, disable,
+per case; its figures are the daemon's run report against the plant's truth (no residual column). Timing
+matters there: run it on a quiet machine.
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import json
+import math
+import socket
+import subprocess
 import sys
+import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import yaml
 
-from beltarmd.plant.cosim import cosimulate  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from beltarmd.control.modes import Mode  # noqa: E402
 from beltarmd.description.config import ArmConfig, load_config  # noqa: E402
 from beltarmd.planning.library import TrajectoryLibrary  # noqa: E402
+from beltarmd.plant.cosim import cosimulate  # noqa: E402
 
 CASES = {
+    "ff+belt_lqr": {"tracking_feedback": "belt_lqr"},
     "ff+pd": {"tracking_feedback": "pd"},
     "ff+ilqr": {"tracking_feedback": "ilqr"},
     "ff-only": {"tracking_feedback": "none"},
     "ff-only-raw": {"tracking_feedback": "none", "feedforward_correction": False},
     "pd-only": {"tracking_feedback": "pd", "tracking_feedforward": False, "feedforward_correction": False},
 }
+PERTURBATIONS = {"K_mu x0.8": ("K_mu", 0.8), "K_mu x1.2": ("K_mu", 1.2),
+                 "payload 0.8 kg": ("payload", 0.8), "payload 1.2 kg": ("payload", 1.2)}
 
 
 def with_control(config: ArmConfig, **control) -> ArmConfig:
@@ -48,34 +74,151 @@ def with_control(config: ArmConfig, **control) -> ArmConfig:
     return ArmConfig(config.path, data, config.description_hash)
 
 
+def perturbed_fmu(config: ArmConfig, what: str, factor: float, directory: Path) -> Path:
+    """The plant FMU with K_mu scaled (every belt's kappa x factor) or another payload (kg), built from an
+    override of the config file with `beltarm fmu build --config OVERRIDE.yaml`."""
+    data = yaml.safe_load(Path(config.path).read_text())
+    data["robot"]["urdf"] = str((Path(config.path).parent / data["robot"]["urdf"]).resolve())
+    data["control"]["trajectory_dir"] = str(config.trajectory_dir)
+    if what == "K_mu":
+        for chain in data["belt_chains"]:
+            for stage in chain["stages"]:
+                stage["kappa_N"] = stage["kappa_N"] * factor
+    else:
+        data["robot"]["payload_kg"] = factor
+    directory.mkdir(parents=True, exist_ok=True)
+    tag = f"{what}-{factor:g}"
+    override = directory / f"override-{tag}.yaml"
+    override.write_text(yaml.safe_dump(data, sort_keys=False))
+    fmu = directory / f"beltarm-{tag}.fmu"
+    subprocess.run([sys.executable, "-m", "beltarmd.cli.beltarm", "fmu", "build", "--config", str(override),
+                    "--output", str(fmu)], check=True, cwd=REPO, capture_output=True)
+    return fmu
+
+
+def energy(log, dt: float) -> dict:
+    track = log.mode == Mode.TRACKING
+    zeta, mu_dot = log.motor_torque_cmd[track], log.motor_velocity[track]
+    return {"work_J": float(np.maximum(zeta * mu_dot, 0.0).sum() * dt),
+            "zeta_sq_Nm2s": float((zeta * zeta).sum() * dt)}
+
+
+def lockstep_row(config, trajectory, name, case, fmu=None) -> dict:
+    result = cosimulate(with_control(config, **CASES[case]), trajectory, name=name, fmu_path=fmu)
+    r, s = result.report, result.summary()
+    nan = float("nan")
+    return {"rms_error_mrad": r.get("rms_error_rad", nan) * 1e3, "final_error_mrad": r.get("final_error_rad", nan) * 1e3,
+            "max_error_mrad": r.get("max_error_rad", nan) * 1e3,
+            "residual_vibration_mrad": s["residual_vibration_rad"] * 1e3,
+            "max_motor_torque_Nm": r.get("max_motor_torque_Nm", nan), "qp_active_ticks": r.get("qp_active_ticks"),
+            "feedback": r.get("feedback"), "note": r.get("feedback_note"), "truth": r.get("truth"),
+            **energy(result.log, 1.0 / config["control"]["rate_hz"]),
+            "goal_state": result.goal_state, "reason": result.goal_reason, "faults": result.faults}
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def daemon_rows(config_path, names, cases) -> dict:
+    """Each (trajectory, case) through one real-time daemon (the embedded default)."""
+    from beltarmd.client import Client
+
+    endpoint = _free_endpoint()
+    args = [str(Path(sys.executable).parent / "beltarmd"), "--listen", endpoint]
+    if config_path:
+        args += ["--config", str(config_path)]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    rows = {}
+    try:
+        end = time.monotonic() + 60
+        while True:                              # until it listens
+            try:
+                client = Client(endpoint, timeout_s=5.0, raise_refused=False)
+                break
+            except Exception:
+                if time.monotonic() > end or proc.poll() is not None:
+                    raise RuntimeError("beltarmd did not come up within 60 s") from None
+                time.sleep(0.5)
+        with client:
+            for name in names:
+                for case in cases:
+                    control = CASES[case]
+                    client.enable()
+                    goal = client.run(name, wait=True, feedback=control["tracking_feedback"],
+                                      feedforward=control.get("tracking_feedforward"))
+                    rep = goal.get("report") or {}
+                    nan = float("nan")
+                    rows[f"{name} {case}"] = {
+                        "rms_error_mrad": rep.get("rms_error_rad", nan) * 1e3,
+                        "final_error_mrad": rep.get("final_error_rad", nan) * 1e3,
+                        "max_error_mrad": rep.get("max_error_rad", nan) * 1e3,
+                        "max_motor_torque_Nm": rep.get("max_motor_torque_Nm", nan), "feedback": rep.get("feedback"),
+                        "truth": rep.get("truth"), "goal_state": goal.get("state"), "reason": goal.get("reason")}
+                    time.sleep(0.5)             # HOLD at the end before the next run
+            client.disable()
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return rows
+
+
+def _print(label: str, row: dict) -> None:
+    def f(key, width=7, digits=2):
+        v = row.get(key)
+        return f"{'-':>{width}}" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:{width}.{digits}f}"
+    extra = "" if "work_J" not in row else f"  work {f('work_J', 6)} J  zeta^2 {f('zeta_sq_Nm2s', 6)} Nm^2s"
+    print(f"{label:<44} rms {f('rms_error_mrad')}  final {f('final_error_mrad')}  max {f('max_error_mrad')}  "
+          f"resid {f('residual_vibration_mrad', 6, 3)} mrad  max|zeta| {f('max_motor_torque_Nm', 5)} Nm{extra}  "
+          f"{row['goal_state']}{' (' + row['reason'] + ')' if row.get('reason') else ''}"
+          f"{'  [' + row['note'] + ']' if row.get('note') else ''}", flush=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config")
-    p.add_argument("--trajectory", default="paper_actuation")
-    p.add_argument("--cases", default=",".join(CASES), help="comma-separated subset of " + ", ".join(CASES))
+    p.add_argument("--trajectory", default="paper_actuation", help="comma-separated names or files")
+    p.add_argument("--cases", default=None, help="comma-separated subset of " + ", ".join(CASES)
+                   + " (default: all; with --robustness or --daemon: ff+belt_lqr,ff+pd)")
+    p.add_argument("--robustness", action="store_true", help="perturbed plants (K_mu x0.8/1.2, payload 0.8/1.2 kg)")
+    p.add_argument("--daemon", action="store_true", help="through the real-time daemon instead of lock-step")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     config = load_config(args.config)
-    trajectory = TrajectoryLibrary(config=config).load(args.trajectory)
+    names = args.trajectory.split(",")
+    cases = (args.cases or ("ff+belt_lqr,ff+pd" if args.robustness or args.daemon else ",".join(CASES))).split(",")
+    unknown = [c for c in cases if c not in CASES]
+    if unknown:
+        p.error(f"unknown case(s) {unknown}; choose from {list(CASES)}")
+    library = TrajectoryLibrary(config=config)
     rows = {}
-    for name in args.cases.split(","):
-        result = cosimulate(with_control(config, **CASES[name]), trajectory, name=args.trajectory)
-        r = result.report
-        rows[name] = {"rms_error_mrad": r.get("rms_error_rad", float("nan")) * 1e3,
-                      "final_error_mrad": r.get("final_error_rad", float("nan")) * 1e3,
-                      "max_error_mrad": r.get("max_error_rad", float("nan")) * 1e3,
-                      "max_motor_torque_Nm": r.get("max_motor_torque_Nm", float("nan")),
-                      "qp_active_ticks": r.get("qp_active_ticks"), "truth": r.get("truth"),
-                      "goal_state": result.goal_state, "reason": result.goal_reason, "faults": result.faults}
+    if args.daemon:
+        rows = daemon_rows(args.config, names, cases)
         if not args.json:
-            row = rows[name]
-            print(f"{name:<12} rms {row['rms_error_mrad']:7.2f} mrad  final {row['final_error_mrad']:7.2f} mrad  "
-                  f"max {row['max_error_mrad']:7.2f} mrad  max|zeta| {row['max_motor_torque_Nm']:5.2f} Nm  "
-                  f"limit active {row['qp_active_ticks']} ticks  {row['goal_state']}"
-                  f"{' (' + row['reason'] + ')' if row['reason'] else ''}"
-                  f"{'  faults: ' + '; '.join(row['faults']) if row['faults'] else ''}", flush=True)
+            for label, row in rows.items():
+                _print(label, row)
+    else:
+        plants = {"nominal": None}
+        if args.robustness:
+            directory = REPO / "build" / "fmu" / "robustness"
+            plants.update({label: perturbed_fmu(config, what, factor, directory)
+                           for label, (what, factor) in PERTURBATIONS.items()})
+        for name in names:
+            trajectory = library.load(name)
+            for plant, fmu in plants.items():
+                for case in cases:
+                    label = f"{name} {case}" + (f" [{plant}]" if args.robustness else "")
+                    rows[label] = lockstep_row(config, trajectory, name, case, fmu)
+                    if not args.json:
+                        _print(label, rows[label])
     if args.json:
-        print(json.dumps({"trajectory": args.trajectory, "config": str(config.path), "cases": rows}))
+        print(json.dumps({"trajectories": names, "config": str(config.path),
+                          "mode": "daemon" if args.daemon else "lock-step", "rows": rows}))
     return 0
 
 

@@ -38,6 +38,12 @@ def add_parser(p):
     p.add_argument("--dt", type=float, default=PAPER_TASK.dt, metavar="S", help="time step (s), default 0.001")
     p.add_argument("--max-iterations", type=int, default=ILQROptions.max_iterations, metavar="N",
                    help="iteration cap (default 200)")
+    p.add_argument("--motor-velocity-margin", type=float, metavar="F",
+                   help="keep every |mu_dot| below F x its motor type's velocity range (actuation space; "
+                        "beltarmd.planning.velocity_limits), and the joints 0.05 rad inside their ranges")
+    p.add_argument("--torque-limit", type=float, metavar="NM",
+                   help="with --motor-velocity-margin: plan within this |zeta| (default: the motors' limits), "
+                        "leaving the rest to the feedback")
     p.add_argument("--output", metavar="FILE.npz", help="write the trajectory file (for the daemon's library)")
     p.add_argument("--json", action="store_true", help="end with one JSON line of the solve's figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -52,9 +58,18 @@ def run(args) -> int:
         print(f"iter {h['iteration']:3d}  cost {h['cost']:.6g}  alpha {h['alpha']:.4g}  reg {h['reg']:.1e}  "
               f"max|k| {h['max_step']:.3g}{phase}", file=sys.stderr, flush=True)
 
-    traj, result = plan(arm, task, args.space, args.torque_limits == "on",
-                        options=ILQROptions(max_iterations=args.max_iterations),
-                        callback=None if args.quiet else progress)
+    if args.motor_velocity_margin is not None:
+        from ..errors import BeltarmError
+        from ..planning.velocity_limits import plan_within_velocity
+        if args.space != "actuation" or not 0 < args.motor_velocity_margin <= 1:
+            raise BeltarmError("--motor-velocity-margin: a fraction in (0, 1], with --space actuation")
+        traj, result = plan_within_velocity(arm, task, args.torque_limit, args.motor_velocity_margin,
+                                            ILQROptions(max_iterations=args.max_iterations),
+                                            None if args.quiet else progress)
+    else:
+        traj, result = plan(arm, task, args.space, args.torque_limits == "on",
+                            options=ILQROptions(max_iterations=args.max_iterations),
+                            callback=None if args.quiet else progress)
     if args.output:
         path = save_trajectory(args.output, traj)
         if not args.quiet:

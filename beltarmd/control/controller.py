@@ -265,7 +265,7 @@ class Controller:
                     else "belt_lqr includes its feed-forward: with feedforward off, tracking with pd")
             feedback = "pd"
         if feedback == "belt_lqr":
-            tracker = BeltStateFeedback(trajectory, self.arm.transmission)
+            tracker = BeltStateFeedback(trajectory, self.arm.transmission, self.arm.torque_limits_Nm)
             tracker.bind(self)      # mu, mu_dot, zeta_cmd (the command going out), theta, state_fresh per tick
         gain = None if feedback == "ilqr" else (np.hstack([np.diag(self.pd.kp), np.diag(self.pd.kd)])
                                                 if feedback == "pd" else np.zeros((N, 2 * N)))

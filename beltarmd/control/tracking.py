@@ -221,7 +221,7 @@ class BeltStateFeedback:
 
     holds_goal = True
 
-    def __init__(self, trajectory: Trajectory, transmission):
+    def __init__(self, trajectory: Trajectory, transmission, torque_limits_Nm=None):
         belt = trajectory.belt
         if belt is None:
             raise ValueError("trajectory has no belt-aware gains")
@@ -243,6 +243,10 @@ class BeltStateFeedback:
         self._correction = np.zeros(20)
         self._d = np.zeros(4)            # the estimated torque disturbance (Nm)
         self._u = np.zeros(4)
+        # the command is clipped per motor here, in the space the gains act in (the torque filter's
+        # joint-space least squares would move a saturated motor's torque to the others)
+        self._limit = None if torque_limits_Nm is None else np.asarray(torque_limits_Nm, float).copy()
+        self._neg_limit = None if self._limit is None else -self._limit
         self._row = -1                   # the row used last (-1: none yet)
         self.index = 0
         self.source = None
@@ -309,5 +313,7 @@ class BeltStateFeedback:
         np.dot(self._gain[row], dz, out=self._u)                      # u = u_nom - G dz - d
         self._u += self._d
         np.subtract(self._u_nom[row], self._u, out=self._u)
+        if self._limit is not None:
+            np.clip(self._u, self._neg_limit, self._limit, out=self._u)
         np.dot(self._S_T, self._u, out=tau_out)
         self._row = row

@@ -223,6 +223,7 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
     # velocity setpoints the controller sends with the pending command of tick j (interval j-1)
     v_des = np.vstack([np.zeros(NQ), trajectory.joint_velocity[:n] @ S.T])
     z0 = np.concatenate([x_start, u_start])
+    limit = arm.torque_limits_Nm                  # the nominal's commands stay within the motors' limits
     Q, Qf, R = _cost_matrices(dyn, w8)
     # the goal's regulator (steady state at rest there); its cost-to-go ends the finite horizon
     z_goal = np.concatenate([x_goal, u_goal])
@@ -233,7 +234,7 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
     # first nominal: the plan's commands under TVLQR gains about the reference itself
     A, B = linearise(dyn, z_ref[:-1], v_des, h)
     K, _, _ = backward_pass(A, B, Q, R, Qf, z_ref, w_ref, z_ref, w_ref)
-    zs, ws = rollout(dyn, z0, w_ref, v_des, h, -K, z_ref[:-1])
+    zs, ws = rollout(dyn, z0, w_ref, v_des, h, -K, z_ref[:-1], limit)
     J = total_cost(Q, R, Qf, zs, ws, z_ref, w_ref)
     history = [J]
     reg = 0.0
@@ -242,7 +243,7 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
         K, kff, (d1, d2) = backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref, reg)
         alpha, accepted = 1.0, False
         for _ in range(8):
-            zn, wn = rollout(dyn, z0, ws + alpha * kff, v_des, h, -K, zs[:-1])
+            zn, wn = rollout(dyn, z0, ws + alpha * kff, v_des, h, -K, zs[:-1], limit)
             Jn = total_cost(Q, R, Qf, zn, wn, z_ref, w_ref)
             if np.isfinite(Jn) and Jn < J:
                 accepted = True

@@ -38,9 +38,10 @@ def step(dyn: CompliantDynamics, x: np.ndarray, u: np.ndarray, v_des: np.ndarray
 
 
 def rollout(dyn: CompliantDynamics, z0: np.ndarray, w_ff: np.ndarray, v_des: np.ndarray, h: float,
-            gain: np.ndarray | None = None, z_ref: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            gain: np.ndarray | None = None, z_ref: np.ndarray | None = None,
+            limit: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Simulate len(w_ff) ticks from z0 under w_j = w_ff[j] + gain[j] (z_ref[j] - z_j) (open loop without
-    ``gain``). Returns (zs (N+1, 20), ws (N, 4))."""
+    ``gain``), each command clipped to |w| <= ``limit`` (Nm) when given. Returns (zs (N+1, 20), ws (N, 4))."""
     n = len(w_ff)
     zs = np.empty((n + 1, NZ))
     ws = np.empty((n, NU))
@@ -48,6 +49,8 @@ def rollout(dyn: CompliantDynamics, z0: np.ndarray, w_ff: np.ndarray, v_des: np.
     for j in range(n):
         z = zs[j]
         w = w_ff[j] if gain is None else w_ff[j] + gain[j] @ (z_ref[j] - z)
+        if limit is not None:
+            w = np.clip(w, -limit, limit)
         ws[j] = w
         zs[j + 1, :NX] = step(dyn, z[:NX], z[NX:], v_des[j], h)
         zs[j + 1, NX:] = w

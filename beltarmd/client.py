@@ -10,10 +10,15 @@
 Every request returns the daemon's reply dict; a refused command (``{"ok": false, "reason": ...}``)
 raises :class:`Refused` carrying the daemon's ``reason`` (``Client(..., raise_refused=False)`` returns
 the refusal instead; :meth:`Client.request` always returns the reply). No daemon answering raises
-:class:`ClientError`. With ``wait=True`` a goal's final record is returned whatever its ``state``
-("reached", "not_reached", "done", "aborted"): check it. The client opens a zenoh session in client mode (no listening,
-multicast scouting off) and declares the liveliness token ``beltarm/<arm_id>/client/<client_id>``, so
-the daemon can stop a motion whose client went away (``safety.client_liveliness``).
+:class:`ClientError`; so does an answer from more than one replier (queries are sent without
+consolidation and every reply is looked at: a second queryable on the daemon's key is someone posing
+as it). With ``wait=True`` a goal's final record is returned whatever its ``state`` ("reached",
+"not_reached", "done", "aborted"): check it. The client opens a zenoh session in client mode (no
+listening, multicast scouting off) and declares the liveliness token
+``beltarm/<arm_id>/client/<token name>`` (``<CN>/<client_id>`` with TLS: the ACL lets an operator
+declare tokens under its own certificate's common name only). A goal sent with ``deadman=True`` (the
+default of ``wait=True``) is stopped when that token goes (``safety.client_liveliness``); a
+fire-and-forget goal completes and holds.
 """
 from __future__ import annotations
 
@@ -22,8 +27,11 @@ import os
 import queue
 import secrets
 import socket
+import ssl
 import time
 from pathlib import Path
+
+import zenoh
 
 from .errors import BeltarmError, ConfigError
 from .io.zenoh_link import JSON_ENCODING, decode_state, key, open_session, session_config
@@ -44,6 +52,19 @@ class Refused(BeltarmError):
         self.request, self.reply = request, reply
         self.reason = str(reply.get("reason") or "no reason given")
         super().__init__(f"{request} refused: {self.reason}")
+
+
+def certificate_common_name(path: str | Path) -> str:
+    """The subject common name of a PEM certificate (the name the daemon's ACL knows the client by)."""
+    try:    # CPython's own certificate decoder (the ssl module's, as its tests use it): no extra package
+        subject = ssl._ssl._test_decode_cert(str(path))["subject"]
+    except (OSError, ssl.SSLError, KeyError) as exc:
+        raise ConfigError(f"TLS certificate {str(path)!r}: cannot read its subject ({exc})") from None
+    for rdn in subject:
+        for name, value in rdn:
+            if name == "commonName":
+                return value
+    raise ConfigError(f"TLS certificate {str(path)!r} has no subject common name (CN)")
 
 
 class Client:
@@ -70,15 +91,24 @@ class Client:
             detail = "" if "Unable to connect" in str(exc) else f": {exc}"
             raise ClientError(f"cannot reach a beltarmd at {', '.join(connect)} (is it running, listening "
                               f"there?){detail}") from None
-        self._token = (self.session.liveliness().declare_token(key(arm_id, f"client/{self.client_id}"))
+        common_name = certificate_common_name(tls[1]) if tls is not None else None
+        self.token_name = f"{common_name}/{self.client_id}" if common_name else self.client_id
+        self._token = (self.session.liveliness().declare_token(key(arm_id, f"client/{self.token_name}"))
                        if liveliness else None)
 
     # ------------------------------------------------------------------ requests
     def request(self, name: str, timeout_s: float | None = None, **args) -> dict:
         """Query ``beltarm/<arm_id>/<name>`` with ``args`` as JSON; the reply dict."""
         timeout = timeout_s or self.timeout_s
-        replies = self.session.get(key(self.arm_id, name), payload=json.dumps(args), encoding=JSON_ENCODING,
-                                   timeout=timeout)
+        # every reply, not zenoh's consolidated newest: the query ends when each queryable has answered
+        replies = list(self.session.get(key(self.arm_id, name), payload=json.dumps(args), encoding=JSON_ENCODING,
+                                        timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE))
+        repliers = {str(r.replier_id.zid) if r.replier_id is not None else f"unknown-{i}"
+                    for i, r in enumerate(replies)}
+        if len(repliers) > 1:
+            raise ClientError(f"{name}: {len(repliers)} repliers answered {key(self.arm_id, name)} (zenoh ids "
+                              f"{', '.join(sorted(repliers))}): only the daemon may; something poses as it "
+                              f"(check the daemon's access control); no reply trusted")
         for reply in replies:
             if reply.ok is None:
                 raise ClientError(f"{name}: the daemon answered with an error: {reply.err.payload.to_string()}")
@@ -114,34 +144,41 @@ class Client:
     def list(self) -> dict:
         return self.command("list")
 
+    def _deadman(self, wait: bool, deadman: bool | None) -> dict:
+        """The goal's dead-man fields: stopped when this client goes only if asked (default: when waiting)."""
+        return {"client": self.token_name, "deadman": True} if (wait if deadman is None else deadman) else {}
+
     def goto(self, joint_angle=None, wait: bool = False, timeout_s: float | None = None,
-             profile: str | None = None, duration_s: float | None = None, tool=None) -> dict:
+             profile: str | None = None, duration_s: float | None = None, tool=None,
+             deadman: bool | None = None) -> dict:
         """Move to ``joint_angle`` (4 rad). ``profile``: "smooth" (ruckig), "energy" or "time" (planned;
         default: the daemon's ``planning.default_profile``); ``duration_s``: smooth/energy only. The reply's
         ``plan`` has the planned duration, predicted motor loss and peak power, planning time, fallback.
         ``tool`` = (x m, z m, pitch rad, roll rad) instead of ``joint_angle``: the tool frame's pose in the
         arm's plane, solved by inverse kinematics within the joint ranges (refused with the reason if none).
-        With ``wait``: the goal record once over (``timed_out``: True if ``timeout_s`` passed first)."""
+        With ``wait``: the goal record once over (``timed_out``: True if ``timeout_s`` passed first).
+        ``deadman`` (default: ``wait``): the daemon stops the move if this client disappears (its liveliness
+        token goes) before the end."""
         extra = ({"profile": profile} if profile else {}) | ({} if duration_s is None else {"duration": float(duration_s)})
         if tool is not None:
             extra["tool"] = [float(v) for v in tool]
         else:
             extra["joint_angle"] = [float(v) for v in joint_angle]
-        reply = self.command("goto", client=self.client_id, **extra)
+        reply = self.command("goto", **self._deadman(wait, deadman), **extra)
         if not wait or not reply.get("ok"):
             return reply
         return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0)
 
     def run(self, trajectory: str | Path, wait: bool = False, timeout_s: float | None = None,
-            feedback: str | None = None, feedforward: bool | None = None) -> dict:
+            feedback: str | None = None, feedforward: bool | None = None, deadman: bool | None = None) -> dict:
         """Track a library trajectory (name) or file (a path the daemon can read). ``feedback``: "pd",
         "ilqr" or "none" (default: the daemon's ``control.tracking_feedback``); ``feedforward=False``
-        drops u_ff (baselines; default: ``control.tracking_feedforward``)."""
+        drops u_ff (baselines; default: ``control.tracking_feedforward``); ``deadman`` as for :meth:`goto`."""
         p = Path(trajectory)
         which = str(p.resolve()) if p.suffix == ".npz" and p.exists() else str(trajectory)
         extra = ({"feedback": feedback} if feedback else {}) | ({} if feedforward is None else
                                                                  {"feedforward": bool(feedforward)})
-        reply = self.command("run", trajectory=which, client=self.client_id, **extra)
+        reply = self.command("run", trajectory=which, **self._deadman(wait, deadman), **extra)
         if not wait or not reply.get("ok"):
             return reply
         return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0)

@@ -97,7 +97,7 @@ def test_request_to_a_stopped_loop_times_out_and_is_never_applied(loop):
 def test_a_vanished_client_stops_its_motion_and_goals_are_rate_limited(loop):
     t = run_in_thread(loop, 1500)
     loop.post("enable")
-    assert loop.post("goto", {"joint_angle": [1.0, 0.0, 0.0, 0.0], "client": "c1"})["ok"]
+    assert loop.post("goto", {"joint_angle": [1.0, 0.0, 0.0, 0.0], "client": "c1", "deadman": True})["ok"]
     too_soon = loop.post("goto", {"joint_angle": [0.5, 0.0, 0.0, 0.0], "client": "c1"})
     assert not too_soon["ok"] and "too many goals" in too_soon["reason"]
     threading.Event().wait(0.1)

@@ -70,7 +70,9 @@ def test_queries_state_and_client_liveliness(config):
         assert client.status() == {"ok": True, "mode": "HOLD"}
         reply = client.goto([0.1, 0.2, 0.3, 0.4])
         assert reply == {"ok": False, "reason": "test refuses goto"}
-        assert asked[-1] == ("goto", {"joint_angle": [0.1, 0.2, 0.3, 0.4], "client": "tester"})
+        assert asked[-1] == ("goto", {"joint_angle": [0.1, 0.2, 0.3, 0.4]})     # fire and forget: no dead-man
+        client.goto([0.1, 0.2, 0.3, 0.4], deadman=True)
+        assert asked[-1] == ("goto", {"joint_angle": [0.1, 0.2, 0.3, 0.4], "client": "tester", "deadman": True})
         got = []
         sub = client.subscribe_state(got.append)
         time.sleep(0.3)

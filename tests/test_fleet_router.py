@@ -31,7 +31,8 @@ ARMS = {"left": "op-left", "right": "op-right"}
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet")
-    certs = make_certificates(d / "certs", ["router", "daemon-left", "daemon-right", "op-left", "op-right", "viewer"])
+    certs = make_certificates(d / "certs", ["router", "daemon-left", "daemon-right", "op-left", "op-right", "viewer"],
+                              servers=["router"])
     endpoint = f"tls/127.0.0.1:{free_port()}"
     acl = fleet_access_control({arm: {"operators": [op], "viewers": ["viewer"], "daemons": [f"daemon-{arm}"]}
                                 for arm, op in ARMS.items()})
@@ -45,7 +46,7 @@ def fleet(tmp_path_factory):
                 "zenoh": {"mode": "client", "listen": [], "connect": [endpoint]},
                 "security": {"tls": {"root_ca_certificate": certs["ca"], "certificate": cert, "private_key": key},
                              # behind the router the daemon's neighbour is the router: it checks the callers
-                             "access_control": {"enabled": True, "operators": ["router"]}}})
+                             "access_control": {"enabled": True, "routers": ["router"]}}})
             ensure_fmu(load_config(config))       # built once here, not by two daemons at the same time
             daemons[arm] = DaemonProcess(config, log_path=d / f"{arm}.log")
         for name in ("op-left", "op-right", "viewer"):

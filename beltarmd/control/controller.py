@@ -58,7 +58,7 @@ class Goal:
     kind: str                   # "goto" | "run"
     target: list
     state: str
-    client: str | None = None
+    client: str | None = None   # dead-man: the goal stops when this client's liveliness token goes
     name: str | None = None     # trajectory name for run
     received_s: float | None = None       # CLOCK_MONOTONIC (s) when the daemon got the request
     accepted_s: float = 0.0               # CLOCK_MONOTONIC (s) of the tick that accepted it
@@ -66,6 +66,12 @@ class Goal:
     report: dict | None = None  # run: the tracking figures once over
     reason: str | None = None   # not_reached / aborted: why
     plan: dict | None = None    # goto with a planned profile: the planner's figures (profiles.Plan.summary)
+
+
+def _deadman(args) -> str | None:
+    """The client whose disappearance stops the goal: only one that asked (``"deadman": true``); a
+    fire-and-forget goal (no flag) completes and holds whoever sent it."""
+    return str(args["client"]) if args.get("deadman") and args.get("client") else None
 
 
 @dataclass
@@ -208,7 +214,7 @@ class Controller:
         self._abort_goal("replaced by a new goal")
         self.modes.apply("goto")
         self._start_move(move)
-        self.goal = self._new_goal("goto", target, "moving", args.get("client"), received_s=args.get("received_s"))
+        self.goal = self._new_goal("goto", target, "moving", _deadman(args), received_s=args.get("received_s"))
         self.goal.plan = args.get("plan")
         return {"goal_id": self.goal.id, "duration_s": move.duration_s}
 
@@ -285,7 +291,7 @@ class Controller:
         self.run = record
         self.track_start_s = None
         self.goal = self._new_goal(args.get("kind", "run"), trajectory.joint_angle[-1].tolist(), "approaching",
-                                   args.get("client"), received_s=args.get("received_s"),
+                                   _deadman(args), received_s=args.get("received_s"),
                                    name=args.get("name"))
         self.goal.plan = args.get("plan")        # a planned goto: tracked as a run (beltarmd.daemon.planner)
         reply = {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}

@@ -165,6 +165,7 @@ SECURITY_ACCESS = Struct({
     "enabled": (Bool(), False),                  # zenoh ACL by certificate common name (needs tls)
     "operators": (List(Str()), list),            # CNs that may command (enable, goto, run, ...)
     "viewers": (List(Str()), list),              # CNs that may read state/status and estop
+    "routers": (List(Str()), list),              # CNs of routers in front (they enforce the clients' rules)
 })
 SECURITY = Checked(Struct({
     "tls": (SECURITY_TLS, lambda: {k: None for k in _TLS_KEYS}),

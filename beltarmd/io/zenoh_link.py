@@ -13,11 +13,13 @@ key                kind         payload
 ``disable``        queryable    motors off
 ``estop``          queryable    FAULT: damping, then motors off, latched until ``reset``
 ``reset``          queryable    FAULT -> DISABLED
-``goto``           queryable    payload ``{"joint_angle": [4 rad] | "tool": [x m, z m, pitch, roll], "profile"?, "duration": s?, "client": id?}``
-``run``            queryable    payload ``{"trajectory": name or path, "client": id?}``
+``goto``           queryable    payload ``{"joint_angle": [4 rad] | "tool": [x m, z m, pitch, roll], "profile"?, "duration": s?, "client": id?, "deadman": bool?}``
+``run``            queryable    payload ``{"trajectory": name or path, "client": id?, "deadman": bool?}``
 ``list``           queryable    reply: ``{"ok": true, "trajectories": [names]}``
 ``record``         queryable    ``{"action": "start", "path": FILE.mcap}``, ``{"action": "stop"}``, ``{}``
-``client/<id>``    liveliness   tokens of clients (``safety.client_liveliness``)
+``client/<id>``    liveliness   tokens of clients: ``<id>`` is ``<CN>/<name>`` with TLS (the ACL lets an
+                                operator declare tokens under its own certificate's CN only); a goal
+                                with ``"deadman": true`` is stopped when its ``"client"``'s token goes
 ``sim/truth``      publication  the simulator's true state (``beltarmd.sim``), when simulated
 =================  ===========  =================================================================
 
@@ -107,8 +109,9 @@ MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
 # Anything else is refused with a reason before it reaches the loop: a field the daemon would ignore
 # (say a goto "duration_s") must not look accepted.
 PAYLOAD_FIELDS = {"status": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
-                  "goto": {"joint_angle": list, "tool": list, "profile": str, "duration": (int, float)},
-                  "run": {"trajectory": str, "feedback": str, "feedforward": bool},
+                  "goto": {"joint_angle": list, "tool": list, "profile": str, "duration": (int, float),
+                           "deadman": bool},
+                  "run": {"trajectory": str, "feedback": str, "feedforward": bool, "deadman": bool},
                   "record": {"action": str, "path": str}}
 
 
@@ -238,7 +241,7 @@ class DaemonLink:
                                                         congestion_control=zenoh.CongestionControl.DROP)
         self.queryables = [self.session.declare_queryable(key(self.arm_id, name), self._make_handler(name))
                            for name in QUERIES]
-        self.clients = self.session.liveliness().declare_subscriber(key(self.arm_id, "client/*"), self._on_client)
+        self.clients = self.session.liveliness().declare_subscriber(key(self.arm_id, "client/**"), self._on_client)
         self.token = self.session.liveliness().declare_token(key(self.arm_id, "alive"))
 
     @staticmethod
@@ -284,7 +287,7 @@ class DaemonLink:
 
     def _on_client(self, sample):
         if sample.kind == zenoh.SampleKind.DELETE and self._client_gone is not None:
-            self._client_gone(str(sample.key_expr).rsplit("/", 1)[-1])
+            self._client_gone(str(sample.key_expr).removeprefix(key(self.arm_id, "client/")))
 
     def publish(self, payload: bytes) -> None:
         self.publisher.put(payload)

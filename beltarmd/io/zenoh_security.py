@@ -5,67 +5,141 @@ The config's ``security`` section switches it on:
 
 * ``security.tls`` (root_ca_certificate, certificate, private_key): every endpoint is ``tls/...`` and both
   sides present certificates signed by that CA (mutual TLS). Clients: ``beltarmctl --tls-ca/--tls-cert/
-  --tls-key`` or ``Client(tls=(ca, cert, key))``.
-* ``security.access_control`` (enabled, operators, viewers): the daemon's session filters what it receives
-  and sends (zenoh ACL, default deny, enforced by the daemon itself). Sessions whose certificate common
-  name is in ``operators`` may query every key of the arm (enable, goto, run, reset, ...); those in
-  ``viewers`` may only subscribe to state and liveliness, query ``status`` and ``list``, and ``estop``:
-  stopping the arm is never a privilege. Everyone else gets nothing.
+  --tls-key`` or ``Client(tls=(ca, cert, key))``. Whoever connects checks that the certificate it is shown
+  names the endpoint's host (subjectAltName; ``verify_name_on_connect``). The layout: the CA gives a
+  subjectAltName (and the serverAuth usage) only to daemons and routers; client certificates carry no
+  host name (clientAuth only), so no client certificate can pose as the daemon.
+* ``security.access_control`` (enabled, operators, viewers, routers): the daemon's session filters what it
+  receives and sends (zenoh ACL, default deny, enforced by the daemon itself). Least privilege
+  (:func:`_arm_rules`): viewers only consume (subscribe to state and truth, query ``status``/``list``,
+  watch ``alive``, and ``estop``: stopping the arm is never a privilege); operators also query the
+  command keys and declare their liveliness tokens under ``client/<their CN>/`` only. Nobody but the
+  daemon declares queryables, replies, publishes state/truth or declares ``alive``. Everyone else gets
+  nothing.
 
 Behind a router (several arms, one ``zenohd``), the ACL sees the direct neighbour's certificate only: the
-router enforces the per-arm rules (:func:`fleet_access_control`), and each daemon lists the router's common
-name among its ``operators``.
+router enforces the per-arm rules (:func:`fleet_access_control`, where each arm's daemon is the
+``daemons`` subject), and each daemon lists the router's common name among its ``routers``.
 """
 from __future__ import annotations
 
 import ipaddress
 import logging
+import re
 from pathlib import Path
 
 from ..errors import ConfigError
 
 log = logging.getLogger("beltarmd")
 
-COMMAND_MESSAGES = ["query", "reply", "declare_queryable"]
-READ_MESSAGES = ["put", "declare_subscriber", "liveliness_token", "declare_liveliness_subscriber",
-                 "liveliness_query", "reply", "query", "declare_queryable"]
-ALL_MESSAGES = sorted(set(COMMAND_MESSAGES) | set(READ_MESSAGES) | {"delete"})
+# What each role may do, per key of ``beltarm/<arm_id>`` (zenoh 1.x ACL: a rule allows its ``messages`` on
+# its ``key_exprs`` in a ``flow``; ``ingress`` is what the session receives FROM the subject, ``egress`` what
+# it sends TO the subject; a key expression a client uses must be included in a rule's to match it).
+STREAMS = ("state", "sim/truth")                      # published by the daemon (or its simulator) only
+READER_QUERIES = ("status", "list", "estop")          # stopping the arm is never a privilege
+COMMAND_QUERIES = ("enable", "disable", "reset", "goto", "run", "record", "sim/faults")
+ALIVE = "alive"                                       # the daemon's liveliness token
+CLIENT_TOKENS = "client/**"                           # clients' tokens: ``client/<common name>/<id>``
 NOBODY = "<none>"          # a subject needs at least one name; no certificate carries this one
+_NOT_IN_A_CHUNK = re.compile(r"[/*$?#\s]")
 
 
-def _arm_rules(arm_id: str, operators, viewers, daemons=()) -> dict:
-    """Rules, subjects and policies of one arm, their ids suffixed with the arm id (so arms merge)."""
-    prefix = f"beltarm/{arm_id}"
-    read_keys = [f"{prefix}/state", f"{prefix}/alive", f"{prefix}/status", f"{prefix}/list",
-                 f"{prefix}/sim/truth", f"{prefix}/client/*"]
-    operators, viewers, daemons = list(operators), list(viewers), list(daemons)
+def _rule(rule_id: str, flow: str, messages, keys) -> dict:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": list(keys)}
+
+
+def _check_names(what: str, names) -> list[str]:
+    names = list(names)
+    for name in names:
+        if not isinstance(name, str) or not name or _NOT_IN_A_CHUNK.search(name):
+            raise ConfigError(f"security.access_control.{what}: {name!r} cannot name a client: a certificate "
+                              f"common name here must be non-empty, without '/', '*', '$', '?', '#' or spaces "
+                              f"(it becomes the key chunk of the client's token client/<name>/...)")
+    return names
+
+
+def _arm_rules(arm_id: str, operators, viewers, daemons=(), routers=()) -> dict:
+    """Rules, subjects and policies of one arm, their ids suffixed with the arm id (so arms merge).
+
+    * readers (operators and viewers): send subscriptions to ``state``/``sim/truth``, queries of
+      :data:`READER_QUERIES`, liveliness subscriptions/queries of ``alive``; receive the publications,
+      replies and the ``alive`` token. Nothing they publish, declare as queryable or reply is let in.
+    * operators: also the queries of :data:`COMMAND_QUERIES`, and liveliness tokens under
+      ``client/<their own common name>/**`` only (the dead-man stop).
+    * ``daemons`` (a router's ACL: the arm's daemon behind it): the only ones whose queryables, replies,
+      publications and ``alive`` token are let in; they are sent the queries and the clients' tokens.
+    * ``routers`` (a daemon's ACL behind a router): the router forwards its clients' queries, subscriptions
+      and tokens (it enforces the per-client rules itself) and is sent what the daemon publishes.
+    """
+    p = f"beltarm/{arm_id}"
+
+    def keys(names):
+        return [f"{p}/{n}" for n in names]
+    operators = _check_names("operators", operators)
+    viewers = _check_names("viewers", viewers)
+    daemons, routers = list(daemons), list(routers)
+    queries = READER_QUERIES + COMMAND_QUERIES
+    a = arm_id
     rules = [
-        {"id": f"read-{arm_id}", "permission": "allow", "flows": ["egress", "ingress"], "messages": READ_MESSAGES,
-         "key_exprs": read_keys},
-        {"id": f"estop-{arm_id}", "permission": "allow", "flows": ["egress", "ingress"],
-         "messages": COMMAND_MESSAGES, "key_exprs": [f"{prefix}/estop"]},
-        {"id": f"command-{arm_id}", "permission": "allow", "flows": ["egress", "ingress"],
-         "messages": COMMAND_MESSAGES, "key_exprs": [f"{prefix}/**"]},
+        _rule(f"read-subscribe-{a}", "ingress", ["declare_subscriber"], keys(STREAMS)),
+        _rule(f"read-query-{a}", "ingress", ["query"], keys(READER_QUERIES)),
+        _rule(f"read-alive-{a}", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], keys([ALIVE])),
+        _rule(f"read-receive-{a}", "egress", ["put"], keys(STREAMS)),
+        _rule(f"read-replies-{a}", "egress", ["reply", "declare_queryable"], keys(READER_QUERIES)),
+        _rule(f"read-alive-token-{a}", "egress", ["liveliness_token"], keys([ALIVE])),
+        _rule(f"command-query-{a}", "ingress", ["query"], keys(COMMAND_QUERIES)),
+        _rule(f"command-replies-{a}", "egress", ["reply", "declare_queryable"], keys(COMMAND_QUERIES)),
     ]
     subjects = [
-        {"id": f"operators-{arm_id}", "cert_common_names": operators or [NOBODY]},
-        {"id": f"readers-{arm_id}", "cert_common_names": sorted(set(operators) | set(viewers)) or [NOBODY]},
+        {"id": f"operators-{a}", "cert_common_names": operators or [NOBODY]},
+        {"id": f"readers-{a}", "cert_common_names": sorted(set(operators) | set(viewers)) or [NOBODY]},
     ]
     policies = [
-        {"rules": [f"command-{arm_id}"], "subjects": [f"operators-{arm_id}"]},
-        {"rules": [f"read-{arm_id}", f"estop-{arm_id}"], "subjects": [f"readers-{arm_id}"]},
+        {"rules": [f"read-subscribe-{a}", f"read-query-{a}", f"read-alive-{a}", f"read-receive-{a}",
+                   f"read-replies-{a}", f"read-alive-token-{a}"], "subjects": [f"readers-{a}"]},
+        {"rules": [f"command-query-{a}", f"command-replies-{a}"], "subjects": [f"operators-{a}"]},
     ]
-    if daemons:    # a router: the arm's daemon may publish, declare and answer everything of its arm
-        rules.append({"id": f"daemon-{arm_id}", "permission": "allow", "flows": ["egress", "ingress"],
-                      "messages": ALL_MESSAGES, "key_exprs": [f"{prefix}/**"]})
-        subjects.append({"id": f"daemons-{arm_id}", "cert_common_names": daemons})
-        policies.append({"rules": [f"daemon-{arm_id}"], "subjects": [f"daemons-{arm_id}"]})
+    for i, cn in enumerate(operators):     # each operator's tokens under its own name only
+        rules.append(_rule(f"client-token-{a}-{i}", "ingress", ["liveliness_token"], keys([f"client/{cn}/**"])))
+        subjects.append({"id": f"operator-{a}-{i}", "cert_common_names": [cn]})
+        policies.append({"rules": [f"client-token-{a}-{i}"], "subjects": [f"operator-{a}-{i}"]})
+    if daemons:
+        rules += [
+            _rule(f"daemon-serve-{a}", "ingress", ["declare_queryable", "reply"], keys(queries)),
+            _rule(f"daemon-publish-{a}", "ingress", ["put"], keys(STREAMS)),
+            _rule(f"daemon-alive-{a}", "ingress", ["liveliness_token"], keys([ALIVE])),
+            _rule(f"daemon-watch-clients-{a}", "ingress", ["declare_liveliness_subscriber"], keys([CLIENT_TOKENS])),
+            _rule(f"daemon-queries-{a}", "egress", ["query"], keys(queries)),
+            _rule(f"daemon-client-tokens-{a}", "egress", ["liveliness_token"], keys([CLIENT_TOKENS])),
+            _rule(f"daemon-subscribers-{a}", "egress", ["declare_subscriber"], keys(STREAMS)),
+        ]
+        subjects.append({"id": f"daemons-{a}", "cert_common_names": daemons})
+        policies.append({"rules": [f"daemon-serve-{a}", f"daemon-publish-{a}", f"daemon-alive-{a}",
+                                   f"daemon-watch-clients-{a}", f"daemon-queries-{a}", f"daemon-client-tokens-{a}",
+                                   f"daemon-subscribers-{a}"], "subjects": [f"daemons-{a}"]})
+    if routers:
+        rules += [
+            _rule(f"router-forward-{a}", "ingress", ["query"], keys(queries)),
+            _rule(f"router-subscribe-{a}", "ingress", ["declare_subscriber"], keys(STREAMS)),
+            _rule(f"router-alive-{a}", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  keys([ALIVE])),
+            _rule(f"router-client-tokens-{a}", "ingress", ["liveliness_token"], keys([CLIENT_TOKENS])),
+            _rule(f"router-receive-{a}", "egress", ["put"], keys(STREAMS)),
+            _rule(f"router-replies-{a}", "egress", ["reply", "declare_queryable"], keys(queries)),
+            _rule(f"router-alive-token-{a}", "egress", ["liveliness_token"], keys([ALIVE])),
+            _rule(f"router-watch-clients-{a}", "egress", ["declare_liveliness_subscriber"], keys([CLIENT_TOKENS])),
+        ]
+        subjects.append({"id": f"routers-{a}", "cert_common_names": routers})
+        policies.append({"rules": [r["id"] for r in rules if r["id"].startswith("router-")],
+                         "subjects": [f"routers-{a}"]})
     return {"rules": rules, "subjects": subjects, "policies": policies}
 
 
-def access_control(arm_id: str, operators: list[str], viewers: list[str]) -> dict:
+def access_control(arm_id: str, operators: list[str], viewers: list[str], routers: list[str] = ()) -> dict:
     """The zenoh 1.x ``access_control`` block of one daemon (default deny)."""
-    return {"enabled": True, "default_permission": "deny", **_arm_rules(arm_id, operators, viewers)}
+    return {"enabled": True, "default_permission": "deny",
+            **_arm_rules(arm_id, operators, viewers, routers=routers)}
 
 
 def fleet_access_control(arms: dict[str, dict]) -> dict:
@@ -80,7 +154,9 @@ def fleet_access_control(arms: dict[str, dict]) -> dict:
 
 
 def tls_link(root_ca_certificate: str, certificate: str, private_key: str) -> dict:
-    """``transport/link/tls``: mutual TLS with one certificate for listening and connecting."""
+    """``transport/link/tls``: mutual TLS with one certificate for listening and connecting; connecting, the
+    peer's certificate must name the endpoint's host (``tls/HOST:PORT``: HOST in its subjectAltName, DNS
+    name or IP address), so a certificate of the same CA without that name cannot pose as the daemon."""
     for what, path in (("root CA certificate", root_ca_certificate), ("certificate", certificate),
                        ("private key", private_key)):
         if not Path(path).is_file():
@@ -92,7 +168,7 @@ def tls_link(root_ca_certificate: str, certificate: str, private_key: str) -> di
         "listen_private_key": str(private_key),
         "connect_certificate": str(certificate),
         "connect_private_key": str(private_key),
-        "verify_name_on_connect": False,
+        "verify_name_on_connect": True,
     }
 
 
@@ -131,7 +207,7 @@ def daemon_session_extra(config, listen, connect) -> dict:
         extra["transport/link/tls"] = tls_link(*paths)
     check_endpoints(list(listen) + list(connect), bool(extra), "security")
     if acl["enabled"]:
-        extra["access_control"] = access_control(config.arm_id, acl["operators"], acl["viewers"])
+        extra["access_control"] = access_control(config.arm_id, acl["operators"], acl["viewers"], acl["routers"])
     elif any(not _is_loopback(ep) for ep in listen):
         log.warning("listening on %s without security.access_control: anyone who reaches it may move the arm",
                     ", ".join(ep for ep in listen if not _is_loopback(ep)))

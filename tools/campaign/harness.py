@@ -43,9 +43,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def make_certificates(directory: Path, names) -> dict:
+def make_certificates(directory: Path, names, servers=(), hosts=("localhost", "127.0.0.1")) -> dict:
     """A CA and one certificate per common name in ``names`` (openssl CLI, RSA 2048, 2 days) in
-    ``directory``; ``{"ca": path, name: (certificate, key), ...}``."""
+    ``directory``; ``{"ca": path, name: (certificate, key), ...}``.
+
+    The trust layout of the README: the names in ``servers`` (daemons, routers: what clients connect to)
+    get ``hosts`` in their subjectAltName (``servers`` as a dict: ``{name: hosts}``) and may serve and
+    connect (extendedKeyUsage serverAuth, clientAuth); every other certificate is a client's only
+    (clientAuth, no subjectAltName), so a client checking the name on connect (``verify_name_on_connect``)
+    never takes it for the daemon."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
 
@@ -54,8 +60,13 @@ def make_certificates(directory: Path, names) -> dict:
     openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
             "-subj", "/CN=beltarm-test-ca")
     out = {"ca": str(directory / "ca.pem")}
+    servers = servers if isinstance(servers, dict) else {name: hosts for name in servers}
     for name in names:
-        (directory / f"{name}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+        san = ",".join(f"IP:{h}" if h.replace(".", "").isdigit() or ":" in h else f"DNS:{h}"
+                       for h in servers.get(name, ()))
+        ext = (f"subjectAltName={san}\nextendedKeyUsage=serverAuth,clientAuth\n" if name in servers
+               else "extendedKeyUsage=clientAuth\n")
+        (directory / f"{name}.ext").write_text(ext)
         openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
                 "-subj", f"/CN={name}")
         openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",

@@ -608,7 +608,7 @@ VANISHING_CLIENT = textwrap.dedent("""
     import sys, time
     from beltarmd.client import Client
     c = Client(sys.argv[1], sys.argv[2], client_id="vanishing", raise_refused=False)
-    print(c.goto([float(v) for v in sys.argv[3:7]]), flush=True)
+    print(c.goto([float(v) for v in sys.argv[3:7]], deadman=True), flush=True)   # it asked for the dead-man
     time.sleep(60)
 """)
 

@@ -231,17 +231,29 @@ class Forwarder:
     the link process's main thread) is the reply. Nothing waits in zenoh's threads: a query is answered
     when its ``R`` comes, or as unknown after ``REPLY_TIMEOUT_S`` (:meth:`expire`)."""
 
-    def __init__(self, sock: socket.socket):
+    def __init__(self, sock: socket.socket, hold: bool = False):
+        """``hold``: keep the queries until :meth:`release` (the link process, until its ready message)."""
         self.sock = sock
         self._lock = threading.Lock()
         self._next_id = 0
         self._pending: dict[int, tuple] = {}     # id -> (done(reply, err), name, deadline)
         self.admission = None                    # the DaemonLink's, for the status reply
+        self._held: list[bytes] | None = [] if hold else None   # queries before the ready message
 
     def _send(self, message: dict) -> None:
         data = b"Q" + json.dumps(message).encode()
         with self._lock:
-            self.sock.send(data)
+            if self._held is not None:           # the control process waits for "!" first
+                self._held.append(data)
+            else:
+                self.sock.send(data)
+
+    def release(self) -> None:
+        """After the ready message: send the queries held until then, in order, and the rest directly."""
+        with self._lock:
+            held, self._held = self._held or [], None
+            for data in held:
+                self.sock.send(data)
 
     def forward(self, name: str, args: dict, done) -> None:
         """Send the query; ``done(reply: dict, err: bool)`` once, from the link process's main thread."""
@@ -337,7 +349,7 @@ def main(argv=None) -> int:
 
     logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-link %(levelname)s %(message)s")
     config = spec["config"]
-    forwarder = Forwarder(sock)
+    forwarder = Forwarder(sock, hold=True)    # the queryables answer before "!" is sent: held till then
     try:
         link = DaemonLink(config, forwarder.answer, forwarder.client_gone, listen=spec["listen"],
                           connect=spec["connect"])
@@ -353,6 +365,7 @@ def main(argv=None) -> int:
     try:
         if not _send_quietly(sock, b"!" + json.dumps({"ready": True}).encode()):
             return 0                                        # the control process ended while this started
+        forwarder.release()                                 # queries that came in meanwhile (clients waiting)
         receiver = Receiver(sock)
         sock.settimeout(EXPIRE_EVERY_S)
         next_expire = time.monotonic() + EXPIRE_EVERY_S

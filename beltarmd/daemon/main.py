@@ -206,7 +206,8 @@ class Daemon:
         tool = args.get("tool")
         if (tool is None) == (args.get("joint_angle") is None):
             return {"ok": False, "reason": "goto: give either joint_angle (4 rad) or tool (x, z, pitch, roll)"}
-        goal = {"joint_angle": args.get("joint_angle"), "client": args.get("client"), "received_s": received_s}
+        goal = {"joint_angle": args.get("joint_angle"), "client": args.get("client"), "deadman": args.get("deadman"),
+                "received_s": received_s}
         if profile == "smooth" and tool is None:
             return self.loop.post("goto", {**goal, "duration_s": duration})
         c = self.controller

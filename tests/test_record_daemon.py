@@ -46,7 +46,10 @@ def connect(endpoint: str, proc, timeout_s: float = 30.0) -> Client:
 def daemon(tmp_path):
     """beltarmd recording from the start to first.mcap; stopped with SIGTERM (a safe stop)."""
     endpoint = free_endpoint()
-    proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime", "--record",
+    config = tmp_path / "beltarm.yaml"         # the default, recording_dir here (the record query's directory)
+    config.write_text(f"extends: {Path(__file__).resolve().parents[1] / 'config' / 'beltarm.yaml'}\n"
+                      f"control:\n  recording_dir: {tmp_path}\n")
+    proc = subprocess.Popen([str(BELTARMD), "--config", str(config), "--listen", endpoint, "--no-realtime", "--record",
                              str(tmp_path / "first.mcap")], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     client = None
     try:
@@ -81,8 +84,8 @@ def test_record_from_start_then_stop_and_start_over_zenoh(daemon, tmp_path):
     assert stopped["ok"] and stopped["recording"] is False and stopped["messages"] > 100
     assert client.request("record", action="stop")["reason"] == "record stop: not recording"
 
-    assert client.request("record", action="start", path=str(second))["recording"] is True
-    refused = client.request("record", action="start", path=str(tmp_path / "third.mcap"))
+    assert client.request("record", action="start", path="second.mcap")["recording"] is True
+    refused = client.request("record", action="start", path="third.mcap")
     assert refused["ok"] is False and "already recording" in refused["reason"]
     assert client.estop()["ok"]
     wait_mode(client, "FAULT")

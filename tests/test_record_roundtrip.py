@@ -121,17 +121,16 @@ def test_a_recorder_behind_drops_the_oldest_states(arm, config, tmp_path, monkey
     np.testing.assert_array_equal(s["seq"], np.arange(101, capacity + 101))   # the newest kept, in order
 
 
-def test_recorder_refusals(config, tmp_path):
+def test_recorder_refusals(config, tmp_path, monkeypatch):
+    monkeypatch.setitem(config.data["control"], "recording_dir", str(tmp_path))   # the record query's directory
     rec = Recorder(config)
     assert rec.command({"action": "stop"}) == {"ok": False, "reason": "record stop: not recording"}
-    assert "recordings end in .mcap" in rec.command({"action": "start", "path": str(tmp_path / "x.txt")})["reason"]
+    assert "recordings end in .mcap" in rec.command({"action": "start", "path": "x.txt"})["reason"]
     assert "needs" in rec.command({"action": "start"})["reason"]
     assert "action must be" in rec.command({"action": "pause"})["reason"]
-    blocked = tmp_path / "file"
-    blocked.write_text("")
-    assert "cannot write" in rec.command({"action": "start", "path": str(blocked / "run.mcap")})["reason"]
-    assert rec.command({"action": "start", "path": str(tmp_path / "a.mcap")})["recording"] is True
-    assert "already recording" in rec.command({"action": "start", "path": str(tmp_path / "b.mcap")})["reason"]
+    assert "not a bare file name" in rec.command({"action": "start", "path": str(tmp_path / "run.mcap")})["reason"]
+    assert rec.command({"action": "start", "path": "a.mcap"})["recording"] is True
+    assert "already recording" in rec.command({"action": "start", "path": "b.mcap"})["reason"]
     assert rec.command({})["recording"] is True
     rec.close()
     assert not (tmp_path / "b.mcap").exists()

@@ -31,14 +31,17 @@ ring (:meth:`Recorder.state`); a writer thread turns them into JSON and
 writes them every ``FLUSH_INTERVAL_S``. If the writer falls more than the ring behind, the oldest states
 are dropped and counted (``dropped``), never the loop delayed.
 
-In the daemon: ``beltarmd --record FILE.mcap``, or at run time the zenoh query ``beltarm/<arm>/record``
-with ``{"action": "start", "path": "FILE.mcap"}``, ``{"action": "stop"}`` or ``{}`` (status). Read a file
-back with :func:`read_recording`.
+In the daemon: ``beltarmd --record FILE.mcap`` (the administrator's path), or at run time the zenoh query
+``beltarm/<arm>/record`` with ``{"action": "start", "path": "NAME.mcap"}``, ``{"action": "stop"}`` or
+``{}`` (status). A query's ``path`` is a bare file name in ``control.recording_dir`` (no separators, no
+``..``), created exclusively without following a symlink (``O_CREAT | O_EXCL | O_NOFOLLOW``), the
+directory never created (:func:`open_recording`). Read a file back with :func:`read_recording`.
 """
 from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -183,8 +186,11 @@ class Recorder:
             if action == "start":
                 path = args.get("path")
                 if not isinstance(path, str) or not path:
-                    raise BeltarmError("record start: payload needs {\"path\": \"FILE.mcap\"}")
-                self.start(path)
+                    raise BeltarmError("record start: payload needs {\"path\": \"NAME.mcap\"}")
+                if self.recording:
+                    raise BeltarmError(f"already recording to {self.path}: stop first")
+                directory = self.config.recording_dir
+                self.start(directory / path, stream=open_recording(directory, path))
             elif action == "stop":
                 if not self.recording:
                     raise BeltarmError("record stop: not recording")
@@ -200,17 +206,21 @@ class Recorder:
                 "messages": self.messages, "dropped": self.dropped}
 
     # ------------------------------------------------------------------ start / stop
-    def start(self, path) -> Path:
-        """Open ``path`` (.mcap) and record from now on."""
+    def start(self, path, stream=None) -> Path:
+        """Open ``path`` (.mcap; a local caller's: parents created, overwritten) and record from now on;
+        ``stream``: the file already opened (:func:`open_recording`, the ``record`` query's)."""
         path = Path(path)
         if path.suffix != ".mcap":
             raise BeltarmError(f"{path}: recordings end in .mcap")
         with self._lock:
             if self.recording:
+                if stream is not None:
+                    stream.close()
                 raise BeltarmError(f"already recording to {self.path}: stop first")
             try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                stream = open(path, "wb")
+                if stream is None:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    stream = open(path, "wb")
             except OSError as exc:
                 raise BeltarmError(f"{path}: cannot write the recording ({exc.strerror})") from None
             writer = Writer(stream)
@@ -355,6 +365,31 @@ class Recording:
     truth: dict | None
     events: dict = field(default_factory=dict)
     topics: dict = field(default_factory=dict)     # full topic -> (schema name, message encoding)
+
+
+def open_recording(directory: Path, name: str):
+    """A new recording ``name`` in ``directory`` for a remote request: a bare ``*.mcap`` file name (no
+    separator, no ``..``), created exclusively (an existing file or symlink is refused, never followed or
+    overwritten), the directory not created. The binary file object; BeltarmError naming the problem."""
+    where = f"control.recording_dir {directory}"
+    if name in (".", "..") or "/" in name or "\\" in name or "\0" in name or name.startswith("."):
+        raise BeltarmError(f"record: {name!r} is not a bare file name: recordings go to {where}, named NAME.mcap")
+    if not name.endswith(".mcap") or len(name) <= len(".mcap"):
+        raise BeltarmError(f"record: {name!r}: recordings end in .mcap")
+    try:
+        directory_fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    except OSError as exc:
+        raise BeltarmError(f"record: {where}: {exc.strerror} (the directory is not created)") from None
+    try:
+        fd = os.open(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644,
+                     dir_fd=directory_fd)
+    except FileExistsError:
+        raise BeltarmError(f"record: {name} exists in {where}: recordings are never overwritten") from None
+    except OSError as exc:
+        raise BeltarmError(f"record: {name} in {where}: cannot create it ({exc.strerror})") from None
+    finally:
+        os.close(directory_fd)
+    return os.fdopen(fd, "wb")
 
 
 def read_recording(path, fields=None) -> Recording:

@@ -88,6 +88,7 @@ CONTROL = Struct({
     "hold_kd_Nms_rad": VEC4_NONNEG,
     "damping_kd_Nms_rad": VEC4_NONNEG,
     "trajectory_dir": (Str(), "trajectories"),
+    "recording_dir": (Str(), "recordings"),      # the `record` query writes here only (bare names; not created)
     # the daemon (beltarmd.control, beltarmd.daemon); every key has a default
     "damping_time_s": (Num(min=0.0), 0.5),                          # FAULT: damping before motors off
     "deflection_compensation": (Bool(), True),                      # theta = S^-1 (mu - K_mu^-1 zeta)
@@ -257,6 +258,10 @@ class ArmConfig:
         return (self.path.parent / self.data["control"]["trajectory_dir"]).resolve()
 
     @property
+    def recording_dir(self) -> Path:
+        return (self.path.parent / self.data["control"]["recording_dir"]).resolve()
+
+    @property
     def torque_limits_Nm(self) -> list[float]:
         return [m["torque_limit_Nm"] for m in self.data["motors"]]
 
@@ -326,7 +331,7 @@ def _read_layers(path: Path, seen: tuple = ()) -> tuple[dict, Context]:
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ctx.error((), f"expected a mapping of sections, got {type(data).__name__}")
-    for section, key in (("robot", "urdf"), ("control", "trajectory_dir")):
+    for section, key in (("robot", "urdf"), ("control", "trajectory_dir"), ("control", "recording_dir")):
         value = data.get(section, {}).get(key) if isinstance(data.get(section), dict) else None
         if isinstance(value, str):
             data[section][key] = str((path.parent / value).resolve())

@@ -133,10 +133,11 @@ class DaemonProcess:
         return self.returncode
 
 
-def connect(endpoint: str, arm_id: str, daemon: DaemonProcess | None = None, wait_s: float = 60.0,
+def connect(endpoint: str, arm_id: str, daemon: DaemonProcess | None = None, wait_s: float = 300.0,
             **kwargs) -> Client:
-    """A Client (``kwargs``) of the daemon at ``endpoint``, retried for up to ``wait_s`` while the daemon
-    starts (a client-mode session needs its peer to be there)."""
+    """A Client (``kwargs``) of the daemon at ``endpoint``, retried while the daemon starts (a client-mode
+    session needs its peer to be there) and is alive; ``wait_s`` only catches a hang (a busy machine takes
+    a minute to start one: imports, the FMU, the planner's warm-up)."""
     end = time.monotonic() + wait_s
     while True:
         if daemon is not None and not daemon.alive():
@@ -172,8 +173,8 @@ class StateLog:
     def __init__(self, session, arm_id: str):
         self._chunks: list[bytes] = []
         self._lock = threading.Lock()
+        self.recording = True            # before the subscriber: its first sample may come at once
         self._sub = session.declare_subscriber(key(arm_id, "state"), self._on_sample)
-        self.recording = True
 
     def _on_sample(self, sample):
         if self.recording:

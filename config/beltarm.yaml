@@ -86,9 +86,9 @@ motors:
   - {name: m2, bus: can0, can_id: 2, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
   - {name: m3, bus: can1, can_id: 3, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
   - {name: m4, bus: can1, can_id: 4, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
-buses:
-  can0: {interface: virtual, channel: can0, bitrate: 1000000}
-  can1: {interface: virtual, channel: can1, bitrate: 1000000}
+buses:                            # unixcan: the simulated arm's wires (beltarmd.io.can.unixcan), hosted by
+  can0: {interface: unixcan, channel: can0, bitrate: 1000000}    # `beltarm sim`, which beltarmd starts
+  can1: {interface: unixcan, channel: can1, bitrate: 1000000}    # itself; socketcan for the real arm
 
 # ---------------------------------------------------------------- control
 control:
@@ -111,7 +111,9 @@ control:
   realtime_priority: 80                            # SCHED_FIFO priority where permitted (0: don't ask)
   cpu: -1                                          # core to pin the loop thread to (-1: the last core)
   lock_memory: true                                # mlockall(MCL_CURRENT | MCL_FUTURE) where permitted
-  reply_timeout_s: 5.0e-4                          # per tick: wait this long for the motors' replies
+  reply_timeout_s: 8.0e-4                          # per tick: wait this long for the motors' replies: two
+                                                   # commands and two replies on a 1 Mbit/s bus take 0.45-0.5 ms
+                                                   # of wire time alone (busload), then the motors' reaction
   spin_us: 250.0                                   # wake-up: sleep until this long before each deadline, then spin
                                                    # on the clock (a VM wakes from sleep p99 ~250 us late; 0: plain
                                                    # sleep, for a real-time kernel that wakes in time)

@@ -1,5 +1,7 @@
-"""beltarmd end to end on the embedded default (simulated arm + FMU plant on python-can virtual buses),
-driven through zenoh by the Python client and beltarmctl; systemd notification on a socket of our own."""
+"""beltarmd end to end on the embedded default (the simulated arm + FMU plant as a child process, on the
+emulated ``unixcan`` wires), driven through zenoh by the Python client and beltarmctl; systemd notification
+on a socket of our own. Tracking is judged against the plant's truth, which the simulator publishes on its
+own zenoh session (the daemon's run reports are against its measured state, and say so)."""
 import json
 import os
 import signal
@@ -16,8 +18,9 @@ import pytest
 
 from beltarmd.client import Client, Refused
 from beltarmd.control.goals import MovePlanner
-from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, decode_state
-from beltarmd.planning.library import Trajectory, save_trajectory
+from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, STATE_DTYPE, decode_state
+from beltarmd.planning.library import Trajectory, load_trajectory, save_trajectory
+from beltarmd.sim.truth import TruthLog, estimate_against_truth, truth_at
 
 VENV_BIN = Path(sys.executable).parent
 
@@ -152,32 +155,74 @@ def test_goto_reaches_and_cli_status(daemon, client):
     assert refused.returncode == 1 and "outside its limits" in refused.stderr
 
 
-def test_run_a_trajectory_file_reports_truth(daemon, client, arm, tmp_path):
+class Watched:
+    """The state stream and the simulator's truth while a block runs (both on the client's session)."""
+
+    def __init__(self, client):
+        self.client = client
+
+    def __enter__(self):
+        self.chunks = []
+        self.truth = TruthLog(self.client.session, "arm1")
+        self.sub = self.client.session.declare_subscriber("beltarm/arm1/state",
+                                                          lambda s: self.chunks.append(s.payload.to_bytes()))
+        return self
+
+    def __exit__(self, *exc):
+        self.sub.undeclare()
+        self.truth.close()
+        self.states = np.frombuffer(b"".join(self.chunks), STATE_DTYPE)
+        self.true = self.truth.arrays()
+
+
+def test_run_a_trajectory_file_tracks_against_the_sims_truth(daemon, client, arm, tmp_path):
     if client.status()["mode"] == "DISABLED":
         client.enable()
     here = np.array(client.status()["joint_angle"])
-    path = small_trajectory(arm, tmp_path / "small.npz", np.round(here, 2), [0.0, 0.3, -0.3, 0.0])
-    out = daemon.ctl("run", str(path), "--wait", "--json", "--timeout", "15")
+    qf = [0.0, 0.3, -0.3, 0.0]
+    path = small_trajectory(arm, tmp_path / "small.npz", np.round(here, 2), qf)
+    with Watched(client) as w:
+        out = daemon.ctl("run", str(path), "--wait", "--json", "--timeout", "15")
+        time.sleep(0.2)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout.strip().splitlines()[-1])
     assert set(report) >= {"rms_error_rad", "final_error_rad", "max_motor_torque_Nm", "qp_active_ticks",
                            "duration_s", "truth"}
-    assert report["truth"] is True and report["rms_error_rad"] < 0.01 and report["max_motor_torque_Nm"] <= 6.0, report
+    # the daemon has no truth: its report is against its measured state, and says so
+    assert report["truth"] is False and report["rms_error_rad"] < 0.01 and report["max_motor_torque_Nm"] <= 6.0, report
     assert client.status()["mode"] == "HOLD"
+    # the truth from the simulator's own stream, aligned with the state stream by their stamps
+    assert len(w.true["time"]) > 0.5 * len(w.states) > 100
+    tracking = w.states["mode"] == 3
+    e = estimate_against_truth(w.states, w.true, tracking)
+    assert e["n"] > 100 and e["rms_rad"] < 0.005, e              # the measured state is the truth, within the belts'
+    final = truth_at(w.true, [w.states["stamp_ns"][-1] * 1e-9])["joint_angle"][0]
+    np.testing.assert_allclose(final, qf, atol=0.01)
 
 
 def test_run_the_papers_trajectory_from_the_library(daemon, client):
     """paper_actuation on the compliant plant (issue 6's goal: rms <= 5 mrad, final <= 2 mrad, |zeta| <= 6 Nm;
-    asserted with slack for a loaded machine; tools/bench_tracking.py prints the figures)."""
+    asserted with slack for a loaded machine, against the plant's truth; tools/bench_tracking.py prints the figures)."""
     assert "paper_actuation" in client.list()["trajectories"]
     if client.status()["mode"] == "DISABLED":
         client.enable()
-    done = client.run("paper_actuation", wait=True, timeout_s=20)
+    with Watched(client) as w:
+        done = client.run("paper_actuation", wait=True, timeout_s=20)
+        time.sleep(0.2)
     assert done["state"] == "done", done
     report = done["report"]
-    assert report["truth"] and report["feedback"] == "belt_lqr"     # the config's default, the file has its gains
+    assert report["truth"] is False and report["feedback"] == "belt_lqr"   # the config's default, the file has its gains
     assert report["rms_error_rad"] < 0.01 and report["final_error_rad"] < 0.01, report
     assert report["max_motor_torque_Nm"] <= 6.0
+    traj = load_trajectory(daemon_library_path("paper_actuation"))
+    final = truth_at(w.true, [w.states["stamp_ns"][-1] * 1e-9])["joint_angle"][0]
+    np.testing.assert_allclose(final, traj.joint_angle[-1], atol=0.01)
+    e = estimate_against_truth(w.states, w.true, w.states["mode"] == 3)
+    assert e["n"] > 1000 and e["rms_rad"] < 0.01, e
+
+
+def daemon_library_path(name):
+    return Path(__file__).resolve().parents[1] / "config" / "trajectories" / f"{name}.npz"
 
 
 def test_watch_streams_state_at_the_loop_rate(daemon, client):

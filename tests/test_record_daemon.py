@@ -97,7 +97,7 @@ def test_record_from_start_then_stop_and_start_over_zenoh(daemon, tmp_path):
     assert proc.returncode == 0, out
     assert not (tmp_path / "third.mcap").exists()
 
-    # first: DISABLED -> HOLD, the enable request, the state stream without a gap, the simulator's truth
+    # first: DISABLED -> HOLD, the enable request, the state stream without a gap
     with open(first, "rb") as f:
         summary = make_reader(f).get_summary()
     topics = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
@@ -106,15 +106,14 @@ def test_record_from_start_then_stop_and_start_over_zenoh(daemon, tmp_path):
     rec = read_recording(first)
     assert rec.meta["source"] == "beltarmd" and rec.meta["rate_hz"] == 1000.0
     seq = rec.state["seq"]
-    assert len(seq) == stopped["messages"] - sum(len(v) for v in rec.events.values()) - len(rec.truth["time"])
+    assert len(seq) == stopped["messages"] - sum(len(v) for v in rec.events.values())
     np.testing.assert_array_equal(np.diff(seq), 1)     # every published state is in the file
     assert [r["name"] for r in rec.events["request"]] == ["enable"]
     assert rec.events["request"][0]["reply"] == {"ok": True, "mode": "HOLD"}
     modes = [m["mode"] for m in rec.events["mode"]]
     assert modes[:2] == ["DISABLED", "HOLD"]
-    # the in-process simulator's truth, subscribed on zenoh: one per plant step (one per tick sent)
-    assert len(rec.truth["time"]) >= len(seq) // 2 and (np.diff(rec.truth["time"]) > 0).all()
-    np.testing.assert_allclose(rec.truth["joint_angle"][-1], rec.state["joint_angle"][-1], atol=0.02)
+    # the daemon has no truth (the simulator is hardware in a process of its own, with its own zenoh stream)
+    assert rec.truth is None
     hold = rec.state["mode_name"] == "HOLD"
     np.testing.assert_allclose(rec.state["reference_joint_angle"][hold][-1], rec.state["joint_angle"][hold][-1],
                                atol=0.02)              # holding where it was enabled

@@ -1,12 +1,17 @@
 """beltarm sim: the four simulated motors on the configured CAN buses, with the plant FMU as physics.
 
-A separate process for the daemon to talk to over socketcan (vcan in the HIL VM) or, in one process,
-python-can ``virtual``. Runs until SIGINT/SIGTERM or ``--seconds``; prints one JSON line of counters at
-the end with ``--json``. ``--zenoh`` publishes the truth on ``beltarm/<arm_id>/sim/truth`` and serves
-``beltarm/<arm_id>/sim/faults`` (a JSON object payload sets faults at run time).
+The simulated arm as hardware, in a process of its own, on each bus's configured interface: ``unixcan``
+(the embedded default: this process hosts each bus's emulated wire, ``beltarmd.io.can.unixcan``, and
+``beltarmd`` starts it as its child) or socketcan (vcan in the HIL VM). Runs until SIGINT/SIGTERM,
+``--seconds``, or (``--with-parent``) its parent's end; prints one JSON line of counters at the end
+with ``--json``. ``--zenoh`` opens its own zenoh session (connecting to ``--connect``, default the
+config's first listen endpoint: the daemon's) that publishes the truth on ``beltarm/<arm_id>/sim/truth``
+and serves ``beltarm/<arm_id>/sim/faults`` (a JSON object payload sets faults at run time).
 """
 from __future__ import annotations
 
+import os
+import select
 import signal
 import sys
 import threading
@@ -18,7 +23,7 @@ from .common import print_json
 
 def add_parser(p):
     p.add_argument("--config", help="arm description YAML (default: config/beltarm.yaml)")
-    p.add_argument("--interface", choices=("virtual", "socketcan"),
+    p.add_argument("--interface", choices=("virtual", "socketcan", "unixcan"),
                    help="python-can interface (default: each bus's configured one)")
     p.add_argument("--channels", nargs="+", metavar="CH", help="one channel per configured bus, in order")
     p.add_argument("--fmu", metavar="FILE", help="plant FMU (default: built from the config)")
@@ -26,7 +31,15 @@ def add_parser(p):
     p.add_argument("--initial", type=float, nargs=4, metavar="RAD", help="initial joint angles")
     p.add_argument("--seconds", type=float, help="stop after this long (default: until SIGINT/SIGTERM)")
     p.add_argument("--zenoh", action="store_true", help="publish the truth and serve run-time faults on zenoh")
-    p.add_argument("--connect", metavar="EP", help="zenoh endpoint to connect to (default: the config's listen)")
+    p.add_argument("--connect", metavar="EP", action="append",
+                   help="zenoh endpoint to connect to (repeatable; default: the config's first listen endpoint)")
+    p.add_argument("--adapter-latency-us", type=float, default=0.0, metavar="US",
+                   help="unixcan: what the daemon's CAN adapter adds each way (a USB adapter: 250-1000 us)")
+    p.add_argument("--with-parent", action="store_true",
+                   help="end with the parent process (PR_SET_PDEATHSIG, and end of file on stdin)")
+    p.add_argument("--ready-fd", type=int, metavar="FD", help="write one line to FD once the buses answer")
+    p.add_argument("--realtime-priority", type=int, default=0, metavar="P",
+                   help="SCHED_FIFO priority of the motors' and wires' threads where permitted (0: none)")
     p.add_argument("--json", action="store_true", help="print the counters as one JSON line at the end")
     g = p.add_argument_group("faults (also settable at run time)")
     g.add_argument("--drop", type=float, metavar="F", help="fraction of replies dropped")
@@ -49,9 +62,31 @@ FAULT_OPTIONS = {"drop": "drop_fraction", "delay": "delay_s", "silent": "silent_
 def _zenoh_session(config, connect):
     from ..io.zenoh_link import open_session, session_config
     z = config["zenoh"]
-    endpoint = connect or (z["listen"][0] if z["listen"] else None)
-    conf = session_config(z, mode="peer", listen=[], connect=[endpoint] if endpoint else [])
+    endpoints = connect or (z["listen"][:1] if z["listen"] else z["connect"])
+    conf = session_config(z, mode="peer", listen=[], connect=list(endpoints))
     return open_session(conf, "beltarm sim")
+
+
+def _die_with_parent(stop: threading.Event) -> None:
+    """SIGTERM when the parent ends (PR_SET_PDEATHSIG), and ``stop`` at end of file on stdin (the parent's
+    pipe: closed by the kernel whenever the parent ends, SIGKILL included)."""
+    import ctypes
+    PR_SET_PDEATHSIG = 1
+    parent = os.getppid()
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:                 # the parent ended before prctl
+        stop.set()
+
+    def watch():
+        while not stop.is_set():
+            ready, _, _ = select.select([0], [], [], 0.5)
+            if ready and not os.read(0, 4096):
+                stop.set()
+                return
+    threading.Thread(target=watch, name="beltarm-sim-parent", daemon=True).start()
 
 
 def run(args) -> int:
@@ -64,8 +99,22 @@ def run(args) -> int:
                            f"{list(config['buses'])}), got {len(args.channels)}")
     if args.rate is not None and not 1.0 <= args.rate <= 10_000.0:
         raise BeltarmError(f"--rate: expected 1..10000 Hz, got {args.rate}")
-    arm = SimulatedArm(config, fmu_path=args.fmu, interface=args.interface, channels=args.channels,
-                       rate_hz=args.rate, initial_joint_angles=args.initial)
+    if not 0.0 <= args.adapter_latency_us <= 100_000.0:
+        raise BeltarmError(f"--adapter-latency-us: expected 0..100000, got {args.adapter_latency_us}")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if args.with_parent:
+        _die_with_parent(stop)
+    realtime = _realtime(args.realtime_priority)     # inherited by the threads started until it is undone
+    wires = _host_wires(config, args)
+    try:
+        arm = SimulatedArm(config, fmu_path=args.fmu, interface=args.interface, channels=args.channels,
+                           rate_hz=args.rate, initial_joint_angles=args.initial)
+    except BaseException:
+        for wire in wires:
+            wire.stop()
+        raise
     session = None
     try:
         faults = {field: getattr(args, opt) for opt, field in FAULT_OPTIONS.items() if getattr(args, opt) is not None}
@@ -76,21 +125,26 @@ def run(args) -> int:
         unknown = sorted(set(arm.faults.bus_off) - set(config["buses"]))
         if unknown:
             raise BeltarmError(f"--bus-off: unknown bus(es) {unknown}; buses are {list(config['buses'])}")
+        arm.start()
+        buses = ", ".join(f"{name}={link.bus.channel_info}" for name, link in zip(config["buses"], arm._links))
+        if args.ready_fd is not None:              # the buses answer from now on: the daemon may open its side
+            with os.fdopen(args.ready_fd, "w") as ready:
+                ready.write(f"ready {os.getpid()}\n")
+        if realtime:                               # zenoh's threads: normal scheduling
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         if args.zenoh:
             session = _zenoh_session(config, args.connect)
             arm.publish_truth(session)
             arm.serve_faults(session)
-        stop = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
-        arm.start()
-        buses = ", ".join(f"{name}={link.bus.channel_info}" for name, link in zip(config["buses"], arm._links))
         print(f"beltarm sim: {config.arm_id} on {buses}, {arm.rate_hz:g} Hz"
               + (" (truth on zenoh)" if session else ""), file=sys.stderr, flush=True)
         started = time.monotonic()
         while not stop.wait(0.1):
             if arm.error is not None:
                 raise BeltarmError(f"the simulator stopped: {arm.error}")
+            for wire in wires:
+                if wire.error is not None:
+                    raise BeltarmError(f"the CAN wire {wire.channel} stopped: {wire.error}")
             if args.seconds is not None and time.monotonic() - started >= args.seconds:
                 break
         if args.json:
@@ -99,5 +153,35 @@ def run(args) -> int:
         return 0
     finally:
         arm.stop()
+        for wire in wires:
+            wire.stop()
         if session is not None:
             session.close()
+
+
+def _realtime(priority: int) -> bool:
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
+        return True
+    except OSError as exc:
+        print(f"beltarm sim: SCHED_FIFO {priority} not permitted ({exc})", file=sys.stderr)
+        return False
+
+
+def _host_wires(config, args):
+    """The emulated wires of the buses on ``unixcan`` (this process hosts them; the others are hardware)."""
+    from ..io.can.unixcan import INTERFACE, Wire
+    wires = []
+    channels = dict(zip(config["buses"], args.channels)) if args.channels else {}
+    try:
+        for name, bus in config["buses"].items():
+            if (args.interface or bus["interface"]) == INTERFACE:
+                wires.append(Wire(channels.get(name, bus["channel"]), bus["bitrate"],
+                                  adapter_latency_s=args.adapter_latency_us * 1e-6).start())
+    except (OSError, ValueError) as exc:
+        for wire in wires:
+            wire.stop()
+        raise BeltarmError(f"cannot host the CAN wire of bus {name!r}: {exc}") from None
+    return wires

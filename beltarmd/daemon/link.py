@@ -8,7 +8,7 @@ own interpreter; the loop's process sees only the queries that passed admission 
 of the right types, ``safety.query_rate_limit_hz``), a datagram each: then 154 vs 107 us (fuzzed) and
 140 vs 123 us (flood). The link process keeps off the loop's core (``LinkProcess(loop_cpu=...)``).
 
-``beltarmd`` (the *control process*: loop, CAN, simulated arm) starts ``python -m beltarmd.daemon.link``
+``beltarmd`` (the *control process*: loop, CAN) starts ``python -m beltarmd.daemon.link``
 and shares one AF_UNIX SOCK_SEQPACKET socket pair with it. Every message is one datagram; its first byte
 says what it is:
 
@@ -17,12 +17,11 @@ tag    body                                                    direction        
 =====  ======================================================  ==================  =======================
 ``!``  JSON ``{"ready": true}`` or ``{"error": "..."}``        link -> control     once, session open
 ``S``  the tick record (608 bytes, ``zenoh_link.STATE_DTYPE``) control -> link     each published tick
-``T``  the simulator's truth record (``beltarmd.sim.truth``)    control -> link     each truth step
 ``Q``  JSON ``{"id", "name", "args", "received_s"}``            link -> control     an admitted query
 ``R``  JSON ``{"id", "reply", "err"}``                          control -> link     its answer
 =====  ======================================================  ==================  =======================
 
-``S`` and ``T`` are sent without blocking: when the link process falls behind they are dropped and
+``S`` is sent without blocking: when the link process falls behind they are dropped and
 counted (the state publisher drops under congestion anyway), the loop never waits. A ``Q`` with id 0
 (a client's liveliness token gone) gets no ``R``.
 
@@ -34,10 +33,12 @@ from __future__ import annotations
 import json
 import logging
 import pickle
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -50,8 +51,8 @@ MAX_MESSAGE = 1 << 20          # bytes; also the sockets' send buffers (a status
 STARTUP_TIMEOUT_S = 120.0      # the link process imports zenoh and numpy: seconds under emulation (HIL VM)
 REPLY_TIMEOUT_S = 10.0         # a query the control process did not answer in this time is answered 'unknown'
 EXPIRE_EVERY_S = 0.5           # link process: unanswered queries are looked for this often
-SLOW_QUERIES = ("run", "record")  # control process: answered in a pool (a run's preparation takes ~0.1 s), the
-REQUEST_WORKERS = 2               # others by the reader itself (a tick at most: estop never waits behind a run)
+SLOW_QUERIES = ("record",)     # control process: answered in a pool (opening a file), the others by the reader
+REQUEST_WORKERS = 1            # itself (a tick at most); runs come prepared by the link process (daemon.prepare)
 
 
 class ReplyError(BeltarmError):
@@ -90,14 +91,15 @@ def _socket_pair() -> tuple[socket.socket, socket.socket]:
 
 # ---------------------------------------------------------------------------------------- control process
 class LinkProcess:
-    """The control process's handle on the link process: starts it, streams state and truth to it,
+    """The control process's handle on the link process: starts it, streams the state to it,
     answers the queries it forwards (:meth:`serve`), stops it (:meth:`close`)."""
 
-    def __init__(self, config, listen=None, connect=None, simulated: bool = False, loop_cpu: int | None = None):
+    def __init__(self, config, listen=None, connect=None, loop_cpu: int | None = None):
         """``loop_cpu``: the loop's core, which the link process then keeps off (where there is another)."""
         from .realtime import keep_off_core  # not the loop: the link process must not import it
         self.sock, child = _socket_pair()
-        spec = {"config": config, "listen": listen, "connect": connect, "simulated": simulated,
+        self.prepared_dir = tempfile.mkdtemp(prefix="beltarmd-runs-")   # 0700: prepared runs (daemon.prepare)
+        spec = {"config": config, "listen": listen, "connect": connect, "prepared_dir": self.prepared_dir,
                 "log_level": logging.getLogger().getEffectiveLevel()}
         self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.link", str(child.fileno())],
                                      pass_fds=[child.fileno()], stdin=subprocess.PIPE)
@@ -108,7 +110,7 @@ class LinkProcess:
             log.warning("cannot keep the link process off cpu %s (%s)", loop_cpu, exc)
         self.proc.stdin.write(pickle.dumps(spec))
         self.proc.stdin.close()
-        self.dropped = 0               # state/truth messages the link process was too far behind for
+        self.dropped = 0               # state messages the link process was too far behind for
         self._closing = False
         self._reader: threading.Thread | None = None
         self._pool: ThreadPoolExecutor | None = None
@@ -125,22 +127,19 @@ class LinkProcess:
         finally:
             self.sock.settimeout(None)
         if data is None or not data.startswith(b"!"):
+            code = self.proc.poll()
             self.close()
-            raise ConfigError(f"the zenoh link process did not start within {timeout_s:g} s"
-                              f" (exit code {self.proc.poll()})")
+            raise ConfigError(f"the zenoh link process did not start within {timeout_s:g} s (exit code {code}"
+                              f"{'' if data is None else ', its first message ' + repr(data[:40])})")
         message = json.loads(data[1:])
         if "error" in message:
             self.close()
             raise ConfigError(message["error"])
 
-    # ------------------------------------------------------------------ streams (loop and simulator threads)
+    # ------------------------------------------------------------------ the state stream (loop thread)
     def publish_state(self, payload: bytes) -> None:
         """The loop's state record (never blocks)."""
         self._stream(b"S", payload)
-
-    def publish_truth(self, payload: bytes) -> None:
-        """The simulator's truth record (never blocks)."""
-        self._stream(b"T", payload)
 
     def _stream(self, tag: bytes, payload: bytes) -> None:
         try:
@@ -223,6 +222,7 @@ class LinkProcess:
             self._reader.join(timeout_s)
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
+        shutil.rmtree(self.prepared_dir, ignore_errors=True)
 
 
 # ---------------------------------------------------------------------------------------- link process
@@ -231,14 +231,16 @@ class Forwarder:
     the link process's main thread) is the reply. Nothing waits in zenoh's threads: a query is answered
     when its ``R`` comes, or as unknown after ``REPLY_TIMEOUT_S`` (:meth:`expire`)."""
 
-    def __init__(self, sock: socket.socket, hold: bool = False):
-        """``hold``: keep the queries until :meth:`release` (the link process, until its ready message)."""
+    def __init__(self, sock: socket.socket, hold: bool = False, preparer=None):
+        """``hold``: keep the queries until :meth:`release` (the link process, until its ready message);
+        ``preparer``: a RunPreparer (runs are prepared here, then forwarded)."""
         self.sock = sock
         self._lock = threading.Lock()
         self._next_id = 0
         self._pending: dict[int, tuple] = {}     # id -> (done(reply, err), name, deadline)
         self.admission = None                    # the DaemonLink's, for the status reply
         self._held: list[bytes] | None = [] if hold else None   # queries before the ready message
+        self.preparer = preparer
 
     def _send(self, message: dict) -> None:
         data = b"Q" + json.dumps(message).encode()
@@ -255,25 +257,33 @@ class Forwarder:
             for data in held:
                 self.sock.send(data)
 
-    def forward(self, name: str, args: dict, done) -> None:
-        """Send the query; ``done(reply: dict, err: bool)`` once, from the link process's main thread."""
+    def forward(self, name: str, args: dict, done, received_s: float | None = None) -> None:
+        """Send the query; ``done(reply: dict, err: bool)`` once, from the link process's main thread.
+        ``received_s``: when the query came (default: now)."""
         with self._lock:
             self._next_id += 1
             request_id = self._next_id
             self._pending[request_id] = (done, name, time.monotonic() + REPLY_TIMEOUT_S)
         try:
-            self._send({"id": request_id, "name": name, "args": args, "received_s": time.monotonic()})
+            self._send({"id": request_id, "name": name, "args": args,
+                        "received_s": time.monotonic() if received_s is None else received_s})
         except OSError as exc:
             with self._lock:
                 self._pending.pop(request_id, None)
             done({"ok": False, "reason": f"{name}: the control process is gone ({exc.strerror}); not applied"}, False)
 
     def answer(self, name: str, args: dict, respond) -> None:
-        """``DaemonLink``'s ``answer``: forwarded; ``status`` replies get the link's own counters."""
+        """``DaemonLink``'s ``answer``: forwarded; ``status`` replies get the link's own counters; ``run``
+        is prepared first (:class:`RunPreparer`), then forwarded with the prepared file's name."""
         def done(reply: dict, err: bool) -> None:
             if name == "status" and self.admission is not None and reply.get("ok"):
                 reply["queries_refused"] = self.admission.refused
             respond(reply)
+        if name == "run" and self.preparer is not None:
+            received_s = time.monotonic()
+            self.preparer.prepare(args, lambda prepared: self.forward(name, prepared, done, received_s),
+                                  lambda reply: done(reply, False))
+            return
         self.forward(name, args, done)
 
     def client_gone(self, client: str) -> None:
@@ -300,31 +310,6 @@ class Forwarder:
                                          f"{REPLY_TIMEOUT_S:g} s; whether it was applied is unknown"}, False)
 
 
-def _sim_faults_handler(forwarder: Forwarder):
-    """``sim/faults``: the simulator's fault hooks (a JSON object of fault fields), errors as error replies."""
-    import zenoh
-
-    def on_query(query):
-        def done(reply: dict, err: bool) -> None:
-            try:
-                if err:
-                    query.reply_err(json.dumps(reply))
-                else:
-                    query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
-            finally:
-                query.drop()
-        try:
-            text = query.payload.to_string() if query.payload is not None else ""
-            values = json.loads(text) if text.strip() else {}
-            if not isinstance(values, dict):
-                raise ValueError("expected a JSON object of fault fields")
-        except ValueError as exc:
-            done({"error": str(exc)}, True)
-            return
-        forwarder.forward("sim/faults", values, done)
-    return on_query
-
-
 def _send_quietly(sock: socket.socket, data: bytes) -> bool:
     try:
         sock.send(data)
@@ -341,15 +326,13 @@ def main(argv=None) -> int:
     sock = socket.socket(fileno=int(argv[0]))
     spec = pickle.load(sys.stdin.buffer)              # first: the control process set the CPU affinity by then
 
-    import zenoh
-
-    from ..io.zenoh_link import DaemonLink, key
-    from ..sim.truth import SCHEMA as TRUTH_SCHEMA
-    from ..sim.truth import truth_key
+    from ..io.zenoh_link import DaemonLink
 
     logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-link %(levelname)s %(message)s")
     config = spec["config"]
-    forwarder = Forwarder(sock, hold=True)    # the queryables answer before "!" is sent: held till then
+    from .prepare import RunPreparer
+    preparer = RunPreparer(config, spec["prepared_dir"])
+    forwarder = Forwarder(sock, hold=True, preparer=preparer)   # the queryables answer before "!": held till then
     try:
         link = DaemonLink(config, forwarder.answer, forwarder.client_gone, listen=spec["listen"],
                           connect=spec["connect"])
@@ -357,11 +340,6 @@ def main(argv=None) -> int:
         _send_quietly(sock, b"!" + json.dumps({"error": str(exc)}).encode())
         return 2
     forwarder.admission = link.admission
-    truth = faults = None
-    if spec["simulated"]:
-        truth = link.session.declare_publisher(
-            truth_key(config.arm_id), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(TRUTH_SCHEMA))
-        faults = link.session.declare_queryable(key(config.arm_id, "sim/faults"), _sim_faults_handler(forwarder))
     try:
         if not _send_quietly(sock, b"!" + json.dumps({"ready": True}).encode()):
             return 0                                        # the control process ended while this started
@@ -380,17 +358,10 @@ def main(argv=None) -> int:
                 break                                       # the control process closed: end
             if tag == b"S":
                 link.publish(body)
-            elif tag == b"T" and truth is not None:
-                truth.put(body)
             elif tag == b"R":
                 forwarder.replied(json.loads(body))
     finally:
-        for entity in (faults, truth):
-            if entity is not None:
-                try:
-                    entity.undeclare()
-                except zenoh.ZError:
-                    pass
+        preparer.close()
         link.close()
     return 0
 

@@ -1,9 +1,11 @@
 """``beltarmd``: the controller daemon. ``beltarmd check ...`` validates a configuration instead.
 
-``beltarmd`` with no arguments runs the embedded default: the simulated arm (simulated motors + the
-plant FMU, ``beltarmd.sim``) on python-can ``virtual`` buses in this process, the 1 kHz loop, and zenoh
-listening on ``tcp/127.0.0.1:7447``. ``--config FILE`` another description, ``--listen EP`` /
-``--connect EP`` other endpoints, ``--sim off`` drives real motors (buses as configured).
+``beltarmd`` with no arguments runs the embedded default: the 1 kHz loop, zenoh listening on
+``tcp/127.0.0.1:7447``, and the simulated arm (simulated motors + the plant FMU) as hardware: a child
+process (``beltarm sim``, :class:`beltarmd.sim.process.SimProcess`) on the emulated CAN wires of the
+``unixcan`` interface, which the daemon reaches through the same MotorBus and python-can calls as real
+motors. ``--config FILE`` another description, ``--listen EP`` / ``--connect EP`` other endpoints,
+``--sim off`` starts no simulator (buses as configured).
 
 SIGTERM / SIGINT: safe stop (a jerk-limited stop, hold, motors off), then exit 0. Under systemd
 (``config/beltarmd.service``, Type=notify) it sends READY=1 once the loop runs, WATCHDOG=1 at the loop's
@@ -19,7 +21,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from ..errors import BeltarmError, GoalError, TrajectoryFileError
+from ..errors import BeltarmError, GoalError
 
 log = logging.getLogger("beltarmd")
 
@@ -32,8 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="zenoh endpoint to listen on (repeatable; default: the config's zenoh.listen)")
     p.add_argument("--connect", action="append", metavar="EP", help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--sim", choices=("auto", "on", "off"), default="auto",
-                   help="run the simulated arm in this process (auto: when every bus is 'virtual')")
+                   help="start the simulated arm (beltarm sim) as a child process (auto: when every bus is 'unixcan')")
     p.add_argument("--fmu", help="plant FMU for the simulated arm (default: built from the description)")
+    p.add_argument("--adapter-latency-us", type=float, default=0.0, metavar="US",
+                   help="simulated arm: what a (USB) CAN adapter adds each way (default 0)")
     p.add_argument("--record", metavar="FILE.mcap",
                    help="record the run to MCAP (start/stop at run time: the zenoh query `record`)")
     p.add_argument("--no-realtime", action="store_true",
@@ -42,24 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class SimTruth:
-    """The in-process simulator's true joint angles, as the loop's ``truth(out) -> bool``."""
-
-    def __init__(self, sim):
-        self.sim = sim
-
-    def __call__(self, out) -> bool:
-        out[:] = self.sim.truth()["joint_angle"]
-        return True
-
-
 def _realtime_threads(priority: int, names: dict[str, int]) -> None:
     """SCHED_FIFO for this process's other threads: ``names`` (thread name -> priority) at theirs, every
     other thread (the link reader, whose request threads inherit it) at ``priority``.
 
     All of them take the GIL: one preempted by an unrelated process while holding it would stall the
-    loop (priority inversion), and the simulated motors are the hardware, which must answer in time.
-    Logged where not permitted, never fatal.
+    loop (priority inversion). Logged where not permitted, never fatal.
     """
     import os
     import threading
@@ -85,12 +77,13 @@ def _endpoints_line(config, listen, connect) -> str:
 class Daemon:
     """Everything ``beltarmd`` runs, wired together; :meth:`run` blocks until a safe stop.
 
-    Two processes: this one (the loop, CAN, the simulated arm) and the link process (the zenoh session,
-    ``beltarmd.daemon.link``), which forwards only the queries that passed admission.
+    Processes: this one (the loop, CAN), the link process (the zenoh session, ``beltarmd.daemon.link``),
+    which forwards only the queries that passed admission, and with ``sim`` the simulated arm
+    (``beltarm sim``: motors, plant, its own zenoh session for sim/truth and sim/faults).
     """
 
     def __init__(self, config, sim: bool, fmu=None, listen=None, connect=None, realtime: bool = True,
-                 record=None):
+                 record=None, adapter_latency_us: float = 0.0):
         from ..control.controller import Controller
         from ..io.can.motors import MotorBus
         from ..model.arm import load_arm
@@ -112,31 +105,28 @@ class Daemon:
         self.sim = None
         self.bus = None
         self.recorder = None
-        self._planning_models = {}
         self.events = EventLog()
         # first: it starts while the rest is built (imports take seconds under emulation)
-        self.link = LinkProcess(config, listen=listen, connect=connect, simulated=sim,
-                                loop_cpu=loop_core(control["cpu"]) if realtime else None)
-        self.planner = PlannerProcess(config, loop_cpu=loop_core(control["cpu"]) if realtime else None)
+        loop_cpu = loop_core(control["cpu"]) if realtime else None
+        self.link = LinkProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu)
+        self.planner = PlannerProcess(config, loop_cpu=loop_cpu)
         try:
-            if sim:
-                from ..sim.arm import SimulatedArm
-                self.sim = SimulatedArm(config, fmu_path=fmu, interface="virtual").start()
+            if sim:                                   # switched on now, answering once it has booted
+                self.sim = self._start_sim(config, fmu, listen, connect, adapter_latency_us, loop_cpu)
+            self.arm = load_arm(config)               # the physical arm (no planning inertia scaling)
+            self.controller = Controller(self.arm)
+            if self.sim is not None:
+                self.sim.wait_ready()
             self.bus = MotorBus(config)
             for warning in self.bus.load_warnings:
                 log.warning("%s", warning)
-            self.arm = load_arm(config)               # the physical arm (no planning inertia scaling)
-            self.controller = Controller(self.arm)
             self.controller.modes.on_change = self.events.on_mode_change
             self.controller.modes.on_note = self.events.on_note
             self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
-                                    truth=SimTruth(self.sim) if self.sim is not None else None,
                                     spin_us=control["spin_us"])
             self.recorder = Recorder(config, self.controller)
             self.loop.publish = self.recorder.tee(self.link.publish_state)
-            if self.sim is not None:
-                self.sim.truth_sink = self._truth
             if record:
                 self.recorder.start(record)
             self.link.wait_ready()
@@ -147,46 +137,56 @@ class Daemon:
                             self.link_lost)
             if self.realtime is not None and self.realtime["priority"] > 1:
                 p = self.realtime["priority"]
-                _realtime_threads(max(1, p - 10), {"beltarm-sim": p - 1})
+                _realtime_threads(max(1, p - 10), {})
         except BaseException:
             self.close()
             raise
+
+    def _start_sim(self, config, fmu, listen, connect, adapter_latency_us, loop_cpu):
+        """The simulated arm, started (:meth:`SimProcess.wait_ready`: answering on its wires): hardware that is
+        switched on. Its zenoh session connects to this daemon's (first) listen endpoint, or where this
+        daemon connects."""
+        from ..sim.process import SimProcess
+        from .realtime import keep_off_core
+        z = config["zenoh"]
+        listen = z["listen"] if listen is None else listen
+        endpoints = listen[:1] if listen else (z["connect"] if connect is None else connect)
+        # the simulated motors are hardware that answers within microseconds: just under the loop's priority
+        priority = self.realtime["priority"] - 1 if self.realtime is not None and self.realtime["priority"] > 1 else 0
+        sim = SimProcess(config, fmu=fmu, connect=endpoints, adapter_latency_us=adapter_latency_us,
+                         extra_args=["--realtime-priority", str(priority)])
+        try:
+            keep_off_core(sim.pid, loop_cpu)
+        except OSError as exc:
+            log.warning("cannot keep the simulated arm off cpu %s (%s)", loop_cpu, exc)
+        return sim
 
     # ------------------------------------------------------------------ the link process's queries
     def answer(self, name: str, args: dict, received_s: float) -> dict:
         """A query forwarded by the link process (in one of its request threads), received at ``received_s``
         (CLOCK_MONOTONIC, for the goal's latency figures)."""
-        from ..control.tracking import trajectory_correction
-        from .link import ReplyError
+        from .prepare import read_prepared
         if name == "status":
             return self.status()
         if name == "list":
             return {"ok": True, "trajectories": self.library.names(), "directory": str(self.library.directory)}
         if name == "record":
             return self.recorder.command(args)
-        if name == "sim/faults":
-            if self.sim is None:
-                raise ReplyError("sim/faults: this daemon drives real motors")
-            try:
-                return self.sim.set_faults(args)
-            except (ValueError, TypeError) as exc:
-                raise ReplyError(str(exc)) from None
         if name == "goto":
             return self._goto(args, received_s)
-        if name == "run":
-            which = args.get("trajectory")
-            if not isinstance(which, str) or not which:
-                return {"ok": False, "reason": "run: payload needs {\"trajectory\": name or path}"}
-            refused = self.controller.cannot_run(args.get("feedback"))   # before the costly part (the loop
-            if refused:                                                   # checks again when it accepts)
-                return {"ok": False, "reason": refused}
+        if name == "run":                   # prepared by the link process (beltarmd.daemon.prepare)
+            refused = self.controller.cannot_run(args.get("feedback"))
+            prepared = args.get("prepared")
             try:
-                trajectory = self.library.load(which)
-            except TrajectoryFileError as exc:
-                return {"ok": False, "reason": str(exc)}
-            args = {**args, "trajectory": trajectory, "name": which,
-                    "correction": trajectory_correction(self.config, self.arm, trajectory,
-                                                      self._planning_models)}
+                run = read_prepared(prepared, self.link.prepared_dir) if isinstance(prepared, str) else None
+            except (OSError, BeltarmError) as exc:
+                return {"ok": False, "reason": f"run: the prepared trajectory could not be read ({exc})"}
+            if run is None:
+                return {"ok": False, "reason": "run: the trajectory was not prepared (link process)"}
+            if refused:
+                return {"ok": False, "reason": refused}
+            args = {k: v for k, v in args.items() if k != "prepared"}
+            args.update(trajectory=run["trajectory"], correction=run["correction"])
         return self.loop.post(name, {**args, "received_s": received_s})
 
     def _goto(self, args: dict, received_s: float) -> dict:
@@ -237,11 +237,6 @@ class Daemon:
         reply = self.loop.post("estop", {"reason": reason}, timeout_s=0.5)
         log.error("%s: arm stopped (%s)", reason, reply.get("mode", reply.get("reason")))
 
-    def _truth(self, payload: bytes) -> None:
-        """The simulator's thread, each truth step: to zenoh (through the link process) and the recording."""
-        self.link.publish_truth(payload)
-        self.recorder.truth(payload)
-
     def status(self) -> dict:
         c, loop = self.controller, self.loop
         goal = asdict(c.goal) if c.goal is not None else None
@@ -282,7 +277,7 @@ class Daemon:
                             ("recorder", getattr(self.recorder, "close", None)),
                             ("planner", getattr(getattr(self, "planner", None), "close", None)),
                             ("zenoh", getattr(self.link, "close", None)), ("CAN", getattr(self.bus, "close", None)),
-                            ("simulator", getattr(self.sim, "stop", None))):
+                            ("simulator", getattr(self.sim, "close", None))):
             if close is not None:
                 try:
                     close()
@@ -302,9 +297,10 @@ def main(argv=None) -> int:
         from ..description.config import load_config
         config = load_config(args.config)
         sim = args.sim == "on" or (args.sim == "auto" and
-                                   all(b["interface"] == "virtual" for b in config["buses"].values()))
+                                   all(b["interface"] == "unixcan" for b in config["buses"].values()))
         daemon = Daemon(config, sim, fmu=args.fmu, listen=args.listen, connect=args.connect,
-                        realtime=not args.no_realtime, record=args.record)
+                        realtime=not args.no_realtime, record=args.record,
+                        adapter_latency_us=args.adapter_latency_us)
     except BeltarmError as exc:
         print(f"beltarmd: error: {exc}", file=sys.stderr)
         return 2

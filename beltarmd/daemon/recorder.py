@@ -87,7 +87,8 @@ def _state_schema() -> dict:
 
 def _truth_schema() -> dict:
     props = {"stamp_ns": {"type": "integer", "description": "CLOCK_MONOTONIC when recorded (ns)"},
-             "time": {"type": "number", "description": "plant time (s)"}}
+             "time": {"type": "number", "description": "plant time (s)"},
+             "monotonic_s": {"type": "number", "description": "CLOCK_MONOTONIC when the plant reached time (s)"}}
     units = {"joint_angle": "rad", "joint_velocity": "rad/s", "belt_torque": "Nm", "motor_angle": "rad",
              "motor_velocity": "rad/s", "motor_torque": "Nm, applied"}
     props.update({name: _vector(units[name]) for name, n in TRUTH_FIELDS if n == N})

@@ -72,7 +72,7 @@ MOTOR = Struct({
     "viscous_friction_Nms": (Num(min=0.0), 1.0e-3),
 })
 BUS = Struct({
-    "interface": Str(choices=("virtual", "socketcan")),
+    "interface": Str(choices=("virtual", "socketcan", "unixcan")),
     "channel": Str(),
     "bitrate": Int(min=10_000, max=8_000_000),
 })

@@ -32,7 +32,7 @@ from ..errors import BeltarmError
 from ..io.can.motors import MotorBus, open_buses
 from ..model.arm import load_arm
 from ..planning.library import Trajectory
-from ..sim.truth import FIELDS as TRUTH_FIELDS
+from ..sim.truth import encode_truth
 
 REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
 RESIDUAL_WINDOW_S = (0.1, 0.5)   # residual vibration: peak |theta_true - theta_goal| this long after the end
@@ -271,7 +271,7 @@ def _record_answered(requests: list, recorder, stamp_ns: int) -> None:
 
 def _truth_payload(plant: dict) -> bytes:
     """``SimulatedArm.truth()`` in the format it publishes on zenoh (``beltarmd.sim.truth``)."""
-    return np.concatenate([[plant["time"]], *(plant[name] for name, n in TRUTH_FIELDS if n > 1)]).tobytes()
+    return encode_truth(plant)
 
 
 def _log_tick(log: CosimLog, k: int, t: float, rec: TickRecord) -> None:

@@ -214,7 +214,8 @@ class SimulatedArm:
         with self._truth_lock:
             t = self._truth.copy()
         return {"time": float(t[0]), "joint_angle": t[1:5], "joint_velocity": t[5:9], "belt_torque": t[9:13],
-                "motor_angle": t[13:17], "motor_velocity": t[17:21], "motor_torque": t[21:25]}
+                "motor_angle": t[13:17], "motor_velocity": t[17:21], "motor_torque": t[21:25],
+                "monotonic_s": float(t[25])}
 
     def publish_truth(self, session, key: str | None = None) -> str:
         """Publish the truth on zenoh (default key ``beltarm/<arm_id>/sim/truth``, format in sim.truth)
@@ -264,6 +265,7 @@ class SimulatedArm:
             t[13:17] = p.motor_angle
             t[17:21] = p.motor_velocity
             t[21:25] = self._applied
+            t[25] = time.monotonic()
         if self.truth_sink is not None and self.steps % self.truth_decimation == 0:
             self.truth_sink(t.tobytes())
 

@@ -1,22 +1,34 @@
 """The simulator's ground truth on zenoh: ``beltarm/<arm_id>/sim/truth``.
 
-Payload: 25 little-endian float64 (200 bytes), encoding ``application/octet-stream;beltarm.sim.truth.v1``:
+Payload: 26 little-endian float64 (208 bytes), encoding ``application/octet-stream;beltarm.sim.truth.v2``:
 ``time`` (s, plant time), ``joint_angle[4]`` (rad), ``joint_velocity[4]`` (rad/s), ``belt_torque[4]`` (Nm),
-``motor_angle[4]`` (rad), ``motor_velocity[4]`` (rad/s), ``motor_torque[4]`` (Nm, applied). Published once
-every ``sim.truth_decimation`` plant steps. :func:`decode_truth` turns a payload back into a dict.
+``motor_angle[4]`` (rad), ``motor_velocity[4]`` (rad/s), ``motor_torque[4]`` (Nm, applied), ``monotonic_s``
+(CLOCK_MONOTONIC, s, when the plant reached ``time``). Published
+once every ``sim.truth_decimation`` plant steps by the simulator's own zenoh session (``beltarm sim``, the
+process ``beltarmd`` starts). :func:`decode_truth` turns a payload back into a dict.
+
+Aligning the truth with the daemon's state stream (both stamped on this machine's CLOCK_MONOTONIC): the
+state of tick k (``stamp_ns``, the tick's start) is measured from the replies to the commands sent then,
+which report the plant as it was after its last step; so the truth that belongs to a state message is
+the latest one with ``monotonic_s`` at or before the state's stamp (:func:`truth_at`).
 """
 from __future__ import annotations
 
 import numpy as np
 
 FIELDS = (("time", 1), ("joint_angle", 4), ("joint_velocity", 4), ("belt_torque", 4), ("motor_angle", 4),
-          ("motor_velocity", 4), ("motor_torque", 4))
+          ("motor_velocity", 4), ("motor_torque", 4), ("monotonic_s", 1))
 N_VALUES = sum(n for _, n in FIELDS)
-SCHEMA = "beltarm.sim.truth.v1"
+SCHEMA = "beltarm.sim.truth.v2"
 
 
 def truth_key(arm_id: str) -> str:
     return f"beltarm/{arm_id}/sim/truth"
+
+
+def encode_truth(truth: dict) -> bytes:
+    """A payload from a dict like ``SimulatedArm.truth()`` (every field of :data:`FIELDS`)."""
+    return np.concatenate([np.atleast_1d(np.asarray(truth[name], dtype="<f8")) for name, _ in FIELDS]).tobytes()
 
 
 def decode_truth(payload) -> dict:
@@ -30,3 +42,67 @@ def decode_truth(payload) -> dict:
         out[name] = float(values[k]) if n == 1 else values[k:k + n].copy()
         k += n
     return out
+
+
+def decode_truths(payloads) -> dict:
+    """Many truth payloads (bytes) into arrays: ``time`` (K,), ``joint_angle`` (K, 4), ... in the order given."""
+    raw = b"".join(p.to_bytes() if hasattr(p, "to_bytes") else bytes(p) for p in payloads)
+    values = np.frombuffer(raw, dtype="<f8").reshape(-1, N_VALUES)
+    out, k = {}, 0
+    for name, n in FIELDS:
+        out[name] = values[:, k].copy() if n == 1 else values[:, k:k + n].copy()
+        k += n
+    return out
+
+
+def truth_at(truth: dict, stamps_s) -> dict:
+    """The truth records (``decode_truths``) that belong to state messages stamped ``stamps_s`` (s,
+    CLOCK_MONOTONIC): for each stamp the latest record at or before it (module docstring); rows before
+    the first record repeat it. Returns the same keys, one row per stamp."""
+    order = np.argsort(truth["monotonic_s"], kind="stable")
+    mono = truth["monotonic_s"][order]
+    idx = np.searchsorted(mono, np.asarray(stamps_s, float), side="right") - 1
+    idx = order[np.clip(idx, 0, len(mono) - 1)]
+    return {name: values[idx] for name, values in truth.items()}
+
+
+def estimate_against_truth(states, truth: dict, select=None) -> dict:
+    """The daemon's measured joint angles (``states``: state records, ``STATE_DTYPE``) against the truth
+    (``decode_truths``) that belongs to each (:func:`truth_at`); ``select`` (bool per record) picks some.
+    Returns ``{"n", "rms_rad", "max_rad", "final_rad"}`` over every joint."""
+    if select is not None:
+        states = states[np.asarray(select, bool)]
+    if len(states) == 0 or len(truth.get("monotonic_s", ())) == 0:
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan")}
+    true = truth_at(truth, states["stamp_ns"] * 1e-9)["joint_angle"]
+    err = np.asarray(states["joint_angle"], float) - true
+    return {"n": int(len(states)), "rms_rad": float(np.sqrt(np.mean(err ** 2))), "max_rad": float(np.abs(err).max()),
+            "final_rad": float(np.abs(err[-1]).max())}
+
+
+class TruthLog:
+    """Every truth record of an arm's simulator, subscribed on zenoh (``session``, ``arm_id``):
+    :meth:`arrays` decodes them (``decode_truths``)."""
+
+    def __init__(self, session, arm_id: str):
+        import threading
+        self._chunks: list[bytes] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(truth_key(arm_id), self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        payload = sample.payload.to_bytes()
+        with self._lock:
+            self._chunks.append(payload)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._chunks)
+
+    def arrays(self, start: int = 0) -> dict:
+        with self._lock:
+            chunks = self._chunks[start:]
+        return decode_truths(chunks)
+
+    def close(self) -> None:
+        self._sub.undeclare()

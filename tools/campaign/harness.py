@@ -5,7 +5,8 @@
 * :class:`DaemonProcess`: ``beltarmd --config ... --listen tcp/127.0.0.1:PORT`` started, waited for (its
   ``status`` answers), stopped with SIGTERM (exit status and output kept).
 * :class:`Rig`: a daemon, a :class:`~beltarmd.client.Client`, the simulator's fault queryable
-  (``beltarm/<arm>/sim/faults``, served by the daemon's in-process simulator) and a :class:`StateLog`.
+  (``beltarm/<arm>/sim/faults``, served by the simulator process that the daemon starts, on its own zenoh
+  session), a :class:`StateLog` and the simulator's truth (:class:`~beltarmd.sim.truth.TruthLog`).
 
 The campaign changes the simulator's faults over zenoh while the daemon runs, so the daemon under test
 is exactly the one ``beltarmd`` starts, with its own process, threads and real-time settings.
@@ -32,6 +33,7 @@ BELTARMD = [sys.executable, "-m", "beltarmd.daemon.main"]
 sys.path.insert(0, str(REPO))
 from beltarmd.client import Client  # noqa: E402
 from beltarmd.io.zenoh_link import STATE_DTYPE, key  # noqa: E402
+from beltarmd.sim.truth import TruthLog, estimate_against_truth  # noqa: E402
 
 MODES = {"DISABLED": 0, "HOLD": 1, "MOVING": 2, "TRACKING": 3, "FAULT": 4}
 FLAG_MOTORS_ON, FLAG_REPLY_MISSING = 4, 8
@@ -214,11 +216,13 @@ class Rig:
                                     log_path=self.workdir / f"{name}-{arm_id}.log")
         self.client = None
         self.log = None
+        self.truth = None
         self._config = None
         try:
             self.client = connect(self.endpoint, arm_id, self.daemon, timeout_s=3.0, client_id="campaign")
             self.ready = wait_ready(self.client, self.daemon)
             self.log = StateLog(self.client.session, arm_id)
+            self.truth = TruthLog(self.client.session, arm_id)
         except BaseException:
             self.close()
             raise
@@ -276,7 +280,19 @@ class Rig:
             time.sleep(0.05)
         raise RuntimeError(f"could not bring the arm back to HOLD: {self.status()}")
 
+    # ------------------------------------------------------------------ the plant's truth
+    def truth_mark(self) -> int:
+        """The number of truth records so far (an index for :meth:`estimate_against_truth`)."""
+        return len(self.truth)
+
+    def estimate_against_truth(self, records: np.ndarray, select=None, start: int = 0) -> dict:
+        """The state ``records``' joint angles against the truth (records from ``start``) at their stamps."""
+        return estimate_against_truth(records, self.truth.arrays(start), select)
+
     def close(self) -> int | None:
+        if self.truth is not None:
+            self.truth.close()
+            self.truth = None
         if self.log is not None:
             self.log.close()
             self.log = None

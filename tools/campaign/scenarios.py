@@ -196,7 +196,14 @@ def _states(goals) -> list:
 
 
 def _run(rig: Rig, timeout_s=10.0) -> dict:
-    return rig.client.run(TRAJECTORY, wait=True, timeout_s=timeout_s)
+    """The trajectory run to its end; ``result["truth"]``: the daemon's measured joint angles against the
+    plant's truth (the simulator's own stream) over the run's tracking ticks (``estimate_against_truth``)."""
+    m, t = rig.log.mark(), rig.truth_mark()
+    result = rig.client.run(TRAJECTORY, wait=True, timeout_s=timeout_s)
+    time.sleep(0.05)
+    rec = rig.log.array(m)
+    result["truth"] = rig.estimate_against_truth(rec, rec["mode"] == MODES["TRACKING"], t)
+    return result
 
 
 # ---------------------------------------------------------------------------------------------- 1, 2: reply loss
@@ -218,11 +225,16 @@ def loss_1pct(c: Campaign):
                        f"{lossy.get('state')} {lossy.get('reason')}")
     b, r = base["report"], lossy["report"]
     bound_rms = max(5e-3, 1.5 * b["rms_error_rad"])
+    tb, tr = base["truth"], lossy["truth"]      # the measured state against the plant's truth
+    bound_truth = max(3e-3, 2.0 * tb["rms_rad"])
     held = (r["rms_error_rad"] <= bound_rms and r["final_error_rad"] <= b["final_error_rad"] + 1e-3
+            and tr["rms_rad"] <= bound_truth
             and s["mode"] == "HOLD" and dropped > 0 and missing >= dropped)
     return held, (f"rms {r['rms_error_rad'] * 1e3:.2f} mrad (no loss {b['rms_error_rad'] * 1e3:.2f}, bound "
                   f"{bound_rms * 1e3:.1f}), final {r['final_error_rad'] * 1e3:.2f} mrad (no loss "
-                  f"{b['final_error_rad'] * 1e3:.2f}); {dropped} replies dropped, {missing} missing counted; "
+                  f"{b['final_error_rad'] * 1e3:.2f}); measured vs the plant's truth rms {tr['rms_rad'] * 1e3:.2f} mrad "
+                  f"(no loss {tb['rms_rad'] * 1e3:.2f}, bound {bound_truth * 1e3:.1f}); "
+                  f"{dropped} replies dropped, {missing} missing counted; "
                   f"{s['mode']}")
 
 

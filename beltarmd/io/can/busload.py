@@ -12,7 +12,9 @@ moves 2m frames per tick. The load is bits per tick x control rate / bitrate. Fo
 """
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 from ...errors import BeltarmError
 
@@ -33,6 +35,51 @@ def frame_bits(data_bytes: int, worst_case: bool = True) -> int:
     if worst_case:
         bits += (34 + 8 * data_bytes - 1) // 4
     return bits
+
+
+CRC15_POLYNOMIAL = 0x4599
+_RUNS = re.compile(r"0+|1+")
+
+
+def _crc15(value: int, n_bits: int) -> int:
+    crc = 0
+    for i in range(n_bits - 1, -1, -1):
+        top = ((value >> i) ^ (crc >> 14)) & 1
+        crc = (crc << 1) & 0x7FFF
+        if top:
+            crc ^= CRC15_POLYNOMIAL
+    return crc
+
+
+def stuff_bits(bits: str) -> int:
+    """Stuff bits a transmitter inserts into ``bits`` ("0"/"1"): one of the opposite level after every five
+    equal bits, the stuff bit counting towards the next five."""
+    stuffed, carry = 0, 0
+    for run in _RUNS.finditer(bits):
+        need = 5 - carry
+        length = run.end() - run.start()
+        if length >= need:
+            stuffed += 1 + (length - need) // 5
+            carry = 1 if (length - need) % 5 == 0 else 0
+        else:
+            carry = 0
+    return stuffed
+
+
+@lru_cache(maxsize=8192)
+def stuffed_frame_bits(can_id: int, data: bytes) -> int:
+    """Bits on the wire of this classic base frame (11-bit id, data frame), interframe space included: the
+    47 + 8n bits of :func:`frame_bits` plus the stuff bits its SOF..CRC content needs (at most
+    ``frame_bits(n, True) - frame_bits(n, False)``)."""
+    n = len(data)
+    if not 0 <= n <= 8:
+        raise ValueError(f"classic CAN carries 0..8 data bytes, got {n}")
+    value = ((can_id & 0x7FF) << 7) | n                # SOF 0, id, RTR 0, IDE 0, r0 0, DLC: 19 bits
+    value = (value << (8 * n)) | int.from_bytes(data, "big")
+    length = 19 + 8 * n
+    value = (value << 15) | _crc15(value, length)
+    length += 15
+    return frame_bits(n, False) + stuff_bits(format(value, f"0{length}b"))
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,141 @@
+"""Run preparation outside the control process: in the link process, handed over as one file.
+
+A ``run`` query needs its trajectory loaded and checked (``TrajectoryLibrary.load``) and the
+feed-forward correction computed (``control.tracking.trajectory_correction``: Pinocchio's RNEA over every
+sample, ~0.1 s of Python). In the control process that work took the GIL from the 1 kHz loop for its whole
+duration. Here the link process does it (:class:`RunPreparer`, one worker thread of its own) and writes
+the result to a file in a private 0700 directory of the daemon (:func:`write_prepared`: pickle protocol 5
+with the arrays out of band, each 64-byte aligned); the forwarded query carries only the file's name.
+The control process reads it back (:func:`read_prepared`: one ``readinto`` of the whole file, which
+releases the GIL, then arrays that are views on that buffer, no copy) and removes it. What the loop
+itself then checks (limits, the motor ranges, the approach) is unchanged.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import pickle
+import struct
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+
+from ..errors import BeltarmError, TrajectoryFileError
+
+log = logging.getLogger("beltarmd")
+
+MAGIC = b"BRUN"
+ALIGN = 64
+_HEAD = struct.Struct("<4sIQ")           # magic, buffer count, header length
+_LEN = struct.Struct("<Q")
+
+
+def _pad(n: int) -> int:
+    return (-n) % ALIGN
+
+
+def write_prepared(directory: str, payload: dict) -> str:
+    """``payload`` (picklable: a Trajectory, arrays) to a new file in ``directory``; its path."""
+    buffers: list = []
+    header = pickle.dumps(payload, protocol=5, buffer_callback=buffers.append)
+    fd, path = tempfile.mkstemp(prefix="run-", suffix=".prepared", dir=directory)
+    with os.fdopen(fd, "wb") as f:
+        head = _HEAD.pack(MAGIC, len(buffers), len(header))
+        f.write(head)
+        f.write(header)
+        offset = len(head) + len(header)
+        for buf in buffers:
+            raw = buf.raw()
+            f.write(_LEN.pack(raw.nbytes))
+            offset += _LEN.size
+            f.write(bytes(_pad(offset)))
+            offset += _pad(offset)
+            f.write(raw)
+            offset += raw.nbytes
+    return path
+
+
+def read_prepared(path: str, directory: str) -> dict:
+    """The payload of a prepared file in ``directory`` (any other path is refused), which is removed."""
+    real = os.path.realpath(path)
+    if os.path.dirname(real) != os.path.realpath(directory) or not os.path.basename(real).startswith("run-"):
+        raise BeltarmError(f"run: {path!r} is not a prepared run of this daemon")
+    try:
+        with open(real, "rb", buffering=0) as f:
+            data = bytearray(os.fstat(f.fileno()).st_size)
+            n = f.readinto(data)
+    finally:
+        try:
+            os.unlink(real)
+        except FileNotFoundError:
+            pass
+    view = memoryview(data)[:n]
+    magic, count, header_len = _HEAD.unpack_from(view)
+    if magic != MAGIC:
+        raise BeltarmError(f"run: {path!r} is not a prepared run")
+    offset = _HEAD.size
+    header = view[offset:offset + header_len]
+    offset += header_len
+    buffers = []
+    for _ in range(count):
+        (size,) = _LEN.unpack_from(view, offset)
+        offset += _LEN.size
+        offset += _pad(offset)
+        buffers.append(view[offset:offset + size])
+        offset += size
+    return pickle.loads(header, buffers=buffers)
+
+
+class RunPreparer:
+    """The link process's run preparation (module docstring), in one worker thread.
+
+    ``prepare(args, forward, refuse)``: loads ``args["trajectory"]`` and computes its correction, then
+    ``forward(args + {"prepared": path, "name": ...})``; ``refuse(reply)`` with the reason when the file is
+    bad. The models and imports are warmed up at once, so the first run does not wait for Pinocchio.
+    """
+
+    def __init__(self, config, directory: str):
+        self.config = config
+        self.directory = directory
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="beltarm-prepare")
+        self._library = self._arm = None
+        self._models: dict = {}
+        self._pool.submit(self._warm)
+
+    def _warm(self) -> None:
+        try:
+            from ..model.arm import load_arm
+            from ..planning.library import TrajectoryLibrary
+            self._library = TrajectoryLibrary(config=self.config)
+            self._arm = load_arm(self.config)
+        except Exception:
+            log.exception("run preparation: the arm model could not be loaded")
+
+    def prepare(self, args: dict, forward, refuse) -> None:
+        self._pool.submit(self._prepare, args, forward, refuse)
+
+    def _prepare(self, args: dict, forward, refuse) -> None:
+        from ..control.tracking import trajectory_correction
+        which = args.get("trajectory")
+        try:
+            if not isinstance(which, str) or not which:
+                refuse({"ok": False, "reason": "run: payload needs {\"trajectory\": name or path}"})
+                return
+            if self._arm is None:
+                raise BeltarmError("the arm model is not loaded (see the log)")
+            trajectory = self._library.load(which)
+            correction = trajectory_correction(self.config, self._arm, trajectory, self._models)
+            path = write_prepared(self.directory, {"trajectory": trajectory, "correction": correction})
+        except TrajectoryFileError as exc:
+            refuse({"ok": False, "reason": str(exc)})
+            return
+        except Exception as exc:       # nothing may escape: the query gets a reason
+            log.exception("run preparation failed")
+            refuse({"ok": False, "reason": f"run: preparation failed ({exc}); nothing applied"})
+            return
+        forward({**args, "prepared": path, "name": which})
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+__all__ = ["RunPreparer", "read_prepared", "write_prepared"]

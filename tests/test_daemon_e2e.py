@@ -20,7 +20,7 @@ from beltarmd.client import Client, Refused
 from beltarmd.control.goals import MovePlanner
 from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, STATE_DTYPE, decode_state
 from beltarmd.planning.library import Trajectory, load_trajectory, save_trajectory
-from beltarmd.sim.truth import TruthLog, estimate_against_truth, truth_at
+from beltarmd.sim.truth import TruthLog, estimate_against_truth, tracking_against_truth, truth_at
 
 VENV_BIN = Path(sys.executable).parent
 
@@ -196,6 +196,8 @@ def test_run_a_trajectory_file_tracks_against_the_sims_truth(daemon, client, arm
     tracking = w.states["mode"] == 3
     e = estimate_against_truth(w.states, w.true, tracking)
     assert e["n"] > 100 and e["rms_rad"] < 0.005, e              # the measured state is the truth, within the belts'
+    tracking = tracking_against_truth(w.states, w.true, tracking)
+    assert tracking["n"] > 100 and tracking["rms_rad"] < 0.01, tracking
     final = truth_at(w.true, [w.states["stamp_ns"][-1] * 1e-9])["joint_angle"][0]
     np.testing.assert_allclose(final, qf, atol=0.01)
 
@@ -209,7 +211,7 @@ def test_run_the_papers_trajectory_from_the_library(daemon, client):
     with Watched(client) as w:
         done = client.run("paper_actuation", wait=True, timeout_s=20)
         time.sleep(0.2)
-    assert done["state"] == "done", done
+    assert done["state"] == "done", (done.get("reason"), done)
     report = done["report"]
     assert report["truth"] is False and report["feedback"] == "belt_lqr"   # the config's default, the file has its gains
     assert report["rms_error_rad"] < 0.01 and report["final_error_rad"] < 0.01, report
@@ -219,6 +221,8 @@ def test_run_the_papers_trajectory_from_the_library(daemon, client):
     np.testing.assert_allclose(final, traj.joint_angle[-1], atol=0.01)
     e = estimate_against_truth(w.states, w.true, w.states["mode"] == 3)
     assert e["n"] > 1000 and e["rms_rad"] < 0.01, e
+    tracking = tracking_against_truth(w.states, w.true, w.states["mode"] == 3)   # the plant against the reference
+    assert tracking["n"] > 1000 and tracking["rms_rad"] < 0.01, tracking
 
 
 def daemon_library_path(name):

@@ -80,6 +80,22 @@ def estimate_against_truth(states, truth: dict, select=None) -> dict:
             "final_rad": float(np.abs(err[-1]).max())}
 
 
+def tracking_against_truth(states, truth: dict, select=None) -> dict:
+    """The plant's truth against the daemon's reference: the reference of each state record is the one
+    for the next tick (``command_delay_ticks``), so it is compared with the truth that belongs to the next
+    record. ``select`` (bool per record) picks the records whose reference counts (e.g. TRACKING).
+    Returns ``{"n", "rms_rad", "max_rad", "final_rad"}`` over every joint."""
+    if len(states) < 2 or len(truth.get("monotonic_s", ())) == 0:
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan")}
+    keep = np.ones(len(states) - 1, bool) if select is None else np.asarray(select, bool)[:-1]
+    true = truth_at(truth, states["stamp_ns"][1:] * 1e-9)["joint_angle"][keep]
+    err = true - np.asarray(states["reference_joint_angle"][:-1][keep], float)
+    if len(err) == 0:
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan")}
+    return {"n": int(len(err)), "rms_rad": float(np.sqrt(np.mean(err ** 2))), "max_rad": float(np.abs(err).max()),
+            "final_rad": float(np.abs(err[-1]).max())}
+
+
 class TruthLog:
     """Every truth record of an arm's simulator, subscribed on zenoh (``session``, ``arm_id``):
     :meth:`arrays` decodes them (``decode_truths``)."""

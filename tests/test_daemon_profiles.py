@@ -21,7 +21,7 @@ def daemon(tmp_path_factory, config):
     data = yaml.safe_load(DEFAULT_CONFIG.read_text())
     data["robot"]["urdf"] = str(REPO / "config" / data["robot"]["urdf"])
     data["control"]["trajectory_dir"] = str(REPO / "config" / "trajectories")
-    data["planning"] = {"time_budget_s": 30.0, "budget_fallback": "smooth"}
+    data["planning"] = {"time_budget_s": 5.0, "budget_fallback": "smooth"}
     path = tmp / "beltarm.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     d = Daemon(tmp, ("--config", str(path)))

@@ -18,7 +18,7 @@ QF = np.array([-0.6, 1.2, 0.4, -0.5])
 
 @pytest.fixture(scope="module")
 def planner(config):
-    return goal_planner(config, {"time_budget_s": 30.0})   # generous: these tests judge plans, not speed
+    return goal_planner(config, {"time_budget_s": 5.0})   # generous: these tests judge plans, not speed
 
 
 @pytest.fixture(scope="module")
@@ -106,11 +106,11 @@ def test_plans_keep_the_joint_ranges_where_the_free_optimum_leaves_them(planner)
 
 
 def test_an_earlier_nearby_goal_warm_starts_the_solve(config):
-    planner = goal_planner(config, {"time_budget_s": 30.0})
+    planner = goal_planner(config, {"time_budget_s": 5.0})
     first = planner.plan(Q0, QF, "energy", 0.8)
     assert first.extra["warm_start"] == "quintic"
     again = planner.plan(Q0, QF + 0.1, "energy", 0.8)              # 0.1 rad away: within WARM_RADIUS_RAD
-    cold = goal_planner(config, {"time_budget_s": 30.0}).plan(Q0, QF + 0.1, "energy", 0.8)
+    cold = goal_planner(config, {"time_budget_s": 5.0}).plan(Q0, QF + 0.1, "energy", 0.8)
     assert again.extra["warm_start"] == "previous" and cold.extra["warm_start"] == "quintic"
     assert again.iterations < cold.iterations
     assert again.extra["cost"] == pytest.approx(cold.extra["cost"], rel=5e-3)

@@ -12,10 +12,11 @@ a finished 1 ms trajectory to track exactly like a ``run`` (its acceptance is th
 costs the control process). The channel is a SOCK_STREAM socket pair framed by
 :class:`multiprocessing.connection.Connection` (a 2 s plan at 1 ms is ~1 MB: beyond one datagram).
 
-Messages (pickled): control -> planner ``{"q0", "qf", "profile", "duration_s", "received_s", "tool"}``
+Messages (pickled): control -> planner ``{"id", "q0", "qf", "profile", "duration_s", "received_s", "tool"}``
 (``tool``: (x, z, pitch, roll), solved here by inverse kinematics, ``beltarmd.model.kinematics``);
 planner -> control ``{"summary": Plan.summary(), "arrays": {trajectory fields} | None, "meta",
-"correction": (N, 4) | None}`` or ``{"error": reason}``; first, once, ``{"ready": True}`` or
+"correction": (N, 4) | None}`` or ``{"error": reason}``, with the request's ``id`` (an answer that comes
+after its goal was refused as late is dropped); first, once, ``{"ready": True}`` or
 ``{"error": ...}``. One request at a time (a lock): a goal that arrives while another plans waits for
 it; the older one is then answered as replaced (the rules of today's goals: the newest goal wins).
 """
@@ -36,7 +37,8 @@ from ..errors import BeltarmError, ConfigError, GoalError
 log = logging.getLogger("beltarmd")
 
 STARTUP_TIMEOUT_S = 120.0       # imports (numpy, pinocchio) and one warm-up plan: seconds under emulation
-REPLY_MARGIN_S = 5.0            # a plan not back within the budget + this: the planner is stuck (refused)
+REPLY_MARGIN_S = 2.0            # a plan not back within the budget + this: the planner is stuck (refused);
+                                # budget (<= 5 s) + this stays below the link's REPLY_TIMEOUT_S (10 s)
 
 
 class PlannerProcess:
@@ -82,16 +84,20 @@ class PlannerProcess:
         with self._generation_lock:
             self._generation += 1
             mine = self._generation
-        request = {"q0": list(map(float, q0)), "qf": None if qf is None else list(map(float, qf)),
+        request = {"id": mine, "q0": list(map(float, q0)), "qf": None if qf is None else list(map(float, qf)),
                    "profile": profile, "duration_s": duration_s, "received_s": received_s, "tool": tool}
         with self._lock:
             if mine != self._generation:
                 raise GoalError("replaced by a newer goal while waiting for the planner")
             try:
                 self.conn.send_bytes(pickle.dumps(request))
-                if not self.conn.poll(self.budget_s + REPLY_MARGIN_S):
-                    raise GoalError("the planner did not answer in time; goal refused")
-                reply = pickle.loads(self.conn.recv_bytes())
+                end = time.monotonic() + self.budget_s + REPLY_MARGIN_S
+                while True:                   # a late answer to an earlier goal is dropped here
+                    if not self.conn.poll(max(end - time.monotonic(), 0.0)):
+                        raise GoalError("the planner did not answer in time; goal refused")
+                    reply = pickle.loads(self.conn.recv_bytes())
+                    if reply.get("id") == mine:
+                        break
             except (EOFError, OSError) as exc:
                 raise GoalError(f"the planner process is gone ({exc!r}); planned profiles are unavailable") from None
         if "error" in reply:
@@ -168,6 +174,7 @@ def main(argv=None) -> int:
         except Exception as exc:                      # nothing may end the planner: the goal gets a reason
             log.exception("planning failed")
             reply = {"error": f"planner: internal error ({exc!r}); goal refused"}
+        reply["id"] = request.get("id")
         try:
             conn.send_bytes(pickle.dumps(reply))
         except OSError:

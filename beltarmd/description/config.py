@@ -139,7 +139,8 @@ SAFETY = Struct({
 PLANNING = Struct({
     "default_profile": (Str(choices=("smooth", "energy", "time")), "smooth"),   # a goto without profile
     "knot_s": (Num(min=0.0, exclusive_min=True, max=0.05), 0.01),   # iLQR knot spacing (s), the tick samples 1 ms
-    "time_budget_s": (Num(min=0.0, exclusive_min=True), 0.5),   # planning longer than this: budget_fallback
+    # planning longer than this: budget_fallback; at most 5 s (the link answers a query left 10 s as unknown)
+    "time_budget_s": (Num(min=0.0, exclusive_min=True, max=5.0), 0.5),
     "budget_fallback": (Str(choices=("smooth", "refuse")), "smooth"),   # ... the smooth move, or refuse the goal
     "time_margin": (Num(min=0.0, max=0.5), 0.1),   # time profile: this fraction of each motor's torque kept free
 })

@@ -39,7 +39,19 @@ def client(daemon):
         yield c
 
 
+def ready(client):
+    """HOLD again after a fault of the machine's own (missed deadlines on a loaded machine: not what these
+    tests judge); any other fault fails the test."""
+    s = client.status()
+    if s["mode"] == "FAULT":
+        assert all("deadlines missed" in f for f in s["faults"]), s["faults"]
+        client.reset()
+    if client.status()["mode"] != "HOLD":
+        assert client.enable()["ok"]
+
+
 def test_energy_goto_is_planned_tracked_and_reported(client, config):
+    ready(client)
     goal = [0.4, -0.5, 0.6, 0.3]
     reply = client.goto(goal, profile="energy")
     assert reply["ok"], reply
@@ -56,6 +68,7 @@ def test_energy_goto_is_planned_tracked_and_reported(client, config):
 
 
 def test_time_goto_is_shorter_than_the_smooth_move(client, config):
+    ready(client)
     start = np.array(client.status()["reference_joint_angle"])
     goal = np.array([-0.6, 0.4, -0.5, -0.4])
     smooth = MovePlanner(config["control"]).plan(start, np.zeros(4), np.zeros(4), goal).duration_s
@@ -68,6 +81,7 @@ def test_time_goto_is_shorter_than_the_smooth_move(client, config):
 
 
 def test_impossible_energy_duration_falls_back_to_the_smooth_move(client):
+    ready(client)
     goal = [0.0, 0.0, 0.0, 0.0]
     reply = client.goto(goal, profile="energy", duration_s=0.04)   # no torque-limited motion this fast
     assert reply["ok"], reply
@@ -77,6 +91,7 @@ def test_impossible_energy_duration_falls_back_to_the_smooth_move(client):
 
 
 def test_bad_profiles_and_durations_are_refused(client):
+    ready(client)
     for fields, words in (({"profile": "fastest"}, "profile must be one of"),
                           ({"profile": "time", "duration": 1.0}, "finds its own duration"),
                           ({"profile": "energy", "duration": -1.0}, "duration must be"),
@@ -89,6 +104,7 @@ def test_bad_profiles_and_durations_are_refused(client):
 
 
 def test_tool_goals_through_the_daemon(client, daemon, arm):
+    ready(client)
     from beltarmd.model.kinematics import ToolKinematics
     kin = ToolKinematics(arm)
     q = np.array([0.5, -0.6, 0.4, 0.3])
@@ -102,5 +118,5 @@ def test_tool_goals_through_the_daemon(client, daemon, arm):
     assert not r["ok"] and "beyond the arm's reach" in r["reason"]
     out = daemon.ctl("goto", "--tool", "0", "0.5", "0", "0", "--profile", "smooth")
     assert out.returncode == 1 and "within the joint ranges" in out.stderr, out
-    out = daemon.ctl("goto", "--tool", *map(str, kin.tool_pose(np.zeros(4))), "--wait")
-    assert out.returncode == 0, out
+    done = client.goto(tool=kin.tool_pose(np.zeros(4)), wait=True, timeout_s=20)   # smooth, the default
+    assert done["state"] == "reached" and done["plan"]["used"] == "smooth", done

@@ -33,6 +33,9 @@ def loop(arm):
     published = []
     lp = ControlLoop(controller, bus, rate_hz=1000.0, publish=published.append, state_decimation=10)
     lp.published = published
+    # this loop runs in a test thread without SCHED_FIFO: on a busy machine it misses deadlines in a row,
+    # which these tests are not about (the overrun streak has its campaign scenario, cpu_contention)
+    lp.faults.overrun_limit = 10 ** 9
     return lp
 
 

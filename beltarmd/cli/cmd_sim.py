@@ -63,7 +63,15 @@ def _zenoh_session(config, connect):
     from ..io.zenoh_link import open_session, session_config
     z = config["zenoh"]
     endpoints = connect or (z["listen"][:1] if z["listen"] else z["connect"])
-    conf = session_config(z, mode="peer", listen=[], connect=list(endpoints))
+    tls, extra = config["security"]["tls"], {}
+    if tls["certificate"]:                     # the daemon's endpoints are tls/...: the arm's certificate
+        from pathlib import Path
+
+        from ..io.zenoh_security import tls_link
+        base = Path(config.path).parent
+        extra["transport/link/tls"] = tls_link(*(str((base / tls[k]).resolve())
+                                                 for k in ("root_ca_certificate", "certificate", "private_key")))
+    conf = session_config(z, mode="peer", listen=[], connect=list(endpoints), extra=extra)
     return open_session(conf, "beltarm sim")
 
 

@@ -102,7 +102,12 @@ class Daemon:
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory):
-    d = Daemon(tmp_path_factory.mktemp("beltarmd"))
+    where = tmp_path_factory.mktemp("beltarmd")
+    config = where / "beltarm.yaml"            # the default, with a directory whose files `run` may name
+    config.write_text(f"extends: {Path(__file__).resolve().parents[1] / 'config' / 'beltarm.yaml'}\n"
+                      f"control:\n  extra_trajectory_dirs: [{where}]\n")
+    d = Daemon(where, args=("--config", str(config)))
+    d.trajectory_dir = where
     try:
         d.wait_for("READY=1", 60)
         yield d
@@ -180,7 +185,7 @@ def test_run_a_trajectory_file_tracks_against_the_sims_truth(daemon, client, arm
         client.enable()
     here = np.array(client.status()["joint_angle"])
     qf = [0.0, 0.3, -0.3, 0.0]
-    path = small_trajectory(arm, tmp_path / "small.npz", np.round(here, 2), qf)
+    path = small_trajectory(arm, daemon.trajectory_dir / "small.npz", np.round(here, 2), qf)
     with Watched(client) as w:
         out = daemon.ctl("run", str(path), "--wait", "--json", "--timeout", "15")
         time.sleep(0.2)

@@ -51,3 +51,24 @@ def test_record_directory_is_not_created(config, tmp_path, monkeypatch):
     assert not (tmp_path / "missing").exists()
     with pytest.raises(BeltarmError, match="recordings end in .mcap"):
         open_recording(tmp_path, "run.txt")
+
+
+def test_run_paths_confined_to_the_trajectory_directories(config, tmp_path):
+    from beltarmd.errors import TrajectoryFileError
+    from beltarmd.planning.library import TrajectoryLibrary
+    lib, extra, outside = (tmp_path / n for n in ("library", "extra", "outside"))
+    for d in (lib, extra, outside):
+        d.mkdir()
+        (d / "t.npz").write_bytes(b"junk")              # readable only where allowed: "not a readable .npz"
+    (lib / "escape.npz").symlink_to(outside / "t.npz")
+    library = TrajectoryLibrary(lib, config, extra_dirs=[extra])
+    for allowed in ("t", lib / "t.npz", "t.npz", extra / "t.npz"):
+        with pytest.raises(TrajectoryFileError, match="not a readable .npz"):
+            library.load(allowed)
+    refusals = {}
+    for probe in (outside / "t.npz", "../outside/t.npz", lib / "escape.npz", "/etc/passwd", "/nonexistent/x.npz",
+                  extra / ".." / "outside" / "t.npz", "escape", "/"):
+        with pytest.raises(TrajectoryFileError, match="not looked up") as err:
+            library.load(probe)
+        refusals[str(probe)] = str(err.value).split(": ", 1)[1]     # after the name asked for
+    assert len(set(refusals.values())) == 1                # the same answer whether the file exists or not

@@ -89,6 +89,7 @@ CONTROL = Struct({
     "damping_kd_Nms_rad": VEC4_NONNEG,
     "trajectory_dir": (Str(), "trajectories"),
     "recording_dir": (Str(), "recordings"),      # the `record` query writes here only (bare names; not created)
+    "extra_trajectory_dirs": (List(Str()), list),  # `run` may name files in these too (besides trajectory_dir)
     # the daemon (beltarmd.control, beltarmd.daemon); every key has a default
     "damping_time_s": (Num(min=0.0), 0.5),                          # FAULT: damping before motors off
     "deflection_compensation": (Bool(), True),                      # theta = S^-1 (mu - K_mu^-1 zeta)
@@ -257,6 +258,10 @@ class ArmConfig:
     @property
     def trajectory_dir(self) -> Path:
         return (self.path.parent / self.data["control"]["trajectory_dir"]).resolve()
+
+    @property
+    def extra_trajectory_dirs(self) -> list[Path]:
+        return [(self.path.parent / d).resolve() for d in self.data["control"]["extra_trajectory_dirs"]]
 
     @property
     def recording_dir(self) -> Path:

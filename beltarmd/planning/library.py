@@ -38,6 +38,7 @@ naming the file and the field.
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -202,13 +203,20 @@ def _check(path: Path, a: dict, gain_space: str) -> None:
 
 
 class TrajectoryLibrary:
-    """A directory of trajectory files (default: the config's ``control.trajectory_dir``)."""
+    """A directory of trajectory files (default: the config's ``control.trajectory_dir``).
 
-    def __init__(self, directory: str | Path | None = None, config: ArmConfig | None = None):
+    What a request may name is confined (:meth:`path`): a library name, or a file inside the library or
+    one of ``extra_dirs`` (the config's ``control.extra_trajectory_dirs``); any other path is refused
+    before it is looked at, so a request cannot probe whether a file exists elsewhere."""
+
+    def __init__(self, directory: str | Path | None = None, config: ArmConfig | None = None, extra_dirs=None):
         if directory is None and config is None:
             raise ValueError("TrajectoryLibrary needs a directory or a config")
         self.directory = Path(directory) if directory is not None else config.trajectory_dir
         self.config = config
+        if extra_dirs is None:
+            extra_dirs = config.extra_trajectory_dirs if config is not None else ()
+        self.roots = [self.directory, *map(Path, extra_dirs)]
 
     def names(self) -> list[str]:
         """Names (file stems) of the trajectories in the directory, sorted."""
@@ -217,11 +225,19 @@ class TrajectoryLibrary:
         return sorted(p.stem for p in self.directory.glob("*.npz"))
 
     def path(self, name_or_path: str | Path) -> Path:
-        """A bare name ("paper_actuation") is looked up in the directory; anything else is a path."""
+        """A bare name ("paper_actuation") is looked up in the directory; a path (relative: to the
+        directory) must lie, symlinks resolved, inside the directory or an extra one: else refused."""
         p = Path(name_or_path)
         if p.suffix != ".npz" and p.parent == Path("."):
-            return self.directory / f"{p.name}.npz"
-        return p if p.is_absolute() or p.exists() else self.directory / p
+            p = Path(f"{p.name}.npz")
+        real = Path(os.path.realpath(p if p.is_absolute() else self.directory / p))
+        for root in self.roots:
+            top = Path(os.path.realpath(root))
+            if real != top and real.is_relative_to(top):
+                return real
+        raise TrajectoryFileError(f"{name_or_path}: not a trajectory name nor a file inside the trajectory "
+                                  f"directories {[str(r) for r in self.roots]} (control.trajectory_dir, "
+                                  f"control.extra_trajectory_dirs); not looked up")
 
     def load(self, name_or_path: str | Path) -> Trajectory:
         p = self.path(name_or_path)

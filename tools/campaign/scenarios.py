@@ -417,7 +417,7 @@ def _bad_trajectories(c: Campaign) -> dict:
 
     from beltarmd.planning.library import load_trajectory
     good = load_trajectory(c.trajectory_dir / f"{TRAJECTORY}.npz")
-    out_dir = c.workdir / "bad-trajectories"
+    out_dir = c.trajectory_dir / "invalid"      # inside the library (run by path), not among its names
     out_dir.mkdir(exist_ok=True)
     made = {}
 

@@ -77,10 +77,16 @@ belt_chains:
       - {kappa_N: 196750.0, free_length_m: 0.190179, r_in_m: 0.0190986, r_out_m: 0.0159155}  # wheel 10: 24/20
 
 # ---------------------------------------------------------------- motors and buses
-# MIT "mini cheetah" protocol; each type's ranges map the frame's integers linearly onto [min, max].
-# Built-in types: beltarm-6nm (the arm's own motor: p +-25 rad, v +-200 rad/s: the paper trajectory drives m2 at 135 rad/s, kp 0..500, kd 0..5,
-# t +-8 Nm) and ak80-6-v2 (p +-12.5, v +-50, kp 0..500, kd 0..5, t +-12). Add others under motor_types:
-#   motor_types: {my-motor: {p_range: [..], v_range: [..], kp_range: [..], kd_range: [..], t_range: [..]}}
+# MIT "mini cheetah" protocol. The protocol carries no scale: each motor maps the frame's integers with the
+# ranges in ITS OWN FLASH, so a motor type states them as the firmware's menu names them (`beltarmd check`
+# prints the values to enter in each motor's menu; docs/hardware.md). Built-in types:
+#   beltarm-6nm: firmware bgkatz-7 (bgkatz/motorcontrol since July 2023: 7-byte replies with a voltage byte),
+#     P_MAX 25 rad, V_MAX 200 rad/s (the paper trajectory drives m2 at 135 rad/s), KP_MAX 500, KD_MAX 5,
+#     I_MAX 40 A x KT 0.2 Nm/A x GR 1 = +-8 Nm, can_timeout_s 0.025 (CAN_TIMEOUT 1000 cycles)
+#   ak80-6-v2: firmware cubemars-8 (8-byte replies: temperature, error code), P_MAX 12.5, V_MAX 50, T_MAX 12
+# Add others under motor_types (firmware: bgkatz-6 | bgkatz-7 | cubemars-8):
+#   motor_types: {my-motor: {firmware: bgkatz-7, P_MAX: .., V_MAX: .., KP_MAX: .., KD_MAX: .., I_MAX: .., KT: .., GR: ..,
+#                            can_timeout_s: 0.025}}
 motors:
   - {name: m1, bus: can0, can_id: 1, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
   - {name: m2, bus: can0, can_id: 2, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
@@ -95,6 +101,7 @@ control:
   rate_hz: 1000
   joint_lower_rad: [-3.3, -3.0, -2.4, -3.2]       # joint 2 swings to -2.90 rad in the paper's trajectory
   joint_upper_rad: [ 3.3,  3.0,  2.4,  3.2]
+  joint_stop_margin_rad: 0.1                       # the mechanical stops (the plant's stiff stops) lie this far beyond
   max_velocity_rad_s: [3.0, 4.0, 6.0, 8.0]          # ruckig moves (goto, approach); within the 6 Nm motors
   max_acceleration_rad_s2: [10.0, 15.0, 30.0, 40.0]
   max_jerk_rad_s3: [100.0, 150.0, 300.0, 400.0]
@@ -169,6 +176,10 @@ sim:
   free_run_after_s: 0.1         # lock-step with the controller; no command for this long: real time (0: never)
   temperature_C: 30.0
   truth_decimation: 1           # beltarm/<arm_id>/sim/truth every N plant steps
+  encoder_offset_seed: null     # null: the encoders read the plant's motor angles (a calibrated arm); an
+                                #   integer: unknown single-turn offsets from this seed (beltarmd calibrate)
+  supply_voltage_V: 24.0        # the voltage byte of 7-byte replies
+  peak_current_torque: false    # bgkatz-7: the torque field is the peak current since the last command
   faults:                       # all off; beltarm sim options and SimulatedArm.faults change them
     drop_fraction: 0.0
     delay_s: 0.0

@@ -15,6 +15,8 @@
 
 /* RK4 is stable for |lambda h| < 2.78 on the imaginary and real axes; keep a margin. */
 #define RK4_STABLE_LAMBDA_H 2.5
+#define STOP_DAMPING_RATIO 0.5  /* the joint stops: a contact that loses most of its energy in one bounce ... */
+#define STOP_STIFFNESS_SCALE 10.0  /* ... ten times as stiff as the belts at that joint */
 #define MAX_SUBSTEPS 10000  /* per communication step: kd = 5 Nm s/rad on a 1e-4 kg m^2 rotor needs ~20 per ms */
 
 typedef double Vec3[3];
@@ -283,6 +285,20 @@ static double motor_law(const Model *m, const double *x, int i) {
     return saturate(zeta, m->p.motor_torque_limit[i]);
 }
 
+/* The mechanical stop of joint j at angle q, velocity w (Nm): a spring-damper that only pushes back. */
+static double stop_torque(const Model *m, int j, double q, double w) {
+    double t;
+    if (q > m->p.joint_stop_upper[j]) {
+        t = -m->stop_stiffness[j] * (q - m->p.joint_stop_upper[j]) - m->stop_damping[j] * w;
+        return t < 0.0 ? t : 0.0;
+    }
+    if (q < m->p.joint_stop_lower[j]) {
+        t = m->stop_stiffness[j] * (m->p.joint_stop_lower[j] - q) - m->stop_damping[j] * w;
+        return t > 0.0 ? t : 0.0;
+    }
+    return 0.0;
+}
+
 /* xdot at x; zeta: the motors' torques there (Nm). */
 static void derivatives(const Model *m, const double *x, double *xdot, double *zeta) {
     double beta[N_JOINTS], tau[N_JOINTS];
@@ -291,7 +307,8 @@ static void derivatives(const Model *m, const double *x, double *xdot, double *z
         double s = 0.0;
         for (int i = 0; i < N_JOINTS; i++) s += STRUCTURE_MATRIX[i][j] * beta[i];
         double w = x[THETA_DOT + j], coulomb = m->p.joint_coulomb_friction[j];
-        tau[j] = s - m->p.joint_viscous_friction[j] * w - (coulomb > 0.0 ? coulomb * tanh(w / m->p.coulomb_velocity) : 0.0);
+        tau[j] = s - m->p.joint_viscous_friction[j] * w - (coulomb > 0.0 ? coulomb * tanh(w / m->p.coulomb_velocity) : 0.0)
+               + stop_torque(m, j, x[THETA + j], w);
     }
     forward_dynamics(m, x + THETA, x + THETA_DOT, tau, m->p.gravity, m->p.joint_blocked, xdot + THETA_DOT);
     for (int i = 0; i < N_JOINTS; i++) {
@@ -358,6 +375,10 @@ const char *model_check_parameters(const Model *m, char *message, size_t size) {
     if ((e = check_vector(p->initial_joint_velocity, "initial_joint_velocity", -1e4, 0, "rad/s", message, size)))
         return e;
     if ((e = check_scalar(p->internal_step, "internal_step", 0.0, 1, "s", message, size))) return e;
+    for (int j = 0; j < N_JOINTS; j++)
+        if (!(p->joint_stop_lower[j] < p->joint_stop_upper[j]))
+            FAIL("joint_stop_lower_%d = %g, joint_stop_upper_%d = %g: expected lower < upper (rad)", j + 1,
+                 p->joint_stop_lower[j], j + 1, p->joint_stop_upper[j]);
     return NULL;
 }
 
@@ -389,9 +410,20 @@ const char *model_initialize(Model *m, char *message, size_t size) {
         m->belt_damping[i] = 2.0 * m->p.belt_damping_ratio * sqrt(m->p.belt_stiffness[i] / s);
     }
 
+    /* The joint stops: STOP_STIFFNESS_SCALE times as stiff as the belts at the joint, damped at
+     * STOP_DAMPING_RATIO with the arm's inertia at that joint, 1 / M(theta_0)^-1_jj. */
+    for (int j = 0; j < N_JOINTS; j++) {
+        double k = 0.0;
+        for (int i = 0; i < N_JOINTS; i++) k += STRUCTURE_MATRIX[i][j] * m->p.belt_stiffness[i] * STRUCTURE_MATRIX[i][j];
+        k *= STOP_STIFFNESS_SCALE;
+        m->stop_stiffness[j] = k;
+        m->stop_damping[j] = 2.0 * STOP_DAMPING_RATIO * sqrt(k / Minv[j][j]);
+    }
+
     /* RK4 sub-step: at most internal_step, and short enough for the fastest eigenvalue, estimated as the
-     * larger of the motor-side roots J s^2 + (D + b) s + K = 0 and sqrt(trace(M(theta_0)^-1 K_theta)). */
-    double rate = 0.0, trace = 0.0;
+     * larger of the motor-side roots J s^2 + (D + b) s + K = 0 and sqrt(trace(M(theta_0)^-1 K_theta)); near a
+     * stop, with K_theta + K_stop (every joint pressed into its stop: the stiffest the arm gets). */
+    double rate = 0.0, trace = 0.0, stop_trace = 0.0;
     for (int i = 0; i < N_JOINTS; i++) rate = fmax(rate, motor_root(m, i, 0.0, 0.0));
     for (int j = 0; j < N_JOINTS; j++)
         for (int k = 0; k < N_JOINTS; k++) {
@@ -399,7 +431,9 @@ const char *model_initialize(Model *m, char *message, size_t size) {
             for (int i = 0; i < N_JOINTS; i++)
                 K_theta += STRUCTURE_MATRIX[i][k] * m->p.belt_stiffness[i] * STRUCTURE_MATRIX[i][j];
             trace += Minv[j][k] * K_theta;
+            stop_trace += Minv[j][k] * (K_theta + (j == k ? m->stop_stiffness[j] : 0.0));
         }
+    m->stop_substep = RK4_STABLE_LAMBDA_H / fmax(rate, sqrt(stop_trace));
     if (sqrt(trace) > rate) rate = sqrt(trace);
     m->substep = fmin(m->p.internal_step, RK4_STABLE_LAMBDA_H / rate);
 
@@ -440,11 +474,20 @@ static double law_substep(const Model *m) {
     return rate > 0.0 ? RK4_STABLE_LAMBDA_H / rate : m->substep;
 }
 
+/* The sub-step near the stops: a joint that is at its stop, or could reach it within dt. */
+static double stops_substep(const Model *m, double dt) {
+    for (int j = 0; j < N_JOINTS; j++) {
+        double q = m->x[THETA + j], reach = fabs(m->x[THETA_DOT + j]) * dt + 1e-3;
+        if (q + reach > m->p.joint_stop_upper[j] || q - reach < m->p.joint_stop_lower[j]) return m->stop_substep;
+    }
+    return m->substep;
+}
+
 int model_do_step(Model *m, double dt) {
     double saved[N_STATES], zeta_sum[N_JOINTS] = {0};
     memcpy(saved, m->x, sizeof(saved));
     apply_brakes(m);
-    int n = (int)ceil(dt / fmin(m->substep, law_substep(m)) - 1e-9);
+    int n = (int)ceil(dt / fmin(fmin(m->substep, law_substep(m)), stops_substep(m, dt)) - 1e-9);
     if (n < 1) n = 1;
     if (n > MAX_SUBSTEPS) n = MAX_SUBSTEPS;
     double h = dt / n;

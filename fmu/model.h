@@ -36,6 +36,8 @@ typedef struct {
     double initial_joint_angle[N_JOINTS];  /* rad */
     double initial_joint_velocity[N_JOINTS];  /* rad/s */
     double internal_step;                  /* s, largest RK4 sub-step */
+    double joint_stop_lower[N_JOINTS];     /* rad: the mechanical stops, stiff spring-dampers beyond these */
+    double joint_stop_upper[N_JOINTS];     /* rad */
     int motors_locked;                     /* brake: motors held at their angles */
     int joint_blocked[N_JOINTS];           /* fault: joint held at its angle (infinite brake) */
 } Parameters;
@@ -63,6 +65,9 @@ typedef struct {
     /* derived at initialisation */
     double body_inertia[N_JOINTS][6][6];   /* spatial inertia at the joint frame, payload included */
     double belt_damping[N_JOINTS];         /* D_mu, Nm s/rad */
+    double stop_stiffness[N_JOINTS];       /* Nm/rad: STOP_STIFFNESS_SCALE (S^T K_mu S)_jj */
+    double stop_damping[N_JOINTS];         /* Nm s/rad: damping ratio STOP_DAMPING_RATIO at the initial pose */
+    double stop_substep;                   /* s, the RK4 sub-step limit while a joint is at (or near) its stop */
     double substep;                        /* s, the RK4 sub-step limit: internal_step or shorter for stability */
     /* state: theta, theta_dot, mu, mu_dot */
     double x[N_STATES];

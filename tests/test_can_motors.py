@@ -29,16 +29,17 @@ def rig(config):
         bus.shutdown()
 
 
-def reply(codec, motor_id, p, v=0.0, t=0.0, dlc=8, arbitration_id=0):
+def reply(codec, motor_id, p, v=0.0, t=0.0, dlc=7, arbitration_id=0):
+    """A reply as the default motors' firmware (bgkatz-7) sends it: 7 bytes, voltage 24 V."""
     data = bytearray(8)
-    codec.encode_reply(data, motor_id, p, v, t, 31.0, 0)
+    codec.encode_reply(data, motor_id, p, v, t, 31.0, 0, reply_bytes=dlc if dlc in (6, 7, 8) else 8, voltage_V=24.0)
     return can.Message(arbitration_id=arbitration_id, is_extended_id=False, dlc=dlc, data=data[:dlc])
 
 
-def answer_all(config, peers, codecs, positions, skip=()):
+def answer_all(config, peers, codecs, positions, skip=(), dlc=7):
     for i, m in enumerate(config["motors"]):
         if i not in skip:
-            peers[m["bus"]].send(reply(codecs[i], m["can_id"], positions[i]))
+            peers[m["bus"]].send(reply(codecs[i], m["can_id"], positions[i], dlc=dlc))
 
 
 def test_commands_reach_each_motor_on_its_bus(config, rig):
@@ -71,9 +72,63 @@ def test_replies_matched_by_id_and_timestamped(config, rig):
     np.testing.assert_allclose(state.velocity, [0, 1, 2, 3], atol=codecs[0].v.quantum)
     np.testing.assert_allclose(state.torque, 0.5, atol=codecs[0].t.quantum)
     assert (state.stamp >= before - 0.01).all() and (state.stamp <= time.monotonic()).all()
-    assert (state.temperature == 31.0).all() and (state.error_code == 0).all()
+    np.testing.assert_allclose(state.voltage, 24.0, atol=40.0 / 255)     # 7-byte replies: the voltage byte
+    assert np.isnan(state.temperature).all() and (state.error_code == -1).all()
     assert mb.stats.missing.sum() == 0 and mb.stats.rejected == 0
     assert mb.bus_state() == {"can0": "ok", "can1": "ok"}
+
+
+def test_eight_byte_firmware_reports_temperature(write_config):
+    from beltarmd.description.config import load_config
+
+    def edit(data):
+        data["motor_types"] = {"ak": {"firmware": "cubemars-8", "P_MAX": 25.0, "V_MAX": 200.0, "KP_MAX": 500.0,
+                                      "KD_MAX": 5.0, "T_MAX": 8.0}}
+        for m in data["motors"]:
+            m["type"] = "ak"
+    config = load_config(write_config(edit))
+    channels = {name: f"test-{name}-{uuid.uuid4().hex[:8]}" for name in config["buses"]}
+    buses = open_buses(config, channels, "virtual")
+    peers = {name: can.Bus(interface="virtual", channel=ch) for name, ch in channels.items()}
+    codecs = [MitCodec.from_config(config["motor_types"]["ak"])] * 4
+    try:
+        with MotorBus(config, buses) as mb:
+            mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+            answer_all(config, peers, codecs, [0.1] * 4, dlc=8)
+            state = mb.collect(time.monotonic() + 1.0)
+            assert state.fresh.all() and (state.temperature == 31.0).all() and (state.error_code == 0).all()
+            assert np.isnan(state.voltage).all()
+    finally:
+        for bus in list(buses.values()) + list(peers.values()):
+            bus.shutdown()
+
+
+def test_reply_of_another_firmware_is_named_once_with_the_remedy(config, rig, caplog):
+    mb, peers, codecs = rig
+    for _ in range(3):
+        mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+        answer_all(config, peers, codecs, [0.1] * 4, dlc=6)      # flashed before July 2023: 6 bytes
+        state = mb.collect(time.monotonic() + 0.02)
+        assert not state.fresh.any()
+    assert mb.stats.rejected_length == {"can0": 6, "can1": 6}
+    named = [r.getMessage() for r in caplog.records if "6-byte replies" in r.getMessage()]
+    assert len(named) == 4                                       # once per motor
+    assert "motor m1 (bus can0, id 1)" in named[0] or any("motor m1 (bus can0" in t for t in named)
+    assert all("firmware: bgkatz-6" in t for t in named)
+
+
+def test_wrapped_position_beyond_the_joint_stops_is_rejected(config, rig):
+    mb, peers, codecs = rig
+    mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+    answer_all(config, peers, codecs, [0.0] * 4)
+    mb.collect(time.monotonic() + 1.0)
+    time.sleep(0.3)        # long enough that any jump within the velocity range would be plausible
+    mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+    # motor 1 beyond +P_MAX (25 rad) reads wrapped round, near -25 rad: beyond what the joint stops allow
+    answer_all(config, peers, codecs, [-24.0, 0.0, 0.0, 0.0])
+    state = mb.collect(time.monotonic() + 0.05)
+    assert state.fresh.tolist() == [False, True, True, True]
+    assert mb.stats.rejected_range.tolist() == [1, 0, 0, 0]
 
 
 def test_missing_reply_waits_for_the_deadline_only(config, rig):

@@ -16,8 +16,9 @@ LIBRARY_TRAJECTORY = REPO / "config" / "trajectories" / "paper_actuation.npz"
 # 107 and 135 rad/s, beyond the +-65 rad/s velocity field of the beltarm-6nm MIT type, which the daemon
 # refuses. The co-simulation runs it on motors of the same type with a +-200 rad/s velocity field (the
 # motor type's protocol ranges do not enter the dynamics or the description hash).
-FAST_TYPE = {"p_range": [-25.0, 25.0], "v_range": [-200.0, 200.0], "kp_range": [0.0, 500.0],
-             "kd_range": [0.0, 5.0], "t_range": [-8.0, 8.0]}
+# An arm of 7-byte motors (bgkatz/motorcontrol since July 2023: voltage byte), as the flash names the ranges.
+FAST_TYPE = {"firmware": "bgkatz-7", "P_MAX": 25.0, "V_MAX": 200.0, "KP_MAX": 500.0, "KD_MAX": 5.0,
+             "I_MAX": 40.0, "KT": 0.2, "GR": 1.0}
 
 
 def beltarm(*args, check=True):

@@ -46,9 +46,11 @@ def test_firmware_enable_disable_and_zero(config):
         assert rig.wait_steps() == rig.ticks
         before = rig.sim.truth()["motor_angle"]
         rig.mb.set_zero()
-        state = rig.mb.collect(time.monotonic() + 0.5)
-        assert state.fresh.all() and np.abs(state.position).max() <= rig.mb.codecs[0].p.quantum
+        state = rig.mb.collect(time.monotonic() + 0.5)   # the firmware packs its reply first: the old reading
+        assert state.fresh.all()
         np.testing.assert_allclose(rig.sim.truth()["motor_angle"], before)   # zero moves the encoder only
+        state = rig.tick()
+        assert np.abs(state.position).max() <= rig.mb.codecs[0].p.quantum + 2e-3 * np.abs(state.velocity).max()
     finally:
         rig.close()
 

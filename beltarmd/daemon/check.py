@@ -4,11 +4,13 @@ Checks: the description loads (schema, belt graph, URDF); every bus's worst-case
 (``beltarmd.io.can.busload``: refused above ``can.load_max_fraction``, warned above
 ``can.load_warn_fraction``); each motor type's position and velocity ranges cover what the motor reaches
 within the joint limits and velocity limits (mu = S theta), else its replies would saturate; the
-simulator's fault settings name configured buses.
+simulator's fault settings name configured buses. It prints, per motor, the values to enter in the
+motor's firmware menu (the MIT protocol carries no scale: the flash must hold the description's ranges).
 
 ``--json`` prints ``{"config": path, "arm_id": ..., "rate_hz": ..., "buses": [{"name", "bitrate",
 "frames_per_tick", "load", "load_nominal", "motors"}], "motors": [{"name", "bus", "can_id", "type",
-"reach_rad", "p_range", "reach_rad_s", "v_range"}], "warnings": [...], "errors": [...], "ok": bool}``
+"reach_rad", "p_range", "reach_rad_s", "v_range", "firmware", "reply_bytes", "firmware_settings": [[menu key,
+setting, value], ...]}], "warnings": [...], "errors": [...], "ok": bool}``
 (``load``: the worst-case fraction). ``--print-config`` prints the effective configuration (defaults filled
 in, paths absolute, absent optional values left out) as YAML that loads back as the same description. Exit status: 0 ok (warnings allowed), 1 refused, 2 the configuration does not load.
 """
@@ -22,20 +24,8 @@ import numpy as np
 import yaml
 
 from ..cli.common import closed_pipe_quiet
+from ..description.firmware import DERIVED_KEYS, FIRMWARE_VARIANTS, firmware_settings, motor_reach
 from ..errors import BeltarmError
-
-
-def motor_reach(config) -> tuple[np.ndarray, np.ndarray]:
-    """Largest |motor angle| (rad) and |motor velocity| (rad/s) within the joint and velocity limits."""
-    from ..description.belt_graph import BeltGraph
-
-    S = BeltGraph.from_config(config["transmission"]).structure_matrix()   # as load_arm builds it
-    lo = np.asarray(config["control"]["joint_lower_rad"])
-    hi = np.asarray(config["control"]["joint_upper_rad"])
-    reach_p = np.maximum(np.maximum(S, 0) @ hi + np.minimum(S, 0) @ lo,
-                         -(np.minimum(S, 0) @ hi + np.maximum(S, 0) @ lo))
-    reach_v = np.abs(S) @ np.asarray(config["control"]["max_velocity_rad_s"])
-    return reach_p, reach_v
 
 
 def check_config(config) -> dict:
@@ -56,7 +46,13 @@ def check_config(config) -> dict:
         t = config["motor_types"][m["type"]]
         report["motors"].append({"name": m["name"], "bus": m["bus"], "can_id": m["can_id"], "type": m["type"],
                                  "reach_rad": float(reach_p[i]), "p_range": list(t["p_range"]),
-                                 "reach_rad_s": float(reach_v[i]), "v_range": list(t["v_range"])})
+                                 "reach_rad_s": float(reach_v[i]), "v_range": list(t["v_range"]),
+                                 "firmware": t["firmware"], "reply_bytes": t["reply_bytes"],
+                                 "firmware_settings": [list(r) for r in firmware_settings(
+                                     t, m["can_id"], config["can"]["reply_can_id"])]})
+        if FIRMWARE_VARIANTS[t["firmware"]].flash_ranges and m["can_id"] > 127:
+            report["errors"].append(f"motor {m['name']}: CAN id {m['can_id']} is beyond the 0..127 the {t['firmware']} "
+                                    f"firmware's menu accepts")
         if reach_p[i] > min(-t["p_range"][0], t["p_range"][1]):
             report["errors"].append(
                 f"motor {m['name']} ({m['type']}) turns up to {reach_p[i]:.2f} rad within the joint limits, beyond "
@@ -93,7 +89,9 @@ def _without_absent(value):
 def effective_config_yaml(config) -> str:
     """The effective configuration (defaults filled in, paths absolute) as YAML that loads back to the
     same description; absent optional values are left out rather than written as null."""
-    return yaml.safe_dump(_without_absent(config.data), sort_keys=False, default_flow_style=None)
+    data = {**config.data, "motor_types": {name: {k: v for k, v in t.items() if k not in DERIVED_KEYS}
+                                           for name, t in config.data["motor_types"].items()}}
+    return yaml.safe_dump(_without_absent(data), sort_keys=False, default_flow_style=None)
 
 
 @closed_pipe_quiet
@@ -121,6 +119,11 @@ def main(argv=None) -> int:
             print(f"  bus {b['name']}: {b['bitrate'] / 1e6:g} Mbit/s, {', '.join(b['motors']) or 'no motors'}, "
                   f"{b['frames_per_tick']} frames per tick, load {100 * b['load_nominal']:.1f} % "
                   f"(worst case {100 * b['load']:.1f} %)")
+        print("  firmware settings to enter in each motor's menu (bgkatz: serial terminal, 'esc', 's' setup,"
+              " then key + value + Enter; values act after a power cycle):")
+        for m in report["motors"]:
+            print(f"    {m['name']} ({m['type']}, firmware {m['firmware']}, {m['reply_bytes']}-byte replies): "
+                  + ", ".join(f"{key} {name} = {value}" for key, name, value in m["firmware_settings"]))
     for w in report["warnings"]:
         print(f"warning: {w}", file=sys.stderr)
     for e in report["errors"]:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
+from .firmware import FIRMWARE_VARIANTS, derived_ranges
 from .schema import (Bool, Checked, Context, Int, List, Map, Num, Spec, Str, Struct,
                      load_yaml_with_lines)
 
@@ -51,6 +52,17 @@ TRANSMISSION = Struct({
     "teeth": (Map(Str(), Num(min=0.0, exclusive_min=True)), dict),
 })
 
+class _OrNull(Spec):
+    """``null`` (None) or a value of the inner spec."""
+
+    def __init__(self, inner: Spec):
+        self.inner = inner
+        self.description = f"null or {inner.description}"
+
+    def check(self, value, path, ctx):
+        return None if value is None else self.inner.check(value, path, ctx)
+
+
 STAGE = Struct({
     "kappa_N": Num(min=0.0, exclusive_min=True),
     "free_length_m": Num(min=0.0, exclusive_min=True),
@@ -60,12 +72,24 @@ STAGE = Struct({
 BELT_CHAIN = Struct({"motor_radius_m": Num(min=0.0, exclusive_min=True),
                      "stages": List(STAGE, min_length=1)})
 
-MOTOR_TYPE = Struct({"p_range": RANGE, "v_range": RANGE, "kp_range": RANGE, "kd_range": RANGE,
-                     "t_range": RANGE})
+# A motor type: its firmware variant and the MIT ranges as the motor's flash names them (what its serial
+# menu sets): P_MAX (P_MIN = -P_MAX), V_MAX (V_MIN = -V_MAX), KP_MAX, KD_MAX (the minima are 0), the torque
+# range +-I_MAX KT GR (current limit A, torque constant Nm/A, gear ratio; or T_MAX where a firmware fixes it,
+# CubeMars), and the CAN timeout after which the firmware zeros kp, kd and t_ff (0: never).
+# ``load_config`` adds the derived ``p_range``, ``v_range``, ``kp_range``, ``kd_range``, ``t_range`` (what the
+# codec maps onto the frame's integers) and ``reply_bytes``.
+POS = Num(min=0.0, exclusive_min=True)
+MOTOR_TYPE = Struct({
+    "firmware": Str(choices=tuple(FIRMWARE_VARIANTS)),
+    "P_MAX": POS, "V_MAX": POS, "KP_MAX": POS, "KD_MAX": POS,
+    "I_MAX": (_OrNull(POS), None), "KT": (_OrNull(POS), None), "GR": (_OrNull(POS), None),
+    "T_MAX": (_OrNull(POS), None),
+    "can_timeout_s": (Num(min=0.0, max=2.5), 0.025),   # the firmware's CAN_TIMEOUT (bgkatz: 1000 cycles at 40 kHz)
+})
 MOTOR = Struct({
     "name": Str(),
     "bus": Str(),
-    "can_id": Int(min=1, max=0x7FF),
+    "can_id": Int(min=1, max=0xFF),     # a reply names its motor in one byte (bgkatz's menu: 0..127)
     "type": Str(),
     "torque_limit_Nm": Num(min=0.0, exclusive_min=True),
     "rotor_inertia_kgm2": (Num(min=0.0, exclusive_min=True), 1.2e-4),
@@ -81,6 +105,7 @@ CONTROL = Struct({
     "rate_hz": (Num(min=1.0, max=10_000.0), 1000.0),
     "joint_lower_rad": VEC4,
     "joint_upper_rad": VEC4,
+    "joint_stop_margin_rad": (Num(min=0.0), 0.1),   # the mechanical stops lie this far beyond the joint limits
     "max_velocity_rad_s": VEC4_POS,
     "max_acceleration_rad_s2": VEC4_POS,
     "max_jerk_rad_s3": VEC4_POS,
@@ -147,17 +172,6 @@ PLANNING = Struct({
 })
 
 
-class _OrNull(Spec):
-    """``null`` (None) or a value of the inner spec."""
-
-    def __init__(self, inner: Spec):
-        self.inner = inner
-        self.description = f"null or {inner.description}"
-
-    def check(self, value, path, ctx):
-        return None if value is None else self.inner.check(value, path, ctx)
-
-
 # Who may move the arm (beltarmd.io.zenoh_security): mutual TLS and zenoh access control, both off by
 # default (the daemon then listens on loopback only). Relative paths are relative to the config file.
 _TLS_KEYS = ("root_ca_certificate", "certificate", "private_key")
@@ -205,17 +219,28 @@ SIM = Struct({
     "free_run_after_s": (Num(min=0.0), 0.1),    # no command for this long: the plant runs in real time (0: never)
     "temperature_C": (Num(min=-40.0, max=215.0), 30.0),     # reported by the simulated motors
     "truth_decimation": (Int(min=1, max=10_000), 1),        # publish the truth every N plant steps
+    # the simulated firmware (beltarmd.sim.firmware): encoders with unknown single-turn offsets drawn from this
+    # seed (null: they read the plant's motor angles, a calibrated arm), the voltage byte of 7-byte replies,
+    # the torque field as the peak current since the last command (bgkatz-7)
+    "encoder_offset_seed": (_OrNull(Int(min=0)), None),
+    "supply_voltage_V": (Num(min=0.0, max=40.0), 24.0),
+    "peak_current_torque": (Bool(), False),
     "faults": (SIM_FAULTS, lambda: SIM_FAULTS.check({}, ("sim", "faults"), Context("", {}))),
 })
 
-# MIT-protocol ranges of the built-in motor types (rad, rad/s, Nm/rad, Nms/rad, Nm); the YAML may add more.
+# The built-in motor types, as their flash names the ranges (beltarmd.io.can.firmware); the YAML may add more.
 BUILTIN_MOTOR_TYPES = {
-    # p +-25 rad: motor 1 turns 6 theta_1, up to 19.8 rad within the joint limits (beltarmd check verifies)
-    "beltarm-6nm": {"p_range": [-25.0, 25.0], "v_range": [-200.0, 200.0], "kp_range": [0.0, 500.0],
-                    "kd_range": [0.0, 5.0], "t_range": [-8.0, 8.0]},
-    "ak80-6-v2": {"p_range": [-12.5, 12.5], "v_range": [-50.0, 50.0], "kp_range": [0.0, 500.0],
-                  "kd_range": [0.0, 5.0], "t_range": [-12.0, 12.0]},
+    # the arm's own motor: p +-25 rad (motor 1 turns 6 theta_1, up to 19.8 rad within the joint limits;
+    # beltarmd check verifies), v +-200 rad/s (the paper trajectory drives m2 at 135 rad/s), torque
+    # +-I_MAX KT GR = +-40 A x 0.2 Nm/A x 1 = +-8 Nm. CHOSEN: I_MAX 40 A and KT 0.2 Nm/A (not published).
+    "beltarm-6nm": {"firmware": "bgkatz-7", "P_MAX": 25.0, "V_MAX": 200.0, "KP_MAX": 500.0, "KD_MAX": 5.0,
+                    "I_MAX": 40.0, "KT": 0.2, "GR": 1.0, "T_MAX": None, "can_timeout_s": 0.025},
+    # CubeMars AK80-6 (V2) in MIT mode: the firmware fixes p +-12.5, v +-50, kp 0..500, kd 0..5, t +-12
+    "ak80-6-v2": {"firmware": "cubemars-8", "P_MAX": 12.5, "V_MAX": 50.0, "KP_MAX": 500.0, "KD_MAX": 5.0,
+                  "I_MAX": None, "KT": None, "GR": None, "T_MAX": 12.0, "can_timeout_s": 0.025},
 }
+for _type in BUILTIN_MOTOR_TYPES.values():
+    derived_ranges(_type)
 
 SCHEMA = Struct({
     "arm_id": Checked(Str(), lambda s: None if s.replace("_", "").replace("-", "").isalnum()
@@ -364,7 +389,11 @@ def load_config(path: str | Path | None = None) -> ArmConfig:
     path = Path(path or DEFAULT_CONFIG).resolve()
     data, ctx = _read_layers(path)
     data = SCHEMA.check(data, (), ctx)
-    data["motor_types"] = {**BUILTIN_MOTOR_TYPES, **data["motor_types"]}
+    data["motor_types"] = {**{k: dict(v) for k, v in BUILTIN_MOTOR_TYPES.items()}, **data["motor_types"]}
+    for name, motor_type in data["motor_types"].items():
+        problem = derived_ranges(motor_type)      # adds p_range ... t_range, reply_bytes
+        if problem:
+            raise ctx.error(("motor_types", name), problem)
     _cross_check(data, ctx)
     graph = BeltGraph.from_config(data["transmission"], ctx)
     if len(graph.joint_bodies) != N_JOINTS or len(graph.motor_bodies) != N_JOINTS:

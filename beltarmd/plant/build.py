@@ -49,7 +49,10 @@ def plant_defaults(config: ArmConfig, payload_kg: float | None = None) -> dict:
     """Start values of the FMU's parameters from the config (see variables.plant_variables)."""
     from ..model.stiffness import actuation_stiffness
 
+    from ..description.firmware import joint_stops_rad
+
     motors = config["motors"]
+    stops = joint_stops_rad(config)
     return {
         "payload_mass": float(config["robot"]["payload_kg"] if payload_kg is None else payload_kg),
         "belt_stiffness": [float(k) for k in actuation_stiffness(config["belt_chains"])],
@@ -60,6 +63,8 @@ def plant_defaults(config: ArmConfig, payload_kg: float | None = None) -> dict:
         "gravity": GRAVITY_M_S2,
         "coulomb_velocity": COULOMB_VELOCITY_RAD_S,
         "internal_step": INTERNAL_STEP_S,
+        "joint_stop_lower": [float(x) for x in stops[0]],
+        "joint_stop_upper": [float(x) for x in stops[1]],
     }
 
 

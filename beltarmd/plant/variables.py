@@ -78,6 +78,10 @@ def plant_variables(defaults: dict) -> list[Variable]:
                     "joint velocity at the start (mu_dot = S theta_dot), joint", [0.0] * N_JOINTS)
     v.append(Variable("internal_step", "p.internal_step", "fixed", "s",
                       "largest RK4 sub-step inside a communication step", d["internal_step"]))
+    v += _per_joint("joint_stop_lower", "p.joint_stop_lower", "tunable", "rad",
+                    "the mechanical stop below: a stiff spring-damper beyond this angle, joint", d["joint_stop_lower"])
+    v += _per_joint("joint_stop_upper", "p.joint_stop_upper", "tunable", "rad",
+                    "the mechanical stop above, joint", d["joint_stop_upper"])
     v.append(Variable("rk4_substep", "substep", "calculated", "s",
                       "the RK4 sub-step limit used: internal_step, or shorter where the belt modes need it"))
     v += _per_joint("motor_position_setpoint", "motor_position_setpoint", "input", "rad",

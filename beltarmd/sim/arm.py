@@ -1,10 +1,12 @@
 """Simulated motors on the configured CAN buses, with the plant FMU as their physics.
 
-Each simulated motor behaves like the MIT-protocol firmware: it decodes its commands, applies its
-impedance law ``zeta = kp (p_des - mu_enc) + kd (v_des - mu_dot) + t_ff`` saturated at its
-``torque_limit_Nm``, and answers every frame with its quantised encoder state. "Enter motor mode"
-(FF..FC) enables it, "exit" (FF..FD) disables it (no torque), "set zero" (FF..FE) makes the encoder read
-0 at the present angle (an offset; the plant is untouched).
+Each simulated motor behaves like the MIT-protocol firmware (``beltarmd.sim.firmware``: the command
+unpacked, the reply packed as bgkatz/motorcontrol packs it, wrapping out-of-range values, in the reply
+length of its type's firmware; the CAN timeout; the encoder's power-up reading): it applies its impedance
+law ``zeta = kp (p_des - mu_enc) + kd (v_des - mu_dot) + t_ff`` saturated at its ``torque_limit_Nm``,
+and answers every frame with its quantised encoder state. "Enter motor mode" (FF..FC) enables it, "exit"
+(FF..FD) disables it (no torque), "set zero" (FF..FE) makes the encoder read 0 at the present angle (an
+offset; the plant is untouched).
 
 How plant time advances (lock-step with the controller's ticks)
 ---------------------------------------------------------------
@@ -48,6 +50,7 @@ import numpy as np
 from ..io.can.mit import MitCodec, special_kind
 from ..io.can.motors import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, open_buses
 from .faults import Faults
+from .firmware import MotorFirmware, encoder_offsets, pack_reply
 from .plant import FmuPlant, fmu_path_for
 from .truth import N_VALUES, SCHEMA, truth_key
 
@@ -130,16 +133,20 @@ class SimulatedArm:
                 self._link_of_motor[i] = link
         self._selectable = all(link.fd >= 0 for link in self._links)
         # motor firmware state
-        self.enabled = [False] * self.n
-        self.encoder_offset = [0.0] * self.n     # rad: encoder = mu - offset
-        self._cmd = [[0.0] * 5 for _ in range(self.n)]   # p, v, kp, kd, t of the last command
+        types = config["motor_types"]
+        offsets = encoder_offsets(sim["encoder_offset_seed"], self.n)
+        self.firmware = [MotorFirmware(types[m["type"]], self.codecs[i],
+                                       None if sim["encoder_offset_seed"] is None else offsets[i])
+                         for i, m in enumerate(motors)]
+        self.supply_voltage_V = sim["supply_voltage_V"]
+        self.peak_current_torque = sim["peak_current_torque"]
         self._got_cmd = [False] * self.n
         self._applied = [0.0] * self.n           # Nm, the mean over the last tick (the truth reports it)
         self.substeps = 1                        # the plant's RK4 sub-steps in the last tick
         self._mu = self.plant.motor_angle.tolist()
         self._dmu = self.plant.motor_velocity.tolist()
-        self._replies = [can.Message(arbitration_id=self.reply_can_id, is_extended_id=False, dlc=8,
-                                     data=bytearray(8)) for _ in range(self.n)]
+        self._replies = [can.Message(arbitration_id=self.reply_can_id, is_extended_id=False,
+                                     dlc=fw.reply_bytes, data=bytearray(fw.reply_bytes)) for fw in self.firmware]
         self._rng = random.Random(self.faults.seed)
         self._seed_seen = self.faults.seed
         self._corrupt_toggle = False
@@ -354,22 +361,17 @@ class SimulatedArm:
         kind = special_kind(data) if data[0] == 0xFF else None
         if kind is not None:
             self.counters["special"] += 1
-            if kind == "enter":
-                self.enabled[i] = True
-            elif kind == "exit":
-                self.enabled[i] = False
-            else:
-                self.encoder_offset[i] = self._mu[i]
-            self._reply(i, link)
+            self._reply(i, link)    # the firmware packs its reply before it looks at the frame
+            self.firmware[i].special(kind, self._mu[i])
             return
         if self._got_cmd[i]:
             self._close_tick()      # a second command: the previous tick is over, with what it got
         self.counters["commands"] += 1
-        self._cmd[i][:] = self.codecs[i].decode_command(data)
+        self._reply(i, link)        # the firmware packs its reply before it unpacks the command
+        self.firmware[i].command(data, self._law(i))
         self._got_cmd[i] = True
         self._started = True
         self._last_cmd = time.monotonic()
-        self._reply(i, link)
         off = self.faults.bus_off
         for j in range(self.n):
             if not self._got_cmd[j] and self._link_of_motor[j].name not in off:
@@ -378,30 +380,24 @@ class SimulatedArm:
 
     def _law(self, i: int) -> float:
         """The motor's impedance law on the present state, saturated at its torque limit (Nm)."""
-        if not self.enabled[i]:
-            return 0.0
-        p, v, kp, kd, t = self._cmd[i]
-        zeta = kp * (p - (self._mu[i] - self.encoder_offset[i])) + kd * (v - self._dmu[i]) + t
-        limit = self.torque_limits[i]
-        return limit if zeta > limit else (-limit if zeta < -limit else zeta)
+        return self.firmware[i].torque(self._mu[i], self._dmu[i], self.torque_limits[i])
 
     def _close_tick(self) -> None:
         """Step the plant one period with each motor's last command as its law (the FMU evaluates it
         continuously, sub-stepping for the gains: the firmware's law runs far faster than the bus)."""
         law, plant = self.plant.law, self.plant
-        for i in range(self.n):
+        for i, fw in enumerate(self.firmware):
             self._got_cmd[i] = False
-            if self.enabled[i]:
-                p, v, kp, kd, t = self._cmd[i]
-                # the firmware's law is about the encoder angle mu - offset: p_des in the plant's angle
-                law[0, i], law[1, i], law[2, i], law[3, i], law[4, i] = t, p + self.encoder_offset[i], v, kp, kd
-            else:
-                law[:, i] = 0.0
+            fw.law(law, i)          # about the encoder's reading: p_des in the plant's angle
         plant.step(self.period)
         self._mu = plant.motor_angle.tolist()
         self._dmu = plant.motor_velocity.tolist()
         self._applied = plant.motor_torque_applied.tolist()
         self.substeps = int(plant.substeps[0])
+        for i, fw in enumerate(self.firmware):
+            fw.advance(self.period)         # the CAN timeout counts plant time
+            if self.peak_current_torque:
+                fw.peak_torque = max(fw.peak_torque, self._applied[i], self._law(i))
         self.steps += 1
         self._record_truth()
 
@@ -414,9 +410,9 @@ class SimulatedArm:
         if faults.drop_fraction and rng.random() < faults.drop_fraction:
             counters["dropped"] += 1
             return
-        msg = self._replies[i]
-        self.codecs[i].encode_reply(msg.data, self.can_ids[i], self._mu[i] - self.encoder_offset[i],
-                                    self._dmu[i], self._law(i), self.temperature_C, 0, truncate=True)
+        msg, fw = self._replies[i], self.firmware[i]
+        torque = fw.peak_torque if self.peak_current_torque and fw.variant.peak_current else self._law(i)
+        pack_reply(msg.data, self.can_ids[i], fw.reading(self._mu[i]), self._dmu[i], torque, self.codecs[i], fw.reply_bytes, self.supply_voltage_V, self.temperature_C, 0)
         if faults.out_of_range_fraction and rng.random() < faults.out_of_range_fraction:
             counters["out_of_range"] += 1
             msg.data[1] = msg.data[2] = 0xFF          # position at the top of its range: saturated

@@ -9,7 +9,10 @@ from its type's ``[min, max]`` onto the unsigned integers of its width::
 Reply frame (to the master id, ``can.reply_can_id``, 0 by default)::
 
     b0 = motor id | b1 b2 = position 16 | b3 b4hi = velocity 12 | b4lo b5 = torque 12
-    [8-byte variant: b6 = temperature + 40 (deg C, 0..255 -> -40..215) | b7 = error code]
+    [7-byte variant (bgkatz-7): b6 = voltage, 0..255 -> 0..40 V]
+    [8-byte variant (cubemars-8): b6 = temperature + 40 (deg C, 0..255 -> -40..215) | b7 = error code]
+
+Which variant a motor sends is its type's ``firmware`` (``beltarmd.description.firmware``).
 
 Special frames: ``FF FF FF FF FF FF FF FC`` enter motor mode, ``... FD`` exit motor mode,
 ``... FE`` set the current position as zero.
@@ -32,6 +35,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from ...description.firmware import VOLTAGE_MAX_V
+
 P_BITS, V_BITS, KP_BITS, KD_BITS, T_BITS = 16, 12, 12, 12, 12
 P_MAX_INT = (1 << P_BITS) - 1      # 65535
 U12_MAX = (1 << 12) - 1            # 4095
@@ -43,7 +48,8 @@ SET_ZERO = SPECIAL_PREFIX + b"\xfe"
 SPECIAL_FRAMES = {"enter": ENTER_MOTOR_MODE, "exit": EXIT_MOTOR_MODE, "zero": SET_ZERO}
 _SPECIAL_BY_LAST = {0xFC: "enter", 0xFD: "exit", 0xFE: "zero"}
 
-TEMPERATURE_OFFSET_C = 40          # reply byte 6 = temperature + 40
+TEMPERATURE_OFFSET_C = 40          # reply byte 6 = temperature + 40 (8-byte variant)
+VOLTAGE_SCALE_V = VOLTAGE_MAX_V / 255.0   # reply byte 6 = voltage (7-byte variant)
 # Error codes of the 8-byte reply (CubeMars numbering); 0 = no fault.
 ERROR_CODES = {0: "ok", 1: "over-temperature", 2: "over-current", 3: "over-voltage", 4: "under-voltage",
                5: "encoder fault", 6: "phase current unbalance"}
@@ -154,11 +160,14 @@ class MitCodec:
 
     # ------------------------------------------------------------------ replies (motor -> master)
     def encode_reply(self, out: bytearray, motor_id: int, p: float, v: float, t: float,
-                     temperature_C: float = 25.0, error_code: int = 0, truncate: bool = False) -> int:
-        """Write the 8-byte reply into ``out``; returns how many of p, v, t were saturated.
+                     temperature_C: float = 25.0, error_code: int = 0, truncate: bool = False,
+                     reply_bytes: int = 8, voltage_V: float = 24.0) -> int:
+        """Write a reply of ``reply_bytes`` (6, 7 or 8) into ``out`` (at least that long); returns how many
+        of p, v, t were saturated. Saturates like the master side (tests use it; the simulated firmware
+        packs its replies as the firmware does, wrapping: ``beltarmd.sim.firmware``).
 
         ``truncate``: quantise as the motors' firmware does (``(int)`` in its float_to_uint: an error of
-        up to one quantum, e.g. 0 rad/s reads -0.049 rad/s on +-200 rad/s); the simulator uses it."""
+        up to one quantum, e.g. 0 rad/s reads -0.049 rad/s on +-200 rad/s)."""
         p_i, s0 = self.p.encode(p, truncate)
         v_i, s1 = self.v.encode(v, truncate)
         t_i, s2 = self.t.encode(t, truncate)
@@ -168,12 +177,15 @@ class MitCodec:
         out[3] = v_i >> 4
         out[4] = ((v_i & 0xF) << 4) | (t_i >> 8)
         out[5] = t_i & 0xFF
-        out[6] = min(255, max(0, int(round(temperature_C)) + TEMPERATURE_OFFSET_C))
-        out[7] = error_code & 0xFF
+        if reply_bytes == 7:
+            out[6] = min(255, max(0, int(voltage_V / VOLTAGE_SCALE_V)))
+        elif reply_bytes == 8:
+            out[6] = min(255, max(0, int(round(temperature_C)) + TEMPERATURE_OFFSET_C))
+            out[7] = error_code & 0xFF
         return s0 + s1 + s2
 
     def decode_reply(self, data) -> tuple[int, float, float, float]:
-        """(motor id, position rad, velocity rad/s, torque Nm) of a 6- or 8-byte reply."""
+        """(motor id, position rad, velocity rad/s, torque Nm) of a 6-, 7- or 8-byte reply."""
         p_i, v_i, t_i = reply_ints(data)
         return data[0], self.p.decode(p_i), self.v.decode(v_i), self.t.decode(t_i)
 
@@ -189,11 +201,18 @@ def reply_at_rim(p_i: int, v_i: int, t_i: int) -> bool:
 
 
 def reply_temperature_C(data) -> float:
+    """deg C of an 8-byte reply (nan for the other variants)."""
     return float(data[6] - TEMPERATURE_OFFSET_C) if len(data) >= 8 else math.nan
 
 
 def reply_error_code(data) -> int:
+    """The error code of an 8-byte reply (-1 for the other variants)."""
     return data[7] if len(data) >= 8 else -1
+
+
+def reply_voltage_V(data) -> float:
+    """V of a 7-byte reply (0..40 V in 255 steps; nan for the other variants)."""
+    return data[6] * VOLTAGE_SCALE_V if len(data) == 7 else math.nan
 
 
 def special_kind(data) -> str | None:

@@ -8,9 +8,12 @@ One tick is ``send_commands(...)`` then ``collect(deadline)``:
 * ``collect`` gathers the replies on all buses until each motor has answered (each one in ``expect``, when
   given) or ``deadline`` (``time.monotonic()``) has passed. Every bus is drained before the deadline is judged, so a bus that stays
   silent never hides replies already waiting on another. Replies are matched by the motor id in byte 0
-  (arbitration id ``can.reply_can_id``), timestamped, and checked: length 6 or 8, a known id, no field at
-  its range rim (a saturated value), and a plausible position (no jump faster than the type's velocity
-  range allows). What fails is counted in ``stats`` and not used.
+  (arbitration id ``can.reply_can_id``), timestamped, and checked: the length its type's firmware sends (6,
+  7 or 8 bytes; another length is counted and named once in the log with the remedy), a known id, no field
+  at its range rim, a position within what the joint limits let the motor reach (plus a margin: the
+  firmware does not saturate, a motor beyond its P_MAX reads wrapped round to the other end of the range),
+  and a plausible position (no jump faster than the type's velocity range allows). What fails is counted
+  in ``stats`` and not used.
 * The MIT protocol carries no sequence number: a reply belongs to the tick in whose collection window it
   arrives. One that arrives between a deadline and the next ``send_commands`` is late (counted, not used);
   one delayed by more than a whole period cannot be told from a prompt reply of a later tick.
@@ -24,6 +27,7 @@ The motors are numbered in config order (``cfg["motors"]``).
 from __future__ import annotations
 
 import errno
+import logging
 import select
 import time
 from dataclasses import dataclass, field
@@ -31,14 +35,18 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from ...description.firmware import FIRMWARE_VARIANTS, VARIANT_BY_REPLY_BYTES, motor_reach
 from .busload import check_bus_load
 from .mit import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO, MitCodec, reply_at_rim,
-                  reply_ints, TEMPERATURE_OFFSET_C)
+                  reply_ints, TEMPERATURE_OFFSET_C, VOLTAGE_SCALE_V)
+
+log = logging.getLogger(__name__)
 
 # socketcan error-frame classes (linux/can/error.h), in the arbitration id of an error frame
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
 JUMP_MARGIN_QUANTA = 4   # position jumps are judged with this many encoder quanta of slack
+REACH_MARGIN_RAD = 0.5   # a reply's position beyond the motor's reach (joint limits through S) by more: wrapped
 
 
 @dataclass
@@ -52,12 +60,13 @@ class MotorState:
     stamp: np.ndarray        # s, time.monotonic() when the reply was received (nan: never)
     temperature: np.ndarray  # deg C (nan: unknown, e.g. 6-byte replies)
     error_code: np.ndarray   # int: the motor's error code (0 ok, -1 unknown)
+    voltage: np.ndarray      # V, byte 6 of a 7-byte reply (nan: unknown)
 
     @classmethod
     def empty(cls, n: int) -> "MotorState":
         return cls(position=np.zeros(n), velocity=np.zeros(n), torque=np.zeros(n),
                    fresh=np.zeros(n, dtype=bool), stamp=np.full(n, np.nan), temperature=np.full(n, np.nan),
-                   error_code=np.full(n, -1, dtype=np.int64))
+                   error_code=np.full(n, -1, dtype=np.int64), voltage=np.full(n, np.nan))
 
 
 @dataclass
@@ -69,9 +78,9 @@ class MotorBusStats:
     late: np.ndarray = None                          # replies that came after their tick's deadline
     duplicate: np.ndarray = None                     # a second reply in one tick (the later one is kept)
     saturated: np.ndarray = None                     # commands with a field clipped to its range
-    rejected_range: np.ndarray = None                # replies with a field at its rim (value unknown)
+    rejected_range: np.ndarray = None                # replies with a field at its rim or a position beyond reach
     rejected_implausible: np.ndarray = None          # replies whose position jumped faster than possible
-    rejected_length: dict = field(default_factory=dict)   # replies with a DLC other than 6 or 8
+    rejected_length: dict = field(default_factory=dict)   # replies of another length than the firmware's
     unknown_id: dict = field(default_factory=dict)   # frames with an id no motor on that bus has
     error_frames: dict = field(default_factory=dict)
     bus_off: dict = field(default_factory=dict)      # transitions into bus-off
@@ -161,7 +170,12 @@ class MotorBus:
         self.n = len(motors)
         self.names = [m["name"] for m in motors]
         self._expect = None                       # collect's motors to wait for (None: all)
-        self.codecs = [MitCodec.from_config(config["motor_types"][m["type"]]) for m in motors]
+        types = config["motor_types"]
+        self.codecs = [MitCodec.from_config(types[m["type"]]) for m in motors]
+        self.reply_bytes = [types[m["type"]]["reply_bytes"] for m in motors]
+        self._length_named: set = set()           # (bus, id, length) already named in the log
+        self.reach_rad = np.full(self.n, np.inf)  # |position| a reply may carry (set_reach)
+        self.set_reach(motor_reach(config, stops=True)[0])
         self.reply_can_id = config["can"]["reply_can_id"]
         self.silent_after_s = config["can"]["bus_silent_after_s"]
         self._owns_buses = buses is None
@@ -323,12 +337,16 @@ class MotorBus:
         if msg.arbitration_id != self.reply_can_id or msg.is_extended_id or msg.is_remote_frame:
             self.stats.unknown_id[link.name] += 1
             return
-        if msg.dlc not in (6, 8) or len(data) < msg.dlc:
+        if not len(data):
             self.stats.rejected_length[link.name] += 1
             return
         i = link.motor_index.get(data[0])
         if i is None:
             self.stats.unknown_id[link.name] += 1
+            return
+        if msg.dlc != self.reply_bytes[i] or len(data) < msg.dlc:
+            self.stats.rejected_length[link.name] += 1
+            self._name_length(link, i, msg.dlc)
             return
         p_i, v_i, t_i = reply_ints(data)
         if reply_at_rim(p_i, v_i, t_i):
@@ -340,6 +358,9 @@ class MotorBus:
         last_p = self._last_valid_p[i]
         if last_p == last_p and abs(p - last_p) > codec.max_speed * (now - self._last_valid_t[i]) + self._p_slack[i]:
             self.stats.rejected_implausible[i] += 1
+            return
+        if abs(p) > self.reach_rad[i]:     # beyond the joint stops: a reading wrapped round the range
+            self.stats.rejected_range[i] += 1
             return
         if late:                        # valid, but after its tick's deadline
             self.stats.late[i] += 1
@@ -355,12 +376,37 @@ class MotorBus:
         if msg.dlc == 8:
             state.temperature[i] = data[6] - TEMPERATURE_OFFSET_C
             state.error_code[i] = data[7]
+        elif msg.dlc == 7:
+            state.voltage[i] = data[6] * VOLTAGE_SCALE_V
         state.fresh[i] = True
         self._last_valid_p[i] = p
         self._last_valid_t[i] = now
         link.off = False
         if first and link.pending and (self._expect is None or self._expect[i]):
             link.pending -= 1
+
+    def _name_length(self, link: _Link, i: int, dlc: int) -> None:
+        """Name a reply length that does not match the motor's firmware, once per motor and length."""
+        key = (link.name, i, dlc)
+        if key in self._length_named:
+            return
+        self._length_named.add(key)
+        m = self.config["motors"][i]
+        variant = FIRMWARE_VARIANTS[self.config["motor_types"][m["type"]]["firmware"]]
+        fits = VARIANT_BY_REPLY_BYTES.get(dlc)
+        remedy = (f"set motor_types.{m['type']}.firmware: {fits.name} ({fits.source}), or flash the motor "
+                  f"with {variant.source}" if fits is not None else
+                  f"no supported firmware sends {dlc} bytes; known: "
+                  + ", ".join(v.describe() for v in FIRMWARE_VARIANTS.values()))
+        log.error("motor %s (bus %s, id %d) sends %d-byte replies, but its type %s names firmware %s: every "
+                  "reply of it is rejected (stats.rejected_length). Remedy: %s", m["name"], link.name,
+                  m["can_id"], dlc, m["type"], variant.describe(), remedy)
+
+    def set_reach(self, reach_rad) -> None:
+        """Reject replies whose |position| exceeds ``reach_rad`` (per motor, rad: what the joint stops allow,
+        plus ``REACH_MARGIN_RAD``): the firmware wraps a position beyond P_MAX round to the other end."""
+        self.reach_rad[:] = np.minimum(np.asarray(reach_rad, dtype=float) + REACH_MARGIN_RAD,
+                                       [c.ranges.p_range[1] for c in self.codecs])
 
     def _mark_off(self, link: _Link) -> None:
         if not link.off:

@@ -160,6 +160,7 @@ safety:
   goal_rate_limit_hz: 50.0          # goto/run arriving faster than this are refused
   query_rate_limit_hz: 200.0        # well-formed queries (all but estop) beyond this rate are not forwarded to the loop
   max_motor_temperature_C: 80.0     # FAULT above this motor temperature
+  enable_valid_reply_ticks: 50      # enable only once every motor has answered validly this many ticks in a row
 
 # ---------------------------------------------------------------- CAN motor layer (beltarmd.io.can)
 can:

@@ -77,5 +77,12 @@ class RigidArmBus:
     def bus_state(self):
         return {"can0": "ok", "can1": "ok"}
 
+    def untrusted(self, hold_ticks, now=None):
+        """As MotorBus: a silent motor is not trusted (the fake answers validly otherwise)."""
+        return [(i, "no reply", False) for i in sorted(self.silent)]
+
+    def silence_reason(self, i):
+        return "no reply"
+
     def close(self):
         pass

@@ -70,7 +70,8 @@ def test_cosim_tracks_the_paper_trajectory(paper_trajectory, fast_motor_config, 
     np.testing.assert_array_equal(np.diff(rec.state["seq"]), 1)
     assert [r["name"] for r in rec.events["request"]] == ["enable", "run", "disable"]
     assert all(r["reply"]["ok"] for r in rec.events["request"])
-    assert [m["mode"] for m in rec.events["mode"]] == ["HOLD", "TRACKING", "HOLD", "DISABLED"]
+    # enable waits until every motor has answered validly for safety.enable_valid_reply_ticks: DISABLED first
+    assert [m["mode"] for m in rec.events["mode"]] == ["DISABLED", "HOLD", "TRACKING", "HOLD", "DISABLED"]
     done = [g for g in rec.events["goal"] if g["state"] == "done"]
     assert len(done) == 1 and done[0]["report"]["rms_error_rad"] == pytest.approx(s["rms_error_rad"])
     assert len(rec.truth["joint_angle"]) == s["session_ticks"]

@@ -16,6 +16,8 @@ allocated per tick unless a fault is found (its reason string).
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from ..control.modes import Mode
@@ -38,7 +40,7 @@ class FaultMonitor:
         self.loss_limit = safety["max_reply_loss_fraction"]
         self.loss_window = max(1, int(round(safety["reply_loss_window_s"] * rate_hz)))
         self.misses = np.zeros(n, dtype=np.int64)       # ticks since each motor's last valid reply
-        self.last_fresh_s = np.zeros(n)
+        self.last_fresh_s = np.full(n, time.monotonic())   # a motor silent from the start: since now
         self._fresh = np.zeros(n, dtype=bool)
         self._window_ticks = 0
         self._window_missed = np.zeros(n, dtype=np.int64)
@@ -81,7 +83,7 @@ class FaultMonitor:
             worst = int(misses.argmax())
             silent_s = now_s - self.last_fresh_s[worst]
             if misses[worst] >= self.miss_ticks_limit and silent_s >= self.miss_time_limit_s:
-                return (f"motor {self.names[worst]}: no reply for {int(misses[worst])} ticks "
+                return (f"motor {self.names[worst]}: {self.bus.silence_reason(worst)} for {int(misses[worst])} ticks "
                         f"({silent_s * 1e3:.1f} ms; safety.missing_reply_ticks/_time_s)")
         if self._window_ticks >= self.loss_window:
             worst = int(self._window_missed.argmax())

@@ -177,6 +177,8 @@ class ControlLoop:
         self.realtime: dict = {}
         n = len(self.record.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors collect waits for (all but in FAULT)
+        self._enable_ticks = controller.safety["enable_valid_reply_ticks"]
+        self._enable_waited = 0                         # ticks an enable has waited for the motors
         self._mu_step = np.zeros(n)
         self._all_fresh = False                        # rec.motor_fresh is all ones
         self._sent_s = 0.0                             # time.monotonic() when this tick's commands went out
@@ -372,11 +374,34 @@ class ControlLoop:
         if self._fault_reason is not None:
             c.fault(self._fault_reason)
         for _ in range(self._n_requests):
-            self._answer(self.requests.popleft())
+            request = self.requests.popleft()
+            if request.name == "enable" and not self._motors_trusted(request):
+                continue                  # answered (refused), or put back until the motors have answered
+            self._answer(request)
         if self._stop.is_set():
             request = self.safe_stop.step(c.mode, c.now_s)
             if request is not None:
                 c.handle(*request)
+
+    def _motors_trusted(self, request: Request) -> bool:
+        """Enable only motors that answered validly in each of the last ``safety.enable_valid_reply_ticks``
+        ticks: refuse naming the others, or (all answering, some not long enough yet) wait a tick."""
+        untrusted = self.bus.untrusted(self._enable_ticks)
+        if not untrusted:
+            self._enable_waited = 0
+            return True
+        if all(warming for _, _, warming in untrusted) and self._enable_waited < 2 * self._enable_ticks:
+            self._enable_waited += 1
+            self.requests.append(request)          # answered in a later tick (the caller's post() waits)
+            return False
+        self._enable_waited = 0
+        named = [(i, why) for i, why, warming in untrusted if not warming] or [(i, why) for i, why, _ in untrusted]
+        with request.lock:
+            if not request.cancelled:
+                request.reply = {"ok": False, "reason": "; ".join(f"motor {self.bus.names[i]}: {why}" for i, why in named)
+                                 + " (enable needs valid replies from every motor: safety.enable_valid_reply_ticks)"}
+        request.done.set()
+        return False
 
     def _answer(self, request: Request) -> None:
         with request.lock:

@@ -250,6 +250,7 @@ class Daemon:
                            "failed_solves": c.filter.failed_solves},
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
                 "bus_stats": self.bus.stats.as_dict(), "link_messages_dropped": self.link.dropped,
+                "motor_replies": self.bus.reply_health(self.config["safety"]["enable_valid_reply_ticks"]),
                 "realtime": loop.realtime, "simulated": self.sim is not None}
 
     # ------------------------------------------------------------------ life cycle

@@ -159,6 +159,7 @@ SAFETY = Struct({
     "goal_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 50.0),  # goals (goto/run) faster are refused
     "query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 200.0),  # queries (all but estop) beyond: refused
     "max_motor_temperature_C": (Num(), 80.0),
+    "enable_valid_reply_ticks": (Int(min=1), 50),   # enable only after every motor answered validly this many ticks
 })
 
 # Planned goals (beltarmd.planning.profiles, the planner process): goto profiles energy/time

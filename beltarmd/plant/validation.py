@@ -18,9 +18,12 @@ N_JOINTS = 4
 
 
 def undamped_parameters() -> dict:
-    """Plant parameters with every loss off (belt damping, motor and joint friction)."""
+    """Plant parameters with every loss off (belt damping, motor and joint friction, the damped joint stops:
+    moved out of reach)."""
     params = {"belt_damping_ratio": 0.0}
     for i in range(1, N_JOINTS + 1):
+        params[f"joint_stop_lower_{i}"] = -1e3
+        params[f"joint_stop_upper_{i}"] = 1e3
         params[f"motor_viscous_friction_{i}"] = 0.0
         params[f"joint_viscous_friction_{i}"] = 0.0
         params[f"joint_coulomb_friction_{i}"] = 0.0

@@ -176,6 +176,13 @@ class MotorBus:
         self._length_named: set = set()           # (bus, id, length) already named in the log
         self.reach_rad = np.full(self.n, np.inf)  # |position| a reply may carry (set_reach)
         self.set_reach(motor_reach(config, stops=True)[0])
+        # trust: for how many ticks in a row each motor answered validly (and nothing of it was rejected),
+        # and why its last reply was rejected
+        self.valid_ticks = np.zeros(self.n, dtype=np.int64)
+        self._missing_run = np.zeros(self.n, dtype=np.int64)    # ticks in a row without a valid reply
+        self._rejected_now = np.zeros(self.n, dtype=bool)
+        self._rejected_at = np.full(self.n, np.nan)
+        self._rejected_why = [""] * self.n
         self.reply_can_id = config["can"]["reply_can_id"]
         self.silent_after_s = config["can"]["bus_silent_after_s"]
         self._owns_buses = buses is None
@@ -296,6 +303,12 @@ class MotorBus:
         for i in range(self.n):
             if not state.fresh[i]:
                 stats.missing[i] += 1
+                self.valid_ticks[i] = 0
+                self._missing_run[i] += 1
+            elif not self._rejected_now[i]:
+                self.valid_ticks[i] += 1
+                self._missing_run[i] = 0
+            self._rejected_now[i] = False
 
     def _wait(self, timeout: float) -> None:
         """Block until a frame may be waiting on a bus with replies pending, or ``timeout`` (s)."""
@@ -347,10 +360,12 @@ class MotorBus:
         if msg.dlc != self.reply_bytes[i] or len(data) < msg.dlc:
             self.stats.rejected_length[link.name] += 1
             self._name_length(link, i, msg.dlc)
+            self._distrust(i, now, f"of {msg.dlc} bytes, not the {self.reply_bytes[i]} of its firmware")
             return
         p_i, v_i, t_i = reply_ints(data)
         if reply_at_rim(p_i, v_i, t_i):
             self.stats.rejected_range[i] += 1
+            self._distrust(i, now, "at a rim of their range (a value the motor could not encode)")
             return
         codec = self.codecs[i]
         dp, dv, dt = self._reply_offset[i]
@@ -358,9 +373,13 @@ class MotorBus:
         last_p = self._last_valid_p[i]
         if last_p == last_p and abs(p - last_p) > codec.max_speed * (now - self._last_valid_t[i]) + self._p_slack[i]:
             self.stats.rejected_implausible[i] += 1
+            self._distrust(i, now, f"implausible (a jump of {p - last_p:+.2f} rad in "
+                                   f"{(now - self._last_valid_t[i]) * 1e3:.1f} ms, faster than +-{codec.max_speed:g} rad/s)")
             return
         if abs(p) > self.reach_rad[i]:     # beyond the joint stops: a reading wrapped round the range
             self.stats.rejected_range[i] += 1
+            self._distrust(i, now, f"out of range (|mu| = {abs(p):.1f} rad > {self.reach_rad[i]:.1f} rad, beyond the "
+                                   f"joint stops: wrapped round +-{codec.ranges.p_range[1]:g} rad?)")
             return
         if late:                        # valid, but after its tick's deadline
             self.stats.late[i] += 1
@@ -384,6 +403,49 @@ class MotorBus:
         link.off = False
         if first and link.pending and (self._expect is None or self._expect[i]):
             link.pending -= 1
+
+    def _distrust(self, i: int, now: float, why: str) -> None:
+        self.valid_ticks[i] = 0
+        self._rejected_now[i] = True
+        self._rejected_at[i] = now
+        self._rejected_why[i] = why
+
+    def silence_reason(self, i: int) -> str:
+        """Why motor ``i`` has no valid reply: "replies <why>" when a reply of it was rejected since its last
+        valid one (or within 0.1 s before), else "no reply"."""
+        rejected, valid = self._rejected_at[i], self._last_valid_t[i]
+        if rejected == rejected and not (valid == valid and rejected < valid - 0.1):
+            return f"replies {self._rejected_why[i]}"
+        return "no reply"
+
+    def untrusted(self, hold_ticks: int, now: float | None = None) -> list[tuple[int, str, bool]]:
+        """(motor, reason, warming) for each motor that has not answered validly in each of the last
+        ``hold_ticks`` ticks; ``warming``: it answers validly, just not long enough yet (a reply or two
+        missing, nothing rejected since its last valid one, counts as warming too)."""
+        now = time.monotonic() if now is None else now
+        out = []
+        for i in range(self.n):
+            ticks = int(self.valid_ticks[i])
+            if ticks >= hold_ticks:
+                continue
+            rejected, valid = self._rejected_at[i], self._last_valid_t[i]
+            if ticks > 0 or (valid == valid and self._missing_run[i] < 10 and not rejected >= valid):
+                out.append((i, f"valid replies for {ticks} ticks only (needs {hold_ticks})", True))
+            else:
+                last = self._last_valid_t[i]
+                ago = f" (the last valid one {now - last:.1f} s ago)" if last == last else " (none valid yet)"
+                out.append((i, self.silence_reason(i) + ago, False))
+        return out
+
+    def reply_health(self, hold_ticks: int) -> list[dict]:
+        """Per motor, for ``status``: trusted (valid replies in each of the last ``hold_ticks`` ticks), the
+        reason if not, the last voltage and temperature."""
+        reasons = {i: why for i, why, _ in self.untrusted(hold_ticks)}
+        st = self.state
+        return [{"name": self.names[i], "trusted": i not in reasons, "reason": reasons.get(i),
+                 "voltage_V": None if st.voltage[i] != st.voltage[i] else round(float(st.voltage[i]), 2),
+                 "temperature_C": None if st.temperature[i] != st.temperature[i] else float(st.temperature[i])}
+                for i in range(self.n)]
 
     def _name_length(self, link: _Link, i: int, dlc: int) -> None:
         """Name a reply length that does not match the motor's firmware, once per motor and length."""

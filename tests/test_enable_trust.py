@@ -1,0 +1,111 @@
+"""Motors the daemon cannot trust are never enabled: the loop (lock-step, as beltarm cosim runs it) against the
+simulated firmware, with silent and out-of-range motors, and estop -> reset -> enable from the end pose of
+every library trajectory."""
+from __future__ import annotations
+
+import uuid
+
+import numpy as np
+import pytest
+
+from beltarmd.control.controller import Controller
+from beltarmd.control.modes import Mode
+from beltarmd.daemon.cosim import LockStepLoop, _SimulatedClockBus, _SimTruth
+from beltarmd.io.can.motors import MotorBus, open_buses
+from beltarmd.model.arm import load_arm
+from beltarmd.planning.library import load_trajectory
+from beltarmd.sim import SimulatedArm
+
+
+class LockStep:
+    """The daemon's loop, one tick per call, against a simulated arm that starts at ``q0``."""
+
+    def __init__(self, config, q0):
+        channels = {bus: f"trust-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
+        self.sim = SimulatedArm(config, interface="virtual", channels=channels, initial_joint_angles=list(q0))
+        self.sim.free_run_after_s = 0.0
+        self.buses = open_buses(config, channels, "virtual")
+        self.controller = Controller(load_arm(config))
+        clock = {}
+        self.bus = MotorBus(config, {n: _SimulatedClockBus(b, lambda: clock["loop"].simulated_now_s)
+                                     for n, b in self.buses.items()})
+        self.truth = _SimTruth(self.sim)
+        self.loop = clock["loop"] = LockStepLoop(self.controller, self.bus, config["control"]["rate_hz"],
+                                                 truth=self.truth)
+        self.sim.start()
+
+    def ticks(self, n):
+        for _ in range(n):
+            self.truth.wait_step()
+            self.loop.tick()
+
+    def ask(self, name, args=None, max_ticks=200):
+        request = self.loop.request(name, args or {})
+        for _ in range(max_ticks):
+            self.ticks(1)
+            if request.done.is_set():
+                return request.reply
+        raise AssertionError(f"{name}: no answer in {max_ticks} ticks")
+
+    def close(self):
+        self.bus.close()
+        for b in self.buses.values():
+            b.shutdown()
+        self.sim.stop()
+
+
+@pytest.fixture
+def rig(config):
+    rig = LockStep(config, [0.0, 0.0, 0.0, 0.0])
+    yield rig
+    rig.close()
+
+
+def test_enable_waits_for_valid_replies_then_holds(rig):
+    reply = rig.ask("enable")
+    assert reply["ok"] and reply["mode"] == "HOLD"
+    assert rig.bus.valid_ticks.min() >= 50
+
+
+def test_enable_refused_naming_a_silent_motor(rig):
+    rig.sim.set_faults({"silent_motors": [2]})
+    rig.ticks(60)
+    reply = rig.ask("enable")
+    assert not reply["ok"] and "motor m3: no reply" in reply["reason"], reply
+    assert rig.controller.mode is Mode.DISABLED
+    health = rig.bus.reply_health(50)
+    assert [h["trusted"] for h in health] == [True, True, False, True]
+    assert health[0]["voltage_V"] == pytest.approx(24.0, abs=0.2)       # 7-byte replies: the voltage byte
+
+
+def test_enable_refused_naming_rejected_replies_never_no_reply(rig):
+    rig.sim.set_faults({"out_of_range_fraction": 1.0})
+    rig.ticks(60)
+    reply = rig.ask("enable")
+    assert not reply["ok"] and "motor m1: replies at a rim" in reply["reason"], reply
+    assert "no reply" not in reply["reason"]
+
+
+@pytest.mark.parametrize("name", ["paper_joint", "paper_actuation", "fast_actuation_0p5s"])
+def test_estop_reset_enable_from_the_end_pose_holds_or_refuses_with_the_reason(config, name):
+    path = config.trajectory_dir / f"{name}.npz"
+    if not path.exists():
+        pytest.skip(f"{path} not in the library")
+    q_end = load_trajectory(path, config).joint_angle[-1]
+    rig = LockStep(config, q_end)
+    try:
+        assert rig.ask("enable")["mode"] == "HOLD"
+        assert rig.ask("estop", {"reason": "test"})["mode"] == "FAULT"
+        rig.ticks(int(1.5 * config["control"]["rate_hz"]))     # damping, motors off; the arm falls onto its stops
+        truth = rig.sim.truth()["joint_angle"]
+        assert np.isfinite(truth).all()
+        assert rig.ask("reset")["mode"] == "DISABLED"
+        reply = rig.ask("enable")
+        if reply["ok"]:
+            assert reply["mode"] == "HOLD"
+            rig.ticks(300)
+            assert rig.controller.mode is Mode.HOLD, rig.controller.modes.faults
+        else:
+            assert reply["reason"].startswith("motor ") and "enable needs valid replies" in reply["reason"], reply
+    finally:
+        rig.close()

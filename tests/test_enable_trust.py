@@ -10,7 +10,8 @@ import pytest
 
 from beltarmd.control.controller import Controller
 from beltarmd.control.modes import Mode
-from beltarmd.daemon.cosim import LockStepLoop, _SimulatedClockBus, _SimTruth
+from beltarmd.daemon.loop import ControlLoop, LockStepClock
+from beltarmd.plant.cosim import REPLY_TIMEOUT_S, _SimTruth, _SimulatedClockBus
 from beltarmd.io.can.motors import MotorBus, open_buses
 from beltarmd.model.arm import load_arm
 from beltarmd.planning.library import load_trajectory
@@ -20,18 +21,17 @@ from beltarmd.sim import SimulatedArm
 class LockStep:
     """The daemon's loop, one tick per call, against a simulated arm that starts at ``q0``."""
 
-    def __init__(self, config, q0):
+    def __init__(self, config, q0, reply_timeout_s=REPLY_TIMEOUT_S):
         channels = {bus: f"trust-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
         self.sim = SimulatedArm(config, interface="virtual", channels=channels, initial_joint_angles=list(q0))
         self.sim.free_run_after_s = 0.0
         self.buses = open_buses(config, channels, "virtual")
         self.controller = Controller(load_arm(config))
-        clock = {}
-        self.bus = MotorBus(config, {n: _SimulatedClockBus(b, lambda: clock["loop"].simulated_now_s)
-                                     for n, b in self.buses.items()})
+        clock = LockStepClock()
+        self.bus = MotorBus(config, {n: _SimulatedClockBus(b, clock.now_s) for n, b in self.buses.items()})
         self.truth = _SimTruth(self.sim)
-        self.loop = clock["loop"] = LockStepLoop(self.controller, self.bus, config["control"]["rate_hz"],
-                                                 truth=self.truth)
+        self.loop = ControlLoop(self.controller, self.bus, config["control"]["rate_hz"],
+                                reply_timeout_s=reply_timeout_s, truth=self.truth, clock=clock)
         self.sim.start()
 
     def ticks(self, n):
@@ -67,15 +67,21 @@ def test_enable_waits_for_valid_replies_then_holds(rig):
     assert rig.bus.valid_ticks.min() >= 50
 
 
-def test_enable_refused_naming_a_silent_motor(rig):
-    rig.sim.set_faults({"silent_motors": [2]})
-    rig.ticks(60)
-    reply = rig.ask("enable")
-    assert not reply["ok"] and "motor m3: no reply" in reply["reason"], reply
-    assert rig.controller.mode is Mode.DISABLED
-    health = rig.bus.reply_health(50)
-    assert [h["trusted"] for h in health] == [True, True, False, True]
-    assert health[0]["voltage_V"] == pytest.approx(24.0, abs=0.2)       # 7-byte replies: the voltage byte
+def test_enable_refused_naming_a_silent_motor(config):
+    rig = LockStep(config, [0.0, 0.0, 0.0, 0.0], reply_timeout_s=0.05)   # a silent motor costs the deadline
+    try:
+        rig.sim.set_faults({"silent_motors": [2]})
+        rig.ticks(12)
+        reply = rig.ask("enable")
+        assert not reply["ok"] and "motor m3: no reply (none valid yet)" in reply["reason"], reply
+        assert "m1" not in reply["reason"]                   # the others answer: not named
+        assert rig.controller.mode is Mode.DISABLED
+        health = rig.bus.reply_health(10)
+        assert [h["trusted"] for h in health] == [True, True, False, True], health
+        assert health[2]["reason"].startswith("no reply")
+        assert health[0]["voltage_V"] == pytest.approx(24.0, abs=0.2)   # 7-byte replies: the voltage byte
+    finally:
+        rig.close()
 
 
 def test_enable_refused_naming_rejected_replies_never_no_reply(rig):

@@ -352,10 +352,13 @@ def bus_off(c: Campaign):
     reset = rig.request("reset")
     enable = rig.request("enable")
     goal = rig.client.goto([0.1, 0.1, 0.0, 0.0], wait=True, timeout_s=10)
-    held = (s["mode"] == "FAULT" and "bus-off" in reason and detected and still_off["mode"] == "FAULT"
+    # with the bus still off, enable is refused (the motors on can1 are silent) or, if it went through, faults
+    held = (s["mode"] == "FAULT" and "bus-off" in reason and detected and still_off["mode"] in ("FAULT", "DISABLED")
+            and not (enable_off.get("ok") and still_off["mode"] == "HOLD")
             and reset.get("ok") and enable.get("ok") and goal.get("state") == "reached")
     return held, (f"FAULT {w.get('latency_ms', float('nan')):.1f} ms after the last good tick: '{reason}', bus "
-                  f"state {s['bus']}; enable while off -> {enable_off.get('mode')} then {still_off['mode']}; "
+                  f"state {s['bus']}; enable while off -> {enable_off.get('mode') or enable_off.get('reason')} then "
+                  f"{still_off['mode']}; "
                   f"bus back: reset {reset.get('mode')}, enable {enable.get('mode')}, goto {goal.get('state')}")
 
 

@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
 JUMP_MARGIN_QUANTA = 4   # position jumps are judged with this many encoder quanta of slack
+SILENT_TICKS = 10        # this many ticks in a row without a valid reply: the motor's trust starts over
 REACH_MARGIN_RAD = 0.5   # a reply's position beyond the motor's reach (joint limits through S) by more: wrapped
 
 
@@ -176,8 +177,8 @@ class MotorBus:
         self._length_named: set = set()           # (bus, id, length) already named in the log
         self.reach_rad = np.full(self.n, np.inf)  # |position| a reply may carry (set_reach)
         self.set_reach(motor_reach(config, stops=True)[0])
-        # trust: for how many ticks in a row each motor answered validly (and nothing of it was rejected),
-        # and why its last reply was rejected
+        # trust: how many valid replies each motor gave since it was last silent (SILENT_TICKS in a row
+        # without one) or one of its replies was rejected, and why its last reply was rejected
         self.valid_ticks = np.zeros(self.n, dtype=np.int64)
         self._missing_run = np.zeros(self.n, dtype=np.int64)    # ticks in a row without a valid reply
         self._rejected_now = np.zeros(self.n, dtype=bool)
@@ -303,8 +304,9 @@ class MotorBus:
         for i in range(self.n):
             if not state.fresh[i]:
                 stats.missing[i] += 1
-                self.valid_ticks[i] = 0
                 self._missing_run[i] += 1
+                if self._missing_run[i] >= SILENT_TICKS:   # silent, not a reply lost now and then
+                    self.valid_ticks[i] = 0
             elif not self._rejected_now[i]:
                 self.valid_ticks[i] += 1
                 self._missing_run[i] = 0
@@ -419,8 +421,8 @@ class MotorBus:
         return "no reply"
 
     def untrusted(self, hold_ticks: int, now: float | None = None) -> list[tuple[int, str, bool]]:
-        """(motor, reason, warming) for each motor that has not answered validly in each of the last
-        ``hold_ticks`` ticks; ``warming``: it answers validly, just not long enough yet (a reply or two
+        """(motor, reason, warming) for each motor with fewer than ``hold_ticks`` valid replies since it was
+        last silent or rejected (a reply lost now and then does not start it over); ``warming``: it answers validly, just not long enough yet (a reply or two
         missing, nothing rejected since its last valid one, counts as warming too)."""
         now = time.monotonic() if now is None else now
         out = []
@@ -429,7 +431,7 @@ class MotorBus:
             if ticks >= hold_ticks:
                 continue
             rejected, valid = self._rejected_at[i], self._last_valid_t[i]
-            if ticks > 0 or (valid == valid and self._missing_run[i] < 10 and not rejected >= valid):
+            if ticks > 0 or (valid == valid and self._missing_run[i] < SILENT_TICKS and not rejected >= valid):
                 out.append((i, f"valid replies for {ticks} ticks only (needs {hold_ticks})", True))
             else:
                 last = self._last_valid_t[i]
@@ -460,7 +462,7 @@ class MotorBus:
                   f"with {variant.source}" if fits is not None else
                   f"no supported firmware sends {dlc} bytes; known: "
                   + ", ".join(v.describe() for v in FIRMWARE_VARIANTS.values()))
-        log.error("motor %s (bus %s, id %d) sends %d-byte replies, but its type %s names firmware %s: every "
+        log.warning("motor %s (bus %s, id %d) sends %d-byte replies, but its type %s names firmware %s: every "
                   "reply of it is rejected (stats.rejected_length). Remedy: %s", m["name"], link.name,
                   m["can_id"], dlc, m["type"], variant.describe(), remedy)
 

@@ -236,11 +236,22 @@ class BeltStateFeedback:
         self._gain = np.ascontiguousarray(belt["belt_gain"])
         self._T = np.ascontiguousarray(belt["belt_transition"])
         self._L = np.ascontiguousarray(belt["belt_observer_gain"])
-        self._z = np.zeros(20)           # the present tick's estimate (absolute)
-        self._dz = np.zeros(20)
-        self._dx = np.zeros(16)
-        self._innovation = np.zeros(8)
+        n = self.n_intervals
+        # offsets of the absolute form (precomputed, so a tick subtracts no nominal): the prediction
+        # x = T[r] (z_prev + [0, d]) + c[r] with c[r] = x_nom[r] - T[r] z_nom[prev(r)], prev(r) = r-1 (r = N: N,
+        # the goal's model about the goal); the command u = a[r] - G[r] z - d with a[r] = u_nom[r] + G[r] z_nom[r]
+        prev = np.r_[0, np.arange(n), n][:n + 1]
+        prev[n] = n
+        self._c = np.ascontiguousarray(self._z_nom[:, :16] - np.einsum("rij,rj->ri", self._T, self._z_nom[prev]))
+        self._a = np.ascontiguousarray(self._u_nom + np.einsum("rij,rj->ri", self._gain, self._z_nom))
+        self._z = np.zeros(20)           # the present tick's estimate, absolute: [x, pending command]
+        self._x, self._p = self._z[:16], self._z[16:]
+        self._pred = np.zeros(16)
+        self._pred_measured = self._pred[8:16]
+        self._y = np.zeros(8)            # measured [mu, mu_dot], then the innovation
+        self._y_mu, self._y_mu_dot = self._y[:4], self._y[4:]
         self._correction = np.zeros(20)
+        self._correction_x, self._correction_d = self._correction[:16], self._correction[16:]
         self._d = np.zeros(4)            # the estimated torque disturbance (Nm)
         self._u = np.zeros(4)
         # the command is clipped per motor here, in the space the gains act in (the torque filter's
@@ -280,40 +291,36 @@ class BeltStateFeedback:
         self._command(self.n_intervals, self.source.theta, self.source.theta_dot, tau_out)
 
     def _command(self, row: int, theta, theta_dot, tau_out) -> None:
-        z_nom = self._z_nom[row]
-        z, dz, dx = self._z, self._dz, self._dx
         src = self.source
-        mu, mu_dot = src.mu, src.mu_dot
+        x, d = self._x, self._d
         last = self._row
-        continuing = last >= 0 and (row == last + 1 or row == last == self.n_intervals)
-        if not continuing:                          # the first tick (or after a gap): from the estimator
-            dx[0:4] = theta
-            dx[4:8] = theta_dot
-            dx[8:12] = mu
-            dx[12:16] = mu_dot
-            dx -= z_nom[:16]
-            self._d[:] = 0.0
-        else:
-            # the previous estimate against the nominal this row's transition starts from
-            np.subtract(z, self._z_nom[row - 1 if row < self.n_intervals else row], out=dz)
-            dz[16:20] += self._d                                      # the torque acting: p + d
-            np.dot(self._T[row], dz, out=dx)                          # predict
-            if src.state_fresh:                                      # correct (not with a motor's stale reply)
-                inn = self._innovation
-                np.subtract(mu, z_nom[8:12], out=inn[0:4])
-                np.subtract(mu_dot, z_nom[12:16], out=inn[4:8])
-                inn -= dx[8:16]
-                corr = self._correction
-                np.dot(self._L[row], inn, out=corr)
-                dx += corr[:16]
-                self._d += corr[16:20]
-        dz[:16] = dx
-        np.subtract(src.zeta_cmd, z_nom[16:20], out=dz[16:20])
-        np.add(dz, z_nom, out=z)
-        np.dot(self._gain[row], dz, out=self._u)                      # u = u_nom - G dz - d
-        self._u += self._d
-        np.subtract(self._u_nom[row], self._u, out=self._u)
+        if last >= 0 and (row == last + 1 or row == last == self.n_intervals):
+            self._p += d                                              # the torque that acted: p + d
+            pred = self._pred
+            np.dot(self._T[row], self._z, out=pred)                   # predict
+            pred += self._c[row]
+            if src.state_fresh:                                       # correct (not with a motor's stale reply)
+                y = self._y
+                self._y_mu[:] = src.mu
+                self._y_mu_dot[:] = src.mu_dot
+                y -= self._pred_measured
+                np.dot(self._L[row], y, out=self._correction)
+                pred += self._correction_x
+                d += self._correction_d
+            x[:] = pred
+        else:                                       # the first tick (or after a gap): from the estimator
+            x[0:4] = theta
+            x[4:8] = theta_dot
+            x[8:12] = src.mu
+            x[12:16] = src.mu_dot
+            d[:] = 0.0
+        self._p[:] = src.zeta_cmd
+        u = self._u
+        np.dot(self._gain[row], self._z, out=u)                       # u = u_nom - G (z - z_nom) - d
+        np.subtract(self._a[row], u, out=u)
+        u -= d
         if self._limit is not None:
-            np.clip(self._u, self._neg_limit, self._limit, out=self._u)
-        np.dot(self._S_T, self._u, out=tau_out)
+            np.minimum(u, self._limit, out=u)
+            np.maximum(u, self._neg_limit, out=u)
+        np.dot(self._S_T, u, out=tau_out)
         self._row = row

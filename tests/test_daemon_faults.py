@@ -1,4 +1,6 @@
 """FaultMonitor.check(record, now): each reason, and silence while the motors are off or a fault is latched."""
+import time
+
 import numpy as np
 import pytest
 
@@ -18,6 +20,9 @@ class Bus:
 
     def bus_state(self):
         return dict(self.state)
+
+    def silence_reason(self, i):
+        return "no reply"
 
 
 @pytest.fixture
@@ -41,7 +46,9 @@ def check(monitor, rec, now_s):
     return monitor.check(rec, now_s)
 
 
-def run(monitor, rec, ticks, t0=0.0):
+def run(monitor, rec, ticks, t0=None):
+    """``ticks`` ticks of 1 ms from ``t0`` (default: now, CLOCK_MONOTONIC s, as the loop's deadlines)."""
+    t0 = time.monotonic() if t0 is None else t0
     reasons = [check(monitor, rec, t0 + k * 1e-3) for k in range(ticks)]
     return [(k, r) for k, r in enumerate(reasons) if r is not None]
 
@@ -52,28 +59,31 @@ def test_all_well_no_reason(monitor):
 
 def test_a_silent_motor_after_the_ticks_and_the_time(config, monitor):
     rec = on_record()
+    t0 = time.monotonic()
+    assert run(monitor, rec, 1, t0) == []              # its last reply: at t0
     rec.motor_fresh[2] = 0
-    found = run(monitor, rec, 50)
+    found = run(monitor, rec, 50, t0 + 1e-3)
     limit = config["safety"]["missing_reply_ticks"]
     spans = int(np.ceil(config["safety"]["missing_reply_time_s"] / 1e-3))
     k, reason = found[0]
-    assert k + 1 == max(limit, spans + 1) and reason.startswith("motor m3: no reply for")
+    # silent for `limit` ticks spanning `spans` ms since its last reply (the float sum may round up a tick)
+    assert k + 1 in (max(limit, spans), max(limit, spans) + 1) and reason.startswith("motor m3: no reply for")
     np.testing.assert_array_equal(monitor.misses, [0, 0, 50, 0])
 
 
 def test_a_stall_of_the_process_is_not_a_silent_motor(config, monitor):
     rec = on_record()
     rec.motor_fresh[1] = 0          # missing ticks enough, but all within a fraction of the time
-    assert [r for r in (check(monitor, rec, 1e-6 * k) for k in range(30)) if r] == []
+    assert [r for r in (check(monitor, rec, time.monotonic() + 1e-6 * k) for k in range(30)) if r] == []
 
 
 def test_lossy_motor_faults_at_the_end_of_the_window(config, monitor):
     rec = on_record()
     window = int(config["safety"]["reply_loss_window_s"] * 1000)
-    reasons = []
+    reasons, t0 = [], time.monotonic()
     for k in range(window):
         rec.motor_fresh[3] = 0 if k % 2 else 1      # half lost, never silent long
-        reasons.append(check(monitor, rec, k * 1e-3))
+        reasons.append(check(monitor, rec, t0 + k * 1e-3))
     assert reasons[-1] is not None and "motor m4: 50.0% of its replies lost" in reasons[-1]
     assert all(r is None for r in reasons[:-1])
 
@@ -106,5 +116,5 @@ def test_nothing_judged_with_motors_off_or_in_fault(monitor):
     assert run(monitor, rec, 100) == []
     rec.flags[0] |= FLAG_MOTORS_ON
     rec.mode[0] = Mode.FAULT
-    assert run(monitor, rec, 100, 0.1) == []
+    assert run(monitor, rec, 100, time.monotonic() + 0.1) == []
     assert monitor.misses.min() == 200                # still counted (the loop stops waiting for them)

@@ -41,6 +41,12 @@ class StillBus:
     def bus_state(self):
         return {"can0": "ok"}
 
+    def untrusted(self, hold_ticks, now=None):
+        return []
+
+    def silence_reason(self, i):
+        return "no reply"
+
 
 def blocks_and_memory(loop, ticks, warm=200):
     """Growth of the allocated blocks and traced bytes over a second window of ``ticks`` ticks (the first

@@ -27,7 +27,6 @@ import os
 import queue
 import secrets
 import socket
-import ssl
 import time
 from pathlib import Path
 
@@ -35,7 +34,7 @@ import zenoh
 
 from .errors import BeltarmError, ConfigError
 from .io.zenoh_link import JSON_ENCODING, decode_state, key, open_session, session_config
-from .io.zenoh_security import check_endpoints, tls_link
+from .io.zenoh_security import certificate_common_name, check_endpoints, tls_link
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
@@ -52,19 +51,6 @@ class Refused(BeltarmError):
         self.request, self.reply = request, reply
         self.reason = str(reply.get("reason") or "no reason given")
         super().__init__(f"{request} refused: {self.reason}")
-
-
-def certificate_common_name(path: str | Path) -> str:
-    """The subject common name of a PEM certificate (the name the daemon's ACL knows the client by)."""
-    try:    # CPython's own certificate decoder (the ssl module's, as its tests use it): no extra package
-        subject = ssl._ssl._test_decode_cert(str(path))["subject"]
-    except (OSError, ssl.SSLError, KeyError) as exc:
-        raise ConfigError(f"TLS certificate {str(path)!r}: cannot read its subject ({exc})") from None
-    for rdn in subject:
-        for name, value in rdn:
-            if name == "commonName":
-                return value
-    raise ConfigError(f"TLS certificate {str(path)!r} has no subject common name (CN)")
 
 
 class Client:

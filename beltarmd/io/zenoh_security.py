@@ -59,7 +59,21 @@ def _check_names(what: str, names) -> list[str]:
     return names
 
 
-def _arm_rules(arm_id: str, operators, viewers, daemons=(), routers=()) -> dict:
+def certificate_common_name(path) -> str:
+    """The subject common name of a PEM certificate (the name an ACL knows its holder by)."""
+    import ssl
+    try:    # CPython's own certificate decoder (the ssl module's, as its tests use it): no extra package
+        subject = ssl._ssl._test_decode_cert(str(path))["subject"]
+    except (OSError, ssl.SSLError, KeyError) as exc:
+        raise ConfigError(f"TLS certificate {str(path)!r}: cannot read its subject ({exc})") from None
+    for rdn in subject:
+        for name, value in rdn:
+            if name == "commonName":
+                return value
+    raise ConfigError(f"TLS certificate {str(path)!r} has no subject common name (CN)")
+
+
+def _arm_rules(arm_id: str, operators, viewers, daemons=(), routers=(), simulators=()) -> dict:
     """Rules, subjects and policies of one arm, their ids suffixed with the arm id (so arms merge).
 
     * readers (operators and viewers): send subscriptions to ``state``/``sim/truth``, queries of
@@ -118,6 +132,16 @@ def _arm_rules(arm_id: str, operators, viewers, daemons=(), routers=()) -> dict:
         policies.append({"rules": [f"daemon-serve-{a}", f"daemon-publish-{a}", f"daemon-alive-{a}",
                                    f"daemon-watch-clients-{a}", f"daemon-queries-{a}", f"daemon-client-tokens-{a}",
                                    f"daemon-subscribers-{a}"], "subjects": [f"daemons-{a}"]})
+    if simulators:   # ``beltarm sim``'s own session (the arm's certificate): truth and the fault hooks
+        rules += [
+            _rule(f"sim-publish-{a}", "ingress", ["put"], keys(["sim/truth"])),
+            _rule(f"sim-serve-{a}", "ingress", ["declare_queryable", "reply"], keys(["sim/faults"])),
+            _rule(f"sim-queries-{a}", "egress", ["query"], keys(["sim/faults"])),
+            _rule(f"sim-subscribers-{a}", "egress", ["declare_subscriber"], keys(["sim/truth"])),
+        ]
+        subjects.append({"id": f"simulators-{a}", "cert_common_names": list(simulators)})
+        policies.append({"rules": [f"sim-publish-{a}", f"sim-serve-{a}", f"sim-queries-{a}",
+                                   f"sim-subscribers-{a}"], "subjects": [f"simulators-{a}"]})
     if routers:
         rules += [
             _rule(f"router-forward-{a}", "ingress", ["query"], keys(queries)),
@@ -136,10 +160,12 @@ def _arm_rules(arm_id: str, operators, viewers, daemons=(), routers=()) -> dict:
     return {"rules": rules, "subjects": subjects, "policies": policies}
 
 
-def access_control(arm_id: str, operators: list[str], viewers: list[str], routers: list[str] = ()) -> dict:
-    """The zenoh 1.x ``access_control`` block of one daemon (default deny)."""
+def access_control(arm_id: str, operators: list[str], viewers: list[str], routers: list[str] = (),
+                   simulators: list[str] = ()) -> dict:
+    """The zenoh 1.x ``access_control`` block of one daemon (default deny); ``simulators``: the common
+    name the simulated arm's session presents (the daemon's own certificate's)."""
     return {"enabled": True, "default_permission": "deny",
-            **_arm_rules(arm_id, operators, viewers, routers=routers)}
+            **_arm_rules(arm_id, operators, viewers, routers=routers, simulators=simulators)}
 
 
 def fleet_access_control(arms: dict[str, dict]) -> dict:
@@ -207,7 +233,9 @@ def daemon_session_extra(config, listen, connect) -> dict:
         extra["transport/link/tls"] = tls_link(*paths)
     check_endpoints(list(listen) + list(connect), bool(extra), "security")
     if acl["enabled"]:
-        extra["access_control"] = access_control(config.arm_id, acl["operators"], acl["viewers"], acl["routers"])
+        own = [certificate_common_name(extra["transport/link/tls"]["listen_certificate"])] if extra else []
+        extra["access_control"] = access_control(config.arm_id, acl["operators"], acl["viewers"], acl["routers"],
+                                                 simulators=own)
     elif any(not _is_loopback(ep) for ep in listen):
         log.warning("listening on %s without security.access_control: anyone who reaches it may move the arm",
                     ", ".join(ep for ep in listen if not _is_loopback(ep)))

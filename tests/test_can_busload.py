@@ -98,7 +98,7 @@ def test_check_bad_config_exit_2(write_config, capsys):
 def test_print_config_is_the_effective_config(config, capsys):
     assert check.main(["--print-config"]) == 0
     printed = yaml.safe_load(capsys.readouterr().out)
-    assert printed == check._without_absent(config.data)    # absent values left out (it loads back as is)
+    assert printed == yaml.safe_load(check.effective_config_yaml(config))   # tests/test_cli_unix.py reloads it
     assert printed["sim"]["faults"]["drop_fraction"] == 0.0 and printed["can"]["reply_can_id"] == 0
 
 

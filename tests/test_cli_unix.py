@@ -32,7 +32,8 @@ def test_print_config_loads_back_as_the_same_description(name, tmp_path):
     printed.write_text(out.stdout)
     assert "null" not in out.stdout                       # absent values left out, not written as null
     original, again = load_config(REPO / "config" / name), load_config(printed)
-    assert again.data == original.data
+    from beltarmd.daemon.check import effective_config_yaml
+    assert effective_config_yaml(again) == effective_config_yaml(original) == out.stdout   # a fixed point
     assert again.description_hash == original.description_hash
 
 

@@ -91,6 +91,9 @@ def effective_config_yaml(config) -> str:
     same description; absent optional values are left out rather than written as null."""
     data = {**config.data, "motor_types": {name: {k: v for k, v in t.items() if k not in DERIVED_KEYS}
                                            for name, t in config.data["motor_types"].items()}}
+    control = data["control"] = dict(data["control"])   # paths relative to the config: absolute (load anywhere)
+    control["recording_dir"] = str(config.recording_dir)
+    control["extra_trajectory_dirs"] = [str(d) for d in config.extra_trajectory_dirs]
     return yaml.safe_dump(_without_absent(data), sort_keys=False, default_flow_style=None)
 
 

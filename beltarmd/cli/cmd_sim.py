@@ -10,6 +10,7 @@ and serves ``beltarm/<arm_id>/sim/faults`` (a JSON object payload sets faults at
 """
 from __future__ import annotations
 
+import gc
 import os
 import select
 import signal
@@ -146,6 +147,12 @@ def run(args) -> int:
             arm.serve_faults(session)
         print(f"beltarm sim: {config.arm_id} on {buses}, {arm.rate_hz:g} Hz"
               + (" (truth on zenoh)" if session else ""), file=sys.stderr, flush=True)
+        # The motors' threads must answer in time: what start-up allocated (FMU, models, zenoh) is frozen out
+        # of the collector's reach, so a collection never walks it; another thread holding the GIL yields it
+        # to them after 50 us instead of Python's 5 ms.
+        gc.collect()
+        gc.freeze()
+        sys.setswitchinterval(5e-5)
         started = time.monotonic()
         while not stop.wait(0.1):
             if arm.error is not None:

@@ -46,26 +46,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _realtime_threads(priority: int, names: dict[str, int]) -> None:
-    """SCHED_FIFO for this process's other threads: ``names`` (thread name -> priority) at theirs, every
-    other thread (the link reader, whose request threads inherit it) at ``priority``.
-
-    All of them take the GIL: one preempted by an unrelated process while holding it would stall the
-    loop (priority inversion). Logged where not permitted, never fatal.
-    """
-    import os
-    import threading
-    by_tid = {t.native_id: names.get(t.name, priority) for t in threading.enumerate() if t.native_id}
-    for tid in map(int, os.listdir("/proc/self/task")):
-        if tid == threading.get_native_id():
-            continue                                  # the loop's thread is configured by the loop
-        try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(by_tid.get(tid, priority)))
-        except OSError as exc:
-            log.warning("SCHED_FIFO for thread %d not permitted (%s)", tid, exc)
-            return
-
-
 def _endpoints_line(config, listen, connect) -> str:
     z = config["zenoh"]
     listen, connect = listen or z["listen"], connect or z["connect"]
@@ -92,7 +72,7 @@ class Daemon:
         from .link import LinkProcess
         from .planner import PlannerProcess
         from .loop import ControlLoop
-        from .realtime import loop_core
+        from .realtime import fifo_for_other_threads, loop_core
         from .notify import Notifier
         from .recorder import Recorder
 
@@ -137,7 +117,7 @@ class Daemon:
                             self.link_lost)
             if self.realtime is not None and self.realtime["priority"] > 1:
                 p = self.realtime["priority"]
-                _realtime_threads(max(1, p - 10), {})
+                fifo_for_other_threads(max(1, p - 10))
         except BaseException:
             self.close()
             raise

@@ -44,6 +44,33 @@ def keep_off_core(pid: int, core: int | None) -> bool:
     return True
 
 
+def fifo_for_other_threads(priority: int, names: dict[str, int] | None = None) -> bool:
+    """SCHED_FIFO for this process's threads but the calling one: ``names`` (thread name -> priority) at
+    theirs, every other thread not yet SCHED_FIFO (zenoh's, a reader's, whose own threads inherit it) at
+    ``priority``.
+
+    All of them may take the GIL: one preempted by an unrelated process while holding it would stall the
+    real-time threads of this process (priority inversion). Logged where not permitted (False), never fatal.
+    """
+    import threading
+    names = names or {}
+    by_tid = {t.native_id: names.get(t.name, priority) for t in threading.enumerate() if t.native_id}
+    for tid in map(int, os.listdir("/proc/self/task")):
+        if tid == threading.get_native_id():
+            continue
+        try:
+            if tid not in by_tid and os.sched_getscheduler(tid) == os.SCHED_FIFO:
+                continue                      # already real-time (a motor's thread): its priority stays
+        except OSError:
+            continue                          # the thread ended meanwhile
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(by_tid.get(tid, priority)))
+        except OSError as exc:
+            log.warning("SCHED_FIFO for thread %d not permitted (%s)", tid, exc)
+            return False
+    return True
+
+
 def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
     """SCHED_FIFO at ``priority``, the calling thread pinned to ``cpu`` (-1: the last), memory locked.
 

@@ -32,7 +32,7 @@ def run(args) -> int:
     library = TrajectoryLibrary(config=config)
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr))
     for name in args.trajectories:
-        trajectory = with_belt_gains(config, library.load(name), log=log)
+        trajectory = with_belt_gains(config, library.load_local(name), log=log)
         path = save_trajectory(args.output or library.path(name), trajectory)
         meta = trajectory.meta["belt"]
         figures = {"trajectory": str(path), "iterations": meta["iterations"], "solve_s": meta["solve_s"],

@@ -39,7 +39,7 @@ def run(args) -> int:
     if args.seconds is not None and not args.seconds > 0:
         raise BeltarmError(f"--seconds: expected a positive duration, got {args.seconds}")
     config = load_config(args.config)
-    trajectory = TrajectoryLibrary(config=config).load(args.trajectory)
+    trajectory = TrajectoryLibrary(config=config).load_local(args.trajectory)
     result = cosimulate(config, trajectory, name=args.trajectory, fmu_path=args.fmu, seconds=args.seconds,
                         start_at_trajectory=args.start == "trajectory", feedback=args.feedback, record=args.record)
     summary = result.summary()

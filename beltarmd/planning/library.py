@@ -239,6 +239,16 @@ class TrajectoryLibrary:
                                   f"directories {[str(r) for r in self.roots]} (control.trajectory_dir, "
                                   f"control.extra_trajectory_dirs); not looked up")
 
+    def load_local(self, name_or_path: str | Path) -> Trajectory:
+        """For the local user's own tools (``beltarm cosim``, ``beltarm belt-gains``): a library name, or
+        any file path the user can read. The daemon's ``run`` query uses :meth:`load` (confined)."""
+        p = Path(name_or_path)
+        if p.suffix == ".npz" or p.parent != Path("."):
+            if not p.exists():
+                raise TrajectoryFileError(f"{p}: no such trajectory; the library {self.directory} has {self.names()}")
+            return load_trajectory(p, self.config)
+        return self.load(name_or_path)
+
     def load(self, name_or_path: str | Path) -> Trajectory:
         p = self.path(name_or_path)
         if not p.exists():

@@ -16,14 +16,10 @@ PLAN_FIELDS = ("profile", "used", "planned_duration_s", "planning_ms", "predicte
 
 @pytest.fixture(scope="module")
 def daemon(tmp_path_factory, config):
-    from conftest import DEFAULT_CONFIG, REPO
+    from conftest import DEFAULT_CONFIG
     tmp = tmp_path_factory.mktemp("beltarmd-profiles")
-    data = yaml.safe_load(DEFAULT_CONFIG.read_text())
-    data["robot"]["urdf"] = str(REPO / "config" / data["robot"]["urdf"])
-    data["control"]["trajectory_dir"] = str(REPO / "config" / "trajectories")
-    data["planning"] = {"time_budget_s": 5.0, "budget_fallback": "smooth"}
-    path = tmp / "beltarm.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    path = tmp / "beltarm.yaml"                 # the default, with a planning budget generous for a busy machine
+    path.write_text(f"extends: {DEFAULT_CONFIG}\nplanning: {{time_budget_s: 5.0, budget_fallback: smooth}}\n")
     d = Daemon(tmp, ("--config", str(path)))
     try:
         d.wait_for("READY=1", 90)

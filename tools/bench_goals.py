@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -44,15 +43,10 @@ from beltarmd.control.goals import MovePlanner  # noqa: E402
 from beltarmd.description.config import load_config  # noqa: E402
 from beltarmd.io.zenoh_link import STATE_DTYPE  # noqa: E402
 from beltarmd.sim.truth import decode_truth, truth_key  # noqa: E402
+from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
 PROFILES = ("smooth", "energy", "time")
 VENV_BIN = Path(sys.executable).parent
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def goal_pairs(config, n: int, seed: int):

@@ -39,7 +39,6 @@ import argparse
 import copy
 import json
 import math
-import socket
 import subprocess
 import sys
 import time
@@ -55,6 +54,7 @@ from beltarmd.control.modes import Mode  # noqa: E402
 from beltarmd.description.config import ArmConfig, load_config  # noqa: E402
 from beltarmd.planning.library import TrajectoryLibrary  # noqa: E402
 from beltarmd.plant.cosim import cosimulate  # noqa: E402
+from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
 CASES = {
     "ff+belt_lqr": {"tracking_feedback": "belt_lqr"},
@@ -116,17 +116,11 @@ def lockstep_row(config, trajectory, name, case, fmu=None) -> dict:
             "goal_state": result.goal_state, "reason": result.goal_reason, "faults": result.faults}
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def daemon_rows(config_path, names, cases) -> dict:
     """Each (trajectory, case) through one real-time daemon (the embedded default)."""
     from beltarmd.client import Client
 
-    endpoint = _free_endpoint()
+    endpoint = free_endpoint()
     args = [str(Path(sys.executable).parent / "beltarmd"), "--listen", endpoint]
     if config_path:
         args += ["--config", str(config_path)]

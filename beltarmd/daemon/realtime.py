@@ -46,8 +46,7 @@ def keep_off_core(pid: int, core: int | None) -> bool:
 
 def fifo_for_other_threads(priority: int, names: dict[str, int] | None = None) -> bool:
     """SCHED_FIFO for this process's threads but the calling one: ``names`` (thread name -> priority) at
-    theirs, every other thread not yet SCHED_FIFO (zenoh's, a reader's, whose own threads inherit it) at
-    ``priority``.
+    theirs, every other thread (zenoh's, a reader's, whose own threads inherit it) at ``priority``.
 
     All of them may take the GIL: one preempted by an unrelated process while holding it would stall the
     real-time threads of this process (priority inversion). Logged where not permitted (False), never fatal.
@@ -58,11 +57,6 @@ def fifo_for_other_threads(priority: int, names: dict[str, int] | None = None) -
     for tid in map(int, os.listdir("/proc/self/task")):
         if tid == threading.get_native_id():
             continue
-        try:
-            if tid not in by_tid and os.sched_getscheduler(tid) == os.SCHED_FIFO:
-                continue                      # already real-time (a motor's thread): its priority stays
-        except OSError:
-            continue                          # the thread ended meanwhile
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(by_tid.get(tid, priority)))
         except OSError as exc:

@@ -4,16 +4,23 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
 
 1. wait for t_k (:class:`RealTimeClock`: sleep until ``control.spin_us`` before it, spin on the clock the
    rest; :class:`LockStepClock`: at once, time jumps to t_k); jitter = wake-up time - t_k
-2. send the MIT command the controller wrote into the record last tick (``MotorBus.send_command``: all
-   motors encoded in one pass from the record's command block; each command draws a reply),
-   or enable/disable the motors when the controller's wish (FLAG_ENABLE) changed
-3. collect the replies until all motors answered or ``reply_timeout_s`` after the send
-4. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
-5. ``Controller.step(record, record)``: joint state; then (``between``) the latched fault, the requests
+2. collect the replies to the commands sent at the end of tick k-1: what arrived while the loop waited
+   for t_k, or, when the send was less than ``reply_timeout_s`` ago (a late tick; lock-step), until all
+   motors answered or that long after the send
+3. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
+4. ``Controller.step(record, record)``: joint state; then (``between``) the latched fault, the requests
    queued from other threads and the safe-stop sequence; then the control law and the MIT command
    (compute time = state in -> commands ready)
+5. send the MIT command at once (``MotorBus.send_command``: all motors encoded in one pass from the
+   record's command block; each command draws a reply, answered during the wait for t_k+1), or
+   enable/disable the motors when the controller's wish (FLAG_ENABLE) changed
 6. timings into the record; the record's bytes published every ``zenoh.state_decimation`` ticks;
    WATCHDOG=1 at the systemd watchdog's pace
+
+So the tick's time is its compute, and the wire's serial time (about 0.5 ms for two commands and two
+replies per bus at 1 Mbit/s) and the motors' answers overlap the wait, not the tick. A command computed
+in tick k acts from the end of tick k; its reply reports the state then, read in tick k+1: one period of
+transport delay, as before, with the replies given the whole period.
 
 A tick that ends after t_{k+1} is an overrun: the loop skips the missed deadlines (it never bunches
 ticks) and counts them. The controller's own clock advances one period per tick executed, so a missed
@@ -45,6 +52,7 @@ GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simul
 EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by its velocity, this long at most
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
 LOOP_FLAGS = FLAG_MOTORS_ON | FLAG_REPLY_MISSING | FLAG_TRUTH
+NAN = float("nan")
 FAULT = int(Mode.FAULT)          # a module constant: an enum attribute lookup costs microseconds per tick
 
 
@@ -158,7 +166,8 @@ class ControlLoop:
     def __init__(self, controller: Controller, bus, rate_hz: float, reply_timeout_s: float = 5e-4,
                  publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
                  truth=None, spin_us: float = 0.0, clock=None):
-        """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional)."""
+        """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional;
+        lock-step rigs: read every tick, as the commands go out)."""
         self.controller = controller
         self.truth = truth
         self.bus = bus
@@ -181,7 +190,12 @@ class ControlLoop:
         self._enable_waited = 0                         # ticks an enable has waited for the motors
         self._mu_step = np.zeros(n)
         self._all_fresh = False                        # rec.motor_fresh is all ones
-        self._sent_s = 0.0                             # time.monotonic() when this tick's commands went out
+        self._sent_s = 0.0                             # time.monotonic() when the last commands went out
+        self._sent_once = False
+        self._reply_us = NAN
+        self._truth_next = np.zeros(n)                 # the truth read as the last commands went out
+        self._truth_read = False
+        self._expect_some = False                      # the next collect waits for self._expect only
         self._motors_on = False
         # WATCHDOG=1 every half of systemd's interval, by the clock (a tick that overran still counts)
         self.watchdog_every_ns = (int(notifier.watchdog_interval_s / 2 * 1e9)
@@ -251,10 +265,9 @@ class ControlLoop:
         jitter_us = (wake - deadline) * 1e-3
         compute_us = self._tick(deadline, tick)
         done = clock.now_ns()
-        if not rec.flags[0] & FLAG_REPLY_MISSING:      # the tick's last reply, after the send (us)
-            reply_us = (self.bus.state.stamp.max() - self._sent_s) * 1e6
-            if reply_us == reply_us:                    # (nan: a bus double without stamps)
-                stats.reply.add(reply_us)
+        reply_us = self._reply_us
+        if reply_us == reply_us:                        # (nan: a reply missing, or a bus double without stamps)
+            stats.reply.add(reply_us)
         stats.ticks += 1
         stats.jitter.add(jitter_us)
         stats.compute.add(compute_us)
@@ -284,7 +297,8 @@ class ControlLoop:
             stats.overrun_streak = 0
         rec.overrun_streak[0] = stats.overrun_streak
         self._deadline = deadline
-        if self._stop.is_set() and self.safe_stop.done(bool(rec.flags[0] & FLAG_ENABLE) or self._motors_on):
+        # done once a tick has read the replies to the motors' exit (its record, published, says motors off)
+        if self._stop.is_set() and self.safe_stop.done(bool(rec.flags[0] & (FLAG_ENABLE | FLAG_MOTORS_ON))):
             self.stopped_cleanly = True
             return True
         return False
@@ -314,30 +328,25 @@ class ControlLoop:
         # The controller's clock counts ticks, not wall time: a missed deadline delays the reference
         # by a period instead of making it jump (and a lock-step simulator only steps per tick).
         rec.time_s[0] = self._t0_s + tick * self.period_ns * 1e-9
-        # 2-3: commands out (computed last tick), replies in. The truth before the commands: in lock-step
-        # the simulator has finished the last step and not begun the next, so it is the state at t_k.
-        # Requests are answered after the state is in; only those already here now, so that one which
-        # starts a run finds this tick's truth read.
+        # 2: the replies to the commands sent at the end of the last tick: they had the whole period to
+        # arrive (the wire's serial time and the motors' answers overlap the wait for this deadline, not
+        # the tick). They are due reply_timeout after the commands went out: a tick that started early
+        # after a late one (or a lock-step tick, at once) still waits that long; otherwise it only reads
+        # what is there. The first tick has nothing answered yet: it sends first. In FAULT the loop no
+        # longer waits for motors past the watchdog (their silence is why it faulted): the others'
+        # damping keeps its period.
+        if not self._sent_once:
+            self._send(rec)
         self._n_requests = n_requests = len(self.requests)
-        truth = (self.truth(rec.joint_angle_true) if self.truth is not None and (c.wants_truth or n_requests)
-                 else False)
-        flags = int(rec.flags[0])
-        want_on = bool(flags & FLAG_ENABLE)
-        if want_on != self._motors_on:
-            (bus.enable if want_on else bus.disable)()
-            self._motors_on = want_on
-        else:
-            bus.send_command(rec.command)          # zeros while the motors are off (a reply is still due)
-        self._sent_s = time.monotonic()
-        # replies are due reply_timeout after the commands actually went out (a late tick still waits). In
-        # FAULT the loop no longer waits for motors past the watchdog (their silence is why it faulted):
-        # the others' damping keeps its period.
-        expect = None
-        if rec.mode[0] == FAULT:
-            np.less(self.faults.misses, self.faults.miss_ticks_limit, out=self._expect)
-            expect = self._expect
-        state = bus.collect(time.monotonic() + self.reply_timeout_s, expect)
+        expect = self._expect if self._expect_some else None
+        state = bus.collect(max(time.monotonic(), self._sent_s + self.reply_timeout_s), expect)
         t_in = time.monotonic_ns()
+        # the last reply, after the commands went out (us)
+        self._reply_us = (state.stamp.max() - self._sent_s) * 1e6 if state.fresh.all() else NAN
+        truth = self._truth_read
+        if truth:
+            np.copyto(rec.joint_angle_true, self._truth_next)
+        flags = int(rec.flags[0])
         # 4: the replies into the record. A motor whose reply is missing keeps its last valid state, moved
         # on by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must not look
         # like a stop; a silent motor must not look like it runs away).
@@ -366,7 +375,29 @@ class ControlLoop:
         # 5: the controller (faults, requests and the safe stop in between)
         c.step(rec, rec, self._between if (self._fault_reason is not None or n_requests or self._stop.is_set())
                else None)
-        return (time.monotonic_ns() - t_in) * 1e-3
+        compute_us = (time.monotonic_ns() - t_in) * 1e-3
+        # 3: the commands out at once (answered during the wait for the next deadline)
+        self._send(rec)
+        return compute_us
+
+    def _send(self, rec: TickRecord) -> None:
+        """The controller's MIT command (zeros while the motors are off: a reply is still due), or enter /
+        exit motor mode when its wish (FLAG_ENABLE) changed; which motors the next collect waits for."""
+        bus = self.bus
+        # The truth as the commands go out: the plant's state that their replies will report (in lock-step
+        # the simulator has stepped the plant to it: the truth waits for that), read in the next tick.
+        self._truth_read = self.truth is not None and bool(self.truth(self._truth_next))
+        want_on = bool(rec.flags[0] & FLAG_ENABLE)
+        if want_on != self._motors_on:
+            (bus.enable if want_on else bus.disable)()
+            self._motors_on = want_on
+        else:
+            bus.send_command(rec.command)
+        self._sent_s = time.monotonic()
+        self._sent_once = True
+        self._expect_some = rec.mode[0] == FAULT
+        if self._expect_some:
+            np.less(self.faults.misses, self.faults.miss_ticks_limit, out=self._expect)
 
     def _between_tick(self) -> None:
         """In the controller's step, once the tick's state is in: the fault found, the requests, the safe stop."""

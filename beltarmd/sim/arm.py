@@ -173,19 +173,32 @@ class SimulatedArm:
         self.error: BaseException | None = None
         self._thread: threading.Thread | None = None
         self._stopping = False
+        self._served = False                     # frames handed over by the wires' thread (start())
+        self._lock = threading.Lock()            # served: the wires' thread and the timers' take turns
+        self._wake = threading.Event()
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> "SimulatedArm":
-        """Run the motors in a thread of their own."""
+        """Run the motors: on wires this process hosts (``unixcan``, ``beltarm sim``) the wires' own thread
+        hands each frame to them as it starts (``UnixCanBus.serve``), as firmware answers from its CAN
+        interrupt; a thread of their own reads the other buses, and runs the timers (free run, delayed
+        replies, fault changes) in both cases."""
         if self._thread is None:
             self._stopping = False
-            self._thread = threading.Thread(target=self._run, name="beltarm-sim", daemon=True)
+            self._served = all(callable(getattr(link.bus, "serve", None)) and getattr(link.bus, "on_wire", False)
+                               for link in self._links)
+            if self._served:
+                for link in self._links:
+                    link.bus.serve(lambda msg, link=link: self._on_served(link, msg))
+            self._thread = threading.Thread(target=self._run_timers if self._served else self._run,
+                                            name="beltarm-sim", daemon=True)
             self._thread.start()
         return self
 
     def stop(self) -> None:
         """Stop the thread, close the buses it opened and the plant."""
         self._stopping = True
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
@@ -300,6 +313,33 @@ class SimulatedArm:
                 got = self._wait(self._housekeeping(time.monotonic()))
                 if got is not None:
                     frames.append((got[1].timestamp, got[0], got[1]))
+        except BaseException as exc:  # noqa: BLE001 - reported through .error and the log
+            self.error = exc
+            log.exception("simulated arm stopped")
+
+    def _on_served(self, link: _SimLink, msg: can.Message) -> None:
+        """A frame from the wire's thread, as it starts (served mode)."""
+        if self._stopping:
+            return
+        busy_from = time.thread_time()
+        with self._lock:
+            try:
+                self._on_frame(link, msg)
+            except BaseException as exc:  # noqa: BLE001 - reported through .error and the log
+                self.error = exc
+                log.exception("simulated arm stopped")
+                self._stopping = True
+        self.busy_s += time.thread_time() - busy_from
+
+    def _run_timers(self) -> None:
+        """Served mode: the frames come by call; this thread runs the timers only."""
+        try:
+            while not self._stopping:
+                with self._lock:
+                    self._apply_fault_changes()
+                    timeout = self._housekeeping(time.monotonic())
+                self._wake.wait(min(timeout, IDLE_WAIT_S) if timeout > 0 else 1e-4)
+                self._wake.clear()
         except BaseException as exc:  # noqa: BLE001 - reported through .error and the log
             self.error = exc
             log.exception("simulated arm stopped")
@@ -431,6 +471,8 @@ class SimulatedArm:
             counters["delayed"] += 1
             self._delayed.append((time.monotonic() + faults.delay_s, link, can.Message(
                 arbitration_id=msg.arbitration_id, is_extended_id=False, dlc=msg.dlc, data=bytes(msg.data))))
+            if self._served:
+                self._wake.set()                      # the timers' thread sends it when due
             return
         self._send(link, msg)
 

@@ -85,18 +85,28 @@ def choose_scenario(args: argparse.Namespace) -> tuple[Path, str]:
     return FULL, "HIL vcan"
 
 
-def prepare_full(shared: Path) -> None:
+HIL_CONFIG = "beltarm-hil.yaml"  # in the shared folder: config/beltarm-vcan.yaml, runs also from that folder
+
+
+def prepare_full(shared: Path) -> list[str]:
     """Host-side preparation of the full scenario: FMU built, effective config written, trajectory planned.
+    Returns the scenario's arguments for them (``--config SHARED/beltarm-hil.yaml``).
 
     The guest sees the repository read-only, so the FMU (build/fmu/) must exist before the VM starts; the
     config goes as JSON into the shared folder so that the scenario needs no Pinocchio to read it. The
     daemon tracks only trajectories planned at its loop period, and the library's are at 1 ms, so a
-    trajectory at the VM's period is planned here (``beltarm plan``, a second natively).
+    trajectory at the VM's period is planned here (``beltarm plan``, a second natively), into the shared
+    folder, which the config the guest's daemon runs (``beltarm-hil.yaml`` there: config/beltarm-vcan.yaml
+    plus that folder in ``control.extra_trajectory_dirs``) lets ``run`` name.
     """
     import scenario
     from beltarmd.description.config import load_config
     from beltarmd.plant import ensure_fmu
-    config = load_config(VCAN_CONFIG)
+    hil_config = shared / HIL_CONFIG
+    hil_config.write_text(f"# written by tools/hil/runner.py: {VCAN_CONFIG.relative_to(REPO)}, and `run` may name the\n"
+                          f"# trajectory planned into this folder\nextends: {json.dumps(str(VCAN_CONFIG))}\n"
+                          f"control:\n  extra_trajectory_dirs: [\".\"]\n")
+    config = load_config(hil_config)
     print(f"hil-vcan: plant FMU {ensure_fmu(config).relative_to(REPO)}", flush=True)
     (shared / scenario.CONFIG_JSON).write_text(json.dumps({"path": str(config.path), "data": config.data},
                                                           default=str))
@@ -109,6 +119,7 @@ def prepare_full(shared: Path) -> None:
         raise provision.ProvisionError(f"planning the HIL trajectory failed: {' '.join(cmd)}\n{proc.stdout[-800:]}")
     print(f"hil-vcan: trajectory {scenario.TRAJECTORY_NPZ} planned at dt {dt:g} s: "
           f"{proc.stdout.strip().splitlines()[-1]}", flush=True)
+    return ["--config", str(hil_config)]
 
 
 def boot(virtme: Path, kernel: str, shared: Path, run_id: str, scenario: Path, scenario_args: list[str],
@@ -159,7 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     shared = Path(tempfile.mkdtemp(prefix="hil-vcan-"))
     try:
         kernel, virtme = provision.provision()
-        if scenario == FULL:
+        if scenario == FULL and "--config" not in args.scenario_args:
+            args.scenario_args = [*prepare_full(shared), *args.scenario_args]
+        elif scenario == FULL:
             prepare_full(shared)
     except (provision.ProvisionError, BeltarmError) as exc:
         shutil.rmtree(shared, ignore_errors=True)

@@ -60,6 +60,7 @@ ENV_DIR = "BELTARM_CAN_DIR"
 FRAME = struct.Struct("<cBBxIdd8s")          # kind, flags, dlc, can id, stamp 1, stamp 2, data
 HELLO = struct.Struct("<cBxxIdd8s")          # kind "H", local (0/1), bitrate, 0, 0, padding
 KIND_FRAME, KIND_HELLO, KIND_WELCOME, KIND_REFUSED = b"F", b"H", b"W", b"R"
+KIND_SERVE = b"S"                            # node -> wire: from now on hand me frames by call (UnixCanBus.serve)
 WELCOME_TIMEOUT_S = 10.0
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
 CAN_ERR_ACK = 0x00000020                     # socketcan error class: no acknowledgement on transmission
@@ -70,6 +71,7 @@ SPIN_US_DEFAULT = 0.0                        # the wire thread sleeps until this
                                              # on the cores the link process shares, and a poll would starve it
 _CHANNEL = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _hosted: dict[str, "Wire"] = {}              # socket path -> the wire this process hosts
+_serving: dict[int, "UnixCanBus"] = {}        # token -> a bus whose serve() the host thread has yet to register
 
 
 def runtime_dir(directory: str | None = None) -> str:
@@ -111,12 +113,13 @@ def _bits(can_id: int, flags: int, dlc: int, data: bytes) -> int:
 
 # ---------------------------------------------------------------------------------------------- the wire
 class _Node:
-    __slots__ = ("sock", "local", "latency_s", "name")
+    __slots__ = ("sock", "local", "latency_s", "name", "bus")
 
     def __init__(self, sock, name):
         self.sock, self.name = sock, name
         self.local = None            # None until its hello
         self.latency_s = 0.0
+        self.bus = None              # a UnixCanBus of this process that serves its frames by call (serve())
 
 
 class Wire:
@@ -267,18 +270,28 @@ class Wire:
                     self._drop(node)
                     return
                 continue
+            if kind == KIND_SERVE and node.local:
+                bus = _serving.pop(can_id, None)
+                if bus is not None:
+                    node.bus, bus._node, bus._wire = bus, node, self
+                    bus._served.set()
+                continue
             if kind != KIND_FRAME or node.local is None:
                 self._drop(node)
                 return
-            arrival = stamp + node.latency_s
-            self._seq += 1
-            if flags & FLAG_ERROR:     # error frames are not arbitrated: everyone sees them at once
-                self.stats["error_frames"] += 1
-                end = max(arrival, time.monotonic())
-                self._broadcast(node, FRAME.pack(KIND_FRAME, flags, dlc, can_id, end, end, payload), end, end)
-                continue
-            self._pending.append([arrival, _priority(can_id, bool(flags & FLAG_EXTENDED)), self._seq, node,
-                                  can_id, flags, dlc, payload])
+            self._enqueue(node, can_id, flags, dlc, stamp, payload)
+
+    def _enqueue(self, node: _Node, can_id: int, flags: int, dlc: int, stamp: float, payload: bytes) -> None:
+        """A frame of ``node``, sent at ``stamp``, to arbitrate (run by the host thread)."""
+        arrival = stamp + node.latency_s
+        self._seq += 1
+        if flags & FLAG_ERROR:         # error frames are not arbitrated: everyone sees them at once
+            self.stats["error_frames"] += 1
+            end = max(arrival, time.monotonic())
+            self._broadcast(node, FRAME.pack(KIND_FRAME, flags, dlc, can_id, end, end, payload), end, end)
+            return
+        self._pending.append([arrival, _priority(can_id, bool(flags & FLAG_EXTENDED)), self._seq, node,
+                              can_id, flags, dlc, payload])
 
     def _arbitrate(self, now: float) -> None:
         """Decide every frame whose start is not in the future (module docstring)."""
@@ -314,10 +327,14 @@ class Wire:
                         datagram = datagram[:16] + struct.pack("<d", due) + datagram[24:]
                     heapq.heappush(self._deliveries, (due, self._seq, node, datagram))
 
-    def _deliver(self, now: float) -> None:
+    def _deliver(self, now: float, calls: list) -> None:
+        """Send the due frames; those of nodes served by call go into ``calls`` (due, seq, bus, datagram)."""
         deliveries = self._deliveries
         while deliveries and deliveries[0][0] <= now:
-            due, _, node, datagram = heapq.heappop(deliveries)
+            due, seq, node, datagram = heapq.heappop(deliveries)
+            if node.bus is not None:
+                calls.append((due, seq, node.bus, datagram))
+                continue
             if not node.local:
                 late = now - due
                 if late > 1e-4:
@@ -347,6 +364,7 @@ class _WireHost:
         self._wake_r = self._wake_w = None
         self.error: BaseException | None = None
         self.spin_s = float(os.environ.get("BELTARM_CAN_SPIN_US", SPIN_US_DEFAULT)) * 1e-6
+        self.ident = None            # the thread's id (a served bus sends from it without a socket)
 
     def add(self, wire: Wire) -> None:
         with self._lock:
@@ -375,6 +393,7 @@ class _WireHost:
 
     def _run(self) -> None:
         wake_r = self._wake_r
+        self.ident = threading.get_ident()
         try:
             while True:
                 wires = self._wires
@@ -407,10 +426,16 @@ class _WireHost:
                     elif node in w._nodes:
                         w._read(node)
                 now = time.monotonic()
+                calls = []
                 for w in wires:
                     if w._listener is not None:
                         w._arbitrate(now)
-                        w._deliver(now)
+                        w._deliver(now, calls)
+                if calls:              # in the order the frames started, across wires
+                    if len(calls) > 1:
+                        calls.sort()
+                    for _, _, bus, datagram in calls:
+                        bus._call(datagram)
         except BaseException as exc:  # noqa: BLE001 - reported through Wire.error and the log
             self.error = exc
             log.exception("unixcan wires stopped")
@@ -470,11 +495,42 @@ class UnixCanBus(can.BusABC):
         self.path = path
         self.channel_info = f"unixcan {channel} ({path})"
         self.frames_dropped = 0          # sent after the wire's host ended
+        self._handler = None             # serve(): called with each frame by the wire's thread
+        self._node = self._wire = None
+        self._served = threading.Event()
         super().__init__(channel=channel, **kwargs)
         self.channel = channel
 
     def fileno(self) -> int:
         return self._fd
+
+    def serve(self, handler) -> None:
+        """Hand every frame to ``handler(msg)`` as the wire starts it, called by the wire's own thread, instead
+        of queueing it for ``recv`` (only a node on a wire that this process hosts: the simulated motors).
+        What ``handler`` sends goes onto the wire without a socket or a thread's wake-up between: a motor
+        answers as firmware does, from the frame's interrupt. Raises CanOperationError otherwise."""
+        if not self.on_wire or self.path not in _hosted:
+            raise can.CanOperationError(f"{self.channel_info}: serve() needs a node on a wire of this process")
+        self._handler = handler
+        token = id(self) & 0x7FFFFFFF
+        _serving[token] = self
+        self._sock.send(FRAME.pack(KIND_SERVE, 0, 0, token, 0.0, 0.0, bytes(8)))
+        if not self._served.wait(WELCOME_TIMEOUT_S):
+            _serving.pop(token, None)
+            raise can.CanOperationError(f"{self.channel_info}: the wire did not take serve()")
+
+    def _call(self, datagram: bytes) -> None:
+        """A frame for the handler (run by the wire's thread)."""
+        kind, flags, dlc, can_id, _, end, data = FRAME.unpack(datagram)
+        if end > self._not_before:
+            self._not_before = end
+        msg = can.Message(timestamp=end + (time.time() - time.monotonic()), arbitration_id=can_id,
+                          is_extended_id=bool(flags & FLAG_EXTENDED), is_remote_frame=bool(flags & FLAG_REMOTE),
+                          is_error_frame=bool(flags & FLAG_ERROR), dlc=dlc, data=data[:dlc], channel=self.channel)
+        try:
+            self._handler(msg)
+        except Exception:  # noqa: BLE001 - a handler's bug must not stop the wires of the process
+            log.exception("%s: the frame handler failed", self.channel_info)
 
     def _recv_internal(self, timeout):
         if self._gone:
@@ -533,9 +589,11 @@ class UnixCanBus(can.BusABC):
         if msg.dlc > 8:
             raise can.CanOperationError(f"{self.channel_info}: classic CAN carries at most 8 bytes, got {msg.dlc}")
         now = time.monotonic()
-        datagram = FRAME.pack(KIND_FRAME, flags, msg.dlc, msg.arbitration_id,
-                              now if now > self._not_before or not self.on_wire else self._not_before, 0.0,
-                              bytes(msg.data))
+        stamp = now if now > self._not_before or not self.on_wire else self._not_before
+        if self._node is not None and threading.get_ident() == _HOST.ident:   # from serve()'s handler
+            self._wire._enqueue(self._node, msg.arbitration_id, flags, msg.dlc, stamp, bytes(msg.data).ljust(8, b"\0"))
+            return
+        datagram = FRAME.pack(KIND_FRAME, flags, msg.dlc, msg.arbitration_id, stamp, 0.0, bytes(msg.data))
         try:
             if timeout == 0 or timeout is None:
                 self._sock.send(datagram, socket.MSG_DONTWAIT)

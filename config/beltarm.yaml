@@ -118,9 +118,11 @@ control:
   realtime_priority: 80                            # SCHED_FIFO priority where permitted (0: don't ask)
   cpu: -1                                          # core to pin the loop thread to (-1: the last core)
   lock_memory: true                                # mlockall(MCL_CURRENT | MCL_FUTURE) where permitted
-  reply_timeout_s: 8.0e-4                          # per tick: wait this long for the motors' replies: two
-                                                   # commands and two replies on a 1 Mbit/s bus take 0.45-0.5 ms
-                                                   # of wire time alone (busload), then the motors' reaction
+  reply_timeout_s: 1.2e-3                          # replies are due this long after the commands went out (at the
+                                                   # end of a tick; read at the next one's start, which waits for
+                                                   # late ones at most 0.4 periods): two commands and two replies
+                                                   # on a 1 Mbit/s bus take 0.45-0.5 ms of wire time alone
+                                                   # (busload), then the motors' reaction
   spin_us: 250.0                                   # wake-up: sleep until this long before each deadline, then spin
                                                    # on the clock (a VM wakes from sleep p99 ~250 us late; 0: plain
                                                    # sleep, for a real-time kernel that wakes in time)

@@ -103,6 +103,8 @@ class Controller:
                                              control["velocity_filter_hz"], self.dt_s)
         self._S = np.ascontiguousarray(arm.transmission.S)
         self.motor_damping = np.asarray(control["motor_damping_Nms_rad"], dtype=float)
+        self.motor_stiffness = np.asarray(control["motor_stiffness_Nm_rad"], dtype=float)
+        self._holds = bool(self.motor_stiffness.any())
         self.tracking_feedback = control["tracking_feedback"]
         self.tracking_feedforward = control["tracking_feedforward"]
         self._motor_names = [m["name"] for m in cfg["motors"]]
@@ -436,11 +438,19 @@ class Controller:
         if self.mode is FAULT and mode is not FAULT:   # a path fault in this tick: damp from now
             self._fault_damping(tau)
         self.limit_active = self.filter.apply(tau, self.zeta_cmd)
-        # the MIT command: p_des = kp = 0 (rows stay zero), kd about v_des = S theta_dot_ref, t_ff = zeta
+        # the MIT command: kd about v_des = S theta_dot_ref, t_ff = zeta, and (control.motor_stiffness_Nm_rad)
+        # kp about p_des = the motor angle predicted at the command's time, mu + mu_dot * lookahead: about
+        # nothing while the loop runs (it acts on the deviation within a period), a hold where the arm was
+        # going if the loop dies and the firmware keeps its last command
         if self.mode is FAULT:                  # damping only: the motors' kd about standstill
             self.motor_velocity_ref[:] = 0.0
+            self.motor_kp[:] = 0.0
         else:
             np.dot(self._S, self.theta_dot_ref, out=self.motor_velocity_ref)
+            if self._holds:
+                np.multiply(self.mu_dot, self.lookahead_s, out=self.motor_angle_cmd)
+                self.motor_angle_cmd += self.mu
+                self.motor_kp[:] = self.motor_stiffness
         self.motor_kd[:] = self.motor_damping
         run = self.run
         if run is not None and self.track_start_s is not None:
@@ -451,6 +461,7 @@ class Controller:
 
     def _command_off(self) -> None:
         self.zeta_cmd[:] = 0.0
+        self.motor_kp[:] = 0.0
         self.motor_kd[:] = 0.0
         self.motor_velocity_ref[:] = 0.0
         self.limit_active = False

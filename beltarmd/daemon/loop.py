@@ -5,8 +5,8 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
 1. wait for t_k (:class:`RealTimeClock`: sleep until ``control.spin_us`` before it, spin on the clock the
    rest; :class:`LockStepClock`: at once, time jumps to t_k); jitter = wake-up time - t_k
 2. collect the replies to the commands sent at the end of tick k-1: what arrived while the loop waited
-   for t_k, or, when the send was less than ``reply_timeout_s`` ago (a late tick; lock-step), until all
-   motors answered or that long after the send
+   for t_k, and those still missing until all motors answered or ``reply_timeout_s`` after the send, on
+   the real-time clock at most 0.4 periods after t_k (lock-step: the whole timeout)
 3. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
 4. ``Controller.step(record, record)``: joint state; then (``between``) the latched fault, the requests
    queued from other threads and the safe-stop sequence; then the control law and the MIT command
@@ -53,6 +53,7 @@ EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
 LOOP_FLAGS = FLAG_MOTORS_ON | FLAG_REPLY_MISSING | FLAG_TRUTH
 NAN = float("nan")
+WAIT_CAP_PERIODS = 0.4          # real time: a tick waits for late replies at most this part of its period
 FAULT = int(Mode.FAULT)          # a module constant: an enum attribute lookup costs microseconds per tick
 
 
@@ -172,6 +173,7 @@ class ControlLoop:
         self.truth = truth
         self.bus = bus
         self.clock = clock if clock is not None else RealTimeClock(spin_us)
+        self._wait_cap_s = WAIT_CAP_PERIODS / rate_hz if isinstance(self.clock, RealTimeClock) else float("inf")
         self.period_ns = int(round(1e9 / rate_hz))
         self.reply_timeout_s = reply_timeout_s
         self.publish = publish
@@ -330,16 +332,18 @@ class ControlLoop:
         rec.time_s[0] = self._t0_s + tick * self.period_ns * 1e-9
         # 2: the replies to the commands sent at the end of the last tick: they had the whole period to
         # arrive (the wire's serial time and the motors' answers overlap the wait for this deadline, not
-        # the tick). They are due reply_timeout after the commands went out: a tick that started early
-        # after a late one (or a lock-step tick, at once) still waits that long; otherwise it only reads
-        # what is there. The first tick has nothing answered yet: it sends first. In FAULT the loop no
+        # the tick). They are due reply_timeout after the commands went out: this tick waits for the late
+        # ones until then, on the real-time clock at most WAIT_CAP_PERIODS of a period (the rest is the
+        # compute's); a lock-step tick waits the whole timeout. The first tick has nothing answered yet: it
+        # sends first. In FAULT the loop no
         # longer waits for motors past the watchdog (their silence is why it faulted): the others'
         # damping keeps its period.
         if not self._sent_once:
             self._send(rec)
         self._n_requests = n_requests = len(self.requests)
         expect = self._expect if self._expect_some else None
-        state = bus.collect(max(time.monotonic(), self._sent_s + self.reply_timeout_s), expect)
+        now = time.monotonic()
+        state = bus.collect(max(now, min(self._sent_s + self.reply_timeout_s, now + self._wait_cap_s)), expect)
         t_in = time.monotonic_ns()
         # the last reply, after the commands went out (us)
         self._reply_us = (state.stamp.max() - self._sent_s) * 1e6 if state.fresh.all() else NAN

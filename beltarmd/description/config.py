@@ -124,11 +124,14 @@ CONTROL = Struct({
     "realtime_priority": (Int(min=0, max=99), 80),                  # SCHED_FIFO priority; 0: don't ask
     "cpu": (Int(min=-1), -1),                                       # core to pin the loop to; -1: the last
     "lock_memory": (Bool(), True),                                  # mlockall where permitted
-    "reply_timeout_s": (Num(min=0.0), 5.0e-4),                      # wait for motor replies after sending
+    "reply_timeout_s": (Num(min=0.0), 1.2e-3),                      # replies due this long after the send
     "spin_us": (Num(min=0.0, max=10_000.0), 250.0),                 # wake-up: sleep to this before the deadline, spin
     "command_delay_ticks": (Int(min=0, max=10), 1),                 # transport delay the controller predicts
     "velocity_filter_hz": (Num(min=0.0), 50.0),                     # low-pass on theta_dot (0: off)
     "motor_damping_Nms_rad": (VEC4_NONNEG, lambda: [0.1] * N_JOINTS),  # MIT kd about S theta_dot_ref
+    # MIT kp about the motor angle predicted at the command's time (0: none): what a command leaves behind
+    # when the controller dies and the firmware has no CAN timeout is a hold there, not a runaway torque
+    "motor_stiffness_Nm_rad": (VEC4_NONNEG, lambda: [2.0] * N_JOINTS),
     "tracking_feedback": (Str(choices=("pd", "ilqr", "none", "belt_lqr")), "pd"),  # TRACKING: u_ff + which feedback
     "feedforward_correction": (Bool(), True),       # TRACKING: correct u_ff for the planner's model
     "tracking_feedforward": (Bool(), True),         # TRACKING: use u_ff (off: a PD-only baseline)

@@ -206,14 +206,14 @@ class Rig:
     """A daemon on the simulated arm, a client, the simulator's faults and the state log."""
 
     def __init__(self, workdir: Path, arm_id: str = "arm1", overrides: dict | None = None,
-                 trajectory_dir: Path | None = None, name: str = "daemon"):
+                 trajectory_dir: Path | None = None, name: str = "daemon", extra_args=()):
         self.workdir = Path(workdir)
         self.arm_id = arm_id
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.config_path = write_config(self.workdir, arm_id, overrides, trajectory_dir)
         self.daemon = DaemonProcess(self.config_path, listen=self.endpoint,
-                                    log_path=self.workdir / f"{name}-{arm_id}.log")
+                                    log_path=self.workdir / f"{name}-{arm_id}.log", extra_args=extra_args)
         self.client = None
         self.log = None
         self.truth = None

@@ -795,3 +795,119 @@ def blocked_joint(c: Campaign):
     return held, (f"joint 2 blocked, goto joint 2 = 1.2 rad: goal {g.get('state')} ('{reason}'); then {s['mode']} "
                   f"(action: {safety['path_tolerance_action']}) at {float(np.abs(s['joint_velocity']).max()):.3f} "
                   f"rad/s, modes seen {modes}, faults {s['faults']}; unblocked: goto {after.get('state')}")
+
+
+# ---------------------------------------------------------------------------------------------- 15: SIGKILL
+# What the arm does when the controller dies without a safe stop: the simulator runs as a process of its
+# own (the daemon with --sim off on its wires), so it outlives the daemon as motors outlive their computer;
+# its truth comes to a zenoh session of the campaign's that it connects to. The firmware's CAN timeout
+# (motor type can_timeout_s) decides: 25 ms (bgkatz's default) makes the motors limp, 0 keeps the last
+# command for ever.
+KILL_WATCH_S = 2.0                     # the truth watched this long after the kill
+KILL_HOLD_POSE = [0.0, 0.6, 0.6, 0.0]  # a pose where gravity loads joints 2 and 3
+KILL_REST_SPEED = 0.05                 # rad/s: at rest at the end of the watch
+KILL_MAX_EXCURSION = 0.75              # rad: with the last command left behind (timeout 0) the arm stays this near
+# Judged: the firmware setting docs/hardware.md asks for, CAN timeout 0, where the last command (a hold
+# about the predicted motor angle, control.motor_stiffness_Nm_rad) is what the arm keeps: it must come to
+# rest within KILL_WATCH_S and KILL_MAX_EXCURSION of where the kill found it (a quarter of joint 4's range;
+# a goto at 3-6 rad/s carries the arm on against the hold's stiffness). Reported, not judged: CAN timeout
+# 25 ms (bgkatz's default), where the firmware zeroes kp, kd and t_ff: the arm falls limp, which no command
+# can change.
+
+
+def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool, str]:
+    from beltarmd.description.config import BUILTIN_MOTOR_TYPES, load_config
+    from beltarmd.io.can.unixcan import ENV_DIR
+    from beltarmd.io.zenoh_link import open_session, session_config
+    from beltarmd.sim.process import SimProcess
+    from beltarmd.sim.truth import TruthLog
+
+    from .harness import free_port, write_config
+    flash = ("firmware", "P_MAX", "V_MAX", "KP_MAX", "KD_MAX", "I_MAX", "KT", "GR", "T_MAX")   # the YAML's keys
+    motor_type = {**{k: BUILTIN_MOTOR_TYPES["beltarm-6nm"][k] for k in flash}, "can_timeout_s": can_timeout_s}
+    overrides = {"motor_types": {"beltarm-6nm": motor_type}, "control": {"cpu": 0}}
+    where = c.workdir / f"sigkill-{'motion' if mid_motion else 'hold'}-{can_timeout_s * 1e3:g}ms"
+    where.mkdir(parents=True, exist_ok=True)
+    config = load_config(write_config(where, "arm1", overrides, c.trajectory_dir))
+    port = free_port()
+    session = open_session(session_config(config["zenoh"], mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[]),
+                           "campaign (the simulator's truth)")
+    env_before = os.environ.get(ENV_DIR)
+    sim = rig = truth = None
+    try:
+        truth = TruthLog(session, "arm1")
+        sim = SimProcess(config, connect=[f"tcp/127.0.0.1:{port}"], extra_args=["--realtime-priority", "79"])
+        sim.wait_ready()
+        keep_off_core(sim.pid, 0)
+        rig = Rig(where, overrides=overrides, trajectory_dir=c.trajectory_dir, name="sigkill", extra_args=("--sim", "off"))
+        rig.request("enable")
+        if mid_motion:
+            rig.request("goto", joint_angle=FAR)
+            time.sleep(0.3)
+        else:
+            g = rig.client.goto(KILL_HOLD_POSE, wait=True, timeout_s=10)
+            if g.get("state") != "reached":
+                return False, f"could not reach the hold pose: {g}"
+            time.sleep(0.3)
+        before = rig.status()
+        m = len(truth)
+        t0 = time.monotonic()
+        rig.daemon.proc.kill()
+        time.sleep(KILL_WATCH_S)
+        tr = truth.arrays(m)
+        sim_alive = sim.alive()
+    finally:
+        if rig is not None:
+            rig.close()
+        if sim is not None:
+            sim.close()
+        if truth is not None:
+            truth.close()
+        session.close()
+        if env_before is None:
+            os.environ.pop(ENV_DIR, None)
+        else:
+            os.environ[ENV_DIR] = env_before
+    if len(tr["time"]) < 10:
+        return False, f"no truth after the kill ({len(tr['time'])} records; simulator alive: {sim_alive})"
+    after = tr["monotonic_s"] >= t0
+    q, dq, ts = tr["joint_angle"][after], tr["joint_velocity"][after], tr["monotonic_s"][after]
+    q_kill = q[0]
+    excursion = np.abs(q - q_kill).max(axis=0)
+    speed = np.abs(dq).max(axis=0)
+    tail = ts >= ts[-1] - 0.1
+    rest_speed = float(np.abs(dq[tail]).max())
+    lo, hi = (np.asarray(config["control"][k]) for k in ("joint_lower_rad", "joint_upper_rad"))
+    at_stop = [j + 1 for j in range(4) if q[-1, j] <= lo[j] + 0.02 or q[-1, j] >= hi[j] - 0.02]
+    held = sim_alive and (can_timeout_s > 0 or (rest_speed < KILL_REST_SPEED and float(excursion.max()) <= KILL_MAX_EXCURSION))
+    fmt = lambda a: "[" + ", ".join(f"{x:.2f}" for x in a) + "]"
+    what = "limp after the firmware's CAN timeout" if can_timeout_s > 0 else "the last command kept (CAN timeout off)"
+    return held, (f"SIGKILL {'mid-motion' if mid_motion else 'in HOLD'} ({before['mode']} at "
+                  f"{float(np.abs(before['joint_velocity']).max()):.2f} rad/s), CAN timeout {can_timeout_s * 1e3:g} ms, "
+                  f"{what}: largest excursion per joint {fmt(excursion)} rad, speed {fmt(speed)} rad/s; "
+                  f"at the end ({ts[-1] - t0:.1f} s) {fmt(q[-1])} rad, {rest_speed:.3f} rad/s"
+                  f"{', at the stops of joints ' + str(at_stop) if at_stop else ''}"
+                  + (" (reported, not judged: limp)" if can_timeout_s > 0 else
+                     f" (bounds: at rest < {KILL_REST_SPEED} rad/s, excursion <= {KILL_MAX_EXCURSION} rad)"))
+
+
+@scenario("sigkill_mid_motion")
+def sigkill_mid_motion(c: Campaign):
+    held = []
+    details = []
+    for timeout in (0.025, 0.0):
+        ok, detail = _sigkill(c, True, timeout)
+        held.append(ok)
+        details.append(detail)
+    return all(held), " | ".join(details)
+
+
+@scenario("sigkill_in_hold")
+def sigkill_in_hold(c: Campaign):
+    held = []
+    details = []
+    for timeout in (0.025, 0.0):
+        ok, detail = _sigkill(c, False, timeout)
+        held.append(ok)
+        details.append(detail)
+    return all(held), " | ".join(details)

@@ -806,11 +806,13 @@ def blocked_joint(c: Campaign):
 KILL_WATCH_S = 2.0                     # the truth watched this long after the kill
 KILL_HOLD_POSE = [0.0, 0.6, 0.6, 0.0]  # a pose where gravity loads joints 2 and 3
 KILL_REST_SPEED = 0.05                 # rad/s: at rest at the end of the watch
-KILL_MAX_EXCURSION = 0.75              # rad: with the last command left behind (timeout 0) the arm stays this near
+KILL_EXCURSION_RAD = 0.3               # with the last command left behind (timeout 0) each joint stays within
+KILL_STOP_S = 0.1                      # this + its speed at the kill x this of where the kill found it
 # Judged: the firmware setting docs/hardware.md asks for, CAN timeout 0, where the last command (a hold
 # about the predicted motor angle, control.motor_stiffness_Nm_rad) is what the arm keeps: it must come to
-# rest within KILL_WATCH_S and KILL_MAX_EXCURSION of where the kill found it (a quarter of joint 4's range;
-# a goto at 3-6 rad/s carries the arm on against the hold's stiffness). Reported, not judged: CAN timeout
+# rest within KILL_WATCH_S, each joint within KILL_EXCURSION_RAD + KILL_STOP_S x its speed at the kill of
+# where the kill found it (as if it stopped within 0.1 s; a goto at 5-8 rad/s carries joint 4 0.6-0.8 rad
+# on against the hold's stiffness; without the hold it runs onto its stops). Reported, not judged: CAN timeout
 # 25 ms (bgkatz's default), where the firmware zeroes kp, kd and t_ff: the arm falls limp, which no command
 # can change.
 
@@ -879,7 +881,8 @@ def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool,
     rest_speed = float(np.abs(dq[tail]).max())
     lo, hi = (np.asarray(config["control"][k]) for k in ("joint_lower_rad", "joint_upper_rad"))
     at_stop = [j + 1 for j in range(4) if q[-1, j] <= lo[j] + 0.02 or q[-1, j] >= hi[j] - 0.02]
-    held = sim_alive and (can_timeout_s > 0 or (rest_speed < KILL_REST_SPEED and float(excursion.max()) <= KILL_MAX_EXCURSION))
+    bound = KILL_EXCURSION_RAD + KILL_STOP_S * np.abs(dq[0])
+    held = sim_alive and (can_timeout_s > 0 or (rest_speed < KILL_REST_SPEED and bool((excursion <= bound).all())))
     fmt = lambda a: "[" + ", ".join(f"{x:.2f}" for x in a) + "]"
     what = "limp after the firmware's CAN timeout" if can_timeout_s > 0 else "the last command kept (CAN timeout off)"
     return held, (f"SIGKILL {'mid-motion' if mid_motion else 'in HOLD'} ({before['mode']} at "
@@ -888,7 +891,7 @@ def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool,
                   f"at the end ({ts[-1] - t0:.1f} s) {fmt(q[-1])} rad, {rest_speed:.3f} rad/s"
                   f"{', at the stops of joints ' + str(at_stop) if at_stop else ''}"
                   + (" (reported, not judged: limp)" if can_timeout_s > 0 else
-                     f" (bounds: at rest < {KILL_REST_SPEED} rad/s, excursion <= {KILL_MAX_EXCURSION} rad)"))
+                     f" (bounds: at rest < {KILL_REST_SPEED} rad/s, excursion <= {fmt(bound)} rad)"))
 
 
 @scenario("sigkill_mid_motion")

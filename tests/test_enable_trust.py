@@ -67,6 +67,15 @@ def test_enable_waits_for_valid_replies_then_holds(rig):
     assert rig.bus.valid_ticks.min() >= 50
 
 
+def test_the_voltage_byte_reaches_the_tick_record(rig):
+    """7-byte replies (bgkatz-7): the supply voltage is in the record, so in the state stream and recordings."""
+    rig.ticks(5)
+    np.testing.assert_allclose(rig.loop.record.motor_voltage, rig.sim.supply_voltage_V, atol=0.2)
+    rig.sim.supply_voltage_V = 21.5
+    rig.ticks(3)
+    np.testing.assert_allclose(rig.loop.record.motor_voltage, 21.5, atol=0.2)
+
+
 def test_enable_refused_naming_a_silent_motor(config):
     rig = LockStep(config, [0.0, 0.0, 0.0, 0.0], reply_timeout_s=0.05)   # a silent motor costs the deadline
     try:

@@ -360,6 +360,7 @@ class ControlLoop:
                         | (FLAG_REPLY_MISSING if missing else 0) | (FLAG_TRUTH if truth else 0))
         np.copyto(rec.motor_error, state.error_code, casting="unsafe")
         np.copyto(rec.motor_temperature, state.temperature, casting="same_kind")
+        np.copyto(rec.motor_voltage, state.voltage, casting="same_kind")
         np.copyto(rec.motor_velocity, state.velocity)
         np.copyto(rec.motor_torque, state.torque)
         if missing:

@@ -21,6 +21,8 @@ def test_histogram_percentiles_match_numpy():
     for p in (50, 99, 99.9):   # the sample of that rank lies in the 1 us bin whose upper edge is returned
         exact = np.percentile(samples, p, method="inverted_cdf")
         assert h.percentile(p) - 1.0 <= exact <= h.percentile(p)
+    assert h.percentiles((50, 99, 99.9)) == [h.percentile(p) for p in (50, 99, 99.9)]   # one pass, the same
+    assert LatencyHistogram().percentiles((50, 99)) == [0.0, 0.0]
     assert h.max_us == samples.max() and h.n == len(samples)
     h.add(1e6)                                   # beyond the last bin: the max is exact
     assert h.percentile(100) == 1e6

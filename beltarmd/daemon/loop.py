@@ -77,15 +77,15 @@ class LoopStats:
 
     def summary(self) -> dict:
         """The ``loop`` block of ``status`` (percentiles computed now, in the caller's thread)."""
-        j, c = self.jitter, self.compute
+        ps = (50, 99, 99.9)
+        (j50, j99, j999), (c50, c99, c999), (r50, r99, r999) = (h.percentiles(ps) for h in (
+            self.jitter, self.compute, self.reply))
         return {"rate_hz": self.rate_hz, "tick_rate_hz": self.tick_rate_hz, "ticks": self.ticks,
                 "overruns": self.overruns,
-                "jitter_p50_us": j.percentile(50), "jitter_p99_us": j.percentile(99),
-                "jitter_p999_us": j.percentile(99.9), "jitter_max_us": j.max_us,
-                "compute_p50_us": c.percentile(50), "compute_p99_us": c.percentile(99),
-                "compute_p999_us": c.percentile(99.9), "compute_max_us": c.max_us, "gc_max_us": self.gc_max_us,
-                "reply_p50_us": self.reply.percentile(50), "reply_p99_us": self.reply.percentile(99),
-                "reply_p999_us": self.reply.percentile(99.9), "reply_max_us": self.reply.max_us,
+                "jitter_p50_us": j50, "jitter_p99_us": j99, "jitter_p999_us": j999, "jitter_max_us": self.jitter.max_us,
+                "compute_p50_us": c50, "compute_p99_us": c99, "compute_p999_us": c999,
+                "compute_max_us": self.compute.max_us, "gc_max_us": self.gc_max_us,
+                "reply_p50_us": r50, "reply_p99_us": r99, "reply_p999_us": r999, "reply_max_us": self.reply.max_us,
                 "spin_s": self.spin_s}
 
     def reset(self) -> None:

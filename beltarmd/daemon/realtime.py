@@ -144,6 +144,15 @@ class LatencyHistogram:
         i = int(np.searchsorted(cumulative, p / 100.0 * cumulative[-1]))
         return self.max_us if i >= self._last else min(float(i + 1), self.max_us)
 
+    def percentiles(self, ps) -> list[float]:
+        """:meth:`percentile` of each of ``ps`` from one pass over the bins (other threads: ``status``)."""
+        if self.n == 0:
+            return [0.0] * len(ps)
+        cumulative = np.cumsum(self.counts)
+        total, last, top = cumulative[-1], self._last, self.max_us
+        idx = np.searchsorted(cumulative, [p / 100.0 * total for p in ps]).tolist()
+        return [top if i >= last else min(float(i + 1), top) for i in idx]
+
     def reset(self) -> None:
         self.counts[:] = 0
         self.n = 0

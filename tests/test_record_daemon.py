@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from beltarmd.io.zenoh_link import STATE_DTYPE
 from beltarmd.client import Client, ClientError
 from beltarmd.daemon.recorder import read_recording
 
@@ -101,8 +102,11 @@ def test_record_from_start_then_stop_and_start_over_zenoh(daemon, tmp_path):
     with open(first, "rb") as f:
         summary = make_reader(f).get_summary()
     topics = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
-    assert {t.rsplit("/", 1)[-1] for t in topics} == {"state", "truth", "request", "goal", "mode", "fault"}
-    assert all(s.encoding == "jsonschema" and json.loads(s.data)["type"] == "object" for s in topics.values())
+    assert {t.rsplit("/", 1)[-1] for t in topics} == {"state", "tick", "truth", "request", "goal", "mode", "fault"}
+    assert all(s.encoding == "jsonschema" and json.loads(s.data)["type"] == "object"
+               for t, s in topics.items() if not t.endswith("/tick"))
+    tick = next(s for t, s in topics.items() if t.endswith("/tick"))     # the raw channel: its dtype as JSON
+    assert np.dtype([tuple(f) for f in json.loads(tick.data)]) == STATE_DTYPE
     rec = read_recording(first)
     assert rec.meta["source"] == "beltarmd" and rec.meta["rate_hz"] == 1000.0
     seq = rec.state["seq"]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from beltarmd.io.zenoh_link import STATE_DTYPE
 from beltarmd.control.controller import Controller
 from beltarmd.control.modes import Mode
 from beltarmd.daemon import recorder as recorder_module
@@ -73,13 +74,16 @@ def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
         schemas = {s.name: s for s in summary.schemas.values()}
         channels = {c.topic: c for c in summary.channels.values()}
         counts = summary.statistics.channel_message_counts
-    assert set(channels) == {f"/beltarm/{config.arm_id}/{topic}" for topic in SCHEMAS}
+    assert set(channels) == {f"/beltarm/{config.arm_id}/{topic}" for topic in (*SCHEMAS, "tick")}
     for topic, (schema_name, _) in SCHEMAS.items():
         channel = channels[f"/beltarm/{config.arm_id}/{topic}"]
         assert channel.message_encoding == "json"
         assert summary.schemas[channel.schema_id].name == schema_name
         assert summary.schemas[channel.schema_id].encoding == "jsonschema"
     assert counts[channels[f"/beltarm/{config.arm_id}/state"].id] == 130
+    tick = channels[f"/beltarm/{config.arm_id}/tick"]          # the same states as bytes, in batches
+    assert tick.message_encoding == "numpy" and summary.schemas[tick.schema_id].name == "beltarm.tick.v2"
+    assert 1 <= counts[tick.id] <= 130
 
     r = read_recording(path)
     assert r.meta["arm_id"] == config.arm_id and r.meta["source"] == "beltarmd"
@@ -105,6 +109,9 @@ def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
     with open(path, "rb") as f:                                  # every message is described by its schema
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding == "numpy":              # the tick records' bytes: whole records
+                assert len(message.data) % STATE_DTYPE.itemsize == 0
+                continue
             problems = conforms(json.loads(message.data), json.loads(schema.data))
             assert not problems, (channel.topic, problems)
 

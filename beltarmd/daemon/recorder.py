@@ -19,6 +19,11 @@ topic                       schema                   one message per
                                                      done with its run report, aborted ...)
 ``/beltarm/<arm>/mode``     ``beltarm.mode``         mode change (seen in the state stream)
 ``/beltarm/<arm>/fault``    ``beltarm.fault``        fault latched, with its reason
+``/beltarm/<arm>/tick``     ``beltarm.tick.v2``      batch of published state messages, as their bytes:
+                                                     tick records back to back (message encoding
+                                                     ``numpy``, the schema the dtype's ``descr`` as
+                                                     JSON); what :func:`read_recording` reads the
+                                                     state from
 ==========================  =======================  ==================================================
 
 Log times are wall-clock ns (CLOCK_MONOTONIC stamps shifted by the offset at the recording's start); the
@@ -96,6 +101,8 @@ def _truth_schema() -> dict:
 
 
 _OBJECT = {"type": "object"}
+TICK_SCHEMA, TICK_ENCODING = "beltarm.tick.v2", "numpy"   # the raw tick-record channel
+
 SCHEMAS = {
     "state": (STATE_SCHEMA, _state_schema()),
     "truth": (TRUTH_SCHEMA, _truth_schema()),
@@ -230,6 +237,9 @@ class Recorder:
             for topic, (schema_name, schema) in SCHEMAS.items():
                 schema_id = writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
                 self._channels[topic] = writer.register_channel(f"/beltarm/{self.arm_id}/{topic}", "json", schema_id)
+            # the state's bytes as well: read back in one np.frombuffer (a 30 s run's JSON takes seconds)
+            schema_id = writer.register_schema(TICK_SCHEMA, TICK_ENCODING, json.dumps(STATE_DTYPE.descr).encode())
+            self._channels["tick"] = writer.register_channel(f"/beltarm/{self.arm_id}/tick", TICK_ENCODING, schema_id)
             writer.add_metadata("beltarm", {k: json.dumps(v) for k, v in self._meta().items()})
             self._writer, self._stream, self.path = writer, stream, path
             self.messages = self.dropped = 0
@@ -317,6 +327,10 @@ class Recorder:
             self.dropped += lost
             records = records[lost:]
         self._tail = head
+        if len(records):                           # the batch's records in one message, at the first one's time
+            first = int(records["stamp_ns"][0]) + self._offset_ns
+            self._writer.add_message(self._channels["tick"], log_time=first, publish_time=first,
+                                     data=records.tobytes(), sequence=int(records["seq"][0]))
         columns = {name: records[name].tolist() for name in STATE_DTYPE.names}
         for k in range(len(records)):
             message = {name: columns[name][k] for name in STATE_DTYPE.names}
@@ -407,13 +421,19 @@ def read_recording(path, fields=None) -> Recording:
                 if record.name == "beltarm":
                     meta = {k: json.loads(v) for k, v in record.metadata.items()}
             raw: dict[str, list] = {}
+            ticks: list = []
             # in file order (mcap's log-time order merges through a heap: most of the reading time), then
             # each channel sorted by log time (already nearly sorted: linear for Python's sort)
             for schema, channel, message in reader.iter_messages(log_time_order=False):
                 topics[channel.topic] = (schema.name if schema else "", channel.message_encoding)
+                if channel.message_encoding == TICK_ENCODING and schema is not None and schema.name == TICK_SCHEMA:
+                    ticks.append((message.log_time, message.data))
+                    continue
                 if channel.message_encoding != "json":
                     continue
                 raw.setdefault(channel.topic.rsplit("/", 1)[-1], []).append((message.log_time, message.data))
+            if ticks:                         # the state from its bytes; its JSON twin is for viewers
+                raw.pop("state", None)
             for topic, messages in raw.items():
                 messages.sort(key=lambda m: m[0])
                 columns[topic] = json.loads(b"[" + b",".join(m[1] for m in messages) + b"]")
@@ -429,7 +449,14 @@ def read_recording(path, fields=None) -> Recording:
                 if not isinstance(messages[0][name], (str, dict)) and messages[0][name] is not None
                 and (fields is None or name in fields)}
 
-    state = arrays(columns.pop("state", []))
+    if ticks:
+        ticks.sort(key=lambda m: m[0])
+        records = np.frombuffer(b"".join(m[1] for m in ticks), STATE_DTYPE)
+        state = {name: records[name].copy() for name in STATE_DTYPE.names if fields is None or name in fields}
+        state["mode"] = records["mode"].copy()
+        columns.pop("state", None)
+    else:                                     # a recording of before the tick channel
+        state = arrays(columns.pop("state", []))
     if state is not None:
         state["mode_name"] = np.array([MODE_NAMES[m] if m < len(MODE_NAMES) else str(m) for m in state["mode"]])
     truth = arrays(columns.pop("truth", []))

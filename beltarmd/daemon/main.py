@@ -1,4 +1,5 @@
-"""``beltarmd``: the controller daemon. ``beltarmd check ...`` validates a configuration instead.
+"""``beltarmd``: the controller daemon. ``beltarmd check ...`` validates a configuration instead; ``beltarmd
+probe ...`` and ``beltarmd calibrate ...`` bring the motors up (``beltarmd.daemon.bringup``).
 
 ``beltarmd`` with no arguments runs the embedded default: the 1 kHz loop, zenoh listening on
 ``tcp/127.0.0.1:7447``, and the simulated arm (simulated motors + the plant FMU) as hardware: a child
@@ -28,7 +29,8 @@ log = logging.getLogger("beltarmd")
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="beltarmd", description=__doc__.split("\n\n")[0],
-                                epilog="`beltarmd check --help`: validate a configuration without starting.")
+                                epilog="`beltarmd check --help`: validate a configuration without starting; "
+                                       "`beltarmd probe --help`, `beltarmd calibrate --help`: bring-up.")
     p.add_argument("--config", help="arm description YAML (default: config/beltarm.yaml)")
     p.add_argument("--listen", action="append", metavar="EP",
                    help="zenoh endpoint to listen on (repeatable; default: the config's zenoh.listen)")
@@ -100,6 +102,8 @@ class Daemon:
             self.bus = MotorBus(config)
             for warning in self.bus.load_warnings:
                 log.warning("%s", warning)
+            if self.bus.calibration_refusal is not None:
+                log.warning("enable will be refused: %s", self.bus.calibration_refusal)
             self.controller.modes.on_change = self.events.on_mode_change
             self.controller.modes.on_note = self.events.on_note
             self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
@@ -154,6 +158,8 @@ class Daemon:
             return self.recorder.command(args)
         if name == "goto":
             return self._goto(args, received_s)
+        if name == "enable" and self.bus.calibration_refusal is not None:
+            return {"ok": False, "reason": f"enable: {self.bus.calibration_refusal}"}
         if name == "run":                   # prepared by the link process (beltarmd.daemon.prepare)
             refused = self.controller.cannot_run(args.get("feedback"))
             prepared = args.get("prepared")
@@ -231,7 +237,9 @@ class Daemon:
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
                 "bus_stats": self.bus.stats.as_dict(), "link_messages_dropped": self.link.dropped,
                 "motor_replies": self.bus.reply_health(self.config["safety"]["enable_valid_reply_ticks"]),
-                "realtime": loop.realtime, "simulated": self.sim is not None}
+                "realtime": loop.realtime, "simulated": self.sim is not None,
+                "calibration": {"file": None if self.config.calibration_file is None else str(self.config.calibration_file),
+                                "refusal": self.bus.calibration_refusal}}
 
     # ------------------------------------------------------------------ life cycle
     def run(self) -> int:
@@ -272,6 +280,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "check":
         from .check import main as check_main
         return check_main(argv[1:])
+    if argv and argv[0] in ("probe", "calibrate"):
+        from . import bringup
+        return (bringup.probe_main if argv[0] == "probe" else bringup.calibrate_main)(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:

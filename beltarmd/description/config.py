@@ -94,6 +94,9 @@ MOTOR = Struct({
     "torque_limit_Nm": Num(min=0.0, exclusive_min=True),
     "rotor_inertia_kgm2": (Num(min=0.0, exclusive_min=True), 1.2e-4),
     "viscous_friction_Nms": (Num(min=0.0), 1.0e-3),
+    # +1: the motor turns as S says; -1: it is mounted or wired the other way (beltarmd calibrate checks it).
+    # MotorBus multiplies commands and replies by it: mu = direction (reading - offset)
+    "direction": (Checked(Int(min=-1, max=1), lambda v: None if v in (-1, 1) else f"expected 1 or -1, got {v}"), 1),
 })
 BUS = Struct({
     "interface": Str(choices=("virtual", "socketcan", "unixcan")),
@@ -229,7 +232,18 @@ SIM = Struct({
     "encoder_offset_seed": (_OrNull(Int(min=0)), None),
     "supply_voltage_V": (Num(min=0.0, max=40.0), 24.0),
     "peak_current_torque": (Bool(), False),
+    # motor indices whose simulated wiring is reversed (encoder and torque: a motor mounted the other way),
+    # as a wiring error for beltarmd calibrate's direction check to find
+    "flipped_motors": (List(Int(min=0, max=N_JOINTS - 1)), list),
     "faults": (SIM_FAULTS, lambda: SIM_FAULTS.check({}, ("sim", "faults"), Context("", {}))),
+})
+
+# The motors' calibration (beltarmd calibrate, beltarmd.description.calibration): the file it wrote, relative
+# to this config; the daemon applies its encoder offsets. Needed (else enable is refused) on real buses and
+# on a simulated arm whose encoders have unknown offsets (sim.encoder_offset_seed) or a reversed motor.
+CALIBRATION = Struct({
+    "file": (_OrNull(Str()), None),
+    "reference_joint_angles_rad": (VEC4, lambda: [0.0] * N_JOINTS),   # the pose calibrate assumes: hanging
 })
 
 # The built-in motor types, as their flash names the ranges (beltarmd.io.can.firmware); the YAML may add more.
@@ -262,6 +276,7 @@ SCHEMA = Struct({
     "sim": (SIM, lambda: SIM.check({}, ("sim",), Context("", {}))),
     "security": (SECURITY, lambda: SECURITY.check({}, ("security",), Context("", {}))),
     "planning": (PLANNING, lambda: PLANNING.check({}, ("planning",), Context("", {}))),
+    "calibration": (CALIBRATION, lambda: CALIBRATION.check({}, ("calibration",), Context("", {}))),
 })
 
 
@@ -295,6 +310,12 @@ class ArmConfig:
     @property
     def recording_dir(self) -> Path:
         return (self.path.parent / self.data["control"]["recording_dir"]).resolve()
+
+    @property
+    def calibration_file(self) -> Path | None:
+        """``calibration.file`` (absolute: relative paths were resolved against the file naming them), or None."""
+        name = self.data["calibration"]["file"]
+        return None if name is None else (self.path.parent / name).resolve()
 
     @property
     def torque_limits_Nm(self) -> list[float]:
@@ -366,7 +387,8 @@ def _read_layers(path: Path, seen: tuple = ()) -> tuple[dict, Context]:
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ctx.error((), f"expected a mapping of sections, got {type(data).__name__}")
-    for section, key in (("robot", "urdf"), ("control", "trajectory_dir"), ("control", "recording_dir")):
+    for section, key in (("robot", "urdf"), ("control", "trajectory_dir"), ("control", "recording_dir"),
+                         ("calibration", "file")):
         value = data.get(section, {}).get(key) if isinstance(data.get(section), dict) else None
         if isinstance(value, str):
             data[section][key] = str((path.parent / value).resolve())

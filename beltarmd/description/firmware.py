@@ -76,6 +76,12 @@ def torque_max_Nm(motor_type: dict) -> float:
     return motor_type["T_MAX"]
 
 
+def encoder_gear_ratio(motor_type: dict) -> float:
+    """Rotor turns per output turn as the firmware divides its encoder angle (GR; 1 where the type has none):
+    a single-turn encoder repeats every 2 pi / GR of output angle."""
+    return motor_type.get("GR") or 1.0
+
+
 def derived_ranges(motor_type: dict) -> str | None:
     """Add the codec's ranges (``p_range`` .. ``t_range``) and ``reply_bytes`` to a validated motor type in
     place; returns what is wrong with it, or None."""

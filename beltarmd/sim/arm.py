@@ -136,7 +136,8 @@ class SimulatedArm:
         types = config["motor_types"]
         offsets = encoder_offsets(sim["encoder_offset_seed"], self.n)
         self.firmware = [MotorFirmware(types[m["type"]], self.codecs[i],
-                                       None if sim["encoder_offset_seed"] is None else offsets[i])
+                                       None if sim["encoder_offset_seed"] is None else offsets[i],
+                                       -1 if i in sim["flipped_motors"] else 1)
                          for i, m in enumerate(motors)]
         self.supply_voltage_V = sim["supply_voltage_V"]
         self.peak_current_torque = sim["peak_current_torque"]
@@ -437,7 +438,7 @@ class SimulatedArm:
         for i, fw in enumerate(self.firmware):
             fw.advance(self.period)         # the CAN timeout counts plant time
             if self.peak_current_torque:
-                fw.peak_torque = max(fw.peak_torque, self._applied[i], self._law(i))
+                fw.peak_torque = max(fw.peak_torque, fw.wiring * self._applied[i], self._law(i))
         self.steps += 1
         self._record_truth()
 
@@ -452,7 +453,7 @@ class SimulatedArm:
             return
         msg, fw = self._replies[i], self.firmware[i]
         torque = fw.peak_torque if self.peak_current_torque and fw.variant.peak_current else self._law(i)
-        pack_reply(msg.data, self.can_ids[i], fw.reading(self._mu[i]), self._dmu[i], torque, self.codecs[i], fw.reply_bytes, self.supply_voltage_V, self.temperature_C, 0)
+        pack_reply(msg.data, self.can_ids[i], fw.reading(self._mu[i]), fw.velocity(self._dmu[i]), torque, self.codecs[i], fw.reply_bytes, self.supply_voltage_V, self.temperature_C, 0)
         if faults.out_of_range_fraction and rng.random() < faults.out_of_range_fraction:
             counters["out_of_range"] += 1
             msg.data[1] = msg.data[2] = 0xFF          # position at the top of its range: saturated

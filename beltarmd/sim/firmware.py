@@ -19,13 +19,16 @@
   seed (as on an arm whose encoders were never calibrated: ``beltarmd calibrate`` finds them); with it null
   (the default) the encoders read the plant's motor angle (zero offsets, the default simulated arm needs
   no calibration).
+* **Wiring**: ``wiring`` -1 (``sim.flipped_motors``) is a motor mounted or wired the other way round: its
+  encoder reads and its torque turns against the plant's motor angle (a wiring error for ``beltarmd
+  calibrate``'s direction check to find; ``motors[].direction: -1`` is the configuration's answer to it).
 """
 from __future__ import annotations
 
 import math
 import random
 
-from ..description.firmware import FIRMWARE_VARIANTS, FIRMWARE_LOOP_HZ, VOLTAGE_MAX_V
+from ..description.firmware import FIRMWARE_VARIANTS, FIRMWARE_LOOP_HZ, VOLTAGE_MAX_V, encoder_gear_ratio
 from ..io.can.mit import MitCodec
 
 TWO_PI = 2.0 * math.pi
@@ -69,18 +72,19 @@ class MotorFirmware:
 
     ``reading(mu)`` is what the encoder reports for the plant's motor angle ``mu`` (rad, output side);
     ``law()`` the (p_des, v_des, kp, kd, t_ff) the motor applies, about the plant's angle; ``command`` /
-    ``special`` take a frame; ``advance(dt)`` lets plant time pass for the CAN timeout.
+    ``special`` take a frame; ``advance(dt)`` lets plant time pass for the CAN timeout. ``wiring`` (+1, or -1
+    for a motor turning the other way round) is the sign between the plant's angle and the firmware's.
     """
 
     __slots__ = ("codec", "variant", "reply_bytes", "timeout_s", "gear_ratio", "enabled", "cmd", "since_cmd_s",
-                 "_offset", "_powered", "peak_torque", "timeouts")
+                 "_offset", "_powered", "peak_torque", "timeouts", "wiring")
 
-    def __init__(self, motor_type: dict, codec: MitCodec, single_turn_offset_rad: float | None):
+    def __init__(self, motor_type: dict, codec: MitCodec, single_turn_offset_rad: float | None, wiring: int = 1):
         self.codec = codec
         self.variant = FIRMWARE_VARIANTS[motor_type["firmware"]]
         self.reply_bytes = self.variant.reply_bytes
         self.timeout_s = motor_type["can_timeout_s"]
-        self.gear_ratio = motor_type.get("GR") or 1.0
+        self.gear_ratio = encoder_gear_ratio(motor_type)
         self.enabled = False
         self.cmd = [0.0] * 5                 # p_des, v_des, kp, kd, t_ff (encoder frame)
         self.since_cmd_s = math.inf          # plant time since the last regular command
@@ -88,6 +92,7 @@ class MotorFirmware:
         self._powered = None                 # encoder reading - plant angle (rad), fixed at power-up
         self.peak_torque = -math.inf         # the largest torque since the last command (peak-current reply)
         self.timeouts = 0                    # times the CAN timeout zeroed the commands
+        self.wiring = wiring                 # +1, or -1: the motor turns the other way round than the plant's mu
 
     # ------------------------------------------------------------------ encoder
     def power_up(self, mu: float) -> None:
@@ -95,20 +100,24 @@ class MotorFirmware:
         if self._offset is None:
             self._powered = 0.0
             return
-        rotor = self.gear_ratio * mu
+        rotor = self.gear_ratio * self.wiring * mu
         single = math.fmod(rotor + self._offset, TWO_PI)
         single += TWO_PI if single < 0 else 0.0
         first = single - (TWO_PI if single > math.pi / 2 else 0.0)
-        self._powered = first / self.gear_ratio - mu
+        self._powered = first / self.gear_ratio - self.wiring * mu
 
     def reading(self, mu: float) -> float:
         if self._powered is None:
             self.power_up(mu)
-        return mu + self._powered
+        return self.wiring * mu + self._powered
+
+    def velocity(self, dmu: float) -> float:
+        """The velocity the firmware reports for the plant's motor velocity ``dmu``."""
+        return self.wiring * dmu
 
     def set_zero(self, mu: float) -> None:
         """FF..FE: the encoder reads 0 here (M_ZERO = the present count)."""
-        self._powered = -mu
+        self._powered = -self.wiring * mu
 
     # ------------------------------------------------------------------ frames
     def special(self, kind: str, mu: float) -> None:
@@ -134,19 +143,20 @@ class MotorFirmware:
 
     def law(self, out: list, i: int) -> None:
         """The plant's law inputs of this motor (t_ff, p_des, v_des, kp, kd) into column ``i`` of ``out``
-        (an array (5, n)); p_des about the plant's angle. Off: zeros."""
+        (an array (5, n)); p_des about the plant's angle, signs in the plant's frame (``wiring``). Off: zeros."""
         if not self.enabled:
             out[0, i] = out[1, i] = out[2, i] = out[3, i] = out[4, i] = 0.0
             return
         p, v, kp, kd, t = self.cmd
-        out[0, i], out[1, i], out[2, i], out[3, i], out[4, i] = t, p - (self._powered or 0.0), v, kp, kd
+        w = self.wiring
+        out[0, i], out[1, i], out[2, i], out[3, i], out[4, i] = w * t, w * (p - (self._powered or 0.0)), w * v, kp, kd
 
     def torque(self, mu: float, dmu: float, limit: float) -> float:
-        """The law's torque on this state (Nm), saturated at ``limit``."""
+        """The law's torque on this state (Nm, in the firmware's frame), saturated at ``limit``."""
         if not self.enabled:
             return 0.0
         p, v, kp, kd, t = self.cmd
-        zeta = kp * (p - self.reading(mu)) + kd * (v - dmu) + t
+        zeta = kp * (p - self.reading(mu)) + kd * (v - self.wiring * dmu) + t
         return limit if zeta > limit else (-limit if zeta < -limit else zeta)
 
     @property

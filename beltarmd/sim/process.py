@@ -29,19 +29,22 @@ STARTUP_TIMEOUT_S = 180.0      # imports, and building the plant FMU on first us
 class SimProcess:
     """``beltarm sim`` as this process's child (module docstring).
 
-    ``SimProcess(config, fmu=None, connect=(), adapter_latency_us=0.0, extra_args=())``: ``connect``: the
-    zenoh endpoints its session connects to (the daemon's listen endpoint); ``extra_args``: more
-    ``beltarm sim`` options (faults, ``--initial``).
+    ``SimProcess(config, fmu=None, connect=(), adapter_latency_us=0.0, extra_args=(), zenoh=True)``:
+    ``connect``: the zenoh endpoints its session connects to (the daemon's listen endpoint); ``extra_args``:
+    more ``beltarm sim`` options (faults, ``--initial``); ``zenoh`` False: no zenoh session (no truth, no
+    run-time faults: the bring-up commands, which have no daemon to connect to).
     """
 
-    def __init__(self, config, fmu=None, connect=(), adapter_latency_us: float = 0.0, extra_args=()):
+    def __init__(self, config, fmu=None, connect=(), adapter_latency_us: float = 0.0, extra_args=(),
+                 zenoh: bool = True):
         from ..io.can.unixcan import ENV_DIR
         if config.path is None or not os.path.isfile(config.path):
             raise BeltarmError("the simulated arm needs the configuration as a file (--config)")
         self.runtime_dir = tempfile.mkdtemp(prefix="beltarm-can-")
         os.environ[ENV_DIR] = self.runtime_dir
-        args = [sys.executable, "-m", "beltarmd.cli.beltarm", "sim", "--config", str(config.path), "--zenoh",
-                "--with-parent", "--adapter-latency-us", f"{adapter_latency_us:g}", *extra_args]
+        args = [sys.executable, "-m", "beltarmd.cli.beltarm", "sim", "--config", str(config.path),
+                *(["--zenoh"] if zenoh else []), "--with-parent", "--adapter-latency-us", f"{adapter_latency_us:g}",
+                *extra_args]
         for ep in connect:
             args += ["--connect", ep]
         if fmu is not None:

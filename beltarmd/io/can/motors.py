@@ -21,7 +21,12 @@ One tick is ``send_commands(...)`` then ``collect(deadline)``:
   with ENETDOWN, marks that bus "bus-off" until a valid reply or a "restarted" error frame arrives. A bus
   with no frame at all for ``can.bus_silent_after_s`` reads "silent".
 
-Positions, velocities and torques are in MOTOR space (rad, rad/s, Nm) as the motors' encoders report them.
+Positions, velocities and torques are in MOTOR space (rad, rad/s, Nm): ``mu = direction (reading - offset)``
+with each motor's ``motors[].direction`` and the encoder offset of the calibration file
+(``beltarmd.description.calibration``; commands the other way round). Without a calibration the offsets
+are zeros; a configuration that needs one (real buses, simulated encoders with unknown offsets) and has
+none that matches makes every motor untrusted, with what to run as the reason: ``enable`` is refused.
+``encoder_frame=True`` (the bring-up commands) uses no offsets and needs no calibration.
 The motors are numbered in config order (``cfg["motors"]``).
 """
 from __future__ import annotations
@@ -35,6 +40,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from ...description.calibration import read_calibration
 from ...description.firmware import FIRMWARE_VARIANTS, VARIANT_BY_REPLY_BYTES, motor_reach
 from .busload import check_bus_load
 from .mit import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO, MitCodec, reply_at_rim,
@@ -161,10 +167,13 @@ class MotorBus:
     ``MotorBus(config, buses=None)``: opens one python-can Bus per ``cfg["buses"]`` entry unless ``buses``
     (name -> Bus) is given; buses it opened it also closes. Refuses a layout whose worst-case bus load is
     too high (:class:`~beltarmd.io.can.busload.BusLoadError`) unless ``check_load=False``; the warnings are
-    in ``.load_warnings``.
+    in ``.load_warnings``. ``encoder_frame``: no calibration offsets (the readings as the encoders give them,
+    times ``direction``), none needed; else ``calibration_refusal`` says why the motors may not be enabled
+    (no calibration matching the configuration, with what to run), or is None.
     """
 
-    def __init__(self, config, buses: dict[str, can.BusABC] | None = None, *, check_load: bool = True):
+    def __init__(self, config, buses: dict[str, can.BusABC] | None = None, *, check_load: bool = True,
+                 encoder_frame: bool = False):
         self.config = config
         self.load_warnings = check_bus_load(config) if check_load else []
         motors = config["motors"]
@@ -174,6 +183,15 @@ class MotorBus:
         types = config["motor_types"]
         self.codecs = [MitCodec.from_config(types[m["type"]]) for m in motors]
         self.reply_bytes = [types[m["type"]]["reply_bytes"] for m in motors]
+        self.last_reply_bytes: list[int | None] = [None] * self.n   # the length each motor last sent
+        # mu = direction (reading - offset): plain floats, used per frame
+        self.direction = [float(m["direction"]) for m in motors]
+        calibration = None if encoder_frame else read_calibration(config)
+        self.calibration_refusal = None if calibration is None else calibration.refusal
+        self._uncalibrated = None if calibration is None or calibration.problem is None else \
+            f"{calibration.problem.split(':')[0]} (run `beltarmd calibrate`: status names why)"
+        self.offset = [0.0] * self.n if calibration is None or calibration.offset_rad is None \
+            else calibration.offset_rad.tolist()
         self._length_named: set = set()           # (bus, id, length) already named in the log
         self.reach_rad = np.full(self.n, np.inf)  # |position| a reply may carry (set_reach)
         self.set_reach(motor_reach(config, stops=True)[0])
@@ -258,10 +276,13 @@ class MotorBus:
         self._drain_all(count_late=not self._quiet_drain)
         self._quiet_drain = False
         codecs, commands, saturated = self.codecs, self._commands, self.stats.saturated
+        direction, offset = self.direction, self.offset
         p_des, v_des, kp, kd, t_ff = rows   # plain floats: fewer objects than indexing numpy arrays
         for i in range(self.n):
+            d = direction[i]
             try:
-                if codecs[i].encode_command(commands[i].data, p_des[i], v_des[i], kp[i], kd[i], t_ff[i]):
+                if codecs[i].encode_command(commands[i].data, d * p_des[i] + offset[i], d * v_des[i], kp[i], kd[i],
+                                            d * t_ff[i]):
                     saturated[i] += 1
             except ValueError as exc:
                 raise ValueError(f"motor {self.names[i]}: {exc}") from None
@@ -359,6 +380,7 @@ class MotorBus:
         if i is None:
             self.stats.unknown_id[link.name] += 1
             return
+        self.last_reply_bytes[i] = msg.dlc
         if msg.dlc != self.reply_bytes[i] or len(data) < msg.dlc:
             self.stats.rejected_length[link.name] += 1
             self._name_length(link, i, msg.dlc)
@@ -371,7 +393,8 @@ class MotorBus:
             return
         codec = self.codecs[i]
         dp, dv, dt = self._reply_offset[i]
-        p = codec.p.decode(p_i) + dp
+        d = self.direction[i]
+        p = d * (codec.p.decode(p_i) + dp - self.offset[i])
         last_p = self._last_valid_p[i]
         if last_p == last_p and abs(p - last_p) > codec.max_speed * (now - self._last_valid_t[i]) + self._p_slack[i]:
             self.stats.rejected_implausible[i] += 1
@@ -391,8 +414,8 @@ class MotorBus:
         if not first:
             self.stats.duplicate[i] += 1
         state.position[i] = p
-        state.velocity[i] = codec.v.decode(v_i) + dv
-        state.torque[i] = codec.t.decode(t_i) + dt
+        state.velocity[i] = d * (codec.v.decode(v_i) + dv)
+        state.torque[i] = d * (codec.t.decode(t_i) + dt)
         state.stamp[i] = now
         if msg.dlc == 8:
             state.temperature[i] = data[6] - TEMPERATURE_OFFSET_C
@@ -423,7 +446,11 @@ class MotorBus:
     def untrusted(self, hold_ticks: int, now: float | None = None) -> list[tuple[int, str, bool]]:
         """(motor, reason, warming) for each motor with fewer than ``hold_ticks`` valid replies since it was
         last silent or rejected (a reply lost now and then does not start it over); ``warming``: it answers validly, just not long enough yet (a reply or two
-        missing, nothing rejected since its last valid one, counts as warming too)."""
+        missing, nothing rejected since its last valid one, counts as warming too). Without the calibration the
+        configuration needs, every motor ("not calibrated (run `beltarmd calibrate` ...)"; the whole reason is
+        ``calibration_refusal``)."""
+        if self._uncalibrated is not None:
+            return [(i, self._uncalibrated, False) for i in range(self.n)]
         now = time.monotonic() if now is None else now
         out = []
         for i in range(self.n):

@@ -104,7 +104,7 @@ class Session:
             if bus is None:
                 if sim:
                     from ..sim.process import SimProcess
-                    self.sim = SimProcess(config, fmu=fmu, zenoh=False)
+                    self.sim = SimProcess(config, fmu=fmu, zenoh=False, stdout=2)   # stdout: our JSON
                     self.sim.wait_ready()
                 self.bus = MotorBus(config, check_load=False, encoder_frame=True)
         except BaseException:
@@ -156,6 +156,7 @@ def probe(session: Session) -> dict:
     """The report of ``beltarmd probe`` (module docstring)."""
     config, bus = session.config, session.bus
     n = session.n
+    bus.last_reply_bytes[:] = [None] * n          # what answers now
     valid = np.zeros(n, dtype=bool)
     last = {k: np.full(n, np.nan) for k in ("position", "velocity", "voltage", "temperature")}
     for _ in range(PROBE_ROUNDS):

@@ -32,11 +32,13 @@ class SimProcess:
     ``SimProcess(config, fmu=None, connect=(), adapter_latency_us=0.0, extra_args=(), zenoh=True)``:
     ``connect``: the zenoh endpoints its session connects to (the daemon's listen endpoint); ``extra_args``:
     more ``beltarm sim`` options (faults, ``--initial``); ``zenoh`` False: no zenoh session (no truth, no
-    run-time faults: the bring-up commands, which have no daemon to connect to).
+    run-time faults: the bring-up commands, which have no daemon to connect to); ``stdout``: where its
+    standard output goes (Popen's: None inherits; the bring-up commands pass 2, stderr, so that their last
+    line stays their JSON).
     """
 
     def __init__(self, config, fmu=None, connect=(), adapter_latency_us: float = 0.0, extra_args=(),
-                 zenoh: bool = True):
+                 zenoh: bool = True, stdout=None):
         from ..io.can.unixcan import ENV_DIR
         if config.path is None or not os.path.isfile(config.path):
             raise BeltarmError("the simulated arm needs the configuration as a file (--config)")
@@ -52,7 +54,7 @@ class SimProcess:
         ready_r, ready_w = os.pipe()
         args += ["--ready-fd", str(ready_w)]
         try:
-            self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, pass_fds=[ready_w],
+            self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=stdout, pass_fds=[ready_w],
                                          env={**os.environ, ENV_DIR: self.runtime_dir})
         except OSError:
             os.close(ready_r)

@@ -1,0 +1,238 @@
+"""Bring-up: ``beltarmd probe`` and ``beltarmd calibrate`` against the simulated firmware with unknown encoder
+offsets and a motor mounted the other way round; the calibration file the daemon needs to enable them."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from beltarmd.control.controller import Controller
+from beltarmd.control.modes import Mode
+from beltarmd.daemon import bringup
+from beltarmd.daemon.loop import ControlLoop, LockStepClock
+from beltarmd.description.calibration import calibration_needed, read_calibration
+from beltarmd.description.config import load_config
+from beltarmd.io.can.motors import MotorBus, open_buses
+from beltarmd.model.arm import load_arm
+from beltarmd.plant.cosim import REPLY_TIMEOUT_S, _SimTruth, _SimulatedClockBus
+from beltarmd.sim import SimulatedArm
+from beltarmd.sim.firmware import encoder_offsets
+
+REPO = Path(__file__).resolve().parents[1]
+SEED = 7
+FLIPPED = 2                       # m3 mounted the other way round
+
+
+@pytest.fixture
+def make_config(tmp_path):
+    """make_config(name, edit) -> a loaded copy of the default config with unknown encoder offsets (SEED),
+    motor FLIPPED reversed in the simulator and calibration.file = cal.yaml beside it, after edit(data)."""
+    (tmp_path / "beltarm.urdf").write_text((REPO / "config" / "beltarm.urdf").read_text())
+
+    def make(name="beltarm.yaml", edit=None):
+        data = yaml.safe_load((REPO / "config" / "beltarm.yaml").read_text())
+        data["control"]["trajectory_dir"] = str(REPO / "config" / "trajectories")
+        data["sim"]["encoder_offset_seed"] = SEED
+        data["sim"]["flipped_motors"] = [FLIPPED]
+        data["calibration"] = {"file": "cal.yaml"}
+        if edit:
+            edit(data)
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+        return load_config(path)
+    return make
+
+
+def direction_fixed(data):
+    data["motors"][FLIPPED]["direction"] = -1
+
+
+class InProcess:
+    """The simulated arm on fresh virtual channels, and a bring-up session on them (as the commands use)."""
+
+    def __init__(self, config):
+        channels = {bus: f"bringup-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
+        self.sim = SimulatedArm(config, interface="virtual", channels=channels)
+        self.buses = open_buses(config, channels, "virtual")
+        self.session = bringup.Session(config, bus=MotorBus(config, self.buses, check_load=False, encoder_frame=True))
+        self.sim.start()
+
+    def close(self):
+        self.session.bus.close()
+        for b in self.buses.values():
+            b.shutdown()
+        self.sim.stop()
+
+
+class LockStep:
+    """The daemon's loop, one tick per call, against the simulated arm (as tests/test_enable_trust.py)."""
+
+    def __init__(self, config):
+        channels = {bus: f"cal-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
+        self.sim = SimulatedArm(config, interface="virtual", channels=channels)
+        self.sim.free_run_after_s = 0.0
+        self.buses = open_buses(config, channels, "virtual")
+        self.controller = Controller(load_arm(config))
+        clock = LockStepClock()
+        self.bus = MotorBus(config, {n: _SimulatedClockBus(b, clock.now_s) for n, b in self.buses.items()})
+        self.truth = _SimTruth(self.sim)
+        self.loop = ControlLoop(self.controller, self.bus, config["control"]["rate_hz"],
+                                reply_timeout_s=REPLY_TIMEOUT_S, truth=self.truth, clock=clock)
+        self.sim.start()
+
+    def ticks(self, n):
+        for _ in range(n):
+            self.truth.wait_step()
+            self.loop.tick()
+
+    def ask(self, name, args=None, max_ticks=200):
+        request = self.loop.request(name, args or {})
+        for _ in range(max_ticks):
+            self.ticks(1)
+            if request.done.is_set():
+                return request.reply
+        raise AssertionError(f"{name}: no answer in {max_ticks} ticks")
+
+    def close(self):
+        self.bus.close()
+        for b in self.buses.values():
+            b.shutdown()
+        self.sim.stop()
+
+
+def circular_error(a, b):
+    d = (a - b) % (2 * math.pi)
+    return min(d, 2 * math.pi - d)
+
+
+def test_which_arms_need_a_calibration(config, make_config):
+    assert calibration_needed(config) is None                      # the default simulated arm: none
+    assert read_calibration(config).refusal is None
+    assert "sim.encoder_offset_seed" in calibration_needed(make_config())
+    socketcan = load_config(REPO / "config" / "beltarm-socketcan.yaml")
+    assert "real CAN (socketcan)" in calibration_needed(socketcan)
+    refusal = read_calibration(socketcan).refusal
+    assert "calibration.file is not set" in refusal and "beltarmd calibrate" in refusal
+
+
+def test_probe_names_every_motor_with_its_variant_and_a_silent_one(make_config):
+    rig = InProcess(make_config())
+    try:
+        report = bringup.probe(rig.session)
+        assert report["ok"], report
+        assert [m["name"] for m in report["motors"]] == ["m1", "m2", "m3", "m4"]
+        for m, offset in zip(report["motors"], encoder_offsets(SEED, 4)):
+            assert m["answers"] and m["reply_bytes"] == 7 and m["variant"] == "bgkatz-7", m
+            assert m["voltage_V"] == pytest.approx(24.0, abs=0.2)
+            # at theta = 0 the encoder reads its offset, in the power-up turn (-3 pi/2, pi/2]
+            assert circular_error(m["position_rad"], offset) < 2e-3, (m, offset)
+        assert set(report["buses"]) == {"can0", "can1"}
+        assert all(b["state"] == "ok" and b["error_frames"] == 0 for b in report["buses"].values())
+        rig.sim.set_faults({"silent_motors": [1]})
+        report = bringup.probe(rig.session)
+        assert not report["ok"]
+        silent = [m for m in report["motors"] if m["reason"] is not None]
+        assert [m["name"] for m in silent] == ["m2"] and silent[0]["reason"] == "no reply" and not silent[0]["answers"]
+    finally:
+        rig.close()
+
+
+def test_calibrate_names_the_flipped_motor_and_writes_nothing(make_config):
+    config = make_config()
+    rig = InProcess(config)
+    try:
+        report = bringup.calibrate(rig.session, load_arm(config))
+    finally:
+        rig.close()
+    assert not report["ok"] and report["file"] is None
+    assert [m["direction_ok"] for m in report["motors"]] == [True, True, False, True], report
+    assert any("motor m3 turns the other way: set motors[2].direction: -1" in e for e in report["errors"]), report
+    assert report["consistency"] > 0.9
+    assert not config.calibration_file.exists()
+
+
+def test_calibrate_finds_the_offsets_then_the_daemon_enables_holds_and_reaches_a_goto(make_config):
+    config = make_config(edit=direction_fixed)
+    rig = InProcess(config)
+    try:
+        report = bringup.calibrate(rig.session, load_arm(config))
+    finally:
+        rig.close()
+    assert report["ok"] and report["file"] == str(config.calibration_file), report
+    assert all(m["direction_ok"] for m in report["motors"])
+    quantum = 50.0 / 65535                                     # P_MAX 25: the position's 16-bit quantum
+    for m, true in zip(report["motors"], encoder_offsets(SEED, 4)):
+        assert circular_error(m["single_turn_offset_rad"], true) < 2 * quantum, (m, true)
+    calibration = read_calibration(config)
+    assert calibration.refusal is None
+    np.testing.assert_allclose(calibration.offset_rad, [m["offset_rad"] for m in report["motors"]])
+
+    rig = LockStep(config)                                     # a fresh power-up at the reference pose
+    try:
+        assert rig.bus.calibration_refusal is None
+        rig.ticks(20)
+        np.testing.assert_allclose(rig.loop.record.joint_angle, 0.0, atol=5e-3)   # the offsets applied
+        reply = rig.ask("enable")
+        assert reply["ok"] and reply["mode"] == "HOLD", reply
+        rig.ticks(300)
+        assert rig.controller.mode is Mode.HOLD, rig.controller.modes.faults
+        np.testing.assert_allclose(rig.sim.truth()["joint_angle"], 0.0, atol=0.02)
+        goal = [0.3, -0.2, 0.3, 0.4]
+        reply = rig.ask("goto", {"joint_angle": goal, "received_s": 0.0})
+        assert reply["ok"], reply
+        for _ in range(40):                                      # the move (~1 s) and its settling
+            rig.ticks(100)
+            if rig.controller.mode is Mode.HOLD:
+                break
+        assert rig.controller.mode is Mode.HOLD, (rig.controller.mode, rig.controller.modes.faults)
+        np.testing.assert_allclose(rig.sim.truth()["joint_angle"], goal, atol=0.02)
+    finally:
+        rig.close()
+
+
+def test_enable_refused_without_a_matching_calibration(make_config, tmp_path):
+    for config, why in ((make_config("nofile.yaml", lambda d: d.update(calibration={"file": None})),
+                         "calibration.file is not set"),
+                        (make_config("missing.yaml", lambda d: d.update(calibration={"file": "none.yaml"})),
+                         "cannot be read")):
+        rig = LockStep(config)
+        try:
+            assert why in rig.bus.calibration_refusal and "beltarmd calibrate" in rig.bus.calibration_refusal
+            rig.ticks(60)
+            reply = rig.ask("enable")
+            assert not reply["ok"] and "motor m1: not calibrated" in reply["reason"], reply
+            assert "beltarmd calibrate" in reply["reason"]
+            assert rig.controller.mode is Mode.DISABLED
+            assert not any(h["trusted"] for h in rig.bus.reply_health(10))
+        finally:
+            rig.close()
+    # a file of another configuration (here: another encoder seed, another arm) is refused too
+    (tmp_path / "cal.yaml").write_text(yaml.safe_dump({"beltarmd_calibration": 1, "config_hash": "0" * 64,
+                                                       "motors": {f"m{i}": {"offset_rad": 0.0} for i in range(1, 5)}}))
+    refusal = read_calibration(make_config("other.yaml")).refusal
+    assert "made for another configuration" in refusal and "beltarmd calibrate" in refusal
+
+
+def test_the_commands_start_the_simulated_arm_and_end_with_one_json_line(make_config):
+    config = make_config(edit=direction_fixed)
+    run = lambda *args: subprocess.run([sys.executable, "-m", "beltarmd.daemon.main", *args, "--config",  # noqa: E731
+                                        str(config.path), "--json"], capture_output=True, text=True, timeout=120)
+    probe = run("probe")
+    assert probe.returncode == 0, probe.stderr
+    report = json.loads(probe.stdout.strip().splitlines()[-1])
+    assert [(m["name"], m["bus"], m["can_id"], m["variant"]) for m in report["motors"]] == [
+        ("m1", "can0", 1, "bgkatz-7"), ("m2", "can0", 2, "bgkatz-7"), ("m3", "can1", 3, "bgkatz-7"),
+        ("m4", "can1", 4, "bgkatz-7")]
+    calibrate = run("calibrate")
+    assert calibrate.returncode == 0, calibrate.stderr
+    report = json.loads(calibrate.stdout.strip().splitlines()[-1])
+    assert report["file"] == str(config.calibration_file) and Path(report["file"]).exists()
+    assert [m["name"] for m in report["motors"]] == ["m1", "m2", "m3", "m4"]
+    assert all(m["direction_ok"] for m in report["motors"])

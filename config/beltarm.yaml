@@ -87,6 +87,8 @@ belt_chains:
 # Add others under motor_types (firmware: bgkatz-6 | bgkatz-7 | cubemars-8):
 #   motor_types: {my-motor: {firmware: bgkatz-7, P_MAX: .., V_MAX: .., KP_MAX: .., KD_MAX: .., I_MAX: .., KT: .., GR: ..,
 #                            can_timeout_s: 0.025}}
+# Each motor may state `direction: -1` (default 1): mounted or wired the other way round than S says
+# (`beltarmd calibrate` checks every motor's direction and names the one to change).
 motors:
   - {name: m1, bus: can0, can_id: 1, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
   - {name: m2, bus: can0, can_id: 2, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
@@ -183,6 +185,7 @@ sim:
                                 #   integer: unknown single-turn offsets from this seed (beltarmd calibrate)
   supply_voltage_V: 24.0        # the voltage byte of 7-byte replies
   peak_current_torque: false    # bgkatz-7: the torque field is the peak current since the last command
+  flipped_motors: []            # motor indices wired the other way round (for beltarmd calibrate to find)
   faults:                       # all off; beltarm sim options and SimulatedArm.faults change them
     drop_fraction: 0.0
     delay_s: 0.0
@@ -193,6 +196,14 @@ sim:
     bus_off: []
     blocked_joint: null
     seed: 0
+
+# ---------------------------------------------------------------- calibration (beltarmd calibrate)
+# The encoders' offsets, written by `beltarmd calibrate` (docs/hardware.md, bring-up). The daemon refuses to
+# enable motors without a file that matches this configuration on real buses, and on a simulated arm with
+# sim.encoder_offset_seed or sim.flipped_motors; the default simulated arm needs none.
+calibration:
+  file: null                    # relative to this file, e.g. beltarm.calibration.yaml
+  reference_joint_angles_rad: [0.0, 0.0, 0.0, 0.0]   # the pose calibrate reads: the arm hanging, links vertical
 
 # ---------------------------------------------------------------- security (who may move the arm)
 # Off by default: the daemon listens on loopback only (zenoh.listen). For a real deployment give every

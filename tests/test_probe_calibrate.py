@@ -118,6 +118,7 @@ def test_which_arms_need_a_calibration(config, make_config):
     assert "sim.encoder_offset_seed" in calibration_needed(make_config())
     socketcan = load_config(REPO / "config" / "beltarm-socketcan.yaml")
     assert "real CAN (socketcan)" in calibration_needed(socketcan)
+    assert calibration_needed(load_config(REPO / "config" / "beltarm-vcan.yaml")) is None   # vcan: simulated
     refusal = read_calibration(socketcan).refusal
     assert "calibration.file is not set" in refusal and "beltarmd calibrate" in refusal
 

@@ -43,8 +43,10 @@ SIMULATED_INTERFACES = ("unixcan", "virtual")
 
 def calibration_needed(config) -> str | None:
     """Why this arm's motors need a calibration before they may be enabled, or None (a simulated arm whose
-    encoders read the plant's motor angles and whose motors are wired as configured)."""
-    real = [name for name, b in config["buses"].items() if b["interface"] not in SIMULATED_INTERFACES]
+    encoders read the plant's motor angles and whose motors are wired as configured). Real buses: any but
+    ``unixcan``, ``virtual`` and socketcan on a ``vcan`` channel (Linux's virtual CAN: the HIL VM's)."""
+    real = [name for name, b in config["buses"].items() if b["interface"] not in SIMULATED_INTERFACES
+            and not (b["interface"] == "socketcan" and b["channel"].startswith("vcan"))]   # vcan: Linux's virtual CAN
     if real:
         return f"bus(es) {', '.join(real)} are real CAN ({config['buses'][real[0]]['interface']})"
     sim = config["sim"]

@@ -16,6 +16,7 @@ import yaml
 from beltarmd.control.controller import Controller
 from beltarmd.control.modes import Mode
 from beltarmd.daemon import bringup
+from beltarmd.daemon.check import check_config
 from beltarmd.daemon.loop import ControlLoop, LockStepClock
 from beltarmd.description.calibration import calibration_needed, read_calibration
 from beltarmd.description.config import load_config
@@ -121,6 +122,9 @@ def test_which_arms_need_a_calibration(config, make_config):
     assert calibration_needed(load_config(REPO / "config" / "beltarm-vcan.yaml")) is None   # vcan: simulated
     refusal = read_calibration(socketcan).refusal
     assert "calibration.file is not set" in refusal and "beltarmd calibrate" in refusal
+    report = check_config(socketcan)                                # beltarmd check says so, still ok
+    assert report["ok"] and report["calibration"]["refusal"] == refusal
+    assert f"enable will be refused: {refusal}" in report["warnings"]
 
 
 def test_probe_names_every_motor_with_its_variant_and_a_silent_one(make_config):

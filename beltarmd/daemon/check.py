@@ -4,13 +4,16 @@ Checks: the description loads (schema, belt graph, URDF); every bus's worst-case
 (``beltarmd.io.can.busload``: refused above ``can.load_max_fraction``, warned above
 ``can.load_warn_fraction``); each motor type's position and velocity ranges cover what the motor reaches
 within the joint limits and velocity limits (mu = S theta), else its replies would saturate; the
-simulator's fault settings name configured buses. It prints, per motor, the values to enter in the
+simulator's fault settings name configured buses; whether the motors need a calibration (real buses,
+unknown simulated encoder offsets) and ``calibration.file`` matches (else a warning: enable would be
+refused, ``beltarmd calibrate``). It prints, per motor, the values to enter in the
 motor's firmware menu (the MIT protocol carries no scale: the flash must hold the description's ranges).
 
 ``--json`` prints ``{"config": path, "arm_id": ..., "rate_hz": ..., "buses": [{"name", "bitrate",
 "frames_per_tick", "load", "load_nominal", "motors"}], "motors": [{"name", "bus", "can_id", "type",
 "reach_rad", "p_range", "reach_rad_s", "v_range", "firmware", "reply_bytes", "firmware_settings": [[menu key,
-setting, value], ...]}], "warnings": [...], "errors": [...], "ok": bool}``
+setting, value], ...]}], "calibration": {"needed", "file", "refusal"}, "warnings": [...], "errors": [...],
+"ok": bool}``
 (``load``: the worst-case fraction). ``--print-config`` prints the effective configuration (defaults filled
 in, paths absolute, absent optional values left out) as YAML that loads back as the same description. Exit status: 0 ok (warnings allowed), 1 refused, 2 the configuration does not load.
 """
@@ -24,6 +27,7 @@ import numpy as np
 import yaml
 
 from ..cli.common import closed_pipe_quiet
+from ..description.calibration import calibration_needed, read_calibration
 from ..description.firmware import DERIVED_KEYS, FIRMWARE_VARIANTS, firmware_settings, motor_reach
 from ..errors import BeltarmError
 
@@ -62,6 +66,12 @@ def check_config(config) -> dict:
             report["warnings"].append(
                 f"motor {m['name']} may turn at up to {reach_v[i]:.1f} rad/s at control.max_velocity_rad_s, "
                 f"beyond its velocity range {t['v_range']}")
+    calibration = read_calibration(config)
+    report["calibration"] = {"needed": calibration_needed(config),
+                             "file": None if config.calibration_file is None else str(config.calibration_file),
+                             "refusal": calibration.refusal}
+    if calibration.refusal is not None:
+        report["warnings"].append(f"enable will be refused: {calibration.refusal}")
     unknown = sorted(set(config["sim"]["faults"]["bus_off"]) - set(config["buses"]))
     if unknown:
         report["errors"].append(f"sim.faults.bus_off: unknown bus(es) {unknown}; buses are {list(config['buses'])}")

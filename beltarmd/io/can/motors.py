@@ -189,7 +189,7 @@ class MotorBus:
         calibration = None if encoder_frame else read_calibration(config)
         self.calibration_refusal = None if calibration is None else calibration.refusal
         self._uncalibrated = None if calibration is None or calibration.problem is None else \
-            f"{calibration.problem.split(':')[0]} (run `beltarmd calibrate`: status names why)"
+            f"{calibration.problem.split(':')[0]} (run `beltarmd calibrate`; status: calibration.refusal says why)"
         self.offset = [0.0] * self.n if calibration is None or calibration.offset_rad is None \
             else calibration.offset_rad.tolist()
         self._length_named: set = set()           # (bus, id, length) already named in the log

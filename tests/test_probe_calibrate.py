@@ -58,11 +58,13 @@ def direction_fixed(data):
 class InProcess:
     """The simulated arm on fresh virtual channels, and a bring-up session on them (as the commands use)."""
 
-    def __init__(self, config):
+    def __init__(self, config, bus_config=None):
         channels = {bus: f"bringup-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
         self.sim = SimulatedArm(config, interface="virtual", channels=channels)
         self.buses = open_buses(config, channels, "virtual")
-        self.session = bringup.Session(config, bus=MotorBus(config, self.buses, check_load=False, encoder_frame=True))
+        bus_config = bus_config or config              # what the commands believe the motors are
+        self.session = bringup.Session(bus_config, bus=MotorBus(bus_config, self.buses, check_load=False,
+                                                                encoder_frame=True))
         self.sim.start()
 
     def close(self):
@@ -147,6 +149,21 @@ def test_probe_names_every_motor_with_its_variant_and_a_silent_one(make_config):
         assert [m["name"] for m in silent] == ["m2"] and silent[0]["reason"] == "no reply" and not silent[0]["answers"]
     finally:
         rig.close()
+
+
+def test_probe_names_the_variant_a_motor_really_sends(make_config):
+    six = {"firmware": "bgkatz-6", "P_MAX": 25.0, "V_MAX": 200.0, "KP_MAX": 500.0, "KD_MAX": 5.0,
+           "I_MAX": 40.0, "KT": 0.2, "GR": 1.0}
+    rig = InProcess(make_config(), bus_config=make_config("six.yaml", lambda d: d.update(motor_types={"beltarm-6nm": six})))
+    try:
+        report = bringup.probe(rig.session)
+    finally:
+        rig.close()
+    assert not report["ok"]
+    for m in report["motors"]:                      # the motors send 7 bytes; the configuration says bgkatz-6
+        assert m["answers"] and m["reply_bytes"] == 7 and m["variant"] == "bgkatz-7", m
+        assert m["configured_variant"] == "bgkatz-6" and "set motor_types.beltarm-6nm.firmware: bgkatz-7" in m["reason"]
+    assert report["buses"]["can0"]["rejected_length"] > 0
 
 
 def test_calibrate_names_the_flipped_motor_and_writes_nothing(make_config):

@@ -93,10 +93,10 @@ class ArmProcesses:
     def __init__(self, config_path: Path, cfg: dict, shared: Path):
         channels = [b["channel"] for b in cfg["buses"].values()]
         # The simulated motors stand for hardware that answers within microseconds: in the VM they get a
-        # real-time priority (below the daemon's loop, config control.realtime_priority) so that the
-        # scenario's own Python and zenoh threads do not delay their replies.
+        # real-time priority just below the daemon's loop (config control.realtime_priority), as beltarmd
+        # gives its own simulator, above the daemon's other threads (p - 10) and the scenario's.
         priority = cfg["control"]["realtime_priority"]
-        realtime = ["chrt", "--fifo", str(max(1, priority - 10))] if priority > 0 else []
+        realtime = ["chrt", "--fifo", str(max(1, priority - 1))] if priority > 0 else []
         self.commands = {
             "sim": [*realtime, str(BIN / "beltarm"), "sim", "--config", str(config_path),
                     "--interface", "socketcan", "--channels", *channels, "--zenoh"],

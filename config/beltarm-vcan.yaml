@@ -15,3 +15,6 @@ control:
   # arm, natively); at 50 Hz these lower ones hold and reach goals within the goal tolerance.
   hold_kp_Nm_rad: [15.0, 10.0, 2.0, 1.0]
   hold_kd_Nms_rad: [0.15, 0.1, 0.02, 0.01]
+  # the motor-side hold about the angle predicted one period ahead: over 20 ms that prediction is too
+  # coarse (lock-step at 50 Hz, the HIL trajectory: rms 11.8 mrad without, 26.4 with kp 2 Nm/rad)
+  motor_stiffness_Nm_rad: [0.0, 0.0, 0.0, 0.0]

@@ -17,4 +17,5 @@ def test_bus_override_configs_change_only_buses_and_rate():
         changed = {k for k in base["control"] if base["control"][k] != cfg["control"][k]}
         # emulation only (the VM): a slower loop, its gains, no mlockall over 9p
         assert changed <= {"rate_hz", "reply_timeout_s", "lock_memory", "hold_kp_Nm_rad", "hold_kd_Nms_rad",
+                           "motor_stiffness_Nm_rad",
                            "motor_damping_Nms_rad"}

@@ -220,7 +220,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
             k += 1
             if sim.error is not None:
                 raise BeltarmError(f"co-simulation: the simulated arm failed: {sim.error}")
-            if run is None and k >= settle_ticks:
+            if run is None and k >= settle_ticks and enable.done.is_set():   # (enable waits for trusted replies)
                 if not enable.reply["ok"]:
                     raise BeltarmError(f"co-simulation: enable refused: {enable.reply['reason']}")
                 run = _ask(loop, requests, "run", {"trajectory": trajectory, "name": name,

@@ -9,7 +9,7 @@ buses:
   can1: {interface: socketcan, channel: vcan1, bitrate: 1000000}
 control:
   rate_hz: 50               # lowered for emulation: the guest's daemon + simulator keep 20 ms ticks
-  reply_timeout_s: 0.012    # the simulator answers in ms under emulation
+  reply_timeout_s: 0.024    # 1.2 periods, as at 1 kHz: the simulator answers in ms under emulation
   lock_memory: false        # mlockall faults in every mapped page over the VM's 9p root: 30 s there
   # The arm's hold gains need >= 500 Hz (at 100 and 250 Hz they oscillate: measured with the simulated
   # arm, natively); at 50 Hz these lower ones hold and reach goals within the goal tolerance.

@@ -101,6 +101,7 @@ class ArmChecks:
         self.client: Client | None = None
         self.states: StateLog | None = None
         self.t_fault_ns: int | None = None
+        self.t_inject_ns: int | None = None     # just before the fault's filter is set up
         self.figures: dict = {}
 
     # ------------------------------------------------------------------ helpers
@@ -226,6 +227,8 @@ class ArmChecks:
         channel = self.cfg["buses"][motor["bus"]]["channel"]
         period_s = 1.0 / self.rate_hz
         self.ensure_hold()
+        # the loop figures end here: from now on tc sets the filter up, which drops frames before it returns
+        self.t_inject_ns = time.monotonic_ns()
         with drop_frames(channel, can_id=self.cfg["can"]["reply_can_id"], first_byte=motor["can_id"]) as dropped:
             self.t_fault_ns = t_fault = time.monotonic_ns()  # the filter is in place once tc has returned
             print(f"hil: replies of {motor['name']} (id {motor['can_id']}) dropped on {channel}", flush=True)
@@ -322,7 +325,7 @@ class ArmChecks:
         """From every state message: ticks, rate, replies in time (motors on, before the fault)."""
         rec = self.states.records()
         on = rec[(rec["flags"] & FLAG_MOTORS_ON) != 0]
-        normal = on[on["stamp_ns"] < self.t_fault_ns] if self.t_fault_ns is not None else on
+        normal = on[on["stamp_ns"] < self.t_inject_ns] if self.t_inject_ns is not None else on
         if len(normal) < 2:
             raise StepFailed(f"only {len(normal)} state messages with the motors on")
         in_time = 100.0 * float(np.mean((normal["flags"] & FLAG_REPLY_MISSING) == 0))

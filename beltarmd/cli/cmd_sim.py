@@ -136,23 +136,24 @@ def run(args) -> int:
             raise BeltarmError(f"--bus-off: unknown bus(es) {unknown}; buses are {list(config['buses'])}")
         arm.start()
         buses = ", ".join(f"{name}={link.bus.channel_info}" for name, link in zip(config["buses"], arm._links))
-        if args.ready_fd is not None:              # the buses answer from now on: the daemon may open its side
-            with os.fdopen(args.ready_fd, "w") as ready:
-                ready.write(f"ready {os.getpid()}\n")
         if realtime:                               # zenoh's threads: normal scheduling
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         if args.zenoh:
             session = _zenoh_session(config, args.connect)
             arm.publish_truth(session)
             arm.serve_faults(session)
-        print(f"beltarm sim: {config.arm_id} on {buses}, {arm.rate_hz:g} Hz"
-              + (" (truth on zenoh)" if session else ""), file=sys.stderr, flush=True)
         # The motors' threads must answer in time: what start-up allocated (FMU, models, zenoh) is frozen out
         # of the collector's reach, so a collection never walks it; another thread holding the GIL yields it
-        # to them after 50 us instead of Python's 5 ms.
+        # to them after 50 us instead of Python's 5 ms. All of it before "ready": a full collection holds the
+        # GIL for tens of ms, which the motors, once commanded, would not answer through.
         gc.collect()
         gc.freeze()
         sys.setswitchinterval(5e-5)
+        if args.ready_fd is not None:              # the buses answer from now on: the daemon may open its side
+            with os.fdopen(args.ready_fd, "w") as ready:
+                ready.write(f"ready {os.getpid()}\n")
+        print(f"beltarm sim: {config.arm_id} on {buses}, {arm.rate_hz:g} Hz"
+              + (" (truth on zenoh)" if session else ""), file=sys.stderr, flush=True)
         started = time.monotonic()
         while not stop.wait(0.1):
             if arm.error is not None:

@@ -255,6 +255,7 @@ class SimulatedArm:
             raise ValueError("expected a JSON object of fault fields")
         if values:
             self.faults.update(**values)
+            self._wake.set()            # served: the timers' thread applies them now (bus-off's error frame)
         return {**self.faults.as_dict(), "counters": dict(self.counters)}
 
     def serve_faults(self, session, key: str | None = None) -> str:

@@ -84,9 +84,14 @@ class Campaign:
 
 # ---------------------------------------------------------------------------------------------- helpers
 def _home(rig: Rig) -> None:
-    rig.recover()
-    g = rig.client.goto(HOME, wait=True, timeout_s=10)
-    if g.get("state") != "reached":
+    """The arm at HOME in HOLD before a scenario: its precondition, not its verdict (a fault on the way home,
+    e.g. the watchdog on a stalled machine, is recovered from once)."""
+    for attempt in range(2):
+        rig.recover()
+        g = rig.client.goto(HOME, wait=True, timeout_s=10)
+        if g.get("state") == "reached":
+            break
+    else:
         raise RuntimeError(f"could not go home before the scenario: {g}")
     time.sleep(0.1)          # past the goal rate limit (a goto home from home is over at once)
 

@@ -64,7 +64,10 @@ def _zenoh_session(config, connect):
     from ..io.zenoh_link import open_session, session_config
     z = config["zenoh"]
     endpoints = connect or (z["listen"][:1] if z["listen"] else z["connect"])
-    tls, extra = config["security"]["tls"], {}
+    # The truth is put from the motors' thread: under congestion (zenoh's transmit thread, normal priority,
+    # slowed by other processes) a put waits up to wait_before_drop (zenoh's default 1 ms) before it drops
+    # the sample, and the motors answer late for as long. A truth sample dropped at once costs nothing.
+    tls, extra = config["security"]["tls"], {"transport/link/tx/queue/congestion_control/drop/wait_before_drop": 1}
     if tls["certificate"]:                     # the daemon's endpoints are tls/...: the arm's certificate
         from pathlib import Path
 

@@ -72,10 +72,20 @@ class Campaign:
         this shared machine take the default, the last core, and two real-time loops on one core would
         starve each other."""
         self.plan_trajectory()
+        if name != "shared":
+            self.stop_shared()
         overrides = {**(overrides or {}), "control": {"cpu": 0, **(overrides or {}).get("control", {})}}
         rig = Rig(self.workdir, overrides=overrides, trajectory_dir=self.trajectory_dir, name=name)
         self.rigs.append(rig)
         return rig
+
+    def stop_shared(self) -> None:
+        """Two daemons on two cores cannot both run in real time (two spinning loops, two simulators just
+        below them): a scenario with a daemon of its own stops the shared one, which starts again when
+        next asked for."""
+        if self._rig is not None and self._rig.daemon.alive():
+            self._rig.close()
+        self._rig = None
 
     def close(self) -> None:
         for rig in self.rigs:
@@ -840,6 +850,7 @@ def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool,
     flash = ("firmware", "P_MAX", "V_MAX", "KP_MAX", "KD_MAX", "I_MAX", "KT", "GR", "T_MAX")   # the YAML's keys
     motor_type = {**{k: BUILTIN_MOTOR_TYPES["beltarm-6nm"][k] for k in flash}, "can_timeout_s": can_timeout_s}
     overrides = {"motor_types": {"beltarm-6nm": motor_type}, "control": {"cpu": 0}}
+    c.stop_shared()
     where = c.workdir / f"sigkill-{'motion' if mid_motion else 'hold'}-{can_timeout_s * 1e3:g}ms"
     where.mkdir(parents=True, exist_ok=True)
     config = load_config(write_config(where, "arm1", overrides, c.trajectory_dir))

@@ -174,8 +174,13 @@ def run(args) -> int:
         arm.stop()
         for wire in wires:
             wire.stop()
-        if session is not None:
-            session.close()
+        if session is not None:            # bounded: with the daemon gone its peer is gone, and zenoh's
+            closing = threading.Thread(target=session.close, daemon=True)   # close can wait seconds for it
+            closing.start()
+            closing.join(SESSION_CLOSE_S)
+
+
+SESSION_CLOSE_S = 2.0   # the longest the simulator waits for its zenoh session to close when it ends
 
 
 def _realtime(priority: int) -> bool:

@@ -178,6 +178,10 @@ def run(args) -> int:
             closing = threading.Thread(target=session.close, daemon=True)   # close can wait seconds for it
             closing.start()
             closing.join(SESSION_CLOSE_S)
+            if closing.is_alive():         # the interpreter's exit would wait for it again: end here
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(0 if sys.exc_info()[0] is None else 1)   # (an error on the way out: 1)
 
 
 SESSION_CLOSE_S = 2.0   # the longest the simulator waits for its zenoh session to close when it ends

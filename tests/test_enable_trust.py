@@ -3,55 +3,12 @@ simulated firmware, with silent and out-of-range motors, and estop -> reset -> e
 every library trajectory."""
 from __future__ import annotations
 
-import uuid
-
 import numpy as np
 import pytest
 
-from beltarmd.control.controller import Controller
 from beltarmd.control.modes import Mode
-from beltarmd.daemon.loop import ControlLoop, LockStepClock
-from beltarmd.plant.cosim import REPLY_TIMEOUT_S, _SimTruth, _SimulatedClockBus
-from beltarmd.io.can.motors import MotorBus, open_buses
-from beltarmd.model.arm import load_arm
 from beltarmd.planning.library import load_trajectory
-from beltarmd.sim import SimulatedArm
-
-
-class LockStep:
-    """The daemon's loop, one tick per call, against a simulated arm that starts at ``q0``."""
-
-    def __init__(self, config, q0, reply_timeout_s=REPLY_TIMEOUT_S):
-        channels = {bus: f"trust-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
-        self.sim = SimulatedArm(config, interface="virtual", channels=channels, initial_joint_angles=list(q0))
-        self.sim.free_run_after_s = 0.0
-        self.buses = open_buses(config, channels, "virtual")
-        self.controller = Controller(load_arm(config))
-        clock = LockStepClock()
-        self.bus = MotorBus(config, {n: _SimulatedClockBus(b, clock.now_s) for n, b in self.buses.items()})
-        self.truth = _SimTruth(self.sim)
-        self.loop = ControlLoop(self.controller, self.bus, config["control"]["rate_hz"],
-                                reply_timeout_s=reply_timeout_s, truth=self.truth, clock=clock)
-        self.sim.start()
-
-    def ticks(self, n):
-        for _ in range(n):
-            self.truth.wait_step()
-            self.loop.tick()
-
-    def ask(self, name, args=None, max_ticks=200):
-        request = self.loop.request(name, args or {})
-        for _ in range(max_ticks):
-            self.ticks(1)
-            if request.done.is_set():
-                return request.reply
-        raise AssertionError(f"{name}: no answer in {max_ticks} ticks")
-
-    def close(self):
-        self.bus.close()
-        for b in self.buses.values():
-            b.shutdown()
-        self.sim.stop()
+from sim_support import LockStep
 
 
 @pytest.fixture

@@ -13,18 +13,16 @@ import numpy as np
 import pytest
 import yaml
 
-from beltarmd.control.controller import Controller
 from beltarmd.control.modes import Mode
 from beltarmd.daemon import bringup
 from beltarmd.daemon.check import check_config
-from beltarmd.daemon.loop import ControlLoop, LockStepClock
 from beltarmd.description.calibration import calibration_needed, read_calibration
 from beltarmd.description.config import load_config
 from beltarmd.io.can.motors import MotorBus, open_buses
 from beltarmd.model.arm import load_arm
-from beltarmd.plant.cosim import REPLY_TIMEOUT_S, _SimTruth, _SimulatedClockBus
 from beltarmd.sim import SimulatedArm
 from beltarmd.sim.firmware import encoder_offsets
+from sim_support import LockStep
 
 REPO = Path(__file__).resolve().parents[1]
 SEED = 7
@@ -69,42 +67,6 @@ class InProcess:
 
     def close(self):
         self.session.bus.close()
-        for b in self.buses.values():
-            b.shutdown()
-        self.sim.stop()
-
-
-class LockStep:
-    """The daemon's loop, one tick per call, against the simulated arm (as tests/test_enable_trust.py)."""
-
-    def __init__(self, config):
-        channels = {bus: f"cal-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
-        self.sim = SimulatedArm(config, interface="virtual", channels=channels)
-        self.sim.free_run_after_s = 0.0
-        self.buses = open_buses(config, channels, "virtual")
-        self.controller = Controller(load_arm(config))
-        clock = LockStepClock()
-        self.bus = MotorBus(config, {n: _SimulatedClockBus(b, clock.now_s) for n, b in self.buses.items()})
-        self.truth = _SimTruth(self.sim)
-        self.loop = ControlLoop(self.controller, self.bus, config["control"]["rate_hz"],
-                                reply_timeout_s=REPLY_TIMEOUT_S, truth=self.truth, clock=clock)
-        self.sim.start()
-
-    def ticks(self, n):
-        for _ in range(n):
-            self.truth.wait_step()
-            self.loop.tick()
-
-    def ask(self, name, args=None, max_ticks=200):
-        request = self.loop.request(name, args or {})
-        for _ in range(max_ticks):
-            self.ticks(1)
-            if request.done.is_set():
-                return request.reply
-        raise AssertionError(f"{name}: no answer in {max_ticks} ticks")
-
-    def close(self):
-        self.bus.close()
         for b in self.buses.values():
             b.shutdown()
         self.sim.stop()

@@ -917,23 +917,17 @@ def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool,
                      f" (bounds: at rest < {KILL_REST_SPEED} rad/s, excursion <= {fmt(bound)} rad)"))
 
 
+def _sigkill_both_timeouts(c: Campaign, mid_motion: bool) -> tuple[bool, str]:
+    """:func:`_sigkill` with the firmware's CAN timeout at 25 ms (reported) and at 0 (judged)."""
+    results = [_sigkill(c, mid_motion, timeout) for timeout in (0.025, 0.0)]
+    return all(ok for ok, _ in results), " | ".join(detail for _, detail in results)
+
+
 @scenario("sigkill_mid_motion")
 def sigkill_mid_motion(c: Campaign):
-    held = []
-    details = []
-    for timeout in (0.025, 0.0):
-        ok, detail = _sigkill(c, True, timeout)
-        held.append(ok)
-        details.append(detail)
-    return all(held), " | ".join(details)
+    return _sigkill_both_timeouts(c, True)
 
 
 @scenario("sigkill_in_hold")
 def sigkill_in_hold(c: Campaign):
-    held = []
-    details = []
-    for timeout in (0.025, 0.0):
-        ok, detail = _sigkill(c, False, timeout)
-        held.append(ok)
-        details.append(detail)
-    return all(held), " | ".join(details)
+    return _sigkill_both_timeouts(c, False)

@@ -296,6 +296,19 @@ def test_collect_waits_only_for_the_expected_motors(config, rig):
     assert state.fresh.all()
 
 
+def test_replies_there_are_taken_when_no_motor_is_awaited(config, rig):
+    """In FAULT after a stall that silenced every motor past the watchdog, the loop awaits none of them; the
+    replies that come back must still reach the record (the operator sees the arm stop), not sit unread."""
+    mb, peers, codecs = rig
+    mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+    answer_all(config, peers, codecs, [0.2] * 4)
+    time.sleep(0.01)
+    t0 = time.monotonic()
+    state = mb.collect(t0 + 5.0, expect=[False] * 4)
+    assert time.monotonic() - t0 < 2.5
+    assert state.fresh.all() and np.allclose(state.position, 0.2, atol=1e-3)
+
+
 def test_send_command_from_the_record_block_is_send_commands(config):
     """The loop's path: the tick record's (5, 4) MIT command block, all motors in one pass."""
     from beltarmd.control.record import TickRecord

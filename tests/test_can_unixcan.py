@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from beltarmd.io.can.busload import frame_bits, stuff_bits, stuffed_frame_bits
+from beltarmd.io.can.busload import _crc15, _crc15_bitwise, frame_bits, stuff_bits, stuffed_frame_bits
 from beltarmd.io.can.motors import CAN_ERR_BUSOFF, MotorBus
 from beltarmd.io.can.unixcan import CAN_ERR_ACK, ENV_DIR, Wire
 
@@ -57,6 +57,14 @@ def test_stuff_bits_as_a_transmitter_inserts_them():
         assert frame_bits(len(data), False) <= n <= frame_bits(len(data), True)
     # all-zero payload: long runs, many stuff bits; the same content, the same length
     assert stuffed_frame_bits(0, bytes(8)) > stuffed_frame_bits(0x555, bytes([0x55] * 8))
+
+
+def test_the_crc_a_byte_at_a_time_is_the_bit_by_bit_one():
+    rng = random.Random(2)
+    for _ in range(3000):
+        n = rng.randint(1, 100)                   # a frame's SOF..data: 19 + 8 * dlc bits, never whole bytes
+        value = rng.getrandbits(n)
+        assert _crc15(value, n) == _crc15_bitwise(value, n), (value, n)
 
 
 def test_a_python_can_bus_by_its_interface_name(can_dir):

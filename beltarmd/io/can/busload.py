@@ -12,7 +12,6 @@ moves 2m frames per tick. The load is bits per tick x control rate / bitrate. Fo
 """
 from __future__ import annotations
 
-import re
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 
@@ -38,10 +37,10 @@ def frame_bits(data_bytes: int, worst_case: bool = True) -> int:
 
 
 CRC15_POLYNOMIAL = 0x4599
-_RUNS = re.compile(r"0+|1+")
 
 
-def _crc15(value: int, n_bits: int) -> int:
+def _crc15_bitwise(value: int, n_bits: int) -> int:
+    """CAN's CRC-15 of the ``n_bits`` low bits of ``value``, most significant first, one bit at a time."""
     crc = 0
     for i in range(n_bits - 1, -1, -1):
         top = ((value >> i) ^ (crc >> 14)) & 1
@@ -51,19 +50,42 @@ def _crc15(value: int, n_bits: int) -> int:
     return crc
 
 
+def _crc15_table() -> tuple:
+    """What eight bit steps of the CRC make of the register's top byte (the byte-wise table)."""
+    table = []
+    for byte in range(256):
+        crc = byte << 7
+        for _ in range(8):
+            crc = ((crc << 1) ^ CRC15_POLYNOMIAL if crc & 0x4000 else crc << 1) & 0x7FFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC15_TABLE = _crc15_table()
+
+
+def _crc15(value: int, n_bits: int) -> int:
+    """:func:`_crc15_bitwise`, a byte at a time (the simulated wire counts the stuff bits of every frame
+    it carries: bit by bit that was about 16 us of Python per frame). Leading zero bits leave a CRC with a
+    zero start value unchanged, so the bits are taken as ``ceil(n_bits / 8)`` whole bytes."""
+    crc, table = 0, _CRC15_TABLE
+    for byte in value.to_bytes((n_bits + 7) // 8, "big"):
+        crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ byte) & 0xFF]
+    return crc
+
+
 def stuff_bits(bits: str) -> int:
     """Stuff bits a transmitter inserts into ``bits`` ("0"/"1"): one of the opposite level after every five
-    equal bits, the stuff bit counting towards the next five."""
-    stuffed, carry = 0, 0
-    for run in _RUNS.finditer(bits):
-        need = 5 - carry
-        length = run.end() - run.start()
-        if length >= need:
-            stuffed += 1 + (length - need) // 5
-            carry = 1 if (length - need) % 5 == 0 else 0
-        else:
-            carry = 0
-    return stuffed
+    equal bits, the stuff bit counting towards the next five. (Found run by run with ``str.find``: the
+    simulated wire counts them for every frame it carries.)"""
+    stuffed = 0
+    while True:
+        zeros, ones = bits.find("00000"), bits.find("11111")
+        if zeros < 0 and ones < 0:
+            return stuffed
+        at = zeros if ones < 0 or 0 <= zeros < ones else ones
+        stuffed += 1
+        bits = ("1" if bits[at] == "0" else "0") + bits[at + 5:]    # the stuff bit starts what follows
 
 
 @lru_cache(maxsize=8192)

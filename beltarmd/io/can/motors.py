@@ -304,12 +304,14 @@ class MotorBus:
         self._expect = expect
         for link in links:
             link.pending = len(link.indices) if expect is None else sum(bool(expect[i]) for i in link.indices)
+        first = True
         while True:
             waiting = 0
             for link in links:
-                if link.pending:
+                if link.pending or first:   # what is there is taken, awaited or not
                     self._drain(link, False)
                     waiting += link.pending
+            first = False
             if not waiting:
                 break
             remaining = deadline - time.monotonic()

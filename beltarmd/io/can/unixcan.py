@@ -148,6 +148,7 @@ class Wire:
         self._deliveries: list = []   # heap of (due, seq, node, datagram)
         self._free_at = 0.0           # the wire is busy until then
         self._seq = 0
+        self._version = 0             # counts nodes accepted and dropped (the host's sockets to watch)
         self.stats = {"frames": 0, "error_frames": 0, "busy_s": 0.0, "max_wait_s": 0.0, "late_deliveries": 0,
                       "max_late_s": 0.0, "nodes_refused": 0}
 
@@ -230,8 +231,10 @@ class Wire:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SOCKET_BUFFER)
         sock.setblocking(False)
         self._nodes.append(_Node(sock, f"node{len(self._nodes)}"))
+        self._version += 1
 
     def _drop(self, node: _Node) -> None:
+        self._version += 1
         node.sock.close()
         if node in self._nodes:
             self._nodes.remove(node)
@@ -394,19 +397,24 @@ class _WireHost:
     def _run(self) -> None:
         wake_r = self._wake_r
         self.ident = threading.get_ident()
+        selected = fds = owner = None
         try:
             while True:
                 wires = self._wires
                 if not wires:
                     return
+                key = (wires, sum(w._version for w in wires))
+                if key != selected:    # the sockets to watch: rebuilt only when a node came or went
+                    selected, fds, owner = key, [wake_r], {}
+                    for w in wires:
+                        fds.append(w._listener)
+                        owner[w._listener] = (w, None)
+                        for n in w._nodes:
+                            fds.append(n.sock)
+                            owner[n.sock] = (w, n)
                 now = time.monotonic()
-                fds, owner, t = [wake_r], {}, None
+                t = None
                 for w in wires:
-                    fds.append(w._listener)
-                    owner[w._listener] = (w, None)
-                    for n in w._nodes:
-                        fds.append(n.sock)
-                        owner[n.sock] = (w, n)
                     e = w._next_event()
                     if e is not None and (t is None or e < t):
                         t = e

@@ -28,6 +28,7 @@ from beltarmd.io.can.mit import MitCodec
 from beltarmd.io.can.motors import MotorBus, open_buses
 from beltarmd.model.arm import load_arm
 from beltarmd.sim import SimulatedArm
+from beltarmd.sim.firmware import pack_reply
 
 
 def figures(samples_s) -> dict:
@@ -56,10 +57,11 @@ def bench_motorbus_alone(config, ticks: int) -> dict:
     mb = MotorBus(config, buses)
     codecs = mb.codecs
     replies = []
-    for i, m in enumerate(config["motors"]):
+    for i, m in enumerate(config["motors"]):   # in the reply length of each motor's firmware
         data = bytearray(8)
-        codecs[i].encode_reply(data, m["can_id"], 0.1, 0.0, 0.2)
-        replies.append((peers[m["bus"]], can.Message(arbitration_id=0, is_extended_id=False, data=data)))
+        pack_reply(data, m["can_id"], 0.1, 0.0, 0.2, codecs[i], mb.reply_bytes[i], 24.0)
+        replies.append((peers[m["bus"]], can.Message(arbitration_id=0, is_extended_id=False,
+                                                     data=data[:mb.reply_bytes[i]])))
     p = np.full(4, 0.1)
     z = np.zeros(4)
     send_s, collect_s = [], []

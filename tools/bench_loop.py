@@ -11,8 +11,8 @@ missing) at the loop's SCHED_FIFO priority and core for ``--duration`` s, then t
 jitter (wake-up after the deadline) and compute (state in -> commands ready) p50/p99/p99.9/max, the
 ratio of the loop's jitter p99 to the floor's, overruns against the floor's wake-ups >= 500 us late over
 the same number of ticks (the machine's own stalls), the replies' arrival after the send, the state
-stream's rate and gaps, the goto latency (put -> the deadline at which the move's first command went
-out), and the CPU of each process and thread of the daemon in DISABLED, HOLD and TRACKING (the loop
+stream's rate and gaps, the goto latency (put -> the end of the tick whose command is the move's first: that tick's
+deadline plus the compute p50), and the CPU of each process and thread of the daemon in DISABLED, HOLD and TRACKING (the loop
 thread also without its spin before the deadlines: ``control.spin_us``).
 
 Default: ``beltarmd`` (the embedded default) runs as a subprocess on a port of its own: ``--phase`` s
@@ -468,9 +468,12 @@ def print_figures(out: dict) -> None:
         print(f"state    {out['messages']} messages at {out['rate_hz']:.1f} Hz, {out['gaps']} gaps")
         print(f"goals    {out['goals']} sent, {out['goals_reached']} reached, refused: {out['goals_refused'] or 'none'}")
         if lat["n"]:
-            print(f"goto     latency p50 {lat['p50']:.2f} ms  max {lat['max']:.2f} ms over {lat['n']}   (goal p50 <= 2 ms)")
+            c50 = loop["compute_p50_us"] * 1e-3      # the accepting tick's command leaves at its end
+            print(f"goto     latency p50 {lat['p50'] + c50:.2f} ms  max {lat['max'] + c50:.2f} ms over {lat['n']}   "
+                  f"(goal p50 <= 2 ms)")
             t, q, o = lat["parts_p50"]
-            print(f"         p50 parts: put -> daemon {t:.2f} ms, -> accepting tick {q:.2f} ms, -> first command out {o:.2f} ms")
+            print(f"         p50 parts: put -> daemon {t:.2f} ms, -> the tick that accepts it and sends its first "
+                  f"command {q + o:.2f} ms, -> that command out at the tick's end {c50:.2f} ms (compute p50)")
         print(f"faults   {out.get('faults') or 'none'}   missing replies per motor {out.get('missing_replies')}")
 
 

@@ -62,7 +62,7 @@ class Goal:
     name: str | None = None     # trajectory name for run
     received_s: float | None = None       # CLOCK_MONOTONIC (s) when the daemon got the request
     accepted_s: float = 0.0               # CLOCK_MONOTONIC (s) of the tick that accepted it
-    first_motion_s: float | None = None   # CLOCK_MONOTONIC (s) when its first command went out
+    first_motion_s: float | None = None   # CLOCK_MONOTONIC (s): the deadline of the tick whose command moves first
     report: dict | None = None  # run: the tracking figures once over
     reason: str | None = None   # not_reached / aborted: why
     plan: dict | None = None    # goto with a planned profile: the planner's figures (profiles.Plan.summary)
@@ -481,7 +481,7 @@ class Controller:
         over = move.sample_into(t_act - self.move_start_s, self._reference_rows)   # theta_ref, _dot, _ddot
         g = self.goal
         if g is not None and g.first_motion_s is None:
-            g.first_motion_s = self._wall() + self.dt_s   # this command goes out at the next deadline
+            g.first_motion_s = self._wall()   # this tick's command carries it: out at the tick's end (its compute later)
         if over and self.mode is TRACKING:      # at the trajectory's start state: track from its end
             self.track_start_s = self.move_start_s + move.duration_s
             self.move = None

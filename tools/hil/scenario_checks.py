@@ -24,7 +24,7 @@ BELTARMCTL = REPO / ".venv" / "bin" / "beltarmctl"
 MODE = {name: i for i, name in enumerate(MODE_NAMES)}
 START_TIMEOUT_S = 150.0   # Python start-up of the daemon and the simulator under emulation
 CTL_TIMEOUT_S = 120.0     # one beltarmctl call, its own start-up included
-QUERY_TIMEOUT_S = 10.0    # a reply to a query: the daemon answers slower under emulation
+QUERY_TIMEOUT_S = 30.0    # a reply to a query under emulation: a run's preparation (link process) took 6-10 s+
 STATUS_KEYS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_torque", "faults", "loop")
 LOOP_KEYS = ("rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us", "compute_p99_us")
 
@@ -163,7 +163,14 @@ class ArmChecks:
             if time.monotonic() > deadline:
                 raise StepFailed(f"no state message from the daemon within {START_TIMEOUT_S:.0f} s")
             time.sleep(0.2)
-        status = self.command("status")
+        while True:      # its first answer can take longer than a query's timeout under emulation
+            try:
+                status = self.command("status")
+                break
+            except StepFailed as exc:
+                if time.monotonic() > deadline:
+                    raise StepFailed(f"{exc} (no answer to status within {START_TIMEOUT_S:.0f} s)") from None
+                print(f"hil: status unanswered yet ({exc}), asking again", flush=True)
         return {"waited_s": round(time.monotonic() - t0, 1), "mode": status.get("mode"),
                 "first_state": describe(self.states.last())}
 

@@ -74,7 +74,7 @@ def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
         schemas = {s.name: s for s in summary.schemas.values()}
         channels = {c.topic: c for c in summary.channels.values()}
         counts = summary.statistics.channel_message_counts
-    assert set(channels) == {f"/beltarm/{config.arm_id}/{topic}" for topic in (*SCHEMAS, "tick")}
+    assert set(channels) == {f"/beltarm/{config.arm_id}/{topic}" for topic in (*SCHEMAS, "tick", "plant")}
     for topic, (schema_name, _) in SCHEMAS.items():
         channel = channels[f"/beltarm/{config.arm_id}/{topic}"]
         assert channel.message_encoding == "json"
@@ -114,6 +114,39 @@ def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
                 continue
             problems = conforms(json.loads(message.data), json.loads(schema.data))
             assert not problems, (channel.topic, problems)
+
+
+def test_truth_round_trips_as_values_and_as_json(arm, config, tmp_path):
+    """The simulator's truth: read back from its values' batches (``plant``), equal to what was recorded
+    and to its JSON twin for viewers (``truth``)."""
+    from beltarmd.daemon.recorder import TRUTH_DTYPE
+    from beltarmd.sim.truth import FIELDS, N_VALUES
+    rec = Recorder(config, Controller(arm))
+    path = tmp_path / "truth.mcap"
+    rec.start(path)
+    t0 = time.monotonic_ns()
+    values = np.random.default_rng(3).normal(size=(200, N_VALUES))
+    for k, v in enumerate(values):
+        rec.truth(v.astype("<f8").tobytes(), t0 + k * 1_000_000)
+        if k == 100:
+            time.sleep(0.05)                                     # two or more batches
+    time.sleep(0.05)
+    rec.stop()
+    r = read_recording(path)
+    np.testing.assert_array_equal(r.truth["stamp_ns"], t0 + np.arange(200) * 1_000_000)
+    k = 0
+    for name, n in FIELDS:
+        np.testing.assert_array_equal(r.truth[name], values[:, k] if n == 1 else values[:, k:k + n])
+        k += n
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        counts = reader.get_summary().statistics.channel_message_counts
+        channels = {c.topic: c.id for c in reader.get_summary().channels.values()}
+        json_truth = [json.loads(m.data) for _, c, m in reader.iter_messages() if c.topic.endswith("/truth")]
+    assert counts[channels[f"/beltarm/{config.arm_id}/truth"]] == 200
+    assert 2 <= counts[channels[f"/beltarm/{config.arm_id}/plant"]] < 200
+    np.testing.assert_allclose([m["joint_angle"] for m in json_truth], r.truth["joint_angle"])
+    assert TRUTH_DTYPE.itemsize == 8 + 8 * N_VALUES
 
 
 def test_a_recorder_behind_drops_the_oldest_states(arm, config, tmp_path, monkeypatch):

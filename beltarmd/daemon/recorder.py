@@ -24,6 +24,11 @@ topic                       schema                   one message per
                                                      ``numpy``, the schema the dtype's ``descr`` as
                                                      JSON); what :func:`read_recording` reads the
                                                      state from
+``/beltarm/<arm>/plant``    ``beltarm.truth.v1``     batch of truth messages as their values: records of
+                                                     :data:`TRUTH_DTYPE` (``stamp_ns`` then the
+                                                     ``beltarmd.sim.truth`` fields), message encoding
+                                                     ``numpy``; what :func:`read_recording` reads the
+                                                     truth from
 ==========================  =======================  ==================================================
 
 Log times are wall-clock ns (CLOCK_MONOTONIC stamps shifted by the offset at the recording's start); the
@@ -102,6 +107,9 @@ def _truth_schema() -> dict:
 
 _OBJECT = {"type": "object"}
 TICK_SCHEMA, TICK_ENCODING = "beltarm.tick.v2", "numpy"   # the raw tick-record channel
+TRUTH_BATCH_SCHEMA = "beltarm.truth.v1"                    # the raw truth channel (topic "plant")
+TRUTH_DTYPE = np.dtype([("stamp_ns", "<u8")] + [(name, "<f8", (n,)) if n > 1 else (name, "<f8")
+                                                for name, n in TRUTH_FIELDS])
 
 SCHEMAS = {
     "state": (STATE_SCHEMA, _state_schema()),
@@ -240,6 +248,8 @@ class Recorder:
             # the state's bytes as well: read back in one np.frombuffer (a 30 s run's JSON takes seconds)
             schema_id = writer.register_schema(TICK_SCHEMA, TICK_ENCODING, json.dumps(STATE_DTYPE.descr).encode())
             self._channels["tick"] = writer.register_channel(f"/beltarm/{self.arm_id}/tick", TICK_ENCODING, schema_id)
+            schema_id = writer.register_schema(TRUTH_BATCH_SCHEMA, TICK_ENCODING, json.dumps(TRUTH_DTYPE.descr).encode())
+            self._channels["plant"] = writer.register_channel(f"/beltarm/{self.arm_id}/plant", TICK_ENCODING, schema_id)
             writer.add_metadata("beltarm", {k: json.dumps(v) for k, v in self._meta().items()})
             self._writer, self._stream, self.path = writer, stream, path
             self.messages = self.dropped = 0
@@ -303,14 +313,26 @@ class Recorder:
     def _drain(self) -> None:
         self._write_states()
         self._watch_controller()
-        while self._truth:
-            stamp, payload = self._truth.popleft()
-            truth = decode_truth(payload)
-            self._write("truth", stamp, {"stamp_ns": stamp, **{k: v.tolist() if hasattr(v, "tolist") else v
-                                                               for k, v in truth.items()}})
+        self._write_truth()
         while self._events:
             topic, stamp, message = self._events.popleft()
             self._write(topic, stamp, {"stamp_ns": stamp, **message})
+
+    def _write_truth(self) -> None:
+        """The truth that came since the last drain: its values in one batch (``plant``), and each message
+        as JSON for viewers (``truth``)."""
+        batch = []
+        while self._truth:
+            stamp, payload = self._truth.popleft()
+            truth = decode_truth(payload)
+            batch.append((stamp, *truth.values()))
+            self._write("truth", stamp, {"stamp_ns": stamp, **{k: v.tolist() if hasattr(v, "tolist") else v
+                                                               for k, v in truth.items()}})
+        if batch:
+            records = np.array(batch, TRUTH_DTYPE)
+            first = int(records["stamp_ns"][0]) + self._offset_ns
+            self._writer.add_message(self._channels["plant"], log_time=first, publish_time=first,
+                                     data=records.tobytes())
 
     def _write_states(self) -> None:
         head, tail = self._head, self._tail
@@ -422,6 +444,7 @@ def read_recording(path, fields=None) -> Recording:
                     meta = {k: json.loads(v) for k, v in record.metadata.items()}
             raw: dict[str, list] = {}
             ticks: list = []
+            plant: list = []
             # in file order (mcap's log-time order merges through a heap: most of the reading time), then
             # each channel sorted by log time (already nearly sorted: linear for Python's sort)
             for schema, channel, message in reader.iter_messages(log_time_order=False):
@@ -429,11 +452,17 @@ def read_recording(path, fields=None) -> Recording:
                 if channel.message_encoding == TICK_ENCODING and schema is not None and schema.name == TICK_SCHEMA:
                     ticks.append((message.log_time, message.data))
                     continue
+                if (channel.message_encoding == TICK_ENCODING and schema is not None
+                        and schema.name == TRUTH_BATCH_SCHEMA):
+                    plant.append((message.log_time, message.data))
+                    continue
                 if channel.message_encoding != "json":
                     continue
                 raw.setdefault(channel.topic.rsplit("/", 1)[-1], []).append((message.log_time, message.data))
             if ticks:                         # the state from its bytes; its JSON twin is for viewers
                 raw.pop("state", None)
+            if plant:                         # the truth likewise
+                raw.pop("truth", None)
             for topic, messages in raw.items():
                 messages.sort(key=lambda m: m[0])
                 columns[topic] = json.loads(b"[" + b",".join(m[1] for m in messages) + b"]")
@@ -459,5 +488,11 @@ def read_recording(path, fields=None) -> Recording:
         state = arrays(columns.pop("state", []))
     if state is not None:
         state["mode_name"] = np.array([MODE_NAMES[m] if m < len(MODE_NAMES) else str(m) for m in state["mode"]])
-    truth = arrays(columns.pop("truth", []))
+    if plant:
+        plant.sort(key=lambda m: m[0])
+        records = np.frombuffer(b"".join(m[1] for m in plant), TRUTH_DTYPE)
+        truth = {name: records[name].copy() for name in TRUTH_DTYPE.names if fields is None or name in fields}
+        columns.pop("truth", None)
+    else:                                     # a recording of before the plant channel
+        truth = arrays(columns.pop("truth", []))
     return Recording(meta=meta, state=state, truth=truth, events=columns, topics=topics)

@@ -5,6 +5,7 @@ with mutual TLS on tls/127.0.0.1 and per-arm access control enforced by the rout
 ``beltarmctl --arm ID`` through the router reaches each; the operator of one arm cannot command the other;
 a viewer reads both and commands neither.
 """
+import itertools
 import json
 import subprocess
 import sys
@@ -96,8 +97,10 @@ def test_acl_is_per_arm(fleet):
     assert reply["state"] == "reached", reply
     left = clients["viewer", "left"].status()
     assert left["goal"] is None and max(abs(q) for q in left["joint_angle"]) < 0.02   # the left arm did not move
-    states = list(clients["viewer", "right"].states(0.3))
-    assert len(states) > 50 and abs(states[-1]["joint_angle"][0] - 0.2) < 0.02
+    stream = clients["viewer", "right"].states(10.0)               # 51 of them, however fast the viewer reads
+    states = list(itertools.islice(stream, 51))
+    stream.close()
+    assert len(states) == 51 and abs(states[-1]["joint_angle"][0] - 0.2) < 0.02
     assert clients["viewer", "left"].estop()["ok"]           # estop is open to every authorised client
     assert clients["viewer", "left"].status()["mode"] == "FAULT"
     assert clients["viewer", "right"].status()["mode"] == "HOLD"

@@ -16,7 +16,7 @@ from mcap.reader import make_reader
 
 from beltarmd.io.zenoh_link import STATE_DTYPE
 from beltarmd.client import Client, ClientError
-from beltarmd.daemon.recorder import read_recording
+from beltarmd.daemon.recorder import TRUTH_DTYPE, read_recording
 
 BELTARMD = Path(sys.executable).parent / "beltarmd"
 
@@ -102,11 +102,13 @@ def test_record_from_start_then_stop_and_start_over_zenoh(daemon, tmp_path):
     with open(first, "rb") as f:
         summary = make_reader(f).get_summary()
     topics = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
-    assert {t.rsplit("/", 1)[-1] for t in topics} == {"state", "tick", "truth", "request", "goal", "mode", "fault"}
+    assert {t.rsplit("/", 1)[-1] for t in topics} == {"state", "tick", "truth", "plant", "request", "goal", "mode", "fault"}
     assert all(s.encoding == "jsonschema" and json.loads(s.data)["type"] == "object"
-               for t, s in topics.items() if not t.endswith("/tick"))
-    tick = next(s for t, s in topics.items() if t.endswith("/tick"))     # the raw channel: its dtype as JSON
+               for t, s in topics.items() if not t.endswith(("/tick", "/plant")))
+    tick = next(s for t, s in topics.items() if t.endswith("/tick"))     # the raw channels: their dtype as JSON
     assert np.dtype([tuple(f) for f in json.loads(tick.data)]) == STATE_DTYPE
+    plant = next(s for t, s in topics.items() if t.endswith("/plant"))
+    assert np.dtype([tuple(f) for f in json.loads(plant.data)]) == TRUTH_DTYPE
     rec = read_recording(first)
     assert rec.meta["source"] == "beltarmd" and rec.meta["rate_hz"] == 1000.0
     seq = rec.state["seq"]

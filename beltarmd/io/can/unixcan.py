@@ -353,6 +353,28 @@ class Wire:
                     self._drop(node)
 
 
+_OFFSET = [0.0, -1.0]               # time.time() - time.monotonic(), and when it was taken (monotonic)
+OFFSET_REFRESH_S = 1.0
+
+
+def _wall_offset() -> float:
+    """``time.time() - time.monotonic()`` for python-can's wall-clock stamps: taken at most once a second,
+    as the tightest of three readings. One reading per frame differed from frame to frame by however long
+    the thread was preempted between the two clock reads (µs to ms on a loaded machine), which showed as
+    frames overlapping or gapping on the wire."""
+    now = time.monotonic()
+    if now - _OFFSET[1] >= OFFSET_REFRESH_S:
+        best = None
+        for _ in range(3):
+            t0 = time.monotonic()
+            wall = time.time()
+            t1 = time.monotonic()
+            if best is None or t1 - t0 < best[0]:
+                best = (t1 - t0, wall - 0.5 * (t0 + t1))
+        _OFFSET[0], _OFFSET[1] = best[1], now
+    return _OFFSET[0]
+
+
 def _order(p):
     return (p[1], p[0], p[2])
 
@@ -532,7 +554,7 @@ class UnixCanBus(can.BusABC):
         kind, flags, dlc, can_id, _, end, data = FRAME.unpack(datagram)
         if end > self._not_before:
             self._not_before = end
-        msg = can.Message(timestamp=end + (time.time() - time.monotonic()), arbitration_id=can_id,
+        msg = can.Message(timestamp=end + _wall_offset(), arbitration_id=can_id,
                           is_extended_id=bool(flags & FLAG_EXTENDED), is_remote_frame=bool(flags & FLAG_REMOTE),
                           is_error_frame=bool(flags & FLAG_ERROR), dlc=dlc, data=data[:dlc], channel=self.channel)
         try:
@@ -565,7 +587,7 @@ class UnixCanBus(can.BusABC):
         kind, flags, dlc, can_id, _, end, data = FRAME.unpack_from(self._buffer)
         if end > self._not_before:
             self._not_before = end
-        msg = can.Message(timestamp=end + (time.time() - time.monotonic()), arbitration_id=can_id,
+        msg = can.Message(timestamp=end + _wall_offset(), arbitration_id=can_id,
                           is_extended_id=bool(flags & FLAG_EXTENDED), is_remote_frame=bool(flags & FLAG_REMOTE),
                           is_error_frame=bool(flags & FLAG_ERROR), dlc=dlc, data=data[:dlc], channel=self.channel)
         return msg, False

@@ -447,7 +447,16 @@ def read_recording(path, fields=None) -> Recording:
             plant: list = []
             # in file order (mcap's log-time order merges through a heap: most of the reading time), then
             # each channel sorted by log time (already nearly sorted: linear for Python's sort)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
+            # the JSON twins of the raw channels (for viewers) are not even parsed when the raw ones exist
+            summary = reader.get_summary()
+            topics_read = None
+            if summary is not None:
+                names = {c.topic: summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else ""
+                         for c in summary.channels.values()}
+                twins = {TICK_SCHEMA: "/state", TRUTH_BATCH_SCHEMA: "/truth"}
+                skip = tuple(twins[n] for n in names.values() if n in twins)
+                topics_read = [t for t in names if not (skip and t.endswith(skip))]
+            for schema, channel, message in reader.iter_messages(topics=topics_read, log_time_order=False):
                 topics[channel.topic] = (schema.name if schema else "", channel.message_encoding)
                 if channel.message_encoding == TICK_ENCODING and schema is not None and schema.name == TICK_SCHEMA:
                     ticks.append((message.log_time, message.data))

@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from beltarmd.io.can.busload import _crc15, _crc15_bitwise, frame_bits, stuff_bits, stuffed_frame_bits
+from beltarmd.io.can.busload import CRC15_POLYNOMIAL, _crc15, frame_bits, stuff_bits, stuffed_frame_bits
 from beltarmd.io.can.motors import CAN_ERR_BUSOFF, MotorBus
 from beltarmd.io.can.unixcan import CAN_ERR_ACK, ENV_DIR, Wire
 
@@ -57,6 +57,17 @@ def test_stuff_bits_as_a_transmitter_inserts_them():
         assert frame_bits(len(data), False) <= n <= frame_bits(len(data), True)
     # all-zero payload: long runs, many stuff bits; the same content, the same length
     assert stuffed_frame_bits(0, bytes(8)) > stuffed_frame_bits(0x555, bytes([0x55] * 8))
+
+
+def _crc15_bitwise(value: int, n_bits: int) -> int:
+    """CAN's CRC-15 as the specification gives it: one bit at a time, most significant first."""
+    crc = 0
+    for i in range(n_bits - 1, -1, -1):
+        top = ((value >> i) ^ (crc >> 14)) & 1
+        crc = (crc << 1) & 0x7FFF
+        if top:
+            crc ^= CRC15_POLYNOMIAL
+    return crc
 
 
 def test_the_crc_a_byte_at_a_time_is_the_bit_by_bit_one():

@@ -106,10 +106,12 @@ def _truth_schema() -> dict:
 
 
 _OBJECT = {"type": "object"}
-TICK_SCHEMA, TICK_ENCODING = "beltarm.tick.v2", "numpy"   # the raw tick-record channel
-TRUTH_BATCH_SCHEMA = "beltarm.truth.v1"                    # the raw truth channel (topic "plant")
 TRUTH_DTYPE = np.dtype([("stamp_ns", "<u8")] + [(name, "<f8", (n,)) if n > 1 else (name, "<f8")
                                                 for name, n in TRUTH_FIELDS])
+TICK_SCHEMA, TRUTH_BATCH_SCHEMA = "beltarm.tick.v2", "beltarm.truth.v1"
+RAW_ENCODING = "numpy"           # a raw channel's messages: records of its dtype back to back
+# raw channel topic -> (schema, records' dtype, its JSON twin for viewers, not read back when it is there)
+RAW_CHANNELS = {"tick": (TICK_SCHEMA, STATE_DTYPE, "state"), "plant": (TRUTH_BATCH_SCHEMA, TRUTH_DTYPE, "truth")}
 
 SCHEMAS = {
     "state": (STATE_SCHEMA, _state_schema()),
@@ -245,11 +247,12 @@ class Recorder:
             for topic, (schema_name, schema) in SCHEMAS.items():
                 schema_id = writer.register_schema(schema_name, "jsonschema", json.dumps(schema).encode())
                 self._channels[topic] = writer.register_channel(f"/beltarm/{self.arm_id}/{topic}", "json", schema_id)
-            # the state's bytes as well: read back in one np.frombuffer (a 30 s run's JSON takes seconds)
-            schema_id = writer.register_schema(TICK_SCHEMA, TICK_ENCODING, json.dumps(STATE_DTYPE.descr).encode())
-            self._channels["tick"] = writer.register_channel(f"/beltarm/{self.arm_id}/tick", TICK_ENCODING, schema_id)
-            schema_id = writer.register_schema(TRUTH_BATCH_SCHEMA, TICK_ENCODING, json.dumps(TRUTH_DTYPE.descr).encode())
-            self._channels["plant"] = writer.register_channel(f"/beltarm/{self.arm_id}/plant", TICK_ENCODING, schema_id)
+            # the state's and the truth's values as well: read back in one np.frombuffer (a 30 s run's JSON
+            # takes seconds)
+            for topic, (schema_name, dtype, _) in RAW_CHANNELS.items():
+                schema_id = writer.register_schema(schema_name, RAW_ENCODING, json.dumps(dtype.descr).encode())
+                self._channels[topic] = writer.register_channel(f"/beltarm/{self.arm_id}/{topic}", RAW_ENCODING,
+                                                                schema_id)
             writer.add_metadata("beltarm", {k: json.dumps(v) for k, v in self._meta().items()})
             self._writer, self._stream, self.path = writer, stream, path
             self.messages = self.dropped = 0
@@ -329,10 +332,13 @@ class Recorder:
             self._write("truth", stamp, {"stamp_ns": stamp, **{k: v.tolist() if hasattr(v, "tolist") else v
                                                                for k, v in truth.items()}})
         if batch:
-            records = np.array(batch, TRUTH_DTYPE)
-            first = int(records["stamp_ns"][0]) + self._offset_ns
-            self._writer.add_message(self._channels["plant"], log_time=first, publish_time=first,
-                                     data=records.tobytes())
+            self._write_raw("plant", np.array(batch, TRUTH_DTYPE))
+
+    def _write_raw(self, topic: str, records: np.ndarray, sequence: int = 0) -> None:
+        """A batch of records in one message of a raw channel, at the first one's time."""
+        first = int(records["stamp_ns"][0]) + self._offset_ns
+        self._writer.add_message(self._channels[topic], log_time=first, publish_time=first,
+                                 data=records.tobytes(), sequence=sequence)
 
     def _write_states(self) -> None:
         head, tail = self._head, self._tail
@@ -349,10 +355,8 @@ class Recorder:
             self.dropped += lost
             records = records[lost:]
         self._tail = head
-        if len(records):                           # the batch's records in one message, at the first one's time
-            first = int(records["stamp_ns"][0]) + self._offset_ns
-            self._writer.add_message(self._channels["tick"], log_time=first, publish_time=first,
-                                     data=records.tobytes(), sequence=int(records["seq"][0]))
+        if len(records):
+            self._write_raw("tick", records, sequence=int(records["seq"][0]))
         columns = {name: records[name].tolist() for name in STATE_DTYPE.names}
         for k in range(len(records)):
             message = {name: columns[name][k] for name in STATE_DTYPE.names}
@@ -443,35 +447,29 @@ def read_recording(path, fields=None) -> Recording:
                 if record.name == "beltarm":
                     meta = {k: json.loads(v) for k, v in record.metadata.items()}
             raw: dict[str, list] = {}
-            ticks: list = []
-            plant: list = []
-            # in file order (mcap's log-time order merges through a heap: most of the reading time), then
-            # each channel sorted by log time (already nearly sorted: linear for Python's sort)
-            # the JSON twins of the raw channels (for viewers) are not even parsed when the raw ones exist
+            by_schema = {schema_name: topic for topic, (schema_name, _, _) in RAW_CHANNELS.items()}
+            batches: dict[str, list] = {topic: [] for topic in RAW_CHANNELS}
+            # the JSON twins of the raw channels (for viewers) are not even parsed when the raw ones are there
             summary = reader.get_summary()
             topics_read = None
             if summary is not None:
                 names = {c.topic: summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else ""
                          for c in summary.channels.values()}
-                twins = {TICK_SCHEMA: "/state", TRUTH_BATCH_SCHEMA: "/truth"}
-                skip = tuple(twins[n] for n in names.values() if n in twins)
-                topics_read = [t for t in names if not (skip and t.endswith(skip))]
+                twins = tuple(f"/{RAW_CHANNELS[by_schema[n]][2]}" for n in names.values() if n in by_schema)
+                topics_read = [t for t in names if not (twins and t.endswith(twins))]
+            # in file order (mcap's log-time order merges through a heap: most of the reading time), then
+            # each channel sorted by log time (already nearly sorted: linear for Python's sort)
             for schema, channel, message in reader.iter_messages(topics=topics_read, log_time_order=False):
                 topics[channel.topic] = (schema.name if schema else "", channel.message_encoding)
-                if channel.message_encoding == TICK_ENCODING and schema is not None and schema.name == TICK_SCHEMA:
-                    ticks.append((message.log_time, message.data))
-                    continue
-                if (channel.message_encoding == TICK_ENCODING and schema is not None
-                        and schema.name == TRUTH_BATCH_SCHEMA):
-                    plant.append((message.log_time, message.data))
+                if channel.message_encoding == RAW_ENCODING and schema is not None and schema.name in by_schema:
+                    batches[by_schema[schema.name]].append((message.log_time, message.data))
                     continue
                 if channel.message_encoding != "json":
                     continue
                 raw.setdefault(channel.topic.rsplit("/", 1)[-1], []).append((message.log_time, message.data))
-            if ticks:                         # the state from its bytes; its JSON twin is for viewers
-                raw.pop("state", None)
-            if plant:                         # the truth likewise
-                raw.pop("truth", None)
+            for topic, batch in batches.items():   # a raw channel read: its JSON twin is for viewers
+                if batch:
+                    raw.pop(RAW_CHANNELS[topic][2], None)
             for topic, messages in raw.items():
                 messages.sort(key=lambda m: m[0])
                 columns[topic] = json.loads(b"[" + b",".join(m[1] for m in messages) + b"]")
@@ -487,21 +485,19 @@ def read_recording(path, fields=None) -> Recording:
                 if not isinstance(messages[0][name], (str, dict)) and messages[0][name] is not None
                 and (fields is None or name in fields)}
 
-    if ticks:
-        ticks.sort(key=lambda m: m[0])
-        records = np.frombuffer(b"".join(m[1] for m in ticks), STATE_DTYPE)
-        state = {name: records[name].copy() for name in STATE_DTYPE.names if fields is None or name in fields}
-        state["mode"] = records["mode"].copy()
-        columns.pop("state", None)
-    else:                                     # a recording of before the tick channel
-        state = arrays(columns.pop("state", []))
+    def from_raw(topic, always=()):
+        """A raw channel's records as arrays; a recording of before that channel: its JSON twin's."""
+        batch = batches[topic]
+        if not batch:
+            return arrays(columns.pop(RAW_CHANNELS[topic][2], []))
+        batch.sort(key=lambda m: m[0])
+        dtype = RAW_CHANNELS[topic][1]
+        records = np.frombuffer(b"".join(m[1] for m in batch), dtype)
+        return {name: records[name].copy() for name in dtype.names
+                if fields is None or name in fields or name in always}
+
+    state = from_raw("tick", always=("mode",))
     if state is not None:
         state["mode_name"] = np.array([MODE_NAMES[m] if m < len(MODE_NAMES) else str(m) for m in state["mode"]])
-    if plant:
-        plant.sort(key=lambda m: m[0])
-        records = np.frombuffer(b"".join(m[1] for m in plant), TRUTH_DTYPE)
-        truth = {name: records[name].copy() for name in TRUTH_DTYPE.names if fields is None or name in fields}
-        columns.pop("truth", None)
-    else:                                     # a recording of before the plant channel
-        truth = arrays(columns.pop("truth", []))
+    truth = from_raw("plant")
     return Recording(meta=meta, state=state, truth=truth, events=columns, topics=topics)

@@ -39,17 +39,6 @@ def frame_bits(data_bytes: int, worst_case: bool = True) -> int:
 CRC15_POLYNOMIAL = 0x4599
 
 
-def _crc15_bitwise(value: int, n_bits: int) -> int:
-    """CAN's CRC-15 of the ``n_bits`` low bits of ``value``, most significant first, one bit at a time."""
-    crc = 0
-    for i in range(n_bits - 1, -1, -1):
-        top = ((value >> i) ^ (crc >> 14)) & 1
-        crc = (crc << 1) & 0x7FFF
-        if top:
-            crc ^= CRC15_POLYNOMIAL
-    return crc
-
-
 def _crc15_table() -> tuple:
     """What eight bit steps of the CRC make of the register's top byte (the byte-wise table)."""
     table = []
@@ -65,9 +54,10 @@ _CRC15_TABLE = _crc15_table()
 
 
 def _crc15(value: int, n_bits: int) -> int:
-    """:func:`_crc15_bitwise`, a byte at a time (the simulated wire counts the stuff bits of every frame
-    it carries: bit by bit that was about 16 us of Python per frame). Leading zero bits leave a CRC with a
-    zero start value unchanged, so the bits are taken as ``ceil(n_bits / 8)`` whole bytes."""
+    """CAN's CRC-15 of the ``n_bits`` low bits of ``value`` (most significant first), a byte at a time (the
+    simulated wire counts the stuff bits of every frame it carries: bit by bit that was about 16 us of
+    Python per frame). Leading zero bits leave a CRC with a zero start value unchanged, so the bits are
+    taken as ``ceil(n_bits / 8)`` whole bytes."""
     crc, table = 0, _CRC15_TABLE
     for byte in value.to_bytes((n_bits + 7) // 8, "big"):
         crc = ((crc << 8) & 0x7FFF) ^ table[((crc >> 7) ^ byte) & 0xFF]

@@ -44,6 +44,15 @@ class ClientError(BeltarmError):
     """No daemon answered, or its answer was not understood."""
 
 
+class NoReply(ClientError):
+    """No daemon answered a query. ``waited_s``: how long the query ran; well under ``timeout_s`` when
+    zenoh ended it at once because no daemon's queryable was reachable at that moment."""
+
+    def __init__(self, message: str, waited_s: float, timeout_s: float):
+        super().__init__(message)
+        self.waited_s, self.timeout_s = waited_s, timeout_s
+
+
 class Refused(BeltarmError):
     """The daemon refused a command; ``reason`` is its reason, ``reply`` its whole reply."""
 
@@ -86,6 +95,7 @@ class Client:
     def request(self, name: str, timeout_s: float | None = None, **args) -> dict:
         """Query ``beltarm/<arm_id>/<name>`` with ``args`` as JSON; the reply dict."""
         timeout = timeout_s or self.timeout_s
+        t0 = time.monotonic()
         # every reply, not zenoh's consolidated newest: the query ends when each queryable has answered
         replies = list(self.session.get(key(self.arm_id, name), payload=json.dumps(args), encoding=JSON_ENCODING,
                                         timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE))
@@ -102,8 +112,11 @@ class Client:
                 return json.loads(reply.ok.payload.to_string())
             except ValueError as exc:
                 raise ClientError(f"{name}: reply is not JSON ({exc})") from None
-        raise ClientError(f"no beltarmd answered {key(self.arm_id, name)} within {timeout:g} s "
-                          f"(connected to {', '.join(self.endpoints)}; is the daemon running, is the arm id right?)")
+        waited_s = time.monotonic() - t0
+        ended = (f"within {timeout:g} s" if waited_s >= 0.5 * timeout else
+                 f"(the query ended after {waited_s:.1f} s of {timeout:g}: no daemon's queryable was reachable)")
+        raise NoReply(f"no beltarmd answered {key(self.arm_id, name)} {ended} (connected to "
+                      f"{', '.join(self.endpoints)}; is the daemon running, is the arm id right?)", waited_s, timeout)
 
     def command(self, name: str, **args) -> dict:
         """:meth:`request`, with a refusal raised as :class:`Refused` (unless ``raise_refused`` is off)."""

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from beltarmd.client import Client, ClientError
+from beltarmd.client import Client, ClientError, NoReply
 from beltarmd.errors import ConfigError
 from beltarmd.control.record import TickRecord
 from beltarmd.io.zenoh_link import STATE_DTYPE, STATE_ENCODING, DaemonLink, decode_state, session_config
@@ -110,9 +110,12 @@ def test_no_daemon_is_a_clear_error(config):
     endpoint = free_endpoint()                        # a zenoh peer, but no daemon for this arm
     link = DaemonLink(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
     try:
-        client = Client(endpoint, arm_id="arm2", timeout_s=0.3, liveliness=False, raise_refused=False)
-        with pytest.raises(ClientError, match="no beltarmd answered beltarm/arm2/status"):
+        client = Client(endpoint, arm_id="arm2", timeout_s=30.0, liveliness=False, raise_refused=False)
+        with pytest.raises(NoReply, match="no beltarmd answered beltarm/arm2/status") as caught:
             client.status()
+        # no queryable for arm2 anywhere: zenoh ends the query at once, and the error says so (not "within 30 s")
+        assert caught.value.waited_s < 0.5 * caught.value.timeout_s
+        assert "the query ended after" in str(caught.value) and "within 30 s" not in str(caught.value)
         client.close()
     finally:
         link.close()

@@ -53,8 +53,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     which.add_argument("--scenario", type=Path, metavar="FILE",
                        help="another guest-side scenario script (default: tools/hil/scenario.py, the daemon "
                             "end to end, once beltarmd's daemon exists; the smoke scenario before)")
-    parser.add_argument("--budget", type=float, default=300.0, metavar="S",
-                        help="the whole run, provisioning included, must finish within S seconds (default 300)")
+    parser.add_argument("--budget", type=float, default=600.0, metavar="S",
+                        help="the whole run, provisioning included, must finish within S seconds (default 600; a busy host slows the emulated guest 2-5x)")
     parser.add_argument("--cpus", type=int, default=2, help="guest CPUs (default 2)")
     parser.add_argument("--memory", default="2G", help="guest memory (default 2G)")
     parser.add_argument("--keep", action="store_true", help="keep the shared folder (verdict, logs) on success too")

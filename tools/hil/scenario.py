@@ -58,8 +58,9 @@ def parse_args() -> argparse.Namespace:
     p.add_argument("--max-final-mrad", type=float, default=20.0, help="tracking final error bound (20 mrad)")
     p.add_argument("--cli", action="store_true",
                    help="also check beltarmctl status --json (one more Python start: 20-80 s under emulation)")
-    p.add_argument("--min-in-time", type=float, default=95.0,
-                   help="ticks with every reply in time, percent of the ticks with the motors on (default 95)")
+    p.add_argument("--min-in-time", type=float, default=None,
+                   help="ticks with every reply in time, percent of the ticks with the motors on (default: "
+                        "100 x (1 - safety.max_reply_loss_fraction), the daemon's own fault bound)")
     return p.parse_args()
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from beltarmd.client import Client, ClientError
+from beltarmd.client import Client, ClientError, NoReply
 from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODE_NAMES, STATE_DTYPE
 from verdict import StepFailed
 from wire import drop_frames
@@ -22,7 +22,7 @@ from wire import drop_frames
 REPO = Path(__file__).resolve().parents[2]
 BELTARMCTL = REPO / ".venv" / "bin" / "beltarmctl"
 MODE = {name: i for i, name in enumerate(MODE_NAMES)}
-START_TIMEOUT_S = 150.0   # Python start-up of the daemon and the simulator under emulation
+START_TIMEOUT_S = 300.0   # Python start-up of the daemon and the simulator under emulation (CI: 98-113 s)
 CTL_TIMEOUT_S = 120.0     # one beltarmctl call, its own start-up included
 QUERY_TIMEOUT_S = 30.0    # a reply to a query under emulation: a run's preparation (link process) took 6-10 s+
 STATUS_KEYS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_torque", "faults", "loop")
@@ -108,10 +108,19 @@ class ArmChecks:
     def command(self, name: str, *args, **kwargs) -> dict:
         """A client request (enable, goto, ...); StepFailed when refused, unanswered or not reached."""
         t0 = time.monotonic()
-        try:
-            reply = getattr(self.client, name)(*args, **kwargs)
-        except ClientError as exc:
-            raise StepFailed(f"{name}: {exc}") from None
+        while True:
+            try:
+                reply = getattr(self.client, name)(*args, **kwargs)
+                break
+            except NoReply as exc:
+                # ended at once, no daemon's queryable reachable: not delivered, so asking again is safe (CI,
+                # emulated guest: a status 5 s after the fault ended so, the next queries were answered)
+                if exc.waited_s >= 0.5 * exc.timeout_s or time.monotonic() - t0 > QUERY_TIMEOUT_S:
+                    raise StepFailed(f"{name}: {exc}") from None
+                print(f"hil: {name}: no reply after {exc.waited_s:.1f} s, not delivered: asking again", flush=True)
+                time.sleep(0.5)
+            except ClientError as exc:
+                raise StepFailed(f"{name}: {exc}") from None
         print(f"hil: {name} -> {brief(reply)} ({time.monotonic() - t0:.1f} s)", flush=True)
         if not reply.get("ok", True) or reply.get("timed_out") or reply.get("state") in ("not_reached", "aborted"):
             raise StepFailed(f"{name} {brief(args)}: {brief(reply)}")
@@ -340,21 +349,36 @@ class ArmChecks:
         ticks = int(rec["tick"][-1]) - int(rec["tick"][0]) + 1
         measured_hz = (ticks - 1) / span_s if span_s > 0 else 0.0
         gaps = int(np.count_nonzero(np.diff(rec["seq"].astype(np.int64)) != 1))
-        self.figures.update(ticks=ticks, measured_hz=measured_hz, in_time=in_time)
+        # every deadline either met or counted: between two state messages the deadlines (their stamps) advance
+        # by one period per tick executed plus one per deadline the loop skipped (counted in "overruns")
+        period_ns = 1e9 / self.rate_hz
+        elapsed = np.diff(rec["stamp_ns"].astype(np.int64)) / period_ns
+        accounted = np.diff(rec["tick"].astype(np.int64)) + np.diff(rec["overruns"].astype(np.int64))
+        unaccounted = int(np.count_nonzero(np.abs(elapsed - accounted) > 0.01))
+        deadlines = int(round((int(rec["stamp_ns"][-1]) - int(rec["stamp_ns"][0])) / period_ns))
+        skipped = int(rec["overruns"][-1]) - int(rec["overruns"][0])
+        missed_pct = 100.0 * skipped / deadlines if deadlines else 0.0
+        self.figures.update(ticks=ticks, measured_hz=measured_hz, in_time=in_time, missed_pct=missed_pct)
+        min_in_time = (self.args.min_in_time if self.args.min_in_time is not None
+                       else 100.0 * (1.0 - self.cfg["safety"]["max_reply_loss_fraction"]))
         figures = {"ticks": ticks, "state_messages": int(len(rec)), "seq_gaps": gaps,
                    "measured_rate_hz": round(measured_hz, 2), "configured_rate_hz": self.rate_hz,
+                   "deadlines": deadlines, "deadlines_skipped": skipped, "missed_pct": round(missed_pct, 2),
+                   "unaccounted_steps": unaccounted,
                    "ticks_motors_on_before_fault": int(len(normal)), "replies_in_time_pct": round(in_time, 3),
+                   "min_in_time_pct": min_in_time,
                    "overruns": int(rec["overruns"][-1]), "jitter_p99_us": float(rec["jitter_p99_us"][-1]),
                    "compute_p99_us": float(rec["compute_p99_us"][-1]),
                    "jitter_max_us": float(rec["jitter_us"].max()), "compute_max_us": float(rec["compute_us"].max())}
         problems = []
-        if in_time < self.args.min_in_time:
-            problems.append(f"every reply in time on {in_time:.2f} % of the ticks (want >= {self.args.min_in_time})")
-        # ticks executed within 10 % of the rate: the loop skips the deadlines a long tick missed (counted in
-        # "overruns"); in the emulated guest, with the daemon's link process beside it, 4-7 % of them were
-        # missed (30-41 of 500-670; 46-49 Hz measured), where 5 % had been the bound with one process
-        if abs(measured_hz - self.rate_hz) > 0.10 * self.rate_hz:
-            problems.append(f"measured {measured_hz:.1f} Hz, configured {self.rate_hz:g} Hz")
+        # replies: the daemon's own bound (it faults when a motor loses more than safety.max_reply_loss_fraction);
+        # how many deadlines a slow guest misses is the emulator's speed, not a property of the daemon (CI saw
+        # 44-49 Hz at 50), so the rate is judged by its accounting, not by a fraction of the configured rate
+        if in_time < min_in_time:
+            problems.append(f"every reply in time on {in_time:.2f} % of the ticks (want >= {min_in_time:g})")
+        if unaccounted:
+            problems.append(f"{unaccounted} steps between state messages where the deadlines advanced by other than "
+                            f"the ticks executed plus the deadlines counted as skipped")
         if problems:
             raise StepFailed("; ".join(problems) + f" ({figures})")
         return figures
@@ -363,7 +387,8 @@ class ArmChecks:
         f = self.figures
         parts = [f"{len(self.cfg['buses'])} buses"]
         if "ticks" in f:
-            parts.append(f"{f['ticks']} ticks at {f['measured_hz']:.0f} Hz, replies in time {f['in_time']:.2f} %")
+            parts.append(f"{f['ticks']} ticks at {f['measured_hz']:.0f} Hz ({f['missed_pct']:.1f} % of the deadlines "
+                         f"skipped, each counted), replies in time {f['in_time']:.2f} %")
         if "goal_error_mrad" in f:
             parts.append(f"goal error {f['goal_error_mrad']:.1f} mrad")
         if "rms_mrad" in f:

@@ -241,8 +241,8 @@ def test_velocity_penalty_gradient_and_hessian(arm):
         d[k, i] = eps
         numeric = (cost.total(xs + d, us) - cost.total(xs - d, us)) / (2 * eps)
         assert numeric == pytest.approx(lx[k, i], rel=1e-4, abs=1e-8)
-    H = cost.state_hessians(xs, us)
-    assert H.shape == (n, 8, 8) and np.allclose(H, H.transpose(0, 2, 1))
+    H = cost.running_hessians(xs, us)                 # [u, x] blocks: the penalties touch x only
+    assert H.shape == (n, 12, 12) and np.allclose(H, H.transpose(0, 2, 1)) and not H[:, :4].any()
 
 
 def test_lockstep_fast_trajectory_figures(config):

@@ -85,14 +85,51 @@ def test_bad_profile_and_duration_refused(planner):
         planner.plan(Q0, QF, "time", 1.0)
 
 
-def test_paper_task_as_an_energy_goal_costs_within_2_percent_of_the_offline_solution(planner):
+@pytest.fixture(scope="module")
+def paper_planner(config):
+    """The energy profile on the paper's cost alone (planning.energy_loss_weight 0: no loss refinement)."""
+    return goal_planner(config, {"time_budget_s": 5.0, "energy_loss_weight": 0.0})
+
+
+def test_paper_task_as_an_energy_goal_costs_within_2_percent_of_the_offline_solution(paper_planner):
+    planner = paper_planner
     offline = load_trajectory(REPO_TRAJECTORIES / "paper_actuation.npz")
     plan = planner.plan(PAPER_TASK.q0, PAPER_TASK.qf, "energy", 0.8)
-    assert plan.used == "energy" and plan.duration_s == pytest.approx(0.8)
+    assert plan.used == "energy" and plan.duration_s == pytest.approx(0.8) and not plan.extra["loss_refined"]
     # judged at the offline solution's own step: the 1 ms law rolled out, the paper's weights
     xs, us = resimulate(planner.dyn, plan.trajectory, planner.limit)
     cost = QuadraticCost.paper("actuation", PAPER_TASK.x_goal, PAPER_TASK.dt).total(xs, us)
     assert cost <= 1.02 * offline.meta["cost"]
+
+
+def test_the_loss_refinement_lowers_the_motors_braking_loss_of_the_papers_plan(planner, paper_planner, plans):
+    # the default (planning.energy_loss_weight > 0) continues from the paper's plan with the braking loss in the
+    # cost; kept only when it reaches the goal within the limits (the contract test) and loses less
+    refined, paper = plans["energy"], paper_planner.plan(Q0, QF, "energy")
+    assert refined.extra["loss_refined"] and paper.used == "energy"
+    assert refined.duration_s == paper.duration_s
+    assert refined.motor_loss_J < 0.8 * paper.motor_loss_J, (refined.motor_loss_J, paper.motor_loss_J)
+
+
+def test_the_loss_term_gradients_are_its_derivatives(planner):
+    from beltarmd.planning.cost import MotorLossCost
+    rng = np.random.default_rng(3)
+    n = 4
+    xs, us = rng.normal(size=(n + 1, 8)) * 3.0, rng.normal(size=(n, 4))
+    cost = MotorLossCost(np.zeros(8), [0.1] * 8, [10.0] * 4, [1.0] * 8, 0.01, S=planner.S, loss_weight=10.0)
+    lx, lu = cost.running_gradients(xs, us)
+    eps = 1e-6
+    for k, i in [(0, 4), (1, 7), (2, 0), (3, 5)]:
+        d = np.zeros_like(xs)
+        d[k, i] = eps
+        assert (cost.total(xs + d, us) - cost.total(xs - d, us)) / (2 * eps) == pytest.approx(lx[k, i], rel=1e-5)
+    for k, i in [(0, 0), (3, 2)]:
+        d = np.zeros_like(us)
+        d[k, i] = eps
+        assert (cost.total(xs, us + d) - cost.total(xs, us - d)) / (2 * eps) == pytest.approx(lu[k, i], rel=1e-5)
+    H = cost.running_hessians(xs, us)                       # Gauss-Newton: symmetric, positive semidefinite
+    assert H.shape == (n, 12, 12) and np.allclose(H, H.transpose(0, 2, 1))
+    assert np.linalg.eigvalsh(H).min() > -1e-9
 
 
 def test_plans_keep_the_joint_ranges_where_the_free_optimum_leaves_them(planner):
@@ -106,11 +143,12 @@ def test_plans_keep_the_joint_ranges_where_the_free_optimum_leaves_them(planner)
 
 
 def test_an_earlier_nearby_goal_warm_starts_the_solve(config):
-    planner = goal_planner(config, {"time_budget_s": 5.0})
+    paper_cost = {"time_budget_s": 5.0, "energy_loss_weight": 0.0}    # the first solve, the one warm-started
+    planner = goal_planner(config, paper_cost)
     first = planner.plan(Q0, QF, "energy", 0.8)
     assert first.extra["warm_start"] == "quintic"
     again = planner.plan(Q0, QF + 0.1, "energy", 0.8)              # 0.1 rad away: within WARM_RADIUS_RAD
-    cold = goal_planner(config, {"time_budget_s": 5.0}).plan(Q0, QF + 0.1, "energy", 0.8)
+    cold = goal_planner(config, paper_cost).plan(Q0, QF + 0.1, "energy", 0.8)
     assert again.extra["warm_start"] == "previous" and cold.extra["warm_start"] == "quintic"
     assert again.iterations < cold.iterations
     assert again.extra["cost"] == pytest.approx(cold.extra["cost"], rel=5e-3)

@@ -176,6 +176,9 @@ PLANNING = Struct({
     "time_budget_s": (Num(min=0.0, exclusive_min=True, max=5.0), 0.5),
     "budget_fallback": (Str(choices=("smooth", "refuse")), "smooth"),   # ... the smooth move, or refuse the goal
     "time_margin": (Num(min=0.0, max=0.5), 0.1),   # time profile: this fraction of each motor's torque kept free
+    # energy profile: weight of the motors' braking loss (J) in the iLQR refinement of the paper's plan, which
+    # runs while the budget lasts (0: the paper's cost alone, about 3x faster to plan)
+    "energy_loss_weight": (Num(min=0.0), 10.0),
 })
 
 

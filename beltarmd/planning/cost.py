@@ -77,3 +77,53 @@ class QuadraticCost:
 
     def terminal_gradient(self, x_n: np.ndarray) -> np.ndarray:
         return self.Qf * (x_n - self.x_goal)
+
+
+@dataclass
+class MotorLossCost(QuadraticCost):
+    """The quadratic cost plus the motors' braking loss (issue 14's energy profile), in actuation space
+    (u = zeta): l_loss = w sum_j phi(zeta_j mu_dot_j), mu_dot = S theta_dot, with phi(p) =
+    1/2 (sqrt(p^2 + eps^2) - p), a smooth max(-p, 0) that is eps/2 at p = 0. sum_j int max(-p_j, 0) dt is the
+    energy loss :mod:`.power` reports: the energy the motors absorb while braking (or while holding the arm
+    against gravity with the motor turning the other way, which dominates on this arm).
+
+    Its Hessian for the backward pass is Gauss-Newton's, phi''(p) grad p grad p^T (PSD); the bilinear term
+    phi'(p) d2p/(dzeta dmu_dot) is left out, as the dynamics' second derivatives are.
+    """
+    S: np.ndarray = None                 # structure matrix (mu = S theta)
+    loss_weight: float = 0.0             # w, per J of loss (the cost's unit: Nm^2 s)
+    loss_epsilon_W: float = 5.0          # eps (W): where phi bends (1 W: slower convergence, no better)
+
+    def _power(self, xs, us):
+        mu_dot = xs[:-1, 4:] @ self.S.T                    # (N, 4)
+        return us * mu_dot, mu_dot
+
+    def _phi(self, p):
+        root = np.sqrt(p * p + self.loss_epsilon_W ** 2)
+        return 0.5 * (root - p), 0.5 * (p / root - 1.0), 0.5 * self.loss_epsilon_W ** 2 / root ** 3
+
+    def total(self, xs, us) -> float:
+        p, _ = self._power(xs, us)
+        return super().total(xs, us) + self.dt * self.loss_weight * float(self._phi(p)[0].sum())
+
+    def running_gradients(self, xs, us):
+        lx, lu = super().running_gradients(xs, us)
+        p, mu_dot = self._power(xs, us)
+        d1 = self.dt * self.loss_weight * self._phi(p)[1]
+        lx = lx.copy()
+        lx[:, 4:] += (d1 * us) @ self.S
+        return lx, lu + d1 * mu_dot
+
+    def running_hessians(self, xs, us) -> np.ndarray:
+        """(N, 12, 12) over [u, x] (the backward pass's order): dt w phi'' grad p grad p^T."""
+        p, mu_dot = self._power(xs, us)
+        d2 = self.dt * self.loss_weight * self._phi(p)[2]       # (N, 4)
+        n = len(us)
+        grad = np.zeros((n, 4, 12))                              # d p_j / d [u, x]
+        j = np.arange(4)
+        grad[:, j, j] = mu_dot
+        grad[:, :, 8:] = us[:, :, None] * self.S[None]
+        return np.einsum("nj,nja,njb->nab", d2, grad, grad)
+
+    def weights(self) -> dict:
+        return {**super().weights(), "motor_loss_weight": self.loss_weight, "loss_epsilon_W": self.loss_epsilon_W}

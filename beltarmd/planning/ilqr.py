@@ -138,9 +138,9 @@ class ILQR:
         L[:, idx_x, idx_x] = self.cost.running_state_curvature(xs)
         L[:, :NU, -1] = L[:, -1, :NU] = lu
         L[:, NU:NU + NX, -1] = L[:, -1, NU:NU + NX] = lx
-        extra = getattr(self.cost, "state_hessians", None)   # a cost beyond the quadratic (e.g. velocity_limits)
-        if extra is not None:
-            L[:, NU:NU + NX, NU:NU + NX] += extra(xs, us)
+        extra = getattr(self.cost, "running_hessians", None)   # a cost beyond the quadratic: [u, x] blocks
+        if extra is not None:                                  # (velocity_limits, MotorLossCost)
+            L[:, :NU + NX, :NU + NX] += extra(xs, us)
         return F, L
 
     def _terminal_value(self, x_n):

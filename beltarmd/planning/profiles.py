@@ -39,7 +39,7 @@ import pinocchio as pin
 from ..errors import GoalError
 from ..model.arm import Arm
 from . import PROFILES
-from .cost import QuadraticCost
+from .cost import MotorLossCost, QuadraticCost
 from .dynamics import ArmDynamics
 from .ilqr import ILQROptions
 from .integrator import rollout
@@ -56,6 +56,7 @@ WARM_RADIUS_RAD = 0.3             # an earlier goal this close (both ends, every
 MEMORY_SIZE = 64                   # solutions remembered per knot count and torque box
 SEARCH_FRACTION = 0.6              # time profile: bisection steps start only within this share of the budget
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
+REFINE_RESERVE_S = 0.05            # energy profile: the loss refinement stops this long before the budget ends
 
 
 @dataclass
@@ -83,6 +84,12 @@ class Plan:
                "fallback": self.fallback}
         out.update(self.extra)
         return out
+
+
+def braking_loss_J(dyn: ArmDynamics, result, dt: float) -> float:
+    """The motors' braking loss of a solution on its knots dt apart (J): -sum_j int min(zeta_j mu_dot_j, 0) dt."""
+    mu_dot = result.xs[:-1, 4:] @ dyn.arm.transmission.S_T
+    return float(-np.minimum(dyn.motor_torques(result.us) * mu_dot, 0.0).sum() * dt)
 
 
 def quintic(q0, qf, s):
@@ -188,13 +195,20 @@ class GoalPlanner:
         return zeta
 
     # ------------------------------------------------------------------ the solves
-    def _solve(self, q0, qf, tf, limit, deadline):
+    def _solve(self, q0, qf, tf, limit, deadline, loss_weight: float = 0.0, start=None):
+        """One box-constrained iLQR solve until ``deadline`` (perf_counter): (task, cost, result, ok).
+        ``start``: an earlier result of this task to continue from (else the warm start of the module
+        docstring); ``ok``: reached the goal within the torque box, the joint and the velocity ranges."""
         task = Task(q0, qf, tf, self.knot_s)
-        cost = QuadraticCost.paper("actuation", task.x_goal, task.dt)
-        cost = replace(cost, joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
-                       limit_weight=LIMIT_WEIGHT)
+        paper = QuadraticCost.paper("actuation", task.x_goal, task.dt)
+        cost = MotorLossCost(paper.x_goal, paper.Q, paper.R, paper.Qf, paper.dt,
+                             joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
+                             limit_weight=LIMIT_WEIGHT, S=self.S, loss_weight=loss_weight)
         quintic = self.warm_start(task)
-        us_init, self.last_warm = self._remembered(task, limit, quintic)
+        if start is None:
+            us_init, self.last_warm = self._remembered(task, limit, quintic)
+        else:
+            us_init = (start.us, start.gains, start.xs)
         options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0))
         us_init, gains_init, xs_init = us_init      # gains: the earlier solution's, about its shifted states
         result = solve_task(self.dyn, cost, task, us_init, limit, options, gains_init=gains_init, xs_init=xs_init)
@@ -205,7 +219,7 @@ class GoalPlanner:
         q = result.xs[:, :4]
         within = bool(((q >= self.lower) & (q <= self.upper)).all())
         ok = reached and inside and within and not fast.any()
-        if ok:
+        if ok and start is None:     # the memory warm-starts first solves (the paper's cost) only
             self._remember(task, limit, quintic, result)
         return task, cost, result, ok
 
@@ -252,7 +266,17 @@ class GoalPlanner:
             task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
             ready_s = time.perf_counter()
             iterations = result.iterations
-            extra = {"warm_start": self.last_warm}
+            extra = {"warm_start": self.last_warm, "loss_refined": False}
+            weight = self.planning["energy_loss_weight"]
+            refine_until = deadline - REFINE_RESERVE_S
+            if ok and weight > 0 and ready_s < refine_until:   # anytime: the paper's plan stands unless bettered
+                refined = self._solve(q0, qf, tf, self.limit, refine_until, weight, start=result)
+                iterations += refined[2].iterations
+                if refined[3] and braking_loss_J(self.dyn, refined[2], task.dt) < braking_loss_J(self.dyn, result, task.dt):
+                    task, cost, result, ok = refined
+                    extra["loss_refined"] = True
+                extra["loss_converged"] = refined[2].converged
+                ready_s = time.perf_counter()
         else:
             fraction = 1.0 - self.planning["time_margin"]
             limit = fraction * self.limit

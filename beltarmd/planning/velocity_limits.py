@@ -58,11 +58,12 @@ class VelocityLimitedCost(QuadraticCost):
         lx[:, :4] += self.joint_weight * self.dt * self._joint_excess(xs[:-1])
         return lx, lu
 
-    def state_hessians(self, xs, us) -> np.ndarray:
+    def running_hessians(self, xs, us) -> np.ndarray:
+        """(N, 12, 12) over [u, x] (the backward pass's order); the penalties act on x only."""
         active = (self._excess(xs[:-1]) != 0).astype(float)            # (N, 4)
-        H = np.zeros((len(us), 8, 8))
-        H[:, 4:, 4:] = self.weight * self.dt * np.einsum("ji,nj,jk->nik", self.S, active, self.S)
-        i = np.arange(4)
+        H = np.zeros((len(us), 12, 12))
+        H[:, 8:, 8:] = self.weight * self.dt * np.einsum("ji,nj,jk->nik", self.S, active, self.S)
+        i = np.arange(4, 8)
         H[:, i, i] = self.joint_weight * self.dt * (self._joint_excess(xs[:-1]) != 0)
         return H
 

@@ -154,3 +154,19 @@ def test_an_earlier_nearby_goal_warm_starts_the_solve(config):
     assert again.extra["cost"] == pytest.approx(cold.extra["cost"], rel=5e-3)
     far = planner.plan(Q0, -QF, "energy", 0.8)
     assert far.extra["warm_start"] == "quintic"
+
+
+def test_a_cycle_goal_again_is_refined_from_its_remembered_refined_plan(config):
+    planner = goal_planner(config, {"time_budget_s": 5.0})
+    first = planner.plan(Q0, QF, "energy", 0.8)                    # (as many knots: the same duration)
+    again = planner.plan(Q0, QF + 0.05, "energy", 0.8)             # the same pick, 0.05 rad off
+    assert first.extra["loss_refined"] and again.extra["loss_refined"]
+    assert again.extra["warm_start"] == "previous" and first.extra["warm_start"] == "quintic"
+    assert again.iterations < first.iterations
+    _check_contract_at(planner, again, QF + 0.05)
+
+
+def _check_contract_at(planner, plan, goal):
+    traj = plan.trajectory
+    assert np.abs(traj.motor_torque).max() <= 6.0 + 1e-9
+    np.testing.assert_allclose(traj.joint_angle[-1], goal, atol=1e-12)

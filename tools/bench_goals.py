@@ -1,6 +1,6 @@
 """goto with each profile through the running daemon, on the compliant simulated arm (embedded default).
 
-    .venv/bin/python tools/bench_goals.py [--pairs N] [--seed S] [--config FILE] [--json]
+    .venv/bin/python tools/bench_goals.py [--pairs N] [--cycles K] [--seed S] [--config FILE] [--json]
 
 Starts ``beltarmd`` (simulated motors + the plant FMU with its belts), enables it and, for N random goal
 pairs (a, b) within 80 % of the joint ranges (fixed seed; default 200; ``--pairs 10`` is the quick mode),
@@ -9,16 +9,24 @@ goto). Per move:
 
 - planning time: the goal's ``received_s`` (the link process took the query) -> ``first_motion_s`` (its
   first command), from the goal record (both CLOCK_MONOTONIC of the daemon's machine);
-- tracking error against the plant's truth: planned profiles, the run report's rms (the controller's own
-  record: truth against the reference, tick by tick); smooth, the truth paired by arrival with the state
-  stream's ticks against the ruckig reference replanned here (±1 tick of alignment);
+- tracking error against the plant's truth, every profile alike: the reference each tick of the goal used
+  against the truth of its time (``beltarmd.sim.truth.tracking_against_truth``: both CLOCK_MONOTONIC);
 - motor energy loss and peak motor power from the truth (applied motor torque x motor velocity, 1 ms
   samples) over the move and 0.1 s after: loss = -sum_j int min(zeta_j mu_dot_j, 0) dt;
-- the largest commanded |zeta| (state stream), the planned duration, fallbacks.
+- residual vibration: the truth's peak deviation from the goal 0.1-0.5 s after the planned end;
+- the largest commanded |zeta| (state stream), the planned duration, fallbacks, whether the energy plan
+  was refined with the braking loss (``planning.energy_loss_weight``);
+- the loss floor of the pair: max(0, PE(a) - PE(b)) on the arm as built, the potential energy a lowering
+  move hands the motors whatever the plan (``smooth.loss_floor_ratio_median``: that floor against the
+  smooth move's loss, the lowest loss ratio any plan could reach).
+
+Then ``--cycles K`` (default 10) of the pairs again, each moved a -> b with ``energy`` 3 more times (a pick
+cycle: the planner starts from the plan it remembers): ``"cycles": {plan_ms_p50, plan_ms_p95,
+loss_ratio_median, refined_fraction, ...}`` in the summary.
 
 Ratios are against the smooth move between the same poses (the energy profile's duration is the smooth
 move's rounded up to a knot, so that is the smooth move of the same duration). ``--json`` ends with one
-line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}, "faults": n} (issue 14;
+line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}, "cycles": {...}, "faults": n} (issue 14;
 ``faults``: how often the arm was found in FAULT between moves and reset, e.g. deadlines missed on a busy
 machine; the rows of such moves count as ``failed``).
 Timing figures depend on the machine's load: say what else ran.
@@ -39,13 +47,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from beltarmd.client import Client  # noqa: E402
-from beltarmd.control.goals import MovePlanner  # noqa: E402
 from beltarmd.description.config import load_config  # noqa: E402
 from beltarmd.io.zenoh_link import STATE_DTYPE  # noqa: E402
-from beltarmd.sim.truth import decode_truth, truth_key  # noqa: E402
+from beltarmd.sim.truth import decode_truths, tracking_against_truth, truth_key  # noqa: E402
 from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
 PROFILES = ("smooth", "energy", "time")
+RESIDUAL_WINDOW_S = (0.1, 0.5)      # after a move's planned end: the residual vibration's window
+CYCLE_REPEATS = 3                   # --cycles: each pair moved again this many times
 VENV_BIN = Path(sys.executable).parent
 
 
@@ -70,48 +79,33 @@ class Recorder:
         where.append((time.monotonic(), payload))
 
     def window(self, t0: float, t1: float):
-        states = [np.frombuffer(p, STATE_DTYPE)[0] for t, p in list(self.states) if t0 <= t <= t1]
-        truths = [(t, decode_truth(p)) for t, p in list(self.truths) if t0 <= t <= t1]
-        return states, truths
+        """The state records (STATE_DTYPE array) and the truth (``decode_truths``) that arrived in [t0, t1]."""
+        states = np.array([np.frombuffer(p, STATE_DTYPE)[0] for t, p in list(self.states) if t0 <= t <= t1],
+                          dtype=STATE_DTYPE)
+        truth = decode_truths([p for t, p in list(self.truths) if t0 <= t <= t1])
+        return states, truth
 
     def clear(self):
         self.states.clear()
         self.truths.clear()
 
 
-def move_figures(rec: Recorder, goal: dict, duration_s: float, start, target, planner: MovePlanner):
+def move_figures(rec: Recorder, goal: dict, duration_s: float, target) -> dict:
     t0 = goal["first_motion_s"]
-    states, truths = rec.window(t0 - 0.002, t0 + duration_s + 0.1)
-    tq = np.array([t["motor_torque"] for _, t in truths])
-    mv = np.array([t["motor_velocity"] for _, t in truths])
-    power = tq * mv
+    states, truth = rec.window(t0 - 0.002, t0 + duration_s + 0.1)
+    _, after = rec.window(t0 + duration_s + RESIDUAL_WINDOW_S[0], t0 + duration_s + RESIDUAL_WINDOW_S[1])
+    power = truth["motor_torque"] * truth["motor_velocity"]
     dt = 1e-3
     out = {"loss_J": float(-np.minimum(power, 0.0).sum() * dt) if len(power) else float("nan"),
            "peak_W": float(np.abs(power).max()) if len(power) else float("nan"),
-           "max_motor_torque_Nm": float(max((np.abs(s["motor_torque_cmd"]).max() for s in states), default=np.nan))}
-    report = goal.get("report")
-    if report is not None:
-        out["rms_mrad"] = 1e3 * report["rms_error_rad"] if report.get("truth") else float("nan")
-    else:   # smooth: truth by arrival against the ruckig reference at the state's tick
-        moving = [s for s in states if s["goal_id"] == goal["id"] & 0xFFFF]
-        if not moving or not truths:
-            out["rms_mrad"] = float("nan")
-        else:
-            move = planner.plan(np.asarray(start), np.zeros(4), np.zeros(4), np.asarray(target))
-            tick0 = int(moving[0]["tick"])
-            truth_times = np.array([t for t, _ in truths])
-            truth_q = np.array([t["joint_angle"] for _, t in truths])
-            state_times = [t for t, p in list(rec.states) if t0 - 0.002 <= t <= t0 + duration_s + 0.1]
-            p, v, a = np.zeros(4), np.zeros(4), np.zeros(4)
-            errors = []
-            for s, ts in zip(states, state_times):
-                k = int(s["tick"]) - tick0
-                if k < 0 or k * 1e-3 > move.duration_s:
-                    continue
-                move.sample(k * 1e-3, p, v, a)
-                i = int(np.argmin(np.abs(truth_times - ts)))
-                errors.append(np.linalg.norm(truth_q[i] - p))
-            out["rms_mrad"] = 1e3 * float(np.sqrt(np.mean(np.square(errors)))) if errors else float("nan")
+           "max_motor_torque_Nm": float(np.abs(states["motor_torque_cmd"]).max()) if len(states) else float("nan")}
+    # tracking error, every profile alike: the plant's truth against the reference the controller used, each
+    # state matched with the truth of its own time (both on CLOCK_MONOTONIC: sim.truth.tracking_against_truth)
+    tracking = tracking_against_truth(states, truth, select=states["goal_id"] == goal["id"] & 0xFFFF)
+    out["rms_mrad"] = 1e3 * tracking["rms_rad"]
+    # residual vibration: the truth's peak deviation from the goal 0.1-0.5 s after the planned end (any joint)
+    out["residual_mrad"] = (1e3 * float(np.abs(after["joint_angle"] - np.asarray(target)).max())
+                            if len(after["joint_angle"]) else float("nan"))
     return out
 
 
@@ -126,18 +120,90 @@ def summarise(rows: dict, pairs: int) -> dict:
              "max_motor_torque_Nm": float(np.nanmax([x["max_motor_torque_Nm"] for x in r])),
              "loss_J_median": float(np.nanmedian([x["loss_J"] for x in r])),
              "duration_s_median": float(np.median([x["duration_s"] for x in r])),
+             "residual_mrad_p95": float(np.nanpercentile([x["residual_mrad"] for x in r], 95)),
              "failed": int(sum(x["state"] != "reached" for x in r))}
         if name == "energy":
             s["loss_ratio_median"] = float(np.nanmedian([x["loss_J"] / y["loss_J"] for x, y in zip(r, smooth)]))
+            s["refined_fraction"] = float(np.mean([bool(x.get("loss_refined")) for x in r]))
+        if name == "smooth":   # what no plan can beat: the potential energy a lowering move gives the motors
+            s["loss_floor_ratio_median"] = float(np.nanmedian([x["loss_floor_J"] / x["loss_J"] for x in r]))
         if name == "time":
             s["duration_ratio_median"] = float(np.median([x["duration_s"] / y["duration_s"] for x, y in zip(r, smooth)]))
         out[name] = s
     return {"pairs": pairs, "profiles": out}
 
 
+class LossFloor:
+    """max(0, PE(a) - PE(b)) (J) on the arm as built: the potential energy a lowering move hands the motors,
+    which they absorb (the loss; nothing in the rigid model dissipates it), whatever the plan."""
+
+    def __init__(self, config):
+        import pinocchio as pin
+        from beltarmd.model.arm import load_arm
+        arm = load_arm(config)
+        self._energy = lambda q, model=arm.model, data=arm.model.createData(): pin.computePotentialEnergy(model, data, q)
+
+    def __call__(self, a, b) -> float:
+        return max(0.0, float(self._energy(a) - self._energy(b)))
+
+
+def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str) -> dict:
+    """To rest at a (smooth; after a fault, on a busy machine: reset first), then a -> b with ``profile``."""
+    for _ in range(3):
+        mode = client.status()["mode"]
+        if mode == "FAULT":
+            faults.append(client.status()["faults"][-1:])
+            client.reset()
+        if mode in ("FAULT", "DISABLED"):
+            client.enable()
+        if client.goto(a.tolist(), profile="smooth", wait=True, timeout_s=20).get("state") == "reached":
+            break
+    time.sleep(0.05)
+    rec.clear()
+    reply = client.goto(b.tolist(), profile=profile)
+    plan = reply.get("plan") or {}
+    row = {"pair": i, "profile": profile, "fallback": bool(plan.get("fallback")) or not reply.get("ok"),
+           "duration_s": plan.get("planned_duration_s", reply.get("duration_s", np.nan)),
+           "plan_ms": np.nan, "rms_mrad": np.nan, "loss_J": np.nan, "peak_W": np.nan, "residual_mrad": np.nan,
+           "max_motor_torque_Nm": np.nan, "state": "refused", "reason": reply.get("reason"),
+           "loss_refined": plan.get("loss_refined"), "planner_ms": plan.get("planning_ms", np.nan)}
+    if reply.get("ok"):
+        goal = client.wait_goal(reply["goal_id"], reply["duration_s"] + 10)
+        time.sleep(RESIDUAL_WINDOW_S[1] + 0.05)
+        row["state"], row["reason"] = goal["state"], goal.get("reason")
+        if goal.get("first_motion_s") and goal.get("received_s"):
+            row["plan_ms"] = 1e3 * (goal["first_motion_s"] - goal["received_s"])
+            row.update(move_figures(rec, goal, row["duration_s"], b))
+    return row
+
+
+def print_row(row: dict, label: str = "") -> None:
+    print(f"pair {row['pair']:3d} {row['profile']:6s} {label:8s}{row['state']:11s} plan {row['plan_ms']:7.1f} ms "
+          f"(planner {row['planner_ms']:6.1f})  "
+          f"T {row['duration_s']:.3f} s  loss {row['loss_J']:7.2f} J  peak {row['peak_W']:6.0f} W  "
+          f"rms {row['rms_mrad']:6.2f} mrad  resid {row['residual_mrad']:6.2f} mrad  "
+          f"|zeta| {row['max_motor_torque_Nm']:.2f} Nm{'  FALLBACK' if row['fallback'] else ''}"
+          f"{'  ' + str(row['reason']) if row['state'] != 'reached' else ''}", flush=True)
+
+
+def summarise_cycles(cycles: list, rows: dict, n: int) -> dict:
+    """The repeats of the first pairs (energy): planning time and loss against the smooth move of the pair."""
+    if not cycles:
+        return {"pairs": 0}
+    smooth = {r["pair"]: r["loss_J"] for r in rows["smooth"]}
+    plan = [r["plan_ms"] for r in cycles]
+    return {"pairs": n, "moves": len(cycles), "plan_ms_p50": float(np.nanpercentile(plan, 50)),
+            "plan_ms_p95": float(np.nanpercentile(plan, 95)),
+            "loss_ratio_median": float(np.nanmedian([r["loss_J"] / smooth[r["pair"]] for r in cycles])),
+            "refined_fraction": float(np.mean([bool(r.get("loss_refined")) for r in cycles])),
+            "fallback_fraction": float(np.mean([r["fallback"] for r in cycles])),
+            "rms_mrad_p95": float(np.nanpercentile([r["rms_mrad"] for r in cycles], 95))}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--pairs", type=int, default=200)
+    p.add_argument("--cycles", type=int, default=10, help="pairs moved again (energy) as a pick cycle (default 10)")
     p.add_argument("--seed", type=int, default=14)
     p.add_argument("--config")
     p.add_argument("--json", action="store_true")
@@ -146,7 +212,6 @@ def main(argv=None) -> int:
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])
     daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    planner = MovePlanner(config["control"])
     rows = {name: [] for name in PROFILES}
     try:
         client = None
@@ -162,41 +227,25 @@ def main(argv=None) -> int:
                 time.sleep(1.0)
         rec = Recorder(client, config.arm_id)
         faults = []
+        floor = LossFloor(config)
         client.enable()
         for i, (a, b) in enumerate(goal_pairs(config, args.pairs, args.seed)):
             for name in PROFILES:
-                for _ in range(3):                    # to rest at a; after a fault (a busy machine): reset first
-                    mode = client.status()["mode"]
-                    if mode == "FAULT":
-                        faults.append(client.status()["faults"][-1:])
-                        client.reset()
-                    if mode in ("FAULT", "DISABLED"):
-                        client.enable()
-                    if client.goto(a.tolist(), profile="smooth", wait=True, timeout_s=20).get("state") == "reached":
-                        break
-                time.sleep(0.05)
-                rec.clear()
-                reply = client.goto(b.tolist(), profile=name)
-                plan = reply.get("plan") or {}
-                row = {"pair": i, "fallback": bool(plan.get("fallback")) or not reply.get("ok"),
-                       "duration_s": plan.get("planned_duration_s", reply.get("duration_s", np.nan)),
-                       "plan_ms": np.nan, "rms_mrad": np.nan, "loss_J": np.nan, "peak_W": np.nan,
-                       "max_motor_torque_Nm": np.nan, "state": "refused", "reason": reply.get("reason")}
-                if reply.get("ok"):
-                    goal = client.wait_goal(reply["goal_id"], reply["duration_s"] + 10)
-                    time.sleep(0.15)
-                    row["state"], row["reason"] = goal["state"], goal.get("reason")
-                    if goal.get("first_motion_s") and goal.get("received_s"):
-                        row["plan_ms"] = 1e3 * (goal["first_motion_s"] - goal["received_s"])
-                        row.update(move_figures(rec, goal, row["duration_s"], a, b, planner))
+                row = move(client, rec, faults, i, a, b, name)
+                row["loss_floor_J"] = floor(a, b)
                 rows[name].append(row)
                 if not args.json:
-                    print(f"pair {i:3d} {name:6s} {row['state']:11s} plan {row['plan_ms']:7.1f} ms  "
-                          f"T {row['duration_s']:.3f} s  loss {row['loss_J']:7.2f} J  peak {row['peak_W']:6.0f} W  "
-                          f"rms {row['rms_mrad']:6.2f} mrad  |zeta| {row['max_motor_torque_Nm']:.2f} Nm"
-                          f"{'  FALLBACK' if row['fallback'] else ''}"
-                          f"{'  ' + str(row['reason']) if row['state'] != 'reached' else ''}", flush=True)
+                    print_row(row)
+        cycles = []                 # a pick cycle: the same pairs again, each a few times (energy)
+        for i, (a, b) in enumerate(goal_pairs(config, args.cycles, args.seed)):
+            for repeat in range(CYCLE_REPEATS):
+                row = move(client, rec, faults, i, a, b, "energy")
+                row["repeat"] = repeat + 1
+                cycles.append(row)
+                if not args.json:
+                    print_row(row, f"again {repeat + 1}")
         summary = summarise(rows, args.pairs)
+        summary["cycles"] = summarise_cycles(cycles, rows, args.cycles)
         summary["faults"] = len(faults)
     finally:
         daemon.terminate()
@@ -205,9 +254,9 @@ def main(argv=None) -> int:
         except subprocess.TimeoutExpired:
             daemon.kill()
     if args.json:
-        print(json.dumps({"rows": rows}, default=float))
+        print(json.dumps({"rows": rows, "cycles": cycles}, default=float))
     else:
-        for name, s in summary["profiles"].items():
+        for name, s in [*summary["profiles"].items(), ("cycles", summary["cycles"])]:
             print(f"{name:6s} " + "  ".join(f"{k} {v:.3g}" for k, v in s.items()))
     print(json.dumps(summary) if args.json else "", flush=True)
     return 0

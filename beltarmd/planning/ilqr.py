@@ -49,6 +49,7 @@ class ILQROptions:
     reg_max: float = 1e10
     max_extrapolation: float = 8.0     # longest step tried beyond alpha = 1 (1: plain backtracking)
     time_budget_s: float | None = None  # stop (not converged) once a solve has run this long (s)
+    cost_tolerance: float = 0.0        # also converged once an accepted step lowers J by less than this fraction
 
 
 @dataclass
@@ -217,8 +218,10 @@ class ILQR:
         iteration = 0
         extrapolation_cap = 2.0
         deadline = None if o.time_budget_s is None else t_start + o.time_budget_s
+        iteration_s = 0.0                            # the last iteration's wall time
         while iteration < o.max_iterations:
-            if deadline is not None and time.perf_counter() >= deadline:
+            # within the budget: stop before an iteration that would end past it (as long as the last one)
+            if deadline is not None and time.perf_counter() + iteration_s >= deadline:
                 break
             iteration += 1
             t0 = time.perf_counter()
@@ -275,7 +278,9 @@ class ILQR:
                     else:
                         extrapolation_cap = max(0.5 * extrapolation_cap, 2.0)
             timings["forward"] += time.perf_counter() - t2
+            iteration_s = time.perf_counter() - t0
             if accepted:
+                small = o.cost_tolerance > 0 and J - J_new < o.cost_tolerance * abs(J)
                 xs, us, J = xs_new, us_new, J_new
                 reg = reg / o.reg_factor if reg / o.reg_factor >= o.reg_min else 0.0
             else:
@@ -284,6 +289,9 @@ class ILQR:
                             "reg": reg, "max_step": max_step})
             if callback:
                 callback(history[-1])
+            if accepted and small:
+                converged = True
+                break
             if reg > o.reg_max:
                 break
         if G is None:   # no successful backward pass: no gains to give

@@ -2,7 +2,12 @@
 
 ``energy``: the paper's actuation-space iLQR (eq. 15, :mod:`.problem`'s weights, |zeta_j| <= the motor's
 limit) from rest at q0 to rest at qf in a given duration (default: the smooth move's, rounded up to a
-knot), solved on coarse knots (``planning.knot_s``, 10 ms: N = 80 for 0.8 s instead of 800).
+knot), solved on coarse knots (``planning.knot_s``, 10 ms: N = 80 for 0.8 s instead of 800). Then, while
+the budget lasts, that plan is refined with the motors' braking loss in the cost (``planning.
+energy_loss_weight``; :class:`.cost.MotorLossCost`): the paper's quadratic cost does not see the loss, which
+on this arm is mostly a motor holding against gravity while it turns the other way. The refined plan
+replaces the paper's only when it reaches the goal within the limits, before the budget ends, losing less
+(predicted on the planning model); a goal near one refined before is solved straight from that one.
 
 ``time``: the shortest duration for which a torque-limited motion exists, by a search on t_f. The upper
 end is closed-form: along the quintic (minimum-jerk) path q(s) = q0 + (qf - q0) p(s), s = t / T, the
@@ -15,7 +20,8 @@ duration is feasible when the box-constrained solve reaches the goal (within ``G
 Warm start (both profiles): the quintic at the chosen duration, its inverse-dynamics motor torques held
 over each knot interval, rolled out open loop; or, when an earlier goal with as many knots had both end
 points within ``WARM_RADIUS_RAD``, that goal's solution shifted by the difference of the two quintics'
-torques (the goals of a pick cycle repeat). docs/design.md has the measurements.
+torques (the goals of a pick cycle repeat); solutions are remembered per loss weight (the paper's and the
+refined ones apart). docs/design.md has the measurements.
 
 Budget: every solve stops at ``planning.time_budget_s`` (wall time since the goal reached the planner);
 a plan not ready by then (reaching the goal within the limits) is a fallback (``planning.budget_fallback``: the smooth move,
@@ -57,6 +63,7 @@ MEMORY_SIZE = 64                   # solutions remembered per knot count and tor
 SEARCH_FRACTION = 0.6              # time profile: bisection steps start only within this share of the budget
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
 REFINE_RESERVE_S = 0.05            # energy profile: the loss refinement stops this long before the budget ends
+LOSS_COST_TOLERANCE = 2e-3         # ... or once a step gains less than this fraction of the cost (converged)
 
 
 @dataclass
@@ -142,7 +149,7 @@ class GoalPlanner:
         self.smooth = MovePlanner(control)
         self.hold_gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
         self._correction_models = {}
-        self._memory = {}          # (knots, box) -> [(end points (8,), quintic controls, ILQRResult)]
+        self._memory = {}          # (knots, box, loss weight) -> [(end points (8,), quintic controls, ILQRResult)]
         self.last_warm = None
 
     def _knot(self, knot_s: float) -> float:
@@ -206,10 +213,11 @@ class GoalPlanner:
                              limit_weight=LIMIT_WEIGHT, S=self.S, loss_weight=loss_weight)
         quintic = self.warm_start(task)
         if start is None:
-            us_init, self.last_warm = self._remembered(task, limit, quintic)
+            us_init, self.last_warm = self._remembered(task, limit, quintic, loss_weight)
         else:
             us_init = (start.us, start.gains, start.xs)
-        options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0))
+        options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0),
+                          cost_tolerance=LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0)
         us_init, gains_init, xs_init = us_init      # gains: the earlier solution's, about its shifted states
         result = solve_task(self.dyn, cost, task, us_init, limit, options, gains_init=gains_init, xs_init=xs_init)
         error = np.abs(result.xs[-1] - task.x_goal)
@@ -219,19 +227,27 @@ class GoalPlanner:
         q = result.xs[:, :4]
         within = bool(((q >= self.lower) & (q <= self.upper)).all())
         ok = reached and inside and within and not fast.any()
-        if ok and start is None:     # the memory warm-starts first solves (the paper's cost) only
-            self._remember(task, limit, quintic, result)
+        if ok:
+            self._remember(task, limit, quintic, result, loss_weight)
         return task, cost, result, ok
 
     # ------------------------------------------------------------------ warm starts from earlier goals
-    def _remembered(self, task: Task, limit, quintic):
+    def _key(self, task: Task, limit, loss_weight: float):
+        return task.n_intervals, tuple(np.round(limit, 9)), float(loss_weight)
+
+    def _near(self, task: Task, limit, loss_weight: float):
+        """The remembered solution (entry) with the same key nearest to this task, if within WARM_RADIUS_RAD."""
+        ends = np.concatenate([task.q0, task.qf])
+        best = min(self._memory.get(self._key(task, limit, loss_weight), []),
+                   key=lambda e: float(np.abs(e[0] - ends).max()), default=None)
+        return None if best is None or np.abs(best[0] - ends).max() > WARM_RADIUS_RAD else best
+
+    def _remembered(self, task: Task, limit, quintic, loss_weight: float = 0.0):
         """(controls, "previous" | "quintic"): the nearest earlier solution with as many knots and the same
         box, shifted by the difference of the two quintics' torques, if its end points are within
         ``WARM_RADIUS_RAD`` of these (a pick cycle repeats its goals); else the quintic."""
-        entries = self._memory.get((task.n_intervals, tuple(np.round(limit, 9))), [])
-        ends = np.concatenate([task.q0, task.qf])
-        best = min(entries, key=lambda e: float(np.abs(e[0] - ends).max()), default=None)
-        if best is None or np.abs(best[0] - ends).max() > WARM_RADIUS_RAD:
+        best = self._near(task, limit, loss_weight)
+        if best is None:
             return (quintic, None, None), "quintic"
         _, quintic_then, result = best
         shift = self._quintic_states(task) - self._quintic_states(Task(best[0][:4], best[0][4:], task.tf, task.dt))
@@ -241,10 +257,37 @@ class GoalPlanner:
         q, dq, _ = quintic(task.q0, task.qf, np.arange(task.n_intervals + 1) / task.n_intervals)
         return np.concatenate([q, dq / task.tf], axis=1)
 
-    def _remember(self, task: Task, limit, quintic, result) -> None:
-        entries = self._memory.setdefault((task.n_intervals, tuple(np.round(limit, 9))), [])
+    def _remember(self, task: Task, limit, quintic, result, loss_weight: float = 0.0) -> None:
+        entries = self._memory.setdefault(self._key(task, limit, loss_weight), [])
         entries.append((np.concatenate([task.q0, task.qf]), quintic, result))
         del entries[:-MEMORY_SIZE]
+
+    def _plan_energy(self, q0, qf, tf, deadline):
+        """The paper's plan, refined with the motors' braking loss while the budget lasts (anytime: the paper's
+        plan stands unless the refinement reaches the goal within the limits, in time, losing less); a goal
+        near one refined before starts from that one. (task, cost, result, ok, ready_s, iterations, extra)."""
+        weight = self.planning["energy_loss_weight"]
+        iterations = 0
+        if weight > 0 and self._near(Task(q0, qf, tf, self.knot_s), self.limit, weight) is not None:
+            task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline, weight)   # a cycle's goal again
+            iterations += result.iterations
+            if ok:
+                return task, cost, result, ok, time.perf_counter(), iterations, {"warm_start": self.last_warm,
+                                                                                  "loss_refined": True}
+        task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
+        ready_s = time.perf_counter()
+        iterations += result.iterations
+        extra = {"warm_start": self.last_warm, "loss_refined": False}
+        refine_until = deadline - REFINE_RESERVE_S
+        if ok and weight > 0 and ready_s < refine_until:
+            refined = self._solve(q0, qf, tf, self.limit, refine_until, weight, start=result)
+            iterations += refined[2].iterations
+            done_s = time.perf_counter()
+            extra["loss_converged"] = refined[2].converged
+            if (refined[3] and done_s <= deadline and
+                    braking_loss_J(self.dyn, refined[2], task.dt) < braking_loss_J(self.dyn, result, task.dt)):
+                return (*refined, done_s, iterations, {**extra, "loss_refined": True})
+        return task, cost, result, ok, ready_s, iterations, extra
 
     def plan(self, q0, qf, profile: str, duration_s: float | None = None, started_s: float | None = None) -> Plan:
         """Plan the goal q0 -> qf (rad, from and to rest) with ``profile``; ``started_s``
@@ -263,20 +306,7 @@ class GoalPlanner:
             raise GoalError("goto: the time profile finds its own duration (no --duration)")
         if profile == "energy":
             tf = self.round_up(duration_s if duration_s is not None else self.smooth_duration(q0, qf))
-            task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
-            ready_s = time.perf_counter()
-            iterations = result.iterations
-            extra = {"warm_start": self.last_warm, "loss_refined": False}
-            weight = self.planning["energy_loss_weight"]
-            refine_until = deadline - REFINE_RESERVE_S
-            if ok and weight > 0 and ready_s < refine_until:   # anytime: the paper's plan stands unless bettered
-                refined = self._solve(q0, qf, tf, self.limit, refine_until, weight, start=result)
-                iterations += refined[2].iterations
-                if refined[3] and braking_loss_J(self.dyn, refined[2], task.dt) < braking_loss_J(self.dyn, result, task.dt):
-                    task, cost, result, ok = refined
-                    extra["loss_refined"] = True
-                extra["loss_converged"] = refined[2].converged
-                ready_s = time.perf_counter()
+            task, cost, result, ok, ready_s, iterations, extra = self._plan_energy(q0, qf, tf, deadline)
         else:
             fraction = 1.0 - self.planning["time_margin"]
             limit = fraction * self.limit

@@ -13,7 +13,8 @@ goto). Per move:
   against the truth of its time (``beltarmd.sim.truth.tracking_against_truth``: both CLOCK_MONOTONIC);
 - motor energy loss and peak motor power from the truth (applied motor torque x motor velocity, 1 ms
   samples) over the move and 0.1 s after: loss = -sum_j int min(zeta_j mu_dot_j, 0) dt;
-- residual vibration: the truth's peak deviation from the goal 0.1-0.5 s after the planned end;
+- residual vibration: the truth's peak deviation from the goal (norm over the joints) 0.1-0.5 s after the
+  planned end, as ``beltarm cosim`` reports it;
 - the largest commanded |zeta| (state stream), the planned duration, fallbacks, whether the energy plan
   was refined with the braking loss (``planning.energy_loss_weight``);
 - the loss floor of the pair: max(0, PE(a) - PE(b)) on the arm as built, the potential energy a lowering
@@ -49,11 +50,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from beltarmd.client import Client  # noqa: E402
 from beltarmd.description.config import load_config  # noqa: E402
 from beltarmd.io.zenoh_link import STATE_DTYPE  # noqa: E402
+from beltarmd.plant.cosim import RESIDUAL_WINDOW_S  # noqa: E402  (after the end: the residual's window)
 from beltarmd.sim.truth import decode_truths, tracking_against_truth, truth_key  # noqa: E402
 from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
 PROFILES = ("smooth", "energy", "time")
-RESIDUAL_WINDOW_S = (0.1, 0.5)      # after a move's planned end: the residual vibration's window
 CYCLE_REPEATS = 3                   # --cycles: each pair moved again this many times
 VENV_BIN = Path(sys.executable).parent
 
@@ -103,8 +104,9 @@ def move_figures(rec: Recorder, goal: dict, duration_s: float, target) -> dict:
     # state matched with the truth of its own time (both on CLOCK_MONOTONIC: sim.truth.tracking_against_truth)
     tracking = tracking_against_truth(states, truth, select=states["goal_id"] == goal["id"] & 0xFFFF)
     out["rms_mrad"] = 1e3 * tracking["rms_rad"]
-    # residual vibration: the truth's peak deviation from the goal 0.1-0.5 s after the planned end (any joint)
-    out["residual_mrad"] = (1e3 * float(np.abs(after["joint_angle"] - np.asarray(target)).max())
+    # residual vibration as beltarm cosim has it: the truth's peak deviation from the goal (norm over the
+    # joints) 0.1-0.5 s after the planned end
+    out["residual_mrad"] = (1e3 * float(np.linalg.norm(after["joint_angle"] - np.asarray(target), axis=1).max())
                             if len(after["joint_angle"]) else float("nan"))
     return out
 

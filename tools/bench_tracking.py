@@ -30,8 +30,10 @@ nominal model; each perturbed plant runs the cases given (default ff+belt_lqr, f
 
 ``--daemon``: the same trajectories through the real-time daemon (``beltarmd``, the embedded default:
 simulated motors + FMU, real-time loop) instead of lock-step: enable, ``run --feedback``, wait, disable,
-per case; its figures are the daemon's run report against the plant's truth (no residual column). Timing
-matters there: run it on a quiet machine.
+per case; its figures come from the state stream against the plant's truth (``sim/truth``, each state
+matched with the truth of its own time): rms and max over the TRACKING ticks, the final error at the last
+one, the residual 0.1-0.5 s after. (The run report itself has no truth in the daemon: the simulated arm is
+another process, as the real one is.) Timing matters there: run it on a quiet machine.
 """
 from __future__ import annotations
 
@@ -54,7 +56,10 @@ from beltarmd.control.modes import Mode  # noqa: E402
 from beltarmd.description.config import ArmConfig, load_config  # noqa: E402
 from beltarmd.planning.library import TrajectoryLibrary  # noqa: E402
 from beltarmd.plant.cosim import cosimulate  # noqa: E402
-from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
+from beltarmd.plant.cosim import RESIDUAL_WINDOW_S  # noqa: E402
+from beltarmd.sim.truth import tracking_against_truth, truth_of_states  # noqa: E402
+from bench_goals import Recorder  # noqa: E402  (tools/ is the script's directory)
+from bench_loop import free_endpoint  # noqa: E402
 
 CASES = {
     "ff+belt_lqr": {"tracking_feedback": "belt_lqr"},
@@ -116,9 +121,35 @@ def lockstep_row(config, trajectory, name, case, fmu=None) -> dict:
             "goal_state": result.goal_state, "reason": result.goal_reason, "faults": result.faults}
 
 
+def daemon_figures(rec, goal: dict, goal_angle) -> dict:
+    """A run through the daemon against the plant's truth: rms, max and final error over its TRACKING ticks
+    (the reference each tick used against the truth of its time, ``tracking_against_truth``; ticks with a
+    missing reply left out and counted), residual
+    vibration 0.1-0.5 s after the end (norm over the joints, as ``beltarm cosim``)."""
+    states, truth = rec.window(0.0, float("inf"))
+    if "id" not in goal:                                 # refused
+        return {"rms_error_mrad": float("nan"), "final_error_mrad": float("nan"), "max_error_mrad": float("nan"),
+                "residual_vibration_mrad": float("nan")}
+    tracking = states[(states["goal_id"] == goal["id"] & 0xFFFF) & (states["mode"] == int(Mode.TRACKING))]
+    if not len(tracking):
+        return {"rms_error_mrad": float("nan"), "final_error_mrad": float("nan"), "max_error_mrad": float("nan"),
+                "residual_vibration_mrad": float("nan")}
+    t = tracking_against_truth(tracking, truth)
+    end_s = int(tracking["stamp_ns"][-1]) * 1e-9
+    mono = truth["monotonic_s"]
+    after = truth["joint_angle"][(mono >= end_s + RESIDUAL_WINDOW_S[0]) & (mono <= end_s + RESIDUAL_WINDOW_S[1])]
+    final = truth_of_states(tracking[-1:], truth)["joint_angle"][0]
+    return {"rms_error_mrad": 1e3 * t["rms_rad"], "max_error_mrad": 1e3 * t["max_rad"],
+            "note": f"{t['unmatched']} of {t['n'] + t['unmatched']} ticks left out (a reply missing)" if t["unmatched"] else None,
+            "final_error_mrad": 1e3 * float(np.linalg.norm(final - goal_angle)),
+            "residual_vibration_mrad": (1e3 * float(np.linalg.norm(after - goal_angle, axis=1).max())
+                                        if len(after) else float("nan"))}
+
+
 def daemon_rows(config_path, names, cases) -> dict:
-    """Each (trajectory, case) through one real-time daemon (the embedded default)."""
+    """Each (trajectory, case) through one real-time daemon (the embedded default), against the plant's truth."""
     from beltarmd.client import Client
+    config = load_config(config_path)
 
     endpoint = free_endpoint()
     args = [str(Path(sys.executable).parent / "beltarmd"), "--listen", endpoint]
@@ -131,27 +162,34 @@ def daemon_rows(config_path, names, cases) -> dict:
         while True:                              # until it listens
             try:
                 client = Client(endpoint, timeout_s=5.0, raise_refused=False)
+                client.status()                  # the queryables come a moment after the listener
                 break
             except Exception:
                 if time.monotonic() > end or proc.poll() is not None:
                     raise RuntimeError("beltarmd did not come up within 60 s") from None
                 time.sleep(0.5)
         with client:
+            rec = Recorder(client, config.arm_id)
+            library = TrajectoryLibrary(config=config)
             for name in names:
+                goal_angle = library.load(name).joint_angle[-1]
                 for case in cases:
                     control = CASES[case]
-                    client.enable()
+                    end = time.monotonic() + 30.0      # refused until every motor answered validly a while
+                    while client.status()["mode"] != "HOLD" and time.monotonic() < end:
+                        client.enable()
+                        time.sleep(0.2)
+                    rec.clear()
                     goal = client.run(name, wait=True, feedback=control["tracking_feedback"],
                                       feedforward=control.get("tracking_feedforward"))
+                    time.sleep(RESIDUAL_WINDOW_S[1] + 0.1)          # the residual's window after the end
                     rep = goal.get("report") or {}
-                    nan = float("nan")
-                    rows[f"{name} {case}"] = {
-                        "rms_error_mrad": rep.get("rms_error_rad", nan) * 1e3,
-                        "final_error_mrad": rep.get("final_error_rad", nan) * 1e3,
-                        "max_error_mrad": rep.get("max_error_rad", nan) * 1e3,
-                        "max_motor_torque_Nm": rep.get("max_motor_torque_Nm", nan), "feedback": rep.get("feedback"),
-                        "truth": rep.get("truth"), "goal_state": goal.get("state"), "reason": goal.get("reason")}
-                    time.sleep(0.5)             # HOLD at the end before the next run
+                    rows[f"{name} {case}"] = {**daemon_figures(rec, goal, goal_angle),
+                                              "max_motor_torque_Nm": rep.get("max_motor_torque_Nm", float("nan")),
+                                              "feedback": rep.get("feedback"), "goal_state": goal.get("state"),
+                                              "reason": goal.get("reason") or (None if "id" in goal else
+                                                                               f"refused: {goal}")}
+                    time.sleep(0.2)
             client.disable()
     finally:
         proc.terminate()

@@ -10,7 +10,12 @@ process ``beltarmd`` starts). :func:`decode_truth` turns a payload back into a d
 Aligning the truth with the daemon's state stream (both stamped on this machine's CLOCK_MONOTONIC): the
 state of tick k (``stamp_ns``, the tick's start) is measured from the replies to the commands sent then,
 which report the plant as it was after its last step; so the truth that belongs to a state message is
-the latest one with ``monotonic_s`` at or before the state's stamp (:func:`truth_at`).
+about the latest one with ``monotonic_s`` at or before the state's stamp (:func:`truth_at`). About: the
+simulator's steps and its stamps wander by a few ms against the loop's, which at 4 rad/s is tens of mrad.
+:func:`truth_of_states` therefore matches each state exactly: among the records within ``MATCH_WINDOW`` of
+the stamp's, the one whose motor angles are the ones the state's replies reported (to the protocol's
+quantum). Measured through the daemon on paper_actuation: the stamp's record was the matched one's
+successor in 96 % of the ticks, up to 9 records off otherwise; tracking rms 5.2 mrad by stamp, 0.25 by match.
 """
 from __future__ import annotations
 
@@ -66,34 +71,64 @@ def truth_at(truth: dict, stamps_s) -> dict:
     return {name: values[idx] for name, values in truth.items()}
 
 
+MATCH_WINDOW = 12      # truth records either side of the stamp's that :func:`truth_of_states` considers
+
+
+def truth_of_states(states, truth: dict, window: int = MATCH_WINDOW) -> dict:
+    """The truth records (``decode_truths``) that belong to state records (``STATE_DTYPE``), one row per state:
+    near the stamp's record (:func:`truth_at`), the one whose motor angles match the state's measured ones
+    (module docstring). A state whose replies were not all fresh (extrapolated by the loop: nothing to match)
+    keeps the stamp's record; ``"matched"`` (bool per state) says which were matched."""
+    mono = truth["monotonic_s"]
+    order = np.argsort(mono, kind="stable")
+    near = np.searchsorted(mono[order], np.asarray(states["stamp_ns"], float) * 1e-9, side="right") - 1
+    near = np.clip(near, 0, len(mono) - 1)
+    candidates = np.clip(near[:, None] + np.arange(-window, window + 1)[None], 0, len(mono) - 1)
+    mu = truth["motor_angle"][order]
+    distance = np.abs(mu[candidates] - np.asarray(states["motor_angle"], float)[:, None, :]).max(axis=2)
+    best = candidates[np.arange(len(near)), distance.argmin(axis=1)]
+    fresh = (np.asarray(states["motor_fresh"]) != 0).all(axis=1)
+    idx = order[np.where(fresh, best, near)]
+    return {**{name: values[idx] for name, values in truth.items()}, "matched": fresh}
+
+
 def estimate_against_truth(states, truth: dict, select=None) -> dict:
     """The daemon's measured joint angles (``states``: state records, ``STATE_DTYPE``) against the truth
-    (``decode_truths``) that belongs to each (:func:`truth_at`); ``select`` (bool per record) picks some.
-    Returns ``{"n", "rms_rad", "max_rad", "final_rad"}`` over every joint."""
+    (``decode_truths``) that belongs to each (:func:`truth_of_states`); ``select`` (bool per record) picks some.
+    Returns ``{"n", "rms_rad", "max_rad", "final_rad", "unmatched"}`` over every joint, the states with a
+    missing reply left out (``unmatched``: how many)."""
     if select is not None:
         states = states[np.asarray(select, bool)]
     if len(states) == 0 or len(truth.get("monotonic_s", ())) == 0:
-        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan")}
-    true = truth_at(truth, states["stamp_ns"] * 1e-9)["joint_angle"]
-    err = np.asarray(states["joint_angle"], float) - true
-    return {"n": int(len(states)), "rms_rad": float(np.sqrt(np.mean(err ** 2))), "max_rad": float(np.abs(err).max()),
-            "final_rad": float(np.abs(err[-1]).max())}
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"), "unmatched": 0}
+    matched = truth_of_states(states, truth)
+    keep = matched["matched"]
+    err = np.asarray(states["joint_angle"], float)[keep] - matched["joint_angle"][keep]
+    if len(err) == 0:
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"),
+                "unmatched": int(len(states))}
+    return {"n": int(len(err)), "rms_rad": float(np.sqrt(np.mean(err ** 2))), "max_rad": float(np.abs(err).max()),
+            "final_rad": float(np.abs(err[-1]).max()), "unmatched": int(np.count_nonzero(~keep))}
 
 
 def tracking_against_truth(states, truth: dict, select=None) -> dict:
     """The plant's truth against the daemon's reference: the reference of each state record is the one
     for the next tick (``command_delay_ticks``), so it is compared with the truth that belongs to the next
     record. ``select`` (bool per record) picks the records whose reference counts (e.g. TRACKING).
-    Returns ``{"n", "rms_rad", "max_rad", "final_rad"}`` over every joint."""
+    Returns ``{"n", "rms_rad", "max_rad", "final_rad", "unmatched"}`` over every joint, the records whose
+    successor had a missing reply left out (``unmatched``: how many)."""
     if len(states) < 2 or len(truth.get("monotonic_s", ())) == 0:
-        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan")}
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"), "unmatched": 0}
     keep = np.ones(len(states) - 1, bool) if select is None else np.asarray(select, bool)[:-1]
-    true = truth_at(truth, states["stamp_ns"][1:] * 1e-9)["joint_angle"][keep]
-    err = true - np.asarray(states["reference_joint_angle"][:-1][keep], float)
+    matched = truth_of_states(states[1:], truth)
+    unmatched = int(np.count_nonzero(keep & ~matched["matched"]))
+    keep = keep & matched["matched"]
+    err = matched["joint_angle"][keep] - np.asarray(states["reference_joint_angle"][:-1][keep], float)
     if len(err) == 0:
-        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan")}
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"),
+                "unmatched": unmatched}
     return {"n": int(len(err)), "rms_rad": float(np.sqrt(np.mean(err ** 2))), "max_rad": float(np.abs(err).max()),
-            "final_rad": float(np.abs(err[-1]).max())}
+            "final_rad": float(np.abs(err[-1]).max()), "unmatched": unmatched}
 
 
 class TruthLog:

@@ -38,7 +38,7 @@ def test_states_are_matched_to_the_step_their_replies_reported():
     assert t["max_rad"] < 1e-12 and t["unmatched"] == 0
 
 
-def test_a_state_with_a_missing_reply_is_left_out_and_counted():
+def test_a_state_with_a_missing_reply_is_aligned_by_its_tick_and_counted():
     rng = np.random.default_rng(8)
     truth = _truth(200, rng)
     states = np.zeros(100, STATE_DTYPE)
@@ -48,7 +48,9 @@ def test_a_state_with_a_missing_reply_is_left_out_and_counted():
     states["motor_fresh"] = 1
     states["motor_fresh"][40, 2] = 0                   # motor 3's reply missing: the loop extrapolated
     states["reference_joint_angle"][:-1] = truth["joint_angle"][steps[1:]]
+    states["tick"] = steps                             # one tick per plant step
     matched = truth_of_states(states, truth)
     assert not matched["matched"][40] and matched["matched"].sum() == 99
+    np.testing.assert_array_equal(matched["time"], truth["time"][steps])   # the extrapolated one by its tick
     t = tracking_against_truth(states, truth)
-    assert t["unmatched"] == 1 and t["n"] == 98 and t["max_rad"] < 1e-12
+    assert t["unmatched"] == 1 and t["n"] == 99 and t["max_rad"] < 1e-12

@@ -123,8 +123,8 @@ def lockstep_row(config, trajectory, name, case, fmu=None) -> dict:
 
 def daemon_figures(rec, goal: dict, goal_angle) -> dict:
     """A run through the daemon against the plant's truth: rms, max and final error over its TRACKING ticks
-    (the reference each tick used against the truth of its time, ``tracking_against_truth``; ticks with a
-    missing reply left out and counted), residual
+    (the reference each tick used against the truth of its time, ``tracking_against_truth``: norms over the
+    joints, as the run report), residual
     vibration 0.1-0.5 s after the end (norm over the joints, as ``beltarm cosim``)."""
     states, truth = rec.window(0.0, float("inf"))
     if "id" not in goal:                                 # refused
@@ -140,7 +140,7 @@ def daemon_figures(rec, goal: dict, goal_angle) -> dict:
     after = truth["joint_angle"][(mono >= end_s + RESIDUAL_WINDOW_S[0]) & (mono <= end_s + RESIDUAL_WINDOW_S[1])]
     final = truth_of_states(tracking[-1:], truth)["joint_angle"][0]
     return {"rms_error_mrad": 1e3 * t["rms_rad"], "max_error_mrad": 1e3 * t["max_rad"],
-            "note": f"{t['unmatched']} of {t['n'] + t['unmatched']} ticks left out (a reply missing)" if t["unmatched"] else None,
+            "note": f"{t['unmatched']} of {t['n']} ticks with a reply missing (aligned by tick)" if t["unmatched"] else None,
             "final_error_mrad": 1e3 * float(np.linalg.norm(final - goal_angle)),
             "residual_vibration_mrad": (1e3 * float(np.linalg.norm(after - goal_angle, axis=1).max())
                                         if len(after) else float("nan"))}

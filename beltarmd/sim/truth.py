@@ -77,58 +77,60 @@ MATCH_WINDOW = 12      # truth records either side of the stamp's that :func:`tr
 def truth_of_states(states, truth: dict, window: int = MATCH_WINDOW) -> dict:
     """The truth records (``decode_truths``) that belong to state records (``STATE_DTYPE``), one row per state:
     near the stamp's record (:func:`truth_at`), the one whose motor angles match the state's measured ones
-    (module docstring). A state whose replies were not all fresh (extrapolated by the loop: nothing to match)
-    keeps the stamp's record; ``"matched"`` (bool per state) says which were matched."""
+    (module docstring). A state whose replies were not all fresh (the loop extrapolated: nothing to match)
+    takes the record as many plant steps after the last matched state's as it is ticks after it (one step
+    per tick), or the stamp's before any match; ``"matched"`` (bool per state) says which were matched."""
     mono = truth["monotonic_s"]
     order = np.argsort(mono, kind="stable")
-    near = np.searchsorted(mono[order], np.asarray(states["stamp_ns"], float) * 1e-9, side="right") - 1
-    near = np.clip(near, 0, len(mono) - 1)
-    candidates = np.clip(near[:, None] + np.arange(-window, window + 1)[None], 0, len(mono) - 1)
+    last = len(mono) - 1
+    near = np.clip(np.searchsorted(mono[order], np.asarray(states["stamp_ns"], float) * 1e-9, side="right") - 1,
+                   0, last)
+    candidates = np.clip(near[:, None] + np.arange(-window, window + 1)[None], 0, last)
     mu = truth["motor_angle"][order]
     distance = np.abs(mu[candidates] - np.asarray(states["motor_angle"], float)[:, None, :]).max(axis=2)
     best = candidates[np.arange(len(near)), distance.argmin(axis=1)]
     fresh = (np.asarray(states["motor_fresh"]) != 0).all(axis=1)
-    idx = order[np.where(fresh, best, near)]
+    ticks = np.asarray(states["tick"], np.int64)
+    previous = np.maximum.accumulate(np.where(fresh, np.arange(len(fresh)), -1))   # last matched state
+    inferred = np.where(previous >= 0, best[previous] + ticks - ticks[np.maximum(previous, 0)], near)
+    idx = order[np.clip(np.where(fresh, best, inferred), 0, last)]
     return {**{name: values[idx] for name, values in truth.items()}, "matched": fresh}
 
 
 def estimate_against_truth(states, truth: dict, select=None) -> dict:
     """The daemon's measured joint angles (``states``: state records, ``STATE_DTYPE``) against the truth
     (``decode_truths``) that belongs to each (:func:`truth_of_states`); ``select`` (bool per record) picks some.
-    Returns ``{"n", "rms_rad", "max_rad", "final_rad", "unmatched"}`` over every joint, the states with a
-    missing reply left out (``unmatched``: how many)."""
+    Returns ``{"n", "rms_rad", "max_rad", "final_rad", "unmatched"}`` of the errors' norms over the joints
+    (``unmatched``: states with a missing reply, aligned by their tick: :func:`truth_of_states`)."""
     if select is not None:
         states = states[np.asarray(select, bool)]
     if len(states) == 0 or len(truth.get("monotonic_s", ())) == 0:
-        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"), "unmatched": 0}
+        return _figures(np.zeros((0, 4)), np.zeros(0, bool))
     matched = truth_of_states(states, truth)
-    keep = matched["matched"]
-    err = np.asarray(states["joint_angle"], float)[keep] - matched["joint_angle"][keep]
+    return _figures(np.asarray(states["joint_angle"], float) - matched["joint_angle"], matched["matched"])
+
+
+def _figures(err: np.ndarray, matched: np.ndarray) -> dict:
+    """rms, max and final of the errors' norms over the joints (as the run report has them)."""
     if len(err) == 0:
-        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"),
-                "unmatched": int(len(states))}
-    return {"n": int(len(err)), "rms_rad": float(np.sqrt(np.mean(err ** 2))), "max_rad": float(np.abs(err).max()),
-            "final_rad": float(np.abs(err[-1]).max()), "unmatched": int(np.count_nonzero(~keep))}
+        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"), "unmatched": 0}
+    norms = np.linalg.norm(err, axis=1)
+    return {"n": int(len(err)), "rms_rad": float(np.sqrt(np.mean(norms ** 2))), "max_rad": float(norms.max()),
+            "final_rad": float(norms[-1]), "unmatched": int(np.count_nonzero(~matched))}
 
 
 def tracking_against_truth(states, truth: dict, select=None) -> dict:
     """The plant's truth against the daemon's reference: the reference of each state record is the one
     for the next tick (``command_delay_ticks``), so it is compared with the truth that belongs to the next
     record. ``select`` (bool per record) picks the records whose reference counts (e.g. TRACKING).
-    Returns ``{"n", "rms_rad", "max_rad", "final_rad", "unmatched"}`` over every joint, the records whose
-    successor had a missing reply left out (``unmatched``: how many)."""
+    Returns ``{"n", "rms_rad", "max_rad", "final_rad", "unmatched"}`` of the errors' norms over the joints
+    (``unmatched``: records whose successor had a missing reply, aligned by its tick)."""
     if len(states) < 2 or len(truth.get("monotonic_s", ())) == 0:
-        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"), "unmatched": 0}
+        return _figures(np.zeros((0, 4)), np.zeros(0, bool))
     keep = np.ones(len(states) - 1, bool) if select is None else np.asarray(select, bool)[:-1]
     matched = truth_of_states(states[1:], truth)
-    unmatched = int(np.count_nonzero(keep & ~matched["matched"]))
-    keep = keep & matched["matched"]
     err = matched["joint_angle"][keep] - np.asarray(states["reference_joint_angle"][:-1][keep], float)
-    if len(err) == 0:
-        return {"n": 0, "rms_rad": float("nan"), "max_rad": float("nan"), "final_rad": float("nan"),
-                "unmatched": unmatched}
-    return {"n": int(len(err)), "rms_rad": float(np.sqrt(np.mean(err ** 2))), "max_rad": float(np.abs(err).max()),
-            "final_rad": float(np.abs(err[-1]).max()), "unmatched": unmatched}
+    return _figures(err, matched["matched"][keep])
 
 
 class TruthLog:

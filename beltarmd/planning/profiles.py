@@ -59,7 +59,7 @@ GOAL_OPTIONS = ILQROptions(max_iterations=60, step_tolerance=2e-2)   # goals: Nm
 LIMIT_MARGIN_RAD = 0.02            # the joint ranges' penalty starts this far inside them ...
 LIMIT_WEIGHT = 1e5                 # ... with this weight (Nm^2 s / rad^2 per s of running cost)
 WARM_RADIUS_RAD = 0.3             # an earlier goal this close (both ends, every joint) warm-starts a solve
-MEMORY_SIZE = 64                   # solutions remembered per knot count and torque box
+MEMORY_SIZE = 64                   # solutions remembered per knot count, torque box and loss weight
 SEARCH_FRACTION = 0.6              # time profile: bisection steps start only within this share of the budget
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
 REFINE_RESERVE_S = 0.05            # energy profile: the loss refinement stops this long before the budget ends
@@ -91,12 +91,6 @@ class Plan:
                "fallback": self.fallback}
         out.update(self.extra)
         return out
-
-
-def braking_loss_J(dyn: ArmDynamics, result, dt: float) -> float:
-    """The motors' braking loss of a solution on its knots dt apart (J): -sum_j int min(zeta_j mu_dot_j, 0) dt."""
-    mu_dot = result.xs[:-1, 4:] @ dyn.arm.transmission.S_T
-    return float(-np.minimum(dyn.motor_torques(result.us) * mu_dot, 0.0).sum() * dt)
 
 
 def quintic(q0, qf, s):
@@ -262,6 +256,11 @@ class GoalPlanner:
         entries.append((np.concatenate([task.q0, task.qf]), quintic, result))
         del entries[:-MEMORY_SIZE]
 
+    def _loss_J(self, result, task: Task) -> float:
+        """The motors' energy loss of a solution on its knots (:mod:`.power`)."""
+        t = np.arange(task.n_intervals + 1) * task.dt
+        return power_analysis(self.arm.transmission, t, result.xs[:, 4:], self.dyn.joint_torques(result.us)).motor.loss_J
+
     def _plan_energy(self, q0, qf, tf, deadline):
         """The paper's plan, refined with the motors' braking loss while the budget lasts (anytime: the paper's
         plan stands unless the refinement reaches the goal within the limits, in time, losing less); a goal
@@ -284,8 +283,7 @@ class GoalPlanner:
             iterations += refined[2].iterations
             done_s = time.perf_counter()
             extra["loss_converged"] = refined[2].converged
-            if (refined[3] and done_s <= deadline and
-                    braking_loss_J(self.dyn, refined[2], task.dt) < braking_loss_J(self.dyn, result, task.dt)):
+            if refined[3] and done_s <= deadline and self._loss_J(refined[2], task) < self._loss_J(result, task):
                 return (*refined, done_s, iterations, {**extra, "loss_refined": True})
         return task, cost, result, ok, ready_s, iterations, extra
 

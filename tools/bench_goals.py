@@ -1,6 +1,7 @@
 """goto with each profile through the running daemon, on the compliant simulated arm (embedded default).
 
     .venv/bin/python tools/bench_goals.py [--pairs N] [--cycles K] [--seed S] [--config FILE] [--json]
+    .venv/bin/python tools/bench_goals.py --offline [--pairs N]     (the planner alone, no daemon)
 
 Starts ``beltarmd`` (simulated motors + the plant FMU with its belts), enables it and, for N random goal
 pairs (a, b) within 80 % of the joint ranges (fixed seed; default 200; ``--pairs 10`` is the quick mode),
@@ -202,6 +203,48 @@ def summarise_cycles(cycles: list, rows: dict, n: int) -> dict:
             "rms_mrad_p95": float(np.nanpercentile([r["rms_mrad"] for r in cycles], 95))}
 
 
+def offline(config, pairs: int, seed: int) -> dict:
+    """The planner alone on this process's core (no daemon, no simulator beside it): plan time and the loss
+    of each plan's reference against the smooth move's, both by inverse dynamics on the rigid arm as built."""
+    import pinocchio as pin
+    from beltarmd.planning.power import power_analysis
+    from beltarmd.planning.profiles import goal_planner
+    planner = goal_planner(config)
+    arm = planner.physical
+    data = arm.model.createData()
+
+    def loss(t, q, v, a):
+        tau = np.array([pin.rnea(arm.model, data, q[k], v[k], a[k]) for k in range(len(t) - 1)])
+        return power_analysis(arm.transmission, t, v, tau).motor.loss_J
+
+    out = {"energy": [], "time": []}
+    for a, b in goal_pairs(config, pairs, seed):
+        move = planner.smooth.plan(a, np.zeros(4), np.zeros(4), b)
+        t = np.arange(int(np.ceil(move.duration_s / 1e-3)) + 1) * 1e-3
+        ref = np.zeros((len(t), 3, 4))
+        for k, tk in enumerate(t):
+            move.sample_into(tk, ref[k])
+        smooth_loss = loss(t, ref[:, 0], ref[:, 1], ref[:, 2])
+        for profile in out:
+            t0 = time.perf_counter()
+            plan = planner.plan(a, b, profile)
+            row = {"plan_ms": 1e3 * (time.perf_counter() - t0), "fallback": plan.trajectory is None}
+            if plan.trajectory is not None:
+                tr = plan.trajectory
+                acc = np.gradient(tr.joint_velocity, tr.dt, axis=0)
+                row["loss_ratio"] = loss(tr.time, tr.joint_angle, tr.joint_velocity, acc) / smooth_loss
+                row["duration_ratio"] = tr.duration_s / move.duration_s
+            out[profile].append(row)
+    summary = {}
+    for profile, rows in out.items():
+        plan_ms = [r["plan_ms"] for r in rows]
+        summary[profile] = {"plan_ms_p50": float(np.percentile(plan_ms, 50)), "plan_ms_p95": float(np.percentile(plan_ms, 95)),
+                            "fallback_fraction": float(np.mean([r["fallback"] for r in rows])),
+                            "loss_ratio_median": float(np.nanmedian([r.get("loss_ratio", np.nan) for r in rows])),
+                            "duration_ratio_median": float(np.nanmedian([r.get("duration_ratio", np.nan) for r in rows]))}
+    return {"pairs": pairs, "offline": summary}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--pairs", type=int, default=200)
@@ -209,8 +252,13 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=14)
     p.add_argument("--config")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--offline", action="store_true",
+                   help="the planner alone in this process (no daemon): plan time, loss and duration ratios")
     args = p.parse_args(argv)
     config = load_config(args.config)
+    if args.offline:
+        print(json.dumps(offline(config, args.pairs, args.seed)), flush=True)
+        return 0
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])
     daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

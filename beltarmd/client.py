@@ -45,12 +45,17 @@ class ClientError(BeltarmError):
 
 
 class NoReply(ClientError):
-    """No daemon answered a query. ``waited_s``: how long the query ran; well under ``timeout_s`` when
-    zenoh ended it at once because no daemon's queryable was reachable at that moment."""
+    """No daemon answered a query. ``waited_s``: how long the query ran; ``ended_early`` when that was well
+    under ``timeout_s``: zenoh ended it at once because no daemon's queryable was reachable at that moment
+    (the query was not delivered)."""
 
-    def __init__(self, message: str, waited_s: float, timeout_s: float):
-        super().__init__(message)
+    def __init__(self, name: str, waited_s: float, timeout_s: float, endpoints):
         self.waited_s, self.timeout_s = waited_s, timeout_s
+        self.ended_early = waited_s < 0.5 * timeout_s
+        ended = (f"(the query ended after {waited_s:.1f} s of {timeout_s:g}: no daemon's queryable was reachable)"
+                 if self.ended_early else f"within {timeout_s:g} s")
+        super().__init__(f"no beltarmd answered {name} {ended} (connected to {', '.join(endpoints)}; is the "
+                         f"daemon running, is the arm id right?)")
 
 
 class Refused(BeltarmError):
@@ -112,11 +117,7 @@ class Client:
                 return json.loads(reply.ok.payload.to_string())
             except ValueError as exc:
                 raise ClientError(f"{name}: reply is not JSON ({exc})") from None
-        waited_s = time.monotonic() - t0
-        ended = (f"within {timeout:g} s" if waited_s >= 0.5 * timeout else
-                 f"(the query ended after {waited_s:.1f} s of {timeout:g}: no daemon's queryable was reachable)")
-        raise NoReply(f"no beltarmd answered {key(self.arm_id, name)} {ended} (connected to "
-                      f"{', '.join(self.endpoints)}; is the daemon running, is the arm id right?)", waited_s, timeout)
+        raise NoReply(key(self.arm_id, name), time.monotonic() - t0, timeout, self.endpoints)
 
     def command(self, name: str, **args) -> dict:
         """:meth:`request`, with a refusal raised as :class:`Refused` (unless ``raise_refused`` is off)."""

@@ -40,7 +40,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -51,8 +50,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from beltarmd.client import Client  # noqa: E402
 from beltarmd.description.config import load_config  # noqa: E402
 from beltarmd.io.zenoh_link import STATE_DTYPE  # noqa: E402
-from beltarmd.plant.cosim import RESIDUAL_WINDOW_S  # noqa: E402  (after the end: the residual's window)
-from beltarmd.sim.truth import decode_truths, tracking_against_truth, truth_key  # noqa: E402
+from beltarmd.planning.power import SpacePower  # noqa: E402
+from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, decode_truths, residual_against_truth,  # noqa: E402
+                                tracking_against_truth, truth_key)
 from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
 PROFILES = ("smooth", "energy", "time")
@@ -72,7 +72,6 @@ class Recorder:
 
     def __init__(self, client: Client, arm_id: str):
         self.states, self.truths = [], []
-        self._lock = threading.Lock()
         self.subs = [client.subscribe_state(lambda b: self._add(self.states, b)),
                      client.session.declare_subscriber(truth_key(arm_id),
                                                        lambda s: self._add(self.truths, s.payload.to_bytes()))]
@@ -94,21 +93,17 @@ class Recorder:
 
 def move_figures(rec: Recorder, goal: dict, duration_s: float, target) -> dict:
     t0 = goal["first_motion_s"]
-    states, truth = rec.window(t0 - 0.002, t0 + duration_s + 0.1)
-    _, after = rec.window(t0 + duration_s + RESIDUAL_WINDOW_S[0], t0 + duration_s + RESIDUAL_WINDOW_S[1])
-    power = truth["motor_torque"] * truth["motor_velocity"]
-    dt = 1e-3
-    out = {"loss_J": float(-np.minimum(power, 0.0).sum() * dt) if len(power) else float("nan"),
-           "peak_W": float(np.abs(power).max()) if len(power) else float("nan"),
+    end_s = t0 + duration_s
+    states, truth = rec.window(t0 - 0.002, end_s + 0.1)                 # the move and 0.1 s after
+    power = SpacePower.of(truth["motor_torque"] * truth["motor_velocity"], 1e-3) if len(truth["time"]) else None
+    out = {"loss_J": power.loss_J if power else float("nan"), "peak_W": power.peak_W if power else float("nan"),
            "max_motor_torque_Nm": float(np.abs(states["motor_torque_cmd"]).max()) if len(states) else float("nan")}
     # tracking error, every profile alike: the plant's truth against the reference the controller used, each
     # state matched with the truth of its own time (both on CLOCK_MONOTONIC: sim.truth.tracking_against_truth)
     tracking = tracking_against_truth(states, truth, select=states["goal_id"] == goal["id"] & 0xFFFF)
     out["rms_mrad"] = 1e3 * tracking["rms_rad"]
-    # residual vibration as beltarm cosim has it: the truth's peak deviation from the goal (norm over the
-    # joints) 0.1-0.5 s after the planned end
-    out["residual_mrad"] = (1e3 * float(np.linalg.norm(after["joint_angle"] - np.asarray(target), axis=1).max())
-                            if len(after["joint_angle"]) else float("nan"))
+    _, after = rec.window(end_s, end_s + RESIDUAL_WINDOW_S[1] + 0.05)
+    out["residual_mrad"] = 1e3 * residual_against_truth(after, end_s, target)   # as beltarm cosim has it
     return out
 
 

@@ -56,8 +56,8 @@ from beltarmd.control.modes import Mode  # noqa: E402
 from beltarmd.description.config import ArmConfig, load_config  # noqa: E402
 from beltarmd.planning.library import TrajectoryLibrary  # noqa: E402
 from beltarmd.plant.cosim import cosimulate  # noqa: E402
-from beltarmd.plant.cosim import RESIDUAL_WINDOW_S  # noqa: E402
-from beltarmd.sim.truth import tracking_against_truth, truth_of_states  # noqa: E402
+from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, residual_against_truth, tracking_against_truth,  # noqa: E402
+                                truth_of_states)
 from bench_goals import Recorder  # noqa: E402  (tools/ is the script's directory)
 from bench_loop import free_endpoint  # noqa: E402
 
@@ -124,26 +124,20 @@ def lockstep_row(config, trajectory, name, case, fmu=None) -> dict:
 def daemon_figures(rec, goal: dict, goal_angle) -> dict:
     """A run through the daemon against the plant's truth: rms, max and final error over its TRACKING ticks
     (the reference each tick used against the truth of its time, ``tracking_against_truth``: norms over the
-    joints, as the run report), residual
-    vibration 0.1-0.5 s after the end (norm over the joints, as ``beltarm cosim``)."""
+    joints, as the run report), residual vibration after the end (``residual_against_truth``)."""
     states, truth = rec.window(0.0, float("inf"))
-    if "id" not in goal:                                 # refused
-        return {"rms_error_mrad": float("nan"), "final_error_mrad": float("nan"), "max_error_mrad": float("nan"),
-                "residual_vibration_mrad": float("nan")}
-    tracking = states[(states["goal_id"] == goal["id"] & 0xFFFF) & (states["mode"] == int(Mode.TRACKING))]
+    tracking = states[(states["goal_id"] == goal["id"] & 0xFFFF) & (states["mode"] == int(Mode.TRACKING))] \
+        if "id" in goal else states[:0]                  # no id: refused
     if not len(tracking):
         return {"rms_error_mrad": float("nan"), "final_error_mrad": float("nan"), "max_error_mrad": float("nan"),
                 "residual_vibration_mrad": float("nan")}
     t = tracking_against_truth(tracking, truth)
-    end_s = int(tracking["stamp_ns"][-1]) * 1e-9
-    mono = truth["monotonic_s"]
-    after = truth["joint_angle"][(mono >= end_s + RESIDUAL_WINDOW_S[0]) & (mono <= end_s + RESIDUAL_WINDOW_S[1])]
     final = truth_of_states(tracking[-1:], truth)["joint_angle"][0]
     return {"rms_error_mrad": 1e3 * t["rms_rad"], "max_error_mrad": 1e3 * t["max_rad"],
             "note": f"{t['unmatched']} of {t['n']} ticks with a reply missing (aligned by tick)" if t["unmatched"] else None,
             "final_error_mrad": 1e3 * float(np.linalg.norm(final - goal_angle)),
-            "residual_vibration_mrad": (1e3 * float(np.linalg.norm(after - goal_angle, axis=1).max())
-                                        if len(after) else float("nan"))}
+            "residual_vibration_mrad": 1e3 * residual_against_truth(truth, int(tracking["stamp_ns"][-1]) * 1e-9,
+                                                                    goal_angle)}
 
 
 def daemon_rows(config_path, names, cases) -> dict:

@@ -28,6 +28,11 @@ class SpacePower:
     def as_dict(self) -> dict:
         return {"peak_W": self.peak_W, "loss_J": self.loss_J}
 
+    @classmethod
+    def of(cls, power: np.ndarray, dt: float) -> "SpacePower":
+        """Peak and loss of powers (N, 4) W sampled every dt s (module docstring)."""
+        return cls(power, float(np.abs(power).max()), float(-np.minimum(power, 0.0).sum() * dt))
+
 
 @dataclass
 class PowerAnalysis:
@@ -37,10 +42,6 @@ class PowerAnalysis:
 
     def as_dict(self) -> dict:
         return {"joint": self.joint.as_dict(), "motor": self.motor.as_dict()}
-
-
-def _space(power: np.ndarray, dt: float) -> SpacePower:
-    return SpacePower(power, float(np.abs(power).max()), float(-np.minimum(power, 0.0).sum() * dt))
 
 
 def power_analysis(transmission: Transmission, time: np.ndarray, joint_velocity: np.ndarray,
@@ -53,7 +54,7 @@ def power_analysis(transmission: Transmission, time: np.ndarray, joint_velocity:
     dt = float(time[1] - time[0])
     joint = tau * velocity
     motor = transmission.motor_torques(tau) * transmission.motor_velocities(velocity)
-    return PowerAnalysis(time[:n], _space(joint, dt), _space(motor, dt))
+    return PowerAnalysis(time[:n], SpacePower.of(joint, dt), SpacePower.of(motor, dt))
 
 
 def plot_power(cases: dict[str, PowerAnalysis], path, title: str | None = None) -> None:

@@ -30,12 +30,12 @@ from ..control.tracking import trajectory_correction
 from ..daemon.loop import ControlLoop, LockStepClock, Request
 from ..errors import BeltarmError
 from ..io.can.motors import MotorBus, open_buses
+from ..io.can.stamps import wall_minus_monotonic
 from ..model.arm import load_arm
 from ..planning.library import Trajectory
-from ..sim.truth import encode_truth
+from ..sim.truth import RESIDUAL_WINDOW_S, encode_truth
 
 REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
-RESIDUAL_WINDOW_S = (0.1, 0.5)   # residual vibration: peak |theta_true - theta_goal| this long after the end
 
 
 @dataclass
@@ -131,7 +131,7 @@ class _SimulatedClockBus:
     def recv(self, timeout=None):
         msg = self.bus.recv(timeout)
         if msg is not None:
-            msg.timestamp = self.clock_s() + (time.time() - time.monotonic())
+            msg.timestamp = self.clock_s() + wall_minus_monotonic()
         return msg
 
     def fileno(self):

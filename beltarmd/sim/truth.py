@@ -72,6 +72,7 @@ def truth_at(truth: dict, stamps_s) -> dict:
 
 
 MATCH_WINDOW = 12      # truth records either side of the stamp's that :func:`truth_of_states` considers
+RESIDUAL_WINDOW_S = (0.1, 0.5)   # residual vibration: peak |theta_true - theta_goal| this long after the end
 
 
 def truth_of_states(states, truth: dict, window: int = MATCH_WINDOW) -> dict:
@@ -131,6 +132,14 @@ def tracking_against_truth(states, truth: dict, select=None) -> dict:
     matched = truth_of_states(states[1:], truth)
     err = matched["joint_angle"][keep] - np.asarray(states["reference_joint_angle"][:-1][keep], float)
     return _figures(err, matched["matched"][keep])
+
+
+def residual_against_truth(truth: dict, end_s: float, goal_angle) -> float:
+    """Residual vibration (rad): the truth's peak deviation from ``goal_angle`` (norm over the joints) over
+    ``RESIDUAL_WINDOW_S`` after ``end_s`` (CLOCK_MONOTONIC s, the motion's end); nan without a record there."""
+    mono = truth["monotonic_s"]
+    after = truth["joint_angle"][(mono >= end_s + RESIDUAL_WINDOW_S[0]) & (mono <= end_s + RESIDUAL_WINDOW_S[1])]
+    return float(np.linalg.norm(after - np.asarray(goal_angle), axis=1).max()) if len(after) else float("nan")
 
 
 class TruthLog:

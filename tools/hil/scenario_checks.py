@@ -115,7 +115,7 @@ class ArmChecks:
             except NoReply as exc:
                 # ended at once, no daemon's queryable reachable: not delivered, so asking again is safe (CI,
                 # emulated guest: a status 5 s after the fault ended so, the next queries were answered)
-                if exc.waited_s >= 0.5 * exc.timeout_s or time.monotonic() - t0 > QUERY_TIMEOUT_S:
+                if not exc.ended_early or time.monotonic() - t0 > QUERY_TIMEOUT_S:
                     raise StepFailed(f"{name}: {exc}") from None
                 print(f"hil: {name}: no reply after {exc.waited_s:.1f} s, not delivered: asking again", flush=True)
                 time.sleep(0.5)
@@ -355,7 +355,7 @@ class ArmChecks:
         elapsed = np.diff(rec["stamp_ns"].astype(np.int64)) / period_ns
         accounted = np.diff(rec["tick"].astype(np.int64)) + np.diff(rec["overruns"].astype(np.int64))
         unaccounted = int(np.count_nonzero(np.abs(elapsed - accounted) > 0.01))
-        deadlines = int(round((int(rec["stamp_ns"][-1]) - int(rec["stamp_ns"][0])) / period_ns))
+        deadlines = int(round(elapsed.sum()))
         skipped = int(rec["overruns"][-1]) - int(rec["overruns"][0])
         missed_pct = 100.0 * skipped / deadlines if deadlines else 0.0
         self.figures.update(ticks=ticks, measured_hz=measured_hz, in_time=in_time, missed_pct=missed_pct)

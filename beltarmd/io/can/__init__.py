@@ -1,2 +1,2 @@
-"""CAN motor layer: the MIT-protocol codec (mit), bus-load arithmetic (busload), and the daemon's
-multi-bus I/O (motors.MotorBus)."""
+"""CAN motor layer: the MIT-protocol codec (mit), bus-load arithmetic (busload), the daemon's multi-bus
+I/O (motors.MotorBus), the emulated wire (unixcan) and python-can's wall-clock stamps (stamps)."""

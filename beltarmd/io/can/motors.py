@@ -43,6 +43,7 @@ import numpy as np
 from ...description.calibration import read_calibration
 from ...description.firmware import FIRMWARE_VARIANTS, VARIANT_BY_REPLY_BYTES, motor_reach
 from .busload import check_bus_load
+from .stamps import wall_minus_monotonic
 from .mit import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO, MitCodec, reply_at_rim,
                   reply_ints, TEMPERATURE_OFFSET_C, VOLTAGE_SCALE_V)
 
@@ -113,10 +114,6 @@ class MotorBusStats:
             out[k] = v.tolist() if isinstance(v, np.ndarray) else (dict(v) if isinstance(v, dict) else v)
         out["rejected"] = self.rejected
         return out
-
-
-WALL_OFFSET_EVERY = 1000   # collects between two readings of time.time() - time.monotonic() (a clock step
-                           # shows in the plausibility check's stamps for at most that long)
 
 
 def _floats(values):
@@ -234,8 +231,7 @@ class MotorBus:
         half = 0.5 if config["can"]["replies_truncated"] else 0.0
         self._reply_offset = [(half * c.p.quantum, half * c.v.quantum, half * c.t.quantum) for c in self.codecs]
         self._quiet_drain = False                      # replies to special frames are not "late"
-        self._wall_minus_mono = time.time() - time.monotonic()
-        self._offset_due = 0                           # collects until the offset is taken again
+        self._wall_minus_mono = wall_minus_monotonic()
 
     # ------------------------------------------------------------------ special frames
     def enable(self) -> None:
@@ -297,10 +293,7 @@ class MotorBus:
         is still taken (the daemon stops waiting for motors gone silent once their fault latched)."""
         state, links = self.state, self._links
         state.fresh[:] = False
-        self._offset_due -= 1
-        if self._offset_due <= 0:       # python-can stamps in wall time: its offset, once every 1000 ticks
-            self._wall_minus_mono = time.time() - time.monotonic()
-            self._offset_due = WALL_OFFSET_EVERY
+        self._wall_minus_mono = wall_minus_monotonic()   # python-can stamps in wall time (.stamps)
         self._expect = expect
         for link in links:
             link.pending = len(link.indices) if expect is None else sum(bool(expect[i]) for i in link.indices)

@@ -52,6 +52,7 @@ import time
 import can
 
 from .busload import frame_bits, stuffed_frame_bits
+from .stamps import wall_minus_monotonic
 
 log = logging.getLogger(__name__)
 
@@ -353,28 +354,6 @@ class Wire:
                     self._drop(node)
 
 
-_OFFSET = [0.0, -1.0]               # time.time() - time.monotonic(), and when it was taken (monotonic)
-OFFSET_REFRESH_S = 1.0
-
-
-def _wall_offset() -> float:
-    """``time.time() - time.monotonic()`` for python-can's wall-clock stamps: taken at most once a second,
-    as the tightest of three readings. One reading per frame differed from frame to frame by however long
-    the thread was preempted between the two clock reads (µs to ms on a loaded machine), which showed as
-    frames overlapping or gapping on the wire."""
-    now = time.monotonic()
-    if now - _OFFSET[1] >= OFFSET_REFRESH_S:
-        best = None
-        for _ in range(3):
-            t0 = time.monotonic()
-            wall = time.time()
-            t1 = time.monotonic()
-            if best is None or t1 - t0 < best[0]:
-                best = (t1 - t0, wall - 0.5 * (t0 + t1))
-        _OFFSET[0], _OFFSET[1] = best[1], now
-    return _OFFSET[0]
-
-
 def _order(p):
     return (p[1], p[0], p[2])
 
@@ -549,14 +528,17 @@ class UnixCanBus(can.BusABC):
             _serving.pop(token, None)
             raise can.CanOperationError(f"{self.channel_info}: the wire did not take serve()")
 
-    def _call(self, datagram: bytes) -> None:
-        """A frame for the handler (run by the wire's thread)."""
-        kind, flags, dlc, can_id, _, end, data = FRAME.unpack(datagram)
+    def _message(self, kind, flags, dlc, can_id, _, end, data) -> can.Message:
+        """The python-can message of a frame's fields (``FRAME``), stamped at its end on the wall clock."""
         if end > self._not_before:
             self._not_before = end
-        msg = can.Message(timestamp=end + _wall_offset(), arbitration_id=can_id,
-                          is_extended_id=bool(flags & FLAG_EXTENDED), is_remote_frame=bool(flags & FLAG_REMOTE),
-                          is_error_frame=bool(flags & FLAG_ERROR), dlc=dlc, data=data[:dlc], channel=self.channel)
+        return can.Message(timestamp=end + wall_minus_monotonic(), arbitration_id=can_id,
+                           is_extended_id=bool(flags & FLAG_EXTENDED), is_remote_frame=bool(flags & FLAG_REMOTE),
+                           is_error_frame=bool(flags & FLAG_ERROR), dlc=dlc, data=data[:dlc], channel=self.channel)
+
+    def _call(self, datagram: bytes) -> None:
+        """A frame for the handler (run by the wire's thread)."""
+        msg = self._message(*FRAME.unpack(datagram))
         try:
             self._handler(msg)
         except Exception:  # noqa: BLE001 - a handler's bug must not stop the wires of the process
@@ -584,13 +566,7 @@ class UnixCanBus(can.BusABC):
         if n == 0:
             self._wire_gone()
             return self._gone_frame(), False
-        kind, flags, dlc, can_id, _, end, data = FRAME.unpack_from(self._buffer)
-        if end > self._not_before:
-            self._not_before = end
-        msg = can.Message(timestamp=end + _wall_offset(), arbitration_id=can_id,
-                          is_extended_id=bool(flags & FLAG_EXTENDED), is_remote_frame=bool(flags & FLAG_REMOTE),
-                          is_error_frame=bool(flags & FLAG_ERROR), dlc=dlc, data=data[:dlc], channel=self.channel)
-        return msg, False
+        return self._message(*FRAME.unpack_from(self._buffer)), False
 
     def _wire_gone(self) -> None:
         """The host ended: from now on this node is alone on a dead bus (module docstring)."""

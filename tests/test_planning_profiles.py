@@ -87,7 +87,7 @@ def test_bad_profile_and_duration_refused(planner):
 
 @pytest.fixture(scope="module")
 def paper_planner(config):
-    """The energy profile on the paper's cost alone (planning.energy_loss_weight 0: no loss refinement)."""
+    """The energy profile on the paper's cost alone (planning.energy_loss_weight 0: no braking loss in the cost)."""
     return goal_planner(config, {"time_budget_s": 5.0, "energy_loss_weight": 0.0})
 
 
@@ -95,20 +95,20 @@ def test_paper_task_as_an_energy_goal_costs_within_2_percent_of_the_offline_solu
     planner = paper_planner
     offline = load_trajectory(REPO_TRAJECTORIES / "paper_actuation.npz")
     plan = planner.plan(PAPER_TASK.q0, PAPER_TASK.qf, "energy", 0.8)
-    assert plan.used == "energy" and plan.duration_s == pytest.approx(0.8) and not plan.extra["loss_refined"]
+    assert plan.used == "energy" and plan.duration_s == pytest.approx(0.8) and not plan.extra["loss_in_cost"]
     # judged at the offline solution's own step: the 1 ms law rolled out, the paper's weights
     xs, us = resimulate(planner.dyn, plan.trajectory, planner.limit)
     cost = QuadraticCost.paper("actuation", PAPER_TASK.x_goal, PAPER_TASK.dt).total(xs, us)
     assert cost <= 1.02 * offline.meta["cost"]
 
 
-def test_the_loss_refinement_lowers_the_motors_braking_loss_of_the_papers_plan(planner, paper_planner, plans):
-    # the default (planning.energy_loss_weight > 0) continues from the paper's plan with the braking loss in the
-    # cost; kept only when it reaches the goal within the limits (the contract test) and loses less
-    refined, paper = plans["energy"], paper_planner.plan(Q0, QF, "energy")
-    assert refined.extra["loss_refined"] and paper.used == "energy"
-    assert refined.duration_s == paper.duration_s
-    assert refined.motor_loss_J < 0.8 * paper.motor_loss_J, (refined.motor_loss_J, paper.motor_loss_J)
+def test_the_braking_loss_in_the_cost_lowers_the_motors_loss_against_the_papers_plan(planner, paper_planner, plans):
+    # the default (planning.energy_loss_weight > 0) solves with the braking loss in the cost, within the limits
+    # and reaching the goal (the contract test), losing less than the paper's cost alone
+    with_loss, paper = plans["energy"], paper_planner.plan(Q0, QF, "energy")
+    assert with_loss.extra["loss_in_cost"] and not paper.extra["loss_in_cost"] and paper.used == "energy"
+    assert with_loss.duration_s == paper.duration_s
+    assert with_loss.motor_loss_J < 0.8 * paper.motor_loss_J, (with_loss.motor_loss_J, paper.motor_loss_J)
 
 
 def test_the_loss_term_gradients_are_its_derivatives(planner):
@@ -142,6 +142,16 @@ def test_plans_keep_the_joint_ranges_where_the_free_optimum_leaves_them(planner)
         assert (q >= planner.lower).all() and (q <= planner.upper).all()
 
 
+def test_plans_keep_the_joint_ranges_between_the_knots(planner):
+    # this goal's fastest plan had every knot inside joint 3's range and its 1 ms path 33 mrad outside
+    # (between two knots), which the loop refused
+    a, b = np.array([-1.878, 1.889, -1.14, 1.551]), np.array([0.905, -1.672, -1.714, 2.199])
+    plan = planner.plan(a, b, "time")
+    assert plan.used == "time", plan.fallback
+    q = plan.trajectory.joint_angle
+    assert (q >= planner.lower).all() and (q <= planner.upper).all()
+
+
 def test_an_earlier_nearby_goal_warm_starts_the_solve(config):
     paper_cost = {"time_budget_s": 5.0, "energy_loss_weight": 0.0}    # the first solve, the one warm-started
     planner = goal_planner(config, paper_cost)
@@ -156,11 +166,11 @@ def test_an_earlier_nearby_goal_warm_starts_the_solve(config):
     assert far.extra["warm_start"] == "quintic"
 
 
-def test_a_cycle_goal_again_is_refined_from_its_remembered_refined_plan(config):
+def test_a_cycle_goal_again_starts_from_its_remembered_plan(config):
     planner = goal_planner(config, {"time_budget_s": 5.0})
     first = planner.plan(Q0, QF, "energy", 0.8)                    # (as many knots: the same duration)
     again = planner.plan(Q0, QF + 0.05, "energy", 0.8)             # the same pick, 0.05 rad off
-    assert first.extra["loss_refined"] and again.extra["loss_refined"]
+    assert first.extra["loss_in_cost"] and again.extra["loss_in_cost"]
     assert again.extra["warm_start"] == "previous" and first.extra["warm_start"] == "quintic"
     assert again.iterations < first.iterations
     _check_contract_at(planner, again, QF + 0.05)

@@ -17,14 +17,14 @@ goto). Per move:
 - residual vibration: the truth's peak deviation from the goal (norm over the joints) 0.1-0.5 s after the
   planned end, as ``beltarm cosim`` reports it;
 - the largest commanded |zeta| (state stream), the planned duration, fallbacks, whether the energy plan
-  was refined with the braking loss (``planning.energy_loss_weight``);
+  was solved with the braking loss in its cost (``planning.energy_loss_weight``);
 - the loss floor of the pair: max(0, PE(a) - PE(b)) on the arm as built, the potential energy a lowering
   move hands the motors whatever the plan (``smooth.loss_floor_ratio_median``: that floor against the
   smooth move's loss, the lowest loss ratio any plan could reach).
 
 Then ``--cycles K`` (default 10) of the pairs again, each moved a -> b with ``energy`` 3 more times (a pick
 cycle: the planner starts from the plan it remembers): ``"cycles": {plan_ms_p50, plan_ms_p95,
-loss_ratio_median, refined_fraction, ...}`` in the summary.
+loss_ratio_median, loss_in_cost_fraction, ...}`` in the summary.
 
 Ratios are against the smooth move between the same poses (the energy profile's duration is the smooth
 move's rounded up to a knot, so that is the smooth move of the same duration). ``--json`` ends with one
@@ -56,6 +56,7 @@ from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, decode_truths, residual_again
 from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
 PROFILES = ("smooth", "energy", "time")
+BENCH_NICE = 10                     # this process's niceness once the daemon is started (its children keep 0)
 CYCLE_REPEATS = 3                   # --cycles: each pair moved again this many times
 VENV_BIN = Path(sys.executable).parent
 
@@ -122,7 +123,7 @@ def summarise(rows: dict, pairs: int) -> dict:
              "failed": int(sum(x["state"] != "reached" for x in r))}
         if name == "energy":
             s["loss_ratio_median"] = float(np.nanmedian([x["loss_J"] / y["loss_J"] for x, y in zip(r, smooth)]))
-            s["refined_fraction"] = float(np.mean([bool(x.get("loss_refined")) for x in r]))
+            s["loss_in_cost_fraction"] = float(np.mean([bool(x.get("loss_in_cost")) for x in r]))
         if name == "smooth":   # what no plan can beat: the potential energy a lowering move gives the motors
             s["loss_floor_ratio_median"] = float(np.nanmedian([x["loss_floor_J"] / x["loss_J"] for x in r]))
         if name == "time":
@@ -164,7 +165,7 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
            "duration_s": plan.get("planned_duration_s", reply.get("duration_s", np.nan)),
            "plan_ms": np.nan, "rms_mrad": np.nan, "loss_J": np.nan, "peak_W": np.nan, "residual_mrad": np.nan,
            "max_motor_torque_Nm": np.nan, "state": "refused", "reason": reply.get("reason"),
-           "loss_refined": plan.get("loss_refined"), "planner_ms": plan.get("planning_ms", np.nan)}
+           "loss_in_cost": plan.get("loss_in_cost"), "planner_ms": plan.get("planning_ms", np.nan)}
     if reply.get("ok"):
         goal = client.wait_goal(reply["goal_id"], reply["duration_s"] + 10)
         time.sleep(RESIDUAL_WINDOW_S[1] + 0.05)
@@ -193,7 +194,7 @@ def summarise_cycles(cycles: list, rows: dict, n: int) -> dict:
     return {"pairs": n, "moves": len(cycles), "plan_ms_p50": float(np.nanpercentile(plan, 50)),
             "plan_ms_p95": float(np.nanpercentile(plan, 95)),
             "loss_ratio_median": float(np.nanmedian([r["loss_J"] / smooth[r["pair"]] for r in cycles])),
-            "refined_fraction": float(np.mean([bool(r.get("loss_refined")) for r in cycles])),
+            "loss_in_cost_fraction": float(np.mean([bool(r.get("loss_in_cost")) for r in cycles])),
             "fallback_fraction": float(np.mean([r["fallback"] for r in cycles])),
             "rms_mrad_p95": float(np.nanpercentile([r["rms_mrad"] for r in cycles], 95))}
 
@@ -257,6 +258,7 @@ def main(argv=None) -> int:
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])
     daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.nice(BENCH_NICE)        # the bench's own client (1 kHz state and truth) yields the core to the daemon's processes
     rows = {name: [] for name in PROFILES}
     try:
         client = None
@@ -292,6 +294,7 @@ def main(argv=None) -> int:
         summary = summarise(rows, args.pairs)
         summary["cycles"] = summarise_cycles(cycles, rows, args.cycles)
         summary["faults"] = len(faults)
+        summary["fault_reasons"] = [f[0].get("reason", f[0]) if isinstance(f[0], dict) else f[0] for f in faults if f]
     finally:
         daemon.terminate()
         try:

@@ -53,7 +53,10 @@ class BeltWeights:
     rotor_noise_rad_s: float = 2e-2          # motor-velocity change per tick left unexplained (rad/s)
     angle_noise_rad: float = 5e-4            # encoder (MIT 16 bit over 50 rad: 0.76 mrad quantum)
     disturbance_noise_Nm: float = 2e-3       # random walk per tick of the motors' torque disturbance d
-    hold_noise_scale: float = 0.3            # the goal's observer: process noise scaled (the arm at rest)
+    hold_noise_scale: float = 2.0            # the goal's observer: process noise scaled. Faster than the tracking
+    #                                          observer: the motion's end error and the model's offset are
+    #                                          estimated away within the 0.1-0.5 s residual window (0.3: residual
+    #                                          mean 0.90 mrad over 2 trajectories x 5 plants, 2.0: 0.56; 5.0: 0.59)
     velocity_noise_rad_s: float = 0.5        # velocity field: 12 bit over 400 rad/s (0.1 rad/s quantum), and at rest
     #                                          it reads half a quantum off (zero is no code point): a bias, trusted little
 

@@ -2,12 +2,12 @@
 
 ``energy``: the paper's actuation-space iLQR (eq. 15, :mod:`.problem`'s weights, |zeta_j| <= the motor's
 limit) from rest at q0 to rest at qf in a given duration (default: the smooth move's, rounded up to a
-knot), solved on coarse knots (``planning.knot_s``, 10 ms: N = 80 for 0.8 s instead of 800). Then, while
-the budget lasts, that plan is refined with the motors' braking loss in the cost (``planning.
-energy_loss_weight``; :class:`.cost.MotorLossCost`): the paper's quadratic cost does not see the loss, which
-on this arm is mostly a motor holding against gravity while it turns the other way. The refined plan
-replaces the paper's only when it reaches the goal within the limits, before the budget ends, losing less
-(predicted on the planning model); a goal near one refined before is solved straight from that one.
+knot), solved on coarse knots (``planning.knot_s``, 16 ms: N = 50 for 0.8 s instead of 800), with the
+motors' braking loss in the cost (``planning.energy_loss_weight``; :class:`.cost.MotorLossCost`): the
+paper's quadratic cost does not see the loss, which on this arm is mostly a motor holding against gravity
+while it turns the other way. One solve, from the warm start below, until a step gains less than
+``LOSS_COST_TOLERANCE`` of the cost; if it misses the goal while the budget lasts, the paper's cost alone
+is solved (weight 0 is the paper's cost from the start).
 
 ``time``: the shortest duration for which a torque-limited motion exists, by a search on t_f. The upper
 end is closed-form: along the quintic (minimum-jerk) path q(s) = q0 + (qf - q0) p(s), s = t / T, the
@@ -20,8 +20,8 @@ duration is feasible when the box-constrained solve reaches the goal (within ``G
 Warm start (both profiles): the quintic at the chosen duration, its inverse-dynamics motor torques held
 over each knot interval, rolled out open loop; or, when an earlier goal with as many knots had both end
 points within ``WARM_RADIUS_RAD``, that goal's solution shifted by the difference of the two quintics'
-torques (the goals of a pick cycle repeat); solutions are remembered per loss weight (the paper's and the
-refined ones apart). docs/design.md has the measurements.
+torques (the goals of a pick cycle repeat); solutions are remembered per loss weight. docs/design.md has
+the measurements.
 
 Budget: every solve stops at ``planning.time_budget_s`` (wall time since the goal reached the planner);
 a plan not ready by then (reaching the goal within the limits) is a fallback (``planning.budget_fallback``: the smooth move,
@@ -60,10 +60,9 @@ LIMIT_MARGIN_RAD = 0.02            # the joint ranges' penalty starts this far i
 LIMIT_WEIGHT = 1e5                 # ... with this weight (Nm^2 s / rad^2 per s of running cost)
 WARM_RADIUS_RAD = 0.3             # an earlier goal this close (both ends, every joint) warm-starts a solve
 MEMORY_SIZE = 64                   # solutions remembered per knot count, torque box and loss weight
-SEARCH_FRACTION = 0.6              # time profile: bisection steps start only within this share of the budget
+SEARCH_FRACTION = 0.5              # time profile: the bisection's solves end within this share of the budget
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
-REFINE_RESERVE_S = 0.05            # energy profile: the loss refinement stops this long before the budget ends
-LOSS_COST_TOLERANCE = 2e-3         # ... or once a step gains less than this fraction of the cost (converged)
+LOSS_COST_TOLERANCE = 2e-3         # energy profile: converged once a step gains less than this fraction of the cost
 
 
 @dataclass
@@ -196,29 +195,25 @@ class GoalPlanner:
         return zeta
 
     # ------------------------------------------------------------------ the solves
-    def _solve(self, q0, qf, tf, limit, deadline, loss_weight: float = 0.0, start=None):
-        """One box-constrained iLQR solve until ``deadline`` (perf_counter): (task, cost, result, ok).
-        ``start``: an earlier result of this task to continue from (else the warm start of the module
-        docstring); ``ok``: reached the goal within the torque box, the joint and the velocity ranges."""
+    def _solve(self, q0, qf, tf, limit, deadline, loss_weight: float = 0.0):
+        """One box-constrained iLQR solve until ``deadline`` (perf_counter) from the warm start of the module
+        docstring: (task, cost, result, ok); ``ok``: reached the goal within the torque box, the joint and
+        the velocity ranges."""
         task = Task(q0, qf, tf, self.knot_s)
         paper = QuadraticCost.paper("actuation", task.x_goal, task.dt)
         cost = MotorLossCost(paper.x_goal, paper.Q, paper.R, paper.Qf, paper.dt,
                              joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
                              limit_weight=LIMIT_WEIGHT, S=self.S, loss_weight=loss_weight)
         quintic = self.warm_start(task)
-        if start is None:
-            us_init, self.last_warm = self._remembered(task, limit, quintic, loss_weight)
-        else:
-            us_init = (start.us, start.gains, start.xs)
+        (us_init, gains_init, xs_init), self.last_warm = self._remembered(task, limit, quintic, loss_weight)
         options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0),
                           cost_tolerance=LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0)
-        us_init, gains_init, xs_init = us_init      # gains: the earlier solution's, about its shifted states
         result = solve_task(self.dyn, cost, task, us_init, limit, options, gains_init=gains_init, xs_init=xs_init)
         error = np.abs(result.xs[-1] - task.x_goal)
         reached = bool((error[:4] <= GOAL_TOLERANCE[0]).all() and (error[4:] <= GOAL_TOLERANCE[1]).all())
         inside = bool((np.abs(self.dyn.motor_torques(result.us)) <= limit + 1e-9).all())
-        fast = np.abs(result.xs[:, 4:] @ self.S_T) >= self.velocity_range
-        q = result.xs[:, :4]
+        q, v = self._reference(task, result)          # the path the loop gets, between the knots too
+        fast = np.abs(v @ self.S_T) >= self.velocity_range
         within = bool(((q >= self.lower) & (q <= self.upper)).all())
         ok = reached and inside and within and not fast.any()
         if ok:
@@ -256,36 +251,18 @@ class GoalPlanner:
         entries.append((np.concatenate([task.q0, task.qf]), quintic, result))
         del entries[:-MEMORY_SIZE]
 
-    def _loss_J(self, result, task: Task) -> float:
-        """The motors' energy loss of a solution on its knots (:mod:`.power`)."""
-        t = np.arange(task.n_intervals + 1) * task.dt
-        return power_analysis(self.arm.transmission, t, result.xs[:, 4:], self.dyn.joint_torques(result.us)).motor.loss_J
-
     def _plan_energy(self, q0, qf, tf, deadline):
-        """The paper's plan, refined with the motors' braking loss while the budget lasts (anytime: the paper's
-        plan stands unless the refinement reaches the goal within the limits, in time, losing less); a goal
-        near one refined before starts from that one. (task, cost, result, ok, ready_s, iterations, extra)."""
+        """The module docstring's energy solve: (task, cost, result, ok, ready_s, iterations, extra)."""
         weight = self.planning["energy_loss_weight"]
-        iterations = 0
-        if weight > 0 and self._near(Task(q0, qf, tf, self.knot_s), self.limit, weight) is not None:
-            task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline, weight)   # a cycle's goal again
+        task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline, weight)
+        iterations = result.iterations
+        extra = {"warm_start": self.last_warm, "loss_in_cost": weight > 0}
+        if not ok and weight > 0 and time.perf_counter() < deadline:     # the paper's cost alone, in what is left
+            task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
             iterations += result.iterations
-            if ok:
-                return task, cost, result, ok, time.perf_counter(), iterations, {"warm_start": self.last_warm,
-                                                                                  "loss_refined": True}
-        task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
-        ready_s = time.perf_counter()
-        iterations += result.iterations
-        extra = {"warm_start": self.last_warm, "loss_refined": False}
-        refine_until = deadline - REFINE_RESERVE_S
-        if ok and weight > 0 and ready_s < refine_until:
-            refined = self._solve(q0, qf, tf, self.limit, refine_until, weight, start=result)
-            iterations += refined[2].iterations
-            done_s = time.perf_counter()
-            extra["loss_converged"] = refined[2].converged
-            if refined[3] and done_s <= deadline and self._loss_J(refined[2], task) < self._loss_J(result, task):
-                return (*refined, done_s, iterations, {**extra, "loss_refined": True})
-        return task, cost, result, ok, ready_s, iterations, extra
+            extra = {"warm_start": self.last_warm, "loss_in_cost": False,
+                     "paper_cost_after": "the solve with the braking loss missed the goal"}
+        return task, cost, result, ok, time.perf_counter(), iterations, extra
 
     def plan(self, q0, qf, profile: str, duration_s: float | None = None, started_s: float | None = None) -> Plan:
         """Plan the goal q0 -> qf (rad, from and to rest) with ``profile``; ``started_s``
@@ -322,10 +299,10 @@ class GoalPlanner:
                     t_try = self.round_up(0.5 * (lo + hi))
                     if t_try >= hi or search_end - time.perf_counter() < solve_s:
                         break
-                    attempt = self._solve(q0, qf, t_try, limit, deadline)
+                    attempt = self._solve(q0, qf, t_try, limit, search_end)   # the search ends there
                     iterations += attempt[2].iterations
                     tried.append((t_try, attempt[3]))
-                    if attempt[3] and time.perf_counter() <= deadline:
+                    if attempt[3]:
                         hi = t_try
                         task, cost, result, ok = attempt
                         ready_s = time.perf_counter()
@@ -353,12 +330,8 @@ class GoalPlanner:
         """The coarse solution as a trajectory on the loop's period (module docstring: the interpolation)."""
         r = int(round(task.dt / self.tick_s))
         n = task.n_intervals * r
-        xs = result.xs.copy()
-        xs[-1] = task.x_goal                      # end exactly at the goal (the loop then holds there)
-        t_knots = np.arange(task.n_intervals + 1) * task.dt
         t = np.arange(n + 1) * self.tick_s
-        q, v = hermite(t_knots, xs[:, :4], xs[:, 4:], t)
-        q[-1], v[-1] = task.qf, 0.0               # exactly (the interpolation's rounding aside)
+        q, v = self._reference(task, result)
         zeta = np.repeat(result.us, r, axis=0)
         gains = np.repeat(-result.gains, r, axis=0)          # file convention: u = u_ff + K (x_ref - x)
         meta = {"task": {**task.as_dict(), "dt": self.tick_s}, "knot_s": task.dt, "space": "actuation",
@@ -370,6 +343,17 @@ class GoalPlanner:
                 "description_hash": self.arm.config.description_hash}
         return Trajectory(time=t, joint_angle=q, joint_velocity=v, joint_torque=zeta @ self.S,
                           motor_torque=zeta, feedback_gain=gains, gain_space="actuation", meta=meta)
+
+    def _reference(self, task: Task, result):
+        """(theta_ref, theta_dot_ref) on the loop's ticks (N r + 1, 4) each: the knots' states by cubic Hermite
+        interpolation, the last knot exactly the goal at rest (the loop then holds there)."""
+        xs = result.xs.copy()
+        xs[-1] = task.x_goal
+        t_knots = np.arange(task.n_intervals + 1) * task.dt
+        t = np.arange(task.n_intervals * int(round(task.dt / self.tick_s)) + 1) * self.tick_s
+        q, v = hermite(t_knots, xs[:, :4], xs[:, 4:], t)
+        q[-1], v[-1] = task.qf, 0.0               # exactly (the interpolation's rounding aside)
+        return q, v
 
     def correction(self, plan: Plan):
         """``control.feedforward_correction`` of a plan's trajectory for the physical arm, computed on the

@@ -2,6 +2,7 @@
 
     .venv/bin/python tools/bench_goals.py [--pairs N] [--cycles K] [--seed S] [--config FILE] [--json]
     .venv/bin/python tools/bench_goals.py --offline [--pairs N]     (the planner alone, no daemon)
+    .venv/bin/python tools/bench_goals.py --plan-only [--pairs N]   (through the daemon, nothing subscribed)
 
 Starts ``beltarmd`` (simulated motors + the plant FMU with its belts), enables it and, for N random goal
 pairs (a, b) within 80 % of the joint ranges (fixed seed; default 200; ``--pairs 10`` is the quick mode),
@@ -32,6 +33,10 @@ line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}
 ``faults``: how often the arm was found in FAULT between moves and reset, e.g. deadlines missed on a busy
 machine; the rows of such moves count as ``failed``).
 Timing figures depend on the machine's load: say what else ran.
+
+``--plan-only``: the same moves with no subscriber (no state or truth stream to this process, so neither the
+link nor the simulator sends one): planning time from the goal record, fallbacks and durations only, the
+planner beside the simulator as a user's goal sees it without the bench's recording.
 """
 from __future__ import annotations
 
@@ -132,6 +137,20 @@ def summarise(rows: dict, pairs: int) -> dict:
     return {"pairs": pairs, "profiles": out}
 
 
+def summarise_plans(rows: dict) -> dict:
+    """--plan-only: per profile, planning time p50 / p95 (ms), fallbacks, and the time profile's duration ratio."""
+    out = {}
+    for name, r in rows.items():
+        plan = [x["plan_ms"] for x in r if np.isfinite(x["plan_ms"])]
+        out[name] = {"plan_ms_p50": float(np.percentile(plan, 50)) if plan else float("nan"),
+                     "plan_ms_p95": float(np.percentile(plan, 95)) if plan else float("nan"),
+                     "fallback_fraction": float(np.mean([x["fallback"] for x in r])),
+                     "failed": int(sum(x["state"] != "reached" for x in r))}
+    out["time"]["duration_ratio_median"] = float(np.nanmedian(
+        [x["duration_s"] / y["duration_s"] for x, y in zip(rows["time"], rows["smooth"])]))
+    return out
+
+
 class LossFloor:
     """max(0, PE(a) - PE(b)) (J) on the arm as built: the potential energy a lowering move hands the motors,
     which they absorb (the loss; nothing in the rigid model dissipates it), whatever the plan."""
@@ -158,7 +177,8 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
         if client.goto(a.tolist(), profile="smooth", wait=True, timeout_s=20).get("state") == "reached":
             break
     time.sleep(0.05)
-    rec.clear()
+    if rec is not None:
+        rec.clear()
     reply = client.goto(b.tolist(), profile=profile)
     plan = reply.get("plan") or {}
     row = {"pair": i, "profile": profile, "fallback": bool(plan.get("fallback")) or not reply.get("ok"),
@@ -172,7 +192,8 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
         row["state"], row["reason"] = goal["state"], goal.get("reason")
         if goal.get("first_motion_s") and goal.get("received_s"):
             row["plan_ms"] = 1e3 * (goal["first_motion_s"] - goal["received_s"])
-            row.update(move_figures(rec, goal, row["duration_s"], b))
+            if rec is not None:
+                row.update(move_figures(rec, goal, row["duration_s"], b))
     return row
 
 
@@ -248,6 +269,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=14)
     p.add_argument("--config")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--plan-only", action="store_true",
+                   help="through the daemon with nothing subscribed: planning time, fallbacks, durations")
     p.add_argument("--offline", action="store_true",
                    help="the planner alone in this process (no daemon): plan time, loss and duration ratios")
     args = p.parse_args(argv)
@@ -272,7 +295,7 @@ def main(argv=None) -> int:
                 if time.monotonic() > end or daemon.poll() is not None:
                     raise SystemExit("bench_goals: the daemon did not start")
                 time.sleep(1.0)
-        rec = Recorder(client, config.arm_id)
+        rec = None if args.plan_only else Recorder(client, config.arm_id)
         faults = []
         floor = LossFloor(config)
         client.enable()
@@ -291,6 +314,13 @@ def main(argv=None) -> int:
                 cycles.append(row)
                 if not args.json:
                     print_row(row, f"again {repeat + 1}")
+        if args.plan_only:
+            repeats = [x["plan_ms"] for x in cycles if np.isfinite(x["plan_ms"])]
+            print(json.dumps({"pairs": args.pairs, "plan_only": summarise_plans(rows), "cycles": {
+                "moves": len(cycles), "plan_ms_p50": float(np.percentile(repeats, 50)) if repeats else None,
+                "plan_ms_p95": float(np.percentile(repeats, 95)) if repeats else None},
+                "faults": len(faults), "fault_reasons": [f[0] for f in faults if f]}), flush=True)
+            return 0
         summary = summarise(rows, args.pairs)
         summary["cycles"] = summarise_cycles(cycles, rows, args.cycles)
         summary["faults"] = len(faults)

@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
@@ -61,7 +60,6 @@ from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, decode_truths, residual_again
 from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
 PROFILES = ("smooth", "energy", "time")
-BENCH_NICE = 10                     # this process's niceness once the daemon is started (its children keep 0)
 CYCLE_REPEATS = 3                   # --cycles: each pair moved again this many times
 VENV_BIN = Path(sys.executable).parent
 
@@ -281,7 +279,6 @@ def main(argv=None) -> int:
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])
     daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    os.nice(BENCH_NICE)        # the bench's own client (1 kHz state and truth) yields the core to the daemon's processes
     rows = {name: [] for name in PROFILES}
     try:
         client = None

@@ -72,3 +72,6 @@ def test_run_paths_confined_to_the_trajectory_directories(config, tmp_path):
             library.load(probe)
         refusals[str(probe)] = str(err.value).split(": ", 1)[1]     # after the name asked for
     assert len(set(refusals.values())) == 1                # the same answer whether the file exists or not
+    for probe in ("t\x00", "a\x00/../t.npz", lib / "t\x00.npz"):   # the fuzz campaign's traceback: a clear refusal
+        with pytest.raises(TrajectoryFileError, match="NUL byte; not looked up"):
+            library.load(probe)

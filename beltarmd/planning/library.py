@@ -227,6 +227,8 @@ class TrajectoryLibrary:
     def path(self, name_or_path: str | Path) -> Path:
         """A bare name ("paper_actuation") is looked up in the directory; a path (relative: to the
         directory) must lie, symlinks resolved, inside the directory or an extra one: else refused."""
+        if "\x00" in str(name_or_path):                  # no file has one: realpath would raise
+            raise TrajectoryFileError(f"{name_or_path!r}: a trajectory name or path has no NUL byte; not looked up")
         p = Path(name_or_path)
         if p.suffix != ".npz" and p.parent == Path("."):
             p = Path(f"{p.name}.npz")

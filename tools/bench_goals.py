@@ -115,15 +115,12 @@ def summarise(rows: dict, pairs: int) -> dict:
     out = {}
     smooth = rows["smooth"]
     for name, r in rows.items():
-        plan = np.array([x["plan_ms"] for x in r])
-        s = {"plan_ms_p50": float(np.nanpercentile(plan, 50)), "plan_ms_p95": float(np.nanpercentile(plan, 95)),
-             "fallback_fraction": float(np.mean([x["fallback"] for x in r])),
+        s = {**_plan_figures(r),
              "rms_mrad_p95": float(np.nanpercentile([x["rms_mrad"] for x in r], 95)),
              "max_motor_torque_Nm": float(np.nanmax([x["max_motor_torque_Nm"] for x in r])),
              "loss_J_median": float(np.nanmedian([x["loss_J"] for x in r])),
              "duration_s_median": float(np.median([x["duration_s"] for x in r])),
-             "residual_mrad_p95": float(np.nanpercentile([x["residual_mrad"] for x in r], 95)),
-             "failed": int(sum(x["state"] != "reached" for x in r))}
+             "residual_mrad_p95": float(np.nanpercentile([x["residual_mrad"] for x in r], 95))}
         if name == "energy":
             s["loss_ratio_median"] = float(np.nanmedian([x["loss_J"] / y["loss_J"] for x, y in zip(r, smooth)]))
             s["loss_in_cost_fraction"] = float(np.mean([bool(x.get("loss_in_cost")) for x in r]))
@@ -135,15 +132,18 @@ def summarise(rows: dict, pairs: int) -> dict:
     return {"pairs": pairs, "profiles": out}
 
 
+def _plan_figures(r: list) -> dict:
+    """A profile's rows: planning time p50 / p95 (ms, moves that started), fallbacks, moves not reached."""
+    plan = [x["plan_ms"] for x in r if np.isfinite(x["plan_ms"])]
+    return {"plan_ms_p50": float(np.percentile(plan, 50)) if plan else float("nan"),
+            "plan_ms_p95": float(np.percentile(plan, 95)) if plan else float("nan"),
+            "fallback_fraction": float(np.mean([x["fallback"] for x in r])),
+            "failed": int(sum(x["state"] != "reached" for x in r))}
+
+
 def summarise_plans(rows: dict) -> dict:
-    """--plan-only: per profile, planning time p50 / p95 (ms), fallbacks, and the time profile's duration ratio."""
-    out = {}
-    for name, r in rows.items():
-        plan = [x["plan_ms"] for x in r if np.isfinite(x["plan_ms"])]
-        out[name] = {"plan_ms_p50": float(np.percentile(plan, 50)) if plan else float("nan"),
-                     "plan_ms_p95": float(np.percentile(plan, 95)) if plan else float("nan"),
-                     "fallback_fraction": float(np.mean([x["fallback"] for x in r])),
-                     "failed": int(sum(x["state"] != "reached" for x in r))}
+    """--plan-only: per profile :func:`_plan_figures`, and the time profile's duration ratio."""
+    out = {name: _plan_figures(r) for name, r in rows.items()}
     out["time"]["duration_ratio_median"] = float(np.nanmedian(
         [x["duration_s"] / y["duration_s"] for x, y in zip(rows["time"], rows["smooth"])]))
     return out

@@ -212,7 +212,7 @@ class GoalPlanner:
         error = np.abs(result.xs[-1] - task.x_goal)
         reached = bool((error[:4] <= GOAL_TOLERANCE[0]).all() and (error[4:] <= GOAL_TOLERANCE[1]).all())
         inside = bool((np.abs(self.dyn.motor_torques(result.us)) <= limit + 1e-9).all())
-        q, v = self._reference(task, result)          # the path the loop gets, between the knots too
+        _, q, v = self._reference(task, result)       # the path the loop gets, between the knots too
         fast = np.abs(v @ self.S_T) >= self.velocity_range
         within = bool(((q >= self.lower) & (q <= self.upper)).all())
         ok = reached and inside and within and not fast.any()
@@ -329,9 +329,7 @@ class GoalPlanner:
     def to_trajectory(self, task: Task, cost: QuadraticCost, result) -> Trajectory:
         """The coarse solution as a trajectory on the loop's period (module docstring: the interpolation)."""
         r = int(round(task.dt / self.tick_s))
-        n = task.n_intervals * r
-        t = np.arange(n + 1) * self.tick_s
-        q, v = self._reference(task, result)
+        t, q, v = self._reference(task, result)
         zeta = np.repeat(result.us, r, axis=0)
         gains = np.repeat(-result.gains, r, axis=0)          # file convention: u = u_ff + K (x_ref - x)
         meta = {"task": {**task.as_dict(), "dt": self.tick_s}, "knot_s": task.dt, "space": "actuation",
@@ -345,15 +343,15 @@ class GoalPlanner:
                           motor_torque=zeta, feedback_gain=gains, gain_space="actuation", meta=meta)
 
     def _reference(self, task: Task, result):
-        """(theta_ref, theta_dot_ref) on the loop's ticks (N r + 1, 4) each: the knots' states by cubic Hermite
-        interpolation, the last knot exactly the goal at rest (the loop then holds there)."""
+        """(t (N r + 1,) s, theta_ref, theta_dot_ref (N r + 1, 4)) on the loop's ticks: the knots' states by cubic
+        Hermite interpolation, the last knot exactly the goal at rest (the loop then holds there)."""
         xs = result.xs.copy()
         xs[-1] = task.x_goal
         t_knots = np.arange(task.n_intervals + 1) * task.dt
         t = np.arange(task.n_intervals * int(round(task.dt / self.tick_s)) + 1) * self.tick_s
         q, v = hermite(t_knots, xs[:, :4], xs[:, 4:], t)
         q[-1], v[-1] = task.qf, 0.0               # exactly (the interpolation's rounding aside)
-        return q, v
+        return t, q, v
 
     def correction(self, plan: Plan):
         """``control.feedforward_correction`` of a plan's trajectory for the physical arm, computed on the

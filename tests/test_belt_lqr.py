@@ -85,7 +85,7 @@ def test_the_command_acts_one_tick_later(dyn, paper):
     for j in range(n):
         x = step(dyn, x, applied[j], np.zeros(4), H)
         np.testing.assert_allclose(zs1[j + 1, :NX], x, atol=1e-12)
-    A, B = linearise(dyn, zs0[:-1], v, H)
+    A, B, _ = linearise(dyn, zs0[:-1], v, H)
     dz = np.zeros(NZ)
     for j in range(n):
         dz = A[j] @ dz + B[j] @ (kick[j] - hold[j])
@@ -93,13 +93,40 @@ def test_the_command_acts_one_tick_later(dyn, paper):
     np.testing.assert_allclose(dz, zs1[-1] - zs0[-1], atol=1e-2 * np.abs(zs1[-1] - zs0[-1]).max())
 
 
+def test_the_observers_unknowns_predict_a_heavier_payload_and_other_belts(arm, config, dyn, paper):
+    """The transition's columns of q = [d, epsilon, m] against the nonlinear model one tick on, mid-motion:
+    the arm with 0.05 kg more payload, the belts 2 % stiffer (the belt damping kept), both from the same
+    nominal state and command; the linear prediction holds to first order (within 10 %: the payload's
+    regressor takes the nominal's acceleration over the tick)."""
+    from beltarmd.model.arm import load_arm
+    from beltarmd.planning.belt_lqr import plan_belt_tracking
+
+    short = head(paper, 300)
+    plan = plan_belt_tracking(arm, short, iterations=1)
+    S = arm.transmission.S
+    heavier = CompliantDynamics(load_arm(config, payload_kg=arm.payload_kg + 0.05), dyn.p)
+    stiffer = CompliantDynamics(arm, replace(dyn.p, K_mu=dyn.p.K_mu * 1.02))
+    plain = CompliantDynamics(arm, dyn.p)
+    for k in (120, 200, 280):                  # plan.state[k] = z at tick k-1; transition[k + 1] steps it
+        z = plan.state[k]
+        v_des = short.joint_velocity[k - 1] @ S.T
+        x0 = step(plain, z[:NX], z[NX:NZ], v_des, H)
+        T = plan.transition[k + 1]
+        for other, q in ((heavier, np.r_[np.zeros(8), 0.05]), (stiffer, np.r_[np.zeros(4), np.full(4, 0.02), 0.0])):
+            moved = step(other, z[:NX], z[NX:NZ], v_des, H) - x0
+            predicted = T[:, NZ:] @ q
+            assert np.linalg.norm(moved) > 1e-7
+            assert np.linalg.norm(predicted - moved) <= 0.1 * np.linalg.norm(moved), (k, predicted, moved)
+
+
 def test_gains_in_the_file_and_back(config, paper, tmp_path):
     short = head(paper, 60)
     traj = with_belt_gains(config, short)
     n = short.n_intervals
     shapes = {k: traj.belt[k].shape for k in BELT_KEYS}
-    assert shapes == {"belt_state": (n + 1, 20), "belt_command": (n + 1, 4), "belt_gain": (n + 1, 4, 20),
-                      "belt_transition": (n + 1, 16, 20), "belt_observer_gain": (n + 1, 20, 8)}
+    # z = [theta, theta_dot, mu, mu_dot, pending, d (4), epsilon (4), m]; the observer's s = z without pending
+    assert shapes == {"belt_state": (n + 1, 29), "belt_command": (n + 1, 4), "belt_gain": (n + 1, 4, 29),
+                      "belt_transition": (n + 1, 16, 29), "belt_observer_gain": (n + 1, 25, 8)}
     assert traj.meta["belt"]["iterations"] >= 1
     path = save_trajectory(tmp_path / "short.npz", traj)
     back = load_trajectory(path, config)
@@ -116,6 +143,21 @@ def test_gains_in_the_file_and_back(config, paper, tmp_path):
     wrong = dict(traj.belt, belt_gain=traj.belt["belt_gain"][:, :, :16])
     with pytest.raises(TrajectoryFileError, match="'belt_gain' must have shape"):
         save_trajectory(tmp_path / "bad.npz", replace(traj, belt=wrong))
+    # a file of the earlier layout (20 columns, no unknowns): refused with the command that rebuilds it, and
+    # `beltarm belt-gains` reads it without them and rebuilds it in place
+    earlier = {"belt_state": traj.belt["belt_state"][:, :20], "belt_command": traj.belt["belt_command"],
+               "belt_gain": traj.belt["belt_gain"][:, :, :20], "belt_transition": traj.belt["belt_transition"][:, :, :20],
+               "belt_observer_gain": traj.belt["belt_observer_gain"][:, :20]}
+    path = tmp_path / "earlier.npz"
+    save_trajectory(path, short)
+    with np.load(path) as npz:
+        np.savez(path, **{k: npz[k] for k in npz.files}, **earlier)
+    with pytest.raises(TrajectoryFileError, match="rebuild the belt gains with `beltarm belt-gains`"):
+        load_trajectory(path, config)
+    assert load_trajectory(path, config, belt=False).belt is None
+    proc = beltarm("belt-gains", path, "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert load_trajectory(path, config).belt["belt_state"].shape == (n + 1, 29)
 
 
 def _running_controller(arm, traj):
@@ -171,7 +213,7 @@ def test_the_feedback_tick_allocates_nothing_and_uses_the_pending_command(arm, c
     fb._row = 24                                        # same tick again, pending +0.1 Nm on motor 1
     mu[:], mu_dot[:], pending[:] = z[25, 8:12], z[25, 12:16], z[25, 16:20] + [0.1, 0, 0, 0]
     fb._z[:] = z[24]
-    fb._d[:] = 0.0
+    fb._q[:] = 0.0
     fb.torque(25 * H + 1e-7, theta, theta_dot, tau)
     expected = u_nominal - arm.transmission.joint_torques(traj.belt["belt_gain"][25][:, 16] * 0.1)
     np.testing.assert_allclose(tau, expected, atol=1e-6)

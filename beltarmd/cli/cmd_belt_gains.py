@@ -32,8 +32,8 @@ def run(args) -> int:
     library = TrajectoryLibrary(config=config)
     log = None if args.quiet else (lambda line: print(line, file=sys.stderr))
     for name in args.trajectories:
-        trajectory = with_belt_gains(config, library.load_local(name), log=log)
-        path = save_trajectory(args.output or library.path(name), trajectory)
+        trajectory = with_belt_gains(config, library.load_local(name, belt=False), log=log)
+        path = save_trajectory(args.output or library.local_path(name), trajectory)
         meta = trajectory.meta["belt"]
         figures = {"trajectory": str(path), "iterations": meta["iterations"], "solve_s": meta["solve_s"],
                    "nominal_rms_error_rad": meta["nominal_rms_error_rad"],

@@ -553,6 +553,9 @@ class Controller:
                   "duration_s": traj.duration_s,
                   "truth": run.truth,
                   "ticks": run.ticks, **run.extra}
+        estimates = getattr(run.tracker, "estimates", None)     # what a belt_lqr run's observer found out
+        if estimates is not None:
+            report["estimates"] = estimates()
         if self.goal is not None:
             self.goal.report = report
             self.goal.state = "done"

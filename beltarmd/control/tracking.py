@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from ..planning.library import Trajectory
+from ..planning.library import N_JOINTS, Trajectory
 
 
 class JointStateEstimator:
@@ -200,7 +200,7 @@ def trajectory_correction(config, arm, trajectory: Trajectory, planning_models: 
 class BeltStateFeedback:
     """TRACKING with the belt-aware gains of a trajectory file (``--feedback belt_lqr``, :mod:`~beltarmd.
     planning.belt_lqr`): u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z) with z the augmented state
-    [theta, theta_dot, mu, mu_dot, pending command] of the tick that computes interval k's command. Row N
+    [theta, theta_dot, mu, mu_dot, pending command, q] of the tick that computes interval k's command. Row N
     of the belt arrays is the regulator at the goal (infinite-horizon LQR and Kalman gains about the arm at
     rest there): from the tick that computes interval N on, ``hold`` keeps the goal with it (the controller's
     HOLD uses it until the next goal), so the belts are not handed over to the PD hold mid-swing.
@@ -213,10 +213,14 @@ class BeltStateFeedback:
       with the pending command), correct with belt_observer_gain[k] times the [mu, mu_dot] innovation.
       Its first tick starts from the estimator's theta (S^-1 mu with the belt deflection K_mu^-1 zeta
       removed) and theta_dot (S^-1 mu_dot, low-passed);
-    - d: a torque disturbance per motor (what the model does not know: another payload, friction),
-      estimated by the same filter as a random walk acting beside the pending command; the command
-      subtracts it (u = belt_command - G dz - d): integral action, offset-free at rest.
-    Per tick: three matrix-vector products (16x20, 20x8, 4x20) and a few vector operations, no allocation.
+    - q, the unknowns, estimated by the same filter: the payload's mass error m (kg; its joint torques are
+      m times the payload's inverse-dynamics regressor along the motion), each belt's relative stiffness
+      error epsilon (its torque (1 + epsilon) K_mu stretch) and a joint torque disturbance d per joint (the
+      rest: joint friction, model errors), random walks; the gain's last columns feed them back about the
+      state they shift the nominal to: integral action, offset-free at rest. From the goal on (row N) m and
+      epsilon stay as the motion left them: at rest they are not observable apart from d.
+      :meth:`estimates` reports them (the run report's ``estimates``).
+    Per tick: three matrix-vector products (16x29, 25x8, 4x29) and a few vector operations, no allocation.
     """
 
     holds_goal = True
@@ -231,7 +235,7 @@ class BeltStateFeedback:
         self.duration_s = trajectory.duration_s
         self._S_T = np.ascontiguousarray(transmission.S_T)
         self._state = np.ascontiguousarray(trajectory.state)            # the plan (reference, report)
-        self._z_nom = np.ascontiguousarray(belt["belt_state"])          # (N+1, 20)
+        self._z_nom = np.ascontiguousarray(belt["belt_state"])          # (N+1, 24)
         self._u_nom = np.ascontiguousarray(belt["belt_command"])
         self._gain = np.ascontiguousarray(belt["belt_gain"])
         self._T = np.ascontiguousarray(belt["belt_transition"])
@@ -239,20 +243,19 @@ class BeltStateFeedback:
         n = self.n_intervals
         # offsets of the absolute form (precomputed, so a tick subtracts no nominal): the prediction
         # x = T[r] (z_prev + [0, d]) + c[r] with c[r] = x_nom[r] - T[r] z_nom[prev(r)], prev(r) = r-1 (r = N: N,
-        # the goal's model about the goal); the command u = a[r] - G[r] z - d with a[r] = u_nom[r] + G[r] z_nom[r]
+        # the goal's model about the goal); the command u = a[r] - G[r] z with a[r] = u_nom[r] + G[r] z_nom[r]
         prev = np.r_[0, np.arange(n), n][:n + 1]
         prev[n] = n
         self._c = np.ascontiguousarray(self._z_nom[:, :16] - np.einsum("rij,rj->ri", self._T, self._z_nom[prev]))
         self._a = np.ascontiguousarray(self._u_nom + np.einsum("rij,rj->ri", self._gain, self._z_nom))
-        self._z = np.zeros(20)           # the present tick's estimate, absolute: [x, pending command]
-        self._x, self._p = self._z[:16], self._z[16:]
+        self._z = np.zeros(self._z_nom.shape[1])   # the present tick's estimate: [x, pending command, q]
+        self._x, self._p, self._q = self._z[:16], self._z[16:20], self._z[20:]   # q: the unknowns
         self._pred = np.zeros(16)
         self._pred_measured = self._pred[8:16]
         self._y = np.zeros(8)            # measured [mu, mu_dot], then the innovation
         self._y_mu, self._y_mu_dot = self._y[:4], self._y[4:]
-        self._correction = np.zeros(20)
-        self._correction_x, self._correction_d = self._correction[:16], self._correction[16:]
-        self._d = np.zeros(4)            # the estimated torque disturbance (Nm)
+        self._correction = np.zeros(self._L.shape[1])
+        self._correction_x, self._correction_q = self._correction[:16], self._correction[16:]
         self._u = np.zeros(4)
         # the command is clipped per motor here, in the space the gains act in (the torque filter's
         # joint-space least squares would move a saturated motor's torque to the others)
@@ -290,12 +293,19 @@ class BeltStateFeedback:
         """The goal's regulator (row N): joint torques tau = S^T u into ``tau_out``."""
         self._command(self.n_intervals, self.source.theta, self.source.theta_dot, tau_out)
 
+    def estimates(self) -> dict:
+        """The observer's unknowns now (the run report's ``estimates``): the payload's mass error (kg, against
+        the config's payload), each belt's relative stiffness error (against K_mu) and the joint torque
+        disturbance left (Nm)."""
+        q, n = self._q, N_JOINTS
+        return {"payload_error_kg": float(q[2 * n]), "belt_stiffness_error": q[n:2 * n].tolist(),
+                "joint_disturbance_Nm": q[:n].tolist()}
+
     def _command(self, row: int, theta, theta_dot, tau_out) -> None:
         src = self.source
-        x, d = self._x, self._d
+        x, q = self._x, self._q
         last = self._row
         if last >= 0 and (row == last + 1 or row == last == self.n_intervals):
-            self._p += d                                              # the torque that acted: p + d
             pred = self._pred
             np.dot(self._T[row], self._z, out=pred)                   # predict
             pred += self._c[row]
@@ -306,19 +316,18 @@ class BeltStateFeedback:
                 y -= self._pred_measured
                 np.dot(self._L[row], y, out=self._correction)
                 pred += self._correction_x
-                d += self._correction_d
+                q += self._correction_q
             x[:] = pred
         else:                                       # the first tick (or after a gap): from the estimator
             x[0:4] = theta
             x[4:8] = theta_dot
             x[8:12] = src.mu
             x[12:16] = src.mu_dot
-            d[:] = 0.0
+            q[:] = 0.0
         self._p[:] = src.zeta_cmd
         u = self._u
-        np.dot(self._gain[row], self._z, out=u)                       # u = u_nom - G (z - z_nom) - d
+        np.dot(self._gain[row], self._z, out=u)                       # u = u_nom - G (z - z_nom)
         np.subtract(self._a[row], u, out=u)
-        u -= d
         if self._limit is not None:
             np.minimum(u, self._limit, out=u)
             np.maximum(u, self._neg_limit, out=u)

@@ -17,10 +17,24 @@ motion that follows it, and the feedback about that motion:
 * iLQR iterations (linearise, Riccati backward pass, forward rollout with line search) on the nonlinear
   delayed model; the last backward pass's K_j are the time-varying LQR gains about the nominal (TVLQR);
 * a time-varying Kalman filter (forward Riccati on the same linearisation) with the motors' measurements
-  y = [mu, mu_dot] (quantised encoders) estimates the joint side (theta, theta_dot), the belt state and a
-  torque disturbance d per motor (a random walk acting beside the pending command: what the model does not
-  know, e.g. another payload; the command subtracts it, which gives the regulator integral action); the
-  pending command is known exactly.
+  y = [mu, mu_dot] (quantised encoders) estimates the joint side (theta, theta_dot), the belt state and
+  the unknowns q = [d, epsilon, m], random walks: a joint torque disturbance d per joint (joint friction,
+  model errors), each belt's relative stiffness error epsilon (its torque (1 + epsilon) K_mu stretch: the
+  extra torque epsilon times the nominal's stiffness torque, linear in epsilon) and the payload's mass
+  error m (its joint torques m times the payload's inverse-dynamics regressor along the nominal motion);
+  the pending command is known exactly;
+* q is fed back too (the gain's last nine columns): the command cancels d and the payload's torques
+  through the belts, about the state they shift the nominal to (the belts stretched differently, the
+  motors pushing S^-T d less), which makes the regulator offset-free at rest: integral action.
+
+Why these unknowns. At rest the encoders give mu only, and theta = S^-1 (mu - K_mu^-1 beta) is exact only
+when the belt torques beta and the stiffness are known. A disturbance beside the motors' command (the
+first design) put a payload's missing gravity torque into beta and so into theta: 20 % more payload read as
+a joint-angle offset the regulator held (0.7 mrad on the paper task), and a belt 20 % softer left 0.5 mrad
+that no disturbance state can see at rest. Both show during the motion (the payload as torque in step
+with the acceleration, the stiffness in how the belts stretch and ring), where the filter learns m and
+epsilon; at rest (row N, the goal's observer) they are not observable apart from d, and stay as the
+motion left them.
 """
 from __future__ import annotations
 
@@ -28,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 from scipy.linalg import solve_discrete_are
 
 from ..model.arm import Arm
@@ -40,11 +55,13 @@ NY = 2 * NQ          # measured: mu, mu_dot
 
 @dataclass
 class BeltWeights:
+    # chosen by a sweep against the issue's targets on 2 trajectories x 5 plants (nominal, K_mu x 0.8 / 1.2,
+    # payload 0.8 / 1.2 kg; docs/design.md section 8): the values with every figure within its target
     theta: float = 2e5              # per rad^2 (each tick)
-    theta_dot: float = 5.0          # per (rad/s)^2
+    theta_dot: float = 70.0         # per (rad/s)^2
     stretch_rate: float = 1.0       # (mu_dot - S theta_dot)^2, per (rad/s)^2
     command: float = 1.0            # (w - w_ref)^2 per Nm^2
-    terminal_theta: float = 2e7
+    terminal_theta: float = 6e7
     terminal_theta_dot: float = 1e4
     terminal_stretch_rate: float = 1e3
     terminal_stretch: float = 1e5   # (mu - S theta - the goal's static stretch)^2 at t_N, per rad^2
@@ -52,11 +69,13 @@ class BeltWeights:
     accel_noise_rad_s: float = 2e-3          # joint-velocity change per tick left unexplained (rad/s)
     rotor_noise_rad_s: float = 2e-2          # motor-velocity change per tick left unexplained (rad/s)
     angle_noise_rad: float = 5e-4            # encoder (MIT 16 bit over 50 rad: 0.76 mrad quantum)
-    disturbance_noise_Nm: float = 2e-3       # random walk per tick of the motors' torque disturbance d
-    hold_noise_scale: float = 2.0            # the goal's observer: process noise scaled. Faster than the tracking
-    #                                          observer: the motion's end error and the model's offset are
-    #                                          estimated away within the 0.1-0.5 s residual window (0.3: residual
-    #                                          mean 0.90 mrad over 2 trajectories x 5 plants, 2.0: 0.56; 5.0: 0.59)
+    disturbance_noise_Nm: float = 0.06       # random walk per tick of the joint torque disturbance d
+    stiffness_prior: float = 0.3             # each belt's relative stiffness error epsilon at the start (std)
+    stiffness_noise: float = 1e-3            # its random walk per tick
+    payload_prior_kg: float = 0.3            # the payload's mass error at the start (std)
+    payload_noise_kg: float = 3e-3           # its random walk per tick
+    hold_noise_scale: float = 0.3            # the goal's observer: process noise scaled (slower than tracking's:
+    #                                          it averages the encoders' quanta)
     velocity_noise_rad_s: float = 0.5        # velocity field: 12 bit over 400 rad/s (0.1 rad/s quantum), and at rest
     #                                          it reads half a quantum off (zero is no code point): a bias, trusted little
 
@@ -69,10 +88,10 @@ class BeltPlan:
     """The belt-aware tracking data of a trajectory (N intervals); index k < N = the command of interval k,
     computed in tick k-1 from the state there; row N = the regulator at the goal (steady state)."""
 
-    state: np.ndarray            # (N+1, 20) nominal z at tick k-1: [theta, theta_dot, mu, mu_dot, pending]
+    state: np.ndarray            # (N+1, 24) nominal z at tick k-1: [theta, theta_dot, mu, mu_dot, pending, d = 0]
     command: np.ndarray          # (N+1, 4) nominal command of interval k (Nm, MIT torque field)
-    gain: np.ndarray             # (N+1, 4, 20) u_k = command[k] + gain[k] (state[k] - z)
-    transition: np.ndarray       # (N+1, 16, 20) dx at tick k-1 = transition[k] dz at tick k-2 (k >= 1)
+    gain: np.ndarray             # (N+1, 4, 24) u_k = command[k] + gain[k] (state[k] - z)
+    transition: np.ndarray       # (N+1, 16, 24) dx at tick k-1 = transition[k] dz at tick k-2 (k >= 1)
     observer_gain: np.ndarray    # (N+1, 20, 8) Kalman gain of [x, d] at tick k-1 on [mu, mu_dot] innovations
     final_state: np.ndarray      # (16,) nominal x at t_N
     meta: dict = field(default_factory=dict)
@@ -135,15 +154,74 @@ def total_cost(Q, R, Qf, zs, ws, z_ref, w_ref) -> float:
                  + 0.5 * e[-1] @ Qf @ e[-1])
 
 
-NS = NX + NU         # the observer's state s = [x, d]: d a torque disturbance beside the pending command
+NP = 2 * NQ + 1      # the observer's unknowns q = [d, epsilon, m]: a joint torque disturbance (Nm), each belt's
+#                      relative stiffness error (its torque is (1 + epsilon) K_mu stretch) and the payload's
+#                      mass error (kg, a point mass at the tool frame as the config places the payload)
+NS = NX + NP         # the observer's state s = [x, q]
+NE = NZ + NP         # the state the file's gains act on: z = [x, pending command, q]
+D_, EPS, MASS = slice(NX, NX + NQ), slice(NX + NQ, NX + 2 * NQ), slice(NX + 2 * NQ, NS)      # in s
 
 
-def observer_transition(A: np.ndarray) -> np.ndarray:
-    """F (20, 20) of s = [x, d] from the augmented model's A (20, 20): x+ = A_x x + A_p (p + d), d+ = d."""
+def payload_regressor(arm: Arm, theta: np.ndarray, theta_dot: np.ndarray, theta_ddot: np.ndarray) -> np.ndarray:
+    """(n, 4) joint torques (Nm) of 1 kg more payload at the tool frame along the motion (inverse dynamics
+    are linear in the mass: ID with the payload + 1 kg minus ID with it); zeros without a tool frame."""
+    out = np.zeros_like(theta)
+    if arm.tool_frame is None:
+        return out
+    from ..model.arm import load_arm
+    heavier = load_arm(arm.config, payload_kg=arm.payload_kg + 1.0).model
+    d, d1 = arm.model.createData(), heavier.createData()
+    for k in range(len(theta)):
+        out[k] = (pin.rnea(heavier, d1, theta[k], theta_dot[k], theta_ddot[k])
+                  - pin.rnea(arm.model, d, theta[k], theta_dot[k], theta_ddot[k]))
+    return out
+
+
+def belt_stiffness_torque(dyn: CompliantDynamics, zs: np.ndarray) -> np.ndarray:
+    """K_mu (mu - S theta) (..., 4) (Nm) at the states zs (..., >= 16): what epsilon scales."""
+    return dyn.p.K_mu * (zs[..., MU] - zs[..., THETA] @ dyn.S.T)
+
+
+def unknowns_input(E: np.ndarray, stiffness_torque: np.ndarray, payload: np.ndarray) -> np.ndarray:
+    """(..., 16, 9) effect on x+ of q = [d, epsilon, m] from linearise's E (..., 16, 8) of the unmodelled
+    joint and belt torques: the belts' extra torque is epsilon * the stiffness torque of the tick, the
+    payload's extra joint torque -m * its regressor ``payload`` (..., 4: the torques 1 kg more needs)."""
+    G = np.zeros(E.shape[:-1] + (NP,))
+    G[..., :2 * NQ] = E
+    G[..., NQ:2 * NQ] *= stiffness_torque[..., None, :]
+    G[..., 2 * NQ] = -np.einsum("...ij,...j->...i", E[..., :NQ], payload)    # the payload's torques resist
+    return G
+
+
+def observer_transition(A: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """F (24, 24) of s = [x, q] from the augmented model's A (20, 20) and the unknowns' input G (16, 8):
+    x+ = A_x x + G q (+ A_p p, the pending command: known), q+ = q."""
     F = np.zeros((NS, NS))
-    F[:NX] = A[:NX]
-    F[NX:, NX:] = np.eye(NU)
+    F[:NX, :NX] = A[:NX, :NX]
+    F[:NX, NX:] = G
+    F[NX:, NX:] = np.eye(NP)
     return F
+
+
+def unknowns_gain(G: np.ndarray, dyn: CompliantDynamics, stiffness_torque: np.ndarray,
+                  payload: np.ndarray) -> np.ndarray:
+    """H (..., 4, 9): the command fed back from q about the state q shifts the nominal to,
+    u = u_nom - G (z - z_nom - D q) - [S^-T, 0, -S^-T Y] q = u_nom - G (z - z_nom) - H q. D's joint torque d:
+    pending and belt torques S^-T d lower, the belts K_mu^-1 S^-T d less stretched; D's epsilon: the same
+    belt torque from a stretch (1 + epsilon) times shorter; D's m: as d = -m Y (Y = ``payload``, the
+    regressor: the command then carries the payload's own inverse dynamics). G (..., 4, 20),
+    stiffness_torque and payload (..., 4)."""
+    S_inv_T = np.linalg.inv(dyn.S_T)
+    K = dyn.p.K_mu
+    D = np.zeros(stiffness_torque.shape[:-1] + (NZ, NP))
+    D[..., MU, :NQ] = -S_inv_T / K[:, None]
+    D[..., NX:, :NQ] = -S_inv_T
+    D[..., MU, NQ:2 * NQ] = np.eye(NQ) * (-stiffness_torque / K)[..., None, :]
+    direct = np.zeros(stiffness_torque.shape[:-1] + (NQ, NP))
+    direct[..., :NQ] = S_inv_T
+    H = direct - G @ D
+    H[..., 2 * NQ] = -np.einsum("...ij,...j->...i", H[..., :NQ], payload)
+    return H
 
 
 def _noise(weights: BeltWeights, h: float):
@@ -152,7 +230,9 @@ def _noise(weights: BeltWeights, h: float):
     C[:NQ, MU] = np.eye(NQ)
     C[NQ:, MU_DOT] = np.eye(NQ)
     W = np.zeros((NS, NS))
-    W[NX:, NX:] = weights.disturbance_noise_Nm ** 2 * np.eye(NU)
+    W[D_, D_] = weights.disturbance_noise_Nm ** 2 * np.eye(NQ)
+    W[EPS, EPS] = weights.stiffness_noise ** 2 * np.eye(NQ)
+    W[MASS, MASS] = weights.payload_noise_kg ** 2
     W[THETA_DOT, THETA_DOT] = weights.accel_noise_rad_s ** 2 * np.eye(NQ)
     W[THETA, THETA] = (0.5 * h * weights.accel_noise_rad_s) ** 2 * np.eye(NQ)
     W[MU_DOT, MU_DOT] = weights.rotor_noise_rad_s ** 2 * np.eye(NQ)
@@ -161,20 +241,27 @@ def _noise(weights: BeltWeights, h: float):
     return C, W, V
 
 
-def steady_state_gains(A, B, Q, R, weights: BeltWeights, h: float):
-    """Infinite-horizon LQR (K, P) and Kalman gain L (20, 8) of the time-invariant (A, B): the goal's regulator."""
+def steady_state_gains(A, B, G, Q, R, weights: BeltWeights, h: float):
+    """Infinite-horizon LQR (K, P) and Kalman gain L (24, 8) of the time-invariant (A, B; G the unknowns'
+    input): the goal's regulator. At rest the belts' stiffness errors are not observable apart from the
+    joint disturbance (both only shift the rest state): the goal's observer keeps epsilon as the motion
+    left it (its rows of L are zero) and estimates x and d."""
     P = solve_discrete_are(A, B, Q, R)
     K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     C, W, V = _noise(weights, h)
-    W = W * weights.hold_noise_scale ** 2
-    F = observer_transition(A)
-    Pk = solve_discrete_are(F.T, C.T, W + 1e-14 * np.eye(NS), V)          # a priori covariance
-    L = np.linalg.solve(C @ Pk @ C.T + V, C @ Pk).T
+    keep = np.r_[0:NX + NQ]                           # [x, d]
+    W = (W * weights.hold_noise_scale ** 2)[np.ix_(keep, keep)]
+    F = observer_transition(A, G)[np.ix_(keep, keep)]
+    C = C[:, keep]
+    Pk = solve_discrete_are(F.T, C.T, W + 1e-14 * np.eye(len(keep)), V)          # a priori covariance
+    L = np.zeros((NS, NY))
+    L[keep] = np.linalg.solve(C @ Pk @ C.T + V, C @ Pk).T
     return K, P, L
 
 
-def kalman_gains(A, weights: BeltWeights, h: float):
-    """Time-varying Kalman gains L_j (n, 20, 8) of s = [x, d] for y = [mu, mu_dot] along the transitions A."""
+def kalman_gains(A, G, weights: BeltWeights, h: float):
+    """Time-varying Kalman gains L_j (n, 24, 8) of s = [x, q] for y = [mu, mu_dot] along the transitions
+    (A, G)."""
     n = len(A)
     C, W, V = _noise(weights, h)
     P = np.zeros((NS, NS))              # the start: at rest, known (the first tick initialises from y)
@@ -182,13 +269,15 @@ def kalman_gains(A, weights: BeltWeights, h: float):
     P[THETA_DOT, THETA_DOT] = (1e-2) ** 2 * np.eye(NQ)
     P[MU, MU] = (1e-3) ** 2 * np.eye(NQ)
     P[MU_DOT, MU_DOT] = (1e-1) ** 2 * np.eye(NQ)
-    P[NX:, NX:] = (0.05) ** 2 * np.eye(NU)
+    P[D_, D_] = (0.05) ** 2 * np.eye(NQ)
+    P[EPS, EPS] = weights.stiffness_prior ** 2 * np.eye(NQ)
+    P[MASS, MASS] = weights.payload_prior_kg ** 2
     L = np.zeros((n, NS, NY))
     for j in range(n):
         if j > 0:
-            F = observer_transition(A[j - 1])
+            F = observer_transition(A[j - 1], G[j - 1])
             P = F @ P @ F.T + W
-        Lj = np.linalg.solve(C @ P @ C.T + V, C @ P).T          # (20, 8)
+        Lj = np.linalg.solve(C @ P @ C.T + V, C @ P).T          # (24, 8)
         L[j] = Lj
         P = (np.eye(NS) - Lj @ C) @ P
         P = 0.5 * (P + P.T)
@@ -230,19 +319,23 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
     Q, Qf, R = _cost_matrices(dyn, w8)
     # the goal's regulator (steady state at rest there); its cost-to-go ends the finite horizon
     z_goal = np.concatenate([x_goal, u_goal])
-    A_goal, B_goal = linearise(dyn, z_goal[None], np.zeros((1, NQ)), h)
-    K_goal, P_goal, L_goal = steady_state_gains(A_goal[0], B_goal[0], Q, R, w8, h)
+    A_goal, B_goal, E_goal = linearise(dyn, z_goal[None], np.zeros((1, NQ)), h)
+    beta_goal = belt_stiffness_torque(dyn, z_goal)
+    at_rest = np.zeros((1, NQ))
+    payload_goal = payload_regressor(arm, z_goal[None, THETA], at_rest, at_rest)[0]
+    G_goal = unknowns_input(E_goal[0], beta_goal, payload_goal)
+    K_goal, P_goal, L_goal = steady_state_gains(A_goal[0], B_goal[0], G_goal, Q, R, w8, h)
     Qf = Qf + P_goal
 
     # first nominal: the plan's commands under TVLQR gains about the reference itself
-    A, B = linearise(dyn, z_ref[:-1], v_des, h)
+    A, B, _ = linearise(dyn, z_ref[:-1], v_des, h)
     K, _, _ = backward_pass(A, B, Q, R, Qf, z_ref, w_ref, z_ref, w_ref)
     zs, ws = rollout(dyn, z0, w_ref, v_des, h, -K, z_ref[:-1], limit)
     J = total_cost(Q, R, Qf, zs, ws, z_ref, w_ref)
     history = [J]
     reg = 0.0
     for it in range(iterations):
-        A, B = linearise(dyn, zs[:-1], v_des, h)
+        A, B, _ = linearise(dyn, zs[:-1], v_des, h)
         K, kff, (d1, d2) = backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref, reg)
         alpha, accepted = 1.0, False
         for _ in range(8):
@@ -262,12 +355,19 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
         if improvement < 1e-4:
             break
     # the gains about the final nominal
-    A, B = linearise(dyn, zs[:-1], v_des, h)
+    A, B, E = linearise(dyn, zs[:-1], v_des, h)
     K, _, _ = backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref)
-    L = kalman_gains(A, w8, h)
-    transition = np.zeros((n + 1, NX, NZ))
-    transition[1:n] = A[:n - 1, :NX]          # dx at tick k-1 from dz at tick k-2
-    transition[n] = A_goal[0, :NX]
+    beta = belt_stiffness_torque(dyn, zs[:-1])
+    theta_ddot = np.diff(zs[:, THETA_DOT], axis=0) / h            # over each interval of the nominal
+    payload = payload_regressor(arm, zs[:-1, THETA], zs[:-1, THETA_DOT], theta_ddot)
+    unknowns = unknowns_input(E, beta, payload)
+    L = kalman_gains(A, unknowns, w8, h)
+    transition = np.zeros((n + 1, NX, NE))    # dx at tick k-1 from dz at tick k-2: [A_x, A_p, G]
+    transition[1:n, :, :NZ], transition[1:n, :, NZ:] = A[:n - 1, :NX], unknowns[:n - 1]
+    transition[n, :, :NZ], transition[n, :, NZ:] = A_goal[0, :NX], G_goal
+    gain_x = np.concatenate([-K[:n], -K_goal[None]])
+    gain = np.concatenate([gain_x, unknowns_gain(gain_x, dyn, np.vstack([beta[:n], beta_goal]),
+                                                 np.vstack([payload[:n], payload_goal]))], axis=2)
     e = zs[1:, THETA] - z_ref[1:, THETA]
     meta = {"weights": w8.as_dict(), "iterations": len(history) - 1, "cost": J, "cost_history": history,
             "K_mu_scale": K_mu_scale, "solve_s": time.perf_counter() - t_start,
@@ -275,9 +375,12 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
             "nominal_final_error_rad": float(np.linalg.norm(e[-1])),
             "max_command_Nm": float(np.abs(ws[:n]).max()),
             "model": "compliant (theta, theta_dot, mu, mu_dot) + pending command, RK4 x4 per tick",
+            "unknowns": "joint torque disturbance and belt stiffness errors (random walks), fed back about "
+                        "the rest state they shift to",
             "belt_damping_Nms_rad": dyn.p.belt_damping.tolist()}
-    return BeltPlan(state=np.vstack([zs[:n], z_goal]), command=np.vstack([ws[:n], u_goal]),
-                    gain=np.concatenate([-K[:n], -K_goal[None]]), transition=transition,
+    state = np.zeros((n + 1, NE))
+    state[:n, :NZ], state[n, :NZ] = zs[:n], z_goal
+    return BeltPlan(state=state, command=np.vstack([ws[:n], u_goal]), gain=gain, transition=transition,
                     observer_gain=np.concatenate([L[:n], L_goal[None]]), final_state=zs[n, :NX].copy(), meta=meta)
 
 

@@ -97,8 +97,11 @@ class CompliantDynamics:
         xdot[MU_DOT] = (self.motor_law(x, u, v_des) - self.p.motor_friction * x[MU_DOT] - beta) * self.inv_J
         return xdot
 
-    def jacobians(self, x: np.ndarray, u: np.ndarray, v_des: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(f_x (16, 16), f_u (16, 4)) at (x, u; v_des)."""
+    def jacobians(self, x: np.ndarray, u: np.ndarray, v_des: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(f_x (16, 16), f_u (16, 4), f_w (16, 8)) at (x, u; v_des); f_w: of the unmodelled torques w = [a
+        joint torque added to the arm's (another payload, joint friction), a belt torque added to beta (a
+        belt stiffer or softer than K_mu)] (Nm), the observer's."""
         p, S, S_T = self.p, self.S, self.S_T
         tau = self.joint_torques(x)
         a_q, a_v, Minv = pin.computeABADerivatives(self.model, self.data, x[THETA], x[THETA_DOT], tau)
@@ -117,7 +120,11 @@ class CompliantDynamics:
         A[MU_DOT, MU_DOT] = np.diag(-self.motor_damping_total * self.inv_J)
         B = np.zeros((NX, NU))
         B[MU_DOT] = np.diag(self.inv_J)
-        return A, B
+        E = np.zeros((NX, 2 * NQ))
+        E[THETA_DOT, :NQ] = Minv
+        E[THETA_DOT, NQ:] = Minv @ S_T
+        E[MU_DOT, NQ:] = np.diag(-self.inv_J)
+        return A, B, E
 
     def equilibrium(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x, u): the arm at rest at theta, the belts stretched to carry gravity (u = zeta = beta)."""

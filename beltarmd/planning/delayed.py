@@ -10,14 +10,15 @@ The augmented state z_j = [x_j, p_j] (20,) then evolves under the tick's decisio
 with F one period of the continuous dynamics (:mod:`.compliant_dynamics`) under the zero-order-held
 command p_j and velocity setpoint v_des_j (RK4 with ``SUBSTEPS`` sub-steps: the rotors on the belts ring
 at ~2000 rad/s, beyond what one 1 ms RK4 step resolves). The linearisation about a nominal (z_j, w_j) is
-exact for the zero-order hold of the linearised continuous model: [A_d B_d] from expm([[f_x f_u], [0 0]] h).
+exact for the zero-order hold of the linearised continuous model: [A_d B_d E_d] from
+expm([[f_x f_u f_w], [0 0 0]] h), E_d the effect of unmodelled torques held over the period (the observer's).
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy.linalg import expm
 
-from .compliant_dynamics import NU, NX, CompliantDynamics
+from .compliant_dynamics import NQ, NU, NX, CompliantDynamics
 
 NZ = NX + NU          # augmented state: x (16) + pending command (4)
 SUBSTEPS = 4          # RK4 sub-steps per period: lambda h = 0.5 for the rotors' 2000 rad/s
@@ -57,14 +58,18 @@ def rollout(dyn: CompliantDynamics, z0: np.ndarray, w_ff: np.ndarray, v_des: np.
     return zs, ws
 
 
-def linearise(dyn: CompliantDynamics, zs: np.ndarray, v_des: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """(A (N, 20, 20), B (N, 20, 4)) of z_{j+1} = A_j z_j + B_j w_j about the nominal zs (N, 20)."""
+def linearise(dyn: CompliantDynamics, zs: np.ndarray, v_des: np.ndarray, h: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A (N, 20, 20), B (N, 20, 4), E (N, 16, 8)) of z_{j+1} = A_j z_j + B_j w_j (+ [E_j e_j, 0]) about the
+    nominal zs (N, 20); e_j the unmodelled joint and belt torques (Nm) held over interval j
+    (:meth:`CompliantDynamics.jacobians`' f_w)."""
     n = len(zs)
-    M = np.zeros((n, NZ, NZ))
+    M = np.zeros((n, NZ + 2 * NQ, NZ + 2 * NQ))
     for j in range(n):
-        M[j, :NX, :NX], M[j, :NX, NX:] = dyn.jacobians(zs[j, :NX], zs[j, NX:], v_des[j])
+        M[j, :NX, :NX], M[j, :NX, NX:NZ], M[j, :NX, NZ:] = dyn.jacobians(zs[j, :NX], zs[j, NX:], v_des[j])
+    Phi = expm(M * h)                        # one batched call
     A = np.zeros((n, NZ, NZ))
-    A[:, :NX] = expm(M * h)[:, :NX]          # one batched call
+    A[:, :NX] = Phi[:, :NX, :NZ]
     B = np.zeros((n, NZ, NU))
     B[:, NX:, :] = np.eye(NU)
-    return A, B
+    return A, B, np.ascontiguousarray(Phi[:, :NX, NZ:])

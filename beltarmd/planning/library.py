@@ -19,16 +19,17 @@ key                       shape        meaning
 
 Optional: the belt-aware tracking data (``beltarm belt-gains``, :mod:`.belt_lqr`; ``meta.belt`` says how
 they were made). Index k < N is the command of interval k, computed in tick k-1 from the augmented state
-z = [theta, theta_dot, mu, mu_dot, pending command] (20) there; row N is the regulator that holds the goal
+z = [theta, theta_dot, mu, mu_dot, pending command, d] (24) there, d the observer's joint torque disturbance
+(nominal 0); row N is the regulator that holds the goal
 afterwards (infinite-horizon gains at rest there). A file has all of them or none; files without them load
 as before (``Trajectory.belt`` is None; ``--feedback belt_lqr`` then tracks with pd and says so).
 
 ========================  ===========  ==============================================================
-``belt_state``            (N+1, 20)     nominal z at tick k-1 (rad, rad/s, rad, rad/s, Nm)
+``belt_state``            (N+1, 24)    nominal z at tick k-1 (rad, rad/s, rad, rad/s, Nm, Nm)
 ``belt_command``          (N+1, 4)     nominal motor torque command of interval k (Nm)
-``belt_gain``             (N+1,4,20)  u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z)
-``belt_transition``       (N+1,16,20)  observer: dx at tick k-1 = belt_transition[k] dz at tick k-2
-``belt_observer_gain``    (N+1,16,8)   Kalman gain at tick k-1 on the [mu, mu_dot] innovation
+``belt_gain``             (N+1,4,24)   u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z)
+``belt_transition``       (N+1,16,24)  observer: dx at tick k-1 = belt_transition[k] dz at tick k-2
+``belt_observer_gain``    (N+1,20,8)   Kalman gain of [x, d] at tick k-1 on the [mu, mu_dot] innovation
 ========================  ===========  ==============================================================
 
 Loading checks keys, shapes, finiteness, the time step and that ``meta.description_hash`` equals the
@@ -52,9 +53,11 @@ N_JOINTS = 4
 GAIN_SPACES = ("joint", "actuation")
 ARRAY_KEYS = ("time", "joint_angle", "joint_velocity", "joint_torque", "motor_torque", "feedback_gain")
 KEYS = ARRAY_KEYS + ("gain_space", "meta")
-N_BELT_STATE = 5 * N_JOINTS       # theta, theta_dot, mu, mu_dot, pending command
+N_UNKNOWNS = 2 * N_JOINTS + 1     # the observer's: joint torque disturbance, belt stiffness errors, payload mass error
+N_BELT_STATE = 5 * N_JOINTS + N_UNKNOWNS   # theta, theta_dot, mu, mu_dot, pending command, the unknowns
 BELT_SHAPES = {"belt_state": (N_BELT_STATE,), "belt_command": (N_JOINTS,), "belt_gain": (N_JOINTS, N_BELT_STATE),
-               "belt_transition": (4 * N_JOINTS, N_BELT_STATE), "belt_observer_gain": (5 * N_JOINTS, 2 * N_JOINTS)}
+               "belt_transition": (4 * N_JOINTS, N_BELT_STATE),
+               "belt_observer_gain": (4 * N_JOINTS + N_UNKNOWNS, 2 * N_JOINTS)}
 BELT_KEYS = tuple(BELT_SHAPES)
 TIME_STEP_RTOL = 1e-6  # allowed relative spread of the time steps
 
@@ -111,8 +114,10 @@ def save_trajectory(path: str | Path, traj: Trajectory) -> Path:
     return path
 
 
-def load_trajectory(path: str | Path, config: ArmConfig | None = None) -> Trajectory:
-    """Read and check a trajectory file; with ``config``, also that it was planned for that arm."""
+def load_trajectory(path: str | Path, config: ArmConfig | None = None, belt: bool = True) -> Trajectory:
+    """Read and check a trajectory file; with ``config``, also that it was planned for that arm.
+    ``belt=False``: its belt-aware gains are left unread (``beltarm belt-gains`` replaces them)."""
+    want_belt = belt
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as npz:
@@ -120,7 +125,7 @@ def load_trajectory(path: str | Path, config: ArmConfig | None = None) -> Trajec
             if missing:
                 raise TrajectoryFileError(f"{path}: missing field(s) {missing} (a trajectory file has {list(KEYS)})")
             arrays = {k: npz[k] for k in ARRAY_KEYS}
-            belt = {k: npz[k] for k in BELT_KEYS if k in npz.files}
+            belt = {k: npz[k] for k in BELT_KEYS if k in npz.files and want_belt}
             gain_space = str(npz["gain_space"])
             meta_text = str(npz["meta"])
     except TrajectoryFileError:
@@ -163,7 +168,7 @@ def _check_belt(path: Path, belt: dict, n: int) -> None:
             raise TrajectoryFileError(f"{path}: field '{key}' must be numeric, got dtype {a.dtype}")
         if a.shape != (n + 1, *tail):
             raise TrajectoryFileError(f"{path}: field '{key}' must have shape {(n + 1, *tail)} (N = {n}), "
-                                      f"got {a.shape}")
+                                      f"got {a.shape}; rebuild the belt gains with `beltarm belt-gains`")
         bad = ~np.isfinite(a.astype(float))
         if bad.any():
             raise TrajectoryFileError(f"{path}: field '{key}' has {int(bad.sum())} non-finite value(s), "
@@ -241,18 +246,21 @@ class TrajectoryLibrary:
                                   f"directories {[str(r) for r in self.roots]} (control.trajectory_dir, "
                                   f"control.extra_trajectory_dirs); not looked up")
 
-    def load_local(self, name_or_path: str | Path) -> Trajectory:
-        """For the local user's own tools (``beltarm cosim``, ``beltarm belt-gains``): a library name, or
-        any file path the user can read. The daemon's ``run`` query uses :meth:`load` (confined)."""
+    def local_path(self, name_or_path: str | Path) -> Path:
+        """For the local user's own tools (``beltarm cosim``, ``beltarm belt-gains``): a library name's file,
+        or any file path as given. The daemon's ``run`` query uses :meth:`path` (confined)."""
         p = Path(name_or_path)
-        if p.suffix == ".npz" or p.parent != Path("."):
-            if not p.exists():
-                raise TrajectoryFileError(f"{p}: no such trajectory; the library {self.directory} has {self.names()}")
-            return load_trajectory(p, self.config)
-        return self.load(name_or_path)
+        return p if p.suffix == ".npz" or p.parent != Path(".") else self.path(name_or_path)
 
-    def load(self, name_or_path: str | Path) -> Trajectory:
+    def load_local(self, name_or_path: str | Path, belt: bool = True) -> Trajectory:
+        """:meth:`local_path`'s trajectory (a library name, or any file path the user can read)."""
+        p = self.local_path(name_or_path)
+        if not p.exists():
+            raise TrajectoryFileError(f"{p}: no such trajectory; the library {self.directory} has {self.names()}")
+        return load_trajectory(p, self.config, belt)
+
+    def load(self, name_or_path: str | Path, belt: bool = True) -> Trajectory:
         p = self.path(name_or_path)
         if not p.exists():
             raise TrajectoryFileError(f"{p}: no such trajectory; the library {self.directory} has {self.names()}")
-        return load_trajectory(p, self.config)
+        return load_trajectory(p, self.config, belt)

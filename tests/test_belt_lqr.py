@@ -243,6 +243,32 @@ def test_lockstep_figures_beat_pd(config, paper, tmp_path):
         assert belt[key] < pd[key], key
 
 
+def test_the_observer_learns_another_payload_and_softer_belts(config, tmp_path):
+    """Robustness (the controller keeps the nominal model): on plants built with 1.2 kg payload and with
+    every belt 20 % softer, `beltarm cosim --feedback belt_lqr --json` tracks the paper trajectory within
+    twice the nominal targets, and its run report says what the observer learnt: the payload 0.2 kg
+    heavier, the belts softer (epsilon < 0; motor 1's belt carries least torque on this task)."""
+    sys.path.insert(0, str(REPO / "tools"))
+    from bench_tracking import perturbed_fmu
+
+    plants = {"payload": perturbed_fmu(config, "payload", 1.2, tmp_path),
+              "K_mu": perturbed_fmu(config, "K_mu", 0.8, tmp_path)}
+    figures = {}
+    for what, fmu in plants.items():
+        proc = beltarm("cosim", "--trajectory", "paper_actuation", "--feedback", "belt_lqr", "--fmu", fmu, "--json")
+        assert proc.returncode == 0, proc.stderr
+        figures[what] = s = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert s["goal_state"] == "done" and s["truth"] is True
+        assert s["rms_error_rad"] <= 1.4e-3 and s["final_error_rad"] <= 1.0e-3, s
+        assert s["residual_vibration_rad"] <= 0.4e-3, s
+    learnt = figures["payload"]["estimates"]
+    assert learnt["payload_error_kg"] == pytest.approx(0.2, abs=0.05)
+    assert np.abs(learnt["belt_stiffness_error"][1:]).max() < 0.05
+    learnt = figures["K_mu"]["estimates"]
+    assert abs(learnt["payload_error_kg"]) < 0.05
+    assert all(-0.3 < e < -0.1 for e in learnt["belt_stiffness_error"][1:]), learnt
+
+
 def test_cosim_exits_nonzero_when_the_run_aborts(config, paper):
     """The rigid iLQR gains on the compliant plant abort the paper trajectory on the path tolerance."""
     proc = beltarm("cosim", "--trajectory", "paper_actuation", "--feedback", "ilqr", "--json")

@@ -1,7 +1,7 @@
 """Tracking a library trajectory on the compliant plant: the daemon's law beside its baselines.
 
     .venv/bin/python tools/bench_tracking.py [--config FILE] [--trajectory NAME_OR_FILE[,NAME...]]
-        [--cases ff+belt_lqr,ff+pd,...] [--robustness] [--daemon] [--json]
+        [--cases ff+belt_lqr,ff+pd,...] [--robustness] [--belt-weights JSON] [--daemon] [--json]
 
 Each case is one lock-step co-simulation (``beltarmd.plant.cosim``: the daemon's loop, CAN codec, the
 simulated motors and the plant FMU with its belts; deterministic, errors against the plant's true joint
@@ -27,6 +27,10 @@ loss up to the motor constant) over the tracked samples.
 ``--robustness``: the plant FMU rebuilt with K_mu x 0.8 and x 1.2 and with 0.8 and 1.2 kg payload
 (``beltarm fmu build --config OVERRIDE.yaml``, into build/fmu/robustness/) while the controller keeps the
 nominal model; each perturbed plant runs the cases given (default ff+belt_lqr, ff+pd).
+
+``--belt-weights '{"theta_dot": 5.0}'``: lock-step with the belt gains rebuilt in memory with these
+``beltarmd.planning.belt_lqr.BeltWeights`` overrides (the files stay as they are): how the weights were
+chosen (docs/design.md section 8).
 
 ``--daemon``: the same trajectories through the real-time daemon (``beltarmd``, the embedded default:
 simulated motors + FMU, real-time loop) instead of lock-step: enable, ``run --feedback``, wait, disable,
@@ -212,6 +216,7 @@ def main(argv=None) -> int:
     p.add_argument("--cases", default=None, help="comma-separated subset of " + ", ".join(CASES)
                    + " (default: all; with --robustness or --daemon: ff+belt_lqr,ff+pd)")
     p.add_argument("--robustness", action="store_true", help="perturbed plants (K_mu x0.8/1.2, payload 0.8/1.2 kg)")
+    p.add_argument("--belt-weights", metavar="JSON", help="BeltWeights overrides: the belt gains rebuilt in memory")
     p.add_argument("--daemon", action="store_true", help="through the real-time daemon instead of lock-step")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
@@ -223,6 +228,8 @@ def main(argv=None) -> int:
         p.error(f"unknown case(s) {unknown}; choose from {list(CASES)}")
     library = TrajectoryLibrary(config=config)
     rows = {}
+    if args.daemon and args.belt_weights:
+        p.error("--belt-weights: lock-step only (the daemon tracks with its library's files)")
     if args.daemon:
         rows = daemon_rows(args.config, names, cases)
         if not args.json:
@@ -234,8 +241,16 @@ def main(argv=None) -> int:
             directory = REPO / "build" / "fmu" / "robustness"
             plants.update({label: perturbed_fmu(config, what, factor, directory)
                            for label, (what, factor) in PERTURBATIONS.items()})
+        weights = None
+        if args.belt_weights:
+            from beltarmd.planning.belt_lqr import BeltWeights, with_belt_gains
+            try:
+                weights = BeltWeights(**json.loads(args.belt_weights))
+            except (ValueError, TypeError) as exc:
+                p.error(f"--belt-weights: {exc}")
         for name in names:
-            trajectory = library.load(name)
+            trajectory = library.load(name) if weights is None else \
+                with_belt_gains(config, library.load(name, belt=False), weights)
             for plant, fmu in plants.items():
                 for case in cases:
                     label = f"{name} {case}" + (f" [{plant}]" if args.robustness else "")

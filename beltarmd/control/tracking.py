@@ -213,8 +213,8 @@ class BeltStateFeedback:
       with the pending command), correct with belt_observer_gain[k] times the [mu, mu_dot] innovation.
       Its first tick starts from the estimator's theta (S^-1 mu with the belt deflection K_mu^-1 zeta
       removed) and theta_dot (S^-1 mu_dot, low-passed);
-    - q, the unknowns, estimated by the same filter: the payload's mass error m (kg; its joint torques are
-      m times the payload's inverse-dynamics regressor along the motion), each belt's relative stiffness
+    - q, the unknowns, estimated by the same filter: the payload's mass error m (kg; it asks m times the
+      payload's inverse-dynamics regressor more joint torque along the motion), each belt's relative stiffness
       error epsilon (its torque (1 + epsilon) K_mu stretch) and a joint torque disturbance d per joint (the
       rest: joint friction, model errors), random walks; the gain's last columns feed them back about the
       state they shift the nominal to: integral action, offset-free at rest. From the goal on (row N) m and
@@ -235,14 +235,14 @@ class BeltStateFeedback:
         self.duration_s = trajectory.duration_s
         self._S_T = np.ascontiguousarray(transmission.S_T)
         self._state = np.ascontiguousarray(trajectory.state)            # the plan (reference, report)
-        self._z_nom = np.ascontiguousarray(belt["belt_state"])          # (N+1, 24)
+        self._z_nom = np.ascontiguousarray(belt["belt_state"])          # (N+1, 29)
         self._u_nom = np.ascontiguousarray(belt["belt_command"])
         self._gain = np.ascontiguousarray(belt["belt_gain"])
         self._T = np.ascontiguousarray(belt["belt_transition"])
         self._L = np.ascontiguousarray(belt["belt_observer_gain"])
         n = self.n_intervals
         # offsets of the absolute form (precomputed, so a tick subtracts no nominal): the prediction
-        # x = T[r] (z_prev + [0, d]) + c[r] with c[r] = x_nom[r] - T[r] z_nom[prev(r)], prev(r) = r-1 (r = N: N,
+        # x = T[r] z_prev + c[r] with c[r] = x_nom[r] - T[r] z_nom[prev(r)], prev(r) = r-1 (r = N: N,
         # the goal's model about the goal); the command u = a[r] - G[r] z with a[r] = u_nom[r] + G[r] z_nom[r]
         prev = np.r_[0, np.arange(n), n][:n + 1]
         prev[n] = n

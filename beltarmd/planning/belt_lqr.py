@@ -88,11 +88,11 @@ class BeltPlan:
     """The belt-aware tracking data of a trajectory (N intervals); index k < N = the command of interval k,
     computed in tick k-1 from the state there; row N = the regulator at the goal (steady state)."""
 
-    state: np.ndarray            # (N+1, 24) nominal z at tick k-1: [theta, theta_dot, mu, mu_dot, pending, d = 0]
+    state: np.ndarray            # (N+1, 29) nominal z at tick k-1: [theta, theta_dot, mu, mu_dot, pending, q = 0]
     command: np.ndarray          # (N+1, 4) nominal command of interval k (Nm, MIT torque field)
-    gain: np.ndarray             # (N+1, 4, 24) u_k = command[k] + gain[k] (state[k] - z)
-    transition: np.ndarray       # (N+1, 16, 24) dx at tick k-1 = transition[k] dz at tick k-2 (k >= 1)
-    observer_gain: np.ndarray    # (N+1, 20, 8) Kalman gain of [x, d] at tick k-1 on [mu, mu_dot] innovations
+    gain: np.ndarray             # (N+1, 4, 29) u_k = command[k] + gain[k] (state[k] - z)
+    transition: np.ndarray       # (N+1, 16, 29) dx at tick k-1 = transition[k] dz at tick k-2 (k >= 1)
+    observer_gain: np.ndarray    # (N+1, 25, 8) Kalman gain of [x, q] at tick k-1 on [mu, mu_dot] innovations
     final_state: np.ndarray      # (16,) nominal x at t_N
     meta: dict = field(default_factory=dict)
 
@@ -194,7 +194,7 @@ def unknowns_input(E: np.ndarray, stiffness_torque: np.ndarray, payload: np.ndar
 
 
 def observer_transition(A: np.ndarray, G: np.ndarray) -> np.ndarray:
-    """F (24, 24) of s = [x, q] from the augmented model's A (20, 20) and the unknowns' input G (16, 8):
+    """F (25, 25) of s = [x, q] from the augmented model's A (20, 20) and the unknowns' input G (16, 9):
     x+ = A_x x + G q (+ A_p p, the pending command: known), q+ = q."""
     F = np.zeros((NS, NS))
     F[:NX, :NX] = A[:NX, :NX]
@@ -242,10 +242,10 @@ def _noise(weights: BeltWeights, h: float):
 
 
 def steady_state_gains(A, B, G, Q, R, weights: BeltWeights, h: float):
-    """Infinite-horizon LQR (K, P) and Kalman gain L (24, 8) of the time-invariant (A, B; G the unknowns'
-    input): the goal's regulator. At rest the belts' stiffness errors are not observable apart from the
-    joint disturbance (both only shift the rest state): the goal's observer keeps epsilon as the motion
-    left it (its rows of L are zero) and estimates x and d."""
+    """Infinite-horizon LQR (K, P) and Kalman gain L (25, 8) of the time-invariant (A, B; G the unknowns'
+    input): the goal's regulator. At rest the belts' stiffness errors and the payload's are not observable
+    apart from the joint disturbance (all only shift the rest state): the goal's observer keeps epsilon and
+    m as the motion left them (their rows of L are zero) and estimates x and d."""
     P = solve_discrete_are(A, B, Q, R)
     K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
     C, W, V = _noise(weights, h)
@@ -260,7 +260,7 @@ def steady_state_gains(A, B, G, Q, R, weights: BeltWeights, h: float):
 
 
 def kalman_gains(A, G, weights: BeltWeights, h: float):
-    """Time-varying Kalman gains L_j (n, 24, 8) of s = [x, q] for y = [mu, mu_dot] along the transitions
+    """Time-varying Kalman gains L_j (n, 25, 8) of s = [x, q] for y = [mu, mu_dot] along the transitions
     (A, G)."""
     n = len(A)
     C, W, V = _noise(weights, h)
@@ -277,7 +277,7 @@ def kalman_gains(A, G, weights: BeltWeights, h: float):
         if j > 0:
             F = observer_transition(A[j - 1], G[j - 1])
             P = F @ P @ F.T + W
-        Lj = np.linalg.solve(C @ P @ C.T + V, C @ P).T          # (24, 8)
+        Lj = np.linalg.solve(C @ P @ C.T + V, C @ P).T          # (25, 8)
         L[j] = Lj
         P = (np.eye(NS) - Lj @ C) @ P
         P = 0.5 * (P + P.T)

@@ -164,6 +164,10 @@ def cmd_run(client: Client, args) -> int:
               f"{report['final_error_rad'] * 1e3:.2f} mrad, max |zeta| {report['max_motor_torque_Nm']:.2f} Nm, "
               f"limit active {report['qp_active_ticks']} ticks, {report['duration_s']:.3f} s "
               f"({'simulator truth' if report['truth'] else 'estimated joint angles'})")
+        learnt = report.get("estimates")               # a belt_lqr run's observer
+        if learnt:
+            print(f"  learnt: payload {learnt['payload_error_kg']:+.3f} kg against the config's, belt stiffness "
+                  + " ".join(f"{e:+.0%}" for e in learnt["belt_stiffness_error"]) + " against K_mu")
     return 0
 
 

@@ -16,6 +16,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
+from ..model.arm import inverse_dynamics_difference
 from ..planning.library import N_JOINTS, Trajectory
 
 
@@ -169,10 +170,7 @@ def feedforward_correction(trajectory: Trajectory, physical: pin.Model, planned:
     q = 0.5 * (trajectory.joint_angle[:-1] + trajectory.joint_angle[1:])
     v = 0.5 * (trajectory.joint_velocity[:-1] + trajectory.joint_velocity[1:])
     a = np.diff(trajectory.joint_velocity, axis=0) / trajectory.dt
-    dp, dl = physical.createData(), planned.createData()
-    out = np.empty_like(a)
-    for k in range(len(a)):
-        out[k] = pin.rnea(physical, dp, q[k], v[k], a[k]) - pin.rnea(planned, dl, q[k], v[k], a[k])
+    out = inverse_dynamics_difference(physical, planned, q, v, a)
     S = transmission.S
     out += ((a @ S.T) * np.asarray(rotor_inertia_kgm2) + (v @ S.T) * np.asarray(viscous_friction_Nms)) @ S
     return out

@@ -69,3 +69,13 @@ def load_arm(config: str | Path | ArmConfig | None = None, urdf: str | Path | No
     transmission = Transmission(graph.structure_matrix())
     return Arm(cfg, model, transmission, actuation_stiffness(cfg["belt_chains"]), payload, ee_inertia_scale,
                frame)
+
+
+def inverse_dynamics_difference(model: pin.Model, other: pin.Model, q, v, a) -> np.ndarray:
+    """(n, nv) joint torques (Nm): RNEA on ``model`` minus RNEA on ``other`` at each (q[k], v[k], a[k]) — what
+    one model of the arm needs more than the other along a motion (another payload, another inertia)."""
+    d, d_other = model.createData(), other.createData()
+    out = np.empty_like(np.asarray(a, dtype=float))
+    for k in range(len(out)):
+        out[k] = pin.rnea(model, d, q[k], v[k], a[k]) - pin.rnea(other, d_other, q[k], v[k], a[k])
+    return out

@@ -42,10 +42,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
 from scipy.linalg import solve_discrete_are
 
-from ..model.arm import Arm
+from ..model.arm import Arm, inverse_dynamics_difference, load_arm
 from .compliant_dynamics import MU, MU_DOT, NQ, NU, NX, THETA, THETA_DOT, CompliantDynamics, CompliantParameters
 from .delayed import NZ, linearise, rollout
 from .library import Trajectory
@@ -165,16 +164,10 @@ D_, EPS, MASS = slice(NX, NX + NQ), slice(NX + NQ, NX + 2 * NQ), slice(NX + 2 * 
 def payload_regressor(arm: Arm, theta: np.ndarray, theta_dot: np.ndarray, theta_ddot: np.ndarray) -> np.ndarray:
     """(n, 4) joint torques (Nm) of 1 kg more payload at the tool frame along the motion (inverse dynamics
     are linear in the mass: ID with the payload + 1 kg minus ID with it); zeros without a tool frame."""
-    out = np.zeros_like(theta)
     if arm.tool_frame is None:
-        return out
-    from ..model.arm import load_arm
+        return np.zeros_like(theta)
     heavier = load_arm(arm.config, payload_kg=arm.payload_kg + 1.0).model
-    d, d1 = arm.model.createData(), heavier.createData()
-    for k in range(len(theta)):
-        out[k] = (pin.rnea(heavier, d1, theta[k], theta_dot[k], theta_ddot[k])
-                  - pin.rnea(arm.model, d, theta[k], theta_dot[k], theta_ddot[k]))
-    return out
+    return inverse_dynamics_difference(heavier, arm.model, theta, theta_dot, theta_ddot)
 
 
 def belt_stiffness_torque(dyn: CompliantDynamics, zs: np.ndarray) -> np.ndarray:
@@ -390,7 +383,6 @@ def with_belt_gains(config, trajectory: Trajectory, weights: BeltWeights | None 
     from dataclasses import replace
 
     from ..control.tracking import trajectory_correction
-    from ..model.arm import load_arm
 
     arm = load_arm(config)
     plan = plan_belt_tracking(arm, trajectory, trajectory_correction(config, arm, trajectory), weights, log=log)

@@ -19,17 +19,18 @@ key                       shape        meaning
 
 Optional: the belt-aware tracking data (``beltarm belt-gains``, :mod:`.belt_lqr`; ``meta.belt`` says how
 they were made). Index k < N is the command of interval k, computed in tick k-1 from the augmented state
-z = [theta, theta_dot, mu, mu_dot, pending command, d] (24) there, d the observer's joint torque disturbance
-(nominal 0); row N is the regulator that holds the goal
+z = [theta, theta_dot, mu, mu_dot, pending command, q] (29) there, q the observer's nine unknowns (a joint
+torque disturbance, each belt's stiffness error, the payload's mass error; nominal 0); row N is the regulator
+that holds the goal
 afterwards (infinite-horizon gains at rest there). A file has all of them or none; files without them load
 as before (``Trajectory.belt`` is None; ``--feedback belt_lqr`` then tracks with pd and says so).
 
 ========================  ===========  ==============================================================
-``belt_state``            (N+1, 24)    nominal z at tick k-1 (rad, rad/s, rad, rad/s, Nm, Nm)
+``belt_state``            (N+1, 29)    nominal z at tick k-1 (rad, rad/s, rad, rad/s, Nm, Nm, -, kg)
 ``belt_command``          (N+1, 4)     nominal motor torque command of interval k (Nm)
-``belt_gain``             (N+1,4,24)   u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z)
-``belt_transition``       (N+1,16,24)  observer: dx at tick k-1 = belt_transition[k] dz at tick k-2
-``belt_observer_gain``    (N+1,20,8)   Kalman gain of [x, d] at tick k-1 on the [mu, mu_dot] innovation
+``belt_gain``             (N+1,4,29)   u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z)
+``belt_transition``       (N+1,16,29)  observer: dx at tick k-1 = belt_transition[k] dz at tick k-2
+``belt_observer_gain``    (N+1,25,8)   Kalman gain of [x, q] at tick k-1 on the [mu, mu_dot] innovation
 ========================  ===========  ==============================================================
 
 Loading checks keys, shapes, finiteness, the time step and that ``meta.description_hash`` equals the
@@ -117,7 +118,6 @@ def save_trajectory(path: str | Path, traj: Trajectory) -> Path:
 def load_trajectory(path: str | Path, config: ArmConfig | None = None, belt: bool = True) -> Trajectory:
     """Read and check a trajectory file; with ``config``, also that it was planned for that arm.
     ``belt=False``: its belt-aware gains are left unread (``beltarm belt-gains`` replaces them)."""
-    want_belt = belt
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as npz:
@@ -125,7 +125,7 @@ def load_trajectory(path: str | Path, config: ArmConfig | None = None, belt: boo
             if missing:
                 raise TrajectoryFileError(f"{path}: missing field(s) {missing} (a trajectory file has {list(KEYS)})")
             arrays = {k: npz[k] for k in ARRAY_KEYS}
-            belt = {k: npz[k] for k in BELT_KEYS if k in npz.files and want_belt}
+            belt_arrays = {k: npz[k] for k in BELT_KEYS if k in npz.files} if belt else {}
             gain_space = str(npz["gain_space"])
             meta_text = str(npz["meta"])
     except TrajectoryFileError:
@@ -145,8 +145,8 @@ def load_trajectory(path: str | Path, config: ArmConfig | None = None, belt: boo
     if not isinstance(meta, dict):
         raise TrajectoryFileError(f"{path}: field 'meta' must be a JSON object")
     _check(path, arrays, gain_space)
-    if belt:
-        _check_belt(path, belt, len(arrays["time"]) - 1)
+    if belt_arrays:
+        _check_belt(path, belt_arrays, len(arrays["time"]) - 1)
     if config is not None:
         digest = meta.get("description_hash")
         if digest != config.description_hash:
@@ -154,7 +154,7 @@ def load_trajectory(path: str | Path, config: ArmConfig | None = None, belt: boo
                 f"{path}: field 'meta.description_hash' is {str(digest)[:12]}..., but the arm description "
                 f"{config.path} hashes to {config.description_hash[:12]}...: planned for another arm "
                 f"(or the description changed since); re-plan with `beltarm plan`")
-    return Trajectory(**arrays, gain_space=gain_space, meta=meta, belt=belt or None)
+    return Trajectory(**arrays, gain_space=gain_space, meta=meta, belt=belt_arrays or None)
 
 
 def _check_belt(path: Path, belt: dict, n: int) -> None:

@@ -32,6 +32,11 @@ move's rounded up to a knot, so that is the smooth move of the same duration). `
 line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}, "cycles": {...}, "faults": n} (issue 14;
 ``faults``: how often the arm was found in FAULT between moves and reset, e.g. deadlines missed on a busy
 machine; the rows of such moves count as ``failed``).
+Every figure is computed over the moves that produced it and carries their count beside it (``KEY_n``):
+rates and ratios over the moves that reached their goal with their own profile (a fallback is not an
+energy or time plan), ratios against the smooth move of the same pair when that one reached too. A figure
+no move produced is null, never NaN (the JSON is strict). ``not_planned`` names each move that failed, was
+refused or fell back (pair, state, what was used, the reason); ``fallbacks`` / ``failed`` count them.
 Timing figures depend on the machine's load: say what else ran.
 
 ``--plan-only``: the same moves with no subscriber (no state or truth stream to this process, so neither the
@@ -42,6 +47,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import time
@@ -111,42 +117,104 @@ def move_figures(rec: Recorder, goal: dict, duration_s: float, target) -> dict:
     return out
 
 
+def _finite(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def stat(values, how: str = "median", q: float = 95) -> dict:
+    """``{"value", "n"}``: the median (or ``how="p"``: the q-th percentile, ``"max"``) over the finite values
+    only, with how many there were; ``value`` None when there were none (never NaN)."""
+    v = [float(x) for x in values if _finite(x)]
+    if not v:
+        return {"value": None, "n": 0}
+    value = {"median": np.median, "max": np.max}.get(how, lambda a: np.percentile(a, q))(v)
+    return {"value": float(value), "n": len(v)}
+
+
+def _put(out: dict, key: str, figure: dict) -> None:
+    """``key`` = the figure's value (None if no pair produced it) and ``key + "_n"`` = the pairs behind it."""
+    out[key], out[key + "_n"] = figure["value"], figure["n"]
+
+
+def _ratio(x, y):
+    return x / y if _finite(x) and _finite(y) and y > 0 else None
+
+
+def not_planned(r: list) -> list:
+    """The moves that did not produce a plan of their profile: {pair, state, used, reason} each."""
+    return [{"pair": x["pair"], "state": x["state"], "used": x.get("used"), "reason": x.get("reason")}
+            for x in r if x["state"] != "reached" or x["fallback"]]
+
+
 def summarise(rows: dict, pairs: int) -> dict:
+    """Per profile: each figure over the moves that produced it (``*_n`` beside it); the moves that failed,
+    were refused or fell back named (``not_planned``). Ratios pair a planned move with the smooth move of the
+    same pair, both reached."""
     out = {}
-    smooth = rows["smooth"]
+    smooth = {x["pair"]: x for x in rows["smooth"]}
     for name, r in rows.items():
-        s = {**_plan_figures(r),
-             "rms_mrad_p95": float(np.nanpercentile([x["rms_mrad"] for x in r], 95)),
-             "max_motor_torque_Nm": float(np.nanmax([x["max_motor_torque_Nm"] for x in r])),
-             "loss_J_median": float(np.nanmedian([x["loss_J"] for x in r])),
-             "duration_s_median": float(np.median([x["duration_s"] for x in r])),
-             "residual_mrad_p95": float(np.nanpercentile([x["residual_mrad"] for x in r], 95))}
+        s = _plan_figures(r)
+        planned = [x for x in r if x["state"] == "reached" and not x["fallback"]]
+        _put(s, "rms_mrad_p95", stat([x["rms_mrad"] for x in planned], "p"))
+        _put(s, "max_motor_torque_Nm", stat([x["max_motor_torque_Nm"] for x in planned], "max"))
+        _put(s, "loss_J_median", stat([x["loss_J"] for x in planned]))
+        _put(s, "duration_s_median", stat([x["duration_s"] for x in planned]))
+        _put(s, "residual_mrad_p95", stat([x["residual_mrad"] for x in planned], "p"))
+
+        def against_smooth(key):
+            return [_ratio(x[key], smooth[x["pair"]][key]) for x in planned
+                    if smooth.get(x["pair"], {}).get("state") == "reached"]
         if name == "energy":
-            s["loss_ratio_median"] = float(np.nanmedian([x["loss_J"] / y["loss_J"] for x, y in zip(r, smooth)]))
-            s["loss_in_cost_fraction"] = float(np.mean([bool(x.get("loss_in_cost")) for x in r]))
+            _put(s, "loss_ratio_median", stat(against_smooth("loss_J")))
+            s["loss_in_cost_fraction"] = float(np.mean([bool(x.get("loss_in_cost")) for x in planned])) if planned else None
         if name == "smooth":   # what no plan can beat: the potential energy a lowering move gives the motors
-            s["loss_floor_ratio_median"] = float(np.nanmedian([x["loss_floor_J"] / x["loss_J"] for x in r]))
+            _put(s, "loss_floor_ratio_median", stat([_ratio(x["loss_floor_J"], x["loss_J"]) for x in planned]))
         if name == "time":
-            s["duration_ratio_median"] = float(np.median([x["duration_s"] / y["duration_s"] for x, y in zip(r, smooth)]))
+            _put(s, "duration_ratio_median", stat(against_smooth("duration_s")))
         out[name] = s
     return {"pairs": pairs, "profiles": out}
 
 
 def _plan_figures(r: list) -> dict:
-    """A profile's rows: planning time p50 / p95 (ms, moves that started), fallbacks, moves not reached."""
-    plan = [x["plan_ms"] for x in r if np.isfinite(x["plan_ms"])]
-    return {"plan_ms_p50": float(np.percentile(plan, 50)) if plan else float("nan"),
-            "plan_ms_p95": float(np.percentile(plan, 95)) if plan else float("nan"),
-            "fallback_fraction": float(np.mean([x["fallback"] for x in r])),
-            "failed": int(sum(x["state"] != "reached" for x in r))}
+    """A profile's rows: planning time p50 / p95 (ms, over the moves that started, ``plan_ms_n``), fallbacks
+    (count and fraction of all moves), moves not reached, and each move without its plan named."""
+    plan = [x["plan_ms"] for x in r]
+    out = {"moves": len(r)}
+    _put(out, "plan_ms_p50", stat(plan))
+    out["plan_ms_p95"] = stat(plan, "p")["value"]
+    out["fallbacks"] = int(sum(bool(x["fallback"]) for x in r))
+    out["fallback_fraction"] = out["fallbacks"] / len(r) if r else None
+    out["failed"] = int(sum(x["state"] != "reached" for x in r))
+    out["not_planned"] = not_planned(r)
+    return out
 
 
 def summarise_plans(rows: dict) -> dict:
-    """--plan-only: per profile :func:`_plan_figures`, and the time profile's duration ratio."""
+    """--plan-only: per profile :func:`_plan_figures`, and the time profile's duration ratio (the time plans
+    used, against the smooth move of the same pair)."""
     out = {name: _plan_figures(r) for name, r in rows.items()}
-    out["time"]["duration_ratio_median"] = float(np.nanmedian(
-        [x["duration_s"] / y["duration_s"] for x, y in zip(rows["time"], rows["smooth"])]))
+    smooth = {x["pair"]: x for x in rows["smooth"]}
+    _put(out["time"], "duration_ratio_median", stat(
+        [_ratio(x["duration_s"], smooth[x["pair"]]["duration_s"]) for x in rows["time"]
+         if x["state"] == "reached" and not x["fallback"] and x["pair"] in smooth]))
     return out
+
+
+def clean(obj):
+    """``obj`` for JSON: NaN and infinities as null (no figure the JSON claims is NaN)."""
+    if isinstance(obj, dict):
+        return {k: clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def dumps(obj) -> str:
+    return json.dumps(clean(obj), allow_nan=False, default=str)
 
 
 class LossFloor:
@@ -180,10 +248,11 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
     reply = client.goto(b.tolist(), profile=profile)
     plan = reply.get("plan") or {}
     row = {"pair": i, "profile": profile, "fallback": bool(plan.get("fallback")) or not reply.get("ok"),
-           "duration_s": plan.get("planned_duration_s", reply.get("duration_s", np.nan)),
+           "duration_s": plan.get("planned_duration_s") or reply.get("duration_s", np.nan),
            "plan_ms": np.nan, "rms_mrad": np.nan, "loss_J": np.nan, "peak_W": np.nan, "residual_mrad": np.nan,
            "max_motor_torque_Nm": np.nan, "state": "refused", "reason": reply.get("reason"),
-           "loss_in_cost": plan.get("loss_in_cost"), "planner_ms": plan.get("planning_ms", np.nan)}
+           "loss_in_cost": plan.get("loss_in_cost"), "planner_ms": plan.get("planning_ms", np.nan),
+           "used": plan.get("used", profile if reply.get("ok") else "refused")}
     if reply.get("ok"):
         goal = client.wait_goal(reply["goal_id"], reply["duration_s"] + 10)
         time.sleep(RESIDUAL_WINDOW_S[1] + 0.05)
@@ -205,17 +274,18 @@ def print_row(row: dict, label: str = "") -> None:
 
 
 def summarise_cycles(cycles: list, rows: dict, n: int) -> dict:
-    """The repeats of the first pairs (energy): planning time and loss against the smooth move of the pair."""
+    """The repeats of the first pairs (energy): planning time and loss against the smooth move of the pair,
+    each over the moves that produced it (``*_n``)."""
     if not cycles:
         return {"pairs": 0}
-    smooth = {r["pair"]: r["loss_J"] for r in rows["smooth"]}
-    plan = [r["plan_ms"] for r in cycles]
-    return {"pairs": n, "moves": len(cycles), "plan_ms_p50": float(np.nanpercentile(plan, 50)),
-            "plan_ms_p95": float(np.nanpercentile(plan, 95)),
-            "loss_ratio_median": float(np.nanmedian([r["loss_J"] / smooth[r["pair"]] for r in cycles])),
-            "loss_in_cost_fraction": float(np.mean([bool(r.get("loss_in_cost")) for r in cycles])),
-            "fallback_fraction": float(np.mean([r["fallback"] for r in cycles])),
-            "rms_mrad_p95": float(np.nanpercentile([r["rms_mrad"] for r in cycles], 95))}
+    smooth = {r["pair"]: r for r in rows["smooth"]}
+    planned = [r for r in cycles if r["state"] == "reached" and not r["fallback"]]
+    out = {"pairs": n, **_plan_figures(cycles)}
+    _put(out, "loss_ratio_median", stat([_ratio(r["loss_J"], smooth[r["pair"]]["loss_J"]) for r in planned
+                                         if smooth.get(r["pair"], {}).get("state") == "reached"]))
+    out["loss_in_cost_fraction"] = float(np.mean([bool(r.get("loss_in_cost")) for r in planned])) if planned else None
+    _put(out, "rms_mrad_p95", stat([r["rms_mrad"] for r in planned], "p"))
+    return out
 
 
 def offline(config, pairs: int, seed: int) -> dict:
@@ -233,7 +303,7 @@ def offline(config, pairs: int, seed: int) -> dict:
         return power_analysis(arm.transmission, t, v, tau).motor.loss_J
 
     out = {"energy": [], "time": []}
-    for a, b in goal_pairs(config, pairs, seed):
+    for i, (a, b) in enumerate(goal_pairs(config, pairs, seed)):
         move = planner.smooth.plan(a, np.zeros(4), np.zeros(4), b)
         t = np.arange(int(np.ceil(move.duration_s / 1e-3)) + 1) * 1e-3
         ref = np.zeros((len(t), 3, 4))
@@ -243,7 +313,8 @@ def offline(config, pairs: int, seed: int) -> dict:
         for profile in out:
             t0 = time.perf_counter()
             plan = planner.plan(a, b, profile)
-            row = {"plan_ms": 1e3 * (time.perf_counter() - t0), "fallback": plan.trajectory is None}
+            row = {"pair": i, "plan_ms": 1e3 * (time.perf_counter() - t0), "fallback": plan.trajectory is None,
+                   "reason": plan.fallback, "iterations": plan.iterations}
             if plan.trajectory is not None:
                 tr = plan.trajectory
                 acc = np.gradient(tr.joint_velocity, tr.dt, axis=0)
@@ -252,11 +323,16 @@ def offline(config, pairs: int, seed: int) -> dict:
             out[profile].append(row)
     summary = {}
     for profile, rows in out.items():
-        plan_ms = [r["plan_ms"] for r in rows]
-        summary[profile] = {"plan_ms_p50": float(np.percentile(plan_ms, 50)), "plan_ms_p95": float(np.percentile(plan_ms, 95)),
-                            "fallback_fraction": float(np.mean([r["fallback"] for r in rows])),
-                            "loss_ratio_median": float(np.nanmedian([r.get("loss_ratio", np.nan) for r in rows])),
-                            "duration_ratio_median": float(np.nanmedian([r.get("duration_ratio", np.nan) for r in rows]))}
+        s = {"moves": len(rows)}
+        _put(s, "plan_ms_p50", stat([r["plan_ms"] for r in rows]))
+        s["plan_ms_p95"] = stat([r["plan_ms"] for r in rows], "p")["value"]
+        s["fallbacks"] = int(sum(r["fallback"] for r in rows))
+        s["fallback_fraction"] = s["fallbacks"] / len(rows) if rows else None
+        s["not_planned"] = [{"pair": r["pair"], "reason": r["reason"]} for r in rows if r["fallback"]]
+        _put(s, "loss_ratio_median", stat([r.get("loss_ratio") for r in rows]))
+        _put(s, "duration_ratio_median", stat([r.get("duration_ratio") for r in rows]))
+        _put(s, "iterations_median", stat([r["iterations"] for r in rows]))
+        summary[profile] = s
     return {"pairs": pairs, "offline": summary}
 
 
@@ -274,7 +350,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     config = load_config(args.config)
     if args.offline:
-        print(json.dumps(offline(config, args.pairs, args.seed)), flush=True)
+        print(dumps(offline(config, args.pairs, args.seed)), flush=True)
         return 0
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])
@@ -312,11 +388,8 @@ def main(argv=None) -> int:
                 if not args.json:
                     print_row(row, f"again {repeat + 1}")
         if args.plan_only:
-            repeats = [x["plan_ms"] for x in cycles if np.isfinite(x["plan_ms"])]
-            print(json.dumps({"pairs": args.pairs, "plan_only": summarise_plans(rows), "cycles": {
-                "moves": len(cycles), "plan_ms_p50": float(np.percentile(repeats, 50)) if repeats else None,
-                "plan_ms_p95": float(np.percentile(repeats, 95)) if repeats else None},
-                "faults": len(faults), "fault_reasons": [f[0] for f in faults if f]}), flush=True)
+            print(dumps({"pairs": args.pairs, "plan_only": summarise_plans(rows), "cycles": _plan_figures(cycles),
+                         "faults": len(faults), "fault_reasons": [f[0] for f in faults if f]}), flush=True)
             return 0
         summary = summarise(rows, args.pairs)
         summary["cycles"] = summarise_cycles(cycles, rows, args.cycles)
@@ -329,11 +402,14 @@ def main(argv=None) -> int:
         except subprocess.TimeoutExpired:
             daemon.kill()
     if args.json:
-        print(json.dumps({"rows": rows, "cycles": cycles}, default=float))
+        print(dumps({"rows": rows, "cycles": cycles}))
     else:
         for name, s in [*summary["profiles"].items(), ("cycles", summary["cycles"])]:
-            print(f"{name:6s} " + "  ".join(f"{k} {v:.3g}" for k, v in s.items()))
-    print(json.dumps(summary) if args.json else "", flush=True)
+            print(f"{name:6s} " + "  ".join(f"{k} {v:.3g}" if _finite(v) else f"{k} {v}" for k, v in s.items()
+                                          if k != "not_planned"))
+            for x in s.get("not_planned", []):
+                print(f"       not planned: pair {x['pair']} {x.get('state', '')} {x.get('reason')}")
+    print(dumps(summary) if args.json else "", flush=True)
     return 0
 
 

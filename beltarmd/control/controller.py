@@ -380,11 +380,6 @@ class Controller:
         self.move_start_s = self.now_s
 
     # ------------------------------------------------------------------ the tick
-    @property
-    def wants_truth(self) -> bool:
-        """True while a trajectory is tracked (the loop then fills the record's truth and FLAG_TRUTH)."""
-        return self.run is not None
-
     def step(self, inp: TickRecord, out: TickRecord, between=None) -> None:
         """One tick: the measured state of ``inp`` in, the command (to act at its time + lookahead) and the
         rest of the controller's outputs into ``out``.

@@ -107,9 +107,6 @@ class TickRecord:
     def tobytes(self) -> bytes:
         return self.buffer.tobytes()
 
-    def copy_from(self, other: "TickRecord") -> None:
-        self.buffer[...] = other.buffer
-
     def snapshot(self) -> np.void:
         """A copy of the record now (for readers in other threads)."""
         return self.buffer.copy()[0]

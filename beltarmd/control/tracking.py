@@ -121,14 +121,6 @@ class TrajectoryTracker:
         self._u = np.zeros(4)
         self.index = 0
 
-    @property
-    def start_angle(self) -> np.ndarray:
-        return self.trajectory.joint_angle[0]
-
-    @property
-    def start_velocity(self) -> np.ndarray:
-        return self.trajectory.joint_velocity[0]
-
     def interval(self, t_s: float) -> int:
         """Index k of the interval holding t (s), or n_intervals once t is past the end."""
         return min(int(t_s / self.dt_s + 1e-6), self.n_intervals)
@@ -271,8 +263,6 @@ class BeltStateFeedback:
         a motor's last value is not a measurement of now). The controller passes itself."""
         self.source = state
 
-    start_angle = TrajectoryTracker.start_angle
-    start_velocity = TrajectoryTracker.start_velocity
     interval = TrajectoryTracker.interval
     reference = TrajectoryTracker.reference
 

@@ -88,11 +88,6 @@ class LoopStats:
                 "reply_p50_us": r50, "reply_p99_us": r99, "reply_p999_us": r999, "reply_max_us": self.reply.max_us,
                 "spin_s": self.spin_s}
 
-    def reset(self) -> None:
-        self.jitter.reset()
-        self.compute.reset()
-        self.overruns = 0
-
 
 class LockStepClock:
     """Simulated time: each wait returns at once with the clock at the deadline (no jitter, no overrun);

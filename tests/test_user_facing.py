@@ -13,3 +13,34 @@ def test_dead_code_is_gone():
     assert not hasattr(TickRecord, "copy_from")
     assert not hasattr(LoopStats, "reset")
     assert not hasattr(TrajectoryTracker, "start_angle") and not hasattr(TrajectoryTracker, "start_velocity")
+
+
+def test_plan_has_one_torque_limit_option(capsys):
+    import json
+
+    import pytest
+
+    from beltarmd.cli.beltarm import main as beltarm
+    base = ["plan", "--space", "actuation", "--qf", "0.2", "1.7", "0.1", "0", "--tf", "0.2", "--dt", "0.005",
+            "--payload", "0", "--quiet", "--json"]
+    assert beltarm(base + ["--torque-limit", "2.5"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["max_motor_torque_Nm"] <= 2.5 + 1e-9
+    assert beltarm(base + ["--torque-limit", "off"]) == 0
+    assert beltarm(base + ["--torque-limits", "off"]) == 0             # the former spelling still works
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        beltarm(base + ["--torque-limit", "-1"])
+    assert "must be > 0" in capsys.readouterr().err
+    help_text = _help(beltarm, ["plan"])
+    assert "--torque-limit NM|motors|off" in help_text and "--torque-limits" not in help_text
+
+
+def _help(main, argv) -> str:
+    import contextlib
+    import io
+
+    import pytest
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        main(argv + ["--help"])
+    return out.getvalue()

@@ -8,7 +8,7 @@ import numpy as np
 from ..planning.naive import bang_bang
 from ..planning.power import plot_power, power_analysis
 from ..planning.problem import PAPER_TASK, plan
-from .cmd_plan import add_planning_options, load_planning_arm
+from .cmd_plan import add_planning_options, load_planning_arm, torque_limits_of
 from .common import print_json
 
 CASES = ("naive", "joint_ilqr", "actuation_ilqr")
@@ -35,7 +35,7 @@ def compare(arm, torque_limits: bool = True, task=PAPER_TASK) -> tuple[dict, dic
 
 def run(args) -> int:
     arm = load_planning_arm(args)
-    analyses, errors = compare(arm, args.torque_limits == "on")
+    analyses, errors = compare(arm, torque_limits_of(args))
     if args.plot:
         plot_power(analyses, args.plot, title="paper task (Fig. 6): power per joint and per motor")
     cases = {c: {**analyses[c].as_dict(), "final_error": errors[c]} for c in CASES}

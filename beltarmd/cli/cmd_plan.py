@@ -1,6 +1,7 @@
 """beltarm plan: an iLQR trajectory for a point-to-point task (paper §VI-B), optionally saved as .npz."""
 from __future__ import annotations
 
+import argparse
 import sys
 
 from ..description.config import load_config
@@ -12,12 +13,35 @@ from .common import add_model_options, print_json
 
 
 def add_planning_options(p) -> None:
-    """Model options plus --ee-inertia-scale (shared with ``beltarm compare``)."""
+    """Model options plus --ee-inertia-scale and --torque-limit (shared with ``beltarm compare``)."""
     add_model_options(p)
     p.add_argument("--ee-inertia-scale", type=float, metavar="F",
                    help="end-effector rotational inertia factor (default: the config's robot.ee_inertia_scale)")
-    p.add_argument("--torque-limits", choices=("on", "off"), default="on",
-                   help="keep every motor torque within its limit (default: on)")
+    p.add_argument("--torque-limit", type=torque_limit, default="motors", metavar="NM|motors|off",
+                   help="keep every |zeta| within NM, within each motor's configured limit (motors, the default), "
+                        "or unlimited (off)")
+    p.add_argument("--torque-limits", choices=("on", "off"), dest="torque_limit_switch",
+                   help=argparse.SUPPRESS)     # the former spelling: on = --torque-limit motors, off = off
+
+
+def torque_limit(text: str):
+    """--torque-limit's value: "motors", "off" or a positive number of Nm."""
+    if text in ("motors", "off"):
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"NM (a number), motors or off, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"a limit in Nm must be > 0, got {text!r}")
+    return value
+
+
+def torque_limits_of(args) -> bool | float:
+    """What ``planning.problem.plan`` takes: True (the motors' limits), False (none) or a number (Nm)."""
+    if args.torque_limit_switch is not None and args.torque_limit == "motors":
+        return args.torque_limit_switch == "on"
+    return {"motors": True, "off": False}.get(args.torque_limit, args.torque_limit)
 
 
 def load_planning_arm(args):
@@ -41,9 +65,6 @@ def add_parser(p):
     p.add_argument("--motor-velocity-margin", type=float, metavar="F",
                    help="keep every |mu_dot| below F x its motor type's velocity range (actuation space; "
                         "beltarmd.planning.velocity_limits), and the joints 0.05 rad inside their ranges")
-    p.add_argument("--torque-limit", type=float, metavar="NM",
-                   help="with --motor-velocity-margin: plan within this |zeta| (default: the motors' limits), "
-                        "leaving the rest to the feedback")
     p.add_argument("--output", metavar="FILE.npz", help="write the trajectory file (for the daemon's library)")
     p.add_argument("--json", action="store_true", help="end with one JSON line of the solve's figures")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -63,11 +84,15 @@ def run(args) -> int:
         from ..planning.velocity_limits import plan_within_velocity
         if args.space != "actuation" or not 0 < args.motor_velocity_margin <= 1:
             raise BeltarmError("--motor-velocity-margin: a fraction in (0, 1], with --space actuation")
-        traj, result = plan_within_velocity(arm, task, args.torque_limit, args.motor_velocity_margin,
+        limit = torque_limits_of(args)
+        if limit is False:
+            raise BeltarmError("--motor-velocity-margin plans within a torque limit: --torque-limit NM or motors, "
+                               "not off")
+        traj, result = plan_within_velocity(arm, task, None if limit is True else limit, args.motor_velocity_margin,
                                             ILQROptions(max_iterations=args.max_iterations),
                                             None if args.quiet else progress)
     else:
-        traj, result = plan(arm, task, args.space, args.torque_limits == "on",
+        traj, result = plan(arm, task, args.space, torque_limits_of(args),
                             options=ILQROptions(max_iterations=args.max_iterations),
                             callback=None if args.quiet else progress)
     if args.output:

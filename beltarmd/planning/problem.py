@@ -78,10 +78,11 @@ def initial_controls(arm: Arm, dyn: ArmDynamics, task: Task, motor_limit=None) -
     return us
 
 
-def plan(arm: Arm, task: Task = PAPER_TASK, space: str = "actuation", torque_limits: bool = True,
+def plan(arm: Arm, task: Task = PAPER_TASK, space: str = "actuation", torque_limits: bool | float = True,
          cost: QuadraticCost | None = None, options: ILQROptions | None = None,
          callback=None) -> tuple[Trajectory, ILQRResult]:
-    """Solve the task by iLQR in ``space``; with ``torque_limits`` every |zeta_j| <= the motor's limit (Nm)."""
+    """Solve the task by iLQR in ``space``; with ``torque_limits`` every |zeta_j| <= the motor's limit (Nm), or
+    <= ``torque_limits`` itself when it is a number (Nm, every motor)."""
     for name, q in (("q0", task.q0), ("qf", task.qf)):
         outside = (q < arm.joint_lower_rad) | (q > arm.joint_upper_rad)
         if outside.any():
@@ -90,7 +91,10 @@ def plan(arm: Arm, task: Task = PAPER_TASK, space: str = "actuation", torque_lim
                                f"[{arm.joint_lower_rad[j]}, {arm.joint_upper_rad[j]}] rad (control.joint_*_rad)")
     dyn = ArmDynamics(arm, space)
     cost = cost or QuadraticCost.paper(space, task.x_goal, task.dt)
-    limit = arm.torque_limits_Nm if torque_limits else None
+    if isinstance(torque_limits, bool) or not torque_limits:
+        limit = arm.torque_limits_Nm if torque_limits else None
+    else:
+        limit = np.full(len(arm.torque_limits_Nm), float(torque_limits))
     result = solve_task(dyn, cost, task, initial_controls(arm, dyn, task), limit, options, callback)
     return to_trajectory(arm, dyn, task, cost, result, limit), result
 

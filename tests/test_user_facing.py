@@ -44,3 +44,28 @@ def _help(main, argv) -> str:
     with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
         main(argv + ["--help"])
     return out.getvalue()
+
+
+def test_plot_title_names_only_the_curves_drawn():
+    import dataclasses
+
+    import numpy as np
+
+    from beltarmd.cli.cmd_plot import RunData, angles_title
+    t = np.arange(10) * 1e-3
+    d = RunData(title="", time=t, structure_matrix=np.eye(4), torque_limits_Nm=np.full(4, 6.0),
+                joint_angle_ref=np.zeros((10, 4)), joint_angle=np.zeros((10, 4)), truth_time=None,
+                joint_angle_true=None, motor_torque_cmd=np.zeros((10, 4)), motor_torque=None,
+                motor_velocity=np.zeros((10, 4)), mode=np.zeros(10, int), reference_lead_s=1e-3)
+    assert angles_title(d) == "joint angles: planned (wide), measured (thin)"        # no truth: not promised
+    assert "true (dotted)" in angles_title(dataclasses.replace(d, truth_time=t, joint_angle_true=np.zeros((10, 4))))
+    assert angles_title(dataclasses.replace(d, joint_angle=None)) == "joint angles: planned (wide)"
+
+
+def test_help_texts_read_as_written():
+    from beltarmd.cli.beltarmctl import main as beltarmctl
+    from beltarmd.daemon.main import build_parser
+    ctl = " ".join(_help(beltarmctl, ["status"]).split())
+    assert "the this" not in ctl and "this client's certificate" in ctl and "the root CA certificate" in ctl
+    daemon = " ".join(build_parser().format_help().split())
+    assert "``" not in daemon and "beltarmd: the controller daemon" in daemon

@@ -29,10 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--arm", metavar="ID", default=argparse.SUPPRESS, help="arm id (default arm1)")
     common.add_argument("--query-timeout", type=float, metavar="S", default=argparse.SUPPRESS,
                         help="seconds to wait for a reply (default 2)")
-    for opt, what in (("--tls-ca", "root CA certificate"), ("--tls-cert", "this client's certificate"),
+    for opt, what in (("--tls-ca", "the root CA certificate"), ("--tls-cert", "this client's certificate"),
                       ("--tls-key", "this client's private key")):
         common.add_argument(opt, metavar="PEM", default=argparse.SUPPRESS,
-                            help=f"mutual TLS (tls/... endpoints): the {what}; give all three")
+                            help=f"mutual TLS (tls/... endpoints): {what}; give all three")
     p = argparse.ArgumentParser(prog="beltarmctl", description="command a running beltarmd over zenoh",
                                 parents=[common])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -186,6 +186,13 @@ def plot_run(data: RunData, path) -> Path:
     return path
 
 
+def angles_title(d: RunData) -> str:
+    """The angle panel's title: the curves it draws, and only those."""
+    drawn = [what for what, data in (("planned (wide)", d.joint_angle_ref), ("measured (thin)", d.joint_angle),
+                                     ("true (dotted)", d.joint_angle_true)) if data is not None]
+    return "joint angles: " + (", ".join(drawn) or "none recorded")
+
+
 def _angles(ax, d: RunData) -> None:
     for i, color in enumerate(JOINT_COLORS):
         if d.joint_angle_ref is not None:
@@ -196,7 +203,7 @@ def _angles(ax, d: RunData) -> None:
         if d.joint_angle_true is not None:
             _plot(ax, d.truth_time, d.joint_angle_true[:, i], color="k", lw=0.7, ls=":",
                     label="true" if i == 0 else None)
-    ax.set_title("joint angles: planned (wide), measured (thin), true (dotted)")
+    ax.set_title(angles_title(d))
     ax.set_ylabel("θ (rad)")
     ax.legend(fontsize=7, ncol=3, loc="upper right")
 

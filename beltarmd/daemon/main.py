@@ -28,7 +28,7 @@ log = logging.getLogger("beltarmd")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="beltarmd", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="beltarmd", description=__doc__.split("\n\n")[0].replace("``", ""),
                                 epilog="`beltarmd check --help`: validate a configuration without starting; "
                                        "`beltarmd probe --help`, `beltarmd calibrate --help`: bring-up.")
     p.add_argument("--config", help="arm description YAML (default: config/beltarm.yaml)")

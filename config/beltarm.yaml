@@ -165,6 +165,7 @@ safety:
   query_rate_limit_hz: 200.0        # well-formed queries (all but estop) beyond this rate are not forwarded to the loop
   max_motor_temperature_C: 80.0     # FAULT above this motor temperature
   enable_valid_reply_ticks: 50      # enable only once every motor has answered validly this many ticks in a row
+  enable_wait_s: 2.0                # an enable waits up to this long for those replies (motors booting), then is refused naming them
 
 # ---------------------------------------------------------------- CAN motor layer (beltarmd.io.can)
 can:

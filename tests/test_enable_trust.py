@@ -33,7 +33,8 @@ def test_the_voltage_byte_reaches_the_tick_record(rig):
     np.testing.assert_allclose(rig.loop.record.motor_voltage, 21.5, atol=0.2)
 
 
-def test_enable_refused_naming_a_silent_motor(config):
+def test_enable_refused_naming_a_silent_motor(config, monkeypatch):
+    monkeypatch.setitem(config["safety"], "enable_wait_s", 0.1)       # refused after 100 ticks of waiting
     rig = LockStep(config, [0.0, 0.0, 0.0, 0.0], reply_timeout_s=0.05)   # a silent motor costs the deadline
     try:
         rig.sim.set_faults({"silent_motors": [2]})
@@ -50,7 +51,16 @@ def test_enable_refused_naming_a_silent_motor(config):
         rig.close()
 
 
-def test_enable_refused_naming_rejected_replies_never_no_reply(rig):
+def test_enable_refused_naming_rejected_replies_never_no_reply(config, monkeypatch):
+    monkeypatch.setitem(config["safety"], "enable_wait_s", 0.1)
+    rig = LockStep(config, [0.0, 0.0, 0.0, 0.0])
+    try:
+        _refused_naming_rejected_replies(rig)
+    finally:
+        rig.close()
+
+
+def _refused_naming_rejected_replies(rig):
     rig.sim.set_faults({"out_of_range_fraction": 1.0})
     rig.ticks(60)
     reply = rig.ask("enable")
@@ -59,7 +69,8 @@ def test_enable_refused_naming_rejected_replies_never_no_reply(rig):
 
 
 @pytest.mark.parametrize("name", ["paper_joint", "paper_actuation", "fast_actuation_0p5s"])
-def test_estop_reset_enable_from_the_end_pose_holds_or_refuses_with_the_reason(config, name):
+def test_estop_reset_enable_from_the_end_pose_holds_or_refuses_with_the_reason(config, name, monkeypatch):
+    monkeypatch.setitem(config["safety"], "enable_wait_s", 0.1)
     path = config.trajectory_dir / f"{name}.npz"
     if not path.exists():
         pytest.skip(f"{path} not in the library")
@@ -79,5 +90,33 @@ def test_estop_reset_enable_from_the_end_pose_holds_or_refuses_with_the_reason(c
             assert rig.controller.mode is Mode.HOLD, rig.controller.modes.faults
         else:
             assert reply["reason"].startswith("motor ") and "enable needs valid replies" in reply["reason"], reply
+    finally:
+        rig.close()
+
+
+def test_ready_once_every_motor_answered_and_enable_waits_for_a_booting_motor(config):
+    """A motor silent at first (booting) and answering a little later: the loop says "answering" only once
+    every motor answered validly safety.enable_valid_reply_ticks ticks in a row, and an enable asked before
+    that waits for it (safety.enable_wait_s, 2 s by default) instead of refusing."""
+    assert config["safety"]["enable_wait_s"] == 2.0
+    rig = LockStep(config, [0.0, 0.0, 0.0, 0.0], reply_timeout_s=0.05)
+    called = []
+    rig.loop.on_motors_answering = lambda: called.append(rig.loop.tick_count)
+    try:
+        rig.sim.set_faults({"silent_motors": [1]})
+        rig.ticks(20)
+        assert not rig.loop.motors_answering and not called
+        request = rig.loop.request("enable")
+        rig.ticks(300)                                          # 0.3 s: still waiting, not refused
+        assert not request.done.is_set() and not rig.loop.motors_answering
+        rig.sim.set_faults({"silent_motors": []})               # the motor has booted
+        for _ in range(600):
+            rig.ticks(1)
+            if request.done.is_set():
+                break
+        assert request.reply["ok"] and request.reply["mode"] == "HOLD", request.reply
+        assert rig.loop.motors_answering and len(called) == 1
+        rig.ticks(10)
+        assert len(called) == 1                                 # once
     finally:
         rig.close()

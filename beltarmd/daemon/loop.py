@@ -184,7 +184,10 @@ class ControlLoop:
         n = len(self.record.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors collect waits for (all but in FAULT)
         self._enable_ticks = controller.safety["enable_valid_reply_ticks"]
+        # an enable waits this many ticks for valid replies before it is refused (safety.enable_wait_s)
+        self._enable_wait_ticks = max(2 * self._enable_ticks, int(round(controller.safety["enable_wait_s"] * rate_hz)))
         self._enable_waited = 0                         # ticks an enable has waited for the motors
+        self.motors_answering = False                  # every motor answered validly enable_valid_reply_ticks in a row
         self._mu_step = np.zeros(n)
         self._all_fresh = False                        # rec.motor_fresh is all ones
         self._sent_s = 0.0                             # time.monotonic() when the last commands went out
@@ -206,6 +209,7 @@ class ControlLoop:
         self._deadline = None
         self.tick_count = 0
         self.on_first_tick = None      # called once after the first tick (READY=1)
+        self.on_motors_answering = None   # called once, the first tick every motor has answered (ready)
 
     # ------------------------------------------------------------------ other threads
     def post(self, name: str, args: dict | None = None, timeout_s: float = 1.0) -> dict:
@@ -277,6 +281,10 @@ class ControlLoop:
             self.publish(rec.tobytes())
         if tick == 0 and self.on_first_tick is not None:
             self.on_first_tick()
+        if not self.motors_answering and self._all_answering():
+            self.motors_answering = True
+            if self.on_motors_answering is not None:
+                self.on_motors_answering()
         if self.watchdog_every_ns and done >= self._next_watchdog_ns:
             self.notifier.watchdog()
             self._next_watchdog_ns = done + self.watchdog_every_ns
@@ -414,14 +422,23 @@ class ControlLoop:
             if request is not None:
                 c.handle(*request)
 
+    def _all_answering(self) -> bool:
+        """Every motor has answered validly in each of the last ``safety.enable_valid_reply_ticks`` ticks
+        (checked each tick until it first holds, then never again)."""
+        valid = getattr(self.bus, "valid_ticks", None)    # MotorBus: counted whatever the calibration
+        if valid is not None:
+            return bool(valid.min() >= self._enable_ticks)
+        return not self.bus.untrusted(self._enable_ticks)
+
     def _motors_trusted(self, request: Request) -> bool:
         """Enable only motors that answered validly in each of the last ``safety.enable_valid_reply_ticks``
-        ticks: refuse naming the others, or (all answering, some not long enough yet) wait a tick."""
+        ticks: refuse naming the others once ``safety.enable_wait_s`` has passed without (the motors may be
+        booting, or still warming up), else wait a tick."""
         untrusted = self.bus.untrusted(self._enable_ticks)
         if not untrusted:
             self._enable_waited = 0
             return True
-        if all(warming for _, _, warming in untrusted) and self._enable_waited < 2 * self._enable_ticks:
+        if self._enable_waited < self._enable_wait_ticks:
             self._enable_waited += 1
             self.requests.append(request)          # answered in a later tick (the caller's post() waits)
             return False

@@ -173,7 +173,9 @@ class Daemon:
                 return {"ok": False, "reason": refused}
             args = {k: v for k, v in args.items() if k != "prepared"}
             args.update(trajectory=run["trajectory"], correction=run["correction"])
-        return self.loop.post(name, {**args, "received_s": received_s})
+        # an enable waits in the loop up to safety.enable_wait_s for the motors' valid replies
+        timeout_s = 1.0 + (self.config["safety"]["enable_wait_s"] if name == "enable" else 0.0)
+        return self.loop.post(name, {**args, "received_s": received_s}, timeout_s=timeout_s)
 
     def _goto(self, args: dict, received_s: float) -> dict:
         """A goto by its ``profile`` (default ``planning.default_profile``): smooth to the loop at once,
@@ -232,6 +234,9 @@ class Daemon:
                     "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                     "motor_torque_cmd", "reference_joint_angle")},
                 "faults": list(c.modes.faults), "goal": goal, "loop": loop.stats.summary(),
+                # "answering" once every motor has answered validly safety.enable_valid_reply_ticks ticks in
+                # a row (the daemon logs "ready" then); before, "waiting" (motor_replies names each one's state)
+                "motors": "answering" if loop.motors_answering else "waiting",
                 "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
                            "failed_solves": c.filter.failed_solves},
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
@@ -250,10 +255,15 @@ class Daemon:
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
         rate = self.config["control"]["rate_hz"]
-        def first_tick():
-            self.notifier.ready(f"arm {self.config.arm_id} at {rate:g} Hz")
-            self.events.post("ready", f"arm {self.config.arm_id}, loop at {rate:g} Hz")
+        def first_tick():                 # the loop runs (systemd: started); the motors may not answer yet
+            self.notifier.ready(f"arm {self.config.arm_id} at {rate:g} Hz, waiting for the motors")
+            self.events.post("info", f"loop running at {rate:g} Hz; waiting for every motor to answer")
+
+        def motors_answering():           # ready: enable can be granted now
+            self.notifier.status(f"ready: arm {self.config.arm_id} at {rate:g} Hz, every motor answering")
+            self.events.post("ready", f"arm {self.config.arm_id}, loop at {rate:g} Hz, every motor answering")
         self.loop.on_first_tick = first_tick
+        self.loop.on_motors_answering = motors_answering
         log.info("beltarmd: arm %s, %g Hz, %s", self.config.arm_id, rate,
                  "simulated arm" if self.sim is not None else "motors on CAN")
         self.loop.run(realtime=self.realtime)

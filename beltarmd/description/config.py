@@ -166,6 +166,7 @@ SAFETY = Struct({
     "query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 200.0),  # queries (all but estop) beyond: refused
     "max_motor_temperature_C": (Num(), 80.0),
     "enable_valid_reply_ticks": (Int(min=1), 50),   # enable only after every motor answered validly this many ticks
+    "enable_wait_s": (Num(min=0.0, max=5.0), 2.0),   # an enable waits this long for those replies before refusing
 })
 
 # Planned goals (beltarmd.planning.profiles, the planner process): goto profiles energy/time

@@ -163,6 +163,7 @@ safety:
   client_liveliness: hold           # hold | ignore: a commanding client's liveliness token vanishes
   goal_rate_limit_hz: 50.0          # goto/run arriving faster than this are refused
   query_rate_limit_hz: 200.0        # well-formed queries (all but estop) beyond this rate are not forwarded to the loop
+  client_query_rate_limit_hz: 100.0 # ... and beyond this rate from one client id (the payload's "client"; none: one shared id)
   max_motor_temperature_C: 80.0     # FAULT above this motor temperature
   enable_valid_reply_ticks: 50      # enable only once every motor has answered validly this many ticks in a row
   enable_wait_s: 2.0                # an enable waits up to this long for those replies (motors booting), then is refused naming them

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+from ..bounds import MAX_FAULTS, printable
 from ..errors import GoalError
 
 
@@ -56,11 +57,13 @@ WHY_NOT = {
 
 
 class ModeMachine:
-    """The mode and the latched faults (a list of reasons, newest last)."""
+    """The mode and the latched faults (a list of reasons, newest last, at most :data:`MAX_FAULTS`: the
+    first ones and the newest; ``faults_dropped`` counts those between, until ``reset``)."""
 
     def __init__(self):
         self.mode = Mode.DISABLED
         self.faults: list[str] = []
+        self.faults_dropped = 0
         # the daemon's event log (beltarmd.daemon.events): must not block, it runs in the loop's tick
         self.on_change = None          # (old, new, request, reason) on a mode change, an estop or a fault
         self.on_note = None            # (kind, text): "goal_aborted"
@@ -78,9 +81,14 @@ class ModeMachine:
         """Make the transition (GoalError if not allowed); ``reason`` is latched for estop/fault."""
         new = self.allowed(request)
         if request in ("estop", "fault"):
+            reason = printable(reason) if reason else None
+            if len(self.faults) >= MAX_FAULTS:
+                del self.faults[MAX_FAULTS // 2]
+                self.faults_dropped += 1
             self.faults.append(reason or request)
         elif request == "reset":
             self.faults.clear()
+            self.faults_dropped = 0
         old, self.mode = self.mode, new
         if self.on_change is not None and (new is not old or request in ("estop", "fault")):
             self.on_change(old, new, request, reason)

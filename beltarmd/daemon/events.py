@@ -6,7 +6,10 @@ is handed to :meth:`EventLog.post`: one ``deque.append`` of a small tuple, which
 at most ``MAX_PENDING`` events (the oldest are counted as lost). A thread of normal priority drains the
 queue every ``DRAIN_INTERVAL_S`` and logs each event as one line on the ``beltarmd`` logger (stderr, or
 the journal under systemd). Requests refused in the request threads (which are not the loop) are logged
-there, refused goals at most ``REFUSED_GOALS_PER_S`` a second (a goal flood would otherwise flood the log).
+there, refused goals at most ``REFUSED_GOALS_PER_S`` a second (a goal flood would otherwise flood the log);
+repeated estops of an arm already in FAULT at most ``REPEATED_ESTOPS_PER_S`` a second, the rest counted in one
+line. A client's text (an estop reason, a refusal's reason) is logged printable and cut
+(``beltarmd.bounds.printable``): a newline in it cannot forge a log line.
 """
 from __future__ import annotations
 
@@ -15,11 +18,14 @@ import threading
 import time
 from collections import deque
 
+from ..bounds import MAX_REPLY_REASON, printable
+
 log = logging.getLogger("beltarmd")
 
 MAX_PENDING = 1024
 DRAIN_INTERVAL_S = 0.05
 REFUSED_GOALS_PER_S = 5
+REPEATED_ESTOPS_PER_S = 5
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
 
 
@@ -33,6 +39,9 @@ class EventLog:
         self._goal_window_s = 0.0
         self._goal_refusals = 0
         self._goal_suppressed = 0
+        self._estop_window_s = 0.0       # the drain thread only
+        self._estops = 0
+        self._estops_suppressed = 0
 
     # ------------------------------------------------------------------ the loop's side (never blocks)
     def post(self, kind: str, *fields) -> None:
@@ -59,6 +68,7 @@ class EventLog:
         return answer_and_log
 
     def refused(self, name: str, reason) -> None:
+        reason = printable(reason, MAX_REPLY_REASON)
         if name not in ("goto", "run"):
             log.warning("refused %s: %s", name, reason)
             return
@@ -97,6 +107,8 @@ class EventLog:
             except IndexError:
                 break
             self._logged += 1
+            if self._repeated_estop(kind, fields):
+                continue
             level, line = self._line(kind, fields)
             log.log(level, "%s", line)
         lost = self._posted - self._logged - len(self._pending)
@@ -104,10 +116,27 @@ class EventLog:
             self._logged += lost
             log.warning("%d events were not logged (more than %d at once)", lost, MAX_PENDING)
 
+    def _repeated_estop(self, kind: str, fields) -> bool:
+        """True for an estop (or a fault) of an arm in FAULT beyond ``REPEATED_ESTOPS_PER_S`` (not logged, counted)."""
+        now = time.monotonic()
+        if now - self._estop_window_s >= 1.0:
+            if self._estops_suppressed:
+                log.error("... %d more estops of the arm in FAULT in the last second (not logged)",
+                          self._estops_suppressed)
+            self._estop_window_s, self._estops, self._estops_suppressed = now, 0, 0
+        if kind != "mode" or fields[2] not in ("estop", "fault") or fields[0] != fields[1]:
+            return False
+        self._estops += 1
+        if self._estops <= REPEATED_ESTOPS_PER_S:
+            return False
+        self._estops_suppressed += 1
+        return True
+
     @staticmethod
     def _line(kind: str, fields) -> tuple[int, str]:
         if kind == "mode":
             old, new, request, reason = fields
+            reason = None if reason is None else printable(reason)
             if request == "estop":
                 why = "requested by a client" if reason in (None, "estop") else reason
                 return logging.ERROR, f"estop: {why} ({old.name} -> {new.name})"
@@ -119,5 +148,5 @@ class EventLog:
         if kind == "ready":
             return logging.INFO, f"ready: {fields[0]}"
         if kind == "goal_aborted":
-            return logging.WARNING, f"goal aborted: {fields[0]}"
-        return logging.WARNING, " ".join(str(f) for f in (kind, *fields))
+            return logging.WARNING, f"goal aborted: {printable(fields[0], MAX_REPLY_REASON)}"
+        return logging.WARNING, printable(" ".join(str(f) for f in (kind, *fields)), MAX_REPLY_REASON)

@@ -25,6 +25,11 @@ tag    body                                                    direction        
 counted (the state publisher drops under congestion anyway), the loop never waits. A ``Q`` with id 0
 (a client's liveliness token gone) gets no ``R``.
 
+No datagram is cut off: a query's payload is at most ``beltarmd.bounds.MAX_QUERY_PAYLOAD`` (64 kB) before it
+is forwarded, a reply larger than :data:`MAX_MESSAGE` is sent as an error reply instead (``"reason"``: too
+large), and a datagram that arrives truncated anyway (``MSG_TRUNC``) or is not JSON is counted and dropped,
+never parsed: neither process ends on what the other sent.
+
 The link process ignores SIGINT and SIGTERM (the control process stops the arm first) and ends when the
 socket closes. When it ends unasked the control process estops the arm: nobody could stop it remotely.
 """
@@ -68,18 +73,37 @@ class Receiver:
         self.sock = sock
         self.buffer = bytearray(MAX_MESSAGE)
         self.view = memoryview(self.buffer)
+        self.truncated = 0             # datagrams larger than the buffer: dropped
 
     def next(self) -> tuple[bytes | None, bytes]:
-        """(tag, body); (None, b"") when the socket's timeout passed with nothing; (b"", b"") at the end."""
+        """(tag, body); (None, b"") when the socket's timeout passed with nothing (or a truncated datagram
+        was dropped); (b"", b"") at the end."""
         try:
-            n = self.sock.recv_into(self.buffer)
+            n, _, flags, _ = self.sock.recvmsg_into([self.buffer])
         except TimeoutError:
             return None, b""
         except OSError:
-            n = 0
+            n, flags = 0, 0
         if n == 0:
             return b"", b""
+        if flags & socket.MSG_TRUNC:
+            self.truncated += 1
+            log.error("link: a %r message over %d bytes was cut off: dropped", bytes(self.view[:1]), MAX_MESSAGE)
+            return None, b""
         return bytes(self.view[:1]), bytes(self.view[1:n])
+
+
+def parse(body: bytes, what: str):
+    """A datagram's JSON body as a dict, or None (logged) when it is not one."""
+    try:
+        message = json.loads(body)
+    except (ValueError, RecursionError) as exc:
+        log.error("link: %s is not JSON (%s): dropped", what, str(exc)[:80])
+        return None
+    if not isinstance(message, dict):
+        log.error("link: %s is not a JSON object: dropped", what)
+        return None
+    return message
 
 
 def _socket_pair() -> tuple[socket.socket, socket.socket]:
@@ -92,30 +116,48 @@ def _socket_pair() -> tuple[socket.socket, socket.socket]:
 # ---------------------------------------------------------------------------------------- control process
 class LinkProcess:
     """The control process's handle on the link process: starts it, streams the state to it,
-    answers the queries it forwards (:meth:`serve`), stops it (:meth:`close`)."""
+    answers the queries it forwards (:meth:`serve`), starts a new one (:meth:`restart`), stops it
+    (:meth:`close`)."""
 
     def __init__(self, config, listen=None, connect=None, loop_cpu: int | None = None):
         """``loop_cpu``: the loop's core, which the link process then keeps off (where there is another)."""
-        from .realtime import keep_off_core  # not the loop: the link process must not import it
-        self.sock, child = _socket_pair()
         self.prepared_dir = tempfile.mkdtemp(prefix="beltarmd-runs-")   # 0700: prepared runs (daemon.prepare)
-        spec = {"config": config, "listen": listen, "connect": connect, "prepared_dir": self.prepared_dir,
-                "log_level": logging.getLogger().getEffectiveLevel()}
-        self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.link", str(child.fileno())],
-                                     pass_fds=[child.fileno()], stdin=subprocess.PIPE)
-        child.close()
-        try:                # before the link process starts a thread (it waits for the spec below)
-            keep_off_core(self.proc.pid, loop_cpu)
-        except OSError as exc:
-            log.warning("cannot keep the link process off cpu %s (%s)", loop_cpu, exc)
-        self.proc.stdin.write(pickle.dumps(spec))
-        self.proc.stdin.close()
+        self._spec = {"config": config, "listen": listen, "connect": connect, "prepared_dir": self.prepared_dir,
+                      "log_level": logging.getLogger().getEffectiveLevel()}
+        self._loop_cpu = loop_cpu
         self.dropped = 0               # state messages the link process was too far behind for
+        self.restarts = 0              # link processes started after the first one ended
         self._closing = False
         self._reader: threading.Thread | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._send_lock = threading.Lock()
         self._default_profile = config["planning"]["default_profile"]
+        self._start()
+
+    def _start(self) -> None:
+        from .realtime import keep_off_core  # not the loop: the link process must not import it
+        sock, child = _socket_pair()
+        self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.link", str(child.fileno())],
+                                     pass_fds=[child.fileno()], stdin=subprocess.PIPE)
+        child.close()
+        try:                # before the link process starts a thread (it waits for the spec below)
+            keep_off_core(self.proc.pid, self._loop_cpu)
+        except OSError as exc:
+            log.warning("cannot keep the link process off cpu %s (%s)", self._loop_cpu, exc)
+        self.proc.stdin.write(pickle.dumps(self._spec))
+        self.proc.stdin.close()
+        self.sock = sock               # one assignment: the loop's publish_state sends on the old or the new
+
+    def restart(self) -> None:
+        """After the link process ended unasked (``lost``): a new one, its session open, serving the same
+        callbacks (ConfigError when it cannot start)."""
+        old = self.sock
+        self._start()
+        old.close()
+        self.restarts += 1
+        self.wait_ready()
+        self._reader = threading.Thread(target=self._read, name="beltarm-link", daemon=True)
+        self._reader.start()
 
     def wait_ready(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
         """Block until the link process opened its session; its reason as a ConfigError when it could not."""
@@ -131,10 +173,11 @@ class LinkProcess:
             self.close()
             raise ConfigError(f"the zenoh link process did not start within {timeout_s:g} s (exit code {code}"
                               f"{'' if data is None else ', its first message ' + repr(data[:40])})")
-        message = json.loads(data[1:])
-        if "error" in message:
+        message = parse(data[1:], "the ready message")
+        if message is None or "error" in message:
             self.close()
-            raise ConfigError(message["error"])
+            raise ConfigError(str(message["error"]) if message else "the zenoh link process sent a malformed "
+                              "ready message")
 
     # ------------------------------------------------------------------ the state stream (loop thread)
     def publish_state(self, payload: bytes) -> None:
@@ -159,9 +202,11 @@ class LinkProcess:
         self._reader.start()
 
     def _read(self) -> None:
-        receiver = Receiver(self.sock)
+        proc, receiver = self.proc, Receiver(self.sock)
         while True:
             tag, body = receiver.next()
+            if tag is None:             # a datagram cut off: dropped (logged)
+                continue
             if not tag:
                 break
             if tag != b"Q":
@@ -178,7 +223,7 @@ class LinkProcess:
             except Exception:           # the reader must outlive any one message
                 log.exception("link process: message %r not handled", body[:80])
         if not self._closing:
-            self._lost(self.proc.wait())
+            self._lost(proc.wait())
 
     def _planned(self, message: dict) -> bool:
         """A goto that waits for the planner process (beltarmd.daemon.planner): answered in the pool too."""
@@ -198,6 +243,12 @@ class LinkProcess:
             log.exception("query %s failed", name)
             reply = {"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"}
         data = b"R" + json.dumps({"id": message["id"], "reply": reply, "err": err}).encode()
+        if len(data) > MAX_MESSAGE:
+            log.error("query %s: reply of %d bytes over the link's %d: answered with an error", name, len(data),
+                      MAX_MESSAGE)
+            data = b"R" + json.dumps({"id": message["id"], "err": False, "reply": {
+                "ok": False, "reason": f"{name}: the reply ({len(data)} bytes) is larger than the link carries "
+                                       f"({MAX_MESSAGE} bytes)"}}).encode()
         try:
             with self._send_lock:
                 self.sock.send(data)
@@ -264,9 +315,15 @@ class Forwarder:
             self._next_id += 1
             request_id = self._next_id
             self._pending[request_id] = (done, name, time.monotonic() + REPLY_TIMEOUT_S)
+        message = {"id": request_id, "name": name, "args": args,
+                   "received_s": time.monotonic() if received_s is None else received_s}
         try:
-            self._send({"id": request_id, "name": name, "args": args,
-                        "received_s": time.monotonic() if received_s is None else received_s})
+            try:
+                self._send(message)
+            except OSError:
+                if name != "estop":
+                    raise
+                self._send({**message, "args": {}})     # an estop the link cannot carry: applied without reason
         except OSError as exc:
             with self._lock:
                 self._pending.pop(request_id, None)
@@ -278,6 +335,7 @@ class Forwarder:
         def done(reply: dict, err: bool) -> None:
             if name == "status" and self.admission is not None and reply.get("ok"):
                 reply["queries_refused"] = self.admission.refused
+                reply["estops_coalesced"] = self.admission.coalesced
             respond(reply)
         if name == "run" and self.preparer is not None:
             received_s = time.monotonic()
@@ -359,7 +417,9 @@ def main(argv=None) -> int:
             if tag == b"S":
                 link.publish(body)
             elif tag == b"R":
-                forwarder.replied(json.loads(body))
+                message = parse(body, "a reply")
+                if message is not None and isinstance(message.get("reply"), dict) and "id" in message:
+                    forwarder.replied(message)
     finally:
         preparer.close()
         link.close()

@@ -164,6 +164,7 @@ SAFETY = Struct({
     "client_liveliness": (Str(choices=("hold", "ignore")), "hold"),  # commanding client gone: stop, hold
     "goal_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 50.0),  # goals (goto/run) faster are refused
     "query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 200.0),  # queries (all but estop) beyond: refused
+    "client_query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 100.0),  # ... from one client id
     "max_motor_temperature_C": (Num(), 80.0),
     "enable_valid_reply_ticks": (Int(min=1), 50),   # enable only after every motor answered validly this many ticks
     "enable_wait_s": (Num(min=0.0, max=5.0), 2.0),   # an enable waits this long for those replies before refusing

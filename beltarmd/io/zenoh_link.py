@@ -25,8 +25,15 @@ key                kind         payload
 
 Query payloads and replies are JSON (``application/json``); every reply has ``"ok"`` and, when
 false, ``"reason"``. A payload may carry only the fields listed (and ``"client"``); an unknown field or a
-wrong type is refused (:data:`PAYLOAD_FIELDS`). Well-formed queries beyond ``safety.query_rate_limit_hz`` are
-refused ("too many requests"), not applied; ``estop`` is never refused, whatever its payload.
+wrong type is refused (:data:`PAYLOAD_FIELDS`), and so is a payload over ``beltarmd.bounds.MAX_QUERY_PAYLOAD``
+(64 kB) or a string field over ``MAX_FIELD`` characters; a refusal quotes a client's text in short excerpts
+only. Well-formed queries beyond ``safety.query_rate_limit_hz`` (all clients) or
+``safety.client_query_rate_limit_hz`` (one ``"client"`` id; queries without one share an id) are refused
+("too many requests"), not applied. ``estop`` is never refused, whatever its payload or size: its reason is
+cut to 200 characters with control characters escaped; estops beyond :data:`ESTOP_RATE_HZ` (all) or
+:data:`CLIENT_ESTOP_RATE_HZ` (one id) while the arm is known to be in FAULT are answered ``{"ok": true,
+"mode": "FAULT", "coalesced": true}`` without reaching the loop (the arm stays stopped; memory and log stay
+bounded); otherwise they are forwarded.
 
 The state message is the loop's tick record (``beltarmd.control.record``), one packed little-endian record
 of 608 bytes (numpy dtype :data:`STATE_DTYPE` = ``TICK_DTYPE``): what the motors said, the joint state, the
@@ -82,12 +89,14 @@ import logging
 import re
 import threading
 import time
+from collections import OrderedDict
 
 import numpy as np
 import zenoh
 
 from ..control.record import (FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON,  # noqa: F401
                               FLAG_REPLY_MISSING, FLAG_TRUTH, TICK_DTYPE)
+from ..bounds import MAX_FIELD, MAX_QUERY_PAYLOAD, MAX_REPLY_REASON, excerpt, printable, reason_prefix
 from ..errors import ConfigError
 from .zenoh_security import daemon_session_extra
 
@@ -103,6 +112,11 @@ JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
 
 STATE_DTYPE = TICK_DTYPE      # the state message is the tick record's bytes
 MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
+MODE_OFFSET, FAULT_MODE = 16, 4   # the ``mode`` byte of a state record, and FAULT's number
+ESTOP_RATE_HZ = 50.0              # estops forwarded per second, all clients, while the arm is known in FAULT
+CLIENT_ESTOP_RATE_HZ = 10.0       # the same, per client id
+MAX_CLIENTS = 256                 # client ids with a rate bucket of their own (least recently seen dropped)
+UNFAULTING = ("enable", "disable", "reset", "goto", "run")   # queries after which FAULT is no longer known
 
 
 # What each query's JSON object may carry (field: type); "client" (the caller's id) is allowed everywhere.
@@ -118,13 +132,17 @@ PAYLOAD_FIELDS = {"status": {}, "list": {}, "enable": {}, "disable": {}, "reset"
 def payload_problem(name: str, args: dict) -> str | None:
     """Why the payload ``args`` of query ``name`` is refused (unknown field, wrong type), or None."""
     fields = {"client": str, **PAYLOAD_FIELDS[name]}
-    unknown = sorted(str(k) for k in args if k not in fields)
+    unknown = [k for k in args if k not in fields]
     if unknown:
-        return f"{name}: unknown field(s) {unknown}; the payload may have {sorted(fields)}"
+        shown = ", ".join(repr(excerpt(k, 40)) for k in sorted(unknown[:5], key=str))
+        more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+        return f"{name}: unknown field(s) {shown}{more}; the payload may have {sorted(fields)}"
     for field, kind in fields.items():
         if field in args and not isinstance(args[field], kind):
             what = kind.__name__ if isinstance(kind, type) else "number"
             return f"{name}: {field!r} must be a {what}, got {type(args[field]).__name__}"
+        if isinstance(args.get(field), str) and len(args[field]) > MAX_FIELD and (name, field) != ("estop", "reason"):
+            return f"{name}: {field!r} has {len(args[field])} characters, at most {MAX_FIELD}"
     return None
 
 
@@ -193,30 +211,71 @@ def decode_state(payload: bytes) -> dict:
     return out
 
 
-class QueryAdmission:
-    """A token bucket over the well-formed queries but estop (``safety.query_rate_limit_hz``, bursts of a
-    tenth of a second): each one admitted reaches the control loop's process (``beltarmd.daemon.link``),
-    so a flood beyond the rate is answered with one prepared refusal. ``refused`` counts them."""
+class _Bucket:
+    """A token bucket: ``rate_hz``, bursts of a tenth of a second (at least 1). Not locked (its owner is)."""
 
     def __init__(self, rate_hz: float):
         self.rate_hz = float(rate_hz)
         self.burst = max(1.0, self.rate_hz * 0.1)
-        self._tokens, self._last = self.burst, time.monotonic()
+        self.tokens, self.last = self.burst, time.monotonic()
+
+    def take(self, now: float) -> bool:
+        self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate_hz)
+        self.last = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+class QueryAdmission:
+    """Token buckets over the well-formed queries but estop: all clients (``safety.query_rate_limit_hz``)
+    and each client id (``client_rate_hz``: the payload's ``"client"``; queries without one share the id
+    ""); each one admitted reaches the control loop's process (``beltarmd.daemon.link``), so a flood beyond
+    the rate is answered with one prepared refusal. ``refused`` counts them. Estops have buckets of their
+    own (:meth:`admit_estop`): beyond them an estop is coalesced when the arm is known to be in FAULT."""
+
+    def __init__(self, rate_hz: float, client_rate_hz: float | None = None, estop_rate_hz: float = ESTOP_RATE_HZ,
+                 client_estop_rate_hz: float = CLIENT_ESTOP_RATE_HZ):
+        self.rate_hz = float(rate_hz)
+        self.client_rate_hz = self.rate_hz if client_rate_hz is None else float(client_rate_hz)
+        self.burst = max(1.0, self.rate_hz * 0.1)
+        self._all, self._estops = _Bucket(rate_hz), _Bucket(estop_rate_hz)
+        self._client_estop_rate_hz = client_estop_rate_hz
+        self._clients: OrderedDict[tuple[str, str], _Bucket] = OrderedDict()
         self._lock = threading.Lock()
         self.refused = 0
+        self.coalesced = 0
         self.refusal = json.dumps({"ok": False, "reason": f"too many requests: at most {self.rate_hz:g} per "
-                                   f"second (safety.query_rate_limit_hz); not applied"})
+                                   f"second (safety.query_rate_limit_hz), {self.client_rate_hz:g} per client "
+                                   f"(safety.client_query_rate_limit_hz); not applied"})
 
-    def admit(self) -> bool:
+    def _client(self, kind: str, client, rate_hz: float) -> _Bucket:
+        ident = (kind, client[:64] if isinstance(client, str) else "")
+        bucket = self._clients.get(ident)
+        if bucket is None:
+            bucket = self._clients[ident] = _Bucket(rate_hz)
+            if len(self._clients) > MAX_CLIENTS:
+                self._clients.popitem(last=False)
+        else:
+            self._clients.move_to_end(ident)
+        return bucket
+
+    def admit(self, client=None) -> bool:
+        """Whether a query of ``client`` (its ``"client"`` field) may reach the loop now."""
         with self._lock:
             now = time.monotonic()
-            self._tokens = min(self.burst, self._tokens + (now - self._last) * self.rate_hz)
-            self._last = now
-            if self._tokens >= 1.0:
-                self._tokens -= 1.0
+            if self._client("q", client, self.client_rate_hz).take(now) and self._all.take(now):
                 return True
             self.refused += 1
             return False
+
+    def admit_estop(self, client=None) -> bool:
+        """Whether an estop of ``client`` is within the estop rates (beyond: coalesced if in FAULT)."""
+        with self._lock:
+            now = time.monotonic()
+            mine = self._client("e", client, self._client_estop_rate_hz).take(now)
+            return self._estops.take(now) and mine
 
 
 class DaemonLink:
@@ -227,11 +286,15 @@ class DaemonLink:
     sent as JSON and the query finalized). ``client_gone(id)`` when a client's liveliness token disappears.
     """
 
+    _epoch = 0                  # bumped by each query that can end a FAULT, when sent and when answered
+    _fault_epoch = None         # the epoch in which an estop was answered FAULT (None: not known in FAULT)
+
     def __init__(self, config, answer, client_gone=None, listen=None, connect=None, extra=None):
         self.arm_id = config.arm_id
         self._answer = answer
         self._client_gone = client_gone
-        self.admission = QueryAdmission(config["safety"]["query_rate_limit_hz"])
+        safety = config["safety"]
+        self.admission = QueryAdmission(safety["query_rate_limit_hz"], safety.get("client_query_rate_limit_hz"))
         conf = session_config(config["zenoh"], listen=listen, connect=connect, extra=extra)
         endpoints = [json.loads(conf.get_json(f"{kind}/endpoints")) for kind in ("listen", "connect")]
         for path, value in daemon_session_extra(config, *endpoints).items():   # security: TLS, ACL
@@ -248,6 +311,9 @@ class DaemonLink:
     def _responder(query, name):
         """``respond(reply)``: ``reply`` (a dict, or JSON text) to ``query``, which is then finalized."""
         def respond(reply) -> None:
+            if isinstance(reply, dict) and isinstance(reply.get("reason"), str) \
+                    and len(reply["reason"]) > MAX_REPLY_REASON:
+                reply = {**reply, "reason": printable(reply["reason"], MAX_REPLY_REASON)}
             try:
                 text = reply if isinstance(reply, str) else json.dumps(reply)
             except (TypeError, ValueError) as exc:
@@ -263,27 +329,62 @@ class DaemonLink:
         def handler(query):
             respond = self._responder(query, name)
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                args = json.loads(payload) if payload.strip() else {}
-                if not isinstance(args, dict):
-                    raise ValueError("the payload must be a JSON object")
-            except (ValueError, UnicodeDecodeError, RecursionError) as exc:
-                args, problem = {}, f"{name}: payload is not a JSON object ({exc})"
-            else:
-                problem = payload_problem(name, args)
-            try:
-                if problem is None and name != "estop" and not self.admission.admit():
-                    respond(self.admission.refusal)                # a flood: not forwarded
-                elif problem is None:
-                    self._answer(name, args, respond)
-                elif name == "estop":      # stopping is never refused: a bad payload is ignored
-                    self._answer("estop", {}, lambda reply: respond({**reply, "payload_ignored": problem}))
-                else:
+                args, problem = self._parse(name, query)
+                if name == "estop":
+                    self._estop(args, problem, respond)
+                elif problem is not None:
                     respond({"ok": False, "reason": problem})
+                elif not self.admission.admit(args.get("client")):
+                    respond(self.admission.refusal)                # a flood: not forwarded
+                elif name in UNFAULTING:
+                    self._epoch += 1
+                    def answered(reply, respond=respond):
+                        self._epoch += 1
+                        respond(reply)
+                    self._answer(name, args, answered)
+                else:
+                    self._answer(name, args, respond)
             except Exception as exc:       # nothing may escape into zenoh's thread: the query gets a reason
                 log.exception("query %s failed", name)
                 respond({"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"})
         return handler
+
+    @staticmethod
+    def _parse(name: str, query) -> tuple[dict, str | None]:
+        """(args, why they are refused or None). A payload over MAX_QUERY_PAYLOAD is not parsed (an estop's
+        reason is read from its start)."""
+        data = query.payload.to_bytes() if query.payload is not None else b""
+        if len(data) > MAX_QUERY_PAYLOAD:
+            reason = reason_prefix(data) if name == "estop" else None
+            return ({} if reason is None else {"reason": reason}), \
+                f"{name}: payload of {len(data)} bytes, at most {MAX_QUERY_PAYLOAD}"
+        try:
+            args = json.loads(data) if data.strip() else {}
+            if not isinstance(args, dict):
+                raise ValueError("the payload must be a JSON object")
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            return {}, f"{name}: payload is not a JSON object ({excerpt(exc, 120)})"
+        return args, payload_problem(name, args)
+
+    def _estop(self, args: dict, problem: str | None, respond) -> None:
+        """Stopping is never refused: a bad payload is ignored, an oversized one keeps the start of its reason;
+        the reason is cut and escaped; beyond the estop rates, while the arm is known in FAULT, coalesced."""
+        reason = args.get("reason")
+        forwarded = {"reason": printable(reason)} if isinstance(reason, str) and reason else {}
+        client = args.get("client")
+        if not self.admission.admit_estop(client if isinstance(client, str) else None) \
+                and self._fault_epoch is not None and self._fault_epoch == self._epoch:
+            self.admission.coalesced += 1
+            reply = {"ok": True, "mode": "FAULT", "coalesced": True}
+            respond(reply if problem is None else {**reply, "payload_ignored": problem})
+            return
+        epoch = self._epoch
+
+        def answered(reply: dict) -> None:
+            if isinstance(reply, dict) and reply.get("mode") == "FAULT" and self._epoch == epoch:
+                self._fault_epoch = epoch
+            respond(reply if problem is None else {**reply, "payload_ignored": problem})
+        self._answer("estop", forwarded, answered)
 
     def _on_client(self, sample):
         if sample.kind == zenoh.SampleKind.DELETE and self._client_gone is not None:
@@ -291,6 +392,8 @@ class DaemonLink:
 
     def publish(self, payload: bytes) -> None:
         self.publisher.put(payload)
+        if len(payload) > MODE_OFFSET and payload[MODE_OFFSET] != FAULT_MODE:
+            self._fault_epoch = None        # the arm left FAULT: estops are forwarded again
 
     def close(self) -> None:
         """Withdraw the token first (clients see the daemon go), then everything else."""

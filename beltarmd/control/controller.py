@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..bounds import printable
 from ..errors import GoalError
 from ..model.arm import Arm
 from ..planning.library import Trajectory
@@ -190,7 +191,7 @@ class Controller:
         return {"mode": self.mode.name}
 
     def _request_estop(self, args):
-        self.fault(args.get("reason", "estop"))
+        self.fault(printable(args.get("reason") or "estop"))
         return {"mode": self.mode.name}
 
     def _request_reset(self, args):

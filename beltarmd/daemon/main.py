@@ -26,6 +26,9 @@ from ..errors import BeltarmError, GoalError
 
 log = logging.getLogger("beltarmd")
 
+LINK_RESTARTS = 5              # link processes restarted within LINK_RESTART_WINDOW_S before the daemon stops
+LINK_RESTART_WINDOW_S = 60.0
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="beltarmd", description=__doc__.split("\n\n")[0].replace("``", ""),
@@ -220,10 +223,29 @@ class Daemon:
         self.loop.post("client_gone", {"client": client}, timeout_s=0.5)
 
     def link_lost(self, exit_code) -> None:
-        """The link process ended unasked: nobody can stop the arm remotely, so it is stopped here."""
+        """The link process ended unasked: nobody could stop the arm remotely, so it is stopped here (FAULT,
+        latched until an operator's ``reset``) and a new link process is started. When that fails, or
+        after ``LINK_RESTARTS`` within ``LINK_RESTART_WINDOW_S``, the daemon stops (safe stop, exit code 1):
+        the service manager restarts it (``Restart=on-failure``)."""
         reason = f"the zenoh link process ended (exit code {exit_code}): no remote stop possible"
         reply = self.loop.post("estop", {"reason": reason}, timeout_s=0.5)
         log.error("%s: arm stopped (%s)", reason, reply.get("mode", reply.get("reason")))
+        now = time.monotonic()
+        self._link_deaths = [t for t in getattr(self, "_link_deaths", []) if now - t < LINK_RESTART_WINDOW_S]
+        self._link_deaths.append(now)
+        if len(self._link_deaths) <= LINK_RESTARTS:
+            try:
+                self.link.restart()
+            except BeltarmError as exc:
+                log.error("the zenoh link process could not be restarted (%s)", exc)
+            else:
+                log.warning("zenoh link process restarted (%d in %g s); the arm stays in FAULT until a reset",
+                            len(self._link_deaths), LINK_RESTART_WINDOW_S)
+                return
+        self.link_failed = True
+        log.error("the zenoh link process cannot be kept up: stopping (exit code 1)")
+        self.notifier.stopping("the zenoh link process cannot be kept up")
+        self.loop.request_stop()
 
     def status(self) -> dict:
         c, loop = self.controller, self.loop
@@ -241,6 +263,7 @@ class Daemon:
                            "failed_solves": c.filter.failed_solves},
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
                 "bus_stats": self.bus.stats.as_dict(), "link_messages_dropped": self.link.dropped,
+                "link_restarts": self.link.restarts, "faults_dropped": c.modes.faults_dropped,
                 "motor_replies": self.bus.reply_health(self.config["safety"]["enable_valid_reply_ticks"]),
                 "realtime": loop.realtime, "simulated": self.sim is not None,
                 "calibration": {"file": None if self.config.calibration_file is None else str(self.config.calibration_file),
@@ -269,7 +292,7 @@ class Daemon:
         self.loop.run(realtime=self.realtime)
         self.events.stop()
         log.info("beltarmd: stopped (%s)", "safe stop" if self.loop.stopped_cleanly else "loop ended")
-        return 0
+        return 1 if getattr(self, "link_failed", False) else 0
 
     def close(self) -> None:
         for what, close in (("event log", getattr(self.events, "stop", None)),

@@ -27,17 +27,23 @@ import os
 import queue
 import secrets
 import socket
+import struct
+import threading
 import time
 from pathlib import Path
 
 import zenoh
 
 from .errors import BeltarmError, ConfigError
-from .io.zenoh_link import JSON_ENCODING, decode_state, key, open_session, session_config
+from .io.zenoh_link import JSON_ENCODING, STATE_DTYPE, decode_state, key, open_session, session_config
 from .io.zenoh_security import certificate_common_name, check_endpoints, tls_link
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
+COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")    # what the daemon remembers per client
+REPEATABLE = ("status", "list")     # asked once more when the daemon did not answer in time
+ENABLE_WAIT_MAX_S = 5.0             # the most safety.enable_wait_s may be: an enable's query waits that much longer
+ZENOH_TIMEOUT = "Timeout"           # the error zenoh ends a query with when no reply came within its timeout
 
 
 class ClientError(BeltarmError):
@@ -58,6 +64,16 @@ class NoReply(ClientError):
                          f"daemon running, is the arm id right?)")
 
 
+class QueryTimedOut(ClientError):
+    """The daemon did not answer ``name`` within ``timeout_s`` (zenoh ended the query: a busy machine, a slow
+    answer). For a command, whether it was applied is unknown unless the daemon's own answer could be read
+    afterwards (then :meth:`Client.command` returns or raises that instead)."""
+
+    def __init__(self, name: str, timeout_s: float, detail: str = ""):
+        self.name, self.timeout_s = name, timeout_s
+        super().__init__(f"{name}: the daemon did not answer within {timeout_s:g} s{detail}")
+
+
 class Refused(BeltarmError):
     """The daemon refused a command; ``reason`` is its reason, ``reply`` its whole reply."""
 
@@ -65,6 +81,84 @@ class Refused(BeltarmError):
         self.request, self.reply = request, reply
         self.reason = str(reply.get("reason") or "no reason given")
         super().__init__(f"{request} refused: {self.reason}")
+
+
+_STAMP_SEQ = struct.Struct("<QI")     # a state message's stamp_ns (u64) and seq (u32), its first 12 bytes
+assert STATE_DTYPE.fields["stamp_ns"][1] == 0 and STATE_DTYPE.fields["seq"][1] == 8
+
+
+class StateStream:
+    """The state stream for ``seconds`` (None: until closed), newest first: iterating yields the newest
+    decoded state each time, skipping what came meanwhile, so a slow reader never falls behind the arm.
+    Every message is still counted as it arrives (zenoh's thread: its stamp and seq only):
+
+    ``messages`` received, ``gaps`` (a seq that is not the previous one + 1: messages lost on the way),
+    ``skipped`` (received, not yielded: the reader was slower), ``span_s`` between the first and the last
+    message's stamps (the arm's clock), ``rate_hz`` = (messages - 1) / span_s: the rate the stream ran
+    at, whatever the reader's speed. :meth:`summary` has them all."""
+
+    def __init__(self, client: "Client", seconds: float | None):
+        self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)
+        self._newest: bytes | None = None
+        self.messages = self.gaps = self.skipped = self.yielded = 0
+        self._last_seq = None
+        self._first_stamp_ns = self._last_stamp_ns = None
+        self._end = None if seconds is None else time.monotonic() + seconds
+        self._sub = client.subscribe_state(self._on_payload)
+
+    def _on_payload(self, payload: bytes) -> None:
+        if len(payload) != STATE_DTYPE.itemsize:
+            return
+        stamp_ns, seq = _STAMP_SEQ.unpack_from(payload)
+        with self._lock:
+            self.messages += 1
+            if self._last_seq is not None and seq != (self._last_seq + 1) & 0xFFFFFFFF:
+                self.gaps += 1
+            self._last_seq = seq
+            if self._first_stamp_ns is None:
+                self._first_stamp_ns = stamp_ns
+            self._last_stamp_ns = stamp_ns
+            if self._newest is not None:
+                self.skipped += 1
+            self._newest = payload
+            self._arrived.notify()
+
+    def __iter__(self):
+        try:
+            while True:
+                with self._lock:
+                    while self._newest is None:
+                        left = None if self._end is None else self._end - time.monotonic()
+                        if left is not None and left <= 0:
+                            return
+                        self._arrived.wait(0.1 if left is None else min(0.1, left))
+                    payload, self._newest = self._newest, None
+                    self.yielded += 1
+                if self._end is not None and time.monotonic() >= self._end:
+                    return
+                yield decode_state(payload)
+        finally:
+            self.close()
+
+    @property
+    def span_s(self) -> float:
+        with self._lock:
+            return 0.0 if self._first_stamp_ns is None else (self._last_stamp_ns - self._first_stamp_ns) * 1e-9
+
+    @property
+    def rate_hz(self) -> float:
+        span = self.span_s
+        return (self.messages - 1) / span if span > 0 else 0.0
+
+    def summary(self) -> dict:
+        return {"messages": self.messages, "rate_hz": self.rate_hz, "gaps": self.gaps, "skipped": self.skipped,
+                "span_s": self.span_s}
+
+    def close(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
 
 
 class Client:
@@ -95,15 +189,29 @@ class Client:
         self.token_name = f"{common_name}/{self.client_id}" if common_name else self.client_id
         self._token = (self.session.liveliness().declare_token(key(arm_id, f"client/{self.token_name}"))
                        if liveliness else None)
+        self._last_command_n = 0    # the count of this client's commands in the last status the daemon gave
 
     # ------------------------------------------------------------------ requests
     def request(self, name: str, timeout_s: float | None = None, **args) -> dict:
-        """Query ``beltarm/<arm_id>/<name>`` with ``args`` as JSON; the reply dict."""
+        """Query ``beltarm/<arm_id>/<name>`` with ``args`` as JSON; the reply dict. :class:`QueryTimedOut`
+        when the daemon did not answer in time (``status`` and ``list`` are asked once more first)."""
+        try:
+            return self._query(name, timeout_s, args)
+        except QueryTimedOut:
+            if name not in REPEATABLE:
+                raise
+        return self._query(name, timeout_s, args)
+
+    def _query(self, name: str, timeout_s: float | None, args: dict) -> dict:
         timeout = timeout_s or self.timeout_s
         t0 = time.monotonic()
         # every reply, not zenoh's consolidated newest: the query ends when each queryable has answered
         replies = list(self.session.get(key(self.arm_id, name), payload=json.dumps(args), encoding=JSON_ENCODING,
                                         timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE))
+        # zenoh's own end of a query (an error "Timeout", from no replier or the router's id) is no one's
+        # answer: not counted as a replier, and no daemon's reply is taken from it
+        timed_out = [r for r in replies if r.ok is None and r.err.payload.to_string() == ZENOH_TIMEOUT]
+        replies = [r for r in replies if not any(r is t for t in timed_out)]
         repliers = {str(r.replier_id.zid) if r.replier_id is not None else f"unknown-{i}"
                     for i, r in enumerate(replies)}
         if len(repliers) > 1:
@@ -114,23 +222,61 @@ class Client:
             if reply.ok is None:
                 raise ClientError(f"{name}: the daemon answered with an error: {reply.err.payload.to_string()}")
             try:
-                return json.loads(reply.ok.payload.to_string())
+                answer = json.loads(reply.ok.payload.to_string())
             except ValueError as exc:
                 raise ClientError(f"{name}: reply is not JSON ({exc})") from None
+            if name == "status" and isinstance(answer, dict) and isinstance(answer.get("last_command"), dict):
+                self._last_command_n = max(self._last_command_n, int(answer["last_command"].get("n", 0)))
+            return answer
+        if timed_out:
+            raise QueryTimedOut(name, timeout)
         raise NoReply(key(self.arm_id, name), time.monotonic() - t0, timeout, self.endpoints)
 
-    def command(self, name: str, **args) -> dict:
-        """:meth:`request`, with a refusal raised as :class:`Refused` (unless ``raise_refused`` is off)."""
-        reply = self.request(name, **args)
+    def command(self, name: str, timeout_s: float | None = None, **args) -> dict:
+        """:meth:`request`, with a refusal raised as :class:`Refused` (unless ``raise_refused`` is off).
+
+        A command carries this client's id; when the daemon did not answer it in time, ``status`` is asked
+        (for up to ``timeout_s`` more) for the daemon's answer to it, which the daemon keeps per client
+        (``beltarmd.daemon.replies``): that answer is returned (or raised as :class:`Refused`) as if it had
+        come in time, with ``"late": true``. Without it, :class:`QueryTimedOut` says the outcome is unknown."""
+        if name in COMMANDS:
+            args = {"client": self.token_name, **args}
+        try:
+            reply = self.request(name, timeout_s, **args)
+        except QueryTimedOut as exc:
+            if name not in COMMANDS:
+                raise
+            reply = self._late_answer(name, timeout_s or self.timeout_s)
+            if reply is None:
+                raise QueryTimedOut(name, exc.timeout_s, "; whether it was applied is unknown (and no later "
+                                    "answer could be read): see `beltarmctl status`") from None
         if self.raise_refused and reply.get("ok") is False:
             raise Refused(name, reply)
         return reply
+
+    def _late_answer(self, name: str, within_s: float) -> dict | None:
+        """The daemon's answer to this client's command ``name`` that came after the query ended, read from
+        ``status`` (its ``last_command``) for up to ``within_s``; None if none came."""
+        seen, end = self._last_command_n, time.monotonic() + within_s
+        while True:
+            try:
+                status = self._query("status", max(0.1, end - time.monotonic()), {"client": self.token_name})
+            except QueryTimedOut:
+                status = {}
+            last = status.get("last_command")
+            if isinstance(last, dict) and last.get("name") == name and int(last.get("n", 0)) > seen:
+                return {**last["reply"], "late": True}
+            if time.monotonic() >= end:
+                return None
+            time.sleep(0.05)
 
     def status(self) -> dict:
         return self.command("status")
 
     def enable(self) -> dict:
-        return self.command("enable")
+        """DISABLED -> HOLD. The daemon waits up to ``safety.enable_wait_s`` for every motor's valid replies
+        before it refuses: the query waits that much longer than others."""
+        return self.command("enable", timeout_s=self.timeout_s + ENABLE_WAIT_MAX_S)
 
     def disable(self) -> dict:
         return self.command("disable")
@@ -184,11 +330,18 @@ class Client:
         return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0)
 
     def wait_goal(self, goal_id: int, timeout_s: float, poll_s: float = 0.02) -> dict:
-        """Poll ``status`` until goal ``goal_id`` is over; its record (with ``timed_out``)."""
+        """Poll ``status`` until goal ``goal_id`` is over; its record (with ``timed_out``). A poll the daemon
+        did not answer in time is polled again (a busy machine); :class:`QueryTimedOut` only when none answered
+        until ``timeout_s`` had passed."""
         end = time.monotonic() + timeout_s
         goal = None
         while True:
-            goal = self.status().get("goal")
+            try:
+                goal = self.status().get("goal")
+            except QueryTimedOut:
+                if time.monotonic() > end:
+                    raise
+                continue
             if goal is None or goal["id"] != goal_id:
                 return {"id": goal_id, "state": "aborted", "reason": "replaced by another goal", "timed_out": False}
             if goal["state"] in FINAL_GOAL_STATES:
@@ -203,8 +356,13 @@ class Client:
         return self.session.declare_subscriber(key(self.arm_id, "state"),
                                                lambda sample: callback(sample.payload.to_bytes()))
 
+    def newest_states(self, seconds: float | None = None) -> StateStream:
+        """The newest state each time a slow reader asks, with the whole stream's counts (:class:`StateStream`)."""
+        return StateStream(self, seconds)
+
     def states(self, seconds: float | None = None):
-        """Decoded state messages (dicts, see ``beltarmd.io.zenoh_link``) for ``seconds`` (None: forever)."""
+        """Decoded state messages (dicts, see ``beltarmd.io.zenoh_link``) for ``seconds`` (None: forever),
+        every one of them, in order: a reader slower than the stream falls behind it (see :meth:`newest_states`)."""
         inbox: queue.SimpleQueue = queue.SimpleQueue()
         sub = self.subscribe_state(inbox.put)
         end = None if seconds is None else time.monotonic() + seconds

@@ -70,7 +70,8 @@ def test_queries_state_and_client_liveliness(config):
         assert client.status() == {"ok": True, "mode": "HOLD"}
         reply = client.goto([0.1, 0.2, 0.3, 0.4])
         assert reply == {"ok": False, "reason": "test refuses goto"}
-        assert asked[-1] == ("goto", {"joint_angle": [0.1, 0.2, 0.3, 0.4]})     # fire and forget: no dead-man
+        # fire and forget: no dead-man (the id rides along: the daemon keeps its last answer for this client)
+        assert asked[-1] == ("goto", {"client": "tester", "joint_angle": [0.1, 0.2, 0.3, 0.4]})
         client.goto([0.1, 0.2, 0.3, 0.4], deadman=True)
         assert asked[-1] == ("goto", {"joint_angle": [0.1, 0.2, 0.3, 0.4], "client": "tester", "deadman": True})
         got = []

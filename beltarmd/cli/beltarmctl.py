@@ -6,7 +6,11 @@
     beltarmctl run FILE_OR_NAME [--wait] [--timeout S] [--json]
     beltarmctl watch [--seconds S] [--json]
 
-Exit status: 0 done; 1 refused, not reached or timed out; 2 bad input or no daemon answering.
+Exit status: 0 done; 1 refused, not reached, timed out, or a query the daemon did not answer in time (with
+the daemon's own answer when it could be read afterwards); 2 bad input or no daemon answering.
+
+``watch`` shows the newest state when it cannot keep up (the rest are counted, not queued) and ends with
+what it saw: messages, their rate over the arm's stamps, gaps in their sequence numbers.
 """
 from __future__ import annotations
 
@@ -14,7 +18,7 @@ import argparse
 import sys
 import time
 
-from ..client import DEFAULT_ENDPOINT, Client
+from ..client import DEFAULT_ENDPOINT, Client, QueryTimedOut
 from .common import print_json, user_errors
 
 STATUS_LOOP_KEYS = ("rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us",
@@ -61,11 +65,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="feedback law (default: the daemon's control.tracking_feedback)")
     r.add_argument("--no-feedforward", action="store_true", help="drop u_ff (a baseline)")
     w = sub.add_parser("watch", parents=[common], help="stream the state")
-    w.add_argument("--seconds", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
-    w.add_argument("--json", action="store_true", help="JSON lines; with --seconds the last line is a summary")
-    w.add_argument("--print-rate", type=float, default=10.0, metavar="HZ",
-                   help="print at most this many states per second (all are counted; default 10, 0: none)")
+    w.add_argument("--seconds", type=_positive, metavar="S", help="stop after S seconds (default: until Ctrl-C)")
+    w.add_argument("--json", action="store_true", help="JSON lines; the last line is a summary")
+    w.add_argument("--print-rate", type=_not_negative, default=10.0, metavar="HZ",
+                   help="print at most this many states per second, the newest each time (all are counted; "
+                        "default 10, 0: none)")
     return p
+
+
+def _positive(text: str) -> float:
+    value = _number(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _not_negative(text: str) -> float:
+    value = _number(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
 
 
 def _joints(values) -> str:
@@ -88,7 +114,8 @@ def cmd_status(client: Client, args) -> int:
         print_json({k: v for k, v in s.items() if k != "ok"})     # every key the daemon gives (README)
         return 0
     loop = s["loop"]
-    print(f"arm {s['arm_id']}: {s['mode']}  motors {'on' if s['motors_on'] else 'off'}"
+    answering = "" if s.get("motors", "answering") == "answering" else ", not all answering yet"
+    print(f"arm {s['arm_id']}: {s['mode']}  motors {'on' if s['motors_on'] else 'off'}{answering}"
           f"{'  (simulated)' if s['simulated'] else ''}")
     print(f"  joint angle    (rad)   {_joints(s['joint_angle'])}")
     print(f"  joint velocity (rad/s) {_joints(s['joint_velocity'])}")
@@ -172,38 +199,46 @@ def cmd_run(client: Client, args) -> int:
 
 
 def cmd_watch(client: Client, args) -> int:
-    count, gaps, last_seq, first_t, last_print = 0, 0, None, None, 0.0
+    """The newest state at most ``--print-rate`` times a second; every message counted in zenoh's thread
+    (:class:`beltarmd.client.StateStream`), so a slow terminal shows the arm now, not a backlog."""
     min_interval = 1.0 / args.print_rate if args.print_rate > 0 else None
-    start = time.monotonic()
+    stream = client.newest_states(args.seconds)
+    last_print = -float("inf")
     try:
-        for state in client.states(args.seconds):
+        for state in stream:
             now = time.monotonic()
-            if first_t is None:
-                first_t = now
-            count += 1
-            if last_seq is not None and state["seq"] != last_seq + 1:
-                gaps += 1
-            last_seq = state["seq"]
-            if min_interval is not None and now - last_print >= min_interval:
-                last_print = now
-                if args.json:
-                    print_json(state)
-                else:
-                    print(f"{state['seq']:>8} {state['mode']:<8} theta {_joints(state['joint_angle'])}  "
-                          f"zeta {_joints(state['motor_torque_cmd'])}", flush=True)
+            if min_interval is None or now - last_print < min_interval:
+                time.sleep(min(0.05, min_interval or 0.05))   # let newer states replace this one meanwhile
+                continue
+            last_print = now
+            if args.json:
+                print_json(state)
+            else:
+                print(f"{state['seq']:>8} {state['mode']:<8} theta {_joints(state['joint_angle'])}  "
+                      f"zeta {_joints(state['motor_torque_cmd'])}", flush=True)
     except KeyboardInterrupt:
         pass
-    elapsed = (args.seconds if args.seconds else time.monotonic() - start)
-    summary = {"messages": count, "rate_hz": count / elapsed if elapsed > 0 else 0.0, "gaps": gaps}
+    finally:
+        stream.close()
+    summary = stream.summary()
     if args.json:
         print_json(summary)
     else:
-        print(f"{count} messages, {summary['rate_hz']:.1f} Hz, {gaps} gaps")
-    return 0 if count else 1
+        print(f"{summary['messages']} messages, {summary['rate_hz']:.1f} Hz over {summary['span_s']:.3f} s of the "
+              f"arm's stamps, {summary['gaps']} gaps ({summary['skipped']} not shown)")
+    return 0 if summary["messages"] else 1
 
 
 @user_errors
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except QueryTimedOut as exc:          # the daemon is there, just late: not a usage error (exit 1)
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _main(argv) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     tls = [getattr(args, name, None) for name in ("tls_ca", "tls_cert", "tls_key")]
     if any(tls) and not all(tls):
@@ -220,7 +255,7 @@ def main(argv=None) -> int:
             return cmd_run(client, args)
         if args.command == "watch":
             return cmd_watch(client, args)
-        reply = client.request(args.command)
+        reply = client.enable() if args.command == "enable" else client.command(args.command)
         if args.command == "list" and reply.get("ok") and not args.json:
             print("\n".join(reply["trajectories"]) or f"(no trajectories in {reply.get('directory')})")
             return 0

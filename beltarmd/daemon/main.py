@@ -74,6 +74,7 @@ class Daemon:
         from ..model.arm import load_arm
         from ..planning.library import TrajectoryLibrary
         from .events import EventLog
+        from .replies import LastCommands
         from .link import LinkProcess
         from .planner import PlannerProcess
         from .loop import ControlLoop
@@ -120,7 +121,9 @@ class Daemon:
             self.planner.wait_ready()
             log.info("%s", _endpoints_line(config, listen, connect))
             self.events.start()
-            self.link.serve(self.events.observe(self.recorder.observe(self.answer)), self.client_gone,
+            self.last_commands = LastCommands()     # a client whose command timed out reads its answer in status
+            self.link.serve(self.last_commands.observe(self.events.observe(self.recorder.observe(self.answer))),
+                            self.client_gone,
                             self.link_lost)
             if self.realtime is not None and self.realtime["priority"] > 1:
                 p = self.realtime["priority"]

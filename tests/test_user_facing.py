@@ -69,3 +69,197 @@ def test_help_texts_read_as_written():
     assert "the this" not in ctl and "this client's certificate" in ctl and "the root CA certificate" in ctl
     daemon = " ".join(build_parser().format_help().split())
     assert "``" not in daemon and "beltarmd: the controller daemon" in daemon
+
+
+# ---------------------------------------------------------------------- a daemon that answers late
+import json as _json
+import socket as _socket
+import threading as _threading
+
+import pytest as _pytest
+
+
+def _free_endpoint() -> str:
+    with _socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class LateDaemon:
+    """A DaemonLink whose ``answer`` is the daemon's (LastCommands around a stand-in): ``late`` names the
+    queries it answers only once the client has given up on them (when the client's next query comes), and
+    ``never`` those it does not answer at all; ``drop_status`` status queries go unanswered first."""
+
+    def __init__(self, config, late=(), never=(), drop_status=0, replies=None):
+        from beltarmd.daemon.replies import LastCommands
+        from beltarmd.io.zenoh_link import DaemonLink
+        self.late, self.never, self.drop_status = set(late), set(never), drop_status
+        self.replies = replies or {}
+        self.held = []                       # (name, args, respond) held until the next query
+        self.asked = []
+        self.unanswered = []
+        self.answer = LastCommands().observe(self._answer)
+        self.endpoint = _free_endpoint()
+        self.link = DaemonLink(config, self._on_query, listen=[self.endpoint])
+
+    def _answer(self, name, args, received_s):
+        reply = self.replies.get(name, {"ok": True})
+        return reply(args) if callable(reply) else dict(reply)
+
+    def _on_query(self, name, args, respond):
+        self.asked.append((name, args))
+        held, self.held = self.held, []
+        for h_name, h_args, h_respond in held:         # the client gave up on these: answer them now
+            h_respond(self.answer(h_name, h_args, 0.0))
+        if name in self.never:
+            self.unanswered.append(respond)             # kept: a query dropped is finalized without reply
+            return
+        if name == "status" and self.drop_status > 0:
+            self.drop_status -= 1
+            self.unanswered.append(respond)
+            return
+        if name in self.late:
+            self.held.append((name, args, respond))
+            return
+        respond(self.answer(name, args, 0.0))
+
+    def close(self):
+        self.link.close()
+
+
+@_pytest.fixture
+def late_daemon(config):
+    made = []
+
+    def make(**kwargs):
+        made.append(LateDaemon(config, **kwargs))
+        return made[-1]
+    yield make
+    for d in made:
+        d.close()
+
+
+FAULT_REFUSAL = {"ok": False, "reason": "the arm is in FAULT: reset, then enable"}
+
+
+def test_a_late_refusal_is_reported_with_the_daemons_reason_and_exit_1(late_daemon, capsys):
+    from beltarmd.cli.beltarmctl import main as beltarmctl
+    d = late_daemon(late={"run"}, replies={"run": FAULT_REFUSAL})
+    code = beltarmctl(["--connect", d.endpoint, "--query-timeout", "0.5", "run", "paper_joint", "--wait"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "refused: the arm is in FAULT: reset, then enable" in err and "Timeout" not in err
+
+
+def test_a_late_refusal_raises_refused_from_the_client(late_daemon, config):
+    from beltarmd.client import Client, Refused
+    d = late_daemon(late={"goto"}, replies={"goto": FAULT_REFUSAL})
+    with Client(d.endpoint, arm_id=config.arm_id, timeout_s=0.5) as client:
+        with _pytest.raises(Refused, match="FAULT: reset, then enable") as caught:
+            client.goto([0.1, 0.2, 0.3, 0.4])
+        assert caught.value.reply["late"] is True
+        # a second late command of the same name is not answered by the first one's record
+        d.replies["goto"] = {"ok": True, "goal_id": 3, "duration_s": 0.1}
+        assert client.goto([0.1, 0.2, 0.3, 0.4])["goal_id"] == 3
+
+
+def test_no_answer_at_all_says_so_and_exits_1_not_2(late_daemon, capsys):
+    from beltarmd.cli.beltarmctl import main as beltarmctl
+    d = late_daemon(never={"reset"})
+    code = beltarmctl(["--connect", d.endpoint, "--query-timeout", "0.3", "reset"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "reset: the daemon did not answer within 0.3 s; whether it was applied is unknown" in err
+    assert "Timeout" not in err
+
+
+def test_a_wait_survives_a_slow_status_poll(late_daemon, config):
+    from beltarmd.client import Client
+    goal = {"id": 7, "kind": "goto", "state": "reached", "target": [0.1, 0.2, 0.3, 0.4]}
+    d = late_daemon(replies={"goto": {"ok": True, "goal_id": 7, "duration_s": 0.1},
+                             "status": {"ok": True, "goal": goal}})
+    with Client(d.endpoint, arm_id=config.arm_id, timeout_s=0.3) as client:
+        d.drop_status = 1                                     # the first poll gets no answer in time
+        done = client.goto([0.1, 0.2, 0.3, 0.4], wait=True, timeout_s=30)
+        assert done["state"] == "reached" and not done["timed_out"]
+        d.drop_status = 3                                     # several slow polls in a row: polled on
+        done = client.wait_goal(7, timeout_s=30)
+        assert done["state"] == "reached"
+        assert [name for name, _ in d.asked].count("status") >= 6
+
+
+def test_last_commands_are_kept_per_client_and_bounded():
+    from beltarmd.daemon.replies import LastCommands
+    kept = LastCommands(max_clients=2)
+    answer = kept.observe(lambda name, args, received_s: {"ok": name != "run", "reason": "no"})
+    answer("run", {"client": "a"}, 0.0)
+    answer("enable", {"client": "a"}, 0.0)
+    assert answer("status", {"client": "a"}, 0.0)["last_command"] == {"n": 2, "name": "enable",
+                                                                       "reply": {"ok": True, "reason": "no"}}
+    assert "last_command" not in answer("status", {}, 0.0)            # no id: nothing to tell
+    answer("reset", {"client": "b"}, 0.0)
+    answer("reset", {"client": "c"}, 0.0)                              # a is the least recently heard: gone
+    assert "last_command" not in answer("status", {"client": "a"}, 0.0)
+    assert answer("status", {"client": "c"}, 0.0)["last_command"]["n"] == 1
+
+
+# ---------------------------------------------------------------------- watch
+def _state(seq, stamp_ns):
+    from beltarmd.control.record import TickRecord
+    rec = TickRecord()
+    rec.stamp_ns[0], rec.seq[0], rec.mode[0] = stamp_ns, seq, 1
+    return rec.tobytes()
+
+
+def test_watch_counts_every_message_and_shows_the_newest(late_daemon, config):
+    import time
+
+    from beltarmd.client import Client
+    d = late_daemon()
+    with Client(d.endpoint, arm_id=config.arm_id, timeout_s=1.0, liveliness=False) as client:
+        stream = client.newest_states(seconds=None)
+        time.sleep(0.3)                                       # the subscriber reaches the daemon's session
+        seqs = [s for s in range(1, 102) if s != 50]          # one lost on the way: a gap
+        for s in seqs:
+            d.link.publish(_state(s, 10**9 + s * 10**6))      # stamped 1 ms apart (the arm's clock)
+        deadline = time.monotonic() + 10
+        while stream.messages < len(seqs) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        state = next(iter(stream))                            # a reader that was away: the newest, not the first
+        stream.close()
+    assert state["seq"] == 101
+    s = stream.summary()
+    assert s["messages"] == 100 and s["gaps"] == 1 and s["skipped"] == 99
+    assert s["span_s"] == _pytest.approx(0.1) and s["rate_hz"] == _pytest.approx(990.0)   # the arm's stamps
+
+
+def test_watch_refuses_a_negative_duration(capsys):
+    from beltarmd.cli.beltarmctl import main as beltarmctl
+    for argv, words in ((["watch", "--seconds", "-1"], "--seconds: must be > 0"),
+                        (["watch", "--seconds", "0"], "--seconds: must be > 0"),
+                        (["watch", "--print-rate", "-5"], "--print-rate: must be >= 0")):
+        with _pytest.raises(SystemExit) as caught:
+            beltarmctl(argv)
+        assert caught.value.code == 2 and words in capsys.readouterr().err
+
+
+def test_the_joint_count_is_defined_once():
+    import re
+    from pathlib import Path
+
+    import beltarmd
+    from beltarmd import joints
+    from beltarmd.control import goals, record
+    from beltarmd.daemon import recorder
+    from beltarmd.description import config, urdf
+    from beltarmd.planning import compliant_dynamics, library
+    root = Path(beltarmd.__file__).parent
+    # the simulator, the plant and the emulated CAN interface are another part's to change
+    theirs = ("sim/", "plant/", "io/can/unixcan.py")
+    defined = [f"{p.relative_to(root)}:{i}" for p in root.rglob("*.py")
+               if p.name != "joints.py" and not str(p.relative_to(root)).startswith(theirs)
+               for i, line in enumerate(p.read_text().splitlines(), 1)
+               if re.match(r"(N_JOINTS|N|NQ|N_MOTORS)\s*=\s*4\b", line)]
+    assert defined == []
+    assert {config.N_JOINTS, urdf.N_JOINTS, goals.N_JOINTS, library.N_JOINTS, recorder.N, record.N_MOTORS,
+            compliant_dynamics.NQ} == {joints.N_JOINTS}

@@ -15,8 +15,7 @@ import numpy as np
 import ruckig
 
 from ..errors import GoalError
-
-N_JOINTS = 4
+from ..joints import N_JOINTS
 
 
 def validate_joint_goal(goal, lower_rad, upper_rad, what: str = "goal") -> np.ndarray:

@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
-N_MOTORS = 4     # = the joint count: four motors drive four joints through the belts (S is 4 x 4)
+from ..joints import N_JOINTS
+
+N_MOTORS = N_JOINTS     # four motors drive the four joints through the belts (S is square)
 
 # flags (bits of the ``flags`` field)
 FLAG_LIMIT_ACTIVE = 1      # the torque filter had a bound active (controller)

@@ -65,6 +65,7 @@ from mcap.writer import Writer
 from ..control.record import FIELD_DOC
 from ..errors import BeltarmError
 from ..io.zenoh_link import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA
+from ..joints import N_JOINTS
 from ..sim.truth import FIELDS as TRUTH_FIELDS
 from ..sim.truth import SCHEMA as TRUTH_SCHEMA
 from ..sim.truth import decode_truth
@@ -73,7 +74,7 @@ log = logging.getLogger("beltarmd")
 
 FLUSH_INTERVAL_S = 0.02
 RING_SECONDS = 4.0                  # states the ring holds, in seconds of the loop's rate
-N = 4
+N = N_JOINTS
 
 # ---------------------------------------------------------------------- schemas
 _UNITS = FIELD_DOC

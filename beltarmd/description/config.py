@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..joints import N_JOINTS
 from .firmware import FIRMWARE_VARIANTS, derived_ranges
 from .schema import (Bool, Checked, Context, Int, List, Map, Num, Spec, Str, Struct,
                      load_yaml_with_lines)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "beltarm.yaml"
-N_JOINTS = 4
 
 
 def _range_ok(v):

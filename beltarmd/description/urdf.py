@@ -13,8 +13,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import ConfigError
-
-N_JOINTS = 4
+from ..joints import N_JOINTS
 
 
 def _line_of(text: str, needle: str) -> int | None:

@@ -23,9 +23,10 @@ import numpy as np
 import pinocchio as pin
 
 from ..model.arm import Arm
+from ..joints import N_JOINTS
 from ..plant.build import BELT_DAMPING_RATIO
 
-NQ = 4
+NQ = N_JOINTS
 NX = 4 * NQ          # theta, theta_dot, mu, mu_dot
 NU = NQ
 THETA, THETA_DOT, MU, MU_DOT = (slice(i * NQ, (i + 1) * NQ) for i in range(4))

@@ -49,8 +49,8 @@ import numpy as np
 
 from ..description.config import ArmConfig
 from ..errors import TrajectoryFileError
+from ..joints import N_JOINTS
 
-N_JOINTS = 4
 GAIN_SPACES = ("joint", "actuation")
 ARRAY_KEYS = ("time", "joint_angle", "joint_velocity", "joint_torque", "motor_torque", "feedback_gain")
 KEYS = ARRAY_KEYS + ("gain_space", "meta")

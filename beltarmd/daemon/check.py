@@ -6,7 +6,10 @@ Checks: the description loads (schema, belt graph, URDF); every bus's worst-case
 within the joint limits and velocity limits (mu = S theta), else its replies would saturate; the
 simulator's fault settings name configured buses; whether the motors need a calibration (real buses,
 unknown simulated encoder offsets) and ``calibration.file`` matches (else a warning: enable would be
-refused, ``beltarmd calibrate``). It prints, per motor, the values to enter in the
+refused, ``beltarmd calibrate``); that ``control.recording_dir``, ``control.trajectory_dir`` and
+``control.extra_trajectory_dirs`` are none of ``/`` and the system directories (:data:`SYSTEM_DIRS`, or inside
+:data:`SYSTEM_TREES`) and, where they exist, not writable by group or others (someone else could plant a
+trajectory the arm runs, or a link where a recording goes). It prints, per motor, the values to enter in the
 motor's firmware menu (the MIT protocol carries no scale: the flash must hold the description's ranges).
 
 ``--json`` prints ``{"config": path, "arm_id": ..., "rate_hz": ..., "buses": [{"name", "bitrate",
@@ -21,7 +24,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import stat
 import sys
+from pathlib import Path
 
 import numpy as np
 import yaml
@@ -30,6 +36,29 @@ from ..cli.common import closed_pipe_quiet
 from ..description.calibration import calibration_needed, read_calibration
 from ..description.firmware import DERIVED_KEYS, FIRMWARE_VARIANTS, firmware_settings, motor_reach
 from ..errors import BeltarmError
+
+
+SYSTEM_DIRS = frozenset(map(Path, (
+    "/", "/bin", "/boot", "/dev", "/etc", "/home", "/lib", "/lib32", "/lib64", "/media", "/mnt", "/opt", "/proc",
+    "/root", "/run", "/sbin", "/srv", "/sys", "/tmp", "/usr", "/var", "/var/lib", "/var/log", "/var/tmp",
+    "/var/cache", "/var/spool", "/usr/local", "/usr/share", "/usr/local/share")))
+SYSTEM_TREES = tuple(map(Path, ("/bin", "/boot", "/dev", "/etc", "/lib", "/lib32", "/lib64", "/proc", "/sbin",
+                                "/sys", "/usr/bin", "/usr/lib", "/usr/sbin", "/usr/include")))
+
+
+def directory_problem(what: str, path) -> str | None:
+    """Why ``path`` (resolved) must not be the ``what`` directory, or None."""
+    path = Path(path)
+    if path in SYSTEM_DIRS or any(path.is_relative_to(tree) for tree in SYSTEM_TREES):
+        return f"{what}: {path} is a system directory; give a directory of the arm's own"
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None                   # missing: nothing can be read or written there yet
+    if stat.S_ISDIR(st.st_mode) and st.st_mode & 0o022:
+        return (f"{what}: {path} is writable by {'others' if st.st_mode & 0o002 else 'its group'} (mode "
+                f"{stat.S_IMODE(st.st_mode):04o}); chmod go-w it or give another")
+    return None
 
 
 def check_config(config) -> dict:
@@ -75,6 +104,11 @@ def check_config(config) -> dict:
     unknown = sorted(set(config["sim"]["faults"]["bus_off"]) - set(config["buses"]))
     if unknown:
         report["errors"].append(f"sim.faults.bus_off: unknown bus(es) {unknown}; buses are {list(config['buses'])}")
+    for what, path in ([("control.recording_dir", config.recording_dir), ("control.trajectory_dir", config.trajectory_dir)]
+                       + [(f"control.extra_trajectory_dirs[{i}]", d) for i, d in enumerate(config.extra_trajectory_dirs)]):
+        problem = directory_problem(what, path)
+        if problem:
+            report["errors"].append(problem)
     report["ok"] = not report["errors"]
     return report
 

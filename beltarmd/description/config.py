@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -380,18 +381,37 @@ def _deep_merge(base: dict, override: dict) -> dict:
     return out
 
 
+MAX_CONFIG_BYTES = 1 << 20            # an arm description is a few kB
+_SECTION_LIKE = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,39}\Z")   # an unknown top-level key quoted (a typo) only if so
+
+
 def _read_layers(path: Path, seen: tuple = ()) -> tuple[dict, Context]:
     """Read a config file; ``extends: OTHER.yaml`` makes it a set of overrides of OTHER (mappings merge,
     lists and values replace). Paths inside (robot.urdf, control.trajectory_dir) stay relative to the
     file that names them."""
     try:
-        text = path.read_text()
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the arm description: {exc.strerror}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: larger than {MAX_CONFIG_BYTES} bytes: not an arm description")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text: not an arm description") from None
     data, ctx = load_yaml_with_lines(text, str(path))
     data = {} if data is None else data
     if not isinstance(data, dict):
         raise ctx.error((), f"expected a mapping of sections, got {type(data).__name__}")
+    sections = set(SCHEMA.fields) | {"extends"}
+    if data and not sections & set(data):
+        raise ConfigError(f"{path}: not an arm description (none of its top-level keys is one of "
+                          f"{sorted(sections)}); its content is not shown")
+    for k in data:
+        if k not in sections and not (isinstance(k, str) and _SECTION_LIKE.match(k)):
+            raise ctx.error((), "a top-level key that is not a section name (not shown); expected one of "
+                                f"{sorted(sections)}")
     for section, key in (("robot", "urdf"), ("control", "trajectory_dir"), ("control", "recording_dir"),
                          ("calibration", "file")):
         value = data.get(section, {}).get(key) if isinstance(data.get(section), dict) else None

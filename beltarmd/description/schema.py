@@ -210,6 +210,30 @@ class Checked(Spec):
         return value
 
 
+MAX_YAML_NODES = 100_000     # values in a description once its aliases are expanded (the default has ~1000)
+
+
+def _check_expansion(node, filename: str) -> None:
+    """ConfigError when ``node``, its aliases expanded, has more than MAX_YAML_NODES values (an alias bomb):
+    counted with each node's expanded size computed once."""
+    sizes: dict[int, int] = {}
+    stack = [(node, False)] if node is not None else []
+    while stack:
+        n, done = stack.pop()
+        if id(n) in sizes:
+            continue
+        children = ([c for kv in n.value for c in kv] if isinstance(n, yaml.MappingNode) else
+                    list(n.value) if isinstance(n, yaml.SequenceNode) else [])
+        if not done:
+            stack.append((n, True))
+            stack.extend((c, False) for c in children if id(c) not in sizes)
+            continue
+        sizes[id(n)] = total = 1 + sum(sizes.get(id(c), 1) for c in children)
+        if total > MAX_YAML_NODES:
+            raise ConfigError(f"{filename}: more than {MAX_YAML_NODES} values once its aliases are expanded "
+                              f"(an alias bomb?): not an arm description")
+
+
 def load_yaml_with_lines(text: str, filename: str) -> tuple[Any, Context]:
     """Parse YAML; return the data and a Context that knows the line of every key path."""
     if text.lstrip().startswith("<"):
@@ -218,11 +242,14 @@ def load_yaml_with_lines(text: str, filename: str) -> tuple[Any, Context]:
                           f"commands take --urdf FILE to replace it")
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
+        _check_expansion(node, filename)
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{filename}:{mark.line + 1}" if mark else filename
         raise ConfigError(f"{where}: not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    except RecursionError:
+        raise ConfigError(f"{filename}: nested too deeply: not an arm description") from None
     lines: dict[Path, int] = {}
 
     def walk(n, path):

@@ -263,3 +263,14 @@ def test_the_joint_count_is_defined_once():
     assert defined == []
     assert {config.N_JOINTS, urdf.N_JOINTS, goals.N_JOINTS, library.N_JOINTS, recorder.N, record.N_MOTORS,
             compliant_dynamics.NQ} == {joints.N_JOINTS}
+
+
+def test_no_tracker_numbers_in_code():
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    found = [f"{p.relative_to(root)}:{i}" for d in ("beltarmd", "tools") for p in (root / d).rglob("*")
+             if p.is_file() and p.suffix in ("", ".py", ".c", ".h", ".sh") and "__pycache__" not in p.parts
+             for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1)
+             if re.search(r"\bissue [0-9]", line)]
+    assert found == []

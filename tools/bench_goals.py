@@ -29,7 +29,7 @@ loss_ratio_median, loss_in_cost_fraction, ...}`` in the summary.
 
 Ratios are against the smooth move between the same poses (the energy profile's duration is the smooth
 move's rounded up to a knot, so that is the smooth move of the same duration). ``--json`` ends with one
-line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}, "cycles": {...}, "faults": n} (issue 14;
+line: {"pairs": N, "profiles": {"energy": {...}, "time": {...}, "smooth": {...}}, "cycles": {...}, "faults": n} (
 ``faults``: how often the arm was found in FAULT between moves and reset, e.g. deadlines missed on a busy
 machine; the rows of such moves count as ``failed``).
 Every figure is computed over the moves that produced it and carries their count beside it (``KEY_n``):

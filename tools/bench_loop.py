@@ -20,7 +20,7 @@ DISABLED, ``--phase`` s HOLD, the library trajectory ``paper_actuation`` (TRACKI
 ``--goal-every`` s until ``--duration`` is over. ``--no-sim`` runs the loop in this process against the
 rigid-arm double of the tests (no CAN frames, no simulator, no zenoh): the loop's own cost.
 ``--json``: one line ``{"conditions": [{"condition": "quiet"|"hog", "floor": {...}, "loop": {...},
-"ratio_p99": x, ...}], "machine": {...}}``. Targets (issue 12): jitter p99 <= 0.5 x the floor's p99;
+"ratio_p99": x, ...}], "machine": {...}}``. Targets: jitter p99 <= 0.5 x the floor's p99;
 compute p50 <= 50 us, p99 <= 100 us; loop thread's work <= 20 % of its core, link process <= 5 %.
 Run it on an otherwise quiet machine (root: SCHED_FIFO, pinning, mlock).
 """

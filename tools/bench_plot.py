@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""How long `beltarm plot` takes on a long recording (issue 16's target: a 30 s recording in <= 3 s).
+"""How long `beltarm plot` takes on a long recording (target: a 30 s recording in <= 3 s).
 
 Writes a synthetic recording the way the daemon does (``beltarmd.daemon.recorder.Recorder``: one tick
 record per ms, and the simulator's truth per ms) of ``--seconds`` s, then times ``beltarm plot`` on it as a

@@ -7,8 +7,8 @@
 phases of ``--seconds`` each, read from the state stream (compute_us: state in -> commands ready; overruns):
 ``quiet`` (nothing asked), then ``preparing``: a ``run`` query every ``--every`` s for a copy of
 paper_actuation whose time step is 2 ms, so that each one is loaded, checked and corrected for the
-feed-forward (``control.tracking.trajectory_correction``, ~0.1 s of Python) — in the link process since
-issue 12 (``beltarmd.daemon.prepare``), formerly in a thread of the control process — and then refused
+feed-forward (``control.tracking.trajectory_correction``, ~0.1 s of Python) — in the link process
+(``beltarmd.daemon.prepare``), not in the control process — and then refused
 by the loop ("trajectory step 2 ms differs"), so the arm holds throughout and only the preparation
 differs between the phases. Prints compute p50/p99/max and overruns per phase; the lead's quiet-machine
 run gives the figures (``docs/benchmarks.md``). With ``--json`` the last line is

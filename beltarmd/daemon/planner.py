@@ -4,7 +4,7 @@ Why a process: a plan is 10-200 ms of Python (iLQR, :mod:`beltarmd.planning.prof
 process that Python would take the GIL from the 1 kHz loop. Like the link process (``link.py``) it runs
 off the loop's core, started by the control process as ``python -m beltarmd.daemon.planner FD``.
 
-The hops (issue 14): link process -> control process (the query, as every query: admission, order with
+The hops: link process -> control process (the query, as every query: admission, order with
 the other requests) -> planner -> control process -> loop. The control process's request thread asks the
 controller where the plan starts (the held pose, or the target of the move under way) and whether a goal
 is allowed now, sends the request, and sleeps in ``recv`` (in C) until the plan comes; the loop then gets

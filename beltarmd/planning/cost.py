@@ -81,7 +81,7 @@ class QuadraticCost:
 
 @dataclass
 class MotorLossCost(QuadraticCost):
-    """The quadratic cost plus the motors' braking loss (issue 14's energy profile), in actuation space
+    """The quadratic cost plus the motors' braking loss (the energy profile's cost), in actuation space
     (u = zeta): l_loss = w sum_j phi(zeta_j mu_dot_j), mu_dot = S theta_dot, with phi(p) =
     1/2 (sqrt(p^2 + eps^2) - p), a smooth max(-p, 0) that is eps/2 at p = 0. sum_j int max(-p_j, 0) dt is the
     energy loss :mod:`.power` reports: the energy the motors absorb while braking (or while holding the arm

@@ -1,4 +1,4 @@
-"""Motion profiles of a goal (issue 14): ``smooth`` (the loop's ruckig move), ``energy`` and ``time``.
+"""Motion profiles of a goal: ``smooth`` (the loop's ruckig move), ``energy`` and ``time``.
 
 ``energy``: the paper's actuation-space iLQR (eq. 15, :mod:`.problem`'s weights, |zeta_j| <= the motor's
 limit) from rest at q0 to rest at qf in a given duration (default: the smooth move's, rounded up to a

@@ -123,9 +123,13 @@ def client(daemon):
 
 def test_refusals_before_enable_and_bad_goals(daemon, client):
     assert client.status()["mode"] == "DISABLED"
+    # ready means ready: right after the daemon's READY=1 an enable is granted (it waits for the motors'
+    # first valid replies, safety.enable_wait_s); status says so once every motor has answered
+    assert client.status()["motors"] in ("waiting", "answering")
     r = client.goto([0.1, 0.0, 0.0, 0.0])
     assert not r["ok"] and "DISABLED: enable it first" in r["reason"]
     assert client.enable() == {"ok": True, "mode": "HOLD"}
+    assert client.status()["motors"] == "answering"
     for goal, words in (([0.1, 0.0, 0.0], "must have 4 joint angles"),
                         ([0.1, float("nan"), 0.0, 0.0], "joint 2 is nan"),
                         ([0.0, 0.0, 0.0, 4.0], "joint 4 = 4.0000 rad is outside")):
@@ -241,7 +245,7 @@ def test_watch_streams_state_at_the_loop_rate(daemon, client):
     out = daemon.ctl("watch", "--seconds", "1", "--json", "--print-rate", "0")
     after, t1 = client.status()["loop"]["ticks"], time.monotonic()
     summary = json.loads(out.stdout.strip().splitlines()[-1])
-    assert set(summary) == {"messages", "rate_hz", "gaps"}
+    assert set(summary) == {"messages", "rate_hz", "gaps", "skipped", "span_s"}
     executed_hz = (after - before) / (t1 - t0)            # includes the watcher's start: a lower bound's base
     assert summary["gaps"] <= 2 and summary["rate_hz"] >= 0.5 * executed_hz > 0, (summary, executed_hz)
 

@@ -274,3 +274,20 @@ def test_no_tracker_numbers_in_code():
              for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1)
              if re.search(r"\bissue [0-9]", line)]
     assert found == []
+
+
+def test_the_readme_names_the_keys_the_code_has(config):
+    import re
+    from pathlib import Path
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    for section, key in re.findall(r"`(control|safety|planning|zenoh)\.([a-z_0-9]+)`", readme):
+        assert key in config[section], f"README names {section}.{key}, which the configuration does not have"
+    assert "control.max_velocity_rad_s" in readme and "safety.enable_wait_s" in readme
+    python = readme.split("```python", 1)[1].split("```", 1)[0]
+    assert 'done["state"] != "reached"' in python and 'run["state"] != "done"' in python   # the end is checked
+
+
+def test_goto_tool_help_names_the_frame_and_the_reach():
+    from beltarmd.cli.beltarmctl import main as beltarmctl
+    text = " ".join(_help(beltarmctl, ["goto"]).split())
+    assert "robot.tool_frame in the URDF's base frame" in text and "reach" in text

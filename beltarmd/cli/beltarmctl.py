@@ -49,7 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("goto", parents=[common], help="jerk-limited move to joint angles (rad)")
     g.add_argument("joint_angle", nargs="*", metavar="Q", help="4 joint angles (rad)")
     g.add_argument("--tool", nargs=4, metavar=("X", "Z", "PITCH", "ROLL"),
-                   help="instead of joint angles: the tool's position in the arm's plane (m), pitch and roll (rad)")
+                   help="instead of joint angles: the pose of robot.tool_frame in the URDF's base frame (origin on "
+                        "joint 1's axis, z up): X, Z (m), pitch about y and roll about the tool's axis (rad); "
+                        "refused with the reason beyond the arm's reach (the links stretched out) or the joint "
+                        "ranges")
     g.add_argument("--wait", action="store_true", help="wait until reached (exit 1 if not)")
     g.add_argument("--timeout", type=float, metavar="S", help="with --wait: give up after S seconds")
     g.add_argument("--json", action="store_true")

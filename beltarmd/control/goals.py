@@ -68,7 +68,8 @@ class Move:
 
 
 class MovePlanner:
-    """Plans moves within the ``control`` section's limits (joint_lower/upper_rad, max_velocity/acceleration/jerk)."""
+    """Plans moves within the ``control`` section's limits (joint_lower/upper_rad, max_velocity_rad_s,
+    max_acceleration_rad_s2, max_jerk_rad_s3)."""
 
     def __init__(self, control: dict):
         self.lower = np.asarray(control["joint_lower_rad"], dtype=float)

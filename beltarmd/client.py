@@ -4,13 +4,21 @@
     with Client("tcp/127.0.0.1:7447") as arm:
         arm.enable()
         arm.goto([0.3, 0.5, 0.0, 0.0], wait=True)      # -> the goal's final record ("reached", ...)
-        done = arm.run("paper_actuation", wait=True)   # -> the run report (rms_error_rad, ...)
-        for state in arm.states(seconds=1.0): ...      # decoded state messages
+        done = arm.run("paper_actuation", wait=True)   # -> its final record: "done" with its "report"
+        for state in arm.states(seconds=1.0): ...      # decoded state messages, every one
+        stream = arm.newest_states(seconds=1.0)        # the newest each time a slow reader asks ...
+        for state in stream: ...
+        stream.summary()                               # ... and what the stream did: rate, gaps, skipped
 
 Every request returns the daemon's reply dict; a refused command (``{"ok": false, "reason": ...}``)
 raises :class:`Refused` carrying the daemon's ``reason`` (``Client(..., raise_refused=False)`` returns
 the refusal instead; :meth:`Client.request` always returns the reply). No daemon answering raises
-:class:`ClientError`; so does an answer from more than one replier (queries are sent without
+:class:`NoReply` (a :class:`ClientError`); a daemon that did not answer within ``timeout_s`` raises
+:class:`QueryTimedOut` (a :class:`ClientError`) unless its answer could be read afterwards: a command
+carries the client's id, the daemon keeps its answer to that client's last command and ``status`` returns
+it (``beltarmd.daemon.replies``), so a late refusal is still :class:`Refused` with the daemon's reason;
+``status`` and ``list`` are asked once more, and the polls of ``wait=True`` go on through slow ones. An
+answer from more than one replier raises :class:`ClientError` (queries are sent without
 consolidation and every reply is looked at: a second queryable on the daemon's key is someone posing
 as it). With ``wait=True`` a goal's final record is returned whatever its ``state`` ("reached",
 "not_reached", "done", "aborted"): check it. The client opens a zenoh session in client mode (no

@@ -279,7 +279,10 @@ class Client:
             time.sleep(0.05)
 
     def status(self) -> dict:
-        return self.command("status")
+        """The daemon's status. It carries this client's id: the daemon's per-client query rate
+        (``safety.client_query_rate_limit_hz``) is then this client's own, not one shared by every client
+        that sends none."""
+        return self.command("status", client=self.token_name)
 
     def enable(self) -> dict:
         """DISABLED -> HOLD. The daemon waits up to ``safety.enable_wait_s`` for every motor's valid replies
@@ -345,11 +348,18 @@ class Client:
         goal = None
         while True:
             try:
-                goal = self.status().get("goal")
+                status = self.request("status", client=self.token_name)
             except QueryTimedOut:
                 if time.monotonic() > end:
                     raise
                 continue
+            if status.get("ok") is False:        # e.g. too many requests just now: a poll that did not count
+                if time.monotonic() > end:
+                    return {"id": goal_id, "state": "unknown", "reason": f"status refused: {status.get('reason')}",
+                            "timed_out": True}
+                time.sleep(max(poll_s, 0.1))
+                continue
+            goal = status.get("goal")
             if goal is None or goal["id"] != goal_id:
                 return {"id": goal_id, "state": "aborted", "reason": "replaced by another goal", "timed_out": False}
             if goal["state"] in FINAL_GOAL_STATES:

@@ -291,3 +291,20 @@ def test_goto_tool_help_names_the_frame_and_the_reach():
     from beltarmd.cli.beltarmctl import main as beltarmctl
     text = " ".join(_help(beltarmctl, ["goto"]).split())
     assert "robot.tool_frame in the URDF's base frame" in text and "reach" in text
+
+
+def test_a_wait_survives_a_rate_limited_poll_and_status_carries_the_client_id(late_daemon, config):
+    from beltarmd.client import Client
+    goal = {"id": 7, "kind": "goto", "state": "reached", "target": [0.1, 0.2, 0.3, 0.4]}
+    polls = []
+
+    def status(args):
+        polls.append(args)
+        if len(polls) == 1:
+            return {"ok": False, "reason": "too many requests: at most 100 per client"}
+        return {"ok": True, "goal": goal}
+    d = late_daemon(replies={"goto": {"ok": True, "goal_id": 7, "duration_s": 0.1}, "status": status})
+    with Client(d.endpoint, arm_id=config.arm_id, timeout_s=2.0, client_id="me", raise_refused=False) as client:
+        done = client.goto([0.1, 0.2, 0.3, 0.4], wait=True, timeout_s=30)
+    assert done["state"] == "reached" and len(polls) >= 2
+    assert all(p.get("client") == "me" for p in polls)        # its own rate bucket at the daemon

@@ -179,14 +179,99 @@ def fleet_access_control(arms: dict[str, dict]) -> dict:
     return out
 
 
-def tls_link(root_ca_certificate: str, certificate: str, private_key: str) -> dict:
+# extendedKeyUsage purposes (RFC 5280 4.2.1.12) and keyUsage bits (4.2.1.3), as DER
+CLIENT_AUTH, SERVER_AUTH = "1.3.6.1.5.5.7.3.2", "1.3.6.1.5.5.7.3.1"
+KEY_USAGE_BITS = ("digitalSignature", "nonRepudiation", "keyEncipherment", "dataEncipherment", "keyAgreement",
+                  "keyCertSign", "cRLSign", "encipherOnly", "decipherOnly")
+_EKU_OID, _KU_OID = b"\x55\x1d\x25", b"\x55\x1d\x0f"
+
+
+def _tlv(data: bytes, i: int) -> tuple[int, int, int]:
+    """(tag, start of the value, end of the value) of the DER element at ``i``."""
+    tag, n = data[i], data[i + 1]
+    i += 2
+    if n & 0x80:
+        k = n & 0x7F
+        n = int.from_bytes(data[i:i + k], "big")
+        i += k
+    if i + n > len(data):
+        raise ValueError("truncated DER")
+    return tag, i, i + n
+
+
+def _children(data: bytes, start: int, end: int):
+    while start < end:
+        tag, a, b = _tlv(data, start)
+        yield tag, a, b
+        start = b
+
+
+def _oid(raw: bytes) -> str:
+    parts, value = [raw[0] // 40, raw[0] % 40], 0
+    for byte in raw[1:]:
+        value = (value << 7) | (byte & 0x7F)
+        if not byte & 0x80:
+            parts.append(value)
+            value = 0
+    return ".".join(map(str, parts))
+
+
+def certificate_usage(path) -> tuple[set[str] | None, set[str] | None]:
+    """(extendedKeyUsage purposes as dotted OIDs, keyUsage bit names) of a PEM certificate; None where the
+    certificate has no such extension. ConfigError when it cannot be read."""
+    import ssl
+    try:
+        der = ssl.PEM_cert_to_DER_cert(Path(path).read_text())
+        _, a, b = _tlv(der, 0)                                  # Certificate
+        _, a, b = _tlv(der, a)                                  # tbsCertificate
+        eku = ku = None
+        for tag, x, y in _children(der, a, b):
+            if tag != 0xA3:                                     # [3] extensions
+                continue
+            _, x, y = _tlv(der, x)
+            for _, e0, e1 in _children(der, x, y):              # Extension ::= SEQUENCE {oid, critical?, value}
+                parts = list(_children(der, e0, e1))
+                oid = der[parts[0][1]:parts[0][2]]
+                _, v0, v1 = parts[-1]
+                if oid == _EKU_OID:
+                    _, s0, s1 = _tlv(der, v0)
+                    eku = {_oid(der[o0:o1]) for _, o0, o1 in _children(der, s0, s1)}
+                elif oid == _KU_OID:
+                    _, s0, s1 = _tlv(der, v0)
+                    bits = der[s0 + 1:s1]
+                    ku = {name for i, name in enumerate(KEY_USAGE_BITS)
+                          if i // 8 < len(bits) and bits[i // 8] & (0x80 >> (i % 8))}
+        return eku, ku
+    except (OSError, ValueError, IndexError) as exc:
+        raise ConfigError(f"TLS certificate {str(path)!r}: cannot read its extensions ({exc})") from None
+
+
+def check_certificate_usage(path, server: bool = False) -> None:
+    """ConfigError unless the certificate may authenticate a client (extendedKeyUsage clientAuth; a
+    keyUsage, where present, with digitalSignature) and, with ``server``, a server (serverAuth too)."""
+    eku, ku = certificate_usage(path)
+    need = [CLIENT_AUTH] + ([SERVER_AUTH] if server else [])
+    names = {CLIENT_AUTH: "clientAuth", SERVER_AUTH: "serverAuth"}
+    missing = [names[o] for o in need if eku is None or o not in eku]
+    if missing:
+        raise ConfigError(f"TLS certificate {str(path)!r}: its extendedKeyUsage lacks {', '.join(missing)} "
+                          f"({'no extendedKeyUsage' if eku is None else 'has ' + ', '.join(sorted(eku))}); "
+                          f"issue it as the README's recipe does")
+    if ku is not None and "digitalSignature" not in ku:
+        raise ConfigError(f"TLS certificate {str(path)!r}: its keyUsage ({', '.join(sorted(ku)) or 'empty'}) "
+                          f"lacks digitalSignature; issue it as the README's recipe does")
+
+
+def tls_link(root_ca_certificate: str, certificate: str, private_key: str, server: bool = False) -> dict:
     """``transport/link/tls``: mutual TLS with one certificate for listening and connecting; connecting, the
     peer's certificate must name the endpoint's host (``tls/HOST:PORT``: HOST in its subjectAltName, DNS
-    name or IP address), so a certificate of the same CA without that name cannot pose as the daemon."""
+    name or IP address), so a certificate of the same CA without that name cannot pose as the daemon.
+    ``certificate`` must be a client's (:func:`check_certificate_usage`), with ``server`` a server's too."""
     for what, path in (("root CA certificate", root_ca_certificate), ("certificate", certificate),
                        ("private key", private_key)):
         if not Path(path).is_file():
             raise ConfigError(f"TLS {what} {path!r}: no such file")
+    check_certificate_usage(certificate, server=server)
     return {
         "root_ca_certificate": str(root_ca_certificate),
         "enable_mtls": True,
@@ -230,7 +315,7 @@ def daemon_session_extra(config, listen, connect) -> dict:
     extra = {}
     if tls["certificate"]:
         paths = [str((base / tls[k]).resolve()) for k in ("root_ca_certificate", "certificate", "private_key")]
-        extra["transport/link/tls"] = tls_link(*paths)
+        extra["transport/link/tls"] = tls_link(*paths, server=bool(listen))   # it serves where it listens
     check_endpoints(list(listen) + list(connect), bool(extra), "security")
     if acl["enabled"]:
         own = [certificate_common_name(extra["transport/link/tls"]["listen_certificate"])] if extra else []

@@ -51,8 +51,8 @@ def make_certificates(directory: Path, names, servers=(), hosts=("localhost", "1
 
     The trust layout of the README: the names in ``servers`` (daemons, routers: what clients connect to)
     get ``hosts`` in their subjectAltName (``servers`` as a dict: ``{name: hosts}``) and may serve and
-    connect (extendedKeyUsage serverAuth, clientAuth); every other certificate is a client's only
-    (clientAuth, no subjectAltName), so a client checking the name on connect (``verify_name_on_connect``)
+    connect (extendedKeyUsage serverAuth, clientAuth; keyUsage digitalSignature, keyEncipherment); every
+    other certificate is a client's only (clientAuth, digitalSignature, no subjectAltName), so a client checking the name on connect (``verify_name_on_connect``)
     never takes it for the daemon."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -66,8 +66,9 @@ def make_certificates(directory: Path, names, servers=(), hosts=("localhost", "1
     for name in names:
         san = ",".join(f"IP:{h}" if h.replace(".", "").isdigit() or ":" in h else f"DNS:{h}"
                        for h in servers.get(name, ()))
-        ext = (f"subjectAltName={san}\nextendedKeyUsage=serverAuth,clientAuth\n" if name in servers
-               else "extendedKeyUsage=clientAuth\n")
+        ext = (f"subjectAltName={san}\nextendedKeyUsage=serverAuth,clientAuth\n"
+               "keyUsage=critical,digitalSignature,keyEncipherment\n" if name in servers
+               else "extendedKeyUsage=clientAuth\nkeyUsage=critical,digitalSignature\n")
         (directory / f"{name}.ext").write_text(ext)
         openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
                 "-subj", f"/CN={name}")

@@ -220,3 +220,4 @@ security:
     enabled: false                # zenoh ACL, default deny: needs tls
     operators: []                 # certificate CNs that may command (enable, goto, run, reset, ...)
     viewers: []                   # CNs that may only read (state, status, list, alive) and estop
+  allow_open: false               # true: listen beyond loopback without access_control (anyone who reaches it commands the arm)

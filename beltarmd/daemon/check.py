@@ -109,6 +109,13 @@ def check_config(config) -> dict:
         problem = directory_problem(what, path)
         if problem:
             report["errors"].append(problem)
+    from ..io.zenoh_security import _is_loopback
+    open_listen = [ep for ep in config["zenoh"]["listen"] if not _is_loopback(ep)]
+    if open_listen and not config["security"]["access_control"]["enabled"]:
+        (report["warnings"] if config["security"]["allow_open"] else report["errors"]).append(
+            f"zenoh.listen {open_listen} is beyond loopback without security.access_control: anyone who reaches "
+            f"it could move the arm" + ("" if config["security"]["allow_open"] else
+                                        "; set up security.tls and access_control, or security.allow_open: true"))
     report["ok"] = not report["errors"]
     return report
 

@@ -201,6 +201,7 @@ SECURITY = Checked(Struct({
     "tls": (SECURITY_TLS, lambda: {k: None for k in _TLS_KEYS}),
     "access_control": (SECURITY_ACCESS, lambda: SECURITY_ACCESS.check({}, ("security", "access_control"),
                                                                        Context("", {}))),
+    "allow_open": (Bool(), False),     # listen beyond loopback without access_control (anyone may command)
 }), lambda s: "access_control.enabled needs tls (clients are told apart by their certificate's common name)"
     if s["access_control"]["enabled"] and not s["tls"]["certificate"] else None)
 

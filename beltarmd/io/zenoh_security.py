@@ -294,6 +294,8 @@ def check_endpoints(endpoints, tls: bool, what: str) -> None:
 
 
 def _is_loopback(endpoint: str) -> bool:
+    if endpoint.startswith("unixsock-stream/"):
+        return True                    # a socket file on this machine (its directory's mode says who)
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
     if host == "localhost":
         return True
@@ -306,8 +308,8 @@ def _is_loopback(endpoint: str) -> bool:
 def daemon_session_extra(config, listen, connect) -> dict:
     """The zenoh config entries (path -> value) the ``security`` section asks for; checks the endpoints.
 
-    ``listen``/``connect``: the endpoints the session will use. Listening beyond loopback without TLS
-    and access control is allowed but logged as a warning.
+    ``listen``/``connect``: the endpoints the session will use. Listening beyond loopback without access
+    control is refused unless ``security.allow_open`` is true (then logged as a warning).
     """
     section = config["security"]
     tls, acl = section["tls"], section["access_control"]
@@ -322,6 +324,11 @@ def daemon_session_extra(config, listen, connect) -> dict:
         extra["access_control"] = access_control(config.arm_id, acl["operators"], acl["viewers"], acl["routers"],
                                                  simulators=own)
     elif any(not _is_loopback(ep) for ep in listen):
-        log.warning("listening on %s without security.access_control: anyone who reaches it may move the arm",
-                    ", ".join(ep for ep in listen if not _is_loopback(ep)))
+        beyond = ", ".join(ep for ep in listen if not _is_loopback(ep))
+        if not section.get("allow_open"):
+            raise ConfigError(f"zenoh would listen on {beyond} without security.access_control: anyone who "
+                              f"reaches it could move the arm; set up security.tls and access_control, or "
+                              f"security.allow_open: true to allow it")
+        log.warning("listening on %s without security.access_control (security.allow_open): anyone who reaches "
+                    "it may move the arm", beyond)
     return extra

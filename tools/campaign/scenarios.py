@@ -534,6 +534,75 @@ def fuzzed_payloads(c: Campaign, examples: int = 10_000):
                   f"{out['tracebacks']} tracebacks in the daemon's log{fails}")
 
 
+def _rss_mb(pid: int) -> float:
+    """Resident memory of process ``pid`` (MB; nan when it is gone)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return math.nan
+
+
+def _link_pid(rig: Rig) -> int | None:
+    """The daemon's link process (``python -m beltarmd.daemon.link``), or None."""
+    out = subprocess.run(["pgrep", "-P", str(rig.daemon.proc.pid)], capture_output=True, text=True).stdout
+    for pid in map(int, out.split()):
+        try:
+            if b"beltarmd.daemon.link" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                return pid
+        except OSError:
+            continue
+    return None
+
+
+ESTOP_FLOOD_GROWTH_MB = 64.0     # the control and the link process may each grow this much (allocator, zenoh)
+ESTOP_FLOOD_LOG_BYTES = 100_000  # the daemon's log may grow this much for the whole flood
+
+
+@scenario("viewer_floods_estop_with_large_reasons")
+def estop_flood(c: Campaign, estops: int = 100, reason_bytes: int = 900_000):
+    """A client allowed to estop (every viewer is) sends ``estops`` estops with ``reason_bytes`` reasons, some
+    with a forged log line in them, as fast as it gets replies: each one answered and the arm in FAULT, the
+    link process the same one and answering ``status``, the control and link processes' memory and the log
+    bounded, the faults kept short; once the flood stops, a reset clears the FAULT and the arm moves again."""
+    rig = c.rig
+    _home(rig)
+    link = _link_pid(rig)
+    daemon_pid = rig.daemon.proc.pid
+    rss0 = {"control": _rss_mb(daemon_pid), "link": _rss_mb(link) if link else math.nan}
+    log0 = len(rig.daemon.output())
+    forged = "\n2026-12-23 10:00:00,000 beltarmd INFO mode FAULT -> DISABLED (reset)\n"
+    bad, t0 = [], time.monotonic()
+    for i in range(estops):
+        reply = rig.request("estop", reason=f"flood {i}{forged if i % 10 == 0 else ' '}" + "r" * reason_bytes)
+        if not (reply.get("ok") and reply.get("mode") == "FAULT"):
+            bad.append(reply)
+    seconds = time.monotonic() - t0
+    status = rig.status()
+    rss1 = {"control": _rss_mb(daemon_pid), "link": _rss_mb(link) if link else math.nan}
+    growth = {k: rss1[k] - rss0[k] for k in rss0}
+    log_growth = len(rig.daemon.output()) - log0
+    forged_lines = rig.daemon.output()[log0:].count("\n2026-12-23 10:00:00,000")
+    faults = status.get("faults", [])
+    same_link = link is not None and _link_pid(rig) == link and status.get("link_restarts") == 0
+    rig.recover()                                    # the operator's reset once the flood stopped
+    g = rig.client.goto(HOME, wait=True, timeout_s=10)
+    held = (not bad and status.get("mode") == "FAULT" and same_link
+            and all(v <= ESTOP_FLOOD_GROWTH_MB for v in growth.values())
+            and log_growth <= ESTOP_FLOOD_LOG_BYTES and forged_lines == 0
+            and len(faults) <= 16 and all(len(f) <= 200 for f in faults) and g.get("state") == "reached")
+    return held, (f"{estops} estops with {reason_bytes / 1e3:.0f} kB reasons in {seconds:.1f} s: {estops - len(bad)} "
+                  f"answered FAULT{', e.g. ' + str(bad[0])[:120] if bad else ''}; link process "
+                  f"{'the same, answering' if same_link else 'NOT the same'} (restarts {status.get('link_restarts')}); "
+                  f"RSS growth control {growth['control']:+.1f} MB, link {growth['link']:+.1f} MB (bound "
+                  f"{ESTOP_FLOOD_GROWTH_MB:g}); log +{log_growth} bytes (bound {ESTOP_FLOOD_LOG_BYTES}), forged lines "
+                  f"{forged_lines}; faults {len(faults)} kept (longest {max(map(len, faults), default=0)} chars), "
+                  f"{status.get('faults_dropped')} dropped, {status.get('estops_coalesced')} estops coalesced; "
+                  f"after the reset a goto home: {g.get('state')}")
+
+
 def _off_the_loop_core(pid: int, rig: Rig) -> None:
     """Keep a client process (started just now, no threads yet) off the loop's core: on the arm's computer
     the loop has its core to itself (isolcpus) and clients run elsewhere; on this 2-core machine a

@@ -47,6 +47,7 @@ from scipy.linalg import solve_discrete_are
 from ..model.arm import Arm, inverse_dynamics_difference, load_arm
 from .compliant_dynamics import MU, MU_DOT, NQ, NU, NX, THETA, THETA_DOT, CompliantDynamics, CompliantParameters
 from .delayed import NZ, linearise, rollout
+from .ilqr import ILQR, ILQROptions
 from .library import Trajectory
 
 NY = 2 * NQ          # measured: mu, mu_dot
@@ -118,39 +119,64 @@ def _cost_matrices(dyn: CompliantDynamics, w: BeltWeights):
             w.command * np.eye(NU))
 
 
-def backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref, reg: float = 0.0):
-    """Riccati recursion with the cost's linear terms: (K (n, 4, 20), k (n, 4), expected (d1, d2))."""
-    n = len(A)
-    K = np.empty((n, NU, NZ))
-    kff = np.empty((n, NU))
-    Vx = Qf @ (zs[n] - z_ref[n])
-    Vxx = Qf.copy()
-    d1 = d2 = 0.0
-    for j in range(n - 1, -1, -1):
-        Aj, Bj = A[j], B[j]
-        lx = Q @ (zs[j] - z_ref[j])
-        lu = R @ (ws[j] - w_ref[j])
-        VA = Vxx @ Aj
-        Qx = lx + Aj.T @ Vx
-        Qu = lu + Bj.T @ Vx
-        Qxx = Q + Aj.T @ VA
-        Quu = R + Bj.T @ Vxx @ Bj
-        Qux = Bj.T @ VA
-        Quu_r = Quu + reg * np.eye(NU)
-        K[j] = -np.linalg.solve(Quu_r, Qux)
-        kff[j] = -np.linalg.solve(Quu_r, Qu)
-        d1 += kff[j] @ Qu
-        d2 += kff[j] @ Quu @ kff[j]
-        Vx = Qx + K[j].T @ Quu @ kff[j] + K[j].T @ Qu + Qux.T @ kff[j]
-        Vxx = Qxx + K[j].T @ Quu @ K[j] + K[j].T @ Qux + Qux.T @ K[j]
-        Vxx = 0.5 * (Vxx + Vxx.T)
-    return K, kff, (d1, d2)
+class BeltSteps:
+    """The delayed compliant model's ticks as the solver's steps (:class:`.ilqr.ArmSteps`' interface):
+    z_{j+1} = [F(x_j, p_j; v_des_j), w_j], each command clipped to the motors' ``limit``."""
+
+    def __init__(self, dyn: CompliantDynamics, v_des: np.ndarray, h: float, limit: np.ndarray):
+        self.dyn, self.v_des, self.h, self.limit = dyn, v_des, h, limit
+        self.nx, self.nu = NZ, NU
+        self.motor_map = np.eye(NU)              # the decisions are the motor torques
+
+    def rollout(self, x0, u_ff, gains=None, x_ref=None, limit=None, H=None, project=None):
+        """w_j = u_ff[j] + gains[j] (z_j - x_ref[j]), clipped to the motors' limits (the solver's box is off)."""
+        return rollout(self.dyn, x0, u_ff, self.v_des, self.h, None if gains is None else -gains, x_ref, self.limit)
+
+    def derivatives(self, xs, us) -> np.ndarray:
+        A, B, _ = linearise(self.dyn, xs, self.v_des, self.h)
+        return np.concatenate([A, B], axis=2)
 
 
-def total_cost(Q, R, Qf, zs, ws, z_ref, w_ref) -> float:
-    e, u = zs - z_ref, ws - w_ref
-    return float(0.5 * (np.einsum("ki,ij,kj->", e[:-1], Q, e[:-1]) + np.einsum("ki,ij,kj->", u, R, u))
-                 + 0.5 * e[-1] @ Qf @ e[-1])
+@dataclass
+class TrackingCost:
+    """sum_j 1/2 (z_j - z_ref,j)^T Q (z_j - z_ref,j) + 1/2 (w_j - w_ref,j)^T R (w_j - w_ref,j) + terminal
+    1/2 e_N^T Q_f e_N (full matrices), with the stage matrices the solver's backward pass takes."""
+
+    Q: np.ndarray
+    R: np.ndarray
+    Qf: np.ndarray
+    z_ref: np.ndarray      # (N+1, 20)
+    w_ref: np.ndarray      # (N, 4)
+
+    def total(self, zs, ws) -> float:
+        e, u = zs - self.z_ref, ws - self.w_ref
+        return float(0.5 * (np.einsum("ki,ij,kj->", e[:-1], self.Q, e[:-1]) + np.einsum("ki,ij,kj->", u, self.R, u))
+                     + 0.5 * e[-1] @ self.Qf @ e[-1])
+
+    def stage_matrices(self, zs, ws) -> np.ndarray:
+        """L (N, nz, nz) over [dw, dz, 1]: [[R, 0, l_w], [0, Q, l_z], [l_w^T, l_z^T, 0]]."""
+        n, nu, nx = len(ws), NU, NZ
+        L = np.zeros((n, nu + nx + 1, nu + nx + 1))
+        L[:, :nu, :nu] = self.R
+        L[:, nu:nu + nx, nu:nu + nx] = self.Q
+        lw = (ws - self.w_ref) @ self.R.T
+        lz = (zs[:-1] - self.z_ref[:-1]) @ self.Q.T
+        L[:, :nu, -1] = L[:, -1, :nu] = lw
+        L[:, nu:nu + nx, -1] = L[:, -1, nu:nu + nx] = lz
+        return L
+
+    def terminal_value(self, z_n) -> np.ndarray:
+        V = np.zeros((NZ + 1, NZ + 1))
+        V[:NZ, :NZ] = self.Qf
+        V[:NZ, NZ] = V[NZ, :NZ] = self.Qf @ (z_n - self.z_ref[-1])
+        return V
+
+
+# the solver's options for the tracking problem: any decrease accepted (no ratio band, no extrapolation),
+# halving 8 times at most, no regularisation (a failed line search ends the solve), no step tolerance:
+# converged once an accepted step gains less than 1e-4 of the cost
+BELT_OPTIONS = dict(step_tolerance=0.0, backtracking=0.5, max_backtracks=7, accept_ratio=(0.0, np.inf),
+                    reg_initial=0.0, reg_min=1.0, reg_max=0.0, max_extrapolation=1.0, cost_tolerance=1e-4)
 
 
 NP = 2 * NQ + 1      # the observer's unknowns q = [d, epsilon, m]: a joint torque disturbance (Nm), each belt's
@@ -320,36 +346,25 @@ def plan_belt_tracking(arm: Arm, trajectory: Trajectory, correction: np.ndarray 
     K_goal, P_goal, L_goal = steady_state_gains(A_goal[0], B_goal[0], G_goal, Q, R, w8, h)
     Qf = Qf + P_goal
 
-    # first nominal: the plan's commands under TVLQR gains about the reference itself
-    A, B, _ = linearise(dyn, z_ref[:-1], v_des, h)
-    K, _, _ = backward_pass(A, B, Q, R, Qf, z_ref, w_ref, z_ref, w_ref)
-    zs, ws = rollout(dyn, z0, w_ref, v_des, h, -K, z_ref[:-1], limit)
-    J = total_cost(Q, R, Qf, zs, ws, z_ref, w_ref)
-    history = [J]
-    reg = 0.0
-    for it in range(iterations):
-        A, B, _ = linearise(dyn, zs[:-1], v_des, h)
-        K, kff, (d1, d2) = backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref, reg)
-        alpha, accepted = 1.0, False
-        for _ in range(8):
-            zn, wn = rollout(dyn, z0, ws + alpha * kff, v_des, h, -K, zs[:-1], limit)
-            Jn = total_cost(Q, R, Qf, zn, wn, z_ref, w_ref)
-            if np.isfinite(Jn) and Jn < J:
-                accepted = True
-                break
-            alpha *= 0.5
+    # iLQR (the package's one solver, :mod:`.ilqr`) from the first nominal: the plan's commands under TVLQR
+    # gains about the reference itself
+    steps = BeltSteps(dyn, v_des, h, limit)
+    cost = TrackingCost(Q, R, Qf, z_ref, w_ref)
+    solver = ILQR(steps, cost, h, None, ILQROptions(max_iterations=iterations, **BELT_OPTIONS))
+    F, L = solver._stage_models(z_ref, w_ref)
+    K = solver.backward(F, L, z_ref[-1], w_ref, 0.0)[0][:, :, :NZ]
+
+    def logged(record):
         if log:
-            log(f"belt iLQR {it + 1}: cost {J:.6g} -> {Jn:.6g} (alpha {alpha:g})")
-        if not accepted:
-            break
-        improvement = (J - Jn) / max(J, 1e-12)
-        zs, ws, J = zn, wn, Jn
-        history.append(J)
-        if improvement < 1e-4:
-            break
+            log(f"belt iLQR {record['iteration']}: cost {record['cost']:.6g} (alpha {record['alpha']:g})")
+
+    result = solver.solve(z0, w_ref, logged, K, z_ref[:-1])
+    zs, ws, J = result.xs, result.us, result.cost
+    history = [result.initial_cost] + [r["cost"] for r in result.history if r["alpha"] > 0]
     # the gains about the final nominal
     A, B, E = linearise(dyn, zs[:-1], v_des, h)
-    K, _, _ = backward_pass(A, B, Q, R, Qf, zs, ws, z_ref, w_ref)
+    F, L = solver._stage_models(zs, ws)
+    K = solver.backward(F, L, zs[-1], ws, 0.0)[0][:, :, :NZ]       # the policy's dw = K dz (the file's gain: -K)
     beta = belt_stiffness_torque(dyn, zs[:-1])
     theta_ddot = np.diff(zs[:, THETA_DOT], axis=0) / h            # over each interval of the nominal
     payload = payload_regressor(arm, zs[:-1, THETA], zs[:-1, THETA_DOT], theta_ddot)

@@ -17,6 +17,14 @@ zeta_max) with OSQP, then the exact solution on its active set; clamped motors g
 In the forward pass a control that leaves the box is projected onto it in the metric of the knot's Q_uu
 (a per-motor clip would break couplings the cost imposes, e.g. zeta_3 = zeta_4 under joint space's large
 R_44, and stall the line search), so every control of the result satisfies the limits exactly.
+
+One solver for every problem of the package: the arm's rigid RK4 steps (:class:`ArmSteps`, the goal
+planner and ``beltarm plan``) and the compliant arm with the command delay (``belt_lqr.BeltSteps``, the
+belt-aware tracking gains) are both *steps* objects (``nx``, ``nu``, ``motor_map``, ``rollout``,
+``derivatives``), the costs give the stage matrices (``stage_matrices``, else the diagonal quadratic's
+pieces). The per-knot loops run compiled when :mod:`.kernels` applies (the rollout, the RK4
+derivatives, the backward pass with its box policy; the same algebra as the Python loops here, which
+stay as the reference and the fallback).
 """
 from __future__ import annotations
 
@@ -28,11 +36,12 @@ import osqp
 import scipy.sparse as sp
 from scipy.linalg import lapack
 
+from . import kernels
 from .cost import QuadraticCost
 from .dynamics import ArmDynamics
 from .integrator import rk4_derivatives, rollout
 
-NX, NU = 8, 4
+NX, NU = 8, 4      # the arm's state and control (other steps objects bring their own sizes)
 NZ = NU + NX + 1   # z = [du, dx, 1]
 
 
@@ -63,6 +72,7 @@ class ILQRResult:
     solve_s: float
     history: list = field(default_factory=list)   # per iteration: cost, alpha, reg, max_step
     timings_s: dict = field(default_factory=dict)  # derivatives / backward / forward totals
+    initial_cost: float = float("nan")             # J of the initial rollout
 
 
 class MotorBoxQP:
@@ -98,73 +108,131 @@ class MotorBoxQP:
         return np.clip(exact, lo, hi), clamped
 
 
-class ILQR:
-    """iLQR on RK4 steps of ``dyn`` with ``cost``; ``motor_limit`` (4,) Nm bounds |zeta| (None: no limits)."""
+class ArmSteps:
+    """The rigid arm's RK4 steps with zero-order hold for the solver: the forward pass and the steps'
+    derivatives, compiled (:mod:`.kernels`) when the model is a chain they handle, else the Python loops
+    of :mod:`.integrator`."""
 
-    def __init__(self, dyn: ArmDynamics, cost: QuadraticCost, dt: float,
+    def __init__(self, dyn: ArmDynamics, dt: float):
+        self.dyn, self.dt = dyn, dt
+        self.nx, self.nu = dyn.nx, dyn.nu
+        self.motor_map = dyn.motor_map
+        self.chain = kernels.chain_of(dyn.model) if kernels.available() else None
+        self._control_map = None if dyn.joint_control else np.ascontiguousarray(dyn.control_map)
+        identity = np.array_equal(dyn.motor_map, np.eye(dyn.nu))
+        self._motor_map = None if identity else np.ascontiguousarray(dyn.motor_map)
+        self._motor_inv = None if identity else np.linalg.inv(dyn.motor_map)
+
+    @property
+    def compiled(self) -> bool:
+        return self.chain is not None
+
+    def rollout(self, x0, u_ff, gains=None, x_ref=None, limit=None, H=None, project=None):
+        """xs, us of u_k = u_ff[k] + gains[k] (x_k - x_ref[k]); outside the box ``limit``: projected in the
+        metric of H's Q_uu (compiled) or by ``project(k, u)`` (Python), else clipped in motor space."""
+        if self.chain is None:
+            return rollout(self.dyn, x0, u_ff, self.dt, gains, x_ref, limit, project)
+        offset = u_ff if gains is None else u_ff - np.einsum("kij,kj->ki", gains, x_ref[:len(u_ff)])
+        return kernels.rollout(self.chain, x0, offset, gains, self._control_map, limit, self._motor_map,
+                               self._motor_inv, H if limit is not None else None, self.dt)
+
+    def derivatives(self, xs, us) -> np.ndarray:
+        """[A B] (N, nx, nx + nu) of the steps at the knots xs (N, nx), us (N, nu)."""
+        if self.chain is None:
+            return rk4_derivatives(self.dyn, xs, us, self.dt)
+        return kernels.derivatives(self.chain, xs, us, self._control_map, self.dt)
+
+
+class ILQR:
+    """iLQR on the steps of ``dyn`` (an :class:`.dynamics.ArmDynamics`: its RK4 steps, or a steps object of
+    the same interface as :class:`ArmSteps`) with ``cost``; ``motor_limit`` (nu,) Nm bounds |zeta| (None:
+    no limits)."""
+
+    def __init__(self, dyn, cost: QuadraticCost, dt: float,
                  motor_limit: np.ndarray | None = None, options: ILQROptions | None = None):
+        self.steps = ArmSteps(dyn, dt) if isinstance(dyn, ArmDynamics) else dyn
         self.dyn, self.cost, self.dt = dyn, cost, dt
+        self.nx, self.nu = self.steps.nx, self.steps.nu
         self.motor_limit = None if motor_limit is None else np.asarray(motor_limit, dtype=float)
         self.options = options or ILQROptions()
-        self.motor_map = dyn.motor_map               # zeta = motor_map u
-        self.control_of_motor = np.linalg.inv(dyn.motor_map)   # u = control_of_motor zeta
-        self._qp = MotorBoxQP() if self.motor_limit is not None else None
+        self.motor_map = self.steps.motor_map               # zeta = motor_map u
+        self.control_of_motor = np.linalg.inv(self.motor_map)   # u = control_of_motor zeta
+        self._identity_map = np.array_equal(self.motor_map, np.eye(self.nu))
+        self._qp = MotorBoxQP(self.nu) if self.motor_limit is not None else None
+        self.compiled = kernels.available()                 # the backward pass (any steps object)
 
     # ------------------------------------------------------------------ the problem's pieces
     def rollout(self, x0, u_ff, gains=None, x_ref=None, H=None):
         """Forward pass; with the stage models H, a control outside the box is projected onto it in the
         metric of Q_uu (the feasible control the quadratic model prefers), else clipped per motor."""
         project = None
+        nu = self.nu
         if H is not None and self.motor_limit is not None:
             T, limit = self.control_of_motor, self.motor_limit
 
             def project(k, u):
-                Qww = T.T @ H[k, :NU, :NU] @ T
+                Qww = T.T @ H[k, :nu, :nu] @ T
                 w, _ = self._qp.solve(Qww, -Qww @ (self.motor_map @ u), -limit, limit)
                 return T @ w
-        return rollout(self.dyn, x0, u_ff, self.dt, gains, x_ref, self.motor_limit, project)
+        return self.steps.rollout(x0, u_ff, gains, x_ref, self.motor_limit, H, project)
 
     def _stage_models(self, xs, us):
-        """F (N, 9, 13) and L (N, 13, 13) of the backward pass at the nominal trajectory."""
+        """F (N, nx+1, nz) and L (N, nz, nz) of the backward pass at the nominal trajectory (nz = nu + nx + 1)."""
         n = len(us)
-        AB = rk4_derivatives(self.dyn, xs[:-1], us, self.dt)
-        F = np.zeros((n, NX + 1, NZ))
-        F[:, :NX, :NU] = AB[:, :, NX:]
-        F[:, :NX, NU:NU + NX] = AB[:, :, :NX]
-        F[:, NX, NZ - 1] = 1.0
+        nx, nu = self.nx, self.nu
+        nz = nu + nx + 1
+        AB = self.steps.derivatives(xs[:-1], us)
+        F = np.zeros((n, nx + 1, nz))
+        F[:, :nx, :nu] = AB[:, :, nx:]
+        F[:, :nx, nu:nu + nx] = AB[:, :, :nx]
+        F[:, nx, nz - 1] = 1.0
+        stage = getattr(self.cost, "stage_matrices", None)     # a cost with full matrices (belt_lqr)
+        if stage is not None:
+            return F, stage(xs, us)
         lx, lu = self.cost.running_gradients(xs, us)
-        L = np.zeros((n, NZ, NZ))
-        idx_u, idx_x = np.arange(NU), np.arange(NU, NU + NX)
+        L = np.zeros((n, nz, nz))
+        idx_u, idx_x = np.arange(nu), np.arange(nu, nu + nx)
         L[:, idx_u, idx_u] = self.cost.dt * self.cost.R
         L[:, idx_x, idx_x] = self.cost.running_state_curvature(xs)
-        L[:, :NU, -1] = L[:, -1, :NU] = lu
-        L[:, NU:NU + NX, -1] = L[:, -1, NU:NU + NX] = lx
+        L[:, :nu, -1] = L[:, -1, :nu] = lu
+        L[:, nu:nu + nx, -1] = L[:, -1, nu:nu + nx] = lx
         extra = getattr(self.cost, "running_hessians", None)   # a cost beyond the quadratic: [u, x] blocks
         if extra is not None:                                  # (velocity_limits, MotorLossCost)
-            L[:, :NU + NX, :NU + NX] += extra(xs, us)
+            L[:, :nu + nx, :nu + nx] += extra(xs, us)
         return F, L
 
     def _terminal_value(self, x_n):
-        V = np.zeros((NX + 1, NX + 1))
-        V[np.arange(NX), np.arange(NX)] = self.cost.Qf
-        V[:NX, NX] = V[NX, :NX] = self.cost.terminal_gradient(x_n)
+        terminal = getattr(self.cost, "terminal_value", None)
+        if terminal is not None:
+            return terminal(x_n)
+        nx = self.nx
+        V = np.zeros((nx + 1, nx + 1))
+        V[np.arange(nx), np.arange(nx)] = self.cost.Qf
+        V[:nx, nx] = V[nx, :nx] = self.cost.terminal_gradient(x_n)
         return V
 
     # ------------------------------------------------------------------ backward pass
-    def backward(self, F, L, x_n, us, reg):
-        """Policies G (N, 4, 9) = [K | k] and the stage models H (N, 13, 13); None if Q_uu is not PD."""
-        n = len(F)
-        G = np.empty((n, NU, NX + 1))
-        Hs = np.empty((n, NZ, NZ))
-        V = self._terminal_value(x_n)
-        P = np.zeros((NZ, NX + 1))
-        P[NU:] = np.eye(NX + 1)
-        FtF = np.einsum("nij,nik->njk", F[:, :NX], F[:, :NX]) * reg if reg > 0 else None
+    def backward(self, F, L, x_n, us, reg, compiled: bool | None = None):
+        """Policies G (N, nu, nx+1) = [K | k] and the stage models H (N, nz, nz); None if Q_uu is not PD.
+        ``compiled``: the kernel (default: when available) or the Python loop (the reference)."""
         limit = self.motor_limit
+        z_nom = None if limit is None else us @ self.motor_map.T
+        if self.compiled if compiled is None else compiled:
+            return kernels.backward(F, L, self._terminal_value(x_n), reg, limit, z_nom,
+                                    None if self._identity_map else self.motor_map,
+                                    None if self._identity_map else self.control_of_motor)
+        nx, nu = self.nx, self.nu
+        nz = nu + nx + 1
+        n = len(F)
+        G = np.empty((n, nu, nx + 1))
+        Hs = np.empty((n, nz, nz))
+        V = self._terminal_value(x_n)
+        P = np.zeros((nz, nx + 1))
+        P[nu:] = np.eye(nx + 1)
+        FtF = np.einsum("nij,nik->njk", F[:, :nx], F[:, :nx]) * reg if reg > 0 else None
         if limit is not None:
-            z_nom = self.dyn.motor_torques(us)
             bound = limit * (1.0 + 1e-12)
-            motor_map = None if np.array_equal(self.motor_map, np.eye(NU)) else self.motor_map
+            motor_map = None if self._identity_map else self.motor_map
         dposv = lapack.dposv
         matmul = np.matmul
         for k in range(n - 1, -1, -1):
@@ -173,31 +241,32 @@ class ILQR:
             matmul(Fk.T, V @ Fk, out=H)
             H += L[k]
             Hr = H if FtF is None else H + FtF[k]
-            _, X, info = dposv(Hr[:NU, :NU], Hr[:NU, NU:])
+            _, X, info = dposv(Hr[:nu, :nu], Hr[:nu, nu:])
             if info != 0:
                 return None
-            P[:NU] = -X
+            P[:nu] = -X
             if limit is not None:
-                step = X[:, NX] if motor_map is None else motor_map @ X[:, NX]
+                step = X[:, nx] if motor_map is None else motor_map @ X[:, nx]
                 if (np.abs(z_nom[k] - step) > bound).any():
-                    P[:NU] = self._box_policy(Hr, z_nom[k])
-            G[k] = P[:NU]
+                    P[:nu] = self._box_policy(Hr, z_nom[k])
+            G[k] = P[:nu]
             V = P.T @ (H @ P)
         return G, Hs
 
     def _box_policy(self, H, z_nom):
         """G = [K | k] at a knot where the step would leave the motor torque box (Tassa 2014, in motor space)."""
+        nx, nu = self.nx, self.nu
         T = self.control_of_motor                     # du = T dw, dw: motor torque step (Nm)
-        Qww = T.T @ H[:NU, :NU] @ T
-        Qwz = T.T @ H[:NU, NU:]                       # [Q_wx | q_w] (4, 9)
-        q_w = Qwz[:, NX]
+        Qww = T.T @ H[:nu, :nu] @ T
+        Qwz = T.T @ H[:nu, nu:]                       # [Q_wx | q_w] (nu, nx+1)
+        q_w = Qwz[:, nx]
         lo, hi = -self.motor_limit - z_nom, self.motor_limit - z_nom
         w, clamped = self._qp.solve(Qww, q_w, lo, hi)
         free = ~clamped
-        Gw = np.zeros((NU, NX + 1))
-        Gw[:, NX] = w
+        Gw = np.zeros((nu, nx + 1))
+        Gw[:, nx] = w
         if free.any():   # feedback on the free motors only
-            Gw[free, :NX] = -np.linalg.solve(Qww[np.ix_(free, free)], Qwz[free, :NX])
+            Gw[free, :nx] = -np.linalg.solve(Qww[np.ix_(free, free)], Qwz[free, :nx])
         return T @ Gw
 
     # ------------------------------------------------------------------ the solver
@@ -210,7 +279,8 @@ class ILQR:
         t_start = time.perf_counter()
         timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
         xs, us = self.rollout(x0, np.asarray(us_init, dtype=float), gains_init, xs_init)
-        J = self.cost.total(xs, us)
+        J = J_initial = self.cost.total(xs, us)
+        nx = self.nx
         reg = o.reg_initial
         history = []
         converged = False
@@ -236,7 +306,7 @@ class ILQR:
                     break
                 continue
             G, Hs = out
-            ks = G[:, :, NX]
+            ks = G[:, :, nx]
             max_step = float(np.abs(ks).max())
             if max_step < o.step_tolerance:
                 converged = True
@@ -244,12 +314,12 @@ class ILQR:
                 if callback:
                     callback(history[-1])
                 break
-            d1 = float(np.einsum("ni,ni->", ks, Hs[:, :NU, -1]))
-            d2 = float(np.einsum("ni,nij,nj->", ks, Hs[:, :NU, :NU], ks))
+            d1 = float(np.einsum("ni,ni->", ks, Hs[:, :self.nu, -1]))
+            d2 = float(np.einsum("ni,nij,nj->", ks, Hs[:, :self.nu, :self.nu], ks))
             t2 = time.perf_counter()
             alpha, accepted = 1.0, False
             for _ in range(o.max_backtracks + 1):
-                xs_new, us_new = self.rollout(x0, us + alpha * ks, G[:, :, :NX], xs, Hs)
+                xs_new, us_new = self.rollout(x0, us + alpha * ks, G[:, :, :nx], xs, Hs)
                 J_new = self.cost.total(xs_new, us_new)
                 expected = -(alpha * d1 + 0.5 * alpha * alpha * d2)
                 if expected > 0:
@@ -270,7 +340,7 @@ class ILQR:
                 b = 2.0 * (J_new - J - d1)
                 if b > 0 and -d1 / b > 1.5:
                     alpha_fit = min(-d1 / b, extrapolation_cap)
-                    xs_fit, us_fit = self.rollout(x0, us + alpha_fit * ks, G[:, :, :NX], xs, Hs)
+                    xs_fit, us_fit = self.rollout(x0, us + alpha_fit * ks, G[:, :, :nx], xs, Hs)
                     J_fit = self.cost.total(xs_fit, us_fit)
                     if J_fit < J_new:
                         xs_new, us_new, J_new, alpha = xs_fit, us_fit, J_fit, alpha_fit
@@ -295,7 +365,7 @@ class ILQR:
             if reg > o.reg_max:
                 break
         if G is None:   # no successful backward pass: no gains to give
-            G = np.zeros((len(us), NU, NX + 1))
-        return ILQRResult(xs=xs, us=us, gains=G[:, :, :NX].copy(), cost=J, iterations=iteration,
+            G = np.zeros((len(us), self.nu, nx + 1))
+        return ILQRResult(xs=xs, us=us, gains=G[:, :, :nx].copy(), cost=J, iterations=iteration,
                           converged=converged, solve_s=time.perf_counter() - t_start, history=history,
-                          timings_s=timings)
+                          timings_s=timings, initial_cost=J_initial)

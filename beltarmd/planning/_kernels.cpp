@@ -1,0 +1,718 @@
+// Compiled inner loops of the iLQR (beltarmd/planning/kernels.py is the Python side and the reference).
+//
+// The arm is a serial chain of revolute joints (Pinocchio's RX / RY / RZ / RevoluteUnaligned), given as
+// flat arrays taken from the Pinocchio model (kernels.chain_of): per joint its placement in the parent's
+// frame, its axis, its body's spatial inertia (mass, centre of mass, rotational inertia at the centre of
+// mass) and its armature; gravity. The dynamics follow Pinocchio's conventions (spatial vectors
+// [linear; angular] in each joint's frame): RNEA, the joint-space inertia by RNEA with unit
+// accelerations, a = M^-1 (tau - b); the derivatives of a by the implicit function theorem,
+// da/d[q, v] = -M^-1 dRNEA(q, v, a)/d[q, v], the RNEA differentiated by forward-mode dual numbers (exact,
+// as Pinocchio's computeABADerivatives), da/dtau = M^-1.
+//
+// Entry points (plain C, called through ctypes with C-contiguous float64 arrays):
+//   bk_rollout      the iLQR forward pass: RK4 with zero-order hold over all knots, u = offset + K x,
+//                   controls outside the motor box projected in the metric of the knot's Q_uu or clipped
+//   bk_derivatives  [A B] of every RK4 step (the chain rule through the four stages)
+//   bk_backward     the Riccati backward pass on stacked stage models, with the box-constrained policy
+//   bk_box_qp       the 4-variable box QP of both (exact: the active set by enumeration)
+// No Python objects are touched: the module init exists only so that setuptools builds it as an extension.
+#include <Python.h>
+
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"   // the arrays' entries past the chain's joints
+
+#include <cmath>
+#include <cstring>
+
+namespace {
+
+constexpr int MAXJ = 8;       // joints at most
+constexpr int ND = 16;        // dual partials at most (2 * MAXJ)
+constexpr int JOINT_DOUBLES = 30;  // per joint: type, axis 3, R 9, p 3, mass, c 3, I 9, armature
+
+// ------------------------------------------------------------------ dual numbers (value + n partials)
+template <int N>
+struct Dual {
+  double v;
+  double d[N];
+  Dual() {}   // uninitialised, as a double
+  Dual(double x) : v(x) { std::memset(d, 0, sizeof(d)); }  // NOLINT: implicit from a constant
+};
+template <int N> inline Dual<N> operator+(const Dual<N>& a, const Dual<N>& b) {
+  Dual<N> r; r.v = a.v + b.v; for (int i = 0; i < N; ++i) r.d[i] = a.d[i] + b.d[i]; return r; }
+template <int N> inline Dual<N> operator-(const Dual<N>& a, const Dual<N>& b) {
+  Dual<N> r; r.v = a.v - b.v; for (int i = 0; i < N; ++i) r.d[i] = a.d[i] - b.d[i]; return r; }
+template <int N> inline Dual<N> operator*(const Dual<N>& a, const Dual<N>& b) {
+  Dual<N> r; r.v = a.v * b.v; for (int i = 0; i < N; ++i) r.d[i] = a.d[i] * b.v + a.v * b.d[i]; return r; }
+template <int N> inline Dual<N> operator*(double a, const Dual<N>& b) {
+  Dual<N> r; r.v = a * b.v; for (int i = 0; i < N; ++i) r.d[i] = a * b.d[i]; return r; }
+template <int N> inline Dual<N> operator-(double a, const Dual<N>& b) { return Dual<N>(a) - b; }
+template <int N> inline Dual<N> operator-(const Dual<N>& a, double b) { return a - Dual<N>(b); }
+template <int N> inline Dual<N> operator+(double a, const Dual<N>& b) { return Dual<N>(a) + b; }
+template <int N> inline Dual<N> operator+(const Dual<N>& a, double b) { return a + Dual<N>(b); }
+template <int N> inline Dual<N> operator*(const Dual<N>& a, double b) { return b * a; }
+template <int N> inline Dual<N>& operator+=(Dual<N>& a, const Dual<N>& b) {
+  a.v += b.v; for (int i = 0; i < N; ++i) a.d[i] += b.d[i]; return a; }
+template <int N> inline Dual<N> sin(const Dual<N>& a) {
+  Dual<N> r; r.v = std::sin(a.v); double c = std::cos(a.v); for (int i = 0; i < N; ++i) r.d[i] = c * a.d[i]; return r; }
+template <int N> inline Dual<N> cos(const Dual<N>& a) {
+  Dual<N> r; r.v = std::cos(a.v); double s = -std::sin(a.v); for (int i = 0; i < N; ++i) r.d[i] = s * a.d[i]; return r; }
+using std::sin;
+using std::cos;
+
+// ------------------------------------------------------------------ the chain
+struct Joint {
+  int type;           // 0 RX, 1 RY, 2 RZ, 3 revolute about axis
+  double axis[3];
+  double R[9];        // placement in the parent joint's frame (row-major)
+  double p[3];
+  double mass, c[3], I[9];   // body inertia in the joint frame: I at the centre of mass
+  double armature;
+};
+
+struct Chain {
+  int n;
+  Joint j[MAXJ];
+  double gravity[3];   // linear gravity (m/s^2), world frame (the base joint's parent frame)
+};
+
+bool parse_chain(const double* buf, int n, Chain* ch) {
+  if (n < 1 || n > MAXJ) return false;
+  ch->n = n;
+  for (int i = 0; i < n; ++i) {
+    const double* b = buf + JOINT_DOUBLES * i;
+    Joint& J = ch->j[i];
+    J.type = static_cast<int>(b[0]);
+    std::memcpy(J.axis, b + 1, 3 * sizeof(double));
+    std::memcpy(J.R, b + 4, 9 * sizeof(double));
+    std::memcpy(J.p, b + 13, 3 * sizeof(double));
+    J.mass = b[16];
+    std::memcpy(J.c, b + 17, 3 * sizeof(double));
+    std::memcpy(J.I, b + 20, 9 * sizeof(double));
+    J.armature = b[29];
+  }
+  std::memcpy(ch->gravity, buf + JOINT_DOUBLES * n, 3 * sizeof(double));
+  return true;
+}
+
+template <class T> inline void cross(const T* a, const T* b, T* r) {
+  T x = a[1] * b[2] - a[2] * b[1], y = a[2] * b[0] - a[0] * b[2], z = a[0] * b[1] - a[1] * b[0];
+  r[0] = x; r[1] = y; r[2] = z;
+}
+
+// the joint's rotation by q as Pinocchio builds it, times the placement's: liMi.R = R_placement R_joint(q)
+template <class T> void joint_rotation(const Joint& J, const T& q, T* R) {
+  T s = sin(q), c = cos(q);
+  T Rj[9];
+  if (J.type == 0) {
+    Rj[0] = 1.0; Rj[1] = 0.0; Rj[2] = 0.0; Rj[3] = 0.0; Rj[4] = c; Rj[5] = 0.0 - s; Rj[6] = 0.0; Rj[7] = s; Rj[8] = c;
+  } else if (J.type == 1) {
+    Rj[0] = c; Rj[1] = 0.0; Rj[2] = s; Rj[3] = 0.0; Rj[4] = 1.0; Rj[5] = 0.0; Rj[6] = 0.0 - s; Rj[7] = 0.0; Rj[8] = c;
+  } else if (J.type == 2) {
+    Rj[0] = c; Rj[1] = 0.0 - s; Rj[2] = 0.0; Rj[3] = s; Rj[4] = c; Rj[5] = 0.0; Rj[6] = 0.0; Rj[7] = 0.0; Rj[8] = 1.0;
+  } else {   // Rodrigues as Pinocchio's toRotationMatrix: c I + s [a]x + (1 - c) a a^T
+    const double* a = J.axis;
+    T omc = T(1.0) - c;
+    for (int r = 0; r < 3; ++r)
+      for (int k = 0; k < 3; ++k) Rj[3 * r + k] = (a[r] * a[k]) * omc;
+    Rj[0] += c; Rj[4] += c; Rj[8] += c;
+    Rj[1] += (0.0 - a[2]) * s; Rj[2] += a[1] * s; Rj[3] += a[2] * s;
+    Rj[5] += (0.0 - a[0]) * s; Rj[6] += (0.0 - a[1]) * s; Rj[7] += a[0] * s;
+  }
+  for (int r = 0; r < 3; ++r)
+    for (int k = 0; k < 3; ++k)
+      R[3 * r + k] = J.R[3 * r] * Rj[k] + J.R[3 * r + 1] * Rj[3 + k] + J.R[3 * r + 2] * Rj[6 + k];
+}
+
+template <class T> struct Pose { T R[MAXJ][9]; };
+
+template <class T> void pose_of(const Chain& ch, const T* q, Pose<T>* P) {
+  for (int i = 0; i < ch.n; ++i) joint_rotation(ch.j[i], q[i], P->R[i]);
+}
+
+// x' = R^T x
+template <class T> inline void rot_t(const T* R, const T* x, T* y) {
+  T a = R[0] * x[0] + R[3] * x[1] + R[6] * x[2];
+  T b = R[1] * x[0] + R[4] * x[1] + R[7] * x[2];
+  T c = R[2] * x[0] + R[5] * x[1] + R[8] * x[2];
+  y[0] = a; y[1] = b; y[2] = c;
+}
+template <class T> inline void rot(const T* R, const T* x, T* y) {
+  T a = R[0] * x[0] + R[1] * x[1] + R[2] * x[2];
+  T b = R[3] * x[0] + R[4] * x[1] + R[5] * x[2];
+  T c = R[6] * x[0] + R[7] * x[1] + R[8] * x[2];
+  y[0] = a; y[1] = b; y[2] = c;
+}
+
+// RNEA: tau = M(q) a + C(q, v) v + g(q) (+ armature a); velocity and gravity terms only when asked.
+// ``first``: the accelerations of joints before it are zero (and so are their velocities: no velocity
+// terms), used for the columns of M.
+template <class T, class Tq>
+void rnea(const Chain& ch, const Pose<Tq>& P, const T* v, const T* a, bool with_velocity, bool with_gravity,
+          T* tau, int first = 0) {
+  const int n = ch.n;
+  T vl[MAXJ][3], w[MAXJ][3], al[MAXJ][3], aw[MAXJ][3], f[MAXJ][3], m[MAXJ][3];
+  T pv[3] = {0.0, 0.0, 0.0}, pw[3] = {0.0, 0.0, 0.0}, pal[3], paw[3] = {0.0, 0.0, 0.0};
+  for (int k = 0; k < 3; ++k) pal[k] = with_gravity ? T(-ch.gravity[k]) : T(0.0);
+  for (int i = first; i < n; ++i) {
+    const Joint& J = ch.j[i];
+    const Tq* R = P.R[i];
+    T t[3];
+    // inverse action of liMi = (R, p) on the parent's motion: w' = R^T w, v' = R^T (v - p x w)
+    if (with_velocity) {
+      T pxw[3]; T pc[3] = {J.p[0], J.p[1], J.p[2]};
+      cross(pc, pw, pxw);
+      for (int k = 0; k < 3; ++k) t[k] = pv[k] - pxw[k];
+      rot_t(R, t, vl[i]);
+      rot_t(R, pw, w[i]);
+      for (int k = 0; k < 3; ++k) w[i][k] += J.axis[k] * v[i];
+    }
+    {
+      T pxw[3]; T pc[3] = {J.p[0], J.p[1], J.p[2]};
+      cross(pc, paw, pxw);
+      for (int k = 0; k < 3; ++k) t[k] = pal[k] - pxw[k];
+      rot_t(R, t, al[i]);
+      rot_t(R, paw, aw[i]);
+      for (int k = 0; k < 3; ++k) aw[i][k] += J.axis[k] * a[i];
+      if (with_velocity) {   // + v_i x (S qd): (v x s, w x s), s = axis qd
+        T s[3] = {J.axis[0] * v[i], J.axis[1] * v[i], J.axis[2] * v[i]}, r1[3], r2[3];
+        cross(vl[i], s, r1); cross(w[i], s, r2);
+        for (int k = 0; k < 3; ++k) { al[i][k] += r1[k]; aw[i][k] += r2[k]; }
+      }
+    }
+    // f = I a + v x* (I v); I (vl, w) = (m (vl - c x w), I_c w + c x f)
+    T c[3] = {J.c[0], J.c[1], J.c[2]};
+    {
+      T cxw[3]; cross(c, aw[i], cxw);
+      for (int k = 0; k < 3; ++k) f[i][k] = J.mass * (al[i][k] - cxw[k]);
+      T Iw[3]; for (int r = 0; r < 3; ++r) Iw[r] = J.I[3 * r] * aw[i][0] + J.I[3 * r + 1] * aw[i][1] + J.I[3 * r + 2] * aw[i][2];
+      T cxf[3]; cross(c, f[i], cxf);
+      for (int k = 0; k < 3; ++k) m[i][k] = Iw[k] + cxf[k];
+    }
+    if (with_velocity) {
+      T hf[3], hm[3], cxw[3];
+      cross(c, w[i], cxw);
+      for (int k = 0; k < 3; ++k) hf[k] = J.mass * (vl[i][k] - cxw[k]);
+      T Iw[3]; for (int r = 0; r < 3; ++r) Iw[r] = J.I[3 * r] * w[i][0] + J.I[3 * r + 1] * w[i][1] + J.I[3 * r + 2] * w[i][2];
+      T cxf[3]; cross(c, hf, cxf);
+      for (int k = 0; k < 3; ++k) hm[k] = Iw[k] + cxf[k];
+      // (vl, w) x* (hf, hm) = (w x hf, w x hm + vl x hf)
+      T r1[3], r2[3], r3[3];
+      cross(w[i], hf, r1); cross(w[i], hm, r2); cross(vl[i], hf, r3);
+      for (int k = 0; k < 3; ++k) { f[i][k] += r1[k]; m[i][k] += r2[k] + r3[k]; }
+      for (int k = 0; k < 3; ++k) { pv[k] = vl[i][k]; pw[k] = w[i][k]; }
+    }
+    for (int k = 0; k < 3; ++k) { pal[k] = al[i][k]; paw[k] = aw[i][k]; }
+  }
+  for (int i = n - 1; i >= first; --i) {
+    const Joint& J = ch.j[i];
+    tau[i] = J.axis[0] * m[i][0] + J.axis[1] * m[i][1] + J.axis[2] * m[i][2] + J.armature * a[i];
+    if (i > first) {   // the parent's force += liMi . f: f' = R f, n' = R n + p x f'
+      const Tq* R = P.R[i];
+      T fr[3], nr[3], pxf[3]; T pc[3] = {J.p[0], J.p[1], J.p[2]};
+      rot(R, f[i], fr); rot(R, m[i], nr); cross(pc, fr, pxf);
+      for (int k = 0; k < 3; ++k) { f[i - 1][k] += fr[k]; m[i - 1][k] += nr[k] + pxf[k]; }
+    }
+  }
+  for (int i = 0; i < first; ++i) tau[i] = 0.0;   // not needed by the callers (M's lower rows)
+}
+
+// ------------------------------------------------------------------ small dense linear algebra
+// Cholesky of the n x n SPD matrix A (row-major, in place: the lower factor); false if not positive
+bool cholesky(double* A, int n, int lda) {
+  for (int j = 0; j < n; ++j) {
+    double d = A[j * lda + j];
+    for (int k = 0; k < j; ++k) d -= A[j * lda + k] * A[j * lda + k];
+    if (!(d > 0.0)) return false;
+    d = std::sqrt(d);
+    A[j * lda + j] = d;
+    for (int i = j + 1; i < n; ++i) {
+      double s = A[i * lda + j];
+      for (int k = 0; k < j; ++k) s -= A[i * lda + k] * A[j * lda + k];
+      A[i * lda + j] = s / d;
+    }
+  }
+  return true;
+}
+
+// solve L L^T X = B for m columns of B (n x m, row-major, ldb), in place
+void chol_solve(const double* L, int n, int lda, double* B, int m, int ldb) {
+  for (int c = 0; c < m; ++c) {
+    for (int i = 0; i < n; ++i) {
+      double s = B[i * ldb + c];
+      for (int k = 0; k < i; ++k) s -= L[i * lda + k] * B[k * ldb + c];
+      B[i * ldb + c] = s / L[i * lda + i];
+    }
+    for (int i = n - 1; i >= 0; --i) {
+      double s = B[i * ldb + c];
+      for (int k = i + 1; k < n; ++k) s -= L[k * lda + i] * B[k * ldb + c];
+      B[i * ldb + c] = s / L[i * lda + i];
+    }
+  }
+}
+
+// ------------------------------------------------------------------ the dynamics
+struct Dyn {
+  const Chain* ch;
+  // M (with armature) and its Cholesky factor at the last pose
+  double M[MAXJ * MAXJ], L[MAXJ * MAXJ];
+  Pose<double> P;
+};
+
+// joint-space inertia at the pose in d->P, factorised; false if not SPD
+bool mass_matrix(Dyn* d) {
+  const Chain& ch = *d->ch;
+  const int n = ch.n;
+  double e[MAXJ], col[MAXJ], zero[MAXJ] = {0.0};
+  for (int j = 0; j < n; ++j) {
+    for (int i = 0; i < n; ++i) e[i] = (i == j) ? 1.0 : 0.0;
+    rnea<double, double>(ch, d->P, zero, e, false, false, col, j);   // joints before j stay at rest
+    for (int i = 0; i < n; ++i) d->M[i * MAXJ + j] = col[i];
+  }
+  for (int i = 0; i < n; ++i)                     // symmetric by construction up to rounding: use the lower half
+    for (int j = 0; j < i; ++j) d->M[j * MAXJ + i] = d->M[i * MAXJ + j];
+  std::memcpy(d->L, d->M, sizeof(d->M));
+  return cholesky(d->L, n, MAXJ);
+}
+
+// a = M(q)^-1 (tau - b(q, v)); false if M is not SPD
+bool acceleration(Dyn* d, const double* q, const double* v, const double* tau, double* a) {
+  const Chain& ch = *d->ch;
+  const int n = ch.n;
+  pose_of(ch, q, &d->P);
+  if (!mass_matrix(d)) return false;
+  double zero[MAXJ] = {0.0}, b[MAXJ];
+  rnea<double, double>(ch, d->P, v, zero, true, true, b, 0);
+  for (int i = 0; i < n; ++i) a[i] = tau[i] - b[i];
+  chol_solve(d->L, n, MAXJ, a, 1, 1);
+  return true;
+}
+
+// a and its derivatives: a_x (n x 2n, row-major), a_tau = M^-1 (n x n)
+template <int N>
+bool acceleration_derivatives(Dyn* d, const double* q, const double* v, const double* tau, double* a,
+                              double* a_x, double* a_tau) {
+  const Chain& ch = *d->ch;
+  const int n = ch.n;
+  if (!acceleration(d, q, v, tau, a)) return false;
+  Dual<N> qd[MAXJ], vd[MAXJ], ad[MAXJ], td[MAXJ];
+  for (int i = 0; i < n; ++i) {
+    qd[i] = Dual<N>(q[i]); qd[i].d[i] = 1.0;
+    vd[i] = Dual<N>(v[i]); vd[i].d[n + i] = 1.0;
+    ad[i] = Dual<N>(a[i]);
+  }
+  Pose<Dual<N>> P;
+  pose_of(ch, qd, &P);
+  rnea<Dual<N>, Dual<N>>(ch, P, vd, ad, true, true, td, 0);
+  // a_x = -M^-1 dtau/dx
+  for (int i = 0; i < n; ++i)
+    for (int k = 0; k < 2 * n; ++k) a_x[i * 2 * n + k] = -td[i].d[k];
+  chol_solve(d->L, n, MAXJ, a_x, 2 * n, 2 * n);
+  for (int i = 0; i < n; ++i)
+    for (int k = 0; k < n; ++k) a_tau[i * n + k] = (i == k) ? 1.0 : 0.0;
+  chol_solve(d->L, n, MAXJ, a_tau, n, n);
+  return true;
+}
+
+bool accel_derivs(Dyn* d, const double* q, const double* v, const double* tau, double* a, double* a_x, double* a_tau) {
+  if (d->ch->n <= 4) return acceleration_derivatives<8>(d, q, v, tau, a, a_x, a_tau);
+  return acceleration_derivatives<ND>(d, q, v, tau, a, a_x, a_tau);
+}
+
+// ------------------------------------------------------------------ the box QP (n <= 8 variables)
+// min 1/2 w^T P w + q^T w, lo <= w <= hi, P SPD (n x n row-major): the exact minimiser by enumerating the
+// active sets (3^n; fewest clamped first, so a variable at a bound with zero gradient counts as free).
+// clamped[i] = 1 at a bound the gradient pushes against. Returns false if no set satisfied the KKT
+// conditions (then w is the per-variable clip of the unconstrained minimiser).
+bool box_qp(const double* P, const double* q, const double* lo, const double* hi, int n, double* w, int* clamped) {
+  int total = 1;
+  for (int i = 0; i < n; ++i) total *= 3;
+  double tol[MAXJ];
+  for (int i = 0; i < n; ++i) tol[i] = 1e-7 * (1.0 + hi[i] - lo[i]);
+  for (int nclamped = 0; nclamped <= n; ++nclamped) {
+    for (int code = 0; code < total; ++code) {
+      int state[MAXJ], c = code, count = 0;
+      for (int i = 0; i < n; ++i) { state[i] = c % 3; c /= 3; count += state[i] != 0; }
+      if (count != nclamped) continue;
+      double x[MAXJ];
+      int free_idx[MAXJ], nf = 0;
+      for (int i = 0; i < n; ++i) {
+        if (state[i] == 1) x[i] = lo[i];
+        else if (state[i] == 2) x[i] = hi[i];
+        else free_idx[nf++] = i;
+      }
+      if (nf > 0) {
+        double A[MAXJ * MAXJ], b[MAXJ];
+        for (int r = 0; r < nf; ++r) {
+          int i = free_idx[r];
+          double s = q[i];
+          for (int k = 0; k < n; ++k) if (state[k] != 0) s += P[i * n + k] * x[k];
+          b[r] = -s;
+          for (int k = 0; k < nf; ++k) A[r * MAXJ + k] = P[i * n + free_idx[k]];
+        }
+        if (!cholesky(A, nf, MAXJ)) continue;
+        chol_solve(A, nf, MAXJ, b, 1, 1);
+        bool ok = true;
+        for (int r = 0; r < nf; ++r) {
+          int i = free_idx[r];
+          if (b[r] < lo[i] - tol[i] || b[r] > hi[i] + tol[i]) { ok = false; break; }
+          x[free_idx[r]] = b[r];
+        }
+        if (!ok) continue;
+      }
+      bool kkt = true;
+      for (int i = 0; i < n && kkt; ++i) {
+        if (state[i] == 0) continue;
+        double g = q[i];
+        for (int k = 0; k < n; ++k) g += P[i * n + k] * x[k];
+        double scale = 1e-9 * (1.0 + std::fabs(q[i]));
+        if (state[i] == 1 && g < -scale) kkt = false;      // at lo the gradient must push down
+        if (state[i] == 2 && g > scale) kkt = false;
+      }
+      if (!kkt) continue;
+      for (int i = 0; i < n; ++i) {
+        w[i] = x[i] < lo[i] ? lo[i] : (x[i] > hi[i] ? hi[i] : x[i]);
+        clamped[i] = state[i] != 0;
+      }
+      return true;
+    }
+  }
+  return false;
+}
+
+}  // namespace
+
+extern "C" {
+
+// sizes the Python side checks against
+int bk_abi(void) { return 1; }
+
+// a (m x n) and, with a_x / a_tau non-null, the derivatives (m x n x 2n, m x n x n) at m points
+int bk_aba(const double* chain, int nj, int m, const double* q, const double* v, const double* tau,
+           double* a, double* a_x, double* a_tau) {
+  Chain ch;
+  if (!parse_chain(chain, nj, &ch)) return -1;
+  Dyn d; d.ch = &ch;
+  const int n = nj;
+  for (int p = 0; p < m; ++p) {
+    bool ok = a_x ? accel_derivs(&d, q + p * n, v + p * n, tau + p * n, a + p * n, a_x + p * n * 2 * n, a_tau + p * n * n)
+                  : acceleration(&d, q + p * n, v + p * n, tau + p * n, a + p * n);
+    if (!ok) return -2;
+  }
+  return 0;
+}
+
+// The forward pass. offset (N x nu), gain (N x nu x nx) or null: u_k = offset_k + gain_k x_k.
+// control_map (n x nu) or null (identity): tau = control_map u. With limit (nu) non-null: the motor torques
+// zeta = motor_map u (null: u itself); a control with |zeta_j| > limit_j is replaced by its projection
+// onto the box in the metric Q_ww = T^T Huu_k T (T = motor_inv; H (N x hz x hz) non-null, Huu its leading
+// nu x nu block) or clipped in motor space (H null). Writes xs ((N+1) x nx), us (N x nu).
+int bk_rollout(const double* chain, int nj, int N, const double* x0, const double* offset, const double* gain,
+               const double* control_map, const double* limit, const double* motor_map, const double* motor_inv,
+               const double* H, int hz, double h, double* xs, double* us) {
+  Chain ch;
+  if (!parse_chain(chain, nj, &ch)) return -1;
+  Dyn d; d.ch = &ch;
+  const int nq = nj, nx = 2 * nj, nu = nj;
+  const double h2 = 0.5 * h, h6 = h / 6.0;
+  std::memcpy(xs, x0, nx * sizeof(double));
+  for (int k = 0; k < N; ++k) {
+    const double* x = xs + k * nx;
+    double u[MAXJ], tau[MAXJ];
+    for (int i = 0; i < nu; ++i) {
+      double s = offset[k * nu + i];
+      if (gain) {
+        double g = 0.0;
+        const double* K = gain + (k * nu + i) * nx;
+        for (int j = 0; j < nx; ++j) g += K[j] * x[j];
+        s += g;
+      }
+      u[i] = s;
+    }
+    if (limit) {
+      double z[MAXJ];
+      bool out = false;
+      for (int i = 0; i < nu; ++i) {
+        double s = u[i];
+        if (motor_map) { s = 0.0; for (int j = 0; j < nu; ++j) s += motor_map[i * nu + j] * u[j]; }
+        z[i] = s;
+        if (std::fabs(s) > limit[i]) out = true;
+      }
+      if (out) {
+        double w[MAXJ];
+        if (H) {
+          // Q_ww = T^T Huu T, q = -Q_ww z
+          double HT[MAXJ * MAXJ], Q[MAXJ * MAXJ], qv[MAXJ], lo[MAXJ];
+          const double* Hk = H + static_cast<long>(k) * hz * hz;
+          for (int r = 0; r < nu; ++r)
+            for (int c = 0; c < nu; ++c) {
+              double s = 0.0;
+              for (int j = 0; j < nu; ++j) s += Hk[r * hz + j] * (motor_inv ? motor_inv[j * nu + c] : (j == c));
+              HT[r * MAXJ + c] = s;
+            }
+          for (int r = 0; r < nu; ++r)
+            for (int c = 0; c < nu; ++c) {
+              double s = 0.0;
+              for (int j = 0; j < nu; ++j) s += (motor_inv ? motor_inv[j * nu + r] : (j == r)) * HT[j * MAXJ + c];
+              Q[r * nu + c] = s;
+            }
+          for (int r = 0; r < nu; ++r) {
+            double s = 0.0;
+            for (int c = 0; c < nu; ++c) s += Q[r * nu + c] * z[c];
+            qv[r] = -s; lo[r] = -limit[r];
+          }
+          int clamped[MAXJ];
+          if (!box_qp(Q, qv, lo, limit, nu, w, clamped))
+            for (int i = 0; i < nu; ++i) w[i] = z[i] < -limit[i] ? -limit[i] : (z[i] > limit[i] ? limit[i] : z[i]);
+        } else {
+          for (int i = 0; i < nu; ++i) w[i] = z[i] < -limit[i] ? -limit[i] : (z[i] > limit[i] ? limit[i] : z[i]);
+        }
+        for (int i = 0; i < nu; ++i) {
+          if (!motor_inv) { u[i] = w[i]; continue; }
+          double s = 0.0;
+          for (int j = 0; j < nu; ++j) s += motor_inv[i * nu + j] * w[j];
+          u[i] = s;
+        }
+      }
+    }
+    std::memcpy(us + k * nu, u, nu * sizeof(double));
+    for (int i = 0; i < nq; ++i) {
+      if (!control_map) { tau[i] = u[i]; continue; }
+      double s = 0.0;
+      for (int j = 0; j < nu; ++j) s += control_map[i * nu + j] * u[j];
+      tau[i] = s;
+    }
+    const double* q = x;
+    const double* v = x + nq;
+    double a1[MAXJ], a2[MAXJ], a3[MAXJ], a4[MAXJ], qs[MAXJ], v2[MAXJ], v3[MAXJ], v4[MAXJ];
+    bool ok = acceleration(&d, q, v, tau, a1);
+    for (int i = 0; i < nq; ++i) { v2[i] = v[i] + h2 * a1[i]; qs[i] = q[i] + h2 * v[i]; }
+    ok = ok && acceleration(&d, qs, v2, tau, a2);
+    for (int i = 0; i < nq; ++i) { v3[i] = v[i] + h2 * a2[i]; qs[i] = q[i] + h2 * v2[i]; }
+    ok = ok && acceleration(&d, qs, v3, tau, a3);
+    for (int i = 0; i < nq; ++i) { v4[i] = v[i] + h * a3[i]; qs[i] = q[i] + h * v3[i]; }
+    ok = ok && acceleration(&d, qs, v4, tau, a4);
+    if (!ok) {   // diverged (a state no longer finite): the rest is NaN, as the Python loop's would be
+      for (long r = (k + 1) * nx; r < static_cast<long>(N + 1) * nx; ++r) xs[r] = NAN;
+      for (long r = (k + 1) * nu; r < static_cast<long>(N) * nu; ++r) us[r] = NAN;
+      return 1;
+    }
+    double* xn = xs + (k + 1) * nx;
+    for (int i = 0; i < nq; ++i) {
+      xn[i] = q[i] + h6 * (v[i] + v4[i] + 2.0 * (v2[i] + v3[i]));
+      xn[nq + i] = v[i] + h6 * (a1[i] + a4[i] + 2.0 * (a2[i] + a3[i]));
+    }
+  }
+  return 0;
+}
+
+// [A_k B_k] = dF/d[x, u] (N x nx x (nx + nu)) of the RK4 step at each knot (xs N x nx, us N x nu)
+int bk_derivatives(const double* chain, int nj, int N, const double* xs, const double* us,
+                   const double* control_map, double h, double* AB) {
+  Chain ch;
+  if (!parse_chain(chain, nj, &ch)) return -1;
+  Dyn d; d.ch = &ch;
+  const int nq = nj, nx = 2 * nj, nu = nj, nz = nx + nu;
+  double E[2 * MAXJ * 3 * MAXJ], dx_s[2 * MAXJ * 3 * MAXJ], dk[2 * MAXJ * 3 * MAXJ], total[2 * MAXJ * 3 * MAXJ];
+  for (int k = 0; k < N; ++k) {
+    const double* x = xs + k * nx;
+    const double* u = us + k * nu;
+    double tau[MAXJ];
+    for (int i = 0; i < nq; ++i) {
+      if (!control_map) { tau[i] = u[i]; continue; }
+      double s = 0.0;
+      for (int j = 0; j < nu; ++j) s += control_map[i * nu + j] * u[j];
+      tau[i] = s;
+    }
+    std::memset(E, 0, sizeof(double) * nx * nz);
+    for (int i = 0; i < nx; ++i) E[i * nz + i] = 1.0;
+    std::memcpy(dx_s, E, sizeof(double) * nx * nz);
+    std::memset(total, 0, sizeof(double) * nx * nz);
+    double qs[MAXJ], vs[MAXJ];
+    std::memcpy(qs, x, nq * sizeof(double));
+    std::memcpy(vs, x + nq, nq * sizeof(double));
+    static const double c_next[4] = {0.5, 0.5, 1.0, -1.0}, weight[4] = {1.0, 2.0, 2.0, 1.0};
+    for (int stage = 0; stage < 4; ++stage) {
+      double a[MAXJ], a_x[MAXJ * 2 * MAXJ], a_tau[MAXJ * MAXJ], a_u[MAXJ * MAXJ];
+      if (!accel_derivs(&d, qs, vs, tau, a, a_x, a_tau)) return -2;
+      // a_u = a_tau control_map
+      for (int i = 0; i < nq; ++i)
+        for (int j = 0; j < nu; ++j) {
+          if (!control_map) { a_u[i * nu + j] = a_tau[i * nq + j]; continue; }
+          double s = 0.0;
+          for (int l = 0; l < nq; ++l) s += a_tau[i * nq + l] * control_map[l * nu + j];
+          a_u[i * nu + j] = s;
+        }
+      // dk[:nq] = dx_s[nq:]; dk[nq:] = a_x dx_s; dk[nq:, nx:] += a_u
+      for (int i = 0; i < nq; ++i)
+        for (int c = 0; c < nz; ++c) dk[i * nz + c] = dx_s[(nq + i) * nz + c];
+      for (int i = 0; i < nq; ++i)
+        for (int c = 0; c < nz; ++c) {
+          double s = 0.0;
+          for (int l = 0; l < nx; ++l) s += a_x[i * nx + l] * dx_s[l * nz + c];
+          dk[(nq + i) * nz + c] = s;
+        }
+      for (int i = 0; i < nq; ++i)
+        for (int j = 0; j < nu; ++j) dk[(nq + i) * nz + nx + j] += a_u[i * nu + j];
+      for (int r = 0; r < nx * nz; ++r) total[r] += weight[stage] * dk[r];
+      if (stage < 3) {
+        double c = c_next[stage] * h;
+        for (int i = 0; i < nq; ++i) { double qn = x[i] + c * vs[i]; vs[i] = x[nq + i] + c * a[i]; qs[i] = qn; }
+        for (int r = 0; r < nx * nz; ++r) dx_s[r] = E[r] + c * dk[r];
+      }
+    }
+    double* out = AB + static_cast<long>(k) * nx * nz;
+    for (int r = 0; r < nx * nz; ++r) out[r] = E[r] + (h / 6.0) * total[r];
+  }
+  return 0;
+}
+
+// The Riccati backward pass on stacked stage models (ilqr.ILQR.backward's algebra):
+// F (N x (nx+1) x hz), L (N x hz x hz), hz = nu + nx + 1, V (terminal, (nx+1) x (nx+1)). Regularisation
+// reg * F_x^T F_x on the policy's rows. With limit: z_nom (N x nu) the nominal motor torques, motor_map
+// (nu x nu, null: identity), motor_inv T; a knot whose step would leave the box gets the box policy.
+// Writes G (N x nu x (nx+1)) and Hs (N x hz x hz). Returns 0, or 1 if a Q_uu was not positive definite.
+int bk_backward(int N, int nx, int nu, const double* F, const double* L, const double* Vn, double reg,
+                const double* limit, const double* z_nom, const double* motor_map, const double* motor_inv,
+                double* G, double* Hs) {
+  const int hz = nu + nx + 1, nv = nx + 1;
+  if (nu > MAXJ) return -1;
+  double* V = new double[nv * nv];
+  double* VF = new double[nv * hz];
+  double* Hr = new double[nu * hz];
+  double* HP = new double[hz * nv];
+  double* P = new double[hz * nv];
+  std::memcpy(V, Vn, sizeof(double) * nv * nv);
+  int status = 0;
+  for (int k = N - 1; k >= 0; --k) {
+    const double* Fk = F + static_cast<long>(k) * nv * hz;
+    double* H = Hs + static_cast<long>(k) * hz * hz;
+    // VF = V F (nv x hz); H = F^T VF + L
+    for (int r = 0; r < nv; ++r)
+      for (int c = 0; c < hz; ++c) {
+        double s = 0.0;
+        for (int j = 0; j < nv; ++j) s += V[r * nv + j] * Fk[j * hz + c];
+        VF[r * hz + c] = s;
+      }
+    const double* Lk = L + static_cast<long>(k) * hz * hz;
+    for (int r = 0; r < hz; ++r)
+      for (int c = 0; c < hz; ++c) {
+        double s = 0.0;
+        for (int j = 0; j < nv; ++j) s += Fk[j * hz + r] * VF[j * hz + c];
+        H[r * hz + c] = s + Lk[r * hz + c];
+      }
+    // the policy rows, regularised: Hr = H[:nu] + reg F_x[:, :nu]^T F_x
+    for (int r = 0; r < nu; ++r)
+      for (int c = 0; c < hz; ++c) {
+        double s = H[r * hz + c];
+        if (reg > 0) {
+          double t = 0.0;
+          for (int j = 0; j < nx; ++j) t += Fk[j * hz + r] * Fk[j * hz + c];
+          s += reg * t;
+        }
+        Hr[r * hz + c] = s;
+      }
+    double Luu[MAXJ * MAXJ];
+    for (int r = 0; r < nu; ++r)
+      for (int c = 0; c < nu; ++c) Luu[r * MAXJ + c] = Hr[r * hz + c];
+    if (!cholesky(Luu, nu, MAXJ)) { status = 1; break; }
+    // X = Huu^-1 Hr[:, nu:] (nu x nv); P[:nu] = -X
+    double* Gk = G + static_cast<long>(k) * nu * nv;
+    for (int r = 0; r < nu; ++r)
+      for (int c = 0; c < nv; ++c) Gk[r * nv + c] = Hr[r * hz + nu + c];
+    chol_solve(Luu, nu, MAXJ, Gk, nv, nv);
+    bool boxed = false;
+    if (limit) {
+      for (int i = 0; i < nu && !boxed; ++i) {
+        double step = Gk[i * nv + nx];
+        if (motor_map) { step = 0.0; for (int j = 0; j < nu; ++j) step += motor_map[i * nu + j] * Gk[j * nv + nx]; }
+        if (std::fabs(z_nom[k * nu + i] - step) > limit[i] * (1.0 + 1e-12)) boxed = true;
+      }
+    }
+    if (!boxed) {
+      for (int r = 0; r < nu * nv; ++r) Gk[r] = -Gk[r];
+    } else {   // Tassa 2014 in motor space: du = T dw
+      double Qww[MAXJ * MAXJ], Qwz[MAXJ * (4 * MAXJ + 1)], HT[MAXJ * MAXJ];
+      const int nw = nu;
+      for (int r = 0; r < nu; ++r)
+        for (int c = 0; c < nw; ++c) {
+          double s = 0.0;
+          for (int j = 0; j < nu; ++j) s += Hr[r * hz + j] * (motor_inv ? motor_inv[j * nu + c] : (j == c));
+          HT[r * MAXJ + c] = s;
+        }
+      for (int r = 0; r < nw; ++r) {
+        for (int c = 0; c < nw; ++c) {
+          double s = 0.0;
+          for (int j = 0; j < nu; ++j) s += (motor_inv ? motor_inv[j * nu + r] : (j == r)) * HT[j * MAXJ + c];
+          Qww[r * nw + c] = s;
+        }
+        for (int c = 0; c < nv; ++c) {
+          double s = 0.0;
+          for (int j = 0; j < nu; ++j) s += (motor_inv ? motor_inv[j * nu + r] : (j == r)) * Hr[j * hz + nu + c];
+          Qwz[r * nv + c] = s;
+        }
+      }
+      double qw[MAXJ], lo[MAXJ], hi[MAXJ], w[MAXJ];
+      int clamped[MAXJ];
+      for (int i = 0; i < nw; ++i) {
+        qw[i] = Qwz[i * nv + nx];
+        lo[i] = -limit[i] - z_nom[k * nu + i];
+        hi[i] = limit[i] - z_nom[k * nu + i];
+      }
+      if (!box_qp(Qww, qw, lo, hi, nw, w, clamped)) { status = 1; break; }
+      double Gw[MAXJ * (4 * MAXJ + 1)];
+      std::memset(Gw, 0, sizeof(double) * nw * nv);
+      for (int i = 0; i < nw; ++i) Gw[i * nv + nx] = w[i];
+      int fi[MAXJ], nf = 0;
+      for (int i = 0; i < nw; ++i) if (!clamped[i]) fi[nf++] = i;
+      if (nf > 0) {
+        double A[MAXJ * MAXJ], B[MAXJ * (4 * MAXJ + 1)];
+        for (int r = 0; r < nf; ++r) {
+          for (int c = 0; c < nf; ++c) A[r * MAXJ + c] = Qww[fi[r] * nw + fi[c]];
+          for (int c = 0; c < nx; ++c) B[r * nx + c] = -Qwz[fi[r] * nv + c];
+        }
+        if (!cholesky(A, nf, MAXJ)) { status = 1; break; }
+        chol_solve(A, nf, MAXJ, B, nx, nx);
+        for (int r = 0; r < nf; ++r)
+          for (int c = 0; c < nx; ++c) Gw[fi[r] * nv + c] = B[r * nx + c];
+      }
+      for (int r = 0; r < nu; ++r)
+        for (int c = 0; c < nv; ++c) {
+          double s = 0.0;
+          for (int j = 0; j < nw; ++j) s += (motor_inv ? motor_inv[r * nu + j] : (r == j)) * Gw[j * nv + c];
+          Gk[r * nv + c] = s;
+        }
+    }
+    // V = P^T H P, P = [G; I]
+    for (int r = 0; r < nu; ++r)
+      for (int c = 0; c < nv; ++c) P[r * nv + c] = Gk[r * nv + c];
+    for (int r = 0; r < nv; ++r)
+      for (int c = 0; c < nv; ++c) P[(nu + r) * nv + c] = (r == c) ? 1.0 : 0.0;
+    for (int r = 0; r < hz; ++r)
+      for (int c = 0; c < nv; ++c) {
+        double s = 0.0;
+        for (int j = 0; j < hz; ++j) s += H[r * hz + j] * P[j * nv + c];
+        HP[r * nv + c] = s;
+      }
+    for (int r = 0; r < nv; ++r)
+      for (int c = 0; c < nv; ++c) {
+        double s = 0.0;
+        for (int j = 0; j < hz; ++j) s += P[j * nv + r] * HP[j * nv + c];
+        V[r * nv + c] = s;
+      }
+  }
+  delete[] V; delete[] VF; delete[] Hr; delete[] HP; delete[] P;
+  return status;
+}
+
+int bk_box_qp(const double* P, const double* q, const double* lo, const double* hi, int n, double* w, int* clamped) {
+  if (n > MAXJ) return -1;
+  return box_qp(P, q, lo, hi, n, w, clamped) ? 0 : 1;
+}
+
+}  // extern "C"
+
+static struct PyModuleDef kernels_module = {PyModuleDef_HEAD_INIT, "_kernels",
+                                            "Compiled iLQR kernels (C entry points, loaded through ctypes).",
+                                            -1, nullptr};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&kernels_module); }

@@ -270,3 +270,42 @@ def test_two_600_kB_estops_then_status_and_a_killed_link_is_started_again(tmp_pa
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_a_status_flood_of_one_client_is_refused_beyond_its_rate_and_others_are_answered(tmp_path):
+    import threading
+
+    from beltarmd.client import Client
+    endpoint = free_endpoint()
+    proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.STDOUT)
+    clients = []
+    try:
+        operator = connect(endpoint, proc)
+        flooders = [Client(endpoint, timeout_s=2.0, raise_refused=False, client_id="flooder") for _ in range(3)]
+        clients = [operator, *flooders]
+        replies, stop = [], threading.Event()
+
+        def flood(client):
+            while not stop.is_set():
+                replies.append(client.status())
+        threads = [threading.Thread(target=flood, args=(f,)) for f in flooders]
+        for t in threads:
+            t.start()
+        try:
+            time.sleep(0.5)
+            mine = [operator.status() for _ in range(20)]
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(10)
+        refused = [r for r in replies if not r.get("ok")]
+        assert refused and all("too many requests" in r["reason"] for r in refused), refused[:3]
+        assert all(r["ok"] for r in mine), [r for r in mine if not r["ok"]][:3]
+        status = operator.status()
+        assert status["link_restarts"] == 0 and status["queries_refused"] >= len(refused)
+    finally:
+        for c in clients:
+            c.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)

@@ -288,6 +288,11 @@ class DaemonLink:
 
     _epoch = 0                  # bumped by each query that can end a FAULT, when sent and when answered
     _fault_epoch = None         # the epoch in which an estop was answered FAULT (None: not known in FAULT)
+    _epoch_lock = threading.Lock()
+
+    def _bump(self) -> None:
+        with self._epoch_lock:
+            self._epoch += 1
 
     def __init__(self, config, answer, client_gone=None, listen=None, connect=None, extra=None):
         self.arm_id = config.arm_id
@@ -337,9 +342,9 @@ class DaemonLink:
                 elif not self.admission.admit(args.get("client")):
                     respond(self.admission.refusal)                # a flood: not forwarded
                 elif name in UNFAULTING:
-                    self._epoch += 1
+                    self._bump()
                     def answered(reply, respond=respond):
-                        self._epoch += 1
+                        self._bump()
                         respond(reply)
                     self._answer(name, args, answered)
                 else:
@@ -381,8 +386,9 @@ class DaemonLink:
         epoch = self._epoch
 
         def answered(reply: dict) -> None:
-            if isinstance(reply, dict) and reply.get("mode") == "FAULT" and self._epoch == epoch:
-                self._fault_epoch = epoch
+            with self._epoch_lock:
+                if isinstance(reply, dict) and reply.get("mode") == "FAULT" and self._epoch == epoch:
+                    self._fault_epoch = epoch
             respond(reply if problem is None else {**reply, "payload_ignored": problem})
         self._answer("estop", forwarded, answered)
 

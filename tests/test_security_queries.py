@@ -240,6 +240,10 @@ def test_two_600_kB_estops_then_status_and_a_killed_link_is_started_again(tmp_pa
             assert reply["ok"] and reply["mode"] == "FAULT", reply
         status = client.status()
         assert status["ok"] and status["mode"] == "FAULT" and status["link_restarts"] == 0
+        reply = client.request("estop", reason="big " + "r" * 10_000_000)       # over zenoh, 10 MB
+        assert reply["ok"] and reply["mode"] == "FAULT" and "payload of" in reply["payload_ignored"], reply
+        refusal = client.request("list", **{"k" * 10_000_000: 1})
+        assert refusal["ok"] is False and len(json.dumps(refusal)) < 1000
         assert all(len(f) <= MAX_REASON for f in status["faults"]), [len(f) for f in status["faults"]]
         assert _link_pid(proc.pid) == link_pid
         # the link process killed: a new one answers, the arm stays in FAULT until a reset

@@ -313,3 +313,11 @@ def test_a_status_flood_of_one_client_is_refused_beyond_its_rate_and_others_are_
             c.close()
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
+
+
+def test_a_flood_of_refused_commands_is_logged_bounded(rig, caplog):
+    caplog.set_level(logging.INFO, logger="beltarmd")
+    rig.ask("estop", b"")
+    for _ in range(1000):                        # enable while in FAULT: refused, each one
+        assert rig.ask("enable", b"")[0]["ok"] is False
+    assert sum("refused enable" in r.getMessage() for r in caplog.records) <= 20

@@ -6,7 +6,8 @@ is handed to :meth:`EventLog.post`: one ``deque.append`` of a small tuple, which
 at most ``MAX_PENDING`` events (the oldest are counted as lost). A thread of normal priority drains the
 queue every ``DRAIN_INTERVAL_S`` and logs each event as one line on the ``beltarmd`` logger (stderr, or
 the journal under systemd). Requests refused in the request threads (which are not the loop) are logged
-there, refused goals at most ``REFUSED_GOALS_PER_S`` a second (a goal flood would otherwise flood the log);
+there, refused goals at most ``REFUSED_GOALS_PER_S`` a second (a goal flood would otherwise flood the log), other
+refused commands at most ``REFUSED_COMMANDS_PER_S``;
 repeated estops of an arm already in FAULT at most ``REPEATED_ESTOPS_PER_S`` a second, the rest counted in one
 line. A client's text (an estop reason, a refusal's reason) is logged printable and cut
 (``beltarmd.bounds.printable``): a newline in it cannot forge a log line.
@@ -25,8 +26,29 @@ log = logging.getLogger("beltarmd")
 MAX_PENDING = 1024
 DRAIN_INTERVAL_S = 0.05
 REFUSED_GOALS_PER_S = 5
+REFUSED_COMMANDS_PER_S = 20      # other refused commands (enable, reset, ...) logged per second
 REPEATED_ESTOPS_PER_S = 5
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
+
+
+class _Window:
+    """At most ``per_s`` lines a second; the rest counted and summed up in one line when the next second
+    begins."""
+
+    def __init__(self, per_s: int = REFUSED_COMMANDS_PER_S):
+        self.per_s, self.start_s, self.count, self.suppressed = per_s, 0.0, 0, 0
+
+    def admit(self) -> bool:
+        now = time.monotonic()
+        if now - self.start_s >= 1.0:
+            if self.suppressed:
+                log.warning("... %d more commands refused in the last second (not logged)", self.suppressed)
+            self.start_s, self.count, self.suppressed = now, 0, 0
+        self.count += 1
+        if self.count <= self.per_s:
+            return True
+        self.suppressed += 1
+        return False
 
 
 class EventLog:
@@ -39,6 +61,7 @@ class EventLog:
         self._goal_window_s = 0.0
         self._goal_refusals = 0
         self._goal_suppressed = 0
+        self._other_refusals = _Window()  # the request threads
         self._estop_window_s = 0.0       # the drain thread only
         self._estops = 0
         self._estops_suppressed = 0
@@ -70,7 +93,8 @@ class EventLog:
     def refused(self, name: str, reason) -> None:
         reason = printable(reason, MAX_REPLY_REASON)
         if name not in ("goto", "run"):
-            log.warning("refused %s: %s", name, reason)
+            if self._other_refusals.admit():
+                log.warning("refused %s: %s", name, reason)
             return
         now = time.monotonic()
         if now - self._goal_window_s >= 1.0:

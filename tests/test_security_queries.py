@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from test_daemon_link import _children
@@ -321,3 +322,47 @@ def test_a_flood_of_refused_commands_is_logged_bounded(rig, caplog):
     for _ in range(1000):                        # enable while in FAULT: refused, each one
         assert rig.ask("enable", b"")[0]["ok"] is False
     assert sum("refused enable" in r.getMessage() for r in caplog.records) <= 20
+
+
+def test_the_link_process_runs_without_capabilities_or_real_time(tmp_path):
+    from beltarmd.daemon.privileges import capabilities_of
+    endpoint = free_endpoint()
+    proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.STDOUT)
+    client = None
+    try:
+        client = connect(endpoint, proc)
+        link = _link_pid(proc.pid)
+        caps = capabilities_of(link)
+        assert caps["CapEff"] == caps["CapPrm"] == caps["CapAmb"] == 0, caps
+        if os.geteuid() == 0:
+            assert caps["CapBnd"] == 0, caps
+        limits = Path(f"/proc/{link}/limits").read_text()
+        assert any(line.startswith("Max realtime priority") and line.split()[3:5] == ["0", "0"]
+                   for line in limits.splitlines()), limits
+        assert "NoNewPrivs:\t1" in Path(f"/proc/{link}/status").read_text()
+    finally:
+        if client is not None:
+            client.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+
+
+def test_the_planner_process_runs_without_capabilities_either(tmp_path):
+    from beltarmd.daemon.privileges import capabilities_of
+    endpoint = free_endpoint()
+    proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.STDOUT)
+    client = None
+    try:
+        client = connect(endpoint, proc)
+        (planner,) = [p for p in _children(proc.pid)
+                      if b"beltarmd.daemon.planner" in open(f"/proc/{p}/cmdline", "rb").read()]
+        caps = capabilities_of(planner)
+        assert caps["CapEff"] == caps["CapPrm"] == 0, caps
+        assert "NoNewPrivs:\t1" in Path(f"/proc/{planner}/status").read_text()
+    finally:
+        if client is not None:
+            client.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)

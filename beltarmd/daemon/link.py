@@ -398,6 +398,9 @@ def main(argv=None) -> int:
         _send_quietly(sock, b"!" + json.dumps({"error": str(exc)}).encode())
         return 2
     forwarder.admission = link.admission
+    from .privileges import drop_privileges
+    for step in drop_privileges():                    # the session is open: nothing more to bind or read
+        log.debug("link process: could not drop %s", step)
     try:
         if not _send_quietly(sock, b"!" + json.dumps({"ready": True}).encode()):
             return 0                                        # the control process ended while this started

@@ -151,6 +151,9 @@ def main(argv=None) -> int:
     conn = Connection(int(argv[0]))
     spec = pickle.load(sys.stdin.buffer)
     logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-planner %(levelname)s %(message)s")
+    from .privileges import drop_privileges
+    for step in drop_privileges():                    # planning needs neither capabilities nor real time
+        log.debug("planner process: could not drop %s", step)
     try:
         from ..planning.profiles import goal_planner
         planner = goal_planner(spec["config"])

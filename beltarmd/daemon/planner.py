@@ -156,7 +156,7 @@ def main(argv=None) -> int:
         log.debug("planner process: could not drop %s", step)
     try:
         from ..planning.profiles import goal_planner
-        planner = goal_planner(spec["config"])
+        planner = goal_planner(spec["config"], persist=True)    # solved goals kept in the trajectory dir
         from ..model.kinematics import ToolKinematics
         kinematics = ToolKinematics(planner.physical)
         planner.plan(planner.lower * 0.0, planner.lower * 0.0 + 0.1, "energy")   # warm-up: caches, first calls
@@ -182,6 +182,10 @@ def main(argv=None) -> int:
             conn.send_bytes(pickle.dumps(reply))
         except OSError:
             return 0
+        try:                                          # after the answer: off the goal's path
+            planner.persist()
+        except Exception:                             # a library that cannot be written costs warm starts only
+            log.exception("goal library not written")
 
 
 if __name__ == "__main__":

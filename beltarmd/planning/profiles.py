@@ -47,6 +47,7 @@ from ..model.arm import Arm
 from . import PROFILES
 from .cost import MotorLossCost, QuadraticCost
 from .dynamics import ArmDynamics
+from .goal_library import GoalLibrary, library_path
 from .ilqr import ILQROptions
 from .integrator import rollout
 from .library import Trajectory
@@ -121,9 +122,11 @@ class GoalPlanner:
     shares (the dynamics, Pinocchio data, the smooth move's planner) and the config's planning keys.
     """
 
-    def __init__(self, arm: Arm, physical: Arm | None = None, planning: dict | None = None):
+    def __init__(self, arm: Arm, physical: Arm | None = None, planning: dict | None = None,
+                 library: GoalLibrary | None = None):
         """``physical``: the arm as built (for the feed-forward correction); ``planning`` overrides keys of
-        the config's ``planning`` section."""
+        the config's ``planning`` section; ``library``: the remembered solutions persisted there (loaded
+        now, written by :meth:`persist`)."""
         from ..control.goals import MovePlanner
         cfg = arm.config
         self.arm, self.physical = arm, physical
@@ -143,6 +146,9 @@ class GoalPlanner:
         self.hold_gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
         self._correction_models = {}
         self._memory = {}          # (knots, box, loss weight) -> [(end points (8,), quintic controls, ILQRResult)]
+        self.library, self._unsaved = library, False
+        if library is not None:
+            self._memory = library.load()
         self.last_warm = None
 
     def _knot(self, knot_s: float) -> float:
@@ -250,6 +256,15 @@ class GoalPlanner:
         entries = self._memory.setdefault(self._key(task, limit, loss_weight), [])
         entries.append((np.concatenate([task.q0, task.qf]), quintic, result))
         del entries[:-MEMORY_SIZE]
+        self._unsaved = True
+
+    def persist(self) -> bool:
+        """Write the remembered solutions to the library (if any, and if a goal added one since): the
+        daemon's planner calls it after answering a goal, off the goal's path. True if written."""
+        if self.library is None or not self._unsaved:
+            return False
+        self._unsaved = False
+        return self.library.save(self._memory)
 
     def _plan_energy(self, q0, qf, tf, deadline):
         """The module docstring's energy solve: (task, cost, result, ok, ready_s, iterations, extra)."""
@@ -369,11 +384,16 @@ class GoalPlanner:
         return None if c is None else np.repeat(c, r, axis=0)
 
 
-def goal_planner(config, planning: dict | None = None) -> GoalPlanner:
-    """The planner of ``config``'s arm: planned on the config's ee_inertia_scale, corrected for the physical arm."""
+def goal_planner(config, planning: dict | None = None, persist: bool = False) -> GoalPlanner:
+    """The planner of ``config``'s arm: planned on the config's ee_inertia_scale, corrected for the physical arm;
+    with ``persist``, its solved goals kept in the trajectory directory's goal library (:mod:`.goal_library`)."""
     from ..model.arm import load_arm
-    return GoalPlanner(load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"]), load_arm(config),
-                       planning)
+    arm = load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"])
+    planner = GoalPlanner(arm, load_arm(config), planning)
+    if persist:
+        planner.library = GoalLibrary(library_path(config.trajectory_dir), config.description_hash, planner.knot_s)
+        planner._memory = planner.library.load()
+    return planner
 
 
 def resimulate(dyn: ArmDynamics, traj: Trajectory, limit=None) -> tuple[np.ndarray, np.ndarray]:

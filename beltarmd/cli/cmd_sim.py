@@ -1,6 +1,7 @@
 """beltarm sim: the four simulated motors on the configured CAN buses, with the plant FMU as physics.
 
-The simulated arm as hardware, in a process of its own, on each bus's configured interface: ``unixcan``
+The simulated arm as hardware (``beltarmd.sim.host``: compiled, one thread), in a process of its own, on
+each bus's configured interface: ``unixcan``
 (the embedded default: this process hosts each bus's emulated wire, ``beltarmd.io.can.unixcan``, and
 ``beltarmd`` starts it as its child) or socketcan (vcan in the HIL VM). Runs until SIGINT/SIGTERM,
 ``--seconds``, or (``--with-parent``) its parent's end; prints one JSON line of counters at the end
@@ -10,7 +11,6 @@ and serves ``beltarm/<arm_id>/sim/faults`` (a JSON object payload sets faults at
 """
 from __future__ import annotations
 
-import gc
 import os
 import select
 import signal
@@ -24,11 +24,12 @@ from .common import print_json
 
 def add_parser(p):
     p.add_argument("--config", help="arm description YAML (default: config/beltarm.yaml)")
-    p.add_argument("--interface", choices=("virtual", "socketcan", "unixcan"),
+    p.add_argument("--interface", choices=("socketcan", "unixcan"),
                    help="python-can interface (default: each bus's configured one)")
     p.add_argument("--channels", nargs="+", metavar="CH", help="one channel per configured bus, in order")
     p.add_argument("--fmu", metavar="FILE", help="plant FMU (default: built from the config)")
-    p.add_argument("--rate", type=float, metavar="HZ", help="plant step rate (default: control.rate_hz)")
+    p.add_argument("--rate", type=float, metavar="HZ",
+                   help="the grid the plant's integration is split on (default: control.rate_hz)")
     p.add_argument("--initial", type=float, nargs=4, metavar="RAD", help="initial joint angles")
     p.add_argument("--seconds", type=float, help="stop after this long (default: until SIGINT/SIGTERM)")
     p.add_argument("--zenoh", action="store_true", help="publish the truth and serve run-time faults on zenoh")
@@ -103,7 +104,6 @@ def _die_with_parent(stop: threading.Event) -> None:
 
 def run(args) -> int:
     from ..description.config import load_config
-    from ..sim import SimulatedArm
 
     config = load_config(args.config)
     if args.channels is not None and len(args.channels) != len(config["buses"]):
@@ -118,62 +118,40 @@ def run(args) -> int:
         signal.signal(sig, lambda *_: stop.set())
     if args.with_parent:
         _die_with_parent(stop)
-    realtime = _realtime(args.realtime_priority)     # inherited by the threads started until it is undone
-    wires = _host_wires(config, args)
-    try:
-        arm = SimulatedArm(config, fmu_path=args.fmu, interface=args.interface, channels=args.channels,
-                           rate_hz=args.rate, initial_joint_angles=args.initial)
-    except BaseException:
-        for wire in wires:
-            wire.stop()
-        raise
+    arm = _simulated_arm(config, args)
     session = None
     try:
         faults = {field: getattr(args, opt) for opt, field in FAULT_OPTIONS.items() if getattr(args, opt) is not None}
         try:
-            arm.faults.update(**faults)
+            arm.set_faults(faults)
         except ValueError as exc:
-            raise BeltarmError(str(exc)) from None
-        unknown = sorted(set(arm.faults.bus_off) - set(config["buses"]))
-        if unknown:
-            raise BeltarmError(f"--bus-off: unknown bus(es) {unknown}; buses are {list(config['buses'])}")
+            raise BeltarmError(f"--{str(exc).split(':')[0].replace('_', '-')}: {exc}" if "bus" in str(exc)
+                               else str(exc)) from None
+        realtime = _realtime(args.realtime_priority)     # inherited by the thread started now
         arm.start()
-        buses = ", ".join(f"{name}={link.bus.channel_info}" for name, link in zip(config["buses"], arm._links))
         if realtime:                               # zenoh's threads: normal scheduling
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        buses = ", ".join(f"{name}={info}" for name, info in arm.channel_info.items())
         if args.zenoh:
             session = _zenoh_session(config, args.connect)
             arm.publish_truth(session)
             arm.serve_faults(session)
-        # The motors' threads must answer in time: what start-up allocated (FMU, models, zenoh) is frozen out
-        # of the collector's reach, so a collection never walks it; another thread holding the GIL yields it
-        # to them after 50 us instead of Python's 5 ms. All of it before "ready": a full collection holds the
-        # GIL for tens of ms, which the motors, once commanded, would not answer through.
-        gc.collect()
-        gc.freeze()
-        sys.setswitchinterval(5e-5)
         if args.ready_fd is not None:              # the buses answer from now on: the daemon may open its side
             with os.fdopen(args.ready_fd, "w") as ready:
                 ready.write(f"ready {os.getpid()}\n")
-        print(f"beltarm sim: {config.arm_id} on {buses}, {arm.rate_hz:g} Hz"
+        print(f"beltarm sim: {config.arm_id} on {buses}, plant on the wire's clock"
               + (" (truth on zenoh)" if session else ""), file=sys.stderr, flush=True)
         started = time.monotonic()
         while not stop.wait(0.1):
-            if arm.error is not None:
-                raise BeltarmError(f"the simulator stopped: {arm.error}")
-            for wire in wires:
-                if wire.error is not None:
-                    raise BeltarmError(f"the CAN wire {wire.channel} stopped: {wire.error}")
             if args.seconds is not None and time.monotonic() - started >= args.seconds:
                 break
         if args.json:
-            print_json({"steps": arm.steps, "free_run_steps": arm.free_run_steps, "time": arm.truth()["time"],
-                        "counters": arm.counters, "faults": arm.faults.as_dict()})
+            clock = arm.plant_clock()
+            print_json({"time": clock["time"], "counters": arm.counters, "faults": arm.faults.as_dict(),
+                        "busy_s": arm.busy_s(), "wall_s": time.monotonic() - started})
         return 0
     finally:
         arm.stop()
-        for wire in wires:
-            wire.stop()
         if session is not None:            # bounded: with the daemon gone its peer is gone, and zenoh's
             closing = threading.Thread(target=session.close, daemon=True)   # close can wait seconds for it
             closing.start()
@@ -182,6 +160,21 @@ def run(args) -> int:
                 sys.stdout.flush()
                 sys.stderr.flush()
                 os._exit(0 if sys.exc_info()[0] is None else 1)   # (an error on the way out: 1)
+
+
+def _simulated_arm(config, args):
+    """The simulated arm (``beltarmd.sim.host``) on each bus's unixcan wire or socketcan interface."""
+    from ..sim.host import SimHost
+    interfaces = {args.interface or bus["interface"] for bus in config["buses"].values()}
+    if not interfaces <= {"unixcan", "socketcan"}:
+        raise BeltarmError(f"beltarm sim runs the arm on unixcan or socketcan buses, not {sorted(interfaces)} "
+                           "(python-can 'virtual' buses live inside one process: beltarmd.sim.SimulatedArm)")
+    try:
+        return SimHost(config, fmu_path=args.fmu, interface=args.interface, channels=args.channels,
+                       rate_hz=args.rate, initial_joint_angles=args.initial,
+                       adapter_latency_s=args.adapter_latency_us * 1e-6)
+    except OSError as exc:
+        raise BeltarmError(f"cannot host the simulated arm's CAN wires: {exc}") from None
 
 
 SESSION_CLOSE_S = 2.0   # the longest the simulator waits for its zenoh session to close when it ends
@@ -196,20 +189,3 @@ def _realtime(priority: int) -> bool:
     except OSError as exc:
         print(f"beltarm sim: SCHED_FIFO {priority} not permitted ({exc})", file=sys.stderr)
         return False
-
-
-def _host_wires(config, args):
-    """The emulated wires of the buses on ``unixcan`` (this process hosts them; the others are hardware)."""
-    from ..io.can.unixcan import INTERFACE, Wire
-    wires = []
-    channels = dict(zip(config["buses"], args.channels)) if args.channels else {}
-    try:
-        for name, bus in config["buses"].items():
-            if (args.interface or bus["interface"]) == INTERFACE:
-                wires.append(Wire(channels.get(name, bus["channel"]), bus["bitrate"],
-                                  adapter_latency_s=args.adapter_latency_us * 1e-6).start())
-    except (OSError, ValueError) as exc:
-        for wire in wires:
-            wire.stop()
-        raise BeltarmError(f"cannot host the CAN wire of bus {name!r}: {exc}") from None
-    return wires

@@ -17,6 +17,14 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
 6. timings into the record; the record's bytes published every ``zenoh.state_decimation`` ticks;
    WATCHDOG=1 at the systemd watchdog's pace
 
+The motors of one bus are commanded one after another, so each samples its encoder, and starts acting on
+its command, at its own instant (at 1 Mbit/s the second motor of a bus some 230 us after the first). The
+loop estimates each motor's skew, its reply's stamp against the mean of the tick's stamps (smoothed by
+``SKEW_SMOOTHING``), takes each measured angle to the tick's mean sampling instant (``mu - mu_dot skew``)
+and sends each motor its command as it will be when that motor acts (``p_des``, ``v_des``, ``t_ff``
+moved on along their change since the last tick by ``skew / T``; kp and kd as computed), so that the
+controller sees and commands the four motors as if at one instant.
+
 So the tick's time is its compute, and the wire's serial time (about 0.5 ms for two commands and two
 replies per bus at 1 Mbit/s) and the motors' answers overlap the wait, not the tick. A command computed
 in tick k acts from the end of tick k; its reply reports the state then, read in tick k+1: one period of
@@ -55,6 +63,7 @@ LOOP_FLAGS = FLAG_MOTORS_ON | FLAG_REPLY_MISSING | FLAG_TRUTH
 NAN = float("nan")
 WAIT_CAP_PERIODS = 0.4          # real time: a tick waits for late replies at most this part of its period
 FAULT = int(Mode.FAULT)          # a module constant: an enum attribute lookup costs microseconds per tick
+SKEW_SMOOTHING = 0.1            # the motors' sampling skew: each tick's measurement moves the estimate this much
 
 
 class LoopStats:
@@ -190,6 +199,12 @@ class ControlLoop:
         self.motors_answering = False                  # every motor answered validly enable_valid_reply_ticks in a row
         self._mu_step = np.zeros(n)
         self._all_fresh = False                        # rec.motor_fresh is all ones
+        self._sample_skew_s = np.zeros(n)             # each motor's sampling instant after the tick's mean (s)
+        self._skew_now = np.zeros(n)
+        self._command_out = np.zeros((5, n))            # the MIT command as sent (skew applied)
+        self._command_out_gains = self._command_out[2:4]
+        self._command_last = np.zeros((5, n))
+        self._command_last_valid = False
         self._sent_s = 0.0                             # time.monotonic() when the last commands went out
         self._sent_once = False
         self._reply_us = NAN
@@ -379,7 +394,17 @@ class ControlLoop:
             mu_step *= self.period_ns * 1e-9
             np.add(state.position, mu_step, out=rec.motor_angle)
         else:
-            np.copyto(rec.motor_angle, state.position)
+            # the motors of a bus are commanded, and sample, one after another: each angle is taken to the
+            # tick's mean sampling instant (SKEW module note)
+            skew, now = self._sample_skew_s, self._skew_now
+            mean = state.stamp.mean()
+            if mean == mean:                 # stamps known (a bus without them: no skew)
+                np.subtract(state.stamp, mean, out=now)
+                now -= skew
+                now *= SKEW_SMOOTHING
+                skew += now
+            np.multiply(state.velocity, skew, out=now)
+            np.subtract(state.position, now, out=rec.motor_angle)
         # 5: the controller (faults, requests and the safe stop in between)
         c.step(rec, rec, self._between if (self._fault_reason is not None or n_requests or self._stop.is_set())
                else None)
@@ -399,8 +424,22 @@ class ControlLoop:
         if want_on != self._motors_on:
             (bus.enable if want_on else bus.disable)()
             self._motors_on = want_on
+        elif want_on and self._command_last_valid:
+            # each motor's command where it acts: moved on along the command's own rate by the motor's skew
+            command, out = rec.command, self._command_out
+            np.subtract(command, self._command_last, out=out)
+            out *= self._sample_skew_s
+            out *= 1e9 / self.period_ns
+            self._command_out_gains.fill(0.0)     # kp, kd as commanded
+            out += command
+            np.copyto(self._command_last, command)
+            bus.send_command(out)
         else:
+            np.copyto(self._command_last, rec.command)
+            self._command_last_valid = want_on
             bus.send_command(rec.command)
+        if not want_on:
+            self._command_last_valid = False
         self._sent_s = time.monotonic()
         self._sent_once = True
         self._expect_some = rec.mode[0] == FAULT

@@ -1,15 +1,15 @@
 """Lock-step co-simulation: the daemon's control loop, tick by tick, against the plant FMU (``beltarm cosim``).
 
-What runs is what ``beltarmd`` runs, with the CAN codec in the path: the same
-:class:`~beltarmd.daemon.loop.ControlLoop` ticks (motor commands encoded into MIT frames on python-can ``virtual`` buses, the replies decoded and
-checked, joint state, fault checks, requests, :class:`~beltarmd.control.controller.Controller` with its
-OSQP torque filter) against :class:`~beltarmd.sim.SimulatedArm` (the motors' firmware law and the plant
-FMU) on the same buses. Only the clock differs (:class:`~beltarmd.daemon.loop.LockStepClock`): a tick
-starts as soon as the previous one is done instead of at its deadline, and the simulator never runs freely (``sim.free_run_after_s`` = 0), so the plant
-steps exactly once per tick in which commands went out, and the run is deterministic and runs as fast
-as the machine allows (real-time factor = simulated time / wall time). The replies reach the motor layer
-stamped with the simulated clock (its plausibility check judges position jumps over physical time), and
-the state messages carry simulated-time stamps.
+What runs is what ``beltarmd`` runs, with the CAN codec and the wire in the path: the same
+:class:`~beltarmd.daemon.loop.ControlLoop` ticks (motor commands encoded into MIT frames on ``unixcan``
+nodes, the replies decoded and checked, joint state, fault checks, requests,
+:class:`~beltarmd.control.controller.Controller` with its OSQP torque filter) against the simulated arm
+the daemon runs (:class:`~beltarmd.sim.host.SimHost`: the emulated wires, the motors' firmware, the plant
+FMU integrated to each command's end on the wire). Only the clock differs
+(:class:`~beltarmd.daemon.loop.LockStepClock`): a tick starts as soon as the previous one is done, its
+commands are stamped with the tick's deadline, and the simulated arm's clock moves to the next tick only
+once they are sent: the real-time run on an ideal host, deterministic, as fast as the machine allows
+(real-time factor = simulated time / wall time). Replies carry the wire's (simulated) times.
 
 The scenario is a daemon session: ``enable`` (HOLD at the plant's start pose, by default the trajectory's
 start), ``settle_s`` of HOLD, ``run`` the trajectory (ruckig approach to its start state, then tracking),
@@ -18,8 +18,9 @@ are answered inside a tick exactly where the daemon answers zenoh's requests.
 """
 from __future__ import annotations
 
+import shutil
+import tempfile
 import time
-import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,11 +30,10 @@ from ..control.record import FLAG_LIMIT_ACTIVE, TickRecord
 from ..control.tracking import trajectory_correction
 from ..daemon.loop import ControlLoop, LockStepClock, Request
 from ..errors import BeltarmError
-from ..io.can.motors import MotorBus, open_buses
-from ..io.can.stamps import wall_minus_monotonic
+from ..io.can.motors import MotorBus
 from ..model.arm import load_arm
 from ..planning.library import Trajectory
-from ..sim.truth import RESIDUAL_WINDOW_S, encode_truth
+from ..sim.truth import N_VALUES, RESIDUAL_WINDOW_S
 
 REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
 
@@ -111,54 +111,57 @@ class CosimResult:
         return {"residual_vibration_rad": float(deviation.max())}
 
 
-class _SimulatedClockBus:
-    """A python-can bus whose received frames are stamped with the co-simulation's clock.
+class _LockStepHost:
+    """The compiled simulated arm (``beltarmd.sim.host``) on the co-simulation's clock.
 
-    The motor layer judges replies in physical time (a position may not jump faster than the motor
-    type's velocity range allows between two receive stamps); in a lock-step run physical time is the
-    tick count, not the machine's clock, which runs faster or slower. Stamps are python-can's (s since
-    the epoch): the clock's monotonic seconds shifted as ``MotorBus`` shifts them back.
-    """
+    Before each collect the host's clock moves to the tick's time (the first tick: one period on and back,
+    its commands went out just before), so that the replies to the commands sent are on the wire, decided
+    as the real-time wire decides them, with the plant integrated to each command's end; what the tick
+    sends after its collect waits for the next tick's clock. The truth of a tick
+    is the plant at its replies' samples (``sim.truth``: the mean of the four motors' last samples)."""
 
-    def __init__(self, bus, clock_s):
-        self.bus = bus
-        self.clock_s = clock_s                      # () -> simulated time, CLOCK_MONOTONIC seconds
-        self.channel_info = f"{bus.channel_info} (co-simulation clock)"
+    def __init__(self, host, clock: LockStepClock, period_s: float, q0):
+        self.host, self.clock, self.period_s = host, clock, period_s
+        self.samples = np.zeros((4, N_VALUES))         # per motor its last sample (sim.truth.FIELDS)
+        self.samples[:, 1:5] = q0
+        self.latest = None                             # the last truth record
+        self._out = None
+        self._first = True
 
-    def send(self, msg, timeout=None):
-        self.bus.send(msg, timeout)
+    def advance(self) -> None:
+        now = self.clock.now_s()
+        if self._first:       # the loop's first tick sends, then collects: its replies are a period on
+            self._first = False
+            self.host.set_clock(now + self.period_s, REPLY_TIMEOUT_S)
+        self.host.set_clock(now, REPLY_TIMEOUT_S)   # what this tick sends next waits for the next tick
+        records = self.host.read_truth()
+        for record in records:
+            if record[-1] >= 0:
+                self.samples[int(record[-1])] = record
+        if len(records):
+            self.latest = records[-1]
+        if self._out is not None:
+            self._out[:] = self.joint_angle()
 
-    def recv(self, timeout=None):
-        msg = self.bus.recv(timeout)
-        if msg is not None:
-            msg.timestamp = self.clock_s() + wall_minus_monotonic()
-        return msg
-
-    def fileno(self):
-        raise NotImplementedError("python-can virtual buses have no file descriptor")
-
-    def shutdown(self):
-        self.bus.shutdown()
-
-
-class _SimTruth:
-    """The loop's ``truth(out)``: the simulated plant's joint angles at this tick (waits for its step)."""
-
-    def __init__(self, sim):
-        self.sim = sim
-
-    def wait_step(self, timeout_s: float = REPLY_TIMEOUT_S) -> None:
-        """Lock-step: wait until every command received has been stepped (the plant is at this tick)."""
-        sim, end = self.sim, time.monotonic() + timeout_s
-        while sim.counters["commands"] > sim.n * sim.steps:
-            if time.monotonic() > end:
-                raise BeltarmError("co-simulation: the simulated arm stopped stepping the plant")
-            time.sleep(0)
+    def joint_angle(self) -> np.ndarray:
+        return self.samples[:, 1:5].mean(axis=0)
 
     def __call__(self, out) -> bool:
-        self.wait_step()
-        out[:] = self.sim.truth()["joint_angle"]
+        """The loop's ``truth(out)`` as its commands go out: ``out`` is filled once their replies are in."""
+        self._out = out
         return True
+
+
+class _LockStepMotorBus(MotorBus):
+    """The motor layer of the co-simulation: each collect first lets the simulated arm reach the tick."""
+
+    def __init__(self, config, buses, lockstep: _LockStepHost):
+        super().__init__(config, buses)
+        self._lockstep = lockstep
+
+    def collect(self, deadline: float, expect=None):
+        self._lockstep.advance()
+        return super().collect(deadline, expect)
 
 
 def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_path=None, seconds=None,
@@ -172,32 +175,35 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     """
     from ..control.controller import Controller
     from ..daemon.recorder import Recorder
-    from ..sim import SimulatedArm
+    from ..io.can.unixcan import UnixCanBus
+    from ..sim.host import SimHost
 
     rate = config["control"]["rate_hz"]
     dt = 1.0 / rate
     q0 = trajectory.joint_angle[0] if start_at_trajectory else config["sim"]["initial_joint_angles_rad"]
     longest_s = settle_s + trajectory.duration_s + tail_s + 10.0   # 10 s: more than any approach takes
     max_ticks = int(round((seconds if seconds is not None else longest_s) * rate))
-    channels = {bus: f"cosim-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
     arm = load_arm(config)
     correction = trajectory_correction(config, arm, trajectory)
-    sim = SimulatedArm(config, fmu_path=fmu_path, interface="virtual", channels=channels,
-                       initial_joint_angles=list(map(float, q0)))
-    sim.free_run_after_s = 0.0
-    buses = open_buses(config, channels, "virtual")
-    recorder = None
+    runtime_dir = tempfile.mkdtemp(prefix="beltarm-cosim-")
+    clock = LockStepClock()
+    host = SimHost(config, fmu_path=fmu_path, interface="unixcan", initial_joint_angles=list(map(float, q0)),
+                   runtime_dir=runtime_dir)
+    buses, recorder = {}, None
     try:
+        host.start()
+        for bus_name, bus_config in config["buses"].items():
+            buses[bus_name] = UnixCanBus(bus_config["channel"], bus_config["bitrate"], runtime_dir=runtime_dir,
+                                         on_wire=False, clock=clock.now_s)
+        host.set_clock(clock.now_s(), REPLY_TIMEOUT_S)   # from now on only the co-simulation moves it
+        lockstep = _LockStepHost(host, clock, dt, np.asarray(q0, float))
         controller = Controller(arm)
-        truth = _SimTruth(sim)
-        clock = LockStepClock()
-        bus = MotorBus(config, {bus_name: _SimulatedClockBus(b, clock.now_s) for bus_name, b in buses.items()})
+        bus = _LockStepMotorBus(config, buses, lockstep)
         recorder = Recorder(config, controller, source="cosim") if record is not None else None
         loop = ControlLoop(controller, bus, rate, reply_timeout_s=REPLY_TIMEOUT_S,
-                           publish=recorder.state if recorder else None, truth=truth, clock=clock)
+                           publish=recorder.state if recorder else None, truth=lockstep, clock=clock)
         if recorder is not None:
             recorder.start(record)
-        sim.start()
         log = CosimLog.empty(max_ticks, controller.lookahead_s)
         requests = []                               # (name, args to record, Request) until answered
         enable = _ask(loop, requests, "enable", {})
@@ -208,18 +214,15 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         started = time.perf_counter()
         k = 0
         while k < stop_at:
-            truth.wait_step()                       # the plant is at this tick's time: its truth now
-            plant = sim.truth()
-            log.joint_angle_true[k] = plant["joint_angle"]
             loop.tick()
+            log.joint_angle_true[k] = lockstep.joint_angle()   # the plant at this tick's replies
             stamp_ns = int(loop.record.stamp_ns[0])
             _log_tick(log, k, k * dt, loop.record)
             if recorder is not None:
-                recorder.truth(_truth_payload(plant), stamp_ns)
+                if lockstep.latest is not None:
+                    recorder.truth(lockstep.latest.astype("<f8").tobytes(), stamp_ns)
                 _record_answered(requests, recorder, stamp_ns)
             k += 1
-            if sim.error is not None:
-                raise BeltarmError(f"co-simulation: the simulated arm failed: {sim.error}")
             if run is None and k >= settle_ticks and enable.done.is_set():   # (enable waits for trusted replies)
                 if not enable.reply["ok"]:
                     raise BeltarmError(f"co-simulation: enable refused: {enable.reply['reason']}")
@@ -249,9 +252,10 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     finally:
         if recorder is not None:
             recorder.close()
-        sim.stop()
         for b in buses.values():
             b.shutdown()
+        host.stop()
+        shutil.rmtree(runtime_dir, ignore_errors=True)
 
 
 def _ask(loop: ControlLoop, requests: list, name: str, args: dict, recorded: dict | None = None) -> Request:
@@ -267,11 +271,6 @@ def _record_answered(requests: list, recorder, stamp_ns: int) -> None:
         name, args, request = item
         recorder.request(name, args, request.reply, stamp_ns)
         requests.remove(item)
-
-
-def _truth_payload(plant: dict) -> bytes:
-    """``SimulatedArm.truth()`` in the format it publishes on zenoh (``beltarmd.sim.truth``)."""
-    return encode_truth(plant)
 
 
 def _log_tick(log: CosimLog, k: int, t: float, rec: TickRecord) -> None:

@@ -259,22 +259,9 @@ class SimulatedArm:
         return {**self.faults.as_dict(), "counters": dict(self.counters)}
 
     def serve_faults(self, session, key: str | None = None) -> str:
-        """A zenoh queryable (default ``beltarm/<arm_id>/sim/faults``): a query's JSON object payload sets
-        faults (``{"silent_motors": [2]}``); every reply is the faults now, as JSON (with ``counters``: what was
-        injected so far), or an error."""
-        import json
-
-        import zenoh
-        key = key or f"beltarm/{self.config.arm_id}/sim/faults"
-
-        def on_query(query):
-            try:
-                text = query.payload.to_string() if query.payload is not None else ""
-                reply = self.set_faults(json.loads(text) if text.strip() else {})
-                query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
-            except (ValueError, TypeError) as exc:
-                query.reply_err(json.dumps({"error": str(exc)}))
-        self._queryable = session.declare_queryable(key, on_query)
+        """A zenoh queryable (default ``beltarm/<arm_id>/sim/faults``) that sets faults (``faults.serve_faults``)."""
+        from .faults import serve_faults
+        self._queryable, key = serve_faults(session, key or f"beltarm/{self.config.arm_id}/sim/faults", self.set_faults)
         return key
 
     def _record_truth(self) -> None:
@@ -288,6 +275,7 @@ class SimulatedArm:
             t[17:21] = p.motor_velocity
             t[21:25] = self._applied
             t[25] = time.monotonic()
+            t[26] = -1.0                          # every motor's encoder at once (no motor's own sample)
         if self.truth_sink is not None and self.steps % self.truth_decimation == 0:
             self.truth_sink(t.tobytes())
 

@@ -80,3 +80,21 @@ class Faults:
         d["silent_motors"] = sorted(self.silent_motors)
         d["bus_off"] = sorted(self.bus_off)
         return d
+
+
+def serve_faults(session, key: str, set_faults):
+    """A zenoh queryable on ``key``: a query's JSON object payload sets faults (``set_faults(dict) -> dict``);
+    every reply is the faults now as JSON (with ``counters``: what was injected so far), or an error.
+    Returns (queryable, key)."""
+    import json
+
+    import zenoh
+
+    def on_query(query):
+        try:
+            text = query.payload.to_string() if query.payload is not None else ""
+            reply = set_faults(json.loads(text) if text.strip() else {})
+            query.reply(query.key_expr, json.dumps(reply), encoding=zenoh.Encoding.APPLICATION_JSON)
+        except (ValueError, TypeError) as exc:
+            query.reply_err(json.dumps({"error": str(exc)}))
+    return session.declare_queryable(key, on_query), key

@@ -1,30 +1,27 @@
 """The simulator's ground truth on zenoh: ``beltarm/<arm_id>/sim/truth``.
 
-Payload: 26 little-endian float64 (208 bytes), encoding ``application/octet-stream;beltarm.sim.truth.v2``:
+A record is 27 little-endian float64 (216 bytes), encoding ``application/octet-stream;beltarm.sim.truth.v3``:
 ``time`` (s, plant time), ``joint_angle[4]`` (rad), ``joint_velocity[4]`` (rad/s), ``belt_torque[4]`` (Nm),
 ``motor_angle[4]`` (rad), ``motor_velocity[4]`` (rad/s), ``motor_torque[4]`` (Nm, applied), ``monotonic_s``
-(CLOCK_MONOTONIC, s, when the plant reached ``time``). Published
-once every ``sim.truth_decimation`` plant steps by the simulator's own zenoh session (``beltarm sim``, the
-process ``beltarmd`` starts). :func:`decode_truth` turns a payload back into a dict.
+(CLOCK_MONOTONIC, s: the wire time of the sample), ``motor`` (the index of the motor whose encoder was
+sampled for a reply then, or -1: the plant followed the clock with the bus idle). A payload holds one or
+more records (the simulator publishes them in batches); :func:`decode_truths` reads any number of payloads,
+:func:`decode_truth` the last record of one.
 
-Aligning the truth with the daemon's state stream (both stamped on this machine's CLOCK_MONOTONIC): the
-state of tick k (``stamp_ns``, the tick's start) is measured from the replies to the commands sent then,
-which report the plant as it was after its last step; so the truth that belongs to a state message is
-about the latest one with ``monotonic_s`` at or before the state's stamp (:func:`truth_at`). About: the
-simulator's steps and its stamps wander by a few ms against the loop's, which at 4 rad/s is tens of mrad.
-:func:`truth_of_states` therefore matches each state exactly: among the records within ``MATCH_WINDOW`` of
-the stamp's, the one whose motor angles are the ones the state's replies reported (to the protocol's
-quantum). Measured through the daemon on paper_actuation: the stamp's record was the matched one's
-successor in 96 % of the ticks, up to 9 records off otherwise; tracking rms 5.2 mrad by stamp, 0.25 by match.
+Aligning the truth with the daemon's state stream: the state of tick k (``stamp_ns``, the tick's deadline)
+carries the replies to the commands sent in tick k - 1, and each motor sampled its encoder at the end of its
+command on the wire, so within the period before the stamp. :func:`truth_of_states` therefore takes, per
+state and motor, that motor's last sample in ``(stamp - period, stamp]``: the truth of a state is the mean
+of its four motors' samples (the plant at the state's mean sampling instant), exact without a search.
 """
 from __future__ import annotations
 
 import numpy as np
 
 FIELDS = (("time", 1), ("joint_angle", 4), ("joint_velocity", 4), ("belt_torque", 4), ("motor_angle", 4),
-          ("motor_velocity", 4), ("motor_torque", 4), ("monotonic_s", 1))
+          ("motor_velocity", 4), ("motor_torque", 4), ("monotonic_s", 1), ("motor", 1))
 N_VALUES = sum(n for _, n in FIELDS)
-SCHEMA = "beltarm.sim.truth.v2"
+SCHEMA = "beltarm.sim.truth.v3"
 
 
 def truth_key(arm_id: str) -> str:
@@ -37,11 +34,11 @@ def encode_truth(truth: dict) -> bytes:
 
 
 def decode_truth(payload) -> dict:
-    """dict of floats / arrays from a truth payload (bytes or a zenoh ZBytes)."""
+    """dict of floats / arrays of the last record of a truth payload (bytes or a zenoh ZBytes)."""
     raw = payload.to_bytes() if hasattr(payload, "to_bytes") else bytes(payload)
-    values = np.frombuffer(raw, dtype="<f8")
-    if values.size != N_VALUES:
-        raise ValueError(f"truth payload: expected {N_VALUES} float64, got {len(raw)} bytes")
+    if not raw or len(raw) % (8 * N_VALUES):
+        raise ValueError(f"truth payload: expected a multiple of {N_VALUES} float64, got {len(raw)} bytes")
+    values = np.frombuffer(raw, dtype="<f8")[-N_VALUES:]
     out, k = {}, 0
     for name, n in FIELDS:
         out[name] = float(values[k]) if n == 1 else values[k:k + n].copy()
@@ -71,31 +68,40 @@ def truth_at(truth: dict, stamps_s) -> dict:
     return {name: values[idx] for name, values in truth.items()}
 
 
-MATCH_WINDOW = 12      # truth records either side of the stamp's that :func:`truth_of_states` considers
 RESIDUAL_WINDOW_S = (0.1, 0.5)   # residual vibration: peak |theta_true - theta_goal| this long after the end
 
 
-def truth_of_states(states, truth: dict, window: int = MATCH_WINDOW) -> dict:
-    """The truth records (``decode_truths``) that belong to state records (``STATE_DTYPE``), one row per state:
-    near the stamp's record (:func:`truth_at`), the one whose motor angles match the state's measured ones
-    (module docstring). A state whose replies were not all fresh (the loop extrapolated: nothing to match)
-    takes the record as many plant steps after the last matched state's as it is ticks after it (one step
-    per tick), or the stamp's before any match; ``"matched"`` (bool per state) says which were matched."""
-    mono = truth["monotonic_s"]
+def truth_of_states(states, truth: dict, period_s: float | None = None) -> dict:
+    """The truth records (``decode_truths``) that belong to state records (``STATE_DTYPE``), one row per state
+    (module docstring): per motor its last sample in ``(stamp - period_s, stamp]`` (``period_s``: the states'
+    median stamp step), the four averaged; ``"matched"`` (bool per state) says where every motor had a sample
+    there. A state without all four takes the mean of those it has, or the last record at or before its stamp."""
+    stamps = np.asarray(states["stamp_ns"], float) * 1e-9
+    if period_s is None:
+        steps = np.diff(stamps)
+        period_s = float(np.median(steps)) if len(steps) else 1e-3
+    mono, motor = truth["monotonic_s"], truth["motor"]
+    names = [name for name, _ in FIELDS]
+    total = {name: np.zeros((len(stamps),) + np.shape(truth[name])[1:]) for name in names}
+    count = np.zeros(len(stamps))
+    for i in range(4):
+        rows = np.flatnonzero(motor == i)
+        rows = rows[np.argsort(mono[rows], kind="stable")]
+        at = np.searchsorted(mono[rows], stamps, side="right") - 1
+        ok = (at >= 0) & (mono[rows][np.clip(at, 0, None)] > stamps - period_s) if len(rows) else np.zeros(len(stamps), bool)
+        picked = rows[np.clip(at, 0, None)] if len(rows) else np.zeros(len(stamps), int)
+        for name in names:
+            value = truth[name][picked]
+            total[name] += np.where(ok.reshape((-1,) + (1,) * (value.ndim - 1)), value, 0.0)
+        count += ok
     order = np.argsort(mono, kind="stable")
-    last = len(mono) - 1
-    near = np.clip(np.searchsorted(mono[order], np.asarray(states["stamp_ns"], float) * 1e-9, side="right") - 1,
-                   0, last)
-    candidates = np.clip(near[:, None] + np.arange(-window, window + 1)[None], 0, last)
-    mu = truth["motor_angle"][order]
-    distance = np.abs(mu[candidates] - np.asarray(states["motor_angle"], float)[:, None, :]).max(axis=2)
-    best = candidates[np.arange(len(near)), distance.argmin(axis=1)]
-    fresh = (np.asarray(states["motor_fresh"]) != 0).all(axis=1)
-    ticks = np.asarray(states["tick"], np.int64)
-    previous = np.maximum.accumulate(np.where(fresh, np.arange(len(fresh)), -1))   # last matched state
-    inferred = np.where(previous >= 0, best[previous] + ticks - ticks[np.maximum(previous, 0)], near)
-    idx = order[np.clip(np.where(fresh, best, inferred), 0, last)]
-    return {**{name: values[idx] for name, values in truth.items()}, "matched": fresh}
+    last = order[np.clip(np.searchsorted(mono[order], stamps, side="right") - 1, 0, len(mono) - 1)]
+    out = {}
+    for name in names:
+        fallback = truth[name][last]
+        shape = (-1,) + (1,) * (fallback.ndim - 1)
+        out[name] = np.where((count > 0).reshape(shape), total[name] / np.maximum(count, 1).reshape(shape), fallback)
+    return {**out, "matched": count == 4}
 
 
 def estimate_against_truth(states, truth: dict, select=None) -> dict:

@@ -480,12 +480,14 @@ class UnixCanBus(can.BusABC):
     the wire's (None: whatever it is). ``on_wire``: a node *on* the bus (a simulated motor: no adapter latency;
     it gets each frame as soon as the frame starts, stamped with its end, and what it sends is stamped no
     earlier than the end of the last frame it received, as firmware answers after a frame's end); default:
-    whether this process hosts the wire. Raises :class:`can.CanInitializationError` when no wire serves
+    whether this process hosts the wire. ``clock`` (a callable returning CLOCK_MONOTONIC seconds): stamp what
+    this node sends with it instead (a lock-step co-simulation's clock). Raises
+    :class:`can.CanInitializationError` when no wire serves
     ``channel``.
     """
 
     def __init__(self, channel: str, bitrate: int | None = None, runtime_dir: str | None = None,
-                 on_wire: bool | None = None, **kwargs):
+                 on_wire: bool | None = None, clock=None, **kwargs):
         try:
             path = socket_path(channel, runtime_dir)
         except ValueError as exc:
@@ -514,6 +516,8 @@ class UnixCanBus(can.BusABC):
             reason = answer[1:].decode(errors="replace") if answer[:1] == KIND_REFUSED else "closed"
             raise can.CanInitializationError(f"unixcan channel {channel!r}: refused by the wire: {reason}")
         self.on_wire = on_wire
+        self._clock = clock              # () -> s: a lock-step co-simulation's clock for the send stamps
+        self._last_stamp = 0.0
         self._not_before = 0.0           # on_wire: the end of the last frame received (its sends' earliest stamp)
         self._sock = sock
         self._fd = sock.fileno()
@@ -613,7 +617,11 @@ class UnixCanBus(can.BusABC):
                  | (FLAG_ERROR if msg.is_error_frame else 0))
         if msg.dlc > 8:
             raise can.CanOperationError(f"{self.channel_info}: classic CAN carries at most 8 bytes, got {msg.dlc}")
-        now = time.monotonic()
+        if self._clock is not None:      # lock-step: strictly increasing, so the wire keeps the send order
+            now = max(self._clock(), self._last_stamp + 1e-9)
+            self._last_stamp = now
+        else:
+            now = time.monotonic()
         stamp = now if now > self._not_before or not self.on_wire else self._not_before
         if self._node is not None and threading.get_ident() == _HOST.ident:   # from serve()'s handler
             self._wire._enqueue(self._node, msg.arbitration_id, flags, msg.dlc, stamp, bytes(msg.data).ljust(8, b"\0"))

@@ -72,9 +72,7 @@ def test_help_texts_read_as_written():
 
 
 # ---------------------------------------------------------------------- a daemon that answers late
-import json as _json
 import socket as _socket
-import threading as _threading
 
 import pytest as _pytest
 

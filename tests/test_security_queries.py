@@ -366,3 +366,37 @@ def test_the_planner_process_runs_without_capabilities_either(tmp_path):
             client.close()
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
+
+
+def test_a_link_that_keeps_ending_stops_the_daemon_with_exit_status_1(tmp_path):
+    from beltarmd.daemon.main import LINK_RESTARTS
+    endpoint = free_endpoint()
+    log = tmp_path / "beltarmd.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=out,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        connect(endpoint, proc).close()
+        for kill in range(LINK_RESTARTS + 1):
+            end = time.monotonic() + 60
+            while True:                               # the link process of this round (a new pid each time)
+                assert time.monotonic() < end, log.read_text()[-3000:]
+                links = [p for p in _children(proc.pid) if b"beltarmd.daemon.link" in _cmdline_bytes(p)]
+                if links and log.read_text().count("zenoh link process restarted") == kill:
+                    break
+                time.sleep(0.1)
+            os.kill(links[0], signal.SIGKILL)
+        assert proc.wait(timeout=60) == 1, log.read_text()[-3000:]
+        text = log.read_text()
+        assert "cannot be kept up" in text and "Traceback" not in text
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _cmdline_bytes(pid: int) -> bytes:
+    try:
+        return open(f"/proc/{pid}/cmdline", "rb").read()
+    except OSError:
+        return b""

@@ -21,9 +21,10 @@ The motors of one bus are commanded one after another, so each samples its encod
 its command, at its own instant (at 1 Mbit/s the second motor of a bus some 230 us after the first). The
 loop estimates each motor's skew, its reply's stamp against the mean of the tick's stamps (smoothed by
 ``SKEW_SMOOTHING``), takes each measured angle to the tick's mean sampling instant (``mu - mu_dot skew``)
-and sends each motor its command as it will be when that motor acts (``p_des``, ``v_des``, ``t_ff``
-moved on along their change since the last tick by ``skew / T``; kp and kd as computed), so that the
-controller sees and commands the four motors as if at one instant.
+(``mu_dot`` likewise, along its change over the last tick) and sends each motor the feed-forward torque
+it will have when that motor acts (``t_ff`` moved on along its change since the last tick by ``skew /
+T``; the impedance terms act about the motor's own measured state), so that the controller sees and
+commands the four motors as if at one instant.
 
 So the tick's time is its compute, and the wire's serial time (about 0.5 ms for two commands and two
 replies per bus at 1 Mbit/s) and the motors' answers overlap the wait, not the tick. A command computed
@@ -202,7 +203,8 @@ class ControlLoop:
         self._sample_skew_s = np.zeros(n)             # each motor's sampling instant after the tick's mean (s)
         self._skew_now = np.zeros(n)
         self._command_out = np.zeros((5, n))            # the MIT command as sent (skew applied)
-        self._command_out_gains = self._command_out[2:4]
+        self._command_out_held = self._command_out[:4]
+        self._velocity_last = np.zeros(n)
         self._command_last = np.zeros((5, n))
         self._command_last_valid = False
         self._sent_s = 0.0                             # time.monotonic() when the last commands went out
@@ -405,6 +407,11 @@ class ControlLoop:
                 skew += now
             np.multiply(state.velocity, skew, out=now)
             np.subtract(state.position, now, out=rec.motor_angle)
+            np.subtract(state.velocity, self._velocity_last, out=now)    # the velocity's change over the tick
+            now *= skew
+            now *= 1e9 / self.period_ns
+            rec.motor_velocity -= now
+        np.copyto(self._velocity_last, state.velocity)
         # 5: the controller (faults, requests and the safe stop in between)
         c.step(rec, rec, self._between if (self._fault_reason is not None or n_requests or self._stop.is_set())
                else None)
@@ -425,12 +432,12 @@ class ControlLoop:
             (bus.enable if want_on else bus.disable)()
             self._motors_on = want_on
         elif want_on and self._command_last_valid:
-            # each motor's command where it acts: moved on along the command's own rate by the motor's skew
+            # each motor's feed-forward torque where it acts: moved on along its rate by the motor's skew
             command, out = rec.command, self._command_out
             np.subtract(command, self._command_last, out=out)
             out *= self._sample_skew_s
             out *= 1e9 / self.period_ns
-            self._command_out_gains.fill(0.0)     # kp, kd as commanded
+            self._command_out_held.fill(0.0)      # p_des, v_des, kp, kd as computed: only t_ff moves on
             out += command
             np.copyto(self._command_last, command)
             bus.send_command(out)

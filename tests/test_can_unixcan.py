@@ -14,7 +14,8 @@ import pytest
 
 from beltarmd.io.can.busload import CRC15_POLYNOMIAL, _crc15, frame_bits, stuff_bits, stuffed_frame_bits
 from beltarmd.io.can.motors import CAN_ERR_BUSOFF, MotorBus
-from beltarmd.io.can.unixcan import CAN_ERR_ACK, ENV_DIR, Wire
+from beltarmd.io.can.unixcan import CAN_ERR_ACK, ENV_DIR
+from beltarmd.sim.host import Wire
 
 
 @pytest.fixture

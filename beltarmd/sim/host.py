@@ -12,6 +12,7 @@ the truth stream (one record per encoder sample, drained every ``TRUTH_DRAIN_S``
 from __future__ import annotations
 
 import ctypes
+import errno
 import hashlib
 import logging
 import os
@@ -168,6 +169,53 @@ class HostedWires:
             self._h = None
 
 
+class Wire:
+    """One emulated wire alone, hosted in this process (no motors): for nodes that bring their own, e.g.
+    the wire's own tests. ``Wire(channel, bitrate, runtime_dir=None, adapter_latency_s=0.0).start()``;
+    :meth:`stop`; ``stats`` (frames, error_frames, busy_s, max_wait_s, late_deliveries, max_late_s,
+    nodes_refused), ``nodes`` (nodes connected)."""
+
+    def __init__(self, channel: str, bitrate: int, runtime_dir: str | None = None, adapter_latency_s: float = 0.0):
+        from ..io.can.unixcan import socket_path
+        if not (isinstance(bitrate, int) and 10_000 <= bitrate <= 8_000_000):
+            raise ValueError(f"unixcan wire {channel}: bitrate {bitrate!r}: expected 10000..8000000 bit/s")
+        if not 0.0 <= adapter_latency_s <= 0.1:
+            raise ValueError(f"adapter latency {adapter_latency_s} s: expected 0..0.1 s")
+        self.channel, self.bitrate, self.adapter_latency_s = channel, bitrate, float(adapter_latency_s)
+        self.path = socket_path(channel, runtime_dir)
+        self._host = None
+
+    def start(self) -> "Wire":
+        host = HostedWires([])
+        try:
+            host.add_wire(self.path, self.bitrate, self.adapter_latency_s)
+        except OSError as exc:
+            host.close()
+            raise OSError(errno.EADDRINUSE if "EADDRINUSE" in str(exc) else errno.EIO,
+                          f"channel {self.channel!r}: {exc}") from None
+        self._host = host.start()
+        return self
+
+    def stop(self) -> None:
+        if self._host is not None:
+            self._host.close()
+            self._host = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    @property
+    def stats(self) -> dict:
+        return self._host.stats(0)
+
+    @property
+    def nodes(self) -> int:
+        return self._host.nodes(0)
+
+
 class SimHost(HostedWires):
     """The simulated arm on the configured buses (module docstring).
 
@@ -240,6 +288,10 @@ class SimHost(HostedWires):
             self.close()
             raise
         self._truth_buffer = np.zeros((TRUTH_BATCH, N_VALUES))
+        self._last_record = np.zeros(N_VALUES)
+        self._last_record[1:5] = q0
+        self._last_record[13:17] = self.plant.motor_angle
+        self._last_record[26] = -1.0
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> "SimHost":
@@ -324,7 +376,16 @@ class SimHost(HostedWires):
             n = self._lib.sh_read_truth(self._h, buf.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), TRUTH_BATCH)
             out.append(buf[:n].copy())
             if n < TRUTH_BATCH:
-                return np.concatenate(out)
+                records = np.concatenate(out)
+                if len(records):
+                    self._last_record = records[-1].copy()
+                return records
+
+    def truth(self) -> dict:
+        """The last truth record read (``read_truth``; the plant at its last sample), as ``sim.truth.decode_truth``
+        gives it; before any: the plant's initial state."""
+        from .truth import decode_truth
+        return decode_truth(self._last_record.astype("<f8").tobytes())
 
     def _drain(self) -> None:
         while not self._stopping.wait(TRUTH_DRAIN_S):
@@ -356,4 +417,4 @@ class SimHost(HostedWires):
         return key
 
 
-__all__ = ["SimHost", "HostedWires", "library_path"]
+__all__ = ["SimHost", "HostedWires", "Wire", "library_path"]

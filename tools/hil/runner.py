@@ -92,7 +92,8 @@ def prepare_full(shared: Path) -> list[str]:
     """Host-side preparation of the full scenario: FMU built, effective config written, trajectory planned.
     Returns the scenario's arguments for them (``--config SHARED/beltarm-hil.yaml``).
 
-    The guest sees the repository read-only, so the FMU (build/fmu/) must exist before the VM starts; the
+    The guest sees the repository read-only, so the FMU (build/fmu/) and the simulated arm's library
+    (build/simhost/) must exist before the VM starts; the
     config goes as JSON into the shared folder so that the scenario needs no Pinocchio to read it. The
     daemon tracks only trajectories planned at its loop period, and the library's are at 1 ms, so a
     trajectory at the VM's period is planned here (``beltarm plan``, a second natively), into the shared
@@ -108,6 +109,8 @@ def prepare_full(shared: Path) -> list[str]:
                           f"control:\n  extra_trajectory_dirs: [\".\"]\n")
     config = load_config(hil_config)
     print(f"hil-vcan: plant FMU {ensure_fmu(config).relative_to(REPO)}", flush=True)
+    from beltarmd.sim.host import library_path        # the simulated arm, built here (the guest cannot write)
+    print(f"hil-vcan: simulated arm {library_path().relative_to(REPO)}", flush=True)
     (shared / scenario.CONFIG_JSON).write_text(json.dumps({"path": str(config.path), "data": config.data},
                                                           default=str))
     dt = 1.0 / config["control"]["rate_hz"]

@@ -197,7 +197,7 @@ class Client:
         self.token_name = f"{common_name}/{self.client_id}" if common_name else self.client_id
         self._token = (self.session.liveliness().declare_token(key(arm_id, f"client/{self.token_name}"))
                        if liveliness else None)
-        self._last_command_n = 0    # the count of this client's commands in the last status the daemon gave
+        self._last_command_n = 0    # this client's commands the daemon has answered, as far as it knows
 
     # ------------------------------------------------------------------ requests
     def request(self, name: str, timeout_s: float | None = None, **args) -> dict:
@@ -234,7 +234,7 @@ class Client:
             except ValueError as exc:
                 raise ClientError(f"{name}: reply is not JSON ({exc})") from None
             if name == "status" and isinstance(answer, dict) and isinstance(answer.get("last_command"), dict):
-                self._last_command_n = max(self._last_command_n, int(answer["last_command"].get("n", 0)))
+                self._last_command_n = int(answer["last_command"].get("n", 0))   # the daemon's count: in sync
             return answer
         if timed_out:
             raise QueryTimedOut(name, timeout)
@@ -251,6 +251,10 @@ class Client:
             args = {"client": self.token_name, **args}
         try:
             reply = self.request(name, timeout_s, **args)
+            if name in COMMANDS:
+                # answered in time: the daemon counted it (one the link refused, it did not: then this count
+                # runs ahead until the next status, and a late answer is missed, never mistaken)
+                self._last_command_n += 1
         except QueryTimedOut as exc:
             if name not in COMMANDS:
                 raise

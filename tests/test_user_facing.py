@@ -93,7 +93,8 @@ class LateDaemon:
         from beltarmd.io.zenoh_link import DaemonLink
         self.late, self.never, self.drop_status = set(late), set(never), drop_status
         self.replies = replies or {}
-        self.held = []                       # (name, args, respond) held until the next query
+        self.held = []                       # (name, args, respond, answered at query #) held
+        self.hold_for = 1
         self.asked = []
         self.unanswered = []
         self.answer = LastCommands().observe(self._answer)
@@ -106,8 +107,9 @@ class LateDaemon:
 
     def _on_query(self, name, args, respond):
         self.asked.append((name, args))
-        held, self.held = self.held, []
-        for h_name, h_args, h_respond in held:         # the client gave up on these: answer them now
+        held = [h for h in self.held if h[3] <= len(self.asked)]
+        self.held = [h for h in self.held if h[3] > len(self.asked)]
+        for h_name, h_args, h_respond, _ in held:      # the client gave up on these: answer them now
             h_respond(self.answer(h_name, h_args, 0.0))
         if name in self.never:
             self.unanswered.append(respond)             # kept: a query dropped is finalized without reply
@@ -116,8 +118,8 @@ class LateDaemon:
             self.drop_status -= 1
             self.unanswered.append(respond)
             return
-        if name in self.late:
-            self.held.append((name, args, respond))
+        if name in self.late:                           # answered when the hold_for-th query after it comes
+            self.held.append((name, args, respond, len(self.asked) + self.hold_for))
             return
         respond(self.answer(name, args, 0.0))
 
@@ -159,6 +161,13 @@ def test_a_late_refusal_raises_refused_from_the_client(late_daemon, config):
         # a second late command of the same name is not answered by the first one's record
         d.replies["goto"] = {"ok": True, "goal_id": 3, "duration_s": 0.1}
         assert client.goto([0.1, 0.2, 0.3, 0.4])["goal_id"] == 3
+        # nor a late one after one answered in time: the daemon's record of that one is not taken for it
+        d.late.discard("goto")
+        assert client.goto([0.1, 0.2, 0.3, 0.4])["goal_id"] == 3           # in time: n = 3 at the daemon
+        d.late.add("goto")
+        d.hold_for = 2                                      # the first status poll still sees goal 3's record
+        d.replies["goto"] = {"ok": True, "goal_id": 4, "duration_s": 0.1}
+        assert client.goto([0.1, 0.2, 0.3, 0.4])["goal_id"] == 4
 
 
 def test_no_answer_at_all_says_so_and_exits_1_not_2(late_daemon, capsys):
@@ -306,3 +315,12 @@ def test_a_wait_survives_a_rate_limited_poll_and_status_carries_the_client_id(la
         done = client.goto([0.1, 0.2, 0.3, 0.4], wait=True, timeout_s=30)
     assert done["state"] == "reached" and len(polls) >= 2
     assert all(p.get("client") == "me" for p in polls)        # its own rate bucket at the daemon
+
+
+def test_sessions_use_no_shared_memory(config):
+    """A reply over zenoh's 3 kB shm threshold (a status with a goal's report) must not need a POSIX shm pool."""
+    import json
+
+    from beltarmd.io.zenoh_link import session_config
+    conf = session_config(config["zenoh"], listen=["tcp/127.0.0.1:7999"])
+    assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False

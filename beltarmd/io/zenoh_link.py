@@ -172,6 +172,10 @@ def session_config(zenoh_section: dict, mode: str | None = None, listen=None, co
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # no shared memory: zenoh would move every message over 3 kB (a status with a goal's report) through a
+    # 16 MB POSIX shm pool, and where that cannot be created (ENOMEM) it panics in the reply: the link
+    # process died mid-run in the fault campaign's loss_1pct_tracking
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     for path, value in (extra or {}).items():
         conf.insert_json5(path, json.dumps(value))
     return conf

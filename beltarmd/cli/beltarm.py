@@ -19,6 +19,7 @@ COMMANDS = {
     "sim": ("cmd_sim", "simulated motors on CAN with the FMU plant"),
     "cosim": ("cmd_cosim", "lock-step co-simulation of the controller against the FMU"),
     "plot": ("cmd_plot", "plot a recorded run (.mcap) or a trajectory (.npz)"),
+    "sweep": ("cmd_sweep", "belt-gain weight variants x perturbed plants x trajectories, lock-step, as Dask tasks"),
 }
 
 

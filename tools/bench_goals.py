@@ -1,7 +1,7 @@
 """goto with each profile through the running daemon, on the compliant simulated arm (embedded default).
 
     .venv/bin/python tools/bench_goals.py [--pairs N] [--cycles K] [--seed S] [--config FILE] [--json]
-    .venv/bin/python tools/bench_goals.py --offline [--pairs N]     (the planner alone, no daemon)
+    .venv/bin/python tools/bench_goals.py --offline [--pairs N] [--python-kernels]   (the planner alone)
     .venv/bin/python tools/bench_goals.py --plan-only [--pairs N]   (through the daemon, nothing subscribed)
 
 Starts ``beltarmd`` (simulated motors + the plant FMU with its belts), enables it and, for N random goal
@@ -347,10 +347,21 @@ def main(argv=None) -> int:
                    help="through the daemon with nothing subscribed: planning time, fallbacks, durations")
     p.add_argument("--offline", action="store_true",
                    help="the planner alone in this process (no daemon): plan time, loss and duration ratios")
+    p.add_argument("--python-kernels", action="store_true",
+                   help="--offline: also with the iLQR's Python loops (the compiled kernels' reference), same run")
     args = p.parse_args(argv)
     config = load_config(args.config)
     if args.offline:
-        print(dumps(offline(config, args.pairs, args.seed)), flush=True)
+        out = offline(config, args.pairs, args.seed)
+        if args.python_kernels:
+            from beltarmd.planning import kernels
+            out["compiled_kernels"] = kernels.available()
+            saved, kernels._LIB = kernels._LIB, None
+            try:
+                out["python_kernels"] = offline(config, args.pairs, args.seed)["offline"]
+            finally:
+                kernels._LIB = saved
+        print(dumps(out), flush=True)
         return 0
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])

@@ -8,10 +8,11 @@ by RK4 quadrature over the stages; both solutions are therefore scored with our 
 crocoddyl has none for a constant matrix on a fixed base). Also reported: FDDP from its default start
 (x = x0 at every knot, quasi-static controls).
 
-    .venv/bin/python tools/bench_ilqr.py [--repeat 3] [--space joint actuation] [--profile]
+    .venv/bin/python tools/bench_ilqr.py [--repeat 3] [--space joint actuation] [--profile] [--python-kernels]
 
 Prints per space the median wall times, the time ratio (ours / crocoddyl), the cost ratio and both
-iteration counts; --profile adds where our solver's time went.
+iteration counts; --profile adds where our solver's time went; --python-kernels also times our solver with
+its Python loops instead of the compiled kernels (``beltarmd.planning.kernels``) in the same run.
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ import numpy as np
 
 from beltarmd.description.config import load_config
 from beltarmd.model.arm import load_arm
+from beltarmd.planning import kernels
 from beltarmd.planning.cost import QuadraticCost
 from beltarmd.planning.dynamics import ArmDynamics
 from beltarmd.planning.problem import PAPER_TASK, initial_controls, solve_task
@@ -70,7 +72,7 @@ def crocoddyl_problem(arm, space: str, cost: QuadraticCost, task, actuation_mode
     return crocoddyl.ShootingProblem(task.x0, [running] * task.n_intervals, terminal)
 
 
-def bench_space(arm, space: str, repeat: int, profile: bool) -> None:
+def bench_space(arm, space: str, repeat: int, profile: bool, python_kernels: bool = False) -> None:
     task = PAPER_TASK
     dyn = ArmDynamics(arm, space)
     cost = QuadraticCost.paper(space, task.x_goal, task.dt)
@@ -78,10 +80,16 @@ def bench_space(arm, space: str, repeat: int, profile: bool) -> None:
     keep = []
     problem = crocoddyl_problem(arm, space, cost, task, keep)
     xs0 = list(problem.rollout(list(us0)))
-    ours, croc, croc_default = [], [], []
+    ours, croc, croc_default, python = [], [], [], []
     for _ in range(repeat):
         r = solve_task(dyn, cost, task, us0, arm.torque_limits_Nm)
         ours.append(r)
+        if python_kernels:
+            saved, kernels._LIB = kernels._LIB, None
+            try:
+                python.append(solve_task(ArmDynamics(arm, space), cost, task, us0, arm.torque_limits_Nm))
+            finally:
+                kernels._LIB = saved
         fddp = crocoddyl.SolverFDDP(problem)
         t0 = time.perf_counter()
         fddp.solve(xs0, list(us0), 200, True)
@@ -105,10 +113,19 @@ def bench_space(arm, space: str, repeat: int, profile: bool) -> None:
               f"(its own RK4-quadrature cost {own_cost:.6f})  final error {np.abs(xs[-1] - task.x_goal).max():.2e}  "
               f"max|zeta| {np.abs(zeta_c).max():.3f} Nm")
         print(f"    time ratio (ours / crocoddyl) {t_ours / t_c:.3f}   cost ratio {r.cost / j_c:.5f}")
+    if python:
+        t_py = statistics.median(x.solve_s for x in python)
+        p = python[-1]
+        print(f"  ours, Python loops: {t_py:7.3f} s  {p.iterations:4d} iterations  cost {p.cost:.6f}   "
+              f"compiled / Python {t_ours / t_py:.3f}")
     if profile:
-        per = {k: v / r.iterations * 1e3 for k, v in r.timings_s.items()}
-        print("  our time per iteration: " + ", ".join(f"{k} {v:.1f} ms" for k, v in per.items())
-              + f"  (total {r.solve_s / r.iterations * 1e3:.1f} ms)")
+        for label, runs in (("compiled" if kernels.available() else "Python", ours), ("Python", python)):
+            if not runs:
+                continue
+            r = runs[-1]
+            per = {k: v / r.iterations * 1e3 for k, v in r.timings_s.items()}
+            print(f"  our time per iteration ({label}): " + ", ".join(f"{k} {v:.1f} ms" for k, v in per.items())
+                  + f"  (total {r.solve_s / r.iterations * 1e3:.1f} ms)")
 
 
 def main() -> None:
@@ -116,12 +133,14 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--space", nargs="+", choices=("joint", "actuation"), default=["joint", "actuation"])
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--python-kernels", action="store_true",
+                        help="also our solver with its Python loops (the compiled kernels' reference), same run")
     args = parser.parse_args()
     cfg = load_config()
     arm = load_arm(cfg, ee_inertia_scale=cfg["robot"]["ee_inertia_scale"])
     print(f"crocoddyl {crocoddyl.__version__}; ee_inertia_scale {arm.ee_inertia_scale}, payload {arm.payload_kg} kg")
     for space in args.space:
-        bench_space(arm, space, args.repeat, args.profile)
+        bench_space(arm, space, args.repeat, args.profile, args.python_kernels)
 
 
 if __name__ == "__main__":

@@ -14,8 +14,9 @@ end is closed-form: along the quintic (minimum-jerk) path q(s) = q0 + (qf - q0) 
 motor torques are zeta(s, T) = S^-T [(M(q) q'' + C(q, q') q') / T^2 + g(q)], affine in w = 1 / T^2, so
 the largest w with |zeta_j| <= (1 - planning.time_margin) zeta_max_j at every sample (and |S q' / T|
 within the motors' protocol velocity ranges) gives the quintic's shortest duration T_q exactly. iLQR
-with the box (the margin kept) then plans at T_q and, while the budget lasts, bisects below it: a
-duration is feasible when the box-constrained solve reaches the goal (within ``GOAL_TOLERANCE``).
+with the box (the margin kept) then plans at T_q and bisects below it until ``SEARCH_S`` after the goal's
+receipt (or half the budget, if shorter): a duration is feasible when the box-constrained solve reaches
+the goal (within ``GOAL_TOLERANCE``).
 
 Warm start (both profiles): the quintic at the chosen duration, its inverse-dynamics motor torques held
 over each knot interval, rolled out open loop; or, when an earlier goal with as many knots had both end
@@ -62,6 +63,7 @@ LIMIT_WEIGHT = 1e5                 # ... with this weight (Nm^2 s / rad^2 per s 
 WARM_RADIUS_RAD = 0.3             # an earlier goal this close (both ends, every joint) warm-starts a solve
 MEMORY_SIZE = 64                   # solutions remembered per knot count, torque box and loss weight
 SEARCH_FRACTION = 0.5              # time profile: the bisection's solves end within this share of the budget
+SEARCH_S = 0.1                     # ... and within this long (s) of the goal's receipt: a time plan in ~0.1 s
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
 LOSS_COST_TOLERANCE = 2e-3         # energy profile: converged once a step gains less than this fraction of the cost
 
@@ -307,7 +309,7 @@ class GoalPlanner:
             solve_s = ready_s - t_solve
             iterations = result.iterations
             tried = [(t_q, ok)]
-            search_end = t0 + SEARCH_FRACTION * self.planning["time_budget_s"]
+            search_end = t0 + min(SEARCH_FRACTION * self.planning["time_budget_s"], SEARCH_S)
             if ok:            # bisect below T_q while the search's share of the budget lasts for another solve
                 lo, hi = 0.5 * t_q, t_q
                 for _ in range(SEARCH_STEPS):

@@ -1,5 +1,7 @@
-"""Closed loop through codec + simulated motors + FMU plant on python-can `virtual` buses."""
+"""Closed loop through codec + the compiled simulated arm (wires, firmware, plant FMU) in lock-step on unixcan."""
 from __future__ import annotations
+
+import time
 
 import numpy as np
 import pinocchio as pin
@@ -47,16 +49,19 @@ def test_motor_pd_holds_a_pose_against_gravity_for_2_s(config, arm):
         for k in range(n):
             state = rig.tick(mu_des, ZEROS, KP, KD, zeta_ff, deadline_s=0.5)
             assert state.fresh.all(), f"tick {k}: replies missing {state.fresh}"
-            truth = rig.sim.truth()
-            errors[k] = truth["joint_angle"] - POSE
-            # the replies carry the plant's motor angles, quantised: one tick old, within one quantum
-            estimate_errors[k] = state.position - truth["motor_angle"]
+            records = rig.read_truth()
+            errors[k] = records[-1, 1:5] - POSE
+            # each reply carries its motor's angle sampled at its command's end, quantised: within one quantum
+            for i in range(4):
+                estimate_errors[k, i] = state.position[i] - records[records[:, 26] == i][-1, 13 + i]
         stats = rig.mb.stats
-        assert rig.wait_steps(n) == n
-        truth = rig.sim.truth()
-        assert abs(truth["time"] - n / rate) < 1e-9    # lock-step: one step per tick
+        truth = rig.truth()
+        counters = rig.counters
     finally:
         rig.close()
+    # lock-step: the plant moved only to the commands' ends (from the first one's), never on its own
+    assert counters["commands"] == 4 * n and counters["late_commands"] == 0 and counters["idle_steps"] == 0
+    assert (n - 1) / rate <= truth["time"] < (n - 0.5) / rate
     assert stats.missing.sum() == 0 and stats.rejected == 0 and stats.late.sum() == 0
     assert stats.saturated.sum() == 0
     # after the first 0.5 s the true joint error stays within what the quantisation allows (+10 % for
@@ -64,17 +69,17 @@ def test_motor_pd_holds_a_pose_against_gravity_for_2_s(config, arm):
     settled = np.abs(errors[int(0.5 * rate):]).max(axis=0)
     assert (settled <= 1.1 * bound + 2e-5).all(), f"error {settled} rad, quantisation bound {bound} rad"
     assert np.abs(errors).max() < 5e-3
-    # a reply is the plant's motor angle truncated as the firmware does (up to one quantum below), at
-    # most one tick old (the residual motion in a tick is a few urad)
+    # a reply is the plant's motor angle at its sample truncated as the firmware does (up to one quantum below)
     q_p = codecs[0].p.quantum
-    assert np.abs(estimate_errors[int(0.5 * rate):]).max() < q_p + 2e-5
+    assert np.abs(estimate_errors[int(0.5 * rate):]).max() < q_p + 1e-9
 
 
 def test_lock_step_is_deterministic(config, arm):
     mu_des, zeta_ff = gravity_hold(arm, POSE)
     runs = []
+    start_ns = time.monotonic_ns()
     for _ in range(2):
-        rig = Rig(config, POSE)
+        rig = Rig(config, POSE, start_ns=start_ns)
         try:
             rig.enable()
             trace = []
@@ -82,13 +87,13 @@ def test_lock_step_is_deterministic(config, arm):
                 # a set point step at tick 50 makes the motion non-trivial
                 state = rig.tick(mu_des + (0.05 if k >= 50 else 0.0), ZEROS, KP, KD, zeta_ff, deadline_s=0.5)
                 trace.append(np.concatenate([state.position, state.velocity, state.torque]))
-            assert rig.wait_steps(150) == 150
-            runs.append((np.array(trace), rig.sim.truth()["joint_angle"]))
+            runs.append((np.array(trace), rig.records))
         finally:
             rig.close()
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
-    np.testing.assert_array_equal(runs[0][1], runs[1][1])
-    assert np.abs(runs[0][1] - POSE).max() > 1e-3    # it moved
+    a, b = runs[0][1], runs[1][1]                    # the same truth records
+    np.testing.assert_array_equal(a, b)
+    assert np.abs(a[-1, 1:5] - POSE).max() > 1e-3    # it moved
 
 
 def test_stiff_motor_damping_is_sub_stepped(config, arm):
@@ -102,10 +107,12 @@ def test_stiff_motor_damping_is_sub_stepped(config, arm):
         rig.enable()
         for _ in range(300):
             state = rig.tick(mu_des, ZEROS, KP, kd, zeta_ff)
-        rig.wait_steps()
-        truth = rig.sim.truth()
+        truth = rig.truth()
+        # the last integration (from the previous command's end to the last one's, split at the grid) in
+        # sub-steps of h kd / J <= 2.5
         J = min(m["rotor_inertia_kgm2"] for m in config["motors"])
-        assert rig.sim.substeps >= 1.0 / J * 1e-3 / 2.5
+        last = np.diff(np.unique(rig.records[:, 0])[-2:])[0]   # (the two buses' motors sample at the same instants)
+        assert last > 0 and rig.substeps() >= np.floor(last * kd.max() / (2.5 * J))
         # v_des = 0 is no code point: kd times half a velocity quantum (0.049 rad/s on +-200 rad/s) is a
         # torque bias the motor PD holds against, a few mrad at joint 3 with kd = 1
         assert np.abs(truth["joint_angle"] - POSE).max() < 5e-3

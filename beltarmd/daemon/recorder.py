@@ -12,7 +12,7 @@ topic                       schema                   one message per
                                                      among them ``reference_joint_angle``: theta_ref,
                                                      valid ``reference_lead_s`` after ``stamp_ns``)
                                                      plus ``mode_name``
-``/beltarm/<arm>/truth``    ``beltarm.sim.truth.v1``  plant step of the simulated arm (``beltarmd.sim.truth``)
+``/beltarm/<arm>/truth``    ``beltarm.sim.truth.v3``  encoder sample of the simulated arm (``beltarmd.sim.truth``)
 ``/beltarm/<arm>/request``  ``beltarm.request``      request that changes something (enable, goto,
                                                      run, estop, ...) with the daemon's reply
 ``/beltarm/<arm>/goal``     ``beltarm.goal``         change of the latest goal (accepted, reached,
@@ -24,7 +24,7 @@ topic                       schema                   one message per
                                                      ``numpy``, the schema the dtype's ``descr`` as
                                                      JSON); what :func:`read_recording` reads the
                                                      state from
-``/beltarm/<arm>/plant``    ``beltarm.truth.v1``     batch of truth messages as their values: records of
+``/beltarm/<arm>/plant``    ``beltarm.truth.v2``     batch of truth messages as their values: records of
                                                      :data:`TRUTH_DTYPE` (``stamp_ns`` then the
                                                      ``beltarmd.sim.truth`` fields), message encoding
                                                      ``numpy``; what :func:`read_recording` reads the
@@ -109,7 +109,7 @@ def _truth_schema() -> dict:
 _OBJECT = {"type": "object"}
 TRUTH_DTYPE = np.dtype([("stamp_ns", "<u8")] + [(name, "<f8", (n,)) if n > 1 else (name, "<f8")
                                                 for name, n in TRUTH_FIELDS])
-TICK_SCHEMA, TRUTH_BATCH_SCHEMA = "beltarm.tick.v2", "beltarm.truth.v1"
+TICK_SCHEMA, TRUTH_BATCH_SCHEMA = "beltarm.tick.v2", "beltarm.truth.v2"
 RAW_ENCODING = "numpy"           # a raw channel's messages: records of its dtype back to back
 # raw channel topic -> (schema, records' dtype, its JSON twin for viewers, not read back when it is there)
 RAW_CHANNELS = {"tick": (TICK_SCHEMA, STATE_DTYPE, "state"), "plant": (TRUTH_BATCH_SCHEMA, TRUTH_DTYPE, "truth")}

@@ -35,6 +35,8 @@ from ..model.arm import load_arm
 from ..planning.library import Trajectory
 from ..sim.truth import N_VALUES, RESIDUAL_WINDOW_S
 
+LOCKSTEP_START_NS = 1_000_000_000_000   # the lock-step clock's start (s 1000): the same in every run, so is every
+                                        # rounding of its times
 REPLY_TIMEOUT_S = 1.0       # lock-step: every reply comes; a missing one shows as a 1 s stall, not a fault
 
 
@@ -155,8 +157,8 @@ class _LockStepHost:
 class _LockStepMotorBus(MotorBus):
     """The motor layer of the co-simulation: each collect first lets the simulated arm reach the tick."""
 
-    def __init__(self, config, buses, lockstep: _LockStepHost):
-        super().__init__(config, buses)
+    def __init__(self, config, buses, lockstep: _LockStepHost, **kwargs):
+        super().__init__(config, buses, **kwargs)
         self._lockstep = lockstep
 
     def collect(self, deadline: float, expect=None):
@@ -186,7 +188,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     arm = load_arm(config)
     correction = trajectory_correction(config, arm, trajectory)
     runtime_dir = tempfile.mkdtemp(prefix="beltarm-cosim-")
-    clock = LockStepClock()
+    clock = LockStepClock(LOCKSTEP_START_NS)
     host = SimHost(config, fmu_path=fmu_path, interface="unixcan", initial_joint_angles=list(map(float, q0)),
                    runtime_dir=runtime_dir)
     buses, recorder = {}, None
@@ -198,7 +200,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         host.set_clock(clock.now_s(), REPLY_TIMEOUT_S)   # from now on only the co-simulation moves it
         lockstep = _LockStepHost(host, clock, dt, np.asarray(q0, float))
         controller = Controller(arm)
-        bus = _LockStepMotorBus(config, buses, lockstep)
+        bus = _LockStepMotorBus(config, buses, lockstep, stamp_offset_s=0.0)
         recorder = Recorder(config, controller, source="cosim") if record is not None else None
         loop = ControlLoop(controller, bus, rate, reply_timeout_s=REPLY_TIMEOUT_S,
                            publish=recorder.state if recorder else None, truth=lockstep, clock=clock)

@@ -396,7 +396,9 @@ static int arbitrate(Host *h, int w, double now, double motors_due) {
             int us = (int)((start - p.arrival) * 1e6); h->reply_wait_us[us < 0 ? 0 : (us > 1000 ? 1000 : us)]++;
         }
         uint8_t dg[DGRAM]; pack_dgram(dg, p.flags, p.dlc, p.id, start, end, p.data);
-        broadcast(h, w, p.sender, dg, start, end, p.sender >= 0 && h->n_motors > 0);
+        int to_motors = p.sender >= 0 && h->n_motors > 0;
+        broadcast(h, w, p.sender, dg, start, end, to_motors);
+        if (to_motors && end < motors_due) motors_due = end;   /* what follows waits for the motor's answer */
         decided++;
     }
     return decided;
@@ -634,7 +636,7 @@ static void *run(void *arg) {
         uint64_t busy_from = thread_ns();
         h->counters[C_WAKEUPS]++;
         pthread_mutex_lock(&h->lock);       /* what sh_sync waits for: this pass reads what was sent before */
-        uint64_t gen = h->clock_gen; int manual = h->manual_clock;
+        uint64_t gen = h->clock_gen; int manual = h->manual_clock; double clock = h->clock;
         pthread_mutex_unlock(&h->lock);
         if (ready > 0 || manual) {
             for (int k = 0; k < n; k++) {
@@ -646,7 +648,7 @@ static void *run(void *arg) {
             }
         }
         apply_faults(h);
-        now = host_now(h);
+        now = manual ? clock : mono();      /* lock-step: the clock that came with what this pass read */
         for (int progress = 1; progress;) { /* in wire time: up to the next frame end a motor answers, then on */
             double due = motors_due(h), limit = due < now ? due : now;
             progress = 0;

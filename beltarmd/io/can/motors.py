@@ -170,8 +170,9 @@ class MotorBus:
     """
 
     def __init__(self, config, buses: dict[str, can.BusABC] | None = None, *, check_load: bool = True,
-                 encoder_frame: bool = False):
+                 encoder_frame: bool = False, stamp_offset_s: float | None = None):
         self.config = config
+        self._stamp_offset_s = stamp_offset_s     # the buses' stamps minus CLOCK_MONOTONIC; None: the wall clock's
         self.load_warnings = check_bus_load(config) if check_load else []
         motors = config["motors"]
         self.n = len(motors)
@@ -231,7 +232,7 @@ class MotorBus:
         half = 0.5 if config["can"]["replies_truncated"] else 0.0
         self._reply_offset = [(half * c.p.quantum, half * c.v.quantum, half * c.t.quantum) for c in self.codecs]
         self._quiet_drain = False                      # replies to special frames are not "late"
-        self._wall_minus_mono = wall_minus_monotonic()
+        self._wall_minus_mono = wall_minus_monotonic() if stamp_offset_s is None else stamp_offset_s
 
     # ------------------------------------------------------------------ special frames
     def enable(self) -> None:
@@ -293,7 +294,8 @@ class MotorBus:
         is still taken (the daemon stops waiting for motors gone silent once their fault latched)."""
         state, links = self.state, self._links
         state.fresh[:] = False
-        self._wall_minus_mono = wall_minus_monotonic()   # python-can stamps in wall time (.stamps)
+        if self._stamp_offset_s is None:                   # python-can stamps in wall time (.stamps)
+            self._wall_minus_mono = wall_minus_monotonic()
         self._expect = expect
         for link in links:
             link.pending = len(link.indices) if expect is None else sum(bool(expect[i]) for i in link.indices)

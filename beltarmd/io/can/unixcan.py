@@ -115,7 +115,8 @@ class UnixCanBus(can.BusABC):
     must match the wire's (None: whatever it is). ``on_wire``: a node *on* the bus (no adapter latency; it
     gets each frame as soon as the frame starts, stamped with its end, and what it sends is stamped no
     earlier than the end of the last frame it received, as firmware answers after a frame's end). ``clock`` (a callable returning CLOCK_MONOTONIC seconds): stamp what
-    this node sends with it instead (a lock-step co-simulation's clock). Raises
+    this node sends with it instead (a lock-step co-simulation's clock), and what it receives is stamped in
+    that clock's seconds, not wall time. Raises
     :class:`can.CanInitializationError` when no wire serves
     ``channel``.
     """
@@ -151,6 +152,9 @@ class UnixCanBus(can.BusABC):
             raise can.CanInitializationError(f"unixcan channel {channel!r}: refused by the wire: {reason}")
         self.on_wire = on_wire
         self._clock = clock              # () -> s: a lock-step co-simulation's clock for the send stamps
+        # lock-step: frames received are stamped in the clock's own seconds (MotorBus(stamp_offset_s=0)),
+        # exact, where wall-clock stamps would round to 0.24 us and differ from run to run
+        self._wall_offset = 0.0 if clock is not None else None
         self._last_stamp = 0.0
         self._not_before = 0.0           # on_wire: the end of the last frame received (its sends' earliest stamp)
         self._sock = sock
@@ -171,7 +175,8 @@ class UnixCanBus(can.BusABC):
         """The python-can message of a frame's fields (``FRAME``), stamped at its end on the wall clock."""
         if end > self._not_before:
             self._not_before = end
-        return can.Message(timestamp=end + wall_minus_monotonic(), arbitration_id=can_id,
+        offset = self._wall_offset if self._wall_offset is not None else wall_minus_monotonic()
+        return can.Message(timestamp=end + offset, arbitration_id=can_id,
                            is_extended_id=bool(flags & FLAG_EXTENDED), is_remote_frame=bool(flags & FLAG_REMOTE),
                            is_error_frame=bool(flags & FLAG_ERROR), dlc=dlc, data=data[:dlc], channel=self.channel)
 

@@ -1,5 +1,5 @@
 """Motors the daemon cannot trust are never enabled: the loop (lock-step, as beltarm cosim runs it) against the
-simulated firmware, with silent and out-of-range motors, and estop -> reset -> enable from the end pose of
+compiled simulated arm, with silent and out-of-range motors, and estop -> reset -> enable from the end pose of
 every library trajectory."""
 from __future__ import annotations
 
@@ -24,13 +24,17 @@ def test_enable_waits_for_valid_replies_then_holds(rig):
     assert rig.bus.valid_ticks.min() >= 50
 
 
-def test_the_voltage_byte_reaches_the_tick_record(rig):
+def test_the_voltage_byte_reaches_the_tick_record(rig, config, monkeypatch):
     """7-byte replies (bgkatz-7): the supply voltage is in the record, so in the state stream and recordings."""
     rig.ticks(5)
-    np.testing.assert_allclose(rig.loop.record.motor_voltage, rig.sim.supply_voltage_V, atol=0.2)
-    rig.sim.supply_voltage_V = 21.5
-    rig.ticks(3)
-    np.testing.assert_allclose(rig.loop.record.motor_voltage, 21.5, atol=0.2)
+    np.testing.assert_allclose(rig.loop.record.motor_voltage, config["sim"]["supply_voltage_V"], atol=0.2)
+    monkeypatch.setitem(config["sim"], "supply_voltage_V", 21.5)     # another arm's supply
+    other = LockStep(config, [0.0, 0.0, 0.0, 0.0])
+    try:
+        other.ticks(3)
+        np.testing.assert_allclose(other.loop.record.motor_voltage, 21.5, atol=0.2)
+    finally:
+        other.close()
 
 
 def test_enable_refused_naming_a_silent_motor(config, monkeypatch):

@@ -1,12 +1,13 @@
-"""Bring-up: ``beltarmd probe`` and ``beltarmd calibrate`` against the simulated firmware with unknown encoder
+"""Bring-up: ``beltarmd probe`` and ``beltarmd calibrate`` against the compiled simulated arm with unknown encoder
 offsets and a motor mounted the other way round; the calibration file the daemon needs to enable them."""
 from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
-import uuid
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +19,11 @@ from beltarmd.daemon import bringup
 from beltarmd.daemon.check import check_config
 from beltarmd.description.calibration import calibration_needed, read_calibration
 from beltarmd.description.config import load_config
-from beltarmd.io.can.motors import MotorBus, open_buses
+from beltarmd.io.can.motors import MotorBus
+from beltarmd.io.can.unixcan import UnixCanBus
 from beltarmd.model.arm import load_arm
-from beltarmd.sim import SimulatedArm
 from beltarmd.sim.firmware import encoder_offsets
+from beltarmd.sim.host import SimHost
 from sim_support import LockStep
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,22 +56,24 @@ def direction_fixed(data):
 
 
 class InProcess:
-    """The simulated arm on fresh virtual channels, and a bring-up session on them (as the commands use)."""
+    """The simulated arm in real time on its unixcan wires in a private runtime dir, and a bring-up session
+    on nodes of them (as the commands use)."""
 
     def __init__(self, config, bus_config=None):
-        channels = {bus: f"bringup-{bus}-{uuid.uuid4().hex[:8]}" for bus in config["buses"]}
-        self.sim = SimulatedArm(config, interface="virtual", channels=channels)
-        self.buses = open_buses(config, channels, "virtual")
+        self.runtime_dir = tempfile.mkdtemp(prefix="beltarm-bringup-")
+        self.sim = SimHost(config, interface="unixcan", runtime_dir=self.runtime_dir).start()
+        self.buses = {name: UnixCanBus(bus["channel"], bus["bitrate"], runtime_dir=self.runtime_dir)
+                      for name, bus in config["buses"].items()}
         bus_config = bus_config or config              # what the commands believe the motors are
         self.session = bringup.Session(bus_config, bus=MotorBus(bus_config, self.buses, check_load=False,
                                                                 encoder_frame=True))
-        self.sim.start()
 
     def close(self):
         self.session.bus.close()
         for b in self.buses.values():
             b.shutdown()
         self.sim.stop()
+        shutil.rmtree(self.runtime_dir, ignore_errors=True)
 
 
 def circular_error(a, b):
@@ -182,10 +186,10 @@ def test_calibrate_finds_the_offsets_then_the_daemon_enables_holds_and_reaches_a
 
 
 def test_enable_refused_without_a_matching_calibration(make_config, tmp_path):
-    for config, why in ((make_config("nofile.yaml", lambda d: d.update(calibration={"file": None})),
-                         "calibration.file is not set"),
-                        (make_config("missing.yaml", lambda d: d.update(calibration={"file": "none.yaml"})),
-                         "cannot be read")):
+    def calibration(file):                          # (refused after 100 ticks of waiting, not enable_wait_s's 2 s)
+        return lambda d: (d.update(calibration={"file": file}), d["safety"].update(enable_wait_s=0.1))
+    for config, why in ((make_config("nofile.yaml", calibration(None)), "calibration.file is not set"),
+                        (make_config("missing.yaml", calibration("none.yaml")), "cannot be read")):
         rig = LockStep(config)
         try:
             assert why in rig.bus.calibration_refusal and "beltarmd calibrate" in rig.bus.calibration_refusal

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..description.firmware import FIRMWARE_VARIANTS, encoder_gear_ratio
+from ..description.firmware import FIRMWARE_LOOP_HZ, FIRMWARE_VARIANTS, encoder_gear_ratio
 from ..errors import BeltarmError
 from ..io.can.motors import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 from .faults import Faults
@@ -88,7 +88,7 @@ def library():
         lib = ctypes.CDLL(str(library_path()))
         P, D, I, U32 = ctypes.c_void_p, ctypes.c_double, ctypes.c_int, ctypes.c_uint32
         lib.sh_new.restype = P
-        lib.sh_new.argtypes = [D, D, U32, D, D, I, U32, U32]
+        lib.sh_new.argtypes = [D, D, D, U32, D, D, I, U32, U32]
         lib.sh_error.restype = ctypes.c_char_p
         lib.sh_error.argtypes = [P]
         lib.sh_add_wire.argtypes = [P, I, ctypes.c_char_p, I, D]
@@ -116,7 +116,8 @@ class HostedWires:
 
     def __init__(self, wires, *, grid_s: float = 0.001):
         self._lib = lib = library()
-        self._h = lib.sh_new(grid_s, IDLE_HORIZON_S, 0, 25.0, 24.0, 0, CAN_ERR_BUSOFF, CAN_ERR_RESTARTED)
+        self._h = lib.sh_new(grid_s, IDLE_HORIZON_S, 1.0 / FIRMWARE_LOOP_HZ, 0, 25.0, 24.0, 0, CAN_ERR_BUSOFF,
+                             CAN_ERR_RESTARTED)
         if not self._h:
             raise BeltarmError("the simulated arm's host could not be created (out of memory?)")
         self.n_wires = 0
@@ -234,7 +235,8 @@ class SimHost(HostedWires):
         sim = config["sim"]
         self.faults = faults if faults is not None else Faults.from_config(config)
         self._lib = lib = library()
-        self._h = lib.sh_new(1.0 / self.rate_hz, IDLE_HORIZON_S, config["can"]["reply_can_id"], sim["temperature_C"],
+        self._h = lib.sh_new(1.0 / self.rate_hz, IDLE_HORIZON_S, 1.0 / FIRMWARE_LOOP_HZ, config["can"]["reply_can_id"],
+                             sim["temperature_C"],
                              sim["supply_voltage_V"], int(bool(sim["peak_current_torque"])),
                              CAN_ERR_BUSOFF, CAN_ERR_RESTARTED)
         if not self._h:
@@ -346,7 +348,18 @@ class SimHost(HostedWires):
                 raise ValueError(f"bus_off: unknown bus(es) {unknown}; buses are {self.bus_names}")
             self.faults.update(**values)
             self._push_faults()
-        return {**self.faults.as_dict(), "counters": self.counters}
+        return {**self.faults.as_dict(), "counters": self.counters, "wire": self.wire_figures()}
+
+    def wire_figures(self) -> dict:
+        """Per wire its stats (``WIRE_STATS``), and the replies' start after the end of what they answer
+        (wire time, us): count, p50, p99, max (1000: 1 ms or more)."""
+        waits = self.reply_waits_us()
+        total = int(waits.sum())
+        cum = np.cumsum(waits)
+        pct = (lambda q: int(np.searchsorted(cum, q * total)) if total else None)  # noqa: E731
+        return {"wires": {name: self.stats(k) for k, name in enumerate(self.bus_names)},
+                "reply_wait_us": {"replies": total, "p50": pct(0.5), "p99": pct(0.99),
+                                  "max": int(np.flatnonzero(waits)[-1]) if total else None}}
 
     # ------------------------------------------------------------------ what it did
     @property

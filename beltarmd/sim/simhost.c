@@ -14,8 +14,9 @@
  * a frame's end is when it is read.
  *
  * Plant time runs on the wire's clock (CLOCK_MONOTONIC). At each command frame's end the plant FMU is
- * integrated from the plant time to that instant with the motors' present laws, the addressed motor
- * samples its encoder for its reply, then applies its new command. While no frame comes the plant follows
+ * integrated from the plant time to the firmware's control cycle in which the frame ended (cycle_s, 25 us at
+ * its 40 kHz) with the motors' present laws, the addressed motor samples its encoder for its reply, then
+ * applies its new command. While no frame comes the plant follows
  * the clock IDLE horizon behind it. Every integration is split at the points of a fixed grid (grid_s) and
  * at the motors' CAN-timeout instants, so the plant's path depends only on the frames' end times.
  */
@@ -54,6 +55,7 @@
 #define FLAG_REMOTE 2
 #define FLAG_ERROR 4
 #define TWO_PI 6.283185307179586
+#define WAKE_SLACK_S 50e-6        /* the thread wakes this late: events of both buses in one pass */
 
 /* ------------------------------------------------------------------------------------------ set-up records */
 typedef struct {                  /* one motor's firmware, as beltarmd.sim.firmware describes it */
@@ -136,7 +138,7 @@ typedef struct {
     int have_plant;
     int started; double plant_start;  /* wire time of plant time 0 */
     double plant_time;                /* s since plant_start */
-    double grid_s, horizon_s;
+    double grid_s, horizon_s, cycle_s;   /* the integration grid, the idle horizon, the firmware's cycle */
     /* faults */
     Faults faults, faults_in; int faults_changed; uint32_t bus_off_seen; int blocked_seen;
     uint64_t rng; int corrupt_toggle;
@@ -494,9 +496,9 @@ static void motors_frame(Host *h, int w, const uint8_t *dg, double t_end) {
     for (int k = 0; k < 7; k++) if (data[k] != 0xFF) special = 0;
     special = special && data[7] >= 0xFC && data[7] <= 0xFE;
     if (!h->started && !special) { h->started = 1; h->plant_start = t_end; h->plant_time = 0.0; }
-    if (h->started) {
-        double t = t_end - h->plant_start;
-        if (t < h->plant_time) h->counters[C_LATE_COMMANDS]++;
+    if (h->started) {                       /* the firmware acts on a frame in its control cycle */
+        double t = floor((t_end - h->plant_start) / h->cycle_s + 1e-9) * h->cycle_s;
+        if (t < h->plant_time - 1e-12) h->counters[C_LATE_COMMANDS]++;
         else advance_to(h, t);
     }
     Motor *m = &h->motors[i];
@@ -613,6 +615,7 @@ static void socketcan_read(Host *h, int w) {
 
 static void *run(void *arg) {
     Host *h = arg;
+    pthread_setname_np(pthread_self(), "beltarm-simhost");
     struct pollfd fds[1 + MAX_WIRES * (1 + MAX_NODES)];
     int owner_w[1 + MAX_WIRES * (1 + MAX_NODES)], owner_n[1 + MAX_WIRES * (1 + MAX_NODES)];
     while (!h->stopping) {
@@ -628,8 +631,8 @@ static void *run(void *arg) {
         if (h->manual_clock && t > now) t = INFINITY;   /* lock-step: nothing happens until the clock moves */
         int timeout_ms = 50;
         struct timespec ts, *tsp = NULL;
-        if (isfinite(t)) {
-            double left = t - now; if (left < 0) left = 0; if (left > 0.05) left = 0.05;
+        if (isfinite(t)) {                  /* a little late: what falls due together is done in one pass */
+            double left = t - now + (h->manual_clock ? 0.0 : WAKE_SLACK_S); if (left < 0) left = 0; if (left > 0.05) left = 0.05;
             ts.tv_sec = (time_t)left; ts.tv_nsec = (long)((left - ts.tv_sec) * 1e9); tsp = &ts;
         } else { ts.tv_sec = 0; ts.tv_nsec = timeout_ms * 1000000L; tsp = &ts; }
         int ready = ppoll(fds, n, tsp, NULL);
@@ -674,11 +677,11 @@ static void *run(void *arg) {
 }
 
 /* ------------------------------------------------------------------------------------------ the API */
-void *sh_new(double grid_s, double horizon_s, uint32_t reply_can_id, double temperature_C, double supply_voltage_V,
+void *sh_new(double grid_s, double horizon_s, double cycle_s, uint32_t reply_can_id, double temperature_C, double supply_voltage_V,
              int peak_current_torque, uint32_t err_busoff, uint32_t err_restarted) {
     Host *h = calloc(1, sizeof(Host));
     if (!h) return NULL;
-    h->grid_s = grid_s; h->horizon_s = horizon_s; h->reply_can_id = reply_can_id; h->temperature_C = temperature_C;
+    h->grid_s = grid_s; h->horizon_s = horizon_s; h->cycle_s = cycle_s; h->reply_can_id = reply_can_id; h->temperature_C = temperature_C;
     h->supply_voltage_V = supply_voltage_V; h->peak_current_torque = peak_current_torque;
     h->err_busoff = err_busoff; h->err_restarted = err_restarted;
     h->faults.blocked_joint = h->blocked_seen = -1; h->faults_in = h->faults;

@@ -90,6 +90,15 @@ class Rig:
         self.clock.t_ns += int(round(seconds * 1e9))
         self.host.set_clock(self.clock.now_s(), REPLY_TIMEOUT_S)
 
+    def bus_state(self) -> dict:
+        """``MotorBus.bus_state`` judged on the lock-step clock (the replies' stamps), not the real one."""
+        from types import SimpleNamespace
+        from unittest import mock
+
+        from beltarmd.io.can import motors
+        with mock.patch.object(motors, "time", SimpleNamespace(monotonic=lambda: self.now_s)):
+            return self.mb.bus_state()
+
     def read_truth(self) -> np.ndarray:
         records = self.host.read_truth()
         if len(records):

@@ -116,8 +116,11 @@ def test_silent_motor(held):
     rig, hold = held
     rig.set_faults({"silent_motors": [2]})
     missing = rig.mb.stats.missing.copy()
+    assert rig.mb._selectable                          # unixcan nodes: MotorBus waits on their descriptors
     for _ in range(10):
-        rig.tick(*hold, deadline_s=0.02)
+        start = time.monotonic()
+        state = rig.tick(*hold, deadline_s=0.02)
+        assert state.fresh.tolist() == [True, True, False, True] and time.monotonic() - start >= 0.02
     missing = rig.mb.stats.missing - missing
     assert missing[2] == 10 and rig.counters["silenced"] == 10
     assert missing[[0, 1, 3]].max() == 0               # the others answer
@@ -165,12 +168,12 @@ def test_bus_off(held):
         rig.tick(*hold, deadline_s=0.002)
     missing = rig.mb.stats.missing - missing
     assert missing[2] == missing[3] == 5 and missing[:2].max() == 0
-    assert rig.mb.bus_state()["can1"] == "bus-off" and rig.mb.bus_state()["can0"] == "ok"
+    assert rig.bus_state() == {"can0": "ok", "can1": "bus-off"}
     assert rig.mb.stats.bus_off == {"can0": 0, "can1": 1} and rig.mb.stats.error_frames["can1"] == 1
     assert rig.counters["bus_off_discarded"] == 10
     assert _plant_went_on(rig)                         # lock-step goes on with the bus that is up
     rig.set_faults({"bus_off": []})
-    assert rig.tick(*hold).fresh.all() and rig.mb.bus_state() == {"can0": "ok", "can1": "ok"}
+    assert rig.tick(*hold).fresh.all() and rig.bus_state() == {"can0": "ok", "can1": "ok"}
 
 
 def test_blocked_joint(config):

@@ -89,7 +89,7 @@ def test_encoder_reads_its_single_turn_angle_plus_an_unknown_offset(seed):
 
 
 def test_simulated_arm_answers_in_its_firmware_reply_length(write_config, tmp_path):
-    """An arm of 6-byte motors: the simulator sends 6 bytes and the daemon's bus takes them."""
+    """An arm of 6-byte motors: the compiled simulated arm sends 6 bytes and the daemon's bus takes them."""
     import numpy as np
 
     from beltarmd.description.config import load_config
@@ -105,6 +105,6 @@ def test_simulated_arm_answers_in_its_firmware_reply_length(write_config, tmp_pa
     try:
         state = rig.tick()
         assert state.fresh.all() and np.isnan(state.voltage).all()
-        assert rig.mb.stats.rejected == 0 and rig.sim._replies[0].dlc == 6
+        assert rig.mb.stats.rejected == 0 and rig.mb.last_reply_bytes == [6, 6, 6, 6]
     finally:
         rig.close()

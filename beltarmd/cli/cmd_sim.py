@@ -136,6 +136,9 @@ def run(args) -> int:
             session = _zenoh_session(config, args.connect)
             arm.publish_truth(session)
             arm.serve_faults(session)
+        from ..daemon.privileges import drop_privileges
+        for step in drop_privileges():             # set up (wires bound, thread scheduled): nothing more to ask for
+            print(f"beltarm sim: could not give up {step}", file=sys.stderr)
         if args.ready_fd is not None:              # the buses answer from now on: the daemon may open its side
             with os.fdopen(args.ready_fd, "w") as ready:
                 ready.write(f"ready {os.getpid()}\n")

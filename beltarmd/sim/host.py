@@ -297,10 +297,8 @@ class SimHost(HostedWires):
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> "SimHost":
+        """Start the host's thread (it inherits this thread's scheduling: ``beltarm sim --realtime-priority``)."""
         super().start()
-        if self._drain_thread is None:
-            self._drain_thread = threading.Thread(target=self._drain, name="beltarm-sim-truth", daemon=True)
-            self._drain_thread.start()
         return self
 
     def stop(self) -> None:
@@ -422,6 +420,9 @@ class SimHost(HostedWires):
             key, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(SCHEMA))
         self.read_truth()                        # what came before anyone listened
         self.truth_sink = self._publisher.put
+        if self._drain_thread is None:           # normal scheduling: started after the host's thread
+            self._drain_thread = threading.Thread(target=self._drain, name="beltarm-sim-truth", daemon=True)
+            self._drain_thread.start()
         return key
 
     def serve_faults(self, session, key: str | None = None) -> str:

@@ -188,7 +188,7 @@ sim:
   supply_voltage_V: 24.0        # the voltage byte of 7-byte replies
   peak_current_torque: false    # bgkatz-7: the torque field is the peak current since the last command
   flipped_motors: []            # motor indices wired the other way round (for beltarmd calibrate to find)
-  faults:                       # all off; beltarm sim options and SimulatedArm.faults change them
+  faults:                       # all off; beltarm sim options and SimHost.set_faults change them
     drop_fraction: 0.0
     delay_s: 0.0
     silent_motors: []

@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
-"""Benchmark of the CAN motor layer: per-tick I/O cost of 4 motors on 2 python-can `virtual` buses.
+"""Benchmark of the CAN motor layer: per-tick I/O cost of 4 motors on 2 buses.
 
 Prints (µs, median / p99 / max over --ticks ticks):
   * the codec: encode one command, decode one reply;
-  * MotorBus alone: send_commands (encode + write 4 frames), collect (read + check 4 replies already
+  * MotorBus alone on python-can `virtual` buses: send_commands (encode + write 4 frames), collect (read + check 4 replies already
     waiting) — the daemon's own cost per tick;
-  * a whole tick against the simulated arm in the same process (the embedded default): send_commands +
-    collect until all 4 replies are in, the simulated motors' decode/reply and the plant FMU step included;
+  * a whole tick against the compiled simulated arm hosted in the same process (``beltarmd.sim.host``, its
+    own thread, on unixcan wires in real time): send_commands + collect until all 4 replies are in, the
+    wire's arbitration, the motors' firmware and the plant FMU's integration to each command's end included;
 and the bus loads of the configured layout and the quantisation of the codec (motor and joint space).
 
     .venv/bin/python tools/bench_can.py [--config FILE] [--ticks N] [--json]
@@ -16,6 +17,8 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import shutil
+import tempfile
 import time
 import uuid
 
@@ -26,9 +29,10 @@ from beltarmd.description.config import load_config
 from beltarmd.io.can.busload import bus_loads
 from beltarmd.io.can.mit import MitCodec
 from beltarmd.io.can.motors import MotorBus, open_buses
+from beltarmd.io.can.unixcan import UnixCanBus
 from beltarmd.model.arm import load_arm
-from beltarmd.sim import SimulatedArm
 from beltarmd.sim.firmware import pack_reply
+from beltarmd.sim.host import SimHost
 
 
 def figures(samples_s) -> dict:
@@ -96,14 +100,16 @@ def bench_with_sim(config, ticks: int) -> dict:
     zeta_ff = arm.transmission.motor_torques(g)
     mu_des = arm.transmission.motor_angles(q) + zeta_ff / arm.K_mu
     kp, kd, zero = np.array([20.0, 20.0, 10.0, 10.0]), np.array([0.05, 0.05, 0.03, 0.03]), np.zeros(4)
-    channels = {name: f"bench-sim-{name}-{uuid.uuid4().hex[:6]}" for name in config["buses"]}
-    sim = SimulatedArm(config, channels=channels, initial_joint_angles=q).start()
-    buses = open_buses(config, channels, "virtual")
+    runtime_dir = tempfile.mkdtemp(prefix="beltarm-bench-")
+    sim = SimHost(config, interface="unixcan", initial_joint_angles=list(q), runtime_dir=runtime_dir).start()
+    buses = {name: UnixCanBus(bus["channel"], bus["bitrate"], runtime_dir=runtime_dir)
+             for name, bus in config["buses"].items()}
     mb = MotorBus(config, buses)
     period = 1.0 / config["control"]["rate_hz"]
     mb.enable()
     mb.collect(time.monotonic() + 0.5)
     tick_s = []
+    before = sim.counters
     gc.disable()
     try:
         next_tick = time.monotonic()
@@ -119,17 +125,19 @@ def bench_with_sim(config, ticks: int) -> dict:
     finally:
         gc.enable()
     stats = mb.stats
-    plant_steps = sim.steps
-    sim_busy_us = sim.busy_s / max(1, sim.steps) * 1e6
+    counters = {k: v - before[k] for k, v in sim.counters.items()}
+    sim.read_truth()
     truth = sim.truth()
     mb.disable()
     mb.close()
-    sim.stop()
     for bus in buses.values():
         bus.shutdown()
+    sim.stop()
+    shutil.rmtree(runtime_dir, ignore_errors=True)
     return {"tick": figures(tick_s), "missing": int(stats.missing.sum()), "late": int(stats.late.sum()),
-            "replies_in_time_fraction": 1.0 - stats.missing.sum() / (4 * ticks), "plant_steps": plant_steps,
-            "sim_work_per_tick_us": sim_busy_us,
+            "replies_in_time_fraction": 1.0 - stats.missing.sum() / (4 * ticks), "plant_segments": counters["segments"],
+            "late_commands": counters["late_commands"], "idle_steps": counters["idle_steps"],
+            "sim_work_per_tick_us": counters["busy_ns"] * 1e-3 / ticks,
             "joint_error_rad": np.abs(truth["joint_angle"] - q).tolist()}
 
 
@@ -168,14 +176,15 @@ def main(argv=None) -> int:
     print(f"codec: encode command {c['encode_command_us']:.2f} us, decode reply {c['decode_reply_us']:.2f} us")
     for name, part in (("MotorBus alone (replies waiting)", result["motorbus_alone"]),
                        ("tick against the simulated arm", result["with_simulated_arm"])):
-        print(f"{name}, {args.ticks} ticks, 4 motors on 2 virtual buses:")
+        print(f"{name}, {args.ticks} ticks, 4 motors on 2 buses:")
         for key, f in part.items():
             if isinstance(f, dict):
                 print(f"  {key:14s} p50 {f['p50_us']:7.1f} us  p99 {f['p99_us']:7.1f} us  max {f['max_us']:8.1f} us")
     s = result["with_simulated_arm"]
     print(f"  replies in time {100 * s['replies_in_time_fraction']:.2f} % (missing {s['missing']}, late {s['late']}), "
-          f"plant steps {s['plant_steps']}, joint error {max(s['joint_error_rad']) * 1e3:.3f} mrad")
-    print(f"  the simulated motors' own work (4 frames in, 4 replies out, the FMU step): "
+          f"plant segments {s['plant_segments']} (late commands {s['late_commands']}, idle steps {s['idle_steps']}), "
+          f"joint error {max(s['joint_error_rad']) * 1e3:.3f} mrad")
+    print(f"  the simulated arm's own work (4 frames in, 4 replies out, the plant's integration): "
           f"{s['sim_work_per_tick_us']:.1f} us per tick (mean)")
     for b in result["bus_loads"]:
         print(f"bus {b['name']}: {b['frames_per_tick']} frames per tick at {b['rate_hz']:g} Hz, "

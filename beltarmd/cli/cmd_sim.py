@@ -171,7 +171,7 @@ def _simulated_arm(config, args):
     interfaces = {args.interface or bus["interface"] for bus in config["buses"].values()}
     if not interfaces <= {"unixcan", "socketcan"}:
         raise BeltarmError(f"beltarm sim runs the arm on unixcan or socketcan buses, not {sorted(interfaces)} "
-                           "(python-can 'virtual' buses live inside one process: beltarmd.sim.SimulatedArm)")
+                           "(python-can 'virtual' buses have no wire for compiled motors to answer on)")
     try:
         return SimHost(config, fmu_path=args.fmu, interface=args.interface, channels=args.channels,
                        rate_hz=args.rate, initial_joint_angles=args.initial,

@@ -29,7 +29,7 @@ def truth_key(arm_id: str) -> str:
 
 
 def encode_truth(truth: dict) -> bytes:
-    """A payload from a dict like ``SimulatedArm.truth()`` (every field of :data:`FIELDS`)."""
+    """A payload from a dict like ``SimHost.truth()`` (every field of :data:`FIELDS`)."""
     return np.concatenate([np.atleast_1d(np.asarray(truth[name], dtype="<f8")) for name, _ in FIELDS]).tobytes()
 
 

@@ -46,8 +46,10 @@ def test_round_trip_warm_starts_a_restarted_planner(write_config, tmp_path):
     again = goal_planner(config, {"time_budget_s": 5.0}, persist=True)
     repeat = again.plan(Q0, QF, "energy", 0.8)
     near = again.plan(Q0, QF + 0.05, "energy", 0.8)
-    assert repeat.extra["warm_start"] == "previous" and near.extra["warm_start"] == "previous"
-    assert repeat.iterations < plan.iterations
+    assert repeat.extra["warm_start"] == "repeat" and repeat.iterations == 0     # used as remembered
+    assert repeat.extra["cost"] == plan.extra["cost"]
+    np.testing.assert_array_equal(repeat.trajectory.motor_torque, plan.trajectory.motor_torque)
+    assert near.extra["warm_start"] == "previous"
     cold = goal_planner(config, {"time_budget_s": 5.0}).plan(Q0, QF + 0.05, "energy", 0.8)
     assert cold.extra["warm_start"] == "quintic" and near.iterations < cold.iterations
 

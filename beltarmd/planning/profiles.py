@@ -21,8 +21,9 @@ the goal (within ``GOAL_TOLERANCE``).
 Warm start (both profiles): the quintic at the chosen duration, its inverse-dynamics motor torques held
 over each knot interval, rolled out open loop; or, when an earlier goal with as many knots had both end
 points within ``WARM_RADIUS_RAD``, that goal's solution shifted by the difference of the two quintics'
-torques (the goals of a pick cycle repeat); solutions are remembered per loss weight. docs/design.md has
-the measurements.
+torques (the goals of a pick cycle repeat); solutions are remembered per loss weight. The same goal again
+(both ends within ``REPEAT_RAD``, as many knots, the same box and weight) is not solved again: its
+remembered solution is checked and used (``warm_start: "repeat"``). docs/design.md has the measurements.
 
 Budget: every solve stops at ``planning.time_budget_s`` (wall time since the goal reached the planner);
 a plan not ready by then (reaching the goal within the limits) is a fallback (``planning.budget_fallback``: the smooth move,
@@ -61,6 +62,7 @@ GOAL_OPTIONS = ILQROptions(max_iterations=60, step_tolerance=2e-2)   # goals: Nm
 LIMIT_MARGIN_RAD = 0.02            # the joint ranges' penalty starts this far inside them ...
 LIMIT_WEIGHT = 1e5                 # ... with this weight (Nm^2 s / rad^2 per s of running cost)
 WARM_RADIUS_RAD = 0.3             # an earlier goal this close (both ends, every joint) warm-starts a solve
+REPEAT_RAD = 1e-9                  # ... and one this close is the same goal: its solution is used as it is
 MEMORY_SIZE = 64                   # solutions remembered per knot count, torque box and loss weight
 SEARCH_FRACTION = 0.5              # time profile: the bisection's solves end within this share of the budget
 SEARCH_S = 0.1                     # ... and within this long (s) of the goal's receipt: a time plan in ~0.1 s
@@ -213,10 +215,16 @@ class GoalPlanner:
                              joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
                              limit_weight=LIMIT_WEIGHT, S=self.S, loss_weight=loss_weight)
         quintic = self.warm_start(task)
-        (us_init, gains_init, xs_init), self.last_warm = self._remembered(task, limit, quintic, loss_weight)
-        options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0),
-                          cost_tolerance=LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0)
-        result = solve_task(self.dyn, cost, task, us_init, limit, options, gains_init=gains_init, xs_init=xs_init)
+        best = self._near(task, limit, loss_weight)
+        repeat = best is not None and np.abs(best[0] - np.concatenate([task.q0, task.qf])).max() <= REPEAT_RAD
+        if repeat:           # the same goal again (a pick cycle): its remembered solution, not solved again
+            result, self.last_warm = replace(best[2], iterations=0, solve_s=0.0, history=[], timings_s={}), "repeat"
+        else:
+            (us_init, gains_init, xs_init), self.last_warm = self._remembered(task, limit, quintic, loss_weight)
+            options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0),
+                              cost_tolerance=LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0)
+            result = solve_task(self.dyn, cost, task, us_init, limit, options, gains_init=gains_init,
+                                xs_init=xs_init)
         error = np.abs(result.xs[-1] - task.x_goal)
         reached = bool((error[:4] <= GOAL_TOLERANCE[0]).all() and (error[4:] <= GOAL_TOLERANCE[1]).all())
         inside = bool((np.abs(self.dyn.motor_torques(result.us)) <= limit + 1e-9).all())
@@ -224,7 +232,7 @@ class GoalPlanner:
         fast = np.abs(v @ self.S_T) >= self.velocity_range
         within = bool(((q >= self.lower) & (q <= self.upper)).all())
         ok = reached and inside and within and not fast.any()
-        if ok:
+        if ok and not repeat:
             self._remember(task, limit, quintic, result, loss_weight)
         return task, cost, result, ok
 

@@ -460,8 +460,9 @@ class ControlLoop:
             c.fault(self._fault_reason)
         for _ in range(self._n_requests):
             request = self.requests.popleft()
-            if request.name == "enable" and not self._motors_trusted(request):
+            if request.name == "enable" and c.mode is Mode.DISABLED and not self._motors_trusted(request):
                 continue                  # answered (refused), or put back until the motors have answered
+                                          # (in another mode the controller answers at once: FAULT is refused)
             self._answer(request)
         if self._stop.is_set():
             request = self.safe_stop.step(c.mode, c.now_s)

@@ -180,9 +180,7 @@ can:
 sim:
   # fmu: plant.fmu              # default: built from this description (beltarmd.plant.ensure_fmu)
   initial_joint_angles_rad: [0.0, 0.0, 0.0, 0.0]
-  free_run_after_s: 0.1         # lock-step with the controller; no command for this long: real time (0: never)
   temperature_C: 30.0
-  truth_decimation: 1           # beltarm/<arm_id>/sim/truth every N plant steps
   encoder_offset_seed: null     # null: the encoders read the plant's motor angles (a calibrated arm); an
                                 #   integer: unknown single-turn offsets from this seed (beltarmd calibrate)
   supply_voltage_V: 24.0        # the voltage byte of 7-byte replies

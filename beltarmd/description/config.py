@@ -230,9 +230,7 @@ SIM_FAULTS = Struct({
 SIM = Struct({
     "fmu": (_OrNull(Str()), None),     # plant FMU (default: beltarmd.plant.ensure_fmu)
     "initial_joint_angles_rad": (VEC4, lambda: [0.0] * N_JOINTS),
-    "free_run_after_s": (Num(min=0.0), 0.1),    # no command for this long: the plant runs in real time (0: never)
     "temperature_C": (Num(min=-40.0, max=215.0), 30.0),     # reported by the simulated motors
-    "truth_decimation": (Int(min=1, max=10_000), 1),        # publish the truth every N plant steps
     # the simulated firmware (beltarmd.sim.firmware): encoders with unknown single-turn offsets drawn from this
     # seed (null: they read the plant's motor angles, a calibrated arm), the voltage byte of 7-byte replies,
     # the torque field as the peak current since the last command (bgkatz-7)

@@ -55,7 +55,7 @@ NY = 2 * NQ          # measured: mu, mu_dot
 
 @dataclass
 class BeltWeights:
-    # chosen by a sweep against the targets on 2 trajectories x 5 plants (nominal, K_mu x 0.8 / 1.2,
+    # chosen by a sweep against the tracking targets on 2 trajectories x 5 plants (nominal, K_mu x 0.8 / 1.2,
     # payload 0.8 / 1.2 kg; docs/design.md section 8): the values with every figure within its target
     theta: float = 2e5              # per rad^2 (each tick)
     theta_dot: float = 70.0         # per (rad/s)^2

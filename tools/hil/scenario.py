@@ -96,11 +96,11 @@ class ArmProcesses:
         # The simulated motors stand for hardware that answers within microseconds: in the VM they get a
         # real-time priority just below the daemon's loop (config control.realtime_priority), as beltarmd
         # gives its own simulator, above the daemon's other threads (p - 10) and the scenario's.
+        # Only the motors' thread (beltarm sim --realtime-priority), not its zenoh and Python threads.
         priority = cfg["control"]["realtime_priority"]
-        realtime = ["chrt", "--fifo", str(max(1, priority - 1))] if priority > 0 else []
         self.commands = {
-            "sim": [*realtime, str(BIN / "beltarm"), "sim", "--config", str(config_path),
-                    "--interface", "socketcan", "--channels", *channels, "--zenoh"],
+            "sim": [str(BIN / "beltarm"), "sim", "--config", str(config_path), "--interface", "socketcan",
+                    "--channels", *channels, "--zenoh", "--realtime-priority", str(max(0, priority - 1))],
             "daemon": [str(BIN / "beltarmd"), "--config", str(config_path)],
         }
         self.shared = shared

@@ -15,6 +15,7 @@ from beltarmd.daemon.check import check_config
 from beltarmd.description.config import MAX_CONFIG_BYTES, load_config
 from beltarmd.errors import ConfigError
 from beltarmd.io.can import unixcan
+from beltarmd.sim.host import Wire
 from beltarmd.io.can.unixcan import ENV_DIR, runtime_dir
 
 DEFAULT = Path(__file__).resolve().parents[1] / "config" / "beltarm.yaml"
@@ -46,7 +47,7 @@ def test_a_runtime_dir_precreated_mode_0777_is_refused(fallback):
     with pytest.raises(PermissionError, match="0777"):
         runtime_dir()
     with pytest.raises(PermissionError):
-        unixcan.Wire("can0", 1_000_000)             # no wire joins it
+        Wire("can0", 1_000_000)                     # no wire joins it
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="handing a directory to another user needs root")

@@ -37,6 +37,8 @@ SOURCE = Path(__file__).with_name("simhost.c")
 BUILD_DIR = Path(__file__).resolve().parents[2] / "build" / "simhost"
 CFLAGS = ["-Wall", "-Wextra", "-Werror", "-O2", "-shared", "-fPIC"]
 IDLE_HORIZON_S = 0.002        # with the bus idle the plant follows the clock this far behind it
+GRID_MAX_S = 0.001            # the plant's integration grid at most (at a slower control rate too: a frame then
+                              # never waits for more than a few ms of plant to be integrated before its reply)
 TRUTH_DRAIN_S = 0.01          # the truth records are handed to the sink in batches this often
 TRUTH_BATCH = 4096
 COUNTERS = ("frames", "commands", "special", "replies", "dropped", "delayed", "corrupted", "out_of_range",
@@ -223,7 +225,8 @@ class SimHost(HostedWires):
     ``SimHost(config, fmu_path=None, interface=None, channels=None, rate_hz=None, initial_joint_angles=None,
     adapter_latency_s=0.0, faults=None, runtime_dir=None)``: ``interface`` overrides every bus's
     (``unixcan`` or ``socketcan``); ``channels`` (list in ``buses`` order, or dict name -> channel) the
-    channels; ``rate_hz`` the grid the plant's integration is split on (default ``control.rate_hz``).
+    channels; ``rate_hz`` the grid the plant's integration is split on (default ``control.rate_hz``; at most
+    ``GRID_MAX_S``).
     """
 
     def __init__(self, config, fmu_path=None, interface: str | None = None, channels=None, rate_hz: float | None = None,
@@ -235,7 +238,7 @@ class SimHost(HostedWires):
         sim = config["sim"]
         self.faults = faults if faults is not None else Faults.from_config(config)
         self._lib = lib = library()
-        self._h = lib.sh_new(1.0 / self.rate_hz, IDLE_HORIZON_S, 1.0 / FIRMWARE_LOOP_HZ, config["can"]["reply_can_id"],
+        self._h = lib.sh_new(1.0 / max(self.rate_hz, 1.0 / GRID_MAX_S), IDLE_HORIZON_S, 1.0 / FIRMWARE_LOOP_HZ, config["can"]["reply_can_id"],
                              sim["temperature_C"],
                              sim["supply_voltage_V"], int(bool(sim["peak_current_torque"])),
                              CAN_ERR_BUSOFF, CAN_ERR_RESTARTED)

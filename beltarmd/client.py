@@ -345,25 +345,25 @@ class Client:
         return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0)
 
     def wait_goal(self, goal_id: int, timeout_s: float, poll_s: float = 0.02) -> dict:
-        """Poll ``status`` until goal ``goal_id`` is over; its record (with ``timed_out``). A poll the daemon
+        """Poll ``goal`` until goal ``goal_id`` is over; its record (with ``timed_out``). A poll the daemon
         did not answer in time is polled again (a busy machine); :class:`QueryTimedOut` only when none answered
         until ``timeout_s`` had passed."""
         end = time.monotonic() + timeout_s
         goal = None
         while True:
             try:
-                status = self.request("status", client=self.token_name)
+                answer = self.request("goal", client=self.token_name)
             except QueryTimedOut:
                 if time.monotonic() > end:
                     raise
                 continue
-            if status.get("ok") is False:        # e.g. too many requests just now: a poll that did not count
+            if answer.get("ok") is False:        # e.g. too many requests just now: a poll that did not count
                 if time.monotonic() > end:
-                    return {"id": goal_id, "state": "unknown", "reason": f"status refused: {status.get('reason')}",
+                    return {"id": goal_id, "state": "unknown", "reason": f"goal refused: {answer.get('reason')}",
                             "timed_out": True}
                 time.sleep(max(poll_s, 0.1))
                 continue
-            goal = status.get("goal")
+            goal = answer.get("goal")
             if goal is None or goal["id"] != goal_id:
                 return {"id": goal_id, "state": "aborted", "reason": "replaced by another goal", "timed_out": False}
             if goal["state"] in FINAL_GOAL_STATES:

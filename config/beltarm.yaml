@@ -125,6 +125,10 @@ control:
                                                    # late ones at most 0.4 periods): two commands and two replies
                                                    # on a 1 Mbit/s bus take 0.45-0.5 ms of wire time alone
                                                    # (busload), then the motors' reaction
+  send_phase_us: 300.0                             # the commands go out this long after each deadline (at once when
+                                                   # the tick's compute took longer): each motor acts, and samples,
+                                                   # at the same phase of every period whatever the compute took
+                                                   # (0: at once; then the compute's spread shakes the plant)
   spin_us: 250.0                                   # wake-up: sleep until this long before each deadline, then spin
                                                    # on the clock (a VM wakes from sleep p99 ~250 us late; 0: plain
                                                    # sleep, for a real-time kernel that wakes in time)

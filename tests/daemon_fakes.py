@@ -71,6 +71,12 @@ class RigidArmBus:
         """The (5, 4) MIT command block of the tick record: p_des, v_des, kp, kd, t_ff rows."""
         self.send_commands(*command)
 
+    def encode_command(self, command):
+        self._encoded = command.copy()
+
+    def transmit(self):
+        self.send_commands(*self._encoded)
+
     def collect(self, deadline, expect=None):
         return self.state
 

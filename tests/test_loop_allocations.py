@@ -32,7 +32,10 @@ class StillBus:
     def disable(self):
         pass
 
-    def send_command(self, command):
+    def encode_command(self, command):
+        pass
+
+    def transmit(self):
         self.sent += 1
 
     def collect(self, deadline, expect=None):

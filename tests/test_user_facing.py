@@ -86,12 +86,12 @@ def _free_endpoint() -> str:
 class LateDaemon:
     """A DaemonLink whose ``answer`` is the daemon's (LastCommands around a stand-in): ``late`` names the
     queries it answers only once the client has given up on them (when the client's next query comes), and
-    ``never`` those it does not answer at all; ``drop_status`` status queries go unanswered first."""
+    ``never`` those it does not answer at all; ``drop_polls`` goal queries (a wait's polls) go unanswered first."""
 
-    def __init__(self, config, late=(), never=(), drop_status=0, replies=None):
+    def __init__(self, config, late=(), never=(), drop_polls=0, replies=None):
         from beltarmd.daemon.replies import LastCommands
         from beltarmd.io.zenoh_link import DaemonLink
-        self.late, self.never, self.drop_status = set(late), set(never), drop_status
+        self.late, self.never, self.drop_polls = set(late), set(never), drop_polls
         self.replies = replies or {}
         self.held = []                       # (name, args, respond, answered at query #) held
         self.hold_for = 1
@@ -114,8 +114,8 @@ class LateDaemon:
         if name in self.never:
             self.unanswered.append(respond)             # kept: a query dropped is finalized without reply
             return
-        if name == "status" and self.drop_status > 0:
-            self.drop_status -= 1
+        if name == "goal" and self.drop_polls > 0:
+            self.drop_polls -= 1
             self.unanswered.append(respond)
             return
         if name in self.late:                           # answered when the hold_for-th query after it comes
@@ -180,19 +180,19 @@ def test_no_answer_at_all_says_so_and_exits_1_not_2(late_daemon, capsys):
     assert "Timeout" not in err
 
 
-def test_a_wait_survives_a_slow_status_poll(late_daemon, config):
+def test_a_wait_survives_a_slow_goal_poll(late_daemon, config):
     from beltarmd.client import Client
     goal = {"id": 7, "kind": "goto", "state": "reached", "target": [0.1, 0.2, 0.3, 0.4]}
     d = late_daemon(replies={"goto": {"ok": True, "goal_id": 7, "duration_s": 0.1},
-                             "status": {"ok": True, "goal": goal}})
+                             "goal": {"ok": True, "goal": goal}})
     with Client(d.endpoint, arm_id=config.arm_id, timeout_s=0.3) as client:
-        d.drop_status = 1                                     # the first poll gets no answer in time
+        d.drop_polls = 1                                      # the first poll gets no answer in time
         done = client.goto([0.1, 0.2, 0.3, 0.4], wait=True, timeout_s=30)
         assert done["state"] == "reached" and not done["timed_out"]
-        d.drop_status = 3                                     # several slow polls in a row: polled on
+        d.drop_polls = 3                                      # several slow polls in a row: polled on
         done = client.wait_goal(7, timeout_s=30)
         assert done["state"] == "reached"
-        assert [name for name, _ in d.asked].count("status") >= 6
+        assert [name for name, _ in d.asked].count("goal") >= 6
 
 
 def test_last_commands_are_kept_per_client_and_bounded():
@@ -300,17 +300,17 @@ def test_goto_tool_help_names_the_frame_and_the_reach():
     assert "robot.tool_frame in the URDF's base frame" in text and "reach" in text
 
 
-def test_a_wait_survives_a_rate_limited_poll_and_status_carries_the_client_id(late_daemon, config):
+def test_a_wait_survives_a_rate_limited_poll_and_the_poll_carries_the_client_id(late_daemon, config):
     from beltarmd.client import Client
     goal = {"id": 7, "kind": "goto", "state": "reached", "target": [0.1, 0.2, 0.3, 0.4]}
     polls = []
 
-    def status(args):
+    def poll(args):
         polls.append(args)
         if len(polls) == 1:
             return {"ok": False, "reason": "too many requests: at most 100 per client"}
         return {"ok": True, "goal": goal}
-    d = late_daemon(replies={"goto": {"ok": True, "goal_id": 7, "duration_s": 0.1}, "status": status})
+    d = late_daemon(replies={"goto": {"ok": True, "goal_id": 7, "duration_s": 0.1}, "goal": poll})
     with Client(d.endpoint, arm_id=config.arm_id, timeout_s=2.0, client_id="me", raise_refused=False) as client:
         done = client.goto([0.1, 0.2, 0.3, 0.4], wait=True, timeout_s=30)
     assert done["state"] == "reached" and len(polls) >= 2

@@ -68,6 +68,14 @@ class Goal:
     reason: str | None = None   # not_reached / aborted: why
     plan: dict | None = None    # goto with a planned profile: the planner's figures (profiles.Plan.summary)
 
+    def as_dict(self) -> dict:
+        """The record as a dict for a reply or a log, without deep copies (``report`` and ``plan`` are
+        complete when they are set and never changed after): answered from other threads in tens of
+        microseconds, as the loop's process must (its GIL is the loop's)."""
+        out = dict(self.__dict__)
+        out["target"] = list(self.target)
+        return out
+
 
 def _deadman(args) -> str | None:
     """The client whose disappearance stops the goal: only one that asked (``"deadman": true``); a

@@ -64,7 +64,7 @@ FIELD_DOC = {
              "4 truth valid, 5 the controller wants the motors on",
     "goal_id": "latest accepted goto/run (0: none)", "motor_fresh": "1 where the motor replied this tick",
     "motor_error": "error code of the motor's last reply (-1: unknown)", "overruns": "deadlines missed so far",
-    "time_s": "controller time (s): one period per tick executed",
+    "time_s": "controller time (s): periods since the first deadline, missed ones too",
     "motor_angle": "mu (rad), a missing reply extrapolated", "motor_velocity": "mu_dot (rad/s)",
     "motor_torque": "zeta measured (Nm)", "joint_angle_true": "the simulator's theta (rad) when flag 4",
     "joint_angle": "theta (rad)", "joint_velocity": "theta_dot (rad/s)",

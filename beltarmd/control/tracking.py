@@ -187,6 +187,9 @@ def trajectory_correction(config, arm, trajectory: Trajectory, planning_models: 
                                   [m["viscous_friction_Nms"] for m in motors])
 
 
+MAX_MISSED_TICKS = 10    # BeltStateFeedback predicts across this many missed deadlines; after more it restarts
+
+
 class BeltStateFeedback:
     """TRACKING with the belt-aware gains of a trajectory file (``--feedback belt_lqr``, :mod:`~beltarmd.
     planning.belt_lqr`): u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z) with z the augmented state
@@ -293,8 +296,12 @@ class BeltStateFeedback:
         src = self.source
         x, q = self._x, self._q
         last = self._row
-        if last >= 0 and (row == last + 1 or row == last == self.n_intervals):
+        if last >= 0 and (last < row <= last + MAX_MISSED_TICKS + 1 or row == last == self.n_intervals):
             pred = self._pred
+            for missed in range(last + 1, row):     # deadlines the loop missed: the motors held the command
+                np.dot(self._T[missed], self._z, out=pred)
+                pred += self._c[missed]
+                x[:] = pred
             np.dot(self._T[row], self._z, out=pred)                   # predict
             pred += self._c[row]
             if src.state_fresh:                                       # correct (not with a motor's stale reply)

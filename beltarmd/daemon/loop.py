@@ -32,8 +32,9 @@ in tick k acts from the end of tick k; its reply reports the state then, read in
 transport delay, as before, with the replies given the whole period.
 
 A tick that ends after t_{k+1} is an overrun: the loop skips the missed deadlines (it never bunches
-ticks) and counts them. The controller's own clock advances one period per tick executed, so a missed
-deadline delays references by a period rather than making them jump. Where permitted the loop thread
+ticks) and counts them. The controller's own clock counts periods, missed ones too: the arm moved on
+through a missed deadline (each motor holding its last command), and so does the reference (the belt
+observer predicts across the missed ticks, ``control.tracking``). Where permitted the loop thread
 runs SCHED_FIFO, pinned, memory locked (``beltarmd.daemon.realtime``); the garbage collector is frozen and
 disabled while it runs. ``beltarm cosim`` runs this same loop with a :class:`LockStepClock`.
 """
@@ -171,13 +172,14 @@ class ControlLoop:
 
     def __init__(self, controller: Controller, bus, rate_hz: float, reply_timeout_s: float = 5e-4,
                  publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
-                 truth=None, spin_us: float = 0.0, clock=None):
+                 truth=None, spin_us: float = 0.0, clock=None, send_phase_us: float = 0.0):
         """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional;
         lock-step rigs: read every tick, as the commands go out)."""
         self.controller = controller
         self.truth = truth
         self.bus = bus
         self.clock = clock if clock is not None else RealTimeClock(spin_us)
+        self.send_phase_ns = int(round(send_phase_us * 1e3))   # the commands go out this long after the deadline
         self._wait_cap_s = WAIT_CAP_PERIODS / rate_hz if isinstance(self.clock, RealTimeClock) else float("inf")
         self.period_ns = int(round(1e9 / rate_hz))
         self.reply_timeout_s = reply_timeout_s
@@ -200,8 +202,12 @@ class ControlLoop:
         self.motors_answering = False                  # every motor answered validly enable_valid_reply_ticks in a row
         self._mu_step = np.zeros(n)
         self._all_fresh = False                        # rec.motor_fresh is all ones
-        self._sample_skew_s = np.zeros(n)             # each motor's sampling instant after the tick's mean (s)
+        self._sample_lag_s = np.zeros(n)              # each motor's usual sampling instant after the deadline of
+        self._lag_primed = False                       # the tick that commanded it (s, smoothed)
+        self._sample_shift_s = np.zeros(n)            # this tick's sampling instants after the usual mean (s)
+        self._sample_skew_s = np.zeros(n)             # each motor's usual sampling instant after the mean (s)
         self._skew_now = np.zeros(n)
+        self._sent_deadline_s = 0.0                    # the deadline of the tick whose commands went out last
         self._command_out = np.zeros((5, n))            # the MIT command as sent (skew applied)
         self._command_out_held = self._command_out[:4]
         self._velocity_last = np.zeros(n)
@@ -223,6 +229,7 @@ class ControlLoop:
         self._n_requests = 0
         self._between = self._between_tick
         self._t0_s = 0.0
+        self._periods = 0              # periods since the first deadline (a missed deadline counts too)
         self._deadline = None
         self.tick_count = 0
         self.on_first_tick = None      # called once after the first tick (READY=1)
@@ -309,12 +316,14 @@ class ControlLoop:
             self._once_a_second(deadline, done)
         self.tick_count = tick + 1
         deadline += period
+        self._periods += 1
         late = done - deadline
         if late > 0:                    # missed the next deadline: skip to the one after now
             missed = late // period + 1
             stats.overruns += missed
             stats.overrun_streak += 1
             deadline += missed * period
+            self._periods += missed
         else:
             stats.overrun_streak = 0
         rec.overrun_streak[0] = stats.overrun_streak
@@ -347,9 +356,9 @@ class ControlLoop:
         now_s = deadline_ns * 1e-9
         rec.stamp_ns[0] = deadline_ns
         rec.tick[0] = tick & 0xFFFFFFFF
-        # The controller's clock counts ticks, not wall time: a missed deadline delays the reference
-        # by a period instead of making it jump (and a lock-step simulator only steps per tick).
-        rec.time_s[0] = self._t0_s + tick * self.period_ns * 1e-9
+        # The controller's clock counts the periods since the first deadline, missed ones too: the plant
+        # moved on through a missed deadline (the motors holding the last command), so does the reference.
+        rec.time_s[0] = self._t0_s + self._periods * self.period_ns * 1e-9
         # 2: the replies to the commands sent at the end of the last tick: they had the whole period to
         # arrive (the wire's serial time and the motors' answers overlap the wait for this deadline, not
         # the tick). They are due reply_timeout after the commands went out: this tick waits for the late
@@ -396,19 +405,26 @@ class ControlLoop:
             mu_step *= self.period_ns * 1e-9
             np.add(state.position, mu_step, out=rec.motor_angle)
         else:
-            # the motors of a bus are commanded, and sample, one after another: each angle is taken to the
-            # tick's mean sampling instant (SKEW module note)
-            skew, now = self._sample_skew_s, self._skew_now
-            mean = state.stamp.mean()
-            if mean == mean:                 # stamps known (a bus without them: no skew)
-                np.subtract(state.stamp, mean, out=now)
-                now -= skew
-                now *= SKEW_SMOOTHING
-                skew += now
-            np.multiply(state.velocity, skew, out=now)
+            # each motor sampled at its own instant, later when the last tick's compute was longer: each
+            # angle is taken to the motors' usual mean sampling instant (SKEW module note)
+            lag, shift = self._sample_lag_s, self._sample_shift_s
+            if state.stamp[0] == state.stamp[0]:      # stamps known (a bus without them: no skew)
+                np.subtract(state.stamp, self._sent_deadline_s, out=shift)   # after the commanding deadline
+                if self._lag_primed:
+                    np.subtract(shift, lag, out=self._skew_now)
+                    self._skew_now *= SKEW_SMOOTHING
+                    lag += self._skew_now
+                else:
+                    np.copyto(lag, shift)
+                    self._lag_primed = True
+                usual = lag.mean()
+                shift -= usual
+                np.subtract(lag, usual, out=self._sample_skew_s)
+            now = self._skew_now
+            np.multiply(state.velocity, shift, out=now)
             np.subtract(state.position, now, out=rec.motor_angle)
             np.subtract(state.velocity, self._velocity_last, out=now)    # the velocity's change over the tick
-            now *= skew
+            now *= shift
             now *= 1e9 / self.period_ns
             rec.motor_velocity -= now
         np.copyto(self._velocity_last, state.velocity)
@@ -416,19 +432,23 @@ class ControlLoop:
         c.step(rec, rec, self._between if (self._fault_reason is not None or n_requests or self._stop.is_set())
                else None)
         compute_us = (time.monotonic_ns() - t_in) * 1e-3
-        # 3: the commands out at once (answered during the wait for the next deadline)
-        self._send(rec)
+        # 3: the commands out at the send phase, or at once when the compute took longer (answered during
+        # the wait for the next deadline)
+        self._send(rec, deadline_ns + self.send_phase_ns if self.send_phase_ns else 0)
         return compute_us
 
-    def _send(self, rec: TickRecord) -> None:
+    def _send(self, rec: TickRecord, at_ns: int = 0) -> None:
         """The controller's MIT command (zeros while the motors are off: a reply is still due), or enter /
-        exit motor mode when its wish (FLAG_ENABLE) changed; which motors the next collect waits for."""
+        exit motor mode when its wish (FLAG_ENABLE) changed, on the wire at ``at_ns`` (encoded before; 0: at
+        once); which motors the next collect waits for."""
         bus = self.bus
         # The truth as the commands go out: the plant's state that their replies will report (in lock-step
         # the simulator has stepped the plant to it: the truth waits for that), read in the next tick.
         self._truth_read = self.truth is not None and bool(self.truth(self._truth_next))
         want_on = bool(rec.flags[0] & FLAG_ENABLE)
         if want_on != self._motors_on:
+            if at_ns:
+                self.clock.wait_until(at_ns)
             (bus.enable if want_on else bus.disable)()
             self._motors_on = want_on
         elif want_on and self._command_last_valid:
@@ -440,14 +460,21 @@ class ControlLoop:
             self._command_out_held.fill(0.0)      # p_des, v_des, kp, kd as computed: only t_ff moves on
             out += command
             np.copyto(self._command_last, command)
-            bus.send_command(out)
+            bus.encode_command(out)
+            if at_ns:
+                self.clock.wait_until(at_ns)
+            bus.transmit()
         else:
             np.copyto(self._command_last, rec.command)
             self._command_last_valid = want_on
-            bus.send_command(rec.command)
+            bus.encode_command(rec.command)
+            if at_ns:
+                self.clock.wait_until(at_ns)
+            bus.transmit()
         if not want_on:
             self._command_last_valid = False
         self._sent_s = time.monotonic()
+        self._sent_deadline_s = rec.stamp_ns[0] * 1e-9
         self._sent_once = True
         self._expect_some = rec.mode[0] == FAULT
         if self._expect_some:

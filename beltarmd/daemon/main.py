@@ -19,7 +19,6 @@ import logging
 import signal
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 from ..errors import BeltarmError, GoalError
@@ -112,7 +111,7 @@ class Daemon:
             self.controller.modes.on_note = self.events.on_note
             self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
-                                    spin_us=control["spin_us"])
+                                    spin_us=control["spin_us"], send_phase_us=control["send_phase_us"])
             self.recorder = Recorder(config, self.controller)
             self.loop.publish = self.recorder.tee(self.link.publish_state)
             if record:
@@ -158,6 +157,9 @@ class Daemon:
         from .prepare import read_prepared
         if name == "status":
             return self.status()
+        if name == "goal":                  # what a client waiting for its goal polls: the goal record alone
+            goal = self.controller.goal
+            return {"ok": True, "goal": goal.as_dict() if goal is not None else None}
         if name == "list":
             return {"ok": True, "trajectories": self.library.names(), "directory": str(self.library.directory)}
         if name == "record":
@@ -252,7 +254,7 @@ class Daemon:
 
     def status(self) -> dict:
         c, loop = self.controller, self.loop
-        goal = asdict(c.goal) if c.goal is not None else None
+        goal = c.goal.as_dict() if c.goal is not None else None
         rec = loop.record.snapshot()                  # the last tick's record, as the state stream has it
         return {"ok": True, "arm_id": self.config.arm_id, "mode": c.mode.name, "motors_on": c.motors_on,
                 **{name: rec[name].tolist() for name in (

@@ -55,7 +55,7 @@ import os
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -380,7 +380,7 @@ class Recorder:
         goal = c.goal
         if goal is not None and (goal.id, goal.state) != self._last_goal:
             self._last_goal = (goal.id, goal.state)
-            self._write("goal", self._last_stamp, {"stamp_ns": self._last_stamp, **asdict(goal)})
+            self._write("goal", self._last_stamp, {"stamp_ns": self._last_stamp, **goal.as_dict()})
         faults = c.modes.faults
         if len(faults) < self._faults_seen:          # reset cleared them
             self._faults_seen = 0

@@ -130,6 +130,7 @@ CONTROL = Struct({
     "lock_memory": (Bool(), True),                                  # mlockall where permitted
     "reply_timeout_s": (Num(min=0.0), 1.2e-3),                      # replies due this long after the send
     "spin_us": (Num(min=0.0, max=10_000.0), 250.0),                 # wake-up: sleep to this before the deadline, spin
+    "send_phase_us": (Num(min=0.0, max=10_000.0), 300.0),           # the commands go out this long after the deadline
     "command_delay_ticks": (Int(min=0, max=10), 1),                 # transport delay the controller predicts
     "velocity_filter_hz": (Num(min=0.0), 50.0),                     # low-pass on theta_dot (0: off)
     "motor_damping_Nms_rad": (VEC4_NONNEG, lambda: [0.1] * N_JOINTS),  # MIT kd about S theta_dot_ref
@@ -329,6 +330,10 @@ class ArmConfig:
 
 def _cross_check(data: dict, ctx: Context) -> None:
     control = data["control"]
+    period_us = 1e6 / control["rate_hz"]
+    if control["send_phase_us"] > 0.5 * period_us:
+        raise ctx.error(("control", "send_phase_us"), f"expected at most half the period ({0.5 * period_us:g} us at "
+                        f"{control['rate_hz']:g} Hz: the replies need the rest), got {control['send_phase_us']:g}")
     for i, (lo, hi) in enumerate(zip(control["joint_lower_rad"], control["joint_upper_rad"])):
         if lo >= hi:
             raise ctx.error(("control", "joint_upper_rad", i),

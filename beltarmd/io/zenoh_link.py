@@ -9,6 +9,8 @@ key                kind         payload
                                 encoding ``application/octet-stream;beltarm.state.v2``
 ``alive``          liveliness   the daemon is up (token)
 ``status``         queryable    reply: JSON (mode, joint/motor state, faults, loop figures, goal)
+``goal``           queryable    reply: ``{"ok": true, "goal": {...} | null}``: the latest goal's record alone
+                                (what ``status`` has as ``"goal"``; a client waiting for its goal polls this)
 ``enable``         queryable    DISABLED -> HOLD
 ``disable``        queryable    motors off
 ``estop``          queryable    FAULT: damping, then motors off, latched until ``reset``
@@ -51,7 +53,7 @@ offset  bytes  type         field
 20      4      4 x uint8    ``motor_fresh``: 1 where the motor replied this tick
 24      4      4 x int8     ``motor_error``: error code of the motor's last reply (-1: unknown)
 28      4      uint32       ``overruns``: deadlines missed so far
-32      8      float64      ``time_s``: controller time (s): one period per tick executed
+32      8      float64      ``time_s``: controller time (s): periods since the first deadline, missed ones too
 40      32     4 x float64  ``motor_angle``: mu (rad), a missing reply extrapolated
 72      32     4 x float64  ``motor_velocity``: mu_dot (rad/s)
 104     32     4 x float64  ``motor_torque``: zeta measured (Nm)
@@ -104,7 +106,7 @@ log = logging.getLogger("beltarmd")
 
 KEY_PREFIX = "beltarm"
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
-QUERIES = ("status", "list") + COMMANDS + ("record",)
+QUERIES = ("status", "goal", "list") + COMMANDS + ("record",)
 
 STATE_SCHEMA = "beltarm.state.v2"
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(STATE_SCHEMA)
@@ -122,7 +124,7 @@ UNFAULTING = ("enable", "disable", "reset", "goto", "run")   # queries after whi
 # What each query's JSON object may carry (field: type); "client" (the caller's id) is allowed everywhere.
 # Anything else is refused with a reason before it reaches the loop: a field the daemon would ignore
 # (say a goto "duration_s") must not look accepted.
-PAYLOAD_FIELDS = {"status": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
+PAYLOAD_FIELDS = {"status": {}, "goal": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
                   "goto": {"joint_angle": list, "tool": list, "profile": str, "duration": (int, float),
                            "deadman": bool},
                   "run": {"trajectory": str, "feedback": str, "feedforward": bool, "deadman": bool},

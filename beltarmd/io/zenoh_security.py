@@ -36,7 +36,7 @@ log = logging.getLogger("beltarmd")
 # its ``key_exprs`` in a ``flow``; ``ingress`` is what the session receives FROM the subject, ``egress`` what
 # it sends TO the subject; a key expression a client uses must be included in a rule's to match it).
 STREAMS = ("state", "sim/truth")                      # published by the daemon (or its simulator) only
-READER_QUERIES = ("status", "list", "estop")          # stopping the arm is never a privilege
+READER_QUERIES = ("status", "goal", "list", "estop")          # stopping the arm is never a privilege
 COMMAND_QUERIES = ("enable", "disable", "reset", "goto", "run", "record", "sim/faults")
 ALIVE = "alive"                                       # the daemon's liveliness token
 CLIENT_TOKENS = "client/**"                           # clients' tokens: ``client/<common name>/<id>``

@@ -203,7 +203,8 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         bus = _LockStepMotorBus(config, buses, lockstep, stamp_offset_s=0.0)
         recorder = Recorder(config, controller, source="cosim") if record is not None else None
         loop = ControlLoop(controller, bus, rate, reply_timeout_s=REPLY_TIMEOUT_S,
-                           publish=recorder.state if recorder else None, truth=lockstep, clock=clock)
+                           publish=recorder.state if recorder else None, truth=lockstep, clock=clock,
+                           send_phase_us=config["control"]["send_phase_us"])
         if recorder is not None:
             recorder.start(record)
         log = CosimLog.empty(max_ticks, controller.lookahead_s)

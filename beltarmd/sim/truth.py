@@ -11,8 +11,9 @@ more records (the simulator publishes them in batches); :func:`decode_truths` re
 Aligning the truth with the daemon's state stream: the state of tick k (``stamp_ns``, the tick's deadline)
 carries the replies to the commands sent in tick k - 1, and each motor sampled its encoder at the end of its
 command on the wire, so within the period before the stamp. :func:`truth_of_states` therefore takes, per
-state and motor, that motor's last sample in ``(stamp - period, stamp]``: the truth of a state is the mean
-of its four motors' samples (the plant at the state's mean sampling instant), exact without a search.
+state and motor, that motor's last sample in ``(stamp - period, stamp]``, moved along its velocities to the
+motor's usual sampling instant (a tick whose commands went out late sampled late): the truth of a state is
+the mean of its four motors' samples (the plant at the state's usual mean sampling instant).
 """
 from __future__ import annotations
 
@@ -71,10 +72,15 @@ def truth_at(truth: dict, stamps_s) -> dict:
 RESIDUAL_WINDOW_S = (0.1, 0.5)   # residual vibration: peak |theta_true - theta_goal| this long after the end
 
 
+_RATES = {"joint_angle": "joint_velocity", "motor_angle": "motor_velocity"}   # a field and its rate of change
+_TIMES = ("time", "monotonic_s")
+
+
 def truth_of_states(states, truth: dict, period_s: float | None = None) -> dict:
     """The truth records (``decode_truths``) that belong to state records (``STATE_DTYPE``), one row per state
     (module docstring): per motor its last sample in ``(stamp - period_s, stamp]`` (``period_s``: the states'
-    median stamp step), the four averaged; ``"matched"`` (bool per state) says where every motor had a sample
+    median stamp step), its angles and times moved along their rates to the motor's usual (median) sampling
+    instant before the stamp, the four averaged; ``"matched"`` (bool per state) says where every motor had a sample
     there. A state without all four takes the mean of those it has, or the last record at or before its stamp."""
     stamps = np.asarray(states["stamp_ns"], float) * 1e-9
     if period_s is None:
@@ -90,8 +96,17 @@ def truth_of_states(states, truth: dict, period_s: float | None = None) -> dict:
         at = np.searchsorted(mono[rows], stamps, side="right") - 1
         ok = (at >= 0) & (mono[rows][np.clip(at, 0, None)] > stamps - period_s) if len(rows) else np.zeros(len(stamps), bool)
         picked = rows[np.clip(at, 0, None)] if len(rows) else np.zeros(len(stamps), int)
+        # each sample taken to the motor's usual sampling instant along its own velocities: a tick whose
+        # commands went out late sampled later, and the plant moved on meanwhile (an aligned truth compares
+        # the plant with the reference at one instant, not the spread of the host's send times)
+        moved = mono[picked] - stamps
+        moved = moved - (float(np.median(moved[ok])) if ok.any() else 0.0)
         for name in names:
             value = truth[name][picked]
+            if name in _RATES:
+                value = value - truth[_RATES[name]][picked] * moved[:, None]
+            elif name in _TIMES:
+                value = value - moved
             total[name] += np.where(ok.reshape((-1,) + (1,) * (value.ndim - 1)), value, 0.0)
         count += ok
     order = np.argsort(mono, kind="stable")

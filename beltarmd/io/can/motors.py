@@ -269,7 +269,23 @@ class MotorBus:
         p_des, v_des, kp, kd, t_ff rows), every motor encoded in one pass over one ``tolist``."""
         self._encode_and_send(command.tolist())
 
+    def encode_command(self, command) -> None:
+        """:meth:`send_command` up to the wire: the frames encoded, for :meth:`transmit` to send (the loop
+        encodes, then sends at its send phase)."""
+        self._encode(command.tolist())
+
+    def transmit(self) -> None:
+        """The frames :meth:`encode_command` encoded, onto their buses."""
+        commands = self._commands
+        for link in self._links:
+            for i in link.indices:
+                self._send(link, commands[i])
+
     def _encode_and_send(self, rows) -> None:
+        self._encode(rows)
+        self.transmit()
+
+    def _encode(self, rows) -> None:
         self._drain_all(count_late=not self._quiet_drain)
         self._quiet_drain = False
         codecs, commands, saturated = self.codecs, self._commands, self.stats.saturated
@@ -283,9 +299,6 @@ class MotorBus:
                     saturated[i] += 1
             except ValueError as exc:
                 raise ValueError(f"motor {self.names[i]}: {exc}") from None
-        for link in self._links:
-            for i in link.indices:
-                self._send(link, commands[i])
 
     def collect(self, deadline: float, expect=None) -> MotorState:
         """Gather the replies of this tick until all motors answered or ``deadline`` (time.monotonic()).

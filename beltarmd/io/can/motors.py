@@ -198,6 +198,7 @@ class MotorBus:
         self.valid_ticks = np.zeros(self.n, dtype=np.int64)
         self._missing_run = np.zeros(self.n, dtype=np.int64)    # ticks in a row without a valid reply
         self._rejected_now = np.zeros(self.n, dtype=bool)
+        self._answered = np.zeros(self.n, dtype=bool)    # answered this tick, valid or not (collect stops waiting)
         self._rejected_at = np.full(self.n, np.nan)
         self._rejected_why = [""] * self.n
         self.reply_can_id = config["can"]["reply_can_id"]
@@ -307,6 +308,7 @@ class MotorBus:
         is still taken (the daemon stops waiting for motors gone silent once their fault latched)."""
         state, links = self.state, self._links
         state.fresh[:] = False
+        self._answered[:] = False
         if self._stamp_offset_s is None:                   # python-can stamps in wall time (.stamps)
             self._wall_minus_mono = wall_minus_monotonic()
         self._expect = expect
@@ -395,11 +397,15 @@ class MotorBus:
             self.stats.rejected_length[link.name] += 1
             self._name_length(link, i, msg.dlc)
             self._distrust(i, now, f"of {msg.dlc} bytes, not the {self.reply_bytes[i]} of its firmware")
+            if not late:
+                self._count_answer(link, i)
             return
         p_i, v_i, t_i = reply_ints(data)
         if reply_at_rim(p_i, v_i, t_i):
             self.stats.rejected_range[i] += 1
             self._distrust(i, now, "at a rim of their range (a value the motor could not encode)")
+            if not late:
+                self._count_answer(link, i)
             return
         codec = self.codecs[i]
         dp, dv, dt = self._reply_offset[i]
@@ -410,11 +416,15 @@ class MotorBus:
             self.stats.rejected_implausible[i] += 1
             self._distrust(i, now, f"implausible (a jump of {p - last_p:+.2f} rad in "
                                    f"{(now - self._last_valid_t[i]) * 1e3:.1f} ms, faster than +-{codec.max_speed:g} rad/s)")
+            if not late:
+                self._count_answer(link, i)
             return
         if abs(p) > self.reach_rad[i]:     # beyond the joint stops: a reading wrapped round the range
             self.stats.rejected_range[i] += 1
             self._distrust(i, now, f"out of range (|mu| = {abs(p):.1f} rad > {self.reach_rad[i]:.1f} rad, beyond the "
                                    f"joint stops: wrapped round +-{codec.ranges.p_range[1]:g} rad?)")
+            if not late:
+                self._count_answer(link, i)
             return
         if late:                        # valid, but after its tick's deadline
             self.stats.late[i] += 1
@@ -436,7 +446,12 @@ class MotorBus:
         self._last_valid_p[i] = p
         self._last_valid_t[i] = now
         link.off = False
-        if first and link.pending and (self._expect is None or self._expect[i]):
+        self._count_answer(link, i)
+
+    def _count_answer(self, link: _Link, i: int) -> None:
+        """Motor ``i`` answered this tick (a valid reply or a rejected one: nothing better is coming)."""
+        if not self._answered[i] and link.pending and (self._expect is None or self._expect[i]):
+            self._answered[i] = True
             link.pending -= 1
 
     def _distrust(self, i: int, now: float, why: str) -> None:

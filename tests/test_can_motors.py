@@ -142,6 +142,18 @@ def test_missing_reply_waits_for_the_deadline_only(config, rig):
     assert mb.stats.missing.tolist() == [1, 0, 0, 0]
 
 
+def test_a_rejected_reply_is_an_answer_nothing_better_is_waited_for(config, rig):
+    mb, peers, codecs = rig
+    mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
+    answer_all(config, peers, codecs, [0.1] * 4, skip={0})
+    peers["can0"].send(reply(codecs[0], 1, 1000.0))             # motor 0 answers at the rim of its range
+    t0 = time.monotonic()
+    state = mb.collect(t0 + 60.0)
+    assert time.monotonic() - t0 < 30.0                         # every motor answered: not the deadline
+    assert state.fresh.tolist() == [False, True, True, True]
+    assert mb.stats.rejected_range.tolist() == [1, 0, 0, 0] and mb.stats.missing.tolist() == [1, 0, 0, 0]
+
+
 def test_late_reply_is_counted_and_not_used(config, rig):
     mb, peers, codecs = rig
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)

@@ -299,7 +299,10 @@ def test_a_status_flood_of_one_client_is_refused_beyond_its_rate_and_others_are_
             t.start()
         try:
             time.sleep(0.5)
-            mine = [operator.status() for _ in range(20)]
+            mine = []
+            for _ in range(20):                       # an operator at 50/s: within its own rate
+                mine.append(operator.status())
+                time.sleep(0.02)
         finally:
             stop.set()
             for t in threads:

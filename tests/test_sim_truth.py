@@ -1,6 +1,6 @@
 """Matching the simulator's truth (one record per encoder sample) to the daemon's state records
 (beltarmd.sim.truth.truth_of_states): per state and motor that motor's last sample in (stamp - period, stamp],
-the four averaged."""
+moved along its velocities to the motor's usual sampling instant, the four averaged."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,6 +10,8 @@ from beltarmd.sim.truth import FIELDS, N_VALUES, decode_truths, tracking_against
 
 PERIOD = 1e-3
 T0 = 100.0
+RATE = np.array([1.0, -0.5, 0.25, 2.0])
+MOVED = ("time", "joint_angle", "motor_angle", "monotonic_s")   # taken to the usual sampling instant
 
 
 def _records(ticks: int, rng, missing=()) -> np.ndarray:
@@ -25,8 +27,10 @@ def _records(ticks: int, rng, missing=()) -> np.ndarray:
             mono = T0 + k * PERIOD + rng.uniform(0.05, 0.95) * PERIOD
             row = np.zeros(N_VALUES)
             row[0] = mono - T0                             # plant time
-            row[1:5] = 4.0 * row[0] * np.array([1.0, -0.5, 0.25, 2.0])   # joint angle
+            row[1:5] = 4.0 * row[0] * RATE                 # joint angle
+            row[5:9] = 4.0 * RATE                          # joint velocity
             row[13:17] = 2.5 * row[1:5]                    # motor angle
+            row[17:21] = 2.5 * row[5:9]                    # motor velocity
             row[25], row[26] = mono, i
             rows.append(row)
         if k % 7 == 3:                                     # the plant followed the clock: no motor sampled
@@ -69,13 +73,18 @@ def test_each_state_takes_its_motors_samples_of_the_period_before_its_stamp():
         want = _expected(records, stamps[k])
         k_field = 0
         for name, n in FIELDS:
-            np.testing.assert_allclose(matched[name][k], want[k_field] if n == 1 else want[k_field:k_field + n],
-                                       rtol=0, atol=1e-12)
+            if name not in MOVED:
+                np.testing.assert_allclose(matched[name][k], want[k_field] if n == 1 else want[k_field:k_field + n],
+                                           rtol=0, atol=1e-12)
             k_field += n
     assert np.abs(matched["joint_angle"]).max() < 90.0    # the idle records are never taken
-    # the mean of the four samples is the plant at the mean sampling instant: the joint moves linearly
-    np.testing.assert_allclose(matched["joint_angle"], 4.0 * matched["time"][:, None] * [1.0, -0.5, 0.25, 2.0],
-                               atol=1e-12)
+    # the mean of the four moved samples is the plant at the usual mean sampling instant: the joint moves
+    # linearly, and that instant keeps its place in every period however each tick's samples fell
+    np.testing.assert_allclose(matched["joint_angle"], 4.0 * matched["time"][:, None] * RATE, atol=1e-12)
+    np.testing.assert_allclose(matched["motor_angle"], 2.5 * matched["joint_angle"], atol=1e-12)
+    offset = matched["time"] - (stamps - T0)
+    np.testing.assert_allclose(offset, offset[0], atol=1e-12)
+    assert -PERIOD < offset[0] < 0
     # a perfect tracker: each state's reference is the truth of the next state
     states["reference_joint_angle"][:-1] = matched["joint_angle"][1:]
     t = tracking_against_truth(states, truth)
@@ -104,10 +113,32 @@ def test_a_state_with_a_missing_reply_takes_the_others_and_is_counted():
     stamps = states["stamp_ns"] * 1e-9
     matched = truth_of_states(states, truth)
     assert matched["matched"].sum() == 98 and not matched["matched"][40] and not matched["matched"][60]
-    np.testing.assert_allclose(matched["joint_angle"][40], _expected(records, stamps[40])[1:5], atol=1e-12)
+    np.testing.assert_allclose(matched["joint_angle"][40], 4.0 * matched["time"][40] * RATE, atol=1e-12)
     # no sample at all in the period: the last record at or before the stamp
     before = records[records[:, 25] <= stamps[60]]
     np.testing.assert_array_equal(matched["joint_angle"][60], before[np.argmax(before[:, 25]), 1:5])
     states["reference_joint_angle"][:-1] = matched["joint_angle"][1:]
     t = tracking_against_truth(states, truth)
     assert t["unmatched"] == 2 and t["n"] == 99 and t["max_rad"] < 1e-12
+
+
+def test_a_tick_whose_commands_went_out_late_is_taken_to_the_usual_instant():
+    """Every motor samples at its usual offset before the stamp, but in one tick all four 0.3 ms late (the
+    host sent late): the truth of that state is the plant at the usual instant, not 0.3 ms on."""
+    rows, offsets = [], (0.45, 0.47, 0.67, 0.70)
+    for k in range(50):
+        for i, f in enumerate(offsets):
+            mono = T0 + (k + f + (0.3 if k == 20 else 0.0)) * PERIOD
+            row = np.zeros(N_VALUES)
+            row[0] = mono - T0
+            row[1:5] = 4.0 * row[0] * RATE
+            row[5:9] = 4.0 * RATE
+            row[25], row[26] = mono, i
+            rows.append(row)
+    records = np.array(rows)
+    states = _states(50)
+    matched = truth_of_states(states, _truth(records))
+    assert matched["matched"].all()
+    usual = (states["stamp_ns"] * 1e-9 - T0) - PERIOD + np.mean(offsets) * PERIOD
+    np.testing.assert_allclose(matched["time"], usual, atol=1e-12)
+    np.testing.assert_allclose(matched["joint_angle"], 4.0 * usual[:, None] * RATE, atol=1e-12)

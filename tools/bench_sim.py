@@ -66,6 +66,7 @@ def fresh(args) -> dict:
                 rows[name].append(row)
                 print(f"  run {k + 1}/{args.runs} {name}: {row.get('goal_state')} rms "
                       f"{row.get('rms_error_mrad', float('nan')):.3f} final {row.get('final_error_mrad', float('nan')):.3f}"
+                      f" overruns {row.get('overruns')}"
                       + (f" ({row['reason']})" if row.get("reason") else ""), file=sys.stderr, flush=True)
         return rows
 
@@ -82,6 +83,7 @@ def fresh(args) -> dict:
             rms = np.array([r["rms_error_mrad"] for r in done])
             fig["rms_max_over_min"] = float(rms.max() / rms.min())
             fig["rms_each"] = [round(float(x), 3) for x in rms]
+            fig["overruns_each"] = [r.get("overruns") for r in done]
         out["trajectories"][name] = fig
     return out
 

@@ -139,6 +139,7 @@ def daemon_figures(rec, goal: dict, goal_angle) -> dict:
     final = truth_of_states(tracking[-1:], truth)["joint_angle"][0]
     return {"rms_error_mrad": 1e3 * t["rms_rad"], "max_error_mrad": 1e3 * t["max_rad"],
             "note": f"{t['unmatched']} of {t['n']} ticks with a reply missing (aligned by tick)" if t["unmatched"] else None,
+            "overruns": int(tracking["overruns"][-1]) - int(tracking["overruns"][0]),   # deadlines missed in the run
             "final_error_mrad": 1e3 * float(np.linalg.norm(final - goal_angle)),
             "residual_vibration_mrad": 1e3 * residual_against_truth(truth, int(tracking["stamp_ns"][-1]) * 1e-9,
                                                                     goal_angle)}

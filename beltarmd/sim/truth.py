@@ -150,9 +150,9 @@ def tracking_against_truth(states, truth: dict, select=None) -> dict:
     if len(states) < 2 or len(truth.get("monotonic_s", ())) == 0:
         return _figures(np.zeros((0, 4)), np.zeros(0, bool))
     keep = np.ones(len(states) - 1, bool) if select is None else np.asarray(select, bool)[:-1]
-    matched = truth_of_states(states[1:], truth)
-    err = matched["joint_angle"][keep] - np.asarray(states["reference_joint_angle"][:-1][keep], float)
-    return _figures(err, matched["matched"][keep])
+    matched = truth_of_states(states, truth)          # (all of them: one usual sampling instant)
+    err = matched["joint_angle"][1:][keep] - np.asarray(states["reference_joint_angle"][:-1][keep], float)
+    return _figures(err, matched["matched"][1:][keep])
 
 
 def residual_against_truth(truth: dict, end_s: float, goal_angle) -> float:

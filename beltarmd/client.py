@@ -48,6 +48,7 @@ from .io.zenoh_security import certificate_common_name, check_endpoints, tls_lin
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
+EARLY_POLL_S = 0.2                  # a wait polls its goal this often until shortly before its expected end
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")    # what the daemon remembers per client
 REPEATABLE = ("status", "list")     # asked once more when the daemon did not answer in time
 ENABLE_WAIT_MAX_S = 5.0             # the most safety.enable_wait_s may be: an enable's query waits that much longer
@@ -328,7 +329,8 @@ class Client:
         reply = self.command("goto", **self._deadman(wait, deadman), **extra)
         if not wait or not reply.get("ok"):
             return reply
-        return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0)
+        return self.wait_goal(reply["goal_id"], timeout_s or reply["duration_s"] + 5.0,
+                              expected_s=reply.get("duration_s"))
 
     def run(self, trajectory: str | Path, wait: bool = False, timeout_s: float | None = None,
             feedback: str | None = None, feedforward: bool | None = None, deadman: bool | None = None) -> dict:
@@ -342,17 +344,23 @@ class Client:
         reply = self.command("run", trajectory=which, **self._deadman(wait, deadman), **extra)
         if not wait or not reply.get("ok"):
             return reply
-        return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0)
+        return self.wait_goal(reply["goal_id"], timeout_s or reply["approach_s"] + reply["duration_s"] + 5.0,
+                              expected_s=reply["approach_s"] + reply["duration_s"])
 
-    def wait_goal(self, goal_id: int, timeout_s: float, poll_s: float = 0.02) -> dict:
+    def wait_goal(self, goal_id: int, timeout_s: float, poll_s: float = 0.02,
+                  expected_s: float | None = None) -> dict:
         """Poll ``goal`` until goal ``goal_id`` is over; its record (with ``timed_out``). A poll the daemon
         did not answer in time is polled again (a busy machine); :class:`QueryTimedOut` only when none answered
-        until ``timeout_s`` had passed."""
-        end = time.monotonic() + timeout_s
+        until ``timeout_s`` had passed. ``expected_s``: how long the goal should take from now (its reply's
+        durations): until shortly before then it is polled every :data:`EARLY_POLL_S` only, every
+        ``poll_s`` after (each poll is Python in the daemon's control process, beside its loop)."""
+        start = time.monotonic()
+        end = start + timeout_s
+        early_until = start + expected_s - EARLY_POLL_S if expected_s else start
         goal = None
         while True:
             try:
-                answer = self.request("goal", client=self.token_name)
+                answer = self.request("goal", client=self.token_name, goal_id=int(goal_id))
             except QueryTimedOut:
                 if time.monotonic() > end:
                     raise
@@ -368,9 +376,10 @@ class Client:
                 return {"id": goal_id, "state": "aborted", "reason": "replaced by another goal", "timed_out": False}
             if goal["state"] in FINAL_GOAL_STATES:
                 return {**goal, "timed_out": False}
-            if time.monotonic() > end:
+            now = time.monotonic()
+            if now > end:
                 return {**goal, "timed_out": True}
-            time.sleep(poll_s)
+            time.sleep(min(EARLY_POLL_S, early_until - now) if now < early_until else poll_s)
 
     # ------------------------------------------------------------------ state
     def subscribe_state(self, callback):

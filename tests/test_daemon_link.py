@@ -38,6 +38,23 @@ def _children(pid: int) -> list[int]:
     return [int(p) for p in out.split()]
 
 
+def test_goal_polls_are_answered_by_the_link_process_from_the_last_goal_record():
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    theirs.setblocking(False)
+    forwarder, answered = Forwarder(ours), []
+    forwarder.answer("goal", {"goal_id": 3}, answered.append)      # no record yet: the control process
+    assert theirs.recv(4096).startswith(b"Q") and answered == []
+    forwarder.goal = {"id": 3, "state": "tracking"}
+    forwarder.answer("goal", {"goal_id": 3}, answered.append)      # that goal: answered here
+    forwarder.answer("goal", {"goal_id": 2}, answered.append)      # an earlier one: the record says replaced
+    assert answered == [{"ok": True, "goal": {"id": 3, "state": "tracking"}}] * 2
+    forwarder.answer("goal", {"goal_id": 4}, answered.append)      # not seen yet: the control process
+    forwarder.answer("goal", {}, answered.append)                  # no id: the control process
+    assert theirs.recv(4096).startswith(b"Q") and theirs.recv(4096).startswith(b"Q") and len(answered) == 2
+    ours.close()
+    theirs.close()
+
+
 def test_forwarder_answers_replies_and_expires_the_unanswered(monkeypatch):
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     forwarder, receiver = Forwarder(ours), Receiver(theirs)

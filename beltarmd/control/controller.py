@@ -253,13 +253,14 @@ class Controller:
             return f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}"
         return None
 
-    def _request_run(self, args):
-        self.modes.allowed("run")
-        if self.shutting_down:
-            raise GoalError("the daemon is stopping")
-        self._check_goal_rate()
+    def prepare_run(self, args) -> dict:
+        """What a run needs that does not depend on the arm's state now: the trajectory checked against the
+        limits, the motors' ranges and the period, its tracker built, its record preallocated (GoalError
+        naming what is wrong). Any thread may call it (it reads only the arm's fixed data): the daemon does,
+        before it hands the run to the loop, so that the tick accepting the run only plans the approach
+        (built in the tick, this took 0.7 ms of its time). Returns ``args`` with ``"prepared_run"``."""
         trajectory: Trajectory = args["trajectory"]  # loaded and checked by the caller (file I/O is not for this thread)
-        start = validate_joint_goal(trajectory.joint_angle[0], self.lower, self.upper, "trajectory start")
+        validate_joint_goal(trajectory.joint_angle[0], self.lower, self.upper, "trajectory start")
         out_of_limits = (trajectory.joint_angle < self.lower) | (trajectory.joint_angle > self.upper)
         if out_of_limits.any():
             k, i = np.argwhere(out_of_limits)[0]
@@ -273,8 +274,6 @@ class Controller:
         feedforward = bool(args.get("feedforward", self.tracking_feedforward))
         if feedback not in FEEDBACK_CHOICES:
             raise GoalError(f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}")
-        approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, start,
-                                     trajectory.joint_velocity[0], what="approach to the trajectory start")
         note = None
         if feedback == "belt_lqr" and (trajectory.belt is None or not feedforward):   # fall back, and say so
             note = ("belt_lqr needs the trajectory file's belt-aware gains (belt_*; add them with "
@@ -296,6 +295,20 @@ class Controller:
                         "feedforward_correction": feedforward and args.get("correction") is not None}
         if note:
             record.extra["feedback_note"] = note
+        return {**args, "prepared_run": (record, note)}
+
+    def _request_run(self, args):
+        self.modes.allowed("run")
+        if self.shutting_down:
+            raise GoalError("the daemon is stopping")
+        self._check_goal_rate()
+        if "prepared_run" not in args:
+            args = self.prepare_run(args)
+        record, note = args["prepared_run"]
+        trajectory = record.tracker.trajectory
+        approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
+                                     np.asarray(trajectory.joint_angle[0], float), trajectory.joint_velocity[0],
+                                     what="approach to the trajectory start")
         self._abort_goal("replaced by a new goal")
         self.modes.apply("run")
         self._start_move(approach)

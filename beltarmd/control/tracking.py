@@ -190,6 +190,21 @@ def trajectory_correction(config, arm, trajectory: Trajectory, planning_models: 
 MAX_MISSED_TICKS = 10    # BeltStateFeedback predicts across this many missed deadlines; after more it restarts
 
 
+def add_belt_offsets(belt: dict) -> dict:
+    """The offsets of :class:`BeltStateFeedback`'s absolute form into a trajectory's ``belt`` dict (so a tick
+    subtracts no nominal): the prediction x = T[r] z_prev + c[r] with c[r] = x_nom[r] - T[r] z_nom[prev(r)],
+    prev(r) = r-1 (r = N: N, the goal's model about the goal); the command u = a[r] - G[r] z with
+    a[r] = u_nom[r] + G[r] z_nom[r]. The daemon's run preparation adds them in the link process (the
+    einsums over every knot are milliseconds of the GIL in the loop's process)."""
+    z_nom, T, gain = belt["belt_state"], belt["belt_transition"], belt["belt_gain"]
+    n = len(z_nom) - 1
+    prev = np.r_[0, np.arange(n), n][:n + 1]
+    prev[n] = n
+    belt["belt_prediction_offset"] = z_nom[:, :16] - np.einsum("rij,rj->ri", T, z_nom[prev])
+    belt["belt_command_offset"] = belt["belt_command"] + np.einsum("rij,rj->ri", gain, z_nom)
+    return belt
+
+
 class BeltStateFeedback:
     """TRACKING with the belt-aware gains of a trajectory file (``--feedback belt_lqr``, :mod:`~beltarmd.
     planning.belt_lqr`): u_k = belt_command[k] + belt_gain[k] (belt_state[k] - z) with z the augmented state
@@ -233,14 +248,9 @@ class BeltStateFeedback:
         self._gain = np.ascontiguousarray(belt["belt_gain"])
         self._T = np.ascontiguousarray(belt["belt_transition"])
         self._L = np.ascontiguousarray(belt["belt_observer_gain"])
-        n = self.n_intervals
-        # offsets of the absolute form (precomputed, so a tick subtracts no nominal): the prediction
-        # x = T[r] z_prev + c[r] with c[r] = x_nom[r] - T[r] z_nom[prev(r)], prev(r) = r-1 (r = N: N,
-        # the goal's model about the goal); the command u = a[r] - G[r] z with a[r] = u_nom[r] + G[r] z_nom[r]
-        prev = np.r_[0, np.arange(n), n][:n + 1]
-        prev[n] = n
-        self._c = np.ascontiguousarray(self._z_nom[:, :16] - np.einsum("rij,rj->ri", self._T, self._z_nom[prev]))
-        self._a = np.ascontiguousarray(self._u_nom + np.einsum("rij,rj->ri", self._gain, self._z_nom))
+        offsets = belt if "belt_prediction_offset" in belt else add_belt_offsets(dict(belt))
+        self._c = np.ascontiguousarray(offsets["belt_prediction_offset"])
+        self._a = np.ascontiguousarray(offsets["belt_command_offset"])
         self._z = np.zeros(self._z_nom.shape[1])   # the present tick's estimate: [x, pending command, q]
         self._x, self._p, self._q = self._z[:16], self._z[16:20], self._z[20:]   # q: the unknowns
         self._pred = np.zeros(16)

@@ -19,7 +19,13 @@ tag    body                                                    direction        
 ``S``  the tick record (608 bytes, ``zenoh_link.STATE_DTYPE``) control -> link     each published tick
 ``Q``  JSON ``{"id", "name", "args", "received_s"}``            link -> control     an admitted query
 ``R``  JSON ``{"id", "reply", "err"}``                          control -> link     its answer
+``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> link     whenever it changed
 =====  ======================================================  ==================  =======================
+
+The ``goal`` query (what a client waiting for its goal polls) is answered by the link process from the
+last ``G`` when that goal is the one asked for, or a later one: the polls cost the control process
+nothing (each one answered there took 0.1–0.4 ms of Python beside the loop, and the loop missed
+deadlines at the polls' rate).
 
 ``S`` is sent without blocking: when the link process falls behind they are dropped and
 counted (the state publisher drops under congestion anyway), the loop never waits. A ``Q`` with id 0
@@ -184,6 +190,11 @@ class LinkProcess:
         """The loop's state record (never blocks)."""
         self._stream(b"S", payload)
 
+    def publish_goal(self, record: dict | None) -> None:
+        """The latest goal's record, when it changed (never blocks)."""
+        if record is not None:
+            self._stream(b"G", json.dumps(record).encode())
+
     def _stream(self, tag: bytes, payload: bytes) -> None:
         try:
             self.sock.sendmsg((tag, payload), (), socket.MSG_DONTWAIT)
@@ -292,6 +303,7 @@ class Forwarder:
         self.admission = None                    # the DaemonLink's, for the status reply
         self._held: list[bytes] | None = [] if hold else None   # queries before the ready message
         self.preparer = preparer
+        self.goal = None                         # the latest goal record the control process sent (G)
 
     def _send(self, message: dict) -> None:
         data = b"Q" + json.dumps(message).encode()
@@ -331,12 +343,17 @@ class Forwarder:
 
     def answer(self, name: str, args: dict, respond) -> None:
         """``DaemonLink``'s ``answer``: forwarded; ``status`` replies get the link's own counters; ``run``
-        is prepared first (:class:`RunPreparer`), then forwarded with the prepared file's name."""
+        is prepared first (:class:`RunPreparer`), then forwarded with the prepared file's name; ``goal``
+        answered here from the last goal record when it is the goal asked for or a later one."""
         def done(reply: dict, err: bool) -> None:
             if name == "status" and self.admission is not None and reply.get("ok"):
                 reply["queries_refused"] = self.admission.refused
                 reply["estops_coalesced"] = self.admission.coalesced
             respond(reply)
+        goal, asked = self.goal, args.get("goal_id")
+        if name == "goal" and goal is not None and isinstance(asked, int) and goal["id"] >= asked:
+            respond({"ok": True, "goal": goal})
+            return
         if name == "run" and self.preparer is not None:
             received_s = time.monotonic()
             self.preparer.prepare(args, lambda prepared: self.forward(name, prepared, done, received_s),
@@ -419,6 +436,10 @@ def main(argv=None) -> int:
                 break                                       # the control process closed: end
             if tag == b"S":
                 link.publish(body)
+            elif tag == b"G":
+                goal = parse(body, "a goal record")
+                if isinstance(goal, dict) and isinstance(goal.get("id"), int):
+                    forwarder.goal = goal
             elif tag == b"R":
                 message = parse(body, "a reply")
                 if message is not None and isinstance(message.get("reply"), dict) and "id" in message:

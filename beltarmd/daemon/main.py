@@ -18,6 +18,7 @@ import argparse
 import logging
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from ..errors import BeltarmError, GoalError
 
 log = logging.getLogger("beltarmd")
 
+GOAL_WATCH_S = 0.01           # the goal's record goes to the link process this soon after it changed
 LINK_RESTARTS = 5              # link processes restarted within LINK_RESTART_WINDOW_S before the daemon stops
 LINK_RESTART_WINDOW_S = 60.0
 
@@ -88,6 +90,8 @@ class Daemon:
         self.notifier = Notifier()
         self.library = TrajectoryLibrary(config=config)
         self.sim = None
+        self._mappings = []                # prepared runs' file mappings, unmapped once unused (_unmap_released)
+        self._stopping = threading.Event()  # ends the goal watch (close)
         self.bus = None
         self.recorder = None
         self.events = EventLog()
@@ -124,6 +128,8 @@ class Daemon:
             self.link.serve(self.last_commands.observe(self.events.observe(self.recorder.observe(self.answer))),
                             self.client_gone,
                             self.link_lost)
+            self._goal_watch = threading.Thread(target=self._watch_goal, name="beltarm-goal", daemon=True)
+            self._goal_watch.start()
             if self.realtime is not None and self.realtime["priority"] > 1:
                 p = self.realtime["priority"]
                 fifo_for_other_threads(max(1, p - 10))
@@ -155,6 +161,7 @@ class Daemon:
         """A query forwarded by the link process (in one of its request threads), received at ``received_s``
         (CLOCK_MONOTONIC, for the goal's latency figures)."""
         from .prepare import read_prepared
+        self._unmap_released()
         if name == "status":
             return self.status()
         if name == "goal":                  # what a client waiting for its goal polls: the goal record alone
@@ -177,13 +184,40 @@ class Daemon:
                 return {"ok": False, "reason": f"run: the prepared trajectory could not be read ({exc})"}
             if run is None:
                 return {"ok": False, "reason": "run: the trajectory was not prepared (link process)"}
+            self._mappings.append(run["mapping"])
             if refused:
                 return {"ok": False, "reason": refused}
             args = {k: v for k, v in args.items() if k != "prepared"}
             args.update(trajectory=run["trajectory"], correction=run["correction"])
+            try:                            # checked and its tracker built here, not in the loop's tick
+                args = self.controller.prepare_run(args)
+            except GoalError as exc:
+                return {"ok": False, "reason": str(exc)}
         # an enable waits in the loop up to safety.enable_wait_s for the motors' valid replies
         timeout_s = 1.0 + (self.config["safety"]["enable_wait_s"] if name == "enable" else 0.0)
         return self.loop.post(name, {**args, "received_s": received_s}, timeout_s=timeout_s)
+
+    def _watch_goal(self) -> None:
+        """The goal's record to the link process whenever its id or state changed (and again after a link
+        restart), so that the link answers the polls of waiting clients itself (``daemon.link``)."""
+        last = None
+        while not self._stopping.wait(GOAL_WATCH_S):
+            goal = self.controller.goal
+            now = None if goal is None else (goal.id, goal.state, self.link.restarts)
+            if now != last:
+                last = now
+                self.link.publish_goal(goal.as_dict())
+
+    def _unmap_released(self) -> None:
+        """Unmap the prepared runs' files whose arrays the controller let go of. Here, in a request thread,
+        and not where the last array is dropped (the loop's tick: unmapping megabytes of locked gains took
+        it 1.5 ms); ``mmap.close`` unmaps without the GIL."""
+        for mapping in list(self._mappings):
+            try:
+                mapping.close()
+            except BufferError:                 # still in use (the run, or its goal's regulator)
+                continue
+            self._mappings.remove(mapping)
 
     def _goto(self, args: dict, received_s: float) -> dict:
         """A goto by its ``profile`` (default ``planning.default_profile``): smooth to the loop at once,
@@ -219,9 +253,12 @@ class Daemon:
         if planned["trajectory"] is None:         # smooth (a tool goal), or the budget's fallback
             reply = self.loop.post("goto", {**goal, "plan": summary, "duration_s": duration})
         else:
-            reply = self.loop.post("run", {**goal, "trajectory": planned["trajectory"], "kind": "goto",
-                                           "correction": planned["correction"], "plan": summary,
-                                           "name": f"goto {profile}"})
+            try:
+                run = c.prepare_run({**goal, "trajectory": planned["trajectory"], "kind": "goto",
+                                     "correction": planned["correction"], "plan": summary, "name": f"goto {profile}"})
+            except GoalError as exc:
+                return {"ok": False, "reason": str(exc), "plan": summary}
+            reply = self.loop.post("run", run)
         return {**reply, "plan": summary} if reply.get("ok") else reply
 
     def client_gone(self, client: str) -> None:
@@ -300,6 +337,8 @@ class Daemon:
         return 1 if getattr(self, "link_failed", False) else 0
 
     def close(self) -> None:
+        if hasattr(self, "_stopping"):
+            self._stopping.set()
         for what, close in (("event log", getattr(self.events, "stop", None)),
                             ("recorder", getattr(self.recorder, "close", None)),
                             ("planner", getattr(getattr(self, "planner", None), "close", None)),

@@ -6,13 +6,14 @@ sample, ~0.1 s of Python). In the control process that work took the GIL from th
 duration. Here the link process does it (:class:`RunPreparer`, one worker thread of its own) and writes
 the result to a file in a private 0700 directory of the daemon (:func:`write_prepared`: pickle protocol 5
 with the arrays out of band, each 64-byte aligned); the forwarded query carries only the file's name.
-The control process reads it back (:func:`read_prepared`: one ``readinto`` of the whole file, which
-releases the GIL, then arrays that are views on that buffer, no copy) and removes it. What the loop
+The control process reads it back (:func:`read_prepared`: a private mapping of the whole file, made
+without the GIL, then arrays that are views on it, no copy) and removes it. What the loop
 itself then checks (limits, the motor ranges, the approach) is unchanged.
 """
 from __future__ import annotations
 
 import logging
+import mmap
 import os
 import pickle
 import struct
@@ -55,20 +56,26 @@ def write_prepared(directory: str, payload: dict) -> str:
 
 
 def read_prepared(path: str, directory: str) -> dict:
-    """The payload of a prepared file in ``directory`` (any other path is refused), which is removed."""
+    """The payload of a prepared file in ``directory`` (any other path is refused), which is removed;
+    ``"mapping"``: the file's mapping, which the payload's arrays are views on (the caller unmaps it once
+    they are gone: ``mapping.close()`` raises BufferError while any is alive)."""
     real = os.path.realpath(path)
     if os.path.dirname(real) != os.path.realpath(directory) or not os.path.basename(real).startswith("run-"):
         raise BeltarmError(f"run: {path!r} is not a prepared run of this daemon")
     try:
         with open(real, "rb", buffering=0) as f:
-            data = bytearray(os.fstat(f.fileno()).st_size)
-            n = f.readinto(data)
+            n = os.fstat(f.fileno()).st_size
+            if n < _HEAD.size:
+                raise BeltarmError(f"run: {path!r} is not a prepared run")
+            # a private, writable mapping: no zero-filled buffer built under the GIL (megabytes of gains);
+            # the pages are read in by the kernel (at once where the process locked its memory)
+            data = mmap.mmap(f.fileno(), n, access=mmap.ACCESS_COPY)
     finally:
         try:
             os.unlink(real)
         except FileNotFoundError:
             pass
-    view = memoryview(data)[:n]
+    view = memoryview(data)
     magic, count, header_len = _HEAD.unpack_from(view)
     if magic != MAGIC:
         raise BeltarmError(f"run: {path!r} is not a prepared run")
@@ -82,7 +89,9 @@ def read_prepared(path: str, directory: str) -> dict:
         offset += _pad(offset)
         buffers.append(view[offset:offset + size])
         offset += size
-    return pickle.loads(header, buffers=buffers)
+    payload = pickle.loads(header, buffers=buffers)
+    del view, header, buffers
+    return {**payload, "mapping": data}
 
 
 class RunPreparer:
@@ -114,7 +123,7 @@ class RunPreparer:
         self._pool.submit(self._prepare, args, forward, refuse)
 
     def _prepare(self, args: dict, forward, refuse) -> None:
-        from ..control.tracking import trajectory_correction
+        from ..control.tracking import add_belt_offsets, trajectory_correction
         which = args.get("trajectory")
         try:
             if not isinstance(which, str) or not which:
@@ -124,6 +133,8 @@ class RunPreparer:
                 raise BeltarmError("the arm model is not loaded (see the log)")
             trajectory = self._library.load(which)
             correction = trajectory_correction(self.config, self._arm, trajectory, self._models)
+            if trajectory.belt is not None:        # the belt tracker's offsets, here and not beside the loop
+                add_belt_offsets(trajectory.belt)
             path = write_prepared(self.directory, {"trajectory": trajectory, "correction": correction})
         except TrajectoryFileError as exc:
             refuse({"ok": False, "reason": str(exc)})

@@ -9,8 +9,9 @@ key                kind         payload
                                 encoding ``application/octet-stream;beltarm.state.v2``
 ``alive``          liveliness   the daemon is up (token)
 ``status``         queryable    reply: JSON (mode, joint/motor state, faults, loop figures, goal)
-``goal``           queryable    reply: ``{"ok": true, "goal": {...} | null}``: the latest goal's record alone
-                                (what ``status`` has as ``"goal"``; a client waiting for its goal polls this)
+``goal``           queryable    payload ``{"goal_id": id?}``; reply: ``{"ok": true, "goal": {...} | null}``: the
+                                latest goal's record alone (``status``'s ``"goal"``); a client waiting for
+                                goal ``id`` polls this
 ``enable``         queryable    DISABLED -> HOLD
 ``disable``        queryable    motors off
 ``estop``          queryable    FAULT: damping, then motors off, latched until ``reset``
@@ -124,7 +125,7 @@ UNFAULTING = ("enable", "disable", "reset", "goto", "run")   # queries after whi
 # What each query's JSON object may carry (field: type); "client" (the caller's id) is allowed everywhere.
 # Anything else is refused with a reason before it reaches the loop: a field the daemon would ignore
 # (say a goto "duration_s") must not look accepted.
-PAYLOAD_FIELDS = {"status": {}, "goal": {}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
+PAYLOAD_FIELDS = {"status": {}, "goal": {"goal_id": int}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
                   "goto": {"joint_angle": list, "tool": list, "profile": str, "duration": (int, float),
                            "deadman": bool},
                   "run": {"trajectory": str, "feedback": str, "feedforward": bool, "deadman": bool},

@@ -1,7 +1,7 @@
 """Tracking a library trajectory on the compliant plant: the daemon's law beside its baselines.
 
     .venv/bin/python tools/bench_tracking.py [--config FILE] [--trajectory NAME_OR_FILE[,NAME...]]
-        [--cases ff+belt_lqr,ff+pd,...] [--robustness] [--belt-weights JSON] [--daemon] [--json]
+        [--cases ff+belt_lqr,ff+pd,...] [--robustness] [--belt-weights JSON] [--daemon | --as-daemon] [--json]
 
 Each case is one lock-step co-simulation (``beltarmd.plant.cosim``: the daemon's loop, CAN codec, the
 simulated motors and the plant FMU with its belts; deterministic, errors against the plant's true joint
@@ -38,6 +38,10 @@ per case; its figures come from the state stream against the plant's truth (``si
 matched with the truth of its own time): rms and max over the TRACKING ticks, the final error at the last
 one, the residual 0.1-0.5 s after. (The run report itself has no truth in the daemon: the simulated arm is
 another process, as the real one is.) Timing matters there: run it on a quiet machine.
+
+``--as-daemon``: lock-step, measured as ``--daemon`` measures: from the simulator's start pose (an
+approach first), errors over every TRACKING tick, the truth of tick k+1 against the reference of tick k;
+the real-time figures' ideal-host counterpart.
 """
 from __future__ import annotations
 
@@ -112,10 +116,19 @@ def energy(log, dt: float) -> dict:
             "zeta_sq_Nm2s": float((zeta * zeta).sum() * dt)}
 
 
-def lockstep_row(config, trajectory, name, case, fmu=None) -> dict:
-    result = cosimulate(with_control(config, **CASES[case]), trajectory, name=name, fmu_path=fmu)
+def lockstep_row(config, trajectory, name, case, fmu=None, as_daemon: bool = False) -> dict:
+    result = cosimulate(with_control(config, **CASES[case]), trajectory, name=name, fmu_path=fmu,
+                        start_at_trajectory=not as_daemon)
     r, s = result.report, result.summary()
     nan = float("nan")
+    if as_daemon:                  # daemon_figures' measure on the lock-step log
+        log = result.log
+        track = np.flatnonzero(log.mode == Mode.TRACKING)
+        err = np.linalg.norm(log.joint_angle_true[track[1:]] - log.joint_angle_ref[track[:-1]], axis=1)
+        r = {**r, "rms_error_rad": float(np.sqrt(np.mean(err ** 2))) if len(err) else nan,
+             "max_error_rad": float(err.max()) if len(err) else nan,
+             "final_error_rad": float(np.linalg.norm(log.joint_angle_true[track[-1]] - trajectory.joint_angle[-1]))
+             if len(track) else nan}
     return {"rms_error_mrad": r.get("rms_error_rad", nan) * 1e3, "final_error_mrad": r.get("final_error_rad", nan) * 1e3,
             "max_error_mrad": r.get("max_error_rad", nan) * 1e3,
             "residual_vibration_mrad": s["residual_vibration_rad"] * 1e3,
@@ -219,6 +232,8 @@ def main(argv=None) -> int:
     p.add_argument("--robustness", action="store_true", help="perturbed plants (K_mu x0.8/1.2, payload 0.8/1.2 kg)")
     p.add_argument("--belt-weights", metavar="JSON", help="BeltWeights overrides: the belt gains rebuilt in memory")
     p.add_argument("--daemon", action="store_true", help="through the real-time daemon instead of lock-step")
+    p.add_argument("--as-daemon", action="store_true",
+                   help="lock-step measured as --daemon measures (from the start pose, approach included)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     config = load_config(args.config)
@@ -255,7 +270,7 @@ def main(argv=None) -> int:
             for plant, fmu in plants.items():
                 for case in cases:
                     label = f"{name} {case}" + (f" [{plant}]" if args.robustness else "")
-                    rows[label] = lockstep_row(config, trajectory, name, case, fmu)
+                    rows[label] = lockstep_row(config, trajectory, name, case, fmu, as_daemon=args.as_daemon)
                     if not args.json:
                         _print(label, rows[label])
     if args.json:

@@ -234,6 +234,8 @@ class ControlLoop:
         self.tick_count = 0
         self.on_first_tick = None      # called once after the first tick (READY=1)
         self.on_motors_answering = None   # called once, the first tick every motor has answered (ready)
+        self.on_goal_change = None     # called in the tick whose controller's goal (or its state) changed
+        self._goal_seen = self._goal_state_seen = None
 
     # ------------------------------------------------------------------ other threads
     def post(self, name: str, args: dict | None = None, timeout_s: float = 1.0) -> dict:
@@ -305,6 +307,11 @@ class ControlLoop:
             self.publish(rec.tobytes())
         if tick == 0 and self.on_first_tick is not None:
             self.on_first_tick()
+        goal = self.controller.goal
+        if goal is not self._goal_seen or (goal is not None and goal.state != self._goal_state_seen):
+            self._goal_seen, self._goal_state_seen = goal, (goal.state if goal is not None else None)
+            if self.on_goal_change is not None:
+                self.on_goal_change()
         if not self.motors_answering and self._all_answering():
             self.motors_answering = True
             if self.on_motors_answering is not None:

@@ -26,7 +26,7 @@ from ..errors import BeltarmError, GoalError
 
 log = logging.getLogger("beltarmd")
 
-GOAL_WATCH_S = 0.01           # the goal's record goes to the link process this soon after it changed
+GOAL_WATCH_S = 1.0            # the goal watch also looks this often (a restarted link process needs the record)
 LINK_RESTARTS = 5              # link processes restarted within LINK_RESTART_WINDOW_S before the daemon stops
 LINK_RESTART_WINDOW_S = 60.0
 
@@ -92,6 +92,7 @@ class Daemon:
         self.sim = None
         self._mappings = []                # prepared runs' file mappings, unmapped once unused (_unmap_released)
         self._stopping = threading.Event()  # ends the goal watch (close)
+        self._goal_changed = threading.Event()   # set by the loop when the goal or its state changed
         self.bus = None
         self.recorder = None
         self.events = EventLog()
@@ -128,6 +129,7 @@ class Daemon:
             self.link.serve(self.last_commands.observe(self.events.observe(self.recorder.observe(self.answer))),
                             self.client_gone,
                             self.link_lost)
+            self.loop.on_goal_change = self._goal_changed.set
             self._goal_watch = threading.Thread(target=self._watch_goal, name="beltarm-goal", daemon=True)
             self._goal_watch.start()
             if self.realtime is not None and self.realtime["priority"] > 1:
@@ -198,10 +200,13 @@ class Daemon:
         return self.loop.post(name, {**args, "received_s": received_s}, timeout_s=timeout_s)
 
     def _watch_goal(self) -> None:
-        """The goal's record to the link process whenever its id or state changed (and again after a link
-        restart), so that the link answers the polls of waiting clients itself (``daemon.link``)."""
+        """The goal's record to the link process whenever its id or state changed (the loop's
+        ``on_goal_change`` sets ``_goal_changed``) and again after a link restart, so that the link
+        answers the polls of waiting clients itself (``daemon.link``)."""
         last = None
-        while not self._stopping.wait(GOAL_WATCH_S):
+        while not self._stopping.is_set():
+            self._goal_changed.wait(GOAL_WATCH_S)
+            self._goal_changed.clear()
             goal = self.controller.goal
             now = None if goal is None else (goal.id, goal.state, self.link.restarts)
             if now != last:
@@ -339,6 +344,7 @@ class Daemon:
     def close(self) -> None:
         if hasattr(self, "_stopping"):
             self._stopping.set()
+            self._goal_changed.set()
         for what, close in (("event log", getattr(self.events, "stop", None)),
                             ("recorder", getattr(self.recorder, "close", None)),
                             ("planner", getattr(getattr(self, "planner", None), "close", None)),

@@ -1,9 +1,8 @@
 """The fault campaign's short subset (``tools/fault-campaign --ci``): one simulated-arm daemon, a fault
 injected at run time per scenario, each judged by its own criterion (tools/campaign/scenarios.py).
-A scenario that did not hold runs once more, as ``.ci/run``'s ``tools/fault-campaign --retry-failed``
-does: its detectors run against a Python simulator on this shared 2-core VM, whose stalls of 20 ms and
-more (cyclictest's max here: 3-28 ms) trip the same watchdogs the scenario judges. Both details are
-in the failure message.
+A scenario that did not hold runs once more (both details are in the failure message): its detectors
+run on a shared 2-core VM whose stalls of milliseconds (cyclictest's max here: 0.5-28 ms) move the figures
+the scenario judges. ``.ci/run``'s whole campaign runs each scenario once.
 
 The whole campaign (with the 10 000-payload fuzz, the goal flood, CPU contention) is
 ``tools/fault-campaign``; it takes a few minutes.

@@ -1,8 +1,6 @@
 """The fault campaign's short subset (``tools/fault-campaign --ci``): one simulated-arm daemon, a fault
 injected at run time per scenario, each judged by its own criterion (tools/campaign/scenarios.py).
-A scenario that did not hold runs once more (both details are in the failure message): its detectors
-run on a shared 2-core VM whose stalls of milliseconds (cyclictest's max here: 0.5-28 ms) move the figures
-the scenario judges. ``.ci/run``'s whole campaign runs each scenario once.
+Each scenario runs once, as in ``.ci/run``'s whole campaign: no retries.
 
 The whole campaign (with the 10 000-payload fuzz, the goal flood, CPU contention) is
 ``tools/fault-campaign``; it takes a few minutes.
@@ -38,8 +36,4 @@ def test_the_subset_covers_the_fault_classes():
 @pytest.mark.parametrize("name, scenario", CI, ids=[name for name, _ in CI])
 def test_scenario_holds(campaign, name, scenario):
     held, detail = scenario(campaign)
-    if not held:
-        first = detail
-        held, detail = scenario(campaign)
-        detail = f"{detail} (on retry; first: {first})"
     assert held, detail

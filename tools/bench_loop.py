@@ -46,6 +46,16 @@ sys.path.insert(0, str(REPO))
 POSES = ([0.4, 0.6, -0.4, 0.5], [-0.4, 0.2, 0.4, -0.5])
 
 
+def stop_daemon(proc) -> None:
+    """SIGTERM a daemon started by a benchmark, SIGKILL if it has not ended within 10 s."""
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def free_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import numpy as np  # noqa: E402
 
-from bench_loop import Hog, cpu_share, cpu_times, cyclictest, free_endpoint, merged_floor  # noqa: E402
+from bench_loop import Hog, cpu_share, cpu_times, cyclictest, free_endpoint, merged_floor, stop_daemon  # noqa: E402
 from bench_tracking import daemon_rows  # noqa: E402
 
 LOOP_PRIORITY, LOOP_CORE = 80, 1
@@ -157,11 +157,7 @@ def cpu(args) -> dict:
         client.close()
         return {"hog": args.hog, "floor": floor, "steal_s": steal, "phases": out}
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_daemon(proc)
 
 
 def main(argv=None) -> int:

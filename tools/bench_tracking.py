@@ -55,7 +55,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -67,7 +66,7 @@ from beltarmd.plant.cosim import cosimulate  # noqa: E402
 from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, residual_against_truth, tracking_against_truth,  # noqa: E402
                                 truth_of_states)
 from bench_goals import Recorder  # noqa: E402  (tools/ is the script's directory)
-from bench_loop import free_endpoint  # noqa: E402
+from bench_loop import free_endpoint, stop_daemon  # noqa: E402
 
 CASES = {
     "ff+belt_lqr": {"tracking_feedback": "belt_lqr"},
@@ -88,25 +87,11 @@ def with_control(config: ArmConfig, **control) -> ArmConfig:
 
 
 def perturbed_fmu(config: ArmConfig, what: str, factor: float, directory: Path) -> Path:
-    """The plant FMU with K_mu scaled (every belt's kappa x factor) or another payload (kg), built from an
-    override of the config file with `beltarm fmu build --config OVERRIDE.yaml`."""
-    data = yaml.safe_load(Path(config.path).read_text())
-    data["robot"]["urdf"] = str((Path(config.path).parent / data["robot"]["urdf"]).resolve())
-    data["control"]["trajectory_dir"] = str(config.trajectory_dir)
-    if what == "K_mu":
-        for chain in data["belt_chains"]:
-            for stage in chain["stages"]:
-                stage["kappa_N"] = stage["kappa_N"] * factor
-    else:
-        data["robot"]["payload_kg"] = factor
+    """The plant FMU with K_mu scaled (every belt's kappa x factor) or another payload (kg): ``beltarm
+    sweep``'s plant builder (an override of the config file, `beltarm fmu build --config OVERRIDE.yaml`)."""
+    from beltarmd.cli.cmd_sweep import build_plant
     directory.mkdir(parents=True, exist_ok=True)
-    tag = f"{what}-{factor:g}"
-    override = directory / f"override-{tag}.yaml"
-    override.write_text(yaml.safe_dump(data, sort_keys=False))
-    fmu = directory / f"beltarm-{tag}.fmu"
-    subprocess.run([sys.executable, "-m", "beltarmd.cli.beltarm", "fmu", "build", "--config", str(override),
-                    "--output", str(fmu)], check=True, cwd=REPO, capture_output=True)
-    return fmu
+    return Path(build_plant(config.path, what, factor, str(directory)))
 
 
 def energy(log, dt: float) -> dict:
@@ -204,11 +189,7 @@ def daemon_rows(config_path, names, cases) -> dict:
                     time.sleep(0.2)
             client.disable()
     finally:
-        proc.terminate()
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_daemon(proc)
     return rows
 
 

@@ -39,6 +39,11 @@ no move produced is null, never NaN (the JSON is strict). ``not_planned`` names 
 refused or fell back (pair, state, what was used, the reason); ``fallbacks`` / ``failed`` count them.
 Timing figures depend on the machine's load: say what else ran.
 
+Beside the moves, another client asks ``status`` every QUERY_PERIOD_S (its own client id, within its
+rate): ``"queries"``: its answer time p50/p99/max (ms) over the whole benchmark, and the same over the
+queries sent while a goal was being planned (between a goto's send and its first motion), the figure that
+says whether short queries wait for planning.
+
 ``--plan-only``: the same moves with no subscriber (no state or truth stream to this process, so neither the
 link nor the simulator sends one): planning time from the goal record, fallbacks and durations only, the
 planner beside the simulator as a user's goal sees it without the bench's recording.
@@ -58,6 +63,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from beltarmd.client import Client  # noqa: E402
+from beltarmd.planning import PROFILES  # noqa: E402
 from beltarmd.description.config import load_config  # noqa: E402
 from beltarmd.io.zenoh_link import STATE_DTYPE  # noqa: E402
 from beltarmd.planning.power import SpacePower  # noqa: E402
@@ -65,7 +71,6 @@ from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, decode_truths, residual_again
                                 tracking_against_truth, truth_key)
 from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
 
-PROFILES = ("smooth", "energy", "time")
 CYCLE_REPEATS = 3                   # --cycles: each pair moved again this many times
 VENV_BIN = Path(sys.executable).parent
 
@@ -231,6 +236,47 @@ class LossFloor:
         return max(0.0, float(self._energy(a) - self._energy(b)))
 
 
+QUERY_PERIOD_S = 0.05
+
+
+class QueryProbe:
+    """``status`` asked every QUERY_PERIOD_S from a thread with its own client; each answer's time (s) and
+    when it was sent (the daemon's clock is this machine's CLOCK_MONOTONIC)."""
+
+    def __init__(self, endpoint: str):
+        import threading
+        self.client = Client(endpoint, timeout_s=5.0, raise_refused=False)
+        self.samples = []                # (sent_s, answer_s)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="bench-status-probe")
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(QUERY_PERIOD_S):
+            t0 = time.monotonic()
+            try:
+                self.client.status()
+            except Exception:             # unanswered in 5 s: counted at that time
+                pass
+            self.samples.append((t0, time.monotonic() - t0))
+
+    def figures(self, planning: list) -> dict:
+        """p50/p99/max answer time (ms), overall and for queries sent inside one of the ``planning``
+        windows ((start_s, end_s): a goto's send to its first motion)."""
+        self._stop.set()
+        self._thread.join(10)
+        sent = np.array([t for t, _ in self.samples])
+        ms = np.array([a for _, a in self.samples]) * 1e3
+        inside = np.zeros(len(sent), bool)
+        for a, b in planning:
+            inside |= (sent >= a) & (sent <= b)
+
+        def fig(x):
+            return ({"n": int(len(x)), "p50_ms": float(np.percentile(x, 50)), "p99_ms": float(np.percentile(x, 99)),
+                     "max_ms": float(x.max())} if len(x) else {"n": 0})
+        return {"all": fig(ms), "while_planning": fig(ms[inside])}
+
+
 def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str) -> dict:
     """To rest at a (smooth; after a fault, on a busy machine: reset first), then a -> b with ``profile``."""
     for _ in range(3):
@@ -245,6 +291,7 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
     time.sleep(0.05)
     if rec is not None:
         rec.clear()
+    sent_s = time.monotonic()
     reply = client.goto(b.tolist(), profile=profile)
     plan = reply.get("plan") or {}
     row = {"pair": i, "profile": profile, "fallback": bool(plan.get("fallback")) or not reply.get("ok"),
@@ -259,6 +306,7 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
         row["state"], row["reason"] = goal["state"], goal.get("reason")
         if goal.get("first_motion_s") and goal.get("received_s"):
             row["plan_ms"] = 1e3 * (goal["first_motion_s"] - goal["received_s"])
+            row["planning_window_s"] = [sent_s, goal["first_motion_s"]]
             if rec is not None:
                 row.update(move_figures(rec, goal, row["duration_s"], b))
     return row
@@ -380,6 +428,7 @@ def main(argv=None) -> int:
                     raise SystemExit("bench_goals: the daemon did not start")
                 time.sleep(1.0)
         rec = None if args.plan_only else Recorder(client, config.arm_id)
+        probe = QueryProbe(endpoint)
         faults = []
         floor = LossFloor(config)
         client.enable()
@@ -398,13 +447,17 @@ def main(argv=None) -> int:
                 cycles.append(row)
                 if not args.json:
                     print_row(row, f"again {repeat + 1}")
+        windows = [r["planning_window_s"] for r in [*sum(rows.values(), []), *cycles] if "planning_window_s" in r]
+        queries = probe.figures(windows)
         if args.plan_only:
             print(dumps({"pairs": args.pairs, "plan_only": summarise_plans(rows), "cycles": _plan_figures(cycles),
+                         "queries": queries,
                          "faults": len(faults), "fault_reasons": [f[0] for f in faults if f]}), flush=True)
             return 0
         summary = summarise(rows, args.pairs)
         summary["cycles"] = summarise_cycles(cycles, rows, args.cycles)
         summary["faults"] = len(faults)
+        summary["queries"] = queries
         summary["fault_reasons"] = [f[0].get("reason", f[0]) if isinstance(f[0], dict) else f[0] for f in faults if f]
     finally:
         daemon.terminate()
@@ -420,6 +473,8 @@ def main(argv=None) -> int:
                                           if k != "not_planned"))
             for x in s.get("not_planned", []):
                 print(f"       not planned: pair {x['pair']} {x.get('state', '')} {x.get('reason')}")
+        for name, q in summary["queries"].items():
+            print(f"status {name}: " + "  ".join(f"{k} {v:.3g}" for k, v in q.items()))
     print(dumps(summary) if args.json else "", flush=True)
     return 0
 

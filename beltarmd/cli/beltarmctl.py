@@ -18,6 +18,8 @@ import argparse
 import sys
 import time
 
+from ..control import FEEDBACKS
+from ..planning import PROFILES
 from ..client import DEFAULT_ENDPOINT, Client, QueryTimedOut
 from .common import print_json, user_errors
 
@@ -56,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--wait", action="store_true", help="wait until reached (exit 1 if not)")
     g.add_argument("--timeout", type=float, metavar="S", help="with --wait: give up after S seconds")
     g.add_argument("--json", action="store_true")
-    g.add_argument("--profile", choices=("smooth", "energy", "time"),
+    g.add_argument("--profile", choices=PROFILES,
                    help="smooth (ruckig), energy or time (planned; default: the daemon's planning.default_profile)")
     g.add_argument("--duration", type=float, metavar="S", help="smooth/energy: the move's duration (s)")
     r = sub.add_parser("run", parents=[common], help="track a trajectory of the library (name) or a file")
@@ -64,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--wait", action="store_true", help="wait for the end and print the tracking figures")
     r.add_argument("--timeout", type=float, metavar="S")
     r.add_argument("--json", action="store_true")
-    r.add_argument("--feedback", choices=("pd", "ilqr", "none", "belt_lqr"),
+    r.add_argument("--feedback", choices=FEEDBACKS,
                    help="feedback law (default: the daemon's control.tracking_feedback)")
     r.add_argument("--no-feedforward", action="store_true", help="drop u_ff (a baseline)")
     w = sub.add_parser("watch", parents=[common], help="stream the state")

@@ -8,6 +8,7 @@ config's ``control`` section, run again) and for regression tests.
 """
 from __future__ import annotations
 
+from ..control import FEEDBACKS
 from ..errors import BeltarmError
 from .common import print_json
 
@@ -20,7 +21,7 @@ def add_parser(p):
                    help=f"trajectory file, or a name in the config's library (default: {DEFAULT_TRAJECTORY})")
     p.add_argument("--seconds", type=float, metavar="S",
                    help="stop after this much simulated time (default: when the run is over and held)")
-    p.add_argument("--feedback", choices=("pd", "ilqr", "none", "belt_lqr"),
+    p.add_argument("--feedback", choices=FEEDBACKS,
                    help="tracking feedback (default: the config's control.tracking_feedback)")
     p.add_argument("--fmu", metavar="FILE", help="plant FMU (default: built from the config)")
     p.add_argument("--start", choices=("trajectory", "config"), default="trajectory",

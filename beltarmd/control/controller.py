@@ -35,6 +35,7 @@ from ..bounds import printable
 from ..errors import GoalError
 from ..model.arm import Arm
 from ..planning.library import Trajectory
+from . import FEEDBACKS
 from .filter import TorqueFilter
 from .goals import Move, MovePlanner, validate_joint_goal
 from .modes import Mode, ModeMachine
@@ -46,8 +47,6 @@ N = N_MOTORS
 # the modes as module constants: on Python 3.11 an enum member's attribute lookup (HOLD) costs
 # microseconds, several times per tick
 DISABLED, HOLD, MOVING, TRACKING, FAULT = Mode.DISABLED, Mode.HOLD, Mode.MOVING, Mode.TRACKING, Mode.FAULT
-FEEDBACK_CHOICES = ("pd", "ilqr", "none", "belt_lqr")   # run: the hold PD gains, the trajectory's iLQR gains,
-# none, or the trajectory's belt-aware TVLQR gains with their observer (tracking.BeltStateFeedback)
 
 
 @dataclass
@@ -249,8 +248,8 @@ class Controller:
             self._check_goal_rate()
         except GoalError as exc:
             return str(exc)
-        if feedback is not None and feedback not in FEEDBACK_CHOICES:
-            return f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}"
+        if feedback is not None and feedback not in FEEDBACKS:
+            return f"run: feedback must be one of {FEEDBACKS}, got {feedback!r}"
         return None
 
     def prepare_run(self, args) -> dict:
@@ -272,8 +271,8 @@ class Controller:
                             f"{self.dt_s * 1e3:g} ms")
         feedback = args.get("feedback") or self.tracking_feedback
         feedforward = bool(args.get("feedforward", self.tracking_feedforward))
-        if feedback not in FEEDBACK_CHOICES:
-            raise GoalError(f"run: feedback must be one of {FEEDBACK_CHOICES}, got {feedback!r}")
+        if feedback not in FEEDBACKS:
+            raise GoalError(f"run: feedback must be one of {FEEDBACKS}, got {feedback!r}")
         note = None
         if feedback == "belt_lqr" and (trajectory.belt is None or not feedforward):   # fall back, and say so
             note = ("belt_lqr needs the trajectory file's belt-aware gains (belt_*; add them with "

@@ -12,7 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import ConfigError
+from ..control import FEEDBACKS
 from ..joints import N_JOINTS
+from ..planning import PROFILES
 from .firmware import FIRMWARE_VARIANTS, derived_ranges
 from .schema import (Bool, Checked, Context, Int, List, Map, Num, Spec, Str, Struct,
                      load_yaml_with_lines)
@@ -137,7 +139,7 @@ CONTROL = Struct({
     # MIT kp about the motor angle predicted at the command's time (0: none): what a command leaves behind
     # when the controller dies and the firmware has no CAN timeout is a hold there, not a runaway torque
     "motor_stiffness_Nm_rad": (VEC4_NONNEG, lambda: [2.0] * N_JOINTS),
-    "tracking_feedback": (Str(choices=("pd", "ilqr", "none", "belt_lqr")), "pd"),  # TRACKING: u_ff + which feedback
+    "tracking_feedback": (Str(choices=FEEDBACKS), "pd"),  # TRACKING: u_ff + which feedback
     "feedforward_correction": (Bool(), True),       # TRACKING: correct u_ff for the planner's model
     "tracking_feedforward": (Bool(), True),         # TRACKING: use u_ff (off: a PD-only baseline)
 })
@@ -174,7 +176,7 @@ SAFETY = Struct({
 
 # Planned goals (beltarmd.planning.profiles, the planner process): goto profiles energy/time
 PLANNING = Struct({
-    "default_profile": (Str(choices=("smooth", "energy", "time")), "smooth"),   # a goto without profile
+    "default_profile": (Str(choices=PROFILES), "smooth"),   # a goto without profile
     "knot_s": (Num(min=0.0, exclusive_min=True, max=0.05), 0.016),   # iLQR knot spacing (s), the tick samples 1 ms
     # planning longer than this: budget_fallback; at most 5 s (the link answers a query left 10 s as unknown)
     "time_budget_s": (Num(min=0.0, exclusive_min=True, max=5.0), 0.5),

@@ -15,7 +15,7 @@ from ..planning.library import Trajectory
 from .runner import PlantFMU
 from .validation import pose_parameters
 
-N_JOINTS = 4
+from ..joints import N_JOINTS
 REST_STEP_S = 1e-3
 OUTPUT_GROUPS = ("joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "belt_torque")
 

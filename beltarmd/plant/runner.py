@@ -20,7 +20,7 @@ from fmpy.logging import addLoggerProxy
 
 from ..errors import BeltarmError
 
-N_JOINTS = 4
+from ..joints import N_JOINTS
 
 
 def _names(prefix: str) -> list[str]:

@@ -14,7 +14,7 @@ from ..model.arm import Arm
 from ..model.modes import generalized_modes
 from .runner import PlantFMU
 
-N_JOINTS = 4
+from ..joints import N_JOINTS
 
 
 def undamped_parameters() -> dict:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-N_JOINTS = 4
+from ..joints import N_JOINTS
 
 # kind -> (causality, variability, initial) in modelDescription.xml
 KINDS = {

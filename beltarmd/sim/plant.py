@@ -15,7 +15,7 @@ from fmpy.fmi2 import fmi2Real, fmi2True, fmi2ValueReference
 
 from ..plant.runner import PlantFMU
 
-N_JOINTS = 4
+from ..joints import N_JOINTS
 OUTPUTS = ("motor_angle", "motor_velocity", "joint_angle", "joint_velocity", "belt_torque", "motor_torque_applied")
 LAW_INPUTS = ("motor_torque", "motor_position_setpoint", "motor_velocity_setpoint", "motor_stiffness", "motor_damping")
 

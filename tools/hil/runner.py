@@ -122,7 +122,32 @@ def prepare_full(shared: Path) -> list[str]:
         raise provision.ProvisionError(f"planning the HIL trajectory failed: {' '.join(cmd)}\n{proc.stdout[-800:]}")
     print(f"hil-vcan: trajectory {scenario.TRAJECTORY_NPZ} planned at dt {dt:g} s: "
           f"{proc.stdout.strip().splitlines()[-1]}", flush=True)
-    return ["--config", str(hil_config)]
+    return ["--config", str(hil_config), *tracking_bounds(shared / scenario.TRAJECTORY_NPZ)]
+
+
+LOCK_STEP_FACTOR = 3.0   # the guest's tracking bounds: this many times the same trajectory's lock-step errors
+
+
+def tracking_bounds(trajectory: Path) -> list[str]:
+    """The guest's tracking bounds from this run's lock-step co-simulation of the same trajectory at the
+    same rate (``beltarm cosim``, here on the host): LOCK_STEP_FACTOR times its rms and final errors, at
+    least the scenario's defaults. Under emulation the guest's loop misses deadlines and some replies
+    come late; what it tracks is judged against what the law gives on time, not against a fixed figure."""
+    import scenario
+    cmd = [str(REPO / ".venv" / "bin" / "beltarm"), "cosim", "--config", str(VCAN_CONFIG),
+           "--trajectory", str(trajectory), "--json"]
+    proc = subprocess.run(cmd, text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    if proc.returncode != 0:
+        raise provision.ProvisionError(f"the lock-step run of the HIL trajectory failed: {' '.join(cmd)}\n"
+                                       f"{proc.stdout[-800:]}")
+    figures = json.loads(proc.stdout.strip().splitlines()[-1])
+    rms, final = figures["rms_error_rad"] * 1e3, figures["final_error_rad"] * 1e3
+    max_rms = max(scenario.MAX_RMS_MRAD, LOCK_STEP_FACTOR * rms)
+    max_final = max(scenario.MAX_FINAL_MRAD, LOCK_STEP_FACTOR * final)
+    print(f"hil-vcan: lock-step at the same rate ({figures['feedback']}): rms {rms:.1f} mrad, final {final:.1f} "
+          f"mrad; the guest's bounds {max_rms:.1f} / {max_final:.1f} mrad ({LOCK_STEP_FACTOR:g}x, at least "
+          f"{scenario.MAX_RMS_MRAD:g} / {scenario.MAX_FINAL_MRAD:g})", flush=True)
+    return ["--max-rms-mrad", f"{max_rms:.2f}", "--max-final-mrad", f"{max_final:.2f}"]
 
 
 def boot(virtme: Path, kernel: str, shared: Path, run_id: str, scenario: Path, scenario_args: list[str],

@@ -42,6 +42,8 @@ TRAJECTORY_NPZ = "hil_trajectory.npz"  # planned by the runner at the loop's per
 GOAL_RAD = [0.4, -0.3, 0.3, 0.5]
 TRAJECTORY_END_RAD = [-0.2, 0.3, -0.3, 0.0]
 TRAJECTORY_S = 1.0
+MAX_RMS_MRAD = 25.0          # tracking bounds at the least (the runner raises them to 3x the lock-step run's)
+MAX_FINAL_MRAD = 20.0
 STOP_TIMEOUT_S = 10.0         # SIGTERM to exit; natively the daemon's contract is 2 s
 
 
@@ -54,8 +56,10 @@ def parse_args() -> argparse.Namespace:
                                         f"{TRAJECTORY_NPZ} when the runner planned it, else the first of the "
                                         "daemon's library that it accepts)")
     p.add_argument("--fault-motor", default="m3", help="the motor whose replies are dropped (default m3)")
-    p.add_argument("--max-rms-mrad", type=float, default=25.0, help="tracking rms bound (default 25 mrad)")
-    p.add_argument("--max-final-mrad", type=float, default=20.0, help="tracking final error bound (20 mrad)")
+    p.add_argument("--max-rms-mrad", type=float, default=MAX_RMS_MRAD,
+                   help=f"tracking rms bound (default {MAX_RMS_MRAD:g} mrad; the runner passes its own)")
+    p.add_argument("--max-final-mrad", type=float, default=MAX_FINAL_MRAD,
+                   help=f"tracking final error bound (default {MAX_FINAL_MRAD:g} mrad; the runner passes its own)")
     p.add_argument("--cli", action="store_true",
                    help="also check beltarmctl status --json (one more Python start: 20-80 s under emulation)")
     p.add_argument("--min-in-time", type=float, default=None,

@@ -46,7 +46,7 @@ from .errors import BeltarmError, ConfigError
 from .io.zenoh_link import JSON_ENCODING, STATE_DTYPE, decode_state, key, open_session, session_config
 from .io.zenoh_security import certificate_common_name, check_endpoints, tls_link
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_ENDPOINT = "local"    # the daemon's default listener: a socket only this user reaches (zenoh_link.local_socket)
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
 EARLY_POLL_S = 0.2                  # a wait polls its goal this often until shortly before its expected end
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")    # what the daemon remembers per client

@@ -146,7 +146,10 @@ control:
 
 zenoh:
   mode: peer
-  listen: ["tcp/127.0.0.1:7447"]
+  listen: [local]                   # local: a Unix socket only this user reaches ($XDG_RUNTIME_DIR/beltarm/zenoh.sock,
+                                    # else /tmp/beltarm-<uid>/; a directory not this user's own, 0700, is refused);
+                                    # open it to every local process with ["tcp/127.0.0.1:7447"], to a network with
+                                    # tls/HOST:PORT and security.access_control
   connect: []
   multicast_scouting: false
   state_decimation: 1               # publish beltarm/<arm_id>/state every Nth tick

@@ -14,7 +14,7 @@ import pytest
 from beltarmd.daemon.check import check_config
 from beltarmd.description.config import MAX_CONFIG_BYTES, load_config
 from beltarmd.errors import ConfigError
-from beltarmd.io.can import unixcan
+from beltarmd.io import runtime
 from beltarmd.sim.host import Wire
 from beltarmd.io.can.unixcan import ENV_DIR, runtime_dir
 
@@ -31,7 +31,7 @@ def fallback(tmp_path, monkeypatch):
     shared = tmp_path / "tmp"
     shared.mkdir(mode=0o1777)
     os.chmod(shared, 0o1777)
-    monkeypatch.setattr(unixcan.tempfile, "gettempdir", lambda: str(shared))
+    monkeypatch.setattr(runtime.tempfile, "gettempdir", lambda: str(shared))
     return shared / f"beltarm-can-{os.getuid()}"
 
 

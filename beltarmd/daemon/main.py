@@ -1,8 +1,8 @@
 """``beltarmd``: the controller daemon. ``beltarmd check ...`` validates a configuration instead; ``beltarmd
 probe ...`` and ``beltarmd calibrate ...`` bring the motors up (``beltarmd.daemon.bringup``).
 
-``beltarmd`` with no arguments runs the embedded default: the 1 kHz loop, zenoh listening on
-``tcp/127.0.0.1:7447``, and the simulated arm (simulated motors + the plant FMU) as hardware: a child
+``beltarmd`` with no arguments runs the embedded default: the 1 kHz loop, zenoh listening on ``local``
+(a Unix socket in this user's private runtime directory: only this user's processes reach it), and the simulated arm (simulated motors + the plant FMU) as hardware: a child
 process (``beltarm sim``, :class:`beltarmd.sim.process.SimProcess`) on the emulated CAN wires of the
 ``unixcan`` interface, which the daemon reaches through the same MotorBus and python-can calls as real
 motors. ``--config FILE`` another description, ``--listen EP`` / ``--connect EP`` other endpoints,
@@ -53,9 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _endpoints_line(config, listen, connect) -> str:
+    from ..io.zenoh_link import resolve_endpoints
     z = config["zenoh"]
     listen, connect = listen or z["listen"], connect or z["connect"]
-    where = [f"listening on {', '.join(listen)}"] if listen else []
+    where = [f"listening on {', '.join(resolve_endpoints(listen, True))}"] if listen else []
     where += [f"connecting to {', '.join(connect)}"] if connect else []
     return f"zenoh ({z['mode']}): {'; '.join(where) or 'no endpoints'}; keys beltarm/{config.arm_id}/..."
 

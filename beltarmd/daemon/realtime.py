@@ -152,8 +152,3 @@ class LatencyHistogram:
         total, last, top = cumulative[-1], self._last, self.max_us
         idx = np.searchsorted(cumulative, [p / 100.0 * total for p in ps]).tolist()
         return [top if i >= last else min(float(i + 1), top) for i in idx]
-
-    def reset(self) -> None:
-        self.counts[:] = 0
-        self.n = 0
-        self.max_us = 0.0

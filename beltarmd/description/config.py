@@ -30,8 +30,8 @@ RANGE = Checked(List(Num(), length=2), _range_ok)
 VEC4 = List(Num(), length=N_JOINTS)
 VEC4_POS = List(Num(min=0.0, exclusive_min=True), length=N_JOINTS)
 VEC4_NONNEG = List(Num(min=0.0), length=N_JOINTS)
-ENDPOINT = Checked(Str(), lambda s: None if s.startswith(("tcp/", "tls/", "unixsock-stream/")) and
-                   not s.startswith("udp/") else f"expected a zenoh endpoint like 'tcp/127.0.0.1:7447', got {s!r}")
+ENDPOINT = Checked(Str(), lambda s: None if s == "local" or s.startswith(("tcp/", "tls/", "unixsock-stream/")) else
+                   f"expected 'local' or a zenoh endpoint like 'tcp/127.0.0.1:7447', got {s!r}")
 
 ROBOT = Struct({
     "urdf": Str(),

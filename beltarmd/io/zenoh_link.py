@@ -89,6 +89,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import threading
 import time
@@ -101,6 +102,7 @@ from ..control.record import (FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_M
                               FLAG_REPLY_MISSING, FLAG_TRUTH, TICK_DTYPE)
 from ..bounds import MAX_FIELD, MAX_QUERY_PAYLOAD, MAX_REPLY_REASON, excerpt, printable, reason_prefix
 from ..errors import ConfigError
+from .runtime import default_dir, private_dir
 from .zenoh_security import daemon_session_extra
 
 log = logging.getLogger("beltarmd")
@@ -154,6 +156,35 @@ def key(arm_id: str, name: str) -> str:
     return f"{KEY_PREFIX}/{arm_id}/{name}"
 
 
+LOCAL_ENDPOINT = "local"        # a Unix socket in this user's private runtime directory (only this user reaches it)
+LOCAL_DIR_ENV = "BELTARM_RUNTIME_DIR"
+
+
+def local_socket(create: bool) -> str:
+    """The socket file the endpoint ``local`` means: ``$BELTARM_RUNTIME_DIR``, else
+    ``$XDG_RUNTIME_DIR/beltarm``, else ``/tmp/beltarm-<uid>``, a directory of this user's own with no group or
+    other access (``beltarmd.io.runtime``; created 0700 by the daemon, checked by its clients), then
+    ``zenoh.sock``."""
+    d = os.environ.get(LOCAL_DIR_ENV) or default_dir("beltarm")
+    fix = f"remove it, or set {LOCAL_DIR_ENV} to a directory of your own (mode 0700)"
+    try:
+        path = os.path.join(private_dir(d, "zenoh runtime dir", fix, create=create), "zenoh.sock")
+    except FileNotFoundError:
+        raise ConfigError(f"zenoh endpoint 'local': {d!r} does not exist (no beltarmd of this user runs "
+                          f"with zenoh.listen: [local]; its clients look there)") from None
+    except PermissionError as exc:
+        raise ConfigError(f"zenoh endpoint 'local': {exc}") from None
+    if len(path.encode()) > 107:
+        raise ConfigError(f"zenoh endpoint 'local': {path!r} is longer than AF_UNIX allows (107 bytes): set "
+                          f"{LOCAL_DIR_ENV} to a shorter directory")
+    return path
+
+
+def resolve_endpoints(endpoints, listening: bool) -> list[str]:
+    """zenoh locators for ``endpoints``: ``local`` becomes ``unixsock-stream/<local_socket()>``."""
+    return [f"unixsock-stream/{local_socket(create=listening)}" if ep == LOCAL_ENDPOINT else ep for ep in endpoints]
+
+
 def session_config(zenoh_section: dict, mode: str | None = None, listen=None, connect=None,
                    extra: dict | None = None) -> zenoh.Config:
     """A zenoh.Config from the config's ``zenoh`` section; ``mode``/``listen``/``connect`` override it.
@@ -170,6 +201,7 @@ def session_config(zenoh_section: dict, mode: str | None = None, listen=None, co
     for ep in listen + connect:
         if ep.startswith("udp/") or "multicast" in ep:
             raise ConfigError(f"zenoh endpoint {ep!r}: only tcp/tls/unixsock-stream endpoints are allowed")
+    listen, connect = resolve_endpoints(listen, True), resolve_endpoints(connect, False)
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("listen/endpoints", json.dumps(listen))

@@ -294,7 +294,7 @@ def check_endpoints(endpoints, tls: bool, what: str) -> None:
 
 
 def _is_loopback(endpoint: str) -> bool:
-    if endpoint.startswith("unixsock-stream/"):
+    if endpoint == "local" or endpoint.startswith("unixsock-stream/"):
         return True                    # a socket file on this machine (its directory's mode says who)
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
     if host == "localhost":

@@ -106,7 +106,9 @@ def prepare_full(shared: Path) -> list[str]:
     hil_config = shared / HIL_CONFIG
     hil_config.write_text(f"# written by tools/hil/runner.py: {VCAN_CONFIG.relative_to(REPO)}, and `run` may name the\n"
                           f"# trajectory planned into this folder\nextends: {json.dumps(str(VCAN_CONFIG))}\n"
-                          f"control:\n  extra_trajectory_dirs: [\".\"]\n")
+                          f"control:\n  extra_trajectory_dirs: [\".\"]\n"
+                          # the guest's /tmp is read-only and the shared folder 9p: no Unix socket there
+                          f"zenoh:\n  listen: [\"tcp/127.0.0.1:7447\"]\n")
     config = load_config(hil_config)
     print(f"hil-vcan: plant FMU {ensure_fmu(config).relative_to(REPO)}", flush=True)
     from beltarmd.sim.host import library_path        # the simulated arm, built here (the guest cannot write)
@@ -177,9 +179,25 @@ def boot(virtme: Path, kernel: str, shared: Path, run_id: str, scenario: Path, s
             killer.cancel()
             if proc.poll() is None:
                 _kill_group(proc, timing)
+            _end_group(proc)      # whatever virtme-run left running (a qemu still emulating: 2 cores busy)
     timing["vm_s"] = time.monotonic() - start
     timing["virtme_status"] = proc.returncode
     return timing
+
+
+def _end_group(proc: subprocess.Popen) -> None:
+    """Kill what is left of virtme-run's process group and wait until none of it runs."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        return
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.05)
 
 
 def _kill_group(proc: subprocess.Popen, timing: dict) -> None:

@@ -44,13 +44,12 @@ import os
 import re
 import select
 import socket
-import stat
 import struct
-import tempfile
 import time
 
 import can
 
+from ..runtime import default_dir, private_dir
 from .stamps import wall_minus_monotonic
 
 log = logging.getLogger(__name__)
@@ -71,29 +70,10 @@ def runtime_dir(directory: str | None = None) -> str:
     """The directory of the wires' sockets (created 0700 if missing): ``directory``, else
     ``$BELTARM_CAN_DIR``, else ``$XDG_RUNTIME_DIR/beltarm-can``, else ``/tmp/beltarm-can-<uid>``.
     PermissionError unless it is a directory (not a symlink) owned by this user with no group or other
-    permissions: another user's directory would join this bus to their wire."""
-    d = directory or os.environ.get(ENV_DIR)
-    if not d:
-        xdg = os.environ.get("XDG_RUNTIME_DIR")
-        d = os.path.join(xdg, "beltarm-can") if xdg else os.path.join(tempfile.gettempdir(), f"beltarm-can-{os.getuid()}")
-    parent = os.path.dirname(os.path.abspath(d))
-    if not os.path.isdir(parent):
-        os.makedirs(parent, mode=0o700, exist_ok=True)
-    try:
-        os.mkdir(d, 0o700)
-    except FileExistsError:
-        pass
-    st = os.lstat(d)
-    fix = f"remove it, or set {ENV_DIR} to a directory of your own (mode 0700)"
-    if not stat.S_ISDIR(st.st_mode):
-        raise PermissionError(f"unixcan runtime dir {d!r} is not a directory (a symlink?): refused; {fix}")
-    if st.st_uid != os.geteuid():
-        raise PermissionError(f"unixcan runtime dir {d!r} belongs to uid {st.st_uid}, not to this user "
-                              f"({os.geteuid()}): refused; {fix}")
-    if st.st_mode & 0o077:
-        raise PermissionError(f"unixcan runtime dir {d!r} has mode {stat.S_IMODE(st.st_mode):04o}: group or "
-                              f"others could reach its sockets; refused (chmod 700 it)")
-    return d
+    permissions: another user's directory would join this bus to their wire (``beltarmd.io.runtime``)."""
+    d = directory or os.environ.get(ENV_DIR) or default_dir("beltarm-can")
+    return private_dir(d, "unixcan runtime dir",
+                       f"remove it, or set {ENV_DIR} to a directory of your own (mode 0700)")
 
 
 def socket_path(channel: str, directory: str | None = None) -> str:

@@ -18,8 +18,9 @@ Per mode (tau = desired joint torques, Nm):
             u = u_ff[k] + K[k] (x_ref[k] - x) in the trajectory's space; at its end HOLD at its final pose
   FAULT     tau = -D theta_dot for ``damping_time_s``, then zeta = 0, motors off, until reset
 
-Transport delay: a command computed in tick k is sent at tick k+1 (MIT motors answer each command,
-so a tick sends, collects, then computes). With ``control.command_delay_ticks`` = d the controller
+Transport delay: a tick reads the replies to the last tick's commands, computes, then sends (MIT motors
+answer each command with their state when it arrives), so the state a command is computed from is a
+period old when the command acts. With ``control.command_delay_ticks`` = d the controller
 works at the time its command will act, t + d T: references are sampled there and the state is
 predicted there (theta + d T theta_dot), so a tracked trajectory is not followed d ticks late.
 Run reports compare the state measured at t (the simulator's truth when given) with the reference at t.

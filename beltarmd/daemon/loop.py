@@ -11,9 +11,11 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
 4. ``Controller.step(record, record)``: joint state; then (``between``) the latched fault, the requests
    queued from other threads and the safe-stop sequence; then the control law and the MIT command
    (compute time = state in -> commands ready)
-5. send the MIT command at once (``MotorBus.send_command``: all motors encoded in one pass from the
-   record's command block; each command draws a reply, answered during the wait for t_k+1), or
-   enable/disable the motors when the controller's wish (FLAG_ENABLE) changed
+5. send the MIT command (``MotorBus.encode_command``: all motors encoded in one pass from the record's
+   command block as soon as it is ready; ``MotorBus.transmit`` at the fixed send phase t_k +
+   ``control.send_phase_us``, or at once when the compute ended later; each command draws a reply,
+   answered during the wait for t_k+1), or enable/disable the motors when the controller's wish
+   (FLAG_ENABLE) changed
 6. timings into the record; the record's bytes published every ``zenoh.state_decimation`` ticks;
    WATCHDOG=1 at the systemd watchdog's pace
 
@@ -28,8 +30,8 @@ commands the four motors as if at one instant.
 
 So the tick's time is its compute, and the wire's serial time (about 0.5 ms for two commands and two
 replies per bus at 1 Mbit/s) and the motors' answers overlap the wait, not the tick. A command computed
-in tick k acts from the end of tick k; its reply reports the state then, read in tick k+1: one period of
-transport delay, as before, with the replies given the whole period.
+in tick k acts from its send in tick k; its reply reports the state then, read in tick k+1: one period
+of transport delay, with the replies given the rest of the period.
 
 A tick that ends after t_{k+1} is an overrun: the loop skips the missed deadlines (it never bunches
 ticks) and counts them. The controller's own clock counts periods, missed ones too: the arm moved on

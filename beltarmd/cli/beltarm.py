@@ -20,6 +20,7 @@ COMMANDS = {
     "cosim": ("cmd_cosim", "lock-step co-simulation of the controller against the FMU"),
     "plot": ("cmd_plot", "plot a recorded run (.mcap) or a trajectory (.npz)"),
     "sweep": ("cmd_sweep", "belt-gain weight variants x perturbed plants x trajectories, lock-step, as Dask tasks"),
+    "view": ("cmd_view", "the running arm in Foxglove (live WebSocket, MCAP) and /joint_states for ROS 2"),
 }
 
 

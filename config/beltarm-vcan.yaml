@@ -2,7 +2,7 @@
 # moved and, for emulation, the control loop slowed down (Python runs 20-30 times slower under TCG).
 # For the real arm the same override with channel can0/can1 (after
 #   ip link set can0 type can bitrate 1000000 && ip link set can0 up   (and can1))
-# and without the control lines is the whole change (config/beltarm-socketcan.yaml); nothing else differs.
+# and without the control and safety lines is the whole change (config/beltarm-socketcan.yaml); nothing else differs.
 extends: beltarm.yaml
 buses:
   can0: {interface: socketcan, channel: vcan0, bitrate: 1000000}
@@ -18,3 +18,9 @@ control:
   # the motor-side hold about the angle predicted one period ahead: over 20 ms that prediction is too
   # coarse (lock-step at 50 Hz, the HIL trajectory: rms 11.8 mrad without, 26.4 with kp 2 Nm/rad)
   motor_stiffness_Nm_rad: [0.0, 0.0, 0.0, 0.0]
+safety:
+  # Under emulation the guest stalls for tens of ms (its timers run on the host's emulator thread): the
+  # simulated motors' replies then come late in bursts, 10-30 % of them in a 50-tick window where the host
+  # is busy (tools/hil-vcan's loop figures and CPU use). A window of late replies is the guest's, not a
+  # failing bus; a silent motor still faults after safety.missing_reply_ticks (the HIL's fault step).
+  max_reply_loss_fraction: 0.5

@@ -1,4 +1,5 @@
-"""config/beltarm-vcan.yaml and beltarm-socketcan.yaml are the arm's config with only buses (and rate) changed."""
+"""config/beltarm-vcan.yaml and beltarm-socketcan.yaml are the arm's config with only buses (and, for
+emulation, the loop's rate and gains and the reply-loss window) changed."""
 from beltarmd.description.config import load_config
 from conftest import DEFAULT_CONFIG, REPO
 
@@ -12,8 +13,10 @@ def test_bus_override_configs_change_only_buses_and_rate():
         assert [b["interface"] for b in cfg["buses"].values()] == ["socketcan"] * 2
         assert [b["channel"] for b in cfg["buses"].values()] == channels
         assert cfg["control"]["rate_hz"] == rate
-        for section in set(base.data) - {"buses", "control"}:
+        for section in set(base.data) - {"buses", "control", "safety"}:
             assert cfg[section] == base[section], section
+        safety = {k for k in base["safety"] if base["safety"][k] != cfg["safety"][k]}
+        assert safety <= ({"max_reply_loss_fraction"} if name == "beltarm-vcan.yaml" else set())
         changed = {k for k in base["control"] if base["control"][k] != cfg["control"][k]}
         # emulation only (the VM): a slower loop, its gains, no mlockall over 9p
         assert changed <= {"rate_hz", "reply_timeout_s", "lock_memory", "hold_kp_Nm_rad", "hold_kd_Nms_rad",

@@ -100,11 +100,16 @@ class ArmProcesses:
         # The simulated motors stand for hardware that answers within microseconds: in the VM they get a
         # real-time priority just below the daemon's loop (config control.realtime_priority), as beltarmd
         # gives its own simulator, above the daemon's other threads (p - 10) and the scenario's.
-        # Only the motors' thread (beltarm sim --realtime-priority), not its zenoh and Python threads.
+        # Only the motors' thread (beltarm sim --realtime-priority), kept off the loop's core as beltarmd keeps
+        # its own; no zenoh (the scenario judges the daemon's state, not the simulator's truth): under
+        # emulation the guest's CPU is what the simulated motors' replies wait for.
         priority = cfg["control"]["realtime_priority"]
+        cpus = sorted(os.sched_getaffinity(0))
+        loop_cpu = cpus[-1] if cfg["control"]["cpu"] < 0 else cfg["control"]["cpu"]   # as realtime.loop_core
+        self.sim_cpus = [c for c in cpus if c != loop_cpu] or cpus
         self.commands = {
             "sim": [str(BIN / "beltarm"), "sim", "--config", str(config_path), "--interface", "socketcan",
-                    "--channels", *channels, "--zenoh", "--realtime-priority", str(max(0, priority - 1))],
+                    "--channels", *channels, "--realtime-priority", str(max(0, priority - 1))],
             "daemon": [str(BIN / "beltarmd"), "--config", str(config_path)],
         }
         self.shared = shared
@@ -115,8 +120,30 @@ class ArmProcesses:
             log = open(self.shared / f"{name}.log", "w")
             log.write(f"$ {' '.join(cmd)}\n")
             log.flush()
-            self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
+            pin = (lambda: os.sched_setaffinity(0, self.sim_cpus)) if name == "sim" else None
+            self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, preexec_fn=pin)
         return {name: proc.pid for name, proc in self.procs.items()}
+
+    def cpu_use(self) -> dict:
+        """Each process's threads: CPU seconds since it started and the share of one core, busiest first
+        (/proc/PID/task/TID/stat), and the guest's load average: where the guest's time went."""
+        tick = os.sysconf("SC_CLK_TCK")
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        figures = {"loadavg": Path("/proc/loadavg").read_text().split()[:3]}
+        for name, proc in self.procs.items():
+            threads = []
+            for task in Path(f"/proc/{proc.pid}/task").glob("*"):
+                try:
+                    fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+                    comm = (task / "comm").read_text().strip()
+                except OSError:
+                    continue
+                cpu_s = (int(fields[11]) + int(fields[12])) / tick
+                alive_s = max(uptime_s - int(fields[19]) / tick, 1e-3)
+                threads.append((comm, round(cpu_s, 2), round(100.0 * cpu_s / alive_s, 1)))
+            threads.sort(key=lambda t: -t[1])
+            figures[name] = {"cpu_s": round(sum(t[1] for t in threads), 2), "threads": threads[:6]}
+        return figures
 
     def check_alive(self) -> None:
         for name, proc in self.procs.items():
@@ -190,6 +217,7 @@ def main() -> int:
                 step("beltarmctl status --json", checks.cli_status)
             step("loop figures", checks.loop_figures)
         if procs is not None and procs.procs:
+            step("CPU use", procs.cpu_use)
             step("SIGTERM", procs.stop)
     finally:
         if checks is not None:

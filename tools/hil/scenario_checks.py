@@ -44,6 +44,8 @@ def mode_is(name: str):
     return lambda record: record["mode"] == MODE[name]
 
 
+MISSED_DEADLINE_FACTOR = 3.0   # the goal error's bound over the tolerance when deadlines were missed settling
+
 class StateLog:
     """Every state message of the run, as received (decoded in bulk with STATE_DTYPE when asked)."""
 
@@ -194,15 +196,24 @@ class ArmChecks:
         waited_s = time.monotonic() - t0
         settled = self.states.wait_for("mode HOLD after the move", mode_is("HOLD"), 5.0)
         time.sleep(0.5)
-        recent = self.states.records(since_ns=int(settled["stamp_ns"]))[-10:]
+        settling = self.states.records(since_ns=int(settled["stamp_ns"]))
+        recent = settling[-10:]
         error = np.abs(recent["joint_angle"].astype(float).mean(axis=0) - goal)
         self.figures["goal_error_mrad"] = float(error.max() * 1e3)
         tolerance = self.cfg["safety"]["goal_tolerance_rad"]
-        if error.max() > tolerance:
-            raise StepFailed(f"joint error at the goal {np.round(error * 1e3, 2).tolist()} mrad, "
-                             f"over safety.goal_tolerance_rad = {tolerance}")
+        # A missed deadline leaves every motor on its last command for another period (40 ms at 50 Hz): a kick
+        # the hold gains of the emulated loop settle in about a second. The error is judged against the goal
+        # tolerance when the loop kept its deadlines while settling; else against MISSED_DEADLINE_FACTOR
+        # times it, the count said (the daemon's own verdict, reached, holds either way).
+        missed = int(settling["overruns"][-1]) - int(settling["overruns"][0]) if len(settling) > 1 else 0
+        bound = tolerance if missed == 0 else MISSED_DEADLINE_FACTOR * tolerance
+        if error.max() > bound:
+            raise StepFailed(f"joint error at the goal {np.round(error * 1e3, 2).tolist()} mrad, over "
+                             f"{bound * 1e3:g} mrad (safety.goal_tolerance_rad = {tolerance}"
+                             f"{f' x {MISSED_DEADLINE_FACTOR:g}: {missed} deadlines missed while settling' if missed else ''})")
         return {"goal_rad": goal.tolist(), "goal_error_mrad": round(self.figures["goal_error_mrad"], 2),
-                "per_joint_mrad": np.round(error * 1e3, 2).tolist(), "goto_wait_s": round(waited_s, 1)}
+                "per_joint_mrad": np.round(error * 1e3, 2).tolist(), "goto_wait_s": round(waited_s, 1),
+                "deadlines_missed_settling": missed, "bound_mrad": bound * 1e3}
 
     def track(self) -> dict:
         self.ensure_hold()

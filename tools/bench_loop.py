@@ -3,6 +3,7 @@
     .venv/bin/python tools/bench_loop.py [--duration 30] [--conditions quiet,hog] [--json]
     .venv/bin/python tools/bench_loop.py --no-sim [--duration 10]   # the loop alone (rigid-arm double)
     .venv/bin/python tools/bench_loop.py --profile [--duration 10]  # where the loop thread's time goes
+    .venv/bin/python tools/bench_loop.py --viewer [--conditions quiet]  # with a Foxglove viewer streaming
 
 Per condition (``quiet``; ``hog``: ``stress-ng --cpu N --taskset`` on every core but the loop's, or busy
 Python processes where stress-ng is missing): cyclictest (Debian ``rt-tests``, installed with apt-get when
@@ -285,7 +286,61 @@ def drive(client, seconds: float, goal_every: float) -> dict:
                                 "parts_p50": np.median(parts, axis=0).tolist() if parts else None}}
 
 
-def run_subprocess(seconds: float, goal_every: float, phase_s: float = 3.0) -> dict:
+class Viewer:
+    """``beltarm view`` on the daemon and a Foxglove WebSocket client here subscribed to /joint_states and
+    the plot channel for the whole run (``--viewer``): the loop measured with a viewer streaming."""
+
+    def __init__(self, endpoint: str):
+        import socket as _socket
+        with _socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.proc = subprocess.Popen([str(Path(sys.executable).parent / "beltarm"), "view", "--connect", endpoint,
+                                      "--port", str(self.port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     preexec_fn=_as_started)
+        self.frames = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._receive, daemon=True)
+        self._thread.start()
+
+    def _receive(self) -> None:
+        from websockets.sync.client import connect
+        for _ in range(300):                       # until it listens
+            try:
+                ws = connect(f"ws://127.0.0.1:{self.port}", subprotocols=["foxglove.sdk.v1"])
+                break
+            except OSError:
+                time.sleep(0.1)
+        else:
+            return
+        with ws:
+            subscribed = False
+            while not self._stop.is_set():
+                try:
+                    frame = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(frame, str) and not subscribed:
+                    msg = json.loads(frame)
+                    if msg.get("op") == "advertise":
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": i, "channelId": c["id"]} for i, c in enumerate(msg["channels"])]}))
+                        subscribed = True
+                elif isinstance(frame, bytes):
+                    self.frames += 1
+
+    def close(self) -> int:
+        self._stop.set()
+        self._thread.join(5)
+        self.proc.terminate()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        return self.frames
+
+
+def run_subprocess(seconds: float, goal_every: float, phase_s: float = 3.0, viewer: bool = False) -> dict:
     from beltarmd.client import Client
 
     endpoint = free_endpoint()
@@ -307,6 +362,7 @@ def run_subprocess(seconds: float, goal_every: float, phase_s: float = 3.0) -> d
         if client is None:
             log.seek(0)
             raise SystemExit(f"beltarmd did not come up: {log.read()[-2000:]}")
+        view = Viewer(endpoint) if viewer else None
         with client:
             started = time.monotonic()
             status0 = client.status()
@@ -332,6 +388,8 @@ def run_subprocess(seconds: float, goal_every: float, phase_s: float = 3.0) -> d
         out["faults"] = status["faults"]
         out["missing_replies"] = status["missing_replies"]
         out["ticks_before_drive"] = status0["loop"]["ticks"]
+        if view is not None:
+            out["viewer_frames"] = view.close()
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -431,7 +489,8 @@ def run_condition(condition: str, args, control: dict) -> dict:
     hog = Hog(core) if condition == "hog" else nullcontext()
     with hog:
         before = cyclictest(args.duration, priority, core) if not args.no_floor else {"error": "--no-floor"}
-        out = run_no_sim(args.duration) if args.no_sim else run_subprocess(args.duration, args.goal_every, args.phase)
+        out = run_no_sim(args.duration) if args.no_sim else run_subprocess(args.duration, args.goal_every, args.phase,
+                                                                                    args.viewer)
         after = cyclictest(args.duration, priority, core) if not args.no_floor else {"error": "--no-floor"}
     floor, loop = merged_floor([before, after]), out["loop"]
     result = {"condition": condition, "hog": getattr(hog, "how", None), "floor": floor, "loop": loop,
@@ -497,6 +556,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-floor", action="store_true", help="skip cyclictest")
     p.add_argument("--profile", action="store_true")
     p.add_argument("--no-sim", action="store_true")
+    p.add_argument("--viewer", action="store_true",
+                   help="a beltarm view on the daemon with a WebSocket client subscribed to every channel")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.profile:

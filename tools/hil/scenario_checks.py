@@ -381,6 +381,12 @@ class ArmChecks:
                    "overruns": int(rec["overruns"][-1]), "jitter_p99_us": float(rec["jitter_p99_us"][-1]),
                    "compute_p99_us": float(rec["compute_p99_us"][-1]),
                    "jitter_max_us": float(rec["jitter_us"].max()), "compute_max_us": float(rec["compute_us"].max())}
+        try:                    # the daemon's own count per bus (late, missing, send errors) and per motor
+            status = self.command("status")
+            figures["bus_stats"] = status.get("bus_stats")
+            figures["motor_replies"] = status.get("motor_replies")
+        except StepFailed as exc:
+            figures["bus_stats"] = f"status: {exc}"
         problems = []
         # replies: the daemon's own bound (it faults when a motor loses more than safety.max_reply_loss_fraction);
         # how many deadlines a slow guest misses is the emulator's speed, not a property of the daemon (CI saw

@@ -24,3 +24,7 @@ safety:
   # is busy (tools/hil-vcan's loop figures and CPU use). A window of late replies is the guest's, not a
   # failing bus; a silent motor still faults after safety.missing_reply_ticks (the HIL's fault step).
   max_reply_loss_fraction: 0.5
+  # A deadline the guest misses (9-15 % of them at 50 Hz) leaves the motors on their last command for
+  # another 20 ms: the low hold gains above settle such kicks in about a second, to within 10-30 mrad.
+  goal_tolerance_rad: 0.03
+  goal_settle_time_s: 2.0

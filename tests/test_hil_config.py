@@ -16,7 +16,8 @@ def test_bus_override_configs_change_only_buses_and_rate():
         for section in set(base.data) - {"buses", "control", "safety"}:
             assert cfg[section] == base[section], section
         safety = {k for k in base["safety"] if base["safety"][k] != cfg["safety"][k]}
-        assert safety <= ({"max_reply_loss_fraction"} if name == "beltarm-vcan.yaml" else set())
+        assert safety <= ({"max_reply_loss_fraction", "goal_tolerance_rad", "goal_settle_time_s"}
+                          if name == "beltarm-vcan.yaml" else set())
         changed = {k for k in base["control"] if base["control"][k] != cfg["control"][k]}
         # emulation only (the VM): a slower loop, its gains, no mlockall over 9p
         assert changed <= {"rate_hz", "reply_timeout_s", "lock_memory", "hold_kp_Nm_rad", "hold_kd_Nms_rad",

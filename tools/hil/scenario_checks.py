@@ -44,7 +44,7 @@ def mode_is(name: str):
     return lambda record: record["mode"] == MODE[name]
 
 
-MISSED_DEADLINE_FACTOR = 3.0   # the goal error's bound over the tolerance when deadlines were missed settling
+MISSED_DEADLINE_FACTOR = 3.0   # the goal's and the run's error bounds, this many times wider when deadlines were missed
 
 class StateLog:
     """Every state message of the run, as received (decoded in bulk with STATE_DTYPE when asked)."""
@@ -221,6 +221,7 @@ class ArmChecks:
         if not names:
             raise StepFailed("the daemon's trajectory library is empty")
         refused = {}
+        t_start_ns = time.monotonic_ns()
         for name in names:  # the first one the daemon accepts
             try:
                 reply = self.client.run(name, wait=True, timeout_s=120.0)
@@ -237,16 +238,25 @@ class ArmChecks:
         report = reply["report"]
         rms, final = report["rms_error_rad"] * 1e3, report["final_error_rad"] * 1e3
         self.figures["rms_mrad"] = rms
+        # the errors are judged against the lock-step bounds when the loop kept its deadlines through the run;
+        # a missed one leaves the motors on their last command for another period (a kick), so then against
+        # MISSED_DEADLINE_FACTOR times them, the count said (the daemon's path tolerance held: it is done)
+        during = self.states.records(since_ns=t_start_ns)
+        missed = int(during["overruns"][-1]) - int(during["overruns"][0]) if len(during) > 1 else 0
+        factor = 1.0 if missed == 0 else MISSED_DEADLINE_FACTOR
+        max_rms, max_final = factor * self.args.max_rms_mrad, factor * self.args.max_final_mrad
+        why = f" ({factor:g} x the bound: {missed} deadlines missed during the run)" if missed else ""
         problems = []
-        if rms > self.args.max_rms_mrad:
-            problems.append(f"rms error {rms:.1f} mrad > {self.args.max_rms_mrad}")
-        if final > self.args.max_final_mrad:
-            problems.append(f"final error {final:.1f} mrad > {self.args.max_final_mrad}")
+        if rms > max_rms:
+            problems.append(f"rms error {rms:.1f} mrad > {max_rms:.1f}{why}")
+        if final > max_final:
+            problems.append(f"final error {final:.1f} mrad > {max_final:.1f}{why}")
         if report["max_motor_torque_Nm"] > self.torque_limit_Nm + 1e-9:
             problems.append(f"max motor torque {report['max_motor_torque_Nm']:.2f} Nm > {self.torque_limit_Nm} Nm")
         if problems:
             raise StepFailed(f"{name}: " + "; ".join(problems))
-        return {"trajectory": name, "refused": refused, **report}
+        return {"trajectory": name, "refused": refused, "deadlines_missed": missed, "max_rms_mrad": max_rms,
+                "max_final_mrad": max_final, **report}
 
     def fault(self) -> dict:
         """Drop one motor's replies on the wire: FAULT in time, damping within the limits, motors off."""

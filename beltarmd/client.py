@@ -1,7 +1,7 @@
 """A Python client of beltarmd over zenoh (used by ``beltarmctl``; usable from user code)::
 
     from beltarmd.client import Client
-    with Client("tcp/127.0.0.1:7447") as arm:
+    with Client("local") as arm:                       # the default daemon's socket (or "tcp/HOST:PORT")
         arm.enable()
         arm.goto([0.3, 0.5, 0.0, 0.0], wait=True)      # -> the goal's final record ("reached", ...)
         done = arm.run("paper_actuation", wait=True)   # -> its final record: "done" with its "report"

@@ -31,7 +31,7 @@ RUN_KEYS = ("rms_error_rad", "final_error_rad", "max_motor_torque_Nm", "qp_activ
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--connect", metavar="EP", default=argparse.SUPPRESS,
-                        help=f"zenoh endpoint of the daemon (default {DEFAULT_ENDPOINT})")
+                        help=f"zenoh endpoint of the daemon (default {DEFAULT_ENDPOINT}: the socket of this user's daemon)")
     common.add_argument("--arm", metavar="ID", default=argparse.SUPPRESS, help="arm id (default arm1)")
     common.add_argument("--query-timeout", type=float, metavar="S", default=argparse.SUPPRESS,
                         help="seconds to wait for a reply (default 2)")

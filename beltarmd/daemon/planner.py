@@ -41,6 +41,10 @@ REPLY_MARGIN_S = 2.0            # a plan not back within the budget + this: the 
                                 # budget (<= 5 s) + this stays below the link's REPLY_TIMEOUT_S (10 s)
 
 
+CLOSE_TIMEOUT_S = 1.0           # the daemon's stop waits this long for the planner to end, then kills it (a
+                                # planner still starting or planning would hold a SIGTERM'd daemon up)
+
+
 class PlannerProcess:
     """The control process's handle on the planner process."""
 
@@ -109,7 +113,9 @@ class PlannerProcess:
                                                                       meta=reply.pop("meta"))
         return reply
 
-    def close(self, timeout_s: float = 5.0) -> None:
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
+        """Close the socket (the planner ends on its EOF), wait ``timeout_s``, then kill it: it holds nothing
+        a kill loses (the goal library is written whole, by rename)."""
         try:
             self.conn.close()
         except OSError:

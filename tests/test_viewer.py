@@ -229,20 +229,14 @@ def test_fetch_asset_returns_the_urdf(fox):
     assert status == 1 and message
 
 
-def _clear_own_faults(arm):
-    """A fault of the machine's own (missed deadlines on a loaded machine: not what these tests judge) is
-    reset; any other fails the test."""
+def _not_in_fault(arm):
+    """The daemon is not in FAULT before a test drives it (a fault here, a missed deadline too, is a failure)."""
     s = arm.status()
-    if s["mode"] == "FAULT":
-        assert all("deadline" in f for f in s["faults"]), s["faults"]
-        for _ in range(50):
-            if arm.reset().get("ok"):
-                break
-            time.sleep(0.1)
+    assert s["mode"] != "FAULT", s["faults"]
 
 
 def test_goto_service_moves_the_arm(fox, arm):
-    _clear_own_faults(arm)
+    _not_in_fault(arm)
     status, reply = fox.call("enable", {}, 1)
     assert status == "ok" and reply["mode"] == "HOLD", reply
     target = [0.3, 0.5, 0.0, 0.2]
@@ -295,7 +289,7 @@ def test_joint_states_equal_status_within_one_state_period(fox, arm):
 
 
 def test_events_as_log_messages_and_estop_reset_services(fox, arm):
-    _clear_own_faults(arm)
+    _not_in_fault(arm)
     if arm.status()["mode"] == "DISABLED":
         assert fox.call("enable", {}, 29)[0] == "ok"
     fox.subscribe("/beltarm/log", 20)

@@ -95,14 +95,11 @@ class Campaign:
 
 # ---------------------------------------------------------------------------------------------- helpers
 def _home(rig: Rig) -> None:
-    """The arm at HOME in HOLD before a scenario: its precondition, not its verdict (a fault on the way home,
-    e.g. the watchdog on a stalled machine, is recovered from once)."""
-    for attempt in range(2):
-        rig.recover()
-        g = rig.client.goto(HOME, wait=True, timeout_s=10)
-        if g.get("state") == "reached":
-            break
-    else:
+    """The arm at HOME in HOLD before a scenario (a FAULT the scenario before left is reset): a goto home
+    that does not reach fails the scenario with its reason."""
+    rig.recover()
+    g = rig.client.goto(HOME, wait=True, timeout_s=10)
+    if g.get("state") != "reached":
         raise RuntimeError(f"could not go home before the scenario: {g}")
     time.sleep(0.1)          # past the goal rate limit (a goto home from home is over at once)
 
@@ -754,14 +751,11 @@ def client_vanishes(c: Campaign):
 def _signal_mid_motion(c: Campaign, sig) -> tuple[bool, str]:
     rig = c.new_rig(f"signal-{sig.name}")
     try:
-        for attempt in range(2):          # the precondition, MOVING when the signal comes (a new daemon's first
-            rig.recover()                 # second may see a watchdog fault on a stalled machine): tried twice
-            m = rig.log.mark()
-            rig.request("goto", joint_angle=FAR)
-            time.sleep(0.3)
-            moving = rig.status()
-            if moving["mode"] == "MOVING":
-                break
+        rig.recover()
+        m = rig.log.mark()
+        rig.request("goto", joint_angle=FAR)
+        time.sleep(0.3)
+        moving = rig.status()                 # the precondition: MOVING when the signal comes (judged below)
         t0 = time.monotonic()
         rig.daemon.proc.send_signal(sig)
         try:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from beltarmd.client import Client, ClientError, NoReply
+from beltarmd.client import Client, ClientError
 from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODE_NAMES, STATE_DTYPE
 from verdict import StepFailed
 from wire import drop_frames
@@ -110,19 +110,10 @@ class ArmChecks:
     def command(self, name: str, *args, **kwargs) -> dict:
         """A client request (enable, goto, ...); StepFailed when refused, unanswered or not reached."""
         t0 = time.monotonic()
-        while True:
-            try:
-                reply = getattr(self.client, name)(*args, **kwargs)
-                break
-            except NoReply as exc:
-                # ended at once, no daemon's queryable reachable: not delivered, so asking again is safe (CI,
-                # emulated guest: a status 5 s after the fault ended so, the next queries were answered)
-                if not exc.ended_early or time.monotonic() - t0 > QUERY_TIMEOUT_S:
-                    raise StepFailed(f"{name}: {exc}") from None
-                print(f"hil: {name}: no reply after {exc.waited_s:.1f} s, not delivered: asking again", flush=True)
-                time.sleep(0.5)
-            except ClientError as exc:
-                raise StepFailed(f"{name}: {exc}") from None
+        try:                     # asked once: a query that is not answered is a failed step
+            reply = getattr(self.client, name)(*args, **kwargs)
+        except ClientError as exc:
+            raise StepFailed(f"{name}: {exc}") from None
         print(f"hil: {name} -> {brief(reply)} ({time.monotonic() - t0:.1f} s)", flush=True)
         if not reply.get("ok", True) or reply.get("timed_out") or reply.get("state") in ("not_reached", "aborted"):
             raise StepFailed(f"{name} {brief(args)}: {brief(reply)}")
@@ -174,14 +165,7 @@ class ArmChecks:
             if time.monotonic() > deadline:
                 raise StepFailed(f"no state message from the daemon within {START_TIMEOUT_S:.0f} s")
             time.sleep(0.2)
-        while True:      # its first answer can take longer than a query's timeout under emulation
-            try:
-                status = self.command("status")
-                break
-            except StepFailed as exc:
-                if time.monotonic() > deadline:
-                    raise StepFailed(f"{exc} (no answer to status within {START_TIMEOUT_S:.0f} s)") from None
-                print(f"hil: status unanswered yet ({exc}), asking again", flush=True)
+        status = self.command("status")   # listening and publishing: it answers the first time
         return {"waited_s": round(time.monotonic() - t0, 1), "mode": status.get("mode"),
                 "first_state": describe(self.states.last())}
 

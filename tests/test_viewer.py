@@ -83,6 +83,16 @@ class Foxglove:
         else:
             self.pending.append(frame)
 
+    def _receive(self, end: float, what: str) -> None:
+        """One frame received and sorted (or none until ``end``); AssertionError naming ``what`` past ``end``."""
+        left = end - time.monotonic()
+        if left <= 0:
+            raise AssertionError(what)
+        try:
+            self._handle(self.ws.recv(timeout=left))
+        except TimeoutError:
+            pass
+
     def next(self, match, timeout_s: float = 5.0):
         """The first pending or arriving frame for which ``match(frame)`` is not None: its value."""
         end = time.monotonic() + timeout_s
@@ -92,13 +102,7 @@ class Foxglove:
                 if value is not None:
                     del self.pending[i]
                     return value
-            left = end - time.monotonic()
-            if left <= 0:
-                raise AssertionError(f"nothing matched within {timeout_s} s")
-            try:
-                self._handle(self.ws.recv(timeout=left))
-            except TimeoutError:
-                pass
+            self._receive(end, f"nothing matched within {timeout_s} s")
 
     def subscribe(self, topic: str, sub_id: int) -> None:
         self.ws.send(json.dumps({"op": "subscribe",
@@ -109,13 +113,7 @@ class Foxglove:
         end = time.monotonic() + timeout_s
         queue = self.by_subscription[sub_id]
         while not queue:
-            left = end - time.monotonic()
-            if left <= 0:
-                raise AssertionError(f"no message on subscription {sub_id} within {timeout_s} s")
-            try:
-                self._handle(self.ws.recv(timeout=left))
-            except TimeoutError:
-                pass
+            self._receive(end, f"no message on subscription {sub_id} within {timeout_s} s")
         return queue.popleft()
 
     def messages(self, sub_id: int, seconds: float) -> list[tuple[int, bytes, float]]:

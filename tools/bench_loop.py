@@ -291,10 +291,7 @@ class Viewer:
     the plot channel for the whole run (``--viewer``): the loop measured with a viewer streaming."""
 
     def __init__(self, endpoint: str):
-        import socket as _socket
-        with _socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = s.getsockname()[1]
+        self.port = int(free_endpoint().rsplit(":", 1)[1])
         self.proc = subprocess.Popen([str(Path(sys.executable).parent / "beltarm"), "view", "--connect", endpoint,
                                       "--port", str(self.port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                      preexec_fn=_as_started)

@@ -46,6 +46,11 @@ def mode_is(name: str):
 
 MISSED_DEADLINE_FACTOR = 3.0   # the goal's and the run's error bounds, this many times wider when deadlines were missed
 
+
+def deadlines_missed(records) -> int:
+    """Deadlines the loop skipped between the first and the last of ``records`` (their ``overruns``)."""
+    return int(records["overruns"][-1]) - int(records["overruns"][0]) if len(records) > 1 else 0
+
 class StateLog:
     """Every state message of the run, as received (decoded in bulk with STATE_DTYPE when asked)."""
 
@@ -189,7 +194,7 @@ class ArmChecks:
         # the hold gains of the emulated loop settle in about a second. The error is judged against the goal
         # tolerance when the loop kept its deadlines while settling; else against MISSED_DEADLINE_FACTOR
         # times it, the count said (the daemon's own verdict, reached, holds either way).
-        missed = int(settling["overruns"][-1]) - int(settling["overruns"][0]) if len(settling) > 1 else 0
+        missed = deadlines_missed(settling)
         bound = tolerance if missed == 0 else MISSED_DEADLINE_FACTOR * tolerance
         if error.max() > bound:
             raise StepFailed(f"joint error at the goal {np.round(error * 1e3, 2).tolist()} mrad, over "
@@ -226,7 +231,7 @@ class ArmChecks:
         # a missed one leaves the motors on their last command for another period (a kick), so then against
         # MISSED_DEADLINE_FACTOR times them, the count said (the daemon's path tolerance held: it is done)
         during = self.states.records(since_ns=t_start_ns)
-        missed = int(during["overruns"][-1]) - int(during["overruns"][0]) if len(during) > 1 else 0
+        missed = deadlines_missed(during)
         factor = 1.0 if missed == 0 else MISSED_DEADLINE_FACTOR
         max_rms, max_final = factor * self.args.max_rms_mrad, factor * self.args.max_final_mrad
         why = f" ({factor:g} x the bound: {missed} deadlines missed during the run)" if missed else ""
@@ -361,7 +366,7 @@ class ArmChecks:
         accounted = np.diff(rec["tick"].astype(np.int64)) + np.diff(rec["overruns"].astype(np.int64))
         unaccounted = int(np.count_nonzero(np.abs(elapsed - accounted) > 0.01))
         deadlines = int(round(elapsed.sum()))
-        skipped = int(rec["overruns"][-1]) - int(rec["overruns"][0])
+        skipped = deadlines_missed(rec)
         missed_pct = 100.0 * skipped / deadlines if deadlines else 0.0
         self.figures.update(ticks=ticks, measured_hz=measured_hz, in_time=in_time, missed_pct=missed_pct)
         min_in_time = (self.args.min_in_time if self.args.min_in_time is not None

@@ -2,13 +2,20 @@
 # moved and, for emulation, the control loop slowed down (Python runs 20-30 times slower under TCG).
 # For the real arm the same override with channel can0/can1 (after
 #   ip link set can0 type can bitrate 1000000 && ip link set can0 up   (and can1))
-# and without the control and safety lines is the whole change (config/beltarm-socketcan.yaml); nothing else differs.
+# and without the motor_types, control and safety lines is the whole change (config/beltarm-socketcan.yaml); nothing else differs.
 extends: beltarm.yaml
 buses:
   can0: {interface: socketcan, channel: vcan0, bitrate: 1000000}
   can1: {interface: socketcan, channel: vcan1, bitrate: 1000000}
+# At 50 Hz the motors' CAN timeout (25 ms, bgkatz's CAN_TIMEOUT 1000 cycles) is shorter than the two periods
+# a missed deadline leaves between commands: the motors would go limp (the config refuses it). Emulated
+# motors flashed with CAN_TIMEOUT 10000 cycles (0.25 s, 12 periods); a motor that stops answering still
+# faults on the daemon's own watchdog (safety.missing_reply_ticks).
+motor_types:
+  beltarm-6nm: {can_timeout_s: 0.25}
 control:
   rate_hz: 50               # lowered for emulation: the guest's daemon + simulator keep 20 ms ticks
+  spin_us: 0.0              # no spinning before each deadline: under emulation the spin is CPU the VM lacks
   reply_timeout_s: 0.024    # 1.2 periods, as at 1 kHz: the simulator answers in ms under emulation
   lock_memory: false        # mlockall faults in every mapped page over the VM's 9p root: 30 s there
   # The arm's hold gains need >= 500 Hz (at 100 and 250 Hz they oscillate: measured with the simulated

@@ -1,5 +1,5 @@
 """config/beltarm-vcan.yaml and beltarm-socketcan.yaml are the arm's config with only buses (and, for
-emulation, the loop's rate and gains and the reply-loss window) changed."""
+emulation, the loop's rate and gains, the motors' CAN timeout and the reply-loss window) changed."""
 from beltarmd.description.config import load_config
 from conftest import DEFAULT_CONFIG, REPO
 
@@ -13,13 +13,16 @@ def test_bus_override_configs_change_only_buses_and_rate():
         assert [b["interface"] for b in cfg["buses"].values()] == ["socketcan"] * 2
         assert [b["channel"] for b in cfg["buses"].values()] == channels
         assert cfg["control"]["rate_hz"] == rate
-        for section in set(base.data) - {"buses", "control", "safety"}:
+        for section in set(base.data) - {"buses", "control", "safety", "motor_types"}:
             assert cfg[section] == base[section], section
+        for name_, motor_type in base["motor_types"].items():    # emulation: a longer CAN timeout, no other field
+            changed_type = {k for k in motor_type if motor_type[k] != cfg["motor_types"][name_][k]}
+            assert changed_type <= ({"can_timeout_s"} if name == "beltarm-vcan.yaml" else set()), name_
         safety = {k for k in base["safety"] if base["safety"][k] != cfg["safety"][k]}
         assert safety <= ({"max_reply_loss_fraction", "goal_tolerance_rad", "goal_settle_time_s"}
                           if name == "beltarm-vcan.yaml" else set())
         changed = {k for k in base["control"] if base["control"][k] != cfg["control"][k]}
         # emulation only (the VM): a slower loop, its gains, no mlockall over 9p
-        assert changed <= {"rate_hz", "reply_timeout_s", "lock_memory", "hold_kp_Nm_rad", "hold_kd_Nms_rad",
+        assert changed <= {"rate_hz", "reply_timeout_s", "lock_memory", "spin_us", "hold_kp_Nm_rad", "hold_kd_Nms_rad",
                            "motor_stiffness_Nm_rad",
                            "motor_damping_Nms_rad"}

@@ -82,7 +82,21 @@ def test_a_send_phase_over_half_the_period_is_refused(write_config):
         load_config(write_config(lambda d: d["control"].update(send_phase_us=600.0)))
     with pytest.raises(ConfigError, match="send_phase_us"):
         load_config(write_config(lambda d: d["control"].update(rate_hz=2000.0, send_phase_us=300.0)))
-    assert load_config(write_config(lambda d: d["control"].update(rate_hz=50.0, send_phase_us=300.0)))
+    assert load_config(write_config(lambda d: d["control"].update(rate_hz=100.0, send_phase_us=300.0)))
+
+
+def test_a_period_the_motors_can_timeout_cannot_cover_twice_is_refused(write_config):
+    """At 50 Hz one missed deadline leaves the motors 40 ms without a command, past their 25 ms CAN timeout:
+    refused, naming the rate and the timeout; a motor type flashed with a longer one (a partial override of
+    the built-in type: only can_timeout_s given) or none (0) passes."""
+    with pytest.raises(ConfigError, match=r"control.rate_hz: .*motor m1's CAN timeout "
+                                          r"\(motor_types.beltarm-6nm.can_timeout_s = 0.025 s\).*40 ms"):
+        load_config(write_config(lambda d: d["control"].update(rate_hz=50.0)))
+    for timeout_s in (0.25, 0.0):
+        cfg = load_config(write_config(lambda d: (d["control"].update(rate_hz=50.0),
+                                                  d.update(motor_types={"beltarm-6nm": {"can_timeout_s": timeout_s}}))))
+        motor_type = cfg["motor_types"]["beltarm-6nm"]
+        assert motor_type["can_timeout_s"] == timeout_s and motor_type["V_MAX"] == 200.0 and motor_type["firmware"] == "bgkatz-7"
 
 
 def test_the_belt_observer_predicts_across_missed_deadlines(config, monkeypatch):

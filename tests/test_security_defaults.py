@@ -84,8 +84,11 @@ def test_another_user_cannot_reach_the_default_daemon(local_dir):
 def test_a_local_directory_precreated_by_another_user_is_refused(local_dir):
     local_dir.mkdir(parents=True, mode=0o700)
     os.chown(local_dir, NOBODY, NOBODY)
-    with pytest.raises(ConfigError, match=f"uid {NOBODY}"):
-        resolve_endpoints(["local"], listening=True)
+    try:
+        with pytest.raises(ConfigError, match=f"uid {NOBODY}"):
+            resolve_endpoints(["local"], listening=True)
+    finally:                                # pytest's clean-up cannot remove another user's directory
+        os.chown(local_dir, os.geteuid(), os.getegid())
 
 
 @pytest.mark.parametrize("endpoint", ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/10.0.0.5:7447"])

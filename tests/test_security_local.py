@@ -54,8 +54,11 @@ def test_a_runtime_dir_precreated_mode_0777_is_refused(fallback):
 def test_a_runtime_dir_owned_by_another_user_is_refused(fallback):
     fallback.mkdir(mode=0o700)
     os.chown(fallback, NOBODY, NOBODY)
-    with pytest.raises(PermissionError, match=f"uid {NOBODY}"):
-        runtime_dir()
+    try:
+        with pytest.raises(PermissionError, match=f"uid {NOBODY}"):
+            runtime_dir()
+    finally:                                # pytest's clean-up cannot remove another user's directory
+        os.chown(fallback, os.geteuid(), os.getegid())
 
 
 def test_a_runtime_dir_that_is_a_symlink_is_refused(fallback, tmp_path):

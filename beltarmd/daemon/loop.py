@@ -60,7 +60,8 @@ from .realtime import LatencyHistogram, RealTimeClock, configure_realtime
 
 log = logging.getLogger("beltarmd")
 
-GIL_SWITCH_INTERVAL_S = 5e-5  # Python's default 5 ms would let a zenoh or simulator thread delay a tick
+GIL_SWITCH_SHARE = 0.05      # another thread holds the GIL at most this share of a period (50 us at 1 kHz):
+                             # Python's default 5 ms would let a zenoh or simulator thread delay a tick
 EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by its velocity, this long at most
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
 LOOP_FLAGS = FLAG_MOTORS_ON | FLAG_REPLY_MISSING | FLAG_TRUTH
@@ -271,7 +272,7 @@ class ControlLoop:
         gc.freeze()
         gc.disable()
         switch_interval = sys.getswitchinterval()
-        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)   # another thread holding the GIL yields it sooner
+        sys.setswitchinterval(min(switch_interval, GIL_SWITCH_SHARE * self.period_ns * 1e-9))
         try:
             while max_ticks is None or self.tick_count < max_ticks:
                 if self.tick():

@@ -352,6 +352,14 @@ def _cross_check(data: dict, ctx: Context) -> None:
             raise ctx.error(("motors", i, "torque_limit_Nm"),
                             f"expected at most the protocol's torque range {min(-t_lo, t_hi)} Nm, "
                             f"got {motor['torque_limit_Nm']}")
+        timeout_s = data["motor_types"][motor["type"]]["can_timeout_s"]
+        if 0 < timeout_s < 2 * period_us * 1e-6:
+            raise ctx.error(("control", "rate_hz"),
+                            f"expected a period under half of motor {motor['name']}'s CAN timeout "
+                            f"(motor_types.{motor['type']}.can_timeout_s = {timeout_s:g} s): at "
+                            f"{control['rate_hz']:g} Hz one missed deadline leaves it {2 * period_us * 1e-3:g} ms "
+                            f"without a command and its firmware zeros kp, kd and torque (limp); raise the rate "
+                            f"or the firmware's CAN_TIMEOUT")
         key = (motor["bus"], motor["can_id"])
         if key in seen:
             raise ctx.error(("motors", i, "can_id"),
@@ -437,6 +445,18 @@ def _read_layers(path: Path, seen: tuple = ()) -> tuple[dict, Context]:
     return data, Context(str(path), lines)
 
 
+def _fill_builtin_motor_types(data: dict) -> None:
+    """``motor_types`` entries named like a built-in type override only the fields they give (a motor
+    flashed with another CAN_TIMEOUT: ``{beltarm-6nm: {can_timeout_s: 0.25}}``); the rest is the built-in's."""
+    types = data.get("motor_types")
+    if not isinstance(types, dict):
+        return
+    for name, given in types.items():
+        if name in BUILTIN_MOTOR_TYPES and isinstance(given, dict):
+            builtin = BUILTIN_MOTOR_TYPES[name]
+            types[name] = {**{k: builtin[k] for k in MOTOR_TYPE.fields}, **given}
+
+
 def load_config(path: str | Path | None = None) -> ArmConfig:
     """Load and validate an arm description; also checks its URDF and structure matrix."""
     # Imported here: both build on the validated data (and the belt graph needs this module's errors).
@@ -445,6 +465,7 @@ def load_config(path: str | Path | None = None) -> ArmConfig:
 
     path = Path(path or DEFAULT_CONFIG).resolve()
     data, ctx = _read_layers(path)
+    _fill_builtin_motor_types(data)
     data = SCHEMA.check(data, (), ctx)
     data["motor_types"] = {**{k: dict(v) for k, v in BUILTIN_MOTOR_TYPES.items()}, **data["motor_types"]}
     for name, motor_type in data["motor_types"].items():

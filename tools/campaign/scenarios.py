@@ -208,14 +208,23 @@ def _states(goals) -> list:
             for g in goals]
 
 
+END_TICKS = 20      # the run's end pose: the median error over its last this many tracking ticks
+
+
 def _run(rig: Rig, timeout_s=10.0) -> dict:
     """The trajectory run to its end; ``result["truth"]``: the daemon's measured joint angles against the
-    plant's truth (the simulator's own stream) over the run's tracking ticks (``estimate_against_truth``)."""
+    plant's truth (the simulator's own stream) over the run's tracking ticks (``estimate_against_truth``);
+    ``result["end_error_rad"]``: the median of |measured - reference| over the last ``END_TICKS`` of them
+    (the report's final error is one tick's: a reply lost or late there is the estimate's, not the pose's)."""
     m, t = rig.log.mark(), rig.truth_mark()
     result = rig.client.run(TRAJECTORY, wait=True, timeout_s=timeout_s)
     time.sleep(0.05)
     rec = rig.log.array(m)
-    result["truth"] = rig.estimate_against_truth(rec, rec["mode"] == MODES["TRACKING"], t)
+    tracking = rec["mode"] == MODES["TRACKING"]
+    result["truth"] = rig.estimate_against_truth(rec, tracking, t)
+    end = rec[tracking][-END_TICKS:]
+    error = np.linalg.norm(end["joint_angle"].astype(float) - end["reference_joint_angle"].astype(float), axis=1)
+    result["end_error_rad"] = float(np.median(error)) if len(end) else math.nan
     return result
 
 
@@ -240,12 +249,13 @@ def loss_1pct(c: Campaign):
     bound_rms = max(5e-3, 1.5 * b["rms_error_rad"])
     tb, tr = base["truth"], lossy["truth"]      # the measured state against the plant's truth
     bound_truth = max(3e-3, 2.0 * tb["rms_rad"])
-    held = (r["rms_error_rad"] <= bound_rms and r["final_error_rad"] <= b["final_error_rad"] + 1e-3
+    held = (r["rms_error_rad"] <= bound_rms and lossy["end_error_rad"] <= base["end_error_rad"] + 1e-3
             and tr["rms_rad"] <= bound_truth
             and s["mode"] == "HOLD" and dropped > 0 and missing >= dropped)
     return held, (f"rms {r['rms_error_rad'] * 1e3:.2f} mrad (no loss {b['rms_error_rad'] * 1e3:.2f}, bound "
-                  f"{bound_rms * 1e3:.1f}), final {r['final_error_rad'] * 1e3:.2f} mrad (no loss "
-                  f"{b['final_error_rad'] * 1e3:.2f}); measured vs the plant's truth rms {tr['rms_rad'] * 1e3:.2f} mrad "
+                  f"{bound_rms * 1e3:.1f}), end (median of the last {END_TICKS} ticks) "
+                  f"{lossy['end_error_rad'] * 1e3:.2f} mrad (no loss {base['end_error_rad'] * 1e3:.2f}, bound +1.0), "
+                  f"final tick {r['final_error_rad'] * 1e3:.2f} (no loss {b['final_error_rad'] * 1e3:.2f}); measured vs the plant's truth rms {tr['rms_rad'] * 1e3:.2f} mrad "
                   f"(no loss {tb['rms_rad'] * 1e3:.2f}, bound {bound_truth * 1e3:.1f}); "
                   f"{dropped} replies dropped, {missing} missing counted; "
                   f"{s['mode']}")
@@ -903,16 +913,14 @@ KILL_STOP_S = 0.1                      # this + the arm's top joint speed at the
 
 
 def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool, str]:
-    from beltarmd.description.config import BUILTIN_MOTOR_TYPES, load_config
+    from beltarmd.description.config import load_config
     from beltarmd.io.can.unixcan import ENV_DIR
     from beltarmd.io.zenoh_link import open_session, session_config
     from beltarmd.sim.process import SimProcess
     from beltarmd.sim.truth import TruthLog
 
     from .harness import free_port, write_config
-    flash = ("firmware", "P_MAX", "V_MAX", "KP_MAX", "KD_MAX", "I_MAX", "KT", "GR", "T_MAX")   # the YAML's keys
-    motor_type = {**{k: BUILTIN_MOTOR_TYPES["beltarm-6nm"][k] for k in flash}, "can_timeout_s": can_timeout_s}
-    overrides = {"motor_types": {"beltarm-6nm": motor_type}, "control": {"cpu": 0}}
+    overrides = {"motor_types": {"beltarm-6nm": {"can_timeout_s": can_timeout_s}}, "control": {"cpu": 0}}
     c.stop_shared()
     where = c.workdir / f"sigkill-{'motion' if mid_motion else 'hold'}-{can_timeout_s * 1e3:g}ms"
     where.mkdir(parents=True, exist_ok=True)

@@ -43,10 +43,10 @@ from pathlib import Path
 import zenoh
 
 from .errors import BeltarmError, ConfigError
-from .io.zenoh_link import JSON_ENCODING, STATE_DTYPE, decode_state, key, open_session, session_config
+from .io.zenoh_interface import JSON_ENCODING, STATE_DTYPE, decode_state, key, open_session, session_config
 from .io.zenoh_security import certificate_common_name, check_endpoints, tls_link
 
-DEFAULT_ENDPOINT = "local"    # the daemon's default listener: a socket only this user reaches (zenoh_link.local_socket)
+DEFAULT_ENDPOINT = "local"    # the daemon's default listener: a socket only this user reaches (zenoh_interface.local_socket)
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
 EARLY_POLL_S = 0.2                  # a wait polls its goal this often until shortly before its expected end
 COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")    # what the daemon remembers per client
@@ -253,7 +253,7 @@ class Client:
         try:
             reply = self.request(name, timeout_s, **args)
             if name in COMMANDS:
-                # answered in time: the daemon counted it (one the link refused, it did not: then this count
+                # answered in time: the daemon counted it (one the gateway refused, it did not: then this count
                 # runs ahead until the next status, and a late answer is missed, never mistaken)
                 self._last_command_n += 1
         except QueryTimedOut as exc:
@@ -392,7 +392,7 @@ class Client:
         return StateStream(self, seconds)
 
     def states(self, seconds: float | None = None):
-        """Decoded state messages (dicts, see ``beltarmd.io.zenoh_link``) for ``seconds`` (None: forever),
+        """Decoded state messages (dicts, see ``beltarmd.io.zenoh_interface``) for ``seconds`` (None: forever),
         every one of them, in order: a reader slower than the stream falls behind it (see :meth:`newest_states`)."""
         inbox: queue.SimpleQueue = queue.SimpleQueue()
         sub = self.subscribe_state(inbox.put)

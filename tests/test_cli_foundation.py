@@ -1,4 +1,4 @@
-"""The command-line contract of `beltarm transmission` and `beltarm modes`."""
+"""The command-line contract of `beltarm transmission` and `beltarm vibration-modes`."""
 from __future__ import annotations
 
 import json
@@ -33,7 +33,7 @@ def test_transmission_table():
 
 def test_modes_json_and_plot(tmp_path):
     png = tmp_path / "modes.png"
-    out = json.loads(beltarm("modes", "--samples", "300", "--seed", "1", "--plot", str(png), "--json"))
+    out = json.loads(beltarm("vibration-modes", "--samples", "300", "--seed", "1", "--plot", str(png), "--json"))
     assert out["samples"] == 300 and len(out["min_hz"]) == 4 and len(out["max_hz"]) == 4
     assert all(lo <= hi for lo, hi in zip(out["min_hz"], out["max_hz"]))
     assert out["min_hz"] == sorted(out["min_hz"])
@@ -41,8 +41,8 @@ def test_modes_json_and_plot(tmp_path):
 
 
 def test_modes_without_payload_are_higher():
-    heavy = json.loads(beltarm("modes", "--samples", "200", "--json"))
-    light = json.loads(beltarm("modes", "--samples", "200", "--payload", "0", "--json"))
+    heavy = json.loads(beltarm("vibration-modes", "--samples", "200", "--json"))
+    light = json.loads(beltarm("vibration-modes", "--samples", "200", "--payload", "0", "--json"))
     assert light["min_hz"][0] > heavy["min_hz"][0]
 
 
@@ -50,6 +50,6 @@ def test_modes_with_replacement_urdf(tmp_path):
     text = (REPO / "config" / "beltarm.urdf").read_text().replace('<mass value="0.78"/>', '<mass value="1.56"/>')
     urdf = tmp_path / "heavy.urdf"
     urdf.write_text(text)
-    heavy = json.loads(beltarm("modes", "--samples", "200", "--urdf", str(urdf), "--json"))
-    base = json.loads(beltarm("modes", "--samples", "200", "--json"))
+    heavy = json.loads(beltarm("vibration-modes", "--samples", "200", "--urdf", str(urdf), "--json"))
+    base = json.loads(beltarm("vibration-modes", "--samples", "200", "--json"))
     assert heavy["min_hz"][0] < base["min_hz"][0]

@@ -14,7 +14,7 @@ from conftest import REPO
 
 from beltarmd.description.config import load_config
 from beltarmd.errors import ConfigError
-from beltarmd.io.zenoh_link import zenoh_error_text
+from beltarmd.io.zenoh_interface import zenoh_error_text
 from beltarmd.model.arm import load_arm
 
 VENV_BIN = __import__("pathlib").Path(sys.executable).parent
@@ -63,14 +63,14 @@ def test_another_urdf_without_the_tool_frame(tmp_path):
 
 def test_cli_commands_take_another_urdf_and_tool_frame(tmp_path):
     urdf = _urdf_without_tool(tmp_path)
-    modes = run(sys.executable, "-m", "beltarmd.cli.beltarm", "modes", "--samples", "50", "--urdf", str(urdf),
+    modes = run(sys.executable, "-m", "beltarmd.cli.beltarm", "vibration-modes", "--samples", "50", "--urdf", str(urdf),
                 "--payload", "0", "--json")
     assert modes.returncode == 0, modes.stderr
-    named = run(sys.executable, "-m", "beltarmd.cli.beltarm", "modes", "--samples", "50", "--urdf", str(urdf),
+    named = run(sys.executable, "-m", "beltarmd.cli.beltarm", "vibration-modes", "--samples", "50", "--urdf", str(urdf),
                 "--tool-frame", "tcp", "--json")
     assert named.returncode == 0, named.stderr
     assert json.loads(named.stdout)["min_hz"][0] < json.loads(modes.stdout)["min_hz"][0]   # 1 kg payload
-    refused = run(sys.executable, "-m", "beltarmd.cli.beltarm", "modes", "--urdf", str(urdf))
+    refused = run(sys.executable, "-m", "beltarmd.cli.beltarm", "vibration-modes", "--urdf", str(urdf))
     assert refused.returncode == 2 and "--tool-frame" in refused.stderr and "Traceback" not in refused.stderr
     fmu = run(sys.executable, "-m", "beltarmd.cli.beltarm", "fmu", "build", "--urdf", str(urdf), "--payload", "0",
               "--output", str(tmp_path / "other.fmu"))

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from beltarmd.control.goals import MovePlanner, validate_joint_goal
+from beltarmd.control.goals import JerkLimitedMoves, validate_joint_goal
 from beltarmd.description.config import load_config
 from beltarmd.errors import GoalError
 
@@ -14,7 +14,7 @@ def control():
 
 @pytest.fixture(scope="module")
 def planner(control):
-    return MovePlanner(control)
+    return JerkLimitedMoves(control)
 
 
 def limits(control):

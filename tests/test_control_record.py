@@ -3,10 +3,10 @@ else; the record's bytes are the state message."""
 import numpy as np
 
 from beltarmd.control.controller import Controller
-from beltarmd.control.modes import Mode
+from beltarmd.control.operating_modes import Mode
 from beltarmd.control.record import (COMMAND_ROWS, FLAG_ENABLE, FLAG_FAULT, FLAG_REPLY_MISSING, OUTPUT_ROWS,
                                      TICK_DTYPE, TickRecord)
-from beltarmd.io.zenoh_link import decode_state
+from beltarmd.io.zenoh_interface import decode_state
 
 
 def measured(arm, theta, theta_dot=np.zeros(4), t_s=0.0) -> TickRecord:

@@ -17,8 +17,8 @@ import pinocchio as pin
 import pytest
 
 from beltarmd.client import Client, Refused
-from beltarmd.control.goals import MovePlanner
-from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, STATE_DTYPE, decode_state
+from beltarmd.control.goals import JerkLimitedMoves
+from beltarmd.io.zenoh_interface import FLAG_MOTORS_ON, STATE_DTYPE, decode_state
 from beltarmd.planning.library import Trajectory, load_trajectory, save_trajectory
 from beltarmd.sim.truth import TruthLog, estimate_against_truth, tracking_against_truth, truth_at
 
@@ -33,7 +33,7 @@ def free_endpoint() -> str:
 
 def small_trajectory(arm, path, q0, qf):
     """A jerk-limited move as a joint-space trajectory file: inverse-dynamics feed-forward, PD gains."""
-    move = MovePlanner(arm.config["control"]).plan(q0, np.zeros(4), np.zeros(4), qf)
+    move = JerkLimitedMoves(arm.config["control"]).plan(q0, np.zeros(4), np.zeros(4), qf)
     dt = 1e-3
     n = int(np.ceil(move.duration_s / dt)) + 50
     q, v, a = np.zeros((n + 1, 4)), np.zeros((n + 1, 4)), np.zeros((n + 1, 4))
@@ -156,7 +156,7 @@ def test_goto_reaches_and_cli_status(daemon, client):
     # every key the README documents for `status`
     assert set(s) >= {"mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                       "motor_torque_cmd", "faults", "goal", "loop", "bus", "filter", "realtime", "queries_refused",
-                      "link_messages_dropped"}
+                      "gateway_messages_dropped"}
     assert set(s["loop"]) >= {"rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us",
                               "compute_p99_us"}
     assert s["loop"]["rate_hz"] == 1000.0 and s["loop"]["ticks"] > 500
@@ -311,7 +311,7 @@ def test_watchdog_then_sigterm_stops_safely_within_2s(daemon, client):
         time.sleep(0.05)
         t0 = time.monotonic()
         daemon.proc.send_signal(signal.SIGTERM)
-        # the process's end (closing zenoh in the link process, normal priority) is not real time: only
+        # the process's end (closing zenoh in the gateway process, normal priority) is not real time: only
         # checked not to hang; the safe stop is, on the loop's stamps (CLOCK_MONOTONIC, as t0)
         assert daemon.proc.wait(timeout=30) == 0
         sub.undeclare()

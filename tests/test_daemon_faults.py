@@ -4,7 +4,7 @@ import time
 import numpy as np
 import pytest
 
-from beltarmd.control.modes import Mode
+from beltarmd.control.operating_modes import Mode
 from beltarmd.control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
 from beltarmd.daemon.faults import FaultMonitor
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from beltarmd.control.controller import Controller
-from beltarmd.control.modes import Mode
+from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon.loop import ControlLoop
 from beltarmd.daemon.realtime import LatencyHistogram
-from beltarmd.io.zenoh_link import decode_state
+from beltarmd.io.zenoh_interface import decode_state
 from daemon_fakes import RigidArmBus
 
 
@@ -74,7 +74,7 @@ def test_silent_motor_faults_then_damps_and_disables(loop):
     loop.bus.silent = {2}
     t.join(10)
     c = loop.controller
-    assert c.mode is Mode.FAULT and "motor m3: no reply" in c.modes.faults[0]
+    assert c.mode is Mode.FAULT and "motor m3: no reply" in c.mode_machine.faults[0]
     assert not c.motors_on and loop.bus.frames["disable"] == 1     # damping over: motors off
 
 

@@ -7,7 +7,7 @@ import pytest
 import yaml
 
 from beltarmd.client import Client
-from beltarmd.control.goals import MovePlanner
+from beltarmd.control.goals import JerkLimitedMoves
 from test_daemon_e2e import Daemon
 
 PLAN_FIELDS = ("profile", "used", "planned_duration_s", "planning_ms", "predicted_motor_loss_J",
@@ -67,7 +67,7 @@ def test_time_goto_is_shorter_than_the_smooth_move(client, config):
     ready(client)
     start = np.array(client.status()["reference_joint_angle"])
     goal = np.array([-0.6, 0.4, -0.5, -0.4])
-    smooth = MovePlanner(config["control"]).plan(start, np.zeros(4), np.zeros(4), goal).duration_s
+    smooth = JerkLimitedMoves(config["control"]).plan(start, np.zeros(4), np.zeros(4), goal).duration_s
     reply = client.goto(goal.tolist(), profile="time")
     assert reply["ok"] and reply["plan"]["used"] == "time", reply
     assert reply["plan"]["planned_duration_s"] < 0.8 * smooth

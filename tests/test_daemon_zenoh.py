@@ -1,4 +1,4 @@
-"""The zenoh interface: session config, the state encoding, queries and liveliness between a DaemonLink
+"""The zenoh interface: session config, the state encoding, queries and liveliness between a DaemonServer
 and the Client (a stand-in answers; no control loop)."""
 import json
 import socket
@@ -11,7 +11,7 @@ import pytest
 from beltarmd.client import Client, ClientError, NoReply
 from beltarmd.errors import ConfigError
 from beltarmd.control.record import TickRecord
-from beltarmd.io.zenoh_link import STATE_DTYPE, STATE_ENCODING, DaemonLink, decode_state, session_config
+from beltarmd.io.zenoh_interface import STATE_DTYPE, STATE_ENCODING, DaemonServer, decode_state, session_config
 
 
 def free_endpoint() -> str:
@@ -64,7 +64,7 @@ def test_queries_state_and_client_liveliness(config):
         asked.append((name, args))
         respond({"ok": False, "reason": "test refuses goto"} if name == "goto" else {"ok": True, "mode": "HOLD"})
 
-    link = DaemonLink(config, answer, gone.append, listen=[endpoint])
+    server = DaemonServer(config, answer, gone.append, listen=[endpoint])
     try:
         client = Client(endpoint, arm_id=config.arm_id, timeout_s=2.0, client_id="tester", raise_refused=False)
         assert client.status() == {"ok": True, "mode": "HOLD"}
@@ -78,7 +78,7 @@ def test_queries_state_and_client_liveliness(config):
         sub = client.subscribe_state(got.append)
         time.sleep(0.3)
         for k in range(50):
-            link.publish(state_record(k, k + 1, k).tobytes())
+            server.publish(state_record(k, k + 1, k).tobytes())
         deadline = time.monotonic() + 2
         while len(got) < 50 and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -90,26 +90,26 @@ def test_queries_state_and_client_liveliness(config):
             time.sleep(0.01)
         assert gone == ["tester"]
     finally:
-        link.close()
+        server.close()
 
 
 def test_bad_payload_is_refused_with_a_reason(config):
     endpoint = free_endpoint()
-    link = DaemonLink(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
+    server = DaemonServer(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
     try:
         client = Client(endpoint, arm_id=config.arm_id, liveliness=False, raise_refused=False)
         replies = list(client.session.get(f"beltarm/{config.arm_id}/goto", payload=b"[1, 2]", timeout=2))
         assert json.loads(replies[0].ok.payload.to_string())["reason"].startswith("goto: payload is not a JSON object")
         client.close()
     finally:
-        link.close()
+        server.close()
 
 
 def test_no_daemon_is_a_clear_error(config):
     with pytest.raises(ClientError, match="cannot reach a beltarmd at tcp/127.0.0.1"):
         Client(free_endpoint(), timeout_s=0.3, liveliness=False)
     endpoint = free_endpoint()                        # a zenoh peer, but no daemon for this arm
-    link = DaemonLink(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
+    server = DaemonServer(config, lambda n, a, respond: respond({"ok": True}), listen=[endpoint])
     try:
         client = Client(endpoint, arm_id="arm2", timeout_s=30.0, liveliness=False, raise_refused=False)
         with pytest.raises(NoReply, match="no beltarmd answered beltarm/arm2/status") as caught:
@@ -119,4 +119,4 @@ def test_no_daemon_is_a_clear_error(config):
         assert "the query ended after" in str(caught.value) and "within 30 s" not in str(caught.value)
         client.close()
     finally:
-        link.close()
+        server.close()

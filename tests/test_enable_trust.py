@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from beltarmd.control.modes import Mode
+from beltarmd.control.operating_modes import Mode
 from beltarmd.planning.library import load_trajectory
 from sim_support import LockStep
 
@@ -91,7 +91,7 @@ def test_estop_reset_enable_from_the_end_pose_holds_or_refuses_with_the_reason(c
         if reply["ok"]:
             assert reply["mode"] == "HOLD"
             rig.ticks(300)
-            assert rig.controller.mode is Mode.HOLD, rig.controller.modes.faults
+            assert rig.controller.mode is Mode.HOLD, rig.controller.mode_machine.faults
         else:
             assert reply["reason"].startswith("motor ") and "enable needs valid replies" in reply["reason"], reply
     finally:

@@ -22,7 +22,7 @@ from campaign.harness import (DaemonProcess, connect, free_port, make_certificat
 from beltarmd.client import ClientError  # noqa: E402
 from beltarmd.description.config import load_config  # noqa: E402
 from beltarmd.plant import ensure_fmu  # noqa: E402
-from beltarmd.io.zenoh_link import session_config  # noqa: E402
+from beltarmd.io.zenoh_interface import session_config  # noqa: E402
 from beltarmd.io.zenoh_security import fleet_access_control, tls_link  # noqa: E402
 
 BELTARMCTL = Path(sys.executable).parent / "beltarmctl"

@@ -1,6 +1,6 @@
 """Malformed query payloads (hypothesis): every one is refused with a reason, nothing escapes, estop stops.
 
-First the daemon's query handler alone (``DaemonLink``'s handler with the real controller behind it, no
+First the daemon's query handler alone (``DaemonServer``'s handler with the real controller behind it, no
 network: thousands of cases in seconds), then a short burst against a running daemon over zenoh (the
 campaign's ``fuzzed_payloads`` sends 10 000).
 """
@@ -15,8 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 from campaign.fuzz import fuzz_daemon, generate, malformed  # noqa: E402
 
 from beltarmd.control.controller import Controller  # noqa: E402
-from beltarmd.control.modes import Mode  # noqa: E402
-from beltarmd.io.zenoh_link import QUERIES, DaemonLink, QueryAdmission, payload_problem  # noqa: E402
+from beltarmd.control.operating_modes import Mode  # noqa: E402
+from beltarmd.io.zenoh_interface import QUERIES, DaemonServer, QueryAdmission, payload_problem  # noqa: E402
 
 
 class FakeQuery:
@@ -38,10 +38,10 @@ def handlers(arm):
     controller = Controller(arm)
     controller.handle("enable", {})
     assert controller.mode is Mode.HOLD
-    link = DaemonLink.__new__(DaemonLink)          # the handlers without a session
-    link.admission = QueryAdmission(1e9)
-    link._answer = lambda name, args, respond: respond(controller.handle(name, args))
-    return controller, {name: link._make_handler(name) for name in QUERIES}
+    server = DaemonServer.__new__(DaemonServer)          # the handlers without a session
+    server.admission = QueryAdmission(1e9)
+    server._answer = lambda name, args, respond: respond(controller.handle(name, args))
+    return controller, {name: server._make_handler(name) for name in QUERIES}
 
 
 def test_every_malformed_payload_is_refused_with_a_reason(handlers, arm):

@@ -11,7 +11,7 @@ import pytest
 from beltarmd.cli.beltarm import main
 from beltarmd.cli.cmd_plot import RunData, reference_error, run_from_recording
 from beltarmd.control.controller import Controller
-from beltarmd.control.modes import Mode
+from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon.recorder import Recorder
 from beltarmd.control.record import TickRecord
 from beltarmd.planning.library import Trajectory, save_trajectory

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from beltarmd.control.modes import Mode
+from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon import bringup
 from beltarmd.daemon.check import check_config
 from beltarmd.description.calibration import calibration_needed, read_calibration
@@ -170,7 +170,7 @@ def test_calibrate_finds_the_offsets_then_the_daemon_enables_holds_and_reaches_a
         reply = rig.ask("enable")
         assert reply["ok"] and reply["mode"] == "HOLD", reply
         rig.ticks(300)
-        assert rig.controller.mode is Mode.HOLD, rig.controller.modes.faults
+        assert rig.controller.mode is Mode.HOLD, rig.controller.mode_machine.faults
         np.testing.assert_allclose(rig.sim.truth()["joint_angle"], 0.0, atol=0.02)
         goal = [0.3, -0.2, 0.3, 0.4]
         reply = rig.ask("goto", {"joint_angle": goal, "received_s": 0.0})
@@ -179,7 +179,7 @@ def test_calibrate_finds_the_offsets_then_the_daemon_enables_holds_and_reaches_a
             rig.ticks(100)
             if rig.controller.mode is Mode.HOLD:
                 break
-        assert rig.controller.mode is Mode.HOLD, (rig.controller.mode, rig.controller.modes.faults)
+        assert rig.controller.mode is Mode.HOLD, (rig.controller.mode, rig.controller.mode_machine.faults)
         np.testing.assert_allclose(rig.sim.truth()["joint_angle"], goal, atol=0.02)
     finally:
         rig.close()

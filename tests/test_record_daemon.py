@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from beltarmd.io.zenoh_link import STATE_DTYPE
+from beltarmd.io.zenoh_interface import STATE_DTYPE
 from beltarmd.client import Client, ClientError
 from beltarmd.daemon.recorder import TRUTH_DTYPE, read_recording
 

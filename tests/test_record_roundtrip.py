@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from beltarmd.io.zenoh_link import STATE_DTYPE
+from beltarmd.io.zenoh_interface import STATE_DTYPE
 from beltarmd.control.controller import Controller
-from beltarmd.control.modes import Mode
+from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon import recorder as recorder_module
 from beltarmd.daemon.recorder import SCHEMAS, Recorder, read_recording
 from beltarmd.errors import BeltarmError
 from beltarmd.control.record import TickRecord
-from beltarmd.io.zenoh_link import STATE_DTYPE
+from beltarmd.io.zenoh_interface import STATE_DTYPE
 
 JSON_TYPES = {"integer": int, "number": (int, float), "string": str, "array": list, "object": dict,
               "null": type(None)}

@@ -25,7 +25,7 @@ from campaign.harness import (DaemonProcess, connect, free_port, make_certificat
 
 from beltarmd.client import Client, ClientError  # noqa: E402
 from beltarmd.errors import BeltarmError, ConfigError  # noqa: E402
-from beltarmd.io.zenoh_link import STATE_DTYPE, key, session_config  # noqa: E402
+from beltarmd.io.zenoh_interface import STATE_DTYPE, key, session_config  # noqa: E402
 from beltarmd.io.zenoh_security import tls_link  # noqa: E402
 from beltarmd.sim.truth import truth_key  # noqa: E402
 

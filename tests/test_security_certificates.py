@@ -83,7 +83,7 @@ def test_a_same_ca_certificate_without_client_auth_gets_no_operator_rights(certs
     import zenoh
 
     from campaign.harness import DaemonProcess, connect, wait_ready
-    from beltarmd.io.zenoh_link import key, session_config
+    from beltarmd.io.zenoh_interface import key, session_config
     cert, private_key = certs["daemon"]
     config = write_config(tmp_path, "arm1", {"security": {
         "tls": {"root_ca_certificate": certs["ca"], "certificate": cert, "private_key": private_key},

@@ -11,7 +11,7 @@ import pytest
 from beltarmd.daemon.check import check_config
 from beltarmd.description.config import load_config
 from beltarmd.errors import ConfigError
-from beltarmd.io.zenoh_link import LOCAL_DIR_ENV, resolve_endpoints
+from beltarmd.io.zenoh_interface import LOCAL_DIR_ENV, resolve_endpoints
 from beltarmd.io.zenoh_security import daemon_session_extra
 
 DEFAULT = Path(__file__).resolve().parents[1] / "config" / "beltarm.yaml"
@@ -64,7 +64,7 @@ def test_another_user_cannot_reach_the_default_daemon(local_dir):
     """As the attack: another uid (nobody) connects to the default listener's socket directly (no client of
     ours, no check of its own): the kernel refuses, the directory is this user's, 0700. And a directory
     nobody pre-created for us is refused before the daemon would listen in it."""
-    from beltarmd.io.zenoh_link import open_session, session_config
+    from beltarmd.io.zenoh_interface import open_session, session_config
     config = load_config(DEFAULT)
     session = open_session(session_config(config["zenoh"]), "test")
     try:

@@ -1,7 +1,7 @@
 """Attacks on the query path, each written as the attack: oversized payloads and estop reasons, forged log
-lines, estop and status floods, replies too large for the link, the link process killed. What must hold:
-estop is always applied, nothing a client sends is kept or echoed unbounded, the link never ends on a
-message, and a link that ends is started again with the arm in FAULT until a reset."""
+lines, estop and status floods, replies too large for the gateway, the gateway process killed. What must hold:
+estop is always applied, nothing a client sends is kept or echoed unbounded, the gateway never ends on a
+message, and a gateway that ends is started again with the arm in FAULT until a reset."""
 from __future__ import annotations
 
 import json
@@ -14,16 +14,16 @@ import time
 from pathlib import Path
 
 import pytest
-from test_daemon_link import _children
+from test_daemon_gateway import _children
 from test_record_daemon import BELTARMD, connect, free_endpoint
 
 from beltarmd.bounds import MAX_FAULTS, MAX_QUERY_PAYLOAD, MAX_REASON, printable, reason_prefix
 from beltarmd.control.controller import Controller
-from beltarmd.control.modes import Mode
-from beltarmd.daemon import link as link_module
+from beltarmd.control.operating_modes import Mode
+from beltarmd.daemon import gateway as gateway_module
 from beltarmd.daemon.events import EventLog
-from beltarmd.daemon.link import Forwarder, LinkProcess, Receiver
-from beltarmd.io.zenoh_link import QUERIES, DaemonLink, QueryAdmission
+from beltarmd.daemon.gateway import Forwarder, GatewayProcess, Receiver
+from beltarmd.io.zenoh_interface import QUERIES, DaemonServer, QueryAdmission
 
 
 class FakeQuery:
@@ -41,24 +41,24 @@ class FakeQuery:
 
 
 class Rig:
-    """The link's query handlers in front of the real controller, the events logged (no network)."""
+    """The gateway's query handlers in front of the real controller, the events logged (no network)."""
 
     def __init__(self, arm, admission=None):
         self.controller = Controller(arm)
         self.events = EventLog()
-        self.controller.modes.on_change = self.events.on_mode_change
-        self.controller.modes.on_note = self.events.on_note
+        self.controller.mode_machine.on_change = self.events.on_mode_change
+        self.controller.mode_machine.on_note = self.events.on_note
         self.controller.handle("enable", {})
         self.forwarded = []
-        link = DaemonLink.__new__(DaemonLink)          # the handlers without a session
-        link.admission = admission or QueryAdmission(1e9, estop_rate_hz=1e9, client_estop_rate_hz=1e9)
+        server = DaemonServer.__new__(DaemonServer)          # the handlers without a session
+        server.admission = admission or QueryAdmission(1e9, estop_rate_hz=1e9, client_estop_rate_hz=1e9)
 
         def answer(name, args, respond):
             self.forwarded.append(name)
             respond(self.events.observe(lambda n, a, _: self.controller.handle(n, a))(name, args, 0.0))
-        link._answer = answer
-        self.link = link
-        self.handler = {name: link._make_handler(name) for name in QUERIES}
+        server._answer = answer
+        self.gateway = server
+        self.handler = {name: server._make_handler(name) for name in QUERIES}
 
     def damped(self) -> None:
         """The fault's damping over (the controller's time moves by ticks, none here)."""
@@ -84,13 +84,13 @@ def test_a_10_MB_estop_is_applied_with_its_reason_cut(rig):
     reply, _ = rig.ask("estop", _estop("stop now " + "x" * 10_000_000))
     assert reply["ok"] and reply["mode"] == "FAULT" and "payload of" in reply["payload_ignored"]
     assert rig.controller.mode is Mode.FAULT
-    (fault,) = rig.controller.modes.faults
+    (fault,) = rig.controller.mode_machine.faults
     assert fault.startswith("stop now xxx") and len(fault) <= MAX_REASON
 
 
 def test_an_estop_payload_over_the_limit_without_a_reason_still_stops(rig):
     reply, _ = rig.ask("estop", b"[" * (MAX_QUERY_PAYLOAD + 1))
-    assert reply["ok"] and rig.controller.mode is Mode.FAULT and rig.controller.modes.faults == ["estop"]
+    assert reply["ok"] and rig.controller.mode is Mode.FAULT and rig.controller.mode_machine.faults == ["estop"]
 
 
 def test_100_estops_with_900_kB_reasons_keep_faults_and_log_bounded(rig, caplog):
@@ -99,14 +99,14 @@ def test_100_estops_with_900_kB_reasons_keep_faults_and_log_bounded(rig, caplog)
         reply, text = rig.ask("estop", _estop(f"{i} " + "y" * 900_000))
         assert reply["ok"] and reply["mode"] == "FAULT" and len(text) < 2000
     rig.events.drain()
-    faults = rig.controller.modes.faults
+    faults = rig.controller.mode_machine.faults
     assert len(faults) == MAX_FAULTS and all(len(f) <= MAX_REASON for f in faults)
     assert faults[0].startswith("0 ") and faults[-1].startswith("99 ")     # the first and the newest kept
-    assert rig.controller.modes.faults_dropped == 100 - MAX_FAULTS
+    assert rig.controller.mode_machine.faults_dropped == 100 - MAX_FAULTS
     logged = sum(len(r.getMessage()) for r in caplog.records)
     assert logged < 100 * (MAX_REASON + 100), logged
     rig.damped()
-    assert rig.controller.handle("reset", {})["ok"] and rig.controller.modes.faults == []
+    assert rig.controller.handle("reset", {})["ok"] and rig.controller.mode_machine.faults == []
 
 
 def test_an_estop_reason_cannot_forge_a_log_line(rig, caplog):
@@ -117,8 +117,8 @@ def test_an_estop_reason_cannot_forge_a_log_line(rig, caplog):
     lines = [r.getMessage() for r in caplog.records]
     assert lines and all("\n" not in line and "\x1b" not in line and "\u202e" not in line for line in lines)
     assert any("x\\n2026-12-23" in line and "\\x1b[2K\\u202e" in line for line in lines), lines
-    assert rig.controller.modes.faults == [printable(forged)]
-    assert "\n" not in rig.controller.modes.faults[0]
+    assert rig.controller.mode_machine.faults == [printable(forged)]
+    assert "\n" not in rig.controller.mode_machine.faults[0]
 
 
 def test_an_estop_flood_keeps_the_arm_stopped_at_a_bounded_cost(arm, caplog):
@@ -129,7 +129,7 @@ def test_an_estop_flood_keeps_the_arm_stopped_at_a_bounded_cost(arm, caplog):
         assert reply["ok"] and reply["mode"] == "FAULT"
     rig.events.drain()
     assert rig.controller.mode is Mode.FAULT
-    assert rig.forwarded.count("estop") < 100 and rig.link.admission.coalesced > 1900
+    assert rig.forwarded.count("estop") < 100 and rig.gateway.admission.coalesced > 1900
     assert len(caplog.records) < 30, len(caplog.records)
     # the operator resets once the flood stops; the next estop is applied, not coalesced
     rig.damped()
@@ -182,34 +182,34 @@ def test_the_reason_of_an_oversized_estop_is_read_from_its_start():
     assert reason_prefix(b'{"x": 1}') is None
 
 
-# ------------------------------------------------------------------ the link's framing
-def test_a_reply_too_large_for_the_link_is_an_error_reply():
+# ------------------------------------------------------------------ the gateway's framing
+def test_a_reply_too_large_for_the_gateway_is_an_error_reply():
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-    handle = LinkProcess.__new__(LinkProcess)
+    handle = GatewayProcess.__new__(GatewayProcess)
     handle.sock, handle._send_lock = ours, __import__("threading").Lock()
     handle._answer = lambda name, args, received_s: {"ok": True, "faults": ["z" * (2 << 20)]}
     handle._handle({"id": 7, "name": "status", "args": {}, "received_s": 0.0})
     tag, body = Receiver(theirs).next()
     message = json.loads(body)
     assert tag == b"R" and message["id"] == 7 and message["reply"]["ok"] is False
-    assert "larger than the link carries" in message["reply"]["reason"]
+    assert "larger than the gateway carries" in message["reply"]["reason"]
     ours.close(), theirs.close()
 
 
 def test_a_cut_off_or_malformed_datagram_is_dropped_and_the_next_read(monkeypatch):
-    monkeypatch.setattr(link_module, "MAX_MESSAGE", 1024)
+    monkeypatch.setattr(gateway_module, "MAX_MESSAGE", 1024)
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     receiver = Receiver(theirs)
     ours.send(b"R" + b"x" * 4096)
     ours.send(b"R" + json.dumps({"id": 1, "reply": {"ok": True}, "err": False}).encode())
     assert receiver.next() == (None, b"") and receiver.truncated == 1
     tag, body = receiver.next()
-    assert tag == b"R" and link_module.parse(body, "a reply")["id"] == 1
-    assert link_module.parse(b"{not json", "a reply") is None and link_module.parse(b"[1]", "a reply") is None
+    assert tag == b"R" and gateway_module.parse(body, "a reply")["id"] == 1
+    assert gateway_module.parse(b"{not json", "a reply") is None and gateway_module.parse(b"[1]", "a reply") is None
     ours.close(), theirs.close()
 
 
-def test_an_estop_the_link_cannot_carry_is_sent_without_its_arguments():
+def test_an_estop_the_gateway_cannot_carry_is_sent_without_its_arguments():
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 64 * 1024)
     forwarder, receiver = Forwarder(ours), Receiver(theirs)
@@ -221,12 +221,12 @@ def test_an_estop_the_link_cannot_carry_is_sent_without_its_arguments():
 
 
 # ------------------------------------------------------------------ against a running daemon
-def _link_pid(pid: int) -> int:
-    (link_pid,) = [p for p in _children(pid) if b"beltarmd.daemon.link" in open(f"/proc/{p}/cmdline", "rb").read()]
-    return link_pid
+def _gateway_pid(pid: int) -> int:
+    (gateway_pid,) = [p for p in _children(pid) if b"beltarmd.daemon.gateway" in open(f"/proc/{p}/cmdline", "rb").read()]
+    return gateway_pid
 
 
-def test_two_600_kB_estops_then_status_and_a_killed_link_is_started_again(tmp_path):
+def test_two_600_kB_estops_then_status_and_a_killed_gateway_is_started_again(tmp_path):
     endpoint = free_endpoint()
     log = tmp_path / "beltarmd.log"
     with open(log, "w") as out:
@@ -235,29 +235,29 @@ def test_two_600_kB_estops_then_status_and_a_killed_link_is_started_again(tmp_pa
     client = None
     try:
         client = connect(endpoint, proc)
-        link_pid = _link_pid(proc.pid)
+        gateway_pid = _gateway_pid(proc.pid)
         for _ in range(2):
             reply = client.request("estop", reason="r" * 600_000)
             assert reply["ok"] and reply["mode"] == "FAULT", reply
         status = client.status()
-        assert status["ok"] and status["mode"] == "FAULT" and status["link_restarts"] == 0
+        assert status["ok"] and status["mode"] == "FAULT" and status["gateway_restarts"] == 0
         reply = client.request("estop", reason="big " + "r" * 10_000_000)       # over zenoh, 10 MB
         assert reply["ok"] and reply["mode"] == "FAULT" and "payload of" in reply["payload_ignored"], reply
         refusal = client.request("list", **{"k" * 10_000_000: 1})
         assert refusal["ok"] is False and len(json.dumps(refusal)) < 1000
         assert all(len(f) <= MAX_REASON for f in status["faults"]), [len(f) for f in status["faults"]]
-        assert _link_pid(proc.pid) == link_pid
-        # the link process killed: a new one answers, the arm stays in FAULT until a reset
-        os.kill(link_pid, signal.SIGKILL)
+        assert _gateway_pid(proc.pid) == gateway_pid
+        # the gateway process killed: a new one answers, the arm stays in FAULT until a reset
+        os.kill(gateway_pid, signal.SIGKILL)
         end = time.monotonic() + 60
-        while "zenoh link process restarted" not in log.read_text():
+        while "zenoh gateway process restarted" not in log.read_text():
             assert time.monotonic() < end and proc.poll() is None, log.read_text()
             time.sleep(0.1)
         client.close()
         client = connect(endpoint, proc)
         status = client.status()
-        assert status["mode"] == "FAULT" and status["link_restarts"] == 1
-        assert any("link process ended" in f for f in status["faults"]), status["faults"]
+        assert status["mode"] == "FAULT" and status["gateway_restarts"] == 1
+        assert any("gateway process ended" in f for f in status["faults"]), status["faults"]
         end = time.monotonic() + 10
         while not (reply := client.reset())["ok"]:          # an operator's reset, once the damping is over
             assert time.monotonic() < end and "damping" in reply["reason"], reply
@@ -311,7 +311,7 @@ def test_a_status_flood_of_one_client_is_refused_beyond_its_rate_and_others_are_
         assert refused and all("too many requests" in r["reason"] for r in refused), refused[:3]
         assert all(r["ok"] for r in mine), [r for r in mine if not r["ok"]][:3]
         status = operator.status()
-        assert status["link_restarts"] == 0 and status["queries_refused"] >= len(refused)
+        assert status["gateway_restarts"] == 0 and status["queries_refused"] >= len(refused)
     finally:
         for c in clients:
             c.close()
@@ -327,7 +327,7 @@ def test_a_flood_of_refused_commands_is_logged_bounded(rig, caplog):
     assert sum("refused enable" in r.getMessage() for r in caplog.records) <= 20
 
 
-def test_the_link_process_runs_without_capabilities_or_real_time(tmp_path):
+def test_the_gateway_process_runs_without_capabilities_or_real_time(tmp_path):
     from beltarmd.daemon.privileges import capabilities_of
     endpoint = free_endpoint()
     proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=subprocess.DEVNULL,
@@ -335,15 +335,15 @@ def test_the_link_process_runs_without_capabilities_or_real_time(tmp_path):
     client = None
     try:
         client = connect(endpoint, proc)
-        link = _link_pid(proc.pid)
-        caps = capabilities_of(link)
+        gateway = _gateway_pid(proc.pid)
+        caps = capabilities_of(gateway)
         assert caps["CapEff"] == caps["CapPrm"] == caps["CapAmb"] == 0, caps
         if os.geteuid() == 0:
             assert caps["CapBnd"] == 0, caps
-        limits = Path(f"/proc/{link}/limits").read_text()
+        limits = Path(f"/proc/{gateway}/limits").read_text()
         assert any(line.startswith("Max realtime priority") and line.split()[3:5] == ["0", "0"]
                    for line in limits.splitlines()), limits
-        assert "NoNewPrivs:\t1" in Path(f"/proc/{link}/status").read_text()
+        assert "NoNewPrivs:\t1" in Path(f"/proc/{gateway}/status").read_text()
     finally:
         if client is not None:
             client.close()
@@ -371,8 +371,8 @@ def test_the_planner_process_runs_without_capabilities_either(tmp_path):
         proc.wait(timeout=30)
 
 
-def test_a_link_that_keeps_ending_stops_the_daemon_with_exit_status_1(tmp_path):
-    from beltarmd.daemon.main import LINK_RESTARTS
+def test_a_gateway_that_keeps_ending_stops_the_daemon_with_exit_status_1(tmp_path):
+    from beltarmd.daemon.main import GATEWAY_RESTARTS
     endpoint = free_endpoint()
     log = tmp_path / "beltarmd.log"
     with open(log, "w") as out:
@@ -380,12 +380,12 @@ def test_a_link_that_keeps_ending_stops_the_daemon_with_exit_status_1(tmp_path):
                                 stderr=subprocess.STDOUT, text=True)
     try:
         connect(endpoint, proc).close()
-        for kill in range(LINK_RESTARTS + 1):
+        for kill in range(GATEWAY_RESTARTS + 1):
             end = time.monotonic() + 60
-            while True:                               # the link process of this round (a new pid each time)
+            while True:                               # the gateway process of this round (a new pid each time)
                 assert time.monotonic() < end, log.read_text()[-3000:]
-                links = [p for p in _children(proc.pid) if b"beltarmd.daemon.link" in _cmdline_bytes(p)]
-                if links and log.read_text().count("zenoh link process restarted") == kill:
+                links = [p for p in _children(proc.pid) if b"beltarmd.daemon.gateway" in _cmdline_bytes(p)]
+                if links and log.read_text().count("zenoh gateway process restarted") == kill:
                     break
                 time.sleep(0.1)
             os.kill(links[0], signal.SIGKILL)

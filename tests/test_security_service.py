@@ -1,4 +1,4 @@
-"""The service unit at least privilege: no capability for any of its processes (the link process faces the
+"""The service unit at least privilege: no capability for any of its processes (the gateway process faces the
 network), bounded real-time and locked-memory limits, a memory ceiling, and systemd's own exposure score
 OK (measured offline where systemd-analyze is installed)."""
 import re

@@ -199,7 +199,7 @@ def _free_port() -> int:
 def test_truth_and_faults_on_zenoh(config, held):
     import zenoh
 
-    from beltarmd.io.zenoh_link import session_config
+    from beltarmd.io.zenoh_interface import session_config
     from beltarmd.sim import decode_truth, truth_key
     from beltarmd.sim.truth import decode_truths
 

@@ -148,10 +148,10 @@ def test_faults_and_truth_are_the_sims_own_keys(daemon):
 
 
 def test_no_sim_special_case_in_the_control_path():
-    """The daemon's control path (loop, link, controller, motor layer) knows nothing of the simulator: no
+    """The daemon's control path (loop, gateway, controller, motor layer) knows nothing of the simulator: no
     sim keys, no import of beltarmd.sim; main.py only starts the hardware process."""
-    for rel in ("beltarmd/daemon/loop.py", "beltarmd/daemon/link.py", "beltarmd/daemon/main.py",
-                "beltarmd/control/controller.py", "beltarmd/io/can/motors.py", "beltarmd/io/zenoh_link.py"):
+    for rel in ("beltarmd/daemon/loop.py", "beltarmd/daemon/gateway.py", "beltarmd/daemon/main.py",
+                "beltarmd/control/controller.py", "beltarmd/io/can/motors.py", "beltarmd/io/zenoh_interface.py"):
         path = REPO / rel
         if not path.exists():
             continue

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from beltarmd.io.zenoh_link import STATE_DTYPE
+from beltarmd.io.zenoh_interface import STATE_DTYPE
 from beltarmd.sim.truth import FIELDS, N_VALUES, decode_truths, tracking_against_truth, truth_of_states
 
 PERIOD = 1e-3

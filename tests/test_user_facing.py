@@ -84,13 +84,13 @@ def _free_endpoint() -> str:
 
 
 class LateDaemon:
-    """A DaemonLink whose ``answer`` is the daemon's (LastCommands around a stand-in): ``late`` names the
+    """A DaemonServer whose ``answer`` is the daemon's (LastCommands around a stand-in): ``late`` names the
     queries it answers only once the client has given up on them (when the client's next query comes), and
     ``never`` those it does not answer at all; ``drop_polls`` goal queries (a wait's polls) go unanswered first."""
 
     def __init__(self, config, late=(), never=(), drop_polls=0, replies=None):
         from beltarmd.daemon.replies import LastCommands
-        from beltarmd.io.zenoh_link import DaemonLink
+        from beltarmd.io.zenoh_interface import DaemonServer
         self.late, self.never, self.drop_polls = set(late), set(never), drop_polls
         self.replies = replies or {}
         self.held = []                       # (name, args, respond, answered at query #) held
@@ -99,7 +99,7 @@ class LateDaemon:
         self.unanswered = []
         self.answer = LastCommands().observe(self._answer)
         self.endpoint = _free_endpoint()
-        self.link = DaemonLink(config, self._on_query, listen=[self.endpoint])
+        self.gateway = DaemonServer(config, self._on_query, listen=[self.endpoint])
 
     def _answer(self, name, args, received_s):
         reply = self.replies.get(name, {"ok": True})
@@ -124,7 +124,7 @@ class LateDaemon:
         respond(self.answer(name, args, 0.0))
 
     def close(self):
-        self.link.close()
+        self.gateway.close()
 
 
 @_pytest.fixture
@@ -228,7 +228,7 @@ def test_watch_counts_every_message_and_shows_the_newest(late_daemon, config):
         time.sleep(0.3)                                       # the subscriber reaches the daemon's session
         seqs = [s for s in range(1, 102) if s != 50]          # one lost on the way: a gap
         for s in seqs:
-            d.link.publish(_state(s, 10**9 + s * 10**6))      # stamped 1 ms apart (the arm's clock)
+            d.gateway.publish(_state(s, 10**9 + s * 10**6))      # stamped 1 ms apart (the arm's clock)
         deadline = time.monotonic() + 10
         while stream.messages < len(seqs) and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -321,6 +321,6 @@ def test_sessions_use_no_shared_memory(config):
     """A reply over zenoh's 3 kB shm threshold (a status with a goal's report) must not need a POSIX shm pool."""
     import json
 
-    from beltarmd.io.zenoh_link import session_config
+    from beltarmd.io.zenoh_interface import session_config
     conf = session_config(config["zenoh"], listen=["tcp/127.0.0.1:7999"])
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False

@@ -37,7 +37,7 @@ from rosbags.typesys import Stores, get_typestore
 from websockets.sync.client import connect as ws_connect
 
 from beltarmd.client import Client
-from beltarmd.io.zenoh_link import open_session, session_config
+from beltarmd.io.zenoh_interface import open_session, session_config
 from conftest import REPO
 from test_daemon_e2e import daemon, free_endpoint  # noqa: F401  (the module's daemon: the embedded default)
 

@@ -9,7 +9,7 @@ pairs (a, b) within 80 % of the joint ranges (fixed seed; default 200; ``--pairs
 moves a -> b once per profile (smooth, energy, time), each time from rest at a (reached by a smooth
 goto). Per move:
 
-- planning time: the goal's ``received_s`` (the link process took the query) -> ``first_motion_s`` (its
+- planning time: the goal's ``received_s`` (the gateway process took the query) -> ``first_motion_s`` (its
   first command), from the goal record (both CLOCK_MONOTONIC of the daemon's machine);
 - tracking error against the plant's truth, every profile alike: the reference each tick of the goal used
   against the truth of its time (``beltarmd.sim.truth.tracking_against_truth``: both CLOCK_MONOTONIC);
@@ -45,7 +45,7 @@ queries sent while a goal was being planned (between a goto's send and its first
 says whether short queries wait for planning.
 
 ``--plan-only``: the same moves with no subscriber (no state or truth stream to this process, so neither the
-link nor the simulator sends one): planning time from the goal record, fallbacks and durations only, the
+gateway nor the simulator sends one): planning time from the goal record, fallbacks and durations only, the
 planner beside the simulator as a user's goal sees it without the bench's recording.
 """
 from __future__ import annotations
@@ -65,7 +65,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from beltarmd.client import Client  # noqa: E402
 from beltarmd.planning import PROFILES  # noqa: E402
 from beltarmd.description.config import load_config  # noqa: E402
-from beltarmd.io.zenoh_link import STATE_DTYPE  # noqa: E402
+from beltarmd.io.zenoh_interface import STATE_DTYPE  # noqa: E402
 from beltarmd.planning.power import SpacePower  # noqa: E402
 from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, decode_truths, residual_against_truth,  # noqa: E402
                                 tracking_against_truth, truth_key)

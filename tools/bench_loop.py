@@ -22,7 +22,7 @@ DISABLED, ``--phase`` s HOLD, the library trajectory ``paper_actuation`` (TRACKI
 rigid-arm double of the tests (no CAN frames, no simulator, no zenoh): the loop's own cost.
 ``--json``: one line ``{"conditions": [{"condition": "quiet"|"hog", "floor": {...}, "loop": {...},
 "ratio_p99": x, ...}], "machine": {...}}``. Targets: jitter p99 <= 0.5 x the floor's p99;
-compute p50 <= 50 us, p99 <= 100 us; loop thread's work <= 20 % of its core, link process <= 5 %.
+compute p50 <= 50 us, p99 <= 100 us; loop thread's work <= 20 % of its core, gateway process <= 5 %.
 Run it on an otherwise quiet machine (root: SCHED_FIFO, pinning, mlock).
 """
 from __future__ import annotations
@@ -218,19 +218,19 @@ def cpu_share(before: dict, after: dict, seconds: float) -> dict:
 
 
 class CpuMeter:
-    """CPU of the daemon (per thread), of its link process and the loop's spin, per phase."""
+    """CPU of the daemon (per thread), of its gateway process and the loop's spin, per phase."""
 
     def __init__(self, pid: int, client):
         self.pid, self.client = pid, client
-        self.link = None
+        self.gateway = None
         self.phases = {}
 
     def _snap(self):
-        if self.link is None:
+        if self.gateway is None:
             kids = _children(self.pid)
-            self.link = kids[0] if kids else None
-        link = cpu_times(self.link) if self.link else None
-        return time.monotonic(), cpu_times(self.pid), link, self.client.status()["loop"].get("spin_s", 0.0)
+            self.gateway = kids[0] if kids else None
+        gateway = cpu_times(self.gateway) if self.gateway else None
+        return time.monotonic(), cpu_times(self.pid), gateway, self.client.status()["loop"].get("spin_s", 0.0)
 
     def start(self):
         self._start = self._snap()
@@ -245,12 +245,12 @@ class CpuMeter:
         self.phases[phase] = {"seconds": round(seconds, 2), "daemon_process": round(daemon["process"], 1),
                               "threads": daemon["threads"], "loop_thread": loop, "loop_spin": round(spin, 1),
                               "loop_work": round(loop - spin, 1),
-                              "link_process": round(cpu_share(l0, l1, seconds)["process"], 1) if l0 and l1 else None}
+                              "gateway_process": round(cpu_share(l0, l1, seconds)["process"], 1) if l0 and l1 else None}
 
 
 def drive(client, seconds: float, goal_every: float) -> dict:
     """Subscribe, enable, send goals; returns the subscriber's and the goals' figures."""
-    from beltarmd.io.zenoh_link import STATE_DTYPE
+    from beltarmd.io.zenoh_interface import STATE_DTYPE
 
     seqs = []
     sub = client.subscribe_state(lambda payload: seqs.append(int(np.frombuffer(payload, STATE_DTYPE)["seq"][0])))
@@ -521,7 +521,7 @@ def print_figures(out: dict) -> None:
         threads = ", ".join(f"{k} {v:.0f}" for k, v in sorted(c.get("threads", {}).items(), key=lambda kv: -kv[1]))
         print(f"cpu      {phase}: loop thread {c['loop_thread']:.0f} % (work {c['loop_work']:.0f} %, spin "
               f"{c['loop_spin']:.0f} %; goal work <= 20)"
-              + (f", link process {c['link_process']:.0f} % (goal <= 5)" if c.get("link_process") is not None else "")
+              + (f", gateway process {c['gateway_process']:.0f} % (goal <= 5)" if c.get("gateway_process") is not None else "")
               + (f"; process {c['daemon_process']:.0f} %: {threads}" if threads else ""))
     if "run" in out:
         r = out["run"]

@@ -7,7 +7,7 @@
 phases of ``--seconds`` each, read from the state stream (compute_us: state in -> commands ready; overruns):
 ``quiet`` (nothing asked), then ``preparing``: a ``run`` query every ``--every`` s for a copy of
 paper_actuation whose time step is 2 ms, so that each one is loaded, checked and corrected for the
-feed-forward (``control.tracking.trajectory_correction``, ~0.1 s of Python) — in the link process
+feed-forward (``control.tracking.trajectory_correction``, ~0.1 s of Python) — in the gateway process
 (``beltarmd.daemon.prepare``), not in the control process — and then refused
 by the loop ("trajectory step 2 ms differs"), so the arm holds throughout and only the preparation
 differs between the phases. Prints compute p50/p99/max and overruns per phase; the lead's quiet-machine

@@ -59,7 +59,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from beltarmd.control.modes import Mode  # noqa: E402
+from beltarmd.control.operating_modes import Mode  # noqa: E402
 from beltarmd.description.config import ArmConfig, load_config  # noqa: E402
 from beltarmd.planning.library import TrajectoryLibrary  # noqa: E402
 from beltarmd.plant.cosim import cosimulate  # noqa: E402

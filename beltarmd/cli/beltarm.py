@@ -11,7 +11,7 @@ from .common import user_errors
 # name -> module (imported only when that command runs, so one command's imports don't slow another)
 COMMANDS = {
     "transmission": ("cmd_transmission", "structure matrix, gear ratios and stiffness"),
-    "modes": ("cmd_modes", "modal analysis over random poses (Fig. 5)"),
+    "vibration-modes": ("cmd_vibration_modes", "the compliant arm's vibration modes over random poses (Fig. 5)"),
     "plan": ("cmd_plan", "iLQR trajectory in joint or actuation space"),
     "compare": ("cmd_compare", "the three cases of Fig. 6: power and losses"),
     "belt-gains": ("cmd_belt_gains", "belt-aware TVLQR gains (compliant model, one-tick delay) into trajectory files"),

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..control.modes import Mode
+from ..control.operating_modes import Mode
 from ..errors import BeltarmError
 from ..model.transmission import Transmission
 from ..planning.power import power_analysis

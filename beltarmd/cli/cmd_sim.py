@@ -62,7 +62,7 @@ FAULT_OPTIONS = {"drop": "drop_fraction", "delay": "delay_s", "silent": "silent_
 
 
 def _zenoh_session(config, connect):
-    from ..io.zenoh_link import open_session, session_config
+    from ..io.zenoh_interface import open_session, session_config
     z = config["zenoh"]
     endpoints = connect or (z["listen"][:1] if z["listen"] else z["connect"])
     # The truth is put from the motors' thread: under congestion (zenoh's transmit thread, normal priority,

@@ -38,8 +38,8 @@ from ..model.arm import Arm
 from ..planning.library import Trajectory
 from . import FEEDBACKS
 from .filter import TorqueFilter
-from .goals import Move, MovePlanner, validate_joint_goal
-from .modes import Mode, ModeMachine
+from .goals import Move, JerkLimitedMoves, validate_joint_goal
+from .operating_modes import Mode, ModeMachine
 from .record import (CONTROLLER_FLAGS, FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_REPLY_MISSING, FLAG_TRUTH,
                      N_MOTORS, OUTPUT_ROWS, TickRecord)
 from .tracking import BeltStateFeedback, GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
@@ -84,7 +84,7 @@ def _deadman(args) -> str | None:
 
 
 @dataclass
-class RunRecord:
+class RunProgress:
     """Per-tick errors of a tracked trajectory (preallocated at acceptance)."""
 
     tracker: TrajectoryTracker
@@ -105,8 +105,8 @@ class Controller:
         self.dt_s = 1.0 / control["rate_hz"]
         self.safety = safety
         self.lookahead_s = control["command_delay_ticks"] * self.dt_s
-        self.modes = ModeMachine()
-        self.planner = MovePlanner(control)
+        self.mode_machine = ModeMachine()
+        self.moves = JerkLimitedMoves(control)
         self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
         self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control["deflection_compensation"],
                                              control["velocity_filter_hz"], self.dt_s)
@@ -147,7 +147,7 @@ class Controller:
         # what is going on
         self.move: Move | None = None
         self.move_start_s = 0.0
-        self.run: RunRecord | None = None
+        self.run: RunProgress | None = None
         self.track_start_s: float | None = None
         self.fault_start_s = 0.0
         self.goal: Goal | None = None
@@ -161,14 +161,14 @@ class Controller:
     # ------------------------------------------------------------------ requests (loop thread)
     @property
     def mode(self) -> Mode:
-        return self.modes.mode
+        return self.mode_machine.mode
 
     @property
     def motors_on(self) -> bool:
         """Whether the motors should be enabled (FAULT keeps them on while it damps)."""
         if self.mode is FAULT:
             return self.now_s - self.fault_start_s < self.damping_time_s
-        return self.modes.motors_enabled
+        return self.mode_machine.motors_enabled
 
     def handle(self, name: str, args: dict) -> dict:
         """Answer one request: a reply dict with ``ok`` and either the outcome or ``reason``."""
@@ -182,7 +182,7 @@ class Controller:
 
     def _request_enable(self, args):
         was = self.mode
-        self.modes.apply("enable")
+        self.mode_machine.apply("enable")
         if was is DISABLED:
             self._hold_here()
             self.filter.reset(self.zeta_measured)
@@ -191,7 +191,7 @@ class Controller:
 
     def _request_disable(self, args):
         self._abort_goal("disabled")
-        self.modes.apply("disable")
+        self.mode_machine.apply("disable")
         self.hold_regulator = None
         self.move = None
         self.run = None
@@ -205,7 +205,7 @@ class Controller:
     def _request_reset(self, args):
         if self.mode is FAULT and self.motors_on:
             raise GoalError("still damping after the fault: reset again in a moment")
-        self.modes.apply("reset")
+        self.mode_machine.apply("reset")
         return {"mode": self.mode.name}
 
     def _check_goal_rate(self):
@@ -214,16 +214,16 @@ class Controller:
                             f"(safety.goal_rate_limit_hz)")
 
     def _request_goto(self, args):
-        self.modes.allowed("goto")                  # wrong state: refused before anything else
+        self.mode_machine.allowed("goto")                  # wrong state: refused before anything else
         if self.shutting_down:
             raise GoalError("the daemon is stopping")
         self._check_goal_rate()
         target = validate_joint_goal(args.get("joint_angle"), self.lower, self.upper)
-        move = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, target,
+        move = self.moves.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, target,
                                  minimum_duration_s=args.get("duration_s"))
         # accepted: from here on nothing can fail
         self._abort_goal("replaced by a new goal")
-        self.modes.apply("goto")
+        self.mode_machine.apply("goto")
         self._start_move(move)
         self.goal = self._new_goal("goto", target, "moving", _deadman(args), received_s=args.get("received_s"))
         self.goal.plan = args.get("plan")
@@ -233,7 +233,7 @@ class Controller:
         """Where a planned goto starts, at rest: the held pose, or the target of the move under way (the
         approach finishes it); GoalError when a goto would be refused now. Read by a request thread
         before planning (``_request_run`` checks again when the plan arrives)."""
-        self.modes.allowed("goto")
+        self.mode_machine.allowed("goto")
         if self.shutting_down:
             raise GoalError("the daemon is stopping")
         self._check_goal_rate()
@@ -245,7 +245,7 @@ class Controller:
         A cheap pre-check for other threads (loading a trajectory and its feed-forward correction take
         milliseconds); ``_request_run`` decides."""
         try:
-            self.modes.allowed("run")
+            self.mode_machine.allowed("run")
             self._check_goal_rate()
         except GoalError as exc:
             return str(exc)
@@ -289,7 +289,7 @@ class Controller:
             tracker = TrajectoryTracker(trajectory, self.arm.transmission,
                                         use_feedforward=feedforward, feedback_gain=gain,
                                         correction=args.get("correction"))
-        record = RunRecord(tracker, np.zeros((trajectory.n_intervals + 1, N)),
+        record = RunProgress(tracker, np.zeros((trajectory.n_intervals + 1, N)),
                            gravity=feedback == "pd" and not feedforward)
         record.extra = {"feedforward": feedforward, "feedback": feedback,
                         "feedforward_correction": feedforward and args.get("correction") is not None}
@@ -298,7 +298,7 @@ class Controller:
         return {**args, "prepared_run": (record, note)}
 
     def _request_run(self, args):
-        self.modes.allowed("run")
+        self.mode_machine.allowed("run")
         if self.shutting_down:
             raise GoalError("the daemon is stopping")
         self._check_goal_rate()
@@ -306,11 +306,11 @@ class Controller:
             args = self.prepare_run(args)
         record, note = args["prepared_run"]
         trajectory = record.tracker.trajectory
-        approach = self.planner.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
+        approach = self.moves.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
                                      np.asarray(trajectory.joint_angle[0], float), trajectory.joint_velocity[0],
                                      what="approach to the trajectory start")
         self._abort_goal("replaced by a new goal")
-        self.modes.apply("run")
+        self.mode_machine.apply("run")
         self._start_move(approach)
         self.run = record
         self.track_start_s = None
@@ -341,10 +341,10 @@ class Controller:
         self.shutting_down = bool(args.get("shutdown", False))
         if self.mode in (MOVING, TRACKING):
             self._abort_goal(args.get("reason", "stopped"))
-            self.modes.apply("stop")
+            self.mode_machine.apply("stop")
             self.run = None
             self.track_start_s = None
-            self._start_move(self.planner.plan_stop(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref))
+            self._start_move(self.moves.plan_stop(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref))
         return {"mode": self.mode.name}
 
     def client_gone(self, client: str) -> None:
@@ -362,7 +362,7 @@ class Controller:
         if self.mode is not FAULT:
             self.fault_start_s = self.now_s
         self._abort_goal(f"fault: {reason}")
-        self.modes.apply("fault" if reason != "estop" else "estop", reason)
+        self.mode_machine.apply("fault" if reason != "estop" else "estop", reason)
         self.hold_regulator = None
         self.move = None
         self.run = None
@@ -378,7 +378,7 @@ class Controller:
         g = self.goal
         if g is not None and g.state in ("moving", "approaching", "tracking", "settling"):
             g.state, g.reason = "aborted", reason
-            self.modes.note("goal_aborted", f"goal {g.id} ({g.kind}): {reason}")
+            self.mode_machine.note("goal_aborted", f"goal {g.id} ({g.kind}): {reason}")
 
     def _wall(self) -> float:
         return self.now_s if self.wall_s is None else self.wall_s
@@ -424,11 +424,11 @@ class Controller:
             between()
         self._control()
         np.copyto(out.outputs, self._out)
-        mode = self.modes.mode
+        mode = self.mode_machine.mode
         out.mode[0] = mode
         out.goal_id[0] = self.goal.id & 0xFFFF if self.goal is not None else 0
         out.flags[0] = ((int(out.flags[0]) & ~CONTROLLER_FLAGS) | (FLAG_LIMIT_ACTIVE if self.limit_active else 0)
-                        | (FLAG_FAULT if self.modes.faults else 0) | (FLAG_ENABLE if self.motors_on else 0))
+                        | (FLAG_FAULT if self.mode_machine.faults else 0) | (FLAG_ENABLE if self.motors_on else 0))
 
     def _control(self) -> None:
         """The mode's law -> tau_des -> torque filter -> the MIT command (built here, nowhere else)."""
@@ -513,7 +513,7 @@ class Controller:
         if over:
             self._hold_at(move.target_rad)
             self.move = None
-            self.modes.apply("finished")
+            self.mode_machine.apply("finished")
             if g is not None and g.state == "moving":
                 g.state = "settling"
                 self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
@@ -582,7 +582,7 @@ class Controller:
         self.run = None
         self.move = None
         self.track_start_s = None
-        self.modes.apply("finished")
+        self.mode_machine.apply("finished")
         self._hold_at(traj.joint_angle[-1])
         self._hold_pose_torque(self.hold_angle, tau)     # this tick already holds the final pose
 
@@ -601,7 +601,7 @@ class Controller:
                 self.fault(reason)
                 return True
             self._abort_goal(reason)
-            self.modes.apply("finished")             # MOVING/TRACKING -> HOLD, here
+            self.mode_machine.apply("finished")             # MOVING/TRACKING -> HOLD, here
             self.move = None
             self.run = None
             self.track_start_s = None

@@ -67,7 +67,7 @@ class Move:
         return np.array([e.min for e in ext]), np.array([e.max for e in ext])
 
 
-class MovePlanner:
+class JerkLimitedMoves:
     """Plans moves within the ``control`` section's limits (joint_lower/upper_rad, max_velocity_rad_s,
     max_acceleration_rad_s2, max_jerk_rad_s3)."""
 

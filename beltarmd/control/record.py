@@ -11,7 +11,7 @@ the HIL checks read the same fields (:data:`TICK_DTYPE` by name, or :class:`Tick
 Why a numpy structured array (one buffer, fixed little-endian layout, :data:`TICK_DTYPE`) and not a set
 of separate arrays or a Python object: the bytes on the wire are the record itself (no encoding step, no
 per-field copy), a reader in any language decodes it from the offsets in the table of
-``beltarmd.io.zenoh_link``; every field is a numpy view made once (:class:`TickRecord`), so the loop and
+``beltarmd.io.zenoh_interface``; every field is a numpy view made once (:class:`TickRecord`), so the loop and
 the controller compute *into* the record with ``out=`` arguments and nothing is allocated per tick.
 Floats are float64 where the controller computes on them (no conversion, no loss), float32 for the
 timings and the motors' temperature and voltage. The controller's outputs are consecutive rows

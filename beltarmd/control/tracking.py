@@ -194,7 +194,7 @@ def add_belt_offsets(belt: dict) -> dict:
     """The offsets of :class:`BeltStateFeedback`'s absolute form into a trajectory's ``belt`` dict (so a tick
     subtracts no nominal): the prediction x = T[r] z_prev + c[r] with c[r] = x_nom[r] - T[r] z_nom[prev(r)],
     prev(r) = r-1 (r = N: N, the goal's model about the goal); the command u = a[r] - G[r] z with
-    a[r] = u_nom[r] + G[r] z_nom[r]. The daemon's run preparation adds them in the link process (the
+    a[r] = u_nom[r] + G[r] z_nom[r]. The daemon's run preparation adds them in the gateway process (the
     einsums over every knot are milliseconds of the GIL in the loop's process)."""
     z_nom, T, gain = belt["belt_state"], belt["belt_transition"], belt["belt_gain"]
     n = len(z_nom) - 1

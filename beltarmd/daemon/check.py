@@ -9,7 +9,7 @@ unknown simulated encoder offsets) and ``calibration.file`` matches (else a warn
 refused, ``beltarmd calibrate``); that ``control.recording_dir``, ``control.trajectory_dir`` and
 ``control.extra_trajectory_dirs`` are none of ``/`` and the system directories (:data:`SYSTEM_DIRS`, or inside
 :data:`SYSTEM_TREES`) and, where they exist, not writable by group or others (someone else could plant a
-trajectory the arm runs, or a link where a recording goes). It prints, per motor, the values to enter in the
+trajectory the arm runs, or a symlink where a recording goes). It prints, per motor, the values to enter in the
 motor's firmware menu (the MIT protocol carries no scale: the flash must hold the description's ranges).
 
 ``--json`` prints ``{"config": path, "arm_id": ..., "rate_hz": ..., "buses": [{"name", "bitrate",

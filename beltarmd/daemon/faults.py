@@ -6,7 +6,7 @@ What it judges (``safety`` section), with the motors on and no fault latched:
   whole process, one long tick, is not a motor gone silent);
 - more than ``max_reply_loss_fraction`` of a motor's replies lost in a window of ``reply_loss_window_s``
   (stale data, even flagged, must not become the normal case);
-- a bus gone bus-off (an error frame said so, or a send found the link down);
+- a bus gone bus-off (an error frame said so, or a send found the interface down);
 - a motor reporting an error code, or hotter than ``max_motor_temperature_C``;
 - ``overrun_streak_limit`` deadlines missed in a row.
 
@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from ..control.modes import Mode
+from ..control.operating_modes import Mode
 from ..control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
 
 FAULT = int(Mode.FAULT)

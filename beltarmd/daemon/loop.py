@@ -53,7 +53,7 @@ from collections import deque
 import numpy as np
 
 from ..control.controller import Controller
-from ..control.modes import Mode
+from ..control.operating_modes import Mode
 from ..control.record import FLAG_ENABLE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH, TickRecord
 from .faults import FaultMonitor
 from .realtime import LatencyHistogram, RealTimeClock, configure_realtime

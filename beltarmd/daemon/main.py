@@ -26,9 +26,9 @@ from ..errors import BeltarmError, GoalError
 
 log = logging.getLogger("beltarmd")
 
-GOAL_WATCH_S = 1.0            # the goal watch also looks this often (a restarted link process needs the record)
-LINK_RESTARTS = 5              # link processes restarted within LINK_RESTART_WINDOW_S before the daemon stops
-LINK_RESTART_WINDOW_S = 60.0
+GOAL_WATCH_S = 1.0            # the goal watch also looks this often (a restarted gateway process needs the record)
+GATEWAY_RESTARTS = 5              # gateway processes restarted within GATEWAY_RESTART_WINDOW_S before the daemon stops
+GATEWAY_RESTART_WINDOW_S = 60.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _endpoints_line(config, listen, connect) -> str:
-    from ..io.zenoh_link import resolve_endpoints
+    from ..io.zenoh_interface import resolve_endpoints
     z = config["zenoh"]
     listen, connect = listen or z["listen"], connect or z["connect"]
     where = [f"listening on {', '.join(resolve_endpoints(listen, True))}"] if listen else []
@@ -64,7 +64,7 @@ def _endpoints_line(config, listen, connect) -> str:
 class Daemon:
     """Everything ``beltarmd`` runs, wired together; :meth:`run` blocks until a safe stop.
 
-    Processes: this one (the loop, CAN), the link process (the zenoh session, ``beltarmd.daemon.link``),
+    Processes: this one (the loop, CAN), the gateway process (the zenoh session, ``beltarmd.daemon.gateway``),
     which forwards only the queries that passed admission, and with ``sim`` the simulated arm
     (``beltarm sim``: motors, plant, its own zenoh session for sim/truth and sim/faults).
     """
@@ -77,7 +77,7 @@ class Daemon:
         from ..planning.library import TrajectoryLibrary
         from .events import EventLog
         from .replies import LastCommands
-        from .link import LinkProcess
+        from .gateway import GatewayProcess
         from .planner import PlannerProcess
         from .loop import ControlLoop
         from .realtime import fifo_for_other_threads, loop_core
@@ -99,7 +99,7 @@ class Daemon:
         self.events = EventLog()
         # first: it starts while the rest is built (imports take seconds under emulation)
         loop_cpu = loop_core(control["cpu"]) if realtime else None
-        self.link = LinkProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu)
+        self.gateway = GatewayProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu)
         self.planner = PlannerProcess(config, loop_cpu=loop_cpu)
         try:
             if sim:                                   # switched on now, answering once it has booted
@@ -113,23 +113,23 @@ class Daemon:
                 log.warning("%s", warning)
             if self.bus.calibration_refusal is not None:
                 log.warning("enable will be refused: %s", self.bus.calibration_refusal)
-            self.controller.modes.on_change = self.events.on_mode_change
-            self.controller.modes.on_note = self.events.on_note
+            self.controller.mode_machine.on_change = self.events.on_mode_change
+            self.controller.mode_machine.on_note = self.events.on_note
             self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
                                     spin_us=control["spin_us"], send_phase_us=control["send_phase_us"])
             self.recorder = Recorder(config, self.controller)
-            self.loop.publish = self.recorder.tee(self.link.publish_state)
+            self.loop.publish = self.recorder.tee(self.gateway.publish_state)
             if record:
                 self.recorder.start(record)
-            self.link.wait_ready()
+            self.gateway.wait_ready()
             self.planner.wait_ready()
             log.info("%s", _endpoints_line(config, listen, connect))
             self.events.start()
             self.last_commands = LastCommands()     # a client whose command timed out reads its answer in status
-            self.link.serve(self.last_commands.observe(self.events.observe(self.recorder.observe(self.answer))),
+            self.gateway.serve(self.last_commands.observe(self.events.observe(self.recorder.observe(self.answer))),
                             self.client_gone,
-                            self.link_lost)
+                            self.gateway_lost)
             self.loop.on_goal_change = self._goal_changed.set
             self._goal_watch = threading.Thread(target=self._watch_goal, name="beltarm-goal", daemon=True)
             self._goal_watch.start()
@@ -159,9 +159,9 @@ class Daemon:
             log.warning("cannot keep the simulated arm off cpu %s (%s)", loop_cpu, exc)
         return sim
 
-    # ------------------------------------------------------------------ the link process's queries
+    # ------------------------------------------------------------------ the gateway process's queries
     def answer(self, name: str, args: dict, received_s: float) -> dict:
-        """A query forwarded by the link process (in one of its request threads), received at ``received_s``
+        """A query forwarded by the gateway process (in one of its request threads), received at ``received_s``
         (CLOCK_MONOTONIC, for the goal's latency figures)."""
         from .prepare import read_prepared
         self._unmap_released()
@@ -178,15 +178,15 @@ class Daemon:
             return self._goto(args, received_s)
         if name == "enable" and self.bus.calibration_refusal is not None:
             return {"ok": False, "reason": f"enable: {self.bus.calibration_refusal}"}
-        if name == "run":                   # prepared by the link process (beltarmd.daemon.prepare)
+        if name == "run":                   # prepared by the gateway process (beltarmd.daemon.prepare)
             refused = self.controller.cannot_run(args.get("feedback"))
             prepared = args.get("prepared")
             try:
-                run = read_prepared(prepared, self.link.prepared_dir) if isinstance(prepared, str) else None
+                run = read_prepared(prepared, self.gateway.prepared_dir) if isinstance(prepared, str) else None
             except (OSError, BeltarmError) as exc:
                 return {"ok": False, "reason": f"run: the prepared trajectory could not be read ({exc})"}
             if run is None:
-                return {"ok": False, "reason": "run: the trajectory was not prepared (link process)"}
+                return {"ok": False, "reason": "run: the trajectory was not prepared (gateway process)"}
             self._mappings.append(run["mapping"])
             if refused:
                 return {"ok": False, "reason": refused}
@@ -201,18 +201,18 @@ class Daemon:
         return self.loop.post(name, {**args, "received_s": received_s}, timeout_s=timeout_s)
 
     def _watch_goal(self) -> None:
-        """The goal's record to the link process whenever its id or state changed (the loop's
-        ``on_goal_change`` sets ``_goal_changed``) and again after a link restart, so that the link
-        answers the polls of waiting clients itself (``daemon.link``)."""
+        """The goal's record to the gateway process whenever its id or state changed (the loop's
+        ``on_goal_change`` sets ``_goal_changed``) and again after a gateway restart, so that the gateway
+        answers the polls of waiting clients itself (``daemon.gateway``)."""
         last = None
         while not self._stopping.is_set():
             self._goal_changed.wait(GOAL_WATCH_S)
             self._goal_changed.clear()
             goal = self.controller.goal
-            now = None if goal is None else (goal.id, goal.state, self.link.restarts)
+            now = None if goal is None else (goal.id, goal.state, self.gateway.restarts)
             if now != last:
                 last = now
-                self.link.publish_goal(goal.as_dict())
+                self.gateway.publish_goal(goal.as_dict())
 
     def _unmap_released(self) -> None:
         """Unmap the prepared runs' files whose arrays the controller let go of. Here, in a request thread,
@@ -270,29 +270,29 @@ class Daemon:
     def client_gone(self, client: str) -> None:
         self.loop.post("client_gone", {"client": client}, timeout_s=0.5)
 
-    def link_lost(self, exit_code) -> None:
-        """The link process ended unasked: nobody could stop the arm remotely, so it is stopped here (FAULT,
-        latched until an operator's ``reset``) and a new link process is started. When that fails, or
-        after ``LINK_RESTARTS`` within ``LINK_RESTART_WINDOW_S``, the daemon stops (safe stop, exit code 1):
+    def gateway_lost(self, exit_code) -> None:
+        """The gateway process ended unasked: nobody could stop the arm remotely, so it is stopped here (FAULT,
+        latched until an operator's ``reset``) and a new gateway process is started. When that fails, or
+        after ``GATEWAY_RESTARTS`` within ``GATEWAY_RESTART_WINDOW_S``, the daemon stops (safe stop, exit code 1):
         the service manager restarts it (``Restart=on-failure``)."""
-        reason = f"the zenoh link process ended (exit code {exit_code}): no remote stop possible"
+        reason = f"the zenoh gateway process ended (exit code {exit_code}): no remote stop possible"
         reply = self.loop.post("estop", {"reason": reason}, timeout_s=0.5)
         log.error("%s: arm stopped (%s)", reason, reply.get("mode", reply.get("reason")))
         now = time.monotonic()
-        self._link_deaths = [t for t in getattr(self, "_link_deaths", []) if now - t < LINK_RESTART_WINDOW_S]
+        self._link_deaths = [t for t in getattr(self, "_link_deaths", []) if now - t < GATEWAY_RESTART_WINDOW_S]
         self._link_deaths.append(now)
-        if len(self._link_deaths) <= LINK_RESTARTS:
+        if len(self._link_deaths) <= GATEWAY_RESTARTS:
             try:
-                self.link.restart()
+                self.gateway.restart()
             except BeltarmError as exc:
-                log.error("the zenoh link process could not be restarted (%s)", exc)
+                log.error("the zenoh gateway process could not be restarted (%s)", exc)
             else:
-                log.warning("zenoh link process restarted (%d in %g s); the arm stays in FAULT until a reset",
-                            len(self._link_deaths), LINK_RESTART_WINDOW_S)
+                log.warning("zenoh gateway process restarted (%d in %g s); the arm stays in FAULT until a reset",
+                            len(self._link_deaths), GATEWAY_RESTART_WINDOW_S)
                 return
         self.link_failed = True
-        log.error("the zenoh link process cannot be kept up: stopping (exit code 1)")
-        self.notifier.stopping("the zenoh link process cannot be kept up")
+        log.error("the zenoh gateway process cannot be kept up: stopping (exit code 1)")
+        self.notifier.stopping("the zenoh gateway process cannot be kept up")
         self.loop.request_stop()
 
     def status(self) -> dict:
@@ -303,15 +303,15 @@ class Daemon:
                 **{name: rec[name].tolist() for name in (
                     "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                     "motor_torque_cmd", "reference_joint_angle")},
-                "faults": list(c.modes.faults), "goal": goal, "loop": loop.stats.summary(),
+                "faults": list(c.mode_machine.faults), "goal": goal, "loop": loop.stats.summary(),
                 # "answering" once every motor has answered validly safety.enable_valid_reply_ticks ticks in
                 # a row (the daemon logs "ready" then); before, "waiting" (motor_replies names each one's state)
                 "motors": "answering" if loop.motors_answering else "waiting",
                 "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
                            "failed_solves": c.filter.failed_solves},
                 "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
-                "bus_stats": self.bus.stats.as_dict(), "link_messages_dropped": self.link.dropped,
-                "link_restarts": self.link.restarts, "faults_dropped": c.modes.faults_dropped,
+                "bus_stats": self.bus.stats.as_dict(), "gateway_messages_dropped": self.gateway.dropped,
+                "gateway_restarts": self.gateway.restarts, "faults_dropped": c.mode_machine.faults_dropped,
                 "motor_replies": self.bus.reply_health(self.config["safety"]["enable_valid_reply_ticks"]),
                 "realtime": loop.realtime, "simulated": self.sim is not None,
                 "calibration": {"file": None if self.config.calibration_file is None else str(self.config.calibration_file),
@@ -349,7 +349,7 @@ class Daemon:
         for what, close in (("event log", getattr(self.events, "stop", None)),
                             ("recorder", getattr(self.recorder, "close", None)),
                             ("planner", getattr(getattr(self, "planner", None), "close", None)),
-                            ("zenoh", getattr(self.link, "close", None)), ("CAN", getattr(self.bus, "close", None)),
+                            ("zenoh", getattr(self.gateway, "close", None)), ("CAN", getattr(self.bus, "close", None)),
                             ("simulator", getattr(self.sim, "close", None))):
             if close is not None:
                 try:

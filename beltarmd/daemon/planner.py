@@ -1,10 +1,10 @@
 """The *planner process*: goals with a planned profile (``energy``, ``time``) are planned here.
 
 Why a process: a plan is 10-200 ms of Python (iLQR, :mod:`beltarmd.planning.profiles`); in the control
-process that Python would take the GIL from the 1 kHz loop. Like the link process (``link.py``) it runs
+process that Python would take the GIL from the 1 kHz loop. Like the gateway process (``gateway.py``) it runs
 off the loop's core, started by the control process as ``python -m beltarmd.daemon.planner FD``.
 
-The hops: link process -> control process (the query, as every query: admission, order with
+The hops: gateway process -> control process (the query, as every query: admission, order with
 the other requests) -> planner -> control process -> loop. The control process's request thread asks the
 controller where the plan starts (the held pose, or the target of the move under way) and whether a goal
 is allowed now, sends the request, and sleeps in ``recv`` (in C) until the plan comes; the loop then gets
@@ -38,7 +38,7 @@ log = logging.getLogger("beltarmd")
 
 STARTUP_TIMEOUT_S = 120.0       # imports (numpy, pinocchio) and one warm-up plan: seconds under emulation
 REPLY_MARGIN_S = 2.0            # a plan not back within the budget + this: the planner is stuck (refused);
-                                # budget (<= 5 s) + this stays below the link's REPLY_TIMEOUT_S (10 s)
+                                # budget (<= 5 s) + this stays below the gateway's REPLY_TIMEOUT_S (10 s)
 
 
 CLOSE_TIMEOUT_S = 1.0           # the daemon's stop waits this long for the planner to end, then kills it (a

@@ -1,9 +1,9 @@
-"""Run preparation outside the control process: in the link process, handed over as one file.
+"""Run preparation outside the control process: in the gateway process, handed over as one file.
 
 A ``run`` query needs its trajectory loaded and checked (``TrajectoryLibrary.load``) and the
 feed-forward correction computed (``control.tracking.trajectory_correction``: Pinocchio's RNEA over every
 sample, ~0.1 s of Python). In the control process that work took the GIL from the 1 kHz loop for its whole
-duration. Here the link process does it (:class:`RunPreparer`, one worker thread of its own) and writes
+duration. Here the gateway process does it (:class:`RunPreparer`, one worker thread of its own) and writes
 the result to a file in a private 0700 directory of the daemon (:func:`write_prepared`: pickle protocol 5
 with the arrays out of band, each 64-byte aligned); the forwarded query carries only the file's name.
 The control process reads it back (:func:`read_prepared`: a private mapping of the whole file, made
@@ -95,7 +95,7 @@ def read_prepared(path: str, directory: str) -> dict:
 
 
 class RunPreparer:
-    """The link process's run preparation (module docstring), in one worker thread.
+    """The gateway process's run preparation (module docstring), in one worker thread.
 
     ``prepare(args, forward, refuse)``: loads ``args["trajectory"]`` and computes its correction, then
     ``forward(args + {"prepared": path, "name": ...})``; ``refuse(reply)`` with the reason when the file is

@@ -1,4 +1,4 @@
-"""What the daemon's helper processes give up once they are set up: the link process faces the network and
+"""What the daemon's helper processes give up once they are set up: the gateway process faces the network and
 the planner runs numerics on what clients send; neither needs a capability or real-time scheduling.
 
 :func:`drop_privileges` empties the calling process's capability sets (effective, permitted, inheritable,

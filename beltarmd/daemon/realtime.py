@@ -1,4 +1,4 @@
-"""The real-time OS set-up of a thread and the clock it waits on (no control code: the link process and the
+"""The real-time OS set-up of a thread and the clock it waits on (no control code: the gateway process and the
 fault campaign import this without the loop).
 
 - :func:`configure_realtime`: SCHED_FIFO, pinned to one core, memory locked, 1 ns timer slack; each step

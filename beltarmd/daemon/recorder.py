@@ -8,7 +8,7 @@ open. Every channel carries JSON messages (message encoding ``json``) described 
 topic                       schema                   one message per
 ==========================  =======================  ==================================================
 ``/beltarm/<arm>/state``    ``beltarm.state.v2``     published state message (the fields of the tick
-                                                     record, ``beltarmd.io.zenoh_link.STATE_DTYPE``,
+                                                     record, ``beltarmd.io.zenoh_interface.STATE_DTYPE``,
                                                      among them ``reference_joint_angle``: theta_ref,
                                                      valid ``reference_lead_s`` after ``stamp_ns``)
                                                      plus ``mode_name``
@@ -64,7 +64,7 @@ from mcap.writer import Writer
 
 from ..control.record import FIELD_DOC
 from ..errors import BeltarmError
-from ..io.zenoh_link import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA
+from ..io.zenoh_interface import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA
 from ..joints import N_JOINTS
 from ..sim.truth import FIELDS as TRUTH_FIELDS
 from ..sim.truth import SCHEMA as TRUTH_SCHEMA
@@ -263,7 +263,7 @@ class Recorder:
             self._events.clear()
             self._last_mode = None
             self._last_goal = None
-            self._faults_seen = len(self.controller.modes.faults) if self.controller is not None else 0
+            self._faults_seen = len(self.controller.mode_machine.faults) if self.controller is not None else 0
             self._last_stamp = time.monotonic_ns()
             self._stop.clear()
             self._thread = threading.Thread(target=self._write_loop, name="beltarm-recorder", daemon=True)
@@ -381,7 +381,7 @@ class Recorder:
         if goal is not None and (goal.id, goal.state) != self._last_goal:
             self._last_goal = (goal.id, goal.state)
             self._write("goal", self._last_stamp, {"stamp_ns": self._last_stamp, **goal.as_dict()})
-        faults = c.modes.faults
+        faults = c.mode_machine.faults
         if len(faults) < self._faults_seen:          # reset cleared them
             self._faults_seen = 0
         for reason in faults[self._faults_seen:]:

@@ -22,7 +22,7 @@ class LastCommands:
     def __init__(self, max_clients: int = MAX_CLIENTS):
         self.max_clients = max_clients
         self._last: OrderedDict[str, dict] = OrderedDict()
-        self._lock = threading.Lock()       # answers come from the link reader and the request pool
+        self._lock = threading.Lock()       # answers come from the gateway reader and the request pool
 
     def observe(self, answer):
         """Wrap the daemon's ``answer(name, args, received_s)``: commands' replies kept, ``status`` told."""

@@ -178,7 +178,7 @@ SAFETY = Struct({
 PLANNING = Struct({
     "default_profile": (Str(choices=PROFILES), "smooth"),   # a goto without profile
     "knot_s": (Num(min=0.0, exclusive_min=True, max=0.05), 0.016),   # iLQR knot spacing (s), the tick samples 1 ms
-    # planning longer than this: budget_fallback; at most 5 s (the link answers a query left 10 s as unknown)
+    # planning longer than this: budget_fallback; at most 5 s (the gateway answers a query left 10 s as unknown)
     "time_budget_s": (Num(min=0.0, exclusive_min=True, max=5.0), 0.5),
     "budget_fallback": (Str(choices=("smooth", "refuse")), "smooth"),   # ... the smooth move, or refuse the goal
     "time_margin": (Num(min=0.0, max=0.5), 0.1),   # time profile: this fraction of each motor's torque kept free

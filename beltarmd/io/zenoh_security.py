@@ -1,7 +1,7 @@
 """Who may move the arm: zenoh mutual TLS and access control for the daemon's session.
 
 Off by default: the daemon then listens on ``local``, a Unix socket only its user reaches (``zenoh.listen``;
-``beltarmd.io.zenoh_link.local_socket``).
+``beltarmd.io.zenoh_interface.local_socket``).
 The config's ``security`` section switches it on:
 
 * ``security.tls`` (root_ca_certificate, certificate, private_key): every endpoint is ``tls/...`` and both

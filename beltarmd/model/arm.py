@@ -1,7 +1,7 @@
 """The arm as the rest of the code sees it: config + Pinocchio model + transmission + stiffness.
 
 Like Pinocchio's Model/Data split, :class:`Arm` holds constants only; algorithms are free functions
-(``beltarmd.model.modes``, ``beltarmd.planning``) that take it and allocate their own work data.
+(``beltarmd.model.vibration_modes``, ``beltarmd.planning``) that take it and allocate their own work data.
 """
 from __future__ import annotations
 

@@ -131,7 +131,7 @@ class GoalPlanner:
         """``physical``: the arm as built (for the feed-forward correction); ``planning`` overrides keys of
         the config's ``planning`` section; ``library``: the remembered solutions persisted there (loaded
         now, written by :meth:`persist`)."""
-        from ..control.goals import MovePlanner
+        from ..control.goals import JerkLimitedMoves
         cfg = arm.config
         self.arm, self.physical = arm, physical
         self.planning = {**cfg["planning"], **(planning or {})}
@@ -146,7 +146,7 @@ class GoalPlanner:
         ranges = np.array([types[m["type"]]["v_range"] for m in cfg["motors"]], float)
         self.velocity_range = np.minimum(-ranges[:, 0], ranges[:, 1])   # rad/s, symmetric
         self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
-        self.smooth = MovePlanner(control)
+        self.smooth = JerkLimitedMoves(control)
         self.hold_gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
         self._correction_models = {}
         self._memory = {}          # (knots, box, loss weight) -> [(end points (8,), quintic controls, ILQRResult)]

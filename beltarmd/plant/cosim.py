@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..control.modes import Mode
+from ..control.operating_modes import Mode
 from ..control.record import FLAG_LIMIT_ACTIVE, TickRecord
 from ..control.tracking import trajectory_correction
 from ..daemon.loop import ControlLoop, LockStepClock, Request
@@ -249,7 +249,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         report = dict(goal.report) if goal is not None and goal.report else {}
         return CosimResult(report=report, log=log.truncated(k), ticks=k, simulated_s=k * dt, wall_s=wall,
                            qp_active_ticks_total=controller.filter.active_ticks,
-                           qp_failed_solves=controller.filter.failed_solves, faults=list(controller.modes.faults),
+                           qp_failed_solves=controller.filter.failed_solves, faults=list(controller.mode_machine.faults),
                            goal_state=goal_state, goal_reason=goal_reason,
                            goal_angle=np.array(trajectory.joint_angle[-1], float))
     finally:

@@ -11,7 +11,7 @@ import numpy as np
 import pinocchio as pin
 
 from ..model.arm import Arm
-from ..model.modes import generalized_modes
+from ..model.vibration_modes import generalized_modes
 from .runner import PlantFMU
 
 from ..joints import N_JOINTS

@@ -1,15 +1,15 @@
 """The daemon's state record and status as the viewer's channel messages.
 
-The state record is decoded by :func:`beltarmd.io.zenoh_link.decode_state` (the one decoder the client
+The state record is decoded by :func:`beltarmd.io.zenoh_interface.decode_state` (the one decoder the client
 and ``beltarmctl watch`` use); this module only picks and names fields:
 
 - :func:`plot_message`: the full-rate plot channel (``/beltarm/state``, JSON), every state message;
 - :func:`joint_positions`: what ``/joint_states`` carries (angle, velocity, joint torque τ = Sᵀζ from the
   measured motor torques);
 - :class:`EventWatcher`: daemon events as log lines (mode changes from the state stream; faults with their
-  reasons, goals' ends, the motors answering and link restarts from ``status``);
+  reasons, goals' ends, the motors answering and gateway restarts from ``status``);
 - :func:`diagnostics`: a ``diagnostic_msgs/DiagnosticArray``-like status (per motor, per bus, the loop,
-  the torque filter, the zenoh link), from ``status`` and the newest state.
+  the torque filter, the zenoh gateway), from ``status`` and the newest state.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from ..io.zenoh_link import FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH
+from ..io.zenoh_interface import FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH
 
 JOINT_STATES_TOPIC = "/joint_states"
 STATE_TOPIC = "/beltarm/state"
@@ -105,7 +105,7 @@ class EventWatcher:
         self.faults: list[str] | None = None
         self.goal: tuple | None = None
         self.motors = None
-        self.link_restarts = None
+        self.gateway_restarts = None
 
     def on_mode(self, mode: str) -> list[tuple[str, str]]:
         if mode == self.mode:
@@ -145,10 +145,10 @@ class EventWatcher:
             elif self.motors is not None:
                 events.append(("warning", f"motors {motors}"))
             self.motors = motors
-        restarts = status.get("link_restarts")
-        if self.link_restarts is not None and restarts is not None and restarts > self.link_restarts:
-            events.append(("error", f"the daemon's zenoh link restarted ({restarts} so far)"))
-        self.link_restarts = restarts
+        restarts = status.get("gateway_restarts")
+        if self.gateway_restarts is not None and restarts is not None and restarts > self.gateway_restarts:
+            events.append(("error", f"the daemon's zenoh gateway restarted ({restarts} so far)"))
+        self.gateway_restarts = restarts
         return events
 
 
@@ -165,7 +165,7 @@ def _text(value) -> str:
 
 def diagnostics(arm_id: str, status: dict | None, state: dict | None, state_age_s: float | None,
                 gaps: int, motor_names: list[str]) -> dict:
-    """The diagnostics message: one entry per motor, per bus, the loop, the filter, the link and the
+    """The diagnostics message: one entry per motor, per bus, the loop, the filter, the gateway and the
     state stream (STALE where nothing came)."""
     out = []
     prefix = f"beltarm/{arm_id}"
@@ -216,7 +216,7 @@ def diagnostics(arm_id: str, status: dict | None, state: dict | None, state_age_
     out.append(_status(ERROR if status.get("mode") == "FAULT" else OK, f"{prefix}/daemon",
                        f"mode {status.get('mode')}" + (f": {faults[-1]}" if faults else ""),
                        {"mode": status.get("mode"), "motors": status.get("motors"), "faults": len(faults),
-                        "link_restarts": status.get("link_restarts"),
-                        "link_messages_dropped": status.get("link_messages_dropped"),
+                        "gateway_restarts": status.get("gateway_restarts"),
+                        "gateway_messages_dropped": status.get("gateway_messages_dropped"),
                         "simulated": status.get("simulated")}))
     return {"status": out}

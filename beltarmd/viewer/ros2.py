@@ -30,7 +30,7 @@ import time
 import zenoh
 
 from ..errors import ConfigError
-from ..io.zenoh_link import open_session, session_config
+from ..io.zenoh_interface import open_session, session_config
 
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 JOINT_STATE_DDS_TYPE = "sensor_msgs::msg::dds_::JointState_"

@@ -40,7 +40,7 @@ from foxglove.websocket import Capability
 from ..client import DEFAULT_ENDPOINT, Client, ClientError, QueryTimedOut
 from ..control import FEEDBACKS
 from ..errors import BeltarmError, ConfigError
-from ..io.zenoh_link import MODE_NAMES, MODE_OFFSET, STATE_DTYPE, decode_state, key
+from ..io.zenoh_interface import MODE_NAMES, MODE_OFFSET, STATE_DTYPE, decode_state, key
 from ..io.zenoh_security import tls_link
 from ..model.arm import load_arm
 from ..planning import PROFILES

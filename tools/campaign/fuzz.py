@@ -14,7 +14,7 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from beltarmd.io.zenoh_link import JSON_ENCODING, PAYLOAD_FIELDS, QUERIES, key
+from beltarmd.io.zenoh_interface import JSON_ENCODING, PAYLOAD_FIELDS, QUERIES, key
 
 from .harness import jitter_figures
 

@@ -32,7 +32,7 @@ BELTARMD = [sys.executable, "-m", "beltarmd.daemon.main"]
 
 sys.path.insert(0, str(REPO))
 from beltarmd.client import Client  # noqa: E402
-from beltarmd.io.zenoh_link import STATE_DTYPE, key  # noqa: E402
+from beltarmd.io.zenoh_interface import STATE_DTYPE, key  # noqa: E402
 from beltarmd.sim.truth import TruthLog, estimate_against_truth  # noqa: E402
 
 MODES = {"DISABLED": 0, "HOLD": 1, "MOVING": 2, "TRACKING": 3, "FAULT": 4}

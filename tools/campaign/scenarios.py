@@ -552,19 +552,19 @@ def _rss_mb(pid: int) -> float:
     return math.nan
 
 
-def _link_pid(rig: Rig) -> int | None:
-    """The daemon's link process (``python -m beltarmd.daemon.link``), or None."""
+def _gateway_pid(rig: Rig) -> int | None:
+    """The daemon's gateway process (``python -m beltarmd.daemon.gateway``), or None."""
     out = subprocess.run(["pgrep", "-P", str(rig.daemon.proc.pid)], capture_output=True, text=True).stdout
     for pid in map(int, out.split()):
         try:
-            if b"beltarmd.daemon.link" in Path(f"/proc/{pid}/cmdline").read_bytes():
+            if b"beltarmd.daemon.gateway" in Path(f"/proc/{pid}/cmdline").read_bytes():
                 return pid
         except OSError:
             continue
     return None
 
 
-ESTOP_FLOOD_GROWTH_MB = 64.0     # the control and the link process may each grow this much (allocator, zenoh)
+ESTOP_FLOOD_GROWTH_MB = 64.0     # the control and the gateway process may each grow this much (allocator, zenoh)
 ESTOP_FLOOD_LOG_BYTES = 100_000  # the daemon's log may grow this much for the whole flood
 
 
@@ -572,13 +572,13 @@ ESTOP_FLOOD_LOG_BYTES = 100_000  # the daemon's log may grow this much for the w
 def estop_flood(c: Campaign, estops: int = 100, reason_bytes: int = 900_000):
     """A client allowed to estop (every viewer is) sends ``estops`` estops with ``reason_bytes`` reasons, some
     with a forged log line in them, as fast as it gets replies: each one answered and the arm in FAULT, the
-    link process the same one and answering ``status``, the control and link processes' memory and the log
+    gateway process the same one and answering ``status``, the control and gateway processes' memory and the log
     bounded, the faults kept short; once the flood stops, a reset clears the FAULT and the arm moves again."""
     rig = c.rig
     _home(rig)
-    link = _link_pid(rig)
+    gateway = _gateway_pid(rig)
     daemon_pid = rig.daemon.proc.pid
-    rss0 = {"control": _rss_mb(daemon_pid), "link": _rss_mb(link) if link else math.nan}
+    rss0 = {"control": _rss_mb(daemon_pid), "gateway": _rss_mb(gateway) if gateway else math.nan}
     log0 = len(rig.daemon.output())
     forged = "\n2026-12-23 10:00:00,000 beltarmd INFO mode FAULT -> DISABLED (reset)\n"
     bad, t0 = [], time.monotonic()
@@ -588,22 +588,22 @@ def estop_flood(c: Campaign, estops: int = 100, reason_bytes: int = 900_000):
             bad.append(reply)
     seconds = time.monotonic() - t0
     status = rig.status()
-    rss1 = {"control": _rss_mb(daemon_pid), "link": _rss_mb(link) if link else math.nan}
+    rss1 = {"control": _rss_mb(daemon_pid), "gateway": _rss_mb(gateway) if gateway else math.nan}
     growth = {k: rss1[k] - rss0[k] for k in rss0}
     log_growth = len(rig.daemon.output()) - log0
     forged_lines = rig.daemon.output()[log0:].count("\n2026-12-23 10:00:00,000")
     faults = status.get("faults", [])
-    same_link = link is not None and _link_pid(rig) == link and status.get("link_restarts") == 0
+    same_gateway = gateway is not None and _gateway_pid(rig) == gateway and status.get("gateway_restarts") == 0
     rig.recover()                                    # the operator's reset once the flood stopped
     g = rig.client.goto(HOME, wait=True, timeout_s=10)
-    held = (not bad and status.get("mode") == "FAULT" and same_link
+    held = (not bad and status.get("mode") == "FAULT" and same_gateway
             and all(v <= ESTOP_FLOOD_GROWTH_MB for v in growth.values())
             and log_growth <= ESTOP_FLOOD_LOG_BYTES and forged_lines == 0
             and len(faults) <= 16 and all(len(f) <= 200 for f in faults) and g.get("state") == "reached")
     return held, (f"{estops} estops with {reason_bytes / 1e3:.0f} kB reasons in {seconds:.1f} s: {estops - len(bad)} "
-                  f"answered FAULT{', e.g. ' + str(bad[0])[:120] if bad else ''}; link process "
-                  f"{'the same, answering' if same_link else 'NOT the same'} (restarts {status.get('link_restarts')}); "
-                  f"RSS growth control {growth['control']:+.1f} MB, link {growth['link']:+.1f} MB (bound "
+                  f"answered FAULT{', e.g. ' + str(bad[0])[:120] if bad else ''}; gateway process "
+                  f"{'the same, answering' if same_gateway else 'NOT the same'} (restarts {status.get('gateway_restarts')}); "
+                  f"RSS growth control {growth['control']:+.1f} MB, gateway {growth['gateway']:+.1f} MB (bound "
                   f"{ESTOP_FLOOD_GROWTH_MB:g}); log +{log_growth} bytes (bound {ESTOP_FLOOD_LOG_BYTES}), forged lines "
                   f"{forged_lines}; faults {len(faults)} kept (longest {max(map(len, faults), default=0)} chars), "
                   f"{status.get('faults_dropped')} dropped, {status.get('estops_coalesced')} estops coalesced; "
@@ -631,7 +631,7 @@ def _timing_ok(loaded: dict, quiet: dict) -> bool:
 FLOOD_SENDER = textwrap.dedent("""
     import json, sys, threading, time
     from beltarmd.client import Client
-    from beltarmd.io.zenoh_link import JSON_ENCODING, key
+    from beltarmd.io.zenoh_interface import JSON_ENCODING, key
     endpoint, arm, n, rate = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
     c = Client(endpoint, arm, client_id=f"flood-{sys.argv[5]}", liveliness=False,
                raise_refused=False)
@@ -668,7 +668,7 @@ FLOOD_SENDER = textwrap.dedent("""
 def goal_flood(c: Campaign, goals: int = 10_000, rate_hz: float = 10_000.0, senders: int = 2):
     """Two sender processes aim at 10 000 goals/s together (this machine's Python may not get there: the
     rate reached is reported). Every goal must be answered: accepted, or refused by the goal rate limit
-    (safety.goal_rate_limit_hz) or by the query rate limit of the link process (safety.query_rate_limit_hz).
+    (safety.goal_rate_limit_hz) or by the query rate limit of the gateway process (safety.query_rate_limit_hz).
     The senders run off the loop's core (:func:`_off_the_loop_core`)."""
     rig = c.rig
     _home(rig)
@@ -783,7 +783,7 @@ def _signal_mid_motion(c: Campaign, sig) -> tuple[bool, str]:
     speed_at_off = float(np.abs(rec["joint_velocity"][max(off_at - 1, 0)]).max()) if len(rec) else math.nan
     speed = float(np.abs(moving["joint_velocity"]).max())
     # the safe stop is the loop's (real time): the motors off within SAFE_STOP_S of the signal, on the state
-    # stamps (CLOCK_MONOTONIC, as t0). The process's exit after it (closing zenoh in the link process, which
+    # stamps (CLOCK_MONOTONIC, as t0). The process's exit after it (closing zenoh in the gateway process, which
     # runs at normal priority) is not real time: on a busy machine it takes seconds, so it is only checked
     # to happen (exit 0, no hang) and reported.
     off_s = ((int(rec["stamp_ns"][min(off_at, len(rec) - 1)]) * 1e-9 - t0) if len(rec) and off_at < len(rec)
@@ -915,7 +915,7 @@ KILL_STOP_S = 0.1                      # this + the arm's top joint speed at the
 def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool, str]:
     from beltarmd.description.config import load_config
     from beltarmd.io.can.unixcan import ENV_DIR
-    from beltarmd.io.zenoh_link import open_session, session_config
+    from beltarmd.io.zenoh_interface import open_session, session_config
     from beltarmd.sim.process import SimProcess
     from beltarmd.sim.truth import TruthLog
 

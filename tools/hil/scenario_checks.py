@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from beltarmd.client import Client, ClientError
-from beltarmd.io.zenoh_link import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODE_NAMES, STATE_DTYPE
+from beltarmd.io.zenoh_interface import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, MODE_NAMES, STATE_DTYPE
 from verdict import StepFailed
 from wire import drop_frames
 
@@ -24,7 +24,7 @@ BELTARMCTL = REPO / ".venv" / "bin" / "beltarmctl"
 MODE = {name: i for i, name in enumerate(MODE_NAMES)}
 START_TIMEOUT_S = 300.0   # Python start-up of the daemon and the simulator under emulation (CI: 98-113 s)
 CTL_TIMEOUT_S = 120.0     # one beltarmctl call, its own start-up included
-QUERY_TIMEOUT_S = 30.0    # a reply to a query under emulation: a run's preparation (link process) took 6-10 s+
+QUERY_TIMEOUT_S = 30.0    # a reply to a query under emulation: a run's preparation (gateway process) took 6-10 s+
 STATUS_KEYS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_torque", "faults", "loop")
 LOOP_KEYS = ("rate_hz", "ticks", "overruns", "jitter_p99_us", "jitter_max_us", "compute_p50_us", "compute_p99_us")
 

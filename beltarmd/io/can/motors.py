@@ -120,7 +120,7 @@ def _floats(values):
     return values.tolist() if isinstance(values, np.ndarray) else values
 
 
-class _Link:
+class _Wire:
     """One bus: its python-can Bus, its motors (index by CAN id) and its health."""
 
     __slots__ = ("name", "bus", "motor_index", "indices", "fd", "off", "last_rx", "pending")
@@ -142,7 +142,7 @@ class _Link:
 def open_buses(config, channels: dict[str, str] | None = None, interface: str | None = None) -> dict[str, can.BusABC]:
     """One python-can Bus per ``cfg["buses"]`` entry (interface/channel/bitrate), optionally overridden.
 
-    On socketcan the bitrate is the interface's (``ip link set can0 type can bitrate 1000000``); the
+    On socketcan the bitrate is the interface's (``ip wire set can0 type can bitrate 1000000``); the
     configured one is what the bus-load check counts with."""
     out = {}
     try:
@@ -209,14 +209,14 @@ class MotorBus:
         missing = [m["bus"] for m in motors if m["bus"] not in buses]
         if missing:
             raise ValueError(f"no Bus given for {sorted(set(missing))}")
-        self._links: list[_Link] = []
+        self._wires: list[_Wire] = []
         for name in config["buses"]:
             if name not in buses:
                 continue
             index = {m["can_id"]: i for i, m in enumerate(motors) if m["bus"] == name}
-            link = _Link(name, buses[name], index)
-            self._links.append(link)
-        self._selectable = all(link.fd >= 0 for link in self._links)
+            wire = _Wire(name, buses[name], index)
+            self._wires.append(wire)
+        self._selectable = all(wire.fd >= 0 for wire in self._wires)
         # preallocated frames: one command message per motor, and the special frames
         self._commands = [can.Message(arbitration_id=m["can_id"], is_extended_id=False, dlc=8,
                                       data=bytearray(8)) for m in motors]
@@ -225,7 +225,7 @@ class MotorBus:
                           for kind, frame in (("enter", ENTER_MOTOR_MODE), ("exit", EXIT_MOTOR_MODE),
                                               ("zero", SET_ZERO))}
         self.state = MotorState.empty(self.n)
-        self.stats = MotorBusStats.for_layout(self.n, [link.name for link in self._links])
+        self.stats = MotorBusStats.for_layout(self.n, [wire.name for wire in self._wires])
         self._last_valid_p = np.full(self.n, np.nan)   # plausibility check of position jumps
         self._last_valid_t = np.full(self.n, np.nan)
         self._p_slack = [JUMP_MARGIN_QUANTA * c.p.quantum for c in self.codecs]
@@ -251,9 +251,9 @@ class MotorBus:
 
     def _send_all(self, messages) -> None:
         self._drain_all(count_late=not self._quiet_drain)
-        for link in self._links:
-            for i in link.indices:
-                self._send(link, messages[i])
+        for wire in self._wires:
+            for i in wire.indices:
+                self._send(wire, messages[i])
         self._quiet_drain = True
 
     # ------------------------------------------------------------------ one tick
@@ -278,9 +278,9 @@ class MotorBus:
     def transmit(self) -> None:
         """The frames :meth:`encode_command` encoded, onto their buses."""
         commands = self._commands
-        for link in self._links:
-            for i in link.indices:
-                self._send(link, commands[i])
+        for wire in self._wires:
+            for i in wire.indices:
+                self._send(wire, commands[i])
 
     def _encode_and_send(self, rows) -> None:
         self._encode(rows)
@@ -306,21 +306,21 @@ class MotorBus:
 
         ``expect`` (bool per motor, optional): wait only for these; a reply of another motor that is there
         is still taken (the daemon stops waiting for motors gone silent once their fault latched)."""
-        state, links = self.state, self._links
+        state, wires = self.state, self._wires
         state.fresh[:] = False
         self._answered[:] = False
         if self._stamp_offset_s is None:                   # python-can stamps in wall time (.stamps)
             self._wall_minus_mono = wall_minus_monotonic()
         self._expect = expect
-        for link in links:
-            link.pending = len(link.indices) if expect is None else sum(bool(expect[i]) for i in link.indices)
+        for wire in wires:
+            wire.pending = len(wire.indices) if expect is None else sum(bool(expect[i]) for i in wire.indices)
         first = True
         while True:
             waiting = 0
-            for link in links:
-                if link.pending or first:   # what is there is taken, awaited or not
-                    self._drain(link, False)
-                    waiting += link.pending
+            for wire in wires:
+                if wire.pending or first:   # what is there is taken, awaited or not
+                    self._drain(wire, False)
+                    waiting += wire.pending
             first = False
             if not waiting:
                 break
@@ -347,65 +347,65 @@ class MotorBus:
 
     def _wait(self, timeout: float) -> None:
         """Block until a frame may be waiting on a bus with replies pending, or ``timeout`` (s)."""
-        pending = [link for link in self._links if link.pending]
+        pending = [wire for wire in self._wires if wire.pending]
         if self._selectable:
-            select.select([link.fd for link in pending], [], [], timeout)
+            select.select([wire.fd for wire in pending], [], [], timeout)
             return
         # Buses without a file descriptor (python-can 'virtual'): block on one of them. Nothing is lost:
         # the others are drained right after, and replies carry their own receive timestamps.
-        link = pending[0]
-        msg = link.bus.recv(timeout)
+        wire = pending[0]
+        msg = wire.bus.recv(timeout)
         if msg is not None:
-            self._handle(link, msg, False)
+            self._handle(wire, msg, False)
 
     # ------------------------------------------------------------------ frames in
     def _drain_all(self, count_late: bool) -> None:
-        for link in self._links:
-            self._drain(link, count_late)
+        for wire in self._wires:
+            self._drain(wire, count_late)
 
-    def _drain(self, link: _Link, late: bool) -> None:
-        """Handle every frame waiting on ``link``."""
-        recv = link.bus.recv
+    def _drain(self, wire: _Wire, late: bool) -> None:
+        """Handle every frame waiting on ``wire``."""
+        recv = wire.bus.recv
         msg = recv(0.0)
         while msg is not None:
-            self._handle(link, msg, late)
+            self._handle(wire, msg, late)
             msg = recv(0.0)
 
-    def _handle(self, link: _Link, msg: can.Message, late: bool) -> None:
+    def _handle(self, wire: _Wire, msg: can.Message, late: bool) -> None:
         """Check one received frame; store it when it is a valid reply of this tick."""
-        link.last_rx = now = msg.timestamp - self._wall_minus_mono if msg.timestamp else time.monotonic()
+        wire.last_rx = now = msg.timestamp - self._wall_minus_mono if msg.timestamp else time.monotonic()
         if msg.is_error_frame:
-            self.stats.error_frames[link.name] += 1
+            self.stats.error_frames[wire.name] += 1
             if msg.arbitration_id & CAN_ERR_BUSOFF:
-                self._mark_off(link)
+                self._mark_off(wire)
             elif msg.arbitration_id & CAN_ERR_RESTARTED:
-                link.off = False
+                wire.off = False
             return
         data = msg.data
         if msg.arbitration_id != self.reply_can_id or msg.is_extended_id or msg.is_remote_frame:
-            self.stats.unknown_id[link.name] += 1
+            self.stats.unknown_id[wire.name] += 1
             return
         if not len(data):
-            self.stats.rejected_length[link.name] += 1
+            self.stats.rejected_length[wire.name] += 1
             return
-        i = link.motor_index.get(data[0])
+        i = wire.motor_index.get(data[0])
         if i is None:
-            self.stats.unknown_id[link.name] += 1
+            self.stats.unknown_id[wire.name] += 1
             return
         self.last_reply_bytes[i] = msg.dlc
         if msg.dlc != self.reply_bytes[i] or len(data) < msg.dlc:
-            self.stats.rejected_length[link.name] += 1
-            self._name_length(link, i, msg.dlc)
+            self.stats.rejected_length[wire.name] += 1
+            self._name_length(wire, i, msg.dlc)
             self._distrust(i, now, f"of {msg.dlc} bytes, not the {self.reply_bytes[i]} of its firmware")
             if not late:
-                self._count_answer(link, i)
+                self._count_answer(wire, i)
             return
         p_i, v_i, t_i = reply_ints(data)
         if reply_at_rim(p_i, v_i, t_i):
             self.stats.rejected_range[i] += 1
             self._distrust(i, now, "at a rim of their range (a value the motor could not encode)")
             if not late:
-                self._count_answer(link, i)
+                self._count_answer(wire, i)
             return
         codec = self.codecs[i]
         dp, dv, dt = self._reply_offset[i]
@@ -417,14 +417,14 @@ class MotorBus:
             self._distrust(i, now, f"implausible (a jump of {p - last_p:+.2f} rad in "
                                    f"{(now - self._last_valid_t[i]) * 1e3:.1f} ms, faster than +-{codec.max_speed:g} rad/s)")
             if not late:
-                self._count_answer(link, i)
+                self._count_answer(wire, i)
             return
         if abs(p) > self.reach_rad[i]:     # beyond the joint stops: a reading wrapped round the range
             self.stats.rejected_range[i] += 1
             self._distrust(i, now, f"out of range (|mu| = {abs(p):.1f} rad > {self.reach_rad[i]:.1f} rad, beyond the "
                                    f"joint stops: wrapped round +-{codec.ranges.p_range[1]:g} rad?)")
             if not late:
-                self._count_answer(link, i)
+                self._count_answer(wire, i)
             return
         if late:                        # valid, but after its tick's deadline
             self.stats.late[i] += 1
@@ -445,14 +445,14 @@ class MotorBus:
         state.fresh[i] = True
         self._last_valid_p[i] = p
         self._last_valid_t[i] = now
-        link.off = False
-        self._count_answer(link, i)
+        wire.off = False
+        self._count_answer(wire, i)
 
-    def _count_answer(self, link: _Link, i: int) -> None:
+    def _count_answer(self, wire: _Wire, i: int) -> None:
         """Motor ``i`` answered this tick (a valid reply or a rejected one: nothing better is coming)."""
-        if not self._answered[i] and link.pending and (self._expect is None or self._expect[i]):
+        if not self._answered[i] and wire.pending and (self._expect is None or self._expect[i]):
             self._answered[i] = True
-            link.pending -= 1
+            wire.pending -= 1
 
     def _distrust(self, i: int, now: float, why: str) -> None:
         self.valid_ticks[i] = 0
@@ -501,9 +501,9 @@ class MotorBus:
                  "temperature_C": None if st.temperature[i] != st.temperature[i] else float(st.temperature[i])}
                 for i in range(self.n)]
 
-    def _name_length(self, link: _Link, i: int, dlc: int) -> None:
+    def _name_length(self, wire: _Wire, i: int, dlc: int) -> None:
         """Name a reply length that does not match the motor's firmware, once per motor and length."""
-        key = (link.name, i, dlc)
+        key = (wire.name, i, dlc)
         if key in self._length_named:
             return
         self._length_named.add(key)
@@ -515,7 +515,7 @@ class MotorBus:
                   f"no supported firmware sends {dlc} bytes; known: "
                   + ", ".join(v.describe() for v in FIRMWARE_VARIANTS.values()))
         log.warning("motor %s (bus %s, id %d) sends %d-byte replies, but its type %s names firmware %s: every "
-                  "reply of it is rejected (stats.rejected_length). Remedy: %s", m["name"], link.name,
+                  "reply of it is rejected (stats.rejected_length). Remedy: %s", m["name"], wire.name,
                   m["can_id"], dlc, m["type"], variant.describe(), remedy)
 
     def set_reach(self, reach_rad) -> None:
@@ -524,40 +524,40 @@ class MotorBus:
         self.reach_rad[:] = np.minimum(np.asarray(reach_rad, dtype=float) + REACH_MARGIN_RAD,
                                        [c.ranges.p_range[1] for c in self.codecs])
 
-    def _mark_off(self, link: _Link) -> None:
-        if not link.off:
-            link.off = True
-            self.stats.bus_off[link.name] += 1
+    def _mark_off(self, wire: _Wire) -> None:
+        if not wire.off:
+            wire.off = True
+            self.stats.bus_off[wire.name] += 1
 
     # ------------------------------------------------------------------ frames out
-    def _send(self, link: _Link, msg: can.Message) -> None:
+    def _send(self, wire: _Wire, msg: can.Message) -> None:
         try:
-            link.bus.send(msg, timeout=0.0)
+            wire.bus.send(msg, timeout=0.0)
         except can.CanOperationError as exc:
             code = getattr(exc, "error_code", None)
             if code == errno.ENOBUFS or "buffer full" in str(exc).lower():
-                self.stats.enobufs[link.name] += 1
+                self.stats.enobufs[wire.name] += 1
             else:
-                self.stats.send_errors[link.name] += 1
+                self.stats.send_errors[wire.name] += 1
                 if code in (errno.ENETDOWN, errno.ENETUNREACH):
-                    self._mark_off(link)
+                    self._mark_off(wire)
 
     # ------------------------------------------------------------------ health and shutdown
     def bus_state(self) -> dict[str, str]:
-        """Per bus: "ok", "bus-off" (error frame or link down), or "silent" (no frame for a while)."""
+        """Per bus: "ok", "bus-off" (error frame or wire down), or "silent" (no frame for a while)."""
         now = time.monotonic()
-        return {link.name: "bus-off" if link.off else
-                ("silent" if now - link.last_rx > self.silent_after_s else "ok") for link in self._links}
+        return {wire.name: "bus-off" if wire.off else
+                ("silent" if now - wire.last_rx > self.silent_after_s else "ok") for wire in self._wires}
 
     @property
     def buses(self) -> dict[str, can.BusABC]:
-        return {link.name: link.bus for link in self._links}
+        return {wire.name: wire.bus for wire in self._wires}
 
     def close(self) -> None:
         if self._owns_buses:
-            for link in self._links:
-                link.bus.shutdown()
-        self._links = []
+            for wire in self._wires:
+                wire.bus.shutdown()
+        self._wires = []
 
     def __enter__(self):
         return self

@@ -17,7 +17,7 @@ from ..errors import GoalError
 
 
 class Mode(IntEnum):
-    """Numbered as in the state encoding (``beltarmd.io.zenoh_link``)."""
+    """Numbered as in the state encoding (``beltarmd.io.zenoh_interface``)."""
 
     DISABLED = 0
     HOLD = 1

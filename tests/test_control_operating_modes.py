@@ -1,7 +1,7 @@
 """The mode state machine: allowed transitions, refusals with reasons, latched faults."""
 import pytest
 
-from beltarmd.control.modes import Mode, ModeMachine, TRANSITIONS
+from beltarmd.control.operating_modes import Mode, ModeMachine, TRANSITIONS
 from beltarmd.errors import GoalError
 
 

@@ -1,9 +1,9 @@
-"""beltarm modes: eigenfrequencies of the compliant arm over random poses (Fig. 5)."""
+"""beltarm vibration-modes: eigenfrequencies of the compliant arm over random poses (Fig. 5)."""
 from __future__ import annotations
 
 from ..errors import BeltarmError
 from ..model.arm import load_arm
-from ..model.modes import modal_analysis, plot_modes
+from ..model.vibration_modes import modal_analysis, plot_modes
 from .common import add_model_options, print_json
 
 

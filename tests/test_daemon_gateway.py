@@ -1,5 +1,5 @@
-"""The daemon's two processes: the control process runs no zenoh, the link process forwards admitted
-queries over a socket pair and answers late ones; losing the link process stops the arm."""
+"""The daemon's two processes: the control process runs no zenoh, the gateway process forwards admitted
+queries over a socket pair and answers late ones; losing the gateway process stops the arm."""
 import json
 import os
 import signal
@@ -10,8 +10,8 @@ from pathlib import Path
 
 from test_record_daemon import BELTARMD, connect, free_endpoint
 
-from beltarmd.daemon import link as link_module
-from beltarmd.daemon.link import Forwarder, Receiver
+from beltarmd.daemon import gateway as gateway_module
+from beltarmd.daemon.gateway import Forwarder, Receiver
 
 ZENOH_THREADS = ("rx-0", "tx-0", "acc-0")       # names of zenoh's runtime threads (Linux comm)
 
@@ -38,7 +38,7 @@ def _children(pid: int) -> list[int]:
     return [int(p) for p in out.split()]
 
 
-def test_goal_polls_are_answered_by_the_link_process_from_the_last_goal_record():
+def test_goal_polls_are_answered_by_the_gateway_process_from_the_last_goal_record():
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     theirs.setblocking(False)
     forwarder, answered = Forwarder(ours), []
@@ -66,7 +66,7 @@ def test_forwarder_answers_replies_and_expires_the_unanswered(monkeypatch):
     assert tag == b"Q" and first["name"] == "goto" and first["args"] == {"joint_angle": [0, 0, 0, 0]}
     forwarder.replied({"id": first["id"], "reply": {"ok": True}, "err": False})
     assert done == [("goto", {"ok": True}, False)]
-    monkeypatch.setattr(link_module, "REPLY_TIMEOUT_S", 0.0)
+    monkeypatch.setattr(gateway_module, "REPLY_TIMEOUT_S", 0.0)
     forwarder.forward("enable", {}, lambda reply, err: done.append(("enable", reply, err)))
     time.sleep(0.01)
     forwarder.expire()                       # status (10 s left) stays; enable (no time) is answered
@@ -78,7 +78,7 @@ def test_forwarder_answers_replies_and_expires_the_unanswered(monkeypatch):
     assert receiver.next()[0] == b"Q" and receiver.next()[0] == b"Q" and receiver.next() == (b"", b"")
 
 
-def test_control_process_has_no_zenoh_and_a_lost_link_stops_the_arm(tmp_path):
+def test_control_process_has_no_zenoh_and_a_lost_gateway_stops_the_arm(tmp_path):
     endpoint = free_endpoint()
     log = tmp_path / "beltarmd.log"
     with open(log, "w") as out:
@@ -87,18 +87,18 @@ def test_control_process_has_no_zenoh_and_a_lost_link_stops_the_arm(tmp_path):
     try:
         client = connect(endpoint, proc)
         assert client.enable()["ok"]
-        (link_pid,) = [p for p in _children(proc.pid)             # the planner process is the other child
-                       if b"beltarmd.daemon.link" in open(f"/proc/{p}/cmdline", "rb").read()]
+        (gateway_pid,) = [p for p in _children(proc.pid)             # the planner process is the other child
+                       if b"beltarmd.daemon.gateway" in open(f"/proc/{p}/cmdline", "rb").read()]
         assert not _thread_names(proc.pid) & set(ZENOH_THREADS), _thread_names(proc.pid)
-        assert _thread_names(link_pid) & set(ZENOH_THREADS), _thread_names(link_pid)
+        assert _thread_names(gateway_pid) & set(ZENOH_THREADS), _thread_names(gateway_pid)
         client.close()
-        os.kill(link_pid, signal.SIGKILL)
+        os.kill(gateway_pid, signal.SIGKILL)
         end = time.monotonic() + 10
         while "arm stopped" not in log.read_text():
             assert time.monotonic() < end and proc.poll() is None, log.read_text()
             time.sleep(0.1)
         text = log.read_text()
-        assert "zenoh link process ended (exit code -9)" in text and "FAULT" in text, text
+        assert "zenoh gateway process ended (exit code -9)" in text and "FAULT" in text, text
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0, log.read_text()
         assert "Traceback" not in log.read_text()

@@ -1,33 +1,33 @@
-"""The daemon's zenoh side in a process of its own: the *link process*.
+"""The daemon's zenoh side in a process of its own: the *gateway process*.
 
 Why a process: every zenoh query runs Python in a zenoh thread, and in the loop's process that Python
 takes the GIL from the 1 kHz loop. Measured with the queryables in the loop's process (fault campaign,
 2-core machine): 10 000 fuzzed payloads raised the loop's jitter p99 from 78 to 226 us and its compute
-p99 from 252 to 882 us; a flood of goals from 78 to 181 us. In its own process the link's Python has its
+p99 from 252 to 882 us; a flood of goals from 78 to 181 us. In its own process the gateway's Python has its
 own interpreter; the loop's process sees only the queries that passed admission (JSON object, known fields
 of the right types, ``safety.query_rate_limit_hz``), a datagram each: then 154 vs 107 us (fuzzed) and
-140 vs 123 us (flood). The link process keeps off the loop's core (``LinkProcess(loop_cpu=...)``).
+140 vs 123 us (flood). The gateway process keeps off the loop's core (``GatewayProcess(loop_cpu=...)``).
 
-``beltarmd`` (the *control process*: loop, CAN) starts ``python -m beltarmd.daemon.link``
+``beltarmd`` (the *control process*: loop, CAN) starts ``python -m beltarmd.daemon.gateway``
 and shares one AF_UNIX SOCK_SEQPACKET socket pair with it. Every message is one datagram; its first byte
 says what it is:
 
 =====  ======================================================  ==================  =======================
 tag    body                                                    direction           when
 =====  ======================================================  ==================  =======================
-``!``  JSON ``{"ready": true}`` or ``{"error": "..."}``        link -> control     once, session open
-``S``  the tick record (608 bytes, ``zenoh_link.STATE_DTYPE``) control -> link     each published tick
-``Q``  JSON ``{"id", "name", "args", "received_s"}``            link -> control     an admitted query
-``R``  JSON ``{"id", "reply", "err"}``                          control -> link     its answer
-``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> link     whenever it changed
+``!``  JSON ``{"ready": true}`` or ``{"error": "..."}``        gateway -> control    once, session open
+``S``  the tick record (608 bytes, ``zenoh_interface.STATE_DTYPE``) control -> gateway    each published tick
+``Q``  JSON ``{"id", "name", "args", "received_s"}``            gateway -> control    an admitted query
+``R``  JSON ``{"id", "reply", "err"}``                          control -> gateway    its answer
+``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> gateway    whenever it changed
 =====  ======================================================  ==================  =======================
 
-The ``goal`` query (what a client waiting for its goal polls) is answered by the link process from the
+The ``goal`` query (what a client waiting for its goal polls) is answered by the gateway process from the
 last ``G`` when that goal is the one asked for, or a later one: the polls cost the control process
 nothing (each one answered there took 0.1–0.4 ms of Python beside the loop, and the loop missed
 deadlines at the polls' rate).
 
-``S`` is sent without blocking: when the link process falls behind they are dropped and
+``S`` is sent without blocking: when the gateway process falls behind they are dropped and
 counted (the state publisher drops under congestion anyway), the loop never waits. A ``Q`` with id 0
 (a client's liveliness token gone) gets no ``R``.
 
@@ -36,7 +36,7 @@ is forwarded, a reply larger than :data:`MAX_MESSAGE` is sent as an error reply 
 large), and a datagram that arrives truncated anyway (``MSG_TRUNC``) or is not JSON is counted and dropped,
 never parsed: neither process ends on what the other sent.
 
-The link process ignores SIGINT and SIGTERM (the control process stops the arm first) and ends when the
+The gateway process ignores SIGINT and SIGTERM (the control process stops the arm first) and ends when the
 socket closes. When it ends unasked the control process estops the arm: nobody could stop it remotely.
 """
 from __future__ import annotations
@@ -59,11 +59,11 @@ from ..errors import BeltarmError, ConfigError
 log = logging.getLogger("beltarmd")
 
 MAX_MESSAGE = 1 << 20          # bytes; also the sockets' send buffers (a status reply is ~3 kB)
-STARTUP_TIMEOUT_S = 120.0      # the link process imports zenoh and numpy: seconds under emulation (HIL VM)
+STARTUP_TIMEOUT_S = 120.0      # the gateway process imports zenoh and numpy: seconds under emulation (HIL VM)
 REPLY_TIMEOUT_S = 10.0         # a query the control process did not answer in this time is answered 'unknown'
-EXPIRE_EVERY_S = 0.5           # link process: unanswered queries are looked for this often
+EXPIRE_EVERY_S = 0.5           # gateway process: unanswered queries are looked for this often
 SLOW_QUERIES = ("record",)     # control process: answered in a pool (opening a file), the others by the reader
-REQUEST_WORKERS = 1            # itself (a tick at most); runs come prepared by the link process (daemon.prepare)
+REQUEST_WORKERS = 1            # itself (a tick at most); runs come prepared by the gateway process (daemon.prepare)
 
 
 class ReplyError(BeltarmError):
@@ -94,7 +94,7 @@ class Receiver:
             return b"", b""
         if flags & socket.MSG_TRUNC:
             self.truncated += 1
-            log.error("link: a %r message over %d bytes was cut off: dropped", bytes(self.view[:1]), MAX_MESSAGE)
+            log.error("gateway: a %r message over %d bytes was cut off: dropped", bytes(self.view[:1]), MAX_MESSAGE)
             return None, b""
         return bytes(self.view[:1]), bytes(self.view[1:n])
 
@@ -104,10 +104,10 @@ def parse(body: bytes, what: str):
     try:
         message = json.loads(body)
     except (ValueError, RecursionError) as exc:
-        log.error("link: %s is not JSON (%s): dropped", what, str(exc)[:80])
+        log.error("gateway: %s is not JSON (%s): dropped", what, str(exc)[:80])
         return None
     if not isinstance(message, dict):
-        log.error("link: %s is not a JSON object: dropped", what)
+        log.error("gateway: %s is not a JSON object: dropped", what)
         return None
     return message
 
@@ -120,19 +120,19 @@ def _socket_pair() -> tuple[socket.socket, socket.socket]:
 
 
 # ---------------------------------------------------------------------------------------- control process
-class LinkProcess:
-    """The control process's handle on the link process: starts it, streams the state to it,
+class GatewayProcess:
+    """The control process's handle on the gateway process: starts it, streams the state to it,
     answers the queries it forwards (:meth:`serve`), starts a new one (:meth:`restart`), stops it
     (:meth:`close`)."""
 
     def __init__(self, config, listen=None, connect=None, loop_cpu: int | None = None):
-        """``loop_cpu``: the loop's core, which the link process then keeps off (where there is another)."""
+        """``loop_cpu``: the loop's core, which the gateway process then keeps off (where there is another)."""
         self.prepared_dir = tempfile.mkdtemp(prefix="beltarmd-runs-")   # 0700: prepared runs (daemon.prepare)
         self._spec = {"config": config, "listen": listen, "connect": connect, "prepared_dir": self.prepared_dir,
                       "log_level": logging.getLogger().getEffectiveLevel()}
         self._loop_cpu = loop_cpu
-        self.dropped = 0               # state messages the link process was too far behind for
-        self.restarts = 0              # link processes started after the first one ended
+        self.dropped = 0               # state messages the gateway process was too far behind for
+        self.restarts = 0              # gateway processes started after the first one ended
         self._closing = False
         self._reader: threading.Thread | None = None
         self._pool: ThreadPoolExecutor | None = None
@@ -141,32 +141,32 @@ class LinkProcess:
         self._start()
 
     def _start(self) -> None:
-        from .realtime import keep_off_core  # not the loop: the link process must not import it
+        from .realtime import keep_off_core  # not the loop: the gateway process must not import it
         sock, child = _socket_pair()
-        self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.link", str(child.fileno())],
+        self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.gateway", str(child.fileno())],
                                      pass_fds=[child.fileno()], stdin=subprocess.PIPE)
         child.close()
-        try:                # before the link process starts a thread (it waits for the spec below)
+        try:                # before the gateway process starts a thread (it waits for the spec below)
             keep_off_core(self.proc.pid, self._loop_cpu)
         except OSError as exc:
-            log.warning("cannot keep the link process off cpu %s (%s)", self._loop_cpu, exc)
+            log.warning("cannot keep the gateway process off cpu %s (%s)", self._loop_cpu, exc)
         self.proc.stdin.write(pickle.dumps(self._spec))
         self.proc.stdin.close()
         self.sock = sock               # one assignment: the loop's publish_state sends on the old or the new
 
     def restart(self) -> None:
-        """After the link process ended unasked (``lost``): a new one, its session open, serving the same
+        """After the gateway process ended unasked (``lost``): a new one, its session open, serving the same
         callbacks (ConfigError when it cannot start)."""
         old = self.sock
         self._start()
         old.close()
         self.restarts += 1
         self.wait_ready()
-        self._reader = threading.Thread(target=self._read, name="beltarm-link", daemon=True)
+        self._reader = threading.Thread(target=self._read, name="beltarm-gateway", daemon=True)
         self._reader.start()
 
     def wait_ready(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
-        """Block until the link process opened its session; its reason as a ConfigError when it could not."""
+        """Block until the gateway process opened its session; its reason as a ConfigError when it could not."""
         self.sock.settimeout(timeout_s)
         try:
             data = self.sock.recv(MAX_MESSAGE)
@@ -177,12 +177,12 @@ class LinkProcess:
         if data is None or not data.startswith(b"!"):
             code = self.proc.poll()
             self.close()
-            raise ConfigError(f"the zenoh link process did not start within {timeout_s:g} s (exit code {code}"
+            raise ConfigError(f"the zenoh gateway process did not start within {timeout_s:g} s (exit code {code}"
                               f"{'' if data is None else ', its first message ' + repr(data[:40])})")
         message = parse(data[1:], "the ready message")
         if message is None or "error" in message:
             self.close()
-            raise ConfigError(str(message["error"]) if message else "the zenoh link process sent a malformed "
+            raise ConfigError(str(message["error"]) if message else "the zenoh gateway process sent a malformed "
                               "ready message")
 
     # ------------------------------------------------------------------ the state stream (loop thread)
@@ -198,18 +198,18 @@ class LinkProcess:
     def _stream(self, tag: bytes, payload: bytes) -> None:
         try:
             self.sock.sendmsg((tag, payload), (), socket.MSG_DONTWAIT)
-        except OSError:                 # full (link behind) or gone: dropped, counted
+        except OSError:                 # full (gateway behind) or gone: dropped, counted
             self.dropped += 1
 
     # ------------------------------------------------------------------ queries
     def serve(self, answer, client_gone, lost) -> None:
         """Answer forwarded queries: ``answer(name, args, received_s) -> dict`` (``received_s``: CLOCK_MONOTONIC
-        when the link process took the query; may raise :class:`ReplyError`) in the
+        when the gateway process took the query; may raise :class:`ReplyError`) in the
         reader thread (:data:`SLOW_QUERIES` in a pool), ``client_gone(id)``; ``lost(exit_code)`` once if
-        the link process ends unasked."""
+        the gateway process ends unasked."""
         self._answer, self._client_gone, self._lost = answer, client_gone, lost
         self._pool = ThreadPoolExecutor(REQUEST_WORKERS, thread_name_prefix="beltarm-request")
-        self._reader = threading.Thread(target=self._read, name="beltarm-link", daemon=True)
+        self._reader = threading.Thread(target=self._read, name="beltarm-gateway", daemon=True)
         self._reader.start()
 
     def _read(self) -> None:
@@ -221,7 +221,7 @@ class LinkProcess:
             if not tag:
                 break
             if tag != b"Q":
-                log.warning("link process: unexpected message %r (ignored)", tag + body[:16])
+                log.warning("gateway process: unexpected message %r (ignored)", tag + body[:16])
                 continue
             try:
                 message = json.loads(body)
@@ -232,7 +232,7 @@ class LinkProcess:
                 else:                   # answered here, in order: one thread handing over the GIL, not two
                     self._handle(message)
             except Exception:           # the reader must outlive any one message
-                log.exception("link process: message %r not handled", body[:80])
+                log.exception("gateway process: message %r not handled", body[:80])
         if not self._closing:
             self._lost(proc.wait())
 
@@ -255,19 +255,19 @@ class LinkProcess:
             reply = {"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"}
         data = b"R" + json.dumps({"id": message["id"], "reply": reply, "err": err}).encode()
         if len(data) > MAX_MESSAGE:
-            log.error("query %s: reply of %d bytes over the link's %d: answered with an error", name, len(data),
+            log.error("query %s: reply of %d bytes over the gateway's %d: answered with an error", name, len(data),
                       MAX_MESSAGE)
             data = b"R" + json.dumps({"id": message["id"], "err": False, "reply": {
-                "ok": False, "reason": f"{name}: the reply ({len(data)} bytes) is larger than the link carries "
+                "ok": False, "reason": f"{name}: the reply ({len(data)} bytes) is larger than the gateway carries "
                                        f"({MAX_MESSAGE} bytes)"}}).encode()
         try:
             with self._send_lock:
                 self.sock.send(data)
         except OSError:
-            pass                        # the link process is gone: nobody is waiting
+            pass                        # the gateway process is gone: nobody is waiting
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Close the socket (the link process withdraws its liveliness token and ends) and wait for it."""
+        """Close the socket (the gateway process withdraws its liveliness token and ends) and wait for it."""
         self._closing = True
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
@@ -277,7 +277,7 @@ class LinkProcess:
         try:
             self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
-            log.warning("the zenoh link process did not end within %g s: killed", timeout_s)
+            log.warning("the zenoh gateway process did not end within %g s: killed", timeout_s)
             self.proc.kill()
             self.proc.wait()
         if self._reader is not None:
@@ -287,20 +287,20 @@ class LinkProcess:
         shutil.rmtree(self.prepared_dir, ignore_errors=True)
 
 
-# ---------------------------------------------------------------------------------------- link process
+# ---------------------------------------------------------------------------------------- gateway process
 class Forwarder:
-    """The link process's ``answer``: each admitted query becomes a ``Q`` datagram, and its ``R`` (read by
-    the link process's main thread) is the reply. Nothing waits in zenoh's threads: a query is answered
+    """The gateway process's ``answer``: each admitted query becomes a ``Q`` datagram, and its ``R`` (read by
+    the gateway process's main thread) is the reply. Nothing waits in zenoh's threads: a query is answered
     when its ``R`` comes, or as unknown after ``REPLY_TIMEOUT_S`` (:meth:`expire`)."""
 
     def __init__(self, sock: socket.socket, hold: bool = False, preparer=None):
-        """``hold``: keep the queries until :meth:`release` (the link process, until its ready message);
+        """``hold``: keep the queries until :meth:`release` (the gateway process, until its ready message);
         ``preparer``: a RunPreparer (runs are prepared here, then forwarded)."""
         self.sock = sock
         self._lock = threading.Lock()
         self._next_id = 0
         self._pending: dict[int, tuple] = {}     # id -> (done(reply, err), name, deadline)
-        self.admission = None                    # the DaemonLink's, for the status reply
+        self.admission = None                    # the DaemonServer's, for the status reply
         self._held: list[bytes] | None = [] if hold else None   # queries before the ready message
         self.preparer = preparer
         self.goal = None                         # the latest goal record the control process sent (G)
@@ -321,7 +321,7 @@ class Forwarder:
                 self.sock.send(data)
 
     def forward(self, name: str, args: dict, done, received_s: float | None = None) -> None:
-        """Send the query; ``done(reply: dict, err: bool)`` once, from the link process's main thread.
+        """Send the query; ``done(reply: dict, err: bool)`` once, from the gateway process's main thread.
         ``received_s``: when the query came (default: now)."""
         with self._lock:
             self._next_id += 1
@@ -335,14 +335,14 @@ class Forwarder:
             except OSError:
                 if name != "estop":
                     raise
-                self._send({**message, "args": {}})     # an estop the link cannot carry: applied without reason
+                self._send({**message, "args": {}})     # an estop the gateway cannot carry: applied without reason
         except OSError as exc:
             with self._lock:
                 self._pending.pop(request_id, None)
             done({"ok": False, "reason": f"{name}: the control process is gone ({exc.strerror}); not applied"}, False)
 
     def answer(self, name: str, args: dict, respond) -> None:
-        """``DaemonLink``'s ``answer``: forwarded; ``status`` replies get the link's own counters; ``run``
+        """``DaemonServer``'s ``answer``: forwarded; ``status`` replies get the gateway's own counters; ``run``
         is prepared first (:class:`RunPreparer`), then forwarded with the prepared file's name; ``goal``
         answered here from the last goal record when it is the goal asked for or a later one."""
         def done(reply: dict, err: bool) -> None:
@@ -394,30 +394,30 @@ def _send_quietly(sock: socket.socket, data: bytes) -> bool:
 
 
 def main(argv=None) -> int:
-    """``python -m beltarmd.daemon.link FD``: the spec (pickled) on stdin, the socket pair's end as FD."""
+    """``python -m beltarmd.daemon.gateway FD``: the spec (pickled) on stdin, the socket pair's end as FD."""
     argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process stops the arm first
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sock = socket.socket(fileno=int(argv[0]))
     spec = pickle.load(sys.stdin.buffer)              # first: the control process set the CPU affinity by then
 
-    from ..io.zenoh_link import DaemonLink
+    from ..io.zenoh_interface import DaemonServer
 
-    logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-link %(levelname)s %(message)s")
+    logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-gateway %(levelname)s %(message)s")
     config = spec["config"]
     from .prepare import RunPreparer
     preparer = RunPreparer(config, spec["prepared_dir"])
     forwarder = Forwarder(sock, hold=True, preparer=preparer)   # the queryables answer before "!": held till then
     try:
-        link = DaemonLink(config, forwarder.answer, forwarder.client_gone, listen=spec["listen"],
+        server = DaemonServer(config, forwarder.answer, forwarder.client_gone, listen=spec["listen"],
                           connect=spec["connect"])
     except BeltarmError as exc:
         _send_quietly(sock, b"!" + json.dumps({"error": str(exc)}).encode())
         return 2
-    forwarder.admission = link.admission
+    forwarder.admission = server.admission
     from .privileges import drop_privileges
     for step in drop_privileges():                    # the session is open: nothing more to bind or read
-        log.debug("link process: could not drop %s", step)
+        log.debug("gateway process: could not drop %s", step)
     try:
         if not _send_quietly(sock, b"!" + json.dumps({"ready": True}).encode()):
             return 0                                        # the control process ended while this started
@@ -435,7 +435,7 @@ def main(argv=None) -> int:
             if not tag:
                 break                                       # the control process closed: end
             if tag == b"S":
-                link.publish(body)
+                server.publish(body)
             elif tag == b"G":
                 goal = parse(body, "a goal record")
                 if isinstance(goal, dict) and isinstance(goal.get("id"), int):
@@ -446,7 +446,7 @@ def main(argv=None) -> int:
                     forwarder.replied(message)
     finally:
         preparer.close()
-        link.close()
+        server.close()
     return 0
 
 

@@ -6,7 +6,7 @@ import pinocchio as pin
 import pytest
 import scipy.linalg
 
-from beltarmd.model.modes import decoupled_modes, generalized_modes, mass_matrices, modal_analysis, plot_modes
+from beltarmd.model.vibration_modes import decoupled_modes, generalized_modes, mass_matrices, modal_analysis, plot_modes
 from beltarmd.model.stiffness import actuation_stiffness, chain_longitudinal_stiffness, joint_stiffness
 
 K_THETA_BUILD = np.array([[17623, 1402, 213, 0], [1402, 5566, 213, 0], [213, 213, 213, 0], [0, 0, 0, 213]])

@@ -208,7 +208,7 @@ def session_config(zenoh_section: dict, mode: str | None = None, listen=None, co
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
     # no shared memory: zenoh would move every message over 3 kB (a status with a goal's report) through a
-    # 16 MB POSIX shm pool, and where that cannot be created (ENOMEM) it panics in the reply: the link
+    # 16 MB POSIX shm pool, and where that cannot be created (ENOMEM) it panics in the reply: the gateway
     # process died mid-run in the fault campaign's loss_1pct_tracking
     conf.insert_json5("transport/shared_memory/enabled", "false")
     for path, value in (extra or {}).items():
@@ -270,7 +270,7 @@ class _Bucket:
 class QueryAdmission:
     """Token buckets over the well-formed queries but estop: all clients (``safety.query_rate_limit_hz``)
     and each client id (``client_rate_hz``: the payload's ``"client"``; queries without one share the id
-    ""); each one admitted reaches the control loop's process (``beltarmd.daemon.link``), so a flood beyond
+    ""); each one admitted reaches the control loop's process (``beltarmd.daemon.gateway``), so a flood beyond
     the rate is answered with one prepared refusal. ``refused`` counts them. Estops have buckets of their
     own (:meth:`admit_estop`): beyond them an estop is coalesced when the arm is known to be in FAULT."""
 
@@ -317,7 +317,7 @@ class QueryAdmission:
             return self._estops.take(now) and mine
 
 
-class DaemonLink:
+class DaemonServer:
     """The daemon's zenoh side: a session, the state publisher, the queryables and the liveliness token.
 
     ``answer(name, args, respond)`` is called in zenoh's threads for every query that passed admission and

@@ -43,13 +43,13 @@ from pathlib import Path
 import zenoh
 
 from .errors import BeltarmError, ConfigError
+from .queries import COMMANDS
 from .io.zenoh_interface import JSON_ENCODING, STATE_DTYPE, decode_state, key, open_session, session_config
 from .io.zenoh_security import certificate_common_name, check_endpoints, tls_link
 
 DEFAULT_ENDPOINT = "local"    # the daemon's default listener: a socket only this user reaches (zenoh_interface.local_socket)
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
 EARLY_POLL_S = 0.2                  # a wait polls its goal this often until shortly before its expected end
-COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")    # what the daemon remembers per client
 REPEATABLE = ("status", "list")     # asked once more when the daemon did not answer in time
 ENABLE_WAIT_MAX_S = 5.0             # the most safety.enable_wait_s may be: an enable's query waits that much longer
 ZENOH_TIMEOUT = "Timeout"           # the error zenoh ends a query with when no reply came within its timeout
@@ -247,12 +247,18 @@ class Client:
         A command carries this client's id; when the daemon did not answer it in time, ``status`` is asked
         (for up to ``timeout_s`` more) for the daemon's answer to it, which the daemon keeps per client
         (``beltarmd.daemon.replies``): that answer is returned (or raised as :class:`Refused`) as if it had
-        come in time, with ``"late": true``. Without it, :class:`QueryTimedOut` says the outcome is unknown."""
+        come in time, with ``"late": true``; so, too, when the gateway answered that the control process did not
+        answer in time (``"outcome": "unknown"``). Without it, :class:`QueryTimedOut` says the outcome is unknown
+        (the gateway's reply is returned as it is)."""
         if name in COMMANDS:
             args = {"client": self.token_name, **args}
         try:
             reply = self.request(name, timeout_s, **args)
-            if name in COMMANDS:
+            if name in COMMANDS and reply.get("outcome") == "unknown":
+                # the gateway's answer that the control process did not answer in time: its own answer, when
+                # it comes, is kept for this client like any late one
+                reply = self._late_answer(name, timeout_s or self.timeout_s) or reply
+            elif name in COMMANDS:
                 # answered in time: the daemon counted it (one the gateway refused, it did not: then this count
                 # runs ahead until the next status, and a late answer is missed, never mistaken)
                 self._last_command_n += 1
@@ -334,8 +340,8 @@ class Client:
 
     def run(self, trajectory: str | Path, wait: bool = False, timeout_s: float | None = None,
             feedback: str | None = None, feedforward: bool | None = None, deadman: bool | None = None) -> dict:
-        """Track a library trajectory (name) or file (a path the daemon can read). ``feedback``: "pd",
-        "ilqr" or "none" (default: the daemon's ``control.tracking_feedback``); ``feedforward=False``
+        """Track a library trajectory (name) or file (a path the daemon can read). ``feedback``: one of
+        ``beltarmd.control.FEEDBACKS`` (default: the daemon's ``control.tracking_feedback``); ``feedforward=False``
         drops u_ff (baselines; default: ``control.tracking_feedforward``); ``deadman`` as for :meth:`goto`."""
         p = Path(trajectory)
         which = str(p.resolve()) if p.suffix == ".npz" and p.exists() else str(trajectory)

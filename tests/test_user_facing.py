@@ -86,12 +86,14 @@ def _free_endpoint() -> str:
 class LateDaemon:
     """A DaemonServer whose ``answer`` is the daemon's (LastCommands around a stand-in): ``late`` names the
     queries it answers only once the client has given up on them (when the client's next query comes), and
-    ``never`` those it does not answer at all; ``drop_polls`` goal queries (a wait's polls) go unanswered first."""
+    ``never`` those it does not answer at all; ``drop_polls`` goal queries (a wait's polls) go unanswered first;
+    ``unknown`` those the gateway answers at once as the control process not answering in time, the control
+    process answering them when the next query comes."""
 
-    def __init__(self, config, late=(), never=(), drop_polls=0, replies=None):
+    def __init__(self, config, late=(), never=(), drop_polls=0, replies=None, unknown=()):
         from beltarmd.daemon.replies import LastCommands
         from beltarmd.io.zenoh_interface import DaemonServer
-        self.late, self.never, self.drop_polls = set(late), set(never), drop_polls
+        self.late, self.never, self.drop_polls, self.unknown = set(late), set(never), drop_polls, set(unknown)
         self.replies = replies or {}
         self.held = []                       # (name, args, respond, answered at query #) held
         self.hold_for = 1
@@ -117,6 +119,11 @@ class LateDaemon:
         if name == "goal" and self.drop_polls > 0:
             self.drop_polls -= 1
             self.unanswered.append(respond)
+            return
+        if name in self.unknown:                        # as daemon.gateway's Forwarder.expire answers
+            respond({"ok": False, "outcome": "unknown",
+                     "reason": f"{name}: the control process did not answer within 10 s; whether it was applied is unknown"})
+            self.held.append((name, args, lambda reply: None, len(self.asked) + 1))
             return
         if name in self.late:                           # answered when the hold_for-th query after it comes
             self.held.append((name, args, respond, len(self.asked) + self.hold_for))
@@ -168,6 +175,19 @@ def test_a_late_refusal_raises_refused_from_the_client(late_daemon, config):
         d.hold_for = 2                                      # the first status poll still sees goal 3's record
         d.replies["goto"] = {"ok": True, "goal_id": 4, "duration_s": 0.1}
         assert client.goto([0.1, 0.2, 0.3, 0.4])["goal_id"] == 4
+
+
+def test_a_command_the_gateway_gave_up_on_is_read_back_once_the_control_process_answers(late_daemon, config):
+    """The gateway answers a command its control process left unanswered as ``"outcome": "unknown"``; the
+    client then reads the control process's own answer back (``status``'s ``last_command``), late."""
+    from beltarmd.client import Client
+    d = late_daemon(unknown={"run"}, replies={"run": {"ok": True, "goal_id": 5, "duration_s": 1.0}})
+    with Client(d.endpoint, arm_id=config.arm_id, timeout_s=0.5) as client:
+        reply = client.command("run", trajectory="paper_joint")
+        assert reply["ok"] and reply["goal_id"] == 5 and reply["late"] is True
+        d.unknown.clear()                                  # answered in time again: counted in step
+        d.replies["run"] = {"ok": True, "goal_id": 6, "duration_s": 1.0}
+        assert client.command("run", trajectory="paper_joint")["goal_id"] == 6
 
 
 def test_no_answer_at_all_says_so_and_exits_1_not_2(late_daemon, capsys):

@@ -20,6 +20,7 @@ import time
 from collections import deque
 
 from ..bounds import MAX_REPLY_REASON, printable
+from ..queries import COMMANDS
 
 log = logging.getLogger("beltarmd")
 
@@ -28,7 +29,6 @@ DRAIN_INTERVAL_S = 0.05
 REFUSED_GOALS_PER_S = 5
 REFUSED_COMMANDS_PER_S = 20      # other refused commands (enable, reset, ...) logged per second
 REPEATED_ESTOPS_PER_S = 5
-COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
 
 
 class _Window:

@@ -381,8 +381,8 @@ class Forwarder:
             for i, _ in late:
                 del self._pending[i]
         for _, (done, name, _) in late:
-            done({"ok": False, "reason": f"{name}: the control process did not answer within "
-                                         f"{REPLY_TIMEOUT_S:g} s; whether it was applied is unknown"}, False)
+            done({"ok": False, "outcome": "unknown", "reason": f"{name}: the control process did not answer within "
+                 f"{REPLY_TIMEOUT_S:g} s; whether it was applied is unknown"}, False)
 
 
 def _send_quietly(sock: socket.socket, data: bytes) -> bool:

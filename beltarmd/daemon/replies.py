@@ -14,7 +14,8 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 
-COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
+from ..queries import COMMANDS
+
 MAX_CLIENTS = 256
 
 

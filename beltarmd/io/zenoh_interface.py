@@ -102,14 +102,13 @@ from ..control.record import (FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_M
                               FLAG_REPLY_MISSING, FLAG_TRUTH, TICK_DTYPE)
 from ..bounds import MAX_FIELD, MAX_QUERY_PAYLOAD, MAX_REPLY_REASON, excerpt, printable, reason_prefix
 from ..errors import ConfigError
+from ..queries import QUERIES
 from .runtime import default_dir, private_dir
 from .zenoh_security import daemon_session_extra
 
 log = logging.getLogger("beltarmd")
 
 KEY_PREFIX = "beltarm"
-COMMANDS = ("enable", "disable", "estop", "reset", "goto", "run")
-QUERIES = ("status", "goal", "list") + COMMANDS + ("record",)
 
 STATE_SCHEMA = "beltarm.state.v2"
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(STATE_SCHEMA)

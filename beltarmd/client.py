@@ -289,11 +289,12 @@ class Client:
                 return None
             time.sleep(0.05)
 
-    def status(self) -> dict:
+    def status(self, fresh: bool = False) -> dict:
         """The daemon's status. It carries this client's id: the daemon's per-client query rate
         (``safety.client_query_rate_limit_hz``) is then this client's own, not one shared by every client
-        that sends none."""
-        return self.command("status", client=self.token_name)
+        that sends none. Polled, it is the gateway's snapshot (``snapshot_age_s``: how old its counters are;
+        mode and state are the latest tick's); ``fresh`` asks the control process itself."""
+        return self.command("status", client=self.token_name, **({"fresh": True} if fresh else {}))
 
     def enable(self) -> dict:
         """DISABLED -> HOLD. The daemon waits up to ``safety.enable_wait_s`` for every motor's valid replies

@@ -286,6 +286,35 @@ def test_estop_latches_until_reset(daemon, client):
     assert client.status()["faults"] == []
 
 
+def test_polled_status_comes_from_the_gateways_snapshot_and_stays_true(daemon, client):
+    """Polled, ``status`` is the gateway's snapshot (``snapshot_age_s`` at most STATUS_MAX_AGE_S) with the
+    latest tick's state; a command's effect shows in the very next status; ``fresh`` asks the control process."""
+    from beltarmd.daemon.gateway import STATUS_MAX_AGE_S
+    if client.status()["mode"] == "FAULT":
+        client.reset()
+    if client.status()["mode"] == "DISABLED":
+        client.enable()
+    replies = []
+    for _ in range(30):
+        replies.append(client.status())
+        time.sleep(0.01)
+    from_snapshot = [r for r in replies if "snapshot_age_s" in r]
+    assert len(from_snapshot) >= 10 and all(r["snapshot_age_s"] <= STATUS_MAX_AGE_S for r in from_snapshot)
+    ticks = [r["tick"] for r in replies]
+    assert ticks == sorted(ticks) and ticks[-1] > ticks[0]       # the state moves on between snapshots
+    assert all(r["mode"] == "HOLD" for r in replies)
+    assert "snapshot_age_s" not in client.status(fresh=True)
+    assert client.estop()["mode"] == "FAULT"
+    s = client.status()
+    assert s["mode"] == "FAULT" and s["faults"] == ["estop"], s["faults"]
+    t_estop = time.monotonic()
+    while client.status()["motors_on"] and time.monotonic() < t_estop + 10.0:   # damped, then off
+        time.sleep(0.05)
+    assert client.reset()["mode"] == "DISABLED"
+    s = client.status()
+    assert s["faults"] == [] and s["last_command"]["name"] == "reset" and s["last_command"]["reply"].get("mode") == "DISABLED", s["last_command"]
+
+
 def test_watchdog_then_sigterm_stops_safely_within_2s(daemon, client):
     t = time.monotonic()
     daemon.wait_for("WATCHDOG=1", 1, since=t)

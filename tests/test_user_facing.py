@@ -99,7 +99,9 @@ class LateDaemon:
         self.hold_for = 1
         self.asked = []
         self.unanswered = []
-        self.answer = LastCommands().observe(self._answer)
+        kept = LastCommands()
+        self.answer = lambda name, args, received_s: kept.answered(args.get("client"), name,
+                                                                   self._answer(name, args, received_s))
         self.endpoint = _free_endpoint()
         self.gateway = DaemonServer(config, self._on_query, listen=[self.endpoint])
 
@@ -218,7 +220,8 @@ def test_a_wait_survives_a_slow_goal_poll(late_daemon, config):
 def test_last_commands_are_kept_per_client_and_bounded():
     from beltarmd.daemon.replies import LastCommands
     kept = LastCommands(max_clients=2)
-    answer = kept.observe(lambda name, args, received_s: {"ok": name != "run", "reason": "no"})
+    def answer(name, args, received_s):
+        return kept.answered(args.get("client"), name, {"ok": name != "run", "reason": "no"})
     answer("run", {"client": "a"}, 0.0)
     answer("enable", {"client": "a"}, 0.0)
     assert answer("status", {"client": "a"}, 0.0)["last_command"] == {"n": 2, "name": "enable",

@@ -42,7 +42,9 @@ Timing figures depend on the machine's load: say what else ran.
 Beside the moves, another client asks ``status`` every QUERY_PERIOD_S (its own client id, within its
 rate): ``"queries"``: its answer time p50/p99/max (ms) over the whole benchmark, and the same over the
 queries sent while a goal was being planned (between a goto's send and its first motion), the figure that
-says whether short queries wait for planning.
+says whether short queries wait for planning, and the share answered from the gateway's snapshot.
+``"floor"``: cyclictest on the loop's core and priority, FLOOR_S before and after the moves. ``--hog``: the
+moves under ``stress-ng --cpu`` on every core but the loop's (``bench_loop.Hog``).
 
 ``--plan-only``: the same moves with no subscriber (no state or truth stream to this process, so neither the
 gateway nor the simulator sends one): planning time from the goal record, fallbacks and durations only, the
@@ -69,9 +71,10 @@ from beltarmd.io.zenoh_interface import STATE_DTYPE  # noqa: E402
 from beltarmd.planning.power import SpacePower  # noqa: E402
 from beltarmd.sim.truth import (RESIDUAL_WINDOW_S, decode_truths, residual_against_truth,  # noqa: E402
                                 tracking_against_truth, truth_key)
-from bench_loop import free_endpoint  # noqa: E402  (tools/ is the script's directory)
+from bench_loop import Hog, cyclictest, free_endpoint, merged_floor  # noqa: E402  (tools/ is the script's directory)
 
 CYCLE_REPEATS = 3                   # --cycles: each pair moved again this many times
+FLOOR_S = 10                        # cyclictest on the loop's core and priority before and after the moves
 VENV_BIN = Path(sys.executable).parent
 
 
@@ -255,26 +258,29 @@ class QueryProbe:
         while not self._stop.wait(QUERY_PERIOD_S):
             t0 = time.monotonic()
             try:
-                self.client.status()
+                snapshot = "snapshot_age_s" in self.client.status()
             except Exception:             # unanswered in 5 s: counted at that time
-                pass
-            self.samples.append((t0, time.monotonic() - t0))
+                snapshot = False
+            self.samples.append((t0, time.monotonic() - t0, snapshot))
 
     def figures(self, planning: list) -> dict:
         """p50/p99/max answer time (ms), overall and for queries sent inside one of the ``planning``
         windows ((start_s, end_s): a goto's send to its first motion)."""
         self._stop.set()
         self._thread.join(10)
-        sent = np.array([t for t, _ in self.samples])
-        ms = np.array([a for _, a in self.samples]) * 1e3
+        sent = np.array([t for t, _, _ in self.samples])
+        ms = np.array([a for _, a, _ in self.samples]) * 1e3
+        snapshot = np.array([s for _, _, s in self.samples], bool)
         inside = np.zeros(len(sent), bool)
         for a, b in planning:
             inside |= (sent >= a) & (sent <= b)
 
-        def fig(x):
+        def fig(sel):
+            x = ms[sel]
             return ({"n": int(len(x)), "p50_ms": float(np.percentile(x, 50)), "p99_ms": float(np.percentile(x, 99)),
-                     "max_ms": float(x.max())} if len(x) else {"n": 0})
-        return {"all": fig(ms), "while_planning": fig(ms[inside])}
+                     "max_ms": float(x.max()), "from_snapshot_pct": float(100 * snapshot[sel].mean())}
+                    if len(x) else {"n": 0})
+        return {"all": fig(np.ones(len(ms), bool)), "while_planning": fig(inside)}
 
 
 def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str) -> dict:
@@ -395,6 +401,7 @@ def main(argv=None) -> int:
                    help="through the daemon with nothing subscribed: planning time, fallbacks, durations")
     p.add_argument("--offline", action="store_true",
                    help="the planner alone in this process (no daemon): plan time, loss and duration ratios")
+    p.add_argument("--hog", action="store_true", help="stress-ng --cpu on every core but the loop's meanwhile")
     p.add_argument("--python-kernels", action="store_true",
                    help="--offline: also with the iLQR's Python loops (the compiled kernels' reference), same run")
     args = p.parse_args(argv)
@@ -411,6 +418,24 @@ def main(argv=None) -> int:
                 kernels._LIB = saved
         print(dumps(out), flush=True)
         return 0
+    from beltarmd.daemon.realtime import loop_core
+    core, priority = loop_core(config["control"]["cpu"]), config["control"]["realtime_priority"]
+    floor_before = cyclictest(FLOOR_S, priority, core)
+    if args.hog:
+        with Hog(core) as hog:
+            code = through_daemon(args, config)
+            hog_how = hog.how
+    else:
+        code, hog_how = through_daemon(args, config), None
+    floor = merged_floor([floor_before, cyclictest(FLOOR_S, priority, core)])
+    print(dumps({"floor": floor, "hog": hog_how}) if args.json else
+          f"floor (cyclictest FIFO {priority}, cpu {core}, {FLOOR_S} s before and after): p50 {floor.get('p50_us')} "
+          f"p99 {floor.get('p99_us')} max {floor.get('max_us')} us; hog: {hog_how}", flush=True)
+    return code
+
+
+def through_daemon(args, config) -> int:
+    """The moves through a daemon of the embedded default (``args.config``); the figures printed."""
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])
     daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

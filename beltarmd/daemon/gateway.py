@@ -20,7 +20,21 @@ tag    body                                                    direction        
 ``Q``  JSON ``{"id", "name", "args", "received_s"}``            gateway -> control    an admitted query
 ``R``  JSON ``{"id", "reply", "err"}``                          control -> gateway    its answer
 ``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> gateway    whenever it changed
+``P``  (empty): a status snapshot is wanted                        gateway -> control    see below
+``T``  JSON: a status snapshot (``status`` as the control process  control -> gateway    after a ``P``
+       answers it)
 =====  ======================================================  ==================  =======================
+
+``status`` is answered by the gateway process from the control process's last snapshot when that is at
+most ``STATUS_MAX_AGE_S`` old, no command was answered and no goal record came since, and the arm's
+operating mode in the latest tick record is the snapshot's; the tick's own fields (mode, joint and motor
+state, reference) are then the latest tick record's. Each one answered so asks (``P``) for the next
+snapshot when this one is older than ``STATUS_REFRESH_S``: a client polling a few times a second gets
+counters at most that old and never waits for the control process's Python. Any other ``status``, and one
+with ``"fresh": true``, is forwarded; its reply is the next snapshot.
+
+The gateway keeps what the control process answered each client's last command (``daemon.replies``),
+a late answer (one after ``REPLY_TIMEOUT_S``) included, for ``status``'s ``last_command``.
 
 The ``goal`` query (what a client waiting for its goal polls) is answered by the gateway process from the
 last ``G`` when that goal is the one asked for, or a later one: the polls cost the control process
@@ -52,9 +66,13 @@ import sys
 import tempfile
 import threading
 import time
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 
 from ..errors import BeltarmError, ConfigError
+from ..control.record import FLAG_MOTORS_ON
+from ..queries import COMMANDS
+from .replies import LastCommands
 
 log = logging.getLogger("beltarmd")
 
@@ -62,6 +80,11 @@ MAX_MESSAGE = 1 << 20          # bytes; also the sockets' send buffers (a status
 STARTUP_TIMEOUT_S = 120.0      # the gateway process imports zenoh and numpy: seconds under emulation (HIL VM)
 REPLY_TIMEOUT_S = 10.0         # a query the control process did not answer in this time is answered 'unknown'
 EXPIRE_EVERY_S = 0.5           # gateway process: unanswered queries are looked for this often
+SNAPSHOT_TICK_FIELDS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
+                        "motor_torque_cmd", "reference_joint_angle", "tick")   # status's, from the tick record
+STATUS_MAX_AGE_S = 0.25        # gateway process: a status snapshot older than this is not answered from
+STATUS_REFRESH_S = 0.02        # ... and one older than this asks for the next
+EXPIRED_KEPT = 256             # commands answered as unknown whose late answer is still kept for the client
 SLOW_QUERIES = ("record",)     # control process: answered in a pool (opening a file), the others by the reader
 REQUEST_WORKERS = 1            # itself (a tick at most); runs come prepared by the gateway process (daemon.prepare)
 
@@ -202,12 +225,12 @@ class GatewayProcess:
             self.dropped += 1
 
     # ------------------------------------------------------------------ queries
-    def serve(self, answer, client_gone, lost) -> None:
+    def serve(self, answer, client_gone, lost, snapshot) -> None:
         """Answer forwarded queries: ``answer(name, args, received_s) -> dict`` (``received_s``: CLOCK_MONOTONIC
         when the gateway process took the query; may raise :class:`ReplyError`) in the
         reader thread (:data:`SLOW_QUERIES` in a pool), ``client_gone(id)``; ``lost(exit_code)`` once if
-        the gateway process ends unasked."""
-        self._answer, self._client_gone, self._lost = answer, client_gone, lost
+        the gateway process ends unasked; ``snapshot() -> dict``: the status, sent when the gateway asks."""
+        self._answer, self._client_gone, self._lost, self._snapshot = answer, client_gone, lost, snapshot
         self._pool = ThreadPoolExecutor(REQUEST_WORKERS, thread_name_prefix="beltarm-request")
         self._reader = threading.Thread(target=self._read, name="beltarm-gateway", daemon=True)
         self._reader.start()
@@ -220,6 +243,9 @@ class GatewayProcess:
                 continue
             if not tag:
                 break
+            if tag == b"P":             # a snapshot for the gateway's status answers
+                self._send_snapshot()
+                continue
             if tag != b"Q":
                 log.warning("gateway process: unexpected message %r (ignored)", tag + body[:16])
                 continue
@@ -235,6 +261,18 @@ class GatewayProcess:
                 log.exception("gateway process: message %r not handled", body[:80])
         if not self._closing:
             self._lost(proc.wait())
+
+    def _send_snapshot(self) -> None:
+        try:
+            data = b"T" + json.dumps(self._snapshot()).encode()
+        except Exception:               # the reader must outlive it; the gateway forwards status meanwhile
+            log.exception("status snapshot failed")
+            return
+        try:
+            with self._send_lock:
+                self.sock.send(data)
+        except OSError:
+            pass
 
     def _planned(self, message: dict) -> bool:
         """A goto that waits for the planner process (beltarmd.daemon.planner): answered in the pool too."""
@@ -304,6 +342,11 @@ class Forwarder:
         self._held: list[bytes] | None = [] if hold else None   # queries before the ready message
         self.preparer = preparer
         self.goal = None                         # the latest goal record the control process sent (G)
+        self.last_commands = LastCommands()      # each client's last command's answer, for status
+        self._expired: OrderedDict[int, tuple] = OrderedDict()   # id -> (client, name) answered as unknown
+        self.state = None                        # the latest tick record (S), bytes
+        self._snapshot = None                    # (monotonic s when it came, status dict) or None: forward
+        self._snapshot_asked = False             # a P is out
 
     def _send(self, message: dict) -> None:
         data = b"Q" + json.dumps(message).encode()
@@ -326,7 +369,7 @@ class Forwarder:
         with self._lock:
             self._next_id += 1
             request_id = self._next_id
-            self._pending[request_id] = (done, name, time.monotonic() + REPLY_TIMEOUT_S)
+            self._pending[request_id] = (done, name, time.monotonic() + REPLY_TIMEOUT_S, args.get("client"))
         message = {"id": request_id, "name": name, "args": args,
                    "received_s": time.monotonic() if received_s is None else received_s}
         try:
@@ -345,11 +388,27 @@ class Forwarder:
         """``DaemonServer``'s ``answer``: forwarded; ``status`` replies get the gateway's own counters; ``run``
         is prepared first (:class:`RunPreparer`), then forwarded with the prepared file's name; ``goal``
         answered here from the last goal record when it is the goal asked for or a later one."""
+        client = args.get("client") if isinstance(args.get("client"), str) and args.get("client") else None
+
         def done(reply: dict, err: bool) -> None:
-            if name == "status" and self.admission is not None and reply.get("ok"):
-                reply["queries_refused"] = self.admission.refused
-                reply["estops_coalesced"] = self.admission.coalesced
+            if name == "status" and reply.get("ok"):
+                if not err and "snapshot_age_s" not in reply:
+                    self.snapshot(reply)             # a forwarded one: the next snapshot
+                reply = dict(reply)
+                if self.admission is not None:
+                    reply["queries_refused"] = self.admission.refused
+                    reply["estops_coalesced"] = self.admission.coalesced
+                reply = self.last_commands.answered(client, name, reply)
+            elif name in COMMANDS and not err:
+                self._snapshot = None                # its effect: the next status is the control process's
+                if reply.get("outcome") != "unknown":
+                    self.last_commands.answered(client, name, reply)
             respond(reply)
+        if name == "status" and not args.get("fresh"):
+            reply = self.status_from_snapshot()
+            if reply is not None:
+                done(reply, False)
+                return
         goal, asked = self.goal, args.get("goal_id")
         if name == "goal" and goal is not None and isinstance(asked, int) and goal["id"] >= asked:
             respond({"ok": True, "goal": goal})
@@ -370,8 +429,49 @@ class Forwarder:
     def replied(self, message: dict) -> None:
         with self._lock:
             pending = self._pending.pop(message["id"], None)
-        if pending is not None:              # None: answered as timed out already
+            late = self._expired.pop(message["id"], None) if pending is None else None
+        if pending is not None:
             pending[0](message["reply"], message["err"])
+        elif late is not None and late[0] and not message["err"]:   # answered after expire: kept for its client
+            self.last_commands.keep(late[0], late[1], message["reply"])
+
+    # ------------------------------------------------------------------ status snapshots
+    def snapshot(self, status: dict) -> None:
+        """A status from the control process (``T``, or a forwarded one's reply): the next snapshot."""
+        if status.get("ok") and isinstance(status.get("tick"), int):
+            self._snapshot, self._snapshot_asked = (time.monotonic(), status), False
+
+    def invalidate(self) -> None:
+        """Something changed that the snapshot cannot show (a new goal record): forward the next status."""
+        self._snapshot = None
+
+    def status_from_snapshot(self) -> dict | None:
+        """The status from the last snapshot and the latest tick record, or None (forward it)."""
+        from ..io.zenoh_interface import decode_state      # the gateway process's (zenoh's) module
+        snap, state = self._snapshot, self.state
+        if snap is None or state is None:
+            return None
+        age = time.monotonic() - snap[0]
+        try:
+            tick = decode_state(state)
+        except ValueError:
+            return None
+        status = snap[1]
+        if age > STATUS_MAX_AGE_S or tick["mode"] != status["mode"]:
+            return None
+        if age > STATUS_REFRESH_S and not self._snapshot_asked:
+            self._snapshot_asked = True
+            try:
+                with self._lock:
+                    if self._held is None:
+                        self.sock.send(b"P")
+            except OSError:
+                pass
+        reply = dict(status)
+        if tick["tick"] > status["tick"]:
+            reply.update({k: tick[k] for k in SNAPSHOT_TICK_FIELDS}, motors_on=bool(tick["flags"] & FLAG_MOTORS_ON))
+        reply["snapshot_age_s"] = round(age, 4)
+        return reply
 
     def expire(self) -> None:
         """Answer the queries the control process left unanswered for ``REPLY_TIMEOUT_S``."""
@@ -380,7 +480,12 @@ class Forwarder:
             late = [(i, p) for i, p in self._pending.items() if p[2] < now]
             for i, _ in late:
                 del self._pending[i]
-        for _, (done, name, _) in late:
+            for i, (_, name, _, client) in late:
+                if name in COMMANDS:
+                    self._expired[i] = (client, name)
+            while len(self._expired) > EXPIRED_KEPT:
+                self._expired.popitem(last=False)
+        for _, (done, name, _, _) in late:
             done({"ok": False, "outcome": "unknown", "reason": f"{name}: the control process did not answer within "
                  f"{REPLY_TIMEOUT_S:g} s; whether it was applied is unknown"}, False)
 
@@ -435,11 +540,17 @@ def main(argv=None) -> int:
             if not tag:
                 break                                       # the control process closed: end
             if tag == b"S":
+                forwarder.state = body
                 server.publish(body)
             elif tag == b"G":
                 goal = parse(body, "a goal record")
                 if isinstance(goal, dict) and isinstance(goal.get("id"), int):
                     forwarder.goal = goal
+                    forwarder.invalidate()
+            elif tag == b"T":
+                status = parse(body, "a status snapshot")
+                if status is not None:
+                    forwarder.snapshot(status)
             elif tag == b"R":
                 message = parse(body, "a reply")
                 if message is not None and isinstance(message.get("reply"), dict) and "id" in message:

@@ -76,7 +76,6 @@ class Daemon:
         from ..model.arm import load_arm
         from ..planning.library import TrajectoryLibrary
         from .events import EventLog
-        from .replies import LastCommands
         from .gateway import GatewayProcess
         from .planner import PlannerProcess
         from .loop import ControlLoop
@@ -126,10 +125,8 @@ class Daemon:
             self.planner.wait_ready()
             log.info("%s", _endpoints_line(config, listen, connect))
             self.events.start()
-            self.last_commands = LastCommands()     # a client whose command timed out reads its answer in status
-            self.gateway.serve(self.last_commands.observe(self.events.observe(self.recorder.observe(self.answer))),
-                            self.client_gone,
-                            self.gateway_lost)
+            self.gateway.serve(self.events.observe(self.recorder.observe(self.answer)), self.client_gone,
+                               self.gateway_lost, self.status)
             self.loop.on_goal_change = self._goal_changed.set
             self._goal_watch = threading.Thread(target=self._watch_goal, name="beltarm-goal", daemon=True)
             self._goal_watch.start()
@@ -290,7 +287,7 @@ class Daemon:
                 log.warning("zenoh gateway process restarted (%d in %g s); the arm stays in FAULT until a reset",
                             len(self._link_deaths), GATEWAY_RESTART_WINDOW_S)
                 return
-        self.link_failed = True
+        self.gateway_failed = True
         log.error("the zenoh gateway process cannot be kept up: stopping (exit code 1)")
         self.notifier.stopping("the zenoh gateway process cannot be kept up")
         self.loop.request_stop()
@@ -300,6 +297,7 @@ class Daemon:
         goal = c.goal.as_dict() if c.goal is not None else None
         rec = loop.record.snapshot()                  # the last tick's record, as the state stream has it
         return {"ok": True, "arm_id": self.config.arm_id, "mode": c.mode.name, "motors_on": c.motors_on,
+                "tick": int(rec["tick"]),
                 **{name: rec[name].tolist() for name in (
                     "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                     "motor_torque_cmd", "reference_joint_angle")},
@@ -340,7 +338,7 @@ class Daemon:
         self.loop.run(realtime=self.realtime)
         self.events.stop()
         log.info("beltarmd: stopped (%s)", "safe stop" if self.loop.stopped_cleanly else "loop ended")
-        return 1 if getattr(self, "link_failed", False) else 0
+        return 1 if getattr(self, "gateway_failed", False) else 0
 
     def close(self) -> None:
         if hasattr(self, "_stopping"):

@@ -1,7 +1,7 @@
 """What the daemon answered each client's last command, for a client whose query ended before the answer came.
 
 A query the daemon answers after the client's zenoh timeout reaches nobody: zenoh ends the query on the
-client's side with an error ("Timeout") and drops the late reply. So the control process keeps, per client
+client's side with an error ("Timeout") and drops the late reply. So the gateway process keeps, per client
 id (the payload's ``"client"``, which every query may carry), the reply to that client's last command
 (enable, disable, estop, reset, goto, run) and a count of its commands, and a ``status`` query carrying the
 same id gets it back as ``"last_command": {"n": count, "name": ..., "reply": {...}}``. The client
@@ -23,23 +23,19 @@ class LastCommands:
     def __init__(self, max_clients: int = MAX_CLIENTS):
         self.max_clients = max_clients
         self._last: OrderedDict[str, dict] = OrderedDict()
-        self._lock = threading.Lock()       # answers come from the gateway reader and the request pool
+        self._lock = threading.Lock()       # answers come from the gateway's main thread and zenoh's
 
-    def observe(self, answer):
-        """Wrap the daemon's ``answer(name, args, received_s)``: commands' replies kept, ``status`` told."""
-        def answer_and_keep(name: str, args: dict, received_s: float):
-            reply = answer(name, args, received_s)
-            client = args.get("client") if isinstance(args, dict) else None
-            if not isinstance(client, str) or not client or not isinstance(reply, dict):
-                return reply
-            if name in COMMANDS:
-                self.keep(client, name, reply)
-            elif name == "status" and reply.get("ok"):
-                last = self.last(client)
-                if last is not None:
-                    reply = {**reply, "last_command": last}
+    def answered(self, client: str | None, name: str, reply: dict) -> dict:
+        """The reply to ``client``'s query ``name``: a command's kept, a ``status`` given ``last_command``."""
+        if not client or not isinstance(reply, dict):
             return reply
-        return answer_and_keep
+        if name in COMMANDS:
+            self.keep(client, name, reply)
+        elif name == "status" and reply.get("ok"):
+            last = self.last(client)
+            if last is not None:
+                reply = {**reply, "last_command": last}
+        return reply
 
     def keep(self, client: str, name: str, reply: dict) -> None:
         with self._lock:

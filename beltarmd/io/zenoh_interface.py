@@ -126,7 +126,7 @@ UNFAULTING = ("enable", "disable", "reset", "goto", "run")   # queries after whi
 # What each query's JSON object may carry (field: type); "client" (the caller's id) is allowed everywhere.
 # Anything else is refused with a reason before it reaches the loop: a field the daemon would ignore
 # (say a goto "duration_s") must not look accepted.
-PAYLOAD_FIELDS = {"status": {}, "goal": {"goal_id": int}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
+PAYLOAD_FIELDS = {"status": {"fresh": bool}, "goal": {"goal_id": int}, "list": {}, "enable": {}, "disable": {}, "reset": {}, "estop": {"reason": str},
                   "goto": {"joint_angle": list, "tool": list, "profile": str, "duration": (int, float),
                            "deadman": bool},
                   "run": {"trajectory": str, "feedback": str, "feedforward": bool, "deadman": bool},

@@ -83,7 +83,7 @@ EXPIRE_EVERY_S = 0.5           # gateway process: unanswered queries are looked 
 SNAPSHOT_TICK_FIELDS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                         "motor_torque_cmd", "reference_joint_angle", "tick")   # status's, from the tick record
 STATUS_MAX_AGE_S = 0.25        # gateway process: a status snapshot older than this is not answered from
-STATUS_REFRESH_S = 0.02        # ... and one older than this asks for the next
+STATUS_REFRESH_S = 0.1         # ... and one older than this asks for the next
 EXPIRED_KEPT = 256             # commands answered as unknown whose late answer is still kept for the client
 SLOW_QUERIES = ("record",)     # control process: answered in a pool (opening a file), the others by the reader
 REQUEST_WORKERS = 1            # itself (a tick at most); runs come prepared by the gateway process (daemon.prepare)

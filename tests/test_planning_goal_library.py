@@ -25,7 +25,7 @@ def test_round_trip_warm_starts_a_restarted_planner(write_config, tmp_path):
     config, trajectories = _config_in(write_config, tmp_path)
     first = goal_planner(config, {"time_budget_s": 5.0}, persist=True)
     plan = first.plan(Q0, QF, "energy", 0.8)
-    assert plan.used == "energy" and plan.extra["warm_start"] == "quintic"
+    assert plan.used == "energy" and plan.extra["warm_start"] == "coarse"      # no goal remembered: coarse first
     assert first.persist() and not first.persist()            # written once; nothing new the second time
     path = library_path(trajectories)
     assert path.is_file() and path.parent.name == "goal-library"
@@ -51,7 +51,7 @@ def test_round_trip_warm_starts_a_restarted_planner(write_config, tmp_path):
     np.testing.assert_array_equal(repeat.trajectory.motor_torque, plan.trajectory.motor_torque)
     assert near.extra["warm_start"] == "previous"
     cold = goal_planner(config, {"time_budget_s": 5.0}).plan(Q0, QF + 0.05, "energy", 0.8)
-    assert cold.extra["warm_start"] == "quintic" and near.iterations < cold.iterations
+    assert cold.extra["warm_start"] == "coarse" and near.iterations < cold.iterations
 
 
 def test_another_arm_or_a_broken_file_is_ignored(write_config, tmp_path):
@@ -65,7 +65,7 @@ def test_another_arm_or_a_broken_file_is_ignored(write_config, tmp_path):
     path.write_bytes(b"not an npz file")
     assert GoalLibrary(path, config.description_hash, planner.knot_s).load() == {}
     restarted = goal_planner(config, {"time_budget_s": 5.0}, persist=True)
-    assert restarted.plan(Q0, QF, "energy", 0.8).extra["warm_start"] == "quintic"
+    assert restarted.plan(Q0, QF, "energy", 0.8).extra["warm_start"] == "coarse"
 
 
 def test_an_unwritable_directory_costs_only_the_persistence(write_config, tmp_path):

@@ -156,14 +156,27 @@ def test_an_earlier_nearby_goal_warm_starts_the_solve(config):
     paper_cost = {"time_budget_s": 5.0, "energy_loss_weight": 0.0}    # the first solve, the one warm-started
     planner = goal_planner(config, paper_cost)
     first = planner.plan(Q0, QF, "energy", 0.8)
-    assert first.extra["warm_start"] == "quintic"
+    assert first.extra["warm_start"] == "coarse"                   # nothing remembered: coarse knots first
     again = planner.plan(Q0, QF + 0.1, "energy", 0.8)              # 0.1 rad away: within WARM_RADIUS_RAD
     cold = goal_planner(config, paper_cost).plan(Q0, QF + 0.1, "energy", 0.8)
-    assert again.extra["warm_start"] == "previous" and cold.extra["warm_start"] == "quintic"
+    assert again.extra["warm_start"] == "previous" and cold.extra["warm_start"] == "coarse"
     assert again.iterations < cold.iterations
     assert again.extra["cost"] == pytest.approx(cold.extra["cost"], rel=5e-3)
     far = planner.plan(Q0, -QF, "energy", 0.8)
-    assert far.extra["warm_start"] == "quintic"
+    assert far.extra["warm_start"] == "coarse"
+
+
+def test_a_cold_start_is_solved_on_coarse_knots_first_to_the_same_plan(config, monkeypatch):
+    """No goal remembered: the quintic start is solved on knots twice as long first, then on the plan's own;
+    the plan is the one the quintic start alone finds (cost within 1 %), reached within the limits."""
+    from beltarmd.planning import profiles
+    paper_cost = {"time_budget_s": 5.0, "energy_loss_weight": 0.0}
+    coarse = goal_planner(config, paper_cost).plan(Q0, QF, "energy", 0.8)
+    monkeypatch.setattr(profiles, "COARSE_TO_FINE", False)
+    direct = goal_planner(config, paper_cost).plan(Q0, QF, "energy", 0.8)
+    assert coarse.extra["warm_start"] == "coarse" and direct.extra["warm_start"] == "quintic"
+    assert coarse.used == direct.used == "energy", (coarse.fallback, direct.fallback)
+    assert coarse.extra["cost"] == pytest.approx(direct.extra["cost"], rel=1e-2)
 
 
 def test_a_cycle_goal_again_starts_from_its_remembered_plan(config):
@@ -171,7 +184,7 @@ def test_a_cycle_goal_again_starts_from_its_remembered_plan(config):
     first = planner.plan(Q0, QF, "energy", 0.8)                    # (as many knots: the same duration)
     again = planner.plan(Q0, QF + 0.05, "energy", 0.8)             # the same pick, 0.05 rad off
     assert first.extra["loss_in_cost"] and again.extra["loss_in_cost"]
-    assert again.extra["warm_start"] == "previous" and first.extra["warm_start"] == "quintic"
+    assert again.extra["warm_start"] == "previous" and first.extra["warm_start"] == "coarse"
     assert again.iterations < first.iterations
     _check_contract_at(planner, again, QF + 0.05)
 

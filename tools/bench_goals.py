@@ -401,6 +401,8 @@ def main(argv=None) -> int:
                    help="through the daemon with nothing subscribed: planning time, fallbacks, durations")
     p.add_argument("--offline", action="store_true",
                    help="the planner alone in this process (no daemon): plan time, loss and duration ratios")
+    p.add_argument("--quintic-starts", action="store_true",
+                   help="--offline: also with cold starts solved from the quintic alone (no coarse knots first), same run")
     p.add_argument("--hog", action="store_true", help="stress-ng --cpu on every core but the loop's meanwhile")
     p.add_argument("--python-kernels", action="store_true",
                    help="--offline: also with the iLQR's Python loops (the compiled kernels' reference), same run")
@@ -416,6 +418,13 @@ def main(argv=None) -> int:
                 out["python_kernels"] = offline(config, args.pairs, args.seed)["offline"]
             finally:
                 kernels._LIB = saved
+        if args.quintic_starts:
+            from beltarmd.planning import profiles
+            profiles.COARSE_TO_FINE = False
+            try:
+                out["quintic_starts"] = offline(config, args.pairs, args.seed)["offline"]
+            finally:
+                profiles.COARSE_TO_FINE = True
         print(dumps(out), flush=True)
         return 0
     from beltarmd.daemon.realtime import loop_core

@@ -23,7 +23,10 @@ over each knot interval, rolled out open loop; or, when an earlier goal with as 
 points within ``WARM_RADIUS_RAD``, that goal's solution shifted by the difference of the two quintics'
 torques (the goals of a pick cycle repeat); solutions are remembered per loss weight. The same goal again
 (both ends within ``REPEAT_RAD``, as many knots, the same box and weight) is not solved again: its
-remembered solution is checked and used (``warm_start: "repeat"``). docs/design.md has the measurements.
+remembered solution is checked and used (``warm_start: "repeat"``). With no such goal, the energy
+profile's quintic start is first solved on knots twice as long (half as many, each iteration half the cost) for at most
+``COARSE_BUDGET_FRACTION`` of the budget, and that solution, each control held over two knots, starts the
+solve (``warm_start: "coarse"``). docs/design.md has the measurements.
 
 Budget: every solve stops at ``planning.time_budget_s`` (wall time since the goal reached the planner);
 a plan not ready by then (reaching the goal within the limits) is a fallback (``planning.budget_fallback``: the smooth move,
@@ -67,6 +70,9 @@ MEMORY_SIZE = 64                   # solutions remembered per knot count, torque
 SEARCH_FRACTION = 0.5              # time profile: the bisection's solves end within this share of the budget
 SEARCH_S = 0.1                     # ... and within this long (s) of the goal's receipt: a time plan in ~0.1 s
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
+COARSE_MIN_KNOTS = 8               # a quintic start with at least this many knots (an even number) goes coarse first
+COARSE_BUDGET_FRACTION = 0.5       # ... for at most this share of the time left
+COARSE_TO_FINE = True              # (tools/bench_goals.py --offline measures both)
 LOSS_COST_TOLERANCE = 2e-3         # energy profile: converged once a step gains less than this fraction of the cost
 
 
@@ -205,15 +211,13 @@ class GoalPlanner:
         return zeta
 
     # ------------------------------------------------------------------ the solves
-    def _solve(self, q0, qf, tf, limit, deadline, loss_weight: float = 0.0):
+    def _solve(self, q0, qf, tf, limit, deadline, loss_weight: float = 0.0, coarse_first: bool = False):
         """One box-constrained iLQR solve until ``deadline`` (perf_counter) from the warm start of the module
-        docstring: (task, cost, result, ok); ``ok``: reached the goal within the torque box, the joint and
-        the velocity ranges."""
+        docstring (``coarse_first``: a quintic start solved on coarse knots first; the energy profile's, not
+        the time profile's search, whose solves are many and short): (task, cost, result, ok); ``ok``: reached
+        the goal within the torque box, the joint and the velocity ranges."""
         task = Task(q0, qf, tf, self.knot_s)
-        paper = QuadraticCost.paper("actuation", task.x_goal, task.dt)
-        cost = MotorLossCost(paper.x_goal, paper.Q, paper.R, paper.Qf, paper.dt,
-                             joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
-                             limit_weight=LIMIT_WEIGHT, S=self.S, loss_weight=loss_weight)
+        cost = self._cost(task, loss_weight)
         quintic = self.warm_start(task)
         best = self._near(task, limit, loss_weight)
         repeat = best is not None and np.abs(best[0] - np.concatenate([task.q0, task.qf])).max() <= REPEAT_RAD
@@ -221,10 +225,19 @@ class GoalPlanner:
             result, self.last_warm = replace(best[2], iterations=0, solve_s=0.0, history=[], timings_s={}), "repeat"
         else:
             (us_init, gains_init, xs_init), self.last_warm = self._remembered(task, limit, quintic, loss_weight)
+            tolerance = LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0
+            coarse = None
+            if coarse_first and self.last_warm == "quintic" and COARSE_TO_FINE and task.n_intervals >= COARSE_MIN_KNOTS \
+                    and task.n_intervals % 2 == 0:
+                coarse = self._coarse(task, limit, deadline, loss_weight, tolerance)
+                (us_init, gains_init, xs_init), self.last_warm = coarse[0], "coarse"
             options = replace(GOAL_OPTIONS, time_budget_s=max(deadline - time.perf_counter(), 0.0),
-                              cost_tolerance=LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0)
+                              cost_tolerance=tolerance)
             result = solve_task(self.dyn, cost, task, us_init, limit, options, gains_init=gains_init,
                                 xs_init=xs_init)
+            if coarse is not None:                   # the iterations of both (the coarse ones cost half)
+                result.iterations += coarse[1].iterations
+                result.solve_s += coarse[1].solve_s
         error = np.abs(result.xs[-1] - task.x_goal)
         reached = bool((error[:4] <= GOAL_TOLERANCE[0]).all() and (error[4:] <= GOAL_TOLERANCE[1]).all())
         inside = bool((np.abs(self.dyn.motor_torques(result.us)) <= limit + 1e-9).all())
@@ -235,6 +248,24 @@ class GoalPlanner:
         if ok and not repeat:
             self._remember(task, limit, quintic, result, loss_weight)
         return task, cost, result, ok
+
+    def _cost(self, task: Task, loss_weight: float) -> MotorLossCost:
+        paper = QuadraticCost.paper("actuation", task.x_goal, task.dt)
+        return MotorLossCost(paper.x_goal, paper.Q, paper.R, paper.Qf, paper.dt,
+                             joint_lower=self.lower + LIMIT_MARGIN_RAD, joint_upper=self.upper - LIMIT_MARGIN_RAD,
+                             limit_weight=LIMIT_WEIGHT, S=self.S, loss_weight=loss_weight)
+
+    def _coarse(self, task: Task, limit, deadline, loss_weight: float, tolerance: float):
+        """((controls, gains, states) on ``task``'s knots, the coarse result): the same task solved on knots
+        twice as long, each control and gain held over two knots, the states between by the mean."""
+        coarse = Task(task.q0, task.qf, task.tf, 2 * task.dt)
+        budget = COARSE_BUDGET_FRACTION * max(deadline - time.perf_counter(), 0.0)
+        result = solve_task(self.dyn, self._cost(coarse, loss_weight), coarse, self.warm_start(coarse), limit,
+                            replace(GOAL_OPTIONS, time_budget_s=budget, cost_tolerance=tolerance))
+        xs = np.empty((task.n_intervals + 1, result.xs.shape[1]))
+        xs[0::2] = result.xs
+        xs[1::2] = 0.5 * (result.xs[:-1] + result.xs[1:])
+        return (np.repeat(result.us, 2, axis=0), np.repeat(result.gains, 2, axis=0), xs), result
 
     # ------------------------------------------------------------------ warm starts from earlier goals
     def _key(self, task: Task, limit, loss_weight: float):
@@ -279,11 +310,11 @@ class GoalPlanner:
     def _plan_energy(self, q0, qf, tf, deadline):
         """The module docstring's energy solve: (task, cost, result, ok, ready_s, iterations, extra)."""
         weight = self.planning["energy_loss_weight"]
-        task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline, weight)
+        task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline, weight, coarse_first=True)
         iterations = result.iterations
         extra = {"warm_start": self.last_warm, "loss_in_cost": weight > 0}
         if not ok and weight > 0 and time.perf_counter() < deadline:     # the paper's cost alone, in what is left
-            task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline)
+            task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline, coarse_first=True)
             iterations += result.iterations
             extra = {"warm_start": self.last_warm, "loss_in_cost": False,
                      "paper_cost_after": "the solve with the braking loss missed the goal"}

@@ -17,7 +17,7 @@ the refusal instead; :meth:`Client.request` always returns the reply). No daemon
 :class:`QueryTimedOut` (a :class:`ClientError`) unless its answer could be read afterwards: a command
 carries the client's id, the daemon keeps its answer to that client's last command and ``status`` returns
 it (``beltarmd.daemon.replies``), so a late refusal is still :class:`Refused` with the daemon's reason;
-``status`` and ``list`` are asked once more, and the polls of ``wait=True`` go on through slow ones. An
+every query is asked once; the polls of ``wait=True`` wait for the goal through slow ones. An
 answer from more than one replier raises :class:`ClientError` (queries are sent without
 consolidation and every reply is looked at: a second queryable on the daemon's key is someone posing
 as it). With ``wait=True`` a goal's final record is returned whatever its ``state`` ("reached",
@@ -50,7 +50,6 @@ from .io.zenoh_security import certificate_common_name, check_endpoints, tls_lin
 DEFAULT_ENDPOINT = "local"    # the daemon's default listener: a socket only this user reaches (zenoh_interface.local_socket)
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
 EARLY_POLL_S = 0.2                  # a wait polls its goal this often until shortly before its expected end
-REPEATABLE = ("status", "list")     # asked once more when the daemon did not answer in time
 ENABLE_WAIT_MAX_S = 5.0             # the most safety.enable_wait_s may be: an enable's query waits that much longer
 ZENOH_TIMEOUT = "Timeout"           # the error zenoh ends a query with when no reply came within its timeout
 
@@ -203,12 +202,7 @@ class Client:
     # ------------------------------------------------------------------ requests
     def request(self, name: str, timeout_s: float | None = None, **args) -> dict:
         """Query ``beltarm/<arm_id>/<name>`` with ``args`` as JSON; the reply dict. :class:`QueryTimedOut`
-        when the daemon did not answer in time (``status`` and ``list`` are asked once more first)."""
-        try:
-            return self._query(name, timeout_s, args)
-        except QueryTimedOut:
-            if name not in REPEATABLE:
-                raise
+        when the daemon did not answer in time (asked once: a slow answer is the daemon's to explain)."""
         return self._query(name, timeout_s, args)
 
     def _query(self, name: str, timeout_s: float | None, args: dict) -> dict:

@@ -38,6 +38,23 @@ def _children(pid: int) -> list[int]:
     return [int(p) for p in out.split()]
 
 
+def gateway_pids(pid: int) -> list[int]:
+    """The daemon ``pid``'s gateway processes (the planner process is its other child)."""
+    def cmdline(p):
+        try:
+            return open(f"/proc/{p}/cmdline", "rb").read()
+        except OSError:                     # gone meanwhile
+            return b""
+    return [p for p in _children(pid) if b"beltarmd.daemon.gateway" in cmdline(p)]
+
+
+def start_logged_daemon(endpoint: str, log: Path) -> subprocess.Popen:
+    """beltarmd on the simulated arm, listening on ``endpoint``, its output in ``log``."""
+    with open(log, "w") as out:
+        return subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=out,
+                                stderr=subprocess.STDOUT, text=True)
+
+
 def test_goal_polls_are_answered_by_the_gateway_process_from_the_last_goal_record():
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     theirs.setblocking(False)
@@ -81,14 +98,11 @@ def test_forwarder_answers_replies_and_expires_the_unanswered(monkeypatch):
 def test_control_process_has_no_zenoh_and_a_lost_gateway_stops_the_arm(tmp_path):
     endpoint = free_endpoint()
     log = tmp_path / "beltarmd.log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=out,
-                                stderr=subprocess.STDOUT, text=True)
+    proc = start_logged_daemon(endpoint, log)
     try:
         client = connect(endpoint, proc)
         assert client.enable()["ok"]
-        (gateway_pid,) = [p for p in _children(proc.pid)             # the planner process is the other child
-                       if b"beltarmd.daemon.gateway" in open(f"/proc/{p}/cmdline", "rb").read()]
+        (gateway_pid,) = gateway_pids(proc.pid)
         assert not _thread_names(proc.pid) & set(ZENOH_THREADS), _thread_names(proc.pid)
         assert _thread_names(gateway_pid) & set(ZENOH_THREADS), _thread_names(gateway_pid)
         client.close()

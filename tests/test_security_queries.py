@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_daemon_gateway import _children
+from test_daemon_gateway import _children, gateway_pids, start_logged_daemon
 from test_record_daemon import BELTARMD, connect, free_endpoint
 
 from beltarmd.bounds import MAX_FAULTS, MAX_QUERY_PAYLOAD, MAX_REASON, printable, reason_prefix
@@ -222,16 +222,14 @@ def test_an_estop_the_gateway_cannot_carry_is_sent_without_its_arguments():
 
 # ------------------------------------------------------------------ against a running daemon
 def _gateway_pid(pid: int) -> int:
-    (gateway_pid,) = [p for p in _children(pid) if b"beltarmd.daemon.gateway" in open(f"/proc/{p}/cmdline", "rb").read()]
+    (gateway_pid,) = gateway_pids(pid)
     return gateway_pid
 
 
 def test_two_600_kB_estops_then_status_and_a_killed_gateway_is_started_again(tmp_path):
     endpoint = free_endpoint()
     log = tmp_path / "beltarmd.log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=out,
-                                stderr=subprocess.STDOUT, text=True)
+    proc = start_logged_daemon(endpoint, log)
     client = None
     try:
         client = connect(endpoint, proc)
@@ -375,20 +373,18 @@ def test_a_gateway_that_keeps_ending_stops_the_daemon_with_exit_status_1(tmp_pat
     from beltarmd.daemon.main import GATEWAY_RESTARTS
     endpoint = free_endpoint()
     log = tmp_path / "beltarmd.log"
-    with open(log, "w") as out:
-        proc = subprocess.Popen([str(BELTARMD), "--listen", endpoint, "--no-realtime"], stdout=out,
-                                stderr=subprocess.STDOUT, text=True)
+    proc = start_logged_daemon(endpoint, log)
     try:
         connect(endpoint, proc).close()
         for kill in range(GATEWAY_RESTARTS + 1):
             end = time.monotonic() + 60
             while True:                               # the gateway process of this round (a new pid each time)
                 assert time.monotonic() < end, log.read_text()[-3000:]
-                links = [p for p in _children(proc.pid) if b"beltarmd.daemon.gateway" in _cmdline_bytes(p)]
-                if links and log.read_text().count("zenoh gateway process restarted") == kill:
+                gateways = gateway_pids(proc.pid)
+                if gateways and log.read_text().count("zenoh gateway process restarted") == kill:
                     break
                 time.sleep(0.1)
-            os.kill(links[0], signal.SIGKILL)
+            os.kill(gateways[0], signal.SIGKILL)
         assert proc.wait(timeout=60) == 1, log.read_text()[-3000:]
         text = log.read_text()
         assert "cannot be kept up" in text and "Traceback" not in text
@@ -396,10 +392,3 @@ def test_a_gateway_that_keeps_ending_stops_the_daemon_with_exit_status_1(tmp_pat
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-
-
-def _cmdline_bytes(pid: int) -> bytes:
-    try:
-        return open(f"/proc/{pid}/cmdline", "rb").read()
-    except OSError:
-        return b""

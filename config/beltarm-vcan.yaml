@@ -31,6 +31,10 @@ safety:
   # is busy (tools/hil-vcan's loop figures and CPU use). A window of late replies is the guest's, not a
   # failing bus; a silent motor still faults after safety.missing_reply_ticks (the HIL's fault step).
   max_reply_loss_fraction: 0.5
+  # The whole guest stalls at times: every motor silent and the loop itself at 10-25 Hz, for up to 500 ms
+  # in 12 HIL runs (states.npy of tools/hil-vcan, motor_fresh). A motor silent for 10 ticks spanning 1 s
+  # is a silent motor; one silent for half a second beside the other three is the guest.
+  missing_reply_time_s: 1.0
   # A deadline the guest misses (9-15 % of them at 50 Hz) leaves the motors on their last command for
   # another 20 ms: the low hold gains above settle such kicks in about a second, to within 10-30 mrad.
   goal_tolerance_rad: 0.03

@@ -1,5 +1,5 @@
 """config/beltarm-vcan.yaml and beltarm-socketcan.yaml are the arm's config with only buses (and, for
-emulation, the loop's rate and gains, the motors' CAN timeout and the reply-loss window) changed."""
+emulation, the loop's rate and gains, the motors' CAN timeout and the reply-loss window and the silent-motor time) changed."""
 from beltarmd.description.config import load_config
 from conftest import DEFAULT_CONFIG, REPO
 
@@ -19,7 +19,7 @@ def test_bus_override_configs_change_only_buses_and_rate():
             changed_type = {k for k in motor_type if motor_type[k] != cfg["motor_types"][name_][k]}
             assert changed_type <= ({"can_timeout_s"} if name == "beltarm-vcan.yaml" else set()), name_
         safety = {k for k in base["safety"] if base["safety"][k] != cfg["safety"][k]}
-        assert safety <= ({"max_reply_loss_fraction", "goal_tolerance_rad", "goal_settle_time_s"}
+        assert safety <= ({"max_reply_loss_fraction", "missing_reply_time_s", "goal_tolerance_rad", "goal_settle_time_s"}
                           if name == "beltarm-vcan.yaml" else set())
         changed = {k for k in base["control"] if base["control"][k] != cfg["control"][k]}
         # emulation only (the VM): a slower loop, its gains, no mlockall over 9p

@@ -121,7 +121,10 @@ class ArmChecks:
             raise StepFailed(f"{name}: {exc}") from None
         print(f"hil: {name} -> {brief(reply)} ({time.monotonic() - t0:.1f} s)", flush=True)
         if not reply.get("ok", True) or reply.get("timed_out") or reply.get("state") in ("not_reached", "aborted"):
-            raise StepFailed(f"{name} {brief(args)}: {brief(reply)}")
+            faults = ""
+            if name != "status" and "FAULT" in json.dumps(reply):  # the verdict names the fault, not only the mode
+                faults = f" (faults {brief(self.command('status').get('faults'))})"
+            raise StepFailed(f"{name} {brief(args)}: {brief(reply)}{faults}")
         return reply
 
     def ensure_hold(self) -> None:

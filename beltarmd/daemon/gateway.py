@@ -57,7 +57,6 @@ from __future__ import annotations
 
 import json
 import logging
-import pickle
 import shutil
 import signal
 import socket
@@ -72,6 +71,7 @@ from concurrent.futures import ThreadPoolExecutor
 from ..errors import BeltarmError, ConfigError
 from ..control.record import FLAG_MOTORS_ON
 from ..queries import COMMANDS
+from .frames import pack, unpack
 from .replies import LastCommands
 
 log = logging.getLogger("beltarmd")
@@ -173,7 +173,7 @@ class GatewayProcess:
             keep_off_core(self.proc.pid, self._loop_cpu)
         except OSError as exc:
             log.warning("cannot keep the gateway process off cpu %s (%s)", self._loop_cpu, exc)
-        self.proc.stdin.write(pickle.dumps(self._spec))
+        self.proc.stdin.write(pack(self._spec))
         self.proc.stdin.close()
         self.sock = sock               # one assignment: the loop's publish_state sends on the old or the new
 
@@ -499,12 +499,12 @@ def _send_quietly(sock: socket.socket, data: bytes) -> bool:
 
 
 def main(argv=None) -> int:
-    """``python -m beltarmd.daemon.gateway FD``: the spec (pickled) on stdin, the socket pair's end as FD."""
+    """``python -m beltarmd.daemon.gateway FD``: the spec (a frame) on stdin, the socket pair's end as FD."""
     argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process stops the arm first
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sock = socket.socket(fileno=int(argv[0]))
-    spec = pickle.load(sys.stdin.buffer)              # first: the control process set the CPU affinity by then
+    spec = unpack(sys.stdin.buffer.read())            # first: the control process set the CPU affinity by then
 
     from ..io.zenoh_interface import DaemonServer
 

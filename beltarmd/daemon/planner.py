@@ -12,7 +12,7 @@ a finished 1 ms trajectory to track exactly like a ``run`` (its acceptance is th
 costs the control process). The channel is a SOCK_STREAM socket pair framed by
 :class:`multiprocessing.connection.Connection` (a 2 s plan at 1 ms is ~1 MB: beyond one datagram).
 
-Messages (pickled): control -> planner ``{"id", "q0", "qf", "profile", "duration_s", "received_s", "tool"}``
+Messages (frames of :mod:`.frames`: JSON with the arrays out of band): control -> planner ``{"id", "q0", "qf", "profile", "duration_s", "received_s", "tool"}``
 (``tool``: (x, z, pitch, roll), solved here by inverse kinematics, ``beltarmd.model.kinematics``);
 planner -> control ``{"summary": Plan.summary(), "arrays": {trajectory fields} | None, "meta",
 "correction": (N, 4) | None}`` or ``{"error": reason}``, with the request's ``id`` (an answer that comes
@@ -23,7 +23,6 @@ it; the older one is then answered as replaced (the rules of today's goals: the 
 from __future__ import annotations
 
 import logging
-import pickle
 import signal
 import socket
 import subprocess
@@ -33,6 +32,7 @@ import time
 from multiprocessing.connection import Connection
 
 from ..errors import BeltarmError, ConfigError, GoalError
+from .frames import FrameError, pack, unpack
 
 log = logging.getLogger("beltarmd")
 
@@ -58,8 +58,7 @@ class PlannerProcess:
             keep_off_core(self.proc.pid, loop_cpu)
         except OSError as exc:
             log.warning("cannot keep the planner process off cpu %s (%s)", loop_cpu, exc)
-        self.proc.stdin.write(pickle.dumps({"config": config,
-                                            "log_level": logging.getLogger().getEffectiveLevel()}))
+        self.proc.stdin.write(pack({"config": config, "log_level": logging.getLogger().getEffectiveLevel()}))
         self.proc.stdin.close()
         self.conn = Connection(parent.detach())
         self.budget_s = config["planning"]["time_budget_s"]
@@ -73,8 +72,8 @@ class PlannerProcess:
             self.close()
             raise ConfigError(f"the planner process did not start within {timeout_s:g} s (exit code {self.proc.poll()})")
         try:
-            message = pickle.loads(self.conn.recv_bytes())
-        except (EOFError, OSError):
+            message = unpack(self.conn.recv_bytes())
+        except (EOFError, OSError, FrameError):
             message = {"error": f"the planner process ended at start (exit code {self.proc.wait()})"}
         if "error" in message:
             self.close()
@@ -94,15 +93,15 @@ class PlannerProcess:
             if mine != self._generation:
                 raise GoalError("replaced by a newer goal while waiting for the planner")
             try:
-                self.conn.send_bytes(pickle.dumps(request))
+                self.conn.send_bytes(pack(request))
                 end = time.monotonic() + self.budget_s + REPLY_MARGIN_S
                 while True:                   # a late answer to an earlier goal is dropped here
                     if not self.conn.poll(max(end - time.monotonic(), 0.0)):
                         raise GoalError("the planner did not answer in time; goal refused")
-                    reply = pickle.loads(self.conn.recv_bytes())
+                    reply = unpack(self.conn.recv_bytes())
                     if reply.get("id") == mine:
                         break
-            except (EOFError, OSError) as exc:
+            except (EOFError, OSError, FrameError) as exc:
                 raise GoalError(f"the planner process is gone ({exc!r}); planned profiles are unavailable") from None
         if "error" in reply:
             raise GoalError(reply["error"])
@@ -131,6 +130,8 @@ class PlannerProcess:
 def _answer(planner, kinematics, request: dict) -> dict:
     # the budget counts from the goal's receipt (CLOCK_MONOTONIC is the same clock in every process)
     started = time.perf_counter() - max(0.0, time.monotonic() - float(request["received_s"]))
+    waited_ms = 1e3 * (time.perf_counter() - started)             # receipt -> here: the hops to the planner
+    cpu_s = time.process_time()
     try:
         qf = request["qf"]
         if request.get("tool") is not None:           # a tool goal: joint angles first
@@ -145,17 +146,19 @@ def _answer(planner, kinematics, request: dict) -> dict:
     summary = plan.summary()
     summary["joint_angle"] = [float(v) for v in qf]
     summary["planning_ms"] = 1e3 * (time.perf_counter() - started)   # correction and all, since receipt
+    summary["planner_wait_ms"] = waited_ms
+    summary["planner_cpu_ms"] = 1e3 * (time.process_time() - cpu_s)  # the CPU it got: the rest it waited for
     return {"summary": summary, "arrays": arrays, "meta": None if traj is None else traj.meta,
             "correction": correction}
 
 
 def main(argv=None) -> int:
-    """``python -m beltarmd.daemon.planner FD``: the spec (pickled) on stdin, the socket pair's end as FD."""
+    """``python -m beltarmd.daemon.planner FD``: the spec (a frame) on stdin, the socket pair's end as FD."""
     argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process ends it by closing the socket
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     conn = Connection(int(argv[0]))
-    spec = pickle.load(sys.stdin.buffer)
+    spec = unpack(sys.stdin.buffer.read())
     logging.basicConfig(level=spec["log_level"], format="%(asctime)s beltarmd-planner %(levelname)s %(message)s")
     from .privileges import drop_privileges
     for step in drop_privileges():                    # planning needs neither capabilities nor real time
@@ -167,17 +170,22 @@ def main(argv=None) -> int:
         kinematics = ToolKinematics(planner.physical)
         planner.plan(planner.lower * 0.0, planner.lower * 0.0 + 0.1, "energy")   # warm-up: caches, first calls
     except BeltarmError as exc:
-        conn.send_bytes(pickle.dumps({"error": f"planner: {exc}"}))
+        conn.send_bytes(pack({"error": f"planner: {exc}"}))
         return 2
     try:
-        conn.send_bytes(pickle.dumps({"ready": True}))
+        conn.send_bytes(pack({"ready": True}))
     except OSError:
         return 0                                      # the control process ended while this started
     while True:
         try:
-            request = pickle.loads(conn.recv_bytes())
+            data = conn.recv_bytes()
         except (EOFError, OSError):
             return 0                                  # the control process closed: end
+        try:
+            request = unpack(data)
+        except FrameError as exc:
+            log.error("planner: a request that is not a frame (%s): ignored", exc)
+            continue
         try:
             reply = _answer(planner, kinematics, request)
         except Exception as exc:                      # nothing may end the planner: the goal gets a reason
@@ -185,7 +193,7 @@ def main(argv=None) -> int:
             reply = {"error": f"planner: internal error ({exc!r}); goal refused"}
         reply["id"] = request.get("id")
         try:
-            conn.send_bytes(pickle.dumps(reply))
+            conn.send_bytes(pack(reply))
         except OSError:
             return 0
         try:                                          # after the answer: off the goal's path

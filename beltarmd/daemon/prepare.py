@@ -4,10 +4,10 @@ A ``run`` query needs its trajectory loaded and checked (``TrajectoryLibrary.loa
 feed-forward correction computed (``control.tracking.trajectory_correction``: Pinocchio's RNEA over every
 sample, ~0.1 s of Python). In the control process that work took the GIL from the 1 kHz loop for its whole
 duration. Here the gateway process does it (:class:`RunPreparer`, one worker thread of its own) and writes
-the result to a file in a private 0700 directory of the daemon (:func:`write_prepared`: pickle protocol 5
-with the arrays out of band, each 64-byte aligned); the forwarded query carries only the file's name.
-The control process reads it back (:func:`read_prepared`: a private mapping of the whole file, made
-without the GIL, then arrays that are views on it, no copy) and removes it. What the loop
+the result to a file in a private 0700 directory of the daemon (:func:`write_prepared`: one frame of
+:mod:`.frames`, the arrays out of band, each 64-byte aligned); the forwarded query carries only the
+file's name. The control process reads it back (:func:`read_prepared`: a private mapping of the whole
+file, made without the GIL, then arrays that are views on it, no copy) and removes it. What the loop
 itself then checks (limits, the motor ranges, the approach) is unchanged.
 """
 from __future__ import annotations
@@ -15,43 +15,21 @@ from __future__ import annotations
 import logging
 import mmap
 import os
-import pickle
-import struct
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
 
 from ..errors import BeltarmError, TrajectoryFileError
+from .frames import FrameError, pack, unpack
 
 log = logging.getLogger("beltarmd")
 
-MAGIC = b"BRUN"
-ALIGN = 64
-_HEAD = struct.Struct("<4sIQ")           # magic, buffer count, header length
-_LEN = struct.Struct("<Q")
-
-
-def _pad(n: int) -> int:
-    return (-n) % ALIGN
-
 
 def write_prepared(directory: str, payload: dict) -> str:
-    """``payload`` (picklable: a Trajectory, arrays) to a new file in ``directory``; its path."""
-    buffers: list = []
-    header = pickle.dumps(payload, protocol=5, buffer_callback=buffers.append)
+    """``payload`` (a Trajectory, arrays: what a frame holds) to a new file in ``directory``; its path."""
+    data = pack(payload)
     fd, path = tempfile.mkstemp(prefix="run-", suffix=".prepared", dir=directory)
     with os.fdopen(fd, "wb") as f:
-        head = _HEAD.pack(MAGIC, len(buffers), len(header))
-        f.write(head)
-        f.write(header)
-        offset = len(head) + len(header)
-        for buf in buffers:
-            raw = buf.raw()
-            f.write(_LEN.pack(raw.nbytes))
-            offset += _LEN.size
-            f.write(bytes(_pad(offset)))
-            offset += _pad(offset)
-            f.write(raw)
-            offset += raw.nbytes
+        f.write(data)
     return path
 
 
@@ -65,8 +43,8 @@ def read_prepared(path: str, directory: str) -> dict:
     try:
         with open(real, "rb", buffering=0) as f:
             n = os.fstat(f.fileno()).st_size
-            if n < _HEAD.size:
-                raise BeltarmError(f"run: {path!r} is not a prepared run")
+            if n == 0:
+                raise BeltarmError(f"run: {path!r} is not a prepared run (empty)")
             # a private, writable mapping: no zero-filled buffer built under the GIL (megabytes of gains);
             # the pages are read in by the kernel (at once where the process locked its memory)
             data = mmap.mmap(f.fileno(), n, access=mmap.ACCESS_COPY)
@@ -75,22 +53,12 @@ def read_prepared(path: str, directory: str) -> dict:
             os.unlink(real)
         except FileNotFoundError:
             pass
-    view = memoryview(data)
-    magic, count, header_len = _HEAD.unpack_from(view)
-    if magic != MAGIC:
-        raise BeltarmError(f"run: {path!r} is not a prepared run")
-    offset = _HEAD.size
-    header = view[offset:offset + header_len]
-    offset += header_len
-    buffers = []
-    for _ in range(count):
-        (size,) = _LEN.unpack_from(view, offset)
-        offset += _LEN.size
-        offset += _pad(offset)
-        buffers.append(view[offset:offset + size])
-        offset += size
-    payload = pickle.loads(header, buffers=buffers)
-    del view, header, buffers
+    try:
+        payload = unpack(data)
+    except FrameError as exc:      # the mapping goes with the last view on it
+        raise BeltarmError(f"run: {path!r} is not a prepared run ({exc})") from None
+    if not isinstance(payload, dict):
+        raise BeltarmError(f"run: {path!r} is not a prepared run (no payload)")
     return {**payload, "mapping": data}
 
 

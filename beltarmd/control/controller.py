@@ -1,11 +1,13 @@
 """One control tick without any I/O: joint state -> mode logic -> controller -> torque filter -> zeta.
 
 :class:`Controller` is what the daemon's loop calls once per tick and what it hands the requests to, both
-from the loop's own thread. One input and one output (ruckig's discipline): ``step(inp, out)`` reads the
-tick's measured state from the tick record ``inp`` (:class:`~beltarmd.control.record.TickRecord`: motor
-state, freshness, the simulator's truth, the tick's time) and writes everything it decides into ``out``
-(joint state, reference, desired joint torques, the full MIT command of every motor, mode, goal id,
-flags); ``inp`` and ``out`` may be the same record. Nothing else goes in or out per tick. The controller
+from the loop's own thread. Per tick ``estimate(inp)`` reads the tick's measured state from the tick
+record ``inp`` (:class:`~beltarmd.control.record.TickRecord`: motor state, freshness, the simulator's
+truth, the tick's time) into the joint state; the loop then hands it the tick's requests and faults
+(``handle``, ``fault``); ``control(out)`` writes everything it decides into ``out`` (joint state,
+reference, desired joint torques, the full MIT command of every motor, mode, goal id, flags). ``step(inp,
+out)`` is both, for a tick without requests; ``inp`` and ``out`` may be the same record. Nothing else goes
+in or out per tick. The controller
 keeps its own state between ticks (mode machine, move, run, reference, estimate) in private preallocated
 arrays laid out like the record's output rows, which it hands over with one block copy.
 
@@ -27,6 +29,7 @@ Run reports compare the state measured at t (the simulator's truth when given) w
 """
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -50,15 +53,30 @@ N = N_MOTORS
 DISABLED, HOLD, MOVING, TRACKING, FAULT = Mode.DISABLED, Mode.HOLD, Mode.MOVING, Mode.TRACKING, Mode.FAULT
 
 
+class GoalState(enum.StrEnum):
+    """Where a goal is (its value is what replies, the goal record and logs say)."""
+
+    MOVING = "moving"               # goto: along its ruckig move or planned trajectory
+    APPROACHING = "approaching"     # run: the ruckig move to the trajectory's start state
+    TRACKING = "tracking"           # run: along the trajectory
+    SETTLING = "settling"           # at the end, in HOLD, until within the goal tolerance (or the settle time)
+    REACHED = "reached"             # goto: settled within safety.goal_tolerance_rad
+    NOT_REACHED = "not_reached"     # goto: not within it after safety.goal_settle_time_s
+    DONE = "done"                   # run: tracked to its end and settled (its report is complete)
+    ABORTED = "aborted"             # stopped, replaced, faulted or its client gone (``reason``)
+
+
+GOAL_UNDER_WAY = frozenset({GoalState.MOVING, GoalState.APPROACHING, GoalState.TRACKING, GoalState.SETTLING})
+
+
 @dataclass
 class Goal:
-    """The latest goto/run: what was asked and how it went. ``state``: moving, approaching, tracking,
-    settling, reached, not_reached, done, aborted."""
+    """The latest goto/run: what was asked and how it went (``state``: :class:`GoalState`)."""
 
     id: int
     kind: str                   # "goto" | "run"
     target: list
-    state: str
+    state: GoalState
     client: str | None = None   # dead-man: the goal stops when this client's liveliness token goes
     name: str | None = None     # trajectory name for run
     received_s: float | None = None       # CLOCK_MONOTONIC (s) when the daemon got the request
@@ -225,7 +243,7 @@ class Controller:
         self._abort_goal("replaced by a new goal")
         self.mode_machine.apply("goto")
         self._start_move(move)
-        self.goal = self._new_goal("goto", target, "moving", _deadman(args), received_s=args.get("received_s"))
+        self.goal = self._new_goal("goto", target, GoalState.MOVING, _deadman(args), received_s=args.get("received_s"))
         self.goal.plan = args.get("plan")
         return {"goal_id": self.goal.id, "duration_s": move.duration_s}
 
@@ -314,7 +332,7 @@ class Controller:
         self._start_move(approach)
         self.run = record
         self.track_start_s = None
-        self.goal = self._new_goal(args.get("kind", "run"), trajectory.joint_angle[-1].tolist(), "approaching",
+        self.goal = self._new_goal(args.get("kind", "run"), trajectory.joint_angle[-1].tolist(), GoalState.APPROACHING,
                                    _deadman(args), received_s=args.get("received_s"),
                                    name=args.get("name"))
         self.goal.plan = args.get("plan")        # a planned goto: tracked as a run (beltarmd.daemon.planner)
@@ -376,8 +394,8 @@ class Controller:
 
     def _abort_goal(self, reason: str) -> None:
         g = self.goal
-        if g is not None and g.state in ("moving", "approaching", "tracking", "settling"):
-            g.state, g.reason = "aborted", reason
+        if g is not None and g.state in GOAL_UNDER_WAY:
+            g.state, g.reason = GoalState.ABORTED, reason
             self.mode_machine.note("goal_aborted", f"goal {g.id} ({g.kind}): {reason}")
 
     def _wall(self) -> float:
@@ -402,13 +420,16 @@ class Controller:
         self.move_start_s = self.now_s
 
     # ------------------------------------------------------------------ the tick
-    def step(self, inp: TickRecord, out: TickRecord, between=None) -> None:
-        """One tick: the measured state of ``inp`` in, the command (to act at its time + lookahead) and the
-        rest of the controller's outputs into ``out``.
+    def step(self, inp: TickRecord, out: TickRecord) -> None:
+        """One tick without requests in between: :meth:`estimate` from ``inp``, then :meth:`control` into
+        ``out``."""
+        self.estimate(inp)
+        self.control(out)
 
-        ``between()`` (optional) is called once the tick's joint state is estimated and before the control
-        law: the loop answers its queued requests there (they see this tick's state and act from this
-        tick on) and latches the faults it found."""
+    def estimate(self, inp: TickRecord) -> None:
+        """The tick's measured state of ``inp`` in: the joint state and the prediction at the command's
+        time. The loop answers its queued requests and latches the faults it found after this (they see
+        this tick's state) and before :meth:`control` (they act from this tick on)."""
         flags = int(inp.flags[0])
         self.now_s = float(inp.time_s[0])
         stamp_ns = int(inp.stamp_ns[0])
@@ -420,8 +441,10 @@ class Controller:
         self.estimator.update(self.mu, self.mu_dot, self.zeta_measured, self.theta, self.theta_dot)
         np.multiply(self.theta_dot, self.lookahead_s, out=self.theta_pred)
         self.theta_pred += self.theta
-        if between is not None:
-            between()
+
+    def control(self, out: TickRecord) -> None:
+        """The mode's law on the estimated state: the command (to act at the tick's time + lookahead) and
+        the rest of the controller's outputs into ``out``."""
         self._control()
         np.copyto(out.outputs, self._out)
         mode = self.mode_machine.mode
@@ -503,7 +526,7 @@ class Controller:
             self.track_start_s = self.move_start_s + move.duration_s
             self.move = None
             if g is not None:
-                g.state = "tracking"
+                g.state = GoalState.TRACKING
             self._step_track(t_act, tau)
             return
         self.dynamics.inverse_dynamics(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, tau)
@@ -514,8 +537,8 @@ class Controller:
             self._hold_at(move.target_rad)
             self.move = None
             self.mode_machine.apply("finished")
-            if g is not None and g.state == "moving":
-                g.state = "settling"
+            if g is not None and g.state is GoalState.MOVING:
+                g.state = GoalState.SETTLING
                 self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
 
     def _step_track(self, t_act, tau) -> None:
@@ -575,9 +598,9 @@ class Controller:
             report["estimates"] = estimates()
         if self.goal is not None:
             self.goal.report = report
-            self.goal.state = "done"
+            self.goal.state = GoalState.DONE
             if self.goal.kind == "goto":             # a planned goto: reached as a goto is (HOLD settles it)
-                self.goal.state = "settling"
+                self.goal.state = GoalState.SETTLING
                 self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
         self.run = None
         self.move = None
@@ -612,14 +635,14 @@ class Controller:
 
     def _settle_check(self) -> None:
         g = self.goal
-        if g is None or g.state != "settling":
+        if g is None or g.state is not GoalState.SETTLING:
             return
         np.subtract(self.theta, self.hold_angle, out=self._work)
         np.abs(self._work, out=self._work)
         if self._work.max() <= self._goal_tolerance_rad:
-            g.state = "reached"
+            g.state = GoalState.REACHED
         elif self.now_s > self._settle_until_s:
-            g.state = "not_reached"
+            g.state = GoalState.NOT_REACHED
             g.reason = (f"joint {int(self._work.argmax()) + 1} is {self._work.max():.4f} rad from the goal "
                         f"{self.safety['goal_settle_time_s']} s after the move (safety.goal_tolerance_rad = "
                         f"{self.safety['goal_tolerance_rad']})")

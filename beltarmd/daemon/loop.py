@@ -8,9 +8,10 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
    for t_k, and those still missing until all motors answered or ``reply_timeout_s`` after the send, on
    the real-time clock at most 0.4 periods after t_k (lock-step: the whole timeout)
 3. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
-4. ``Controller.step(record, record)``: joint state; then (``between``) the latched fault, the requests
-   queued from other threads and the safe-stop sequence; then the control law and the MIT command
-   (compute time = state in -> commands ready)
+4. ``Controller.estimate(record)``: the joint state; then, in the loop, the latched fault, the requests
+   queued from other threads and the safe-stop sequence (``_between_tick``); then
+   ``Controller.control(record)``: the control law and the MIT command (compute time = state in ->
+   commands ready)
 5. send the MIT command (``MotorBus.encode_command``: all motors encoded in one pass from the record's
    command block as soon as it is ready; ``MotorBus.transmit`` at the fixed send phase t_k +
    ``control.send_phase_us``, or at once when the compute ended later; each command draws a reply,
@@ -230,7 +231,6 @@ class ControlLoop:
         self.stopped_cleanly = False
         self._fault_reason = None
         self._n_requests = 0
-        self._between = self._between_tick
         self._t0_s = 0.0
         self._periods = 0              # periods since the first deadline (a missed deadline counts too)
         self._deadline = None
@@ -439,8 +439,10 @@ class ControlLoop:
             rec.motor_velocity -= now
         np.copyto(self._velocity_last, state.velocity)
         # 5: the controller (faults, requests and the safe stop in between)
-        c.step(rec, rec, self._between if (self._fault_reason is not None or n_requests or self._stop.is_set())
-               else None)
+        c.estimate(rec)
+        if self._fault_reason is not None or n_requests or self._stop.is_set():
+            self._between_tick()
+        c.control(rec)
         compute_us = (time.monotonic_ns() - t_in) * 1e-3
         # 3: the commands out at the send phase, or at once when the compute took longer (answered during
         # the wait for the next deadline)

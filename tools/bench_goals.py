@@ -10,7 +10,10 @@ moves a -> b once per profile (smooth, energy, time), each time from rest at a (
 goto). Per move:
 
 - planning time: the goal's ``received_s`` (the gateway process took the query) -> ``first_motion_s`` (its
-  first command), from the goal record (both CLOCK_MONOTONIC of the daemon's machine);
+  first command), from the goal record (both CLOCK_MONOTONIC of the daemon's machine); beside it the
+  planner's own figures (``planner_ms``: receipt -> plan and correction done; ``planner_wait_ms``: receipt
+  -> the planner starts; ``planner_cpu_ms``: the CPU time the planner process got meanwhile, the rest of
+  ``planner_ms`` it waited for a core);
 - tracking error against the plant's truth, every profile alike: the reference each tick of the goal used
   against the truth of its time (``beltarmd.sim.truth.tracking_against_truth``: both CLOCK_MONOTONIC);
 - motor energy loss and peak motor power from the truth (applied motor torque x motor velocity, 1 ms
@@ -190,6 +193,10 @@ def _plan_figures(r: list) -> dict:
     out = {"moves": len(r)}
     _put(out, "plan_ms_p50", stat(plan))
     out["plan_ms_p95"] = stat(plan, "p")["value"]
+    for key in ("planner_ms", "planner_cpu_ms", "planner_wait_ms"):     # where the time went (planner's figures)
+        values = [x.get(key, np.nan) for x in r]
+        out[f"{key}_p50"] = stat(values)["value"]
+        out[f"{key}_p95"] = stat(values, "p")["value"]
     out["fallbacks"] = int(sum(bool(x["fallback"]) for x in r))
     out["fallback_fraction"] = out["fallbacks"] / len(r) if r else None
     out["failed"] = int(sum(x["state"] != "reached" for x in r))
@@ -305,6 +312,7 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
            "plan_ms": np.nan, "rms_mrad": np.nan, "loss_J": np.nan, "peak_W": np.nan, "residual_mrad": np.nan,
            "max_motor_torque_Nm": np.nan, "state": "refused", "reason": reply.get("reason"),
            "loss_in_cost": plan.get("loss_in_cost"), "planner_ms": plan.get("planning_ms", np.nan),
+           "planner_cpu_ms": plan.get("planner_cpu_ms", np.nan), "planner_wait_ms": plan.get("planner_wait_ms", np.nan),
            "used": plan.get("used", profile if reply.get("ok") else "refused")}
     if reply.get("ok"):
         goal = client.wait_goal(reply["goal_id"], reply["duration_s"] + 10)
@@ -320,7 +328,7 @@ def move(client: Client, rec: Recorder, faults: list, i: int, a, b, profile: str
 
 def print_row(row: dict, label: str = "") -> None:
     print(f"pair {row['pair']:3d} {row['profile']:6s} {label:8s}{row['state']:11s} plan {row['plan_ms']:7.1f} ms "
-          f"(planner {row['planner_ms']:6.1f})  "
+          f"(planner {row['planner_ms']:6.1f}, its CPU {row.get('planner_cpu_ms', np.nan):6.1f})  "
           f"T {row['duration_s']:.3f} s  loss {row['loss_J']:7.2f} J  peak {row['peak_W']:6.0f} W  "
           f"rms {row['rms_mrad']:6.2f} mrad  resid {row['residual_mrad']:6.2f} mrad  "
           f"|zeta| {row['max_motor_torque_Nm']:.2f} Nm{'  FALLBACK' if row['fallback'] else ''}"
@@ -365,9 +373,12 @@ def offline(config, pairs: int, seed: int) -> dict:
             move.sample_into(tk, ref[k])
         smooth_loss = loss(t, ref[:, 0], ref[:, 1], ref[:, 2])
         for profile in out:
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.process_time()
             plan = planner.plan(a, b, profile)
-            row = {"pair": i, "plan_ms": 1e3 * (time.perf_counter() - t0), "fallback": plan.trajectory is None,
+            t1 = time.perf_counter()
+            planner.correction(plan)              # as the daemon's planner process does after each plan
+            row = {"pair": i, "plan_ms": 1e3 * (t1 - t0), "correction_ms": 1e3 * (time.perf_counter() - t1),
+                   "cpu_ms": 1e3 * (time.process_time() - cpu0), "fallback": plan.trajectory is None,
                    "reason": plan.fallback, "iterations": plan.iterations}
             if plan.trajectory is not None:
                 tr = plan.trajectory
@@ -380,6 +391,9 @@ def offline(config, pairs: int, seed: int) -> dict:
         s = {"moves": len(rows)}
         _put(s, "plan_ms_p50", stat([r["plan_ms"] for r in rows]))
         s["plan_ms_p95"] = stat([r["plan_ms"] for r in rows], "p")["value"]
+        for key in ("correction_ms", "cpu_ms"):           # the correction after the plan; CPU of both
+            s[f"{key}_p50"] = stat([r[key] for r in rows])["value"]
+            s[f"{key}_p95"] = stat([r[key] for r in rows], "p")["value"]
         s["fallbacks"] = int(sum(r["fallback"] for r in rows))
         s["fallback_fraction"] = s["fallbacks"] / len(rows) if rows else None
         s["not_planned"] = [{"pair": r["pair"], "reason": r["reason"]} for r in rows if r["fallback"]]

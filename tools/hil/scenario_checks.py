@@ -107,7 +107,6 @@ class ArmChecks:
         self.fault_motor = next(m for m in cfg["motors"] if m["name"] == args.fault_motor)
         self.client: Client | None = None
         self.states: StateLog | None = None
-        self.t_fault_ns: int | None = None
         self.t_inject_ns: int | None = None     # just before the fault's filter is set up
         self.figures: dict = {}
 
@@ -256,19 +255,32 @@ class ArmChecks:
         channel = self.cfg["buses"][motor["bus"]]["channel"]
         period_s = 1.0 / self.rate_hz
         self.ensure_hold()
+        index = self.cfg["motors"].index(motor)
         # the loop figures end here: from now on tc sets the filter up, which drops frames before it returns
         self.t_inject_ns = time.monotonic_ns()
+        before = self.states.last()
+        if before["mode"] != MODE["HOLD"]:
+            raise StepFailed(f"the arm left HOLD before {motor['name']}'s replies were dropped "
+                             f"({describe(before)}; faults {self.command('status').get('faults')})")
         with drop_frames(channel, can_id=self.cfg["can"]["reply_can_id"], first_byte=motor["can_id"]) as dropped:
-            self.t_fault_ns = t_fault = time.monotonic_ns()  # the filter is in place once tc has returned
             print(f"hil: replies of {motor['name']} (id {motor['can_id']}) dropped on {channel}", flush=True)
-            before = self.states.last()
-            if before["mode"] != MODE["HOLD"]:  # tc takes a second or two here: the arm may have faulted
-                raise StepFailed(f"the arm left HOLD before {motor['name']}'s replies were dropped "
-                                 f"({describe(before)}; faults {self.command('status').get('faults')})")
             self.states.wait_for("FAULT and the motors off",
                                  lambda r: r["mode"] == MODE["FAULT"] and not r["flags"] & FLAG_MOTORS_ON,
                                  control["damping_time_s"] + 20.0)
             n_dropped = dropped()
+        # tc takes up to seconds under emulation and drops frames before it returns: the replies stopped at
+        # the first tick of the run of ticks without this motor's reply that ends in the FAULT (its stamp;
+        # the drop began within the period before; a late reply earlier is not the drop). Before it the arm
+        # held (a FAULT before it would be the first FAULT); the FAULT must name this motor (below).
+        since = self.states.records(since_ns=self.t_inject_ns)
+        first_fault = int(np.argmax(since["mode"] == MODE["FAULT"]))
+        start = first_fault
+        while start > 0 and since["motor_fresh"][start - 1, index] == 0:
+            start -= 1
+        if start == first_fault:
+            raise StepFailed(f"the arm faulted while {motor['name']} still answered "
+                             f"(faults {self.command('status').get('faults')}; {n_dropped} frames dropped)")
+        t_fault = int(since["stamp_ns"][start])
         after = self.states.records(since_ns=t_fault)
         in_fault = after[after["mode"] == MODE["FAULT"]]
         off = in_fault[(in_fault["flags"] & FLAG_MOTORS_ON) == 0]

@@ -12,7 +12,8 @@ import numpy as np
 import pinocchio as pin
 
 from beltarmd.control.controller import Controller
-from beltarmd.daemon.loop import ControlLoop, LockStepClock
+from beltarmd.daemon.loop import ControlLoop
+from beltarmd.daemon.realtime import LockStepClock
 from beltarmd.io.can.motors import MotorBus
 from beltarmd.io.can.unixcan import UnixCanBus
 from beltarmd.model.arm import load_arm

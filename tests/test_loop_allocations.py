@@ -7,7 +7,8 @@ import tracemalloc
 import numpy as np
 
 from beltarmd.control.controller import Controller
-from beltarmd.daemon.loop import ControlLoop, LockStepClock
+from beltarmd.daemon.loop import ControlLoop
+from beltarmd.daemon.realtime import LockStepClock
 from beltarmd.io.can.motors import MotorState
 
 

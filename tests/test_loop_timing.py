@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from beltarmd.control.controller import Controller
-from beltarmd.daemon.loop import ControlLoop, LockStepClock
+from beltarmd.daemon.loop import ControlLoop
+from beltarmd.daemon.realtime import LockStepClock
 from beltarmd.description.config import load_config
 from beltarmd.errors import ConfigError
 from daemon_fakes import RigidArmBus
@@ -103,14 +104,14 @@ def test_the_belt_observer_predicts_across_missed_deadlines(config, monkeypatch)
     """The paper trajectory in lock-step, once as is and once with a missed deadline every 200 ticks:
     tracking stays within a small factor (the observer restarting from the raw estimate at each gap lost
     the payload and belt estimates: 13x the rms)."""
-    from beltarmd.daemon import loop as loop_module
+    from beltarmd.daemon import realtime
     from beltarmd.plant.cosim import cosimulate
     from beltarmd.planning.library import TrajectoryLibrary
     trajectory = TrajectoryLibrary(config=config).load_local("paper_actuation")
     plain = cosimulate(config, trajectory, feedback="belt_lqr", start_at_trajectory=False).report
 
     waits = {"n": 0}
-    wait_until = loop_module.LockStepClock.wait_until
+    wait_until = realtime.LockStepClock.wait_until
 
     def late_every_200(self, deadline_ns):
         if deadline_ns % PERIOD_NS:
@@ -118,7 +119,7 @@ def test_the_belt_observer_predicts_across_missed_deadlines(config, monkeypatch)
             if waits["n"] % 200 == 0:
                 deadline_ns += 900_000                 # sent 1.2 ms after the deadline: the next one missed
         return wait_until(self, deadline_ns)
-    monkeypatch.setattr(loop_module.LockStepClock, "wait_until", late_every_200)
+    monkeypatch.setattr(realtime.LockStepClock, "wait_until", late_every_200)
     late = cosimulate(config, trajectory, feedback="belt_lqr", start_at_trajectory=False)
     assert late.report and late.goal_state == "done", late.goal_reason
     assert late.report["rms_error_rad"] < 3.0 * plain["rms_error_rad"], (late.report, plain)

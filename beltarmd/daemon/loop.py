@@ -104,27 +104,6 @@ class LoopStats:
                 "spin_s": self.spin_s}
 
 
-class LockStepClock:
-    """Simulated time: each wait returns at once with the clock at the deadline (no jitter, no overrun);
-    starts at CLOCK_MONOTONIC now so that stamps look like the daemon's."""
-
-    def __init__(self, start_ns: int | None = None):
-        self.t_ns = time.monotonic_ns() if start_ns is None else int(start_ns)
-
-    def now_ns(self) -> int:
-        return self.t_ns
-
-    def now_s(self) -> float:
-        return self.t_ns * 1e-9
-
-    spun_ns = 0
-
-    def wait_until(self, deadline_ns: int) -> int:
-        if deadline_ns > self.t_ns:
-            self.t_ns = deadline_ns
-        return self.t_ns
-
-
 class StopPhase(enum.Enum):
     RUNNING = 0       # no stop asked
     DECELERATE = 1    # a jerk-limited stop of any motion

@@ -10,6 +10,8 @@ fault campaign import this without the loop).
   the deadline and spins on the clock for the rest (``control.spin_us``; 0 = plain sleep, the choice
   where the kernel is real-time and wakes in time on its own). The spin burns the loop's core, which is
   dedicated to it anyway.
+- :class:`LockStepClock`: simulated time for lock-step runs (``beltarm cosim``, the tests): each wait
+  returns at once with the clock at the deadline.
 - :class:`LatencyHistogram`: running percentiles of a duration in 1 us bins (O(1), nothing allocated).
 """
 from __future__ import annotations
@@ -92,6 +94,27 @@ def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
     if libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
         granted["timer_slack_ns"] = 1
     return granted
+
+
+class LockStepClock:
+    """Simulated time: each wait returns at once with the clock at the deadline (no jitter, no overrun);
+    starts at CLOCK_MONOTONIC now so that stamps look like the daemon's."""
+
+    def __init__(self, start_ns: int | None = None):
+        self.t_ns = time.monotonic_ns() if start_ns is None else int(start_ns)
+
+    def now_ns(self) -> int:
+        return self.t_ns
+
+    def now_s(self) -> float:
+        return self.t_ns * 1e-9
+
+    spun_ns = 0
+
+    def wait_until(self, deadline_ns: int) -> int:
+        if deadline_ns > self.t_ns:
+            self.t_ns = deadline_ns
+        return self.t_ns
 
 
 class RealTimeClock:

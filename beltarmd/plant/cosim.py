@@ -6,7 +6,7 @@ nodes, the replies decoded and checked, joint state, fault checks, requests,
 :class:`~beltarmd.control.controller.Controller` with its OSQP torque filter) against the simulated arm
 the daemon runs (:class:`~beltarmd.sim.host.SimHost`: the emulated wires, the motors' firmware, the plant
 FMU integrated to each command's end on the wire). Only the clock differs
-(:class:`~beltarmd.daemon.loop.LockStepClock`): a tick starts as soon as the previous one is done, its
+(:class:`~beltarmd.daemon.realtime.LockStepClock`): a tick starts as soon as the previous one is done, its
 commands are stamped with the tick's deadline, and the simulated arm's clock moves to the next tick only
 once they are sent: the real-time run on an ideal host, deterministic, as fast as the machine allows
 (real-time factor = simulated time / wall time). Replies carry the wire's (simulated) times.
@@ -28,7 +28,8 @@ import numpy as np
 from ..control.operating_modes import Mode
 from ..control.record import FLAG_LIMIT_ACTIVE, TickRecord
 from ..control.tracking import trajectory_correction
-from ..daemon.loop import ControlLoop, LockStepClock, Request
+from ..daemon.loop import ControlLoop, Request
+from ..daemon.realtime import LockStepClock
 from ..errors import BeltarmError
 from ..io.can.motors import MotorBus
 from ..model.arm import load_arm

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from beltarmd.io.can.motors import MotorState
+from beltarmd.io.hardware import Health, Measurement, MotorHealth
 
 
 class RigidArmBus:
@@ -19,16 +19,13 @@ class RigidArmBus:
         self.v = np.zeros(4)
         self.dt, self.substeps, self.limit = dt, substeps, torque_limit
         self.names = [m["name"] for m in arm.config["motors"]]
-        self.state = MotorState.empty(4)
+        self.state = Measurement.empty(4)
+        self.valid_ticks = np.zeros(4, dtype=np.int64)
         self.enabled = False
         self.silent = set()            # motor indices that stop answering
         self.frames = {"enable": 0, "disable": 0, "commands": 0}
         self.zeta_applied = np.zeros(4)
 
-        class Stats:
-            missing = np.zeros(4, dtype=np.int64)
-            bus_off = {"fake": 0}      # transitions into bus-off, per bus (as MotorBusStats)
-        self.stats = Stats()
 
     def _reply(self):
         s = self.state
@@ -38,6 +35,8 @@ class RigidArmBus:
         s.fresh[:] = True
         for i in self.silent:
             s.fresh[i] = False
+        self.valid_ticks += 1
+        self.valid_ticks[s.fresh == 0] = 0
         s.temperature[:] = 30.0
         s.error_code[:] = 0
 
@@ -67,28 +66,22 @@ class RigidArmBus:
         zeta = kp * (np.asarray(p_des) - mu) + kd * (np.asarray(v_des) - mu_dot) + t_ff if self.enabled else np.zeros(4)
         self._step(np.clip(zeta, -self.limit, self.limit))
 
-    def send_command(self, command):
+    def write(self, command):
         """The (5, 4) MIT command block of the tick record: p_des, v_des, kp, kd, t_ff rows."""
-        self.send_commands(*command)
-
-    def encode_command(self, command):
         self._encoded = command.copy()
 
-    def transmit(self):
+    def flush(self):
         self.send_commands(*self._encoded)
 
-    def collect(self, deadline, expect=None):
+    def read(self, deadline, expect=None):
         return self.state
 
-    def bus_state(self):
-        return {"can0": "ok", "can1": "ok"}
-
-    def untrusted(self, hold_ticks, now=None):
+    def health(self, hold_ticks):
         """As MotorBus: a silent motor is not trusted (the fake answers validly otherwise)."""
-        return [(i, "no reply", False) for i in sorted(self.silent)]
-
-    def silence_reason(self, i):
-        return "no reply"
+        return Health(motors=tuple(MotorHealth(name, int(self.valid_ticks[i]),
+                                               "no reply" if i in self.silent else None)
+                                   for i, name in enumerate(self.names)),
+                      buses={"can0": "ok", "can1": "ok"}, counters={"missing": [0] * 4})
 
     def close(self):
         pass

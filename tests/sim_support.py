@@ -71,11 +71,11 @@ class Rig:
 
     def exchange(self, send, deadline_s: float = 0.5, lead: float = REPLY_LEAD, expect=None):
         """``send()`` (frames stamped at the lock-step time), the host's clock ``lead`` periods on, collect,
-        the lock-step clock one period on; returns the MotorState."""
+        the lock-step clock one period on; returns the Measurement."""
         t_k = self.clock.t_ns
         send()
         self.host.set_clock(t_k * 1e-9 + lead * self.period_s, REPLY_TIMEOUT_S)
-        state = self.mb.collect(time.monotonic() + deadline_s, expect)
+        state = self.mb.read(time.monotonic() + deadline_s, expect)
         self.clock.t_ns = t_k + int(round(self.period_s * 1e9))
         self.ticks += 1
         return state
@@ -92,13 +92,13 @@ class Rig:
         self.host.set_clock(self.clock.now_s(), REPLY_TIMEOUT_S)
 
     def bus_state(self) -> dict:
-        """``MotorBus.bus_state`` judged on the lock-step clock (the replies' stamps), not the real one."""
+        """``MotorBus.health().buses`` judged on the lock-step clock (the replies' stamps), not the real one."""
         from types import SimpleNamespace
         from unittest import mock
 
         from beltarmd.io.can import motors
         with mock.patch.object(motors, "time", SimpleNamespace(monotonic=lambda: self.now_s)):
-            return self.mb.bus_state()
+            return self.mb.health(1).buses
 
     def read_truth(self) -> np.ndarray:
         records = self.host.read_truth()

@@ -66,7 +66,7 @@ def test_replies_matched_by_id_and_timestamped(config, rig):
     for i in reversed(range(4)):
         m = config["motors"][i]
         peers[m["bus"]].send(reply(codecs[i], m["can_id"], positions[i], v=float(i), t=0.5))
-    state = mb.collect(time.monotonic() + 1.0)
+    state = mb.read(time.monotonic() + 1.0)
     assert state.fresh.all()
     np.testing.assert_allclose(state.position, positions, atol=codecs[0].p.quantum)
     np.testing.assert_allclose(state.velocity, [0, 1, 2, 3], atol=codecs[0].v.quantum)
@@ -75,7 +75,7 @@ def test_replies_matched_by_id_and_timestamped(config, rig):
     np.testing.assert_allclose(state.voltage, 24.0, atol=40.0 / 255)     # 7-byte replies: the voltage byte
     assert np.isnan(state.temperature).all() and (state.error_code == -1).all()
     assert mb.stats.missing.sum() == 0 and mb.stats.rejected == 0
-    assert mb.bus_state() == {"can0": "ok", "can1": "ok"}
+    assert mb.health(1).buses == {"can0": "ok", "can1": "ok"}
 
 
 def test_eight_byte_firmware_reports_temperature(write_config):
@@ -95,7 +95,7 @@ def test_eight_byte_firmware_reports_temperature(write_config):
         with MotorBus(config, buses) as mb:
             mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
             answer_all(config, peers, codecs, [0.1] * 4, dlc=8)
-            state = mb.collect(time.monotonic() + 1.0)
+            state = mb.read(time.monotonic() + 1.0)
             assert state.fresh.all() and (state.temperature == 31.0).all() and (state.error_code == 0).all()
             assert np.isnan(state.voltage).all()
     finally:
@@ -108,7 +108,7 @@ def test_reply_of_another_firmware_is_named_once_with_the_remedy(config, rig, ca
     for _ in range(3):
         mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
         answer_all(config, peers, codecs, [0.1] * 4, dlc=6)      # flashed before July 2023: 6 bytes
-        state = mb.collect(time.monotonic() + 0.02)
+        state = mb.read(time.monotonic() + 0.02)
         assert not state.fresh.any()
     assert mb.stats.rejected_length == {"can0": 6, "can1": 6}
     named = [r.getMessage() for r in caplog.records if "6-byte replies" in r.getMessage()]
@@ -121,12 +121,12 @@ def test_wrapped_position_beyond_the_joint_stops_is_rejected(config, rig):
     mb, peers, codecs = rig
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.0] * 4)
-    mb.collect(time.monotonic() + 1.0)
+    mb.read(time.monotonic() + 1.0)
     time.sleep(0.3)        # long enough that any jump within the velocity range would be plausible
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     # motor 1 beyond +P_MAX (25 rad) reads wrapped round, near -25 rad: beyond what the joint stops allow
     answer_all(config, peers, codecs, [-24.0, 0.0, 0.0, 0.0])
-    state = mb.collect(time.monotonic() + 0.05)
+    state = mb.read(time.monotonic() + 0.05)
     assert state.fresh.tolist() == [False, True, True, True]
     assert mb.stats.rejected_range.tolist() == [1, 0, 0, 0]
 
@@ -136,7 +136,7 @@ def test_missing_reply_waits_for_the_deadline_only(config, rig):
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.1] * 4, skip={0})    # motor 0 (bus can0) silent
     t0 = time.monotonic()
-    state = mb.collect(t0 + 0.02)
+    state = mb.read(t0 + 0.02)
     assert 0.02 <= time.monotonic() - t0 < 5.0                  # waited for the deadline (and did not hang)
     assert state.fresh.tolist() == [False, True, True, True]   # the other bus was not held up
     assert mb.stats.missing.tolist() == [1, 0, 0, 0]
@@ -148,7 +148,7 @@ def test_a_rejected_reply_is_an_answer_nothing_better_is_waited_for(config, rig)
     answer_all(config, peers, codecs, [0.1] * 4, skip={0})
     peers["can0"].send(reply(codecs[0], 1, 1000.0))             # motor 0 answers at the rim of its range
     t0 = time.monotonic()
-    state = mb.collect(t0 + 60.0)
+    state = mb.read(t0 + 60.0)
     assert time.monotonic() - t0 < 30.0                         # every motor answered: not the deadline
     assert state.fresh.tolist() == [False, True, True, True]
     assert mb.stats.rejected_range.tolist() == [1, 0, 0, 0] and mb.stats.missing.tolist() == [1, 0, 0, 0]
@@ -158,12 +158,12 @@ def test_late_reply_is_counted_and_not_used(config, rig):
     mb, peers, codecs = rig
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.1] * 4, skip={2})
-    mb.collect(time.monotonic() + 0.01)
+    mb.read(time.monotonic() + 0.01)
     peers["can1"].send(reply(codecs[2], 3, 0.7))                # after the deadline
     time.sleep(0.01)
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.2] * 4)
-    state = mb.collect(time.monotonic() + 1.0)
+    state = mb.read(time.monotonic() + 1.0)
     assert mb.stats.late.tolist() == [0, 0, 1, 0]
     assert state.position[2] == pytest.approx(0.2, abs=1e-3)
 
@@ -173,7 +173,7 @@ def test_bad_replies_are_rejected_and_counted(config, rig):
     c = codecs[0]
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.0] * 4)
-    mb.collect(time.monotonic() + 1.0)
+    mb.read(time.monotonic() + 1.0)
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     bus0 = peers["can0"]
     bus0.send(reply(c, 1, 0.01, dlc=3))                        # truncated
@@ -183,7 +183,7 @@ def test_bad_replies_are_rejected_and_counted(config, rig):
     bus0.send(reply(c, 1, 1000.0))                             # position saturated at the rim
     bus0.send(reply(c, 1, 10.0))                               # 10 rad in a millisecond: implausible
     bus0.send(can.Message(arbitration_id=0, is_extended_id=False, is_error_frame=True, dlc=8, data=bytes(8)))
-    state = mb.collect(time.monotonic() + 0.02)
+    state = mb.read(time.monotonic() + 0.02)
     assert not state.fresh[0] and not state.fresh[1]
     s = mb.stats
     assert s.rejected_length == {"can0": 1, "can1": 0}
@@ -202,7 +202,7 @@ def test_duplicate_reply_keeps_the_later_one(config, rig):
     peers["can0"].send(reply(codecs[0], 1, 0.102))
     answer_all(config, peers, codecs, [0.1] * 4, skip={0})
     time.sleep(0.005)
-    state = mb.collect(time.monotonic() + 0.01)
+    state = mb.read(time.monotonic() + 0.01)
     assert mb.stats.duplicate[0] == 1 and state.position[0] == pytest.approx(0.102, abs=codecs[0].p.quantum)
 
 
@@ -212,13 +212,13 @@ def test_bus_off_from_error_frames(config, rig):
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     peers["can1"].send(error(CAN_ERR_BUSOFF))
     answer_all(config, peers, codecs, [0.1] * 4, skip={2, 3})
-    mb.collect(time.monotonic() + 0.01)
-    assert mb.bus_state()["can1"] == "bus-off" and mb.bus_state()["can0"] == "ok"
+    mb.read(time.monotonic() + 0.01)
+    assert mb.health(1).buses["can1"] == "bus-off" and mb.health(1).buses["can0"] == "ok"
     assert mb.stats.bus_off == {"can0": 0, "can1": 1}
     peers["can1"].send(error(CAN_ERR_RESTARTED))
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
-    mb.collect(time.monotonic() + 0.005)
-    assert mb.bus_state()["can1"] in ("ok", "silent")
+    mb.read(time.monotonic() + 0.005)
+    assert mb.health(1).buses["can1"] in ("ok", "silent")
 
 
 def test_silent_bus(config, rig):
@@ -226,8 +226,8 @@ def test_silent_bus(config, rig):
     for _ in range(2):
         mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
         answer_all(config, peers, codecs, [0.1] * 4, skip={2, 3})
-        mb.collect(time.monotonic() + 0.04)
-    assert mb.bus_state() == {"can0": "ok", "can1": "silent"}
+        mb.read(time.monotonic() + 0.04)
+    assert mb.health(1).buses == {"can0": "ok", "can1": "silent"}
 
 
 class _FullBus(can.BusABC):
@@ -271,11 +271,11 @@ def test_special_frames_to_every_motor(config, rig):
         assert sorted(m.arbitration_id for m in msgs) == sorted(
             mm["can_id"] for mm in config["motors"] if mm["bus"] == name)
     answer_all(config, peers, codecs, [0.1] * 4)
-    assert mb.collect(time.monotonic() + 1.0).fresh.all()
+    assert mb.read(time.monotonic() + 1.0).fresh.all()
     mb.set_zero()
     assert bytes(peers["can0"].recv(1.0).data) == SET_ZERO
     answer_all(config, peers, codecs, [5.0] * 4)   # after zeroing a position jump is expected
-    assert mb.collect(time.monotonic() + 1.0).fresh.all()
+    assert mb.read(time.monotonic() + 1.0).fresh.all()
     assert mb.stats.rejected_implausible.sum() == 0
 
 
@@ -289,7 +289,7 @@ def test_link_down_on_send_marks_bus_off(config, rig):
     mb2 = MotorBus(config, {"can0": mb.buses["can0"], "can1": DownBus(mb.buses["can1"])})
     mb2.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     assert mb2.stats.send_errors == {"can0": 0, "can1": 2} and mb2.stats.enobufs == {"can0": 0, "can1": 0}
-    assert mb2.bus_state()["can1"] == "bus-off" and mb2.stats.bus_off["can1"] == 1
+    assert mb2.health(1).buses["can1"] == "bus-off" and mb2.stats.bus_off["can1"] == 1
     mb2.close()
 
 
@@ -298,13 +298,13 @@ def test_collect_waits_only_for_the_expected_motors(config, rig):
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.1] * 4, skip={0})    # motor 0 silent, not expected
     t0 = time.monotonic()
-    state = mb.collect(t0 + 5.0, expect=[False, True, True, True])
+    state = mb.read(t0 + 5.0, expect=[False, True, True, True])
     assert time.monotonic() - t0 < 2.5                          # did not wait for motor 0's deadline
     assert state.fresh.tolist() == [False, True, True, True]
     mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
     answer_all(config, peers, codecs, [0.1] * 4)                 # motor 0 back: its reply is still taken
     time.sleep(0.01)
-    state = mb.collect(time.monotonic() + 0.5, expect=[False, True, True, True])
+    state = mb.read(time.monotonic() + 0.5, expect=[False, True, True, True])
     assert state.fresh.all()
 
 
@@ -316,12 +316,12 @@ def test_replies_there_are_taken_when_no_motor_is_awaited(config, rig):
     answer_all(config, peers, codecs, [0.2] * 4)
     time.sleep(0.01)
     t0 = time.monotonic()
-    state = mb.collect(t0 + 5.0, expect=[False] * 4)
+    state = mb.read(t0 + 5.0, expect=[False] * 4)
     assert time.monotonic() - t0 < 2.5
     assert state.fresh.all() and np.allclose(state.position, 0.2, atol=1e-3)
 
 
-def test_send_command_from_the_record_block_is_send_commands(config):
+def test_write_of_the_record_block_is_send_commands(config):
     """The loop's path: the tick record's (5, 4) MIT command block, all motors in one pass."""
     from beltarmd.control.record import TickRecord
     rec = TickRecord()
@@ -335,7 +335,8 @@ def test_send_command_from_the_record_block_is_send_commands(config):
         buses = {name: can.Bus(interface="virtual", channel=f"rec-{send}-{name}") for name in config["buses"]}
         mb = MotorBus(config, buses)
         if send == "block":
-            mb.send_command(rec.command)
+            mb.write(rec.command)
+            mb.flush()
         else:
             mb.send_commands(*rec.command)
         frames.append([bytes(m.data) for m in mb._commands])

@@ -188,10 +188,10 @@ def test_error_frames_reach_the_other_nodes_and_bus_off_is_seen_by_motorbus(can_
             motor_side.send(can.Message(arbitration_id=CAN_ERR_BUSOFF, is_error_frame=True, dlc=8, data=bytes(8),
                                         is_extended_id=False))
             end = time.monotonic() + 5.0
-            while mb.bus_state()["can1"] != "bus-off" and time.monotonic() < end:
-                mb.collect(time.monotonic() + 0.01)
-            assert mb.bus_state()["can1"] == "bus-off" and mb.stats.error_frames["can1"] == 1
-            assert mb.bus_state()["can0"] != "bus-off"
+            while mb.health(1).buses["can1"] != "bus-off" and time.monotonic() < end:
+                mb.read(time.monotonic() + 0.01)
+            assert mb.health(1).buses["can1"] == "bus-off" and mb.stats.error_frames["can1"] == 1
+            assert mb.health(1).buses["can0"] != "bus-off"
         finally:
             motor_side.shutdown()
             for bus in daemon_side.values():

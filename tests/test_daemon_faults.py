@@ -1,4 +1,4 @@
-"""FaultMonitor.check(record, now): each reason, and silence while the motors are off or a fault is latched."""
+"""FaultMonitor.check(record, measurement, now): each reason, and silence while the motors are off or a fault is latched."""
 import time
 
 import numpy as np
@@ -7,22 +7,21 @@ import pytest
 from beltarmd.control.operating_modes import Mode
 from beltarmd.control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
 from beltarmd.daemon.faults import FaultMonitor
+from beltarmd.io.hardware import Health, Measurement, MotorHealth
 
 
 class Bus:
+    """The hardware's health as the fault monitor words its reasons; ``measurement.bus_off`` per motor."""
+
     names = ["m1", "m2", "m3", "m4"]
 
     def __init__(self):
-        class Stats:
-            bus_off = {"can0": 0, "can1": 0}
-        self.stats = Stats()
         self.state = {"can0": "ok", "can1": "ok"}
+        self.measurement = Measurement.empty(4)
 
-    def bus_state(self):
-        return dict(self.state)
-
-    def silence_reason(self, i):
-        return "no reply"
+    def health(self, hold_ticks):
+        return Health(motors=tuple(MotorHealth(n, 0, "no reply") for n in self.names), buses=dict(self.state),
+                      counters={})
 
 
 @pytest.fixture
@@ -43,7 +42,7 @@ def on_record():
 def check(monitor, rec, now_s):
     """As the loop calls it: FLAG_REPLY_MISSING set where a motor's reply is missing."""
     rec.flags[0] = (int(rec.flags[0]) & ~FLAG_REPLY_MISSING) | (0 if rec.motor_fresh.all() else FLAG_REPLY_MISSING)
-    return monitor.check(rec, now_s)
+    return monitor.check(rec, monitor.hardware.measurement, now_s)
 
 
 def run(monitor, rec, ticks, t0=None):
@@ -103,8 +102,8 @@ def test_error_code_temperature_overrun_streak(config, monitor):
 def test_bus_off_names_the_bus(monitor):
     rec = on_record()
     rec.motor_fresh[:2] = 0
-    monitor.bus.stats.bus_off["can0"] = 1
-    monitor.bus.state["can0"] = "bus-off"
+    monitor.hardware.measurement.bus_off[:2] = True     # m1, m2: their bus is off
+    monitor.hardware.state["can0"] = "bus-off"
     assert check(monitor, rec, 0.0) == "bus can0: bus-off"
 
 

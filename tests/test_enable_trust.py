@@ -47,7 +47,7 @@ def test_enable_refused_naming_a_silent_motor(config, monkeypatch):
         assert not reply["ok"] and "motor m3: no reply (none valid yet)" in reply["reason"], reply
         assert "m1" not in reply["reason"]                   # the others answer: not named
         assert rig.controller.mode is Mode.DISABLED
-        health = rig.bus.reply_health(10)
+        health = [m.as_dict() for m in rig.bus.health(10).motors]
         assert [h["trusted"] for h in health] == [True, True, False, True], health
         assert health[2]["reason"].startswith("no reply")
         assert health[0]["voltage_V"] == pytest.approx(24.0, abs=0.2)   # 7-byte replies: the voltage byte

@@ -9,7 +9,7 @@ import numpy as np
 from beltarmd.control.controller import Controller
 from beltarmd.daemon.loop import ControlLoop
 from beltarmd.daemon.realtime import LockStepClock
-from beltarmd.io.can.motors import MotorState
+from beltarmd.io.hardware import Health, Measurement, MotorHealth
 
 
 class StillBus:
@@ -17,14 +17,11 @@ class StillBus:
 
     def __init__(self, n=4):
         self.names = [f"m{i + 1}" for i in range(n)]
-        self.state = MotorState.empty(n)
+        self.state = Measurement.empty(n)
         self.state.fresh[:] = True
         self.state.error_code[:] = 0
         self.state.temperature[:] = 30.0
 
-        class Stats:
-            bus_off = {"can0": 0}
-        self.stats = Stats()
         self.sent = 0
 
     def enable(self):
@@ -33,23 +30,18 @@ class StillBus:
     def disable(self):
         pass
 
-    def encode_command(self, command):
+    def write(self, command):
         pass
 
-    def transmit(self):
+    def flush(self):
         self.sent += 1
 
-    def collect(self, deadline, expect=None):
+    def read(self, deadline, expect=None):
         return self.state
 
-    def bus_state(self):
-        return {"can0": "ok"}
-
-    def untrusted(self, hold_ticks, now=None):
-        return []
-
-    def silence_reason(self, i):
-        return "no reply"
+    def health(self, hold_ticks):
+        return Health(motors=tuple(MotorHealth(name, hold_ticks, None) for name in self.names),
+                      buses={"can0": "ok"}, counters={})
 
 
 def blocks_and_memory(loop, ticks, warm=200):

@@ -16,15 +16,15 @@ PERIOD_NS = 1_000_000
 
 
 class StampingBus(RigidArmBus):
-    """The rigid-arm double that notes the clock at each transmit."""
+    """The rigid-arm double that notes the clock at each flush."""
 
     def __init__(self, arm, clock):
         super().__init__(arm)
         self.clock, self.sent_ns = clock, []
 
-    def transmit(self):
+    def flush(self):
         self.sent_ns.append(self.clock.now_ns())
-        super().transmit()
+        super().flush()
 
 
 class LateClock(LockStepClock):

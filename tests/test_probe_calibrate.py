@@ -198,7 +198,7 @@ def test_enable_refused_without_a_matching_calibration(make_config, tmp_path):
             assert not reply["ok"] and "motor m1: not calibrated" in reply["reason"], reply
             assert "beltarmd calibrate" in reply["reason"]
             assert rig.controller.mode is Mode.DISABLED
-            assert not any(h["trusted"] for h in rig.bus.reply_health(10))
+            assert not any(h["trusted"] for h in [m.as_dict() for m in rig.bus.health(10).motors])
         finally:
             rig.close()
     # a file of another configuration (here: another encoder seed, another arm) is refused too

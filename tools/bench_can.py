@@ -80,7 +80,7 @@ def bench_motorbus_alone(config, ticks: int) -> dict:
         for peer, msg in replies:
             peer.send(msg)
         t2 = time.perf_counter()
-        state = mb.collect(time.monotonic() + 0.1)
+        state = mb.read(time.monotonic() + 0.1)
         collect_s.append(time.perf_counter() - t2)
         assert state.fresh.all()
     mb.close()
@@ -107,7 +107,7 @@ def bench_with_sim(config, ticks: int) -> dict:
     mb = MotorBus(config, buses)
     period = 1.0 / config["control"]["rate_hz"]
     mb.enable()
-    mb.collect(time.monotonic() + 0.5)
+    mb.read(time.monotonic() + 0.5)
     tick_s = []
     before = sim.counters
     gc.disable()
@@ -117,7 +117,7 @@ def bench_with_sim(config, ticks: int) -> dict:
             next_tick += period
             t0 = time.perf_counter()
             mb.send_commands(mu_des, zero, kp, kd, zeta_ff)
-            mb.collect(time.monotonic() + 0.5 * period)
+            mb.read(time.monotonic() + 0.5 * period)
             tick_s.append(time.perf_counter() - t0)
             delay = next_tick - time.monotonic()
             if delay > 0:

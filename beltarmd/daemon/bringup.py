@@ -117,7 +117,7 @@ class Session:
         z = np.zeros(self.n)
         self.bus.send_commands(z if p_des is None else p_des, z, z if kp is None else kp, z if kd is None else kd,
                                z if t_ff is None else t_ff)
-        state = self.bus.collect(time.monotonic() + self.reply_wait_s)
+        state = self.bus.read(time.monotonic() + self.reply_wait_s)
         self._next = max(self._next + self.period_s, time.monotonic())
         delay = self._next - time.monotonic()
         if delay > 0:
@@ -126,13 +126,13 @@ class Session:
 
     def special(self, kind: str, wait_s: float = PROBE_WAIT_S):
         (self.bus.enable if kind == "enter" else self.bus.disable)()
-        return self.bus.collect(time.monotonic() + wait_s)
+        return self.bus.read(time.monotonic() + wait_s)
 
     def close(self) -> None:
         if self.bus is not None and self._owns_bus:
             try:
                 self.bus.disable()
-                self.bus.collect(time.monotonic() + 0.01)
+                self.bus.read(time.monotonic() + 0.01)
             finally:
                 self.bus.close()
         self.bus = None
@@ -166,6 +166,7 @@ def probe(session: Session) -> dict:
             for k in last:
                 last[k][i] = getattr(state, k)[i]
     motors = []
+    health = bus.health(1)
     for i, m in enumerate(config["motors"]):
         configured = config["motor_types"][m["type"]]["firmware"]
         got = bus.last_reply_bytes[i]
@@ -179,14 +180,13 @@ def probe(session: Session) -> dict:
             reason = f"replies of {got} bytes, not the {FIRMWARE_VARIANTS[configured].reply_bytes} of firmware " \
                      f"{configured}; {fits}"
         elif not valid[i]:
-            reason = bus.silence_reason(i)
+            reason = health.motors[i].silence
         motors.append({"name": m["name"], "bus": m["bus"], "can_id": m["can_id"], "answers": got is not None,
                        "valid": bool(valid[i]), "reply_bytes": got, "variant": None if variant is None else variant.name,
                        "configured_variant": configured, "position_rad": _finite(last["position"][i]),
                        "velocity_rad_s": _finite(last["velocity"][i]), "voltage_V": _finite(last["voltage"][i]),
                        "temperature_C": _finite(last["temperature"][i]), "reason": reason})
-    stats, states = bus.stats, bus.bus_state()
-    buses = {name: {"state": states.get(name), **{k: getattr(stats, k)[name] for k in (
+    buses = {name: {"state": health.buses.get(name), **{k: health.counters[k][name] for k in (
         "error_frames", "bus_off", "unknown_id", "rejected_length", "enobufs", "send_errors")}}
              for name in config["buses"]}
     return {"config": str(config.path), "motors": motors, "buses": buses,
@@ -239,7 +239,7 @@ def _still(session: Session, ticks: int, what: str):
 
 def _check_silent(session, silent, what):
     for i in np.flatnonzero(silent >= SILENT_TICKS):
-        raise BringUpError(f"{what}: motor {session.bus.names[i]}: {session.bus.silence_reason(i)} for "
+        raise BringUpError(f"{what}: motor {session.bus.names[i]}: {session.bus.health(1).motors[i].silence} for "
                            f"{silent[i]} ticks (run `beltarmd probe`)")
 
 

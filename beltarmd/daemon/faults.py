@@ -1,4 +1,4 @@
-"""The loop's fault detection: :meth:`FaultMonitor.check` judges one tick record, returns why to fault or None.
+"""The loop's fault detection: :meth:`FaultMonitor.check` judges one tick, returns why to fault or None.
 
 What it judges (``safety`` section), with the motors on and no fault latched:
 
@@ -6,7 +6,8 @@ What it judges (``safety`` section), with the motors on and no fault latched:
   whole process, one long tick, is not a motor gone silent);
 - more than ``max_reply_loss_fraction`` of a motor's replies lost in a window of ``reply_loss_window_s``
   (stale data, even flagged, must not become the normal case);
-- a bus gone bus-off (an error frame said so, or a send found the interface down);
+- a bus gone bus-off (the measurement's ``bus_off``: an error frame said so, or a send found the interface
+  down);
 - a motor reporting an error code, or hotter than ``max_motor_temperature_C``;
 - ``overrun_streak_limit`` deadlines missed in a row.
 
@@ -22,16 +23,18 @@ import numpy as np
 
 from ..control.operating_modes import Mode
 from ..control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
+from ..io.hardware import Measurement
 
 FAULT = int(Mode.FAULT)
 
 
 class FaultMonitor:
-    """``FaultMonitor(safety, rate_hz, bus)``: ``bus`` gives the motor names, its bus-off count and state."""
+    """``FaultMonitor(safety, rate_hz, hardware)``: the :class:`~beltarmd.io.hardware.Hardware` gives the motor
+    names, and its ``health`` the words of a reason once a fault is found."""
 
-    def __init__(self, safety: dict, rate_hz: float, bus):
-        self.bus = bus
-        self.names = list(bus.names)
+    def __init__(self, safety: dict, rate_hz: float, hardware):
+        self.hardware = hardware
+        self.names = list(hardware.names)
         n = len(self.names)
         self.miss_ticks_limit = safety["missing_reply_ticks"]
         self.miss_time_limit_s = safety["missing_reply_time_s"]
@@ -44,12 +47,13 @@ class FaultMonitor:
         self._fresh = np.zeros(n, dtype=bool)
         self._window_ticks = 0
         self._window_missed = np.zeros(n, dtype=np.int64)
-        self._bus_off_seen = 0                          # bus-off transitions already judged
+        self._bus_off_seen = False                      # a bus was off when last judged
         self._counting = False                          # a motor missed a reply since all last replied
 
-    def check(self, record: TickRecord, now_s: float) -> str | None:
+    def check(self, record: TickRecord, measurement: Measurement, now_s: float) -> str | None:
         """This tick's verdict from ``record`` (motor_fresh, motor_error, motor_temperature, mode, flags,
-        overrun_streak) at ``now_s`` (s, the tick's deadline): the reason to fault, or None."""
+        overrun_streak) and the hardware's ``measurement`` (bus_off) at ``now_s`` (s, the tick's deadline):
+        the reason to fault, or None."""
         flags = int(record.flags[0])
         misses = self.misses
         missing = bool(flags & FLAG_REPLY_MISSING)
@@ -74,16 +78,16 @@ class FaultMonitor:
         if missing:
             np.add(self._window_missed, 1, out=self._window_missed)
             np.subtract(self._window_missed, fresh, out=self._window_missed)
-            off = sum(self.bus.stats.bus_off.values())
+            off = bool(measurement.bus_off.any())
             if off != self._bus_off_seen:          # an error frame said bus-off (or a send found it down)
                 self._bus_off_seen = off
-                down = [name for name, st in self.bus.bus_state().items() if st == "bus-off"]
+                down = [name for name, st in self.hardware.health(1).buses.items() if st == "bus-off"]
                 if down:
                     return f"bus {', '.join(down)}: bus-off"
             worst = int(misses.argmax())
             silent_s = now_s - self.last_fresh_s[worst]
             if misses[worst] >= self.miss_ticks_limit and silent_s >= self.miss_time_limit_s:
-                return (f"motor {self.names[worst]}: {self.bus.silence_reason(worst)} for {int(misses[worst])} ticks "
+                return (f"motor {self.names[worst]}: {self.hardware.health(1).motors[worst].silence} for {int(misses[worst])} ticks "
                         f"({silent_s * 1e3:.1f} ms; safety.missing_reply_ticks/_time_s)")
         if self._window_ticks >= self.loss_window:
             worst = int(self._window_missed.argmax())

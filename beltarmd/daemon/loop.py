@@ -4,7 +4,8 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
 
 1. wait for t_k (:class:`RealTimeClock`: sleep until ``control.spin_us`` before it, spin on the clock the
    rest; :class:`LockStepClock`: at once, time jumps to t_k); jitter = wake-up time - t_k
-2. collect the replies to the commands sent at the end of tick k-1: what arrived while the loop waited
+2. read the replies to the commands sent at the end of tick k-1 (``Hardware.read``,
+   :mod:`beltarmd.io.hardware`): what arrived while the loop waited
    for t_k, and those still missing until all motors answered or ``reply_timeout_s`` after the send, on
    the real-time clock at most 0.4 periods after t_k (lock-step: the whole timeout)
 3. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
@@ -12,8 +13,8 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
    queued from other threads and the safe-stop sequence (``_between_tick``); then
    ``Controller.control(record)``: the control law and the MIT command (compute time = state in ->
    commands ready)
-5. send the MIT command (``MotorBus.encode_command``: all motors encoded in one pass from the record's
-   command block as soon as it is ready; ``MotorBus.transmit`` at the fixed send phase t_k +
+5. send the MIT command (``Hardware.write``: all motors encoded in one pass from the record's
+   command block as soon as it is ready; ``Hardware.flush`` at the fixed send phase t_k +
    ``control.send_phase_us``, or at once when the compute ended later; each command draws a reply,
    answered during the wait for t_k+1), or enable/disable the motors when the controller's wish
    (FLAG_ENABLE) changed
@@ -56,6 +57,7 @@ import numpy as np
 from ..control.controller import Controller
 from ..control.operating_modes import Mode
 from ..control.record import FLAG_ENABLE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH, TickRecord
+from ..io.hardware import Hardware
 from .faults import FaultMonitor
 from .realtime import LatencyHistogram, RealTimeClock, configure_realtime
 
@@ -150,10 +152,11 @@ class Request:
 
 
 class ControlLoop:
-    """Runs ``controller`` against ``bus`` (a MotorBus) at ``rate_hz``; ``publish(bytes)`` gets the state
+    """Runs ``controller`` against ``bus`` (the arm's :class:`~beltarmd.io.hardware.Hardware`: a MotorBus on
+    CAN; nothing else of it is used) at ``rate_hz``; ``publish(bytes)`` gets the state
     (the tick record's bytes). ``clock``: :class:`RealTimeClock` (default, ``spin_us``) or :class:`LockStepClock`."""
 
-    def __init__(self, controller: Controller, bus, rate_hz: float, reply_timeout_s: float = 5e-4,
+    def __init__(self, controller: Controller, bus: Hardware, rate_hz: float, reply_timeout_s: float = 5e-4,
                  publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
                  truth=None, spin_us: float = 0.0, clock=None, send_phase_us: float = 0.0):
         """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional;
@@ -177,7 +180,7 @@ class ControlLoop:
         self._stop = threading.Event()
         self.realtime: dict = {}
         n = len(self.record.motor_angle)
-        self._expect = np.ones(n, dtype=bool)          # motors collect waits for (all but in FAULT)
+        self._expect = np.ones(n, dtype=bool)          # motors the read waits for (all but in FAULT)
         self._enable_ticks = controller.safety["enable_valid_reply_ticks"]
         # an enable waits this many ticks for valid replies before it is refused (safety.enable_wait_s)
         self._enable_wait_ticks = max(2 * self._enable_ticks, int(round(controller.safety["enable_wait_s"] * rate_hz)))
@@ -201,7 +204,7 @@ class ControlLoop:
         self._reply_us = NAN
         self._truth_next = np.zeros(n)                 # the truth read as the last commands went out
         self._truth_read = False
-        self._expect_some = False                      # the next collect waits for self._expect only
+        self._expect_some = False                      # the next read waits for self._expect only
         self._motors_on = False
         # WATCHDOG=1 every half of systemd's interval, by the clock (a tick that overran still counts)
         self.watchdog_every_ns = (int(notifier.watchdog_interval_s / 2 * 1e9)
@@ -361,7 +364,7 @@ class ControlLoop:
         self._n_requests = n_requests = len(self.requests)
         expect = self._expect if self._expect_some else None
         now = time.monotonic()
-        state = bus.collect(max(now, min(self._sent_s + self.reply_timeout_s, now + self._wait_cap_s)), expect)
+        state = bus.read(max(now, min(self._sent_s + self.reply_timeout_s, now + self._wait_cap_s)), expect)
         t_in = time.monotonic_ns()
         # the last reply, after the commands went out (us)
         self._reply_us = (state.stamp.max() - self._sent_s) * 1e6 if state.fresh.all() else NAN
@@ -386,7 +389,7 @@ class ControlLoop:
         elif self._all_fresh is False:
             rec.motor_fresh.fill(1)
         self._all_fresh = not missing
-        self._fault_reason = self.faults.check(rec, now_s)
+        self._fault_reason = self.faults.check(rec, state, now_s)
         if missing:
             mu_step = self._mu_step
             np.minimum(self.faults.misses, EXTRAPOLATE_TICKS, out=mu_step)
@@ -431,7 +434,7 @@ class ControlLoop:
     def _send(self, rec: TickRecord, at_ns: int = 0) -> None:
         """The controller's MIT command (zeros while the motors are off: a reply is still due), or enter /
         exit motor mode when its wish (FLAG_ENABLE) changed, on the wire at ``at_ns`` (encoded before; 0: at
-        once); which motors the next collect waits for."""
+        once); which motors the next read waits for."""
         bus = self.bus
         # The truth as the commands go out: the plant's state that their replies will report (in lock-step
         # the simulator has stepped the plant to it: the truth waits for that), read in the next tick.
@@ -451,17 +454,17 @@ class ControlLoop:
             self._command_out_held.fill(0.0)      # p_des, v_des, kp, kd as computed: only t_ff moves on
             out += command
             np.copyto(self._command_last, command)
-            bus.encode_command(out)
+            bus.write(out)
             if at_ns:
                 self.clock.wait_until(at_ns)
-            bus.transmit()
+            bus.flush()
         else:
             np.copyto(self._command_last, rec.command)
             self._command_last_valid = want_on
-            bus.encode_command(rec.command)
+            bus.write(rec.command)
             if at_ns:
                 self.clock.wait_until(at_ns)
-            bus.transmit()
+            bus.flush()
         if not want_on:
             self._command_last_valid = False
         self._sent_s = time.monotonic()
@@ -490,16 +493,14 @@ class ControlLoop:
     def _all_answering(self) -> bool:
         """Every motor has answered validly in each of the last ``safety.enable_valid_reply_ticks`` ticks
         (checked each tick until it first holds, then never again)."""
-        valid = getattr(self.bus, "valid_ticks", None)    # MotorBus: counted whatever the calibration
-        if valid is not None:
-            return bool(valid.min() >= self._enable_ticks)
-        return not self.bus.untrusted(self._enable_ticks)
+        return all(m.valid_ticks >= self._enable_ticks    # counted whatever the calibration
+                   for m in self.bus.health(self._enable_ticks).motors)
 
     def _motors_trusted(self, request: Request) -> bool:
         """Enable only motors that answered validly in each of the last ``safety.enable_valid_reply_ticks``
         ticks: refuse naming the others once ``safety.enable_wait_s`` has passed without (the motors may be
         booting, or still warming up), else wait a tick."""
-        untrusted = self.bus.untrusted(self._enable_ticks)
+        untrusted = self.bus.health(self._enable_ticks).untrusted()
         if not untrusted:
             self._enable_waited = 0
             return True
@@ -508,7 +509,7 @@ class ControlLoop:
             self.requests.append(request)          # answered in a later tick (the caller's post() waits)
             return False
         self._enable_waited = 0
-        named = [(i, why) for i, why, warming in untrusted if not warming] or [(i, why) for i, why, _ in untrusted]
+        named = [(i, m.reason) for i, m in untrusted if not m.warming] or [(i, m.reason) for i, m in untrusted]
         with request.lock:
             if not request.cancelled:
                 request.reply = {"ok": False, "reason": "; ".join(f"motor {self.bus.names[i]}: {why}" for i, why in named)

@@ -296,6 +296,7 @@ class Daemon:
         c, loop = self.controller, self.loop
         goal = c.goal.as_dict() if c.goal is not None else None
         rec = loop.record.snapshot()                  # the last tick's record, as the state stream has it
+        health = self.bus.health(self.config["safety"]["enable_valid_reply_ticks"])
         return {"ok": True, "arm_id": self.config.arm_id, "mode": c.mode.name, "motors_on": c.motors_on,
                 "tick": int(rec["tick"]),
                 **{name: rec[name].tolist() for name in (
@@ -307,10 +308,10 @@ class Daemon:
                 "motors": "answering" if loop.motors_answering else "waiting",
                 "filter": {"ticks": c.filter.ticks, "active_ticks": c.filter.active_ticks,
                            "failed_solves": c.filter.failed_solves},
-                "bus": self.bus.bus_state(), "missing_replies": self.bus.stats.missing.tolist(),
-                "bus_stats": self.bus.stats.as_dict(), "gateway_messages_dropped": self.gateway.dropped,
+                "bus": health.buses, "missing_replies": health.counters["missing"],
+                "bus_stats": health.counters, "gateway_messages_dropped": self.gateway.dropped,
                 "gateway_restarts": self.gateway.restarts, "faults_dropped": c.mode_machine.faults_dropped,
-                "motor_replies": self.bus.reply_health(self.config["safety"]["enable_valid_reply_ticks"]),
+                "motor_replies": [m.as_dict() for m in health.motors],
                 "realtime": loop.realtime, "simulated": self.sim is not None,
                 "calibration": {"file": None if self.config.calibration_file is None else str(self.config.calibration_file),
                                 "refusal": self.bus.calibration_refusal}}

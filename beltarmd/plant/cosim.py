@@ -156,15 +156,15 @@ class _LockStepHost:
 
 
 class _LockStepMotorBus(MotorBus):
-    """The motor layer of the co-simulation: each collect first lets the simulated arm reach the tick."""
+    """The motor layer of the co-simulation: each read first lets the simulated arm reach the tick."""
 
     def __init__(self, config, buses, lockstep: _LockStepHost, **kwargs):
         super().__init__(config, buses, **kwargs)
         self._lockstep = lockstep
 
-    def collect(self, deadline: float, expect=None):
+    def read(self, deadline: float, expect=None):
         self._lockstep.advance()
-        return super().collect(deadline, expect)
+        return super().read(deadline, expect)
 
 
 def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_path=None, seconds=None,

@@ -1,11 +1,12 @@
 """The daemon's side of the motor buses: commands out, replies in, on several CAN buses at once.
 
-One tick is ``send_commands(...)`` then ``collect(deadline)``:
+:class:`MotorBus` is the arm's :class:`~beltarmd.io.hardware.Hardware` on CAN. One tick is ``write(command)``
+and ``flush()`` (or ``send_commands(...)``, both at once) then ``read(deadline)``:
 
-* ``send_commands`` first drains what arrived since the last deadline (late replies are counted, never
-  used), then encodes every motor's command into its preallocated ``can.Message`` and writes every command
-  on every bus. A full transmit queue (ENOBUFS) or a bus that is down skips that frame and counts it.
-* ``collect`` gathers the replies on all buses until each motor has answered (each one in ``expect``, when
+* ``write`` first drains what arrived since the last deadline (late replies are counted, never used), then
+  encodes every motor's command into its preallocated ``can.Message``; ``flush`` writes every command on
+  every bus. A full transmit queue (ENOBUFS) or a bus that is down skips that frame and counts it.
+* ``read`` gathers the replies on all buses until each motor has answered (each one in ``expect``, when
   given) or ``deadline`` (``time.monotonic()``) has passed. Every bus is drained before the deadline is judged, so a bus that stays
   silent never hides replies already waiting on another. Replies are matched by the motor id in byte 0
   (arbitration id ``can.reply_can_id``), timestamped, and checked: the length its type's firmware sends (6,
@@ -15,11 +16,11 @@ One tick is ``send_commands(...)`` then ``collect(deadline)``:
   and a plausible position (no jump faster than the type's velocity range allows). What fails is counted
   in ``stats`` and not used.
 * The MIT protocol carries no sequence number: a reply belongs to the tick in whose collection window it
-  arrives. One that arrives between a deadline and the next ``send_commands`` is late (counted, not used);
+  arrives. One that arrives between a deadline and the next ``write`` is late (counted, not used);
   one delayed by more than a whole period cannot be told from a prompt reply of a later tick.
 * Error frames are counted; one with the bus-off class (socketcan ``CAN_ERR_BUSOFF``), or a send failing
   with ENETDOWN, marks that bus "bus-off" until a valid reply or a "restarted" error frame arrives. A bus
-  with no frame at all for ``can.bus_silent_after_s`` reads "silent".
+  with no frame at all for ``can.bus_silent_after_s`` reads "silent" (``health().buses``).
 
 Positions, velocities and torques are in MOTOR space (rad, rad/s, Nm): ``mu = direction (reading - offset)``
 with each motor's ``motors[].direction`` and the encoder offset of the calibration file
@@ -42,6 +43,7 @@ import numpy as np
 
 from ...description.calibration import read_calibration
 from ...description.firmware import FIRMWARE_VARIANTS, VARIANT_BY_REPLY_BYTES, motor_reach
+from ..hardware import Health, Measurement, MotorHealth
 from .busload import check_bus_load
 from .stamps import wall_minus_monotonic
 from .mit import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO, MitCodec, reply_at_rim,
@@ -58,30 +60,10 @@ REACH_MARGIN_RAD = 0.5   # a reply's position beyond the motor's reach (joint li
 
 
 @dataclass
-class MotorState:
-    """The last tick's replies (preallocated; ``collect`` refills it in place and returns it)."""
-
-    position: np.ndarray     # rad (motor side, encoder frame)
-    velocity: np.ndarray     # rad/s
-    torque: np.ndarray       # Nm, as the motor reports it
-    fresh: np.ndarray        # bool: a valid reply arrived this tick (else the values are the last valid ones)
-    stamp: np.ndarray        # s, time.monotonic() when the reply was received (nan: never)
-    temperature: np.ndarray  # deg C (nan: unknown, e.g. 6-byte replies)
-    error_code: np.ndarray   # int: the motor's error code (0 ok, -1 unknown)
-    voltage: np.ndarray      # V, byte 6 of a 7-byte reply (nan: unknown)
-
-    @classmethod
-    def empty(cls, n: int) -> "MotorState":
-        return cls(position=np.zeros(n), velocity=np.zeros(n), torque=np.zeros(n),
-                   fresh=np.zeros(n, dtype=bool), stamp=np.full(n, np.nan), temperature=np.full(n, np.nan),
-                   error_code=np.full(n, -1, dtype=np.int64), voltage=np.full(n, np.nan))
-
-
-@dataclass
 class MotorBusStats:
     """Counters since the MotorBus was opened. Arrays are per motor (config order), dicts per bus name."""
 
-    ticks: int = 0                                   # collect() calls
+    ticks: int = 0                                   # read() calls
     missing: np.ndarray = None                       # ticks without a valid reply by the deadline
     late: np.ndarray = None                          # replies that came after their tick's deadline
     duplicate: np.ndarray = None                     # a second reply in one tick (the later one is kept)
@@ -177,7 +159,7 @@ class MotorBus:
         motors = config["motors"]
         self.n = len(motors)
         self.names = [m["name"] for m in motors]
-        self._expect = None                       # collect's motors to wait for (None: all)
+        self._expect = None                       # read's motors to wait for (None: all)
         types = config["motor_types"]
         self.codecs = [MitCodec.from_config(types[m["type"]]) for m in motors]
         self.reply_bytes = [types[m["type"]]["reply_bytes"] for m in motors]
@@ -198,7 +180,7 @@ class MotorBus:
         self.valid_ticks = np.zeros(self.n, dtype=np.int64)
         self._missing_run = np.zeros(self.n, dtype=np.int64)    # ticks in a row without a valid reply
         self._rejected_now = np.zeros(self.n, dtype=bool)
-        self._answered = np.zeros(self.n, dtype=bool)    # answered this tick, valid or not (collect stops waiting)
+        self._answered = np.zeros(self.n, dtype=bool)    # answered this tick, valid or not (read stops waiting)
         self._rejected_at = np.full(self.n, np.nan)
         self._rejected_why = [""] * self.n
         self.reply_can_id = config["can"]["reply_can_id"]
@@ -224,7 +206,7 @@ class MotorBus:
                                              data=bytearray(frame)) for m in motors]
                           for kind, frame in (("enter", ENTER_MOTOR_MODE), ("exit", EXIT_MOTOR_MODE),
                                               ("zero", SET_ZERO))}
-        self.state = MotorState.empty(self.n)
+        self.state = Measurement.empty(self.n)
         self.stats = MotorBusStats.for_layout(self.n, [wire.name for wire in self._wires])
         self._last_valid_p = np.full(self.n, np.nan)   # plausibility check of position jumps
         self._last_valid_t = np.full(self.n, np.nan)
@@ -237,7 +219,7 @@ class MotorBus:
 
     # ------------------------------------------------------------------ special frames
     def enable(self) -> None:
-        """Enter motor mode (FF..FC) on every motor. The motors answer; ``collect`` reads those replies."""
+        """Enter motor mode (FF..FC) on every motor. The motors answer; ``read`` reads those replies."""
         self._send_all(self._specials["enter"])
 
     def disable(self) -> None:
@@ -265,18 +247,14 @@ class MotorBus:
         """
         self._encode_and_send(tuple(_floats(a) for a in (p_des, v_des, kp, kd, t_ff)))
 
-    def send_command(self, command) -> None:
-        """:meth:`send_commands` from the tick record's MIT command block (``TickRecord.command``, (5, n):
-        p_des, v_des, kp, kd, t_ff rows), every motor encoded in one pass over one ``tolist``."""
-        self._encode_and_send(command.tolist())
-
-    def encode_command(self, command) -> None:
-        """:meth:`send_command` up to the wire: the frames encoded, for :meth:`transmit` to send (the loop
-        encodes, then sends at its send phase)."""
+    def write(self, command) -> None:
+        """The tick record's MIT command block (``TickRecord.command``, (5, n): p_des, v_des, kp, kd, t_ff
+        rows) encoded, every motor in one pass over one ``tolist``, for :meth:`flush` to send (the loop
+        writes, then flushes at its send phase). Saturation and non-finite values as :meth:`send_commands`."""
         self._encode(command.tolist())
 
-    def transmit(self) -> None:
-        """The frames :meth:`encode_command` encoded, onto their buses."""
+    def flush(self) -> None:
+        """The frames :meth:`write` encoded, onto their buses."""
         commands = self._commands
         for wire in self._wires:
             for i in wire.indices:
@@ -284,7 +262,7 @@ class MotorBus:
 
     def _encode_and_send(self, rows) -> None:
         self._encode(rows)
-        self.transmit()
+        self.flush()
 
     def _encode(self, rows) -> None:
         self._drain_all(count_late=not self._quiet_drain)
@@ -301,7 +279,7 @@ class MotorBus:
             except ValueError as exc:
                 raise ValueError(f"motor {self.names[i]}: {exc}") from None
 
-    def collect(self, deadline: float, expect=None) -> MotorState:
+    def read(self, deadline: float, expect=None) -> Measurement:
         """Gather the replies of this tick until all motors answered or ``deadline`` (time.monotonic()).
 
         ``expect`` (bool per motor, optional): wait only for these; a reply of another motor that is there
@@ -334,6 +312,10 @@ class MotorBus:
     def _end_tick(self) -> None:
         state, stats = self.state, self.stats
         stats.ticks += 1
+        for wire in self._wires:
+            off = wire.off
+            for i in wire.indices:
+                state.bus_off[i] = off
         for i in range(self.n):
             if not state.fresh[i]:
                 stats.missing[i] += 1
@@ -460,7 +442,7 @@ class MotorBus:
         self._rejected_at[i] = now
         self._rejected_why[i] = why
 
-    def silence_reason(self, i: int) -> str:
+    def _silence_reason(self, i: int) -> str:
         """Why motor ``i`` has no valid reply: "replies <why>" when a reply of it was rejected since its last
         valid one (or within 0.1 s before), else "no reply"."""
         rejected, valid = self._rejected_at[i], self._last_valid_t[i]
@@ -468,7 +450,7 @@ class MotorBus:
             return f"replies {self._rejected_why[i]}"
         return "no reply"
 
-    def untrusted(self, hold_ticks: int, now: float | None = None) -> list[tuple[int, str, bool]]:
+    def _untrusted(self, hold_ticks: int, now: float | None = None) -> list[tuple[int, str, bool]]:
         """(motor, reason, warming) for each motor with fewer than ``hold_ticks`` valid replies since it was
         last silent or rejected (a reply lost now and then does not start it over); ``warming``: it answers validly, just not long enough yet (a reply or two
         missing, nothing rejected since its last valid one, counts as warming too). Without the calibration the
@@ -488,18 +470,22 @@ class MotorBus:
             else:
                 last = self._last_valid_t[i]
                 ago = f" (the last valid one {now - last:.1f} s ago)" if last == last else " (none valid yet)"
-                out.append((i, self.silence_reason(i) + ago, False))
+                out.append((i, self._silence_reason(i) + ago, False))
         return out
 
-    def reply_health(self, hold_ticks: int) -> list[dict]:
-        """Per motor, for ``status``: trusted (valid replies in each of the last ``hold_ticks`` ticks), the
-        reason if not, the last voltage and temperature."""
-        reasons = {i: why for i, why, _ in self.untrusted(hold_ticks)}
+    def health(self, hold_ticks: int) -> Health:
+        """Per motor its trust against ``hold_ticks`` valid replies (``reason`` where it is not trusted), its
+        present silence ("no reply" or "replies <why rejected>"), its last voltage and temperature; the
+        buses' states; the counters (``stats``)."""
+        untrusted = {i: (why, warming) for i, why, warming in self._untrusted(hold_ticks)}
         st = self.state
-        return [{"name": self.names[i], "trusted": i not in reasons, "reason": reasons.get(i),
-                 "voltage_V": None if st.voltage[i] != st.voltage[i] else round(float(st.voltage[i]), 2),
-                 "temperature_C": None if st.temperature[i] != st.temperature[i] else float(st.temperature[i])}
-                for i in range(self.n)]
+        motors = tuple(MotorHealth(name=self.names[i], valid_ticks=int(self.valid_ticks[i]),
+                                   reason=untrusted.get(i, (None, False))[0], warming=untrusted.get(i, (None, False))[1],
+                                   silence=self._silence_reason(i),
+                                   voltage_V=None if st.voltage[i] != st.voltage[i] else round(float(st.voltage[i]), 2),
+                                   temperature_C=None if st.temperature[i] != st.temperature[i] else float(st.temperature[i]))
+                       for i in range(self.n))
+        return Health(motors=motors, buses=self._bus_states(), counters=self.stats.as_dict())
 
     def _name_length(self, wire: _Wire, i: int, dlc: int) -> None:
         """Name a reply length that does not match the motor's firmware, once per motor and length."""
@@ -543,7 +529,7 @@ class MotorBus:
                     self._mark_off(wire)
 
     # ------------------------------------------------------------------ health and shutdown
-    def bus_state(self) -> dict[str, str]:
+    def _bus_states(self) -> dict[str, str]:
         """Per bus: "ok", "bus-off" (error frame or wire down), or "silent" (no frame for a while)."""
         now = time.monotonic()
         return {wire.name: "bus-off" if wire.off else

@@ -74,6 +74,9 @@ FAULT = int(Mode.FAULT)          # a module constant: an enum attribute lookup c
 SKEW_SMOOTHING = 0.1            # the motors' sampling skew: each tick's measurement moves the estimate this much
 
 
+READY_CHECK_TICKS = 10      # until every motor answers, the hardware's health is asked every this many ticks
+
+
 class LoopStats:
     def __init__(self, rate_hz: float):
         self.rate_hz = rate_hz
@@ -297,10 +300,8 @@ class ControlLoop:
             self._goal_seen, self._goal_state_seen = goal, (goal.state if goal is not None else None)
             if self.on_goal_change is not None:
                 self.on_goal_change()
-        if not self.motors_answering and self._all_answering():
-            self.motors_answering = True
-            if self.on_motors_answering is not None:
-                self.on_motors_answering()
+        if not self.motors_answering and tick % READY_CHECK_TICKS == 0 and self._all_answering():
+            self._answering()
         if self.watchdog_every_ns and done >= self._next_watchdog_ns:
             self.notifier.watchdog()
             self._next_watchdog_ns = done + self.watchdog_every_ns
@@ -490,6 +491,11 @@ class ControlLoop:
             if request is not None:
                 c.handle(*request)
 
+    def _answering(self) -> None:
+        self.motors_answering = True
+        if self.on_motors_answering is not None:
+            self.on_motors_answering()
+
     def _all_answering(self) -> bool:
         """Every motor has answered validly in each of the last ``safety.enable_valid_reply_ticks`` ticks
         (checked each tick until it first holds, then never again)."""
@@ -503,6 +509,8 @@ class ControlLoop:
         untrusted = self.bus.health(self._enable_ticks).untrusted()
         if not untrusted:
             self._enable_waited = 0
+            if not self.motors_answering:     # every motor trusted: every motor answers (ready before HOLD)
+                self._answering()
             return True
         if self._enable_waited < self._enable_wait_ticks:
             self._enable_waited += 1

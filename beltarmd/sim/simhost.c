@@ -163,8 +163,11 @@ static double host_now(Host *h) {
     pthread_mutex_lock(&h->lock); double t = h->clock; pthread_mutex_unlock(&h->lock);
     return t;
 }
-static uint64_t thread_ns(void) {
-    struct timespec ts; clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+/* a pass's busy time on CLOCK_MONOTONIC (vDSO: no system call; the CPU-time clock costs one per read, two
+ * per pass: 5 % of the thread); the thread runs SCHED_FIFO off the loop's core, so its passes are rarely
+ * preempted and their wall time is their CPU time */
+static uint64_t busy_clock_ns(void) {
+    struct timespec ts; clock_gettime(CLOCK_MONOTONIC, &ts);
     return (uint64_t)ts.tv_sec * 1000000000ull + ts.tv_nsec;
 }
 static double uniform(Host *h) {  /* splitmix64 */
@@ -636,7 +639,7 @@ static void *run(void *arg) {
             ts.tv_sec = (time_t)left; ts.tv_nsec = (long)((left - ts.tv_sec) * 1e9); tsp = &ts;
         } else { ts.tv_sec = 0; ts.tv_nsec = timeout_ms * 1000000L; tsp = &ts; }
         int ready = ppoll(fds, n, tsp, NULL);
-        uint64_t busy_from = thread_ns();
+        uint64_t busy_from = busy_clock_ns();
         h->counters[C_WAKEUPS]++;
         pthread_mutex_lock(&h->lock);       /* what sh_sync waits for: this pass reads what was sent before */
         uint64_t gen = h->clock_gen; int manual = h->manual_clock; double clock = h->clock;
@@ -667,7 +670,7 @@ static void *run(void *arg) {
                 record_truth(h, h->plant_start + h->plant_time, -1);
             }
         }
-        h->counters[C_BUSY_NS] += thread_ns() - busy_from;
+        h->counters[C_BUSY_NS] += busy_clock_ns() - busy_from;
         pthread_mutex_lock(&h->lock);
         h->done_gen = gen;
         pthread_cond_broadcast(&h->done);

@@ -107,6 +107,23 @@ def test_bus_off_names_the_bus(monitor):
     assert check(monitor, rec, 0.0) == "bus can0: bus-off"
 
 
+def test_a_bus_off_again_after_it_answered_is_named_again(monitor):
+    rec, hw = on_record(), monitor.hardware
+    rec.motor_fresh[:2] = 0
+    hw.measurement.bus_off[:2] = True
+    hw.state["can0"] = "bus-off"
+    assert check(monitor, rec, 0.0) == "bus can0: bus-off"
+    assert check(monitor, rec, 0.001) is None           # still off: said once
+    rec.motor_fresh[:] = 1                               # back: every motor answered
+    hw.measurement.bus_off[:] = False
+    hw.state["can0"] = "ok"
+    assert check(monitor, rec, 0.002) is None
+    rec.motor_fresh[:2] = 0                              # off again
+    hw.measurement.bus_off[:2] = True
+    hw.state["can0"] = "bus-off"
+    assert check(monitor, rec, 0.003) == "bus can0: bus-off"
+
+
 def test_nothing_judged_with_motors_off_or_in_fault(monitor):
     rec = on_record()
     rec.motor_fresh[:] = 0

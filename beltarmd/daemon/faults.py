@@ -68,6 +68,7 @@ class FaultMonitor:
             if self._counting:
                 misses.fill(0)
                 self._counting = False
+                self._bus_off_seen = False              # every bus answered: none is off any more
             self.last_fresh_s.fill(now_s)
         if record.mode[0] == FAULT or not flags & FLAG_MOTORS_ON:
             if self._window_ticks:

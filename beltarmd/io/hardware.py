@@ -23,7 +23,7 @@ import numpy as np
 class Measurement:
     """One tick's replies, per motor (preallocated; ``Hardware.read`` refills it in place and returns it)."""
 
-    position: np.ndarray     # rad (motor side: the calibrated motor angle mu)
+    position: np.ndarray     # rad, motor side: mu (the encoders' own frame where no calibration is applied)
     velocity: np.ndarray     # rad/s
     torque: np.ndarray       # Nm, as the motor reports it
     fresh: np.ndarray        # bool: a valid reply arrived this tick (else the values are the last valid ones)

@@ -478,14 +478,15 @@ class MotorBus:
         present silence ("no reply" or "replies <why rejected>"), its last voltage and temperature; the
         buses' states; the counters (``stats``)."""
         untrusted = {i: (why, warming) for i, why, warming in self._untrusted(hold_ticks)}
-        st = self.state
-        motors = tuple(MotorHealth(name=self.names[i], valid_ticks=int(self.valid_ticks[i]),
-                                   reason=untrusted.get(i, (None, False))[0], warming=untrusted.get(i, (None, False))[1],
-                                   silence=self._silence_reason(i),
-                                   voltage_V=None if st.voltage[i] != st.voltage[i] else round(float(st.voltage[i]), 2),
-                                   temperature_C=None if st.temperature[i] != st.temperature[i] else float(st.temperature[i]))
-                       for i in range(self.n))
-        return Health(motors=motors, buses=self._bus_states(), counters=self.stats.as_dict())
+        st, motors = self.state, []
+        for i in range(self.n):
+            reason, warming = untrusted.get(i, (None, False))
+            voltage, temperature = float(st.voltage[i]), float(st.temperature[i])
+            motors.append(MotorHealth(name=self.names[i], valid_ticks=int(self.valid_ticks[i]), reason=reason,
+                                      warming=warming, silence=self._silence_reason(i),
+                                      voltage_V=None if voltage != voltage else round(voltage, 2),
+                                      temperature_C=None if temperature != temperature else temperature))
+        return Health(motors=tuple(motors), buses=self._bus_states(), counters=self.stats.as_dict())
 
     def _name_length(self, wire: _Wire, i: int, dlc: int) -> None:
         """Name a reply length that does not match the motor's firmware, once per motor and length."""

@@ -23,6 +23,7 @@ it; the older one is then answered as replaced (the rules of today's goals: the 
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import socket
 import subprocess
@@ -41,6 +42,8 @@ REPLY_MARGIN_S = 2.0            # a plan not back within the budget + this: the 
                                 # budget (<= 5 s) + this stays below the gateway's REPLY_TIMEOUT_S (10 s)
 
 
+PLANNER_NICE = 10               # the gateway and the simulator's Python beside it first: a query waits less
+                                # for a plan computing on their core (the plan loses their few per cent)
 CLOSE_TIMEOUT_S = 1.0           # the daemon's stop waits this long for the planner to end, then kills it (a
                                 # planner still starting or planning would hold a SIGTERM'd daemon up)
 
@@ -58,6 +61,10 @@ class PlannerProcess:
             keep_off_core(self.proc.pid, loop_cpu)
         except OSError as exc:
             log.warning("cannot keep the planner process off cpu %s (%s)", loop_cpu, exc)
+        try:
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, PLANNER_NICE)
+        except OSError as exc:
+            log.warning("cannot lower the planner process's priority (%s)", exc)
         self.proc.stdin.write(pack({"config": config, "log_level": logging.getLogger().getEffectiveLevel()}))
         self.proc.stdin.close()
         self.conn = Connection(parent.detach())

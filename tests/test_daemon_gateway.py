@@ -120,3 +120,25 @@ def test_control_process_has_no_zenoh_and_a_lost_gateway_stops_the_arm(tmp_path)
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_a_burst_of_sigterms_still_ends_in_a_safe_stop(tmp_path):
+    """Each signal's handler may run inside the one before it (Python runs them between bytecodes): the stop
+    request must take no lock, or the nested handler waits for a lock its own thread holds, for ever."""
+    endpoint = free_endpoint()
+    log = tmp_path / "beltarmd.log"
+    proc = start_logged_daemon(endpoint, log)
+    try:
+        client = connect(endpoint, proc)
+        assert client.enable()["ok"]
+        client.close()
+        for k in range(400):
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.00002 * (k % 50))             # spaced so that some land inside the last handler
+        assert proc.wait(timeout=60) == 0, log.read_text()[-2000:]     # a hang, not a speed, is what fails
+        text = log.read_text()
+        assert "beltarmd: stopped (safe stop)" in text and "Traceback" not in text, text[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -180,7 +180,7 @@ class ControlLoop:
         self.faults = FaultMonitor(controller.safety, rate_hz, bus)
         self.safe_stop = SafeStop(stop_hold_s)
         self.requests: deque[Request] = deque()
-        self._stop = threading.Event()
+        self._stop_requested = False    # a plain flag: set from signal handlers, which may interrupt each other
         self.realtime: dict = {}
         n = len(self.record.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors the read waits for (all but in FAULT)
@@ -244,8 +244,10 @@ class ControlLoop:
         return request
 
     def request_stop(self) -> None:
-        """Safe stop: decelerate, hold, disable, then :meth:`run` returns (signal-handler safe)."""
-        self._stop.set()
+        """Safe stop: decelerate, hold, disable, then :meth:`run` returns. Signal-handler safe, also when a
+        second signal's handler interrupts the first: one attribute store, no lock (a lock such as a
+        ``threading.Event``'s, taken again by the nested handler in the same thread, is never released)."""
+        self._stop_requested = True
 
     # ------------------------------------------------------------------ the loop
     def run(self, realtime: dict | None = None, max_ticks: int | None = None) -> None:
@@ -322,7 +324,7 @@ class ControlLoop:
         rec.overrun_streak[0] = stats.overrun_streak
         self._deadline = deadline
         # done once a tick has read the replies to the motors' exit (its record, published, says motors off)
-        if self._stop.is_set() and self.safe_stop.done(bool(rec.flags[0] & (FLAG_ENABLE | FLAG_MOTORS_ON))):
+        if self._stop_requested and self.safe_stop.done(bool(rec.flags[0] & (FLAG_ENABLE | FLAG_MOTORS_ON))):
             self.stopped_cleanly = True
             return True
         return False
@@ -423,7 +425,7 @@ class ControlLoop:
         np.copyto(self._velocity_last, state.velocity)
         # 5: the controller (faults, requests and the safe stop in between)
         c.estimate(rec)
-        if self._fault_reason is not None or n_requests or self._stop.is_set():
+        if self._fault_reason is not None or n_requests or self._stop_requested:
             self._between_tick()
         c.control(rec)
         compute_us = (time.monotonic_ns() - t_in) * 1e-3
@@ -486,7 +488,7 @@ class ControlLoop:
                 continue                  # answered (refused), or put back until the motors have answered
                                           # (in another mode the controller answers at once: FAULT is refused)
             self._answer(request)
-        if self._stop.is_set():
+        if self._stop_requested:
             request = self.safe_stop.step(c.mode, c.now_s)
             if request is not None:
                 c.handle(*request)

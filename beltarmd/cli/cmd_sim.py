@@ -113,9 +113,10 @@ def run(args) -> int:
         raise BeltarmError(f"--rate: expected 1..10000 Hz, got {args.rate}")
     if not 0.0 <= args.adapter_latency_us <= 100_000.0:
         raise BeltarmError(f"--adapter-latency-us: expected 0..100000, got {args.adapter_latency_us}")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = threading.Event()          # set by the parent's watch (a thread)
+    signalled: list = []              # what a signal handler does: no lock (a handler runs in the main thread,
+    for sig in (signal.SIGINT, signal.SIGTERM):   # maybe inside stop.wait's own lock: stop.set() there hangs)
+        signal.signal(sig, lambda *_: signalled.append(sig))
     if args.with_parent:
         _die_with_parent(stop)
     arm = _simulated_arm(config, args)
@@ -145,7 +146,8 @@ def run(args) -> int:
         print(f"beltarm sim: {config.arm_id} on {buses}, plant on the wire's clock"
               + (" (truth on zenoh)" if session else ""), file=sys.stderr, flush=True)
         started = time.monotonic()
-        while not stop.wait(0.1):
+        while not signalled and not stop.is_set():
+            time.sleep(0.1)
             if args.seconds is not None and time.monotonic() - started >= args.seconds:
                 break
         if args.json:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-import threading
 
 from ..client import DEFAULT_ENDPOINT
 from ..errors import BeltarmError
@@ -66,10 +65,10 @@ def run(args) -> int:
                     ros_distro=args.ros_distro, record=args.record, query_timeout_s=args.query_timeout,
                     on_event=on_event)
 
-    stopping = threading.Event()            # the handler only says so: the main loop below closes the viewer
+    stopping: list = []                     # the handler only says so (no lock): the main loop closes the viewer
 
     def stop(signum, frame):
-        stopping.set()
+        stopping.append(signum)
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     try:
@@ -79,7 +78,7 @@ def run(args) -> int:
             print(f"ROS 2: /joint_states on {viewer.ros2.key}", flush=True)
         if args.record:
             print(f"recording to {args.record}", flush=True)
-        while not stopping.is_set() and not viewer.wait(0.2):
+        while not stopping and not viewer.wait(0.2):
             pass
     finally:
         viewer.close()

@@ -185,18 +185,25 @@ class GatewayProcess:
         old.close()
         self.restarts += 1
         self.wait_ready()
+        if self._closing:
+            return
         self._reader = threading.Thread(target=self._read, name="beltarm-gateway", daemon=True)
         self._reader.start()
 
     def wait_ready(self, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
         """Block until the gateway process opened its session; its reason as a ConfigError when it could not."""
-        self.sock.settimeout(timeout_s)
         try:
-            data = self.sock.recv(MAX_MESSAGE)
-        except socket.timeout:
-            data = None
-        finally:
-            self.sock.settimeout(None)
+            self.sock.settimeout(timeout_s)
+            try:
+                data = self.sock.recv(MAX_MESSAGE)
+            except socket.timeout:
+                data = None
+            finally:
+                self.sock.settimeout(None)
+        except OSError:
+            if self._closing:              # the daemon stops meanwhile (end): nothing to wait for
+                return
+            raise
         if data is None or not data.startswith(b"!"):
             code = self.proc.poll()
             self.close()
@@ -304,14 +311,19 @@ class GatewayProcess:
         except OSError:
             pass                        # the gateway process is gone: nobody is waiting
 
-    def close(self, timeout_s: float = 5.0) -> None:
-        """Close the socket (the gateway process withdraws its liveliness token and ends) and wait for it."""
+    def end(self) -> None:
+        """Close the socket: the gateway process withdraws its liveliness token and ends (:meth:`close` then
+        waits for it)."""
         self._closing = True
         try:
             self.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
             pass
         self.sock.close()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """:meth:`end` and wait for the gateway process to end (killed after ``timeout_s``)."""
+        self.end()
         try:
             self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:

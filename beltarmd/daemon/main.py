@@ -345,6 +345,12 @@ class Daemon:
         if hasattr(self, "_stopping"):
             self._stopping.set()
             self._goal_changed.set()
+        for process in (getattr(self, "planner", None), getattr(self, "gateway", None)):
+            if process is not None:        # both asked to end first: their endings overlap, not add up
+                try:
+                    process.end()
+                except Exception as exc:
+                    log.warning("ending %s: %s", type(process).__name__, exc)
         for what, close in (("event log", getattr(self.events, "stop", None)),
                             ("recorder", getattr(self.recorder, "close", None)),
                             ("planner", getattr(getattr(self, "planner", None), "close", None)),

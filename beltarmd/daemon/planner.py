@@ -119,13 +119,17 @@ class PlannerProcess:
                                                                       meta=reply.pop("meta"))
         return reply
 
-    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
-        """Close the socket (the planner ends on its EOF), wait ``timeout_s``, then kill it: it holds nothing
-        a kill loses (the goal library is written whole, by rename)."""
+    def end(self) -> None:
+        """Close the socket: the planner ends on its EOF (:meth:`close` then waits for it)."""
         try:
             self.conn.close()
         except OSError:
             pass
+
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
+        """:meth:`end`, wait ``timeout_s``, then kill it: it holds nothing a kill loses (the goal library is
+        written whole, by rename)."""
+        self.end()
         try:
             self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:

@@ -44,7 +44,9 @@ TRAJECTORY_END_RAD = [-0.2, 0.3, -0.3, 0.0]
 TRAJECTORY_S = 1.0
 MAX_RMS_MRAD = 25.0          # tracking bounds at the least (the runner raises them to 3x the lock-step run's)
 MAX_FINAL_MRAD = 20.0
-STOP_TIMEOUT_S = 10.0         # SIGTERM to exit; natively the daemon's contract is 2 s
+STOP_TIMEOUT_S = 30.0         # SIGTERM to exit, judged only not to hang (as the campaign's SIGTERM scenarios,
+                              # which judge the motors off within 2 s): under emulation the gateway's and
+                              # the planner's processes take seconds to end (7-10 s in all, in the guest)
 
 
 def parse_args() -> argparse.Namespace:

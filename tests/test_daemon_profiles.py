@@ -36,14 +36,9 @@ def client(daemon):
 
 
 def ready(client):
-    """HOLD again after a fault of the machine's own (missed deadlines on a loaded machine: not what these
-    tests judge); any other fault fails the test."""
+    """In HOLD, as the test before left it: any fault (the loop's own missed deadlines too) fails the test."""
     s = client.status()
-    if s["mode"] == "FAULT":
-        assert all("deadlines missed" in f for f in s["faults"]), s["faults"]
-        client.reset()
-    if client.status()["mode"] != "HOLD":
-        assert client.enable()["ok"]
+    assert s["mode"] == "HOLD", (s["mode"], s["faults"])
 
 
 def test_energy_goto_is_planned_tracked_and_reported(client, config):

@@ -109,16 +109,10 @@ def test_the_sim_process_dying_is_silent_motors_and_a_fault_naming_them(daemon):
         time.sleep(0.05)
     sim = daemon.sim_pid()
     os.kill(sim, signal.SIGKILL)
-    for _ in range(3):      # a loaded machine may fault the loop for its own overruns first: then again
-        end = time.monotonic() + 10
-        while (s := c.status())["mode"] != "FAULT" and time.monotonic() < end:
-            time.sleep(0.05)
-        assert s["mode"] == "FAULT", s
-        if re.search(r"motor m[1-4]: no reply for \d+ ticks", s["faults"][-1]):
-            break
-        c.request("reset")
-        time.sleep(0.7)
-        c.request("enable")
+    end = time.monotonic() + 10
+    while (s := c.status())["mode"] != "FAULT" and time.monotonic() < end:
+        time.sleep(0.05)
+    assert s["mode"] == "FAULT", s
     assert re.search(r"motor m[1-4]: no reply for \d+ ticks", s["faults"][-1]), s["faults"]
     assert daemon.proc.poll() is None                         # the daemon stays up, as on the arm
     assert "the wire's host ended" in daemon.output()

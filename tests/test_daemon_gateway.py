@@ -1,5 +1,6 @@
 """The daemon's two processes: the control process runs no zenoh, the gateway process forwards admitted
 queries over a socket pair and answers late ones; losing the gateway process stops the arm."""
+import contextlib
 import json
 import os
 import signal
@@ -55,6 +56,23 @@ def start_logged_daemon(endpoint: str, log: Path) -> subprocess.Popen:
                                 stderr=subprocess.STDOUT, text=True)
 
 
+@contextlib.contextmanager
+def enabled_daemon(tmp_path: Path):
+    """A logged daemon (``start_logged_daemon``) in HOLD: (its process, its log, an enabled client); killed
+    at the end if it still runs."""
+    endpoint = free_endpoint()
+    log = tmp_path / "beltarmd.log"
+    proc = start_logged_daemon(endpoint, log)
+    try:
+        client = connect(endpoint, proc)
+        assert client.enable()["ok"]
+        yield proc, log, client
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def test_goal_polls_are_answered_by_the_gateway_process_from_the_last_goal_record():
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     theirs.setblocking(False)
@@ -96,12 +114,7 @@ def test_forwarder_answers_replies_and_expires_the_unanswered(monkeypatch):
 
 
 def test_control_process_has_no_zenoh_and_a_lost_gateway_stops_the_arm(tmp_path):
-    endpoint = free_endpoint()
-    log = tmp_path / "beltarmd.log"
-    proc = start_logged_daemon(endpoint, log)
-    try:
-        client = connect(endpoint, proc)
-        assert client.enable()["ok"]
+    with enabled_daemon(tmp_path) as (proc, log, client):
         (gateway_pid,) = gateway_pids(proc.pid)
         assert not _thread_names(proc.pid) & set(ZENOH_THREADS), _thread_names(proc.pid)
         assert _thread_names(gateway_pid) & set(ZENOH_THREADS), _thread_names(gateway_pid)
@@ -116,21 +129,12 @@ def test_control_process_has_no_zenoh_and_a_lost_gateway_stops_the_arm(tmp_path)
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=20) == 0, log.read_text()
         assert "Traceback" not in log.read_text()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def test_a_burst_of_sigterms_still_ends_in_a_safe_stop(tmp_path):
     """Each signal's handler may run inside the one before it (Python runs them between bytecodes): the stop
     request must take no lock, or the nested handler waits for a lock its own thread holds, for ever."""
-    endpoint = free_endpoint()
-    log = tmp_path / "beltarmd.log"
-    proc = start_logged_daemon(endpoint, log)
-    try:
-        client = connect(endpoint, proc)
-        assert client.enable()["ok"]
+    with enabled_daemon(tmp_path) as (proc, log, client):
         client.close()
         for k in range(400):
             proc.send_signal(signal.SIGTERM)
@@ -138,7 +142,3 @@ def test_a_burst_of_sigterms_still_ends_in_a_safe_stop(tmp_path):
         assert proc.wait(timeout=60) == 0, log.read_text()[-2000:]     # a hang, not a speed, is what fails
         text = log.read_text()
         assert "beltarmd: stopped (safe stop)" in text and "Traceback" not in text, text[-2000:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()

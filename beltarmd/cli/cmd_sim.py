@@ -116,7 +116,7 @@ def run(args) -> int:
     stop = threading.Event()          # set by the parent's watch (a thread)
     signalled: list = []              # what a signal handler does: no lock (a handler runs in the main thread,
     for sig in (signal.SIGINT, signal.SIGTERM):   # maybe inside stop.wait's own lock: stop.set() there hangs)
-        signal.signal(sig, lambda *_: signalled.append(sig))
+        signal.signal(sig, lambda signum, _frame: signalled.append(signum))
     if args.with_parent:
         _die_with_parent(stop)
     arm = _simulated_arm(config, args)

@@ -92,7 +92,7 @@ def pack(message) -> bytes:
         offset += _LEN.size
         parts.append(bytes(_pad(offset)))
         offset += _pad(offset)
-        parts.append(a.tobytes() if a.nbytes else b"")
+        parts.append(a.reshape(-1).data.cast("B") if a.nbytes else b"")   # a view: the join is the one copy
         offset += a.nbytes
     return b"".join(parts)
 

@@ -313,7 +313,9 @@ class GatewayProcess:
 
     def end(self) -> None:
         """Close the socket: the gateway process withdraws its liveliness token and ends (:meth:`close` then
-        waits for it)."""
+        waits for it); once."""
+        if self._closing:
+            return
         self._closing = True
         try:
             self.sock.shutdown(socket.SHUT_RDWR)

@@ -312,10 +312,6 @@ class MotorBus:
     def _end_tick(self) -> None:
         state, stats = self.state, self.stats
         stats.ticks += 1
-        for wire in self._wires:
-            off = wire.off
-            for i in wire.indices:
-                state.bus_off[i] = off
         for i in range(self.n):
             if not state.fresh[i]:
                 stats.missing[i] += 1
@@ -361,7 +357,7 @@ class MotorBus:
             if msg.arbitration_id & CAN_ERR_BUSOFF:
                 self._mark_off(wire)
             elif msg.arbitration_id & CAN_ERR_RESTARTED:
-                wire.off = False
+                self._set_off(wire, False)
             return
         data = msg.data
         if msg.arbitration_id != self.reply_can_id or msg.is_extended_id or msg.is_remote_frame:
@@ -427,7 +423,8 @@ class MotorBus:
         state.fresh[i] = True
         self._last_valid_p[i] = p
         self._last_valid_t[i] = now
-        wire.off = False
+        if wire.off:
+            self._set_off(wire, False)
         self._count_answer(wire, i)
 
     def _count_answer(self, wire: _Wire, i: int) -> None:
@@ -511,9 +508,15 @@ class MotorBus:
         self.reach_rad[:] = np.minimum(np.asarray(reach_rad, dtype=float) + REACH_MARGIN_RAD,
                                        [c.ranges.p_range[1] for c in self.codecs])
 
+    def _set_off(self, wire: _Wire, off: bool) -> None:
+        """The bus's state, and its motors' ``bus_off`` in the measurement (changed here only, at the change)."""
+        wire.off = off
+        for i in wire.indices:
+            self.state.bus_off[i] = off
+
     def _mark_off(self, wire: _Wire) -> None:
         if not wire.off:
-            wire.off = True
+            self._set_off(wire, True)
             self.stats.bus_off[wire.name] += 1
 
     # ------------------------------------------------------------------ frames out

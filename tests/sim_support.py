@@ -12,6 +12,7 @@ import numpy as np
 import pinocchio as pin
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.daemon.loop import ControlLoop
 from beltarmd.daemon.realtime import LockStepClock
 from beltarmd.io.can.motors import MotorBus
@@ -168,8 +169,9 @@ class LockStep:
             self.sim.set_clock(clock.now_s(), REPLY_TIMEOUT_S)
             self.truth = _LockStepHost(self.sim, clock, 1.0 / rate, q0)
             self.controller = Controller(load_arm(config))
+            self.supervisor = GoalSupervisor(self.controller)
             self.bus = _LockStepMotorBus(config, self.buses, self.truth, stamp_offset_s=0.0)
-            self.loop = ControlLoop(self.controller, self.bus, rate, reply_timeout_s=reply_timeout_s,
+            self.loop = ControlLoop(self.supervisor, self.bus, rate, reply_timeout_s=reply_timeout_s,
                                     truth=self.truth, clock=clock)
         except BaseException:
             self.close()

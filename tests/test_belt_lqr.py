@@ -15,6 +15,7 @@ from conftest import REPO
 
 from beltarmd.control.controller import Controller
 from beltarmd.control.record import TickRecord
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.errors import TrajectoryFileError
 from beltarmd.planning.belt_lqr import with_belt_gains
 from beltarmd.planning.compliant_dynamics import MU, NX, THETA, CompliantDynamics, CompliantParameters
@@ -161,18 +162,19 @@ def test_gains_in_the_file_and_back(config, paper, tmp_path):
 
 
 def _running_controller(arm, traj):
+    """The law at the trajectory's start, enabled, and the supervisor its requests go to."""
     c = Controller(arm)
     rec = TickRecord()
     rec.motor_angle[:] = arm.transmission.motor_angles(traj.joint_angle[0])
     c.step(rec, rec)
-    c.handle("enable", {})
-    return c
+    c.enable()
+    return c, GoalSupervisor(c)
 
 
 def test_a_file_without_belt_gains_falls_back_to_pd_and_says_so(arm, paper):
     traj = head(paper, 40)
-    c = _running_controller(arm, traj)
-    reply = c.handle("run", {"trajectory": traj, "feedback": "belt_lqr"})
+    c, supervisor = _running_controller(arm, traj)
+    reply = supervisor.handle("run", {"trajectory": traj, "feedback": "belt_lqr"})
     assert reply["ok"] and "tracking with pd" in reply["feedback_note"]
     assert c.run.extra["feedback"] == "pd" and "belt-gains" in c.run.extra["feedback_note"]
 
@@ -285,8 +287,8 @@ def test_the_fast_trajectory_is_within_the_motors_ranges_and_has_belt_gains(arm,
     assert fast.duration_s == pytest.approx(0.5) and fast.belt is not None
     mu_dot = np.abs(fast.joint_velocity @ arm.transmission.S_T).max(axis=0)
     assert (mu_dot < motor_velocity_ranges(arm)).all(), mu_dot
-    c = _running_controller(arm, fast)
-    reply = c.handle("run", {"trajectory": fast, "feedback": "belt_lqr"})
+    c, supervisor = _running_controller(arm, fast)
+    reply = supervisor.handle("run", {"trajectory": fast, "feedback": "belt_lqr"})
     assert reply["ok"], reply
     assert "feedback_note" not in reply and c.run.extra["feedback"] == "belt_lqr"
 

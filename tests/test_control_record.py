@@ -41,7 +41,7 @@ def test_step_reads_inp_and_writes_out_only(arm):
     np.testing.assert_allclose(out.joint_angle, theta, atol=1e-12)
     assert out.mode[0] == Mode.DISABLED and not out.flags[0] & FLAG_ENABLE
     assert not out.command.any()
-    c.handle("enable", {})
+    c.enable()
     inp.time_s[0] = 1e-3
     c.step(inp, out)
     assert out.mode[0] == Mode.HOLD and out.flags[0] & FLAG_ENABLE
@@ -67,7 +67,7 @@ def test_step_reads_inp_and_writes_out_only(arm):
 def test_two_controllers_on_the_same_records_agree_and_inp_may_be_out(arm):
     a, b = Controller(arm), Controller(arm)
     for c in (a, b):
-        c.handle("enable", {})
+        c.enable()
     shared = TickRecord()
     for k in range(50):
         theta = np.array([0.1, 0.2, -0.1, 0.3]) + 1e-3 * k
@@ -82,7 +82,7 @@ def test_two_controllers_on_the_same_records_agree_and_inp_may_be_out(arm):
 
 def test_a_fault_shows_in_the_record_and_a_missing_reply_stops_fault_damping(arm):
     c = Controller(arm)
-    c.handle("enable", {})
+    c.enable()
     inp = measured(arm, np.zeros(4), np.array([0.5, 0, 0, 0]))
     c.fault("test")
     c.step(inp, inp)

@@ -5,6 +5,7 @@ import pytest
 
 from beltarmd.control.controller import Controller
 from beltarmd.control.record import TickRecord
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.tracking import JointStateEstimator, TrajectoryTracker, feedforward_correction
 from beltarmd.model.arm import load_arm
 from beltarmd.planning.library import Trajectory
@@ -63,20 +64,21 @@ def test_deflection_compensation_removes_the_belt_stretch(arm):
 
 def test_run_refusals_name_the_problem(arm):
     c = Controller(arm)
+    supervisor = GoalSupervisor(c)
     rec = TickRecord()
     c.step(rec, rec)                                   # the arm at rest at 0
-    c.handle("enable", {})
+    c.enable()
     traj = make_trajectory(arm)
     traj.joint_angle[10, 1] = 3.5
-    assert "leaves joint 2's limits" in c.handle("run", {"trajectory": traj})["reason"]
+    assert "leaves joint 2's limits" in supervisor.handle("run", {"trajectory": traj})["reason"]
     fast = make_trajectory(arm)
     v_max = arm.config["motor_types"][arm.config["motors"][1]["type"]]["v_range"][1]
     fast.joint_velocity[3, 1] = v_max / 4.5 + 5.0      # motor 2 = theta_1 + 4.5 theta_2: beyond its range
-    assert "beyond its protocol range" in c.handle("run", {"trajectory": fast})["reason"]
+    assert "beyond its protocol range" in supervisor.handle("run", {"trajectory": fast})["reason"]
     coarse = make_trajectory(arm)
     coarse.time = coarse.time * 2
-    assert "differs from the loop period" in c.handle("run", {"trajectory": coarse})["reason"]
-    assert "feedback must be one of" in c.handle("run", {"trajectory": make_trajectory(arm), "feedback": "x"})["reason"]
+    assert "differs from the loop period" in supervisor.handle("run", {"trajectory": coarse})["reason"]
+    assert "feedback must be one of" in supervisor.handle("run", {"trajectory": make_trajectory(arm), "feedback": "x"})["reason"]
     moving_start = make_trajectory(arm)              # starts at 5 rad/s: faster than the approach may go
-    assert "target velocity 5.000 rad/s exceeds" in c.handle("run", {"trajectory": moving_start})["reason"]
-    assert c.mode.name == "HOLD" and c.goal is None
+    assert "target velocity 5.000 rad/s exceeds" in supervisor.handle("run", {"trajectory": moving_start})["reason"]
+    assert c.mode.name == "HOLD" and supervisor.goal is None

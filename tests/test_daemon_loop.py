@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon.loop import ControlLoop
 from beltarmd.daemon.realtime import LatencyHistogram
@@ -33,7 +34,7 @@ def loop(arm):
     controller = Controller(arm)
     bus = RigidArmBus(arm)
     published = []
-    lp = ControlLoop(controller, bus, rate_hz=1000.0, publish=published.append, state_decimation=10)
+    lp = ControlLoop(GoalSupervisor(controller), bus, rate_hz=1000.0, publish=published.append, state_decimation=10)
     lp.published = published
     # this loop runs in a test thread without SCHED_FIFO: on a busy machine it misses deadlines in a row,
     # which these tests are not about (the overrun streak has its campaign scenario, cpu_contention)
@@ -57,8 +58,8 @@ def test_enable_goto_reached_and_state_published(loop):
     reply = loop.post("goto", {"joint_angle": [0.3, -0.4, 0.5, 0.2]})
     assert reply["ok"] and reply["duration_s"] > 0
     t.join(10)
-    c = loop.controller
-    assert c.goal.state == "reached", c.goal
+    goal = loop.supervisor.goal
+    assert goal.state == "reached", goal
     np.testing.assert_allclose(loop.bus.q, [0.3, -0.4, 0.5, 0.2], atol=0.01)
     assert loop.stats.ticks == 1500 and loop.stats.jitter.n == 1500
     assert loop.bus.frames["enable"] == 1
@@ -88,7 +89,7 @@ def test_safe_stop_decelerates_holds_and_disables(loop):
     assert loop.stopped_cleanly and loop.stats.ticks < 5000
     c = loop.controller
     assert c.mode is Mode.DISABLED and loop.bus.frames["disable"] == 1
-    assert c.goal.state == "aborted"
+    assert loop.supervisor.goal.state == "aborted"
     assert np.all(np.abs(loop.bus.v) < 0.5)       # it was brought to rest before the motors went off
 
 
@@ -107,9 +108,9 @@ def test_a_vanished_client_stops_its_motion_and_goals_are_rate_limited(loop):
     assert not too_soon["ok"] and "too many goals" in too_soon["reason"]
     threading.Event().wait(0.1)
     loop.post("client_gone", {"client": "someone else"})
-    assert loop.controller.goal.state == "moving"
+    assert loop.supervisor.goal.state == "moving"
     loop.post("client_gone", {"client": "c1"})
-    c = loop.controller
-    assert c.goal.state == "aborted" and "client c1 is gone" in c.goal.reason
+    c, goal = loop.controller, loop.supervisor.goal
+    assert goal.state == "aborted" and "client c1 is gone" in goal.reason
     t.join(10)
     assert c.mode is Mode.HOLD and abs(loop.bus.q[0] - 1.0) > 0.1    # stopped on the way, holding there

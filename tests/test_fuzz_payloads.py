@@ -16,6 +16,7 @@ from campaign.fuzz import fuzz_daemon, generate, malformed  # noqa: E402
 
 from beltarmd.control.controller import Controller  # noqa: E402
 from beltarmd.control.operating_modes import Mode  # noqa: E402
+from beltarmd.control.supervisor import GoalSupervisor  # noqa: E402
 from beltarmd.io.zenoh_interface import QUERIES, DaemonServer, QueryAdmission, payload_problem  # noqa: E402
 
 
@@ -35,17 +36,17 @@ class FakeQuery:
 
 @pytest.fixture
 def handlers(arm):
-    controller = Controller(arm)
-    controller.handle("enable", {})
-    assert controller.mode is Mode.HOLD
+    supervisor = GoalSupervisor(Controller(arm))
+    supervisor.handle("enable", {})
+    assert supervisor.law.mode is Mode.HOLD
     server = DaemonServer.__new__(DaemonServer)          # the handlers without a session
     server.admission = QueryAdmission(1e9)
-    server._answer = lambda name, args, respond: respond(controller.handle(name, args))
-    return controller, {name: server._make_handler(name) for name in QUERIES}
+    server._answer = lambda name, args, respond: respond(supervisor.handle(name, args))
+    return supervisor, {name: server._make_handler(name) for name in QUERIES}
 
 
 def test_every_malformed_payload_is_refused_with_a_reason(handlers, arm):
-    controller, handler = handlers
+    supervisor, handler = handlers
     lower, upper = arm.joint_lower_rad, arm.joint_upper_rad
     keys = [q for q in QUERIES if q not in ("estop", "run")]   # run needs the daemon's library (below)
     cases = generate(keys, {q: malformed(q, lower, upper) for q in keys}, 3000)
@@ -56,16 +57,16 @@ def test_every_malformed_payload_is_refused_with_a_reason(handlers, arm):
         reply = q.replies[0]
         assert reply["ok"] is False and reply["reason"], (name, payload, reply)
         assert "internal error" not in reply["reason"], (name, payload, reply)
-    assert controller.mode is Mode.HOLD and controller.goal is None
+    assert supervisor.law.mode is Mode.HOLD and supervisor.goal is None
 
 
 def test_estop_stops_whatever_its_payload(handlers):
-    controller, handler = handlers
+    supervisor, handler = handlers
     for payload in (b"\xff\xfe", b"[1, 2]", b'{"reason": 7}', b'{"force": true}', b"{" * 100000):
         q = FakeQuery(payload)
         handler["estop"](q)
         assert q.replies[0]["ok"] and q.replies[0]["payload_ignored"], q.replies
-        assert controller.mode is Mode.FAULT
+        assert supervisor.law.mode is Mode.FAULT
 
 
 @pytest.mark.parametrize("name, args, why", [
@@ -79,12 +80,12 @@ def test_payload_problem_names_the_field(name, args, why):
 
 
 def test_a_string_or_bools_are_no_joint_angles(handlers):
-    controller, handler = handlers
+    supervisor, handler = handlers
     for joint_angle in ([True, False, False, False], [[0.1], 0, 0, 0], [10 ** 400, 0, 0, 0]):
         q = FakeQuery(json.dumps({"joint_angle": joint_angle}).encode())
         handler["goto"](q)
         assert q.replies[0]["ok"] is False and "joint" in q.replies[0]["reason"], q.replies
-    assert controller.goal is None
+    assert supervisor.goal is None
 
 
 def test_fuzz_against_a_running_daemon(tmp_path):

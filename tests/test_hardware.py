@@ -4,6 +4,7 @@ a double that refuses every other attribute."""
 import numpy as np
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.daemon.loop import ControlLoop
 from beltarmd.daemon.realtime import LockStepClock
 from beltarmd.io.can.motors import MotorBus
@@ -34,7 +35,7 @@ class OnlyTheInterface:
 
 def test_the_loop_needs_nothing_but_the_interface(arm):
     double = RigidArmBus(arm)
-    loop = ControlLoop(Controller(arm), OnlyTheInterface(double), 1000.0, clock=LockStepClock())
+    loop = ControlLoop(GoalSupervisor(Controller(arm)), OnlyTheInterface(double), 1000.0, clock=LockStepClock())
     for _ in range(5):
         loop.tick()
     enable = loop.request("enable")
@@ -44,7 +45,7 @@ def test_the_loop_needs_nothing_but_the_interface(arm):
     goto = loop.request("goto", {"joint_angle": [0.2, 0.0, 0.0, 0.0]})
     for _ in range(1500):
         loop.tick()
-    assert goto.reply["ok"] and loop.controller.goal.state in ("moving", "settling", "reached")
+    assert goto.reply["ok"] and loop.supervisor.goal.state in ("moving", "settling", "reached")
     double.silent.add(2)                         # motor m3 stops answering: FAULT naming it
     for _ in range(100):
         loop.tick()

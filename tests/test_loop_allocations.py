@@ -7,6 +7,7 @@ import tracemalloc
 import numpy as np
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.daemon.loop import ControlLoop
 from beltarmd.daemon.realtime import LockStepClock
 from beltarmd.io.hardware import Health, Measurement, MotorHealth
@@ -67,7 +68,7 @@ def blocks_and_memory(loop, ticks, warm=200):
 
 def test_hold_and_a_move_keep_no_memory_per_tick(arm):
     published = []
-    loop = ControlLoop(Controller(arm), StillBus(), 1000.0, clock=LockStepClock(),
+    loop = ControlLoop(GoalSupervisor(Controller(arm)), StillBus(), 1000.0, clock=LockStepClock(),
                        publish=lambda payload: published.__setitem__(slice(None), [payload]))
     loop.request("enable")
     grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 1500)

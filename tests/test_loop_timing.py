@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.daemon.loop import ControlLoop
 from beltarmd.daemon.realtime import LockStepClock
 from beltarmd.description.config import load_config
@@ -45,7 +46,7 @@ class LateClock(LockStepClock):
 
 def _loop(arm, clock, phase_us):
     bus = StampingBus(arm, clock)
-    loop = ControlLoop(Controller(arm), bus, 1000.0, clock=clock, send_phase_us=phase_us)
+    loop = ControlLoop(GoalSupervisor(Controller(arm)), bus, 1000.0, clock=clock, send_phase_us=phase_us)
     return loop, bus
 
 

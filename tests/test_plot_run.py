@@ -11,6 +11,7 @@ import pytest
 from beltarmd.cli.beltarm import main
 from beltarmd.cli.cmd_plot import RunData, reference_error, run_from_recording
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon.recorder import Recorder
 from beltarmd.control.record import TickRecord
@@ -55,14 +56,15 @@ def test_plot_a_trajectory_file(small_trajectory, tmp_path):
 def test_plot_a_recording_default_output_name(arm, config, tmp_path):
     """A recording of a HOLD that ends in a FAULT: the PNG lands beside the file, the data read back."""
     controller, r = Controller(arm), TickRecord()
-    rec = Recorder(config, controller)
+    supervisor = GoalSupervisor(controller)
+    rec = Recorder(config, supervisor)
     path = tmp_path / "hold.mcap"
     rec.start(path)
     t0 = time.monotonic_ns()
-    controller.handle("enable", {})
+    supervisor.handle("enable", {})
     for k in range(200):
         if k == 150:
-            controller.fault("test fault")
+            supervisor.fault("test fault")
         r.joint_angle[:] = 0.01 * np.sin(k / 20.0)
         r.motor_velocity[:] = 2.0 * np.cos(k / 20.0)
         r.motor_torque_cmd[:] = [1.0, -2.0, 0.5, 7.0 if k == 100 else 0.1]

@@ -12,6 +12,7 @@ from mcap.reader import make_reader
 
 from beltarmd.io.zenoh_interface import STATE_DTYPE
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon import recorder as recorder_module
 from beltarmd.daemon.recorder import SCHEMAS, Recorder, read_recording
@@ -53,16 +54,17 @@ def feed(recorder, controller, rec, n, t0_ns, first_tick=0):
 
 def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
     controller = Controller(arm)
+    supervisor = GoalSupervisor(controller)
     encoder = TickRecord()
-    rec = Recorder(config, controller)
+    rec = Recorder(config, supervisor)
     path = tmp_path / "run.mcap"
     rec.start(path)
     t0 = time.monotonic_ns()
     feed(rec, controller, encoder, 50, t0)                       # DISABLED
-    rec.request("enable", {}, controller.handle("enable", {}), t0 + 50_000_000)
+    rec.request("enable", {}, supervisor.handle("enable", {}), t0 + 50_000_000)
     feed(rec, controller, encoder, 50, t0, first_tick=50)        # HOLD
     time.sleep(0.05)                                             # the writer sees the fault only while it is latched
-    controller.fault("motor m2: no reply for 10 ticks")
+    supervisor.fault("motor m2: no reply for 10 ticks")
     feed(rec, controller, encoder, 30, t0, first_tick=100)       # FAULT
     time.sleep(0.05)
     status = rec.stop()
@@ -121,7 +123,7 @@ def test_truth_round_trips_as_values_and_as_json(arm, config, tmp_path):
     and to its JSON twin for viewers (``truth``)."""
     from beltarmd.daemon.recorder import TRUTH_DTYPE
     from beltarmd.sim.truth import FIELDS, N_VALUES
-    rec = Recorder(config, Controller(arm))
+    rec = Recorder(config, GoalSupervisor(Controller(arm)))
     path = tmp_path / "truth.mcap"
     rec.start(path)
     t0 = time.monotonic_ns()
@@ -152,7 +154,8 @@ def test_truth_round_trips_as_values_and_as_json(arm, config, tmp_path):
 def test_a_recorder_behind_drops_the_oldest_states(arm, config, tmp_path, monkeypatch):
     monkeypatch.setattr(recorder_module, "FLUSH_INTERVAL_S", 60.0)     # the writer thread waits: we outrun it
     controller = Controller(arm)
-    rec = Recorder(config, controller)
+    supervisor = GoalSupervisor(controller)
+    rec = Recorder(config, supervisor)
     capacity = rec._mask + 1
     rec.start(tmp_path / "behind.mcap")
     feed(rec, controller, TickRecord(), capacity + 100, time.monotonic_ns())

@@ -19,6 +19,7 @@ from test_record_daemon import BELTARMD, connect, free_endpoint
 
 from beltarmd.bounds import MAX_FAULTS, MAX_QUERY_PAYLOAD, MAX_REASON, printable, reason_prefix
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon import gateway as gateway_module
 from beltarmd.daemon.events import EventLog
@@ -45,17 +46,18 @@ class Rig:
 
     def __init__(self, arm, admission=None):
         self.controller = Controller(arm)
+        self.supervisor = GoalSupervisor(self.controller)
         self.events = EventLog()
         self.controller.mode_machine.on_change = self.events.on_mode_change
         self.controller.mode_machine.on_note = self.events.on_note
-        self.controller.handle("enable", {})
+        self.supervisor.handle("enable", {})
         self.forwarded = []
         server = DaemonServer.__new__(DaemonServer)          # the handlers without a session
         server.admission = admission or QueryAdmission(1e9, estop_rate_hz=1e9, client_estop_rate_hz=1e9)
 
         def answer(name, args, respond):
             self.forwarded.append(name)
-            respond(self.events.observe(lambda n, a, _: self.controller.handle(n, a))(name, args, 0.0))
+            respond(self.events.observe(lambda n, a, _: self.supervisor.handle(n, a))(name, args, 0.0))
         server._answer = answer
         self.gateway = server
         self.handler = {name: server._make_handler(name) for name in QUERIES}
@@ -106,7 +108,7 @@ def test_100_estops_with_900_kB_reasons_keep_faults_and_log_bounded(rig, caplog)
     logged = sum(len(r.getMessage()) for r in caplog.records)
     assert logged < 100 * (MAX_REASON + 100), logged
     rig.damped()
-    assert rig.controller.handle("reset", {})["ok"] and rig.controller.mode_machine.faults == []
+    assert rig.supervisor.handle("reset", {})["ok"] and rig.controller.mode_machine.faults == []
 
 
 def test_an_estop_reason_cannot_forge_a_log_line(rig, caplog):

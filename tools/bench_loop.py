@@ -441,6 +441,7 @@ def run_no_sim(seconds: float) -> dict:
     from daemon_fakes import RigidArmBus
 
     from beltarmd.control.controller import Controller
+    from beltarmd.control.supervisor import GoalSupervisor
     from beltarmd.daemon.loop import ControlLoop
     from beltarmd.description.config import load_config
     from beltarmd.model.arm import load_arm
@@ -448,7 +449,7 @@ def run_no_sim(seconds: float) -> dict:
     config = load_config()
     arm = load_arm(config)
     control = config["control"]
-    loop = ControlLoop(Controller(arm), RigidArmBus(arm), control["rate_hz"], publish=lambda payload: None,
+    loop = ControlLoop(GoalSupervisor(Controller(arm)), RigidArmBus(arm), control["rate_hz"], publish=lambda payload: None,
                        spin_us=control["spin_us"])
 
     def client_side():

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from beltarmd.control.controller import Controller
+from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.record import TickRecord
 from beltarmd.daemon import recorder as recorder_module
 from beltarmd.daemon.recorder import Recorder
@@ -36,7 +37,7 @@ def main() -> None:
     recorder_module.FLUSH_INTERVAL_S = 3600.0      # the writer waits: the loop's share alone, then the writer's
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
-        rec = Recorder(config, controller)
+        rec = Recorder(config, GoalSupervisor(controller))
         encode_ns, state_ns = np.empty(n), np.empty(n)
         rec.start(path)
         for k in range(n):

@@ -1,15 +1,18 @@
-"""One control tick without any I/O: joint state -> mode logic -> controller -> torque filter -> zeta.
+"""The control law: one tick without any I/O, joint state -> mode logic -> law -> torque filter -> zeta.
 
-:class:`Controller` is what the daemon's loop calls once per tick and what it hands the requests to, both
-from the loop's own thread. Per tick ``estimate(inp)`` reads the tick's measured state from the tick
-record ``inp`` (:class:`~beltarmd.control.record.TickRecord`: motor state, freshness, the simulator's
-truth, the tick's time) into the joint state; the loop then hands it the tick's requests and faults
-(``handle``, ``fault``); ``control(out)`` writes everything it decides into ``out`` (joint state,
-reference, desired joint torques, the full MIT command of every motor, mode, goal id, flags). ``step(inp,
-out)`` is both, for a tick without requests; ``inp`` and ``out`` may be the same record. Nothing else goes
-in or out per tick. The controller
-keeps its own state between ticks (mode machine, move, run, reference, estimate) in private preallocated
-arrays laid out like the record's output rows, which it hands over with one block copy.
+:class:`Controller` is what the daemon's loop calls once per tick, from the loop's own thread. Per tick
+``estimate(inp)`` reads the tick's measured state from the tick record ``inp``
+(:class:`~beltarmd.control.record.TickRecord`: motor state, freshness, the simulator's truth, the tick's
+time) into the joint state; the loop then hands the tick's requests and faults to the goal supervisor
+(:mod:`beltarmd.control.supervisor`), which drives the law through its transitions (``enable``,
+``disable``, ``reset``, ``fault``, ``start_goto``, ``start_run``, ``stop``); ``control(out)`` writes
+everything the law decides into ``out`` (joint state, reference, desired joint torques, the full MIT
+command of every motor, mode, flags) and returns the tick's events (``EVENT_*`` bits: a move's first
+command, tracking begun, a move or a run over, a path error) for the supervisor. ``step(inp, out)`` is
+both, for a tick without requests; ``inp`` and ``out`` may be the same record. Nothing else goes in or
+out per tick. The law keeps its own state between ticks (mode machine, move, run, reference, estimate)
+in private preallocated arrays laid out like the record's output rows, which it hands over with one
+block copy. It knows nothing of goals.
 
 Per mode (tau = desired joint torques, Nm):
   DISABLED  zeta = 0, motors off
@@ -29,23 +32,18 @@ Run reports compare the state measured at t (the simulator's truth when given) w
 """
 from __future__ import annotations
 
-import enum
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..bounds import printable
 from ..errors import GoalError
 from ..model.arm import Arm
-from ..planning.library import Trajectory
-from . import FEEDBACKS
 from .filter import TorqueFilter
-from .goals import Move, JerkLimitedMoves, validate_joint_goal
+from .goals import Move, JerkLimitedMoves
 from .operating_modes import Mode, ModeMachine
 from .record import (CONTROLLER_FLAGS, FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_REPLY_MISSING, FLAG_TRUTH,
                      N_MOTORS, OUTPUT_ROWS, TickRecord)
-from .tracking import BeltStateFeedback, GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
+from .tracking import GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
 
 N = N_MOTORS
 # the modes as module constants: on Python 3.11 an enum member's attribute lookup (HOLD) costs
@@ -53,52 +51,12 @@ N = N_MOTORS
 DISABLED, HOLD, MOVING, TRACKING, FAULT = Mode.DISABLED, Mode.HOLD, Mode.MOVING, Mode.TRACKING, Mode.FAULT
 
 
-class GoalState(enum.StrEnum):
-    """Where a goal is (its value is what replies, the goal record and logs say)."""
-
-    MOVING = "moving"               # goto: along its ruckig move or planned trajectory
-    APPROACHING = "approaching"     # run: the ruckig move to the trajectory's start state
-    TRACKING = "tracking"           # run: along the trajectory
-    SETTLING = "settling"           # at the end, in HOLD, until within the goal tolerance (or the settle time)
-    REACHED = "reached"             # goto: settled within safety.goal_tolerance_rad
-    NOT_REACHED = "not_reached"     # goto: not within it after safety.goal_settle_time_s
-    DONE = "done"                   # run: tracked to its end and settled (its report is complete)
-    ABORTED = "aborted"             # stopped, replaced, faulted or its client gone (``reason``)
-
-
-GOAL_UNDER_WAY = frozenset({GoalState.MOVING, GoalState.APPROACHING, GoalState.TRACKING, GoalState.SETTLING})
-
-
-@dataclass
-class Goal:
-    """The latest goto/run: what was asked and how it went (``state``: :class:`GoalState`)."""
-
-    id: int
-    kind: str                   # "goto" | "run"
-    target: list
-    state: GoalState
-    client: str | None = None   # dead-man: the goal stops when this client's liveliness token goes
-    name: str | None = None     # trajectory name for run
-    received_s: float | None = None       # CLOCK_MONOTONIC (s) when the daemon got the request
-    accepted_s: float = 0.0               # CLOCK_MONOTONIC (s) of the tick that accepted it
-    first_motion_s: float | None = None   # CLOCK_MONOTONIC (s): the deadline of the tick whose command moves first
-    report: dict | None = None  # run: the tracking figures once over
-    reason: str | None = None   # not_reached / aborted: why
-    plan: dict | None = None    # goto with a planned profile: the planner's figures (profiles.Plan.summary)
-
-    def as_dict(self) -> dict:
-        """The record as a dict for a reply or a log, without deep copies (``report`` and ``plan`` are
-        complete when they are set and never changed after): answered from other threads in tens of
-        microseconds, as the loop's process must (its GIL is the loop's)."""
-        out = dict(self.__dict__)
-        out["target"] = list(self.target)
-        return out
-
-
-def _deadman(args) -> str | None:
-    """The client whose disappearance stops the goal: only one that asked (``"deadman": true``); a
-    fire-and-forget goal (no flag) completes and holds whoever sent it."""
-    return str(args["client"]) if args.get("deadman") and args.get("client") else None
+# what a tick's law reports to the goal supervisor (bits of ``control``'s return value)
+EVENT_FIRST_COMMAND = 1     # the first command of a move (goto, approach or stop) goes out this tick
+EVENT_TRACKING = 2          # the approach is over: the trajectory is tracked from this tick
+EVENT_MOVE_OVER = 4         # a goto's move reached its end: HOLD at its target
+EVENT_RUN_OVER = 8          # a run tracked to its end and its final state measured (``finished_run``)
+EVENT_PATH_ERROR = 16       # beyond safety.path_tolerance_rad: HOLD or FAULT (``path_error`` says why)
 
 
 @dataclass
@@ -121,7 +79,6 @@ class Controller:
         control, safety = cfg["control"], cfg["safety"]
         self.arm = arm
         self.dt_s = 1.0 / control["rate_hz"]
-        self.safety = safety
         self.lookahead_s = control["command_delay_ticks"] * self.dt_s
         self.mode_machine = ModeMachine()
         self.moves = JerkLimitedMoves(control)
@@ -134,9 +91,6 @@ class Controller:
         self._holds = bool(self.motor_stiffness.any())
         self.tracking_feedback = control["tracking_feedback"]
         self.tracking_feedforward = control["tracking_feedforward"]
-        self._motor_names = [m["name"] for m in cfg["motors"]]
-        self._motor_types = [m["type"] for m in cfg["motors"]]
-        self._motor_ranges = [cfg["motor_types"][t] for t in self._motor_types]
         self.dynamics = GravityCompensation(arm.model)
         self.pd = JointPD(control["hold_kp_Nm_rad"], control["hold_kd_Nms_rad"])
         self.damping = np.asarray(control["damping_kd_Nms_rad"], dtype=float)
@@ -152,7 +106,7 @@ class Controller:
         assert OUTPUT_ROWS[3:6] == ("reference_joint_angle", "reference_joint_velocity", "reference_joint_acceleration")
         # read per tick: attributes, not dict look-ups
         self._path_tolerance_rad = safety["path_tolerance_rad"]
-        self._goal_tolerance_rad = safety["goal_tolerance_rad"]
+        self._path_faults = safety["path_tolerance_action"] == "fault"
         # the tick's input (views into the record given to step; valid during step and the requests it answers)
         self.mu, self.mu_dot, self.zeta_measured, self.theta_true = (np.zeros(N) for _ in range(4))
         self.truth_valid = False
@@ -165,18 +119,16 @@ class Controller:
         # what is going on
         self.move: Move | None = None
         self.move_start_s = 0.0
+        self._first_command = False                 # the move's first command is still to go out
         self.run: RunProgress | None = None
         self.track_start_s: float | None = None
         self.fault_start_s = 0.0
-        self.goal: Goal | None = None
-        self._goal_ids = 0
-        self._last_goal_s = -math.inf
-        self._settle_until_s = 0.0
-        self.shutting_down = False
+        self.finished_run: RunProgress | None = None   # the run of the latest EVENT_RUN_OVER
+        self.path_error = ""                        # why the latest EVENT_PATH_ERROR
+        self._events = 0
         self.now_s = 0.0                             # controller time (s): one period per tick
         self.wall_s = None                           # CLOCK_MONOTONIC of the tick's deadline (s), from the loop
 
-    # ------------------------------------------------------------------ requests (loop thread)
     @property
     def mode(self) -> Mode:
         return self.mode_machine.mode
@@ -188,218 +140,60 @@ class Controller:
             return self.now_s - self.fault_start_s < self.damping_time_s
         return self.mode_machine.motors_enabled
 
-    def handle(self, name: str, args: dict) -> dict:
-        """Answer one request: a reply dict with ``ok`` and either the outcome or ``reason``."""
-        method = getattr(self, f"_request_{name}", None)
-        if method is None:
-            return {"ok": False, "reason": f"unknown request {name!r}"}
-        try:
-            return {"ok": True, **method(args or {})}
-        except GoalError as exc:
-            return {"ok": False, "reason": str(exc)}
+    def wall_time_s(self) -> float:
+        """CLOCK_MONOTONIC (s) of this tick's deadline (the controller's time where the loop gave none)."""
+        return self.now_s if self.wall_s is None else self.wall_s
 
-    def _request_enable(self, args):
+    # ------------------------------------------------------------------ transitions (the supervisor's, loop thread)
+    def enable(self) -> None:
         was = self.mode
         self.mode_machine.apply("enable")
         if was is DISABLED:
             self._hold_here()
             self.filter.reset(self.zeta_measured)
             self.estimator.reset()
-        return {"mode": self.mode.name}
 
-    def _request_disable(self, args):
-        self._abort_goal("disabled")
+    def disable(self) -> None:
         self.mode_machine.apply("disable")
-        self.hold_regulator = None
-        self.move = None
-        self.run = None
-        self.track_start_s = None
-        return {"mode": self.mode.name}
+        self._end_motion()
 
-    def _request_estop(self, args):
-        self.fault(printable(args.get("reason") or "estop"))
-        return {"mode": self.mode.name}
-
-    def _request_reset(self, args):
+    def reset(self) -> None:
         if self.mode is FAULT and self.motors_on:
             raise GoalError("still damping after the fault: reset again in a moment")
         self.mode_machine.apply("reset")
-        return {"mode": self.mode.name}
-
-    def _check_goal_rate(self):
-        if self.now_s - self._last_goal_s < 1.0 / self.safety["goal_rate_limit_hz"]:
-            raise GoalError(f"too many goals: at most {self.safety['goal_rate_limit_hz']:g} per second "
-                            f"(safety.goal_rate_limit_hz)")
-
-    def _request_goto(self, args):
-        self.mode_machine.allowed("goto")                  # wrong state: refused before anything else
-        if self.shutting_down:
-            raise GoalError("the daemon is stopping")
-        self._check_goal_rate()
-        target = validate_joint_goal(args.get("joint_angle"), self.lower, self.upper)
-        move = self.moves.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, target,
-                                 minimum_duration_s=args.get("duration_s"))
-        # accepted: from here on nothing can fail
-        self._abort_goal("replaced by a new goal")
-        self.mode_machine.apply("goto")
-        self._start_move(move)
-        self.goal = self._new_goal("goto", target, GoalState.MOVING, _deadman(args), received_s=args.get("received_s"))
-        self.goal.plan = args.get("plan")
-        return {"goal_id": self.goal.id, "duration_s": move.duration_s}
-
-    def planned_goal_start(self) -> np.ndarray:
-        """Where a planned goto starts, at rest: the held pose, or the target of the move under way (the
-        approach finishes it); GoalError when a goto would be refused now. Read by a request thread
-        before planning (``_request_run`` checks again when the plan arrives)."""
-        self.mode_machine.allowed("goto")
-        if self.shutting_down:
-            raise GoalError("the daemon is stopping")
-        self._check_goal_rate()
-        move = self.move
-        return (move.target_rad if self.mode is MOVING and move is not None else self.hold_angle).copy()
-
-    def cannot_run(self, feedback) -> str | None:
-        """Why a run would be refused whatever its trajectory (wrong mode, goal rate, feedback), or None.
-        A cheap pre-check for other threads (loading a trajectory and its feed-forward correction take
-        milliseconds); ``_request_run`` decides."""
-        try:
-            self.mode_machine.allowed("run")
-            self._check_goal_rate()
-        except GoalError as exc:
-            return str(exc)
-        if feedback is not None and feedback not in FEEDBACKS:
-            return f"run: feedback must be one of {FEEDBACKS}, got {feedback!r}"
-        return None
-
-    def prepare_run(self, args) -> dict:
-        """What a run needs that does not depend on the arm's state now: the trajectory checked against the
-        limits, the motors' ranges and the period, its tracker built, its record preallocated (GoalError
-        naming what is wrong). Any thread may call it (it reads only the arm's fixed data): the daemon does,
-        before it hands the run to the loop, so that the tick accepting the run only plans the approach
-        (built in the tick, this took 0.7 ms of its time). Returns ``args`` with ``"prepared_run"``."""
-        trajectory: Trajectory = args["trajectory"]  # loaded and checked by the caller (file I/O is not for this thread)
-        validate_joint_goal(trajectory.joint_angle[0], self.lower, self.upper, "trajectory start")
-        out_of_limits = (trajectory.joint_angle < self.lower) | (trajectory.joint_angle > self.upper)
-        if out_of_limits.any():
-            k, i = np.argwhere(out_of_limits)[0]
-            raise GoalError(f"trajectory leaves joint {i + 1}'s limits at t = {trajectory.time[k]:.3f} s "
-                            f"({trajectory.joint_angle[k, i]:.4f} rad)")
-        self._check_motor_ranges(trajectory)
-        if abs(trajectory.dt - self.dt_s) > 1e-9:
-            raise GoalError(f"trajectory step {trajectory.dt * 1e3:g} ms differs from the loop period "
-                            f"{self.dt_s * 1e3:g} ms")
-        feedback = args.get("feedback") or self.tracking_feedback
-        feedforward = bool(args.get("feedforward", self.tracking_feedforward))
-        if feedback not in FEEDBACKS:
-            raise GoalError(f"run: feedback must be one of {FEEDBACKS}, got {feedback!r}")
-        note = None
-        if feedback == "belt_lqr" and (trajectory.belt is None or not feedforward):   # fall back, and say so
-            note = ("belt_lqr needs the trajectory file's belt-aware gains (belt_*; add them with "
-                    "`beltarm belt-gains NAME`): tracking with pd" if trajectory.belt is None
-                    else "belt_lqr includes its feed-forward: with feedforward off, tracking with pd")
-            feedback = "pd"
-        if feedback == "belt_lqr":
-            tracker = BeltStateFeedback(trajectory, self.arm.transmission, self.arm.torque_limits_Nm)
-            tracker.bind(self)      # mu, mu_dot, zeta_cmd (the command going out), theta, state_fresh per tick
-        gain = None if feedback == "ilqr" else (np.hstack([np.diag(self.pd.kp), np.diag(self.pd.kd)])
-                                                if feedback == "pd" else np.zeros((N, 2 * N)))
-        if feedback != "belt_lqr":
-            tracker = TrajectoryTracker(trajectory, self.arm.transmission,
-                                        use_feedforward=feedforward, feedback_gain=gain,
-                                        correction=args.get("correction"))
-        record = RunProgress(tracker, np.zeros((trajectory.n_intervals + 1, N)),
-                           gravity=feedback == "pd" and not feedforward)
-        record.extra = {"feedforward": feedforward, "feedback": feedback,
-                        "feedforward_correction": feedforward and args.get("correction") is not None}
-        if note:
-            record.extra["feedback_note"] = note
-        return {**args, "prepared_run": (record, note)}
-
-    def _request_run(self, args):
-        self.mode_machine.allowed("run")
-        if self.shutting_down:
-            raise GoalError("the daemon is stopping")
-        self._check_goal_rate()
-        if "prepared_run" not in args:
-            args = self.prepare_run(args)
-        record, note = args["prepared_run"]
-        trajectory = record.tracker.trajectory
-        approach = self.moves.plan(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
-                                     np.asarray(trajectory.joint_angle[0], float), trajectory.joint_velocity[0],
-                                     what="approach to the trajectory start")
-        self._abort_goal("replaced by a new goal")
-        self.mode_machine.apply("run")
-        self._start_move(approach)
-        self.run = record
-        self.track_start_s = None
-        self.goal = self._new_goal(args.get("kind", "run"), trajectory.joint_angle[-1].tolist(), GoalState.APPROACHING,
-                                   _deadman(args), received_s=args.get("received_s"),
-                                   name=args.get("name"))
-        self.goal.plan = args.get("plan")        # a planned goto: tracked as a run (beltarmd.daemon.planner)
-        reply = {"goal_id": self.goal.id, "approach_s": approach.duration_s, "duration_s": trajectory.duration_s}
-        if note:
-            reply["feedback_note"] = note
-        return reply
-
-    def _check_motor_ranges(self, trajectory: Trajectory) -> None:
-        """The motors' protocol ranges (MIT p/v fields) must cover the trajectory in motor space: beyond
-        them a reply is saturated and the state unknown."""
-        S_T = self.arm.transmission.S_T
-        for name, values, key in (("angle", trajectory.joint_angle @ S_T, "p_range"),
-                                  ("velocity", trajectory.joint_velocity @ S_T, "v_range")):
-            for j, lo, hi in ((j, *self._motor_ranges[j][key]) for j in range(N)):
-                worst = values[:, j].min() if -values[:, j].min() > values[:, j].max() else values[:, j].max()
-                if not lo < worst < hi:
-                    raise GoalError(f"trajectory needs motor {self._motor_names[j]} at {worst:.1f} "
-                                    f"{'rad' if key == 'p_range' else 'rad/s'} ({name}), beyond its protocol "
-                                    f"range [{lo:g}, {hi:g}] (motor_types.{self._motor_types[j]}.{key})")
-
-    def _request_stop(self, args):
-        """Safe stop: decelerate along a jerk-limited stop, then HOLD (the loop disables afterwards)."""
-        self.shutting_down = bool(args.get("shutdown", False))
-        if self.mode in (MOVING, TRACKING):
-            self._abort_goal(args.get("reason", "stopped"))
-            self.mode_machine.apply("stop")
-            self.run = None
-            self.track_start_s = None
-            self._start_move(self.moves.plan_stop(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref))
-        return {"mode": self.mode.name}
-
-    def client_gone(self, client: str) -> None:
-        """The liveliness token of ``client`` vanished: stop its motion if the policy says so."""
-        if (self.safety["client_liveliness"] == "hold" and self.goal is not None and self.goal.client == client
-                and self.mode in (MOVING, TRACKING)):
-            self._request_stop({"reason": f"client {client} is gone (safety.client_liveliness: hold)"})
-
-    def _request_client_gone(self, args):
-        """From the daemon's liveliness subscriber (not a zenoh query)."""
-        self.client_gone(str(args.get("client")))
-        return {"mode": self.mode.name}
 
     def fault(self, reason: str) -> None:
         if self.mode is not FAULT:
             self.fault_start_s = self.now_s
-        self._abort_goal(f"fault: {reason}")
         self.mode_machine.apply("fault" if reason != "estop" else "estop", reason)
+        self._end_motion()
+
+    def start_goto(self, move: Move) -> None:
+        """MOVING along ``move`` (planned from the reference now), HOLD at its end."""
+        self.mode_machine.apply("goto")
+        self._start_move(move)
+
+    def start_run(self, run: RunProgress, approach: Move) -> None:
+        """TRACKING: along ``approach`` to the trajectory's start state, then the trajectory."""
+        self.mode_machine.apply("run")
+        self._start_move(approach)
+        self.run = run
+        self.track_start_s = None
+
+    def stop(self) -> None:
+        """A move or a run: decelerate along a jerk-limited stop, then HOLD."""
+        if self.mode in (MOVING, TRACKING):
+            self.mode_machine.apply("stop")
+            self.run = None
+            self.track_start_s = None
+            self._start_move(self.moves.plan_stop(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref))
+
+    # ------------------------------------------------------------------ helpers
+    def _end_motion(self) -> None:
         self.hold_regulator = None
         self.move = None
         self.run = None
         self.track_start_s = None
-
-    # ------------------------------------------------------------------ helpers
-    def _new_goal(self, kind, target, state, client, name=None, received_s=None) -> Goal:
-        self._goal_ids += 1
-        self._last_goal_s = self.now_s
-        return Goal(self._goal_ids, kind, [float(v) for v in target], state, client, name, received_s, self._wall())
-
-    def _abort_goal(self, reason: str) -> None:
-        g = self.goal
-        if g is not None and g.state in GOAL_UNDER_WAY:
-            g.state, g.reason = GoalState.ABORTED, reason
-            self.mode_machine.note("goal_aborted", f"goal {g.id} ({g.kind}): {reason}")
-
-    def _wall(self) -> float:
-        return self.now_s if self.wall_s is None else self.wall_s
 
     def _hold_here(self) -> None:
         self.hold_regulator = None
@@ -418,18 +212,19 @@ class Controller:
         self.hold_regulator = None
         self.move = move
         self.move_start_s = self.now_s
+        self._first_command = True
 
     # ------------------------------------------------------------------ the tick
-    def step(self, inp: TickRecord, out: TickRecord) -> None:
+    def step(self, inp: TickRecord, out: TickRecord) -> int:
         """One tick without requests in between: :meth:`estimate` from ``inp``, then :meth:`control` into
-        ``out``."""
+        ``out``; its events."""
         self.estimate(inp)
-        self.control(out)
+        return self.control(out)
 
     def estimate(self, inp: TickRecord) -> None:
         """The tick's measured state of ``inp`` in: the joint state and the prediction at the command's
-        time. The loop answers its queued requests and latches the faults it found after this (they see
-        this tick's state) and before :meth:`control` (they act from this tick on)."""
+        time. The loop hands the supervisor its queued requests and the faults it found after this (they
+        see this tick's state) and before :meth:`control` (they act from this tick on)."""
         flags = int(inp.flags[0])
         self.now_s = float(inp.time_s[0])
         stamp_ns = int(inp.stamp_ns[0])
@@ -442,16 +237,18 @@ class Controller:
         np.multiply(self.theta_dot, self.lookahead_s, out=self.theta_pred)
         self.theta_pred += self.theta
 
-    def control(self, out: TickRecord) -> None:
+    def control(self, out: TickRecord) -> int:
         """The mode's law on the estimated state: the command (to act at the tick's time + lookahead) and
-        the rest of the controller's outputs into ``out``."""
+        the rest of the controller's outputs into ``out``. Returns the tick's events (``EVENT_*`` bits, 0
+        on most ticks)."""
+        self._events = 0
         self._control()
         np.copyto(out.outputs, self._out)
         mode = self.mode_machine.mode
         out.mode[0] = mode
-        out.goal_id[0] = self.goal.id & 0xFFFF if self.goal is not None else 0
         out.flags[0] = ((int(out.flags[0]) & ~CONTROLLER_FLAGS) | (FLAG_LIMIT_ACTIVE if self.limit_active else 0)
                         | (FLAG_FAULT if self.mode_machine.faults else 0) | (FLAG_ENABLE if self.motors_on else 0))
+        return self._events
 
     def _control(self) -> None:
         """The mode's law -> tau_des -> torque filter -> the MIT command (built here, nowhere else)."""
@@ -464,7 +261,6 @@ class Controller:
             else:
                 self.dynamics.gravity(self.theta_pred, tau)
                 self.pd.add(self.hold_angle, self.theta_dot_ref, self.theta_pred, self.theta_dot, tau)
-            self._settle_check()
         elif mode is MOVING or (mode is TRACKING and self.track_start_s is None):
             self._step_move(t_act, tau)
         elif mode is TRACKING:
@@ -519,14 +315,13 @@ class Controller:
     def _step_move(self, t_act, tau) -> None:
         move = self.move
         over = move.sample_into(t_act - self.move_start_s, self._reference_rows)   # theta_ref, _dot, _ddot
-        g = self.goal
-        if g is not None and g.first_motion_s is None:
-            g.first_motion_s = self._wall()   # this tick's command carries it: out at the tick's end (its compute later)
+        if self._first_command:               # this tick's command carries it: out at the tick's end
+            self._first_command = False
+            self._events |= EVENT_FIRST_COMMAND
         if over and self.mode is TRACKING:      # at the trajectory's start state: track from its end
             self.track_start_s = self.move_start_s + move.duration_s
             self.move = None
-            if g is not None:
-                g.state = GoalState.TRACKING
+            self._events |= EVENT_TRACKING
             self._step_track(t_act, tau)
             return
         self.dynamics.inverse_dynamics(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, tau)
@@ -537,9 +332,7 @@ class Controller:
             self._hold_at(move.target_rad)
             self.move = None
             self.mode_machine.apply("finished")
-            if g is not None and g.state is GoalState.MOVING:
-                g.state = GoalState.SETTLING
-                self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
+            self._events |= EVENT_MOVE_OVER
 
     def _step_track(self, t_act, tau) -> None:
         run = self.run
@@ -583,25 +376,8 @@ class Controller:
     def _finish_run(self, tau) -> None:
         run = self.run
         traj = run.tracker.trajectory
-        e = run.error[:run.ticks]
-        norms = np.linalg.norm(e, axis=1)
-        report = {"rms_error_rad": float(np.sqrt(np.mean(norms ** 2))) if len(e) else float("nan"),
-                  "final_error_rad": float(norms[-1]) if len(e) else float("nan"),
-                  "max_error_rad": float(norms.max()) if len(e) else float("nan"),
-                  "max_motor_torque_Nm": run.max_motor_torque_Nm,
-                  "qp_active_ticks": run.qp_active_ticks,
-                  "duration_s": traj.duration_s,
-                  "truth": run.truth,
-                  "ticks": run.ticks, **run.extra}
-        estimates = getattr(run.tracker, "estimates", None)     # what a belt_lqr run's observer found out
-        if estimates is not None:
-            report["estimates"] = estimates()
-        if self.goal is not None:
-            self.goal.report = report
-            self.goal.state = GoalState.DONE
-            if self.goal.kind == "goto":             # a planned goto: reached as a goto is (HOLD settles it)
-                self.goal.state = GoalState.SETTLING
-                self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
+        self.finished_run = run                      # its report: the supervisor's
+        self._events |= EVENT_RUN_OVER
         self.run = None
         self.move = None
         self.track_start_s = None
@@ -610,39 +386,23 @@ class Controller:
         self._hold_pose_torque(self.hold_angle, tau)     # this tick already holds the final pose
 
     def _path_error_too_large(self, tau) -> bool:
-        """Path tolerance (``safety.path_tolerance_rad``): beyond it the goal is aborted and, by
-        ``safety.path_tolerance_action``, the arm holds where it is (``tau`` becomes the hold torque) or
-        faults (damping, then off). True when that happened."""
+        """Path tolerance (``safety.path_tolerance_rad``): beyond it, by ``safety.path_tolerance_action``,
+        the arm holds where it is (``tau`` becomes the hold torque) or faults (damping, then off), and the
+        tick reports EVENT_PATH_ERROR (the supervisor aborts the goal). True when that happened."""
         np.subtract(self.theta_pred, self.theta_ref, out=self._work)
         np.abs(self._work, out=self._work)
         worst = self._work.max()
         if worst > self._path_tolerance_rad:
             i = int(self._work.argmax())
-            reason = (f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
-                      f"(safety.path_tolerance_rad = {self.safety['path_tolerance_rad']})")
-            if self.safety["path_tolerance_action"] == "fault":
-                self.fault(reason)
+            self.path_error = (f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
+                               f"(safety.path_tolerance_rad = {self._path_tolerance_rad})")
+            self._events |= EVENT_PATH_ERROR
+            if self._path_faults:
+                self.fault(self.path_error)
                 return True
-            self._abort_goal(reason)
             self.mode_machine.apply("finished")             # MOVING/TRACKING -> HOLD, here
-            self.move = None
-            self.run = None
-            self.track_start_s = None
+            self._end_motion()
             self._hold_here()
             self._hold_pose_torque(self.hold_angle, tau)
             return True
         return False
-
-    def _settle_check(self) -> None:
-        g = self.goal
-        if g is None or g.state is not GoalState.SETTLING:
-            return
-        np.subtract(self.theta, self.hold_angle, out=self._work)
-        np.abs(self._work, out=self._work)
-        if self._work.max() <= self._goal_tolerance_rad:
-            g.state = GoalState.REACHED
-        elif self.now_s > self._settle_until_s:
-            g.state = GoalState.NOT_REACHED
-            g.reason = (f"joint {int(self._work.argmax()) + 1} is {self._work.max():.4f} rad from the goal "
-                        f"{self.safety['goal_settle_time_s']} s after the move (safety.goal_tolerance_rad = "
-                        f"{self.safety['goal_tolerance_rad']})")

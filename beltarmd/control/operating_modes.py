@@ -56,6 +56,16 @@ WHY_NOT = {
 }
 
 
+def transition(mode: Mode, request: str) -> Mode:
+    """The mode ``request`` leads to from ``mode``, or GoalError with the reason it is refused."""
+    targets = TRANSITIONS.get(request)
+    if targets is None:
+        raise GoalError(f"unknown request {request!r}; known: {sorted(TRANSITIONS)}")
+    if mode not in targets:
+        raise GoalError(WHY_NOT.get((mode, request), f"cannot {request} while {mode.name}"))
+    return targets[mode]
+
+
 class ModeMachine:
     """The mode and the latched faults (a list of reasons, newest last, at most :data:`MAX_FAULTS`: the
     first ones and the newest; ``faults_dropped`` counts those between, until ``reset``)."""
@@ -70,12 +80,7 @@ class ModeMachine:
 
     def allowed(self, request: str) -> Mode:
         """The mode ``request`` would lead to, or GoalError with the reason it is refused (nothing changes)."""
-        targets = TRANSITIONS.get(request)
-        if targets is None:
-            raise GoalError(f"unknown request {request!r}; known: {sorted(TRANSITIONS)}")
-        if self.mode not in targets:
-            raise GoalError(WHY_NOT.get((self.mode, request), f"cannot {request} while {self.mode.name}"))
-        return targets[self.mode]
+        return transition(self.mode, request)
 
     def apply(self, request: str, reason: str | None = None) -> Mode:
         """Make the transition (GoalError if not allowed); ``reason`` is latched for estop/fault."""

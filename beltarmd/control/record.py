@@ -3,8 +3,8 @@
 Ruckig's InputParameter/OutputParameter discipline applied to our own core: the loop writes what it
 measured into the record (motor state, freshness, the simulator's truth when it has it, the tick's time),
 :meth:`beltarmd.control.controller.Controller.step` reads those fields and writes its outputs into the
-record (joint state, reference, desired joint torques, the full MIT command of every motor, mode, goal,
-flags), the motor bus encodes the command fields of all motors in one pass, the loop adds its timings, and
+record (joint state, reference, desired joint torques, the full MIT command of every motor, mode, flags),
+the goal supervisor the goal's id, the motor bus encodes the command fields of all motors in one pass, the loop adds its timings, and
 the state message published over zenoh is the record's bytes. ``status``, the recorder, the cosim log and
 the HIL checks read the same fields (:data:`TICK_DTYPE` by name, or :class:`TickRecord`'s views).
 

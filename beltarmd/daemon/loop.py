@@ -9,10 +9,10 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
    for t_k, and those still missing until all motors answered or ``reply_timeout_s`` after the send, on
    the real-time clock at most 0.4 periods after t_k (lock-step: the whole timeout)
 3. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
-4. ``Controller.estimate(record)``: the joint state; then, in the loop, the latched fault, the requests
-   queued from other threads and the safe-stop sequence (``_between_tick``); then
-   ``Controller.control(record)``: the control law and the MIT command (compute time = state in ->
-   commands ready)
+4. ``Controller.estimate(record)``: the joint state; then the latched fault, the requests queued from
+   other threads and the safe-stop sequence, each handed to the ``GoalSupervisor`` (``_between_tick``);
+   then ``Controller.control(record)``: the control law and the MIT command (compute time = state in ->
+   commands ready), its events to ``GoalSupervisor.after_control`` (the goal id into the record)
 5. send the MIT command (``Hardware.write``: all motors encoded in one pass from the record's
    command block as soon as it is ready; ``Hardware.flush`` at the fixed send phase t_k +
    ``control.send_phase_us``, or at once when the compute ended later; each command draws a reply,
@@ -54,7 +54,7 @@ from collections import deque
 
 import numpy as np
 
-from ..control.controller import Controller
+from ..control.supervisor import GoalSupervisor
 from ..control.operating_modes import Mode
 from ..control.record import FLAG_ENABLE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH, TickRecord
 from ..io.hardware import Hardware
@@ -117,7 +117,7 @@ class StopPhase(enum.Enum):
 
 
 class SafeStop:
-    """SIGTERM's sequence, one step per tick: :meth:`step` returns the request for the controller (or None)."""
+    """SIGTERM's sequence, one step per tick: :meth:`step` returns the request for the supervisor (or None)."""
 
     def __init__(self, hold_s: float):
         self.hold_s = hold_s
@@ -155,16 +155,18 @@ class Request:
 
 
 class ControlLoop:
-    """Runs ``controller`` against ``bus`` (the arm's :class:`~beltarmd.io.hardware.Hardware`: a MotorBus on
+    """Runs the control law of ``supervisor`` (its goals' requests between the law's estimate and control)
+    against ``bus`` (the arm's :class:`~beltarmd.io.hardware.Hardware`: a MotorBus on
     CAN; nothing else of it is used) at ``rate_hz``; ``publish(bytes)`` gets the state
     (the tick record's bytes). ``clock``: :class:`RealTimeClock` (default, ``spin_us``) or :class:`LockStepClock`."""
 
-    def __init__(self, controller: Controller, bus: Hardware, rate_hz: float, reply_timeout_s: float = 5e-4,
+    def __init__(self, supervisor: GoalSupervisor, bus: Hardware, rate_hz: float, reply_timeout_s: float = 5e-4,
                  publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
                  truth=None, spin_us: float = 0.0, clock=None, send_phase_us: float = 0.0):
         """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional;
         lock-step rigs: read every tick, as the commands go out)."""
-        self.controller = controller
+        self.supervisor = supervisor
+        self.controller = supervisor.law
         self.truth = truth
         self.bus = bus
         self.clock = clock if clock is not None else RealTimeClock(spin_us)
@@ -177,16 +179,16 @@ class ControlLoop:
         self.notifier = notifier
         self.stats = LoopStats(rate_hz)
         self.record = TickRecord()
-        self.faults = FaultMonitor(controller.safety, rate_hz, bus)
+        self.faults = FaultMonitor(supervisor.safety, rate_hz, bus)
         self.safe_stop = SafeStop(stop_hold_s)
         self.requests: deque[Request] = deque()
         self._stop_requested = False    # a plain flag: set from signal handlers, which may interrupt each other
         self.realtime: dict = {}
         n = len(self.record.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors the read waits for (all but in FAULT)
-        self._enable_ticks = controller.safety["enable_valid_reply_ticks"]
+        self._enable_ticks = supervisor.safety["enable_valid_reply_ticks"]
         # an enable waits this many ticks for valid replies before it is refused (safety.enable_wait_s)
-        self._enable_wait_ticks = max(2 * self._enable_ticks, int(round(controller.safety["enable_wait_s"] * rate_hz)))
+        self._enable_wait_ticks = max(2 * self._enable_ticks, int(round(supervisor.safety["enable_wait_s"] * rate_hz)))
         self._enable_waited = 0                         # ticks an enable has waited for the motors
         self.motors_answering = False                  # every motor answered validly enable_valid_reply_ticks in a row
         self._mu_step = np.zeros(n)
@@ -222,8 +224,8 @@ class ControlLoop:
         self.tick_count = 0
         self.on_first_tick = None      # called once after the first tick (READY=1)
         self.on_motors_answering = None   # called once, the first tick every motor has answered (ready)
-        self.on_goal_change = None     # called in the tick whose controller's goal (or its state) changed
-        self._goal_seen = self._goal_state_seen = None
+        self.on_goal_change = None     # called in the tick whose supervisor's goal record changed
+        self._goal_seen = None
 
     # ------------------------------------------------------------------ other threads
     def post(self, name: str, args: dict | None = None, timeout_s: float = 1.0) -> dict:
@@ -297,9 +299,9 @@ class ControlLoop:
             self.publish(rec.tobytes())
         if tick == 0 and self.on_first_tick is not None:
             self.on_first_tick()
-        goal = self.controller.goal
-        if goal is not self._goal_seen or (goal is not None and goal.state != self._goal_state_seen):
-            self._goal_seen, self._goal_state_seen = goal, (goal.state if goal is not None else None)
+        goal = self.supervisor.goal                 # immutable: a change is a new record
+        if goal is not self._goal_seen:
+            self._goal_seen = goal
             if self.on_goal_change is not None:
                 self.on_goal_change()
         if not self.motors_answering and tick % READY_CHECK_TICKS == 0 and self._all_answering():
@@ -427,7 +429,7 @@ class ControlLoop:
         c.estimate(rec)
         if self._fault_reason is not None or n_requests or self._stop_requested:
             self._between_tick()
-        c.control(rec)
+        rec.goal_id[0] = self.supervisor.after_control(c.control(rec))
         compute_us = (time.monotonic_ns() - t_in) * 1e-3
         # 3: the commands out at the send phase, or at once when the compute took longer (answered during
         # the wait for the next deadline)
@@ -478,10 +480,11 @@ class ControlLoop:
             np.less(self.faults.misses, self.faults.miss_ticks_limit, out=self._expect)
 
     def _between_tick(self) -> None:
-        """In the controller's step, once the tick's state is in: the fault found, the requests, the safe stop."""
-        c = self.controller
+        """Between the law's estimate and control, once the tick's state is in: the fault found, the
+        requests, the safe stop (each the supervisor's)."""
+        c, supervisor = self.controller, self.supervisor
         if self._fault_reason is not None:
-            c.fault(self._fault_reason)
+            supervisor.fault(self._fault_reason)
         for _ in range(self._n_requests):
             request = self.requests.popleft()
             if request.name == "enable" and c.mode is Mode.DISABLED and not self._motors_trusted(request):
@@ -491,7 +494,7 @@ class ControlLoop:
         if self._stop_requested:
             request = self.safe_stop.step(c.mode, c.now_s)
             if request is not None:
-                c.handle(*request)
+                supervisor.handle(*request)
 
     def _answering(self) -> None:
         self.motors_answering = True
@@ -532,7 +535,7 @@ class ControlLoop:
             if request.cancelled:
                 return
             try:
-                request.reply = self.controller.handle(request.name, request.args)
+                request.reply = self.supervisor.handle(request.name, request.args)
             except Exception as exc:   # a bug must not kill the loop: refuse the request, keep control
                 log.exception("request %s failed", request.name)
                 request.reply = {"ok": False, "reason": f"internal error: {exc!r}"}

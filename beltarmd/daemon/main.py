@@ -72,6 +72,7 @@ class Daemon:
     def __init__(self, config, sim: bool, fmu=None, listen=None, connect=None, realtime: bool = True,
                  record=None, adapter_latency_us: float = 0.0):
         from ..control.controller import Controller
+        from ..control.supervisor import GoalSupervisor
         from ..io.can.motors import MotorBus
         from ..model.arm import load_arm
         from ..planning.library import TrajectoryLibrary
@@ -104,7 +105,8 @@ class Daemon:
             if sim:                                   # switched on now, answering once it has booted
                 self.sim = self._start_sim(config, fmu, listen, connect, adapter_latency_us, loop_cpu)
             self.arm = load_arm(config)               # the physical arm (no planning inertia scaling)
-            self.controller = Controller(self.arm)
+            self.controller = Controller(self.arm)       # the law; goals: the supervisor
+            self.supervisor = GoalSupervisor(self.controller)
             if self.sim is not None:
                 self.sim.wait_ready()
             self.bus = MotorBus(config)
@@ -114,10 +116,10 @@ class Daemon:
                 log.warning("enable will be refused: %s", self.bus.calibration_refusal)
             self.controller.mode_machine.on_change = self.events.on_mode_change
             self.controller.mode_machine.on_note = self.events.on_note
-            self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
+            self.loop = ControlLoop(self.supervisor, self.bus, control["rate_hz"], control["reply_timeout_s"],
                                     state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
                                     spin_us=control["spin_us"], send_phase_us=control["send_phase_us"])
-            self.recorder = Recorder(config, self.controller)
+            self.recorder = Recorder(config, self.supervisor)
             self.loop.publish = self.recorder.tee(self.gateway.publish_state)
             if record:
                 self.recorder.start(record)
@@ -165,7 +167,7 @@ class Daemon:
         if name == "status":
             return self.status()
         if name == "goal":                  # what a client waiting for its goal polls: the goal record alone
-            goal = self.controller.goal
+            goal = self.supervisor.snapshot.goal
             return {"ok": True, "goal": goal.as_dict() if goal is not None else None}
         if name == "list":
             return {"ok": True, "trajectories": self.library.names(), "directory": str(self.library.directory)}
@@ -176,7 +178,7 @@ class Daemon:
         if name == "enable" and self.bus.calibration_refusal is not None:
             return {"ok": False, "reason": f"enable: {self.bus.calibration_refusal}"}
         if name == "run":                   # prepared by the gateway process (beltarmd.daemon.prepare)
-            refused = self.controller.cannot_run(args.get("feedback"))
+            refused = self.supervisor.cannot_run(args.get("feedback"))
             prepared = args.get("prepared")
             try:
                 run = read_prepared(prepared, self.gateway.prepared_dir) if isinstance(prepared, str) else None
@@ -190,7 +192,7 @@ class Daemon:
             args = {k: v for k, v in args.items() if k != "prepared"}
             args.update(trajectory=run["trajectory"], correction=run["correction"])
             try:                            # checked and its tracker built here, not in the loop's tick
-                args = self.controller.prepare_run(args)
+                args = self.supervisor.prepare_run(args)
             except GoalError as exc:
                 return {"ok": False, "reason": str(exc)}
         # an enable waits in the loop up to safety.enable_wait_s for the motors' valid replies
@@ -205,7 +207,7 @@ class Daemon:
         while not self._stopping.is_set():
             self._goal_changed.wait(GOAL_WATCH_S)
             self._goal_changed.clear()
-            goal = self.controller.goal
+            goal = self.supervisor.snapshot.goal
             now = None if goal is None else (goal.id, goal.state, self.gateway.restarts)
             if now != last:
                 last = now
@@ -243,9 +245,9 @@ class Daemon:
                 "received_s": received_s}
         if profile == "smooth" and tool is None:
             return self.loop.post("goto", {**goal, "duration_s": duration})
-        c = self.controller
+        c, law = self.supervisor, self.controller
         try:                                          # tool goals: inverse kinematics in the planner too
-            target = None if tool is not None else validate_joint_goal(args.get("joint_angle"), c.lower, c.upper)
+            target = None if tool is not None else validate_joint_goal(args.get("joint_angle"), law.lower, law.upper)
             planned = self.planner.plan(c.planned_goal_start(), target, profile, duration, received_s, tool)
         except GoalError as exc:
             return {"ok": False, "reason": str(exc)}
@@ -293,16 +295,18 @@ class Daemon:
         self.loop.request_stop()
 
     def status(self) -> dict:
-        c, loop = self.controller, self.loop
-        goal = c.goal.as_dict() if c.goal is not None else None
+        from ..control.record import FLAG_ENABLE
+        c, loop, snap = self.controller, self.loop, self.supervisor.snapshot
+        goal = snap.goal.as_dict() if snap.goal is not None else None
         rec = loop.record.snapshot()                  # the last tick's record, as the state stream has it
         health = self.bus.health(self.config["safety"]["enable_valid_reply_ticks"])
-        return {"ok": True, "arm_id": self.config.arm_id, "mode": c.mode.name, "motors_on": c.motors_on,
+        return {"ok": True, "arm_id": self.config.arm_id, "mode": snap.mode.name,
+                "motors_on": bool(rec["flags"] & FLAG_ENABLE),
                 "tick": int(rec["tick"]),
                 **{name: rec[name].tolist() for name in (
                     "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                     "motor_torque_cmd", "reference_joint_angle")},
-                "faults": list(c.mode_machine.faults), "goal": goal, "loop": loop.stats.summary(),
+                "faults": list(snap.faults), "goal": goal, "loop": loop.stats.summary(),
                 # "answering" once every motor has answered validly safety.enable_valid_reply_ticks ticks in
                 # a row (the daemon logs "ready" then); before, "waiting" (motor_replies names each one's state)
                 "motors": "answering" if loop.motors_answering else "waiting",
@@ -310,7 +314,7 @@ class Daemon:
                            "failed_solves": c.filter.failed_solves},
                 "bus": health.buses, "missing_replies": health.counters["missing"],
                 "bus_stats": health.counters, "gateway_messages_dropped": self.gateway.dropped,
-                "gateway_restarts": self.gateway.restarts, "faults_dropped": c.mode_machine.faults_dropped,
+                "gateway_restarts": self.gateway.restarts, "faults_dropped": snap.faults_dropped,
                 "motor_replies": [m.as_dict() for m in health.motors],
                 "realtime": loop.realtime, "simulated": self.sim is not None,
                 "calibration": {"file": None if self.config.calibration_file is None else str(self.config.calibration_file),

@@ -133,15 +133,16 @@ SCHEMAS = {
 class Recorder:
     """Records the daemon's run to MCAP between :meth:`start` and :meth:`stop` (see the module docstring).
 
-    ``controller`` (optional): the reference angles, goals and fault reasons come from it. ``source``
+    ``supervisor`` (optional, a :class:`~beltarmd.control.supervisor.GoalSupervisor`): the goals and fault
+    reasons come from its snapshot, the reference's lead from its law. ``source``
     says what ran (metadata): "beltarmd" (real-time loop) or "cosim" (lock-step, simulated time, no jitter).
     """
 
-    def __init__(self, config, controller=None, source: str = "beltarmd"):
+    def __init__(self, config, supervisor=None, source: str = "beltarmd"):
         self.config = config
         self.source = source
         self.arm_id = config.arm_id
-        self.controller = controller
+        self.supervisor = supervisor
         control = config["control"]
         capacity = 1
         while capacity < RING_SECONDS * control["rate_hz"]:
@@ -263,7 +264,7 @@ class Recorder:
             self._events.clear()
             self._last_mode = None
             self._last_goal = None
-            self._faults_seen = len(self.controller.mode_machine.faults) if self.controller is not None else 0
+            self._faults_seen = len(self.supervisor.snapshot.faults) if self.supervisor is not None else 0
             self._last_stamp = time.monotonic_ns()
             self._stop.clear()
             self._thread = threading.Thread(target=self._write_loop, name="beltarm-recorder", daemon=True)
@@ -293,7 +294,7 @@ class Recorder:
 
     def _meta(self) -> dict:
         from ..model.arm import load_arm
-        c = self.controller
+        c = self.supervisor.law if self.supervisor is not None else None
         arm = c.arm if c is not None else load_arm(self.config)
         return {"source": self.source, "arm_id": self.arm_id, "description_hash": self.config.description_hash,
                 "rate_hz": self.config["control"]["rate_hz"],
@@ -316,7 +317,7 @@ class Recorder:
 
     def _drain(self) -> None:
         self._write_states()
-        self._watch_controller()
+        self._watch_goals()
         self._write_truth()
         while self._events:
             topic, stamp, message = self._events.popleft()
@@ -372,21 +373,21 @@ class Recorder:
             self._write("state", stamp, message, sequence=message["seq"])
             self._last_stamp = stamp
 
-    def _watch_controller(self) -> None:
-        """Goals and faults as the controller has them now (stamped with the latest state)."""
-        c = self.controller
-        if c is None:
+    def _watch_goals(self) -> None:
+        """Goals and faults as the supervisor's snapshot has them now (stamped with the latest state)."""
+        if self.supervisor is None:
             return
-        goal = c.goal
+        snap = self.supervisor.snapshot
+        goal = snap.goal
         if goal is not None and (goal.id, goal.state) != self._last_goal:
             self._last_goal = (goal.id, goal.state)
             self._write("goal", self._last_stamp, {"stamp_ns": self._last_stamp, **goal.as_dict()})
-        faults = c.mode_machine.faults
+        faults = snap.faults
         if len(faults) < self._faults_seen:          # reset cleared them
             self._faults_seen = 0
         for reason in faults[self._faults_seen:]:
             self._write("fault", self._last_stamp, {"stamp_ns": self._last_stamp, "reason": reason,
-                                                    "mode": c.mode.name})
+                                                    "mode": snap.mode.name})
         self._faults_seen = len(faults)
 
     def _write(self, topic: str, stamp_ns: int, message: dict, sequence: int = 0) -> None:

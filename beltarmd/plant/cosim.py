@@ -177,6 +177,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     daemon does (:class:`~beltarmd.daemon.recorder.Recorder`), stamped in simulated time.
     """
     from ..control.controller import Controller
+    from ..control.supervisor import GoalSupervisor
     from ..daemon.recorder import Recorder
     from ..io.can.unixcan import UnixCanBus
     from ..sim.host import SimHost
@@ -201,9 +202,10 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         host.set_clock(clock.now_s(), REPLY_TIMEOUT_S)   # from now on only the co-simulation moves it
         lockstep = _LockStepHost(host, clock, dt, np.asarray(q0, float))
         controller = Controller(arm)
+        supervisor = GoalSupervisor(controller)
         bus = _LockStepMotorBus(config, buses, lockstep, stamp_offset_s=0.0)
-        recorder = Recorder(config, controller, source="cosim") if record is not None else None
-        loop = ControlLoop(controller, bus, rate, reply_timeout_s=REPLY_TIMEOUT_S,
+        recorder = Recorder(config, supervisor, source="cosim") if record is not None else None
+        loop = ControlLoop(supervisor, bus, rate, reply_timeout_s=REPLY_TIMEOUT_S,
                            publish=recorder.state if recorder else None, truth=lockstep, clock=clock,
                            send_phase_us=config["control"]["send_phase_us"])
         if recorder is not None:
@@ -236,11 +238,11 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
             elif run is not None and run.reply is not None and not run_over:
                 if not run.reply["ok"]:
                     raise BeltarmError(f"co-simulation: run refused: {run.reply['reason']}")
-                if controller.mode is Mode.FAULT or controller.goal.state in ("done", "aborted"):
+                if controller.mode is Mode.FAULT or supervisor.goal.state in ("done", "aborted"):
                     run_over = True
                     stop_at = min(max_ticks, k + tail_ticks)
         wall = time.perf_counter() - started
-        goal = controller.goal                      # as the session left it (the disable aborts an unfinished run)
+        goal = supervisor.goal                      # as the session left it (the disable aborts an unfinished run)
         goal_state, goal_reason = (goal.state, goal.reason) if goal is not None else ("", None)
         _ask(loop, requests, "disable", {})
         loop.tick()

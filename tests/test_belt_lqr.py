@@ -160,6 +160,20 @@ def test_gains_in_the_file_and_back(config, paper, tmp_path):
     assert load_trajectory(path, config).belt["belt_state"].shape == (n + 1, 29)
 
 
+def test_belt_gains_of_several_trajectories_on_two_workers(config, paper, tmp_path):
+    """`beltarm belt-gains A B --workers 2`: each file's gains exactly those solved in this process."""
+    pytest.importorskip("distributed")
+    shorts = [head(paper, 30), head(paper, 40)]
+    paths = [save_trajectory(tmp_path / f"short{i}.npz", s) for i, s in enumerate(shorts)]
+    proc = beltarm("belt-gains", *paths, "--workers", 2, "--json", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert [json.loads(line)["trajectory"] for line in proc.stdout.splitlines()] == list(map(str, paths))
+    for path, short in zip(paths, shorts):
+        here = with_belt_gains(config, short)
+        for k in BELT_KEYS:
+            np.testing.assert_array_equal(load_trajectory(path, config).belt[k], here.belt[k])
+
+
 def _running_controller(arm, traj):
     c = Controller(arm)
     rec = TickRecord()

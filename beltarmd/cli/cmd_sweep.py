@@ -12,9 +12,10 @@ memory), then one co-simulation per (trajectory, plant, variant) (``beltarmd.pla
 with ``--feedback belt_lqr``, errors against the plant's truth). Every task is deterministic, so the rows
 are the same whatever the worker count; they are sorted by trajectory, plant, variant.
 
-Scheduler: Dask's local multiprocessing scheduler with ``--workers N`` processes (default: the machine's
-cores); ``--scheduler tcp://HOST:PORT`` sends the graph to a ``dask.distributed`` scheduler, which needs the
-``distributed`` package (refused with that reason when it is not installed). A progress bar goes to stderr.
+Where the tasks run: ``beltarmd.cli.dask_tasks`` (``--workers N``: a ``dask.distributed.LocalCluster`` of N
+worker processes on 127.0.0.1, default the machine's cores, 1 the synchronous scheduler in this process;
+``--scheduler tcp://HOST:PORT``: the ``dask scheduler`` there; the plant FMUs are built in a temporary
+directory of this machine that every worker must see). A progress bar goes to stderr (``--quiet`` none).
 
 ``--json`` prints ``{"rows": [{"trajectory", "plant", "variant", "rms_mrad", "final_mrad",
 "residual_mrad", "max_motor_torque_Nm", ...}], "wall_s", "workers"}``; a row's figure that a run did not
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import shutil
 import subprocess
@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from ..errors import BeltarmError
+from . import dask_tasks
 
 PLANT = re.compile(r"^(nominal|kmu|payload)(\d+(?:\.\d*)?)?$")
 
@@ -45,10 +46,7 @@ def add_parser(p):
                    help="nominal, kmuF (every belt's stiffness x F), payloadF (payload F kg); default nominal")
     p.add_argument("--variants", metavar="FILE.json",
                    help="a JSON list of BeltWeights overrides (default: one variant, the defaults)")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=int, default=None,
-                       help="local worker processes (default: the machine's cores)")
-    where.add_argument("--scheduler", metavar="ADDR", help="a dask.distributed scheduler, tcp://HOST:PORT")
+    dask_tasks.add_options(p)
     p.add_argument("--config", help="arm description YAML (default: config/beltarm.yaml)")
     p.add_argument("--json", action="store_true", help="one JSON object: rows, wall_s, workers")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -149,45 +147,19 @@ def cosim_row(config_path, trajectory, name: str, plant: str, variant: int, fmu)
 
 def sweep_graph(config_path, names: list[str], plants: list, variants: list[dict], directory: str, row=None):
     """The rows as one list of dask.delayed tasks (FMUs and belt gains shared by the runs that use them);
-    ``row`` (default :func:`cosim_row`, same arguments) makes each row."""
+    ``row`` (default :func:`cosim_row`, same arguments) makes each row. Each task's key is its function and
+    a hash of its arguments: two sweeps on one scheduler share only the tasks that are the same."""
     row = row or cosim_row
     from dask import delayed
-    fmus = {label: delayed(build_plant, pure=True)(config_path, what, factor, directory,
-                                                    dask_key_name=f"fmu-{label}")
+    fmus = {label: delayed(build_plant, pure=True)(config_path, what, factor, directory)
             for label, what, factor in plants}
     rows = []
     for name in names:
         for i, weights in enumerate(variants):
-            traj = delayed(belt_trajectory, pure=True)(config_path, name, weights, dask_key_name=f"gains-{name}-{i}")
+            traj = delayed(belt_trajectory, pure=True)(config_path, name, weights)
             for label, _, _ in plants:
-                rows.append(delayed(row, pure=True)(config_path, traj, name, label, i, fmus[label],
-                                                    dask_key_name=f"cosim-{name}-{label}-{i}"))
+                rows.append(delayed(row, pure=True)(config_path, traj, name, label, i, fmus[label]))
     return rows
-
-
-def compute(tasks: list, workers: int | None, scheduler: str | None, progress: bool):
-    """Run the tasks: a dask.distributed Client at ``scheduler``, else the local processes scheduler."""
-    import dask
-    if scheduler is not None:
-        try:
-            from distributed import Client, progress as distributed_progress
-        except ImportError:
-            raise BeltarmError(f"--scheduler {scheduler}: dask.distributed is not installed (pip install "
-                               "distributed); use --workers N for the local scheduler") from None
-        with Client(scheduler) as client:
-            futures = client.compute(tasks)
-            if progress:
-                distributed_progress(futures)
-            return client.gather(futures), len(client.scheduler_info().get("workers", {}))
-    workers = workers or os.cpu_count() or 1
-    if workers < 1:
-        raise BeltarmError("--workers must be at least 1")
-    kwargs = {"scheduler": "synchronous"} if workers == 1 else {"scheduler": "processes", "num_workers": workers}
-    if progress:
-        from dask.diagnostics import ProgressBar
-        with ProgressBar(dt=1.0, out=sys.stderr):
-            return list(dask.compute(*tasks, **kwargs)), workers
-    return list(dask.compute(*tasks, **kwargs)), workers
 
 
 def sweep(config_path, names, plants, variants, workers=None, scheduler=None, progress=False, row=None) -> dict:
@@ -204,8 +176,8 @@ def sweep(config_path, names, plants, variants, workers=None, scheduler=None, pr
     directory = tempfile.mkdtemp(prefix="beltarm-sweep-")
     t0 = time.perf_counter()
     try:
-        rows, used = compute(sweep_graph(config_path, names, plants, variants, directory, row), workers,
-                             scheduler, progress)
+        rows, used = dask_tasks.compute(sweep_graph(config_path, names, plants, variants, directory, row),
+                                        workers, scheduler, progress)
     finally:
         shutil.rmtree(directory, ignore_errors=True)
     order = {label: i for i, (label, _, _) in enumerate(plants)}

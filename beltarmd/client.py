@@ -42,6 +42,7 @@ from pathlib import Path
 
 import zenoh
 
+from .description.sections import ENABLE_WAIT_MAX_S
 from .errors import BeltarmError, ConfigError
 from .queries import COMMANDS
 from .io.zenoh_interface import JSON_ENCODING, STATE_DTYPE, decode_state, key, open_session, session_config
@@ -50,7 +51,6 @@ from .io.zenoh_security import certificate_common_name, check_endpoints, tls_lin
 DEFAULT_ENDPOINT = "local"    # the daemon's default listener: a socket only this user reaches (zenoh_interface.local_socket)
 FINAL_GOAL_STATES = ("reached", "not_reached", "done", "aborted")
 EARLY_POLL_S = 0.2                  # a wait polls its goal this often until shortly before its expected end
-ENABLE_WAIT_MAX_S = 5.0             # the most safety.enable_wait_s may be: an enable's query waits that much longer
 ZENOH_TIMEOUT = "Timeout"           # the error zenoh ends a query with when no reply came within its timeout
 
 

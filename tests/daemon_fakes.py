@@ -18,7 +18,7 @@ class RigidArmBus:
         self.q = np.zeros(4) if q0 is None else np.array(q0, dtype=float)
         self.v = np.zeros(4)
         self.dt, self.substeps, self.limit = dt, substeps, torque_limit
-        self.names = [m["name"] for m in arm.config["motors"]]
+        self.names = [m.name for m in arm.config.motors]
         self.state = Measurement.empty(4)
         self.valid_ticks = np.zeros(4, dtype=np.int64)
         self.enabled = False

@@ -27,8 +27,8 @@ REPLY_LEAD = 0.9                            # a tick's host clock: this much of 
 
 
 def _nodes(config, runtime_dir: str, clock) -> dict:
-    return {name: UnixCanBus(bus["channel"], bus["bitrate"], runtime_dir=runtime_dir, on_wire=False, clock=clock)
-            for name, bus in config["buses"].items()}
+    return {name: UnixCanBus(bus.channel, bus.bitrate, runtime_dir=runtime_dir, on_wire=False, clock=clock)
+            for name, bus in config.buses.items()}
 
 
 class Rig:
@@ -45,7 +45,7 @@ class Rig:
     def __init__(self, config, q0=(0.0, 0.0, 0.0, 0.0), period_s: float | None = None, start_ns: int | None = None,
                  **host_kwargs):
         self.config = config
-        self.period_s = float(period_s if period_s is not None else 1.0 / config["control"]["rate_hz"])
+        self.period_s = float(period_s if period_s is not None else 1.0 / config.control.rate_hz)
         self.runtime_dir = tempfile.mkdtemp(prefix="beltarm-rig-")
         self.host = SimHost(config, interface="unixcan", initial_joint_angles=list(map(float, q0)),
                             runtime_dir=self.runtime_dir, **host_kwargs)
@@ -155,8 +155,8 @@ class LockStep:
     that starts at ``q0`` (default: the config's ``sim.initial_joint_angles_rad``); ``sim`` is its host."""
 
     def __init__(self, config, q0=None, reply_timeout_s=REPLY_TIMEOUT_S):
-        q0 = np.asarray(config["sim"]["initial_joint_angles_rad"] if q0 is None else q0, float)
-        rate = config["control"]["rate_hz"]
+        q0 = np.asarray(config.sim.initial_joint_angles_rad if q0 is None else q0, float)
+        rate = config.control.rate_hz
         self.runtime_dir = tempfile.mkdtemp(prefix="beltarm-lockstep-")
         clock = LockStepClock(LOCKSTEP_START_NS)
         self.sim = SimHost(config, interface="unixcan", initial_joint_angles=list(map(float, q0)),

@@ -7,12 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from beltarmd.description import sections as sec
 from beltarmd.description.config import BUILTIN_MOTOR_TYPES
 from beltarmd.io.can import mit
 from beltarmd.io.can.mit import MitCodec, MitRanges
 
 # AK80-6 V2 ranges, the usual reference for MIT frames: p +-12.5 rad, v +-50 rad/s, kp 0..500, kd 0..5, t +-12 Nm
-AK = MitCodec.from_config(BUILTIN_MOTOR_TYPES["ak80-6-v2"])
+AK = MitCodec.from_config(sec.build(sec.MotorTypeConfig, BUILTIN_MOTOR_TYPES["ak80-6-v2"]))
 
 
 def command(codec, *values):
@@ -131,8 +132,8 @@ def test_round_trip_within_half_a_quantum(p, v, kp, kd, t):
 def test_codecs_follow_the_config_types(config):
     codecs = mit.codecs_for(config)
     assert len(codecs) == 4
-    for codec, motor in zip(codecs, config["motors"]):
-        assert list(codec.ranges.p_range) == config["motor_types"][motor["type"]]["p_range"]
+    for codec, motor in zip(codecs, config.motors):
+        assert list(codec.ranges.p_range) == list(config.motor_types[motor.type].p_range)
 
 
 def test_firmware_truncation_of_replies():

@@ -18,11 +18,11 @@ ZEROS = np.zeros(4)
 @pytest.fixture
 def rig(config):
     """(MotorBus, {bus name: the motors' side of that bus}, codecs) on fresh virtual channels."""
-    channels = {name: f"test-{name}-{uuid.uuid4().hex[:8]}" for name in config["buses"]}
+    channels = {name: f"test-{name}-{uuid.uuid4().hex[:8]}" for name in config.buses}
     buses = open_buses(config, channels, "virtual")
     peers = {name: can.Bus(interface="virtual", channel=ch) for name, ch in channels.items()}
     mb = MotorBus(config, buses)
-    codecs = [MitCodec.from_config(config["motor_types"][m["type"]]) for m in config["motors"]]
+    codecs = [MitCodec.from_config(config.motor_types[m.type]) for m in config.motors]
     yield mb, peers, codecs
     mb.close()
     for bus in list(buses.values()) + list(peers.values()):
@@ -37,18 +37,18 @@ def reply(codec, motor_id, p, v=0.0, t=0.0, dlc=7, arbitration_id=0):
 
 
 def answer_all(config, peers, codecs, positions, skip=(), dlc=7):
-    for i, m in enumerate(config["motors"]):
+    for i, m in enumerate(config.motors):
         if i not in skip:
-            peers[m["bus"]].send(reply(codecs[i], m["can_id"], positions[i], dlc=dlc))
+            peers[m.bus].send(reply(codecs[i], m.can_id, positions[i], dlc=dlc))
 
 
 def test_commands_reach_each_motor_on_its_bus(config, rig):
     mb, peers, codecs = rig
     p = np.array([0.1, -0.2, 0.3, -0.4])
     mb.send_commands(p, ZEROS + 1.0, ZEROS + 10.0, ZEROS + 0.5, ZEROS - 0.25)
-    for i, m in enumerate(config["motors"]):
-        msg = peers[m["bus"]].recv(1.0)
-        assert msg.arbitration_id == m["can_id"] and msg.dlc == 8
+    for i, m in enumerate(config.motors):
+        msg = peers[m.bus].recv(1.0)
+        assert msg.arbitration_id == m.can_id and msg.dlc == 8
         got = codecs[i].decode_command(msg.data)
         quanta = list(codecs[i].quanta().values())   # p, v, kp, kd, t
         for value, want, q in zip(got, (p[i], 1.0, 10.0, 0.5, -0.25), quanta):
@@ -64,8 +64,8 @@ def test_replies_matched_by_id_and_timestamped(config, rig):
     before = time.monotonic()
     # answer in reverse order: matching is by the id in byte 0
     for i in reversed(range(4)):
-        m = config["motors"][i]
-        peers[m["bus"]].send(reply(codecs[i], m["can_id"], positions[i], v=float(i), t=0.5))
+        m = config.motors[i]
+        peers[m.bus].send(reply(codecs[i], m.can_id, positions[i], v=float(i), t=0.5))
     state = mb.read(time.monotonic() + 1.0)
     assert state.fresh.all()
     np.testing.assert_allclose(state.position, positions, atol=codecs[0].p.quantum)
@@ -87,10 +87,10 @@ def test_eight_byte_firmware_reports_temperature(write_config):
         for m in data["motors"]:
             m["type"] = "ak"
     config = load_config(write_config(edit))
-    channels = {name: f"test-{name}-{uuid.uuid4().hex[:8]}" for name in config["buses"]}
+    channels = {name: f"test-{name}-{uuid.uuid4().hex[:8]}" for name in config.buses}
     buses = open_buses(config, channels, "virtual")
     peers = {name: can.Bus(interface="virtual", channel=ch) for name, ch in channels.items()}
-    codecs = [MitCodec.from_config(config["motor_types"]["ak"])] * 4
+    codecs = [MitCodec.from_config(config.motor_types["ak"])] * 4
     try:
         with MotorBus(config, buses) as mb:
             mb.send_commands(ZEROS, ZEROS, ZEROS, ZEROS, ZEROS)
@@ -269,7 +269,7 @@ def test_special_frames_to_every_motor(config, rig):
     for name, msgs in got.items():
         assert all(bytes(m.data) == ENTER_MOTOR_MODE for m in msgs)
         assert sorted(m.arbitration_id for m in msgs) == sorted(
-            mm["can_id"] for mm in config["motors"] if mm["bus"] == name)
+            mm.can_id for mm in config.motors if mm.bus == name)
     answer_all(config, peers, codecs, [0.1] * 4)
     assert mb.read(time.monotonic() + 1.0).fresh.all()
     mb.set_zero()
@@ -332,7 +332,7 @@ def test_write_of_the_record_block_is_send_commands(config):
     rec.motor_torque_cmd[:] = [0.5, -0.5, 1.0, 0.0]
     frames = []
     for send in ("block", "rows"):
-        buses = {name: can.Bus(interface="virtual", channel=f"rec-{send}-{name}") for name in config["buses"]}
+        buses = {name: can.Bus(interface="virtual", channel=f"rec-{send}-{name}") for name in config.buses}
         mb = MotorBus(config, buses)
         if send == "block":
             mb.write(rec.command)

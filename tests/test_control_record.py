@@ -49,9 +49,9 @@ def test_step_reads_inp_and_writes_out_only(arm):
     # motor angle predicted at the command's time (at rest: the measured one), kd = the motors' damping
     # about v_des = S theta_dot_ref (= 0 holding), t_ff = the filtered motor torques
     np.testing.assert_allclose(out.motor_angle_cmd, inp.motor_angle, atol=1e-12)
-    np.testing.assert_array_equal(out.motor_kp, arm.config["control"]["motor_stiffness_Nm_rad"])
+    np.testing.assert_array_equal(out.motor_kp, arm.config.control.motor_stiffness_Nm_rad)
     assert out.motor_kp.any()
-    np.testing.assert_array_equal(out.motor_kd, arm.config["control"]["motor_damping_Nms_rad"])
+    np.testing.assert_array_equal(out.motor_kd, arm.config.control.motor_damping_Nms_rad)
     np.testing.assert_allclose(out.motor_velocity_cmd, 0.0)
     np.testing.assert_allclose(out.reference_joint_angle, theta, atol=1e-12)   # holds where it was enabled
     # HOLD at the pose it was enabled at: t_ff carries gravity, tau = S^T zeta

@@ -70,7 +70,7 @@ def test_run_refusals_name_the_problem(arm):
     traj.joint_angle[10, 1] = 3.5
     assert "leaves joint 2's limits" in c.handle("run", {"trajectory": traj})["reason"]
     fast = make_trajectory(arm)
-    v_max = arm.config["motor_types"][arm.config["motors"][1]["type"]]["v_range"][1]
+    v_max = arm.config.motor_types[arm.config.motors[1].type].v_range[1]
     fast.joint_velocity[3, 1] = v_max / 4.5 + 5.0      # motor 2 = theta_1 + 4.5 theta_2: beyond its range
     assert "beyond its protocol range" in c.handle("run", {"trajectory": fast})["reason"]
     coarse = make_trajectory(arm)

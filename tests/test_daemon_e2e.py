@@ -33,7 +33,7 @@ def free_endpoint() -> str:
 
 def small_trajectory(arm, path, q0, qf):
     """A jerk-limited move as a joint-space trajectory file: inverse-dynamics feed-forward, PD gains."""
-    move = JerkLimitedMoves(arm.config["control"]).plan(q0, np.zeros(4), np.zeros(4), qf)
+    move = JerkLimitedMoves(arm.config.control).plan(q0, np.zeros(4), np.zeros(4), qf)
     dt = 1e-3
     n = int(np.ceil(move.duration_s / dt)) + 50
     q, v, a = np.zeros((n + 1, 4)), np.zeros((n + 1, 4)), np.zeros((n + 1, 4))
@@ -41,8 +41,8 @@ def small_trajectory(arm, path, q0, qf):
         move.sample(k * dt, q[k], v[k], a[k])
     data = arm.model.createData()
     tau = np.array([pin.rnea(arm.model, data, q[k], v[k], a[k]) for k in range(n)])
-    control = arm.config["control"]
-    gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
+    control = arm.config.control
+    gain = np.hstack([np.diag(control.hold_kp_Nm_rad), np.diag(control.hold_kd_Nms_rad)])
     traj = Trajectory(time=np.arange(n + 1) * dt, joint_angle=q, joint_velocity=v, joint_torque=tau,
                       motor_torque=arm.transmission.motor_torques(tau), feedback_gain=np.broadcast_to(gain, (n, 4, 8)),
                       gain_space="joint", meta={"description_hash": arm.config.description_hash,

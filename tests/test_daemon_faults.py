@@ -26,7 +26,7 @@ class Bus:
 
 @pytest.fixture
 def monitor(config):
-    return FaultMonitor(config["safety"], 1000.0, Bus())
+    return FaultMonitor(config.safety, 1000.0, Bus())
 
 
 def on_record():
@@ -62,8 +62,8 @@ def test_a_silent_motor_after_the_ticks_and_the_time(config, monitor):
     assert run(monitor, rec, 1, t0) == []              # its last reply: at t0
     rec.motor_fresh[2] = 0
     found = run(monitor, rec, 50, t0 + 1e-3)
-    limit = config["safety"]["missing_reply_ticks"]
-    spans = int(np.ceil(config["safety"]["missing_reply_time_s"] / 1e-3))
+    limit = config.safety.missing_reply_ticks
+    spans = int(np.ceil(config.safety.missing_reply_time_s / 1e-3))
     k, reason = found[0]
     # silent for `limit` ticks spanning `spans` ms since its last reply (the float sum may round up a tick)
     assert k + 1 in (max(limit, spans), max(limit, spans) + 1) and reason.startswith("motor m3: no reply for")
@@ -78,7 +78,7 @@ def test_a_stall_of_the_process_is_not_a_silent_motor(config, monitor):
 
 def test_lossy_motor_faults_at_the_end_of_the_window(config, monitor):
     rec = on_record()
-    window = int(config["safety"]["reply_loss_window_s"] * 1000)
+    window = int(config.safety.reply_loss_window_s * 1000)
     reasons, t0 = [], time.monotonic()
     for k in range(window):
         rec.motor_fresh[3] = 0 if k % 2 else 1      # half lost, never silent long
@@ -92,10 +92,10 @@ def test_error_code_temperature_overrun_streak(config, monitor):
     rec.motor_error[1] = 7
     assert check(monitor, rec, 0.0) == "motor m2 reports error code 7"
     rec.motor_error[1] = 0
-    rec.motor_temperature[3] = config["safety"]["max_motor_temperature_C"] + 5
+    rec.motor_temperature[3] = config.safety.max_motor_temperature_C + 5
     assert check(monitor, rec, 0.001).startswith("motor m4 at ")
     rec.motor_temperature[3] = np.nan                 # unknown is no fault
-    rec.overrun_streak[0] = config["safety"]["overrun_streak_limit"]
+    rec.overrun_streak[0] = config.safety.overrun_streak_limit
     assert "deadlines missed in a row" in check(monitor, rec, 0.002)
 
 

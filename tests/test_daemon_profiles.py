@@ -55,14 +55,14 @@ def test_energy_goto_is_planned_tracked_and_reported(client, config):
     assert done["state"] == "reached", done
     assert done["plan"] == plan                                      # status carries the plan too
     assert done["report"]["max_motor_torque_Nm"] <= 6.0 + 1e-9       # the commanded |zeta|, every tick
-    np.testing.assert_allclose(client.status()["joint_angle"], goal, atol=config["safety"]["goal_tolerance_rad"])
+    np.testing.assert_allclose(client.status()["joint_angle"], goal, atol=config.safety.goal_tolerance_rad)
 
 
 def test_time_goto_is_shorter_than_the_smooth_move(client, config):
     ready(client)
     start = np.array(client.status()["reference_joint_angle"])
     goal = np.array([-0.6, 0.4, -0.5, -0.4])
-    smooth = JerkLimitedMoves(config["control"]).plan(start, np.zeros(4), np.zeros(4), goal).duration_s
+    smooth = JerkLimitedMoves(config.control).plan(start, np.zeros(4), np.zeros(4), goal).duration_s
     reply = client.goto(goal.tolist(), profile="time")
     assert reply["ok"] and reply["plan"]["used"] == "time", reply
     assert reply["plan"]["planned_duration_s"] < 0.8 * smooth

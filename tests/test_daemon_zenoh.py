@@ -21,14 +21,14 @@ def free_endpoint() -> str:
 
 
 def test_session_config_keeps_multicast_off_and_endpoints_explicit(config):
-    conf = session_config(config["zenoh"], listen=["tcp/127.0.0.1:7999"])
+    conf = session_config(config.zenoh, listen=["tcp/127.0.0.1:7999"])
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
     assert json.loads(conf.get_json("mode")) == "peer"
     with pytest.raises(ConfigError, match="only tcp"):
-        session_config(config["zenoh"], connect=["udp/224.0.0.224:7446"])
+        session_config(config.zenoh, connect=["udp/224.0.0.224:7446"])
     with pytest.raises(ConfigError, match="multicast"):
-        session_config({**config["zenoh"], "multicast_scouting": True})
+        session_config({**config.zenoh, "multicast_scouting": True})
 
 
 def state_record(stamp_ns=0, seq=1, tick=0, mode=1) -> TickRecord:

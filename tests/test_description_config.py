@@ -13,7 +13,7 @@ from conftest import DEFAULT_CONFIG, REPO
 
 def test_default_config_loads(config):
     assert config.arm_id == "arm1"
-    assert [m["can_id"] for m in config["motors"]] == [1, 2, 3, 4]
+    assert [m.can_id for m in config.motors] == [1, 2, 3, 4]
     assert config.torque_limits_Nm == [6.0] * 4
     assert config.urdf_path.name == "beltarm.urdf"
     assert len(config.description_hash) == 64
@@ -117,8 +117,8 @@ def test_extends_overrides_a_base_config(tmp_path):
                      "  can1: {interface: socketcan, channel: vcan1, bitrate: 1000000}\n"
                      "control: {rate_hz: 250}\n")
     base, cfg = load_config(DEFAULT_CONFIG), load_config(child)
-    assert cfg["buses"]["can0"]["channel"] == "vcan0" and cfg["control"]["rate_hz"] == 250
-    assert cfg["control"]["hold_kp_Nm_rad"] == base["control"]["hold_kp_Nm_rad"]  # mappings merge
+    assert cfg.buses["can0"].channel == "vcan0" and cfg.control.rate_hz == 250
+    assert cfg.control.hold_kp_Nm_rad == base.control.hold_kp_Nm_rad  # mappings merge
     assert cfg.urdf_path == base.urdf_path  # paths stay relative to the file that names them
     assert cfg.description_hash == base.description_hash
     child.write_text(f"extends: {DEFAULT_CONFIG}\ncontrol: {{rate_hz: fast}}\n")

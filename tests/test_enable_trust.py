@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from beltarmd.description.config import load_config
 from beltarmd.control.operating_modes import Mode
 from beltarmd.planning.library import load_trajectory
 from sim_support import LockStep
@@ -27,9 +28,9 @@ def test_enable_waits_for_valid_replies_then_holds(rig):
 def test_the_voltage_byte_reaches_the_tick_record(rig, config, monkeypatch):
     """7-byte replies (bgkatz-7): the supply voltage is in the record, so in the state stream and recordings."""
     rig.ticks(5)
-    np.testing.assert_allclose(rig.loop.record.motor_voltage, config["sim"]["supply_voltage_V"], atol=0.2)
-    monkeypatch.setitem(config["sim"], "supply_voltage_V", 21.5)     # another arm's supply
-    other = LockStep(config, [0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(rig.loop.record.motor_voltage, config.sim.supply_voltage_V, atol=0.2)
+    other = LockStep(load_config(config.path, overrides={"sim": {"supply_voltage_V": 21.5}}),   # another arm's supply
+                      [0.0, 0.0, 0.0, 0.0])
     try:
         other.ticks(3)
         np.testing.assert_allclose(other.loop.record.motor_voltage, 21.5, atol=0.2)
@@ -38,7 +39,7 @@ def test_the_voltage_byte_reaches_the_tick_record(rig, config, monkeypatch):
 
 
 def test_enable_refused_naming_a_silent_motor(config, monkeypatch):
-    monkeypatch.setitem(config["safety"], "enable_wait_s", 0.1)       # refused after 100 ticks of waiting
+    config = load_config(config.path, overrides={"safety": {"enable_wait_s": 0.1}})       # refused after 100 ticks of waiting
     rig = LockStep(config, [0.0, 0.0, 0.0, 0.0], reply_timeout_s=0.05)   # a silent motor costs the deadline
     try:
         rig.sim.set_faults({"silent_motors": [2]})
@@ -56,7 +57,7 @@ def test_enable_refused_naming_a_silent_motor(config, monkeypatch):
 
 
 def test_enable_refused_naming_rejected_replies_never_no_reply(config, monkeypatch):
-    monkeypatch.setitem(config["safety"], "enable_wait_s", 0.1)
+    config = load_config(config.path, overrides={"safety": {"enable_wait_s": 0.1}})
     rig = LockStep(config, [0.0, 0.0, 0.0, 0.0])
     try:
         _refused_naming_rejected_replies(rig)
@@ -74,7 +75,7 @@ def _refused_naming_rejected_replies(rig):
 
 @pytest.mark.parametrize("name", ["paper_joint", "paper_actuation", "fast_actuation_0p5s"])
 def test_estop_reset_enable_from_the_end_pose_holds_or_refuses_with_the_reason(config, name, monkeypatch):
-    monkeypatch.setitem(config["safety"], "enable_wait_s", 0.1)
+    config = load_config(config.path, overrides={"safety": {"enable_wait_s": 0.1}})
     path = config.trajectory_dir / f"{name}.npz"
     if not path.exists():
         pytest.skip(f"{path} not in the library")
@@ -83,7 +84,7 @@ def test_estop_reset_enable_from_the_end_pose_holds_or_refuses_with_the_reason(c
     try:
         assert rig.ask("enable")["mode"] == "HOLD"
         assert rig.ask("estop", {"reason": "test"})["mode"] == "FAULT"
-        rig.ticks(int(1.5 * config["control"]["rate_hz"]))     # damping, motors off; the arm falls onto its stops
+        rig.ticks(int(1.5 * config.control.rate_hz))     # damping, motors off; the arm falls onto its stops
         truth = rig.sim.truth()["joint_angle"]
         assert np.isfinite(truth).all()
         assert rig.ask("reset")["mode"] == "DISABLED"
@@ -102,7 +103,7 @@ def test_ready_once_every_motor_answered_and_enable_waits_for_a_booting_motor(co
     """A motor silent at first (booting) and answering a little later: the loop says "answering" only once
     every motor answered validly safety.enable_valid_reply_ticks ticks in a row, and an enable asked before
     that waits for it (safety.enable_wait_s, 2 s by default) instead of refusing."""
-    assert config["safety"]["enable_wait_s"] == 2.0
+    assert config.safety.enable_wait_s == 2.0
     rig = LockStep(config, [0.0, 0.0, 0.0, 0.0], reply_timeout_s=0.05)
     called = []
     rig.loop.on_motors_answering = lambda: called.append(rig.loop.tick_count)

@@ -58,11 +58,11 @@ def test_start_values_come_from_the_config(fmu, arm, config, tmp_path):
     variables = {v.name: v for v in read_model_description(str(fmu)).modelVariables}
     for i in N:
         assert float(variables[f"belt_stiffness_{i}"].start) == pytest.approx(arm.K_mu[i - 1], rel=1e-12)
-        motor = config["motors"][i - 1]
-        assert float(variables[f"rotor_inertia_{i}"].start) == motor["rotor_inertia_kgm2"]
-        assert float(variables[f"motor_viscous_friction_{i}"].start) == motor["viscous_friction_Nms"]
+        motor = config.motors[i - 1]
+        assert float(variables[f"rotor_inertia_{i}"].start) == motor.rotor_inertia_kgm2
+        assert float(variables[f"motor_viscous_friction_{i}"].start) == motor.viscous_friction_Nms
         assert float(variables[f"motor_torque_limit_{i}"].start) == 6.0
-    assert float(variables["payload_mass"].start) == config["robot"]["payload_kg"]
+    assert float(variables["payload_mass"].start) == config.robot.payload_kg
     light = build_fmu(config, payload_kg=0.25, output=tmp_path / "light.fmu")
     light_vars = {v.name: v for v in read_model_description(str(light)).modelVariables}
     assert float(light_vars["payload_mass"].start) == 0.25

@@ -35,7 +35,7 @@ def test_law_inside_matches_the_law_held_over_short_steps_outside(fmu, config):
         p_des = mu0 + np.array([0.05, -0.04, 0.03, 0.1])      # a step in every motor's set-point
         inside.set({**dict(zip(_names("motor_stiffness"), kp)), **dict(zip(_names("motor_damping"), kd)),
                     **dict(zip(_names("motor_position_setpoint"), p_des)), **dict(zip(_names("motor_torque"), t_ff))})
-        limit = np.array([m["torque_limit_Nm"] for m in config["motors"]])
+        limit = np.array([m.torque_limit_Nm for m in config.motors])
         applied_outside = []
         for _ in range(500):                                  # 0.5 s in 1 ms steps
             inside.step(1e-3)
@@ -58,7 +58,7 @@ def test_law_inside_matches_the_law_held_over_short_steps_outside(fmu, config):
 
 
 def test_saturation_and_no_gains_is_the_torque_input(fmu, config):
-    limit = config["motors"][0]["torque_limit_Nm"]
+    limit = config.motors[0].torque_limit_Nm
     with PlantFMU(fmu, _start()) as plant:
         plant.set({"motor_torque_1": 100.0, "motor_torque_2": 0.5})
         plant.step(1e-3)
@@ -69,7 +69,7 @@ def test_saturation_and_no_gains_is_the_torque_input(fmu, config):
 def test_the_stiffest_protocol_gains_stay_stable(fmu, config):
     """kd = 5 Nm s/rad (the MIT range's top) on a 1.2e-4 kg m^2 rotor: kd/J = 42 000 1/s; one RK4 step of
     1 ms would diverge, the FMU shortens its sub-step for the gains."""
-    kd_max = config["motor_types"]["beltarm-6nm"]["kd_range"][1]
+    kd_max = config.motor_types["beltarm-6nm"].kd_range[1]
     with PlantFMU(fmu, _start()) as plant:
         mu0 = plant.get(_names("motor_angle"))
         plant.set({**dict(zip(_names("motor_damping"), [kd_max] * N)), **dict(zip(_names("motor_stiffness"), [50.0] * N)),
@@ -78,7 +78,7 @@ def test_the_stiffest_protocol_gains_stay_stable(fmu, config):
             plant.step(1e-3)
         substeps = plant.get(["substeps"])[0]
         mu = plant.get(_names("motor_angle"))
-    J = config["motors"][0]["rotor_inertia_kgm2"]
+    J = config.motors[0].rotor_inertia_kgm2
     assert substeps >= kd_max / J * 1e-3 / 2.5                  # short enough for RK4 at kd/J
     assert np.all(np.isfinite(mu)) and np.all(np.abs(mu - mu0) < 0.05)
 

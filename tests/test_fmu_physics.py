@@ -81,7 +81,7 @@ def test_stiff_belts_follow_the_rigid_dynamics(fmu, arm, config):
     theta0 = np.array([0.3, -0.4, 0.5, 0.0])
     pulse = np.array([0.6, 0.4, 0.15, 0.08])  # Nm for 50 ms, then nothing
     dt, steps, t_pulse = 1e-3, 300, 0.05
-    rotor = np.array([m["rotor_inertia_kgm2"] for m in config["motors"]])
+    rotor = np.array([m.rotor_inertia_kgm2 for m in config.motors])
     t = np.arange(steps + 1) * dt
     reference = _rigid_reference(arm, theta0, lambda s: pulse if s < t_pulse - 1e-12 else np.zeros(4), rotor,
                                  t, [0.0, t_pulse, t[-1]])[:, :4]

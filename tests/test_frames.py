@@ -29,7 +29,7 @@ def test_config_trajectory_and_arrays_come_back_equal():
                "numpy_scalar": np.float64(2.5), "tuple": (1, 2), "int_keys": {1: "a", 2: {"b": [1.0]}},
                "dollar": {"$array": "not an array"}}
     back = unpack(pack(message))
-    assert back["config"].data == config.data and back["config"].path == config.path
+    assert back["config"].to_dict() == config.to_dict() and back["config"].control == config.control and back["config"].path == config.path
     assert back["config"].description_hash == config.description_hash
     for field in ("time", "joint_angle", "joint_velocity", "joint_torque", "motor_torque", "feedback_gain"):
         assert np.array_equal(getattr(back["trajectory"], field), getattr(traj, field)), field

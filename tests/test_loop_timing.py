@@ -96,8 +96,8 @@ def test_a_period_the_motors_can_timeout_cannot_cover_twice_is_refused(write_con
     for timeout_s in (0.25, 0.0):
         cfg = load_config(write_config(lambda d: (d["control"].update(rate_hz=50.0),
                                                   d.update(motor_types={"beltarm-6nm": {"can_timeout_s": timeout_s}}))))
-        motor_type = cfg["motor_types"]["beltarm-6nm"]
-        assert motor_type["can_timeout_s"] == timeout_s and motor_type["V_MAX"] == 200.0 and motor_type["firmware"] == "bgkatz-7"
+        motor_type = cfg.motor_types["beltarm-6nm"]
+        assert motor_type.can_timeout_s == timeout_s and motor_type.V_MAX == 200.0 and motor_type.firmware == "bgkatz-7"
 
 
 def test_the_belt_observer_predicts_across_missed_deadlines(config, monkeypatch):

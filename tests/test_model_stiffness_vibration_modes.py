@@ -1,6 +1,8 @@
 """Belt stiffness (eq. 14, eq. 8) and the modal analysis (Fig. 5)."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -13,15 +15,15 @@ K_THETA_BUILD = np.array([[17623, 1402, 213, 0], [1402, 5566, 213, 0], [213, 213
 
 
 def test_single_belt_is_kappa_over_length():
-    assert chain_longitudinal_stiffness([{"kappa_N": 2000.0, "free_length_m": 0.5}]) == pytest.approx(4000.0)
+    assert chain_longitudinal_stiffness([SimpleNamespace(kappa_N=2000.0, free_length_m=0.5)]) == pytest.approx(4000.0)
 
 
 def test_two_stage_chain_by_hand():
     # belt 2 carries twice the force of belt 1 (r_in/r_out = 2), so its compliance counts four times
-    stages = [{"kappa_N": 1000.0, "free_length_m": 1.0},
-              {"kappa_N": 1000.0, "free_length_m": 1.0, "r_in_m": 0.02, "r_out_m": 0.01}]
+    stages = [SimpleNamespace(kappa_N=1000.0, free_length_m=1.0),
+              SimpleNamespace(kappa_N=1000.0, free_length_m=1.0, r_in_m=0.02, r_out_m=0.01)]
     assert chain_longitudinal_stiffness(stages) == pytest.approx(1000.0 / 5.0)
-    chain = {"motor_radius_m": 0.01, "stages": stages}
+    chain = SimpleNamespace(motor_radius_m=0.01, stages=stages)
     assert actuation_stiffness([chain])[0] == pytest.approx(0.01 ** 2 * 200.0)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from beltarmd.description import sections as sec
 from beltarmd.description.belt_graph import BeltGraph
 from beltarmd.errors import ConfigError
 from beltarmd.model.transmission import (Transmission, gear_ratios_from_teeth,
@@ -13,7 +14,7 @@ S_T_BUILD = np.array([[6, 1, 1, 1], [0, 4.5, 1, 1], [0, 0, 1, 1], [0, 0, 1, -1]]
 
 
 def test_structure_matrix_from_teeth_is_exactly_the_papers(config):
-    g = gear_ratios_from_teeth(config["transmission"]["teeth"])
+    g = gear_ratios_from_teeth(config.transmission.teeth)
     np.testing.assert_allclose(g, [1 / 6, 2 / 9, 1, 1, 1, 1], rtol=0, atol=1e-15)
     np.testing.assert_array_equal(structure_matrix_from_gear_ratios(g).T, S_T_BUILD)
 
@@ -31,7 +32,7 @@ def graph(bodies, belts, motors, joints, bevels=(), axes=None):
                                  "teeth_input": 1.0, "teeth_output": 1.0} for c, i1, i2, k, o in bevels],
         "motor_bodies": motors, "joint_bodies": joints, "teeth": {},
     }
-    return BeltGraph.from_config(section)
+    return BeltGraph.from_config(sec.build(sec.TransmissionConfig, section))
 
 
 def test_plain_serial_1to1_chain():

@@ -33,7 +33,7 @@ def test_plan_json_and_output_file(tmp_path, config):
     assert traj.gain_space == "joint" and traj.n_intervals == 60
     assert traj.meta["task"] == {"q0": [0, 1, 0, 0], "qf": [-0.5, 0.5, 0.3, 0], "tf": 0.3, "dt": 0.005}
     assert traj.meta["cost"] == pytest.approx(summary["cost"])
-    assert traj.meta["ee_inertia_scale"] == config["robot"]["ee_inertia_scale"]
+    assert traj.meta["ee_inertia_scale"] == config.robot.ee_inertia_scale
 
 
 def test_plan_quiet_and_options(tmp_path):

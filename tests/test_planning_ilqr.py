@@ -15,7 +15,7 @@ from beltarmd.planning.problem import PAPER_TASK, Task, plan
 @pytest.fixture(scope="module")
 def planning_arm(config):
     from beltarmd.model.arm import load_arm
-    return load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"])
+    return load_arm(config, ee_inertia_scale=config.robot.ee_inertia_scale)
 
 
 @pytest.fixture(scope="module")

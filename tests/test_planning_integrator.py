@@ -12,7 +12,7 @@ from beltarmd.planning.integrator import rk4_derivatives, rk4_step, rollout
 @pytest.fixture(scope="module")
 def planning_arm(config):
     from beltarmd.model.arm import load_arm
-    return load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"])
+    return load_arm(config, ee_inertia_scale=config.robot.ee_inertia_scale)
 
 
 def central_difference(dyn, x, u, h, eps=1e-6):

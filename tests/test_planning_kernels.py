@@ -19,7 +19,7 @@ pytestmark = pytest.mark.skipif(not kernels.available(), reason="the compiled ke
 @pytest.fixture(scope="module")
 def planning_arm(config):
     from beltarmd.model.arm import load_arm
-    return load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"])
+    return load_arm(config, ee_inertia_scale=config.robot.ee_inertia_scale)
 
 
 def test_the_arm_is_a_chain_the_kernels_handle(planning_arm, arm):

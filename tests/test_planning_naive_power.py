@@ -12,7 +12,7 @@ from beltarmd.planning.power import plot_power, power_analysis
 @pytest.fixture(scope="module")
 def planning_arm(config):
     from beltarmd.model.arm import load_arm
-    return load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"])
+    return load_arm(config, ee_inertia_scale=config.robot.ee_inertia_scale)
 
 
 def test_bang_bang_reaches_the_goal_at_rest_and_torques_are_inverse_dynamics(planning_arm):

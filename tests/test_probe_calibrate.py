@@ -62,8 +62,8 @@ class InProcess:
     def __init__(self, config, bus_config=None):
         self.runtime_dir = tempfile.mkdtemp(prefix="beltarm-bringup-")
         self.sim = SimHost(config, interface="unixcan", runtime_dir=self.runtime_dir).start()
-        self.buses = {name: UnixCanBus(bus["channel"], bus["bitrate"], runtime_dir=self.runtime_dir)
-                      for name, bus in config["buses"].items()}
+        self.buses = {name: UnixCanBus(bus.channel, bus.bitrate, runtime_dir=self.runtime_dir)
+                      for name, bus in config.buses.items()}
         bus_config = bus_config or config              # what the commands believe the motors are
         self.session = bringup.Session(bus_config, bus=MotorBus(bus_config, self.buses, check_load=False,
                                                                 encoder_frame=True))

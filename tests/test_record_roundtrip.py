@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from beltarmd.description.config import load_config
 from beltarmd.io.zenoh_interface import STATE_DTYPE
 from beltarmd.control.controller import Controller
 from beltarmd.control.operating_modes import Mode
@@ -162,7 +163,7 @@ def test_a_recorder_behind_drops_the_oldest_states(arm, config, tmp_path, monkey
 
 
 def test_recorder_refusals(config, tmp_path, monkeypatch):
-    monkeypatch.setitem(config.data["control"], "recording_dir", str(tmp_path))   # the record query's directory
+    config = load_config(config.path, overrides={"control": {"recording_dir": str(tmp_path)}})   # the record query's directory
     rec = Recorder(config)
     assert rec.command({"action": "stop"}) == {"ok": False, "reason": "record stop: not recording"}
     assert "recordings end in .mcap" in rec.command({"action": "start", "path": "x.txt"})["reason"]

@@ -27,8 +27,8 @@ def _config(tmp_path, extra: str = ""):
 
 def test_the_default_listens_on_a_socket_of_this_users_own():
     config = load_config(DEFAULT)
-    assert config["zenoh"]["listen"] == ["local"] and not config["security"]["allow_open"]
-    assert daemon_session_extra(config, config["zenoh"]["listen"], []) == {}
+    assert config.zenoh.listen == ("local",) and not config.security.allow_open
+    assert daemon_session_extra(config, config.zenoh.listen, []) == {}
 
 
 @pytest.fixture
@@ -66,7 +66,7 @@ def test_another_user_cannot_reach_the_default_daemon(local_dir):
     nobody pre-created for us is refused before the daemon would listen in it."""
     from beltarmd.io.zenoh_interface import open_session, session_config
     config = load_config(DEFAULT)
-    session = open_session(session_config(config["zenoh"]), "test")
+    session = open_session(session_config(config.zenoh), "test")
     try:
         path = str(local_dir / "zenoh.sock")
         probe = ("import socket, sys\ns = socket.socket(socket.AF_UNIX)\ntry:\n    s.connect(sys.argv[1])\n"

@@ -6,15 +6,20 @@ import os
 import pytest
 
 from beltarmd.daemon.recorder import Recorder, open_recording
+from beltarmd.description.config import load_config
 from beltarmd.errors import BeltarmError
 
 
 @pytest.fixture
-def recording_dir(config, tmp_path, monkeypatch):
+def recording_dir(tmp_path):
     d = tmp_path / "recordings"
     d.mkdir()
-    monkeypatch.setitem(config.data["control"], "recording_dir", str(d))
     return d
+
+
+@pytest.fixture
+def config(config, recording_dir):
+    return load_config(config.path, overrides={"control": {"recording_dir": str(recording_dir)}})
 
 
 @pytest.mark.parametrize("name", ["../escape.mcap", "sub/run.mcap", "/etc/beltarm.mcap", "..", ".", ".hidden.mcap",
@@ -45,7 +50,7 @@ def test_record_never_follows_a_symlink_nor_overwrites(config, recording_dir, tm
 
 
 def test_record_directory_is_not_created(config, tmp_path, monkeypatch):
-    monkeypatch.setitem(config.data["control"], "recording_dir", str(tmp_path / "missing" / "dir"))
+    config = load_config(config.path, overrides={"control": {"recording_dir": str(tmp_path / "missing" / "dir")}})
     reply = Recorder(config).command({"action": "start", "path": "run.mcap"})
     assert reply["ok"] is False and "not created" in reply["reason"]
     assert not (tmp_path / "missing").exists()

@@ -34,10 +34,10 @@ def quantisation_bound(arm, codecs, q, kp, kd):
 
 
 def test_motor_pd_holds_a_pose_against_gravity_for_2_s(config, arm):
-    rate = config["control"]["rate_hz"]
+    rate = config.control.rate_hz
     mu_des, zeta_ff = gravity_hold(arm, POSE)
     assert np.abs(zeta_ff).min() > 0.1          # gravity really loads the motors at this pose
-    codecs = [MitCodec.from_config(config["motor_types"][m["type"]]) for m in config["motors"]]
+    codecs = [MitCodec.from_config(config.motor_types[m.type]) for m in config.motors]
     kp_sent = np.array([c.kp.decode(round(k * c.kp.to_int)) for c, k in zip(codecs, KP)])
     bound = quantisation_bound(arm, codecs, POSE, kp_sent, KD)
     rig = Rig(config, POSE)
@@ -110,7 +110,7 @@ def test_stiff_motor_damping_is_sub_stepped(config, arm):
         truth = rig.truth()
         # the last integration (from the previous command's end to the last one's, split at the grid) in
         # sub-steps of h kd / J <= 2.5
-        J = min(m["rotor_inertia_kgm2"] for m in config["motors"])
+        J = min(m.rotor_inertia_kgm2 for m in config.motors)
         last = np.diff(np.unique(rig.records[:, 0])[-2:])[0]   # (the two buses' motors sample at the same instants)
         assert last > 0 and rig.substeps() >= np.floor(last * kd.max() / (2.5 * J))
         # v_des = 0 is no code point: kd times half a velocity quantum (0.049 rad/s on +-200 rad/s) is a

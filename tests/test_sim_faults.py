@@ -73,7 +73,7 @@ def test_plant_time_waits_for_the_first_command_then_follows_the_idle_bus(config
         clock = rig.host.plant_clock()
         assert clock["started"] and rig.counters["idle_steps"] == 0
         rig.idle(0.1)                                  # the controller went quiet: the plant follows the clock
-        grid = 1.0 / config["control"]["rate_hz"]
+        grid = 1.0 / config.control.rate_hz
         behind = rig.host.plant_clock()["time"]
         expected = np.floor((rig.now_s - IDLE_HORIZON_S - clock["start_monotonic_s"]) / grid + 1e-9) * grid
         assert behind == pytest.approx(expected, abs=1e-9) and behind > 0.09
@@ -205,8 +205,8 @@ def test_truth_and_faults_on_zenoh(config, held):
 
     rig, hold = held
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    publisher = zenoh.open(session_config(config["zenoh"], mode="peer", listen=[endpoint], connect=[]))
-    client = zenoh.open(session_config(config["zenoh"], mode="peer", listen=[], connect=[endpoint]))
+    publisher = zenoh.open(session_config(config.zenoh, mode="peer", listen=[endpoint], connect=[]))
+    client = zenoh.open(session_config(config.zenoh, mode="peer", listen=[], connect=[endpoint]))
     try:
         key = rig.host.publish_truth(publisher)
         assert key == truth_key(config.arm_id) == f"beltarm/{config.arm_id}/sim/truth"

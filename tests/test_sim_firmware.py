@@ -2,16 +2,18 @@
 the CAN timeout, the encoder's power-up reading."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 
+from beltarmd.description import sections as sec
 from beltarmd.description.config import BUILTIN_MOTOR_TYPES
 from beltarmd.io.can import mit
 from beltarmd.io.can.mit import MitCodec
 from beltarmd.sim.firmware import MotorFirmware, encoder_offsets, float_to_uint, pack_reply
 
-TYPE = BUILTIN_MOTOR_TYPES["beltarm-6nm"]          # bgkatz-7, P_MAX 25, V_MAX 200, +-8 Nm
+TYPE = sec.build(sec.MotorTypeConfig, BUILTIN_MOTOR_TYPES["beltarm-6nm"])          # bgkatz-7, P_MAX 25, V_MAX 200, +-8 Nm
 CODEC = MitCodec.from_config(TYPE)
 
 
@@ -67,7 +69,7 @@ def test_can_timeout_makes_the_motor_limp_and_zero_disables_it():
     assert fw.torque(0.0, 1.0, 6.0) == 0.0 and fw.timeouts == 1         # past 25 ms: kp, kd, t_ff zeroed
     fw.command(command, 0.0)
     assert fw.torque(0.5, 0.0, 6.0) == pytest.approx(2.0, abs=0.1)     # the next command applies again
-    never = MotorFirmware({**TYPE, "can_timeout_s": 0.0}, CODEC, None)
+    never = MotorFirmware(dataclasses.replace(TYPE, can_timeout_s=0.0), CODEC, None)
     never.special("enter", 0.0)
     never.command(command, 0.0)
     never.advance(10.0)

@@ -105,20 +105,20 @@ class Session:
         self.host = SimHost(config, interface="unixcan", runtime_dir=self.runtime_dir)
         plant.install(self.host)
         self.host.start()
-        self.nodes = {name: UnixCanBus(bus["channel"], bus["bitrate"], runtime_dir=self.runtime_dir,
-                                       clock=lambda: self.t) for name, bus in config["buses"].items()}
+        self.nodes = {name: UnixCanBus(bus.channel, bus.bitrate, runtime_dir=self.runtime_dir,
+                                       clock=lambda: self.t) for name, bus in config.buses.items()}
         self.host.set_clock(self.t)
         self.sent = []            # (bus, stamp, can id, data, motor)
         self.replies = []         # (bus, end stamp, data)
         self._last = {name: 0.0 for name in self.nodes}
-        self.motor_bus = [m["bus"] for m in config["motors"]]
+        self.motor_bus = [m.bus for m in config.motors]
 
     def send(self, motor: int, data: bytes, stamp: float) -> None:
         bus = self.motor_bus[motor]
         self.t = stamp
         stamp = max(stamp, self._last[bus] + 1e-9)   # as the node stamps: strictly increasing
         self._last[bus] = stamp
-        can_id = self.config["motors"][motor]["can_id"]
+        can_id = self.config.motors[motor].can_id
         self.nodes[bus].send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
         self.sent.append((bus, stamp, can_id, bytes(data), motor))
 
@@ -146,9 +146,9 @@ def wire_times(config, sent, replies):
     the lowest id first (ties: the earlier); a motor's reply arrives at its command's end. Returns
     [(motor, command end, reply end)] in command order per motor, from the sent frames and the replies' bytes."""
     out = []
-    reply_id = config["can"]["reply_can_id"]
-    for bus, spec in config["buses"].items():
-        bitrate = spec["bitrate"]
+    reply_id = config.can.reply_can_id
+    for bus, spec in config.buses.items():
+        bitrate = spec.bitrate
         reply_data = {}
         for name, _, data in replies:
             if name == bus:
@@ -227,7 +227,7 @@ MU0 = np.array([0.1, -0.2, 0.3, 0.0])
 
 def run_schedule(config, rounds, rng_seed=0):
     """Enable, then ``rounds`` [(t, [(motor, lateness)])] of random commands; returns the session's record."""
-    codec = MitCodec.from_config(config["motor_types"][config["motors"][0]["type"]])
+    codec = MitCodec.from_config(config.motor_types[config.motors[0].type])
     rng = np.random.default_rng(rng_seed)
     plant = RigidPlant(J, MU0, np.zeros(4))
     session = Session(config, plant)
@@ -263,7 +263,7 @@ def check_against_analytic(config, session, records, codec):
     switches = {i: [(acts(end, start), law) for end, law in raw[i]] for i in range(4)}
     model = Analytic(J, MU0, np.zeros(4), switches, start)
     # every reply: the plant at its command's end, before that command applies
-    replies = {i: [r for r in session.replies if r[2][0] == config["motors"][i]["can_id"]] for i in range(4)}
+    replies = {i: [r for r in session.replies if r[2][0] == config.motors[i].can_id] for i in range(4)}
     q_p, q_v, q_t = codec.p.quantum, codec.v.quantum, codec.t.quantum
     checked = 0
     for motor in range(4):
@@ -355,10 +355,10 @@ def variant_config(write_config, variant, seed, flipped):
 @pytest.mark.parametrize("seed,flipped", [(None, []), (7, [2])])
 def test_reply_bytes_are_the_firmware_reference_of_the_sampled_plant(write_config, variant, seed, flipped):
     config = variant_config(write_config, variant, seed, flipped)
-    mtype = config["motor_types"]["tested"]
+    mtype = config.motor_types["tested"]
     codec = MitCodec.from_config(mtype)
-    p_max, v_max = mtype["p_range"][1], mtype["v_range"][1]
-    timeout = mtype["can_timeout_s"]
+    p_max, v_max = mtype.p_range[1], mtype.v_range[1]
+    timeout = mtype.can_timeout_s
     assert FIRMWARE_VARIANTS[variant].reply_bytes == {"bgkatz-6": 6, "bgkatz-7": 7, "cubemars-8": 8}[variant]
     # m1 beyond +P_MAX (its position wraps), m2 coasting beyond -V_MAX (its velocity wraps)
     mu0 = np.array([p_max + 5.0, 0.2, -0.4, 1.0])
@@ -394,12 +394,12 @@ def test_reply_bytes_are_the_firmware_reference_of_the_sampled_plant(write_confi
         session.close()
     assert counters["timeouts"] >= 1
     offsets = encoder_offsets(seed, 4) if seed is not None else [None] * 4
-    voltage, temperature = config["sim"]["supply_voltage_V"], config["sim"]["temperature_C"]
+    voltage, temperature = config.sim.supply_voltage_V, config.sim.temperature_C
     n_bytes = FIRMWARE_VARIANTS[variant].reply_bytes
     wrapped = {"p": False, "v": False}
-    for i, m in enumerate(config["motors"]):
+    for i, m in enumerate(config.motors):
         fw = MotorFirmware(mtype, codec, offsets[i], -1 if i in flipped else 1)
-        replies = [r[2] for r in session.replies if r[2][0] == m["can_id"]]
+        replies = [r[2] for r in session.replies if r[2][0] == m.can_id]
         samples = records[records[:, 26] == i]
         assert len(replies) == len(frames[i])
         pre = len(frames[i]) - len(samples)          # answered before the plant started: its initial state
@@ -412,9 +412,9 @@ def test_reply_bytes_are_the_firmware_reference_of_the_sampled_plant(write_confi
                 plant_t, mu, dmu = row[0], row[13 + i], row[17 + i]
             fw.advance(plant_t - last_t)
             last_t = plant_t
-            torque = fw.torque(mu, dmu, m["torque_limit_Nm"])
+            torque = fw.torque(mu, dmu, m.torque_limit_Nm)
             expected = bytearray(8)
-            pack_reply(expected, m["can_id"], fw.reading(mu), fw.velocity(dmu), torque, codec, n_bytes,
+            pack_reply(expected, m.can_id, fw.reading(mu), fw.velocity(dmu), torque, codec, n_bytes,
                        voltage_V=voltage, temperature_C=temperature)
             assert reply == bytes(expected[:n_bytes]), (variant, i, k, reply.hex(), expected[:n_bytes].hex())
             wrapped["p"] |= abs(fw.reading(mu)) > p_max

@@ -345,5 +345,5 @@ def test_sessions_use_no_shared_memory(config):
     import json
 
     from beltarmd.io.zenoh_interface import session_config
-    conf = session_config(config["zenoh"], listen=["tcp/127.0.0.1:7999"])
+    conf = session_config(config.zenoh, listen=["tcp/127.0.0.1:7999"])
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False

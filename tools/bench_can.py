@@ -55,16 +55,16 @@ def bench_codec(codec: MitCodec, n: int) -> dict:
 
 def bench_motorbus_alone(config, ticks: int) -> dict:
     """MotorBus with the replies already queued by a peer that plays the motors."""
-    channels = {name: f"bench-{name}-{uuid.uuid4().hex[:6]}" for name in config["buses"]}
+    channels = {name: f"bench-{name}-{uuid.uuid4().hex[:6]}" for name in config.buses}
     buses = open_buses(config, channels, "virtual")
     peers = {name: can.Bus(interface="virtual", channel=ch) for name, ch in channels.items()}
     mb = MotorBus(config, buses)
     codecs = mb.codecs
     replies = []
-    for i, m in enumerate(config["motors"]):   # in the reply length of each motor's firmware
+    for i, m in enumerate(config.motors):   # in the reply length of each motor's firmware
         data = bytearray(8)
-        pack_reply(data, m["can_id"], 0.1, 0.0, 0.2, codecs[i], mb.reply_bytes[i], 24.0)
-        replies.append((peers[m["bus"]], can.Message(arbitration_id=0, is_extended_id=False,
+        pack_reply(data, m.can_id, 0.1, 0.0, 0.2, codecs[i], mb.reply_bytes[i], 24.0)
+        replies.append((peers[m.bus], can.Message(arbitration_id=0, is_extended_id=False,
                                                      data=data[:mb.reply_bytes[i]])))
     p = np.full(4, 0.1)
     z = np.zeros(4)
@@ -102,10 +102,10 @@ def bench_with_sim(config, ticks: int) -> dict:
     kp, kd, zero = np.array([20.0, 20.0, 10.0, 10.0]), np.array([0.05, 0.05, 0.03, 0.03]), np.zeros(4)
     runtime_dir = tempfile.mkdtemp(prefix="beltarm-bench-")
     sim = SimHost(config, interface="unixcan", initial_joint_angles=list(q), runtime_dir=runtime_dir).start()
-    buses = {name: UnixCanBus(bus["channel"], bus["bitrate"], runtime_dir=runtime_dir)
-             for name, bus in config["buses"].items()}
+    buses = {name: UnixCanBus(bus.channel, bus.bitrate, runtime_dir=runtime_dir)
+             for name, bus in config.buses.items()}
     mb = MotorBus(config, buses)
-    period = 1.0 / config["control"]["rate_hz"]
+    period = 1.0 / config.control.rate_hz
     mb.enable()
     mb.read(time.monotonic() + 0.5)
     tick_s = []
@@ -147,9 +147,9 @@ def quantisation(config) -> dict:
     arm = load_arm(config)
     S_inv = arm.transmission.S_inv
     out = {}
-    for m in config["motors"]:
-        out[m["name"]] = MitCodec.from_config(config["motor_types"][m["type"]]).quanta()
-    q_p = np.array([out[m["name"]]["position"] for m in config["motors"]])
+    for m in config.motors:
+        out[m.name] = MitCodec.from_config(config.motor_types[m.type]).quanta()
+    q_p = np.array([out[m.name]["position"] for m in config.motors])
     out["joint_angle_per_reply_quantum_rad"] = (np.abs(S_inv) @ q_p).tolist()      # worst case
     out["joint_angle_per_command_half_quantum_rad"] = (np.abs(S_inv) @ (q_p / 2)).tolist()
     return out
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     config = load_config(args.config)
     result = {
-        "codec": bench_codec(MitCodec.from_config(config["motor_types"][config["motors"][0]["type"]]), 20000),
+        "codec": bench_codec(MitCodec.from_config(config.motor_types[config.motors[0].type]), 20000),
         "motorbus_alone": bench_motorbus_alone(config, args.ticks),
         "with_simulated_arm": bench_with_sim(config, args.ticks),
         "bus_loads": [b.as_dict() for b in bus_loads(config)],
@@ -190,8 +190,8 @@ def main(argv=None) -> int:
         print(f"bus {b['name']}: {b['frames_per_tick']} frames per tick at {b['rate_hz']:g} Hz, "
               f"{b['bitrate'] / 1e6:g} Mbit/s: load {100 * b['load_nominal']:.1f} % .. {100 * b['load']:.1f} % worst case")
     q = result["quantisation"]
-    m1 = q[config["motors"][0]["name"]]
-    print(f"quantum ({config['motors'][0]['type']}): position {m1['position']:.3g} rad, "
+    m1 = q[config.motors[0].name]
+    print(f"quantum ({config.motors[0].type}): position {m1['position']:.3g} rad, "
           f"velocity {m1['velocity']:.3g} rad/s, kp {m1['kp']:.3g} Nm/rad, kd {m1['kd']:.3g} Nms/rad, "
           f"torque {m1['torque']:.3g} Nm; commands round (error <= 1/2 quantum), replies truncate like the "
           f"firmware (< 1 quantum)")

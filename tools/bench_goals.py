@@ -82,8 +82,8 @@ VENV_BIN = Path(sys.executable).parent
 
 
 def goal_pairs(config, n: int, seed: int):
-    lower = np.array(config["control"]["joint_lower_rad"]) * 0.8
-    upper = np.array(config["control"]["joint_upper_rad"]) * 0.8
+    lower = np.array(config.control.joint_lower_rad) * 0.8
+    upper = np.array(config.control.joint_upper_rad) * 0.8
     rng = np.random.default_rng(seed)
     return [(rng.uniform(lower, upper), rng.uniform(lower, upper)) for _ in range(n)]
 
@@ -442,7 +442,7 @@ def main(argv=None) -> int:
         print(dumps(out), flush=True)
         return 0
     from beltarmd.daemon.realtime import loop_core
-    core, priority = loop_core(config["control"]["cpu"]), config["control"]["realtime_priority"]
+    core, priority = loop_core(config.control.cpu), config.control.realtime_priority
     floor_before = cyclictest(FLOOR_S, priority, core)
     if args.hog:
         with Hog(core) as hog:

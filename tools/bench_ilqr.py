@@ -137,7 +137,7 @@ def main() -> None:
                         help="also our solver with its Python loops (the compiled kernels' reference), same run")
     args = parser.parse_args()
     cfg = load_config()
-    arm = load_arm(cfg, ee_inertia_scale=cfg["robot"]["ee_inertia_scale"])
+    arm = load_arm(cfg, ee_inertia_scale=cfg.robot.ee_inertia_scale)
     print(f"crocoddyl {crocoddyl.__version__}; ee_inertia_scale {arm.ee_inertia_scale}, payload {arm.payload_kg} kg")
     for space in args.space:
         bench_space(arm, space, args.repeat, args.profile, args.python_kernels)

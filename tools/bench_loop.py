@@ -447,13 +447,13 @@ def run_no_sim(seconds: float) -> dict:
 
     config = load_config()
     arm = load_arm(config)
-    control = config["control"]
-    loop = ControlLoop(Controller(arm), RigidArmBus(arm), control["rate_hz"], publish=lambda payload: None,
-                       spin_us=control["spin_us"])
+    control = config.control
+    loop = ControlLoop(Controller(arm), RigidArmBus(arm), control.rate_hz, publish=lambda payload: None,
+                       spin_us=control.spin_us)
 
     def client_side():
         try:   # like the daemon's other threads: one preempted while holding the GIL would stall the loop
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, control["realtime_priority"] - 10)))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, control.realtime_priority - 10)))
         except OSError:
             pass
         loop.post("enable")
@@ -466,8 +466,8 @@ def run_no_sim(seconds: float) -> dict:
 
     threading.Thread(target=client_side, daemon=True).start()
     t0, cpu0 = time.monotonic(), time.thread_time()
-    loop.run(realtime={"priority": control["realtime_priority"], "cpu": control["cpu"],
-                       "lock_memory": control["lock_memory"]})
+    loop.run(realtime={"priority": control.realtime_priority, "cpu": control.cpu,
+                       "lock_memory": control.lock_memory})
     elapsed, cpu = time.monotonic() - t0, time.thread_time() - cpu0
     spin = loop.clock.spun_ns * 1e-9
     return {"loop": loop.stats.summary(), "realtime": loop.realtime,
@@ -482,7 +482,7 @@ def run_condition(condition: str, args, control: dict) -> dict:
 
     from beltarmd.daemon.realtime import loop_core
 
-    core, priority = loop_core(control["cpu"]), control["realtime_priority"]
+    core, priority = loop_core(control.cpu), control.realtime_priority
     hog = Hog(core) if condition == "hog" else nullcontext()
     with hog:
         before = cyclictest(args.duration, priority, core) if not args.no_floor else {"error": "--no-floor"}
@@ -572,7 +572,7 @@ def main(argv=None) -> int:
         if not args.json:
             print_figures(results[-1])
     machine = {"cpus": os.cpu_count(), "load_avg": os.getloadavg(), "no_sim": args.no_sim,
-               "spin_us": control["spin_us"], "duration_s": args.duration}
+               "spin_us": control.spin_us, "duration_s": args.duration}
     if args.json:
         print(json.dumps({"conditions": results, "machine": machine}))
     else:

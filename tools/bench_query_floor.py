@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     from beltarmd.io.zenoh_interface import open_session, session_config
 
     config = load_config()
-    core, priority = loop_core(config["control"]["cpu"]), config["control"]["realtime_priority"]
+    core, priority = loop_core(config.control.cpu), config.control.realtime_priority
     floor_before = cyclictest(FLOOR_S, priority, core)
     others = set(os.sched_getaffinity(0)) - {core}
     if others:                                    # both ends off the loop's core, as the gateway and a client

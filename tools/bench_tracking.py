@@ -81,9 +81,7 @@ PERTURBATIONS = {"K_mu x0.8": ("K_mu", 0.8), "K_mu x1.2": ("K_mu", 1.2),
 
 
 def with_control(config: ArmConfig, **control) -> ArmConfig:
-    data = copy.deepcopy(config.data)
-    data["control"].update(control)
-    return ArmConfig(config.path, data, config.description_hash)
+    return load_config(config.path, overrides={"control": control})
 
 
 def perturbed_fmu(config: ArmConfig, what: str, factor: float, directory: Path) -> Path:
@@ -119,7 +117,7 @@ def lockstep_row(config, trajectory, name, case, fmu=None, as_daemon: bool = Fal
             "residual_vibration_mrad": s["residual_vibration_rad"] * 1e3,
             "max_motor_torque_Nm": r.get("max_motor_torque_Nm", nan), "qp_active_ticks": r.get("qp_active_ticks"),
             "feedback": r.get("feedback"), "note": r.get("feedback_note"), "truth": r.get("truth"),
-            **energy(result.log, 1.0 / config["control"]["rate_hz"]),
+            **energy(result.log, 1.0 / config.control.rate_hz),
             "goal_state": result.goal_state, "reason": result.goal_reason, "faults": result.faults}
 
 

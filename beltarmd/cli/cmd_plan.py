@@ -46,7 +46,7 @@ def torque_limits_of(args) -> bool | float:
 
 def load_planning_arm(args):
     cfg = load_config(args.config)
-    scale = cfg["robot"]["ee_inertia_scale"] if args.ee_inertia_scale is None else args.ee_inertia_scale
+    scale = cfg.robot.ee_inertia_scale if args.ee_inertia_scale is None else args.ee_inertia_scale
     return load_arm(cfg, args.urdf, args.payload, ee_inertia_scale=scale, tool_frame=args.tool_frame)
 
 

@@ -63,18 +63,18 @@ FAULT_OPTIONS = {"drop": "drop_fraction", "delay": "delay_s", "silent": "silent_
 
 def _zenoh_session(config, connect):
     from ..io.zenoh_interface import open_session, session_config
-    z = config["zenoh"]
-    endpoints = connect or (z["listen"][:1] if z["listen"] else z["connect"])
+    z = config.zenoh
+    endpoints = connect or (z.listen[:1] if z.listen else z.connect)
     # The truth is put from the motors' thread: under congestion (zenoh's transmit thread, normal priority,
     # slowed by other processes) a put waits up to wait_before_drop (zenoh's default 1 ms) before it drops
     # the sample, and the motors answer late for as long. A truth sample dropped at once costs nothing.
-    tls, extra = config["security"]["tls"], {"transport/link/tx/queue/congestion_control/drop/wait_before_drop": 1}
-    if tls["certificate"]:                     # the daemon's endpoints are tls/...: the arm's certificate
+    tls, extra = config.security.tls, {"transport/link/tx/queue/congestion_control/drop/wait_before_drop": 1}
+    if tls.certificate:                     # the daemon's endpoints are tls/...: the arm's certificate
         from pathlib import Path
 
         from ..io.zenoh_security import tls_link
         base = Path(config.path).parent
-        extra["transport/link/tls"] = tls_link(*(str((base / tls[k]).resolve())
+        extra["transport/link/tls"] = tls_link(*(str((base / getattr(tls, k)).resolve())
                                                  for k in ("root_ca_certificate", "certificate", "private_key")))
     conf = session_config(z, mode="peer", listen=[], connect=list(endpoints), extra=extra)
     return open_session(conf, "beltarm sim")
@@ -106,9 +106,9 @@ def run(args) -> int:
     from ..description.config import load_config
 
     config = load_config(args.config)
-    if args.channels is not None and len(args.channels) != len(config["buses"]):
-        raise BeltarmError(f"--channels: expected {len(config['buses'])} channels (buses "
-                           f"{list(config['buses'])}), got {len(args.channels)}")
+    if args.channels is not None and len(args.channels) != len(config.buses):
+        raise BeltarmError(f"--channels: expected {len(config.buses)} channels (buses "
+                           f"{list(config.buses)}), got {len(args.channels)}")
     if args.rate is not None and not 1.0 <= args.rate <= 10_000.0:
         raise BeltarmError(f"--rate: expected 1..10000 Hz, got {args.rate}")
     if not 0.0 <= args.adapter_latency_us <= 100_000.0:
@@ -170,7 +170,7 @@ def run(args) -> int:
 def _simulated_arm(config, args):
     """The simulated arm (``beltarmd.sim.host``) on each bus's unixcan wire or socketcan interface."""
     from ..sim.host import SimHost
-    interfaces = {args.interface or bus["interface"] for bus in config["buses"].values()}
+    interfaces = {args.interface or bus.interface for bus in config.buses.values()}
     if not interfaces <= {"unixcan", "socketcan"}:
         raise BeltarmError(f"beltarm sim runs the arm on unixcan or socketcan buses, not {sorted(interfaces)} "
                            "(python-can 'virtual' buses have no wire for compiled motors to answer on)")

@@ -16,7 +16,7 @@ def add_parser(p):
 
 def run(args) -> int:
     arm = load_arm(load_config(args.config))
-    teeth = arm.config["transmission"]["teeth"]
+    teeth = arm.config.transmission.teeth
     g = gear_ratios_from_teeth(teeth) if teeth else None
     S_graph = arm.structure_matrix
     S = structure_matrix_from_gear_ratios(g) if g is not None else S_graph

@@ -118,31 +118,31 @@ class RunProgress:
 class Controller:
     def __init__(self, arm: Arm):
         cfg = arm.config
-        control, safety = cfg["control"], cfg["safety"]
+        control, safety = cfg.control, cfg.safety
         self.arm = arm
-        self.dt_s = 1.0 / control["rate_hz"]
+        self.dt_s = 1.0 / control.rate_hz
         self.safety = safety
-        self.lookahead_s = control["command_delay_ticks"] * self.dt_s
+        self.lookahead_s = control.command_delay_ticks * self.dt_s
         self.mode_machine = ModeMachine()
         self.moves = JerkLimitedMoves(control)
         self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
-        self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control["deflection_compensation"],
-                                             control["velocity_filter_hz"], self.dt_s)
+        self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control.deflection_compensation,
+                                             control.velocity_filter_hz, self.dt_s)
         self._S = np.ascontiguousarray(arm.transmission.S)
-        self.motor_damping = np.asarray(control["motor_damping_Nms_rad"], dtype=float)
-        self.motor_stiffness = np.asarray(control["motor_stiffness_Nm_rad"], dtype=float)
+        self.motor_damping = np.asarray(control.motor_damping_Nms_rad, dtype=float)
+        self.motor_stiffness = np.asarray(control.motor_stiffness_Nm_rad, dtype=float)
         self._holds = bool(self.motor_stiffness.any())
-        self.tracking_feedback = control["tracking_feedback"]
-        self.tracking_feedforward = control["tracking_feedforward"]
-        self._motor_names = [m["name"] for m in cfg["motors"]]
-        self._motor_types = [m["type"] for m in cfg["motors"]]
-        self._motor_ranges = [cfg["motor_types"][t] for t in self._motor_types]
+        self.tracking_feedback = control.tracking_feedback
+        self.tracking_feedforward = control.tracking_feedforward
+        self._motor_names = [m.name for m in cfg.motors]
+        self._motor_types = [m.type for m in cfg.motors]
+        self._motor_ranges = [cfg.motor_types[t] for t in self._motor_types]
         self.dynamics = GravityCompensation(arm.model)
-        self.pd = JointPD(control["hold_kp_Nm_rad"], control["hold_kd_Nms_rad"])
-        self.damping = np.asarray(control["damping_kd_Nms_rad"], dtype=float)
-        self.damping_time_s = control["damping_time_s"]
-        self.filter = TorqueFilter(arm.transmission.S, arm.torque_limits_Nm, control["filter_joint_weight"],
-                                   control["filter_regularization"], control["torque_rate_limit_Nm_s"], self.dt_s)
+        self.pd = JointPD(control.hold_kp_Nm_rad, control.hold_kd_Nms_rad)
+        self.damping = np.asarray(control.damping_kd_Nms_rad, dtype=float)
+        self.damping_time_s = control.damping_time_s
+        self.filter = TorqueFilter(arm.transmission.S, arm.torque_limits_Nm, control.filter_joint_weight,
+                                   control.filter_regularization, control.torque_rate_limit_Nm_s, self.dt_s)
         # the controller's own state, as the record's output rows (handed over with one block copy)
         self._out = np.zeros((len(OUTPUT_ROWS), N))
         (self.theta, self.theta_dot, self.theta_pred, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
@@ -151,8 +151,8 @@ class Controller:
         self._reference_rows = self._out[3:6]       # theta_ref, theta_dot_ref, theta_ddot_ref: ruckig's output
         assert OUTPUT_ROWS[3:6] == ("reference_joint_angle", "reference_joint_velocity", "reference_joint_acceleration")
         # read per tick: attributes, not dict look-ups
-        self._path_tolerance_rad = safety["path_tolerance_rad"]
-        self._goal_tolerance_rad = safety["goal_tolerance_rad"]
+        self._path_tolerance_rad = safety.path_tolerance_rad
+        self._goal_tolerance_rad = safety.goal_tolerance_rad
         # the tick's input (views into the record given to step; valid during step and the requests it answers)
         self.mu, self.mu_dot, self.zeta_measured, self.theta_true = (np.zeros(N) for _ in range(4))
         self.truth_valid = False
@@ -227,8 +227,8 @@ class Controller:
         return {"mode": self.mode.name}
 
     def _check_goal_rate(self):
-        if self.now_s - self._last_goal_s < 1.0 / self.safety["goal_rate_limit_hz"]:
-            raise GoalError(f"too many goals: at most {self.safety['goal_rate_limit_hz']:g} per second "
+        if self.now_s - self._last_goal_s < 1.0 / self.safety.goal_rate_limit_hz:
+            raise GoalError(f"too many goals: at most {self.safety.goal_rate_limit_hz:g} per second "
                             f"(safety.goal_rate_limit_hz)")
 
     def _request_goto(self, args):
@@ -347,7 +347,7 @@ class Controller:
         S_T = self.arm.transmission.S_T
         for name, values, key in (("angle", trajectory.joint_angle @ S_T, "p_range"),
                                   ("velocity", trajectory.joint_velocity @ S_T, "v_range")):
-            for j, lo, hi in ((j, *self._motor_ranges[j][key]) for j in range(N)):
+            for j, lo, hi in ((j, *getattr(self._motor_ranges[j], key)) for j in range(N)):
                 worst = values[:, j].min() if -values[:, j].min() > values[:, j].max() else values[:, j].max()
                 if not lo < worst < hi:
                     raise GoalError(f"trajectory needs motor {self._motor_names[j]} at {worst:.1f} "
@@ -367,7 +367,7 @@ class Controller:
 
     def client_gone(self, client: str) -> None:
         """The liveliness token of ``client`` vanished: stop its motion if the policy says so."""
-        if (self.safety["client_liveliness"] == "hold" and self.goal is not None and self.goal.client == client
+        if (self.safety.client_liveliness == "hold" and self.goal is not None and self.goal.client == client
                 and self.mode in (MOVING, TRACKING)):
             self._request_stop({"reason": f"client {client} is gone (safety.client_liveliness: hold)"})
 
@@ -539,7 +539,7 @@ class Controller:
             self.mode_machine.apply("finished")
             if g is not None and g.state is GoalState.MOVING:
                 g.state = GoalState.SETTLING
-                self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
+                self._settle_until_s = self.now_s + self.safety.goal_settle_time_s
 
     def _step_track(self, t_act, tau) -> None:
         run = self.run
@@ -601,7 +601,7 @@ class Controller:
             self.goal.state = GoalState.DONE
             if self.goal.kind == "goto":             # a planned goto: reached as a goto is (HOLD settles it)
                 self.goal.state = GoalState.SETTLING
-                self._settle_until_s = self.now_s + self.safety["goal_settle_time_s"]
+                self._settle_until_s = self.now_s + self.safety.goal_settle_time_s
         self.run = None
         self.move = None
         self.track_start_s = None
@@ -619,8 +619,8 @@ class Controller:
         if worst > self._path_tolerance_rad:
             i = int(self._work.argmax())
             reason = (f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
-                      f"(safety.path_tolerance_rad = {self.safety['path_tolerance_rad']})")
-            if self.safety["path_tolerance_action"] == "fault":
+                      f"(safety.path_tolerance_rad = {self.safety.path_tolerance_rad})")
+            if self.safety.path_tolerance_action == "fault":
                 self.fault(reason)
                 return True
             self._abort_goal(reason)
@@ -644,5 +644,5 @@ class Controller:
         elif self.now_s > self._settle_until_s:
             g.state = GoalState.NOT_REACHED
             g.reason = (f"joint {int(self._work.argmax()) + 1} is {self._work.max():.4f} rad from the goal "
-                        f"{self.safety['goal_settle_time_s']} s after the move (safety.goal_tolerance_rad = "
-                        f"{self.safety['goal_tolerance_rad']})")
+                        f"{self.safety.goal_settle_time_s} s after the move (safety.goal_tolerance_rad = "
+                        f"{self.safety.goal_tolerance_rad})")

@@ -72,14 +72,14 @@ class JerkLimitedMoves:
     max_acceleration_rad_s2, max_jerk_rad_s3)."""
 
     def __init__(self, control: dict):
-        self.lower = np.asarray(control["joint_lower_rad"], dtype=float)
-        self.upper = np.asarray(control["joint_upper_rad"], dtype=float)
-        self.max_velocity = np.asarray(control["max_velocity_rad_s"], dtype=float)
+        self.lower = np.asarray(control.joint_lower_rad, dtype=float)
+        self.upper = np.asarray(control.joint_upper_rad, dtype=float)
+        self.max_velocity = np.asarray(control.max_velocity_rad_s, dtype=float)
         self._otg = ruckig.Ruckig(N_JOINTS)
         self._input = ruckig.InputParameter(N_JOINTS)
-        self._input.max_velocity = list(control["max_velocity_rad_s"])
-        self._input.max_acceleration = list(control["max_acceleration_rad_s2"])
-        self._input.max_jerk = list(control["max_jerk_rad_s3"])
+        self._input.max_velocity = list(control.max_velocity_rad_s)
+        self._input.max_acceleration = list(control.max_acceleration_rad_s2)
+        self._input.max_jerk = list(control.max_jerk_rad_s3)
 
     def plan(self, position, velocity, acceleration, target, target_velocity=None, what: str = "goal",
              minimum_duration_s: float | None = None) -> Move:

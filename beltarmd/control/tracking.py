@@ -174,17 +174,17 @@ def trajectory_correction(config, arm, trajectory: Trajectory, planning_models: 
     The planning model is rebuilt with the trajectory's ``ee_inertia_scale``; pass a dict as
     ``planning_models`` to cache them by scale (the daemon does).
     """
-    if not config["control"]["feedforward_correction"]:
+    if not config.control.feedforward_correction:
         return None
     from ..model.arm import load_arm
     scale = float(trajectory.meta.get("ee_inertia_scale", 1.0))
     cache = {} if planning_models is None else planning_models
     if scale not in cache:
         cache[scale] = load_arm(config, ee_inertia_scale=scale).model
-    motors = config["motors"]
+    motors = config.motors
     return feedforward_correction(trajectory, arm.model, cache[scale], arm.transmission,
-                                  [m["rotor_inertia_kgm2"] for m in motors],
-                                  [m["viscous_friction_Nms"] for m in motors])
+                                  [m.rotor_inertia_kgm2 for m in motors],
+                                  [m.viscous_friction_Nms for m in motors])
 
 
 MAX_MISSED_TICKS = 10    # BeltStateFeedback predicts across this many missed deadlines; after more it restarts

@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cli.common import closed_pipe_quiet
-from ..description.firmware import FIRMWARE_VARIANTS, VARIANT_BY_REPLY_BYTES, encoder_gear_ratio
+from ..description.firmware import FIRMWARE_VARIANTS, VARIANT_BY_REPLY_BYTES
 from ..errors import BeltarmError
 
 log = logging.getLogger(__name__)
@@ -95,8 +95,8 @@ class Session:
         from ..io.can.motors import MotorBus
         self.config = config
         self.sim = None
-        self.period_s = 1.0 / config["control"]["rate_hz"]
-        self.reply_wait_s = min(max(config["control"]["reply_timeout_s"], 5e-4), 0.9 * self.period_s)
+        self.period_s = config.control.period_s
+        self.reply_wait_s = config.control.read_wait_s
         self._next = time.monotonic()
         self.bus = bus
         self._owns_bus = bus is None
@@ -167,28 +167,28 @@ def probe(session: Session) -> dict:
                 last[k][i] = getattr(state, k)[i]
     motors = []
     health = bus.health(1)
-    for i, m in enumerate(config["motors"]):
-        configured = config["motor_types"][m["type"]]["firmware"]
+    for i, m in enumerate(config.motors):
+        configured = config.motor_types[m.type].firmware
         got = bus.last_reply_bytes[i]
         variant = VARIANT_BY_REPLY_BYTES.get(got) if got is not None else None
         reason = None
         if got is None:
             reason = "no reply"
         elif got != FIRMWARE_VARIANTS[configured].reply_bytes:
-            fits = f"the {variant.name} firmware's length ({variant.source}): set motor_types.{m['type']}.firmware: " \
+            fits = f"the {variant.name} firmware's length ({variant.source}): set motor_types.{m.type}.firmware: " \
                    f"{variant.name}" if variant is not None else "no supported firmware sends that"
             reason = f"replies of {got} bytes, not the {FIRMWARE_VARIANTS[configured].reply_bytes} of firmware " \
                      f"{configured}; {fits}"
         elif not valid[i]:
             reason = health.motors[i].silence
-        motors.append({"name": m["name"], "bus": m["bus"], "can_id": m["can_id"], "answers": got is not None,
+        motors.append({"name": m.name, "bus": m.bus, "can_id": m.can_id, "answers": got is not None,
                        "valid": bool(valid[i]), "reply_bytes": got, "variant": None if variant is None else variant.name,
                        "configured_variant": configured, "position_rad": _finite(last["position"][i]),
                        "velocity_rad_s": _finite(last["velocity"][i]), "voltage_V": _finite(last["voltage"][i]),
                        "temperature_C": _finite(last["temperature"][i]), "reason": reason})
     buses = {name: {"state": health.buses.get(name), **{k: health.counters[k][name] for k in (
         "error_frames", "bus_off", "unknown_id", "rejected_length", "enobufs", "send_errors")}}
-             for name in config["buses"]}
+             for name in config.buses}
     return {"config": str(config.path), "motors": motors, "buses": buses,
             "ok": all(m["reason"] is None for m in motors)}
 
@@ -201,7 +201,7 @@ def motion_model(arm, theta_ref) -> np.ndarray:
     M = pin.crba(arm.model, arm.model.createData(), np.asarray(theta_ref, dtype=float))
     M = np.triu(M) + np.triu(M, 1).T
     S = arm.structure_matrix
-    J = np.diag([m["rotor_inertia_kgm2"] for m in arm.config["motors"]])
+    J = np.diag([m.rotor_inertia_kgm2 for m in arm.config.motors])
     return S @ np.linalg.solve(M + S.T @ J @ S, S.T)
 
 
@@ -291,12 +291,12 @@ def reference_offsets(config, reading, theta_ref) -> tuple[np.ndarray, np.ndarra
     """(offset_rad, single_turn_offset_rad, single-turn angle at the pose) per motor from the readings
     (configured frame, no offsets) at the reference pose (module docstring, step 3)."""
     from ..description.belt_graph import BeltGraph
-    S = BeltGraph.from_config(config["transmission"]).structure_matrix()
+    S = BeltGraph.from_config(config.transmission).structure_matrix()
     mu_ref = S @ np.asarray(theta_ref, dtype=float)
-    types = config["motor_types"]
+    types = config.motor_types
     offset, single_turn, angle = (np.zeros(len(reading)) for _ in range(3))
-    for i, m in enumerate(config["motors"]):
-        d, gr = m["direction"], encoder_gear_ratio(types[m["type"]])
+    for i, m in enumerate(config.motors):
+        d, gr = m.direction, types[m.type].encoder_gear_ratio
         raw = d * reading[i]                               # as the encoder gives it
         a = math.fmod(gr * raw, TWO_PI)
         a += TWO_PI if a < 0 else 0.0                      # the single-turn angle at the pose, [0, 2 pi)
@@ -310,7 +310,7 @@ def reference_offsets(config, reading, theta_ref) -> tuple[np.ndarray, np.ndarra
 def calibrate(session: Session, arm, output: Path | None = None) -> dict:
     """Steps 1-4 of the module docstring; the report (``file``: the path written, or None)."""
     config = session.config
-    theta_ref = np.asarray(config["calibration"]["reference_joint_angles_rad"], dtype=float)
+    theta_ref = np.asarray(config.calibration.reference_joint_angles_rad, dtype=float)
     names = session.bus.names
     report = {"config": str(config.path), "motors": [], "file": None, "consistency": None, "warnings": [],
               "errors": [], "ok": False}
@@ -332,18 +332,18 @@ def calibrate(session: Session, arm, output: Path | None = None) -> dict:
     signs, fit = diagnose_directions(motion, np.ones(session.n), model)
     report["consistency"] = round(fit, 3)
     offset, single_turn, angle = reference_offsets(config, reading, theta_ref)
-    for i, m in enumerate(config["motors"]):
-        report["motors"].append({"name": m["name"], "offset_rad": float(offset[i]),
-                                 "single_turn_offset_rad": float(single_turn[i]), "direction": m["direction"],
+    for i, m in enumerate(config.motors):
+        report["motors"].append({"name": m.name, "offset_rad": float(offset[i]),
+                                 "single_turn_offset_rad": float(single_turn[i]), "direction": m.direction,
                                  "direction_ok": bool(signs[i] > 0), "reading_rad": float(reading[i]),
                                  "pulse_motion_rad": [round(float(x), 5) for x in motion[i]]})
         if signs[i] < 0:
-            report["errors"].append(f"motor {m['name']} turns the other way: set motors[{i}].direction: "
-                                    f"{-m['direction']} (then calibrate again)")
+            report["errors"].append(f"motor {m.name} turns the other way: set motors[{i}].direction: "
+                                    f"{-m.direction} (then calibrate again)")
         wrap = abs(angle[i] - math.pi / 2)
         if min(wrap, TWO_PI - wrap) < WRAP_MARGIN_RAD:
             report["warnings"].append(
-                f"motor {m['name']}: at the reference pose its encoder's single-turn angle ({angle[i]:.2f} rad) lies "
+                f"motor {m.name}: at the reference pose its encoder's single-turn angle ({angle[i]:.2f} rad) lies "
                 f"within {WRAP_MARGIN_RAD} rad of the power-up wrap (pi/2): a power-up slightly off the pose reads "
                 f"a turn off; set the motor's zero elsewhere (bgkatz menu: z) and calibrate again")
     if fit < MIN_CONSISTENCY:
@@ -376,7 +376,7 @@ def _parser(name: str, description: str) -> argparse.ArgumentParser:
 
 def _session(args, config) -> Session:
     sim = args.sim == "on" or (args.sim == "auto" and
-                               all(b["interface"] == "unixcan" for b in config["buses"].values()))
+                               all(b.interface == "unixcan" for b in config.buses.values()))
     return Session(config, sim=sim, fmu=args.fmu)
 
 

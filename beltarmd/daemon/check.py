@@ -65,7 +65,7 @@ def check_config(config) -> dict:
     """The report of ``beltarmd check`` for a loaded config (see the module docstring)."""
     from ..io.can.busload import BusLoadError, bus_loads, check_bus_load
 
-    report = {"config": str(config.path), "arm_id": config.arm_id, "rate_hz": config["control"]["rate_hz"],
+    report = {"config": str(config.path), "arm_id": config.arm_id, "rate_hz": config.control.rate_hz,
               "buses": [], "motors": [], "warnings": [], "errors": []}
     for b in bus_loads(config):
         report["buses"].append({"name": b.name, "bitrate": b.bitrate, "frames_per_tick": b.frames_per_tick,
@@ -75,46 +75,46 @@ def check_config(config) -> dict:
     except BusLoadError as exc:
         report["errors"].append(str(exc))
     reach_p, reach_v = motor_reach(config)
-    for i, m in enumerate(config["motors"]):
-        t = config["motor_types"][m["type"]]
-        report["motors"].append({"name": m["name"], "bus": m["bus"], "can_id": m["can_id"], "type": m["type"],
-                                 "reach_rad": float(reach_p[i]), "p_range": list(t["p_range"]),
-                                 "reach_rad_s": float(reach_v[i]), "v_range": list(t["v_range"]),
-                                 "firmware": t["firmware"], "reply_bytes": t["reply_bytes"],
+    for i, m in enumerate(config.motors):
+        t = config.motor_types[m.type]
+        report["motors"].append({"name": m.name, "bus": m.bus, "can_id": m.can_id, "type": m.type,
+                                 "reach_rad": float(reach_p[i]), "p_range": list(t.p_range),
+                                 "reach_rad_s": float(reach_v[i]), "v_range": list(t.v_range),
+                                 "firmware": t.firmware, "reply_bytes": t.reply_bytes,
                                  "firmware_settings": [list(r) for r in firmware_settings(
-                                     t, m["can_id"], config["can"]["reply_can_id"])]})
-        if FIRMWARE_VARIANTS[t["firmware"]].flash_ranges and m["can_id"] > 127:
+                                     t, m.can_id, config.can.reply_can_id)]})
+        if FIRMWARE_VARIANTS[t.firmware].flash_ranges and m.can_id > 127:
             report["errors"].append(f"motor {m['name']}: CAN id {m['can_id']} is beyond the 0..127 the {t['firmware']} "
                                     f"firmware's menu accepts")
-        if reach_p[i] > min(-t["p_range"][0], t["p_range"][1]):
+        if reach_p[i] > min(-t.p_range[0], t.p_range[1]):
             report["errors"].append(
-                f"motor {m['name']} ({m['type']}) turns up to {reach_p[i]:.2f} rad within the joint limits, beyond "
-                f"its position range {t['p_range']}: its replies would saturate. Remedy: a motor type with a wider "
+                f"motor {m.name} ({m.type}) turns up to {reach_p[i]:.2f} rad within the joint limits, beyond "
+                f"its position range {list(t.p_range)}: its replies would saturate. Remedy: a motor type with a wider "
                 f"p_range (motor_types), or narrower control.joint_lower_rad/joint_upper_rad")
-        if reach_v[i] > min(-t["v_range"][0], t["v_range"][1]):
+        if reach_v[i] > min(-t.v_range[0], t.v_range[1]):
             report["warnings"].append(
-                f"motor {m['name']} may turn at up to {reach_v[i]:.1f} rad/s at control.max_velocity_rad_s, "
-                f"beyond its velocity range {t['v_range']}")
+                f"motor {m.name} may turn at up to {reach_v[i]:.1f} rad/s at control.max_velocity_rad_s, "
+                f"beyond its velocity range {list(t.v_range)}")
     calibration = read_calibration(config)
     report["calibration"] = {"needed": calibration_needed(config),
                              "file": None if config.calibration_file is None else str(config.calibration_file),
                              "refusal": calibration.refusal}
     if calibration.refusal is not None:
         report["warnings"].append(f"enable will be refused: {calibration.refusal}")
-    unknown = sorted(set(config["sim"]["faults"]["bus_off"]) - set(config["buses"]))
+    unknown = sorted(set(config.sim.faults.bus_off) - set(config.buses))
     if unknown:
-        report["errors"].append(f"sim.faults.bus_off: unknown bus(es) {unknown}; buses are {list(config['buses'])}")
+        report["errors"].append(f"sim.faults.bus_off: unknown bus(es) {unknown}; buses are {list(config.buses)}")
     for what, path in ([("control.recording_dir", config.recording_dir), ("control.trajectory_dir", config.trajectory_dir)]
                        + [(f"control.extra_trajectory_dirs[{i}]", d) for i, d in enumerate(config.extra_trajectory_dirs)]):
         problem = directory_problem(what, path)
         if problem:
             report["errors"].append(problem)
     from ..io.zenoh_security import _is_loopback
-    open_listen = [ep for ep in config["zenoh"]["listen"] if not _is_loopback(ep)]
-    if open_listen and not config["security"]["access_control"]["enabled"]:
-        (report["warnings"] if config["security"]["allow_open"] else report["errors"]).append(
+    open_listen = [ep for ep in config.zenoh.listen if not _is_loopback(ep)]
+    if open_listen and not config.security.access_control.enabled:
+        (report["warnings"] if config.security.allow_open else report["errors"]).append(
             f"zenoh.listen {open_listen} is beyond loopback without security.access_control: anyone who reaches "
-            f"it could move the arm" + ("" if config["security"]["allow_open"] else
+            f"it could move the arm" + ("" if config.security.allow_open else
                                         "; set up security.tls and access_control, or security.allow_open: true"))
     report["ok"] = not report["errors"]
     return report
@@ -140,8 +140,9 @@ def _without_absent(value):
 def effective_config_yaml(config) -> str:
     """The effective configuration (defaults filled in, paths absolute) as YAML that loads back to the
     same description; absent optional values are left out rather than written as null."""
-    data = {**config.data, "motor_types": {name: {k: v for k, v in t.items() if k not in DERIVED_KEYS}
-                                           for name, t in config.data["motor_types"].items()}}
+    data = config.to_dict()
+    data["motor_types"] = {name: {k: v for k, v in t.items() if k not in DERIVED_KEYS}
+                           for name, t in data["motor_types"].items()}
     control = data["control"] = dict(data["control"])   # paths relative to the config: absolute (load anywhere)
     control["recording_dir"] = str(config.recording_dir)
     control["extra_trajectory_dirs"] = [str(d) for d in config.extra_trajectory_dirs]

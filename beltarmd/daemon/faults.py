@@ -36,12 +36,12 @@ class FaultMonitor:
         self.hardware = hardware
         self.names = list(hardware.names)
         n = len(self.names)
-        self.miss_ticks_limit = safety["missing_reply_ticks"]
-        self.miss_time_limit_s = safety["missing_reply_time_s"]
-        self.max_temperature_C = safety["max_motor_temperature_C"]
-        self.overrun_limit = safety["overrun_streak_limit"]
-        self.loss_limit = safety["max_reply_loss_fraction"]
-        self.loss_window = max(1, int(round(safety["reply_loss_window_s"] * rate_hz)))
+        self.miss_ticks_limit = safety.missing_reply_ticks
+        self.miss_time_limit_s = safety.missing_reply_time_s
+        self.max_temperature_C = safety.max_motor_temperature_C
+        self.overrun_limit = safety.overrun_streak_limit
+        self.loss_limit = safety.max_reply_loss_fraction
+        self.loss_window = max(1, int(round(safety.reply_loss_window_s * rate_hz)))
         self.misses = np.zeros(n, dtype=np.int64)       # ticks since each motor's last valid reply
         self.last_fresh_s = np.full(n, time.monotonic())   # a motor silent from the start: since now
         self._fresh = np.zeros(n, dtype=bool)

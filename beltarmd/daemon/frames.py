@@ -16,7 +16,7 @@ Besides JSON's own values a tree holds numpy arrays of numbers (``dtype`` kinds 
 objects), numpy scalars (as Python numbers), ``pathlib.Path`` (``{"$path": str}``), dicts with keys other than strings (``{"$items": [[key, value],
 ...]}``) and the two dataclasses
 that cross processes, :class:`~beltarmd.description.config.ArmConfig` and
-:class:`~beltarmd.planning.library.Trajectory` (``{"$type": name, "fields": {...}}``). Nothing else is
+:class:`~beltarmd.planning.library.Trajectory` (``{"$type": name, "fields": {...}}``; an ArmConfig as its validated dict, the sections built again). Nothing else is
 encoded, and decoding builds nothing else: no pickle, no code named by the sender. A frame that is not one
 (magic, lengths, an array's dtype or size) raises :class:`FrameError`, naming what was wrong.
 
@@ -81,7 +81,8 @@ def pack(message) -> bytes:
         types = types or _types()
         for name, cls in types.items():
             if type(value) is cls:
-                return {"$type": name, "fields": {k: encode(v) for k, v in vars(value).items()}}
+                fields = value._frame_fields() if hasattr(value, "_frame_fields") else vars(value)
+                return {"$type": name, "fields": {k: encode(v) for k, v in fields.items()}}
         raise TypeError(f"frame: a {type(value).__name__} cannot be sent")
 
     header = json.dumps(encode(message), allow_nan=True, separators=(",", ":")).encode()
@@ -150,7 +151,7 @@ def unpack(buffer):
             if cls is None or not isinstance(value.get("fields"), dict):
                 raise FrameError(f"frame: unknown type {value['$type']!r}")
             try:
-                return cls(**{k: decode(v) for k, v in value["fields"].items()})
+                return getattr(cls, "_from_frame_fields", cls)(**{k: decode(v) for k, v in value["fields"].items()})
             except TypeError as exc:
                 raise FrameError(f"frame: {value['$type']}: {exc}") from None
         return {k: decode(v) for k, v in value.items()}

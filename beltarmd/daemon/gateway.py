@@ -68,6 +68,7 @@ import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 
+from ..description.sections import GATEWAY_REPLY_TIMEOUT_S
 from ..errors import BeltarmError, ConfigError
 from ..control.record import FLAG_MOTORS_ON
 from ..queries import COMMANDS
@@ -78,7 +79,7 @@ log = logging.getLogger("beltarmd")
 
 MAX_MESSAGE = 1 << 20          # bytes; also the sockets' send buffers (a status reply is ~3 kB)
 STARTUP_TIMEOUT_S = 120.0      # the gateway process imports zenoh and numpy: seconds under emulation (HIL VM)
-REPLY_TIMEOUT_S = 10.0         # a query the control process did not answer in this time is answered 'unknown'
+REPLY_TIMEOUT_S = GATEWAY_REPLY_TIMEOUT_S   # a query the control process did not answer in this time: 'unknown'
 EXPIRE_EVERY_S = 0.5           # gateway process: unanswered queries are looked for this often
 SNAPSHOT_TICK_FIELDS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                         "motor_torque_cmd", "reference_joint_angle", "tick")   # status's, from the tick record
@@ -160,7 +161,7 @@ class GatewayProcess:
         self._reader: threading.Thread | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._send_lock = threading.Lock()
-        self._default_profile = config["planning"]["default_profile"]
+        self._default_profile = config.planning.default_profile
         self._start()
 
     def _start(self) -> None:

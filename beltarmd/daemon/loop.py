@@ -184,9 +184,9 @@ class ControlLoop:
         self.realtime: dict = {}
         n = len(self.record.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors the read waits for (all but in FAULT)
-        self._enable_ticks = controller.safety["enable_valid_reply_ticks"]
+        self._enable_ticks = controller.safety.enable_valid_reply_ticks
         # an enable waits this many ticks for valid replies before it is refused (safety.enable_wait_s)
-        self._enable_wait_ticks = max(2 * self._enable_ticks, int(round(controller.safety["enable_wait_s"] * rate_hz)))
+        self._enable_wait_ticks = max(2 * self._enable_ticks, int(round(controller.safety.enable_wait_s * rate_hz)))
         self._enable_waited = 0                         # ticks an enable has waited for the motors
         self.motors_answering = False                  # every motor answered validly enable_valid_reply_ticks in a row
         self._mu_step = np.zeros(n)

@@ -22,6 +22,7 @@ import threading
 import time
 from pathlib import Path
 
+from ..description.sections import ENABLE_REPLY_MARGIN_S
 from ..errors import BeltarmError, GoalError
 
 log = logging.getLogger("beltarmd")
@@ -54,11 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _endpoints_line(config, listen, connect) -> str:
     from ..io.zenoh_interface import resolve_endpoints
-    z = config["zenoh"]
-    listen, connect = listen or z["listen"], connect or z["connect"]
+    z = config.zenoh
+    listen, connect = listen or z.listen, connect or z.connect
     where = [f"listening on {', '.join(resolve_endpoints(listen, True))}"] if listen else []
     where += [f"connecting to {', '.join(connect)}"] if connect else []
-    return f"zenoh ({z['mode']}): {'; '.join(where) or 'no endpoints'}; keys beltarm/{config.arm_id}/..."
+    return f"zenoh ({z.mode}): {'; '.join(where) or 'no endpoints'}; keys beltarm/{config.arm_id}/..."
 
 
 class Daemon:
@@ -84,9 +85,9 @@ class Daemon:
         from .recorder import Recorder
 
         self.config = config
-        control = config["control"]
-        self.realtime = ({"priority": control["realtime_priority"], "cpu": control["cpu"],
-                          "lock_memory": control["lock_memory"]} if realtime else None)
+        control = config.control
+        self.realtime = ({"priority": control.realtime_priority, "cpu": control.cpu,
+                          "lock_memory": control.lock_memory} if realtime else None)
         self.notifier = Notifier()
         self.library = TrajectoryLibrary(config=config)
         self.sim = None
@@ -97,7 +98,7 @@ class Daemon:
         self.recorder = None
         self.events = EventLog()
         # first: it starts while the rest is built (imports take seconds under emulation)
-        loop_cpu = loop_core(control["cpu"]) if realtime else None
+        loop_cpu = loop_core(control.cpu) if realtime else None
         self.gateway = GatewayProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu)
         self.planner = PlannerProcess(config, loop_cpu=loop_cpu)
         try:
@@ -114,9 +115,9 @@ class Daemon:
                 log.warning("enable will be refused: %s", self.bus.calibration_refusal)
             self.controller.mode_machine.on_change = self.events.on_mode_change
             self.controller.mode_machine.on_note = self.events.on_note
-            self.loop = ControlLoop(self.controller, self.bus, control["rate_hz"], control["reply_timeout_s"],
-                                    state_decimation=config["zenoh"]["state_decimation"], notifier=self.notifier,
-                                    spin_us=control["spin_us"], send_phase_us=control["send_phase_us"])
+            self.loop = ControlLoop(self.controller, self.bus, control.rate_hz, control.reply_timeout_s,
+                                    state_decimation=config.zenoh.state_decimation, notifier=self.notifier,
+                                    spin_us=control.spin_us, send_phase_us=control.send_phase_us)
             self.recorder = Recorder(config, self.controller)
             self.loop.publish = self.recorder.tee(self.gateway.publish_state)
             if record:
@@ -143,9 +144,9 @@ class Daemon:
         daemon connects."""
         from ..sim.process import SimProcess
         from .realtime import keep_off_core
-        z = config["zenoh"]
-        listen = z["listen"] if listen is None else listen
-        endpoints = listen[:1] if listen else (z["connect"] if connect is None else connect)
+        z = config.zenoh
+        listen = z.listen if listen is None else listen
+        endpoints = listen[:1] if listen else (z.connect if connect is None else connect)
         # the simulated motors are hardware that answers within microseconds: just under the loop's priority
         priority = self.realtime["priority"] - 1 if self.realtime is not None and self.realtime["priority"] > 1 else 0
         sim = SimProcess(config, fmu=fmu, connect=endpoints, adapter_latency_us=adapter_latency_us,
@@ -194,7 +195,7 @@ class Daemon:
             except GoalError as exc:
                 return {"ok": False, "reason": str(exc)}
         # an enable waits in the loop up to safety.enable_wait_s for the motors' valid replies
-        timeout_s = 1.0 + (self.config["safety"]["enable_wait_s"] if name == "enable" else 0.0)
+        timeout_s = self.config.safety.enable_reply_timeout_s if name == "enable" else ENABLE_REPLY_MARGIN_S
         return self.loop.post(name, {**args, "received_s": received_s}, timeout_s=timeout_s)
 
     def _watch_goal(self) -> None:
@@ -227,7 +228,7 @@ class Daemon:
         energy/time planned in the planner process first (beltarmd.daemon.planner), then tracked."""
         from ..control.goals import validate_joint_goal
         from ..planning import PROFILES                 # not .profiles: scipy's import would stall the loop
-        profile = args.get("profile") or self.config["planning"]["default_profile"]
+        profile = args.get("profile") or self.config.planning.default_profile
         duration = args.get("duration")
         if profile not in PROFILES:
             return {"ok": False, "reason": f"goto: profile must be one of {list(PROFILES)}, got {profile!r}"}
@@ -296,7 +297,7 @@ class Daemon:
         c, loop = self.controller, self.loop
         goal = c.goal.as_dict() if c.goal is not None else None
         rec = loop.record.snapshot()                  # the last tick's record, as the state stream has it
-        health = self.bus.health(self.config["safety"]["enable_valid_reply_ticks"])
+        health = self.bus.health(self.config.safety.enable_valid_reply_ticks)
         return {"ok": True, "arm_id": self.config.arm_id, "mode": c.mode.name, "motors_on": c.motors_on,
                 "tick": int(rec["tick"]),
                 **{name: rec[name].tolist() for name in (
@@ -324,7 +325,7 @@ class Daemon:
             self.loop.request_stop()
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
-        rate = self.config["control"]["rate_hz"]
+        rate = self.config.control.rate_hz
         def first_tick():                 # the loop runs (systemd: started); the motors may not answer yet
             self.notifier.ready(f"arm {self.config.arm_id} at {rate:g} Hz, waiting for the motors")
             self.events.post("info", f"loop running at {rate:g} Hz; waiting for every motor to answer")
@@ -378,7 +379,7 @@ def main(argv=None) -> int:
         from ..description.config import load_config
         config = load_config(args.config)
         sim = args.sim == "on" or (args.sim == "auto" and
-                                   all(b["interface"] == "unixcan" for b in config["buses"].values()))
+                                   all(b.interface == "unixcan" for b in config.buses.values()))
         daemon = Daemon(config, sim, fmu=args.fmu, listen=args.listen, connect=args.connect,
                         realtime=not args.no_realtime, record=args.record,
                         adapter_latency_us=args.adapter_latency_us)

@@ -38,8 +38,6 @@ from .frames import FrameError, pack, unpack
 log = logging.getLogger("beltarmd")
 
 STARTUP_TIMEOUT_S = 120.0       # imports (numpy, pinocchio) and one warm-up plan: seconds under emulation
-REPLY_MARGIN_S = 2.0            # a plan not back within the budget + this: the planner is stuck (refused);
-                                # budget (<= 5 s) + this stays below the gateway's REPLY_TIMEOUT_S (10 s)
 
 
 PLANNER_NICE = 10               # the gateway and the simulator's Python beside it first: a query waits less
@@ -68,7 +66,8 @@ class PlannerProcess:
         self.proc.stdin.write(pack({"config": config, "log_level": logging.getLogger().getEffectiveLevel()}))
         self.proc.stdin.close()
         self.conn = Connection(parent.detach())
-        self.budget_s = config["planning"]["time_budget_s"]
+        self.budget_s = config.planning.time_budget_s
+        self.reply_timeout_s = config.planning.reply_timeout_s
         self._lock = threading.Lock()
         self._generation = 0
         self._generation_lock = threading.Lock()
@@ -101,7 +100,7 @@ class PlannerProcess:
                 raise GoalError("replaced by a newer goal while waiting for the planner")
             try:
                 self.conn.send_bytes(pack(request))
-                end = time.monotonic() + self.budget_s + REPLY_MARGIN_S
+                end = time.monotonic() + self.reply_timeout_s
                 while True:                   # a late answer to an earlier goal is dropped here
                     if not self.conn.poll(max(end - time.monotonic(), 0.0)):
                         raise GoalError("the planner did not answer in time; goal refused")

@@ -142,9 +142,9 @@ class Recorder:
         self.source = source
         self.arm_id = config.arm_id
         self.controller = controller
-        control = config["control"]
+        control = config.control
         capacity = 1
-        while capacity < RING_SECONDS * control["rate_hz"]:
+        while capacity < RING_SECONDS * control.rate_hz:
             capacity *= 2
         self._mask = capacity - 1
         self._payloads: list = [None] * capacity
@@ -296,11 +296,11 @@ class Recorder:
         c = self.controller
         arm = c.arm if c is not None else load_arm(self.config)
         return {"source": self.source, "arm_id": self.arm_id, "description_hash": self.config.description_hash,
-                "rate_hz": self.config["control"]["rate_hz"],
-                "state_decimation": self.config["zenoh"]["state_decimation"],
+                "rate_hz": self.config.control.rate_hz,
+                "state_decimation": self.config.zenoh.state_decimation,
                 "structure_matrix": arm.transmission.S.tolist(), "torque_limits_Nm": list(arm.torque_limits_Nm),
                 "reference_lead_s": c.lookahead_s if c is not None else 0.0,
-                "motors": [m["name"] for m in self.config["motors"]]}
+                "motors": [m.name for m in self.config.motors]}
 
     # ------------------------------------------------------------------ the writer thread
     def _event(self, topic: str, message: dict, stamp_ns: int | None = None) -> None:

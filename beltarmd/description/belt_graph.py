@@ -37,18 +37,18 @@ class BeltGraph:
     ctx: Context | None = None
 
     @classmethod
-    def from_config(cls, section: dict, ctx: Context | None = None) -> "BeltGraph":
-        """Build from the validated ``transmission`` section, checking every reference it makes."""
+    def from_config(cls, section, ctx: Context | None = None) -> "BeltGraph":
+        """Build from the ``transmission`` section (a TransmissionConfig), checking every reference it makes."""
         ctx = ctx or Context("<transmission>", {})
         base = ("transmission",)
         bearings = {}
-        for body, b in section["bodies"].items():
-            if b["axis"] not in section["axes"]:
+        for body, b in section.bodies.items():
+            if b.axis not in section.axes:
                 raise ctx.error(base + ("bodies", str(body), "axis"),
-                                f"unknown axis {b['axis']!r}; axes are {sorted(section['axes'])}")
-            if b["on_body"] != 0 and b["on_body"] not in section["bodies"]:
-                raise ctx.error(base + ("bodies", str(body), "on_body"), f"unknown body {b['on']}")
-            bearings[body] = (b["on_body"], b["axis"])
+                                f"unknown axis {b.axis!r}; axes are {sorted(section.axes)}")
+            if b.on_body != 0 and b.on_body not in section.bodies:
+                raise ctx.error(base + ("bodies", str(body), "on_body"), f"unknown body {b.on_body}")
+            bearings[body] = (b.on_body, b.axis)
         known = set(bearings) | {0}
 
         def need(body, path, what="body"):
@@ -56,22 +56,22 @@ class BeltGraph:
                 raise ctx.error(base + path, f"unknown {what} {body}; bodies are {sorted(known)}")
 
         belts = []
-        for i, belt in enumerate(section["belts"]):
-            (a, b), (na, nb), c = belt["wheels"], belt["teeth"], belt["carrier"]
+        for i, belt in enumerate(section.belts):
+            (a, b), (na, nb), c = belt.wheels, belt.teeth, belt.carrier
             for body in (a, b, c):
                 need(body, ("belts", i))
             belts.append((a, b, na, nb, c))
         bevels = []
-        for i, d in enumerate(section["bevel_differentials"]):
-            for body in (d["carrier"], *d["inputs"], d["cage"], d["output"]):
+        for i, d in enumerate(section.bevel_differentials):
+            for body in (d.carrier, *d.inputs, d.cage, d.output):
                 need(body, ("bevel_differentials", i))
-            bevels.append((d["carrier"], d["inputs"][0], d["inputs"][1], d["cage"], d["output"],
-                           d["teeth_input"], d["teeth_output"]))
+            bevels.append((d.carrier, d.inputs[0], d.inputs[1], d.cage, d.output,
+                           d.teeth_input, d.teeth_output))
         for key in ("motor_bodies", "joint_bodies"):
-            for i, body in enumerate(section[key]):
+            for i, body in enumerate(getattr(section, key)):
                 need(body, (key, i))
-        graph = cls(dict(section["axes"]), bearings, belts, bevels, list(section["motor_bodies"]),
-                    list(section["joint_bodies"]), ctx)
+        graph = cls(dict(section.axes), bearings, belts, bevels, list(section.motor_bodies),
+                    list(section.joint_bodies), ctx)
         graph._check_tree()
         return graph
 

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .firmware import encoder_gear_ratio
+from .sections import plain
 
 FORMAT_VERSION = 1
 SIMULATED_INTERFACES = ("unixcan", "virtual")
@@ -45,15 +45,15 @@ def calibration_needed(config) -> str | None:
     """Why this arm's motors need a calibration before they may be enabled, or None (a simulated arm whose
     encoders read the plant's motor angles and whose motors are wired as configured). Real buses: any but
     ``unixcan``, ``virtual`` and socketcan on a ``vcan`` channel (Linux's virtual CAN: the HIL VM's)."""
-    real = [name for name, b in config["buses"].items() if b["interface"] not in SIMULATED_INTERFACES
-            and not (b["interface"] == "socketcan" and b["channel"].startswith("vcan"))]   # vcan: Linux's virtual CAN
+    real = [name for name, b in config.buses.items() if b.interface not in SIMULATED_INTERFACES
+            and not (b.interface == "socketcan" and b.channel.startswith("vcan"))]   # vcan: Linux's virtual CAN
     if real:
-        return f"bus(es) {', '.join(real)} are real CAN ({config['buses'][real[0]]['interface']})"
-    sim = config["sim"]
-    if sim["encoder_offset_seed"] is not None:
+        return f"bus(es) {', '.join(real)} are real CAN ({config.buses[real[0]].interface})"
+    sim = config.sim
+    if sim.encoder_offset_seed is not None:
         return "the simulated encoders have unknown offsets (sim.encoder_offset_seed)"
-    if sim["flipped_motors"]:
-        names = [config["motors"][i]["name"] for i in sim["flipped_motors"]]
+    if sim.flipped_motors:
+        names = [config.motors[i].name for i in sim.flipped_motors]
         return f"the simulated motor(s) {', '.join(names)} are wired the other way round (sim.flipped_motors)"
     return None
 
@@ -62,13 +62,13 @@ def calibration_hash(config) -> str:
     """sha256 over what the offsets depend on: the motors (name, bus, id, type, direction), their types'
     encoder scale (P_MAX, GR), the transmission (S), the reference pose and, on a simulated arm, its
     encoders and wiring (the simulated hardware)."""
-    types = config["motor_types"]
+    types = config.motor_types
     relevant = {
-        "motors": [{k: m[k] for k in ("name", "bus", "can_id", "type", "direction")} for m in config["motors"]],
-        "encoders": [[types[m["type"]]["P_MAX"], encoder_gear_ratio(types[m["type"]])] for m in config["motors"]],
-        "transmission": config["transmission"],
-        "reference_joint_angles_rad": config["calibration"]["reference_joint_angles_rad"],
-        "sim": {k: config["sim"][k] for k in ("encoder_offset_seed", "flipped_motors")},
+        "motors": [{k: getattr(m, k) for k in ("name", "bus", "can_id", "type", "direction")} for m in config.motors],
+        "encoders": [[types[m.type].P_MAX, types[m.type].encoder_gear_ratio] for m in config.motors],
+        "transmission": plain(config.transmission),
+        "reference_joint_angles_rad": list(config.calibration.reference_joint_angles_rad),
+        "sim": {k: plain(getattr(config.sim, k)) for k in ("encoder_offset_seed", "flipped_motors")},
     }
     return hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -114,11 +114,11 @@ def read_calibration(config) -> Calibration:
                                  f"another configuration (motors, directions, transmission, reference pose or the "
                                  f"simulated encoders changed since)", remedy, path)
     offsets = []
-    for m in config["motors"]:
-        entry = data["motors"].get(m["name"])
+    for m in config.motors:
+        entry = data["motors"].get(m.name)
         value = entry.get("offset_rad") if isinstance(entry, dict) else None
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            return Calibration(None, f"not calibrated: calibration file {path}: motors.{m['name']}.offset_rad is "
+            return Calibration(None, f"not calibrated: calibration file {path}: motors.{m.name}.offset_rad is "
                                      f"missing or not a number", remedy, path)
         offsets.append(float(value))
     return Calibration(np.array(offsets), file=path)
@@ -129,11 +129,11 @@ def write_calibration(path, config, offset_rad, single_turn_offset_rad, date: st
     path = Path(path)
     data = {"beltarmd_calibration": FORMAT_VERSION, "arm_id": config.arm_id,
             "config_hash": calibration_hash(config), "date": date,
-            "reference_joint_angles_rad": [float(x) for x in config["calibration"]["reference_joint_angles_rad"]],
-            "motors": {m["name"]: {"offset_rad": float(offset_rad[i]),
+            "reference_joint_angles_rad": [float(x) for x in config.calibration.reference_joint_angles_rad],
+            "motors": {m.name: {"offset_rad": float(offset_rad[i]),
                                    "single_turn_offset_rad": float(single_turn_offset_rad[i]),
-                                   "direction": m["direction"]}
-                       for i, m in enumerate(config["motors"])}}
+                                   "direction": m.direction}
+                       for i, m in enumerate(config.motors)}}
     header = (f"# beltarmd calibration of arm {config.arm_id} (beltarmd calibrate, {date}); mu = direction * "
               f"(reading - offset_rad).\n# Valid for this configuration only (config_hash) and for motors powered "
               f"up at the reference pose.\n")

@@ -1,21 +1,30 @@
 """The arm description (``config/beltarm.yaml``): its schema, loading and cross-checks.
 
 ``load_config(path)`` returns an :class:`ArmConfig` or raises one :class:`ConfigError` that names the
-file, line, key path and what was expected. Sections are plain validated dicts (defaults filled in).
+file, line, key path and what was expected. The schema below holds every key's default; the validated
+sections become the typed, frozen dataclasses of :mod:`beltarmd.description.sections` (``config.control``,
+``config.motors[i]``, ...), built once. A modified config is a modified YAML or dict loaded again:
+``load_config(path, overrides={"control": {"rate_hz": 500.0}})``.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import re
-from dataclasses import dataclass
+import types
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Mapping
 
 from ..errors import ConfigError
 from ..control import FEEDBACKS
 from ..joints import N_JOINTS
 from ..planning import PROFILES
 from .firmware import FIRMWARE_VARIANTS, derived_ranges
+from . import sections as sec
+from .sections import (AccessControlConfig, BeltChainConfig, BusConfig, CalibrationConfig, CanConfig,  # noqa: F401
+                       ControlConfig, MotorConfig, MotorTypeConfig, PlanningConfig, RobotConfig, SafetyConfig,
+                       SecurityConfig, SimConfig, SimFaultsConfig, TlsConfig, TransmissionConfig, ZenohConfig)
 from .schema import (Bool, Checked, Context, Int, List, Map, Num, Spec, Str, Struct,
                      load_yaml_with_lines)
 
@@ -126,7 +135,7 @@ CONTROL = Struct({
     "deflection_compensation": (Bool(), True),                      # theta = S^-1 (mu - K_mu^-1 zeta)
     "filter_joint_weight": (VEC4_POS, lambda: [1.0] * N_JOINTS),    # W of the torque filter
     "filter_regularization": (Num(min=0.0), 1.0e-6),                # eps of the torque filter
-    "torque_rate_limit_Nm_s": (Num(min=0.0, exclusive_min=True), None),  # absent: no rate limit
+    "torque_rate_limit_Nm_s": (_OrNull(Num(min=0.0, exclusive_min=True)), None),  # absent: no rate limit
     "realtime_priority": (Int(min=0, max=99), 80),                  # SCHED_FIFO priority; 0: don't ask
     "cpu": (Int(min=-1), -1),                                       # core to pin the loop to; -1: the last
     "lock_memory": (Bool(), True),                                  # mlockall where permitted
@@ -171,15 +180,15 @@ SAFETY = Struct({
     "client_query_rate_limit_hz": (Num(min=0.0, exclusive_min=True), 100.0),  # ... from one client id
     "max_motor_temperature_C": (Num(), 80.0),
     "enable_valid_reply_ticks": (Int(min=1), 50),   # enable only after every motor answered validly this many ticks
-    "enable_wait_s": (Num(min=0.0, max=5.0), 2.0),   # an enable waits this long for those replies before refusing
+    "enable_wait_s": (Num(min=0.0, max=sec.ENABLE_WAIT_MAX_S), 2.0),   # an enable waits this long for those replies before refusing
 })
 
 # Planned goals (beltarmd.planning.profiles, the planner process): goto profiles energy/time
 PLANNING = Struct({
     "default_profile": (Str(choices=PROFILES), "smooth"),   # a goto without profile
     "knot_s": (Num(min=0.0, exclusive_min=True, max=0.05), 0.016),   # iLQR knot spacing (s), the tick samples 1 ms
-    # planning longer than this: budget_fallback; at most 5 s (the gateway answers a query left 10 s as unknown)
-    "time_budget_s": (Num(min=0.0, exclusive_min=True, max=5.0), 0.5),
+    # planning longer than this: budget_fallback (bound: sections.PLANNING_BUDGET_MAX_S)
+    "time_budget_s": (Num(min=0.0, exclusive_min=True, max=sec.PLANNING_BUDGET_MAX_S), 0.5),
     "budget_fallback": (Str(choices=("smooth", "refuse")), "smooth"),   # ... the smooth move, or refuse the goal
     "time_margin": (Num(min=0.0, max=0.5), 0.1),   # time profile: this fraction of each motor's torque kept free
     # energy profile: weight of the motors' braking loss (J) in the iLQR refinement of the paper's plan, which
@@ -288,46 +297,83 @@ SCHEMA = Struct({
 })
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class ArmConfig:
-    """A validated arm description. Sections are dicts as in the YAML, with defaults filled in."""
+    """A validated arm description: one typed, frozen section per YAML section (defaults filled in)."""
 
     path: Path
-    data: dict
     description_hash: str  # sha256 of the config and URDF texts: ties trajectory files to this arm
+    arm_id: str
+    robot: RobotConfig
+    transmission: TransmissionConfig
+    belt_chains: tuple[BeltChainConfig, ...]
+    motor_types: Mapping[str, MotorTypeConfig]
+    motors: tuple[MotorConfig, ...]
+    buses: Mapping[str, BusConfig]
+    control: ControlConfig
+    zenoh: ZenohConfig
+    safety: SafetyConfig
+    can: CanConfig
+    sim: SimConfig
+    security: SecurityConfig
+    planning: PlanningConfig
+    calibration: CalibrationConfig
+    _data: dict = field(repr=False)   # the validated dict: for the description hash and to send the config
 
-    def __getitem__(self, key):
-        return self.data[key]
+    @classmethod
+    def from_data(cls, path, data: dict, description_hash: str) -> "ArmConfig":
+        """The config of a validated dict (``load_config``'s, or one sent across processes)."""
+        return cls(path=Path(path), description_hash=description_hash, arm_id=data["arm_id"],
+                   robot=sec.build(RobotConfig, data["robot"]),
+                   transmission=sec.build(TransmissionConfig, data["transmission"]),
+                   belt_chains=tuple(sec.build(BeltChainConfig, c) for c in data["belt_chains"]),
+                   motor_types=types.MappingProxyType({k: sec.build(MotorTypeConfig, v)
+                                                       for k, v in data["motor_types"].items()}),
+                   motors=tuple(sec.build(MotorConfig, m) for m in data["motors"]),
+                   buses=types.MappingProxyType({k: sec.build(BusConfig, v) for k, v in data["buses"].items()}),
+                   control=sec.build(ControlConfig, data["control"]), zenoh=sec.build(ZenohConfig, data["zenoh"]),
+                   safety=sec.build(SafetyConfig, data["safety"]), can=sec.build(CanConfig, data["can"]),
+                   sim=sec.build(SimConfig, data["sim"]), security=sec.build(SecurityConfig, data["security"]),
+                   planning=sec.build(PlanningConfig, data["planning"]),
+                   calibration=sec.build(CalibrationConfig, data["calibration"]), _data=data)
 
-    @property
-    def arm_id(self) -> str:
-        return self.data["arm_id"]
+    def _frame_fields(self) -> dict:
+        """What ``beltarmd.daemon.frames`` sends of it: the validated dict (the receiver builds the sections)."""
+        return {"path": self.path, "data": self._data, "description_hash": self.description_hash}
+
+    @classmethod
+    def _from_frame_fields(cls, path, data, description_hash) -> "ArmConfig":
+        return cls.from_data(path, data, description_hash)
+
+    def to_dict(self) -> dict:
+        """The validated description as plain dicts and lists (a deep copy; defaults filled in)."""
+        return json.loads(json.dumps(self._data, default=str))
 
     @property
     def urdf_path(self) -> Path:
-        return (self.path.parent / self.data["robot"]["urdf"]).resolve()
+        return (self.path.parent / self.robot.urdf).resolve()
 
     @property
     def trajectory_dir(self) -> Path:
-        return (self.path.parent / self.data["control"]["trajectory_dir"]).resolve()
+        return (self.path.parent / self.control.trajectory_dir).resolve()
 
     @property
     def extra_trajectory_dirs(self) -> list[Path]:
-        return [(self.path.parent / d).resolve() for d in self.data["control"]["extra_trajectory_dirs"]]
+        return [(self.path.parent / d).resolve() for d in self.control.extra_trajectory_dirs]
 
     @property
     def recording_dir(self) -> Path:
-        return (self.path.parent / self.data["control"]["recording_dir"]).resolve()
+        return (self.path.parent / self.control.recording_dir).resolve()
 
     @property
     def calibration_file(self) -> Path | None:
         """``calibration.file`` (absolute: relative paths were resolved against the file naming them), or None."""
-        name = self.data["calibration"]["file"]
+        name = self.calibration.file
         return None if name is None else (self.path.parent / name).resolve()
 
     @property
     def torque_limits_Nm(self) -> list[float]:
-        return [m["torque_limit_Nm"] for m in self.data["motors"]]
+        return [m.torque_limit_Nm for m in self.motors]
 
 
 def _cross_check(data: dict, ctx: Context) -> None:
@@ -373,6 +419,15 @@ def _cross_check(data: dict, ctx: Context) -> None:
             if stage["r_in_m"] is None or stage["r_out_m"] is None:
                 raise ctx.error(("belt_chains", j, "stages", i),
                                 "stages after the first need r_in_m and r_out_m (the wheel between the belts)")
+
+
+def _check_timeouts(config: ArmConfig, ctx: Context) -> None:
+    """The waits that chain across the daemon's processes end before the gateway gives a query up."""
+    for key, what, wait_s in ((("safety", "enable_wait_s"), "an enable", config.safety.enable_reply_timeout_s),
+                              (("planning", "time_budget_s"), "a plan", config.planning.reply_timeout_s)):
+        if wait_s >= sec.GATEWAY_REPLY_TIMEOUT_S:
+            raise ctx.error(key, f"expected {what} to end ({wait_s:g} s) before the gateway answers a query as "
+                            f"unknown ({sec.GATEWAY_REPLY_TIMEOUT_S:g} s)")
 
 
 def description_hash(data: dict, urdf_text: str) -> str:
@@ -457,14 +512,19 @@ def _fill_builtin_motor_types(data: dict) -> None:
             types[name] = {**{k: builtin[k] for k in MOTOR_TYPE.fields}, **given}
 
 
-def load_config(path: str | Path | None = None) -> ArmConfig:
-    """Load and validate an arm description; also checks its URDF and structure matrix."""
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> ArmConfig:
+    """Load and validate an arm description; also checks its URDF and structure matrix.
+
+    ``overrides``: sections to merge over the file's (as ``extends`` does: mappings merge, lists and values
+    replace), validated with it; the one way to build a modified config."""
     # Imported here: both build on the validated data (and the belt graph needs this module's errors).
     from .belt_graph import BeltGraph
     from .urdf import check_urdf
 
     path = Path(path or DEFAULT_CONFIG).resolve()
     data, ctx = _read_layers(path)
+    if overrides:
+        data = _deep_merge(data, json.loads(json.dumps(overrides)))
     _fill_builtin_motor_types(data)
     data = SCHEMA.check(data, (), ctx)
     data["motor_types"] = {**{k: dict(v) for k, v in BUILTIN_MOTOR_TYPES.items()}, **data["motor_types"]}
@@ -473,11 +533,12 @@ def load_config(path: str | Path | None = None) -> ArmConfig:
         if problem:
             raise ctx.error(("motor_types", name), problem)
     _cross_check(data, ctx)
-    graph = BeltGraph.from_config(data["transmission"], ctx)
+    graph = BeltGraph.from_config(sec.build(TransmissionConfig, data["transmission"]), ctx)
     if len(graph.joint_bodies) != N_JOINTS or len(graph.motor_bodies) != N_JOINTS:
         raise ctx.error(("transmission",), f"expected {N_JOINTS} motor_bodies and {N_JOINTS} joint_bodies")
     graph.structure_matrix()  # raises a ConfigError naming the routing when S is singular
     urdf_path = (path.parent / data["robot"]["urdf"]).resolve()
     urdf_text = check_urdf(urdf_path, data["robot"]["tool_frame"])
-    digest = description_hash(data, urdf_text)
-    return ArmConfig(path=path, data=data, description_hash=digest)
+    config = ArmConfig.from_data(path, data, description_hash(data, urdf_text))
+    _check_timeouts(config, ctx)
+    return config

@@ -76,12 +76,6 @@ def torque_max_Nm(motor_type: dict) -> float:
     return motor_type["T_MAX"]
 
 
-def encoder_gear_ratio(motor_type: dict) -> float:
-    """Rotor turns per output turn as the firmware divides its encoder angle (GR; 1 where the type has none):
-    a single-turn encoder repeats every 2 pi / GR of output angle."""
-    return motor_type.get("GR") or 1.0
-
-
 def derived_ranges(motor_type: dict) -> str | None:
     """Add the codec's ranges (``p_range`` .. ``t_range``) and ``reply_bytes`` to a validated motor type in
     place; returns what is wrong with it, or None."""
@@ -100,19 +94,19 @@ def derived_ranges(motor_type: dict) -> str | None:
     return None
 
 
-def firmware_settings(motor_type: dict, can_id: int, master_id: int) -> list[tuple[str, str, str]]:
+def firmware_settings(motor_type, can_id: int, master_id: int) -> list[tuple[str, str, str]]:
     """(menu key, setting, value) to enter in one motor's firmware menu (bgkatz's serial setup menu)."""
-    variant = FIRMWARE_VARIANTS[motor_type["firmware"]]
+    variant = FIRMWARE_VARIANTS[motor_type.firmware]
     fmt = lambda x: f"{x:g}"  # noqa: E731
     rows = [("i", "CAN ID", str(can_id)), ("m", "CAN TX ID (master)", str(master_id))]
     if variant.flash_ranges:
-        rows += [("g", "GR (gear ratio)", fmt(motor_type["GR"])), ("k", "KT (Nm/A)", fmt(motor_type["KT"])),
-                 ("l", "I_MAX (A)", fmt(motor_type["I_MAX"]))]
+        rows += [("g", "GR (gear ratio)", fmt(motor_type.GR)), ("k", "KT (Nm/A)", fmt(motor_type.KT)),
+                 ("l", "I_MAX (A)", fmt(motor_type.I_MAX))]
     else:
-        rows += [("-", "T_MAX (Nm, fixed by the firmware)", fmt(motor_type["T_MAX"]))]
-    rows += [("p", "P_MAX (rad)", fmt(motor_type["P_MAX"])), ("v", "V_MAX (rad/s)", fmt(motor_type["V_MAX"])),
-             ("x", "KP_MAX (Nm/rad)", fmt(motor_type["KP_MAX"])), ("d", "KD_MAX (Nm s/rad)", fmt(motor_type["KD_MAX"]))]
-    timeout = motor_type["can_timeout_s"]
+        rows += [("-", "T_MAX (Nm, fixed by the firmware)", fmt(motor_type.T_MAX))]
+    rows += [("p", "P_MAX (rad)", fmt(motor_type.P_MAX)), ("v", "V_MAX (rad/s)", fmt(motor_type.V_MAX)),
+             ("x", "KP_MAX (Nm/rad)", fmt(motor_type.KP_MAX)), ("d", "KD_MAX (Nm s/rad)", fmt(motor_type.KD_MAX))]
+    timeout = motor_type.can_timeout_s
     if variant.flash_ranges:
         rows.append(("t", "CAN_TIMEOUT (cycles at 40 kHz, 0 = none)", str(int(round(timeout * FIRMWARE_LOOP_HZ)))))
     else:
@@ -123,9 +117,9 @@ def firmware_settings(motor_type: dict, can_id: int, master_id: int) -> list[tup
 def joint_stops_rad(config) -> tuple[np.ndarray, np.ndarray]:
     """The arm's mechanical stops (rad): ``control.joint_lower_rad``/``joint_upper_rad`` widened by
     ``control.joint_stop_margin_rad`` (the plant FMU has them as stiff stops)."""
-    margin = config["control"]["joint_stop_margin_rad"]
-    return (np.asarray(config["control"]["joint_lower_rad"]) - margin,
-            np.asarray(config["control"]["joint_upper_rad"]) + margin)
+    margin = config.control.joint_stop_margin_rad
+    return (np.asarray(config.control.joint_lower_rad) - margin,
+            np.asarray(config.control.joint_upper_rad) + margin)
 
 
 def motor_reach(config, stops: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -133,13 +127,13 @@ def motor_reach(config, stops: bool = False) -> tuple[np.ndarray, np.ndarray]:
     ``stops``) and velocity limits (mu = S theta)."""
     from .belt_graph import BeltGraph
 
-    S = BeltGraph.from_config(config["transmission"]).structure_matrix()   # as load_arm builds it
+    S = BeltGraph.from_config(config.transmission).structure_matrix()   # as load_arm builds it
     if stops:
         lo, hi = joint_stops_rad(config)
     else:
-        lo = np.asarray(config["control"]["joint_lower_rad"])
-        hi = np.asarray(config["control"]["joint_upper_rad"])
+        lo = np.asarray(config.control.joint_lower_rad)
+        hi = np.asarray(config.control.joint_upper_rad)
     reach_p = np.maximum(np.maximum(S, 0) @ hi + np.minimum(S, 0) @ lo,
                          -(np.minimum(S, 0) @ hi + np.maximum(S, 0) @ lo))
-    reach_v = np.abs(S) @ np.asarray(config["control"]["max_velocity_rad_s"])
+    reach_v = np.abs(S) @ np.asarray(config.control.max_velocity_rad_s)
     return reach_p, reach_v

@@ -87,6 +87,7 @@ Multicast scouting is always off; endpoints are explicit (``tcp/127.0.0.1:PORT``
 """
 from __future__ import annotations
 
+from ..description.sections import plain
 import json
 import logging
 import os
@@ -184,13 +185,15 @@ def resolve_endpoints(endpoints, listening: bool) -> list[str]:
     return [f"unixsock-stream/{local_socket(create=listening)}" if ep == LOCAL_ENDPOINT else ep for ep in endpoints]
 
 
-def session_config(zenoh_section: dict, mode: str | None = None, listen=None, connect=None,
+def session_config(zenoh_section, mode: str | None = None, listen=None, connect=None,
                    extra: dict | None = None) -> zenoh.Config:
     """A zenoh.Config from the config's ``zenoh`` section; ``mode``/``listen``/``connect`` override it.
 
     Multicast scouting is switched off whatever the arguments; ``extra`` maps further config paths
     (e.g. ``"transport/link/tls"``) to JSON-able values.
     """
+    if not isinstance(zenoh_section, dict):     # a ZenohConfig
+        zenoh_section = plain(zenoh_section)
     if zenoh_section.get("multicast_scouting"):
         raise ConfigError("zenoh.multicast_scouting: must stay false (loopback-only network)")
     mode = mode or zenoh_section["mode"]
@@ -336,9 +339,9 @@ class DaemonServer:
         self.arm_id = config.arm_id
         self._answer = answer
         self._client_gone = client_gone
-        safety = config["safety"]
-        self.admission = QueryAdmission(safety["query_rate_limit_hz"], safety.get("client_query_rate_limit_hz"))
-        conf = session_config(config["zenoh"], listen=listen, connect=connect, extra=extra)
+        safety = config.safety
+        self.admission = QueryAdmission(safety.query_rate_limit_hz, safety.client_query_rate_limit_hz)
+        conf = session_config(config.zenoh, listen=listen, connect=connect, extra=extra)
         endpoints = [json.loads(conf.get_json(f"{kind}/endpoints")) for kind in ("listen", "connect")]
         for path, value in daemon_session_extra(config, *endpoints).items():   # security: TLS, ACL
             conf.insert_json5(path, json.dumps(value))

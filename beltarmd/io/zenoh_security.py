@@ -312,21 +312,21 @@ def daemon_session_extra(config, listen, connect) -> dict:
     ``listen``/``connect``: the endpoints the session will use. Listening beyond loopback without access
     control is refused unless ``security.allow_open`` is true (then logged as a warning).
     """
-    section = config["security"]
-    tls, acl = section["tls"], section["access_control"]
+    section = config.security
+    tls, acl = section.tls, section.access_control
     base = Path(config.path).parent
     extra = {}
-    if tls["certificate"]:
-        paths = [str((base / tls[k]).resolve()) for k in ("root_ca_certificate", "certificate", "private_key")]
+    if tls.certificate:
+        paths = [str((base / getattr(tls, k)).resolve()) for k in ("root_ca_certificate", "certificate", "private_key")]
         extra["transport/link/tls"] = tls_link(*paths, server=bool(listen))   # it serves where it listens
     check_endpoints(list(listen) + list(connect), bool(extra), "security")
-    if acl["enabled"]:
+    if acl.enabled:
         own = [certificate_common_name(extra["transport/link/tls"]["listen_certificate"])] if extra else []
-        extra["access_control"] = access_control(config.arm_id, acl["operators"], acl["viewers"], acl["routers"],
+        extra["access_control"] = access_control(config.arm_id, acl.operators, acl.viewers, acl.routers,
                                                  simulators=own)
     elif any(not _is_loopback(ep) for ep in listen):
         beyond = ", ".join(ep for ep in listen if not _is_loopback(ep))
-        if not section.get("allow_open"):
+        if not section.allow_open:
             raise ConfigError(f"zenoh would listen on {beyond} without security.access_control: anyone who "
                               f"reaches it could move the arm; set up security.tls and access_control, or "
                               f"security.allow_open: true to allow it")

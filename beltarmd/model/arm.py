@@ -43,11 +43,11 @@ class Arm:
 
     @property
     def joint_lower_rad(self) -> np.ndarray:
-        return np.array(self.config["control"]["joint_lower_rad"])
+        return np.array(self.config.control.joint_lower_rad)
 
     @property
     def joint_upper_rad(self) -> np.ndarray:
-        return np.array(self.config["control"]["joint_upper_rad"])
+        return np.array(self.config.control.joint_upper_rad)
 
 
 def load_arm(config: str | Path | ArmConfig | None = None, urdf: str | Path | None = None,
@@ -59,15 +59,15 @@ def load_arm(config: str | Path | ArmConfig | None = None, urdf: str | Path | No
     ``ee_inertia_scale`` defaults to 1 (the physical arm); planning passes the config's factor.
     """
     cfg = config if isinstance(config, ArmConfig) else load_config(config)
-    robot = cfg["robot"]
-    payload = robot["payload_kg"] if payload_kg is None else float(payload_kg)
-    frame = tool_frame or robot["tool_frame"]
+    robot = cfg.robot
+    payload = robot.payload_kg if payload_kg is None else float(payload_kg)
+    frame = tool_frame or robot.tool_frame
     if urdf and payload <= 0.0 and tool_frame is None and not urdf_has_link(Path(urdf), frame):
         frame = None
     model = build_model(Path(urdf) if urdf else cfg.urdf_path, payload, frame, ee_inertia_scale)
-    graph = BeltGraph.from_config(cfg["transmission"])
+    graph = BeltGraph.from_config(cfg.transmission)
     transmission = Transmission(graph.structure_matrix())
-    return Arm(cfg, model, transmission, actuation_stiffness(cfg["belt_chains"]), payload, ee_inertia_scale,
+    return Arm(cfg, model, transmission, actuation_stiffness(cfg.belt_chains), payload, ee_inertia_scale,
                frame)
 
 

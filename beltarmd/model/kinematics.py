@@ -34,7 +34,7 @@ class ToolKinematics:
     def __init__(self, arm: Arm):
         self.model = arm.model
         self.data = arm.model.createData()
-        name = arm.config["robot"]["tool_frame"]
+        name = arm.config.robot.tool_frame
         if not self.model.existFrame(name):
             raise GoalError(f"the URDF has no tool frame {name!r} (robot.tool_frame): tool goals unavailable")
         self.frame = self.model.getFrameId(name)

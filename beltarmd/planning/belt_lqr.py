@@ -404,5 +404,5 @@ def with_belt_gains(config, trajectory: Trajectory, weights: BeltWeights | None 
     belt = {"belt_state": plan.state, "belt_command": plan.command, "belt_gain": plan.gain,
             "belt_transition": plan.transition, "belt_observer_gain": plan.observer_gain}
     meta = dict(trajectory.meta)
-    meta["belt"] = {**plan.meta, "feedforward_correction": bool(config["control"]["feedforward_correction"])}
+    meta["belt"] = {**plan.meta, "feedforward_correction": bool(config.control.feedforward_correction)}
     return replace(trajectory, belt=belt, meta=meta)

@@ -47,7 +47,7 @@ class CompliantParameters:
     @classmethod
     def of_arm(cls, arm: Arm, q0, K_mu_scale: float = 1.0) -> "CompliantParameters":
         """The plant's parameters for ``arm`` started at q0 (the FMU derives D_mu there)."""
-        motors = arm.config["motors"]
+        motors = arm.config.motors
         K = np.asarray(arm.K_mu, float) * K_mu_scale
         S = arm.transmission.S
         data = arm.model.createData()
@@ -55,9 +55,9 @@ class CompliantParameters:
         M = np.triu(M) + np.triu(M, 1).T
         seen = 1.0 / np.diag(S @ np.linalg.solve(M, S.T))
         return cls(K_mu=K, belt_damping=2.0 * BELT_DAMPING_RATIO * np.sqrt(K * seen),
-                   rotor_inertia=np.array([m["rotor_inertia_kgm2"] for m in motors], float),
-                   motor_friction=np.array([m["viscous_friction_Nms"] for m in motors], float),
-                   motor_kd=np.asarray(arm.config["control"]["motor_damping_Nms_rad"], float),
+                   rotor_inertia=np.array([m.rotor_inertia_kgm2 for m in motors], float),
+                   motor_friction=np.array([m.viscous_friction_Nms for m in motors], float),
+                   motor_kd=np.asarray(arm.config.control.motor_damping_Nms_rad, float),
                    joint_friction=np.zeros(NQ))
 
 

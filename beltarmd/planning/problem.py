@@ -68,9 +68,9 @@ PAPER_TASK = Task()
 def initial_controls(arm: Arm, dyn: ArmDynamics, task: Task, motor_limit=None) -> np.ndarray:
     """Open-loop controls (N, 4) of the naive motion tracked by the config's joint PD hold gains."""
     naive = bang_bang(arm.model, task.q0, task.qf, task.tf, task.dt)
-    control = arm.config["control"]
+    control = arm.config.control
     # tau = tau_ref + pd (x - x_ref)
-    pd = -np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
+    pd = -np.hstack([np.diag(control.hold_kp_Nm_rad), np.diag(control.hold_kd_Nms_rad)])
     gain = pd if dyn.joint_control else arm.transmission.S_inv_T @ pd
     x_ref = np.concatenate([naive.joint_angle, naive.joint_velocity], axis=1)
     _, us = rollout(dyn, task.x0, dyn.controls_from_joint_torques(naive.joint_torque), task.dt,

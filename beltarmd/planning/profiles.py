@@ -140,20 +140,20 @@ class GoalPlanner:
         from ..control.goals import JerkLimitedMoves
         cfg = arm.config
         self.arm, self.physical = arm, physical
-        self.planning = {**cfg["planning"], **(planning or {})}
-        control = cfg["control"]
-        self.tick_s = 1.0 / control["rate_hz"]
-        self.knot_s = self._knot(self.planning["knot_s"])
+        self.planning = replace(cfg.planning, **(planning or {}))
+        control = cfg.control
+        self.tick_s = 1.0 / control.rate_hz
+        self.knot_s = self._knot(self.planning.knot_s)
         self.dyn = ArmDynamics(arm, "actuation")
         self.data = arm.model.createData()
         self.S, self.S_T, self.S_inv_T = (arm.transmission.S, arm.transmission.S_T, arm.transmission.S_inv_T)
         self.limit = arm.torque_limits_Nm
-        types = cfg["motor_types"]
-        ranges = np.array([types[m["type"]]["v_range"] for m in cfg["motors"]], float)
+        types = cfg.motor_types
+        ranges = np.array([types[m.type].v_range for m in cfg.motors], float)
         self.velocity_range = np.minimum(-ranges[:, 0], ranges[:, 1])   # rad/s, symmetric
         self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
         self.smooth = JerkLimitedMoves(control)
-        self.hold_gain = np.hstack([np.diag(control["hold_kp_Nm_rad"]), np.diag(control["hold_kd_Nms_rad"])])
+        self.hold_gain = np.hstack([np.diag(control.hold_kp_Nm_rad), np.diag(control.hold_kd_Nms_rad)])
         self._correction_models = {}
         self._memory = {}          # (knots, box, loss weight) -> [(end points (8,), quintic controls, ILQRResult)]
         self.library, self._unsaved = library, False
@@ -309,7 +309,7 @@ class GoalPlanner:
 
     def _plan_energy(self, q0, qf, tf, deadline):
         """The module docstring's energy solve: (task, cost, result, ok, ready_s, iterations, extra)."""
-        weight = self.planning["energy_loss_weight"]
+        weight = self.planning.energy_loss_weight
         task, cost, result, ok = self._solve(q0, qf, tf, self.limit, deadline, weight, coarse_first=True)
         iterations = result.iterations
         extra = {"warm_start": self.last_warm, "loss_in_cost": weight > 0}
@@ -324,7 +324,7 @@ class GoalPlanner:
         """Plan the goal q0 -> qf (rad, from and to rest) with ``profile``; ``started_s``
         (time.perf_counter) is when the goal reached the planner (the budget counts from there)."""
         t0 = time.perf_counter() if started_s is None else started_s
-        deadline = t0 + self.planning["time_budget_s"]
+        deadline = t0 + self.planning.time_budget_s
         q0, qf = np.asarray(q0, float), np.asarray(qf, float)
         if profile not in PROFILES:
             raise GoalError(f"goto: profile must be one of {PROFILES}, got {profile!r}")
@@ -339,7 +339,7 @@ class GoalPlanner:
             tf = self.round_up(duration_s if duration_s is not None else self.smooth_duration(q0, qf))
             task, cost, result, ok, ready_s, iterations, extra = self._plan_energy(q0, qf, tf, deadline)
         else:
-            fraction = 1.0 - self.planning["time_margin"]
+            fraction = 1.0 - self.planning.time_margin
             limit = fraction * self.limit
             t_q = self.round_up(self.quintic_shortest_duration(q0, qf, fraction))
             t_solve = time.perf_counter()
@@ -348,7 +348,7 @@ class GoalPlanner:
             solve_s = ready_s - t_solve
             iterations = result.iterations
             tried = [(t_q, ok)]
-            search_end = t0 + min(SEARCH_FRACTION * self.planning["time_budget_s"], SEARCH_S)
+            search_end = t0 + min(SEARCH_FRACTION * self.planning.time_budget_s, SEARCH_S)
             if ok:            # bisect below T_q while the search's share of the budget lasts for another solve
                 lo, hi = 0.5 * t_q, t_q
                 for _ in range(SEARCH_STEPS):
@@ -369,8 +369,8 @@ class GoalPlanner:
         elapsed = time.perf_counter() - t0
         if not ok or ready_s > deadline:
             why = (f"no {profile} plan reaching the goal within the planning budget "
-                   f"({self.planning['time_budget_s'] * 1e3:g} ms, planning.time_budget_s)")
-            if self.planning["budget_fallback"] == "refuse":
+                   f"({self.planning.time_budget_s * 1e3:g} ms, planning.time_budget_s)")
+            if self.planning.budget_fallback == "refuse":
                 return Plan(profile, "refused", None, 0.0, elapsed, iterations=iterations, fallback=why, extra=extra)
             return Plan(profile, "smooth", None, self.smooth_duration(q0, qf), elapsed, iterations=iterations,
                         fallback=why + "; moving smoothly instead (planning.budget_fallback: smooth)", extra=extra)
@@ -429,7 +429,7 @@ def goal_planner(config, planning: dict | None = None, persist: bool = False) ->
     """The planner of ``config``'s arm: planned on the config's ee_inertia_scale, corrected for the physical arm;
     with ``persist``, its solved goals kept in the trajectory directory's goal library (:mod:`.goal_library`)."""
     from ..model.arm import load_arm
-    arm = load_arm(config, ee_inertia_scale=config["robot"]["ee_inertia_scale"])
+    arm = load_arm(config, ee_inertia_scale=config.robot.ee_inertia_scale)
     planner = GoalPlanner(arm, load_arm(config), planning)
     if persist:
         planner.library = GoalLibrary(library_path(config.trajectory_dir), config.description_hash, planner.knot_s)

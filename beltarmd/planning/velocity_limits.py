@@ -75,7 +75,7 @@ class VelocityLimitedCost(QuadraticCost):
 def motor_velocity_ranges(arm: Arm) -> np.ndarray:
     """The largest |mu_dot| (rad/s) each motor's protocol field represents."""
     cfg = arm.config
-    return np.array([min(abs(v) for v in cfg["motor_types"][m["type"]]["v_range"]) for m in cfg["motors"]])
+    return np.array([min(abs(v) for v in cfg.motor_types[m.type].v_range) for m in cfg.motors])
 
 
 def plan_within_velocity(arm: Arm, task: Task, torque_limit_Nm=None, margin: float = VELOCITY_MARGIN,

@@ -51,15 +51,15 @@ def plant_defaults(config: ArmConfig, payload_kg: float | None = None) -> dict:
 
     from ..description.firmware import joint_stops_rad
 
-    motors = config["motors"]
+    motors = config.motors
     stops = joint_stops_rad(config)
     return {
-        "payload_mass": float(config["robot"]["payload_kg"] if payload_kg is None else payload_kg),
-        "belt_stiffness": [float(k) for k in actuation_stiffness(config["belt_chains"])],
+        "payload_mass": float(config.robot.payload_kg if payload_kg is None else payload_kg),
+        "belt_stiffness": [float(k) for k in actuation_stiffness(config.belt_chains)],
         "belt_damping_ratio": BELT_DAMPING_RATIO,
-        "rotor_inertia": [float(m["rotor_inertia_kgm2"]) for m in motors],
-        "motor_viscous_friction": [float(m["viscous_friction_Nms"]) for m in motors],
-        "motor_torque_limit": [float(m["torque_limit_Nm"]) for m in motors],
+        "rotor_inertia": [float(m.rotor_inertia_kgm2) for m in motors],
+        "motor_viscous_friction": [float(m.viscous_friction_Nms) for m in motors],
+        "motor_torque_limit": [float(m.torque_limit_Nm) for m in motors],
         "gravity": GRAVITY_M_S2,
         "coulomb_velocity": COULOMB_VELOCITY_RAD_S,
         "internal_step": INTERNAL_STEP_S,
@@ -85,7 +85,7 @@ def description_header(config: ArmConfig, urdf: str | Path | None, tool_frame: s
     import pinocchio as pin
 
     arm = load_arm(config, urdf=urdf, payload_kg=0.0, tool_frame=tool_frame)
-    payload = config["robot"]["payload_kg"] if payload_kg is None else payload_kg
+    payload = config.robot.payload_kg if payload_kg is None else payload_kg
     if payload > 0.0 and arm.tool_frame is None:
         raise BeltarmError(f"{urdf}: a payload of {payload:g} kg needs a tool frame: {TOOL_FRAME_HINT}")
     model = arm.model

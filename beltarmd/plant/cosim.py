@@ -181,9 +181,9 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     from ..io.can.unixcan import UnixCanBus
     from ..sim.host import SimHost
 
-    rate = config["control"]["rate_hz"]
+    rate = config.control.rate_hz
     dt = 1.0 / rate
-    q0 = trajectory.joint_angle[0] if start_at_trajectory else config["sim"]["initial_joint_angles_rad"]
+    q0 = trajectory.joint_angle[0] if start_at_trajectory else config.sim.initial_joint_angles_rad
     longest_s = settle_s + trajectory.duration_s + tail_s + 10.0   # 10 s: more than any approach takes
     max_ticks = int(round((seconds if seconds is not None else longest_s) * rate))
     arm = load_arm(config)
@@ -195,8 +195,8 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
     buses, recorder = {}, None
     try:
         host.start()
-        for bus_name, bus_config in config["buses"].items():
-            buses[bus_name] = UnixCanBus(bus_config["channel"], bus_config["bitrate"], runtime_dir=runtime_dir,
+        for bus_name, bus_config in config.buses.items():
+            buses[bus_name] = UnixCanBus(bus_config.channel, bus_config.bitrate, runtime_dir=runtime_dir,
                                          on_wire=False, clock=clock.now_s)
         host.set_clock(clock.now_s(), REPLY_TIMEOUT_S)   # from now on only the co-simulation moves it
         lockstep = _LockStepHost(host, clock, dt, np.asarray(q0, float))
@@ -205,7 +205,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         recorder = Recorder(config, controller, source="cosim") if record is not None else None
         loop = ControlLoop(controller, bus, rate, reply_timeout_s=REPLY_TIMEOUT_S,
                            publish=recorder.state if recorder else None, truth=lockstep, clock=clock,
-                           send_phase_us=config["control"]["send_phase_us"])
+                           send_phase_us=config.control.send_phase_us)
         if recorder is not None:
             recorder.start(record)
         log = CosimLog.empty(max_ticks, controller.lookahead_s)

@@ -39,15 +39,15 @@ class Faults:
     @classmethod
     def from_config(cls, config) -> "Faults":
         """The ``sim.faults`` section; bus names are checked against ``buses``."""
-        f = config["sim"]["faults"]
-        unknown = sorted(set(f["bus_off"]) - set(config["buses"]))
+        f = config.sim.faults
+        unknown = sorted(set(f.bus_off) - set(config.buses))
         if unknown:
             raise ConfigError(f"{config.path}: sim.faults.bus_off: unknown bus(es) {unknown}; "
-                              f"buses are {sorted(config['buses'])}")
-        return cls(drop_fraction=f["drop_fraction"], delay_s=f["delay_s"], silent_motors=set(f["silent_motors"]),
-                   corrupt_fraction=f["corrupt_fraction"], out_of_range_fraction=f["out_of_range_fraction"],
-                   unknown_id_fraction=f["unknown_id_fraction"], bus_off=set(f["bus_off"]),
-                   blocked_joint=f["blocked_joint"], seed=f["seed"])
+                              f"buses are {sorted(config.buses)}")
+        return cls(drop_fraction=f.drop_fraction, delay_s=f.delay_s, silent_motors=set(f.silent_motors),
+                   corrupt_fraction=f.corrupt_fraction, out_of_range_fraction=f.out_of_range_fraction,
+                   unknown_id_fraction=f.unknown_id_fraction, bus_off=set(f.bus_off),
+                   blocked_joint=f.blocked_joint, seed=f.seed)
 
     def update(self, **values) -> None:
         """Set several fields at once (names as above); unknown names or bad values raise ValueError."""

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import random
 
-from ..description.firmware import FIRMWARE_VARIANTS, FIRMWARE_LOOP_HZ, VOLTAGE_MAX_V, encoder_gear_ratio
+from ..description.firmware import FIRMWARE_VARIANTS, FIRMWARE_LOOP_HZ, VOLTAGE_MAX_V
 from ..io.can.mit import MitCodec
 
 TWO_PI = 2.0 * math.pi
@@ -81,10 +81,10 @@ class MotorFirmware:
 
     def __init__(self, motor_type: dict, codec: MitCodec, single_turn_offset_rad: float | None, wiring: int = 1):
         self.codec = codec
-        self.variant = FIRMWARE_VARIANTS[motor_type["firmware"]]
+        self.variant = FIRMWARE_VARIANTS[motor_type.firmware]
         self.reply_bytes = self.variant.reply_bytes
-        self.timeout_s = motor_type["can_timeout_s"]
-        self.gear_ratio = encoder_gear_ratio(motor_type)
+        self.timeout_s = motor_type.can_timeout_s
+        self.gear_ratio = motor_type.encoder_gear_ratio
         self.enabled = False
         self.cmd = [0.0] * 5                 # p_des, v_des, kp, kd, t_ff (encoder frame)
         self.since_cmd_s = math.inf          # plant time since the last regular command

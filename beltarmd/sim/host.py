@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..description.firmware import FIRMWARE_LOOP_HZ, FIRMWARE_VARIANTS, encoder_gear_ratio
+from ..description.firmware import FIRMWARE_LOOP_HZ, FIRMWARE_VARIANTS
 from ..errors import BeltarmError
 from ..io.can.motors import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 from .faults import Faults
@@ -234,13 +234,13 @@ class SimHost(HostedWires):
                  runtime_dir: str | None = None):
         from ..io.can.unixcan import INTERFACE, socket_path
         self.config = config
-        self.rate_hz = float(rate_hz if rate_hz is not None else config["control"]["rate_hz"])
-        sim = config["sim"]
+        self.rate_hz = float(rate_hz if rate_hz is not None else config.control.rate_hz)
+        sim = config.sim
         self.faults = faults if faults is not None else Faults.from_config(config)
         self._lib = lib = library()
-        self._h = lib.sh_new(1.0 / max(self.rate_hz, 1.0 / GRID_MAX_S), IDLE_HORIZON_S, 1.0 / FIRMWARE_LOOP_HZ, config["can"]["reply_can_id"],
-                             sim["temperature_C"],
-                             sim["supply_voltage_V"], int(bool(sim["peak_current_torque"])),
+        self._h = lib.sh_new(1.0 / max(self.rate_hz, 1.0 / GRID_MAX_S), IDLE_HORIZON_S, 1.0 / FIRMWARE_LOOP_HZ, config.can.reply_can_id,
+                             sim.temperature_C,
+                             sim.supply_voltage_V, int(bool(sim.peak_current_torque)),
                              CAN_ERR_BUSOFF, CAN_ERR_RESTARTED)
         if not self._h:
             raise BeltarmError("the simulated arm's host could not be created (out of memory?)")
@@ -251,37 +251,37 @@ class SimHost(HostedWires):
         self._drain_thread = None
         self._stopping = threading.Event()
         if isinstance(channels, (list, tuple)):
-            channels = dict(zip(config["buses"], channels))
+            channels = dict(zip(config.buses, channels))
         try:
-            self.bus_names = list(config["buses"])
+            self.bus_names = list(config.buses)
             self.channel_info = {}
-            for name, bus in config["buses"].items():
-                kind = interface or bus["interface"]
-                channel = (channels or {}).get(name, bus["channel"])
+            for name, bus in config.buses.items():
+                kind = interface or bus.interface
+                channel = (channels or {}).get(name, bus.channel)
                 if kind == INTERFACE:
-                    self.add_wire(socket_path(channel, runtime_dir), bus["bitrate"], adapter_latency_s, 0)
+                    self.add_wire(socket_path(channel, runtime_dir), bus.bitrate, adapter_latency_s, 0)
                     self.channel_info[name] = f"unixcan {channel}"
                 elif kind == "socketcan":
-                    self.add_wire(channel, bus["bitrate"], 0.0, 1)
+                    self.add_wire(channel, bus.bitrate, 0.0, 1)
                     self.channel_info[name] = f"socketcan {channel}"
                 else:
                     raise BeltarmError(f"bus {name!r}: the simulated arm runs on unixcan or socketcan, not {kind!r}")
-            types, motors = config["motor_types"], config["motors"]
-            offsets = encoder_offsets(sim["encoder_offset_seed"], len(motors))
+            types, motors = config.motor_types, config.motors
+            offsets = encoder_offsets(sim.encoder_offset_seed, len(motors))
             for i, m in enumerate(motors):
-                t = types[m["type"]]
-                c = MotorConfig(wire=self.bus_names.index(m["bus"]), can_id=m["can_id"],
-                                reply_bytes=FIRMWARE_VARIANTS[t["firmware"]].reply_bytes,
-                                peak_current=int(FIRMWARE_VARIANTS[t["firmware"]].peak_current),
-                                timeout_s=float(t["can_timeout_s"]), gear_ratio=float(encoder_gear_ratio(t)),
-                                has_offset=int(sim["encoder_offset_seed"] is not None), offset=float(offsets[i]),
-                                wiring=-1 if i in sim["flipped_motors"] else 1,
-                                torque_limit=float(m["torque_limit_Nm"]))
+                t = types[m.type]
+                c = MotorConfig(wire=self.bus_names.index(m.bus), can_id=m.can_id,
+                                reply_bytes=FIRMWARE_VARIANTS[t.firmware].reply_bytes,
+                                peak_current=int(FIRMWARE_VARIANTS[t.firmware].peak_current),
+                                timeout_s=float(t.can_timeout_s), gear_ratio=float(t.encoder_gear_ratio),
+                                has_offset=int(sim.encoder_offset_seed is not None), offset=float(offsets[i]),
+                                wiring=-1 if i in sim.flipped_motors else 1,
+                                torque_limit=float(m.torque_limit_Nm))
                 for key in ("p_range", "v_range", "kp_range", "kd_range", "t_range"):
-                    getattr(c, key)[:] = [float(v) for v in t[key]]
+                    getattr(c, key)[:] = [float(v) for v in getattr(t, key)]
                 if lib.sh_add_motor(self._h, ctypes.byref(c)) < 0:
-                    raise BeltarmError(f"motor {m['name']}: the simulated arm takes at most 16 motors")
-            q0 = sim["initial_joint_angles_rad"] if initial_joint_angles is None else initial_joint_angles
+                    raise BeltarmError(f"motor {m.name}: the simulated arm takes at most 16 motors")
+            q0 = sim.initial_joint_angles_rad if initial_joint_angles is None else initial_joint_angles
             self.plant = plant = FmuPlant(fmu_path_for(config, fmu_path), q0)
             fmu = plant._plant.fmu
             address = lambda name: ctypes.cast(getattr(fmu.dll, name), ctypes.c_void_p).value  # noqa: E731

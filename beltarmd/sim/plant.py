@@ -80,8 +80,8 @@ def fmu_path_for(config, fmu_path=None) -> Path:
     config (``beltarmd.plant.ensure_fmu``)."""
     if fmu_path is not None:
         return Path(fmu_path)
-    if config["sim"]["fmu"]:
-        return (config.path.parent / config["sim"]["fmu"]).resolve()
+    if config.sim.fmu:
+        return (config.path.parent / config.sim.fmu).resolve()
     from ..plant import ensure_fmu
     return ensure_fmu(config)
 

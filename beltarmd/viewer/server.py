@@ -126,7 +126,7 @@ class Viewer:
             type_hash(ros_distro)                       # a bad distro is refused before anything opens
         self.arm = load_arm(config, urdf=urdf)
         self.joint_names = list(self.arm.model.names)[1:]
-        self.motor_names = [m["name"] for m in self.arm.config["motors"]]
+        self.motor_names = [m.name for m in self.arm.config.motors]
         self.arm_id = arm_id
         self.period_ns = int(round(1e9 / rate_hz))
         self.status_period_s = status_period_s

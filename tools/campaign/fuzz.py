@@ -93,7 +93,7 @@ def fuzz_daemon(rig, examples: int = 10_000, estop_examples: int = 200, block: i
     The payloads are drawn first, so the daemon is timed under the queries alone."""
     session = rig.client.session
     cfg = rig.config()
-    lower, upper = cfg["control"]["joint_lower_rad"], cfg["control"]["joint_upper_rad"]
+    lower, upper = cfg.control.joint_lower_rad, cfg.control.joint_upper_rad
     keys = [q for q in QUERIES if q != "estop"]
     strategies = {name: malformed(name, lower, upper) for name in QUERIES}
     cases = generate(keys, strategies, examples)

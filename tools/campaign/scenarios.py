@@ -933,7 +933,7 @@ def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool,
     where.mkdir(parents=True, exist_ok=True)
     config = load_config(write_config(where, "arm1", overrides, c.trajectory_dir))
     port = free_port()
-    session = open_session(session_config(config["zenoh"], mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[]),
+    session = open_session(session_config(config.zenoh, mode="peer", listen=[f"tcp/127.0.0.1:{port}"], connect=[]),
                            "campaign (the simulator's truth)")
     env_before = os.environ.get(ENV_DIR)
     sim = rig = truth = None
@@ -980,7 +980,7 @@ def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool,
     speed = np.abs(dq).max(axis=0)
     tail = ts >= ts[-1] - 0.1
     rest_speed = float(np.abs(dq[tail]).max())
-    lo, hi = (np.asarray(config["control"][k]) for k in ("joint_lower_rad", "joint_upper_rad"))
+    lo, hi = (np.asarray(config.control[k]) for k in ("joint_lower_rad", "joint_upper_rad"))
     at_stop = [j + 1 for j in range(4) if q[-1, j] <= lo[j] + 0.02 or q[-1, j] >= hi[j] - 0.02]
     bound = np.full(4, KILL_EXCURSION_RAD + KILL_STOP_S * float(np.abs(dq[0]).max()))
     held = sim_alive and (can_timeout_s > 0 or (rest_speed < KILL_REST_SPEED and bool((excursion <= bound).all())))

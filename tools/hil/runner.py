@@ -113,9 +113,9 @@ def prepare_full(shared: Path) -> list[str]:
     print(f"hil-vcan: plant FMU {ensure_fmu(config).relative_to(REPO)}", flush=True)
     from beltarmd.sim.host import library_path        # the simulated arm, built here (the guest cannot write)
     print(f"hil-vcan: simulated arm {library_path().relative_to(REPO)}", flush=True)
-    (shared / scenario.CONFIG_JSON).write_text(json.dumps({"path": str(config.path), "data": config.data},
+    (shared / scenario.CONFIG_JSON).write_text(json.dumps({"path": str(config.path), "data": config.to_dict()},
                                                           default=str))
-    dt = 1.0 / config["control"]["rate_hz"]
+    dt = 1.0 / config.control.rate_hz
     cmd = [str(REPO / ".venv" / "bin" / "beltarm"), "plan", "--config", str(VCAN_CONFIG), "--quiet", "--json",
            "--q0", *map(str, scenario.GOAL_RAD), "--qf", *map(str, scenario.TRAJECTORY_END_RAD),
            "--tf", str(scenario.TRAJECTORY_S), "--dt", f"{dt:g}", "--output", str(shared / scenario.TRAJECTORY_NPZ)]

@@ -112,32 +112,32 @@ class BusLoad:
 
 def bus_loads(config, rate_hz: float | None = None) -> list[BusLoad]:
     """The load of every configured bus (in config order) at ``rate_hz`` (default: control.rate_hz)."""
-    rate = float(rate_hz if rate_hz is not None else config["control"]["rate_hz"])
+    rate = float(rate_hz if rate_hz is not None else config.control.rate_hz)
     out = []
-    for name, bus in config["buses"].items():
-        motors = tuple(m["name"] for m in config["motors"] if m["bus"] == name)
+    for name, bus in config.buses.items():
+        motors = tuple(m.name for m in config.motors if m.bus == name)
         n = len(motors)
         bits_min = n * (frame_bits(COMMAND_BYTES, False) + frame_bits(REPLY_BYTES, False))
         bits_max = n * (frame_bits(COMMAND_BYTES, True) + frame_bits(REPLY_BYTES, True))
-        out.append(BusLoad(name=name, bitrate=bus["bitrate"], motors=motors,
+        out.append(BusLoad(name=name, bitrate=bus.bitrate, motors=motors,
                            frames_per_tick=FRAMES_PER_MOTOR * n, rate_hz=rate,
-                           load_nominal=bits_min * rate / bus["bitrate"], load=bits_max * rate / bus["bitrate"]))
+                           load_nominal=bits_min * rate / bus.bitrate, load=bits_max * rate / bus.bitrate))
     return out
 
 
 def check_bus_load(config, rate_hz: float | None = None) -> list[str]:
     """Raise BusLoadError when a bus's worst-case load exceeds ``can.load_max_fraction``; return warnings
     for buses above ``can.load_warn_fraction``."""
-    limits = config["can"]
+    limits = config.can
     warnings, refused = [], []
     for b in bus_loads(config, rate_hz):
         figures = (f"bus {b.name!r} ({', '.join(b.motors)}; {b.frames_per_tick} frames per tick at "
                    f"{b.rate_hz:g} Hz on {b.bitrate / 1e6:g} Mbit/s) would be loaded "
                    f"{100 * b.load_nominal:.0f}-{100 * b.load:.0f} %")
-        if b.load > limits["load_max_fraction"]:
-            refused.append(f"{figures}, above the {100 * limits['load_max_fraction']:.0f} % limit")
-        elif b.load > limits["load_warn_fraction"]:
-            warnings.append(f"{figures} (worst case above {100 * limits['load_warn_fraction']:.0f} %)")
+        if b.load > limits.load_max_fraction:
+            refused.append(f"{figures}, above the {100 * limits.load_max_fraction:.0f} % limit")
+        elif b.load > limits.load_warn_fraction:
+            warnings.append(f"{figures} (worst case above {100 * limits.load_warn_fraction:.0f} %)")
     if refused:
         raise BusLoadError("; ".join(refused) + ". Remedy: put some motors on another bus (motors[].bus), "
                            "lower control.rate_hz, or use CAN FD / a higher bitrate")

@@ -26,7 +26,7 @@ outside ``[min, max]`` are saturated to the rim and *counted* (the encoders retu
 saturated), never wrapped; non-finite values raise ``ValueError``. In a reply, a field at either rim means
 the motor's value was saturated (its true value is unknown): :func:`reply_at_rim` tells.
 
-The ranges of a motor type come from ``cfg["motor_types"]`` (built-ins in
+The ranges of a motor type come from ``cfg.motor_types`` (built-ins in
 ``beltarmd.description.config.BUILTIN_MOTOR_TYPES``). The codec is plain Python on preallocated
 ``bytearray`` buffers: nothing on the 1 kHz path allocates beyond Python floats.
 """
@@ -66,8 +66,9 @@ class MitRanges:
     t_range: tuple[float, float]
 
     @classmethod
-    def from_config(cls, motor_type: dict) -> "MitRanges":
-        return cls(**{k: (float(motor_type[k][0]), float(motor_type[k][1])) for k in
+    def from_config(cls, motor_type) -> "MitRanges":
+        """From a :class:`~beltarmd.description.sections.MotorTypeConfig`."""
+        return cls(**{k: (float(getattr(motor_type, k)[0]), float(getattr(motor_type, k)[1])) for k in
                       ("p_range", "v_range", "kp_range", "kd_range", "t_range")})
 
 
@@ -121,7 +122,7 @@ class MitCodec:
         self.max_speed = max(abs(ranges.v_range[0]), abs(ranges.v_range[1]))
 
     @classmethod
-    def from_config(cls, motor_type: dict) -> "MitCodec":
+    def from_config(cls, motor_type) -> "MitCodec":
         return cls(MitRanges.from_config(motor_type))
 
     def quanta(self) -> dict[str, float]:
@@ -224,5 +225,5 @@ def special_kind(data) -> str | None:
 
 def codecs_for(config) -> list[MitCodec]:
     """One codec per motor, in config order, from its type's ranges."""
-    types = config["motor_types"]
-    return [MitCodec.from_config(types[m["type"]]) for m in config["motors"]]
+    types = config.motor_types
+    return [MitCodec.from_config(types[m.type]) for m in config.motors]

@@ -28,7 +28,7 @@ with each motor's ``motors[].direction`` and the encoder offset of the calibrati
 are zeros; a configuration that needs one (real buses, simulated encoders with unknown offsets) and has
 none that matches makes every motor untrusted, with what to run as the reason: ``enable`` is refused.
 ``encoder_frame=True`` (the bring-up commands) uses no offsets and needs no calibration.
-The motors are numbered in config order (``cfg["motors"]``).
+The motors are numbered in config order (``cfg.motors``).
 """
 from __future__ import annotations
 
@@ -122,28 +122,28 @@ class _Wire:
 
 
 def open_buses(config, channels: dict[str, str] | None = None, interface: str | None = None) -> dict[str, can.BusABC]:
-    """One python-can Bus per ``cfg["buses"]`` entry (interface/channel/bitrate), optionally overridden.
+    """One python-can Bus per ``cfg.buses`` entry (interface/channel/bitrate), optionally overridden.
 
     On socketcan the bitrate is the interface's (``ip wire set can0 type can bitrate 1000000``); the
     configured one is what the bus-load check counts with."""
     out = {}
     try:
-        for name, b in config["buses"].items():
-            out[name] = can.Bus(interface=interface or b["interface"],
-                                channel=(channels or {}).get(name, b["channel"]), bitrate=b["bitrate"])
+        for name, b in config.buses.items():
+            out[name] = can.Bus(interface=interface or b.interface,
+                                channel=(channels or {}).get(name, b.channel), bitrate=b.bitrate)
     except (can.CanError, OSError, ValueError) as exc:
         for bus in out.values():
             bus.shutdown()
         from ...errors import BeltarmError
-        raise BeltarmError(f"cannot open CAN bus {name!r} ({interface or b['interface']} "
-                           f"{(channels or {}).get(name, b['channel'])}): {exc}") from None
+        raise BeltarmError(f"cannot open CAN bus {name!r} ({interface or b.interface} "
+                           f"{(channels or {}).get(name, b.channel)}): {exc}") from None
     return out
 
 
 class MotorBus:
     """The four motors on their buses (see the module docstring for one tick).
 
-    ``MotorBus(config, buses=None)``: opens one python-can Bus per ``cfg["buses"]`` entry unless ``buses``
+    ``MotorBus(config, buses=None)``: opens one python-can Bus per ``cfg.buses`` entry unless ``buses``
     (name -> Bus) is given; buses it opened it also closes. Refuses a layout whose worst-case bus load is
     too high (:class:`~beltarmd.io.can.busload.BusLoadError`) unless ``check_load=False``; the warnings are
     in ``.load_warnings``. ``encoder_frame``: no calibration offsets (the readings as the encoders give them,
@@ -156,16 +156,16 @@ class MotorBus:
         self.config = config
         self._stamp_offset_s = stamp_offset_s     # the buses' stamps minus CLOCK_MONOTONIC; None: the wall clock's
         self.load_warnings = check_bus_load(config) if check_load else []
-        motors = config["motors"]
+        motors = config.motors
         self.n = len(motors)
-        self.names = [m["name"] for m in motors]
+        self.names = [m.name for m in motors]
         self._expect = None                       # read's motors to wait for (None: all)
-        types = config["motor_types"]
-        self.codecs = [MitCodec.from_config(types[m["type"]]) for m in motors]
-        self.reply_bytes = [types[m["type"]]["reply_bytes"] for m in motors]
+        types = config.motor_types
+        self.codecs = [MitCodec.from_config(types[m.type]) for m in motors]
+        self.reply_bytes = [types[m.type].reply_bytes for m in motors]
         self.last_reply_bytes: list[int | None] = [None] * self.n   # the length each motor last sent
         # mu = direction (reading - offset): plain floats, used per frame
-        self.direction = [float(m["direction"]) for m in motors]
+        self.direction = [float(m.direction) for m in motors]
         calibration = None if encoder_frame else read_calibration(config)
         self.calibration_refusal = None if calibration is None else calibration.refusal
         self._uncalibrated = None if calibration is None or calibration.problem is None else \
@@ -183,26 +183,26 @@ class MotorBus:
         self._answered = np.zeros(self.n, dtype=bool)    # answered this tick, valid or not (read stops waiting)
         self._rejected_at = np.full(self.n, np.nan)
         self._rejected_why = [""] * self.n
-        self.reply_can_id = config["can"]["reply_can_id"]
-        self.silent_after_s = config["can"]["bus_silent_after_s"]
+        self.reply_can_id = config.can.reply_can_id
+        self.silent_after_s = config.can.bus_silent_after_s
         self._owns_buses = buses is None
         if buses is None:
             buses = open_buses(config)
-        missing = [m["bus"] for m in motors if m["bus"] not in buses]
+        missing = [m.bus for m in motors if m.bus not in buses]
         if missing:
             raise ValueError(f"no Bus given for {sorted(set(missing))}")
         self._wires: list[_Wire] = []
-        for name in config["buses"]:
+        for name in config.buses:
             if name not in buses:
                 continue
-            index = {m["can_id"]: i for i, m in enumerate(motors) if m["bus"] == name}
+            index = {m.can_id: i for i, m in enumerate(motors) if m.bus == name}
             wire = _Wire(name, buses[name], index)
             self._wires.append(wire)
         self._selectable = all(wire.fd >= 0 for wire in self._wires)
         # preallocated frames: one command message per motor, and the special frames
-        self._commands = [can.Message(arbitration_id=m["can_id"], is_extended_id=False, dlc=8,
+        self._commands = [can.Message(arbitration_id=m.can_id, is_extended_id=False, dlc=8,
                                       data=bytearray(8)) for m in motors]
-        self._specials = {kind: [can.Message(arbitration_id=m["can_id"], is_extended_id=False, dlc=8,
+        self._specials = {kind: [can.Message(arbitration_id=m.can_id, is_extended_id=False, dlc=8,
                                              data=bytearray(frame)) for m in motors]
                           for kind, frame in (("enter", ENTER_MOTOR_MODE), ("exit", EXIT_MOTOR_MODE),
                                               ("zero", SET_ZERO))}
@@ -212,7 +212,7 @@ class MotorBus:
         self._last_valid_t = np.full(self.n, np.nan)
         self._p_slack = [JUMP_MARGIN_QUANTA * c.p.quantum for c in self.codecs]
         # the motors' firmware truncates (reads up to one quantum low): half a quantum centres the reading
-        half = 0.5 if config["can"]["replies_truncated"] else 0.0
+        half = 0.5 if config.can.replies_truncated else 0.0
         self._reply_offset = [(half * c.p.quantum, half * c.v.quantum, half * c.t.quantum) for c in self.codecs]
         self._quiet_drain = False                      # replies to special frames are not "late"
         self._wall_minus_mono = wall_minus_monotonic() if stamp_offset_s is None else stamp_offset_s
@@ -491,16 +491,16 @@ class MotorBus:
         if key in self._length_named:
             return
         self._length_named.add(key)
-        m = self.config["motors"][i]
-        variant = FIRMWARE_VARIANTS[self.config["motor_types"][m["type"]]["firmware"]]
+        m = self.config.motors[i]
+        variant = FIRMWARE_VARIANTS[self.config.motor_types[m.type].firmware]
         fits = VARIANT_BY_REPLY_BYTES.get(dlc)
-        remedy = (f"set motor_types.{m['type']}.firmware: {fits.name} ({fits.source}), or flash the motor "
+        remedy = (f"set motor_types.{m.type}.firmware: {fits.name} ({fits.source}), or flash the motor "
                   f"with {variant.source}" if fits is not None else
                   f"no supported firmware sends {dlc} bytes; known: "
                   + ", ".join(v.describe() for v in FIRMWARE_VARIANTS.values()))
         log.warning("motor %s (bus %s, id %d) sends %d-byte replies, but its type %s names firmware %s: every "
-                  "reply of it is rejected (stats.rejected_length). Remedy: %s", m["name"], wire.name,
-                  m["can_id"], dlc, m["type"], variant.describe(), remedy)
+                  "reply of it is rejected (stats.rejected_length). Remedy: %s", m.name, wire.name,
+                  m.can_id, dlc, m.type, variant.describe(), remedy)
 
     def set_reach(self, reach_rad) -> None:
         """Reject replies whose |position| exceeds ``reach_rad`` (per motor, rad: what the joint stops allow,

@@ -89,11 +89,12 @@ belt_chains:
 #                            can_timeout_s: 0.025}}
 # Each motor may state `direction: -1` (default 1): mounted or wired the other way round than S says
 # (`beltarmd calibrate` checks every motor's direction and names the one to change).
+motor_types: {}                   # none beyond the built-in types above
 motors:
-  - {name: m1, bus: can0, can_id: 1, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
-  - {name: m2, bus: can0, can_id: 2, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
-  - {name: m3, bus: can1, can_id: 3, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
-  - {name: m4, bus: can1, can_id: 4, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3}
+  - {name: m1, bus: can0, can_id: 1, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3, direction: 1}
+  - {name: m2, bus: can0, can_id: 2, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3, direction: 1}
+  - {name: m3, bus: can1, can_id: 3, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3, direction: 1}
+  - {name: m4, bus: can1, can_id: 4, type: beltarm-6nm, torque_limit_Nm: 6.0, rotor_inertia_kgm2: 1.2e-4, viscous_friction_Nms: 1.0e-3, direction: 1}
 buses:                            # unixcan: the simulated arm's wires (beltarmd.io.can.unixcan), hosted by
   can0: {interface: unixcan, channel: can0, bitrate: 1000000}    # `beltarm sim`, which beltarmd starts
   can1: {interface: unixcan, channel: can1, bitrate: 1000000}    # itself; socketcan for the real arm
@@ -111,10 +112,12 @@ control:
   hold_kd_Nms_rad: [2.0, 1.2, 0.25, 0.12]
   damping_kd_Nms_rad: [3.0, 2.0, 0.4, 0.2]          # FAULT: pure damping before DISABLED
   trajectory_dir: trajectories                     # relative to this file
+  recording_dir: recordings                        # the record query writes here only (bare names; not created)
+  extra_trajectory_dirs: []                        # run may name files in these too
   # the daemon (beltarmd): torque filter zeta = argmin ||W(S^T zeta - tau)||^2 + eps||zeta||^2, |zeta| <= limit
   filter_joint_weight: [1.0, 1.0, 1.0, 1.0]        # W (per joint torque error)
   filter_regularization: 1.0e-6                    # eps
-  # torque_rate_limit_Nm_s: 2000.0                 # optional |d zeta/dt| bound per motor (Nm/s)
+  torque_rate_limit_Nm_s: null                     # optional |d zeta/dt| bound per motor (Nm/s), e.g. 2000.0
   deflection_compensation: true                    # theta = S^-1 (mu - K_mu^-1 zeta): remove belt stretch
   damping_time_s: 0.5                              # FAULT: damping this long, then motors off
   realtime_priority: 80                            # SCHED_FIFO priority where permitted (0: don't ask)
@@ -138,6 +141,8 @@ control:
                                                    # off the rotor/belt modes (0: off)
   motor_damping_Nms_rad: [0.2, 0.2, 0.2, 0.2]      # the motors' own kd (MIT), about mu_dot_ref = S theta_dot_ref:
                                                    # collocated, undelayed damping of the light rotors on the belts
+  motor_stiffness_Nm_rad: [2.0, 2.0, 2.0, 2.0]     # the motors' own kp (MIT) about the predicted motor angle:
+                                                   # a controller that dies leaves a hold there (0: none)
   tracking_feedback: belt_lqr                      # TRACKING: the file's belt-aware TVLQR gains + observer (belt_lqr;
                                                    # a file without them: pd), u_ff + K (x_ref - x) with K = the
                                                    # hold PD gains (pd), the file's rigid iLQR gains (ilqr), or none
@@ -185,7 +190,7 @@ can:
 
 # ---------------------------------------------------------------- simulated motors + FMU plant (beltarm sim)
 sim:
-  # fmu: plant.fmu              # default: built from this description (beltarmd.plant.ensure_fmu)
+  fmu: null                     # null: built from this description (beltarmd.plant.ensure_fmu); or a path
   initial_joint_angles_rad: [0.0, 0.0, 0.0, 0.0]
   temperature_C: 30.0
   encoder_offset_seed: null     # null: the encoders read the plant's motor angles (a calibrated arm); an
@@ -203,6 +208,15 @@ sim:
     bus_off: []
     blocked_joint: null
     seed: 0
+
+# ---------------------------------------------------------------- planned goals (the planner process)
+planning:
+  default_profile: smooth       # a goto without profile
+  knot_s: 0.016                 # iLQR knot spacing (s); the tick samples it every period
+  time_budget_s: 0.5            # planning longer than this: budget_fallback
+  budget_fallback: smooth       # ... the smooth move, or refuse the goal
+  time_margin: 0.1              # time profile: this fraction of each motor's torque kept free
+  energy_loss_weight: 10.0      # energy profile: weight of the motors' braking loss (J) in the iLQR refinement
 
 # ---------------------------------------------------------------- calibration (beltarmd calibrate)
 # The encoders' offsets, written by `beltarmd calibrate` (docs/hardware.md, bring-up). The daemon refuses to
@@ -225,4 +239,5 @@ security:
     enabled: false                # zenoh ACL, default deny: needs tls
     operators: []                 # certificate CNs that may command (enable, goto, run, reset, ...)
     viewers: []                   # CNs that may only read (state, status, list, alive) and estop
+    routers: []                   # CNs of routers in front (they enforce the clients' rules)
   allow_open: false               # true: listen beyond loopback without access_control (anyone who reaches it commands the arm)

@@ -9,7 +9,7 @@ from beltarmd.errors import GoalError
 
 @pytest.fixture(scope="module")
 def control():
-    return load_config()["control"]
+    return load_config().control
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +18,7 @@ def planner(control):
 
 
 def limits(control):
-    return np.array(control["joint_lower_rad"]), np.array(control["joint_upper_rad"])
+    return np.array(control.joint_lower_rad), np.array(control.joint_upper_rad)
 
 
 @pytest.mark.parametrize("goal, words", [
@@ -53,17 +53,17 @@ def test_move_respects_the_kinematic_limits_and_ends_at_the_goal(planner, contro
     ps, vs, accs = map(np.array, (ps, vs, accs))
     assert move.sample(move.duration_s, p, v, a)
     np.testing.assert_allclose(ps[-1], goal, atol=1e-9)
-    assert np.all(np.abs(vs) <= np.array(control["max_velocity_rad_s"]) + 1e-9)
-    assert np.all(np.abs(accs) <= np.array(control["max_acceleration_rad_s2"]) + 1e-9)
+    assert np.all(np.abs(vs) <= np.array(control.max_velocity_rad_s) + 1e-9)
+    assert np.all(np.abs(accs) <= np.array(control.max_acceleration_rad_s2) + 1e-9)
     jerk = np.abs(np.diff(accs, axis=0)) / dt
-    assert np.all(jerk <= np.array(control["max_jerk_rad_s3"]) * 1.01)
+    assert np.all(jerk <= np.array(control.max_jerk_rad_s3) * 1.01)
 
 
 def test_move_that_overshoots_a_limit_on_the_way_is_refused(planner, control):
     lower, upper = limits(control)
     # Moving fast towards joint 1's upper limit, retargeted to a goal just inside it: the stop overshoots.
     position = np.array([upper[0] - 0.5, 0.0, 0.0, 0.0])
-    velocity = np.array([control["max_velocity_rad_s"][0], 0.0, 0.0, 0.0])
+    velocity = np.array([control.max_velocity_rad_s[0], 0.0, 0.0, 0.0])
     goal = np.array([upper[0] - 0.05, 0.0, 0.0, 0.0])
     validate_joint_goal(goal, lower, upper)     # the goal itself is fine
     with pytest.raises(GoalError, match="joint 1 to .* on the way, outside its limits"):

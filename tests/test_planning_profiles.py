@@ -53,7 +53,7 @@ def test_energy_plan_holds_the_limits_and_reaches_the_goal(planner, plans):
 def test_time_plan_is_shorter_than_the_smooth_move_within_the_margin(planner, plans):
     plan = plans["time"]
     assert plan.used == "time"
-    _check_contract(planner, plan, 6.0 * (1 - planner.planning["time_margin"]))
+    _check_contract(planner, plan, 6.0 * (1 - planner.planning.time_margin))
     assert plan.duration_s < 0.8 * plans["smooth"].duration_s
     assert plan.duration_s <= plan.extra["quintic_duration_s"]
     # every duration the search kept was feasible, and nothing shorter that it tried was

@@ -311,7 +311,7 @@ def test_the_readme_names_the_keys_the_code_has(config):
     from pathlib import Path
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     for section, key in re.findall(r"`(control|safety|planning|zenoh)\.([a-z_0-9]+)`", readme):
-        assert key in config[section], f"README names {section}.{key}, which the configuration does not have"
+        assert hasattr(getattr(config, section), key), f"README names {section}.{key}, which the configuration does not have"
     assert "control.max_velocity_rad_s" in readme and "safety.enable_wait_s" in readme
     python = readme.split("```python", 1)[1].split("```", 1)[0]
     assert 'done["state"] != "reached"' in python and 'run["state"] != "done"' in python   # the end is checked

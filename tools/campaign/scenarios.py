@@ -156,8 +156,8 @@ def _watchdog_limit_ms(rig: Rig, records: np.ndarray, watch: dict) -> tuple[floa
     """The watchdog's limit after the last reply before ``watch``'s FAULT, and how it is made up: the later
     of ``missing_reply_time_s`` and the ``missing_reply_ticks``-th tick without the reply, as the loop ran
     them (the state records' stamps: a loop that overran ran fewer ticks per ms than its rate)."""
-    s = rig.config()["safety"]
-    n, time_ms = s["missing_reply_ticks"], s["missing_reply_time_s"] * 1e3
+    s = rig.config().safety
+    n, time_ms = s.missing_reply_ticks, s.missing_reply_time_s * 1e3
     stamps = records["stamp_ns"].astype(np.int64)
     first_missing, last_ok = watch["index"] - watch["missing_before"], watch["last_ok"]
     nth = first_missing + n - 1
@@ -274,7 +274,7 @@ def loss_10pct(c: Campaign):
     every stale tick flagged in the state; a daemon configured stricter (5 %) faults."""
     expected = 1 - 0.9 ** 4                       # ticks with at least one of 4 replies lost
     rig = c.rig
-    limit = rig.config()["safety"]["max_reply_loss_fraction"]
+    limit = rig.config().safety.max_reply_loss_fraction
     _home(rig)
     m = rig.log.mark()
     rig.faults(drop_fraction=0.10)
@@ -308,20 +308,20 @@ def silence_burst(c: Campaign):
     rig = c.rig
     _home(rig)
     bus = "can0"
-    motors = [i for i, m in enumerate(rig.config()["motors"]) if m["bus"] == bus]
+    motors = [i for i, m in enumerate(rig.config().motors) if m.bus == bus]
     m = rig.log.mark()
     t0 = time.monotonic()
     rig.faults(silent_motors=motors)
     time.sleep(0.05)
     rig.faults(silent_motors=[])
-    time.sleep(rig.config()["control"]["damping_time_s"] + 0.3)
+    time.sleep(rig.config().control.damping_time_s + 0.3)
     rec = rig.log.array(m)
     w = _fault_watch(rec)
     flowing, flow = _flowing(rec, time.monotonic() - t0)
     if not w["fault"]:
         return False, f"no FAULT ({flow})"
     limit, how = _watchdog_limit_ms(rig, rec, w)
-    expected_damping = rig.config()["control"]["damping_time_s"] * 1e3
+    expected_damping = rig.config().control.damping_time_s * 1e3
     held = (limit - 1.0 <= w["latency_ms"] <= limit + 10.0 and w["damping_ticks"] >= 0.9 * expected_damping
             and w["motors_off_after"] and flowing)
     return held, (f"motors {motors} on {bus} silent 50 ms: FAULT {w['latency_ms']:.1f} ms after their last reply "
@@ -337,7 +337,7 @@ def motor_silent(c: Campaign):
     rig.request("goto", joint_angle=FAR, client=rig.client.client_id)
     time.sleep(0.25)                              # mid-motion
     rig.faults(silent_motors=[2])
-    time.sleep(rig.config()["control"]["damping_time_s"] + 0.3)
+    time.sleep(rig.config().control.damping_time_s + 0.3)
     s = rig.status()
     rec = rig.log.array(m)
     w = _fault_watch(rec, answering=[0, 1, 3])
@@ -346,7 +346,7 @@ def motor_silent(c: Campaign):
     if not w["fault"]:
         return False, f"no FAULT: {s['mode']} ({flow})"
     limit, how = _watchdog_limit_ms(rig, rec, w)
-    expected_damping = rig.config()["control"]["damping_time_s"] * 1e3
+    expected_damping = rig.config().control.damping_time_s * 1e3
     held = (limit - 1.0 <= w["latency_ms"] <= limit + 10.0 and "m3" in s["faults"][0]
             and w["damping_ticks"] >= 0.9 * expected_damping and w["speed_at_fault"] > 1.0
             and w["speed_max_damping"] <= 1.2 * w["speed_at_fault"]         # braked, never driven ...
@@ -369,7 +369,7 @@ def bus_off(c: Campaign):
     w = _fault_watch(rig.log.array(m))
     detected = s["bus"].get("can1") == "bus-off"
     reason = s["faults"][-1] if s["faults"] else ""
-    time.sleep(rig.config()["control"]["damping_time_s"] + 0.1)
+    time.sleep(rig.config().control.damping_time_s + 0.1)
     rig.request("reset")
     enable_off = rig.request("enable")           # the bus is still off: enabling must not stick
     time.sleep(0.1)
@@ -378,7 +378,7 @@ def bus_off(c: Campaign):
     end = time.monotonic() + 2.0
     while rig.status()["bus"].get("can1") != "ok" and time.monotonic() < end:
         time.sleep(0.02)
-    time.sleep(rig.config()["control"]["damping_time_s"] + 0.1)
+    time.sleep(rig.config().control.damping_time_s + 0.1)
     reset = rig.request("reset")
     enable = rig.request("enable")
     goal = rig.client.goto([0.1, 0.1, 0.0, 0.0], wait=True, timeout_s=10)
@@ -511,7 +511,7 @@ def invalid_goals(c: Campaign):
                              - np.asarray(before["reference_joint_angle"])).max())
     modes = sorted({int(x) for x in rec["mode"]})
     new_goal = (after["goal"]["id"] if after["goal"] else 0) != goal_id
-    held = (not accepted and not new_goal and ref_moved < 1e-9 and moved < rig.config()["safety"]["goal_tolerance_rad"]
+    held = (not accepted and not new_goal and ref_moved < 1e-9 and moved < rig.config().safety["goal_tolerance_rad"]
             and modes == [MODES["HOLD"]])
     sample = "; ".join(f"{k}: {results[k]['reason'][:60]}" for k in ("goto:nan", "goto:string", "run:hour_long_steps"))
     return held, (f"{len(results)} bad goals, {len(results) - len(accepted)} refused with a reason"
@@ -733,7 +733,7 @@ VANISHING_CLIENT = textwrap.dedent("""
 def client_vanishes(c: Campaign):
     rig = c.rig
     _home(rig)
-    if rig.config()["safety"]["client_liveliness"] != "hold":
+    if rig.config().safety["client_liveliness"] != "hold":
         return False, "safety.client_liveliness is not 'hold'"
     proc = subprocess.Popen([sys.executable, "-c", VANISHING_CLIENT, rig.endpoint, rig.arm_id,
                              *map(str, FAR)], stdout=subprocess.PIPE, text=True, cwd=REPO)
@@ -851,7 +851,7 @@ def cpu_contention(c: Campaign):
     published = int(rec["overruns"][-1]) - int(rec["overruns"][0]) if len(rec) else -1
     part_a = all(g.get("state") == "reached" for g in goals) and s1["mode"] == "HOLD" and overruns_a >= published >= 0
     # b: a real-time hog on the loop's own core: a streak of overruns faults
-    limit = rig.config()["safety"]["overrun_streak_limit"]
+    limit = rig.config().safety["overrun_streak_limit"]
     prio = (s0["realtime"].get("sched_fifo") or 0) + 5
     if loop_cpu is None or not s0["realtime"].get("sched_fifo"):
         return False, "the loop runs without SCHED_FIFO/pinning here: the overrun streak cannot be provoked"
@@ -875,7 +875,7 @@ def cpu_contention(c: Campaign):
 def blocked_joint(c: Campaign):
     rig = c.rig
     _home(rig)
-    safety = rig.config()["safety"]
+    safety = rig.config().safety
     rig.faults(blocked_joint=1)
     m = rig.log.mark()
     g = rig.client.goto([0.0, 1.2, 0.0, 0.0], wait=True, timeout_s=10)
@@ -980,7 +980,7 @@ def _sigkill(c: Campaign, mid_motion: bool, can_timeout_s: float) -> tuple[bool,
     speed = np.abs(dq).max(axis=0)
     tail = ts >= ts[-1] - 0.1
     rest_speed = float(np.abs(dq[tail]).max())
-    lo, hi = (np.asarray(config.control[k]) for k in ("joint_lower_rad", "joint_upper_rad"))
+    lo, hi = (np.asarray(getattr(config.control, k)) for k in ("joint_lower_rad", "joint_upper_rad"))
     at_stop = [j + 1 for j in range(4) if q[-1, j] <= lo[j] + 0.02 or q[-1, j] >= hi[j] - 0.02]
     bound = np.full(4, KILL_EXCURSION_RAD + KILL_STOP_S * float(np.abs(dq[0]).max()))
     held = sim_alive and (can_timeout_s > 0 or (rest_speed < KILL_REST_SPEED and bool((excursion <= bound).all())))

@@ -561,7 +561,7 @@ def main(argv=None) -> int:
         run_profile(args.duration, args.goal_every)
         return 0
     from beltarmd.description.config import load_config
-    control = load_config()["control"]
+    control = load_config().control
     conditions = [c.strip() for c in args.conditions.split(",") if c.strip()]
     bad = [c for c in conditions if c not in ("quiet", "hog")]
     if bad:

@@ -8,6 +8,7 @@ sections become the typed, frozen dataclasses of :mod:`beltarmd.description.sect
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import re
@@ -347,7 +348,7 @@ class ArmConfig:
 
     def to_dict(self) -> dict:
         """The validated description as plain dicts and lists (a deep copy; defaults filled in)."""
-        return json.loads(json.dumps(self._data, default=str))
+        return copy.deepcopy(self._data)
 
     @property
     def urdf_path(self) -> Path:

@@ -511,7 +511,7 @@ def invalid_goals(c: Campaign):
                              - np.asarray(before["reference_joint_angle"])).max())
     modes = sorted({int(x) for x in rec["mode"]})
     new_goal = (after["goal"]["id"] if after["goal"] else 0) != goal_id
-    held = (not accepted and not new_goal and ref_moved < 1e-9 and moved < rig.config().safety["goal_tolerance_rad"]
+    held = (not accepted and not new_goal and ref_moved < 1e-9 and moved < rig.config().safety.goal_tolerance_rad
             and modes == [MODES["HOLD"]])
     sample = "; ".join(f"{k}: {results[k]['reason'][:60]}" for k in ("goto:nan", "goto:string", "run:hour_long_steps"))
     return held, (f"{len(results)} bad goals, {len(results) - len(accepted)} refused with a reason"
@@ -733,7 +733,7 @@ VANISHING_CLIENT = textwrap.dedent("""
 def client_vanishes(c: Campaign):
     rig = c.rig
     _home(rig)
-    if rig.config().safety["client_liveliness"] != "hold":
+    if rig.config().safety.client_liveliness != "hold":
         return False, "safety.client_liveliness is not 'hold'"
     proc = subprocess.Popen([sys.executable, "-c", VANISHING_CLIENT, rig.endpoint, rig.arm_id,
                              *map(str, FAR)], stdout=subprocess.PIPE, text=True, cwd=REPO)
@@ -851,7 +851,7 @@ def cpu_contention(c: Campaign):
     published = int(rec["overruns"][-1]) - int(rec["overruns"][0]) if len(rec) else -1
     part_a = all(g.get("state") == "reached" for g in goals) and s1["mode"] == "HOLD" and overruns_a >= published >= 0
     # b: a real-time hog on the loop's own core: a streak of overruns faults
-    limit = rig.config().safety["overrun_streak_limit"]
+    limit = rig.config().safety.overrun_streak_limit
     prio = (s0["realtime"].get("sched_fifo") or 0) + 5
     if loop_cpu is None or not s0["realtime"].get("sched_fifo"):
         return False, "the loop runs without SCHED_FIFO/pinning here: the overrun streak cannot be provoked"
@@ -894,7 +894,7 @@ def blocked_joint(c: Campaign):
             and after.get("state") == "reached")
     modes = [k for k, v in MODES.items() if v in set(rec["mode"].tolist())]
     return held, (f"joint 2 blocked, goto joint 2 = 1.2 rad: goal {g.get('state')} ('{reason}'); then {s['mode']} "
-                  f"(action: {safety['path_tolerance_action']}) at {float(np.abs(s['joint_velocity']).max()):.3f} "
+                  f"(action: {safety.path_tolerance_action}) at {float(np.abs(s['joint_velocity']).max()):.3f} "
                   f"rad/s, modes seen {modes}, faults {s['faults']}; unblocked: goto {after.get('state')}")
 
 

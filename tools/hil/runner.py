@@ -115,7 +115,7 @@ def prepare_full(shared: Path) -> list[str]:
     print(f"hil-vcan: simulated arm {library_path().relative_to(REPO)}", flush=True)
     (shared / scenario.CONFIG_JSON).write_text(json.dumps({"path": str(config.path), "data": config.to_dict()},
                                                           default=str))
-    dt = 1.0 / config.control.rate_hz
+    dt = config.control.period_s
     cmd = [str(REPO / ".venv" / "bin" / "beltarm"), "plan", "--config", str(VCAN_CONFIG), "--quiet", "--json",
            "--q0", *map(str, scenario.GOAL_RAD), "--qf", *map(str, scenario.TRAJECTORY_END_RAD),
            "--tf", str(scenario.TRAJECTORY_S), "--dt", f"{dt:g}", "--output", str(shared / scenario.TRAJECTORY_NPZ)]

@@ -78,36 +78,36 @@ def effective_config(path: Path, shared: Path) -> dict:
         if Path(payload["path"]) == path.resolve():
             return payload["data"]
     from beltarmd.description.config import load_config  # Pinocchio: tens of seconds under emulation
-    return load_config(path).to_dict()
+    return json.loads(json.dumps(load_config(path).to_dict(), default=str))
 
 
 def check_config(cfg: dict, path: Path, channels: list[str], fault_motor: str) -> dict:
-    for name, bus in cfg.buses.items():
-        if bus.interface != "socketcan" or bus.channel not in channels:
-            raise StepFailed(f"{path}: bus {name} is {bus.interface} {bus.channel}, "
+    for name, bus in cfg["buses"].items():
+        if bus["interface"] != "socketcan" or bus["channel"] not in channels:
+            raise StepFailed(f"{path}: bus {name} is {bus['interface']} {bus['channel']}, "
                              f"expected socketcan on one of {channels}")
-    if not cfg.zenoh.listen:
+    if not cfg["zenoh"]["listen"]:
         raise StepFailed(f"{path}: zenoh.listen is empty; the client needs an endpoint")
-    if fault_motor not in [m.name for m in cfg.motors]:
-        raise StepFailed(f"--fault-motor {fault_motor}: the motors are {[m.name for m in cfg.motors]}")
-    return {"rate_hz": cfg.control.rate_hz, "buses": {n: b.channel for n, b in cfg.buses.items()},
-            "endpoint": cfg.zenoh.listen[0], "arm_id": cfg.arm_id}
+    if fault_motor not in [m["name"] for m in cfg["motors"]]:
+        raise StepFailed(f"--fault-motor {fault_motor}: the motors are {[m['name'] for m in cfg['motors']]}")
+    return {"rate_hz": cfg["control"]["rate_hz"], "buses": {n: b["channel"] for n, b in cfg["buses"].items()},
+            "endpoint": cfg["zenoh"]["listen"][0], "arm_id": cfg["arm_id"]}
 
 
 class ArmProcesses:
     """The simulated motors and the daemon, each its own process with its log in the shared folder."""
 
     def __init__(self, config_path: Path, cfg: dict, shared: Path):
-        channels = [b.channel for b in cfg.buses.values()]
+        channels = [b["channel"] for b in cfg["buses"].values()]
         # The simulated motors stand for hardware that answers within microseconds: in the VM they get a
         # real-time priority just below the daemon's loop (config control.realtime_priority), as beltarmd
         # gives its own simulator, above the daemon's other threads (p - 10) and the scenario's.
         # Only the motors' thread (beltarm sim --realtime-priority), kept off the loop's core as beltarmd keeps
         # its own; no zenoh (the scenario judges the daemon's state, not the simulator's truth): under
         # emulation the guest's CPU is what the simulated motors' replies wait for.
-        priority = cfg.control.realtime_priority
+        priority = cfg["control"]["realtime_priority"]
         cpus = sorted(os.sched_getaffinity(0))
-        loop_cpu = cpus[-1] if cfg.control.cpu < 0 else cfg.control.cpu   # as realtime.loop_core
+        loop_cpu = cpus[-1] if cfg["control"]["cpu"] < 0 else cfg["control"]["cpu"]   # as realtime.loop_core
         self.sim_cpus = [c for c in cpus if c != loop_cpu] or cpus
         self.commands = {
             "sim": [str(BIN / "beltarm"), "sim", "--config", str(config_path), "--interface", "socketcan",

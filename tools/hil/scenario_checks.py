@@ -100,11 +100,11 @@ class StateLog:
 class ArmChecks:
     def __init__(self, args, cfg: dict, shared: Path, check_alive):
         self.args, self.cfg, self.shared, self.check_alive = args, cfg, shared, check_alive
-        self.arm_id = cfg.arm_id
-        self.endpoint = cfg.zenoh.listen[0]
-        self.rate_hz = float(cfg.control.rate_hz)
-        self.torque_limit_Nm = max(m.torque_limit_Nm for m in cfg.motors)
-        self.fault_motor = next(m for m in cfg.motors if m.name == args.fault_motor)
+        self.arm_id = cfg["arm_id"]
+        self.endpoint = cfg["zenoh"]["listen"][0]
+        self.rate_hz = float(cfg["control"]["rate_hz"])
+        self.torque_limit_Nm = max(m["torque_limit_Nm"] for m in cfg["motors"])
+        self.fault_motor = next(m for m in cfg["motors"] if m["name"] == args.fault_motor)
         self.client: Client | None = None
         self.states: StateLog | None = None
         self.t_inject_ns: int | None = None     # just before the fault's filter is set up
@@ -137,7 +137,7 @@ class ArmChecks:
             return
         if mode == "FAULT":  # reset only once the damping is over and the motors are off
             self.states.wait_for("the motors off", lambda r: not r["flags"] & FLAG_MOTORS_ON,
-                                 self.cfg.control.damping_time_s + 10.0)
+                                 self.cfg["control"]["damping_time_s"] + 10.0)
             self.command("reset")
             self.states.wait_for("mode DISABLED after reset", mode_is("DISABLED"), 10.0)
         self.command("enable")
@@ -191,7 +191,7 @@ class ArmChecks:
         recent = settling[-10:]
         error = np.abs(recent["joint_angle"].astype(float).mean(axis=0) - goal)
         self.figures["goal_error_mrad"] = float(error.max() * 1e3)
-        tolerance = self.cfg.safety.goal_tolerance_rad
+        tolerance = self.cfg["safety"]["goal_tolerance_rad"]
         # A missed deadline leaves every motor on its last command for another period (40 ms at 50 Hz): a kick
         # the hold gains of the emulated loop settle in about a second. The error is judged against the goal
         # tolerance when the loop kept its deadlines while settling; else against MISSED_DEADLINE_FACTOR
@@ -251,18 +251,18 @@ class ArmChecks:
 
     def fault(self) -> dict:
         """Drop one motor's replies on the wire: FAULT in time, damping within the limits, motors off."""
-        motor, safety, control = self.fault_motor, self.cfg.safety, self.cfg.control
-        channel = self.cfg.buses[motor["bus"]].channel
+        motor, safety, control = self.fault_motor, self.cfg["safety"], self.cfg["control"]
+        channel = self.cfg["buses"][motor["bus"]]["channel"]
         period_s = 1.0 / self.rate_hz
         self.ensure_hold()
-        index = self.cfg.motors.index(motor)
+        index = self.cfg["motors"].index(motor)
         # the loop figures end here: from now on tc sets the filter up, which drops frames before it returns
         self.t_inject_ns = time.monotonic_ns()
         before = self.states.last()
         if before["mode"] != MODE["HOLD"]:
             raise StepFailed(f"the arm left HOLD before {motor['name']}'s replies were dropped "
                              f"({describe(before)}; faults {self.command('status').get('faults')})")
-        with drop_frames(channel, can_id=self.cfg.can.reply_can_id, first_byte=motor["can_id"]) as dropped:
+        with drop_frames(channel, can_id=self.cfg["can"]["reply_can_id"], first_byte=motor["can_id"]) as dropped:
             print(f"hil: replies of {motor['name']} (id {motor['can_id']}) dropped on {channel}", flush=True)
             self.states.wait_for("FAULT and the motors off",
                                  lambda r: r["mode"] == MODE["FAULT"] and not r["flags"] & FLAG_MOTORS_ON,
@@ -385,7 +385,7 @@ class ArmChecks:
         missed_pct = 100.0 * skipped / deadlines if deadlines else 0.0
         self.figures.update(ticks=ticks, measured_hz=measured_hz, in_time=in_time, missed_pct=missed_pct)
         min_in_time = (self.args.min_in_time if self.args.min_in_time is not None
-                       else 100.0 * (1.0 - self.cfg.safety.max_reply_loss_fraction))
+                       else 100.0 * (1.0 - self.cfg["safety"]["max_reply_loss_fraction"]))
         figures = {"ticks": ticks, "state_messages": int(len(rec)), "seq_gaps": gaps,
                    "measured_rate_hz": round(measured_hz, 2), "configured_rate_hz": self.rate_hz,
                    "deadlines": deadlines, "deadlines_skipped": skipped, "missed_pct": round(missed_pct, 2),
@@ -416,7 +416,7 @@ class ArmChecks:
 
     def summary(self) -> str:
         f = self.figures
-        parts = [f"{len(self.cfg.buses)} buses"]
+        parts = [f"{len(self.cfg['buses'])} buses"]
         if "ticks" in f:
             parts.append(f"{f['ticks']} ticks at {f['measured_hz']:.0f} Hz ({f['missed_pct']:.1f} % of the deadlines "
                          f"skipped, each counted), replies in time {f['in_time']:.2f} %")

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from beltarmd.description.sections import plain
 from beltarmd.client import Client, ClientError, NoReply
 from beltarmd.errors import ConfigError
 from beltarmd.control.record import TickRecord
@@ -28,7 +29,7 @@ def test_session_config_keeps_multicast_off_and_endpoints_explicit(config):
     with pytest.raises(ConfigError, match="only tcp"):
         session_config(config.zenoh, connect=["udp/224.0.0.224:7446"])
     with pytest.raises(ConfigError, match="multicast"):
-        session_config({**config.zenoh, "multicast_scouting": True})
+        session_config({**plain(config.zenoh), "multicast_scouting": True})
 
 
 def state_record(stamp_ns=0, seq=1, tick=0, mode=1) -> TickRecord:

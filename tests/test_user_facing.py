@@ -311,7 +311,7 @@ def test_the_readme_names_the_keys_the_code_has(config):
     from pathlib import Path
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     for section, key in re.findall(r"`(control|safety|planning|zenoh)\.([a-z_0-9]+)`", readme):
-        assert key in config[section], f"README names {section}.{key}, which the configuration does not have"
+        assert hasattr(getattr(config, section), key), f"README names {section}.{key}, which the configuration does not have"
     assert "control.max_velocity_rad_s" in readme and "safety.enable_wait_s" in readme
     python = readme.split("```python", 1)[1].split("```", 1)[0]
     assert 'done["state"] != "reached"' in python and 'run["state"] != "done"' in python   # the end is checked
@@ -345,5 +345,5 @@ def test_sessions_use_no_shared_memory(config):
     import json
 
     from beltarmd.io.zenoh_interface import session_config
-    conf = session_config(config["zenoh"], listen=["tcp/127.0.0.1:7999"])
+    conf = session_config(config.zenoh, listen=["tcp/127.0.0.1:7999"])
     assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False

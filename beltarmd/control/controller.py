@@ -76,27 +76,27 @@ class RunProgress:
 class Controller:
     def __init__(self, arm: Arm):
         cfg = arm.config
-        control, safety = cfg["control"], cfg["safety"]
+        control, safety = cfg.control, cfg.safety
         self.arm = arm
-        self.dt_s = 1.0 / control["rate_hz"]
-        self.lookahead_s = control["command_delay_ticks"] * self.dt_s
+        self.dt_s = 1.0 / control.rate_hz
+        self.lookahead_s = control.command_delay_ticks * self.dt_s
         self.mode_machine = ModeMachine()
         self.moves = JerkLimitedMoves(control)
         self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
-        self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control["deflection_compensation"],
-                                             control["velocity_filter_hz"], self.dt_s)
+        self.estimator = JointStateEstimator(arm.transmission, arm.K_mu, control.deflection_compensation,
+                                             control.velocity_filter_hz, self.dt_s)
         self._S = np.ascontiguousarray(arm.transmission.S)
-        self.motor_damping = np.asarray(control["motor_damping_Nms_rad"], dtype=float)
-        self.motor_stiffness = np.asarray(control["motor_stiffness_Nm_rad"], dtype=float)
+        self.motor_damping = np.asarray(control.motor_damping_Nms_rad, dtype=float)
+        self.motor_stiffness = np.asarray(control.motor_stiffness_Nm_rad, dtype=float)
         self._holds = bool(self.motor_stiffness.any())
-        self.tracking_feedback = control["tracking_feedback"]
-        self.tracking_feedforward = control["tracking_feedforward"]
+        self.tracking_feedback = control.tracking_feedback
+        self.tracking_feedforward = control.tracking_feedforward
         self.dynamics = GravityCompensation(arm.model)
-        self.pd = JointPD(control["hold_kp_Nm_rad"], control["hold_kd_Nms_rad"])
-        self.damping = np.asarray(control["damping_kd_Nms_rad"], dtype=float)
-        self.damping_time_s = control["damping_time_s"]
-        self.filter = TorqueFilter(arm.transmission.S, arm.torque_limits_Nm, control["filter_joint_weight"],
-                                   control["filter_regularization"], control["torque_rate_limit_Nm_s"], self.dt_s)
+        self.pd = JointPD(control.hold_kp_Nm_rad, control.hold_kd_Nms_rad)
+        self.damping = np.asarray(control.damping_kd_Nms_rad, dtype=float)
+        self.damping_time_s = control.damping_time_s
+        self.filter = TorqueFilter(arm.transmission.S, arm.torque_limits_Nm, control.filter_joint_weight,
+                                   control.filter_regularization, control.torque_rate_limit_Nm_s, self.dt_s)
         # the controller's own state, as the record's output rows (handed over with one block copy)
         self._out = np.zeros((len(OUTPUT_ROWS), N))
         (self.theta, self.theta_dot, self.theta_pred, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
@@ -105,8 +105,8 @@ class Controller:
         self._reference_rows = self._out[3:6]       # theta_ref, theta_dot_ref, theta_ddot_ref: ruckig's output
         assert OUTPUT_ROWS[3:6] == ("reference_joint_angle", "reference_joint_velocity", "reference_joint_acceleration")
         # read per tick: attributes, not dict look-ups
-        self._path_tolerance_rad = safety["path_tolerance_rad"]
-        self._path_faults = safety["path_tolerance_action"] == "fault"
+        self._path_tolerance_rad = safety.path_tolerance_rad
+        self._path_faults = safety.path_tolerance_action == "fault"
         # the tick's input (views into the record given to step; valid during step and the requests it answers)
         self.mu, self.mu_dot, self.zeta_measured, self.theta_true = (np.zeros(N) for _ in range(4))
         self.truth_valid = False

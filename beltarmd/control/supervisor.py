@@ -101,13 +101,13 @@ class GoalSupervisor:
         self.law = law
         self.arm = law.arm
         cfg = law.arm.config
-        self.safety = cfg["safety"]
-        self._goal_period_s = 1.0 / self.safety["goal_rate_limit_hz"]
-        self._settle_time_s = self.safety["goal_settle_time_s"]
-        self._goal_tolerance_rad = self.safety["goal_tolerance_rad"]
-        self._motor_names = [m["name"] for m in cfg["motors"]]
-        self._motor_types = [m["type"] for m in cfg["motors"]]
-        self._motor_ranges = [cfg["motor_types"][t] for t in self._motor_types]
+        self.safety = cfg.safety
+        self._goal_period_s = 1.0 / self.safety.goal_rate_limit_hz
+        self._settle_time_s = self.safety.goal_settle_time_s
+        self._goal_tolerance_rad = self.safety.goal_tolerance_rad
+        self._motor_names = [m.name for m in cfg.motors]
+        self._motor_types = [m.type for m in cfg.motors]
+        self._motor_ranges = [cfg.motor_types[t] for t in self._motor_types]
         self._work = np.zeros(N)
         self.goal: Goal | None = None
         self._goal_ids = 0
@@ -139,7 +139,7 @@ class GoalSupervisor:
     def client_gone(self, client: str) -> None:
         """The liveliness token of ``client`` vanished: stop its motion if the policy says so."""
         g = self.goal
-        if (self.safety["client_liveliness"] == "hold" and g is not None and g.client == client
+        if (self.safety.client_liveliness == "hold" and g is not None and g.client == client
                 and self.law.mode in (MOVING, TRACKING)):
             self._request_stop({"reason": f"client {client} is gone (safety.client_liveliness: hold)"})
             self._publish()
@@ -300,7 +300,7 @@ class GoalSupervisor:
         if shutting_down:
             raise GoalError("the daemon is stopping")
         if self.law.now_s - last_goal_s < self._goal_period_s:
-            raise GoalError(f"too many goals: at most {self.safety['goal_rate_limit_hz']:g} per second "
+            raise GoalError(f"too many goals: at most {self.safety.goal_rate_limit_hz:g} per second "
                             f"(safety.goal_rate_limit_hz)")
 
     def _new_goal(self, kind, target, state, args, name=None, plan=None) -> None:
@@ -363,8 +363,8 @@ class GoalSupervisor:
         elif law.now_s > self._settle_until_s:
             self.goal = replace(g, state=GoalState.NOT_REACHED, reason=(
                 f"joint {int(self._work.argmax()) + 1} is {self._work.max():.4f} rad from the goal "
-                f"{self.safety['goal_settle_time_s']} s after the move (safety.goal_tolerance_rad = "
-                f"{self.safety['goal_tolerance_rad']})"))
+                f"{self.safety.goal_settle_time_s} s after the move (safety.goal_tolerance_rad = "
+                f"{self.safety.goal_tolerance_rad})"))
         else:
             return
         self._publish()
@@ -375,7 +375,7 @@ class GoalSupervisor:
         S_T = self.arm.transmission.S_T
         for name, values, key in (("angle", trajectory.joint_angle @ S_T, "p_range"),
                                   ("velocity", trajectory.joint_velocity @ S_T, "v_range")):
-            for j, lo, hi in ((j, *self._motor_ranges[j][key]) for j in range(N)):
+            for j, lo, hi in ((j, *getattr(self._motor_ranges[j], key)) for j in range(N)):
                 worst = values[:, j].min() if -values[:, j].min() > values[:, j].max() else values[:, j].max()
                 if not lo < worst < hi:
                     raise GoalError(f"trajectory needs motor {self._motor_names[j]} at {worst:.1f} "

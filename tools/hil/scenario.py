@@ -78,7 +78,7 @@ def effective_config(path: Path, shared: Path) -> dict:
         if Path(payload["path"]) == path.resolve():
             return payload["data"]
     from beltarmd.description.config import load_config  # Pinocchio: tens of seconds under emulation
-    return json.loads(json.dumps(load_config(path).data, default=str))
+    return json.loads(json.dumps(load_config(path).to_dict(), default=str))
 
 
 def check_config(cfg: dict, path: Path, channels: list[str], fault_motor: str) -> dict:

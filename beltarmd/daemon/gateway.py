@@ -20,9 +20,9 @@ tag    body                                                    direction        
 ``Q``  JSON ``{"id", "name", "args", "received_s"}``            gateway -> control    an admitted query
 ``R``  JSON ``{"id", "reply", "err"}``                          control -> gateway    its answer
 ``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> gateway    whenever it changed
-``P``  the generation (decimal): a status snapshot is wanted      gateway -> control    see below
-``T``  JSON ``{"generation", "status"}``: a status snapshot       control -> gateway    after a ``P``
-       (``status`` as the control process answers it)
+``P``  (empty): a status snapshot is wanted                        gateway -> control    see below
+``T``  JSON: a status snapshot (``status`` as the control process  control -> gateway    after a ``P``
+       answers it)
 =====  ======================================================  ==================  =======================
 
 ``status`` is answered by the gateway process from the control process's last snapshot when that is at
@@ -30,11 +30,8 @@ most ``STATUS_MAX_AGE_S`` old, no command was answered and no goal record came s
 operating mode in the latest tick record is the snapshot's; the tick's own fields (mode, joint and motor
 state, reference) are then the latest tick record's. Each one answered so asks (``P``) for the next
 snapshot when this one is older than ``STATUS_REFRESH_S``: a client polling a few times a second gets
-counters at most that old and never waits for the control process's Python. A command answered or a goal
-record makes the snapshot untrue: the gateway drops it, counts a new generation and asks for the next at
-once, so the statuses after it wait for the control process only until that snapshot is in (a snapshot
-of an older generation is dropped). Any other ``status``, and one with ``"fresh": true``, is forwarded;
-its reply is the next snapshot.
+counters at most that old and never waits for the control process's Python. Any other ``status``, and one
+with ``"fresh": true``, is forwarded; its reply is the next snapshot.
 
 The gateway keeps what the control process answered each client's last command (``daemon.replies``),
 a late answer (one after ``REPLY_TIMEOUT_S``) included, for ``status``'s ``last_command``.
@@ -255,7 +252,7 @@ class GatewayProcess:
             if not tag:
                 break
             if tag == b"P":             # a snapshot for the gateway's status answers
-                self._send_snapshot(body)
+                self._send_snapshot()
                 continue
             if tag != b"Q":
                 log.warning("gateway process: unexpected message %r (ignored)", tag + body[:16])
@@ -273,9 +270,9 @@ class GatewayProcess:
         if not self._closing:
             self._lost(proc.wait())
 
-    def _send_snapshot(self, generation: bytes) -> None:
+    def _send_snapshot(self) -> None:
         try:
-            data = b"T" + json.dumps({"generation": int(generation), "status": self._snapshot()}).encode()
+            data = b"T" + json.dumps(self._snapshot()).encode()
         except Exception:               # the reader must outlive it; the gateway forwards status meanwhile
             log.exception("status snapshot failed")
             return
@@ -364,8 +361,7 @@ class Forwarder:
         self._expired: OrderedDict[int, tuple] = OrderedDict()   # id -> (client, name) answered as unknown
         self.state = None                        # the latest tick record (S), bytes
         self._snapshot = None                    # (monotonic s when it came, status dict) or None: forward
-        self._generation = 0                     # counts the events that made the snapshot untrue
-        self._asked = None                       # the generation an unanswered P asked for
+        self._snapshot_asked = False             # a P is out
 
     def _send(self, message: dict) -> None:
         data = b"Q" + json.dumps(message).encode()
@@ -419,7 +415,7 @@ class Forwarder:
                     reply["estops_coalesced"] = self.admission.coalesced
                 reply = self.last_commands.answered(client, name, reply)
             elif name in COMMANDS and not err:
-                self.invalidate()                    # its effect: in the next snapshot
+                self._snapshot = None                # its effect: the next status is the control process's
                 if reply.get("outcome") != "unknown":
                     self.last_commands.answered(client, name, reply)
             respond(reply)
@@ -455,39 +451,14 @@ class Forwarder:
             self.last_commands.keep(late[0], late[1], message["reply"])
 
     # ------------------------------------------------------------------ status snapshots
-    def snapshot(self, status: dict, generation: int | None = None) -> None:
-        """A status from the control process: the next snapshot. ``generation``: the one its ``P`` asked
-        for (``T``; dropped when the snapshot became untrue since), None: a forwarded status's reply."""
-        if generation is not None and generation == self._asked:
-            self._asked = None
-        if generation is not None and generation != self._generation:
-            return
-        if isinstance(status, dict) and status.get("ok") and isinstance(status.get("tick"), int):
-            self._snapshot = (time.monotonic(), status)
-            if generation is None:
-                self._asked = None
+    def snapshot(self, status: dict) -> None:
+        """A status from the control process (``T``, or a forwarded one's reply): the next snapshot."""
+        if status.get("ok") and isinstance(status.get("tick"), int):
+            self._snapshot, self._snapshot_asked = (time.monotonic(), status), False
 
     def invalidate(self) -> None:
-        """Something changed that the snapshot cannot show (a command answered, a new goal record): a new
-        generation, its snapshot asked for now; statuses are forwarded until it is in."""
+        """Something changed that the snapshot cannot show (a new goal record): forward the next status."""
         self._snapshot = None
-        self._generation += 1
-        self._ask_snapshot()
-
-    def _ask_snapshot(self) -> None:
-        """A ``P`` for the current generation, unless one is out."""
-        generation = self._generation
-        if self._asked == generation:
-            return
-        self._asked = generation
-        try:
-            with self._lock:
-                if self._held is None:
-                    self.sock.send(b"P" + str(generation).encode())
-                    return
-        except OSError:
-            pass
-        self._asked = None
 
     def status_from_snapshot(self) -> dict | None:
         """The status from the last snapshot and the latest tick record, or None (forward it)."""
@@ -503,8 +474,14 @@ class Forwarder:
         status = snap[1]
         if age > STATUS_MAX_AGE_S or tick["mode"] != status["mode"]:
             return None
-        if age > STATUS_REFRESH_S:
-            self._ask_snapshot()
+        if age > STATUS_REFRESH_S and not self._snapshot_asked:
+            self._snapshot_asked = True
+            try:
+                with self._lock:
+                    if self._held is None:
+                        self.sock.send(b"P")
+            except OSError:
+                pass
         reply = dict(status)
         if tick["tick"] > status["tick"]:
             reply.update({k: tick[k] for k in SNAPSHOT_TICK_FIELDS}, motors_on=bool(tick["flags"] & FLAG_MOTORS_ON))
@@ -586,9 +563,9 @@ def main(argv=None) -> int:
                     forwarder.goal = goal
                     forwarder.invalidate()
             elif tag == b"T":
-                message = parse(body, "a status snapshot")
-                if isinstance(message, dict) and isinstance(message.get("generation"), int):
-                    forwarder.snapshot(message.get("status"), message["generation"])
+                status = parse(body, "a status snapshot")
+                if status is not None:
+                    forwarder.snapshot(status)
             elif tag == b"R":
                 message = parse(body, "a reply")
                 if message is not None and isinstance(message.get("reply"), dict) and "id" in message:

@@ -193,3 +193,34 @@ def _check_contract_at(planner, plan, goal):
     traj = plan.trajectory
     assert np.abs(traj.motor_torque).max() <= 6.0 + 1e-9
     np.testing.assert_allclose(traj.joint_angle[-1], goal, atol=1e-12)
+
+
+# two goals of tools/bench_goals.py --seed 2412 (pairs 30 and 158)
+FAR_A, FAR_B = np.array([1.5009, -1.6817, 0.8027, -1.3339]), np.array([-0.5959, 2.0897, 1.7548, 1.8575])
+FAST_A, FAST_B = np.array([1.2519, 0.9879, -1.8458, -0.8063]), np.array([-1.7321, -0.0012, 1.7946, -0.5556])
+
+
+def test_a_time_goal_the_solve_cannot_reach_at_the_quintics_duration_gets_a_longer_plan(planner):
+    plan = planner.plan(FAR_A, FAR_B, "time")
+    assert plan.used == "time" and plan.fallback is None, plan.fallback
+    tried = plan.extra["durations_tried_s"]
+    assert tried[0] == [plan.extra["quintic_duration_s"], False]          # infeasible there ...
+    assert plan.duration_s > plan.extra["quintic_duration_s"]             # ... feasible longer
+    assert all(t >= plan.duration_s - 1e-9 for t, ok in tried if ok)
+    traj = plan.trajectory
+    np.testing.assert_allclose(traj.joint_angle[-1], FAR_B, atol=1e-12)
+    assert np.abs(traj.motor_torque).max() <= 6.0 * (1 - planner.planning.time_margin) + 1e-9
+
+
+def test_a_fast_time_plan_keeps_its_motors_inside_their_velocity_range_and_is_tracked(config, planner):
+    """Planned to the full protocol range (motor 2 at 197 of 200 rad/s), the loop's overshoot left the
+    range, the replies saturated and the run was aborted 0.34 rad off its path: plans keep VELOCITY_MARGIN."""
+    from beltarmd.planning.velocity_limits import VELOCITY_MARGIN, motor_velocity_ranges
+    from beltarmd.plant.cosim import cosimulate
+    plan = planner.plan(FAST_A, FAST_B, "time")
+    assert plan.used == "time", plan.fallback
+    mu_dot = np.abs(plan.trajectory.joint_velocity @ planner.S_T).max(axis=0)
+    assert (mu_dot < VELOCITY_MARGIN * motor_velocity_ranges(planner.arm)).all(), mu_dot
+    result = cosimulate(config, plan.trajectory, name="fast time goal")
+    assert result.goal_state == "done", result.goal_reason
+    assert result.report["rms_error_rad"] < 0.02

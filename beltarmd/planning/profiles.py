@@ -13,10 +13,13 @@ is solved (weight 0 is the paper's cost from the start).
 end is closed-form: along the quintic (minimum-jerk) path q(s) = q0 + (qf - q0) p(s), s = t / T, the
 motor torques are zeta(s, T) = S^-T [(M(q) q'' + C(q, q') q') / T^2 + g(q)], affine in w = 1 / T^2, so
 the largest w with |zeta_j| <= (1 - planning.time_margin) zeta_max_j at every sample (and |S q' / T|
-within the motors' protocol velocity ranges) gives the quintic's shortest duration T_q exactly. iLQR
-with the box (the margin kept) then plans at T_q and bisects below it until ``SEARCH_S`` after the goal's
-receipt (or half the budget, if shorter): a duration is feasible when the box-constrained solve reaches
-the goal (within ``GOAL_TOLERANCE``).
+within ``VELOCITY_MARGIN`` of the motors' protocol velocity ranges) gives the quintic's shortest duration
+T_q exactly. iLQR with the box (the margin kept) then plans at T_q (where that solve leaves the limits:
+at ``LONGER_FACTORS`` x T_q, the first feasible one) and bisects below it until ``SEARCH_S`` after the
+goal's receipt (or half the budget, if shorter): a duration is feasible when the box-constrained solve
+reaches the goal (within ``GOAL_TOLERANCE``) inside the torque box, the joint ranges and the velocity
+margin. Every plan keeps that margin: the loop's tracking overshoot must stay inside the range a motor's
+reply can represent (beyond it the reply saturates and the state is lost).
 
 Warm start (both profiles): the quintic at the chosen duration, its inverse-dynamics motor torques held
 over each knot interval, rolled out open loop; or, when an earlier goal with as many knots had both end
@@ -58,6 +61,7 @@ from .integrator import rollout
 from .library import Trajectory
 from .power import power_analysis
 from .problem import Task, solve_task
+from .velocity_limits import VELOCITY_MARGIN, motor_velocity_ranges
 
 GOAL_TOLERANCE = (5e-3, 5e-2)      # rad, rad/s: a plan's final state this close to the goal reached it
 PATH_SAMPLES = 101                 # quintic samples for the closed-form shortest duration
@@ -70,6 +74,7 @@ MEMORY_SIZE = 64                   # solutions remembered per knot count, torque
 SEARCH_FRACTION = 0.5              # time profile: the bisection's solves end within this share of the budget
 SEARCH_S = 0.1                     # ... and within this long (s) of the goal's receipt: a time plan in ~0.1 s
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
+LONGER_FACTORS = (1.25, 1.5, 2.0)  # ... and where it is not feasible, these multiples of it tried first
 COARSE_MIN_KNOTS = 8               # a quintic start with at least this many knots (an even number) goes coarse first
 COARSE_BUDGET_FRACTION = 0.5       # ... for at most this share of the time left
 COARSE_TO_FINE = True              # (tools/bench_goals.py --offline measures both)
@@ -148,9 +153,9 @@ class GoalPlanner:
         self.data = arm.model.createData()
         self.S, self.S_T, self.S_inv_T = (arm.transmission.S, arm.transmission.S_T, arm.transmission.S_inv_T)
         self.limit = arm.torque_limits_Nm
-        types = cfg.motor_types
-        ranges = np.array([types[m.type].v_range for m in cfg.motors], float)
-        self.velocity_range = np.minimum(-ranges[:, 0], ranges[:, 1])   # rad/s, symmetric
+        # rad/s: a plan keeps its motors within this share of their protocol ranges, so that the loop's
+        # tracking overshoot stays readable (a reply beyond the range saturates, and the state is lost)
+        self.velocity_range = VELOCITY_MARGIN * motor_velocity_ranges(arm)
         self.lower, self.upper = arm.joint_lower_rad, arm.joint_upper_rad
         self.smooth = JerkLimitedMoves(control)
         self.hold_gain = np.hstack([np.diag(control.hold_kp_Nm_rad), np.diag(control.hold_kd_Nms_rad)])
@@ -349,8 +354,21 @@ class GoalPlanner:
             iterations = result.iterations
             tried = [(t_q, ok)]
             search_end = t0 + min(SEARCH_FRACTION * self.planning.time_budget_s, SEARCH_S)
-            if ok:            # bisect below T_q while the search's share of the budget lasts for another solve
-                lo, hi = 0.5 * t_q, t_q
+            lo, hi = 0.5 * t_q, t_q
+            if not ok:        # the solve leaves the quintic's path, and the limits: longer, while the budget lasts
+                for factor in LONGER_FACTORS:
+                    t_try = self.round_up(factor * t_q)
+                    if deadline - time.perf_counter() < solve_s:
+                        break
+                    attempt = self._solve(q0, qf, t_try, limit, deadline)
+                    iterations += attempt[2].iterations
+                    tried.append((t_try, attempt[3]))
+                    if attempt[3]:
+                        lo, hi = t_q, t_try
+                        task, cost, result, ok = attempt
+                        ready_s = time.perf_counter()
+                        break
+            if ok:            # bisect below while the search's share of the budget lasts for another solve
                 for _ in range(SEARCH_STEPS):
                     t_try = self.round_up(0.5 * (lo + hi))
                     if t_try >= hi or search_end - time.perf_counter() < solve_s:
@@ -368,8 +386,13 @@ class GoalPlanner:
                      "warm_start": self.last_warm}
         elapsed = time.perf_counter() - t0
         if not ok or ready_s > deadline:
-            why = (f"no {profile} plan reaching the goal within the planning budget "
-                   f"({self.planning.time_budget_s * 1e3:g} ms, planning.time_budget_s)")
+            if time.perf_counter() >= deadline or ready_s > deadline:
+                why = (f"no {profile} plan reaching the goal within the planning budget "
+                       f"({self.planning.time_budget_s * 1e3:g} ms, planning.time_budget_s)")
+            else:
+                tried_s = "".join(f", {t:g} s" for t, _ in extra.get("durations_tried_s", []))
+                why = (f"no {profile} plan reaching the goal within the motors' torque and velocity limits "
+                       f"and the joint ranges{' (durations tried' + tried_s[1:] + ')' if tried_s else ''}")
             if self.planning.budget_fallback == "refuse":
                 return Plan(profile, "refused", None, 0.0, elapsed, iterations=iterations, fallback=why, extra=extra)
             return Plan(profile, "smooth", None, self.smooth_duration(q0, qf), elapsed, iterations=iterations,

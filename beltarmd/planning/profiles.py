@@ -228,7 +228,8 @@ class GoalPlanner:
         repeat = best is not None and np.abs(best[0] - np.concatenate([task.q0, task.qf])).max() <= REPEAT_RAD
         if repeat:           # the same goal again (a pick cycle): its remembered solution, not solved again
             result, self.last_warm = replace(best[2], iterations=0, solve_s=0.0, history=[], timings_s={}), "repeat"
-        else:
+            repeat = self._feasible(task, result, limit)   # (one remembered by an older planner may not be)
+        if not repeat:
             (us_init, gains_init, xs_init), self.last_warm = self._remembered(task, limit, quintic, loss_weight)
             tolerance = LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0
             coarse = None
@@ -243,16 +244,20 @@ class GoalPlanner:
             if coarse is not None:                   # the iterations of both (the coarse ones cost half)
                 result.iterations += coarse[1].iterations
                 result.solve_s += coarse[1].solve_s
+        ok = self._feasible(task, result, limit)
+        if ok and not repeat:
+            self._remember(task, limit, quintic, result, loss_weight)
+        return task, cost, result, ok
+
+    def _feasible(self, task: Task, result, limit) -> bool:
+        """The solution reaches the goal within the torque box, the joint ranges and the velocity margin."""
         error = np.abs(result.xs[-1] - task.x_goal)
         reached = bool((error[:4] <= GOAL_TOLERANCE[0]).all() and (error[4:] <= GOAL_TOLERANCE[1]).all())
         inside = bool((np.abs(self.dyn.motor_torques(result.us)) <= limit + 1e-9).all())
         _, q, v = self._reference(task, result)       # the path the loop gets, between the knots too
         fast = np.abs(v @ self.S_T) >= self.velocity_range
         within = bool(((q >= self.lower) & (q <= self.upper)).all())
-        ok = reached and inside and within and not fast.any()
-        if ok and not repeat:
-            self._remember(task, limit, quintic, result, loss_weight)
-        return task, cost, result, ok
+        return reached and inside and within and not fast.any()
 
     def _cost(self, task: Task, loss_weight: float) -> MotorLossCost:
         paper = QuadraticCost.paper("actuation", task.x_goal, task.dt)

@@ -10,7 +10,8 @@ crocoddyl has none for a constant matrix on a fixed base). Also reported: FDDP f
 
     .venv/bin/python tools/bench_ilqr.py [--repeat 3] [--space joint actuation] [--profile] [--python-kernels]
 
-Prints per space the median wall times, the time ratio (ours / crocoddyl), the cost ratio and both
+Prints per space the median wall times (and the machine's floor: cyclictest on the loop's core and
+priority, ``FLOOR_S`` before and after), the time ratio (ours / crocoddyl), the cost ratio and both
 iteration counts; --profile adds where our solver's time went; --python-kernels also times our solver with
 its Python loops instead of the compiled kernels (``beltarmd.planning.kernels``) in the same run.
 """
@@ -22,13 +23,17 @@ import time
 
 import crocoddyl
 import numpy as np
+from bench_loop import cyclictest, merged_floor   # (tools/ is the script's directory)
 
+from beltarmd.daemon.realtime import loop_core
 from beltarmd.description.config import load_config
 from beltarmd.model.arm import load_arm
 from beltarmd.planning import kernels
 from beltarmd.planning.cost import QuadraticCost
 from beltarmd.planning.dynamics import ArmDynamics
 from beltarmd.planning.problem import PAPER_TASK, initial_controls, solve_task
+
+FLOOR_S = 10                # cyclictest before and after the solves
 
 
 class MotorActuation(crocoddyl.ActuationModelAbstract):
@@ -139,8 +144,13 @@ def main() -> None:
     cfg = load_config()
     arm = load_arm(cfg, ee_inertia_scale=cfg.robot.ee_inertia_scale)
     print(f"crocoddyl {crocoddyl.__version__}; ee_inertia_scale {arm.ee_inertia_scale}, payload {arm.payload_kg} kg")
+    core, priority = loop_core(cfg.control.cpu), cfg.control.realtime_priority
+    floor_before = cyclictest(FLOOR_S, priority, core)
     for space in args.space:
         bench_space(arm, space, args.repeat, args.profile, args.python_kernels)
+    floor = merged_floor([floor_before, cyclictest(FLOOR_S, priority, core)])
+    print(f"floor (cyclictest FIFO {priority}, cpu {core}, {FLOOR_S} s before and after): p50 {floor.get('p50_us')} "
+          f"p99 {floor.get('p99_us')} max {floor.get('max_us')} us" + (f"; {floor['error']}" if "error" in floor else ""))
 
 
 if __name__ == "__main__":

@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     from beltarmd.daemon.realtime import loop_core
     from beltarmd.description.config import load_config
     config = load_config(args.config)
-    core, priority = loop_core(config["control"]["cpu"]), config["control"]["realtime_priority"]
+    core, priority = loop_core(config.control.cpu), config.control.realtime_priority
     n_runs = args.variants * len(args.trajectory.split(",")) * len(args.plants.split(","))
 
     floor_before = cyclictest(FLOOR_S, priority, core)

@@ -8,8 +8,9 @@ FILE.json is a list of ``beltarmd.planning.belt_lqr.BeltWeights`` overrides (obj
 defaults), as ``tools/bench_tracking.py --belt-weights`` takes one. The task graph: one plant FMU per
 perturbed plant (``beltarm fmu build`` of the config with every belt's kappa x F for ``kmuF``, the payload
 F kg for ``payloadF``), the belt gains of each (trajectory, variant) (``belt_lqr.with_belt_gains``, in
-memory), then one co-simulation per (trajectory, plant, variant) (``beltarmd.plant.cosim.cosimulate``
-with ``--feedback belt_lqr``, errors against the plant's truth). Every task is deterministic, so the rows
+memory), then its co-simulation on each plant (``beltarmd.plant.cosim.cosimulate`` with ``--feedback
+belt_lqr``, errors against the plant's truth), in the same task: the gains never travel between workers.
+Every task is deterministic, so the rows
 are the same whatever the worker count; they are sorted by trajectory, plant, variant.
 
 Where the tasks run: ``beltarmd.cli.dask_tasks`` (``--workers N``: a ``dask.distributed.LocalCluster`` of N
@@ -145,21 +146,24 @@ def cosim_row(config_path, trajectory, name: str, plant: str, variant: int, fmu)
             "faults": [str(f) for f in result.faults]}
 
 
-def sweep_graph(config_path, names: list[str], plants: list, variants: list[dict], directory: str, row=None):
-    """The rows as one list of dask.delayed tasks (FMUs and belt gains shared by the runs that use them);
-    ``row`` (default :func:`cosim_row`, same arguments) makes each row. Each task's key is its function and
-    a hash of its arguments: two sweeps on one scheduler share only the tasks that are the same."""
+def variant_rows(config_path, name: str, i: int, weights: dict, fmus: list, row=None) -> list[dict]:
+    """The rows of one (trajectory, variant): its belt gains, then a co-simulation on each plant of ``fmus``
+    ([(label, FMU path)]). One task: the gains (megabytes) stay in the worker that solved them."""
     row = row or cosim_row
+    traj = belt_trajectory(config_path, name, weights)
+    return [row(config_path, traj, name, label, i, fmu) for label, fmu in fmus]
+
+
+def sweep_graph(config_path, names: list[str], plants: list, variants: list[dict], directory: str, row=None):
+    """The sweep as dask.delayed tasks: one plant FMU per plant, shared by the tasks that use them, and one
+    task per (trajectory, variant) (:func:`variant_rows`: its gains and its plants' rows); ``row`` (default
+    :func:`cosim_row`, same arguments) makes each row. Each task's key is its function and a hash of its
+    arguments: two sweeps on one scheduler share only the tasks that are the same."""
     from dask import delayed
-    fmus = {label: delayed(build_plant, pure=True)(config_path, what, factor, directory)
-            for label, what, factor in plants}
-    rows = []
-    for name in names:
-        for i, weights in enumerate(variants):
-            traj = delayed(belt_trajectory, pure=True)(config_path, name, weights)
-            for label, _, _ in plants:
-                rows.append(delayed(row, pure=True)(config_path, traj, name, label, i, fmus[label]))
-    return rows
+    fmus = [(label, delayed(build_plant, pure=True)(config_path, what, factor, directory))
+            for label, what, factor in plants]
+    return [delayed(variant_rows, pure=True)(config_path, name, i, weights, fmus, row)
+            for name in names for i, weights in enumerate(variants)]
 
 
 def sweep(config_path, names, plants, variants, workers=None, scheduler=None, progress=False, row=None) -> dict:
@@ -176,8 +180,9 @@ def sweep(config_path, names, plants, variants, workers=None, scheduler=None, pr
     directory = tempfile.mkdtemp(prefix="beltarm-sweep-")
     t0 = time.perf_counter()
     try:
-        rows, used = dask_tasks.compute(sweep_graph(config_path, names, plants, variants, directory, row),
-                                        workers, scheduler, progress)
+        groups, used = dask_tasks.compute(sweep_graph(config_path, names, plants, variants, directory, row),
+                                          workers, scheduler, progress)
+        rows = [r for group in groups for r in group]
     finally:
         shutil.rmtree(directory, ignore_errors=True)
     order = {label: i for i, (label, _, _) in enumerate(plants)}

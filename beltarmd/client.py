@@ -91,8 +91,8 @@ class Refused(BeltarmError):
         super().__init__(f"{request} refused: {self.reason}")
 
 
-_STAMP_SEQ = struct.Struct("<QI")     # a state message's stamp_ns (u64) and seq (u32), its first 12 bytes
-assert STATE_DTYPE.fields["stamp_ns"][1] == 0 and STATE_DTYPE.fields["seq"][1] == 8
+_SEQ_STAMP = struct.Struct("<4xIQ")   # a state message's seq (u32 at 4) and stamp_ns (u64 at 8)
+assert STATE_DTYPE.fields["seq"][1] == 4 and STATE_DTYPE.fields["stamp_ns"][1] == 8
 
 
 class StateStream:
@@ -118,7 +118,7 @@ class StateStream:
     def _on_payload(self, payload: bytes) -> None:
         if len(payload) != STATE_DTYPE.itemsize:
             return
-        stamp_ns, seq = _STAMP_SEQ.unpack_from(payload)
+        seq, stamp_ns = _SEQ_STAMP.unpack_from(payload)
         with self._lock:
             self.messages += 1
             if self._last_seq is not None and seq != (self._last_seq + 1) & 0xFFFFFFFF:

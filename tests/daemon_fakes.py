@@ -67,7 +67,7 @@ class RigidArmBus:
         self._step(np.clip(zeta, -self.limit, self.limit))
 
     def write(self, command):
-        """The (5, 4) MIT command block of the tick record: p_des, v_des, kp, kd, t_ff rows."""
+        """The (5, 4) MIT command block of the law's Command: p_des, v_des, kp, kd, t_ff rows."""
         self._encoded = command.copy()
 
     def flush(self):

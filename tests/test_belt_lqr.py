@@ -14,7 +14,7 @@ import pytest
 from conftest import REPO
 
 from beltarmd.control.controller import Controller
-from beltarmd.control.record import TickRecord
+from beltarmd.control.record import MotorState, Timing
 from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.errors import TrajectoryFileError
 from beltarmd.planning.belt_lqr import with_belt_gains
@@ -178,9 +178,9 @@ def test_belt_gains_of_several_trajectories_on_two_workers(config, paper, tmp_pa
 def _running_controller(arm, traj):
     """The law at the trajectory's start, enabled, and the supervisor its requests go to."""
     c = Controller(arm)
-    rec = TickRecord()
-    rec.motor_angle[:] = arm.transmission.motor_angles(traj.joint_angle[0])
-    c.step(rec, rec)
+    motors = MotorState()
+    motors.motor_angle[:] = arm.transmission.motor_angles(traj.joint_angle[0])
+    c.control(c.estimate(motors, Timing()))
     c.enable()
     return c, GoalSupervisor(c)
 

@@ -322,9 +322,9 @@ def test_replies_there_are_taken_when_no_motor_is_awaited(config, rig):
 
 
 def test_write_of_the_record_block_is_send_commands(config):
-    """The loop's path: the tick record's (5, 4) MIT command block, all motors in one pass."""
-    from beltarmd.control.record import TickRecord
-    rec = TickRecord()
+    """The loop's path: the law's Command's (5, 4) MIT command block, all motors in one pass."""
+    from beltarmd.control.record import Command
+    rec = Command()
     rec.motor_angle_cmd[:] = [0.1, -0.2, 0.3, 0.0]
     rec.motor_velocity_cmd[:] = [1.0, 0.0, -1.0, 2.0]
     rec.motor_kp[:] = 5.0
@@ -335,10 +335,10 @@ def test_write_of_the_record_block_is_send_commands(config):
         buses = {name: can.Bus(interface="virtual", channel=f"rec-{send}-{name}") for name in config.buses}
         mb = MotorBus(config, buses)
         if send == "block":
-            mb.write(rec.command)
+            mb.write(rec.mit)
             mb.flush()
         else:
-            mb.send_commands(*rec.command)
+            mb.send_commands(*rec.mit)
         frames.append([bytes(m.data) for m in mb._commands])
         mb.close()
         for bus in buses.values():

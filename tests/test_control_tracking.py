@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from beltarmd.control.controller import Controller
-from beltarmd.control.record import TickRecord
+from beltarmd.control.record import MotorState, Timing
 from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.tracking import JointStateEstimator, TrajectoryTracker, feedforward_correction
 from beltarmd.model.arm import load_arm
@@ -65,8 +65,7 @@ def test_deflection_compensation_removes_the_belt_stretch(arm):
 def test_run_refusals_name_the_problem(arm):
     c = Controller(arm)
     supervisor = GoalSupervisor(c)
-    rec = TickRecord()
-    c.step(rec, rec)                                   # the arm at rest at 0
+    c.control(c.estimate(MotorState(), Timing()))     # the arm at rest at 0
     c.enable()
     traj = make_trajectory(arm)
     traj.joint_angle[10, 1] = 3.5

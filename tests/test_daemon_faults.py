@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from beltarmd.control.operating_modes import Mode
-from beltarmd.control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
+from beltarmd.control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, Command, MotorState, Timing
 from beltarmd.daemon.faults import FaultMonitor
 from beltarmd.io.hardware import Health, Measurement, MotorHealth
 
@@ -29,8 +29,19 @@ def monitor(config):
     return FaultMonitor(config.safety, 1000.0, Bus())
 
 
+class Records:
+    """What the monitor reads: the loop's motor state (its flags too), the law's last command (mode), the
+    loop's timing (overrun streak)."""
+
+    def __init__(self):
+        self.motors, self.command, self.timing = MotorState(), Command(), Timing()
+        self.mode, self.overrun_streak = self.command.mode, self.timing.overrun_streak
+        for name in ("flags", "motor_fresh", "motor_error", "motor_temperature"):
+            setattr(self, name, getattr(self.motors, name))
+
+
 def on_record():
-    rec = TickRecord()
+    rec = Records()
     rec.motor_fresh[:] = 1
     rec.mode[0] = Mode.HOLD
     rec.flags[0] = FLAG_MOTORS_ON
@@ -42,7 +53,7 @@ def on_record():
 def check(monitor, rec, now_s):
     """As the loop calls it: FLAG_REPLY_MISSING set where a motor's reply is missing."""
     rec.flags[0] = (int(rec.flags[0]) & ~FLAG_REPLY_MISSING) | (0 if rec.motor_fresh.all() else FLAG_REPLY_MISSING)
-    return monitor.check(rec, monitor.hardware.measurement, now_s)
+    return monitor.check(rec.motors, rec.command, rec.timing, monitor.hardware.measurement, now_s)
 
 
 def run(monitor, rec, ticks, t0=None):

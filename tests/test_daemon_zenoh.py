@@ -11,7 +11,7 @@ import pytest
 from beltarmd.description.sections import plain
 from beltarmd.client import Client, ClientError, NoReply
 from beltarmd.errors import ConfigError
-from beltarmd.control.record import TickRecord
+from beltarmd.control.record import STATE_VERSION
 from beltarmd.io.zenoh_interface import STATE_DTYPE, STATE_ENCODING, DaemonServer, decode_state, session_config
 
 
@@ -32,29 +32,33 @@ def test_session_config_keeps_multicast_off_and_endpoints_explicit(config):
         session_config({**plain(config.zenoh), "multicast_scouting": True})
 
 
-def state_record(stamp_ns=0, seq=1, tick=0, mode=1) -> TickRecord:
-    rec = TickRecord()
-    rec.stamp_ns[0], rec.seq[0], rec.tick[0], rec.mode[0] = stamp_ns, seq, tick, mode
-    rec.joint_angle[:] = [0.1, -0.2, 0.3, -0.4]
-    rec.motor_torque_cmd[:] = [6.0, -6.0, 0.5, 0.0]
+def state_record(stamp_ns=0, seq=1, tick=0, mode=1) -> np.ndarray:
+    rec = np.zeros(1, STATE_DTYPE)
+    rec["version"] = STATE_VERSION
+    rec["stamp_ns"], rec["seq"], rec["tick"], rec["mode"] = stamp_ns, seq, tick, mode
+    rec["joint_angle"] = [0.1, -0.2, 0.3, -0.4]
+    rec["motor_torque_cmd"] = [6.0, -6.0, 0.5, 0.0]
     return rec
 
 
-def test_state_message_is_the_tick_record():
+def test_state_message_decodes_by_field_and_refuses_another_layout():
     rec = state_record(123456789, 1, 42, 2)
-    rec.flags[0], rec.goal_id[0], rec.overruns[0] = 0b101, 7, 3
-    rec.jitter_us[0], rec.compute_p99_us[0] = 12.5, 90.0
+    rec["flags"], rec["goal_id"], rec["overruns"] = 0b101, 7, 3
+    rec["jitter_us"], rec["compute_p99_us"] = 12.5, 90.0
     payload = rec.tobytes()
-    assert len(payload) == STATE_DTYPE.itemsize == 608
+    assert len(payload) == STATE_DTYPE.itemsize == 578
     s = decode_state(payload)
+    assert s["version"] == STATE_VERSION == 3
     assert s["stamp_ns"] == 123456789 and s["seq"] == 1 and s["tick"] == 42 and s["mode"] == "MOVING"
     assert s["flags"] == 5 and s["goal_id"] == 7 and s["overruns"] == 3
     assert s["joint_angle"] == [0.1, -0.2, 0.3, -0.4]            # float64: exactly what the controller had
     assert s["motor_torque_cmd"] == [6.0, -6.0, 0.5, 0.0]
     assert s["jitter_us"] == 12.5 and s["compute_p99_us"] == 90.0
-    with pytest.raises(ValueError, match="608"):
+    with pytest.raises(ValueError, match="577 bytes.*578 bytes"):
         decode_state(payload[:-1])
-    assert str(STATE_ENCODING) == "application/octet-stream;beltarm.state.v2"
+    with pytest.raises(ValueError, match="version 2 and 578 bytes.*version 3 of 578"):
+        decode_state(b"\x02\x00" + payload[2:])
+    assert str(STATE_ENCODING) == "application/octet-stream;beltarm.state.v3"
 
 
 def test_queries_state_and_client_liveliness(config):

@@ -28,12 +28,12 @@ def test_enable_waits_for_valid_replies_then_holds(rig):
 def test_the_voltage_byte_reaches_the_tick_record(rig, config, monkeypatch):
     """7-byte replies (bgkatz-7): the supply voltage is in the record, so in the state stream and recordings."""
     rig.ticks(5)
-    np.testing.assert_allclose(rig.loop.record.motor_voltage, config.sim.supply_voltage_V, atol=0.2)
+    np.testing.assert_allclose(rig.loop.motors.motor_voltage, config.sim.supply_voltage_V, atol=0.2)
     other = LockStep(load_config(config.path, overrides={"sim": {"supply_voltage_V": 21.5}}),   # another arm's supply
                       [0.0, 0.0, 0.0, 0.0])
     try:
         other.ticks(3)
-        np.testing.assert_allclose(other.loop.record.motor_voltage, 21.5, atol=0.2)
+        np.testing.assert_allclose(other.loop.motors.motor_voltage, 21.5, atol=0.2)
     finally:
         other.close()
 

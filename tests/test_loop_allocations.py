@@ -83,4 +83,4 @@ def test_hold_and_a_move_keep_no_memory_per_tick(arm):
     grown_blocks, grown_bytes, peak_bytes = blocks_and_memory(loop, 100, warm=20)
     assert loop.controller.mode.name == "MOVING"
     assert grown_blocks < 50 and grown_bytes < 4096, (grown_blocks, grown_bytes)
-    assert np.isfinite(loop.record.motor_torque_cmd).all() and len(published) == 1
+    assert np.isfinite(loop.command.motor_torque_cmd).all() and len(published) == 1

@@ -56,13 +56,13 @@ def test_commands_go_out_at_the_send_phase_after_each_deadline(arm):
     stamps = []
     for _ in range(20):
         loop.tick()
-        stamps.append(int(loop.record.stamp_ns[0]))
+        stamps.append(int(loop.timing.stamp_ns[0]))
     # tick 0 sends once before its collect (nothing answered yet), then every tick at deadline + 300 us
     np.testing.assert_array_equal(np.array(bus.sent_ns[1:]) - np.array(stamps), 300_000)
     loop0, bus0 = _loop(arm, LateClock(), 0.0)
     for _ in range(5):
         loop0.tick()
-    assert bus0.sent_ns[1] == int(loop0.record.stamp_ns[0]) - 4 * PERIOD_NS    # 0: at once, at the deadline
+    assert bus0.sent_ns[1] == int(loop0.timing.stamp_ns[0]) - 4 * PERIOD_NS    # 0: at once, at the deadline
 
 
 def test_a_missed_deadline_moves_the_controllers_clock_on_with_the_arm(arm):
@@ -71,8 +71,8 @@ def test_a_missed_deadline_moves_the_controllers_clock_on_with_the_arm(arm):
     times, stamps = [], []
     for _ in range(20):
         loop.tick()
-        times.append(float(loop.record.time_s[0]))
-        stamps.append(int(loop.record.stamp_ns[0]))
+        times.append(float(loop.timing.time_s[0]))
+        stamps.append(int(loop.timing.stamp_ns[0]))
     assert loop.stats.overruns == 1
     steps = np.diff(stamps)
     assert sorted(set(steps.tolist())) == [PERIOD_NS, 2 * PERIOD_NS]      # one deadline skipped

@@ -14,7 +14,7 @@ from beltarmd.control.controller import Controller
 from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon.recorder import Recorder
-from beltarmd.control.record import TickRecord
+from beltarmd.control.record import StateMessage
 from beltarmd.planning.library import Trajectory, save_trajectory
 from conftest import REPO
 
@@ -55,7 +55,7 @@ def test_plot_a_trajectory_file(small_trajectory, tmp_path):
 
 def test_plot_a_recording_default_output_name(arm, config, tmp_path):
     """A recording of a HOLD that ends in a FAULT: the PNG lands beside the file, the data read back."""
-    controller, r = Controller(arm), TickRecord()
+    controller, r = Controller(arm), StateMessage()
     supervisor = GoalSupervisor(controller)
     rec = Recorder(config, supervisor)
     path = tmp_path / "hold.mcap"

@@ -166,7 +166,7 @@ def test_calibrate_finds_the_offsets_then_the_daemon_enables_holds_and_reaches_a
     try:
         assert rig.bus.calibration_refusal is None
         rig.ticks(20)
-        np.testing.assert_allclose(rig.loop.record.joint_angle, 0.0, atol=5e-3)   # the offsets applied
+        np.testing.assert_allclose(rig.loop.estimate.joint_angle, 0.0, atol=5e-3)   # the offsets applied
         reply = rig.ask("enable")
         assert reply["ok"] and reply["mode"] == "HOLD", reply
         rig.ticks(300)

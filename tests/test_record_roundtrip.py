@@ -18,7 +18,7 @@ from beltarmd.control.operating_modes import Mode
 from beltarmd.daemon import recorder as recorder_module
 from beltarmd.daemon.recorder import SCHEMAS, Recorder, read_recording
 from beltarmd.errors import BeltarmError
-from beltarmd.control.record import TickRecord
+from beltarmd.control.record import StateMessage
 from beltarmd.io.zenoh_interface import STATE_DTYPE
 
 JSON_TYPES = {"integer": int, "number": (int, float), "string": str, "array": list, "object": dict,
@@ -43,7 +43,7 @@ def conforms(message: dict, schema: dict) -> list[str]:
 
 
 def feed(recorder, controller, rec, n, t0_ns, first_tick=0):
-    """``n`` tick records as the loop publishes them (the controller's mode, made-up angles and timings)."""
+    """``n`` state messages as the loop publishes them (the controller's mode, made-up angles and timings)."""
     for k in range(first_tick, first_tick + n):
         rec.reference_joint_angle[:] = [0.001 * k, -0.002 * k, 0.5, -0.5]
         rec.joint_angle[:] = rec.reference_joint_angle + 1e-4
@@ -56,7 +56,7 @@ def feed(recorder, controller, rec, n, t0_ns, first_tick=0):
 def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
     controller = Controller(arm)
     supervisor = GoalSupervisor(controller)
-    encoder = TickRecord()
+    encoder = StateMessage()
     rec = Recorder(config, supervisor)
     path = tmp_path / "run.mcap"
     rec.start(path)
@@ -85,7 +85,7 @@ def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
         assert summary.schemas[channel.schema_id].encoding == "jsonschema"
     assert counts[channels[f"/beltarm/{config.arm_id}/state"].id] == 130
     tick = channels[f"/beltarm/{config.arm_id}/tick"]          # the same states as bytes, in batches
-    assert tick.message_encoding == "numpy" and summary.schemas[tick.schema_id].name == "beltarm.tick.v2"
+    assert tick.message_encoding == "numpy" and summary.schemas[tick.schema_id].name == "beltarm.tick.v3"
     assert 1 <= counts[tick.id] <= 130
 
     r = read_recording(path)
@@ -112,7 +112,7 @@ def test_states_requests_modes_faults_round_trip(arm, config, tmp_path):
     with open(path, "rb") as f:                                  # every message is described by its schema
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
-            if channel.message_encoding == "numpy":              # the tick records' bytes: whole records
+            if channel.message_encoding == "numpy":              # the state messages' bytes: whole messages
                 assert len(message.data) % STATE_DTYPE.itemsize == 0
                 continue
             problems = conforms(json.loads(message.data), json.loads(schema.data))
@@ -159,7 +159,7 @@ def test_a_recorder_behind_drops_the_oldest_states(arm, config, tmp_path, monkey
     rec = Recorder(config, supervisor)
     capacity = rec._mask + 1
     rec.start(tmp_path / "behind.mcap")
-    feed(rec, controller, TickRecord(), capacity + 100, time.monotonic_ns())
+    feed(rec, controller, StateMessage(), capacity + 100, time.monotonic_ns())
     assert rec.stop()["dropped"] == 100
     s = read_recording(tmp_path / "behind.mcap").state
     np.testing.assert_array_equal(s["seq"], np.arange(101, capacity + 101))   # the newest kept, in order

@@ -3,14 +3,13 @@ watch summary, and code nobody calls removed."""
 from __future__ import annotations
 
 from beltarmd.control.controller import Controller
-from beltarmd.control.record import TickRecord
 from beltarmd.control.tracking import TrajectoryTracker
 from beltarmd.daemon.loop import LoopStats
 
 
 def test_dead_code_is_gone():
     assert not hasattr(Controller, "wants_truth")
-    assert not hasattr(TickRecord, "copy_from")
+    assert not hasattr(Controller, "step")
     assert not hasattr(LoopStats, "reset")
     assert not hasattr(TrajectoryTracker, "start_angle") and not hasattr(TrajectoryTracker, "start_velocity")
 
@@ -235,9 +234,11 @@ def test_last_commands_are_kept_per_client_and_bounded():
 
 # ---------------------------------------------------------------------- watch
 def _state(seq, stamp_ns):
-    from beltarmd.control.record import TickRecord
-    rec = TickRecord()
-    rec.stamp_ns[0], rec.seq[0], rec.mode[0] = stamp_ns, seq, 1
+    import numpy as np
+
+    from beltarmd.control.record import STATE_DTYPE, STATE_VERSION
+    rec = np.zeros(1, STATE_DTYPE)
+    rec["version"], rec["stamp_ns"], rec["seq"], rec["mode"] = STATE_VERSION, stamp_ns, seq, 1
     return rec.tobytes()
 
 

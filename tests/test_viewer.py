@@ -212,7 +212,7 @@ def test_server_info_channels_services_schemas(fox):
     files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(fox.channels["/joint_states"]["schema"]))
     assert any(m.name == "JointStates" for f in files.file for m in f.message_type)
     state_schema = json.loads(fox.channels["/beltarm/state"]["schema"])
-    assert {"reference", "measured", "truth", "motor_torque_cmd", "motor_torque", "filter_active",
+    assert {"reference", "measured", "motor_torque_cmd", "motor_torque", "filter_active",
             "compute_us", "jitter_us"} <= set(state_schema["properties"])
     assert set(fox.services) == SERVICES
     goto = fox.services["goto"]
@@ -272,7 +272,7 @@ def test_joint_states_equal_status_within_one_state_period(fox, arm):
     # stamp, the same angles to the bit
     same = [(decoded[t], states[t]["measured"]) for t in decoded if t in states]
     assert all(q == measured for q, measured in same)
-    # status reads the loop's newest tick record, the one the state stream publishes: one state message
+    # status reads the loop's newest state message, the one the state stream publishes: one state message
     # has its angles to the bit (when the plot channel kept every one), and the /joint_states message
     # nearest to it in time (at most one /joint_states period, 10 state periods, away) differs by what
     # the arm's angles did meanwhile; at rest in HOLD, the encoders' last bits

@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def write_recording(path: Path, seconds: float) -> int:
-    from beltarmd.control.record import TICK_DTYPE
+    from beltarmd.control.record import STATE_DTYPE, STATE_VERSION
     from beltarmd.daemon.recorder import Recorder
     from beltarmd.description.config import load_config
     from beltarmd.sim.truth import N_VALUES
@@ -33,7 +33,8 @@ def write_recording(path: Path, seconds: float) -> int:
     recorder = Recorder(config)
     recorder.start(path)
     n = int(seconds * 1000)
-    rec = np.zeros(1, TICK_DTYPE)
+    rec = np.zeros(1, STATE_DTYPE)
+    rec["version"] = STATE_VERSION
     t0 = time.monotonic_ns()
     truth = np.zeros(N_VALUES, "<f8")             # time, joint_angle[4], ... (beltarmd.sim.truth)
     for k in range(n):

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """What recording costs: the loop thread's share per state (``Recorder.state``: store the bytes, copy the
-the record's bytes) and the writer thread's per message (JSON + MCAP), against the tick record's ``tobytes``
+the record's bytes) and the writer thread's per message (JSON + MCAP), against the state message's ``tobytes``
 that the loop runs anyway to publish.
 
     .venv/bin/python tools/bench_record.py
@@ -16,7 +16,7 @@ import numpy as np
 
 from beltarmd.control.controller import Controller
 from beltarmd.control.supervisor import GoalSupervisor
-from beltarmd.control.record import TickRecord
+from beltarmd.control.record import StateMessage
 from beltarmd.daemon import recorder as recorder_module
 from beltarmd.daemon.recorder import Recorder
 from beltarmd.description.config import load_config
@@ -32,7 +32,7 @@ def main() -> None:
     argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args()
     config = load_config()
     controller = Controller(load_arm(config))
-    record = TickRecord()
+    record = StateMessage()
     n = 4096                                       # within the ring (4 s at 1 kHz): the writer is held back
     recorder_module.FLUSH_INTERVAL_S = 3600.0      # the writer waits: the loop's share alone, then the writer's
     with tempfile.TemporaryDirectory() as tmp:
@@ -52,7 +52,7 @@ def main() -> None:
         rec.stop()                                 # the writer drains all n states now
         writer_s = time.perf_counter() - t0
         size = path.stat().st_size
-    print(f"loop thread, TickRecord.tobytes (runs anyway): {percentiles(encode_ns)}")
+    print(f"loop thread, StateMessage.tobytes (runs anyway): {percentiles(encode_ns)}")
     print(f"loop thread, Recorder.state (the recording's share): {percentiles(state_ns)}")
     print(f"writer thread: {n} states in {writer_s * 1e3:.1f} ms = {writer_s / n * 1e6:.1f} us per state "
           f"({writer_s / n * 1e3 * 100:.1f} % of one core at 1 kHz); file {size / n:.0f} bytes per state (zstd)")

@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     tick = ControlLoop.tick
 
     def profiled_tick(loop):
-        mode = Mode(int(loop.record.mode[0])).name
+        mode = Mode(int(loop.command.mode[0])).name
         if mode == "TRACKING" and loop.controller.track_start_s is None:
             mode = "APPROACH"                       # the ruckig move to the trajectory's start
         seen[mode] = seen.get(mode, 0) + 1

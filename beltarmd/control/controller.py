@@ -1,18 +1,20 @@
 """The control law: one tick without any I/O, joint state -> mode logic -> law -> torque filter -> zeta.
 
-:class:`Controller` is what the daemon's loop calls once per tick, from the loop's own thread. Per tick
-``estimate(inp)`` reads the tick's measured state from the tick record ``inp``
-(:class:`~beltarmd.control.record.TickRecord`: motor state, freshness, the simulator's truth, the tick's
-time) into the joint state; the loop then hands the tick's requests and faults to the goal supervisor
-(:mod:`beltarmd.control.supervisor`), which drives the law through its transitions (``enable``,
-``disable``, ``reset``, ``fault``, ``start_goto``, ``start_run``, ``stop``); ``control(out)`` writes
-everything the law decides into ``out`` (joint state, reference, desired joint torques, the full MIT
-command of every motor, mode, flags) and returns the tick's events (``EVENT_*`` bits: a move's first
-command, tracking begun, a move or a run over, a path error) for the supervisor. ``step(inp, out)`` is
-both, for a tick without requests; ``inp`` and ``out`` may be the same record. Nothing else goes in or
-out per tick. The law keeps its own state between ticks (mode machine, move, run, reference, estimate)
-in private preallocated arrays laid out like the record's output rows, which it hands over with one
-block copy. It knows nothing of goals.
+:class:`Controller` is what the daemon's loop calls once per tick, from the loop's own thread, with
+single-writer records in and out (:mod:`beltarmd.control.record`). Per tick
+``estimate(motors, timing, truth)`` reads the loop's corrected motor state (:class:`MotorState`) and the
+tick's time (:class:`Timing`) and writes the law's own :class:`Estimate` (theta, theta_dot, theta
+predicted where the command acts), which it returns; ``truth`` is the lock-step rig's input for run
+reports (the simulator's true joint angles, or None; it is in no record). The loop then hands the tick's
+requests and faults to the goal supervisor (:mod:`beltarmd.control.supervisor`), which drives the law
+through its transitions (``enable``, ``disable``, ``reset``, ``fault``, ``start_goto``, ``start_run``,
+``stop``); ``control(estimate)`` computes the mode's law on that estimate and writes everything it decides
+into the law's own :class:`Command` (reference, desired joint torques, the full MIT command of every motor,
+mode, the law's flags), which it returns; the tick's events (``EVENT_*`` bits: a move's first command,
+tracking begun, a move or a run over, a path error) are in :attr:`Controller.events` for the supervisor.
+Nothing else goes in or out per tick. The law keeps its own state between ticks (mode machine, move, run,
+reference) in private preallocated arrays laid out like the Command's rows, which it hands over with one
+block copy at the end of ``control``. It knows nothing of goals.
 
 Per mode (tau = desired joint torques, Nm):
   DISABLED  zeta = 0, motors off
@@ -41,8 +43,8 @@ from ..model.arm import Arm
 from .filter import TorqueFilter
 from .goals import Move, JerkLimitedMoves
 from .operating_modes import Mode, ModeMachine
-from .record import (CONTROLLER_FLAGS, FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_REPLY_MISSING, FLAG_TRUTH,
-                     N_MOTORS, OUTPUT_ROWS, TickRecord)
+from .record import (COMMAND_ROWS, FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_REPLY_MISSING, N_MOTORS,
+                     Command, Estimate, MotorState, Timing)
 from .tracking import GravityCompensation, JointPD, JointStateEstimator, TrajectoryTracker
 
 N = N_MOTORS
@@ -97,19 +99,23 @@ class Controller:
         self.damping_time_s = control.damping_time_s
         self.filter = TorqueFilter(arm.transmission.S, arm.torque_limits_Nm, control.filter_joint_weight,
                                    control.filter_regularization, control.torque_rate_limit_Nm_s, self.dt_s)
-        # the controller's own state, as the record's output rows (handed over with one block copy)
-        self._out = np.zeros((len(OUTPUT_ROWS), N))
-        (self.theta, self.theta_dot, self.theta_pred, self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
+        # the estimator's output: the law's Estimate (its views are the joint state the law computes on)
+        self.estimated = Estimate()
+        self.theta, self.theta_dot, self.theta_pred = self.estimated.all_rows
+        # the law's own state, as its Command's rows (handed over with one block copy at the end of control)
+        self.command = Command()
+        self._out = np.zeros((len(COMMAND_ROWS), N))
+        (self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref,
          self.tau_des, self.motor_angle_cmd, self.motor_velocity_ref, self.motor_kp, self.motor_kd,
          self.zeta_cmd) = self._out               # views (the MIT command: p_des, v_des, kp, kd, t_ff)
-        self._reference_rows = self._out[3:6]       # theta_ref, theta_dot_ref, theta_ddot_ref: ruckig's output
-        assert OUTPUT_ROWS[3:6] == ("reference_joint_angle", "reference_joint_velocity", "reference_joint_acceleration")
+        self._reference_rows = self._out[0:3]       # theta_ref, theta_dot_ref, theta_ddot_ref: ruckig's output
+        assert COMMAND_ROWS[0:3] == ("reference_joint_angle", "reference_joint_velocity", "reference_joint_acceleration")
         # read per tick: attributes, not dict look-ups
         self._path_tolerance_rad = safety.path_tolerance_rad
         self._path_faults = safety.path_tolerance_action == "fault"
-        # the tick's input (views into the record given to step; valid during step and the requests it answers)
-        self.mu, self.mu_dot, self.zeta_measured, self.theta_true = (np.zeros(N) for _ in range(4))
-        self.truth_valid = False
+        # the tick's input (views into the MotorState given to estimate; valid until the next estimate)
+        self.mu, self.mu_dot, self.zeta_measured = (np.zeros(N) for _ in range(3))
+        self.theta_true = None                      # the lock-step rig's truth of this tick (None: none)
         self.state_fresh = True                     # every motor replied this tick
         self.hold_angle = np.zeros(N)
         self.hold_regulator = None                  # a finished belt_lqr run holds its goal with its own regulator
@@ -125,7 +131,7 @@ class Controller:
         self.fault_start_s = 0.0
         self.finished_run: RunProgress | None = None   # the run of the latest EVENT_RUN_OVER
         self.path_error = ""                        # why the latest EVENT_PATH_ERROR
-        self._events = 0
+        self.events = 0                             # the latest control's EVENT_* bits (the supervisor's input)
         self.now_s = 0.0                             # controller time (s): one period per tick
         self.wall_s = None                           # CLOCK_MONOTONIC of the tick's deadline (s), from the loop
 
@@ -215,40 +221,38 @@ class Controller:
         self._first_command = True
 
     # ------------------------------------------------------------------ the tick
-    def step(self, inp: TickRecord, out: TickRecord) -> int:
-        """One tick without requests in between: :meth:`estimate` from ``inp``, then :meth:`control` into
-        ``out``; its events."""
-        self.estimate(inp)
-        return self.control(out)
-
-    def estimate(self, inp: TickRecord) -> None:
-        """The tick's measured state of ``inp`` in: the joint state and the prediction at the command's
-        time. The loop hands the supervisor its queued requests and the faults it found after this (they
-        see this tick's state) and before :meth:`control` (they act from this tick on)."""
-        flags = int(inp.flags[0])
-        self.now_s = float(inp.time_s[0])
-        stamp_ns = int(inp.stamp_ns[0])
+    def estimate(self, motors: MotorState, timing: Timing, truth=None) -> Estimate:
+        """The tick's state in: the joint state and the prediction at the command's time, from the loop's
+        corrected motor state ``motors`` at ``timing``'s time, into the law's :class:`Estimate` (returned).
+        ``truth``: the simulator's true joint angles of this tick (rad, (4,)) where a lock-step rig reads
+        them, for run reports; None otherwise. The loop hands the supervisor its queued requests and the
+        faults it found after this (they see this tick's state) and before :meth:`control` (they act from
+        this tick on)."""
+        self.now_s = float(timing.time_s[0])
+        stamp_ns = int(timing.stamp_ns[0])
         self.wall_s = stamp_ns * 1e-9 if stamp_ns else None
-        self.mu, self.mu_dot, self.zeta_measured = inp.motor_angle, inp.motor_velocity, inp.motor_torque
-        self.theta_true = inp.joint_angle_true
-        self.truth_valid = bool(flags & FLAG_TRUTH)
-        self.state_fresh = not flags & FLAG_REPLY_MISSING
+        self.mu, self.mu_dot, self.zeta_measured = motors.motor_angle, motors.motor_velocity, motors.motor_torque
+        self.theta_true = truth
+        self.state_fresh = not motors.flags[0] & FLAG_REPLY_MISSING
         self.estimator.update(self.mu, self.mu_dot, self.zeta_measured, self.theta, self.theta_dot)
         np.multiply(self.theta_dot, self.lookahead_s, out=self.theta_pred)
         self.theta_pred += self.theta
+        return self.estimated
 
-    def control(self, out: TickRecord) -> int:
-        """The mode's law on the estimated state: the command (to act at the tick's time + lookahead) and
-        the rest of the controller's outputs into ``out``. Returns the tick's events (``EVENT_*`` bits, 0
-        on most ticks)."""
-        self._events = 0
+    def control(self, estimate: Estimate | None = None) -> Command:
+        """The mode's law on ``estimate`` (the law's own by default; another is copied in first): the command
+        (to act at the tick's time + lookahead) and the rest of the law's outputs into its :class:`Command`
+        (returned). The tick's events: :attr:`events` (``EVENT_*`` bits, 0 on most ticks)."""
+        if estimate is not None and estimate is not self.estimated:
+            np.copyto(self.estimated.all_rows, estimate.all_rows)
+        self.events = 0
         self._control()
-        np.copyto(out.outputs, self._out)
-        mode = self.mode_machine.mode
-        out.mode[0] = mode
-        out.flags[0] = ((int(out.flags[0]) & ~CONTROLLER_FLAGS) | (FLAG_LIMIT_ACTIVE if self.limit_active else 0)
-                        | (FLAG_FAULT if self.mode_machine.faults else 0) | (FLAG_ENABLE if self.motors_on else 0))
-        return self._events
+        command = self.command
+        np.copyto(command.all_rows, self._out)
+        command.mode[0] = self.mode_machine.mode
+        command.flags[0] = ((FLAG_LIMIT_ACTIVE if self.limit_active else 0)
+                            | (FLAG_FAULT if self.mode_machine.faults else 0) | (FLAG_ENABLE if self.motors_on else 0))
+        return command
 
     def _control(self) -> None:
         """The mode's law -> tau_des -> torque filter -> the MIT command (built here, nowhere else)."""
@@ -317,11 +321,11 @@ class Controller:
         over = move.sample_into(t_act - self.move_start_s, self._reference_rows)   # theta_ref, _dot, _ddot
         if self._first_command:               # this tick's command carries it: out at the tick's end
             self._first_command = False
-            self._events |= EVENT_FIRST_COMMAND
+            self.events |= EVENT_FIRST_COMMAND
         if over and self.mode is TRACKING:      # at the trajectory's start state: track from its end
             self.track_start_s = self.move_start_s + move.duration_s
             self.move = None
-            self._events |= EVENT_TRACKING
+            self.events |= EVENT_TRACKING
             self._step_track(t_act, tau)
             return
         self.dynamics.inverse_dynamics(self.theta_ref, self.theta_dot_ref, self.theta_ddot_ref, tau)
@@ -332,7 +336,7 @@ class Controller:
             self._hold_at(move.target_rad)
             self.move = None
             self.mode_machine.apply("finished")
-            self._events |= EVENT_MOVE_OVER
+            self.events |= EVENT_MOVE_OVER
 
     def _step_track(self, t_act, tau) -> None:
         run = self.run
@@ -343,7 +347,7 @@ class Controller:
             k = tracker.interval(t_now)
             if k >= run.ticks:
                 measured = self.theta
-                if run.truth and self.truth_valid:
+                if run.truth and self.theta_true is not None:
                     measured = self.theta_true
                 else:
                     run.truth = False
@@ -377,7 +381,7 @@ class Controller:
         run = self.run
         traj = run.tracker.trajectory
         self.finished_run = run                      # its report: the supervisor's
-        self._events |= EVENT_RUN_OVER
+        self.events |= EVENT_RUN_OVER
         self.run = None
         self.move = None
         self.track_start_s = None
@@ -396,7 +400,7 @@ class Controller:
             i = int(self._work.argmax())
             self.path_error = (f"path error: joint {i + 1} is {worst:.3f} rad from its reference "
                                f"(safety.path_tolerance_rad = {self._path_tolerance_rad})")
-            self._events |= EVENT_PATH_ERROR
+            self.events |= EVENT_PATH_ERROR
             if self._path_faults:
                 self.fault(self.path_error)
                 return True

@@ -99,6 +99,7 @@ def _deadman(args) -> str | None:
 class GoalSupervisor:
     def __init__(self, law: Controller):
         self.law = law
+        self.goal_id = 0                 # the latest goal's id (16 bits) after the last tick: the state message's
         self.arm = law.arm
         cfg = law.arm.config
         self.safety = cfg.safety
@@ -144,9 +145,9 @@ class GoalSupervisor:
             self._request_stop({"reason": f"client {client} is gone (safety.client_liveliness: hold)"})
             self._publish()
 
-    def after_control(self, events: int) -> int:
-        """The tick's law reported ``events`` (``Controller.control``): the goal follows. Returns the goal
-        id the tick's record carries."""
+    def after_control(self, events: int) -> None:
+        """The tick's law reported ``events`` (``Controller.events``): the goal follows; :attr:`goal_id`
+        (what the state message carries) is the latest goal's then."""
         g = self.goal
         if events:
             if g is not None:
@@ -156,7 +157,7 @@ class GoalSupervisor:
         elif g is not None and g.state is GoalState.SETTLING and self.law.mode is HOLD:
             self._settle_check(g)
         g = self.goal
-        return 0 if g is None else g.id & 0xFFFF
+        self.goal_id = 0 if g is None else g.id & 0xFFFF
 
     # ------------------------------------------------------------------ any thread: pre-checks on the snapshot
     def planned_goal_start(self) -> np.ndarray:

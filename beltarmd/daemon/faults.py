@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from ..control.operating_modes import Mode
-from ..control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, TickRecord
+from ..control.record import FLAG_MOTORS_ON, FLAG_REPLY_MISSING, Command, MotorState, Timing
 from ..io.hardware import Measurement
 
 FAULT = int(Mode.FAULT)
@@ -50,16 +50,18 @@ class FaultMonitor:
         self._bus_off_seen = False                      # a bus was off when last judged
         self._counting = False                          # a motor missed a reply since all last replied
 
-    def check(self, record: TickRecord, measurement: Measurement, now_s: float) -> str | None:
-        """This tick's verdict from ``record`` (motor_fresh, motor_error, motor_temperature, mode, flags,
-        overrun_streak) and the hardware's ``measurement`` (bus_off) at ``now_s`` (s, the tick's deadline):
+    def check(self, motors: MotorState, command: Command, timing: Timing, measurement: Measurement,
+              now_s: float) -> str | None:
+        """This tick's verdict from the loop's ``motors`` (motor_fresh, motor_error, motor_temperature, its
+        flags), the mode the law last commanded (``command``, the previous tick's), ``timing``'s
+        overrun_streak and the hardware's ``measurement`` (bus_off) at ``now_s`` (s, the tick's deadline):
         the reason to fault, or None."""
-        flags = int(record.flags[0])
+        flags = int(motors.flags[0])
         misses = self.misses
         missing = bool(flags & FLAG_REPLY_MISSING)
         if missing:
             fresh = self._fresh
-            np.not_equal(record.motor_fresh, 0, out=fresh)
+            np.not_equal(motors.motor_fresh, 0, out=fresh)
             np.add(misses, 1, out=misses)
             np.copyto(misses, 0, where=fresh)
             np.copyto(self.last_fresh_s, now_s, where=fresh)
@@ -70,7 +72,7 @@ class FaultMonitor:
                 self._counting = False
                 self._bus_off_seen = False              # every bus answered: none is off any more
             self.last_fresh_s.fill(now_s)
-        if record.mode[0] == FAULT or not flags & FLAG_MOTORS_ON:
+        if command.mode[0] == FAULT or not flags & FLAG_MOTORS_ON:
             if self._window_ticks:
                 self._window_ticks = 0
                 self._window_missed[:] = 0
@@ -98,16 +100,16 @@ class FaultMonitor:
             if lost > self.loss_limit:
                 return (f"motor {self.names[worst]}: {lost:.1%} of its replies lost in the last "
                         f"{self.loss_window} ticks (safety.max_reply_loss_fraction = {self.loss_limit})")
-        error = record.motor_error
+        error = motors.motor_error
         if error.any() and error.max() > 0:
             i = int(error.argmax())
             return f"motor {self.names[i]} reports error code {int(error[i])}"
-        temperature = record.motor_temperature
+        temperature = motors.motor_temperature
         if temperature.max() > self.max_temperature_C:      # nan compares False
             i = int(np.nanargmax(temperature))
             return (f"motor {self.names[i]} at {temperature[i]:.0f} C "
                     f"(safety.max_motor_temperature_C = {self.max_temperature_C})")
-        streak = int(record.overrun_streak[0])
+        streak = int(timing.overrun_streak[0])
         if streak >= self.overrun_limit:
             return f"{streak} deadlines missed in a row (safety.overrun_streak_limit)"
         return None

@@ -16,7 +16,7 @@ says what it is:
 tag    body                                                    direction           when
 =====  ======================================================  ==================  =======================
 ``!``  JSON ``{"ready": true}`` or ``{"error": "..."}``        gateway -> control    once, session open
-``S``  the tick record (608 bytes, ``zenoh_interface.STATE_DTYPE``) control -> gateway    each published tick
+``S``  the state message (``zenoh_interface.STATE_DTYPE``)     control -> gateway    each published tick
 ``Q``  JSON ``{"id", "name", "args", "received_s"}``            gateway -> control    an admitted query
 ``R``  JSON ``{"id", "reply", "err"}``                          control -> gateway    its answer
 ``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> gateway    whenever it changed
@@ -27,8 +27,8 @@ tag    body                                                    direction        
 
 ``status`` is answered by the gateway process from the control process's last snapshot when that is at
 most ``STATUS_MAX_AGE_S`` old, no command was answered and no goal record came since, and the arm's
-operating mode in the latest tick record is the snapshot's; the tick's own fields (mode, joint and motor
-state, reference) are then the latest tick record's. Each one answered so asks (``P``) for the next
+operating mode in the latest state message is the snapshot's; the tick's own fields (mode, joint and motor
+state, reference) are then the latest state message's. Each one answered so asks (``P``) for the next
 snapshot when this one is older than ``STATUS_REFRESH_S``: a client polling a few times a second gets
 counters at most that old and never waits for the control process's Python. A command answered or a goal
 record makes the snapshot untrue: the gateway drops it, counts a new generation and asks for the next at
@@ -85,7 +85,7 @@ STARTUP_TIMEOUT_S = 120.0      # the gateway process imports zenoh and numpy: se
 REPLY_TIMEOUT_S = GATEWAY_REPLY_TIMEOUT_S   # a query the control process did not answer in this time: 'unknown'
 EXPIRE_EVERY_S = 0.5           # gateway process: unanswered queries are looked for this often
 SNAPSHOT_TICK_FIELDS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
-                        "motor_torque_cmd", "reference_joint_angle", "tick")   # status's, from the tick record
+                        "motor_torque_cmd", "reference_joint_angle", "tick")   # status's, from the state message
 STATUS_MAX_AGE_S = 0.25        # gateway process: a status snapshot older than this is not answered from
 STATUS_REFRESH_S = 0.1         # ... and one older than this asks for the next
 EXPIRED_KEPT = 256             # commands answered as unknown whose late answer is still kept for the client
@@ -362,7 +362,7 @@ class Forwarder:
         self.goal = None                         # the latest goal record the control process sent (G)
         self.last_commands = LastCommands()      # each client's last command's answer, for status
         self._expired: OrderedDict[int, tuple] = OrderedDict()   # id -> (client, name) answered as unknown
-        self.state = None                        # the latest tick record (S), bytes
+        self.state = None                        # the latest state message (S), bytes
         self._snapshot = None                    # (monotonic s when it came, status dict) or None: forward
         self._generation = 0                     # counts the events that made the snapshot untrue
         self._asked = None                       # the generation an unanswered P asked for
@@ -490,7 +490,7 @@ class Forwarder:
         self._asked = None
 
     def status_from_snapshot(self) -> dict | None:
-        """The status from the last snapshot and the latest tick record, or None (forward it)."""
+        """The status from the last snapshot and the latest state message, or None (forward it)."""
         from ..io.zenoh_interface import decode_state      # the gateway process's (zenoh's) module
         snap, state = self._snapshot, self.state
         if snap is None or state is None:

@@ -1,4 +1,4 @@
-"""The control loop: one tick per period on absolute deadlines, measured, on one tick record.
+"""The control loop: one tick per period on absolute deadlines, measured, on single-writer records.
 
 Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the loop's clock):
 
@@ -8,18 +8,26 @@ Each tick (period T = 1 / ``control.rate_hz``, deadlines t_k = t_0 + k T on the 
    :mod:`beltarmd.io.hardware`): what arrived while the loop waited
    for t_k, and those still missing until all motors answered or ``reply_timeout_s`` after the send, on
    the real-time clock at most 0.4 periods after t_k (lock-step: the whole timeout)
-3. state in: the replies into the record (a missing one extrapolated), :meth:`FaultMonitor.check`
-4. ``Controller.estimate(record)``: the joint state; then the latched fault, the requests queued from
-   other threads and the safe-stop sequence, each handed to the ``GoalSupervisor`` (``_between_tick``);
-   then ``Controller.control(record)``: the control law and the MIT command (compute time = state in ->
-   commands ready), its events to ``GoalSupervisor.after_control`` (the goal id into the record)
-5. send the MIT command (``Hardware.write``: all motors encoded in one pass from the record's
-   command block as soon as it is ready; ``Hardware.flush`` at the fixed send phase t_k +
+3. state in: the hardware's ``Measurement`` into the loop's :class:`~beltarmd.control.record.MotorState`
+   (a missing reply extrapolated, the sampling skew taken out, the loop's flags), :meth:`FaultMonitor.check`
+   (on that, and on the mode the law last commanded)
+4. ``Controller.estimate(motors, timing, truth)``: the law's ``Estimate`` (the joint state); then the
+   latched fault, the requests queued from other threads and the safe-stop sequence, each handed to the
+   ``GoalSupervisor`` (``_between_tick``); then ``Controller.control(estimate)``: the control law and its
+   ``Command`` with the MIT command (compute time = state in -> commands ready), its events to
+   ``GoalSupervisor.after_control`` (the goal and its id are the supervisor's)
+5. send the MIT command (``Hardware.write``: all motors encoded in one pass from the Command's
+   MIT block as soon as it is ready; ``Hardware.flush`` at the fixed send phase t_k +
    ``control.send_phase_us``, or at once when the compute ended later; each command draws a reply,
    answered during the wait for t_k+1), or enable/disable the motors when the controller's wish
    (FLAG_ENABLE) changed
-6. timings into the record; the record's bytes published every ``zenoh.state_decimation`` ticks;
-   WATCHDOG=1 at the systemd watchdog's pace
+6. timings into the loop's :class:`~beltarmd.control.record.Timing` (the tick's stamp, number and time
+   are written at its start); every ``zenoh.state_decimation`` ticks the state message assembled from the
+   four records (:class:`~beltarmd.control.record.StateMessage`: a block copy each, the supervisor's goal
+   id) and its bytes published; WATCHDOG=1 at the systemd watchdog's pace
+
+Each record has one writer: the hardware its Measurement, the loop its MotorState and Timing, the law its
+Estimate and Command. The lock-step rig's truth (``truth``) goes to the law as an input of its own.
 
 The motors of one bus are commanded one after another, so each samples its encoder, and starts acting on
 its command, at its own instant (at 1 Mbit/s the second motor of a bus some 230 us after the first). The
@@ -56,7 +64,7 @@ import numpy as np
 
 from ..control.supervisor import GoalSupervisor
 from ..control.operating_modes import Mode
-from ..control.record import FLAG_ENABLE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH, TickRecord
+from ..control.record import FLAG_ENABLE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, Command, MotorState, StateMessage, Timing
 from ..io.hardware import Hardware
 from .faults import FaultMonitor
 from .realtime import LatencyHistogram, RealTimeClock, configure_realtime
@@ -67,7 +75,6 @@ GIL_SWITCH_SHARE = 0.05      # another thread holds the GIL at most this share o
                              # Python's default 5 ms would let a zenoh or simulator thread delay a tick
 EXTRAPOLATE_TICKS = 3           # a missing reply: the motor's angle moved on by its velocity, this long at most
 GC_SLACK_NS = 200_000           # collect garbage only with this much time left in the tick
-LOOP_FLAGS = FLAG_MOTORS_ON | FLAG_REPLY_MISSING | FLAG_TRUTH
 NAN = float("nan")
 WAIT_CAP_PERIODS = 0.4          # real time: a tick waits for late replies at most this part of its period
 FAULT = int(Mode.FAULT)          # a module constant: an enum attribute lookup costs microseconds per tick
@@ -157,14 +164,17 @@ class Request:
 class ControlLoop:
     """Runs the control law of ``supervisor`` (its goals' requests between the law's estimate and control)
     against ``bus`` (the arm's :class:`~beltarmd.io.hardware.Hardware`: a MotorBus on
-    CAN; nothing else of it is used) at ``rate_hz``; ``publish(bytes)`` gets the state
-    (the tick record's bytes). ``clock``: :class:`RealTimeClock` (default, ``spin_us``) or :class:`LockStepClock`."""
+    CAN; nothing else of it is used) at ``rate_hz``; ``publish(bytes)`` gets the state message's bytes
+    (:attr:`message`). ``clock``: :class:`RealTimeClock` (default, ``spin_us``) or :class:`LockStepClock`.
+
+    Its records: :attr:`motors` and :attr:`timing` (the loop's), :attr:`estimate` and :attr:`command`
+    (the law's), :attr:`message` (the last state message assembled)."""
 
     def __init__(self, supervisor: GoalSupervisor, bus: Hardware, rate_hz: float, reply_timeout_s: float = 5e-4,
                  publish=None, state_decimation: int = 1, notifier=None, stop_hold_s: float = 0.05,
                  truth=None, spin_us: float = 0.0, clock=None, send_phase_us: float = 0.0):
         """``truth(out) -> bool``: the simulator's true joint angles (rad) now, for run reports (optional;
-        lock-step rigs: read every tick, as the commands go out)."""
+        lock-step rigs: read every tick, as the commands go out, and given to the law's next estimate)."""
         self.supervisor = supervisor
         self.controller = supervisor.law
         self.truth = truth
@@ -178,13 +188,17 @@ class ControlLoop:
         self.decimation = state_decimation
         self.notifier = notifier
         self.stats = LoopStats(rate_hz)
-        self.record = TickRecord()
+        self.timing = Timing()                  # the loop's: stamp, tick, time, timings
+        self.motors = MotorState()              # the loop's: the replies corrected, its flags
+        self.estimate = self.controller.estimated   # the law's
+        self.command = self.controller.command      # the law's
+        self.message = StateMessage(self.timing, self.motors, self.estimate, self.command)
         self.faults = FaultMonitor(supervisor.safety, rate_hz, bus)
         self.safe_stop = SafeStop(stop_hold_s)
         self.requests: deque[Request] = deque()
         self._stop_requested = False    # a plain flag: set from signal handlers, which may interrupt each other
         self.realtime: dict = {}
-        n = len(self.record.motor_angle)
+        n = len(self.motors.motor_angle)
         self._expect = np.ones(n, dtype=bool)          # motors the read waits for (all but in FAULT)
         self._enable_ticks = supervisor.safety.enable_valid_reply_ticks
         # an enable waits this many ticks for valid replies before it is refused (safety.enable_wait_s)
@@ -192,7 +206,7 @@ class ControlLoop:
         self._enable_waited = 0                         # ticks an enable has waited for the motors
         self.motors_answering = False                  # every motor answered validly enable_valid_reply_ticks in a row
         self._mu_step = np.zeros(n)
-        self._all_fresh = False                        # rec.motor_fresh is all ones
+        self._all_fresh = False                        # motors.motor_fresh is all ones
         self._sample_lag_s = np.zeros(n)              # each motor's usual sampling instant after the deadline of
         self._lag_primed = False                       # the tick that commanded it (s, smoothed)
         self._sample_shift_s = np.zeros(n)            # this tick's sampling instants after the usual mean (s)
@@ -208,6 +222,7 @@ class ControlLoop:
         self._sent_once = False
         self._reply_us = NAN
         self._truth_next = np.zeros(n)                 # the truth read as the last commands went out
+        self._truth = np.zeros(n)                      # ... and this tick's, the law's input
         self._truth_read = False
         self._expect_some = False                      # the next read waits for self._expect only
         self._motors_on = False
@@ -273,7 +288,7 @@ class ControlLoop:
 
     def tick(self) -> bool:
         """One tick at the next deadline (waits for it by the clock); True once safely stopped."""
-        clock, period, stats, rec = self.clock, self.period_ns, self.stats, self.record
+        clock, period, stats, timing = self.clock, self.period_ns, self.stats, self.timing
         tick = self.tick_count
         if self._deadline is None:
             self._deadline = clock.now_ns() + period
@@ -291,12 +306,13 @@ class ControlLoop:
         stats.jitter.add(jitter_us)
         stats.compute.add(compute_us)
         stats.last_jitter_us, stats.last_compute_us = jitter_us, compute_us
-        rec.jitter_us[0] = jitter_us
-        rec.compute_us[0] = compute_us
-        rec.overruns[0] = stats.overruns
-        if self.publish is not None and tick % self.decimation == 0:
-            rec.seq[0] += 1
-            self.publish(rec.tobytes())
+        timing.jitter_us[0] = jitter_us
+        timing.compute_us[0] = compute_us
+        timing.overruns[0] = stats.overruns
+        if tick % self.decimation == 0:
+            self.message.assemble(self.supervisor.goal_id)
+            if self.publish is not None:
+                self.publish(self.message.tobytes())
         if tick == 0 and self.on_first_tick is not None:
             self.on_first_tick()
         goal = self.supervisor.goal                 # immutable: a change is a new record
@@ -323,23 +339,24 @@ class ControlLoop:
             self._periods += missed
         else:
             stats.overrun_streak = 0
-        rec.overrun_streak[0] = stats.overrun_streak
+        timing.overrun_streak[0] = stats.overrun_streak
         self._deadline = deadline
-        # done once a tick has read the replies to the motors' exit (its record, published, says motors off)
-        if self._stop_requested and self.safe_stop.done(bool(rec.flags[0] & (FLAG_ENABLE | FLAG_MOTORS_ON))):
+        # done once a tick has read the replies to the motors' exit (its message, published, says motors off)
+        if self._stop_requested and self.safe_stop.done(bool(self.command.flags[0] & FLAG_ENABLE
+                                                             or self.motors.flags[0] & FLAG_MOTORS_ON)):
             self.stopped_cleanly = True
             return True
         return False
 
     def _once_a_second(self, deadline: int, done: int) -> None:
-        stats, rec = self.stats, self.record
+        stats, timing = self.stats, self.timing
         stats.tick_rate_hz = (stats.ticks - stats._rate_ticks) * 1e9 / (done - stats._rate_ns)
         stats._rate_ticks, stats._rate_ns = stats.ticks, done
         stats.spin_s = self.clock.spun_ns * 1e-9
         stats.jitter_p99_us = stats.jitter.percentile(99, stats.jitter.work)
         stats.compute_p99_us = stats.compute.percentile(99, stats.compute.work)
-        rec.jitter_p99_us[0], rec.compute_p99_us[0] = stats.jitter_p99_us, stats.compute_p99_us
-        rec.tick_rate_hz[0] = stats.tick_rate_hz
+        timing.jitter_p99_us[0], timing.compute_p99_us[0] = stats.jitter_p99_us, stats.compute_p99_us
+        timing.tick_rate_hz[0] = stats.tick_rate_hz
         # The collector is off in the loop; once a second, with time to spare before the next deadline,
         # the young generations are collected here (cycles must not pile up for days).
         if deadline + self.period_ns - self.clock.now_ns() > GC_SLACK_NS:
@@ -349,13 +366,13 @@ class ControlLoop:
 
     def _tick(self, deadline_ns: int, tick: int) -> float:
         """Phases 2-5 of the module docstring; returns the compute time (us)."""
-        c, bus, rec = self.controller, self.bus, self.record
+        c, bus, timing, motors, command = self.controller, self.bus, self.timing, self.motors, self.command
         now_s = deadline_ns * 1e-9
-        rec.stamp_ns[0] = deadline_ns
-        rec.tick[0] = tick & 0xFFFFFFFF
+        timing.stamp_ns[0] = deadline_ns
+        timing.tick[0] = tick & 0xFFFFFFFF
         # The controller's clock counts the periods since the first deadline, missed ones too: the plant
         # moved on through a missed deadline (the motors holding the last command), so does the reference.
-        rec.time_s[0] = self._t0_s + self._periods * self.period_ns * 1e-9
+        timing.time_s[0] = self._t0_s + self._periods * self.period_ns * 1e-9
         # 2: the replies to the commands sent at the end of the last tick: they had the whole period to
         # arrive (the wire's serial time and the motors' answers overlap the wait for this deadline, not
         # the tick). They are due reply_timeout after the commands went out: this tick waits for the late
@@ -365,7 +382,7 @@ class ControlLoop:
         # longer waits for motors past the watchdog (their silence is why it faulted): the others'
         # damping keeps its period.
         if not self._sent_once:
-            self._send(rec)
+            self._send(command)
         self._n_requests = n_requests = len(self.requests)
         expect = self._expect if self._expect_some else None
         now = time.monotonic()
@@ -375,32 +392,30 @@ class ControlLoop:
         self._reply_us = (state.stamp.max() - self._sent_s) * 1e6 if state.fresh.all() else NAN
         truth = self._truth_read
         if truth:
-            np.copyto(rec.joint_angle_true, self._truth_next)
-        flags = int(rec.flags[0])
-        # 4: the replies into the record. A motor whose reply is missing keeps its last valid state, moved
-        # on by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must not look
-        # like a stop; a silent motor must not look like it runs away).
+            np.copyto(self._truth, self._truth_next)
+        # 4: the replies into the loop's motor state. A motor whose reply is missing keeps its last valid
+        # state, moved on by its velocity for the ticks since, at most EXTRAPOLATE_TICKS (a lost reply must
+        # not look like a stop; a silent motor must not look like it runs away).
         fresh = state.fresh
         missing = not fresh.all()
-        rec.flags[0] = ((flags & ~LOOP_FLAGS) | (FLAG_MOTORS_ON if self._motors_on else 0)
-                        | (FLAG_REPLY_MISSING if missing else 0) | (FLAG_TRUTH if truth else 0))
-        np.copyto(rec.motor_error, state.error_code, casting="unsafe")
-        np.copyto(rec.motor_temperature, state.temperature, casting="same_kind")
-        np.copyto(rec.motor_voltage, state.voltage, casting="same_kind")
-        np.copyto(rec.motor_velocity, state.velocity)
-        np.copyto(rec.motor_torque, state.torque)
+        motors.flags[0] = (FLAG_MOTORS_ON if self._motors_on else 0) | (FLAG_REPLY_MISSING if missing else 0)
+        np.copyto(motors.motor_error, state.error_code, casting="unsafe")
+        np.copyto(motors.motor_temperature, state.temperature, casting="same_kind")
+        np.copyto(motors.motor_voltage, state.voltage, casting="same_kind")
+        np.copyto(motors.motor_velocity, state.velocity)
+        np.copyto(motors.motor_torque, state.torque)
         if missing:
-            np.copyto(rec.motor_fresh, fresh)
+            np.copyto(motors.motor_fresh, fresh)
         elif self._all_fresh is False:
-            rec.motor_fresh.fill(1)
+            motors.motor_fresh.fill(1)
         self._all_fresh = not missing
-        self._fault_reason = self.faults.check(rec, state, now_s)
+        self._fault_reason = self.faults.check(motors, command, timing, state, now_s)
         if missing:
             mu_step = self._mu_step
             np.minimum(self.faults.misses, EXTRAPOLATE_TICKS, out=mu_step)
             mu_step *= state.velocity
             mu_step *= self.period_ns * 1e-9
-            np.add(state.position, mu_step, out=rec.motor_angle)
+            np.add(state.position, mu_step, out=motors.motor_angle)
         else:
             # each motor sampled at its own instant, later when the last tick's compute was longer: each
             # angle is taken to the motors' usual mean sampling instant (SKEW module note)
@@ -419,24 +434,25 @@ class ControlLoop:
                 np.subtract(lag, usual, out=self._sample_skew_s)
             now = self._skew_now
             np.multiply(state.velocity, shift, out=now)
-            np.subtract(state.position, now, out=rec.motor_angle)
+            np.subtract(state.position, now, out=motors.motor_angle)
             np.subtract(state.velocity, self._velocity_last, out=now)    # the velocity's change over the tick
             now *= shift
             now *= 1e9 / self.period_ns
-            rec.motor_velocity -= now
+            motors.motor_velocity -= now
         np.copyto(self._velocity_last, state.velocity)
         # 5: the controller (faults, requests and the safe stop in between)
-        c.estimate(rec)
+        estimate = c.estimate(motors, timing, self._truth if truth else None)
         if self._fault_reason is not None or n_requests or self._stop_requested:
             self._between_tick()
-        rec.goal_id[0] = self.supervisor.after_control(c.control(rec))
+        c.control(estimate)
+        self.supervisor.after_control(c.events)
         compute_us = (time.monotonic_ns() - t_in) * 1e-3
         # 3: the commands out at the send phase, or at once when the compute took longer (answered during
         # the wait for the next deadline)
-        self._send(rec, deadline_ns + self.send_phase_ns if self.send_phase_ns else 0)
+        self._send(command, deadline_ns + self.send_phase_ns if self.send_phase_ns else 0)
         return compute_us
 
-    def _send(self, rec: TickRecord, at_ns: int = 0) -> None:
+    def _send(self, command: Command, at_ns: int = 0) -> None:
         """The controller's MIT command (zeros while the motors are off: a reply is still due), or enter /
         exit motor mode when its wish (FLAG_ENABLE) changed, on the wire at ``at_ns`` (encoded before; 0: at
         once); which motors the next read waits for."""
@@ -444,7 +460,7 @@ class ControlLoop:
         # The truth as the commands go out: the plant's state that their replies will report (in lock-step
         # the simulator has stepped the plant to it: the truth waits for that), read in the next tick.
         self._truth_read = self.truth is not None and bool(self.truth(self._truth_next))
-        want_on = bool(rec.flags[0] & FLAG_ENABLE)
+        want_on = bool(command.flags[0] & FLAG_ENABLE)
         if want_on != self._motors_on:
             if at_ns:
                 self.clock.wait_until(at_ns)
@@ -452,30 +468,30 @@ class ControlLoop:
             self._motors_on = want_on
         elif want_on and self._command_last_valid:
             # each motor's feed-forward torque where it acts: moved on along its rate by the motor's skew
-            command, out = rec.command, self._command_out
-            np.subtract(command, self._command_last, out=out)
+            mit, out = command.mit, self._command_out
+            np.subtract(mit, self._command_last, out=out)
             out *= self._sample_skew_s
             out *= 1e9 / self.period_ns
             self._command_out_held.fill(0.0)      # p_des, v_des, kp, kd as computed: only t_ff moves on
-            out += command
-            np.copyto(self._command_last, command)
+            out += mit
+            np.copyto(self._command_last, mit)
             bus.write(out)
             if at_ns:
                 self.clock.wait_until(at_ns)
             bus.flush()
         else:
-            np.copyto(self._command_last, rec.command)
+            np.copyto(self._command_last, command.mit)
             self._command_last_valid = want_on
-            bus.write(rec.command)
+            bus.write(command.mit)
             if at_ns:
                 self.clock.wait_until(at_ns)
             bus.flush()
         if not want_on:
             self._command_last_valid = False
         self._sent_s = time.monotonic()
-        self._sent_deadline_s = rec.stamp_ns[0] * 1e-9
+        self._sent_deadline_s = self.timing.stamp_ns[0] * 1e-9
         self._sent_once = True
-        self._expect_some = rec.mode[0] == FAULT
+        self._expect_some = command.mode[0] == FAULT
         if self._expect_some:
             np.less(self.faults.misses, self.faults.miss_ticks_limit, out=self._expect)
 

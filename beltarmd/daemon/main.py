@@ -299,7 +299,7 @@ class Daemon:
         from ..control.record import FLAG_ENABLE
         c, loop, snap = self.controller, self.loop, self.supervisor.snapshot
         goal = snap.goal.as_dict() if snap.goal is not None else None
-        rec = loop.record.snapshot()                  # the last tick's record, as the state stream has it
+        rec = loop.message.snapshot()                 # the last state message assembled, as the stream has it
         health = self.bus.health(self.config.safety.enable_valid_reply_ticks)
         return {"ok": True, "arm_id": self.config.arm_id, "mode": snap.mode.name,
                 "motors_on": bool(rec["flags"] & FLAG_ENABLE),

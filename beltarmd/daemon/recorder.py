@@ -7,8 +7,8 @@ open. Every channel carries JSON messages (message encoding ``json``) described 
 ==========================  =======================  ==================================================
 topic                       schema                   one message per
 ==========================  =======================  ==================================================
-``/beltarm/<arm>/state``    ``beltarm.state.v2``     published state message (the fields of the tick
-                                                     record, ``beltarmd.io.zenoh_interface.STATE_DTYPE``,
+``/beltarm/<arm>/state``    ``beltarm.state.v3``     published state message (its fields,
+                                                     ``beltarmd.io.zenoh_interface.STATE_DTYPE``,
                                                      among them ``reference_joint_angle``: theta_ref,
                                                      valid ``reference_lead_s`` after ``stamp_ns``)
                                                      plus ``mode_name``
@@ -19,8 +19,8 @@ topic                       schema                   one message per
                                                      done with its run report, aborted ...)
 ``/beltarm/<arm>/mode``     ``beltarm.mode``         mode change (seen in the state stream)
 ``/beltarm/<arm>/fault``    ``beltarm.fault``        fault latched, with its reason
-``/beltarm/<arm>/tick``     ``beltarm.tick.v2``      batch of published state messages, as their bytes:
-                                                     tick records back to back (message encoding
+``/beltarm/<arm>/tick``     ``beltarm.tick.v3``      batch of published state messages, as their bytes:
+                                                     state messages back to back (message encoding
                                                      ``numpy``, the schema the dtype's ``descr`` as
                                                      JSON); what :func:`read_recording` reads the
                                                      state from
@@ -62,7 +62,7 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from ..control.record import FIELD_DOC
+from ..control.record import FIELD_DOC, STATE_VERSION
 from ..errors import BeltarmError
 from ..io.zenoh_interface import MODE_NAMES, STATE_DTYPE, STATE_SCHEMA
 from ..joints import N_JOINTS
@@ -109,7 +109,7 @@ def _truth_schema() -> dict:
 _OBJECT = {"type": "object"}
 TRUTH_DTYPE = np.dtype([("stamp_ns", "<u8")] + [(name, "<f8", (n,)) if n > 1 else (name, "<f8")
                                                 for name, n in TRUTH_FIELDS])
-TICK_SCHEMA, TRUTH_BATCH_SCHEMA = "beltarm.tick.v2", "beltarm.truth.v2"
+TICK_SCHEMA, TRUTH_BATCH_SCHEMA = f"beltarm.tick.v{STATE_VERSION}", "beltarm.truth.v2"
 RAW_ENCODING = "numpy"           # a raw channel's messages: records of its dtype back to back
 # raw channel topic -> (schema, records' dtype, its JSON twin for viewers, not read back when it is there)
 RAW_CHANNELS = {"tick": (TICK_SCHEMA, STATE_DTYPE, "state"), "plant": (TRUTH_BATCH_SCHEMA, TRUTH_DTYPE, "truth")}
@@ -165,7 +165,7 @@ class Recorder:
 
     # ------------------------------------------------------------------ hooks (the daemon's threads)
     def state(self, payload: bytes) -> None:
-        """The loop thread, each published state (the tick record's bytes): keep them (nothing allocated)."""
+        """The loop thread, each published state (the state message's bytes): keep them (nothing allocated)."""
         if not self.recording:
             return
         head = self._head
@@ -437,7 +437,7 @@ def open_recording(directory: Path, name: str):
 
 def read_recording(path, fields=None) -> Recording:
     """Read a recording with mcap's reader (the JSON channels of :class:`Recorder`). ``fields``: the state
-    and truth fields to turn into arrays (default: all; a plot needs a few of the tick record's many)."""
+    and truth fields to turn into arrays (default: all; a plot needs a few of the state message's many)."""
     path = Path(path)
     columns: dict[str, list[dict]] = {}
     topics = {}

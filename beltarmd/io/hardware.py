@@ -8,8 +8,8 @@ real arm on SocketCAN, the simulated arm on ``unixcan``: the simulator is hardwa
 the tests' doubles implement it without CAN.
 
 Single writer: the hardware alone writes its :class:`Measurement` (preallocated, refilled in place by
-each ``read``); the loop copies what it needs into the tick record. The command is the tick record's MIT
-block, which the control law alone writes.
+each ``read``); the loop's state-in corrects it into the loop's own ``MotorState``
+(``beltarmd.control.record``). The command is the law's ``Command``'s MIT block, which the law alone writes.
 """
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ Keys (all under ``beltarm/<arm_id>``):
 key                kind         payload
 =================  ===========  =================================================================
 ``state``          publication  :data:`STATE_DTYPE` (below), every ``zenoh.state_decimation`` ticks,
-                                encoding ``application/octet-stream;beltarm.state.v2``
+                                encoding ``application/octet-stream;beltarm.state.v3``
 ``alive``          liveliness   the daemon is up (token)
 ``status``         queryable    reply: JSON (mode, joint/motor state, faults, loop figures, goal)
 ``goal``           queryable    payload ``{"goal_id": id?}``; reply: ``{"ok": true, "goal": {...} | null}``: the
@@ -38,50 +38,13 @@ cut to 200 characters with control characters escaped; estops beyond :data:`ESTO
 "mode": "FAULT", "coalesced": true}`` without reaching the loop (the arm stays stopped; memory and log stay
 bounded); otherwise they are forwarded.
 
-The state message is the loop's tick record (``beltarmd.control.record``), one packed little-endian record
-of 608 bytes (numpy dtype :data:`STATE_DTYPE` = ``TICK_DTYPE``): what the motors said, the joint state, the
-reference, the MIT command sent, flags and the loop's timings, exactly as the controller saw and wrote them:
-
-======  =====  ===========  ================================================================================================================================================
-offset  bytes  type         field
-======  =====  ===========  ================================================================================================================================================
-0       8      uint64       ``stamp_ns``: CLOCK_MONOTONIC of the tick's deadline (ns)
-8       4      uint32       ``seq``: publication counter (a jump: a lost message)
-12      4      uint32       ``tick``: loop tick number
-16      1      uint8        ``mode``: 0 DISABLED, 1 HOLD, 2 MOVING, 3 TRACKING, 4 FAULT
-17      1      uint8        ``flags``: bit 0 torque limit active, 1 fault latched, 2 motors on, 3 a motor reply missing, 4 truth valid, 5 the controller wants the motors on
-18      2      uint16       ``goal_id``: latest accepted goto/run (0: none)
-20      4      4 x uint8    ``motor_fresh``: 1 where the motor replied this tick
-24      4      4 x int8     ``motor_error``: error code of the motor's last reply (-1: unknown)
-28      4      uint32       ``overruns``: deadlines missed so far
-32      8      float64      ``time_s``: controller time (s): periods since the first deadline, missed ones too
-40      32     4 x float64  ``motor_angle``: mu (rad), a missing reply extrapolated
-72      32     4 x float64  ``motor_velocity``: mu_dot (rad/s)
-104     32     4 x float64  ``motor_torque``: zeta measured (Nm)
-136     32     4 x float64  ``joint_angle_true``: the simulator's theta (rad) when flag 4
-168     32     4 x float64  ``joint_angle``: theta (rad)
-200     32     4 x float64  ``joint_velocity``: theta_dot (rad/s)
-232     32     4 x float64  ``joint_angle_pred``: theta predicted where the command acts (rad)
-264     32     4 x float64  ``reference_joint_angle``: theta_ref (rad), the reference at time_s + the lookahead
-296     32     4 x float64  ``reference_joint_velocity``: theta_dot_ref (rad/s)
-328     32     4 x float64  ``reference_joint_acceleration``: theta_ddot_ref (rad/s^2)
-360     32     4 x float64  ``joint_torque_cmd``: tau desired before the torque filter (Nm)
-392     32     4 x float64  ``motor_angle_cmd``: MIT p_des (rad)
-424     32     4 x float64  ``motor_velocity_cmd``: MIT v_des (rad/s)
-456     32     4 x float64  ``motor_kp``: MIT kp (Nm/rad)
-488     32     4 x float64  ``motor_kd``: MIT kd (Nms/rad)
-520     32     4 x float64  ``motor_torque_cmd``: MIT t_ff: zeta commanded (Nm)
-552     16     4 x float32  ``motor_temperature``: C (nan: not reported)
-568     16     4 x float32  ``motor_voltage``: V (nan: not reported)
-584     4      float32      ``jitter_us``: wake-up after the deadline (us)
-588     4      float32      ``compute_us``: state in -> commands ready, this tick (us)
-592     4      float32      ``jitter_p99_us``: running p99 (us)
-596     4      float32      ``compute_p99_us``: running p99 (us)
-600     4      float32      ``tick_rate_hz``: ticks executed per second, over the last second
-604     4      uint32       ``overrun_streak``: deadlines missed in a row
-======  =====  ===========  ================================================================================================================================================
-
-Decode with ``numpy.frombuffer(payload, STATE_DTYPE)[0]`` (or :func:`decode_state`).
+The state message is an interface of its own, versioned: one packed little-endian record (numpy dtype
+:data:`STATE_DTYPE`, ``beltarmd.control.record``), its first field ``version``; the loop assembles it from
+its single-writer records (what the motors said, the joint state, the reference, the MIT command sent, the
+flags of the law and of the loop, the loop's timings) and the goal supervisor's goal id. Its field table
+(offsets, types, units) is in docs/interface.md, its fields' meanings in ``record.FIELD_DOC``.
+Decode with :func:`decode_state` (which refuses another version or size), or ``numpy.frombuffer(payload,
+STATE_DTYPE)[0]`` once ``version`` is checked.
 
 Multicast scouting is always off; endpoints are explicit (``tcp/127.0.0.1:PORT`` here).
 """
@@ -100,7 +63,7 @@ import numpy as np
 import zenoh
 
 from ..control.record import (FLAG_ENABLE, FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON,  # noqa: F401
-                              FLAG_REPLY_MISSING, FLAG_TRUTH, TICK_DTYPE)
+                              FLAG_REPLY_MISSING, MODE_OFFSET, STATE_DTYPE, STATE_VERSION, decode)
 from ..bounds import MAX_FIELD, MAX_QUERY_PAYLOAD, MAX_REPLY_REASON, excerpt, printable, reason_prefix
 from ..errors import ConfigError
 from ..queries import QUERIES
@@ -111,13 +74,12 @@ log = logging.getLogger("beltarmd")
 
 KEY_PREFIX = "beltarm"
 
-STATE_SCHEMA = "beltarm.state.v2"
+STATE_SCHEMA = f"beltarm.state.v{STATE_VERSION}"
 STATE_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(STATE_SCHEMA)
 JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
 
-STATE_DTYPE = TICK_DTYPE      # the state message is the tick record's bytes
 MODE_NAMES = ("DISABLED", "HOLD", "MOVING", "TRACKING", "FAULT")
-MODE_OFFSET, FAULT_MODE = 16, 4   # the ``mode`` byte of a state record, and FAULT's number
+FAULT_MODE = 4                    # FAULT's number in the ``mode`` byte (MODE_OFFSET) of a state message
 ESTOP_RATE_HZ = 50.0              # estops forwarded per second, all clients, while the arm is known in FAULT
 CLIENT_ESTOP_RATE_HZ = 10.0       # the same, per client id
 MAX_CLIENTS = 256                 # client ids with a rate bucket of their own (least recently seen dropped)
@@ -243,10 +205,9 @@ def open_session(conf: zenoh.Config, what: str) -> zenoh.Session:
 
 
 def decode_state(payload: bytes) -> dict:
-    """A state message as a dict of Python values (arrays as lists, ``mode`` as its name)."""
-    if len(payload) != STATE_DTYPE.itemsize:
-        raise ValueError(f"state message has {len(payload)} bytes, expected {STATE_DTYPE.itemsize} ({STATE_SCHEMA})")
-    rec = np.frombuffer(payload, STATE_DTYPE)[0]
+    """A state message as a dict of Python values (arrays as lists, ``mode`` as its name); ValueError naming
+    both versions and sizes when it is not of this reader's version and size (``record.decode``)."""
+    rec = decode(payload)
     out = {name: (rec[name].tolist() if STATE_DTYPE[name].shape else rec[name].item()) for name in STATE_DTYPE.names}
     out["mode"] = MODE_NAMES[out["mode"]] if out["mode"] < len(MODE_NAMES) else str(out["mode"])
     return out

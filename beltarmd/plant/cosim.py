@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..control.operating_modes import Mode
-from ..control.record import FLAG_LIMIT_ACTIVE, TickRecord
+from ..control.record import FLAG_LIMIT_ACTIVE
 from ..control.tracking import trajectory_correction
 from ..daemon.loop import ControlLoop, Request
 from ..daemon.realtime import LockStepClock
@@ -222,8 +222,8 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         while k < stop_at:
             loop.tick()
             log.joint_angle_true[k] = lockstep.joint_angle()   # the plant at this tick's replies
-            stamp_ns = int(loop.record.stamp_ns[0])
-            _log_tick(log, k, k * dt, loop.record)
+            stamp_ns = int(loop.timing.stamp_ns[0])
+            _log_tick(log, k, k * dt, loop)
             if recorder is not None:
                 if lockstep.latest is not None:
                     recorder.truth(lockstep.latest.astype("<f8").tobytes(), stamp_ns)
@@ -246,7 +246,7 @@ def cosimulate(config, trajectory: Trajectory, *, name: str = "trajectory", fmu_
         goal_state, goal_reason = (goal.state, goal.reason) if goal is not None else ("", None)
         _ask(loop, requests, "disable", {})
         loop.tick()
-        stamp_ns = int(loop.record.stamp_ns[0])
+        stamp_ns = int(loop.timing.stamp_ns[0])
         if recorder is not None:
             _record_answered(requests, recorder, stamp_ns)
         report = dict(goal.report) if goal is not None and goal.report else {}
@@ -279,14 +279,16 @@ def _record_answered(requests: list, recorder, stamp_ns: int) -> None:
         requests.remove(item)
 
 
-def _log_tick(log: CosimLog, k: int, t: float, rec: TickRecord) -> None:
-    """Tick ``k`` (controller time ``t``) from the loop's tick record."""
+def _log_tick(log: CosimLog, k: int, t: float, loop: ControlLoop) -> None:
+    """Tick ``k`` (controller time ``t``) from the loop's records (the law's estimate and command, the
+    loop's motor state and timing)."""
+    estimate, command, motors = loop.estimate, loop.command, loop.motors
     log.time[k] = t
-    log.mode[k] = rec.mode[0]
-    log.joint_angle[k] = rec.joint_angle
-    log.joint_angle_ref[k] = rec.reference_joint_angle
-    log.motor_velocity[k] = rec.motor_velocity
-    log.motor_torque_cmd[k] = rec.motor_torque_cmd
-    log.motor_torque[k] = rec.motor_torque
-    log.limit_active[k] = bool(rec.flags[0] & FLAG_LIMIT_ACTIVE)
-    log.compute_us[k] = rec.compute_us[0]
+    log.mode[k] = command.mode[0]
+    log.joint_angle[k] = estimate.joint_angle
+    log.joint_angle_ref[k] = command.reference_joint_angle
+    log.motor_velocity[k] = motors.motor_velocity
+    log.motor_torque_cmd[k] = command.motor_torque_cmd
+    log.motor_torque[k] = motors.motor_torque
+    log.limit_active[k] = bool(command.flags[0] & FLAG_LIMIT_ACTIVE)
+    log.compute_us[k] = loop.timing.compute_us[0]

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from ..io.zenoh_interface import FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING, FLAG_TRUTH
+from ..io.zenoh_interface import FLAG_FAULT, FLAG_LIMIT_ACTIVE, FLAG_MOTORS_ON, FLAG_REPLY_MISSING
 
 JOINT_STATES_TOPIC = "/joint_states"
 STATE_TOPIC = "/beltarm/state"
@@ -52,7 +52,6 @@ STATE_SCHEMA = {
         "seq": {"type": "integer"}, "tick": {"type": "integer"}, "time_s": {"type": "number"},
         "mode": {"type": "string"}, "goal_id": {"type": "integer"},
         **{name: {**_FOUR, "description": text} for name, (_, text) in PLOT_ARRAYS.items()},
-        "truth": {**_FOUR, "description": "the simulator's θ (rad), null where it is not read"},
         "filter_active": {"type": "integer", "description": "1 where the torque filter (QP) limited the torques"},
         "motors_on": {"type": "integer"}, "fault": {"type": "integer"}, "reply_missing": {"type": "integer"},
         **{name: {"type": "number"} for name in PLOT_SCALARS},
@@ -80,7 +79,6 @@ def plot_message(state: dict) -> dict:
            "goal_id": state["goal_id"]}
     for name, (field, _) in PLOT_ARRAYS.items():
         msg[name] = state[field]
-    msg["truth"] = state["joint_angle_true"] if flags & FLAG_TRUTH else [None] * 4
     msg["filter_active"] = 1 if flags & FLAG_LIMIT_ACTIVE else 0
     msg["motors_on"] = 1 if flags & FLAG_MOTORS_ON else 0
     msg["fault"] = 1 if flags & FLAG_FAULT else 0

@@ -53,7 +53,8 @@ DEFAULT_RATE_HZ = 100.0
 STATUS_PERIOD_S = 0.5
 MAX_LAG_NS = 250_000_000     # a state message this late is not put on the plot channel (the viewer catches up)
 ASSET_PREFIX = "package://beltarm/"
-_STAMP_SEQ = struct.Struct("<QI")
+_SEQ_STAMP = struct.Struct("<4xIQ")   # a state message's seq (u32 at 4) and stamp_ns (u64 at 8)
+assert STATE_DTYPE.fields["seq"][1] == 4 and STATE_DTYPE.fields["stamp_ns"][1] == 8
 _LEVELS = {"info": LogLevel.Info, "warning": LogLevel.Warning, "error": LogLevel.Error}
 
 _FOUR_NUMBERS = {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4}
@@ -206,7 +207,7 @@ class Viewer:
                 self._post("error", f"viewer: a state message could not be shown: {exc}")
 
     def _handle_state(self, payload: bytes) -> None:
-        stamp_ns, seq = _STAMP_SEQ.unpack_from(payload)
+        seq, stamp_ns = _SEQ_STAMP.unpack_from(payload)
         if self._wall_offset_ns is None:
             # the arm stamps CLOCK_MONOTONIC: on this host, shifted to the wall clock exactly; a daemon on
             # another host (a stamp far from this host's clock), from this first message's arrival

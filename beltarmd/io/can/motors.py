@@ -248,7 +248,7 @@ class MotorBus:
         self._encode_and_send(tuple(_floats(a) for a in (p_des, v_des, kp, kd, t_ff)))
 
     def write(self, command) -> None:
-        """The tick record's MIT command block (``TickRecord.command``, (5, n): p_des, v_des, kp, kd, t_ff
+        """The law's MIT command block (``Command.mit``, (5, n): p_des, v_des, kp, kd, t_ff
         rows) encoded, every motor in one pass over one ``tolist``, for :meth:`flush` to send (the loop
         writes, then flushes at its send phase). Saturation and non-finite values as :meth:`send_commands`."""
         self._encode(command.tolist())

@@ -10,6 +10,9 @@ the tests' doubles implement it without CAN.
 Single writer: the hardware alone writes its :class:`Measurement` (preallocated, refilled in place by
 each ``read``); the loop's state-in corrects it into the loop's own ``MotorState``
 (``beltarmd.control.record``). The command is the law's ``Command``'s MIT block, which the law alone writes.
+:class:`Measurement` is a slotted class of preallocated arrays, not a structured buffer like the records
+the loop and the law write: it never goes on the wire, and the buses fill its arrays in their own types
+(bools, error codes) with ``out=`` and masks, field by field.
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 
-@dataclass
+@dataclass(slots=True)
 class Measurement:
     """One tick's replies, per motor (preallocated; ``Hardware.read`` refills it in place and returns it)."""
 

@@ -228,7 +228,7 @@ class GoalPlanner:
         repeat = best is not None and np.abs(best[0] - np.concatenate([task.q0, task.qf])).max() <= REPEAT_RAD
         if repeat:           # the same goal again (a pick cycle): its remembered solution, not solved again
             result, self.last_warm = replace(best[2], iterations=0, solve_s=0.0, history=[], timings_s={}), "repeat"
-            repeat = self._feasible(task, result, limit)   # (one remembered by an older planner may not be)
+            repeat = ok = self._feasible(task, result, limit)   # (one remembered by an older planner may not be)
         if not repeat:
             (us_init, gains_init, xs_init), self.last_warm = self._remembered(task, limit, quintic, loss_weight)
             tolerance = LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0
@@ -244,7 +244,7 @@ class GoalPlanner:
             if coarse is not None:                   # the iterations of both (the coarse ones cost half)
                 result.iterations += coarse[1].iterations
                 result.solve_s += coarse[1].solve_s
-        ok = self._feasible(task, result, limit)
+            ok = self._feasible(task, result, limit)
         if ok and not repeat:
             self._remember(task, limit, quintic, result, loss_weight)
         return task, cost, result, ok

@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 from dataclasses import replace
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ import pytest
 from conftest import REPO
 
 from beltarmd.control.controller import Controller
-from beltarmd.control.record import MotorState, Timing
+from beltarmd.control.record import Estimate, MotorState, Timing
 from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.errors import TrajectoryFileError
 from beltarmd.planning.belt_lqr import with_belt_gains
@@ -200,17 +199,16 @@ def test_the_feedback_tick_allocates_nothing_and_uses_the_pending_command(arm, c
 
     traj = with_belt_gains(config, head(paper, 30))
     fb = BeltStateFeedback(traj, arm.transmission)
-    src = SimpleNamespace(mu=np.zeros(4), mu_dot=np.zeros(4), zeta_cmd=np.zeros(4), theta=np.zeros(4),
-                          theta_dot=np.zeros(4), state_fresh=True)
-    mu, mu_dot, pending, theta, theta_dot = src.mu, src.mu_dot, src.zeta_cmd, src.theta, src.theta_dot
-    fb.bind(src)
+    motors, estimate, pending = MotorState(), Estimate(), np.zeros(4)
+    mu, mu_dot = motors.motor_angle, motors.motor_velocity
+    theta, theta_dot = estimate.joint_angle_pred, estimate.joint_velocity     # the observer's start: predicted
     z = traj.belt["belt_state"]
     tau = np.zeros(4)
 
     def tick(k):
         mu[:], mu_dot[:], pending[:] = z[k, 8:12], z[k, 12:16], z[k, 16:20]
         theta[:], theta_dot[:] = z[k, 0:4], z[k, 4:8]
-        return fb.torque(k * H + 1e-7, theta, theta_dot, tau)
+        return fb.torque(k * H + 1e-7, motors, estimate, pending, tau)
 
     for k in range(5):                                 # on the nominal: the nominal command
         assert not tick(k)
@@ -230,7 +228,7 @@ def test_the_feedback_tick_allocates_nothing_and_uses_the_pending_command(arm, c
     mu[:], mu_dot[:], pending[:] = z[25, 8:12], z[25, 12:16], z[25, 16:20] + [0.1, 0, 0, 0]
     fb._z[:] = z[24]
     fb._q[:] = 0.0
-    fb.torque(25 * H + 1e-7, theta, theta_dot, tau)
+    fb.torque(25 * H + 1e-7, motors, estimate, pending, tau)
     expected = u_nominal - arm.transmission.joint_torques(traj.belt["belt_gain"][25][:, 16] * 0.1)
     np.testing.assert_allclose(tau, expected, atol=1e-6)
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from beltarmd.control.controller import Controller
-from beltarmd.control.record import MotorState, Timing
+from beltarmd.control.record import Estimate, MotorState, Timing
 from beltarmd.control.supervisor import GoalSupervisor
 from beltarmd.control.tracking import JointStateEstimator, TrajectoryTracker, feedforward_correction
 from beltarmd.model.arm import load_arm
@@ -26,21 +26,24 @@ def test_law_in_the_trajectory_space(arm, space):
     traj = make_trajectory(arm, space=space)
     tracker = TrajectoryTracker(traj, arm.transmission)
     theta, theta_dot = np.array([0.01, 0.0, -0.01, 0.0]), np.array([0.0, 0.1, 0.0, 0.0])
+    estimate = Estimate()
+    estimate.joint_angle_pred[:], estimate.joint_velocity[:] = theta, theta_dot     # about the predicted state
     tau = np.zeros(4)
-    assert not tracker.torque(5.4e-3, theta, theta_dot, tau)           # interval 5
+    assert not tracker.torque(5.4e-3, MotorState(), estimate, np.zeros(4), tau)     # interval 5
     dx = traj.state[5] - np.concatenate([theta, theta_dot])
     u = traj.feedforward[5] + traj.feedback_gain[5] @ dx
     expected = arm.transmission.joint_torques(u) if space == "actuation" else u
     np.testing.assert_allclose(tau, expected, atol=1e-12)
-    assert tracker.torque(traj.duration_s + 1e-3, theta, theta_dot, tau)   # over
+    assert tracker.torque(traj.duration_s + 1e-3, MotorState(), estimate, np.zeros(4), tau)   # over
 
 
 def test_joint_space_gain_override_uses_joint_feedforward(arm):
     traj = make_trajectory(arm, space="actuation")
     pd = np.hstack([np.diag([1.0, 2, 3, 4]), np.diag([0.1, 0.2, 0.3, 0.4])])
     tracker = TrajectoryTracker(traj, arm.transmission, feedback_gain=pd)
-    tau = np.zeros(4)
-    tracker.torque(0.0, traj.joint_angle[0] - 0.01, traj.joint_velocity[0], tau)
+    tau, estimate = np.zeros(4), Estimate()
+    estimate.joint_angle_pred[:], estimate.joint_velocity[:] = traj.joint_angle[0] - 0.01, traj.joint_velocity[0]
+    tracker.torque(0.0, MotorState(), estimate, np.zeros(4), tau)
     np.testing.assert_allclose(tau, traj.joint_torque[0] + pd @ np.r_[np.full(4, 0.01), np.zeros(4)], atol=1e-9)
 
 

@@ -57,14 +57,14 @@ TIMING_DTYPE = np.dtype(
      ("jitter_us", "<f4"), ("compute_us", "<f4"), ("jitter_p99_us", "<f4"), ("compute_p99_us", "<f4"),
      ("tick_rate_hz", "<f4"), ("overrun_streak", "<u4")])
 ESTIMATE_ROWS = ("joint_angle", "joint_velocity", "joint_angle_pred")
-ESTIMATE_DTYPE = np.dtype([_F8(name) for name in ESTIMATE_ROWS])
+ESTIMATE_DTYPE = np.dtype([_F8(name) for name in ESTIMATE_ROWS] + [("time_s", "<f8")])   # (time_s: not on the wire)
 # the law's output rows, in this order, one (4,) float64 row each (the law copies them as one block)
 COMMAND_ROWS = ("reference_joint_angle", "reference_joint_velocity", "reference_joint_acceleration",
                 "joint_torque_cmd",
                 "motor_angle_cmd", "motor_velocity_cmd", "motor_kp", "motor_kd", "motor_torque_cmd")
 # the MIT command (p_des, v_des, kp, kd, t_ff per motor): the last five rows
 MIT_ROWS = COMMAND_ROWS[-5:]
-COMMAND_DTYPE = np.dtype([_F8(name) for name in COMMAND_ROWS] + [("mode", "u1"), ("flags", "u1")])
+COMMAND_DTYPE = np.dtype([_F8(name) for name in COMMAND_ROWS] + [("mode", "u1"), ("flags", "u1"), ("events", "u1")])
 MOTOR_STATE_DTYPE = np.dtype(
     [_F8("motor_angle"), _F8("motor_velocity"), _F8("motor_torque"),
      ("motor_temperature", "<f4", _V), ("motor_voltage", "<f4", _V),
@@ -159,8 +159,9 @@ class MotorState(_Record):
 
 
 class Estimate(_Record):
-    """The joint state: theta, theta_dot, and theta predicted where the command acts (the estimator alone
-    writes it, in ``Controller.estimate``); ``rows``: the three as one (3, 4) view."""
+    """The joint state: theta, theta_dot, and theta predicted where the command acts, at the tick's
+    controller time ``time_s`` (the estimator alone writes it, in ``Controller.estimate``); ``all_rows``:
+    the three rows as one (3, 4) view."""
 
     DTYPE = ESTIMATE_DTYPE
 
@@ -170,9 +171,10 @@ class Estimate(_Record):
 
 
 class Command(_Record):
-    """What the law decided this tick (the law alone writes it, in ``Controller.control``): the reference, the
-    desired joint torques, the MIT command of every motor, the mode, the law's flags (FLAG_LIMIT_ACTIVE,
-    FLAG_FAULT, FLAG_ENABLE). ``all_rows``: the nine rows as one (9, 4) view; ``mit``: the MIT command as
+    """What the law decided this tick (the mode's law and the controller, in ``Controller.control``): the
+    reference, the desired joint torques, the MIT command of every motor, the mode, the law's flags
+    (FLAG_LIMIT_ACTIVE, FLAG_FAULT, FLAG_ENABLE) and its events for the goal supervisor (``EVENT_*`` of
+    :mod:`beltarmd.control.laws`; not on the wire). ``all_rows``: the nine rows as one (9, 4) view; ``mit``: the MIT command as
     (5, 4) (p_des, v_des, kp, kd, t_ff rows), what the motor bus encodes."""
 
     DTYPE = COMMAND_DTYPE

@@ -25,8 +25,9 @@ from ..bounds import printable
 from ..errors import GoalError
 from ..planning.library import Trajectory
 from . import FEEDBACKS
-from .controller import (EVENT_FIRST_COMMAND, EVENT_MOVE_OVER, EVENT_PATH_ERROR, EVENT_RUN_OVER, EVENT_TRACKING,
-                         Controller, RunProgress)
+from .controller import Controller
+from .laws import (EVENT_FIRST_COMMAND, EVENT_MOVE_OVER, EVENT_PATH_ERROR, EVENT_RUN_OVER, EVENT_TRACKING,
+                   RunReference)
 from .goals import validate_joint_goal
 from .operating_modes import Mode, transition
 from .record import N_MOTORS
@@ -146,7 +147,7 @@ class GoalSupervisor:
             self._publish()
 
     def after_control(self, events: int) -> None:
-        """The tick's law reported ``events`` (``Controller.events``): the goal follows; :attr:`goal_id`
+        """The tick's law reported ``events`` (its Command's ``events``): the goal follows; :attr:`goal_id`
         (what the state message carries) is the latest goal's then."""
         g = self.goal
         if events:
@@ -213,14 +214,13 @@ class GoalSupervisor:
             feedback = "pd"
         if feedback == "belt_lqr":
             tracker = BeltStateFeedback(trajectory, self.arm.transmission, self.arm.torque_limits_Nm)
-            tracker.bind(law)       # mu, mu_dot, zeta_cmd (the command going out), theta, state_fresh per tick
         else:
             gain = None if feedback == "ilqr" else (np.hstack([np.diag(law.pd.kp), np.diag(law.pd.kd)])
                                                     if feedback == "pd" else np.zeros((N, 2 * N)))
             tracker = TrajectoryTracker(trajectory, self.arm.transmission,
                                         use_feedforward=feedforward, feedback_gain=gain,
                                         correction=args.get("correction"))
-        progress = RunProgress(tracker, np.zeros((trajectory.n_intervals + 1, N)),
+        progress = RunReference(tracker, np.zeros((trajectory.n_intervals + 1, N)),
                                gravity=feedback == "pd" and not feedforward)
         progress.extra = {"feedforward": feedforward, "feedback": feedback,
                           "feedforward_correction": feedforward and args.get("correction") is not None}
@@ -338,7 +338,7 @@ class GoalSupervisor:
             self._abort_goal(law.path_error if law.mode is not FAULT else f"fault: {law.path_error}")
         self._publish()
 
-    def _report(self, run: RunProgress) -> dict:
+    def _report(self, run: RunReference) -> dict:
         """A run's figures, tracked to its end."""
         e = run.error[:run.ticks]
         norms = np.linalg.norm(e, axis=1)

@@ -1,4 +1,4 @@
-"""The controllers of the daemon's modes, each writing desired joint torques tau (Nm) into a given array.
+"""What the control laws (:mod:`beltarmd.control.laws`) are built from, each writing into given arrays.
 
 - :class:`JointStateEstimator`: theta = S^-1 mu, theta_dot = S^-1 mu_dot, optionally with the belt
   deflection removed, theta_hat = S^-1 (mu - K_mu^-1 zeta) (paper §IV: the belts stretch by K_mu^-1 zeta).
@@ -18,6 +18,7 @@ import pinocchio as pin
 
 from ..model.arm import inverse_dynamics_difference
 from ..planning.library import N_JOINTS, Trajectory
+from .record import FLAG_REPLY_MISSING
 
 
 class JointStateEstimator:
@@ -129,15 +130,17 @@ class TrajectoryTracker:
         """x_ref[k] = [theta, theta_dot] (8,) (a view)."""
         return self._state[min(k, self.n_intervals)]
 
-    def torque(self, t_s: float, theta, theta_dot, tau_out) -> bool:
-        """Desired joint torques at t (s) since the trajectory's start into ``tau_out``; True once t is past the end."""
+    def torque(self, t_s: float, motors, estimate, pending_zeta, tau_out) -> bool:
+        """Desired joint torques at t (s) since the trajectory's start into ``tau_out``, about the estimate's
+        predicted theta and its theta_dot (``motors``, ``pending_zeta``: the tick's other inputs, which
+        these gains do not use); True once t is past the end."""
         k = self.interval(t_s)
         self.index = k
         if k >= self.n_intervals:
             return True
         x_ref = self._state[k]
-        np.subtract(x_ref[:4], theta, out=self._dx[:4])
-        np.subtract(x_ref[4:], theta_dot, out=self._dx[4:])
+        np.subtract(x_ref[:4], estimate.joint_angle_pred, out=self._dx[:4])
+        np.subtract(x_ref[4:], estimate.joint_velocity, out=self._dx[4:])
         np.dot(self._gain[k], self._dx, out=self._u)
         self._u += self._u_ff[k]
         if self.actuation:
@@ -266,33 +269,29 @@ class BeltStateFeedback:
         self._neg_limit = None if self._limit is None else -self._limit
         self._row = -1                   # the row used last (-1: none yet)
         self.index = 0
-        self.source = None
-
-    def bind(self, state) -> None:
-        """Where the tick's inputs are read, each tick: ``state.mu`` (rad) and ``state.mu_dot`` (rad/s)
-        measured, ``state.zeta_cmd`` the command going out this tick (Nm, the pending one; read before the
-        tick overwrites it), ``state.theta`` / ``state.theta_dot`` the estimator's joint state (for ``hold``)
-        and ``state.state_fresh`` whether every motor replied (a tick without fresh replies only predicts:
-        a motor's last value is not a measurement of now). The controller passes itself."""
-        self.source = state
 
     interval = TrajectoryTracker.interval
     reference = TrajectoryTracker.reference
 
-    def torque(self, t_s: float, theta, theta_dot, tau_out) -> bool:
+    def torque(self, t_s: float, motors, estimate, pending_zeta, tau_out) -> bool:
         """Joint torques tau = S^T u for the interval holding t (s) (the command's time); True once past
-        the end (then nothing is written: ``hold`` gives the command). ``theta``, ``theta_dot``: the
-        estimator's joint state (the observer's start)."""
+        the end (then nothing is written: ``hold`` gives the command). The tick's inputs: ``motors`` (its
+        MotorState: mu, mu_dot measured, whether every motor replied: a tick without fresh replies only
+        predicts, a motor's last value is not a measurement of now), ``estimate`` (the estimator's Estimate:
+        predicted theta and theta_dot, the observer's start) and ``pending_zeta`` (Nm, the command going out
+        this tick, read before the tick overwrites it)."""
         k = self.interval(t_s)
         self.index = k
         if k >= self.n_intervals:
             return True
-        self._command(k, theta, theta_dot, tau_out)
+        self._command(k, motors, estimate.joint_angle_pred, estimate.joint_velocity, pending_zeta, tau_out)
         return False
 
-    def hold(self, tau_out) -> None:
-        """The goal's regulator (row N): joint torques tau = S^T u into ``tau_out``."""
-        self._command(self.n_intervals, self.source.theta, self.source.theta_dot, tau_out)
+    def hold(self, motors, estimate, pending_zeta, tau_out) -> None:
+        """The goal's regulator (row N): joint torques tau = S^T u into ``tau_out`` (inputs as ``torque``'s,
+        the observer started from the estimate's theta where it must start)."""
+        self._command(self.n_intervals, motors, estimate.joint_angle, estimate.joint_velocity, pending_zeta,
+                      tau_out)
 
     def estimates(self) -> dict:
         """The observer's unknowns now (the run report's ``estimates``): the payload's mass error (kg, against
@@ -302,8 +301,7 @@ class BeltStateFeedback:
         return {"payload_error_kg": float(q[2 * n]), "belt_stiffness_error": q[n:2 * n].tolist(),
                 "joint_disturbance_Nm": q[:n].tolist()}
 
-    def _command(self, row: int, theta, theta_dot, tau_out) -> None:
-        src = self.source
+    def _command(self, row: int, motors, theta, theta_dot, pending_zeta, tau_out) -> None:
         x, q = self._x, self._q
         last = self._row
         if last >= 0 and (last < row <= last + MAX_MISSED_TICKS + 1 or row == last == self.n_intervals):
@@ -314,10 +312,10 @@ class BeltStateFeedback:
                 x[:] = pred
             np.dot(self._T[row], self._z, out=pred)                   # predict
             pred += self._c[row]
-            if src.state_fresh:                                       # correct (not with a motor's stale reply)
+            if not motors.flags[0] & FLAG_REPLY_MISSING:              # correct (not with a motor's stale reply)
                 y = self._y
-                self._y_mu[:] = src.mu
-                self._y_mu_dot[:] = src.mu_dot
+                self._y_mu[:] = motors.motor_angle
+                self._y_mu_dot[:] = motors.motor_velocity
                 y -= self._pred_measured
                 np.dot(self._L[row], y, out=self._correction)
                 pred += self._correction_x
@@ -326,10 +324,10 @@ class BeltStateFeedback:
         else:                                       # the first tick (or after a gap): from the estimator
             x[0:4] = theta
             x[4:8] = theta_dot
-            x[8:12] = src.mu
-            x[12:16] = src.mu_dot
+            x[8:12] = motors.motor_angle
+            x[12:16] = motors.motor_velocity
             q[:] = 0.0
-        self._p[:] = src.zeta_cmd
+        self._p[:] = pending_zeta
         u = self._u
         np.dot(self._gain[row], self._z, out=u)                       # u = u_nom - G (z - z_nom)
         np.subtract(self._a[row], u, out=u)

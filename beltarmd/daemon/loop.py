@@ -444,8 +444,7 @@ class ControlLoop:
         estimate = c.estimate(motors, timing, self._truth if truth else None)
         if self._fault_reason is not None or n_requests or self._stop_requested:
             self._between_tick()
-        c.control(estimate)
-        self.supervisor.after_control(c.events)
+        self.supervisor.after_control(int(c.control(estimate).events[0]))
         compute_us = (time.monotonic_ns() - t_in) * 1e-3
         # 3: the commands out at the send phase, or at once when the compute took longer (answered during
         # the wait for the next deadline)

@@ -70,7 +70,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from ..description.sections import GATEWAY_REPLY_TIMEOUT_S
 from ..errors import BeltarmError, ConfigError
-from ..control.record import FLAG_MOTORS_ON
+from ..control.record import FLAG_MOTORS_ON, decode
 from ..queries import COMMANDS
 from .frames import pack, unpack
 from .replies import LastCommands
@@ -83,6 +83,9 @@ REPLY_TIMEOUT_S = GATEWAY_REPLY_TIMEOUT_S   # a query the control process did no
 EXPIRE_EVERY_S = 0.5           # gateway process: unanswered queries are looked for this often
 SNAPSHOT_TICK_FIELDS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                         "motor_torque_cmd", "reference_joint_angle", "tick")   # status's, from the state message
+# a snapshot-served status: the fields each answer sets (the rest is the snapshot's JSON, made once)
+STATUS_ANSWER_FIELDS = SNAPSHOT_TICK_FIELDS + ("motors_on", "snapshot_age_s", "queries_refused", "estops_coalesced",
+                                              "last_command")
 STATUS_MAX_AGE_S = 0.25        # gateway process: a status snapshot older than this is not answered from
 STATUS_REFRESH_S = 0.1         # ... and one older than this asks for the next
 EXPIRED_KEPT = 256             # commands answered as unknown whose late answer is still kept for the client
@@ -420,9 +423,9 @@ class Forwarder:
                     self.last_commands.answered(client, name, reply)
             respond(reply)
         if name == "status" and not args.get("fresh"):
-            reply = self.status_from_snapshot()
-            if reply is not None:
-                done(reply, False)
+            text = self.status_from_snapshot(client)
+            if text is not None:
+                respond(text)
                 return
         goal, asked = self.goal, args.get("goal_id")
         if name == "goal" and goal is not None and isinstance(asked, int) and goal["id"] >= asked:
@@ -452,27 +455,32 @@ class Forwarder:
 
     # ------------------------------------------------------------------ status snapshots
     def snapshot(self, status: dict) -> None:
-        """A status from the control process (``T``, or a forwarded one's reply): the next snapshot."""
+        """A status from the control process (``T``, or a forwarded one's reply): the next snapshot, its
+        JSON made once here (all but the fields each answer sets: :data:`STATUS_ANSWER_FIELDS`)."""
         if status.get("ok") and isinstance(status.get("tick"), int):
-            self._snapshot, self._snapshot_asked = (time.monotonic(), status), False
+            head = json.dumps({k: v for k, v in status.items() if k not in STATUS_ANSWER_FIELDS})
+            self._snapshot, self._snapshot_asked = (time.monotonic(), status, head[:-1]), False
 
     def invalidate(self) -> None:
         """Something changed that the snapshot cannot show (a new goal record): forward the next status."""
         self._snapshot = None
 
-    def status_from_snapshot(self) -> dict | None:
-        """The status from the last snapshot and the latest state message, or None (forward it)."""
-        from ..io.zenoh_interface import decode_state      # the gateway process's (zenoh's) module
+    def status_from_snapshot(self, client: str | None = None) -> str | None:
+        """``client``'s status (JSON text) from the last snapshot and the latest state message, or None
+        (forward it): the snapshot's JSON made once, then the fields of this answer (the newest tick's
+        state, the snapshot's age, the gateway's counters, the client's last command)."""
+        from ..io.zenoh_interface import MODE_NAMES      # the gateway process's (zenoh's) module
         snap, state = self._snapshot, self.state
         if snap is None or state is None:
             return None
         age = time.monotonic() - snap[0]
         try:
-            tick = decode_state(state)
+            tick = decode(state)
         except ValueError:
             return None
-        status = snap[1]
-        if age > STATUS_MAX_AGE_S or tick["mode"] != status["mode"]:
+        status, head = snap[1], snap[2]
+        mode = int(tick["mode"])
+        if age > STATUS_MAX_AGE_S or mode >= len(MODE_NAMES) or MODE_NAMES[mode] != status["mode"]:
             return None
         if age > STATUS_REFRESH_S and not self._snapshot_asked:
             self._snapshot_asked = True
@@ -482,11 +490,21 @@ class Forwarder:
                         self.sock.send(b"P")
             except OSError:
                 pass
-        reply = dict(status)
-        if tick["tick"] > status["tick"]:
-            reply.update({k: tick[k] for k in SNAPSHOT_TICK_FIELDS}, motors_on=bool(tick["flags"] & FLAG_MOTORS_ON))
-        reply["snapshot_age_s"] = round(age, 4)
-        return reply
+        answer = {k: status[k] for k in STATUS_ANSWER_FIELDS if k in status}
+        if int(tick["tick"]) > status["tick"]:
+            for k in SNAPSHOT_TICK_FIELDS[1:]:
+                answer[k] = tick[k].tolist()
+            answer["mode"] = MODE_NAMES[mode]
+            answer["motors_on"] = bool(tick["flags"] & FLAG_MOTORS_ON)
+        answer["snapshot_age_s"] = round(age, 4)
+        if self.admission is not None:
+            answer["queries_refused"] = self.admission.refused
+            answer["estops_coalesced"] = self.admission.coalesced
+        last = self.last_commands.last(client) if client else None
+        if last is not None:
+            answer["last_command"] = last
+        tail = json.dumps(answer)
+        return head + (", " if len(head) > 1 else "") + tail[1:]
 
     def expire(self) -> None:
         """Answer the queries the control process left unanswered for ``REPLY_TIMEOUT_S``."""

@@ -309,8 +309,11 @@ class DaemonServer:
         self.session = open_session(conf, "zenoh")
         self.publisher = self.session.declare_publisher(key(self.arm_id, "state"), encoding=STATE_ENCODING,
                                                         congestion_control=zenoh.CongestionControl.DROP)
-        self.queryables = [self.session.declare_queryable(key(self.arm_id, name), self._make_handler(name))
-                           for name in QUERIES]
+        # each handler runs in zenoh's network thread (``indirect=False``: no hop to a Python thread of its
+        # own); it never blocks: replies come at once, or later from another thread
+        self.queryables = [self.session.declare_queryable(
+            key(self.arm_id, name), zenoh.handlers.Callback(self._make_handler(name), indirect=False))
+            for name in QUERIES]
         self.clients = self.session.liveliness().declare_subscriber(key(self.arm_id, "client/**"), self._on_client)
         self.token = self.session.liveliness().declare_token(key(self.arm_id, "alive"))
 

@@ -21,17 +21,20 @@ tag    body                                                    direction        
 ``R``  JSON ``{"id", "reply", "err"}``                          control -> gateway    its answer
 ``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> gateway    whenever it changed
 ``P``  (empty): a status snapshot is wanted                        gateway -> control    see below
-``T``  JSON: a status snapshot (``status`` as the control process  control -> gateway    after a ``P``
-       answers it)
+``T``  JSON: a status snapshot (``status`` as the control process  control -> gateway    after a ``P``,
+       answers it)                                                                   before a command's ``R``
 =====  ======================================================  ==================  =======================
 
 ``status`` is answered by the gateway process from the control process's last snapshot when that is at
-most ``STATUS_MAX_AGE_S`` old, no command was answered and no goal record came since, and the arm's
-operating mode in the latest state message is the snapshot's; the tick's own fields (mode, joint and motor
-state, reference) are then the latest state message's. Each one answered so asks (``P``) for the next
-snapshot when this one is older than ``STATUS_REFRESH_S``: a client polling a few times a second gets
-counters at most that old and never waits for the control process's Python. Any other ``status``, and one
-with ``"fresh": true``, is forwarded; its reply is the next snapshot.
+most ``STATUS_MAX_AGE_S`` old and no fault was latched or cleared since (the operating mode in the latest
+state message is FAULT on neither side or on both); the tick's own fields (mode, joint and motor state,
+reference) are then the latest state message's, the goal the latest ``G``'s if that came later. The
+control process sends a snapshot (``T``) before each command's reply, so the status after a command shows
+its effect (a reply that came without one makes the next status forwarded). Each status answered so asks
+(``P``) for the next snapshot when this one is older than ``STATUS_REFRESH_S``: a client polling a few
+times a second gets counters at most that old (``"fresh": true`` for exact ones) and never waits for the
+control process's Python. Any other ``status``, and one with ``"fresh": true``, is forwarded; its reply is
+the next snapshot.
 
 The gateway keeps what the control process answered each client's last command (``daemon.replies``),
 a late answer (one after ``REPLY_TIMEOUT_S``) included, for ``status``'s ``last_command``.
@@ -84,8 +87,8 @@ EXPIRE_EVERY_S = 0.5           # gateway process: unanswered queries are looked 
 SNAPSHOT_TICK_FIELDS = ("mode", "joint_angle", "joint_velocity", "motor_angle", "motor_velocity", "motor_torque",
                         "motor_torque_cmd", "reference_joint_angle", "tick")   # status's, from the state message
 # a snapshot-served status: the fields each answer sets (the rest is the snapshot's JSON, made once)
-STATUS_ANSWER_FIELDS = SNAPSHOT_TICK_FIELDS + ("motors_on", "snapshot_age_s", "queries_refused", "estops_coalesced",
-                                              "last_command")
+STATUS_ANSWER_FIELDS = SNAPSHOT_TICK_FIELDS + ("motors_on", "goal", "snapshot_age_s", "queries_refused",
+                                              "estops_coalesced", "last_command")
 STATUS_MAX_AGE_S = 0.25        # gateway process: a status snapshot older than this is not answered from
 STATUS_REFRESH_S = 0.1         # ... and one older than this asks for the next
 EXPIRED_KEPT = 256             # commands answered as unknown whose late answer is still kept for the client
@@ -302,6 +305,8 @@ class GatewayProcess:
         except Exception as exc:        # nothing may escape: the query gets a reason
             log.exception("query %s failed", name)
             reply = {"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"}
+        if name in COMMANDS and not err:
+            self._send_snapshot()       # the status with the command's effect, before its reply (the gateway's next)
         data = b"R" + json.dumps({"id": message["id"], "reply": reply, "err": err}).encode()
         if len(data) > MAX_MESSAGE:
             log.error("query %s: reply of %d bytes over the gateway's %d: answered with an error", name, len(data),
@@ -360,6 +365,7 @@ class Forwarder:
         self._held: list[bytes] | None = [] if hold else None   # queries before the ready message
         self.preparer = preparer
         self.goal = None                         # the latest goal record the control process sent (G)
+        self._goal_s = 0.0                       # ... when it came
         self.last_commands = LastCommands()      # each client's last command's answer, for status
         self._expired: OrderedDict[int, tuple] = OrderedDict()   # id -> (client, name) answered as unknown
         self.state = None                        # the latest state message (S), bytes
@@ -407,6 +413,7 @@ class Forwarder:
         is prepared first (:class:`RunPreparer`), then forwarded with the prepared file's name; ``goal``
         answered here from the last goal record when it is the goal asked for or a later one."""
         client = args.get("client") if isinstance(args.get("client"), str) and args.get("client") else None
+        asked_s = time.monotonic()
 
         def done(reply: dict, err: bool) -> None:
             if name == "status" and reply.get("ok"):
@@ -418,7 +425,9 @@ class Forwarder:
                     reply["estops_coalesced"] = self.admission.coalesced
                 reply = self.last_commands.answered(client, name, reply)
             elif name in COMMANDS and not err:
-                self._snapshot = None                # its effect: the next status is the control process's
+                snap = self._snapshot                # its effect: in the snapshot sent before its reply; else
+                if snap is None or snap[0] < asked_s:    # the next status is the control process's
+                    self._snapshot = None
                 if reply.get("outcome") != "unknown":
                     self.last_commands.answered(client, name, reply)
             respond(reply)
@@ -461,10 +470,6 @@ class Forwarder:
             head = json.dumps({k: v for k, v in status.items() if k not in STATUS_ANSWER_FIELDS})
             self._snapshot, self._snapshot_asked = (time.monotonic(), status, head[:-1]), False
 
-    def invalidate(self) -> None:
-        """Something changed that the snapshot cannot show (a new goal record): forward the next status."""
-        self._snapshot = None
-
     def status_from_snapshot(self, client: str | None = None) -> str | None:
         """``client``'s status (JSON text) from the last snapshot and the latest state message, or None
         (forward it): the snapshot's JSON made once, then the fields of this answer (the newest tick's
@@ -480,8 +485,10 @@ class Forwarder:
             return None
         status, head = snap[1], snap[2]
         mode = int(tick["mode"])
-        if age > STATUS_MAX_AGE_S or mode >= len(MODE_NAMES) or MODE_NAMES[mode] != status["mode"]:
+        if mode >= len(MODE_NAMES):
             return None
+        if age > STATUS_MAX_AGE_S or (MODE_NAMES[mode] != status["mode"] and "FAULT" in (MODE_NAMES[mode], status["mode"])):
+            return None                                  # a fault latched or cleared since: its faults are the control process's
         if age > STATUS_REFRESH_S and not self._snapshot_asked:
             self._snapshot_asked = True
             try:
@@ -491,9 +498,11 @@ class Forwarder:
             except OSError:
                 pass
         answer = {k: status[k] for k in STATUS_ANSWER_FIELDS if k in status}
-        if int(tick["tick"]) > status["tick"]:
-            for k in SNAPSHOT_TICK_FIELDS[1:]:
-                answer[k] = tick[k].tolist()
+        if self.goal is not None and self._goal_s >= snap[0]:   # a goal record came after the snapshot: newer
+            answer["goal"] = self.goal
+        for k in SNAPSHOT_TICK_FIELDS[1:]:              # the state as published (never a tick the stream has not had)
+            answer[k] = tick[k].tolist()
+        if int(tick["tick"]) >= status["tick"]:         # (a snapshot made since knows the mode the stream is to show)
             answer["mode"] = MODE_NAMES[mode]
             answer["motors_on"] = bool(tick["flags"] & FLAG_MOTORS_ON)
         answer["snapshot_age_s"] = round(age, 4)
@@ -578,8 +587,7 @@ def main(argv=None) -> int:
             elif tag == b"G":
                 goal = parse(body, "a goal record")
                 if isinstance(goal, dict) and isinstance(goal.get("id"), int):
-                    forwarder.goal = goal
-                    forwarder.invalidate()
+                    forwarder.goal, forwarder._goal_s = goal, time.monotonic()   # status answers carry the newer
             elif tag == b"T":
                 status = parse(body, "a status snapshot")
                 if status is not None:

@@ -251,7 +251,9 @@ class Rig:
 
     # ------------------------------------------------------------------ commands
     def status(self) -> dict:
-        return self.client.status()
+        """The control process's own status (``fresh``): the scenarios compare counters and states at the
+        moments they cause, exact, not the gateway's snapshot of up to ``STATUS_REFRESH_S`` before."""
+        return self.client.status(fresh=True)
 
     def request(self, name: str, **args) -> dict:
         return self.client.request(name, **args)

@@ -42,7 +42,7 @@ no move produced is null, never NaN (the JSON is strict). ``not_planned`` names 
 refused or fell back (pair, state, what was used, the reason); ``fallbacks`` / ``failed`` count them.
 Timing figures depend on the machine's load: say what else ran.
 
-Beside the moves, another client asks ``status`` every QUERY_PERIOD_S (its own client id, within its
+Beside the moves, another client (a process of its own) asks ``status`` every QUERY_PERIOD_S (its own client id, within its
 rate): ``"queries"``: its answer time p50/p99/max (ms) over the whole benchmark, and the same over the
 queries sent while a goal was being planned (between a goto's send and its first motion), the figure that
 says whether short queries wait for planning, and the share answered from the gateway's snapshot.
@@ -249,32 +249,40 @@ class LossFloor:
 QUERY_PERIOD_S = 0.05
 
 
+def _probe(endpoint: str, stop, out) -> None:
+    """The probe process: ``status`` every QUERY_PERIOD_S until ``stop``; (sent_s, answer_s, snapshot) rows to ``out``."""
+    client = Client(endpoint, timeout_s=5.0, raise_refused=False)
+    samples = []
+    while not stop.wait(QUERY_PERIOD_S):
+        t0 = time.monotonic()
+        try:
+            snapshot = "snapshot_age_s" in client.status()
+        except Exception:             # unanswered in 5 s: counted at that time
+            snapshot = False
+        samples.append((t0, time.monotonic() - t0, snapshot))
+    out.put(samples)
+
+
 class QueryProbe:
-    """``status`` asked every QUERY_PERIOD_S from a thread with its own client; each answer's time (s) and
+    """``status`` asked every QUERY_PERIOD_S by a client in a process of its own (its own client id and
+    interpreter: what another user's client sees, not this process's threads); each answer's time (s) and
     when it was sent (the daemon's clock is this machine's CLOCK_MONOTONIC)."""
 
     def __init__(self, endpoint: str):
-        import threading
-        self.client = Client(endpoint, timeout_s=5.0, raise_refused=False)
-        self.samples = []                # (sent_s, answer_s)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True, name="bench-status-probe")
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.wait(QUERY_PERIOD_S):
-            t0 = time.monotonic()
-            try:
-                snapshot = "snapshot_age_s" in self.client.status()
-            except Exception:             # unanswered in 5 s: counted at that time
-                snapshot = False
-            self.samples.append((t0, time.monotonic() - t0, snapshot))
+        import multiprocessing
+        ctx = multiprocessing.get_context("spawn")      # a fresh interpreter (this one has zenoh's threads)
+        self._stop, self._out = ctx.Event(), ctx.Queue()
+        self._process = ctx.Process(target=_probe, args=(endpoint, self._stop, self._out), daemon=True,
+                                    name="bench-status-probe")
+        self._process.start()
+        self.samples = []                # (sent_s, answer_s, snapshot)
 
     def figures(self, planning: list) -> dict:
         """p50/p99/max answer time (ms), overall and for queries sent inside one of the ``planning``
         windows ((start_s, end_s): a goto's send to its first motion)."""
         self._stop.set()
-        self._thread.join(10)
+        self.samples = self._out.get(timeout=30)
+        self._process.join(10)
         sent = np.array([t for t, _, _ in self.samples])
         ms = np.array([a for _, a, _ in self.samples]) * 1e3
         snapshot = np.array([s for _, _, s in self.samples], bool)

@@ -161,6 +161,7 @@ class GoalPlanner:
         self.hold_gain = np.hstack([np.diag(control.hold_kp_Nm_rad), np.diag(control.hold_kd_Nms_rad)])
         self._correction_models = {}
         self._memory = {}          # (knots, box, loss weight) -> [(end points (8,), quintic controls, ILQRResult)]
+        self._last_reference = None   # (task, result, reference): the last _reference
         self.library, self._unsaved = library, False
         if library is not None:
             self._memory = library.load()
@@ -223,13 +224,13 @@ class GoalPlanner:
         the goal within the torque box, the joint and the velocity ranges."""
         task = Task(q0, qf, tf, self.knot_s)
         cost = self._cost(task, loss_weight)
-        quintic = self.warm_start(task)
         best = self._near(task, limit, loss_weight)
         repeat = best is not None and np.abs(best[0] - np.concatenate([task.q0, task.qf])).max() <= REPEAT_RAD
         if repeat:           # the same goal again (a pick cycle): its remembered solution, not solved again
             result, self.last_warm = replace(best[2], iterations=0, solve_s=0.0, history=[], timings_s={}), "repeat"
             repeat = ok = self._feasible(task, result, limit)   # (one remembered by an older planner may not be)
         if not repeat:
+            quintic = self.warm_start(task)
             (us_init, gains_init, xs_init), self.last_warm = self._remembered(task, limit, quintic, loss_weight)
             tolerance = LOSS_COST_TOLERANCE if loss_weight > 0 else 0.0
             coarse = None
@@ -428,13 +429,18 @@ class GoalPlanner:
 
     def _reference(self, task: Task, result):
         """(t (N r + 1,) s, theta_ref, theta_dot_ref (N r + 1, 4)) on the loop's ticks: the knots' states by cubic
-        Hermite interpolation, the last knot exactly the goal at rest (the loop then holds there)."""
+        Hermite interpolation, the last knot exactly the goal at rest (the loop then holds there). The last
+        one is kept: the feasibility check and the trajectory of the same solution share it."""
+        last = self._last_reference
+        if last is not None and last[0] is task and last[1] is result:
+            return last[2]
         xs = result.xs.copy()
         xs[-1] = task.x_goal
         t_knots = np.arange(task.n_intervals + 1) * task.dt
         t = np.arange(task.n_intervals * int(round(task.dt / self.tick_s)) + 1) * self.tick_s
         q, v = hermite(t_knots, xs[:, :4], xs[:, 4:], t)
         q[-1], v[-1] = task.qf, 0.0               # exactly (the interpolation's rounding aside)
+        self._last_reference = (task, result, (t, q, v))
         return t, q, v
 
     def correction(self, plan: Plan):

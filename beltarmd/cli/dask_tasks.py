@@ -102,5 +102,5 @@ def _run(client, tasks: list, progress: bool, address: str) -> tuple[list, int]:
     if progress:
         from distributed import progress as progress_bar
         with contextlib.redirect_stdout(sys.stderr):      # its text bar writes to sys.stdout
-            progress_bar(futures)
+            progress_bar(futures, interval="1s")     # (its default 100 ms polls the scheduler beside the work)
     return client.gather(futures), len(client.scheduler_info().get("workers", {}))

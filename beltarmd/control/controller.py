@@ -289,4 +289,4 @@ class Controller:
             self.run = None
             self.mode_machine.apply("finished")
             self._hold_at(tracker.trajectory.joint_angle[-1],
-                          tracker if getattr(tracker, "holds_goal", False) else None)
+                          tracker if tracker.holds_goal else None)

@@ -264,7 +264,7 @@ class Track(Law):
         if not over:
             return self._path_error(estimate)
         # the last command is out: hold the final pose (the run is over once its final state is measured)
-        if getattr(tracker, "holds_goal", False):
+        if tracker.holds_goal:
             tracker.hold(motors, estimate, c.motor_torque_cmd, p.tau)
         else:
             p.dynamics.gravity(estimate.joint_angle_pred, p.tau)

@@ -97,6 +97,8 @@ class TrajectoryTracker:
     one joint-space gain (4, 8) for every interval (e.g. PD: [diag(kp), diag(kd)]) or by 0 (none).
     """
 
+    holds_goal = False          # its run's goal is held by the PD hold (BeltStateFeedback: by its own regulator)
+
     def __init__(self, trajectory: Trajectory, transmission, use_feedforward: bool = True,
                  feedback_gain=None, correction=None):
         self.trajectory = trajectory

@@ -162,6 +162,7 @@ class GatewayProcess:
                       "log_level": logging.getLogger().getEffectiveLevel()}
         self._loop_cpu = loop_cpu
         self.dropped = 0               # state messages the gateway process was too far behind for
+        self.last_state = None         # the newest state message sent (bytes), None before the first
         self.restarts = 0              # gateway processes started after the first one ended
         self._closing = False
         self._reader: threading.Thread | None = None
@@ -237,6 +238,9 @@ class GatewayProcess:
             self.sock.sendmsg((tag, payload), (), socket.MSG_DONTWAIT)
         except OSError:                 # full (gateway behind) or gone: dropped, counted
             self.dropped += 1
+            return
+        if tag == b"S":
+            self.last_state = payload   # the newest state message the stream has (status reads it)
 
     # ------------------------------------------------------------------ queries
     def serve(self, answer, client_gone, lost, snapshot) -> None:

@@ -296,10 +296,11 @@ class Daemon:
         self.loop.request_stop()
 
     def status(self) -> dict:
-        from ..control.record import FLAG_ENABLE
+        from ..control.record import FLAG_ENABLE, decode
         c, loop, snap = self.controller, self.loop, self.supervisor.snapshot
         goal = snap.goal.as_dict() if snap.goal is not None else None
-        rec = loop.message.snapshot()                 # the last state message assembled, as the stream has it
+        sent = self.gateway.last_state                # the newest state message the stream has (a dropped one
+        rec = loop.message.snapshot() if sent is None else decode(sent)   # is not the stream's)
         health = self.bus.health(self.config.safety.enable_valid_reply_ticks)
         return {"ok": True, "arm_id": self.config.arm_id, "mode": snap.mode.name,
                 "motors_on": bool(rec["flags"] & FLAG_ENABLE),

@@ -29,8 +29,9 @@ tag    body                                                    direction        
 most ``STATUS_MAX_AGE_S`` old and no fault was latched or cleared since (the operating mode in the latest
 state message is FAULT on neither side or on both); the tick's own fields (mode, joint and motor state,
 reference) are then the latest state message's, the goal the latest ``G``'s if that came later. The
-control process sends a snapshot (``T``) before each command's reply, so the status after a command shows
-its effect (a reply that came without one makes the next status forwarded). Each status answered so asks
+control process sends a snapshot (``T``) before an accepted command's reply (at most one per
+``STATUS_REFRESH_S``), so the status after a command shows its effect (an accepted command's reply that came
+without one makes the next status forwarded; a refusal changes nothing). Each status answered so asks
 (``P``) for the next snapshot when this one is older than ``STATUS_REFRESH_S``: a client polling a few
 times a second gets counters at most that old (``"fresh": true`` for exact ones) and never waits for the
 control process's Python. Any other ``status``, and one with ``"fresh": true``, is forwarded; its reply is
@@ -163,6 +164,7 @@ class GatewayProcess:
         self._loop_cpu = loop_cpu
         self.dropped = 0               # state messages the gateway process was too far behind for
         self.last_state = None         # the newest state message sent (bytes), None before the first
+        self._next_command_snapshot_s = 0.0   # monotonic s: the next command answered may send a snapshot
         self.restarts = 0              # gateway processes started after the first one ended
         self._closing = False
         self._reader: threading.Thread | None = None
@@ -309,8 +311,12 @@ class GatewayProcess:
         except Exception as exc:        # nothing may escape: the query gets a reason
             log.exception("query %s failed", name)
             reply = {"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"}
-        if name in COMMANDS and not err:
-            self._send_snapshot()       # the status with the command's effect, before its reply (the gateway's next)
+        if name in COMMANDS and not err and reply.get("ok") and time.monotonic() >= self._next_command_snapshot_s:
+            # the status with the command's effect, before its reply (the gateway's next); at most one per
+            # STATUS_REFRESH_S (a flood of goals must not build statuses beside the loop: without one the
+            # gateway forwards the next status instead)
+            self._next_command_snapshot_s = time.monotonic() + STATUS_REFRESH_S
+            self._send_snapshot()
         data = b"R" + json.dumps({"id": message["id"], "reply": reply, "err": err}).encode()
         if len(data) > MAX_MESSAGE:
             log.error("query %s: reply of %d bytes over the gateway's %d: answered with an error", name, len(data),
@@ -430,8 +436,8 @@ class Forwarder:
                 reply = self.last_commands.answered(client, name, reply)
             elif name in COMMANDS and not err:
                 snap = self._snapshot                # its effect: in the snapshot sent before its reply; else
-                if snap is None or snap[0] < asked_s:    # the next status is the control process's
-                    self._snapshot = None
+                if reply.get("ok") and (snap is None or snap[0] < asked_s):   # the next status is the control
+                    self._snapshot = None                                       # process's (a refusal: no effect)
                 if reply.get("outcome") != "unknown":
                     self.last_commands.answered(client, name, reply)
             respond(reply)

@@ -253,10 +253,10 @@ def test_goto_service_moves_the_arm(fox, arm):
 def test_joint_states_equal_status_within_one_state_period(fox, arm):
     fox.subscribe("/joint_states", 10)
     fox.subscribe("/beltarm/state", 11)
-    fox.message(11)                                  # streaming
+    first = fox.message(11)                          # streaming (a published state status may be: kept)
     status = arm.status()
     joint_states = fox.messages(10, 0.5)
-    states = {t: json.loads(payload) for t, payload, _ in fox.messages(11, 0.2)}
+    states = {t: json.loads(payload) for t, payload, _ in [(*first, 0.0), *fox.messages(11, 0.2)]}
     assert len(joint_states) >= 10, "about 100 Hz"
     decoded = {}
     for log_time, payload, _ in joint_states:

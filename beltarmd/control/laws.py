@@ -177,15 +177,20 @@ class Damp(Law):
         return p.command
 
 
+def hold_torque(p: LawParts, motors, estimate, angle, velocity_ref, regulator=None) -> None:
+    """tau holding ``angle``: the regulator's hold where one is given, else g(theta) + PD about
+    (``angle``, ``velocity_ref``), into the Command's desired joint torques."""
+    if regulator is not None:
+        regulator.hold(motors, estimate, p.command.motor_torque_cmd, p.tau)
+    else:
+        p.dynamics.gravity(estimate.joint_angle_pred, p.tau)
+        p.pd.add(angle, velocity_ref, estimate.joint_angle_pred, estimate.joint_velocity, p.tau)
+
+
 class Hold(Law):
     def update(self, motors, estimate, reference: HoldPose) -> Command:
         p = self.parts
-        if reference.regulator is not None:
-            reference.regulator.hold(motors, estimate, p.command.motor_torque_cmd, p.tau)
-        else:
-            p.dynamics.gravity(estimate.joint_angle_pred, p.tau)
-            p.pd.add(reference.angle, p.command.reference_joint_velocity, estimate.joint_angle_pred,
-                     estimate.joint_velocity, p.tau)
+        hold_torque(p, motors, estimate, reference.angle, p.command.reference_joint_velocity, reference.regulator)
         p.command.events[0] = 0
         return p.command
 
@@ -264,10 +269,6 @@ class Track(Law):
         if not over:
             return self._path_error(estimate)
         # the last command is out: hold the final pose (the run is over once its final state is measured)
-        if tracker.holds_goal:
-            tracker.hold(motors, estimate, c.motor_torque_cmd, p.tau)
-        else:
-            p.dynamics.gravity(estimate.joint_angle_pred, p.tau)
-            p.pd.add(tracker.trajectory.joint_angle[-1], p.zero, estimate.joint_angle_pred,
-                     estimate.joint_velocity, p.tau)
+        hold_torque(p, motors, estimate, tracker.trajectory.joint_angle[-1], p.zero,
+                    tracker if tracker.holds_goal else None)
         return EVENT_RUN_OVER if tracker.interval(t_s - run.track_start_s) >= tracker.n_intervals else 0

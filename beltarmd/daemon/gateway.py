@@ -228,21 +228,22 @@ class GatewayProcess:
     # ------------------------------------------------------------------ the state stream (loop thread)
     def publish_state(self, payload: bytes) -> None:
         """The loop's state record (never blocks)."""
-        self._stream(b"S", payload)
+        if self._stream(b"S", payload):
+            self.last_state = payload   # the newest state message the stream has (status reads it)
 
     def publish_goal(self, record: dict | None) -> None:
         """The latest goal's record, when it changed (never blocks)."""
         if record is not None:
             self._stream(b"G", json.dumps(record).encode())
 
-    def _stream(self, tag: bytes, payload: bytes) -> None:
+    def _stream(self, tag: bytes, payload: bytes) -> bool:
+        """Whether it was sent (a full socket, the gateway behind, or a gone one: dropped, counted)."""
         try:
             self.sock.sendmsg((tag, payload), (), socket.MSG_DONTWAIT)
-        except OSError:                 # full (gateway behind) or gone: dropped, counted
+        except OSError:
             self.dropped += 1
-            return
-        if tag == b"S":
-            self.last_state = payload   # the newest state message the stream has (status reads it)
+            return False
+        return True
 
     # ------------------------------------------------------------------ queries
     def serve(self, answer, client_gone, lost, snapshot) -> None:

@@ -7,7 +7,9 @@
 // [linear; angular] in each joint's frame): RNEA, the joint-space inertia by RNEA with unit
 // accelerations, a = M^-1 (tau - b); the derivatives of a by the implicit function theorem,
 // da/d[q, v] = -M^-1 dRNEA(q, v, a)/d[q, v], the RNEA differentiated by forward-mode dual numbers (exact,
-// as Pinocchio's computeABADerivatives), da/dtau = M^-1.
+// as Pinocchio's computeABADerivatives; each joint's rotation carries its one partial, dR_i/dq_i),
+// da/dtau = M^-1. The arm's 4 joints are a compile-time size (every loop over the joints unrolled); other
+// chains run the same code with the size at run time.
 //
 // Entry points (plain C, called through ctypes with C-contiguous float64 arrays):
 //   bk_rollout      the iLQR forward pass: RK4 with zero-order hold over all knots, u = offset + K x,
@@ -75,6 +77,10 @@ struct Chain {
   double gravity[3];   // linear gravity (m/s^2), world frame (the base joint's parent frame)
 };
 
+// the chain's joint count: NJ when the caller's template fixes it (the compiler then unrolls every loop over
+// the joints: the arm's 4), else the chain's own (NJ = 0)
+template <int NJ> inline int joints(const Chain& ch) { return NJ ? NJ : ch.n; }
+
 bool parse_chain(const double* buf, int n, Chain* ch) {
   if (n < 1 || n > MAXJ) return false;
   ch->n = n;
@@ -94,7 +100,7 @@ bool parse_chain(const double* buf, int n, Chain* ch) {
   return true;
 }
 
-template <class T> inline void cross(const T* a, const T* b, T* r) {
+template <class A, class T> inline void cross(const A* a, const T* b, T* r) {   // A: T, or a constant's double
   T x = a[1] * b[2] - a[2] * b[1], y = a[2] * b[0] - a[0] * b[2], z = a[0] * b[1] - a[1] * b[0];
   r[0] = x; r[1] = y; r[2] = z;
 }
@@ -125,41 +131,67 @@ template <class T> void joint_rotation(const Joint& J, const T& q, T* R) {
 
 template <class T> struct Pose { T R[MAXJ][9]; };
 
-template <class T> void pose_of(const Chain& ch, const T* q, Pose<T>* P) {
-  for (int i = 0; i < ch.n; ++i) joint_rotation(ch.j[i], q[i], P->R[i]);
+// The pose differentiated in q: R_i(q_i) depends on its own joint's angle only, so each rotation carries
+// the one partial dR_i/dq_i (a dual rotation would carry 2n, all but one zero)
+struct PoseDq { double R[MAXJ][9], dR[MAXJ][9]; };
+struct RotDq { const double* R; const double* dR; int i; };   // R and its partial in q_i
+
+inline const double* rotation_of(const Pose<double>& P, int i) { return P.R[i]; }
+inline RotDq rotation_of(const PoseDq& P, int i) { return {P.R[i], P.dR[i], i}; }
+
+template <int NJ, class T> void pose_of(const Chain& ch, const T* q, Pose<T>* P) {
+  for (int i = 0; i < joints<NJ>(ch); ++i) joint_rotation(ch.j[i], q[i], P->R[i]);
+}
+
+template <int NJ> void pose_dq_of(const Chain& ch, const double* q, PoseDq* P) {
+  for (int i = 0; i < joints<NJ>(ch); ++i) {
+    Dual<1> qi(q[i]), R[9];
+    qi.d[0] = 1.0;
+    joint_rotation(ch.j[i], qi, R);
+    for (int k = 0; k < 9; ++k) { P->R[i][k] = R[k].v; P->dR[i][k] = R[k].d[0]; }
+  }
 }
 
 // x' = R^T x
-template <class T> inline void rot_t(const T* R, const T* x, T* y) {
+template <class A, class T> inline void rot_t(const A* R, const T* x, T* y) {
   T a = R[0] * x[0] + R[3] * x[1] + R[6] * x[2];
   T b = R[1] * x[0] + R[4] * x[1] + R[7] * x[2];
   T c = R[2] * x[0] + R[5] * x[1] + R[8] * x[2];
   y[0] = a; y[1] = b; y[2] = c;
 }
-template <class T> inline void rot(const T* R, const T* x, T* y) {
+template <class A, class T> inline void rot(const A* R, const T* x, T* y) {
   T a = R[0] * x[0] + R[1] * x[1] + R[2] * x[2];
   T b = R[3] * x[0] + R[4] * x[1] + R[5] * x[2];
   T c = R[6] * x[0] + R[7] * x[1] + R[8] * x[2];
   y[0] = a; y[1] = b; y[2] = c;
 }
+// the same for a rotation of a PoseDq: the constant part, plus dR_i (x's value) in partial i
+template <int N> inline void rot_t(const RotDq& R, const Dual<N>* x, Dual<N>* y) {
+  rot_t(R.R, x, y);
+  for (int c = 0; c < 3; ++c) y[c].d[R.i] += R.dR[c] * x[0].v + R.dR[3 + c] * x[1].v + R.dR[6 + c] * x[2].v;
+}
+template <int N> inline void rot(const RotDq& R, const Dual<N>* x, Dual<N>* y) {
+  rot(R.R, x, y);
+  for (int r = 0; r < 3; ++r) y[r].d[R.i] += R.dR[3 * r] * x[0].v + R.dR[3 * r + 1] * x[1].v + R.dR[3 * r + 2] * x[2].v;
+}
 
 // RNEA: tau = M(q) a + C(q, v) v + g(q) (+ armature a); velocity and gravity terms only when asked.
 // ``first``: the accelerations of joints before it are zero (and so are their velocities: no velocity
 // terms), used for the columns of M.
-template <class T, class Tq>
-void rnea(const Chain& ch, const Pose<Tq>& P, const T* v, const T* a, bool with_velocity, bool with_gravity,
+template <int NJ, class T, class PoseT>
+void rnea(const Chain& ch, const PoseT& P, const T* v, const T* a, bool with_velocity, bool with_gravity,
           T* tau, int first = 0) {
-  const int n = ch.n;
+  const int n = joints<NJ>(ch);
   T vl[MAXJ][3], w[MAXJ][3], al[MAXJ][3], aw[MAXJ][3], f[MAXJ][3], m[MAXJ][3];
   T pv[3] = {0.0, 0.0, 0.0}, pw[3] = {0.0, 0.0, 0.0}, pal[3], paw[3] = {0.0, 0.0, 0.0};
   for (int k = 0; k < 3; ++k) pal[k] = with_gravity ? T(-ch.gravity[k]) : T(0.0);
   for (int i = first; i < n; ++i) {
     const Joint& J = ch.j[i];
-    const Tq* R = P.R[i];
+    const auto R = rotation_of(P, i);
     T t[3];
     // inverse action of liMi = (R, p) on the parent's motion: w' = R^T w, v' = R^T (v - p x w)
     if (with_velocity) {
-      T pxw[3]; T pc[3] = {J.p[0], J.p[1], J.p[2]};
+      T pxw[3]; const double* pc = J.p;
       cross(pc, pw, pxw);
       for (int k = 0; k < 3; ++k) t[k] = pv[k] - pxw[k];
       rot_t(R, t, vl[i]);
@@ -167,7 +199,7 @@ void rnea(const Chain& ch, const Pose<Tq>& P, const T* v, const T* a, bool with_
       for (int k = 0; k < 3; ++k) w[i][k] += J.axis[k] * v[i];
     }
     {
-      T pxw[3]; T pc[3] = {J.p[0], J.p[1], J.p[2]};
+      T pxw[3]; const double* pc = J.p;
       cross(pc, paw, pxw);
       for (int k = 0; k < 3; ++k) t[k] = pal[k] - pxw[k];
       rot_t(R, t, al[i]);
@@ -180,7 +212,7 @@ void rnea(const Chain& ch, const Pose<Tq>& P, const T* v, const T* a, bool with_
       }
     }
     // f = I a + v x* (I v); I (vl, w) = (m (vl - c x w), I_c w + c x f)
-    T c[3] = {J.c[0], J.c[1], J.c[2]};
+    const double* c = J.c;
     {
       T cxw[3]; cross(c, aw[i], cxw);
       for (int k = 0; k < 3; ++k) f[i][k] = J.mass * (al[i][k] - cxw[k]);
@@ -207,8 +239,8 @@ void rnea(const Chain& ch, const Pose<Tq>& P, const T* v, const T* a, bool with_
     const Joint& J = ch.j[i];
     tau[i] = J.axis[0] * m[i][0] + J.axis[1] * m[i][1] + J.axis[2] * m[i][2] + J.armature * a[i];
     if (i > first) {   // the parent's force += liMi . f: f' = R f, n' = R n + p x f'
-      const Tq* R = P.R[i];
-      T fr[3], nr[3], pxf[3]; T pc[3] = {J.p[0], J.p[1], J.p[2]};
+      const auto R = rotation_of(P, i);
+      T fr[3], nr[3], pxf[3]; const double* pc = J.p;
       rot(R, f[i], fr); rot(R, m[i], nr); cross(pc, fr, pxf);
       for (int k = 0; k < 3; ++k) { f[i - 1][k] += fr[k]; m[i - 1][k] += nr[k] + pxf[k]; }
     }
@@ -218,7 +250,9 @@ void rnea(const Chain& ch, const Pose<Tq>& P, const T* v, const T* a, bool with_
 
 // ------------------------------------------------------------------ small dense linear algebra
 // Cholesky of the n x n SPD matrix A (row-major, in place: the lower factor); false if not positive
-bool cholesky(double* A, int n, int lda) {
+template <int NN = 0>
+bool cholesky(double* A, int n_, int lda) {
+  const int n = NN ? NN : n_;
   for (int j = 0; j < n; ++j) {
     double d = A[j * lda + j];
     for (int k = 0; k < j; ++k) d -= A[j * lda + k] * A[j * lda + k];
@@ -235,7 +269,9 @@ bool cholesky(double* A, int n, int lda) {
 }
 
 // solve L L^T X = B for m columns of B (n x m, row-major, ldb), in place
-void chol_solve(const double* L, int n, int lda, double* B, int m, int ldb) {
+template <int NN = 0, int MM = 0>
+void chol_solve(const double* L, int n_, int lda, double* B, int m_, int ldb) {
+  const int n = NN ? NN : n_, m = MM ? MM : m_;
   for (int c = 0; c < m; ++c) {
     for (int i = 0; i < n; ++i) {
       double s = B[i * ldb + c];
@@ -259,63 +295,66 @@ struct Dyn {
 };
 
 // joint-space inertia at the pose in d->P, factorised; false if not SPD
+template <int NJ>
 bool mass_matrix(Dyn* d) {
   const Chain& ch = *d->ch;
-  const int n = ch.n;
+  const int n = joints<NJ>(ch);
   double e[MAXJ], col[MAXJ], zero[MAXJ] = {0.0};
   for (int j = 0; j < n; ++j) {
     for (int i = 0; i < n; ++i) e[i] = (i == j) ? 1.0 : 0.0;
-    rnea<double, double>(ch, d->P, zero, e, false, false, col, j);   // joints before j stay at rest
+    rnea<NJ, double>(ch, d->P, zero, e, false, false, col, j);   // joints before j stay at rest
     for (int i = 0; i < n; ++i) d->M[i * MAXJ + j] = col[i];
   }
   for (int i = 0; i < n; ++i)                     // symmetric by construction up to rounding: use the lower half
     for (int j = 0; j < i; ++j) d->M[j * MAXJ + i] = d->M[i * MAXJ + j];
   std::memcpy(d->L, d->M, sizeof(d->M));
-  return cholesky(d->L, n, MAXJ);
+  return cholesky<NJ>(d->L, n, MAXJ);
 }
 
 // a = M(q)^-1 (tau - b(q, v)); false if M is not SPD
+template <int NJ>
 bool acceleration(Dyn* d, const double* q, const double* v, const double* tau, double* a) {
   const Chain& ch = *d->ch;
-  const int n = ch.n;
-  pose_of(ch, q, &d->P);
-  if (!mass_matrix(d)) return false;
+  const int n = joints<NJ>(ch);
+  pose_of<NJ>(ch, q, &d->P);
+  if (!mass_matrix<NJ>(d)) return false;
   double zero[MAXJ] = {0.0}, b[MAXJ];
-  rnea<double, double>(ch, d->P, v, zero, true, true, b, 0);
+  rnea<NJ, double>(ch, d->P, v, zero, true, true, b, 0);
   for (int i = 0; i < n; ++i) a[i] = tau[i] - b[i];
-  chol_solve(d->L, n, MAXJ, a, 1, 1);
+  chol_solve<NJ, 1>(d->L, n, MAXJ, a, 1, 1);
   return true;
 }
 
 // a and its derivatives: a_x (n x 2n, row-major), a_tau = M^-1 (n x n)
-template <int N>
+template <int NJ, int N>
 bool acceleration_derivatives(Dyn* d, const double* q, const double* v, const double* tau, double* a,
                               double* a_x, double* a_tau) {
   const Chain& ch = *d->ch;
-  const int n = ch.n;
-  if (!acceleration(d, q, v, tau, a)) return false;
-  Dual<N> qd[MAXJ], vd[MAXJ], ad[MAXJ], td[MAXJ];
+  const int n = joints<NJ>(ch);
+  if (!acceleration<NJ>(d, q, v, tau, a)) return false;
+  Dual<N> vd[MAXJ], ad[MAXJ], td[MAXJ];
   for (int i = 0; i < n; ++i) {
-    qd[i] = Dual<N>(q[i]); qd[i].d[i] = 1.0;
     vd[i] = Dual<N>(v[i]); vd[i].d[n + i] = 1.0;
     ad[i] = Dual<N>(a[i]);
   }
-  Pose<Dual<N>> P;
-  pose_of(ch, qd, &P);
-  rnea<Dual<N>, Dual<N>>(ch, P, vd, ad, true, true, td, 0);
+  PoseDq P;
+  pose_dq_of<NJ>(ch, q, &P);
+  rnea<NJ, Dual<N>>(ch, P, vd, ad, true, true, td, 0);
   // a_x = -M^-1 dtau/dx
   for (int i = 0; i < n; ++i)
     for (int k = 0; k < 2 * n; ++k) a_x[i * 2 * n + k] = -td[i].d[k];
-  chol_solve(d->L, n, MAXJ, a_x, 2 * n, 2 * n);
+  chol_solve<NJ, 2 * NJ>(d->L, n, MAXJ, a_x, 2 * n, 2 * n);
   for (int i = 0; i < n; ++i)
     for (int k = 0; k < n; ++k) a_tau[i * n + k] = (i == k) ? 1.0 : 0.0;
-  chol_solve(d->L, n, MAXJ, a_tau, n, n);
+  chol_solve<NJ, NJ>(d->L, n, MAXJ, a_tau, n, n);
   return true;
 }
 
+template <int NJ>
 bool accel_derivs(Dyn* d, const double* q, const double* v, const double* tau, double* a, double* a_x, double* a_tau) {
-  if (d->ch->n <= 4) return acceleration_derivatives<8>(d, q, v, tau, a, a_x, a_tau);
-  return acceleration_derivatives<ND>(d, q, v, tau, a, a_x, a_tau);
+  if (NJ == 4) return acceleration_derivatives<NJ, 8>(d, q, v, tau, a, a_x, a_tau);
+  if (d->ch->n <= 4) return acceleration_derivatives<0, 8>(d, q, v, tau, a, a_x, a_tau);
+  return acceleration_derivatives<0, ND>(d, q, v, tau, a, a_x, a_tau);
 }
 
 // ------------------------------------------------------------------ the box QP (n <= 8 variables)
@@ -379,23 +418,16 @@ bool box_qp(const double* P, const double* q, const double* lo, const double* hi
   return false;
 }
 
-}  // namespace
-
-extern "C" {
-
-// sizes the Python side checks against
-int bk_abi(void) { return 1; }
-
-// a (m x n) and, with a_x / a_tau non-null, the derivatives (m x n x 2n, m x n x n) at m points
-int bk_aba(const double* chain, int nj, int m, const double* q, const double* v, const double* tau,
+template <int NJ>
+int aba_impl(const double* chain, int nj, int m, const double* q, const double* v, const double* tau,
            double* a, double* a_x, double* a_tau) {
   Chain ch;
   if (!parse_chain(chain, nj, &ch)) return -1;
   Dyn d; d.ch = &ch;
   const int n = nj;
   for (int p = 0; p < m; ++p) {
-    bool ok = a_x ? accel_derivs(&d, q + p * n, v + p * n, tau + p * n, a + p * n, a_x + p * n * 2 * n, a_tau + p * n * n)
-                  : acceleration(&d, q + p * n, v + p * n, tau + p * n, a + p * n);
+    bool ok = a_x ? accel_derivs<NJ>(&d, q + p * n, v + p * n, tau + p * n, a + p * n, a_x + p * n * 2 * n, a_tau + p * n * n)
+                  : acceleration<NJ>(&d, q + p * n, v + p * n, tau + p * n, a + p * n);
     if (!ok) return -2;
   }
   return 0;
@@ -406,13 +438,14 @@ int bk_aba(const double* chain, int nj, int m, const double* q, const double* v,
 // zeta = motor_map u (null: u itself); a control with |zeta_j| > limit_j is replaced by its projection
 // onto the box in the metric Q_ww = T^T Huu_k T (T = motor_inv; H (N x hz x hz) non-null, Huu its leading
 // nu x nu block) or clipped in motor space (H null). Writes xs ((N+1) x nx), us (N x nu).
-int bk_rollout(const double* chain, int nj, int N, const double* x0, const double* offset, const double* gain,
+template <int NJ>
+int rollout_impl(const double* chain, int nj, int N, const double* x0, const double* offset, const double* gain,
                const double* control_map, const double* limit, const double* motor_map, const double* motor_inv,
                const double* H, int hz, double h, double* xs, double* us) {
   Chain ch;
   if (!parse_chain(chain, nj, &ch)) return -1;
   Dyn d; d.ch = &ch;
-  const int nq = nj, nx = 2 * nj, nu = nj;
+  const int nq = NJ ? NJ : nj, nx = 2 * nq, nu = nq;
   const double h2 = 0.5 * h, h6 = h / 6.0;
   std::memcpy(xs, x0, nx * sizeof(double));
   for (int k = 0; k < N; ++k) {
@@ -484,13 +517,13 @@ int bk_rollout(const double* chain, int nj, int N, const double* x0, const doubl
     const double* q = x;
     const double* v = x + nq;
     double a1[MAXJ], a2[MAXJ], a3[MAXJ], a4[MAXJ], qs[MAXJ], v2[MAXJ], v3[MAXJ], v4[MAXJ];
-    bool ok = acceleration(&d, q, v, tau, a1);
+    bool ok = acceleration<NJ>(&d, q, v, tau, a1);
     for (int i = 0; i < nq; ++i) { v2[i] = v[i] + h2 * a1[i]; qs[i] = q[i] + h2 * v[i]; }
-    ok = ok && acceleration(&d, qs, v2, tau, a2);
+    ok = ok && acceleration<NJ>(&d, qs, v2, tau, a2);
     for (int i = 0; i < nq; ++i) { v3[i] = v[i] + h2 * a2[i]; qs[i] = q[i] + h2 * v2[i]; }
-    ok = ok && acceleration(&d, qs, v3, tau, a3);
+    ok = ok && acceleration<NJ>(&d, qs, v3, tau, a3);
     for (int i = 0; i < nq; ++i) { v4[i] = v[i] + h * a3[i]; qs[i] = q[i] + h * v3[i]; }
-    ok = ok && acceleration(&d, qs, v4, tau, a4);
+    ok = ok && acceleration<NJ>(&d, qs, v4, tau, a4);
     if (!ok) {   // diverged (a state no longer finite): the rest is NaN, as the Python loop's would be
       for (long r = (k + 1) * nx; r < static_cast<long>(N + 1) * nx; ++r) xs[r] = NAN;
       for (long r = (k + 1) * nu; r < static_cast<long>(N) * nu; ++r) us[r] = NAN;
@@ -506,12 +539,13 @@ int bk_rollout(const double* chain, int nj, int N, const double* x0, const doubl
 }
 
 // [A_k B_k] = dF/d[x, u] (N x nx x (nx + nu)) of the RK4 step at each knot (xs N x nx, us N x nu)
-int bk_derivatives(const double* chain, int nj, int N, const double* xs, const double* us,
+template <int NJ>
+int derivatives_impl(const double* chain, int nj, int N, const double* xs, const double* us,
                    const double* control_map, double h, double* AB) {
   Chain ch;
   if (!parse_chain(chain, nj, &ch)) return -1;
   Dyn d; d.ch = &ch;
-  const int nq = nj, nx = 2 * nj, nu = nj, nz = nx + nu;
+  const int nq = NJ ? NJ : nj, nx = 2 * nq, nu = nq, nz = nx + nu;
   double E[2 * MAXJ * 3 * MAXJ], dx_s[2 * MAXJ * 3 * MAXJ], dk[2 * MAXJ * 3 * MAXJ], total[2 * MAXJ * 3 * MAXJ];
   for (int k = 0; k < N; ++k) {
     const double* x = xs + k * nx;
@@ -533,7 +567,7 @@ int bk_derivatives(const double* chain, int nj, int N, const double* xs, const d
     static const double c_next[4] = {0.5, 0.5, 1.0, -1.0}, weight[4] = {1.0, 2.0, 2.0, 1.0};
     for (int stage = 0; stage < 4; ++stage) {
       double a[MAXJ], a_x[MAXJ * 2 * MAXJ], a_tau[MAXJ * MAXJ], a_u[MAXJ * MAXJ];
-      if (!accel_derivs(&d, qs, vs, tau, a, a_x, a_tau)) return -2;
+      if (!accel_derivs<NJ>(&d, qs, vs, tau, a, a_x, a_tau)) return -2;
       // a_u = a_tau control_map
       for (int i = 0; i < nq; ++i)
         for (int j = 0; j < nu; ++j) {
@@ -571,9 +605,11 @@ int bk_derivatives(const double* chain, int nj, int N, const double* xs, const d
 // reg * F_x^T F_x on the policy's rows. With limit: z_nom (N x nu) the nominal motor torques, motor_map
 // (nu x nu, null: identity), motor_inv T; a knot whose step would leave the box gets the box policy.
 // Writes G (N x nu x (nx+1)) and Hs (N x hz x hz). Returns 0, or 1 if a Q_uu was not positive definite.
-int bk_backward(int N, int nx, int nu, const double* F, const double* L, const double* Vn, double reg,
+template <int NX, int NU>
+int backward_impl(int N, int nx_, int nu_, const double* F, const double* L, const double* Vn, double reg,
                 const double* limit, const double* z_nom, const double* motor_map, const double* motor_inv,
                 double* G, double* Hs) {
+  const int nx = NX ? NX : nx_, nu = NU ? NU : nu_;
   const int hz = nu + nx + 1, nv = nx + 1;
   if (nu > MAXJ) return -1;
   double* V = new double[nv * nv];
@@ -614,12 +650,12 @@ int bk_backward(int N, int nx, int nu, const double* F, const double* L, const d
     double Luu[MAXJ * MAXJ];
     for (int r = 0; r < nu; ++r)
       for (int c = 0; c < nu; ++c) Luu[r * MAXJ + c] = Hr[r * hz + c];
-    if (!cholesky(Luu, nu, MAXJ)) { status = 1; break; }
+    if (!cholesky<NU>(Luu, nu, MAXJ)) { status = 1; break; }
     // X = Huu^-1 Hr[:, nu:] (nu x nv); P[:nu] = -X
     double* Gk = G + static_cast<long>(k) * nu * nv;
     for (int r = 0; r < nu; ++r)
       for (int c = 0; c < nv; ++c) Gk[r * nv + c] = Hr[r * hz + nu + c];
-    chol_solve(Luu, nu, MAXJ, Gk, nv, nv);
+    chol_solve<NU, NX ? NX + 1 : 0>(Luu, nu, MAXJ, Gk, nv, nv);
     bool boxed = false;
     if (limit) {
       for (int i = 0; i < nu && !boxed; ++i) {
@@ -702,6 +738,38 @@ int bk_backward(int N, int nx, int nu, const double* F, const double* L, const d
   }
   delete[] V; delete[] VF; delete[] Hr; delete[] HP; delete[] P;
   return status;
+}
+
+}  // namespace
+
+extern "C" {
+
+// sizes the Python side checks against
+int bk_abi(void) { return 1; }
+
+// a (m x n) and, with a_x / a_tau non-null, the derivatives (m x n x 2n, m x n x n) at m points
+int bk_aba(const double* chain, int nj, int m, const double* q, const double* v, const double* tau,
+           double* a, double* a_x, double* a_tau) {
+  return nj == 4 ? aba_impl<4>(chain, nj, m, q, v, tau, a, a_x, a_tau) : aba_impl<0>(chain, nj, m, q, v, tau, a, a_x, a_tau);
+}
+
+int bk_rollout(const double* chain, int nj, int N, const double* x0, const double* offset, const double* gain,
+               const double* control_map, const double* limit, const double* motor_map, const double* motor_inv,
+               const double* H, int hz, double h, double* xs, double* us) {
+  return (nj == 4 ? rollout_impl<4> : rollout_impl<0>)(chain, nj, N, x0, offset, gain, control_map, limit, motor_map,
+                                                        motor_inv, H, hz, h, xs, us);
+}
+
+int bk_derivatives(const double* chain, int nj, int N, const double* xs, const double* us,
+                   const double* control_map, double h, double* AB) {
+  return (nj == 4 ? derivatives_impl<4> : derivatives_impl<0>)(chain, nj, N, xs, us, control_map, h, AB);
+}
+
+int bk_backward(int N, int nx, int nu, const double* F, const double* L, const double* Vn, double reg,
+                const double* limit, const double* z_nom, const double* motor_map, const double* motor_inv,
+                double* G, double* Hs) {
+  return (nx == 8 && nu == 4 ? backward_impl<8, 4> : backward_impl<0, 0>)(N, nx, nu, F, L, Vn, reg, limit, z_nom,
+                                                                          motor_map, motor_inv, G, Hs);
 }
 
 int bk_box_qp(const double* P, const double* q, const double* lo, const double* hi, int n, double* w, int* clamped) {

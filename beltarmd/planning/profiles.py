@@ -72,7 +72,8 @@ WARM_RADIUS_RAD = 0.3             # an earlier goal this close (both ends, every
 REPEAT_RAD = 1e-9                  # ... and one this close is the same goal: its solution is used as it is
 MEMORY_SIZE = 64                   # solutions remembered per knot count, torque box and loss weight
 SEARCH_FRACTION = 0.5              # time profile: the bisection's solves end within this share of the budget
-SEARCH_S = 0.1                     # ... and within this long (s) of the goal's receipt: a time plan in ~0.1 s
+SEARCH_S = 0.07                    # ... and within this long (s) of the goal's receipt (the hops, correction and reply
+                                   # follow): a time plan within 0.1 s (offline: durations 0.35 x smooth, 0.34 at 0.1 s)
 SEARCH_STEPS = 3                   # time profile: bisection steps below the quintic's duration at most
 LONGER_FACTORS = (1.25, 1.5, 2.0)  # ... and where it is not feasible, these multiples of it tried first
 COARSE_MIN_KNOTS = 8               # a quintic start with at least this many knots (an even number) goes coarse first

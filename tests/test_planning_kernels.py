@@ -120,3 +120,25 @@ def test_the_paper_solve_is_the_python_solve(planning_arm, space, monkeypatch):
     assert compiled.iterations == python.iterations
     assert compiled.cost == pytest.approx(python.cost, rel=1e-9)
     np.testing.assert_allclose(compiled.xs, python.xs, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("loss_weight", [0.0, 10.0])
+def test_the_goal_cost_is_the_python_cost(config, loss_weight):
+    """The goal planner's cost (braking loss, joint-range penalty) compiled: J and every stage matrix as
+    the Python terms give them, inside and outside the joint ranges, braking and driving."""
+    from dataclasses import replace
+    from beltarmd.planning.profiles import goal_planner
+    from beltarmd.planning.problem import Task
+    planner = goal_planner(config)
+    task = Task(np.zeros(4), np.full(4, 0.3), 0.8, planner.knot_s)
+    cost = planner._cost(task, loss_weight)
+    assert cost.compiled and cost._limits
+    rng = np.random.default_rng(5)
+    xs = rng.normal(0.0, 2.0, (task.n_intervals + 1, 8))
+    xs[::3, :4] = 1.5 * planner.upper                       # beyond the range's upper end at every third knot
+    us = rng.normal(0.0, 3.0, (task.n_intervals, 4))
+    reference = replace(cost, compiled=False)
+    J, L = cost.total(xs, us), cost.stage_matrices(xs, us)
+    assert J == pytest.approx(reference.total(xs, us), rel=1e-13)
+    np.testing.assert_allclose(L, reference.stage_matrices(xs, us), rtol=1e-12, atol=1e-12 * np.abs(L).max())
+    assert np.abs(L[:, :12, :12] - np.swapaxes(L[:, :12, :12], 1, 2)).max() == 0.0

@@ -17,6 +17,7 @@
 //   bk_derivatives  [A B] of every RK4 step (the chain rule through the four stages)
 //   bk_backward     the Riccati backward pass on stacked stage models, with the box-constrained policy
 //   bk_box_qp       the 4-variable box QP of both (exact: the active set by enumeration)
+//   bk_loss_cost    the goal planner's cost (cost.MotorLossCost) and its stage matrices
 // No Python objects are touched: the module init exists only so that setuptools builds it as an extension.
 #include <Python.h>
 
@@ -740,6 +741,75 @@ int backward_impl(int N, int nx_, int nu_, const double* F, const double* L, con
   return status;
 }
 
+// The goal planner's running and terminal cost (cost.MotorLossCost, the reference): J and, with L non-null,
+// the stage matrices L (N x hz x hz over [du, dx, 1], hz = 3 nj + 1): the quadratic's diagonal, the joint
+// range's one-sided penalty (lower null: none), the braking loss's Gauss-Newton Hessian and the gradients.
+int loss_cost(int nj, int N, const double* xs, const double* us, const double* x_goal, const double* Q,
+              const double* R, const double* Qf, double dt, const double* lower, const double* upper,
+              double limit_weight, const double* S, double loss_weight, double eps, double* J, double* L) {
+  const int nq = nj, nx = 2 * nj, nu = nj, hz = nu + nx + 1;
+  if (nj < 1 || nj > MAXJ) return -1;
+  const double eps2 = eps * eps;
+  double quad = 0.0, control = 0.0, limits = 0.0, loss = 0.0;
+  for (int k = 0; k < N; ++k) {
+    const double* x = xs + static_cast<long>(k) * nx;
+    const double* u = us + static_cast<long>(k) * nu;
+    double e[2 * MAXJ], excess[MAXJ], mu_dot[MAXJ], p[MAXJ], d1[MAXJ], d2[MAXJ];
+    for (int i = 0; i < nx; ++i) { e[i] = x[i] - x_goal[i]; quad += e[i] * Q[i] * e[i]; }
+    for (int i = 0; i < nu; ++i) control += u[i] * R[i] * u[i];
+    for (int i = 0; i < nq; ++i) {
+      double q = x[i];
+      excess[i] = lower ? q - (q < lower[i] ? lower[i] : (q > upper[i] ? upper[i] : q)) : 0.0;
+      limits += excess[i] * excess[i];
+    }
+    for (int j = 0; j < nu; ++j) {
+      double m = 0.0;
+      for (int i = 0; i < nq; ++i) m += S[j * nq + i] * x[nq + i];
+      mu_dot[j] = m;
+      p[j] = u[j] * m;
+      double root = std::sqrt(p[j] * p[j] + eps2);
+      loss += 0.5 * (root - p[j]);
+      d1[j] = dt * loss_weight * 0.5 * (p[j] / root - 1.0);
+      d2[j] = dt * loss_weight * 0.5 * eps2 / (root * root * root);
+    }
+    if (!L) continue;
+    double* Lk = L + static_cast<long>(k) * hz * hz;
+    std::memset(Lk, 0, sizeof(double) * hz * hz);
+    double g[3 * MAXJ];                       // [l_u, l_x]
+    for (int j = 0; j < nu; ++j) { Lk[j * hz + j] = dt * R[j]; g[j] = dt * u[j] * R[j] + d1[j] * mu_dot[j]; }
+    for (int i = 0; i < nx; ++i) {
+      double curvature = dt * Q[i], grad = dt * e[i] * Q[i];
+      if (i < nq && limit_weight > 0.0) {
+        grad += dt * limit_weight * excess[i];
+        if (excess[i] != 0.0) curvature += dt * limit_weight;
+      }
+      if (i >= nq)
+        for (int j = 0; j < nu; ++j) grad += d1[j] * u[j] * S[j * nq + (i - nq)];
+      Lk[(nu + i) * hz + nu + i] = curvature;
+      g[nu + i] = grad;
+    }
+    // d2_j grad p_j grad p_j^T: grad p_j = mu_dot_j at u_j, u_j S[j, i] at v_i
+    for (int j = 0; j < nu; ++j) {
+      if (d2[j] == 0.0) continue;
+      double gp[3 * MAXJ] = {0.0};
+      gp[j] = mu_dot[j];
+      for (int i = 0; i < nq; ++i) gp[nu + nq + i] = u[j] * S[j * nq + i];
+      for (int a = 0; a < nu + nx; ++a) {
+        if (gp[a] == 0.0) continue;
+        for (int b = 0; b < nu + nx; ++b) Lk[a * hz + b] += d2[j] * (gp[a] * gp[b]);   // symmetric to the bit
+      }
+    }
+    for (int a = 0; a < nu + nx; ++a) { Lk[a * hz + hz - 1] = g[a]; Lk[(hz - 1) * hz + a] = g[a]; }
+  }
+  const double* xn = xs + static_cast<long>(N) * nx;
+  double terminal = 0.0;
+  for (int i = 0; i < nx; ++i) { double e = xn[i] - x_goal[i]; terminal += e * (Qf[i] * e); }
+  double running = 0.5 * dt * (quad + control);
+  if (lower && limit_weight > 0.0) running += 0.5 * dt * limit_weight * limits;
+  *J = running + 0.5 * terminal + dt * loss_weight * loss;
+  return 0;
+}
+
 }  // namespace
 
 extern "C" {
@@ -770,6 +840,12 @@ int bk_backward(int N, int nx, int nu, const double* F, const double* L, const d
                 double* G, double* Hs) {
   return (nx == 8 && nu == 4 ? backward_impl<8, 4> : backward_impl<0, 0>)(N, nx, nu, F, L, Vn, reg, limit, z_nom,
                                                                           motor_map, motor_inv, G, Hs);
+}
+
+int bk_loss_cost(int nj, int N, const double* xs, const double* us, const double* x_goal, const double* Q,
+                 const double* R, const double* Qf, double dt, const double* lower, const double* upper,
+                 double limit_weight, const double* S, double loss_weight, double eps, double* J, double* L) {
+  return loss_cost(nj, N, xs, us, x_goal, Q, R, Qf, dt, lower, upper, limit_weight, S, loss_weight, eps, J, L);
 }
 
 int bk_box_qp(const double* P, const double* q, const double* lo, const double* hi, int n, double* w, int* clamped) {

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
+
 # The paper's weights per control space (docs/paper-data.md, "The trajectory experiment").
 PAPER_WEIGHTS = {
     "joint": {"Q": [0.1] * 8, "R": [0.1, 0.1, 0.1, 500.0],
@@ -78,6 +80,23 @@ class QuadraticCost:
     def terminal_gradient(self, x_n: np.ndarray) -> np.ndarray:
         return self.Qf * (x_n - self.x_goal)
 
+    def stage_matrices(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """L (N, nz, nz) over [du, dx, 1] (nz = nu + nx + 1, :class:`.ilqr.ILQR`'s backward pass):
+        [[l_uu, l_ux, l_u], [l_xu, l_xx, l_x], [l_u^T, l_x^T, 0]], times dt, at the knots k < N."""
+        n, nu = us.shape
+        nx = xs.shape[1]
+        lx, lu = self.running_gradients(xs, us)
+        L = np.zeros((n, nu + nx + 1, nu + nx + 1))
+        idx_u, idx_x = np.arange(nu), np.arange(nu, nu + nx)
+        L[:, idx_u, idx_u] = self.dt * self.R
+        L[:, idx_x, idx_x] = self.running_state_curvature(xs)
+        L[:, :nu, -1] = L[:, -1, :nu] = lu
+        L[:, nu:nu + nx, -1] = L[:, -1, nu:nu + nx] = lx
+        extra = getattr(self, "running_hessians", None)      # a cost beyond the quadratic: [u, x] blocks
+        if extra is not None:                                # (velocity_limits, MotorLossCost)
+            L[:, :nu + nx, :nu + nx] += extra(xs, us)
+        return L
+
 
 @dataclass
 class MotorLossCost(QuadraticCost):
@@ -93,6 +112,14 @@ class MotorLossCost(QuadraticCost):
     S: np.ndarray = None                 # structure matrix (mu = S theta)
     loss_weight: float = 0.0             # w, per J of loss (the cost's unit: Nm^2 s)
     loss_epsilon_W: float = 5.0          # eps (W): where phi bends (1 W: slower convergence, no better)
+    compiled: bool = kernels.available()  # total and stage_matrices by the kernel (False: the Python below)
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.S = np.ascontiguousarray(self.S, dtype=float)
+        if self._limits:
+            self.joint_lower, self.joint_upper = (np.ascontiguousarray(x, dtype=float)
+                                                  for x in (self.joint_lower, self.joint_upper))
 
     def _power(self, xs, us):
         mu_dot = xs[:-1, 4:] @ self.S.T                    # (N, 4)
@@ -103,8 +130,15 @@ class MotorLossCost(QuadraticCost):
         return 0.5 * (root - p), 0.5 * (p / root - 1.0), 0.5 * self.loss_epsilon_W ** 2 / root ** 3
 
     def total(self, xs, us) -> float:
+        if self.compiled:
+            return kernels.loss_cost(self, xs, us)[0]
         p, _ = self._power(xs, us)
         return super().total(xs, us) + self.dt * self.loss_weight * float(self._phi(p)[0].sum())
+
+    def stage_matrices(self, xs, us) -> np.ndarray:
+        if self.compiled:
+            return kernels.loss_cost(self, xs, us, matrices=True)[1]
+        return super().stage_matrices(xs, us)
 
     def running_gradients(self, xs, us):
         lx, lu = super().running_gradients(xs, us)

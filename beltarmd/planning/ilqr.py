@@ -21,10 +21,10 @@ R_44, and stall the line search), so every control of the result satisfies the l
 One solver for every problem of the package: the arm's rigid RK4 steps (:class:`ArmSteps`, the goal
 planner and ``beltarm plan``) and the compliant arm with the command delay (``belt_lqr.BeltSteps``, the
 belt-aware tracking gains) are both *steps* objects (``nx``, ``nu``, ``motor_map``, ``rollout``,
-``derivatives``), the costs give the stage matrices (``stage_matrices``, else the diagonal quadratic's
-pieces). The per-knot loops run compiled when :mod:`.kernels` applies (the rollout, the RK4
-derivatives, the backward pass with its box policy; the same algebra as the Python loops here, which
-stay as the reference and the fallback).
+``derivatives``), the costs give the stage matrices (``stage_matrices``). The per-knot loops run compiled
+when :mod:`.kernels` applies (the rollout, the RK4 derivatives, the backward pass with its box policy, the
+goal planner's cost; the same algebra as the Python loops here and in :mod:`.cost`, which stay as the
+reference and the fallback).
 """
 from __future__ import annotations
 
@@ -186,20 +186,7 @@ class ILQR:
         F[:, :nx, :nu] = AB[:, :, nx:]
         F[:, :nx, nu:nu + nx] = AB[:, :, :nx]
         F[:, nx, nz - 1] = 1.0
-        stage = getattr(self.cost, "stage_matrices", None)     # a cost with full matrices (belt_lqr)
-        if stage is not None:
-            return F, stage(xs, us)
-        lx, lu = self.cost.running_gradients(xs, us)
-        L = np.zeros((n, nz, nz))
-        idx_u, idx_x = np.arange(nu), np.arange(nu, nu + nx)
-        L[:, idx_u, idx_u] = self.cost.dt * self.cost.R
-        L[:, idx_x, idx_x] = self.cost.running_state_curvature(xs)
-        L[:, :nu, -1] = L[:, -1, :nu] = lu
-        L[:, nu:nu + nx, -1] = L[:, -1, nu:nu + nx] = lx
-        extra = getattr(self.cost, "running_hessians", None)   # a cost beyond the quadratic: [u, x] blocks
-        if extra is not None:                                  # (velocity_limits, MotorLossCost)
-            L[:, :nu + nx, :nu + nx] += extra(xs, us)
-        return F, L
+        return F, self.cost.stage_matrices(xs, us)
 
     def _terminal_value(self, x_n):
         terminal = getattr(self.cost, "terminal_value", None)

@@ -41,7 +41,8 @@ def _load():
     lib.bk_derivatives.argtypes = [p, i, i, p, p, p, d, p]
     lib.bk_backward.argtypes = [i, i, i, p, p, p, d, p, p, p, p, p, p]
     lib.bk_box_qp.argtypes = [p, p, p, p, i, p, p]
-    for f in (lib.bk_aba, lib.bk_rollout, lib.bk_derivatives, lib.bk_backward, lib.bk_box_qp):
+    lib.bk_loss_cost.argtypes = [i, i, p, p, p, p, p, p, d, p, p, d, p, d, d, p, p]
+    for f in (lib.bk_aba, lib.bk_rollout, lib.bk_derivatives, lib.bk_backward, lib.bk_box_qp, lib.bk_loss_cost):
         f.restype = ctypes.c_int
     return lib
 
@@ -163,3 +164,21 @@ def box_qp(P, q, lo, hi):
     if rc:
         raise ValueError("kernels: box QP without a KKT point (P not positive definite?)")
     return w, clamped.astype(bool)
+
+
+def loss_cost(cost, xs, us, matrices: bool = False):
+    """(J, L (N, 3n+1, 3n+1) or None) of a :class:`.cost.MotorLossCost` (its ``total`` and
+    ``stage_matrices``, the Python reference)."""
+    xs, us = _c(xs), _c(us)
+    n, nu = us.shape
+    hz = nu + xs.shape[1] + 1
+    L = np.empty((n, hz, hz)) if matrices else None
+    J = np.empty(1)
+    limits = cost._limits
+    rc = _LIB.bk_loss_cost(nu, n, _ptr(xs), _ptr(us), _ptr(cost.x_goal), _ptr(cost.Q), _ptr(cost.R), _ptr(cost.Qf),
+                           float(cost.dt), _ptr(cost.joint_lower if limits else None),
+                           _ptr(cost.joint_upper if limits else None), float(cost.limit_weight if limits else 0.0),
+                           _ptr(cost.S), float(cost.loss_weight), float(cost.loss_epsilon_W), _ptr(J), _ptr(L))
+    if rc:
+        raise ValueError(f"kernels: the loss cost refused its sizes ({nu} joints)")
+    return float(J[0]), L

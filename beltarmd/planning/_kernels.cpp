@@ -4,8 +4,8 @@
 // flat arrays taken from the Pinocchio model (kernels.chain_of): per joint its placement in the parent's
 // frame, its axis, its body's spatial inertia (mass, centre of mass, rotational inertia at the centre of
 // mass) and its armature; gravity. The dynamics follow Pinocchio's conventions (spatial vectors
-// [linear; angular] in each joint's frame): RNEA, the joint-space inertia by RNEA with unit
-// accelerations, a = M^-1 (tau - b); the derivatives of a by the implicit function theorem,
+// [linear; angular] in each joint's frame): RNEA, the joint-space inertia by the composite rigid bodies
+// (CRBA), a = M^-1 (tau - b); the derivatives of a by the implicit function theorem,
 // da/d[q, v] = -M^-1 dRNEA(q, v, a)/d[q, v], the RNEA differentiated by forward-mode dual numbers (exact,
 // as Pinocchio's computeABADerivatives; each joint's rotation carries its one partial, dR_i/dq_i),
 // da/dtau = M^-1. The arm's 4 joints are a compile-time size (every loop over the joints unrolled); other
@@ -176,22 +176,19 @@ template <int N> inline void rot(const RotDq& R, const Dual<N>* x, Dual<N>* y) {
   for (int r = 0; r < 3; ++r) y[r].d[R.i] += R.dR[3 * r] * x[0].v + R.dR[3 * r + 1] * x[1].v + R.dR[3 * r + 2] * x[2].v;
 }
 
-// RNEA: tau = M(q) a + C(q, v) v + g(q) (+ armature a); velocity and gravity terms only when asked.
-// ``first``: the accelerations of joints before it are zero (and so are their velocities: no velocity
-// terms), used for the columns of M.
+// RNEA: tau = M(q) a + C(q, v) v + g(q) (+ armature a)
 template <int NJ, class T, class PoseT>
-void rnea(const Chain& ch, const PoseT& P, const T* v, const T* a, bool with_velocity, bool with_gravity,
-          T* tau, int first = 0) {
+void rnea(const Chain& ch, const PoseT& P, const T* v, const T* a, T* tau) {
   const int n = joints<NJ>(ch);
   T vl[MAXJ][3], w[MAXJ][3], al[MAXJ][3], aw[MAXJ][3], f[MAXJ][3], m[MAXJ][3];
   T pv[3] = {0.0, 0.0, 0.0}, pw[3] = {0.0, 0.0, 0.0}, pal[3], paw[3] = {0.0, 0.0, 0.0};
-  for (int k = 0; k < 3; ++k) pal[k] = with_gravity ? T(-ch.gravity[k]) : T(0.0);
-  for (int i = first; i < n; ++i) {
+  for (int k = 0; k < 3; ++k) pal[k] = T(-ch.gravity[k]);
+  for (int i = 0; i < n; ++i) {
     const Joint& J = ch.j[i];
     const auto R = rotation_of(P, i);
     T t[3];
     // inverse action of liMi = (R, p) on the parent's motion: w' = R^T w, v' = R^T (v - p x w)
-    if (with_velocity) {
+    {
       T pxw[3]; const double* pc = J.p;
       cross(pc, pw, pxw);
       for (int k = 0; k < 3; ++k) t[k] = pv[k] - pxw[k];
@@ -206,7 +203,7 @@ void rnea(const Chain& ch, const PoseT& P, const T* v, const T* a, bool with_vel
       rot_t(R, t, al[i]);
       rot_t(R, paw, aw[i]);
       for (int k = 0; k < 3; ++k) aw[i][k] += J.axis[k] * a[i];
-      if (with_velocity) {   // + v_i x (S qd): (v x s, w x s), s = axis qd
+      {   // + v_i x (S qd): (v x s, w x s), s = axis qd
         T s[3] = {J.axis[0] * v[i], J.axis[1] * v[i], J.axis[2] * v[i]}, r1[3], r2[3];
         cross(vl[i], s, r1); cross(w[i], s, r2);
         for (int k = 0; k < 3; ++k) { al[i][k] += r1[k]; aw[i][k] += r2[k]; }
@@ -221,7 +218,7 @@ void rnea(const Chain& ch, const PoseT& P, const T* v, const T* a, bool with_vel
       T cxf[3]; cross(c, f[i], cxf);
       for (int k = 0; k < 3; ++k) m[i][k] = Iw[k] + cxf[k];
     }
-    if (with_velocity) {
+    {   // + v x* (I v)
       T hf[3], hm[3], cxw[3];
       cross(c, w[i], cxw);
       for (int k = 0; k < 3; ++k) hf[k] = J.mass * (vl[i][k] - cxw[k]);
@@ -236,17 +233,16 @@ void rnea(const Chain& ch, const PoseT& P, const T* v, const T* a, bool with_vel
     }
     for (int k = 0; k < 3; ++k) { pal[k] = al[i][k]; paw[k] = aw[i][k]; }
   }
-  for (int i = n - 1; i >= first; --i) {
+  for (int i = n - 1; i >= 0; --i) {
     const Joint& J = ch.j[i];
     tau[i] = J.axis[0] * m[i][0] + J.axis[1] * m[i][1] + J.axis[2] * m[i][2] + J.armature * a[i];
-    if (i > first) {   // the parent's force += liMi . f: f' = R f, n' = R n + p x f'
+    if (i > 0) {   // the parent's force += liMi . f: f' = R f, n' = R n + p x f'
       const auto R = rotation_of(P, i);
       T fr[3], nr[3], pxf[3]; const double* pc = J.p;
       rot(R, f[i], fr); rot(R, m[i], nr); cross(pc, fr, pxf);
       for (int k = 0; k < 3; ++k) { f[i - 1][k] += fr[k]; m[i - 1][k] += nr[k] + pxf[k]; }
     }
   }
-  for (int i = 0; i < first; ++i) tau[i] = 0.0;   // not needed by the callers (M's lower rows)
 }
 
 // ------------------------------------------------------------------ small dense linear algebra
@@ -295,19 +291,58 @@ struct Dyn {
   Pose<double> P;
 };
 
-// joint-space inertia at the pose in d->P, factorised; false if not SPD
+// joint-space inertia at the pose in d->P by the composite rigid bodies (CRBA), factorised; false if not SPD.
+// A composite inertia about a joint's origin, in its frame: mass m, first moment h = m c, rotational
+// inertia I about the origin (force of a motion (v, w): f = m v - h x w, n = I w + h x v).
 template <int NJ>
 bool mass_matrix(Dyn* d) {
   const Chain& ch = *d->ch;
   const int n = joints<NJ>(ch);
-  double e[MAXJ], col[MAXJ], zero[MAXJ] = {0.0};
-  for (int j = 0; j < n; ++j) {
-    for (int i = 0; i < n; ++i) e[i] = (i == j) ? 1.0 : 0.0;
-    rnea<NJ, double>(ch, d->P, zero, e, false, false, col, j);   // joints before j stay at rest
-    for (int i = 0; i < n; ++i) d->M[i * MAXJ + j] = col[i];
+  double m[MAXJ], h[MAXJ][3], I[MAXJ][9];
+  for (int i = n - 1; i >= 0; --i) {
+    const Joint& J = ch.j[i];
+    const double* c = J.c;
+    const double cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2];
+    m[i] = J.mass;
+    for (int k = 0; k < 3; ++k) h[i][k] = J.mass * c[k];
+    for (int r = 0; r < 3; ++r)          // I_c - m [c]x^2 = I_c + m (|c|^2 1 - c c^T)
+      for (int k = 0; k < 3; ++k) I[i][3 * r + k] = J.I[3 * r + k] + J.mass * ((r == k ? cc : 0.0) - c[r] * c[k]);
+    if (i + 1 == n) continue;
+    // + the composite of i+1 .. n-1 seen from joint i: liMi = (R, p) of joint i+1
+    const double* R = d->P.R[i + 1];
+    const double* p = ch.j[i + 1].p;
+    const double mc = m[i + 1];
+    double hr[3], RI[9];
+    rot(R, h[i + 1], hr);
+    for (int r = 0; r < 3; ++r)
+      for (int k = 0; k < 3; ++k)
+        RI[3 * r + k] = R[3 * r] * I[i + 1][k] + R[3 * r + 1] * I[i + 1][3 + k] + R[3 * r + 2] * I[i + 1][6 + k];
+    const double hp = hr[0] * p[0] + hr[1] * p[1] + hr[2] * p[2], pp = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+    for (int r = 0; r < 3; ++r)          // R I R^T - (p hr^T + hr p^T - 2 (hr.p) 1) + m (|p|^2 1 - p p^T)
+      for (int k = 0; k < 3; ++k) {
+        double rir = RI[3 * r] * R[3 * k] + RI[3 * r + 1] * R[3 * k + 1] + RI[3 * r + 2] * R[3 * k + 2];
+        double diag = r == k ? 2.0 * hp + mc * pp : 0.0;
+        I[i][3 * r + k] += rir - p[r] * hr[k] - hr[r] * p[k] + diag - mc * p[r] * p[k];
+      }
+    m[i] += mc;
+    for (int k = 0; k < 3; ++k) h[i][k] += hr[k] + mc * p[k];
   }
-  for (int i = 0; i < n; ++i)                     // symmetric by construction up to rounding: use the lower half
-    for (int j = 0; j < i; ++j) d->M[j * MAXJ + i] = d->M[i * MAXJ + j];
+  for (int i = 0; i < n; ++i) {
+    // the force of composite i under its joint's unit motion (0, a), carried down the chain
+    const double* a = ch.j[i].axis;
+    double f[3], nv[3];
+    cross(a, h[i], f);                   // f = -h x a = a x h
+    for (int r = 0; r < 3; ++r) nv[r] = I[i][3 * r] * a[0] + I[i][3 * r + 1] * a[1] + I[i][3 * r + 2] * a[2];
+    d->M[i * MAXJ + i] = a[0] * nv[0] + a[1] * nv[1] + a[2] * nv[2] + ch.j[i].armature;
+    for (int j = i - 1; j >= 0; --j) {   // to joint j's frame: f' = R f, n' = R n + p x f'
+      const double* R = d->P.R[j + 1];
+      double fr[3], nr[3], pxf[3];
+      rot(R, f, fr); rot(R, nv, nr); cross(ch.j[j + 1].p, fr, pxf);
+      for (int k = 0; k < 3; ++k) { f[k] = fr[k]; nv[k] = nr[k] + pxf[k]; }
+      const double* aj = ch.j[j].axis;
+      d->M[i * MAXJ + j] = d->M[j * MAXJ + i] = aj[0] * nv[0] + aj[1] * nv[1] + aj[2] * nv[2];
+    }
+  }
   std::memcpy(d->L, d->M, sizeof(d->M));
   return cholesky<NJ>(d->L, n, MAXJ);
 }
@@ -320,7 +355,7 @@ bool acceleration(Dyn* d, const double* q, const double* v, const double* tau, d
   pose_of<NJ>(ch, q, &d->P);
   if (!mass_matrix<NJ>(d)) return false;
   double zero[MAXJ] = {0.0}, b[MAXJ];
-  rnea<NJ, double>(ch, d->P, v, zero, true, true, b, 0);
+  rnea<NJ, double>(ch, d->P, v, zero, b);
   for (int i = 0; i < n; ++i) a[i] = tau[i] - b[i];
   chol_solve<NJ, 1>(d->L, n, MAXJ, a, 1, 1);
   return true;
@@ -340,7 +375,7 @@ bool acceleration_derivatives(Dyn* d, const double* q, const double* v, const do
   }
   PoseDq P;
   pose_dq_of<NJ>(ch, q, &P);
-  rnea<NJ, Dual<N>>(ch, P, vd, ad, true, true, td, 0);
+  rnea<NJ, Dual<N>>(ch, P, vd, ad, td);
   // a_x = -M^-1 dtau/dx
   for (int i = 0; i < n; ++i)
     for (int k = 0; k < 2 * n; ++k) a_x[i * 2 * n + k] = -td[i].d[k];

@@ -1,10 +1,10 @@
 """The iLQR's compiled inner loops (``_kernels.cpp``), and when they apply.
 
-The C++ extension (built by pip with the package: setup.py) holds the per-knot loops that dominated a
-solve in Python (offline, 8 goals: rollouts 54 %, RK4 derivatives 23 %, backward pass 13 %): the forward
-pass (RK4 with zero-order hold over all knots, the feedback law and the motor box), the RK4 step's
-derivatives and the Riccati backward pass with the box-constrained policy, one call each per iteration.
-Its dynamics are a serial chain of revolute joints written for it (RNEA, M by unit accelerations,
+The C++ extension (built by pip with the package: setup.py) holds the per-knot loops of a solve: the
+forward pass (RK4 with zero-order hold over all knots, the feedback law and the motor box), the RK4 step's
+derivatives, the Riccati backward pass with the box-constrained policy and the goal planner's cost with its
+stage matrices, one call each per iteration (or line-search step).
+Its dynamics are a serial chain of revolute joints written for it (RNEA, M by CRBA,
 a = M^-1 (tau - b), derivatives by dual numbers through the RNEA), checked against Pinocchio's ABA and
 its derivatives (tests/test_planning_kernels.py, the paper task's rollout within 1e-9). It is used when
 the extension is importable and the model is such a chain (Pinocchio's RX / RY / RZ / RevoluteUnaligned,

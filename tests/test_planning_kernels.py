@@ -142,3 +142,16 @@ def test_the_goal_cost_is_the_python_cost(config, loss_weight):
     assert J == pytest.approx(reference.total(xs, us), rel=1e-13)
     np.testing.assert_allclose(L, reference.stage_matrices(xs, us), rtol=1e-12, atol=1e-12 * np.abs(L).max())
     assert np.abs(L[:, :12, :12] - np.swapaxes(L[:, :12, :12], 1, 2)).max() == 0.0
+
+
+def test_the_goal_cost_refuses_sizes_it_would_read_past(config):
+    from dataclasses import replace
+    from beltarmd.planning.profiles import goal_planner
+    from beltarmd.planning.problem import Task
+    planner = goal_planner(config)
+    cost = planner._cost(Task(np.zeros(4), np.full(4, 0.3), 0.8, planner.knot_s), 10.0)
+    xs, us = np.zeros((51, 8)), np.zeros((50, 4))
+    with pytest.raises(ValueError, match=r"S \(3, 4\)"):
+        replace(cost, S=cost.S[:3]).total(xs, us)
+    with pytest.raises(ValueError, match="xs"):
+        cost.total(xs[:, :6], us)

@@ -171,10 +171,18 @@ def loss_cost(cost, xs, us, matrices: bool = False):
     ``stage_matrices``, the Python reference)."""
     xs, us = _c(xs), _c(us)
     n, nu = us.shape
-    hz = nu + xs.shape[1] + 1
+    nx = xs.shape[1]
+    limits = cost._limits
+    sizes = {"xs": (xs.shape, (n + 1, 2 * nu)), "x_goal": (cost.x_goal.shape, (nx,)), "Q": (cost.Q.shape, (nx,)),
+             "Qf": (cost.Qf.shape, (nx,)), "R": (cost.R.shape, (nu,)), "S": (np.shape(cost.S), (nu, nu))}
+    if limits:
+        sizes.update(joint_lower=(cost.joint_lower.shape, (nu,)), joint_upper=(cost.joint_upper.shape, (nu,)))
+    wrong = [f"{k} {got} (not {want})" for k, (got, want) in sizes.items() if got != want]
+    if wrong:            # the kernel reads these sizes: refused here, never read past an array
+        raise ValueError("kernels: the loss cost's sizes do not fit: " + ", ".join(wrong))
+    hz = nu + nx + 1
     L = np.empty((n, hz, hz)) if matrices else None
     J = np.empty(1)
-    limits = cost._limits
     rc = _LIB.bk_loss_cost(nu, n, _ptr(xs), _ptr(us), _ptr(cost.x_goal), _ptr(cost.Q), _ptr(cost.R), _ptr(cost.Qf),
                            float(cost.dt), _ptr(cost.joint_lower if limits else None),
                            _ptr(cost.joint_upper if limits else None), float(cost.limit_weight if limits else 0.0),

@@ -155,3 +155,17 @@ def test_the_goal_cost_refuses_sizes_it_would_read_past(config):
         replace(cost, S=cost.S[:3]).total(xs, us)
     with pytest.raises(ValueError, match="xs"):
         cost.total(xs[:, :6], us)
+
+
+def test_the_goal_cost_falls_back_to_python_where_the_kernels_are_off(config, monkeypatch):
+    """The benches' --python-kernels (and a build without the extension): the same J by the Python terms."""
+    from beltarmd.planning.profiles import goal_planner
+    from beltarmd.planning.problem import Task
+    planner = goal_planner(config)
+    cost = planner._cost(Task(np.zeros(4), np.full(4, 0.3), 0.8, planner.knot_s), 10.0)
+    rng = np.random.default_rng(2)
+    xs, us = rng.normal(size=(51, 8)), rng.normal(size=(50, 4))
+    compiled = cost.total(xs, us)
+    monkeypatch.setattr(kernels, "_LIB", None)
+    assert cost.total(xs, us) == pytest.approx(compiled, rel=1e-13)
+    assert cost.stage_matrices(xs, us).shape == (50, 13, 13)

@@ -112,7 +112,8 @@ class MotorLossCost(QuadraticCost):
     S: np.ndarray = None                 # structure matrix (mu = S theta)
     loss_weight: float = 0.0             # w, per J of loss (the cost's unit: Nm^2 s)
     loss_epsilon_W: float = 5.0          # eps (W): where phi bends (1 W: slower convergence, no better)
-    compiled: bool = kernels.available()  # total and stage_matrices by the kernel (False: the Python below)
+    compiled: bool = True                # total and stage_matrices by the kernel where it is built (False: the
+                                         # Python below, the reference)
 
     def __post_init__(self):
         super().__post_init__()
@@ -130,13 +131,13 @@ class MotorLossCost(QuadraticCost):
         return 0.5 * (root - p), 0.5 * (p / root - 1.0), 0.5 * self.loss_epsilon_W ** 2 / root ** 3
 
     def total(self, xs, us) -> float:
-        if self.compiled:
+        if self.compiled and kernels.available():
             return kernels.loss_cost(self, xs, us)[0]
         p, _ = self._power(xs, us)
         return super().total(xs, us) + self.dt * self.loss_weight * float(self._phi(p)[0].sum())
 
     def stage_matrices(self, xs, us) -> np.ndarray:
-        if self.compiled:
+        if self.compiled and kernels.available():
             return kernels.loss_cost(self, xs, us, matrices=True)[1]
         return super().stage_matrices(xs, us)
 

@@ -122,16 +122,27 @@ def test_the_paper_solve_is_the_python_solve(planning_arm, space, monkeypatch):
     np.testing.assert_allclose(compiled.xs, python.xs, rtol=0, atol=1e-6)
 
 
+
+@pytest.fixture(scope="module")
+def goal_planner_of(config):
+    from beltarmd.planning.profiles import goal_planner
+    return goal_planner(config)
+
+
+def _goal_cost(planner, loss_weight: float):
+    """(task, cost): the goal planner's cost of a 0.8 s goal from 0 to 0.3 rad on every joint."""
+    from beltarmd.planning.problem import Task
+    task = Task(np.zeros(4), np.full(4, 0.3), 0.8, planner.knot_s)
+    return task, planner._cost(task, loss_weight)
+
+
 @pytest.mark.parametrize("loss_weight", [0.0, 10.0])
-def test_the_goal_cost_is_the_python_cost(config, loss_weight):
+def test_the_goal_cost_is_the_python_cost(goal_planner_of, loss_weight):
     """The goal planner's cost (braking loss, joint-range penalty) compiled: J and every stage matrix as
     the Python terms give them, inside and outside the joint ranges, braking and driving."""
     from dataclasses import replace
-    from beltarmd.planning.profiles import goal_planner
-    from beltarmd.planning.problem import Task
-    planner = goal_planner(config)
-    task = Task(np.zeros(4), np.full(4, 0.3), 0.8, planner.knot_s)
-    cost = planner._cost(task, loss_weight)
+    planner = goal_planner_of
+    task, cost = _goal_cost(planner, loss_weight)
     assert cost.compiled and cost._limits
     rng = np.random.default_rng(5)
     xs = rng.normal(0.0, 2.0, (task.n_intervals + 1, 8))
@@ -144,12 +155,9 @@ def test_the_goal_cost_is_the_python_cost(config, loss_weight):
     assert np.abs(L[:, :12, :12] - np.swapaxes(L[:, :12, :12], 1, 2)).max() == 0.0
 
 
-def test_the_goal_cost_refuses_sizes_it_would_read_past(config):
+def test_the_goal_cost_refuses_sizes_it_would_read_past(goal_planner_of):
     from dataclasses import replace
-    from beltarmd.planning.profiles import goal_planner
-    from beltarmd.planning.problem import Task
-    planner = goal_planner(config)
-    cost = planner._cost(Task(np.zeros(4), np.full(4, 0.3), 0.8, planner.knot_s), 10.0)
+    _, cost = _goal_cost(goal_planner_of, 10.0)
     xs, us = np.zeros((51, 8)), np.zeros((50, 4))
     with pytest.raises(ValueError, match=r"S \(3, 4\)"):
         replace(cost, S=cost.S[:3]).total(xs, us)
@@ -157,12 +165,9 @@ def test_the_goal_cost_refuses_sizes_it_would_read_past(config):
         cost.total(xs[:, :6], us)
 
 
-def test_the_goal_cost_falls_back_to_python_where_the_kernels_are_off(config, monkeypatch):
+def test_the_goal_cost_falls_back_to_python_where_the_kernels_are_off(goal_planner_of, monkeypatch):
     """The benches' --python-kernels (and a build without the extension): the same J by the Python terms."""
-    from beltarmd.planning.profiles import goal_planner
-    from beltarmd.planning.problem import Task
-    planner = goal_planner(config)
-    cost = planner._cost(Task(np.zeros(4), np.full(4, 0.3), 0.8, planner.knot_s), 10.0)
+    _, cost = _goal_cost(goal_planner_of, 10.0)
     rng = np.random.default_rng(2)
     xs, us = rng.normal(size=(51, 8)), rng.normal(size=(50, 4))
     compiled = cost.total(xs, us)

@@ -142,3 +142,41 @@ def test_a_burst_of_sigterms_still_ends_in_a_safe_stop(tmp_path):
         assert proc.wait(timeout=60) == 0, log.read_text()[-2000:]     # a hang, not a speed, is what fails
         text = log.read_text()
         assert "beltarmd: stopped (safe stop)" in text and "Traceback" not in text, text[-2000:]
+
+
+def test_a_status_from_the_snapshot_is_answered_before_the_next_snapshot_is_asked_for(monkeypatch):
+    """The control process builds the next snapshot (``P``) only after the polled status was answered (its
+    Python then does not share the core with an answer under way), once until that snapshot comes."""
+    import numpy as np
+    from beltarmd.control.record import STATE_DTYPE, STATE_VERSION
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    theirs.setblocking(False)
+    forwarder = Forwarder(ours)
+    state = np.zeros((), STATE_DTYPE)
+    state["version"], state["mode"], state["tick"] = STATE_VERSION, 1, 10
+    forwarder.state = state.tobytes()
+    forwarder.snapshot({"ok": True, "tick": 5, "mode": "HOLD", "faults": []})
+    seen = []
+
+    def respond(text):
+        try:
+            theirs.recv(16)
+            seen.append("P before the answer")
+        except BlockingIOError:
+            seen.append(json.loads(text))
+    forwarder.answer("status", {}, respond)                         # a fresh snapshot: nothing asked
+    monkeypatch.setattr(gateway_module, "STATUS_REFRESH_S", -1.0)   # every snapshot is due for a refresh
+    forwarder.answer("status", {}, respond)
+    assert theirs.recv(16) == b"P"
+    forwarder.answer("status", {}, respond)                         # asked already: not again
+    assert len(seen) == 3 and all(isinstance(s, dict) and s["tick"] == 10 and "snapshot_age_s" in s for s in seen), seen
+    try:
+        extra = theirs.recv(16)
+    except BlockingIOError:
+        extra = None
+    assert extra is None
+    forwarder.snapshot({"ok": True, "tick": 11, "mode": "HOLD", "faults": []})
+    forwarder.answer("status", {}, respond)                         # the next snapshot came: asked again
+    assert theirs.recv(16) == b"P"
+    ours.close()
+    theirs.close()

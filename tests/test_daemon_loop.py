@@ -114,3 +114,12 @@ def test_a_vanished_client_stops_its_motion_and_goals_are_rate_limited(loop):
     assert goal.state == "aborted" and "client c1 is gone" in goal.reason
     t.join(10)
     assert c.mode is Mode.HOLD and abs(loop.bus.q[0] - 1.0) > 0.1    # stopped on the way, holding there
+
+
+def test_each_part_of_the_daemon_runs_its_named_distance_below_the_loop():
+    """The SCHED_FIFO priorities under the loop's: the simulated motors just under it, the control process's
+    other threads, then the gateway process; none where the loop has none, never below 1."""
+    from beltarmd.daemon.realtime import GATEWAY_BELOW_LOOP, HELPERS_BELOW_LOOP, SIM_BELOW_LOOP, below_loop
+    assert [below_loop(80, by) for by in (SIM_BELOW_LOOP, HELPERS_BELOW_LOOP, GATEWAY_BELOW_LOOP)] == [79, 70, 60]
+    assert below_loop(0, GATEWAY_BELOW_LOOP) == 0 and below_loop(1, SIM_BELOW_LOOP) == 0
+    assert below_loop(15, GATEWAY_BELOW_LOOP) == 1

@@ -81,7 +81,7 @@ class Daemon:
         from .gateway import GatewayProcess
         from .planner import PlannerProcess
         from .loop import ControlLoop
-        from .realtime import fifo_for_other_threads, loop_core
+        from .realtime import GATEWAY_BELOW_LOOP, HELPERS_BELOW_LOOP, below_loop, fifo_for_other_threads, loop_core
         from .notify import Notifier
         from .recorder import Recorder
 
@@ -100,7 +100,9 @@ class Daemon:
         self.events = EventLog()
         # first: it starts while the rest is built (imports take seconds under emulation)
         loop_cpu = loop_core(control.cpu) if realtime else None
-        self.gateway = GatewayProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu)
+        priority = control.realtime_priority if realtime else 0
+        self.gateway = GatewayProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu,
+                                      priority=below_loop(priority, GATEWAY_BELOW_LOOP))
         self.planner = PlannerProcess(config, loop_cpu=loop_cpu)
         try:
             if sim:                                   # switched on now, answering once it has booted
@@ -133,9 +135,8 @@ class Daemon:
             self.loop.on_goal_change = self._goal_changed.set
             self._goal_watch = threading.Thread(target=self._watch_goal, name="beltarm-goal", daemon=True)
             self._goal_watch.start()
-            if self.realtime is not None and self.realtime["priority"] > 1:
-                p = self.realtime["priority"]
-                fifo_for_other_threads(max(1, p - 10))
+            if below_loop(priority, HELPERS_BELOW_LOOP):
+                fifo_for_other_threads(below_loop(priority, HELPERS_BELOW_LOOP))
         except BaseException:
             self.close()
             raise
@@ -149,8 +150,8 @@ class Daemon:
         z = config.zenoh
         listen = z.listen if listen is None else listen
         endpoints = listen[:1] if listen else (z.connect if connect is None else connect)
-        # the simulated motors are hardware that answers within microseconds: just under the loop's priority
-        priority = self.realtime["priority"] - 1 if self.realtime is not None and self.realtime["priority"] > 1 else 0
+        from .realtime import SIM_BELOW_LOOP, below_loop
+        priority = below_loop(self.realtime["priority"] if self.realtime is not None else 0, SIM_BELOW_LOOP)
         sim = SimProcess(config, fmu=fmu, connect=endpoints, adapter_latency_us=adapter_latency_us,
                          extra_args=["--realtime-priority", str(priority)])
         try:

@@ -315,32 +315,6 @@ def test_polled_status_comes_from_the_gateways_snapshot_and_stays_true(daemon, c
     assert s["faults"] == [] and s["last_command"]["name"] == "reset" and s["last_command"]["reply"].get("mode") == "DISABLED", s["last_command"]
 
 
-def test_the_gateway_process_answers_ahead_of_planning_and_prepares_runs_behind_it(daemon, client):
-    """Where the loop got SCHED_FIFO, the gateway process's threads run SCHED_FIFO GATEWAY_BELOW_LOOP under
-    it (queries ahead of the planner's nice-10 SCHED_OTHER and any other process on its cores), all but the
-    run preparer's worker (bulk Pinocchio work: SCHED_OTHER)."""
-    from beltarmd.daemon.planner import PLANNER_NICE
-    from beltarmd.daemon.realtime import GATEWAY_BELOW_LOOP, below_loop
-    granted = client.status()["realtime"]
-    if not granted or not granted.get("sched_fifo"):
-        pytest.skip("the daemon was not permitted SCHED_FIFO here")
-    children = subprocess.run(["pgrep", "-P", str(daemon.proc.pid)], capture_output=True, text=True).stdout.split()
-    by_cmd = {open(f"/proc/{p}/cmdline", "rb").read(): int(p) for p in children}
-    (gateway,) = [p for c, p in by_cmd.items() if b"beltarmd.daemon.gateway" in c]
-    (planner,) = [p for c, p in by_cmd.items() if b"beltarmd.daemon.planner" in c]
-    policies = {}
-    for task in Path(f"/proc/{gateway}/task").iterdir():
-        tid = int(task.name)
-        policies[(task / "comm").read_text().strip(), tid] = (os.sched_getscheduler(tid),
-                                                               os.sched_getparam(tid).sched_priority)
-    preparer = {k: v for k, v in policies.items() if v[0] != os.SCHED_FIFO}   # (Python 3.11 names no OS thread)
-    assert list(preparer.values()) == [(os.SCHED_OTHER, 0)], policies
-    others = {k: v for k, v in policies.items() if k not in preparer}
-    assert len(others) >= 4 and set(others.values()) == {
-        (os.SCHED_FIFO, below_loop(granted["sched_fifo"], GATEWAY_BELOW_LOOP))}, others
-    assert os.sched_getscheduler(planner) == os.SCHED_OTHER and os.getpriority(os.PRIO_PROCESS, planner) == PLANNER_NICE
-
-
 def test_watchdog_then_sigterm_stops_safely_within_2s(daemon, client):
     t = time.monotonic()
     daemon.wait_for("WATCHDOG=1", 1, since=t)
@@ -381,4 +355,3 @@ def test_watchdog_then_sigterm_stops_safely_within_2s(daemon, client):
                   "refused goto: the arm is DISABLED", "goal aborted: goal", "stopping on SIGTERM"):
         assert sum(words in line for line in log.splitlines()) >= 1, (words, log)
     assert "Traceback" not in log, log
-

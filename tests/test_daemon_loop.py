@@ -117,9 +117,9 @@ def test_a_vanished_client_stops_its_motion_and_goals_are_rate_limited(loop):
 
 
 def test_each_part_of_the_daemon_runs_its_named_distance_below_the_loop():
-    """The SCHED_FIFO priorities under the loop's: the simulated motors just under it, the control process's
-    other threads, then the gateway process; none where the loop has none, never below 1."""
-    from beltarmd.daemon.realtime import GATEWAY_BELOW_LOOP, HELPERS_BELOW_LOOP, SIM_BELOW_LOOP, below_loop
-    assert [below_loop(80, by) for by in (SIM_BELOW_LOOP, HELPERS_BELOW_LOOP, GATEWAY_BELOW_LOOP)] == [79, 70, 60]
-    assert below_loop(0, GATEWAY_BELOW_LOOP) == 0 and below_loop(1, SIM_BELOW_LOOP) == 0
-    assert below_loop(15, GATEWAY_BELOW_LOOP) == 1
+    """The SCHED_FIFO priorities under the loop's: the simulated motors just under it, then the control
+    process's other threads; none where the loop has none, never below 1."""
+    from beltarmd.daemon.realtime import HELPERS_BELOW_LOOP, SIM_BELOW_LOOP, below_loop
+    assert [below_loop(80, by) for by in (SIM_BELOW_LOOP, HELPERS_BELOW_LOOP)] == [79, 70]
+    assert below_loop(0, HELPERS_BELOW_LOOP) == 0 and below_loop(1, SIM_BELOW_LOOP) == 0
+    assert below_loop(5, HELPERS_BELOW_LOOP) == 1

@@ -6,8 +6,7 @@ What `status` through the daemon cannot beat on this machine: a process with a z
 queryable that answers every query at once with a fixed JSON reply of ``--reply-bytes`` (3 kB, a status
 reply's size), and a client process (a zenoh client session, as ``beltarmd.client.Client`` opens it)
 asking it every ``--every`` s, both with the daemon's session settings (``io.zenoh_interface.session_config``:
-tcp on 127.0.0.1, no scouting, no shared memory), the queryable at the gateway's SCHED_FIFO priority where
-permitted, the client at normal priority. Printed: the round trip p50 / p99 / max (ms), the
+tcp on 127.0.0.1, no scouting, no shared memory). Printed: the round trip p50 / p99 / max (ms), the
 queryable's own callback time p50 / p99 (the reply's build and send in its process), and the floor of the
 loop's core beside it (cyclictest, as ``bench_goals``). Both processes run off the loop's core, as the gateway does. ``--hog``:
 ``stress-ng --cpu 1`` on that core (``bench_loop.Hog``), as a planner computing beside the gateway.
@@ -45,11 +44,8 @@ def ask(session, n: int, every_s: float) -> list:
     return rtt
 
 
-def serve(endpoint: str, reply_bytes: int, ready, stop, times, priority: int = 0) -> None:
-    from beltarmd.daemon.realtime import fifo_process
+def serve(endpoint: str, reply_bytes: int, ready, stop, times) -> None:
     from beltarmd.io.zenoh_interface import open_session, session_config
-    if priority:                                  # the gateway's: before zenoh starts its threads (they inherit it)
-        fifo_process(0, priority, "queryable")
     section = {"mode": "peer", "listen": [endpoint], "connect": [], "multicast_scouting": False}
     session = open_session(session_config(section, mode="peer", listen=[endpoint], connect=[]), "floor")
     reply = json.dumps({"ok": True, "pad": "x" * max(0, reply_bytes - 20)}).encode()
@@ -77,7 +73,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     from bench_loop import Hog, cyclictest, free_endpoint, merged_floor
-    from beltarmd.daemon.realtime import GATEWAY_BELOW_LOOP, below_loop, loop_core
+    from beltarmd.daemon.realtime import loop_core
     from beltarmd.description.config import load_config
     from beltarmd.io.zenoh_interface import open_session, session_config
 
@@ -90,8 +86,7 @@ def main(argv=None) -> int:
     endpoint = free_endpoint()
     manager = mp.Manager()
     ready, stop, times = manager.Event(), manager.Event(), manager.list()
-    server = mp.get_context("spawn").Process(target=serve, args=(endpoint, args.reply_bytes, ready, stop, times,
-                                                                 below_loop(priority, GATEWAY_BELOW_LOOP)))
+    server = mp.get_context("spawn").Process(target=serve, args=(endpoint, args.reply_bytes, ready, stop, times))
     server.start()
     try:
         if not ready.wait(60):

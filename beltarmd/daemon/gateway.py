@@ -92,8 +92,6 @@ STATUS_ANSWER_FIELDS = SNAPSHOT_TICK_FIELDS + ("motors_on", "goal", "snapshot_ag
                                               "estops_coalesced", "last_command")
 STATUS_MAX_AGE_S = 0.25        # gateway process: a status snapshot older than this is not answered from
 STATUS_REFRESH_S = 0.1         # ... and one older than this asks for the next
-GIL_SWITCH_S = 0.5e-3          # gateway process: a thread holds the GIL this long at most while a query waits
-                               # for it (Python's 5 ms would let the run preparer's RNEA hold up a status)
 EXPIRED_KEPT = 256             # commands answered as unknown whose late answer is still kept for the client
 SLOW_QUERIES = ("record",)     # control process: answered in a pool (opening a file), the others by the reader
 REQUEST_WORKERS = 1            # itself (a tick at most); runs come prepared by the gateway process (daemon.prepare)
@@ -158,14 +156,12 @@ class GatewayProcess:
     answers the queries it forwards (:meth:`serve`), starts a new one (:meth:`restart`), stops it
     (:meth:`close`)."""
 
-    def __init__(self, config, listen=None, connect=None, loop_cpu: int | None = None, priority: int = 0):
-        """``loop_cpu``: the loop's core, which the gateway process then keeps off (where there is another);
-        ``priority``: its SCHED_FIFO priority (0: normal), set before it starts a thread (they inherit it)."""
+    def __init__(self, config, listen=None, connect=None, loop_cpu: int | None = None):
+        """``loop_cpu``: the loop's core, which the gateway process then keeps off (where there is another)."""
         self.prepared_dir = tempfile.mkdtemp(prefix="beltarmd-runs-")   # 0700: prepared runs (daemon.prepare)
         self._spec = {"config": config, "listen": listen, "connect": connect, "prepared_dir": self.prepared_dir,
                       "log_level": logging.getLogger().getEffectiveLevel()}
         self._loop_cpu = loop_cpu
-        self._priority = priority
         self.dropped = 0               # state messages the gateway process was too far behind for
         self.last_state = None         # the newest state message sent (bytes), None before the first
         self._next_command_snapshot_s = 0.0   # monotonic s: the next command answered may send a snapshot
@@ -178,7 +174,7 @@ class GatewayProcess:
         self._start()
 
     def _start(self) -> None:
-        from .realtime import fifo_process, keep_off_core  # not the loop: the gateway process must not import it
+        from .realtime import keep_off_core  # not the loop: the gateway process must not import it
         sock, child = _socket_pair()
         self.proc = subprocess.Popen([sys.executable, "-m", "beltarmd.daemon.gateway", str(child.fileno())],
                                      pass_fds=[child.fileno()], stdin=subprocess.PIPE)
@@ -187,8 +183,6 @@ class GatewayProcess:
             keep_off_core(self.proc.pid, self._loop_cpu)
         except OSError as exc:
             log.warning("cannot keep the gateway process off cpu %s (%s)", self._loop_cpu, exc)
-        if self._priority:
-            fifo_process(self.proc.pid, self._priority, "gateway process")
         self.proc.stdin.write(pack(self._spec))
         self.proc.stdin.close()
         self.sock = sock               # one assignment: the loop's publish_state sends on the old or the new
@@ -570,7 +564,6 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)      # the control process stops the arm first
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    sys.setswitchinterval(GIL_SWITCH_S)
     sock = socket.socket(fileno=int(argv[0]))
     spec = unpack(sys.stdin.buffer.read())            # first: the control process set the CPU affinity by then
 

@@ -81,7 +81,7 @@ class Daemon:
         from .gateway import GatewayProcess
         from .planner import PlannerProcess
         from .loop import ControlLoop
-        from .realtime import GATEWAY_BELOW_LOOP, HELPERS_BELOW_LOOP, below_loop, fifo_for_other_threads, loop_core
+        from .realtime import HELPERS_BELOW_LOOP, below_loop, fifo_for_other_threads, loop_core
         from .notify import Notifier
         from .recorder import Recorder
 
@@ -101,8 +101,7 @@ class Daemon:
         # first: it starts while the rest is built (imports take seconds under emulation)
         loop_cpu = loop_core(control.cpu) if realtime else None
         priority = control.realtime_priority if realtime else 0
-        self.gateway = GatewayProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu,
-                                      priority=below_loop(priority, GATEWAY_BELOW_LOOP))
+        self.gateway = GatewayProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu)
         self.planner = PlannerProcess(config, loop_cpu=loop_cpu)
         try:
             if sim:                                   # switched on now, answering once it has booted

@@ -79,10 +79,6 @@ class RunPreparer:
         self._pool.submit(self._warm)
 
     def _warm(self) -> None:
-        try:                       # bulk compute: normal priority, behind the gateway's SCHED_FIFO queries
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
         try:
             from ..model.arm import load_arm
             from ..planning.library import TrajectoryLibrary

@@ -47,28 +47,15 @@ def keep_off_core(pid: int, core: int | None) -> bool:
 
 
 # SCHED_FIFO priorities below the loop's (``control.realtime_priority``): the simulated motors (hardware that
-# answers within microseconds), the control process's other threads (they take the loop's GIL: a preempted
-# holder would stall it), the gateway process (queries and the state stream: ahead of the planner, SCHED_OTHER
-# at nice 10, and of whatever else runs on its cores). None of them shares the loop's core.
+# answers within microseconds) and the control process's other threads (they take the loop's GIL: a preempted
+# holder would stall it). None of them shares the loop's core; the gateway and the planner run SCHED_OTHER.
 SIM_BELOW_LOOP = 1
 HELPERS_BELOW_LOOP = 10
-GATEWAY_BELOW_LOOP = 20
 
 
 def below_loop(priority: int, by: int) -> int:
     """The SCHED_FIFO priority ``by`` under the loop's ``priority`` (at least 1); 0 (none) when the loop has none."""
     return max(1, priority - by) if priority > 1 else 0
-
-
-def fifo_process(pid: int, priority: int, what: str) -> bool:
-    """SCHED_FIFO ``priority`` for process ``pid``'s main thread (best started just now: the threads it starts
-    inherit it); logged where not permitted (False), never fatal."""
-    try:
-        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except OSError as exc:
-        log.warning("SCHED_FIFO %d for the %s not permitted (%s): normal priority", priority, what, exc)
-        return False
 
 
 def fifo_for_other_threads(priority: int, names: dict[str, int] | None = None) -> bool:

@@ -122,7 +122,6 @@ def test_the_paper_solve_is_the_python_solve(planning_arm, space, monkeypatch):
     np.testing.assert_allclose(compiled.xs, python.xs, rtol=0, atol=1e-6)
 
 
-
 @pytest.fixture(scope="module")
 def goal_planner_of(config):
     from beltarmd.planning.profiles import goal_planner

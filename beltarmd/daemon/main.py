@@ -100,7 +100,6 @@ class Daemon:
         self.events = EventLog()
         # first: it starts while the rest is built (imports take seconds under emulation)
         loop_cpu = loop_core(control.cpu) if realtime else None
-        priority = control.realtime_priority if realtime else 0
         self.gateway = GatewayProcess(config, listen=listen, connect=connect, loop_cpu=loop_cpu)
         self.planner = PlannerProcess(config, loop_cpu=loop_cpu)
         try:
@@ -134,8 +133,9 @@ class Daemon:
             self.loop.on_goal_change = self._goal_changed.set
             self._goal_watch = threading.Thread(target=self._watch_goal, name="beltarm-goal", daemon=True)
             self._goal_watch.start()
-            if below_loop(priority, HELPERS_BELOW_LOOP):
-                fifo_for_other_threads(below_loop(priority, HELPERS_BELOW_LOOP))
+            helpers = below_loop(self.realtime["priority"] if self.realtime is not None else 0, HELPERS_BELOW_LOOP)
+            if helpers:
+                fifo_for_other_threads(helpers)
         except BaseException:
             self.close()
             raise

@@ -210,9 +210,9 @@ def main() -> int:
             ok = step("daemon up, state flowing", checks.connect)
         # Steps after a failed blocking one (connect, enable) would only fail again; the rest go on.
         if ok and step("enable", checks.enable):
-            step("goto", checks.goto)
-            step("track trajectory", checks.track)
-            step("fault: motor stops answering", checks.fault)
+            passed = step("goto", checks.goto)       # a check after a failed one starts from HOLD again
+            passed = step("track trajectory", lambda: checks.track(after_failure=not passed))
+            passed = step("fault: motor stops answering", lambda: checks.fault(after_failure=not passed))
             step("reset, enable, disable", checks.recover)
         if checks is not None and checks.client is not None:
             if args.cli:

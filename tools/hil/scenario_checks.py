@@ -126,15 +126,21 @@ class ArmChecks:
             raise StepFailed(f"{name} {brief(args)}: {brief(reply)}{faults}")
         return reply
 
-    def ensure_hold(self) -> None:
-        """Back to HOLD after an earlier step failed (reset a FAULT, enable), so each check runs on its own."""
-        mode = self.command("status")["mode"]
+    def ensure_hold(self, after_failure: bool) -> None:
+        """HOLD before a check. After a failed step the arm is brought back (reset a FAULT, enable), so each
+        check runs on its own; after a passed one it must still hold: a FAULT or DISABLED then is a defect the
+        step names (recovering from it would pass the check on a second try)."""
+        status = self.command("status")
+        mode = status["mode"]
         if mode == "HOLD":
             return
-        print(f"hil: arm in {mode}, back to HOLD for the next check", flush=True)
         if mode in ("MOVING", "TRACKING"):  # a motion still going: it ends in HOLD
             self.states.wait_for("mode HOLD", mode_is("HOLD"), 30.0)
             return
+        if not after_failure:
+            raise StepFailed(f"the arm left HOLD after the last check passed: {mode} "
+                             f"(faults {brief(status.get('faults'))})")
+        print(f"hil: arm in {mode} after a failed check, back to HOLD for the next one", flush=True)
         if mode == "FAULT":  # reset only once the damping is over and the motors are off
             self.states.wait_for("the motors off", lambda r: not r["flags"] & FLAG_MOTORS_ON,
                                  self.cfg["control"]["damping_time_s"] + 10.0)
@@ -206,8 +212,8 @@ class ArmChecks:
                 "per_joint_mrad": np.round(error * 1e3, 2).tolist(), "goto_wait_s": round(waited_s, 1),
                 "deadlines_missed_settling": missed, "bound_mrad": bound * 1e3}
 
-    def track(self) -> dict:
-        self.ensure_hold()
+    def track(self, after_failure: bool = False) -> dict:
+        self.ensure_hold(after_failure)
         names = [self.args.trajectory] if self.args.trajectory else self.command("list")["trajectories"]
         if not names:
             raise StepFailed("the daemon's trajectory library is empty")
@@ -249,12 +255,12 @@ class ArmChecks:
         return {"trajectory": name, "refused": refused, "deadlines_missed": missed, "max_rms_mrad": max_rms,
                 "max_final_mrad": max_final, **report}
 
-    def fault(self) -> dict:
+    def fault(self, after_failure: bool = False) -> dict:
         """Drop one motor's replies on the wire: FAULT in time, damping within the limits, motors off."""
         motor, safety, control = self.fault_motor, self.cfg["safety"], self.cfg["control"]
         channel = self.cfg["buses"][motor["bus"]]["channel"]
         period_s = 1.0 / self.rate_hz
-        self.ensure_hold()
+        self.ensure_hold(after_failure)
         index = self.cfg["motors"].index(motor)
         # the loop figures end here: from now on tc sets the filter up, which drops frames before it returns
         self.t_inject_ns = time.monotonic_ns()

@@ -42,7 +42,8 @@ no move produced is null, never NaN (the JSON is strict). ``not_planned`` names 
 refused or fell back (pair, state, what was used, the reason); ``fallbacks`` / ``failed`` count them.
 Timing figures depend on the machine's load: say what else ran.
 
-Beside the moves, another client (a process of its own) asks ``status`` every QUERY_PERIOD_S (its own client id, within its
+Beside the moves, another client (a process of its own, off the loop's core as ``bench_query_floor``'s client;
+``--probe-anywhere``: wherever the kernel puts it) asks ``status`` every QUERY_PERIOD_S (its own client id, within its
 rate): ``"queries"``: its answer time p50/p99/max (ms) over the whole benchmark, and the same over the
 queries sent while a goal was being planned (between a goto's send and its first motion), the figure that
 says whether short queries wait for planning, and the share answered from the gateway's snapshot.
@@ -58,6 +59,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -249,8 +251,11 @@ class LossFloor:
 QUERY_PERIOD_S = 0.05
 
 
-def _probe(endpoint: str, stop, out) -> None:
-    """The probe process: ``status`` every QUERY_PERIOD_S until ``stop``; (sent_s, answer_s, snapshot) rows to ``out``."""
+def _probe(endpoint: str, cpus, stop, out) -> None:
+    """The probe process: ``status`` every QUERY_PERIOD_S until ``stop``; (sent_s, answer_s, snapshot) rows to ``out``;
+    on ``cpus`` (None: wherever the kernel puts it)."""
+    if cpus:
+        os.sched_setaffinity(0, cpus)
     client = Client(endpoint, timeout_s=5.0, raise_refused=False)
     samples = []
     while not stop.wait(QUERY_PERIOD_S):
@@ -268,11 +273,11 @@ class QueryProbe:
     interpreter: what another user's client sees, not this process's threads); each answer's time (s) and
     when it was sent (the daemon's clock is this machine's CLOCK_MONOTONIC)."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, cpus=None):
         import multiprocessing
         ctx = multiprocessing.get_context("spawn")      # a fresh interpreter (this one has zenoh's threads)
         self._stop, self._out = ctx.Event(), ctx.Queue()
-        self._process = ctx.Process(target=_probe, args=(endpoint, self._stop, self._out), daemon=True,
+        self._process = ctx.Process(target=_probe, args=(endpoint, cpus, self._stop, self._out), daemon=True,
                                     name="bench-status-probe")
         self._process.start()
         self.samples = []                # (sent_s, answer_s, snapshot)
@@ -426,6 +431,8 @@ def main(argv=None) -> int:
     p.add_argument("--quintic-starts", action="store_true",
                    help="--offline: also with cold starts solved from the quintic alone (no coarse knots first), same run")
     p.add_argument("--hog", action="store_true", help="stress-ng --cpu on every core but the loop's meanwhile")
+    p.add_argument("--probe-anywhere", action="store_true",
+                   help="the status probe wherever the kernel puts it (default: off the loop's core, as a client)")
     p.add_argument("--python-kernels", action="store_true",
                    help="--offline: also with the iLQR's Python loops (the compiled kernels' reference), same run")
     args = p.parse_args(argv)
@@ -454,10 +461,10 @@ def main(argv=None) -> int:
     floor_before = cyclictest(FLOOR_S, priority, core)
     if args.hog:
         with Hog(core) as hog:
-            code = through_daemon(args, config)
+            code = through_daemon(args, config, core)
             hog_how = hog.how
     else:
-        code, hog_how = through_daemon(args, config), None
+        code, hog_how = through_daemon(args, config, core), None
     floor = merged_floor([floor_before, cyclictest(FLOOR_S, priority, core)])
     print(dumps({"floor": floor, "hog": hog_how}) if args.json else
           f"floor (cyclictest FIFO {priority}, cpu {core}, {FLOOR_S} s before and after): p50 {floor.get('p50_us')} "
@@ -465,8 +472,9 @@ def main(argv=None) -> int:
     return code
 
 
-def through_daemon(args, config) -> int:
-    """The moves through a daemon of the embedded default (``args.config``); the figures printed."""
+def through_daemon(args, config, loop_cpu: int) -> int:
+    """The moves through a daemon of the embedded default (``args.config``); the figures printed. The status
+    probe keeps off ``loop_cpu`` (unless ``--probe-anywhere``), as bench_query_floor's client."""
     endpoint = free_endpoint()
     cmd = [str(VENV_BIN / "beltarmd"), "--listen", endpoint] + (["--config", args.config] if args.config else [])
     daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -484,7 +492,7 @@ def through_daemon(args, config) -> int:
                     raise SystemExit("bench_goals: the daemon did not start")
                 time.sleep(1.0)
         rec = None if args.plan_only else Recorder(client, config.arm_id)
-        probe = QueryProbe(endpoint)
+        probe = QueryProbe(endpoint, None if args.probe_anywhere else (set(os.sched_getaffinity(0)) - {loop_cpu}) or None)
         faults = []
         floor = LossFloor(config)
         client.enable()

@@ -3,7 +3,8 @@ fault campaign import this without the loop).
 
 - :func:`configure_realtime`: SCHED_FIFO, pinned to one core, memory locked, 1 ns timer slack; each step
   tried on its own, what the system refuses logged and reported, never fatal.
-- :func:`loop_core` / :func:`keep_off_core`: the loop's core, and another process kept off it.
+- :func:`loop_core` / :func:`keep_off_core` / :func:`other_threads_beside_loop`: the loop's core, another
+  process kept off it, the loop's process's other threads put on it below the loop's priority.
 - :class:`RealTimeClock`: sleep-then-spin wake-up at an absolute CLOCK_MONOTONIC deadline. Waking from a sleep
   is itself slow on a VM (a bare Python loop at SCHED_FIFO 80 woke p50 52-57 us / p99 253-268 us late on
   the 2-vCPU development VM, where cyclictest woke p99 76 us): the thread sleeps until ``spin_ns`` before
@@ -47,8 +48,8 @@ def keep_off_core(pid: int, core: int | None) -> bool:
 
 
 # SCHED_FIFO priorities below the loop's (``control.realtime_priority``): the simulated motors (hardware that
-# answers within microseconds) and the control process's other threads (they take the loop's GIL: a preempted
-# holder would stall it). None of them shares the loop's core; the gateway and the planner run SCHED_OTHER.
+# answers within microseconds, off the loop's core) and the control process's other threads (they take the
+# loop's GIL: a preempted holder would stall it). The gateway and the planner run SCHED_OTHER.
 SIM_BELOW_LOOP = 1
 HELPERS_BELOW_LOOP = 10
 
@@ -58,25 +59,33 @@ def below_loop(priority: int, by: int) -> int:
     return max(1, priority - by) if priority > 1 else 0
 
 
-def fifo_for_other_threads(priority: int, names: dict[str, int] | None = None) -> bool:
-    """SCHED_FIFO for this process's threads but the calling one: ``names`` (thread name -> priority) at
-    theirs, every other thread (zenoh's, a reader's, whose own threads inherit it) at ``priority``.
+def other_threads_beside_loop(priority: int, core: int | None) -> bool:
+    """This process's threads but the calling one (the loop): SCHED_FIFO at ``priority`` (0: left as they are),
+    on the loop's ``core`` (None: left where they are).
+    Threads started later inherit it from the thread that starts them (a request pool's workers, zenoh's).
 
-    All of them may take the GIL: one preempted by an unrelated process while holding it would stall the
-    real-time threads of this process (priority inversion). Logged where not permitted (False), never fatal.
+    All of them take the loop's GIL. At a priority of their own none can be preempted by an unrelated process
+    while holding it (which would stall the loop: priority inversion); on the loop's core none runs Python
+    beside the loop (the GIL would take turns with it every switch interval) and none takes the cores the
+    gateway, the simulated motors and the planner answer on: they use the time the loop leaves. Logged where
+    not permitted (False), never fatal.
     """
     import threading
-    names = names or {}
-    by_tid = {t.native_id: names.get(t.name, priority) for t in threading.enumerate() if t.native_id}
+    ok = True
     for tid in map(int, os.listdir("/proc/self/task")):
         if tid == threading.get_native_id():
             continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(by_tid.get(tid, priority)))
+            if priority > 0:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            if core is not None:
+                os.sched_setaffinity(tid, {core})
+        except ProcessLookupError:      # ended meanwhile
+            continue
         except OSError as exc:
-            log.warning("SCHED_FIFO for thread %d not permitted (%s)", tid, exc)
-            return False
-    return True
+            log.warning("thread %d: SCHED_FIFO %d on cpu %s not permitted (%s)", tid, priority, core, exc)
+            ok = False
+    return ok
 
 
 def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:

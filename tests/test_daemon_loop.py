@@ -125,43 +125,51 @@ def test_each_part_of_the_daemon_runs_its_named_distance_below_the_loop():
     assert below_loop(5, HELPERS_BELOW_LOOP) == 1
 
 
-def test_the_control_process_other_threads_are_moved_onto_the_loops_core_and_their_children_follow():
-    """The threads beside the loop (they share its GIL) go to its core; the loop's own thread stays where it
-    is, and a thread started afterwards by one of them inherits the core. In a process of its own: the
-    test runner's threads stay where they are."""
+
+
+def test_the_control_process_threads_go_onto_the_loops_core_but_the_kept_one_and_their_children_follow():
+    """The threads beside the loop (they share its GIL) go to its core; the loop's own thread and the kept
+    one (the reader, which answers estops) stay where they are; a thread started later by a moved one
+    follows. In a process of its own: the test runner's threads stay where they are."""
     import json
     import subprocess
     import sys
     script = """
 import json, os, threading
-from beltarmd.daemon.realtime import other_threads_beside_loop
+from pathlib import Path
+from beltarmd.daemon.realtime import name_this_thread, threads_onto_core
 allowed = sorted(os.sched_getaffinity(0))
 core = allowed[-1]
-release, children = threading.Event(), []
+release, named, children = threading.Event(), threading.Barrier(4), []
 def child():
     children.append(sorted(os.sched_getaffinity(0)))
 def helper():
+    name_this_thread("beltarm-test")
+    named.wait()
     release.wait()
     t = threading.Thread(target=child)
     t.start()
     t.join()
-helpers = [threading.Thread(target=helper) for _ in range(2)]
+helpers = [threading.Thread(target=helper) for _ in range(3)]
 for t in helpers:
     t.start()
-ok = other_threads_beside_loop(0, core)
-moved = [sorted(os.sched_getaffinity(t.native_id)) for t in helpers]
+named.wait()
+threads_onto_core(core, keep=(helpers[2].native_id,))
+cpus = [sorted(os.sched_getaffinity(t.native_id)) for t in helpers]
+names = [Path(f"/proc/self/task/{t.native_id}/comm").read_text().strip() for t in helpers]
 release.set()
 for t in helpers:
     t.join()
-print(json.dumps({"ok": ok, "allowed": allowed, "core": core, "moved": moved, "caller": sorted(os.sched_getaffinity(0)),
-                  "children": children}))
+print(json.dumps({"allowed": allowed, "core": core, "cpus": cpus, "names": names,
+                  "caller": sorted(os.sched_getaffinity(0)), "children": sorted(children)}))
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
     if len(r["allowed"]) < 2:
         pytest.skip("one core: every thread is on the loop's already")
-    core = r["core"]
-    assert r["ok"] and r["moved"] == [[core], [core]]
-    assert r["caller"] == r["allowed"]                     # the calling thread (the loop's) untouched
-    assert r["children"] == [[core], [core]]               # started later by a helper: on the loop's core
+    core, allowed = r["core"], r["allowed"]
+    assert r["cpus"] == [[core], [core], allowed]          # the kept one untouched
+    assert r["caller"] == allowed                          # the calling thread (the loop's) untouched
+    assert r["children"] == sorted([[core], [core], allowed])   # started later: where their starter is
+    assert r["names"] == ["beltarm-test"] * 3

@@ -22,16 +22,16 @@ tag    body                                                    direction        
 ``G``  JSON: the latest goal's record (``Goal.as_dict``)         control -> gateway    whenever it changed
 ``P``  (empty): a status snapshot is wanted                        gateway -> control    see below
 ``T``  JSON: a status snapshot (``status`` as the control process  control -> gateway    after a ``P``,
-       answers it)                                                                   before a command's ``R``
+       answers it)                                                                   after a command's ``R``
 =====  ======================================================  ==================  =======================
 
 ``status`` is answered by the gateway process from the control process's last snapshot when that is at
 most ``STATUS_MAX_AGE_S`` old and no fault was latched or cleared since (the operating mode in the latest
 state message is FAULT on neither side or on both); the tick's own fields (mode, joint and motor state,
 reference) are then the latest state message's, the goal the latest ``G``'s if that came later. The
-control process sends a snapshot (``T``) before an accepted command's reply (at most one per
-``STATUS_REFRESH_S``), so the status after a command shows its effect (an accepted command's reply that came
-without one makes the next status forwarded; a refusal changes nothing). Each status answered so asks
+control process sends a snapshot (``T``) after an accepted command's reply (at most one per
+``STATUS_REFRESH_S``), so the status after a command shows its effect (an accepted command's reply makes the
+statuses until a newer snapshot forwarded; a refusal changes nothing). Each status answered so asks
 (``P``) for the next snapshot when this one is older than ``STATUS_REFRESH_S``: a client polling a few
 times a second gets counters at most that old (``"fresh": true`` for exact ones) and never waits for the
 control process's Python. Any other ``status``, and one with ``"fresh": true``, is forwarded; its reply is
@@ -168,7 +168,8 @@ class GatewayProcess:
         self.restarts = 0              # gateway processes started after the first one ended
         self._closing = False
         self._reader: threading.Thread | None = None
-        self._pool: ThreadPoolExecutor | None = None
+        self._pool: ThreadPoolExecutor | None = None        # planned gotos, SLOW_QUERIES
+        self._snapshots: ThreadPoolExecutor | None = None   # status snapshots the gateway asked for
         self._send_lock = threading.Lock()
         self._default_profile = config.planning.default_profile
         self._start()
@@ -249,12 +250,24 @@ class GatewayProcess:
     def serve(self, answer, client_gone, lost, snapshot) -> None:
         """Answer forwarded queries: ``answer(name, args, received_s) -> dict`` (``received_s``: CLOCK_MONOTONIC
         when the gateway process took the query; may raise :class:`ReplyError`) in the
-        reader thread (:data:`SLOW_QUERIES` in a pool), ``client_gone(id)``; ``lost(exit_code)`` once if
-        the gateway process ends unasked; ``snapshot() -> dict``: the status, sent when the gateway asks."""
+        reader thread (:data:`SLOW_QUERIES` and planned gotos in the request worker), ``client_gone(id)``;
+        ``lost(exit_code)`` once if the gateway process ends unasked; ``snapshot() -> dict``: the status,
+        built in the snapshot worker when the gateway asks and after an accepted command's reply. Both
+        workers are started now: the daemon's priority and core apply to them (``realtime``), the reader's
+        (:attr:`reader_id`) is its own."""
+        from .realtime import name_this_thread
         self._answer, self._client_gone, self._lost, self._snapshot = answer, client_gone, lost, snapshot
-        self._pool = ThreadPoolExecutor(REQUEST_WORKERS, thread_name_prefix="beltarm-request")
+        self._pool = ThreadPoolExecutor(REQUEST_WORKERS, "beltarm-request", name_this_thread, ("beltarm-request",))
+        self._snapshots = ThreadPoolExecutor(1, "beltarm-snapshot", name_this_thread, ("beltarm-snapshot",))
+        for pool in (self._pool, self._snapshots):
+            pool.submit(int).result()
         self._reader = threading.Thread(target=self._read, name="beltarm-gateway", daemon=True)
         self._reader.start()
+
+    @property
+    def reader_id(self) -> int | None:
+        """The reader thread's native id (it answers ``estop``: kept off the loop's busy core)."""
+        return self._reader.native_id if self._reader is not None else None
 
     def _read(self) -> None:
         proc, receiver = self.proc, Receiver(self.sock)
@@ -264,8 +277,8 @@ class GatewayProcess:
                 continue
             if not tag:
                 break
-            if tag == b"P":             # a snapshot for the gateway's status answers
-                self._send_snapshot()
+            if tag == b"P":             # a snapshot for the gateway's status answers (one P until it is sent)
+                self._snapshots.submit(self._send_snapshot)
                 continue
             if tag != b"Q":
                 log.warning("gateway process: unexpected message %r (ignored)", tag + body[:16])
@@ -312,12 +325,7 @@ class GatewayProcess:
         except Exception as exc:        # nothing may escape: the query gets a reason
             log.exception("query %s failed", name)
             reply = {"ok": False, "reason": f"{name}: internal error ({exc!r}); nothing applied"}
-        if name in COMMANDS and not err and reply.get("ok") and time.monotonic() >= self._next_command_snapshot_s:
-            # the status with the command's effect, before its reply (the gateway's next); at most one per
-            # STATUS_REFRESH_S (a flood of goals must not build statuses beside the loop: without one the
-            # gateway forwards the next status instead)
-            self._next_command_snapshot_s = time.monotonic() + STATUS_REFRESH_S
-            self._send_snapshot()
+        snapshot = name in COMMANDS and not err and reply.get("ok") and time.monotonic() >= self._next_command_snapshot_s
         data = b"R" + json.dumps({"id": message["id"], "reply": reply, "err": err}).encode()
         if len(data) > MAX_MESSAGE:
             log.error("query %s: reply of %d bytes over the gateway's %d: answered with an error", name, len(data),
@@ -330,6 +338,12 @@ class GatewayProcess:
                 self.sock.send(data)
         except OSError:
             pass                        # the gateway process is gone: nobody is waiting
+        if snapshot:
+            # the status with the command's effect, after its reply (the gateway forwards the statuses
+            # asked before it comes); at most one per STATUS_REFRESH_S (a flood of goals must not build
+            # statuses beside the loop)
+            self._next_command_snapshot_s = time.monotonic() + STATUS_REFRESH_S
+            self._snapshots.submit(self._send_snapshot)
 
     def end(self) -> None:
         """Close the socket: the gateway process withdraws its liveliness token and ends (:meth:`close` then
@@ -354,8 +368,9 @@ class GatewayProcess:
             self.proc.wait()
         if self._reader is not None:
             self._reader.join(timeout_s)
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        for pool in (self._pool, self._snapshots):
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
         shutil.rmtree(self.prepared_dir, ignore_errors=True)
 
 
@@ -436,7 +451,7 @@ class Forwarder:
                     reply["estops_coalesced"] = self.admission.coalesced
                 reply = self.last_commands.answered(client, name, reply)
             elif name in COMMANDS and not err:
-                snap = self._snapshot                # its effect: in the snapshot sent before its reply; else
+                snap = self._snapshot                # its effect: in the snapshot sent after its reply; till then
                 if reply.get("ok") and (snap is None or snap[0] < asked_s):   # the next status is the control
                     self._snapshot = None                                       # process's (a refusal: no effect)
                 if reply.get("outcome") != "unknown":

@@ -81,7 +81,7 @@ class Daemon:
         from .gateway import GatewayProcess
         from .planner import PlannerProcess
         from .loop import ControlLoop
-        from .realtime import HELPERS_BELOW_LOOP, below_loop, loop_core, other_threads_beside_loop
+        from .realtime import HELPERS_BELOW_LOOP, below_loop, fifo_for_other_threads, loop_core, threads_onto_core
         from .notify import Notifier
         from .recorder import Recorder
 
@@ -134,8 +134,10 @@ class Daemon:
             self._goal_watch = threading.Thread(target=self._watch_goal, name="beltarm-goal", daemon=True)
             self._goal_watch.start()
             helpers = below_loop(self.realtime["priority"] if self.realtime is not None else 0, HELPERS_BELOW_LOOP)
-            if helpers or loop_cpu is not None:
-                other_threads_beside_loop(helpers, loop_cpu)
+            if helpers:
+                fifo_for_other_threads(helpers)
+            if loop_cpu is not None:              # but the reader: it answers estops
+                threads_onto_core(loop_cpu, keep=(self.gateway.reader_id,))
         except BaseException:
             self.close()
             raise

@@ -3,8 +3,8 @@ fault campaign import this without the loop).
 
 - :func:`configure_realtime`: SCHED_FIFO, pinned to one core, memory locked, 1 ns timer slack; each step
   tried on its own, what the system refuses logged and reported, never fatal.
-- :func:`loop_core` / :func:`keep_off_core` / :func:`other_threads_beside_loop`: the loop's core, another
-  process kept off it, the loop's process's other threads put on it below the loop's priority.
+- :func:`loop_core` / :func:`keep_off_core` / :func:`threads_onto_core`: the loop's core, another process
+  kept off it, the loop's process's other threads put on it.
 - :class:`RealTimeClock`: sleep-then-spin wake-up at an absolute CLOCK_MONOTONIC deadline. Waking from a sleep
   is itself slow on a VM (a bare Python loop at SCHED_FIFO 80 woke p50 52-57 us / p99 253-268 us late on
   the 2-vCPU development VM, where cyclictest woke p99 76 us): the thread sleeps until ``spin_ns`` before
@@ -29,6 +29,7 @@ log = logging.getLogger("beltarmd")
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 PR_SET_TIMERSLACK = 29
+PR_SET_NAME = 15
 HISTOGRAM_BINS = 5000          # 1 us bins up to 5 ms; longer samples land in the last bin (max is exact)
 
 
@@ -48,8 +49,9 @@ def keep_off_core(pid: int, core: int | None) -> bool:
 
 
 # SCHED_FIFO priorities below the loop's (``control.realtime_priority``): the simulated motors (hardware that
-# answers within microseconds, off the loop's core) and the control process's other threads (they take the
-# loop's GIL: a preempted holder would stall it). The gateway and the planner run SCHED_OTHER.
+# answers within microseconds) and the control process's other threads (they take the loop's GIL: a preempted
+# holder would stall it), on the loop's core but one (:func:`threads_onto_core`); the gateway and the planner
+# run SCHED_OTHER.
 SIM_BELOW_LOOP = 1
 HELPERS_BELOW_LOOP = 10
 
@@ -59,33 +61,54 @@ def below_loop(priority: int, by: int) -> int:
     return max(1, priority - by) if priority > 1 else 0
 
 
-def other_threads_beside_loop(priority: int, core: int | None) -> bool:
-    """This process's threads but the calling one (the loop): SCHED_FIFO at ``priority`` (0: left as they are),
-    on the loop's ``core`` (None: left where they are).
-    Threads started later inherit it from the thread that starts them (a request pool's workers, zenoh's).
+def name_this_thread(name: str) -> None:
+    """The calling thread's name for the OS (``top -H``, ``perf``; 15 bytes at most), e.g. a worker's start."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    libc.prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
 
-    All of them take the loop's GIL. At a priority of their own none can be preempted by an unrelated process
-    while holding it (which would stall the loop: priority inversion); on the loop's core none runs Python
-    beside the loop (the GIL would take turns with it every switch interval) and none takes the cores the
-    gateway, the simulated motors and the planner answer on: they use the time the loop leaves. Logged where
-    not permitted (False), never fatal.
+
+def threads_onto_core(core: int, keep=()) -> None:
+    """This process's threads but the calling one (the loop) and ``keep`` (native ids) onto ``core``, the
+    loop's; threads they start later inherit it.
+
+    For the control process's long work beside the loop (a planned goto's acceptance, a status snapshot:
+    1-5 ms of Python). It holds the loop's GIL whenever it runs, so beside the loop it would only take
+    turns with it; on the other cores it preempted, at its SCHED_FIFO priority, the gateway and the clients
+    answering there. On the loop's core it runs in the time the loop leaves. The thread answering short
+    queries (``estop``) is kept: a loop's core kept busy (two daemons sharing it) must not delay a stop.
     """
     import threading
-    ok = True
+    keep = {threading.get_native_id(), *keep}
+    for tid in map(int, os.listdir("/proc/self/task")):
+        if tid in keep:
+            continue
+        try:
+            os.sched_setaffinity(tid, {core})
+        except ProcessLookupError:          # ended meanwhile
+            pass
+        except OSError as exc:
+            log.warning("thread %d: cannot run on cpu %s (%s)", tid, core, exc)
+
+
+def fifo_for_other_threads(priority: int, names: dict[str, int] | None = None) -> bool:
+    """SCHED_FIFO for this process's threads but the calling one: ``names`` (thread name -> priority) at
+    theirs, every other thread (zenoh's, a reader's, whose own threads inherit it) at ``priority``.
+
+    All of them may take the GIL: one preempted by an unrelated process while holding it would stall the
+    real-time threads of this process (priority inversion). Logged where not permitted (False), never fatal.
+    """
+    import threading
+    names = names or {}
+    by_tid = {t.native_id: names.get(t.name, priority) for t in threading.enumerate() if t.native_id}
     for tid in map(int, os.listdir("/proc/self/task")):
         if tid == threading.get_native_id():
             continue
         try:
-            if priority > 0:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-            if core is not None:
-                os.sched_setaffinity(tid, {core})
-        except ProcessLookupError:      # ended meanwhile
-            continue
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(by_tid.get(tid, priority)))
         except OSError as exc:
-            log.warning("thread %d: SCHED_FIFO %d on cpu %s not permitted (%s)", tid, priority, core, exc)
-            ok = False
-    return ok
+            log.warning("SCHED_FIFO for thread %d not permitted (%s)", tid, exc)
+            return False
+    return True
 
 
 def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:

@@ -35,5 +35,5 @@ def test_the_subset_covers_the_fault_classes():
 
 @pytest.mark.parametrize("name, scenario", CI, ids=[name for name, _ in CI])
 def test_scenario_holds(campaign, name, scenario):
-    held, detail = scenario(campaign)
+    held, detail = campaign.run(scenario)
     assert held, detail

@@ -61,10 +61,13 @@ def below_loop(priority: int, by: int) -> int:
     return max(1, priority - by) if priority > 1 else 0
 
 
+def _libc():
+    return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+
+
 def name_this_thread(name: str) -> None:
     """The calling thread's name for the OS (``top -H``, ``perf``; 15 bytes at most), e.g. a worker's start."""
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    libc.prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
+    _libc().prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
 
 
 def threads_onto_core(core: int, keep=()) -> None:
@@ -90,21 +93,19 @@ def threads_onto_core(core: int, keep=()) -> None:
             log.warning("thread %d: cannot run on cpu %s (%s)", tid, core, exc)
 
 
-def fifo_for_other_threads(priority: int, names: dict[str, int] | None = None) -> bool:
-    """SCHED_FIFO for this process's threads but the calling one: ``names`` (thread name -> priority) at
-    theirs, every other thread (zenoh's, a reader's, whose own threads inherit it) at ``priority``.
+def fifo_for_other_threads(priority: int) -> bool:
+    """SCHED_FIFO ``priority`` for this process's threads but the calling one (zenoh's, a reader's, whose own
+    threads inherit it).
 
     All of them may take the GIL: one preempted by an unrelated process while holding it would stall the
     real-time threads of this process (priority inversion). Logged where not permitted (False), never fatal.
     """
     import threading
-    names = names or {}
-    by_tid = {t.native_id: names.get(t.name, priority) for t in threading.enumerate() if t.native_id}
     for tid in map(int, os.listdir("/proc/self/task")):
         if tid == threading.get_native_id():
             continue
         try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(by_tid.get(tid, priority)))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except OSError as exc:
             log.warning("SCHED_FIFO for thread %d not permitted (%s)", tid, exc)
             return False
@@ -117,7 +118,7 @@ def configure_realtime(priority: int, cpu: int, lock_memory: bool) -> dict:
     Each step is tried on its own; what the system refuses is logged and reported, never fatal.
     """
     granted = {"sched_fifo": False, "cpu": None, "mlock": False, "timer_slack_ns": None}
-    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    libc = _libc()
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))

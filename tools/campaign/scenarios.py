@@ -49,6 +49,14 @@ class Campaign:
         self.trajectory_dir = self.workdir / "trajectories"
         self._rig = None
         self.rigs: list[Rig] = []
+        self.after_failure = False      # the last scenario run did not hold (or broke): see _home
+
+    def run(self, fn) -> tuple[bool, str]:
+        """``fn(self)``, the scenario's ``(held, detail)``; notes whether it held."""
+        self.after_failure = True
+        held, detail = fn(self)
+        self.after_failure = not held
+        return held, detail
 
     def plan_trajectory(self) -> None:
         """A short iLQR trajectory (0.6 s, home to a pose) for the tracking scenarios."""
@@ -94,9 +102,14 @@ class Campaign:
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def _home(rig: Rig) -> None:
-    """The arm at HOME in HOLD before a scenario (a FAULT the scenario before left is reset): a goto home
-    that does not reach fails the scenario with its reason."""
+def _home(c: Campaign, rig: Rig) -> None:
+    """The arm at HOME in HOLD before a scenario: a goto home that does not reach fails the scenario with
+    its reason. A scenario that faults the arm on purpose resets it itself (the operator's reset); a FAULT
+    left by one that held is a defect, named here (resetting it would pass the check on a second try);
+    after one that did not hold (:meth:`Campaign.run`) the arm is brought back."""
+    s = rig.status()
+    if s["mode"] == "FAULT" and not c.after_failure:
+        raise RuntimeError(f"the arm was left in FAULT by the scenario before, which held: {s['faults']}")
     rig.recover()
     g = rig.client.goto(HOME, wait=True, timeout_s=10)
     if g.get("state") != "reached":
@@ -233,9 +246,9 @@ def _run(rig: Rig, timeout_s=10.0) -> dict:
 @scenario("loss_1pct_tracking", ci=True)
 def loss_1pct(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     base = _run(rig)
-    _home(rig)
+    _home(c, rig)
     counters, bus = _counters(rig), rig.status()["bus_stats"]
     rig.faults(drop_fraction=0.01)
     lossy = _run(rig)
@@ -275,7 +288,7 @@ def loss_10pct(c: Campaign):
     expected = 1 - 0.9 ** 4                       # ticks with at least one of 4 replies lost
     rig = c.rig
     limit = rig.config().safety.max_reply_loss_fraction
-    _home(rig)
+    _home(c, rig)
     m = rig.log.mark()
     rig.faults(drop_fraction=0.10)
     run = _run(rig)
@@ -286,7 +299,7 @@ def loss_10pct(c: Campaign):
     go_on = (run.get("state") == "done" if limit > 0.1 else run.get("state") == "aborted") and flagged >= 0.8 * expected
     strict = c.new_rig("strict-loss", {"safety": {"max_reply_loss_fraction": 0.05}})
     try:
-        _home(strict)
+        _home(c, strict)
         strict.faults(drop_fraction=0.10)
         t0 = time.monotonic()
         strict.request("run", trajectory=TRAJECTORY, client=strict.client.client_id)
@@ -306,7 +319,7 @@ def loss_10pct(c: Campaign):
 @scenario("silence_burst_50ms_one_bus", ci=True)
 def silence_burst(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     bus = "can0"
     motors = [i for i, m in enumerate(rig.config().motors) if m.bus == bus]
     m = rig.log.mark()
@@ -324,6 +337,7 @@ def silence_burst(c: Campaign):
     expected_damping = rig.config().control.damping_time_s * 1e3
     held = (limit - 1.0 <= w["latency_ms"] <= limit + 10.0 and w["damping_ticks"] >= 0.9 * expected_damping
             and w["motors_off_after"] and flowing)
+    rig.recover()                                    # the operator's reset
     return held, (f"motors {motors} on {bus} silent 50 ms: FAULT {w['latency_ms']:.1f} ms after their last reply "
                   f"(watchdog: {how}), damping {w['damping_ticks']} ticks, then motors off; {flow}")
 
@@ -331,7 +345,7 @@ def silence_burst(c: Campaign):
 @scenario("motor_silent_for_good", ci=True)
 def motor_silent(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     m = rig.log.mark()
     t0 = time.monotonic()
     rig.request("goto", joint_angle=FAR, client=rig.client.client_id)
@@ -352,6 +366,7 @@ def motor_silent(c: Campaign):
             and w["speed_max_damping"] <= 1.2 * w["speed_at_fault"]         # braked, never driven ...
             and w["speed_after_damping"] < 0.75 * w["speed_at_fault"]       # ... though gravity pulls it down
             and w["motors_off_after"] and flowing)
+    rig.recover()                                    # the operator's reset
     return held, (f"motor m3 silent mid-move: FAULT {w['latency_ms']:.1f} ms after its last reply (watchdog: "
                   f"{how}): '{s['faults'][0]}'; the others damped {w['damping_ticks']} ticks "
                   f"(by the motors' kd), their speed {w['speed_at_fault']:.1f} rad/s at the fault, "
@@ -362,7 +377,7 @@ def motor_silent(c: Campaign):
 @scenario("bus_off_and_reset", ci=True)
 def bus_off(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     m = rig.log.mark()
     rig.faults(bus_off=["can1"])
     s = rig.wait_mode("FAULT", timeout_s=2.0)
@@ -396,7 +411,7 @@ def bus_off(c: Campaign):
 @scenario("corrupt_and_out_of_range_replies", ci=True)
 def corrupt_replies(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     counters, bus = _counters(rig), rig.status()["bus_stats"]
     m = rig.log.mark()
     rig.faults(corrupt_fraction=0.01, out_of_range_fraction=0.01)
@@ -428,7 +443,7 @@ def corrupt_replies(c: Campaign):
 @scenario("unknown_can_ids", ci=True)
 def unknown_ids(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     counters, bus = _counters(rig), rig.status()["bus_stats"]
     rig.faults(unknown_id_fraction=0.02)
     goals = [rig.client.goto(q, wait=True, timeout_s=10) for q in (FAR, HOME)]
@@ -476,7 +491,7 @@ def _bad_trajectories(c: Campaign) -> dict:
 @scenario("invalid_goals_refused", ci=True)
 def invalid_goals(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     before = rig.status()
     goal_id = before["goal"]["id"] if before["goal"] else 0
     m = rig.log.mark()
@@ -524,7 +539,7 @@ def invalid_goals(c: Campaign):
 def fuzzed_payloads(c: Campaign, examples: int = 10_000):
     from .fuzz import fuzz_daemon
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     out = fuzz_daemon(rig, examples)
     timing = _timing_ok(out["jitter_fuzz"], out["jitter_quiet"])
     busy = out["quiet_overrun_fraction"]
@@ -582,7 +597,7 @@ def estop_flood(c: Campaign, estops: int = 100, reason_bytes: int = 900_000):
     gateway process the same one and answering ``status``, the control and gateway processes' memory and the log
     bounded, the faults kept short; once the flood stops, a reset clears the FAULT and the arm moves again."""
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     gateway = _gateway_pid(rig)
     daemon_pid = rig.daemon.proc.pid
     rss0 = {"control": _rss_mb(daemon_pid), "gateway": _rss_mb(gateway) if gateway else math.nan}
@@ -678,7 +693,7 @@ def goal_flood(c: Campaign, goals: int = 10_000, rate_hz: float = 10_000.0, send
     (safety.goal_rate_limit_hz) or by the query rate limit of the gateway process (safety.query_rate_limit_hz).
     The senders run off the loop's core (:func:`_off_the_loop_core`)."""
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     m = rig.log.mark()
     time.sleep(1.0)
     quiet_rec = rig.log.array(m)
@@ -732,7 +747,7 @@ VANISHING_CLIENT = textwrap.dedent("""
 @scenario("client_vanishes_mid_motion", ci=True)
 def client_vanishes(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     if rig.config().safety.client_liveliness != "hold":
         return False, "safety.client_liveliness is not 'hold'"
     proc = subprocess.Popen([sys.executable, "-c", VANISHING_CLIENT, rig.endpoint, rig.arm_id,
@@ -831,7 +846,7 @@ RT_HOG = textwrap.dedent("""
 @scenario("cpu_contention")
 def cpu_contention(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     s0 = rig.status()
     loop_cpu = s0["realtime"].get("cpu")
     cpus = sorted(os.sched_getaffinity(0))
@@ -874,7 +889,7 @@ def cpu_contention(c: Campaign):
 @scenario("blocked_joint_path_tolerance", ci=True)
 def blocked_joint(c: Campaign):
     rig = c.rig
-    _home(rig)
+    _home(c, rig)
     safety = rig.config().safety
     rig.faults(blocked_joint=1)
     m = rig.log.mark()

@@ -93,7 +93,7 @@ def test_fuzz_against_a_running_daemon(tmp_path):
     campaign = Campaign(tmp_path)
     try:
         rig = campaign.rig
-        _home(rig)
+        _home(campaign, rig)
         out = fuzz_daemon(rig, examples=600, estop_examples=30)
         assert not out["failures"], out["failures"][:3]
         assert out["mode_after"] == "HOLD" and not out["new_goal"] and out["tracebacks"] == 0
